@@ -1,0 +1,52 @@
+"""``triax <verb>``: parses arguments and hands over to the services.
+
+Each service package contributes its verbs through a ``register(subparsers)`` function in its
+``cli`` module; this file only collects them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from triax import __version__
+
+#: Modules that add verbs, in the order they appear in ``triax --help``.
+VERB_MODULES = (
+    "triax.services.ingest.cli",
+    "triax.services.estimate.cli",
+    "triax.services.evaluate.cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="triax",
+        description="IMU attitude estimators side by side on one sensor stream, scored against "
+        "ground truth — live over Zenoh, and on recordings.",
+    )
+    parser.add_argument("--version", action="version", version=f"triax {__version__}")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    for name in VERB_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

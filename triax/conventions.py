@@ -1,0 +1,175 @@
+"""The project's conventions, defined once.
+
+- Quaternions are scalar-first ``[w, x, y, z]`` and rotate body vectors into the earth frame
+  (body→earth): ``v_earth = q ⊗ v_body ⊗ q*``.
+- The earth frame is NED (x north, y east, z down) unless a name says ENU.
+- Euler angles are the Z-Y-X sequence of the thesis: ``R_BE = Rz(yaw)·Ry(pitch)·Rx(roll)``, with
+  roll = atan2(R32, R33), pitch = −asin(R31), yaw = atan2(R21, R11), in radians.
+- SI units everywhere: rad/s, m/s², seconds. Magnetometer readings are used for their direction only.
+- The accelerometer measures specific force: a sensor at rest reads +9.81 m/s² *upwards*.
+
+All functions accept a single quaternion ``(4,)`` or a batch ``(N, 4)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+GRAVITY_M_S2 = 9.80665
+
+_S = np.sqrt(0.5)
+#: Rotation from NED to ENU coordinates (and its own inverse): x_E = y_N, y_E = x_N, z_E = −z_N.
+Q_ENU_FROM_NED = np.array([0.0, _S, _S, 0.0])
+
+
+def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product ``p ⊗ q``."""
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    pw, px, py, pz = np.moveaxis(p, -1, 0)
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_canonical(q: np.ndarray) -> np.ndarray:
+    """The same rotation with ``w ≥ 0`` (q and −q are one rotation)."""
+    q = np.asarray(q, dtype=float)
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_from_axis_angle(axis, angle_rad) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float)
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    half = 0.5 * np.asarray(angle_rad, dtype=float)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    rotvec = np.asarray(rotvec, dtype=float)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(θ/2)/θ, with its limit 1/2 at θ → 0
+    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
+    return np.concatenate([np.cos(half), k * rotvec], axis=-1)
+
+
+def quat_angle(q: np.ndarray) -> np.ndarray:
+    """Rotation angle in radians, in [0, π]."""
+    q = np.asarray(q, dtype=float)
+    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``q ⊗ v ⊗ q*``: a body vector into the earth frame."""
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Body→earth rotation matrix ``R`` (``v_earth = R @ v_body``)."""
+    q = quat_normalize(q)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """Rotation matrix → quaternion (Shepperd's method, w ≥ 0)."""
+    m = np.asarray(m, dtype=float)
+    flat = m.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 4))
+    for i, r in enumerate(flat):
+        tr = r[0, 0] + r[1, 1] + r[2, 2]
+        if tr > 0:
+            s = 2.0 * np.sqrt(1.0 + tr)
+            out[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s,
+                      (r[1, 0] - r[0, 1]) / s]
+        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+            out[i] = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s,
+                      (r[0, 2] + r[2, 0]) / s]
+        elif r[1, 1] > r[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+            out[i] = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s,
+                      (r[1, 2] + r[2, 1]) / s]
+        else:
+            s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+            out[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s,
+                      (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    out = quat_canonical(quat_normalize(out))
+    return out.reshape(m.shape[:-2] + (4,))
+
+
+def quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """Z-Y-X Euler angles ``[roll, pitch, yaw]`` in radians (thesis §2)."""
+    q = quat_normalize(q)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    r31 = 2 * (x * z - w * y)
+    r32 = 2 * (y * z + w * x)
+    r33 = 1 - 2 * (x * x + y * y)
+    r21 = 2 * (x * y + w * z)
+    r11 = 1 - 2 * (y * y + z * z)
+    roll = np.arctan2(r32, r33)
+    pitch = -np.arcsin(np.clip(r31, -1.0, 1.0))
+    yaw = np.arctan2(r21, r11)
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def euler_to_quat(euler_rad: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`quat_to_euler`: ``q = qz(yaw) ⊗ qy(pitch) ⊗ qx(roll)``."""
+    e = np.asarray(euler_rad, dtype=float)
+    cr, sr = np.cos(e[..., 0] / 2), np.sin(e[..., 0] / 2)
+    cp, sp = np.cos(e[..., 1] / 2), np.sin(e[..., 1] / 2)
+    cy, sy = np.cos(e[..., 2] / 2), np.sin(e[..., 2] / 2)
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
+
+
+def ned_to_enu(q_ned: np.ndarray) -> np.ndarray:
+    """Body→NED quaternion → body→ENU quaternion (the body frame is unchanged)."""
+    return quat_multiply(Q_ENU_FROM_NED, q_ned)
+
+
+def enu_to_ned(q_enu: np.ndarray) -> np.ndarray:
+    """Body→ENU quaternion → body→NED quaternion (the body frame is unchanged)."""
+    return quat_multiply(Q_ENU_FROM_NED, q_enu)
+
+
+def wrap_pi(angle_rad: np.ndarray) -> np.ndarray:
+    """Wrap angles into [−π, π)."""
+    return (np.asarray(angle_rad, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
