@@ -1,0 +1,217 @@
+"""Recorded trials with ground truth: BROAD (``.hdf5`` / ``.mat``) and RepoIMU (``.csv``).
+
+A :class:`Trial` holds the raw IMU arrays (SI units) and the reference as body→**ENU**
+quaternions (``quat_ref_enu``; for RepoIMU the reference frame is unknown and only meaningful
+after alignment, see :mod:`.align`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+BROAD_SUFFIXES = (".hdf5", ".h5", ".mat")
+_BROAD_ARRAYS = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement")
+REPOIMU_RATE_HZ = 100.0
+#: Where tests and examples look for BROAD when ``TRIAX_BROAD_DIR`` is not set.
+DEFAULT_BROAD_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "broad"
+
+
+class DatasetError(ValueError):
+    """A data file or directory that cannot be read as the expected format."""
+
+
+@dataclass
+class Trial:
+    name: str
+    rate_hz: float
+    gyr: np.ndarray  #: (N, 3) rad/s
+    acc: np.ndarray  #: (N, 3) m/s²
+    mag: np.ndarray | None  #: (N, 3) any unit (direction only), or None
+    quat_ref_enu: np.ndarray  #: (N, 4) reference, scalar-first, body→ENU (NaN where missing)
+    movement: np.ndarray  #: (N,) bool: samples that are scored
+    groups: list[str] = field(default_factory=lambda: ["all_trials"])
+    source: str = ""
+    timestamps_s: np.ndarray | None = None
+    reference_frame_known: bool = True  #: False: the reference needs alignment to be scored
+
+    def __len__(self) -> int:
+        return self.gyr.shape[0]
+
+
+def broad_dir_from_env() -> Path:
+    """``$TRIAX_BROAD_DIR`` or the default ``<repo>/../shared/data/broad``."""
+    return Path(os.environ.get("TRIAX_BROAD_DIR") or DEFAULT_BROAD_DIR)
+
+
+def _check_file(path: Path, suffixes: tuple[str, ...], what: str) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file not found: {path}")
+    if path.suffix.lower() not in suffixes:
+        raise DatasetError(f"{path}: expected a {what} file ending in {', '.join(suffixes)}")
+    return path
+
+
+def _read_broad_arrays(path: Path) -> tuple[dict[str, np.ndarray], float]:
+    if path.suffix.lower() == ".mat":
+        import scipy.io
+
+        try:
+            raw = scipy.io.loadmat(str(path))
+        except Exception as exc:  # scipy raises several types for a bad file
+            raise DatasetError(f"{path}: not a readable MATLAB file ({exc})") from exc
+        missing = [k for k in (*_BROAD_ARRAYS, "sampling_rate") if k not in raw]
+        if missing:
+            raise DatasetError(f"{path}: not a BROAD trial, missing variables {missing}")
+        arrays = {k: np.asarray(raw[k]) for k in _BROAD_ARRAYS}
+        arrays["movement"] = arrays["movement"].reshape(-1)
+        rate = float(np.asarray(raw["sampling_rate"]).squeeze())
+        return arrays, rate
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from exc
+    with f:
+        missing = [k for k in _BROAD_ARRAYS if k not in f]
+        if missing:
+            raise DatasetError(f"{path}: not a BROAD trial, missing datasets {missing}")
+        arrays = {k: np.asarray(f[k][()]) for k in _BROAD_ARRAYS}
+        if "sampling_rate" in f.attrs:
+            rate = float(np.asarray(f.attrs["sampling_rate"]).squeeze())
+        elif "sampling_rate" in f:
+            rate = float(np.asarray(f["sampling_rate"][()]).squeeze())
+        else:
+            raise DatasetError(f"{path}: no 'sampling_rate' attribute or dataset")
+    return arrays, rate
+
+
+def load_broad(path, groups: list[str] | None = None) -> Trial:
+    """One BROAD trial from ``.hdf5`` or ``.mat``."""
+    path = _check_file(Path(path), BROAD_SUFFIXES, "BROAD trial (.hdf5 or .mat)")
+    a, rate = _read_broad_arrays(path)
+    n = a["imu_gyr"].shape[0]
+    shapes = {"imu_gyr": (n, 3), "imu_acc": (n, 3), "imu_mag": (n, 3), "opt_quat": (n, 4),
+              "movement": (n,)}
+    for k, want in shapes.items():
+        if a[k].shape != want:
+            raise DatasetError(f"{path}: {k} has shape {a[k].shape}, expected {want}")
+    if not rate > 0:
+        raise DatasetError(f"{path}: sampling_rate must be positive, got {rate}")
+    return Trial(
+        name=path.stem,
+        rate_hz=rate,
+        gyr=np.ascontiguousarray(a["imu_gyr"], dtype=np.float64),
+        acc=np.ascontiguousarray(a["imu_acc"], dtype=np.float64),
+        mag=np.ascontiguousarray(a["imu_mag"], dtype=np.float64),
+        quat_ref_enu=np.ascontiguousarray(a["opt_quat"], dtype=np.float64),
+        movement=a["movement"].astype(bool),
+        groups=list(groups) if groups else ["all_trials"],
+        source=str(path),
+    )
+
+
+def _trial_groups(directory: Path) -> dict[str, list[str]]:
+    meta = directory / "trials.json"
+    if not meta.is_file():
+        return {}
+    try:
+        data = json.loads(meta.read_text())
+        return {name: list(info.get("groups", [])) for name, info in data["trials"].items()}
+    except (ValueError, KeyError, AttributeError) as exc:
+        raise DatasetError(f"{meta}: expected {{'trials': {{NAME: {{'groups': [...]}}}}}}") from exc
+
+
+def _list_dir(directory, suffixes: tuple[str, ...], what: str) -> tuple[Path, list[Path]]:
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"data directory not found: {directory}")
+    files = sorted(p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+    if not files:
+        raise DatasetError(
+            f"{directory}: no {what} files found (expected files ending in {', '.join(suffixes)})"
+        )
+    return directory, files
+
+
+def load_broad_dir(directory, names: list[str] | None = None) -> list[Trial]:
+    """All BROAD trials of a directory, sorted by name, with groups from ``trials.json``.
+
+    ``names`` (file stems) restricts the selection. Without ``trials.json`` every trial is in
+    ``all_trials`` only.
+    """
+    directory, files = _list_dir(directory, BROAD_SUFFIXES, "BROAD trial")
+    if names is not None:
+        wanted = set(names)
+        files = [p for p in files if p.stem in wanted]
+        missing = wanted - {p.stem for p in files}
+        if missing:
+            raise DatasetError(f"{directory}: no trial named {sorted(missing)}")
+    groups = _trial_groups(directory)
+    trials = [load_broad(p, groups.get(p.stem)) for p in files]
+    return sorted(trials, key=lambda t: t.name)
+
+
+# -- RepoIMU ------------------------------------------------------------------------------------
+
+_REPOIMU_COLUMNS = 14  # time; qw qx qy qz; acc x y z; gyr x y z; mag x y z
+
+
+def load_repoimu(path) -> Trial:
+    """One RepoIMU trial (CSV, ';'-separated, two header lines, 100 Hz).
+
+    Columns: time (s); Vicon quaternion w, x, y, z; accelerometer m/s² x, y, z; gyroscope rad/s
+    x, y, z; magnetometer x, y, z. The Vicon frame is not ENU: score it with alignment.
+    """
+    path = _check_file(Path(path), (".csv",), "RepoIMU (.csv)")
+    try:
+        data = np.genfromtxt(path, delimiter=";", skip_header=2, dtype=float)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: not a RepoIMU CSV ({exc})") from exc
+    if data.ndim == 1:
+        data = data.reshape(1, -1) if data.size else data.reshape(0, _REPOIMU_COLUMNS)
+    if data.shape[1] < _REPOIMU_COLUMNS:
+        raise DatasetError(
+            f"{path}: expected {_REPOIMU_COLUMNS} ';'-separated columns (time; quat w,x,y,z; "
+            f"acc x,y,z; gyr x,y,z; mag x,y,z) after two header lines, got {data.shape[1]}"
+        )
+    if data.shape[0] == 0:
+        raise DatasetError(f"{path}: no data rows after the two header lines")
+    prefix = path.stem.split("_")[0]
+    n = data.shape[0]
+    return Trial(
+        name=path.stem,
+        rate_hz=REPOIMU_RATE_HZ,
+        gyr=np.ascontiguousarray(data[:, 8:11]),
+        acc=np.ascontiguousarray(data[:, 5:8]),
+        mag=np.ascontiguousarray(data[:, 11:14]),
+        quat_ref_enu=np.ascontiguousarray(data[:, 1:5]),
+        movement=np.ones(n, dtype=bool),
+        groups=["all_trials", prefix] if prefix and prefix != "all_trials" else ["all_trials"],
+        source=str(path),
+        timestamps_s=np.ascontiguousarray(data[:, 0]),
+        reference_frame_known=False,
+    )
+
+
+def load_repoimu_dir(directory) -> list[Trial]:
+    """All RepoIMU CSV files of a directory, sorted by name."""
+    _, files = _list_dir(directory, (".csv",), "RepoIMU .csv")
+    return sorted((load_repoimu(p) for p in files), key=lambda t: t.name)
+
+
+FORMATS = {"broad": load_broad_dir, "repoimu": load_repoimu_dir}
+
+
+def load_dir(directory, fmt: str = "broad") -> list[Trial]:
+    try:
+        loader = FORMATS[fmt]
+    except KeyError:
+        raise DatasetError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}") from None
+    return loader(directory)

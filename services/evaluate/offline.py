@@ -1,0 +1,248 @@
+"""Offline evaluation: trials × filters in-process, scored with :mod:`.metrics`.
+
+Each filter is constructed per trial with the trial's rate in the ENU frame (the reference's
+frame), run causally over the whole trial with :meth:`run`, and scored on the trial's movement
+samples. With ``align=True`` the constant rotations ``q_E``/``q_S`` (:mod:`.align`) are estimated
+on the scored samples first and applied to the estimate (an optimistic, non-causal score that
+removes reference-frame and mounting offsets).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable
+from typing import TextIO
+
+import numpy as np
+
+from .align import align as estimate_alignment
+from .datasets import Trial
+from .metrics import METRIC_KEYS, WrapRule, evaluate_quats, finite_quat, mean_metrics
+
+#: Groups shown first, in this order, when trials belong to them.
+_GROUP_ORDER = ("all_trials", "undisturbed", "disturbed")
+
+
+def resolve_filters(spec: str | Iterable[str]) -> list[str]:
+    """Filter names from ``"all"`` (our variants that import), ``"peers"``, or names.
+
+    Raises ``KeyError`` for an unknown name and ``ModuleNotFoundError`` for a peer whose extra is
+    missing (when named explicitly).
+    """
+    from triax.services.estimate import PEERS, VARIANTS, filter_class
+
+    items = [s.strip() for s in spec.split(",")] if isinstance(spec, str) else list(spec)
+    items = [s for s in items if s]
+    if not items:
+        raise KeyError("no filter given")
+    names: list[str] = []
+    for item in items:
+        if item == "all":
+            for v in VARIANTS:
+                try:
+                    filter_class(v)
+                except ImportError:
+                    continue  # not written yet / not importable: "all" means what exists
+                names.append(v)
+        elif item == "peers":
+            names.extend(PEERS)
+        else:
+            filter_class(item)  # KeyError for unknown, ModuleNotFoundError for a missing extra
+            names.append(item)
+    out = list(dict.fromkeys(names))
+    if not out:
+        raise KeyError(f"no importable filter in {spec!r}")
+    return out
+
+
+def run_filter(name: str, trial: Trial, params=None) -> np.ndarray:
+    """The filter's body→ENU estimate over the whole trial, (N, 4)."""
+    from triax.services.estimate import make_filter
+
+    f = make_filter(name, trial.rate_hz, params, frame="ENU")
+    res = f.run(trial.gyr, trial.acc, trial.mag, rate_hz=trial.rate_hz,
+                timestamps_s=trial.timestamps_s)
+    return np.asarray(res.quat, dtype=float)
+
+
+def score_trial(
+    q_est_enu: np.ndarray, trial: Trial, *, align: bool = False, wrap_rule: WrapRule = "wrap"
+) -> tuple[dict, dict | None]:
+    """Metric dict (and alignment dict when ``align``) of one estimate on one trial."""
+    alignment = None
+    q = q_est_enu
+    if align:
+        mask = trial.movement & finite_quat(q_est_enu) & finite_quat(trial.quat_ref_enu)
+        if mask.sum() >= 3:
+            a = estimate_alignment(q_est_enu, trial.quat_ref_enu, mask)
+            q = a.apply(q_est_enu)
+            alignment = a.as_dict()
+        else:
+            nan = float("nan")
+            alignment = {"q_E": [nan] * 4, "q_S": [nan] * 4, "q_E_angle_deg": nan,
+                         "q_S_angle_deg": nan, "residual_deg": nan}
+    return evaluate_quats(q, trial.quat_ref_enu, trial.movement, wrap_rule), alignment
+
+
+def ordered_groups(trials: list[Trial]) -> list[str]:
+    seen: list[str] = []
+    for t in trials:
+        for g in t.groups:
+            if g not in seen:
+                seen.append(g)
+    first = [g for g in _GROUP_ORDER if g in seen]
+    return first + [g for g in seen if g not in first]
+
+
+class Progress:
+    """A one-line text progress bar on a TTY; silent otherwise."""
+
+    def __init__(self, total: int, stream: TextIO, enabled: bool):
+        self.total, self.done, self.stream = max(total, 1), 0, stream
+        self.enabled = enabled
+        self.t0 = time.monotonic()
+
+    def step(self, label: str) -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        width = 30
+        fill = round(width * self.done / self.total)
+        el = time.monotonic() - self.t0
+        self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
+                          f"{el:5.0f}s {label[:40]:<40}")
+        self.stream.flush()
+
+    def clear(self) -> None:
+        if self.enabled:
+            self.stream.write("\r" + " " * 100 + "\r")
+            self.stream.flush()
+
+
+def evaluate(
+    trials: list[Trial],
+    filters: list[str],
+    *,
+    align: bool = False,
+    wrap_rule: WrapRule = "wrap",
+    params: dict[str, object] | None = None,
+    progress: bool | None = None,
+    log: TextIO | None = sys.stderr,
+    runner: Callable[[str, Trial, object], np.ndarray] = run_filter,
+) -> dict:
+    """Score every filter on every trial; returns the JSON contract (see docs/evaluation.md).
+
+    ``progress``: draw a bar on ``log`` (default: when ``log`` is a TTY). A line per trial is
+    written to ``log`` either way (``log=None`` silences everything).
+    """
+    if not trials:
+        raise ValueError("no trials to evaluate")
+    if not filters:
+        raise ValueError("no filters to evaluate")
+    params = params or {}
+    if progress is None:
+        progress = log is not None and hasattr(log, "isatty") and log.isatty()
+    bar = Progress(len(trials) * len(filters), log, bool(progress and log is not None))
+    out: dict = {"filters": list(filters), "trials": {}, "groups": {}, "mean": {}}
+    alignment: dict = {}
+    runtime: dict = {}
+    for trial in trials:
+        per: dict = {}
+        for name in filters:
+            t0 = time.perf_counter()
+            q = runner(name, trial, params.get(name))
+            runtime.setdefault(trial.name, {})[name] = time.perf_counter() - t0
+            metrics, al = score_trial(q, trial, align=align, wrap_rule=wrap_rule)
+            per[name] = metrics
+            if al is not None:
+                alignment.setdefault(trial.name, {})[name] = al
+            bar.step(f"{trial.name} {name}")
+        out["trials"][trial.name] = per
+        if log is not None:
+            bar.clear()
+            cells = "  ".join(
+                f"{n} {m['total_rmse_deg']:.2f}/{m['heading_rmse_deg']:.2f}/"
+                f"{m['inclination_rmse_deg']:.2f}°" for n, m in per.items()
+            )
+            warn = "" if trial.reference_frame_known or align else "  (reference frame unknown: "\
+                "use --align)"
+            log.write(f"{trial.name} ({len(trial)} samples): {cells}{warn}\n")
+            log.flush()
+    bar.clear()
+    for g in ordered_groups(trials):
+        members = [t.name for t in trials if g in t.groups]
+        out["groups"][g] = {
+            f: mean_metrics([out["trials"][t][f] for t in members]) for f in filters
+        }
+    out["mean"] = {f: mean_metrics([out["trials"][t.name][f] for t in trials]) for f in filters}
+    out["group_members"] = {g: [t.name for t in trials if g in t.groups] for g in out["groups"]}
+    out["settings"] = {"align": bool(align), "wrap_rule": wrap_rule, "frame": "ENU"}
+    out["runtime_s"] = runtime
+    if align:
+        out["alignment"] = alignment
+    return out
+
+
+# -- output -------------------------------------------------------------------------------------
+
+
+def _fmt(v, nd=2) -> str:
+    return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
+
+
+def _cell(m: dict) -> tuple[str, str]:
+    bro = "/".join(_fmt(m[k]) for k in METRIC_KEYS[:3])
+    eul = "/".join(_fmt(m[k]) for k in METRIC_KEYS[3:6])
+    return bro, eul
+
+
+def format_table(title: str, rows: dict[str, dict[str, dict]], filters: list[str]) -> str:
+    """Plain-text table: one row per key of ``rows``, per filter 'tot/head/incl' and 'r/p/y'."""
+    header = ["", *[f"{f} tot/head/incl" for f in filters], *[f"{f} roll/pitch/yaw" for f in
+                                                             filters]]
+    body = []
+    for key, per in rows.items():
+        cells = [_cell(per[f]) for f in filters]
+        body.append([key, *[c[0] for c in cells], *[c[1] for c in cells]])
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+    lines = [title, "  ".join(h.ljust(w) if i == 0 else h.rjust(w)
+                              for i, (h, w) in enumerate(zip(header, widths, strict=True)))]
+    lines.append("-" * len(lines[-1]))
+    for r in body:
+        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                               for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+    return "\n".join(lines)
+
+
+def format_report(result: dict) -> str:
+    filters = result["filters"]
+    unit = "RMSE in degrees"
+    parts = [
+        format_table(f"Per trial ({unit})", result["trials"], filters),
+        format_table(f"Per group (mean of trial RMSEs, {unit})", result["groups"], filters),
+        format_table(f"Mean over {len(result['trials'])} trials ({unit})",
+                     {"mean": {f: result["mean"][f] for f in filters}}, filters),
+    ]
+    if "alignment" in result:
+        rows = []
+        for trial, per in result["alignment"].items():
+            for f, a in per.items():
+                rows.append(f"{trial}  {f}: q_E {_fmt(a['q_E_angle_deg'])}°, q_S "
+                            f"{_fmt(a['q_S_angle_deg'])}°, residual {_fmt(a['residual_deg'])}°")
+        parts.append("Alignment (rotation angles of q_E, q_S; residual RMS)\n" + "\n".join(rows))
+    return "\n\n".join(parts) + "\n"
+
+
+def to_jsonable(obj):
+    """NaN/inf → None (strict JSON), numpy scalars → Python."""
+    if isinstance(obj, dict):
+        return {k: to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
