@@ -1,0 +1,30 @@
+"""Message schemas: the contract every service imports."""
+
+from triax.schemas import keys
+from triax.schemas.attitude import AttitudeEstimate
+from triax.schemas.base import Message
+from triax.schemas.encoder import EncoderSample
+from triax.schemas.evaluation import AngleRms, EvaluationStats
+from triax.schemas.health import ServiceHealth
+from triax.schemas.imu import ImuSample
+from triax.schemas.reference import ReferenceAttitude
+
+#: Every message schema, by SCHEMA_NAME.
+ALL_SCHEMAS: dict[str, type[Message]] = {
+    m.SCHEMA_NAME: m
+    for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
+              ServiceHealth)
+}
+
+__all__ = [
+    "ALL_SCHEMAS",
+    "AngleRms",
+    "AttitudeEstimate",
+    "EncoderSample",
+    "EvaluationStats",
+    "ImuSample",
+    "Message",
+    "ReferenceAttitude",
+    "ServiceHealth",
+    "keys",
+]

@@ -1,0 +1,29 @@
+"""Attitude estimate produced by one filter variant."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import Field
+from triax.schemas.base import Message, Quat, Vec3
+
+
+class AttitudeEstimate(Message):
+    """One filter output. ``seq`` is the estimator's own stream counter; ``input_seq`` is the
+    ImuSample it was computed from (join key for evaluation)."""
+
+    SCHEMA_NAME: ClassVar[str] = "triax.AttitudeEstimate"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    variant: str = Field(min_length=1, description="Filter variant name (the <variant> key).")
+    params_hash: str = Field(default="", description="Hash of the filter parameters.")
+    quat_wxyz: Quat = Field(description="Body→NED quaternion [w, x, y, z].")
+    euler_rad: Vec3 = Field(description="Z-Y-X Euler [roll, pitch, yaw], rad.")
+    flags: int = Field(default=0, ge=0, description="Filter-specific status bits.")
+    input_seq: int = Field(ge=0, description="seq of the ImuSample used.")
+    input_t_device_ns: int = Field(description="t_device_ns of the ImuSample used.")
+    input_t_host_ns: int = Field(description="t_host_ns of the ImuSample used.")
+    latency_s: float = Field(default=0.0, ge=0.0, description="Host time from input receipt "
+                             "to publication, s.")
+    gap: bool = Field(default=False, description="The input seq did not follow the previous "
+                      "one (samples missing before this one).")

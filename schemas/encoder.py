@@ -1,0 +1,22 @@
+"""Turntable encoder sample: three 16-bit counters and their angles."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import Field
+from triax.schemas.base import Message, Vec3
+
+
+class EncoderSample(Message):
+    """Turntable encoders, channel order ``[x, y, z]`` = ``[inner/roll, middle/pitch,
+    outer/yaw]`` (see docs/wire-protocol.md, "Turntable axis order")."""
+
+    SCHEMA_NAME: ClassVar[str] = "triax.EncoderSample"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    counts: tuple[int, int, int] = Field(description="Raw 16-bit counter values as received.")
+    counts_unwrapped: tuple[int, int, int] = Field(description="Counters with 16-bit wrap "
+                                                   "removed (continuous).")
+    angles_rad: Vec3 = Field(description="Table angles, rad: (counts_unwrapped − 32000)·2π/"
+                             "10000; continuous (not wrapped into ±π).")

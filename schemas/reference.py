@@ -1,0 +1,21 @@
+"""Reference (ground-truth) attitude, e.g. from the turntable encoders."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import Field
+from triax.schemas.base import Message, Quat, Vec3
+
+
+class ReferenceAttitude(Message):
+    """Reference attitude of the IMU body, body→NED, scalar-first quaternion."""
+
+    SCHEMA_NAME: ClassVar[str] = "triax.ReferenceAttitude"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    quat_wxyz: Quat = Field(description="Body→NED quaternion [w, x, y, z], w ≥ 0.")
+    euler_rad: Vec3 = Field(description="Z-Y-X Euler [roll, pitch, yaw], rad (triax."
+                            "conventions).")
+    source: str = Field(default="turntable-encoders", description="Where the reference comes "
+                        "from (turntable-encoders, reference-imu, dataset, …).")

@@ -1,0 +1,157 @@
+"""ADIS16405 burst codec (thesis-notes §4): 12 words → values, and values → words.
+
+Burst order (registers 0x02…0x18): SUPPLY_OUT, XGYRO, YGYRO, ZGYRO, XACCL, YACCL, ZACCL,
+XMAGN, YMAGN, ZMAGN, TEMP, AUX_ADC. Each word: bit 15 = ND (new data), bit 14 = EA (alarm),
+then the value: gyro/accel/mag 14-bit two's complement, TEMP 12-bit two's complement
+(0 = 25 °C), SUPPLY 14-bit unsigned, AUX_ADC 12-bit unsigned.
+
+Units out: gyro rad/s, accel m/s² (specific force), mag gauss, temp °C, supply and AUX volts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from triax.conventions import GRAVITY_M_S2
+
+N_WORDS = 12
+WORD_NAMES = ("SUPPLY_OUT", "XGYRO_OUT", "YGYRO_OUT", "ZGYRO_OUT", "XACCL_OUT", "YACCL_OUT",
+              "ZACCL_OUT", "XMAGN_OUT", "YMAGN_OUT", "ZMAGN_OUT", "TEMP_OUT", "AUX_ADC")
+BURST_COMMAND = 0x3E00
+ND_BIT = 0x8000
+EA_BIT = 0x4000
+
+#: Gyro scale (°/s per LSB) by dynamic range setting (SENS_AVG), in °/s.
+GYRO_SCALE_DPS_BY_RANGE = {300: 0.05, 150: 0.025, 75: 0.0125}
+ACCEL_SCALE_DATASHEET_MG = 3.33
+ACCEL_SCALE_THESIS_MG = 10.0
+
+
+@dataclass(frozen=True)
+class AdisScales:
+    """Scale factors per LSB. Defaults: datasheet values, gyro at ±300 °/s.
+
+    The thesis's table 3.2 gives 10 mg for the accelerometer (``accel_mg=10.0``); the
+    ADIS16400/05 datasheet and the Linux driver use 3.33 mg, the default here.
+    """
+
+    supply_mv: float = 2.418
+    gyro_dps: float = 0.05
+    accel_mg: float = ACCEL_SCALE_DATASHEET_MG
+    mag_mgauss: float = 0.5
+    temp_c: float = 0.14
+    aux_mv: float = 0.806
+
+    @classmethod
+    def for_range(cls, gyro_range_dps: int = 300, accel_mg: float = ACCEL_SCALE_DATASHEET_MG,
+                  ) -> AdisScales:
+        try:
+            gyro = GYRO_SCALE_DPS_BY_RANGE[int(gyro_range_dps)]
+        except KeyError:
+            raise ValueError(f"gyro range must be one of {sorted(GYRO_SCALE_DPS_BY_RANGE)} "
+                             f"°/s, not {gyro_range_dps}") from None
+        return cls(gyro_dps=gyro, accel_mg=accel_mg)
+
+    # per-LSB in output units
+    @property
+    def gyro_rad_s(self) -> float:
+        return np.deg2rad(self.gyro_dps)
+
+    @property
+    def accel_m_s2(self) -> float:
+        return self.accel_mg * 1e-3 * GRAVITY_M_S2
+
+    @property
+    def mag_gauss(self) -> float:
+        return self.mag_mgauss * 1e-3
+
+
+DEFAULT_SCALES = AdisScales()
+
+
+@dataclass(frozen=True)
+class AdisReading:
+    """One decoded burst."""
+
+    supply_v: float
+    gyr_rad_s: np.ndarray  # (3,)
+    acc_m_s2: np.ndarray  # (3,)
+    mag_gauss: np.ndarray  # (3,)
+    temp_c: float
+    aux_adc_v: float
+    nd_mask: int  # bit i = ND of word i
+    ea_mask: int  # bit i = EA of word i
+
+    @property
+    def stale(self) -> bool:
+        """Some word had ND = 0."""
+        return self.nd_mask != 0xFFF
+
+    @property
+    def alarm(self) -> bool:
+        return self.ea_mask != 0
+
+
+def _signed(value: int, bits: int) -> int:
+    value &= (1 << bits) - 1
+    return value - (1 << bits) if value & (1 << (bits - 1)) else value
+
+
+def decode_burst(words, scales: AdisScales = DEFAULT_SCALES) -> AdisReading:
+    """12 unsigned 16-bit words → :class:`AdisReading`. Raises ValueError on a wrong count."""
+    w = [int(x) & 0xFFFF for x in words]
+    if len(w) != N_WORDS:
+        raise ValueError(f"an ADIS16405 burst has {N_WORDS} words, got {len(w)}")
+    nd = sum(1 << i for i, x in enumerate(w) if x & ND_BIT)
+    ea = sum(1 << i for i, x in enumerate(w) if x & EA_BIT)
+    g = [_signed(x, 14) for x in w[1:4]]
+    a = [_signed(x, 14) for x in w[4:7]]
+    m = [_signed(x, 14) for x in w[7:10]]
+    return AdisReading(
+        supply_v=(w[0] & 0x3FFF) * scales.supply_mv * 1e-3,
+        gyr_rad_s=np.array(g, dtype=float) * scales.gyro_rad_s,
+        acc_m_s2=np.array(a, dtype=float) * scales.accel_m_s2,
+        mag_gauss=np.array(m, dtype=float) * scales.mag_gauss,
+        temp_c=25.0 + _signed(w[10], 12) * scales.temp_c,
+        aux_adc_v=(w[11] & 0x0FFF) * scales.aux_mv * 1e-3,
+        nd_mask=nd,
+        ea_mask=ea,
+    )
+
+
+def _to_signed_field(value: float, lsb: float, bits: int) -> int:
+    lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+    n = int(np.clip(np.rint(value / lsb), lo, hi))
+    return n & ((1 << bits) - 1)
+
+
+def _to_unsigned_field(value: float, lsb: float, bits: int) -> int:
+    return int(np.clip(np.rint(value / lsb), 0, (1 << bits) - 1))
+
+
+def encode_burst(gyr_rad_s, acc_m_s2, mag_gauss, temp_c: float = 25.0, supply_v: float = 5.0,
+                 aux_adc_v: float = 0.0, *, nd: bool | int = True, ea: bool | int = False,
+                 scales: AdisScales = DEFAULT_SCALES) -> list[int]:
+    """Values → 12 burst words (rounded to the nearest LSB, saturated at the field's range).
+
+    ``nd``/``ea``: a bool for all words, or a 12-bit mask (bit i = word i).
+    """
+    nd_mask = 0xFFF if nd is True else (0 if nd is False else int(nd))
+    ea_mask = 0xFFF if ea is True else (0 if ea is False else int(ea))
+    values = [_to_unsigned_field(supply_v, scales.supply_mv * 1e-3, 14)]
+    values += [_to_signed_field(v, scales.gyro_rad_s, 14) for v in np.asarray(gyr_rad_s)]
+    values += [_to_signed_field(v, scales.accel_m_s2, 14) for v in np.asarray(acc_m_s2)]
+    values += [_to_signed_field(v, scales.mag_gauss, 14) for v in np.asarray(mag_gauss)]
+    values.append(_to_signed_field(temp_c - 25.0, scales.temp_c, 12))
+    values.append(_to_unsigned_field(aux_adc_v, scales.aux_mv * 1e-3, 12))
+    return [v | (ND_BIT if nd_mask >> i & 1 else 0) | (EA_BIT if ea_mask >> i & 1 else 0)
+            for i, v in enumerate(values)]
+
+
+def quantisation_lsb(scales: AdisScales = DEFAULT_SCALES) -> dict[str, float]:
+    """One LSB of each output, in output units (tests compare within half of this)."""
+    return {"gyr_rad_s": scales.gyro_rad_s, "acc_m_s2": scales.accel_m_s2,
+            "mag_gauss": scales.mag_gauss, "temp_c": scales.temp_c,
+            "supply_v": scales.supply_mv * 1e-3, "aux_adc_v": scales.aux_mv * 1e-3}

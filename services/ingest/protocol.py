@@ -1,0 +1,270 @@
+"""Board → PC wire protocol: framing, and a stream decoder that survives bad input.
+
+Frame (all multi-byte fields big-endian; docs/wire-protocol.md has the byte-by-byte table)::
+
+    0xA5 0x5A | LEN u8 | TYPE u8 | SEQ u16 | PAYLOAD (LEN − 3 bytes) | CRC16 u16
+
+``LEN`` counts TYPE + SEQ + PAYLOAD. CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no
+reflection, no final xor) over LEN … PAYLOAD. Types (each with a fixed length):
+
+- 0x01 IMU burst: ``t_us u32`` (device clock, µs, wraps) + the 12 ADIS16405 burst words → 36 B
+- 0x02 encoders: ``t_us u32`` + three 16-bit counters → 18 B
+
+:class:`FrameDecoder` finds frames in a byte stream (resynchronising after garbage, counting
+CRC failures and truncated frames). :class:`RigStreamDecoder` turns frames into
+:class:`ImuRecord` / :class:`EncoderRecord` with 64-bit sequence numbers and nanosecond device
+times (wraps removed), and counts sequence gaps, EA-flagged and stale (ND = 0) samples.
+Nothing here raises on input bytes.
+"""
+
+from __future__ import annotations
+
+import binascii
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisReading, AdisScales, decode_burst
+from triax.services.ingest.encoders import EncoderUnwrapper
+
+SYNC = b"\xa5\x5a"
+TYPE_IMU = 0x01
+TYPE_ENCODER = 0x02
+#: LEN (TYPE + SEQ + PAYLOAD) of each known type.
+FRAME_LEN = {TYPE_IMU: 3 + 4 + 24, TYPE_ENCODER: 3 + 4 + 6}
+HEADER = 4  # sync + LEN + TYPE
+OVERHEAD = 2 + 1 + 2  # sync, LEN, CRC
+_IMU = struct.Struct(">I12H")
+_ENC = struct.Struct(">I3H")
+_SEQ = struct.Struct(">H")
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE (check value of b"123456789" is 0x29B1)."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+def encode_frame(frame_type: int, seq: int, payload: bytes) -> bytes:
+    body = bytes([3 + len(payload), frame_type & 0xFF]) + _SEQ.pack(seq & 0xFFFF) + payload
+    if len(body) - 1 > 255:
+        raise ValueError("payload too long for one frame")
+    return SYNC + body + crc16(body).to_bytes(2, "big")
+
+
+def encode_imu_frame(seq: int, t_us: int, words) -> bytes:
+    return encode_frame(TYPE_IMU, seq, _IMU.pack(t_us & 0xFFFFFFFF, *[w & 0xFFFF for w in words]))
+
+
+def encode_encoder_frame(seq: int, t_us: int, counts) -> bytes:
+    return encode_frame(TYPE_ENCODER, seq,
+                        _ENC.pack(t_us & 0xFFFFFFFF, *[int(c) & 0xFFFF for c in counts]))
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A frame that passed its CRC."""
+
+    type: int
+    seq: int  # 16-bit, as sent
+    payload: bytes
+
+
+@dataclass
+class FrameCounters:
+    bytes_in: int = 0
+    frames: int = 0
+    crc_errors: int = 0
+    truncated: int = 0  # a frame cut short (a new sync inside its span, or the stream ended)
+    bad_header: int = 0  # sync found but LEN/TYPE impossible
+    skipped_bytes: int = 0  # bytes discarded while hunting for a sync
+
+
+class FrameDecoder:
+    """Incremental frame finder: ``feed(bytes) -> list[Frame]``; never raises on content."""
+
+    MAX_BUFFER = 1 << 16
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.counters = FrameCounters()
+
+    def feed(self, data: bytes) -> list[Frame]:
+        self.counters.bytes_in += len(data)
+        self._buf += data
+        out: list[Frame] = []
+        buf = self._buf
+        c = self.counters
+        pos = 0
+        n = len(buf)
+        while True:
+            i = buf.find(SYNC, pos)
+            if i < 0:
+                # keep a trailing 0xA5: it may be the first half of a sync
+                keep = n - 1 if n > pos and buf[n - 1] == SYNC[0] else n
+                c.skipped_bytes += keep - pos
+                pos = keep
+                break
+            c.skipped_bytes += i - pos
+            pos = i
+            if n - i < HEADER:
+                break
+            length, ftype = buf[i + 2], buf[i + 3]
+            if FRAME_LEN.get(ftype) != length:
+                c.bad_header += 1
+                pos = i + 1
+                continue
+            total = 2 + 1 + length + 2
+            if n - i < total:
+                break
+            end = i + total
+            body = bytes(buf[i + 2:end - 2])
+            if crc16(body) != (buf[end - 2] << 8 | buf[end - 1]):
+                if buf.find(SYNC, i + 2, end) >= 0:
+                    c.truncated += 1
+                else:
+                    c.crc_errors += 1
+                pos = i + 1
+                continue
+            out.append(Frame(ftype, body[2] << 8 | body[3], body[4:]))
+            c.frames += 1
+            pos = end
+        del buf[:pos]
+        if len(buf) > self.MAX_BUFFER:  # cannot happen with fixed-length types; belt and braces
+            c.skipped_bytes += len(buf)
+            buf.clear()
+        return out
+
+    def flush(self) -> None:
+        """End of stream (or port closed): a pending partial frame counts as truncated."""
+        buf = self._buf
+        i = buf.find(SYNC)
+        if i >= 0 and len(buf) - i >= 3 and buf[i + 2] in FRAME_LEN.values():
+            self.counters.truncated += 1
+            self.counters.skipped_bytes += i
+        else:
+            self.counters.skipped_bytes += len(buf)
+        buf.clear()
+
+
+class _Unwrap:
+    """Extends a wrapping counter (``bits`` wide) to 64 bits. Backward steps and repeats
+    (a board reset) are counted and the output stays strictly increasing."""
+
+    def __init__(self, bits: int) -> None:
+        self.mod = 1 << bits
+        self.last_raw: int | None = None
+        self.value = -1
+
+    def update(self, raw: int) -> tuple[int, int, bool]:
+        """→ (unwrapped, missing_in_between, reset)."""
+        if self.last_raw is None:
+            self.last_raw, self.value = raw, raw
+            return raw, 0, False
+        d = (raw - self.last_raw) % self.mod
+        self.last_raw = raw
+        if 0 < d < self.mod // 2:
+            self.value += d
+            return self.value, d - 1, False
+        self.value += 1
+        return self.value, 0, True
+
+
+@dataclass(frozen=True)
+class ImuRecord:
+    seq: int
+    t_device_ns: int
+    reading: AdisReading
+    words: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class EncoderRecord:
+    seq: int
+    t_device_ns: int
+    counts: tuple[int, int, int]
+    counts_unwrapped: tuple[int, int, int]
+
+
+@dataclass
+class StreamCounters:
+    imu_samples: int = 0
+    encoder_samples: int = 0
+    ea_samples: int = 0  # IMU samples with any EA bit set
+    stale_samples: int = 0  # IMU samples with any ND bit clear
+    seq_gaps: int = 0  # number of jumps
+    lost_frames: int = 0  # frames missing in those jumps
+    seq_resets: int = 0  # sequence went backwards or repeated
+    per_stream_gaps: dict[str, int] = field(default_factory=lambda: {"imu": 0, "encoder": 0})
+
+
+class RigStreamDecoder:
+    """Bytes → IMU and encoder records, with all the bad-input counters."""
+
+    def __init__(self, scales: AdisScales = DEFAULT_SCALES) -> None:
+        self.scales = scales
+        self.frames = FrameDecoder()
+        self.counters = StreamCounters()
+        self._seq = {TYPE_IMU: _Unwrap(16), TYPE_ENCODER: _Unwrap(16)}
+        self._time = {TYPE_IMU: _Unwrap(32), TYPE_ENCODER: _Unwrap(32)}
+        self._enc = EncoderUnwrapper()
+
+    def _track(self, frame: Frame, t_us: int, name: str) -> tuple[int, int]:
+        c = self.counters
+        seq, missing, reset = self._seq[frame.type].update(frame.seq)
+        if missing:
+            c.seq_gaps += 1
+            c.lost_frames += missing
+            c.per_stream_gaps[name] += 1
+        if reset:
+            c.seq_resets += 1
+        t, _, _ = self._time[frame.type].update(t_us)
+        return seq, t * 1000
+
+    def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
+        out: list[ImuRecord | EncoderRecord] = []
+        c = self.counters
+        for frame in self.frames.feed(data):
+            if frame.type == TYPE_IMU:
+                t_us, *words = _IMU.unpack(frame.payload)
+                seq, t_ns = self._track(frame, t_us, "imu")
+                reading = decode_burst(words, self.scales)
+                c.imu_samples += 1
+                if reading.alarm:
+                    c.ea_samples += 1
+                if reading.stale:
+                    c.stale_samples += 1
+                out.append(ImuRecord(seq, t_ns, reading, tuple(words)))
+            elif frame.type == TYPE_ENCODER:
+                t_us, *counts = _ENC.unpack(frame.payload)
+                seq, t_ns = self._track(frame, t_us, "encoder")
+                unwrapped = self._enc.update(counts)
+                c.encoder_samples += 1
+                out.append(EncoderRecord(seq, t_ns, tuple(counts),
+                                         tuple(int(x) for x in unwrapped)))
+        return out
+
+    def flush(self) -> None:
+        self.frames.flush()
+
+    def reset_stream(self) -> None:
+        """After a reconnect: drop partial bytes (counted) but keep sequence tracking, so a
+        gap across the outage is visible."""
+        self.frames.flush()
+
+    def counters_dict(self) -> dict[str, int]:
+        f = self.frames.counters
+        c = self.counters
+        return {
+            "bytes_in": f.bytes_in, "frames": f.frames, "crc_errors": f.crc_errors,
+            "truncated": f.truncated, "bad_header": f.bad_header,
+            "skipped_bytes": f.skipped_bytes, "imu_samples": c.imu_samples,
+            "encoder_samples": c.encoder_samples, "ea_samples": c.ea_samples,
+            "stale_samples": c.stale_samples, "seq_gaps": c.seq_gaps,
+            "lost_frames": c.lost_frames, "seq_resets": c.seq_resets,
+            "imu_seq_gaps": c.per_stream_gaps["imu"],
+            "encoder_seq_gaps": c.per_stream_gaps["encoder"],
+        }
+
+
+def words_array(records: list[ImuRecord]) -> np.ndarray:
+    return np.array([r.words for r in records], dtype=np.int64)

@@ -1,0 +1,227 @@
+"""The bus: the one module that knows Zenoh's API.
+
+- :class:`BusSettings` — how to open a session: peer mode, multicast scouting off, explicit
+  endpoints. From CLI flags (``--connect``/``--listen``, see :func:`add_bus_arguments`) or the
+  environment (``TRIAX_ZENOH_CONNECT`` / ``TRIAX_ZENOH_LISTEN``, comma-separated endpoints).
+- :func:`open_bus` → :class:`Bus` with typed :meth:`Bus.publisher` / :meth:`Bus.subscribe`.
+- Key expressions are spelled in :mod:`triax.schemas.keys` (re-exported here as ``keys``).
+
+Default (no endpoints given): loopback only. The first session on the host listens on
+``tcp/127.0.0.1:7447``; later ones find that port busy and connect to it instead (gossip then
+introduces the peers to each other). For other hosts, or a router, pass endpoints.
+
+Data topics are published reliably with blocking congestion control, so a slow subscriber slows
+the publisher instead of losing samples. A payload that fails validation is counted and logged
+once per kind of error, and never stops the subscriber.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+import zenoh
+from pydantic import ValidationError
+
+from triax.schemas import keys
+from triax.schemas.base import Message
+
+__all__ = ["Bus", "BusSettings", "TypedPublisher", "TypedSubscriber", "add_bus_arguments",
+           "keys", "open_bus"]
+
+log = logging.getLogger("triax.bus")
+
+ENV_CONNECT = "TRIAX_ZENOH_CONNECT"
+ENV_LISTEN = "TRIAX_ZENOH_LISTEN"
+DEFAULT_LOOPBACK_ENDPOINT = "tcp/127.0.0.1:7447"
+
+M = TypeVar("M", bound=Message)
+
+
+def _split(text: str | None) -> list[str]:
+    return [e.strip() for e in (text or "").split(",") if e.strip()]
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    """Session settings. Empty ``connect`` and ``listen`` mean the loopback default."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str = "peer"
+    multicast_scouting: bool = False
+
+    @classmethod
+    def from_env(cls, environ: dict[str, str] | None = None) -> BusSettings:
+        env = os.environ if environ is None else environ
+        return cls(connect=tuple(_split(env.get(ENV_CONNECT))),
+                   listen=tuple(_split(env.get(ENV_LISTEN))))
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace,
+                  environ: dict[str, str] | None = None) -> BusSettings:
+        """Flags win over the environment."""
+        env = cls.from_env(environ)
+        connect = tuple(getattr(args, "connect", None) or ()) or env.connect
+        listen = tuple(getattr(args, "listen", None) or ()) or env.listen
+        return cls(connect=connect, listen=listen)
+
+    def zenoh_config(self, listen: Sequence[str] | None = None,
+                     connect: Sequence[str] | None = None) -> zenoh.Config:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(self.mode))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        cfg.insert_json5("listen/endpoints",
+                         json.dumps(list(self.listen if listen is None else listen)))
+        cfg.insert_json5("connect/endpoints",
+                         json.dumps(list(self.connect if connect is None else connect)))
+        return cfg
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--connect`` / ``--listen`` (repeatable); defaults from the environment."""
+    group = parser.add_argument_group("bus (Zenoh)")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help=f"Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 "
+                       f"(repeatable; default ${ENV_CONNECT})")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help=f"Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 "
+                       f"(repeatable; default ${ENV_LISTEN})")
+
+
+def _open_session(settings: BusSettings) -> zenoh.Session:
+    if settings.connect or settings.listen:
+        return zenoh.open(settings.zenoh_config())
+    try:
+        return zenoh.open(settings.zenoh_config(listen=[DEFAULT_LOOPBACK_ENDPOINT], connect=[]))
+    except zenoh.ZError:
+        # Someone on this host already listens there: join them.
+        return zenoh.open(settings.zenoh_config(listen=["tcp/127.0.0.1:0"],
+                                                connect=[DEFAULT_LOOPBACK_ENDPOINT]))
+
+
+def _encoding(schema: type[Message]) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(schema.schema_id())
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one schema on one key as JSON."""
+
+    def __init__(self, publisher: zenoh.Publisher, schema: type[M], key: str):
+        self._pub = publisher
+        self.schema = schema
+        self.key = key
+        self.sent = 0
+
+    def put(self, message: M) -> None:
+        if not isinstance(message, self.schema):
+            raise TypeError(f"{self.key} carries {self.schema.__name__}, "
+                            f"not {type(message).__name__}")
+        self._pub.put(message.model_dump_json())
+        self.sent += 1
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class TypedSubscriber(Generic[M]):
+    """Validates each payload into ``schema`` and hands it to ``callback(message)``.
+
+    ``received`` counts valid messages, ``invalid`` payloads that failed validation, and
+    ``handler_errors`` exceptions raised by the callback. None of these stop the subscriber.
+    """
+
+    def __init__(self, schema: type[M], key: str, callback: Callable[[M], None]):
+        self.schema = schema
+        self.key = key
+        self._callback = callback
+        self.received = 0
+        self.invalid = 0
+        self.handler_errors = 0
+        self.invalid_by_kind: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._sub: zenoh.Subscriber | None = None
+
+    def _count_once(self, kind: str, detail: str) -> None:
+        with self._lock:
+            n = self.invalid_by_kind.get(kind, 0)
+            self.invalid_by_kind[kind] = n + 1
+        if n == 0:
+            log.warning("%s: dropping payload (%s): %s — further ones of this kind are only "
+                        "counted", self.key, kind, detail)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            message = self.schema.model_validate_json(sample.payload.to_bytes())
+        except ValidationError as exc:
+            self.invalid += 1
+            errors = exc.errors()
+            first = errors[0] if errors else {"type": "unknown", "loc": ()}
+            loc = ".".join(str(p) for p in first.get("loc", ()))
+            self._count_once(f"{first['type']}:{loc}", str(exc).splitlines()[0])
+            return
+        except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber
+            self.invalid += 1
+            self._count_once(type(exc).__name__, str(exc))
+            return
+        self.received += 1
+        try:
+            self._callback(message)
+        except Exception as exc:  # noqa: BLE001
+            self.handler_errors += 1
+            self._count_once(f"handler:{type(exc).__name__}", repr(exc))
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+
+@dataclass
+class Bus:
+    """An open Zenoh session with typed publish/subscribe."""
+
+    session: zenoh.Session
+    settings: BusSettings = field(default_factory=BusSettings)
+
+    def publisher(self, schema: type[M], key: str, *, data: bool = True) -> TypedPublisher[M]:
+        """``data=True``: reliable, blocking congestion control (no silent drops).
+        ``data=False`` (health and other status): drop under congestion rather than block."""
+        pub = self.session.declare_publisher(
+            key,
+            encoding=_encoding(schema),
+            congestion_control=(zenoh.CongestionControl.BLOCK if data
+                                else zenoh.CongestionControl.DROP),
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        return TypedPublisher(pub, schema, key)
+
+    def subscribe(self, schema: type[M], key: str,
+                  callback: Callable[[M], None]) -> TypedSubscriber[M]:
+        sub = TypedSubscriber(schema, key, callback)
+        sub._sub = self.session.declare_subscriber(key, sub._on_sample)
+        return sub
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        """Publish raw bytes (tests of the validation path; tools)."""
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_bus(settings: BusSettings | None = None) -> Bus:
+    settings = settings or BusSettings.from_env()
+    return Bus(_open_session(settings), settings)
