@@ -200,12 +200,15 @@ def _cell(m: dict) -> tuple[str, str]:
 
 def format_table(title: str, rows: dict[str, dict[str, dict]], filters: list[str]) -> str:
     """Plain-text table: one row per key of ``rows``, per filter 'tot/head/incl' and 'r/p/y'."""
-    header = ["", *[f"{f} tot/head/incl" for f in filters], *[f"{f} roll/pitch/yaw" for f in
-                                                             filters]]
+    header = [""]
+    for f in filters:
+        header += [f"{f} tot/head/incl", f"{f} roll/pitch/yaw"]
     body = []
     for key, per in rows.items():
-        cells = [_cell(per[f]) for f in filters]
-        body.append([key, *[c[0] for c in cells], *[c[1] for c in cells]])
+        row = [key]
+        for f in filters:
+            row += list(_cell(per[f]))
+        body.append(row)
     widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
     lines = [title, "  ".join(h.ljust(w) if i == 0 else h.rjust(w)
                               for i, (h, w) in enumerate(zip(header, widths, strict=True)))]
