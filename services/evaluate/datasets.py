@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,11 +172,15 @@ def load_repoimu(path) -> Trial:
     """
     path = _check_file(Path(path), (".csv",), "RepoIMU (.csv)")
     try:
-        data = np.genfromtxt(path, delimiter=";", skip_header=2, dtype=float)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "Empty input file"
+            data = np.genfromtxt(path, delimiter=";", skip_header=2, dtype=float)
     except ValueError as exc:
         raise DatasetError(f"{path}: not a RepoIMU CSV ({exc})") from exc
+    if data.size == 0:
+        raise DatasetError(f"{path}: no data rows after the two header lines")
     if data.ndim == 1:
-        data = data.reshape(1, -1) if data.size else data.reshape(0, _REPOIMU_COLUMNS)
+        data = data.reshape(1, -1)
     if data.shape[1] < _REPOIMU_COLUMNS:
         raise DatasetError(
             f"{path}: expected {_REPOIMU_COLUMNS} ';'-separated columns (time; quat w,x,y,z; "
@@ -183,6 +188,12 @@ def load_repoimu(path) -> Trial:
         )
     if data.shape[0] == 0:
         raise DatasetError(f"{path}: no data rows after the two header lines")
+    empty = np.flatnonzero(~np.isfinite(data[:, :_REPOIMU_COLUMNS]).any(axis=0))
+    if empty.size:
+        raise DatasetError(
+            f"{path}: columns {[int(c) + 1 for c in empty]} hold no numbers; expected time; "
+            "quat w,x,y,z; acc x,y,z; gyr x,y,z; mag x,y,z"
+        )
     prefix = path.stem.split("_")[0]
     n = data.shape[0]
     return Trial(
