@@ -95,7 +95,7 @@ def run(args) -> int:
     except (DatasetError, FileNotFoundError) as exc:
         return _error(str(exc))
     result = evaluate(trials, filters, align=args.align, wrap_rule=args.wrap_rule,
-                      progress=None if not args.quiet else False)
+                      progress=None if not args.quiet else False, log=sys.stderr)
     sys.stdout.write(format_report(result))
     if args.json:
         out = Path(args.json)

@@ -129,19 +129,22 @@ def evaluate(
     wrap_rule: WrapRule = "wrap",
     params: dict[str, object] | None = None,
     progress: bool | None = None,
-    log: TextIO | None = sys.stderr,
+    log: TextIO | None | str = "stderr",
     runner: Callable[[str, Trial, object], np.ndarray] = run_filter,
 ) -> dict:
     """Score every filter on every trial; returns the JSON contract (see docs/evaluation.md).
 
     ``progress``: draw a bar on ``log`` (default: when ``log`` is a TTY). A line per trial is
-    written to ``log`` either way (``log=None`` silences everything).
+    written to ``log`` (default: the current ``sys.stderr``) either way; ``log=None`` silences
+    everything.
     """
     if not trials:
         raise ValueError("no trials to evaluate")
     if not filters:
         raise ValueError("no filters to evaluate")
     params = params or {}
+    if log == "stderr":
+        log = sys.stderr
     if progress is None:
         progress = log is not None and hasattr(log, "isatty") and log.isatty()
     bar = Progress(len(trials) * len(filters), log, bool(progress and log is not None))
