@@ -121,14 +121,40 @@ def decode_burst(words, scales: AdisScales = DEFAULT_SCALES) -> AdisReading:
     )
 
 
-def _to_signed_field(value: float, lsb: float, bits: int) -> int:
+def _signed_fields(values, lsb: float, bits: int) -> np.ndarray:
     lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
-    n = int(np.clip(np.rint(value / lsb), lo, hi))
+    n = np.clip(np.rint(np.asarray(values, dtype=float) / lsb), lo, hi).astype(np.int64)
     return n & ((1 << bits) - 1)
 
 
-def _to_unsigned_field(value: float, lsb: float, bits: int) -> int:
-    return int(np.clip(np.rint(value / lsb), 0, (1 << bits) - 1))
+def _unsigned_fields(values, lsb: float, bits: int) -> np.ndarray:
+    return np.clip(np.rint(np.asarray(values, dtype=float) / lsb), 0,
+                   (1 << bits) - 1).astype(np.int64)
+
+
+def _mask_bits(flag, n: int) -> np.ndarray:
+    """bool → all words; int or (N,) ints → 12-bit masks. → (N, 12) 0/1."""
+    if flag is True or flag is False:
+        m = np.full(n, 0xFFF if flag else 0, dtype=np.int64)
+    else:
+        m = np.broadcast_to(np.asarray(flag, dtype=np.int64), (n,))
+    return (m[:, None] >> np.arange(N_WORDS)) & 1
+
+
+def encode_bursts(gyr_rad_s, acc_m_s2, mag_gauss, temp_c=25.0, supply_v=5.0, aux_adc_v=0.0,
+                  *, nd=True, ea=False, scales: AdisScales = DEFAULT_SCALES) -> np.ndarray:
+    """Vectorised :func:`encode_burst`: (N, 3) arrays → (N, 12) words (int64 holding u16)."""
+    g = np.atleast_2d(np.asarray(gyr_rad_s, dtype=float))
+    n = g.shape[0]
+    words = np.empty((n, N_WORDS), dtype=np.int64)
+    words[:, 0] = _unsigned_fields(np.broadcast_to(supply_v, (n,)), scales.supply_mv * 1e-3, 14)
+    words[:, 1:4] = _signed_fields(g, scales.gyro_rad_s, 14)
+    words[:, 4:7] = _signed_fields(np.atleast_2d(acc_m_s2), scales.accel_m_s2, 14)
+    words[:, 7:10] = _signed_fields(np.atleast_2d(mag_gauss), scales.mag_gauss, 14)
+    words[:, 10] = _signed_fields(np.broadcast_to(temp_c, (n,)) - 25.0, scales.temp_c, 12)
+    words[:, 11] = _unsigned_fields(np.broadcast_to(aux_adc_v, (n,)), scales.aux_mv * 1e-3, 12)
+    words |= _mask_bits(nd, n) * ND_BIT | _mask_bits(ea, n) * EA_BIT
+    return words
 
 
 def encode_burst(gyr_rad_s, acc_m_s2, mag_gauss, temp_c: float = 25.0, supply_v: float = 5.0,
@@ -138,16 +164,10 @@ def encode_burst(gyr_rad_s, acc_m_s2, mag_gauss, temp_c: float = 25.0, supply_v:
 
     ``nd``/``ea``: a bool for all words, or a 12-bit mask (bit i = word i).
     """
-    nd_mask = 0xFFF if nd is True else (0 if nd is False else int(nd))
-    ea_mask = 0xFFF if ea is True else (0 if ea is False else int(ea))
-    values = [_to_unsigned_field(supply_v, scales.supply_mv * 1e-3, 14)]
-    values += [_to_signed_field(v, scales.gyro_rad_s, 14) for v in np.asarray(gyr_rad_s)]
-    values += [_to_signed_field(v, scales.accel_m_s2, 14) for v in np.asarray(acc_m_s2)]
-    values += [_to_signed_field(v, scales.mag_gauss, 14) for v in np.asarray(mag_gauss)]
-    values.append(_to_signed_field(temp_c - 25.0, scales.temp_c, 12))
-    values.append(_to_unsigned_field(aux_adc_v, scales.aux_mv * 1e-3, 12))
-    return [v | (ND_BIT if nd_mask >> i & 1 else 0) | (EA_BIT if ea_mask >> i & 1 else 0)
-            for i, v in enumerate(values)]
+    w = encode_bursts(np.reshape(gyr_rad_s, (1, 3)), np.reshape(acc_m_s2, (1, 3)),
+                      np.reshape(mag_gauss, (1, 3)), temp_c, supply_v, aux_adc_v,
+                      nd=nd, ea=ea, scales=scales)
+    return [int(x) for x in w[0]]
 
 
 def quantisation_lsb(scales: AdisScales = DEFAULT_SCALES) -> dict[str, float]:

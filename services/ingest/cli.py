@@ -1,0 +1,229 @@
+"""Verbs of the ingest package: ``triax ingest``, ``triax sim``, ``triax calibrate mag``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+from triax.services.ingest.adis16405 import (
+    ACCEL_SCALE_DATASHEET_MG,
+    GYRO_SCALE_DPS_BY_RANGE,
+    AdisScales,
+)
+
+
+def _scale_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--accel-scale-mg", type=float, default=ACCEL_SCALE_DATASHEET_MG,
+                   help="accelerometer LSB in mg (datasheet 3.33, the thesis's table 10)")
+    p.add_argument("--gyro-range", type=int, default=300,
+                   choices=sorted(GYRO_SCALE_DPS_BY_RANGE),
+                   help="gyro dynamic range in °/s (sets the LSB: 0.05/0.025/0.0125 °/s)")
+
+
+def _scales(args) -> AdisScales:
+    return AdisScales.for_range(args.gyro_range, args.accel_scale_mg)
+
+
+def _logging(args) -> None:
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+
+
+def _sigterm_as_interrupt() -> None:
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, handler)
+
+
+# ---- ingest -------------------------------------------------------------------------------
+def cmd_ingest(args) -> int:
+    from triax.services.ingest.magcal import MagCalibration
+    from triax.services.ingest.service import IngestConfig, IngestService
+
+    from triax.bus import BusSettings, open_bus
+
+    _logging(args)
+    try:
+        mag_cal = MagCalibration.load(args.mag_cal) if args.mag_cal else None
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"triax ingest: bad --mag-cal: {exc}", file=sys.stderr)
+        return 2
+    cfg = IngestConfig(port=args.port, baud=args.baud, rig=args.rig,
+                       input_format=args.format, scales=_scales(args), mag_cal=mag_cal,
+                       text_rate_hz=args.text_rate, backoff_max_s=args.backoff_max)
+    bus = open_bus(BusSettings.from_args(args))
+    service = IngestService(cfg, bus)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        service.stop()
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"triax ingest: {args.port} → triax/{args.rig}/…", file=sys.stderr, flush=True)
+    try:
+        service.run()
+    finally:
+        bus.close()
+    return 0
+
+
+# ---- sim ----------------------------------------------------------------------------------
+def _speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    value = float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError("speed must be positive or 'max'")
+    return value
+
+
+def cmd_sim(args) -> int:
+    from triax.services.ingest.sim import simulate
+    from triax.services.ingest.sim_writer import PtySink, TcpSink, stream
+
+    _sigterm_as_interrupt()
+    result = simulate(args.scenario, args.rate, args.duration, args.seed, scales=_scales(args))
+    if args.truth_out:
+        result.save(args.truth_out)
+    sink = PtySink(args.pty) if args.pty else TcpSink(args.tcp, args.host)
+    try:
+        print(sink.path if args.pty else f"socket://{sink.host}:{sink.port}", flush=True)
+        print(f"triax sim: {args.scenario} {len(result)} samples at {args.rate:g} Hz on "
+              f"{sink.describe()}", file=sys.stderr, flush=True)
+        stream(result, sink, args.speed, log=lambda m: print(m, file=sys.stderr, flush=True))
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        sink.close()
+    return 0
+
+
+# ---- calibrate mag ------------------------------------------------------------------------
+def _load_mag_points(path: str) -> np.ndarray:
+    if path.endswith(".npz"):
+        with np.load(path) as data:
+            return np.asarray(data["mag"], dtype=float)
+    from triax.services.ingest.thesis_log import parse_line
+
+    rows = []
+    with open(path, "rb") as f:
+        for line in f:
+            parsed = parse_line(line)
+            if parsed is not None:
+                rows.append(parsed.mag_gauss)
+            else:  # plain "mx my mz" (gauss) rows, e.g. a CSV export
+                try:
+                    vals = [float(v) for v in line.decode(errors="replace").replace(
+                        ",", " ").split()]
+                except ValueError:
+                    continue
+                if len(vals) == 3:
+                    rows.append(vals)
+    return np.array(rows, dtype=float).reshape(-1, 3)
+
+
+def _live_mag_points(args) -> np.ndarray:
+    from triax.schemas import ImuSample, keys
+
+    from triax.bus import BusSettings, open_bus
+
+    points: list[tuple[float, float, float]] = []
+    skipped = [0]
+
+    def on_imu(msg: ImuSample) -> None:
+        if msg.mag_calibrated:
+            skipped[0] += 1
+        else:
+            points.append(msg.mag_gauss)
+
+    with open_bus(BusSettings.from_args(args)) as bus:
+        sub = bus.subscribe(ImuSample, keys.imu(args.rig), on_imu)
+        print(f"triax calibrate mag: collecting {args.duration:g} s from triax/{args.rig}/imu "
+              "— rotate the sensor through all orientations", file=sys.stderr, flush=True)
+        time.sleep(args.duration)
+        sub.close()
+    if skipped[0]:
+        print(f"triax calibrate mag: ignored {skipped[0]} already-calibrated samples (run "
+              "ingest without --mag-cal)", file=sys.stderr)
+    return np.array(points, dtype=float).reshape(-1, 3)
+
+
+def cmd_calibrate_mag(args) -> int:
+    from triax.services.ingest.magcal import fit
+
+    try:
+        points = _live_mag_points(args) if args.live else _load_mag_points(args.input)
+        cal = fit(points, args.field, offsets_only=args.offsets_only)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"triax calibrate mag: {exc}", file=sys.stderr)
+        return 2
+    cal.save(args.out)
+    print(f"triax calibrate mag: {cal.n_points} points, offset {np.round(cal.offset_gauss, 4)} "
+          f"G, field {cal.field_gauss:.4f} G, rms residual {cal.rms_residual_gauss * 1e3:.2f} "
+          f"mG → {args.out}", file=sys.stderr)
+    return 0
+
+
+def register(subparsers) -> None:
+    from triax.services.ingest.sim import SCENARIOS
+
+    from triax.bus import add_bus_arguments
+
+    p = subparsers.add_parser("ingest", help="serial/pty/socket frames → Zenoh messages")
+    p.add_argument("--port", required=True,
+                   help="device path, pty path or pyserial URL (socket://host:port)")
+    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys)")
+    p.add_argument("--format", choices=("binary", "thesis-text"), default="binary",
+                   help="framed binary protocol (docs/wire-protocol.md) or the thesis's text "
+                   "log lines")
+    p.add_argument("--text-rate", type=float, default=100.0,
+                   help="sample rate assumed for thesis-text lines (they carry no time)")
+    p.add_argument("--mag-cal", metavar="FILE", help="magnetometer calibration "
+                   "(from `triax calibrate mag`) to apply")
+    p.add_argument("--backoff-max", type=float, default=2.0,
+                   help="longest wait between reconnect attempts, s")
+    p.add_argument("--log-level", default="info")
+    _scale_args(p)
+    add_bus_arguments(p)
+    p.set_defaults(func=cmd_ingest)
+
+    p = subparsers.add_parser("sim", help="virtual turntable rig writing frames to a pty/TCP")
+    p.add_argument("--scenario", default="TN2-S", choices=sorted(SCENARIOS))
+    p.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz")
+    p.add_argument("--duration", type=float, default=60.0, help="run length, s")
+    p.add_argument("--speed", type=_speed, default=1.0, help="1 = real time, 'max' = as fast "
+                   "as the reader takes it, or any factor")
+    p.add_argument("--seed", type=int, default=0)
+    out = p.add_mutually_exclusive_group(required=True)
+    out.add_argument("--pty", metavar="LINK", help="create a pty and symlink LINK to it")
+    out.add_argument("--tcp", metavar="PORT", type=int, help="serve the stream on a TCP port")
+    p.add_argument("--host", default="127.0.0.1", help="TCP address to listen on")
+    p.add_argument("--truth-out", metavar="FILE.npz", help="write the simulated truth arrays")
+    _scale_args(p)
+    p.set_defaults(func=cmd_sim)
+
+    p = subparsers.add_parser("calibrate", help="sensor calibration tools")
+    sub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
+    m = sub.add_parser("mag", help="hard/soft-iron (ellipsoid) magnetometer calibration")
+    src = m.add_mutually_exclusive_group(required=True)
+    src.add_argument("--input", metavar="FILE", help="recording: sim --truth-out .npz, a "
+                     "thesis text log, or rows of 'mx my mz' in gauss")
+    src.add_argument("--live", action="store_true", help="collect from triax/<rig>/imu")
+    m.add_argument("--rig", default="rig1")
+    m.add_argument("--duration", type=float, default=30.0, help="live collection time, s")
+    m.add_argument("--field", type=float, default=None,
+                   help="field magnitude to scale to, gauss (default: as fitted)")
+    m.add_argument("--offsets-only", action="store_true",
+                   help="fit hard-iron offsets only, as the thesis did")
+    m.add_argument("--out", required=True, metavar="FILE.json")
+    add_bus_arguments(m)
+    m.set_defaults(func=cmd_calibrate_mag)

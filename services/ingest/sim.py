@@ -1,0 +1,266 @@
+"""The virtual rig: a 3-axis turntable carrying an ADIS16405-like IMU at a lever arm.
+
+Pure: :func:`simulate` returns arrays (truth, sensor outputs, burst words, encoder counts);
+:func:`encode_sample` turns sample *k* into wire bytes. The thin writer to a pty or TCP socket
+is :mod:`.sim_writer`.
+
+Turntable: table angles ``[x, y, z]`` (inner/roll, middle/pitch, outer/yaw) compose as
+``q_table = qz(z) ⊗ qy(y) ⊗ qx(x)`` (body→NED; see :mod:`.encoders`). The IMU sits at
+``lever_arm_m`` (table-body frame) from the axes' intersection, with a small seeded mounting
+misalignment ``q_mount`` (sensor→table body), so the sensor's attitude is
+``q_true = q_table ⊗ q_mount``.
+
+Truth from the motion: angular rate ``ω`` (sensor axes); specific force
+``f = α×r + ω×(ω×r) − Rᵀg`` (centripetal and tangential terms; g = [0, 0, 9.80665] NED);
+magnetic field ``Rᵀ(m_earth + disturbance)``. Error model: white noise (ADIS16405 noise
+densities), bias random walk, per-seed initial biases, magnetometer hard and soft iron,
+quantisation (in the burst words). Encoders: the table angles quantised to 10000 counts/rev.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales, encode_bursts
+from triax.services.ingest.encoders import rad_to_counts, table_quat, wrap_counts
+from triax.services.ingest.protocol import encode_encoder_frame, encode_imu_frame
+
+from triax.conventions import (
+    GRAVITY_M_S2,
+    quat_conj,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_rotate,
+    quat_to_euler,
+)
+
+#: Earth field (gauss, NED): 0.44 G total, inclination 60°, declination 3° — mid-latitude
+#: (about central Europe); the ADIS16405 range is ±2.5 G.
+_INC, _DEC, _TOT = np.deg2rad(60.0), np.deg2rad(3.0), 0.44
+EARTH_FIELD_GAUSS = _TOT * np.array([np.cos(_INC) * np.cos(_DEC), np.cos(_INC) * np.sin(_DEC),
+                                     np.sin(_INC)])
+#: TN2-M magnet (earth frame, gauss) and the part of the run it is present.
+MAGNET_GAUSS = np.array([0.12, -0.18, 0.06])
+MAGNET_WINDOW = (0.3, 0.6)
+DEFAULT_LEVER_ARM_M = np.array([0.08, -0.05, 0.03])
+
+
+def _sin(amp_deg: float, f_hz: float, phase: float = 0.0) -> Callable[[np.ndarray], np.ndarray]:
+    return lambda t: np.deg2rad(amp_deg) * np.sin(2 * np.pi * f_hz * t + phase)
+
+
+def _aggr(amp_deg: float, f_hz: float, f_mod: float = 0.05):
+    """Aggressive: a fast oscillation whose amplitude swells and fades (accelerating)."""
+    return lambda t: (np.deg2rad(amp_deg) * 0.5 * (1 - np.cos(2 * np.pi * f_mod * t))
+                      * np.sin(2 * np.pi * f_hz * t))
+
+
+def _const(deg: float):
+    return lambda t: np.full_like(t, np.deg2rad(deg), dtype=float)
+
+
+def _ramp(rate_dps: float):
+    return lambda t: np.deg2rad(rate_dps) * t
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    x: Callable[[np.ndarray], np.ndarray]
+    y: Callable[[np.ndarray], np.ndarray]
+    z: Callable[[np.ndarray], np.ndarray]
+    magnet: bool = False
+
+    def angles(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        return np.stack([self.x(t), self.y(t), self.z(t)], axis=-1)
+
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
+    Scenario("TN2-S", "static, slightly tilted", _const(1.0), _const(-0.5), _const(20.0)),
+    Scenario("TN2-X", "rotation about x: ±60° at 0.1 Hz", _sin(60, 0.1), _const(0), _const(0)),
+    Scenario("TN2-Y", "rotation about y: ±45° at 0.1 Hz", _const(0), _sin(45, 0.1), _const(0)),
+    Scenario("TN2-Z", "continuous rotation about z at 30°/s", _const(0), _const(0), _ramp(30)),
+    Scenario("TN2-XYZ", "free rotation about all three axes", _sin(40, 0.07),
+             _sin(30, 0.05, 1.0), _sin(90, 0.03, 0.5)),
+    Scenario("TN2-AX", "aggressive accelerating rotation about x (±80°, 0.5 Hz)",
+             _aggr(80, 0.5), _const(0), _const(0)),
+    Scenario("TN2-AY", "aggressive accelerating rotation about y (±60°, 0.5 Hz)",
+             _const(0), _aggr(60, 0.5), _const(0)),
+    Scenario("TN2-AZ", "aggressive accelerating rotation about z (±100°, 0.4 Hz)",
+             _const(0), _const(0), _aggr(100, 0.4)),
+    Scenario("TN2-AXYZ", "aggressive rotation about all three axes", _aggr(50, 0.5),
+             _aggr(40, 0.4, 0.04), _aggr(80, 0.3, 0.03)),
+    Scenario("TN2-M", "static, a magnet disturbs the field for 30–60 % of the run",
+             _const(0), _const(0), _const(0), magnet=True),
+)}
+
+
+@dataclass(frozen=True)
+class ErrorModel:
+    """ADIS16405-like errors (datasheet orders of magnitude)."""
+
+    gyro_noise_dps_rthz: float = 0.05
+    gyro_bias_dps: float = 0.2  # initial bias σ
+    gyro_bias_rw_dps_rts: float = 0.002  # bias random walk, °/s/√s
+    accel_noise_mg_rthz: float = 0.5
+    accel_bias_mg: float = 5.0
+    accel_bias_rw_mg_rts: float = 0.05
+    mag_noise_mgauss: float = 1.25  # per sample
+    hard_iron_gauss: tuple[float, float, float] = (0.025, 0.025, 0.01)  # thesis's offsets
+    soft_iron_sigma: float = 0.02  # σ of the symmetric perturbation of I
+    misalignment_deg: float = 0.5  # σ per axis of the mounting rotation
+    temp_noise_c: float = 0.05
+    supply_noise_v: float = 0.002
+
+    @classmethod
+    def none(cls) -> ErrorModel:
+        return cls(0, 0, 0, 0, 0, 0, 0, (0, 0, 0), 0, 0, 0, 0)
+
+
+@dataclass
+class SimResult:
+    scenario: str
+    rate_hz: float
+    seed: int
+    t_s: np.ndarray  # (N,)
+    t_us: np.ndarray  # (N,) device clock, integer µs
+    angles_rad: np.ndarray  # (N, 3) table angles [x, y, z]
+    quat_table: np.ndarray  # (N, 4) table body→NED
+    quat_true_ned: np.ndarray  # (N, 4) sensor body→NED = q_table ⊗ q_mount
+    euler_true_rad: np.ndarray  # (N, 3)
+    gyr_true: np.ndarray  # (N, 3) rad/s, sensor axes
+    acc_true: np.ndarray  # (N, 3) m/s², specific force, sensor axes
+    mag_true: np.ndarray  # (N, 3) gauss, sensor axes (earth field + disturbance)
+    gyr: np.ndarray  # sensor outputs before quantisation
+    acc: np.ndarray
+    mag: np.ndarray
+    temp_c: np.ndarray
+    supply_v: np.ndarray
+    words: np.ndarray  # (N, 12) burst words
+    encoder_counts: np.ndarray  # (N, 3) unwrapped counts
+    encoder_counts_raw: np.ndarray  # (N, 3) 16-bit counters as sent
+    q_mount: np.ndarray  # (4,)
+    lever_arm_m: np.ndarray  # (3,)
+    gyro_bias: np.ndarray  # (N, 3)
+    accel_bias: np.ndarray  # (N, 3)
+    hard_iron: np.ndarray  # (3,)
+    soft_iron: np.ndarray  # (3, 3)
+    magnet_on: np.ndarray  # (N,) bool
+    extra: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)}
+        out["rate_hz"] = np.array(self.rate_hz)
+        out["seed"] = np.array(self.seed)
+        out["scenario"] = np.array(self.scenario)
+        return out
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, **self.arrays())
+
+
+def _body_rate(scn: Scenario, t: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    """Body angular rate of the table from the quaternion path: ω = rotvec(q(t−h)*⊗q(t+h))/2h."""
+    q0 = table_quat(scn.angles(t - h))
+    q1 = table_quat(scn.angles(t + h))
+    dq = quat_multiply(quat_conj(q0), q1)
+    dq = np.where(dq[..., :1] < 0, -dq, dq)
+    v = dq[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    ang = 2 * np.arctan2(s, dq[..., :1])
+    k = np.where(s > 1e-15, ang / np.where(s > 1e-15, s, 1.0), 2.0)
+    return k * v / (2 * h)
+
+
+def _magnet_profile(t: np.ndarray, duration_s: float, ramp_s: float = 1.0) -> np.ndarray:
+    a, b = MAGNET_WINDOW[0] * duration_s, MAGNET_WINDOW[1] * duration_s
+    up = np.clip((t - a) / ramp_s, 0, 1)
+    down = np.clip((b - t) / ramp_s, 0, 1)
+    return np.minimum(up, down)
+
+
+def simulate(scenario: str = "TN2-S", rate_hz: float = 100.0, duration_s: float = 10.0,
+             seed: int = 0, *, errors: ErrorModel | None = None,
+             scales: AdisScales = DEFAULT_SCALES,
+             lever_arm_m=DEFAULT_LEVER_ARM_M) -> SimResult:
+    """Run the rig model. Reproducible for a given (scenario, rate, duration, seed)."""
+    try:
+        scn = SCENARIOS[scenario]
+    except KeyError:
+        raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}") from None
+    if rate_hz <= 0 or duration_s <= 0:
+        raise ValueError("rate and duration must be positive")
+    em = errors or ErrorModel()
+    rng = np.random.default_rng(seed)
+    n = max(1, int(round(duration_s * rate_hz)))
+    dt = 1.0 / rate_hz
+    t_us = np.rint(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
+    t = t_us * 1e-6
+    r = np.asarray(lever_arm_m, dtype=float)
+
+    # --- motion truth (table body frame) ---
+    angles = scn.angles(t)
+    q_table = table_quat(angles)
+    w_b = _body_rate(scn, t)
+    ha = 1e-4
+    alpha_b = (_body_rate(scn, t + ha) - _body_rate(scn, t - ha)) / (2 * ha)
+    g_body = quat_rotate(quat_conj(q_table), np.array([0.0, 0.0, GRAVITY_M_S2]))
+    f_b = np.cross(alpha_b, r) + np.cross(w_b, np.cross(w_b, r)) - g_body
+    magnet_on = (np.zeros(n, dtype=bool) if not scn.magnet
+                 else _magnet_profile(t, n * dt) > 0)
+    field_n = EARTH_FIELD_GAUSS + (_magnet_profile(t, n * dt)[:, None] * MAGNET_GAUSS
+                                   if scn.magnet else 0.0)
+    m_b = quat_rotate(quat_conj(q_table), field_n)
+
+    # --- mounting misalignment: sensor → table body ---
+    q_mount = quat_from_rotvec(rng.normal(0.0, np.deg2rad(em.misalignment_deg), 3))
+    q_mc = quat_conj(q_mount)
+    gyr_true = quat_rotate(q_mc, w_b)
+    acc_true = quat_rotate(q_mc, f_b)
+    mag_true = quat_rotate(q_mc, m_b)
+    q_true = quat_multiply(q_table, q_mount)
+    q_true = np.where(q_true[..., :1] < 0, -q_true, q_true)
+
+    # --- error model ---
+    sq = np.sqrt(rate_hz / 2.0)  # white-noise bandwidth = Nyquist
+    gyro_bias = (np.deg2rad(em.gyro_bias_dps) * rng.normal(size=3)
+                 + np.cumsum(rng.normal(size=(n, 3)), axis=0)
+                 * np.deg2rad(em.gyro_bias_rw_dps_rts) * np.sqrt(dt))
+    mg = 1e-3 * GRAVITY_M_S2
+    accel_bias = (em.accel_bias_mg * mg * rng.normal(size=3)
+                  + np.cumsum(rng.normal(size=(n, 3)), axis=0)
+                  * em.accel_bias_rw_mg_rts * mg * np.sqrt(dt))
+    gyr = gyr_true + gyro_bias + rng.normal(size=(n, 3)) * np.deg2rad(em.gyro_noise_dps_rthz) * sq
+    acc = acc_true + accel_bias + rng.normal(size=(n, 3)) * em.accel_noise_mg_rthz * mg * sq
+    a = rng.normal(size=(3, 3)) * em.soft_iron_sigma
+    soft = np.eye(3) + 0.5 * (a + a.T)
+    hard = np.asarray(em.hard_iron_gauss, dtype=float)
+    mag = mag_true @ soft.T + hard + rng.normal(size=(n, 3)) * em.mag_noise_mgauss * 1e-3
+    temp = 25.0 + 3.0 * (1 - np.exp(-t / 600.0)) + rng.normal(size=n) * em.temp_noise_c
+    supply = 5.0 + rng.normal(size=n) * em.supply_noise_v
+    words = encode_bursts(gyr, acc, mag, temp, supply, 0.0, scales=scales)
+
+    counts = rad_to_counts(angles)
+    return SimResult(
+        scenario=scenario, rate_hz=float(rate_hz), seed=int(seed), t_s=t, t_us=t_us,
+        angles_rad=angles, quat_table=q_table, quat_true_ned=q_true,
+        euler_true_rad=quat_to_euler(q_true), gyr_true=gyr_true, acc_true=acc_true,
+        mag_true=mag_true, gyr=gyr, acc=acc, mag=mag, temp_c=temp, supply_v=supply,
+        words=words, encoder_counts=counts, encoder_counts_raw=wrap_counts(counts),
+        q_mount=q_mount, lever_arm_m=r, gyro_bias=gyro_bias, accel_bias=accel_bias,
+        hard_iron=hard, soft_iron=soft, magnet_on=magnet_on,
+    )
+
+
+def encode_sample(result: SimResult, k: int) -> bytes:
+    """Wire bytes of sample k: an IMU frame then an encoder frame, both with seq k (mod 2¹⁶)."""
+    t_us = int(result.t_us[k])
+    return (encode_imu_frame(k, t_us, result.words[k].tolist())
+            + encode_encoder_frame(k, t_us, result.encoder_counts_raw[k].tolist()))

@@ -1,0 +1,174 @@
+"""Thin writer for the virtual rig: paces :func:`.sim.simulate` output onto a pty or TCP socket.
+
+- pty: creates a pseudo-terminal (raw mode), makes ``LINK`` a symlink to its slave side and
+  prints the path. Like ``socat PTY,waitslave`` it streams only while a reader has the port
+  open (and pauses while none does), so a reader that opens the port gets the run from its
+  start; sequence numbers make any loss across a reopen visible.
+- tcp: listens on ``HOST:PORT`` and streams to one client at a time (pyserial URL
+  ``socket://HOST:PORT``); a new client continues where the last one left off.
+
+Pacing: real time (``speed=1``) writes every sample that is due in one write, then sleeps
+until the next; ``speed=None`` writes as fast as the reader takes it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import select
+import socket
+import sys
+import termios
+import time
+import tty
+
+from triax.services.ingest.sim import SimResult, encode_sample
+
+SETTLE_S = 0.2  # after a reader appears, let it finish configuring (pyserial flushes on open)
+
+
+class PtySink:
+    def __init__(self, link: str) -> None:
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.path = os.ttyname(slave)
+        os.close(slave)
+        os.set_blocking(self.master, True)
+        self.link = link
+        if os.path.islink(link) or os.path.exists(link):
+            os.unlink(link)
+        os.symlink(self.path, link)
+        self._poll = select.poll()
+        self._poll.register(self.master, select.POLLHUP)
+
+    def describe(self) -> str:
+        return f"pty {self.path} (link {self.link})"
+
+    def _reader_present(self, timeout_ms: int = 0) -> bool:
+        return not any(ev & select.POLLHUP for _, ev in self._poll.poll(timeout_ms))
+
+    def wait_reader(self, should_stop=lambda: False) -> bool:
+        """Block until someone has the slave open; True when one appeared after waiting."""
+        if self._reader_present():
+            return False
+        while not self._reader_present(100):
+            if should_stop():
+                return False
+        time.sleep(SETTLE_S)
+        return True
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            if not self._reader_present():
+                self.wait_reader()
+            try:
+                n = os.write(self.master, view)
+            except OSError:  # EIO: no slave open right now
+                time.sleep(0.01)
+                continue
+            view = view[n:]
+
+    def drain(self, timeout_s: float = 10.0) -> None:
+        """Wait until the reader has taken everything (bytes still queued on the slave)."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError:
+            return
+        try:
+            end = time.monotonic() + timeout_s
+            buf = bytearray(4)
+            while time.monotonic() < end:
+                fcntl.ioctl(fd, termios.FIONREAD, buf)
+                if int.from_bytes(buf, sys.byteorder) == 0 or not self._reader_present():
+                    break
+                time.sleep(0.02)
+        finally:
+            os.close(fd)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            if os.path.islink(self.link) and os.readlink(self.link) == self.path:
+                os.unlink(self.link)
+        with contextlib.suppress(OSError):
+            os.close(self.master)
+
+
+class TcpSink:
+    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
+        self.server = socket.create_server((host, port), reuse_port=False)
+        self.host, self.port = self.server.getsockname()[:2]
+        self.conn: socket.socket | None = None
+
+    def describe(self) -> str:
+        return f"tcp {self.host}:{self.port} (socket://{self.host}:{self.port})"
+
+    def wait_reader(self, should_stop=lambda: False) -> bool:
+        if self.conn is not None:
+            return False
+        self.server.settimeout(0.2)
+        while True:
+            try:
+                conn, _ = self.server.accept()
+                break
+            except TimeoutError:
+                if should_stop():
+                    return False
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.conn = conn
+        return True
+
+    def write(self, data: bytes) -> None:
+        while True:
+            self.wait_reader()
+            try:
+                self.conn.sendall(data)
+                return
+            except OSError:
+                with contextlib.suppress(OSError):
+                    self.conn.close()
+                self.conn = None
+
+    def drain(self, timeout_s: float = 10.0) -> None:
+        if self.conn is not None:
+            with contextlib.suppress(OSError):
+                self.conn.shutdown(socket.SHUT_WR)
+                self.conn.settimeout(timeout_s)
+                while self.conn.recv(4096):
+                    pass
+
+    def close(self) -> None:
+        for s in (self.conn, self.server):
+            if s is not None:
+                with contextlib.suppress(OSError):
+                    s.close()
+
+
+def stream(result: SimResult, sink, speed: float | None = 1.0, chunk: int = 256,
+           log=lambda msg: None) -> int:
+    """Write every sample of ``result`` to ``sink``; returns the number written."""
+    n = len(result)
+    sink.wait_reader()
+    t0 = time.monotonic()
+    k = 0
+    while k < n:
+        if speed is None:
+            j = min(n, k + chunk)
+        else:
+            if sink.wait_reader():  # paused while nobody listened: shift the timeline
+                t0 = time.monotonic() - result.t_s[k] / speed
+            now = time.monotonic() - t0
+            due = result.t_s[k] / speed
+            if now < due:
+                time.sleep(due - now)
+                now = time.monotonic() - t0
+            # every sample whose time has come (at least one)
+            j = k + 1
+            while j < n and j - k < 4 * chunk and result.t_s[j] / speed <= now:
+                j += 1
+        sink.write(b"".join(encode_sample(result, i) for i in range(k, j)))
+        k = j
+    sink.drain()
+    log(f"sim: wrote {n} samples in {time.monotonic() - t0:.2f} s")
+    return n
