@@ -1,0 +1,114 @@
+"""Schemas: every message round-trips through its JSON, names/versions itself, rejects junk."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from pydantic import ValidationError
+from triax.schemas import (
+    ALL_SCHEMAS,
+    AngleRms,
+    AttitudeEstimate,
+    EncoderSample,
+    EvaluationStats,
+    ImuSample,
+    Message,
+    ReferenceAttitude,
+    ServiceHealth,
+    keys,
+)
+
+COMMON = dict(rig="rig1", seq=7, t_device_ns=123_000, t_host_ns=1_700_000_000_000_000_000)
+
+EXAMPLES: list[Message] = [
+    ImuSample(**COMMON, gyr_rad_s=(0.1, -0.2, 0.3), acc_m_s2=(0.0, 0.1, -9.81),
+              mag_gauss=(0.22, 0.01, 0.38), temp_c=26.5, supply_v=5.0, nd_mask=0xFFE,
+              stale=True),
+    EncoderSample(**COMMON, counts=(32000, 65535, 0), counts_unwrapped=(32000, 65535, 65536),
+                  angles_rad=(0.0, 2.0, 3.0)),
+    ReferenceAttitude(**COMMON, quat_wxyz=(1.0, 0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0)),
+    AttitudeEstimate(**COMMON, variant="madgwick", params_hash="abc", quat_wxyz=(1, 0, 0, 0),
+                     euler_rad=(0, 0, 0), input_seq=6, input_t_device_ns=1,
+                     input_t_host_ns=2, latency_s=0.001, gap=True),
+    EvaluationStats(**COMMON, variant="madgwick",
+                    run=AngleRms(roll_deg=1, pitch_deg=2, yaw_deg=3, total_deg=4,
+                                 heading_deg=3, inclination_deg=1.5),
+                    n_run=100, q_align_earth_wxyz=(1, 0, 0, 0)),
+    ServiceHealth(**COMMON, service="ingest", state="running", rates_hz={"imu": 100.0},
+                  counters={"crc_errors": 2}, last_error="x"),
+]
+
+
+def test_every_schema_has_an_example():
+    assert {type(m).SCHEMA_NAME for m in EXAMPLES} == set(ALL_SCHEMAS)
+
+
+@pytest.mark.parametrize("message", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_json_round_trip(message):
+    data = message.to_json()
+    back = type(message).from_json(data)
+    assert back == message
+    assert json.loads(data)["seq"] == message.seq
+
+
+@pytest.mark.parametrize("schema", list(ALL_SCHEMAS.values()), ids=lambda s: s.__name__)
+def test_json_schema_names_and_versions_itself(schema):
+    js = schema.json_schema()
+    assert js["title"] == schema.SCHEMA_NAME
+    assert js["x-schema-version"] == schema.SCHEMA_VERSION >= 1
+    assert schema.SCHEMA_NAME.startswith("triax.")
+    for field in ("rig", "seq", "t_device_ns", "t_host_ns"):
+        assert field in js["properties"], field
+        assert field in js["required"], field
+    json.loads(schema.json_schema_text())
+
+
+def test_units_are_in_names_or_docs():
+    for schema in ALL_SCHEMAS.values():
+        for name, info in schema.model_fields.items():
+            unitful = any(u in name for u in ("_rad", "_m_s2", "_gauss", "_c", "_v", "_ns",
+                                              "_s", "_hz", "_deg"))
+            assert unitful or info.description or info.annotation in (str, bool, int), (
+                f"{schema.__name__}.{name} has no unit in its name and no description")
+
+
+def test_rejects_wrong_shapes_and_extra_fields():
+    good = EXAMPLES[0].model_dump()
+    with pytest.raises(ValidationError):
+        ImuSample(**{**good, "gyr_rad_s": (1.0, 2.0)})
+    with pytest.raises(ValidationError):
+        ImuSample(**{**good, "seq": -1})
+    with pytest.raises(ValidationError):
+        ImuSample(**{**good, "surprise": 1})
+    with pytest.raises(ValidationError):
+        ImuSample.from_json(b'{"rig": "r"}')
+    with pytest.raises(ValidationError):
+        ImuSample.from_json(b"\xff not json")
+
+
+def test_optional_sensor_housekeeping():
+    m = ImuSample(**COMMON, gyr_rad_s=(0, 0, 0), acc_m_s2=(0, 0, 0), mag_gauss=(0, 0, 0))
+    assert m.temp_c is None and m.supply_v is None
+    assert ImuSample.from_json(m.to_json()) == m
+
+
+def test_nan_does_not_silently_round_trip():
+    # JSON has no NaN: a NaN float is not a valid bus value for a required field.
+    m = ReferenceAttitude(**COMMON, quat_wxyz=(math.nan, 0, 0, 0), euler_rad=(0, 0, 0))
+    with pytest.raises(ValidationError):
+        ReferenceAttitude.from_json(m.to_json())
+
+
+def test_key_expressions():
+    assert keys.imu("rig1") == "triax/rig1/imu"
+    assert keys.encoder("rig1") == "triax/rig1/encoder"
+    assert keys.reference("rig1") == "triax/rig1/reference"
+    assert keys.attitude("rig1", "madgwick") == "triax/rig1/attitude/madgwick"
+    assert keys.evaluation("rig1", "ekf") == "triax/rig1/eval/ekf"
+    assert keys.health("rig1", "ingest") == "triax/rig1/health/ingest"
+    assert keys.health("*", "*") == "triax/*/health/*"
+    for bad in ("", "a/b", "a b", "**"):
+        with pytest.raises(ValueError):
+            keys.imu(bad)
