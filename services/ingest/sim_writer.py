@@ -130,11 +130,21 @@ class TcpSink:
                     self.conn.close()
                 self.conn = None
 
-    def drain(self, timeout_s: float = 10.0) -> None:
-        if self.conn is not None:
-            with contextlib.suppress(OSError):
-                self.conn.shutdown(socket.SHUT_WR)
-                self.conn.settimeout(timeout_s)
+    def drain(self, timeout_s: float = 10.0, linger_s: float = 1.0) -> None:
+        """Wait until the kernel has sent everything, then give the reader ``linger_s`` to
+        take it before we close (pyserial's socket reader drops a read that meets EOF)."""
+        if self.conn is None:
+            return
+        end = time.monotonic() + timeout_s
+        buf = bytearray(4)
+        with contextlib.suppress(OSError):
+            while time.monotonic() < end:
+                fcntl.ioctl(self.conn.fileno(), termios.TIOCOUTQ, buf)
+                if int.from_bytes(buf, sys.byteorder) == 0:
+                    break
+                time.sleep(0.02)
+            self.conn.settimeout(linger_s)
+            with contextlib.suppress(TimeoutError):
                 while self.conn.recv(4096):
                     pass
 
