@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -140,6 +141,13 @@ def test_cli_errors(tmp_path, capsys):
     assert "unknown filter 'kalman9000'" in err and "Traceback" not in err
     assert main(["evaluate", str(tmp_path), "--filters", "madgwick"]) == 2
     assert "no BROAD trial files" in capsys.readouterr().err
+
+
+def test_cli_missing_extra(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "vqf", None)  # as if the extra were not installed
+    assert main(["evaluate", str(tmp_path), "--filters", "madgwick,vqf"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'triax[peers]'" in err and "Traceback" not in err
 
 
 def test_cli_help(capsys):

@@ -75,12 +75,15 @@ def run(args) -> int:
     data_dir = Path(args.data_dir)
     if not data_dir.is_dir():
         return _error(f"data directory not found: {data_dir}")
+    skipped: list[str] = []
     try:
-        filters = resolve_filters(args.filters)
+        filters = resolve_filters(args.filters, skipped)
     except KeyError as exc:
         return _error(str(exc.args[0]) if exc.args else str(exc))
     except ImportError as exc:
         return _error(str(exc))
+    for note in skipped:
+        print(f"triax evaluate: note: skipping variant {note}", file=sys.stderr)
     try:
         if args.format == "broad":
             names = args.trials.split(",") if args.trials else None

@@ -25,11 +25,12 @@ from .metrics import METRIC_KEYS, WrapRule, evaluate_quats, finite_quat, mean_me
 _GROUP_ORDER = ("all_trials", "undisturbed", "disturbed")
 
 
-def resolve_filters(spec: str | Iterable[str]) -> list[str]:
+def resolve_filters(spec: str | Iterable[str], skipped: list[str] | None = None) -> list[str]:
     """Filter names from ``"all"`` (our variants that import), ``"peers"``, or names.
 
     Raises ``KeyError`` for an unknown name and ``ModuleNotFoundError`` for a peer whose extra is
-    missing (when named explicitly).
+    missing (when named explicitly). Variants that ``"all"`` skipped because they do not import
+    are appended to ``skipped`` as ``"name: reason"``.
     """
     from triax.services.estimate import PEERS, VARIANTS, filter_class
 
@@ -43,14 +44,19 @@ def resolve_filters(spec: str | Iterable[str]) -> list[str]:
             for v in VARIANTS:
                 try:
                     filter_class(v)
-                except ImportError:
-                    continue  # not written yet / not importable: "all" means what exists
+                except ImportError as exc:  # not (yet) importable: "all" means what exists
+                    if skipped is not None:
+                        skipped.append(f"{v}: {exc}")
+                    continue
                 names.append(v)
         elif item == "peers":
             names.extend(PEERS)
         else:
-            filter_class(item)  # KeyError for unknown, ModuleNotFoundError for a missing extra
+            filter_class(item)  # KeyError for an unknown name
             names.append(item)
+    for name in names:
+        if name in PEERS:  # peers import their package when constructed: fail early and clearly
+            filter_class(name)(100.0)
     out = list(dict.fromkeys(names))
     if not out:
         raise KeyError(f"no importable filter in {spec!r}")
