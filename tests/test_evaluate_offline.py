@@ -155,3 +155,49 @@ def test_cli_help(capsys):
         main(["evaluate", "--help"])
     text = capsys.readouterr().out
     assert "inclination" in text and "triax[peers]" in text and "repoimu" in text
+
+
+def test_cli_repoimu_with_alignment(tmp_path, capsys):
+    """A synthetic RepoIMU trial whose reference is in a rotated frame, on a rotated mount."""
+    from triax.conventions import (
+        euler_to_quat,
+        ned_to_enu,
+        quat_conj,
+        quat_rotate,
+    )
+
+    rate, n = 100.0, 4000
+    t = np.arange(n) / rate
+    s = np.clip(t - 5.0, 0.0, None)  # 5 s at rest, then moving
+    euler = np.stack([0.4 * np.sin(0.9 * s), 0.3 * np.sin(0.6 * s + 0.3), 0.4 * s], axis=1)
+    q_ned = euler_to_quat(euler)
+    dq = quat_multiply(quat_conj(q_ned[:-1]), q_ned[1:])
+    w = 2.0 * dq[:, 1:] * rate
+    gyr = np.vstack([w, w[-1:]])
+    acc = quat_rotate(quat_conj(q_ned), [0.0, 0.0, -9.81])
+    mag = quat_rotate(quat_conj(q_ned), [20.0, 0.0, 40.0])
+    q_E = quat_from_axis_angle([0.2, 0.3, 1.0], np.radians(40.0))
+    q_S = quat_from_axis_angle([1.0, 0.0, 0.2], np.radians(25.0))
+    ref = quat_multiply(quat_multiply(q_E, ned_to_enu(q_ned)), q_S)
+    rows = np.column_stack([t, ref, acc, gyr, mag])
+    lines = ["h1", "h2"] + [";".join(f"{v:.9g}" for v in r) for r in rows]
+    d = tmp_path / "repo"
+    d.mkdir()
+    (d / "TStick_Test01_Trial1.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "r.json"
+    rc = main(["evaluate", str(d), "--format", "repoimu", "--filters", "madgwick", "--align",
+               "--json", str(out), "--quiet"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    m = res["trials"]["TStick_Test01_Trial1"]["madgwick"]
+    al = res["alignment"]["TStick_Test01_Trial1"]["madgwick"]
+    assert set(res["groups"]) == {"all_trials", "TStick"}
+    assert m["samples"] == n and m["total_rmse_deg"] < 2.0
+    assert al["q_E_angle_deg"] == pytest.approx(40.0, abs=2.0)
+    assert al["q_S_angle_deg"] == pytest.approx(25.0, abs=2.0)
+    # without alignment the frames differ by tens of degrees
+    assert main(["evaluate", str(d), "--format", "repoimu", "--filters", "madgwick",
+                 "--json", str(out), "--quiet"]) == 0
+    assert "use --align" in capsys.readouterr().err
+    res = json.loads(out.read_text())
+    assert res["trials"]["TStick_Test01_Trial1"]["madgwick"]["total_rmse_deg"] > 20.0
