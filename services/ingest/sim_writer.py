@@ -70,18 +70,26 @@ class PtySink:
                 continue
             view = view[n:]
 
-    def drain(self, timeout_s: float = 10.0) -> None:
+    def drain(self, timeout_s: float = 10.0, linger_s: float = 0.5) -> None:
         """Wait until the reader has taken everything (bytes still queued on the slave)."""
         try:
             fd = os.open(self.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError:
             return
         try:
+            # Bytes written to the master pass through the kernel's flip buffer before they
+            # show in the slave's queue, so "empty" must hold for a while before we hang up.
             end = time.monotonic() + timeout_s
             buf = bytearray(4)
-            while time.monotonic() < end:
+            empty_since = None
+            while time.monotonic() < end and self._reader_present():
                 fcntl.ioctl(fd, termios.FIONREAD, buf)
-                if int.from_bytes(buf, sys.byteorder) == 0 or not self._reader_present():
+                now = time.monotonic()
+                if int.from_bytes(buf, sys.byteorder) != 0:
+                    empty_since = None
+                elif empty_since is None:
+                    empty_since = now
+                elif now - empty_since >= linger_s:
                     break
                 time.sleep(0.02)
         finally:
