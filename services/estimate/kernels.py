@@ -245,13 +245,13 @@ def joseph_scalar_update(x, P, h, innov, r, u):
 
 
 @njit(**JIT)
-def joseph_unit_update(x, P, i, innov, r, u):
-    """:func:`joseph_scalar_update` for ``h = e_i`` (a state measured directly), without the
-    O(n²) product ``P h``."""
+def joseph_sparse_update(x, P, i, j, innov, r, u):
+    """:func:`joseph_scalar_update` for ``h = e_i`` (one state measured directly) or
+    ``h = e_i + e_j`` (the sum of two, ``j ≥ 0``), without the O(n²) product ``P h``."""
     n = x.shape[0]
     for k in range(n):
-        u[k] = P[k, i]
-    s = u[i] + r
+        u[k] = P[k, i] + P[k, j] if j >= 0 else P[k, i]
+    s = u[i] + (u[j] if j >= 0 else 0.0) + r
     if not (s > 0.0) or not math.isfinite(s):
         return False
     inv_s = 1.0 / s
@@ -287,39 +287,48 @@ def make_kernels(core_init, core_update):
     """
 
     @njit(**JIT)
-    def step(state, prm, gyr, acc, mag, use_mag, dt):
-        uninit = F_UNINITIALISED if state[PHASE] == 0.0 else 0
-        if not (finite3(gyr) and finite3(acc) and math.isfinite(dt) and dt > 0.0):
-            return F_HELD | uninit
-        acc_norm = norm3(acc)
-        mag_ok = use_mag and finite3(mag) and norm3(mag) > 0.0
+    def start(state, prm, gyr, acc, mag, mag_ok, dt):
+        """Phases 0 and 1: the first valid sample, then the initial rest. Returns -1 when the
+        sample should go on to the filter, else the flags to report."""
         if state[PHASE] == 0.0:
-            if acc_norm == 0.0:
+            if acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] == 0.0:
                 return F_HELD | F_UNINITIALISED
             _rest_reset(state)
+            _rest_add(state, gyr, acc, mag, mag_ok, dt)
             if prm[P_BIAS_FROM_REST] != 0.0:
                 state[PHASE] = 1.0
-                _rest_add(state, gyr, acc, mag, mag_ok, dt)
                 _rest_attitude(state)
                 return F_CALIBRATING | (0 if mag_ok else F_NO_MAG)
-            _rest_add(state, gyr, acc, mag, mag_ok, dt)
             _rest_finish(state, prm, False)
-            core_init(state, prm, state[INIT_Q : INIT_Q + 4], state[SUM_MAG : SUM_MAG + 3],
-                      state[N_MAG] > 0.0)
-            return core_update(state, prm, gyr, acc, mag, mag_ok, dt)
-        if state[PHASE] == 1.0:
-            if _at_rest(state, prm, gyr, acc) and state[T_REST] < prm[P_REST_MAX_S]:
-                _rest_add(state, gyr, acc, mag, mag_ok, dt)
-                _rest_attitude(state)
-                return F_CALIBRATING | (0 if mag_ok else F_NO_MAG)
+        elif _at_rest(state, prm, gyr, acc) and state[T_REST] < prm[P_REST_MAX_S]:
+            _rest_add(state, gyr, acc, mag, mag_ok, dt)
+            _rest_attitude(state)
+            return F_CALIBRATING | (0 if mag_ok else F_NO_MAG)
+        else:
             _rest_finish(state, prm, True)
-            core_init(state, prm, state[INIT_Q : INIT_Q + 4], state[SUM_MAG : SUM_MAG + 3],
-                      state[N_MAG] > 0.0)
-        g0 = gyr[0] - state[BIAS]
-        g1 = gyr[1] - state[BIAS + 1]
-        g2 = gyr[2] - state[BIAS + 2]
-        gc = state[CORE - 3 : CORE]  # scratch: the bias-corrected gyro
-        gc[0], gc[1], gc[2] = g0, g1, g2
+        core_init(state, prm, state[INIT_Q : INIT_Q + 4], state[SUM_MAG : SUM_MAG + 3],
+                  state[N_MAG] > 0.0)
+        return -1
+
+    @njit(inline="always", **JIT)
+    def step(state, prm, gyr, acc, mag, use_mag, dt):
+        # one finiteness test for six values: any NaN or ±inf makes the sum non-finite
+        s = gyr[0] + gyr[1] + gyr[2] + acc[0] + acc[1] + acc[2]
+        if not (math.isfinite(s) and math.isfinite(dt) and dt > 0.0):
+            return F_HELD | (F_UNINITIALISED if state[PHASE] == 0.0 else 0)
+        mag_ok = (
+            use_mag
+            and math.isfinite(mag[0] + mag[1] + mag[2])
+            and mag[0] * mag[0] + mag[1] * mag[1] + mag[2] * mag[2] > 0.0
+        )
+        if state[PHASE] != 2.0:
+            f = start(state, prm, gyr, acc, mag, mag_ok, dt)
+            if f >= 0:
+                return f
+        gc = state[CORE - 3 : CORE]  # the bias-corrected gyro
+        gc[0] = gyr[0] - state[BIAS]
+        gc[1] = gyr[1] - state[BIAS + 1]
+        gc[2] = gyr[2] - state[BIAS + 2]
         return core_update(state, prm, gc, acc, mag, mag_ok, dt)
 
     @njit(**JIT)

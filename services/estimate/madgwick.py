@@ -11,11 +11,9 @@ from pydantic import Field
 
 from . import kernels as K
 from .base import AttitudeFilter, CommonParams
-from .vector_obs import mag_reference, residual_jacobian
+from .vector_obs import gradient, mag_reference, residual_jacobian
 
-_EPS = K.CORE
-_J = _EPS + 6
-_B = _J + 24
+_B = K.CORE
 _ACC = _B + 3
 _MAG = _ACC + 3
 STATE_SIZE = _MAG + 3
@@ -55,20 +53,12 @@ def _update(state, prm, gyr, acc, mag, use_mag, dt):
     if K.normalize3(acc_u) > 0.0:
         mag_u = state[_MAG : _MAG + 3]
         b = state[_B : _B + 3]
-        eps = state[_EPS : _EPS + 6]
-        J = state[_J : _J + 24].reshape((6, 4))
         if use_mag:
             mag_u[:] = mag
             K.normalize3(mag_u)
             mag_reference(q, mag_u, b)
-        residual_jacobian(q, acc_u, mag_u, b, use_mag, eps, J)
-        rows = 6 if use_mag else 3
-        g0 = g1 = g2 = g3 = 0.0
-        for r in range(rows):
-            g0 += J[r, 0] * eps[r]
-            g1 += J[r, 1] * eps[r]
-            g2 += J[r, 2] * eps[r]
-            g3 += J[r, 3] * eps[r]
+        eps, J = residual_jacobian(q, acc_u, mag_u, b, use_mag)
+        g0, g1, g2, g3 = gradient(eps, J)
         gn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3)
         if gn > 0.0:
             beta = prm[_BETA] / gn

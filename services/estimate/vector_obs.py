@@ -29,41 +29,48 @@ def mag_reference(q, mag_u, b):
     b[2] = hz
 
 
-@njit(**JIT)
-def residual_jacobian(q, acc_u, mag_u, b, use_mag, eps, J):
-    """Fill ``eps`` (6,) and ``J = ∂ε/∂q`` (6, 4); rows 3..5 only when ``use_mag``.
+@njit(inline="always", **JIT)
+def residual_jacobian(q, acc_u, mag_u, b, use_mag):
+    """``(ε, J)`` with ``ε`` a 6-tuple and ``J = ∂ε/∂q`` a 24-tuple (6×4, row-major).
 
     ``Rᵀ(q)·[d_N, 0, d_D] = d_N·r1 + d_D·r3`` with r1, r3 the first and third rows of R(q).
+    Without ``use_mag`` the magnetometer rows are zero. Returned as tuples so that the compiled
+    callers keep everything in registers.
     """
     w, x, y, z = q[0], q[1], q[2], q[3]
     r30 = 2 * (x * z - w * y)
     r31 = 2 * (y * z + w * x)
     r32 = 1 - 2 * (x * x + y * y)
     # accel: predicted −r3, measured acc_u
-    eps[0] = -r30 - acc_u[0]
-    eps[1] = -r31 - acc_u[1]
-    eps[2] = -r32 - acc_u[2]
-    J[0, 0], J[0, 1], J[0, 2], J[0, 3] = 2 * y, -2 * z, 2 * w, -2 * x
-    J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -2 * x, -2 * w, -2 * z, -2 * y
-    J[2, 0], J[2, 1], J[2, 2], J[2, 3] = 0.0, 4 * x, 4 * y, 0.0
+    e0 = -r30 - acc_u[0]
+    e1 = -r31 - acc_u[1]
+    e2 = -r32 - acc_u[2]
+    ja = (2 * y, -2 * z, 2 * w, -2 * x,
+          -2 * x, -2 * w, -2 * z, -2 * y,
+          0.0, 4 * x, 4 * y, 0.0)
     if not use_mag:
-        return
+        return (e0, e1, e2, 0.0, 0.0, 0.0), ja + (0.0,) * 12
     bn, bd = b[0], b[2]
     r10 = 1 - 2 * (y * y + z * z)
     r11 = 2 * (x * y - w * z)
     r12 = 2 * (x * z + w * y)
-    eps[3] = bn * r10 + bd * r30 - mag_u[0]
-    eps[4] = bn * r11 + bd * r31 - mag_u[1]
-    eps[5] = bn * r12 + bd * r32 - mag_u[2]
-    J[3, 0] = bd * -2 * y
-    J[3, 1] = bd * 2 * z
-    J[3, 2] = bn * -4 * y + bd * -2 * w
-    J[3, 3] = bn * -4 * z + bd * 2 * x
-    J[4, 0] = bn * -2 * z + bd * 2 * x
-    J[4, 1] = bn * 2 * y + bd * 2 * w
-    J[4, 2] = bn * 2 * x + bd * 2 * z
-    J[4, 3] = bn * -2 * w + bd * 2 * y
-    J[5, 0] = bn * 2 * y
-    J[5, 1] = bn * 2 * z + bd * -4 * x
-    J[5, 2] = bn * 2 * w + bd * -4 * y
-    J[5, 3] = bn * 2 * x
+    e3 = bn * r10 + bd * r30 - mag_u[0]
+    e4 = bn * r11 + bd * r31 - mag_u[1]
+    e5 = bn * r12 + bd * r32 - mag_u[2]
+    jm = (-2 * bd * y, 2 * bd * z, -4 * bn * y - 2 * bd * w, -4 * bn * z + 2 * bd * x,
+          -2 * bn * z + 2 * bd * x, 2 * bn * y + 2 * bd * w, 2 * bn * x + 2 * bd * z,
+          -2 * bn * w + 2 * bd * y,
+          2 * bn * y, 2 * bn * z - 4 * bd * x, 2 * bn * w - 4 * bd * y, 2 * bn * x)
+    return (e0, e1, e2, e3, e4, e5), ja + jm
+
+
+@njit(inline="always", **JIT)
+def gradient(eps, J):
+    """``Jᵀε`` (4-tuple)."""
+    g0 = g1 = g2 = g3 = 0.0
+    for r in range(6):
+        g0 += J[4 * r] * eps[r]
+        g1 += J[4 * r + 1] * eps[r]
+        g2 += J[4 * r + 2] * eps[r]
+        g3 += J[4 * r + 3] * eps[r]
+    return g0, g1, g2, g3

@@ -1,0 +1,94 @@
+"""``ekf_dcm`` — two cascaded Kalman filters on rows 3 and 2 of the DCM (thesis §3 "DCM").
+
+KF1 ``[c3, ω]`` fuses gyro and accelerometer; its accelerometer variance is switched up while
+``|‖a/g‖² − 1|`` exceeds a threshold (acceleration present). KF2 ``[c2, ω]`` fuses gyro and the
+tilt-compensated magnetometer, so magnetic disturbances cannot reach roll and pitch. The maths
+lives in :mod:`.dcm_rows`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import Field
+
+from . import kernels as K
+from .base import AttitudeFilter, CommonParams
+from .dcm_rows import make_cascade
+
+
+class DcmParams(CommonParams):
+    """Noise model of the row filters. Variances of unit vectors are dimensionless."""
+
+    gyro_noise_rad_s: float = Field(
+        0.005, gt=0, description="Gyro white-noise std per sample (rad/s)."
+    )
+    ang_acc_psd: float = Field(
+        1000.0, gt=0, description="Spectral density of the angular acceleration driving ω, "
+        "(rad/s²)²/Hz; large values let ω follow the gyro."
+    )
+    acc_noise_g: float = Field(
+        0.3, gt=0, description="Accelerometer std (g) outside detected acceleration: sensor "
+        "noise plus the unmodelled motion acceleration."
+    )
+    acc_dynamic_noise_g: float = Field(
+        1.0, gt=0, description="Accelerometer std used while acceleration is detected (g)."
+    )
+    acc_threshold: float = Field(
+        0.1, gt=0, description="Acceleration detected when |‖a/g‖² − 1| exceeds this."
+    )
+    mag_noise: float = Field(
+        1.0, gt=0, description="Std of the measured DCM row 2 from the magnetometer (unit "
+        "vector; ≈ heading noise in rad)."
+    )
+    mag_disturbed_noise: float = Field(
+        1.0, gt=0, description="Std of that row while the field looks disturbed."
+    )
+    mag_dip_tol_deg: float = Field(
+        5.0, gt=0, description="Disturbed when the field's dip differs this much from start (°)."
+    )
+    mag_norm_tol: float = Field(
+        0.1, gt=0, description="Disturbed when |‖m‖/‖m₀‖ − 1| exceeds this."
+    )
+    acc_adaptive_gain: float = Field(
+        0.0, ge=0, description="Adds gain·(‖a/g‖ − 1)² (low-passed) to the accelerometer "
+        "variance: the norm deviation as a measure of external acceleration. 0 = off."
+    )
+    acc_adaptive_tau_s: float = Field(
+        0.5, gt=0, description="Time constant of that low-pass (s)."
+    )
+    init_tilt_std: float = Field(0.05, gt=0, description="Initial std of row 3 (≈ rad).")
+    init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
+
+    def ext_values(self) -> list[float]:
+        return [1.0, 0.0]
+
+    def core_values(self):
+        return [
+            self.gyro_noise_rad_s**2,
+            self.ang_acc_psd,
+            self.acc_noise_g**2,
+            self.acc_dynamic_noise_g**2,
+            self.acc_threshold,
+            *self.ext_values(),
+            self.mag_noise**2,
+            self.mag_disturbed_noise**2,
+            math.radians(self.mag_dip_tol_deg),
+            self.mag_norm_tol,
+            self.init_tilt_std**2,
+            self.init_heading_std**2,
+            self.acc_adaptive_gain,
+            self.acc_adaptive_tau_s,
+        ]
+
+
+_init, _update, STATE_SIZE = make_cascade(6)
+_step, _run = K.make_kernels(_init, _update)
+
+
+class EkfDcm(AttitudeFilter):
+    name = "ekf_dcm"
+    Params = DcmParams
+    state_size = STATE_SIZE
+    _step = staticmethod(_step)
+    _run = staticmethod(_run)

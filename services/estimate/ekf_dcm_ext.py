@@ -1,0 +1,49 @@
+"""``ekf_dcm_ext`` — the thesis's final filter (§3.2, "improved EKF-DCM").
+
+KF1 gains three external-acceleration states, ``x = [c3, ω, a_e]``, with the accelerometer model
+``−f/g = c3 + a_e`` and ``a_e`` a first-order Gauss–Markov process (the thesis's
+``ȧe = −ce·ae``, here ``ce = 1/τ`` in 1/s). KF2 (heading) is unchanged from ``ekf_dcm``.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from . import kernels as K
+from .base import AttitudeFilter
+from .dcm_rows import make_cascade
+from .ekf_dcm import DcmParams
+
+
+class DcmExtParams(DcmParams):
+    ext_acc_tau_s: float = Field(
+        0.1, gt=0, description="Correlation time τ of the external acceleration (s)."
+    )
+    ext_acc_std_g: float = Field(
+        0.1, gt=0, description="Stationary std of the external acceleration (g)."
+    )
+    acc_noise_g: float = Field(
+        0.1, gt=0, description="Accelerometer std (g) besides the external acceleration."
+    )
+    acc_adaptive_gain: float = Field(
+        300.0, ge=0, description="As in ekf_dcm; on by default here."
+    )
+    acc_threshold: float = Field(
+        1e9, gt=0, description="As in ekf_dcm; the external-acceleration states make the "
+        "switch unnecessary, so it is off by default."
+    )
+
+    def ext_values(self) -> list[float]:
+        return [self.ext_acc_tau_s, self.ext_acc_std_g**2]
+
+
+_init, _update, STATE_SIZE = make_cascade(9)
+_step, _run = K.make_kernels(_init, _update)
+
+
+class EkfDcmExt(AttitudeFilter):
+    name = "ekf_dcm_ext"
+    Params = DcmExtParams
+    state_size = STATE_SIZE
+    _step = staticmethod(_step)
+    _run = staticmethod(_run)
