@@ -1,0 +1,206 @@
+"""The ingest service on real pseudo-terminals and a real Zenoh session: bad ports and bad
+bytes leave it running and reporting."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+import tty
+
+import numpy as np
+import pytest
+from triax.schemas import ImuSample, ReferenceAttitude, ServiceHealth, keys
+from triax.services.ingest.adis16405 import encode_burst
+from triax.services.ingest.magcal import MagCalibration
+from triax.services.ingest.protocol import (
+    EncoderRecord,
+    ImuRecord,
+    RigStreamDecoder,
+    encode_encoder_frame,
+    encode_imu_frame,
+)
+from triax.services.ingest.service import IngestConfig, IngestCore, IngestService
+
+from triax.bus import BusSettings, open_bus
+
+RIG = "svc"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+class Pty:
+    """A pty whose slave is reachable through ``link`` (like the sim's)."""
+
+    def __init__(self, link: str):
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.path = os.ttyname(slave)
+        os.close(slave)
+        if os.path.lexists(link):
+            os.unlink(link)
+        os.symlink(self.path, link)
+        self.link = link
+
+    def write(self, data: bytes) -> None:
+        os.write(self.master, data)
+
+    def vanish(self) -> None:
+        os.close(self.master)
+        os.unlink(self.link)
+
+
+def frames(seqs, gyr_x=0.1):
+    w = encode_burst([gyr_x, 0, 0], [0, 0, -9.81], [0.2, 0, 0.4])
+    return b"".join(encode_imu_frame(s, s * 10_000, w) + encode_encoder_frame(s, s * 10_000,
+                                                                              [32000, 32000,
+                                                                               32000 + s])
+                    for s in seqs)
+
+
+@pytest.fixture
+def rig(tmp_path):
+    bus = open_bus(BusSettings(listen=(f"tcp/127.0.0.1:{free_port()}",)))
+    got = {"imu": [], "ref": [], "health": []}
+    bus.subscribe(ImuSample, keys.imu(RIG), got["imu"].append)
+    bus.subscribe(ReferenceAttitude, keys.reference(RIG), got["ref"].append)
+    bus.subscribe(ServiceHealth, keys.health(RIG, "ingest"), got["health"].append)
+    link = str(tmp_path / "port")
+    services = []
+
+    def start(**kw):
+        cfg = IngestConfig(port=link, rig=RIG, health_period_s=0.2, stall_after_s=0.4,
+                           backoff_min_s=0.05, backoff_max_s=0.2, **kw)
+        svc = IngestService(cfg, bus)
+        th = threading.Thread(target=svc.run, daemon=True)
+        th.start()
+        services.append((svc, th))
+        return svc, th
+
+    yield link, got, start
+    for svc, th in services:
+        svc.stop()
+        th.join(5)
+        assert not th.is_alive()
+    bus.close()
+
+
+def last_health(got):
+    return got["health"][-1] if got["health"] else None
+
+
+def test_core_converts_records_and_applies_mag_calibration():
+    dec = RigStreamDecoder()
+    recs = dec.feed(frames([0, 1]))
+    cal = MagCalibration(np.array([0.1, 0.0, 0.0]), np.eye(3) * 2.0)
+    out = IngestCore("r", cal).convert(recs, 123)
+    kinds = [k for k, _ in out]
+    assert kinds == ["imu", "encoder", "reference", "imu", "encoder", "reference"]
+    imu = out[0][1]
+    assert imu.mag_calibrated and imu.mag_gauss == pytest.approx((0.2, 0.0, 0.8), abs=1e-3)
+    assert imu.t_host_ns == 123 and imu.seq == 0
+    ref = out[5][1]
+    assert ref.seq == 1 and ref.euler_rad[2] == pytest.approx(np.deg2rad(0.036))
+    assert isinstance(recs[0], ImuRecord) and isinstance(recs[1], EncoderRecord)
+
+
+def test_missing_port_then_appears(rig):
+    link, got, start = rig
+    svc, th = start()
+    assert wait_for(lambda: last_health(got) and last_health(got).state == "disconnected")
+    assert last_health(got).counters["open_failures"] >= 1 and "cannot open" in (
+        last_health(got).last_error)
+    p = Pty(link)
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)  # pyserial flushes the input on open
+    p.write(frames(range(5)))
+    assert wait_for(lambda: len(got["imu"]) == 5 and len(got["ref"]) == 5)
+    assert [m.seq for m in got["imu"]] == list(range(5))
+    p.vanish()
+
+
+def test_vanished_port_reconnects_and_gap_is_visible(rig):
+    link, got, start = rig
+    p = Pty(link)
+    svc, th = start()
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)
+    p.write(frames(range(3)))
+    assert wait_for(lambda: len(got["imu"]) == 3)
+    p.vanish()
+    assert wait_for(lambda: svc.counters["port_errors"] + svc.counters["open_failures"] >= 1)
+    assert th.is_alive()
+    p2 = Pty(link)
+    assert wait_for(lambda: svc.state == "running" and svc.counters["reconnects"] >= 1)
+    time.sleep(0.2)
+    p2.write(frames(range(10, 13)))
+    assert wait_for(lambda: len(got["imu"]) == 6)
+    assert [m.seq for m in got["imu"]] == [0, 1, 2, 10, 11, 12]
+    assert wait_for(lambda: last_health(got).counters["lost_frames"] >= 7)
+    assert last_health(got).counters["imu_seq_gaps"] == 1
+    p2.vanish()
+
+
+def test_stalled_port_reports_stalled(rig):
+    link, got, start = rig
+    p = Pty(link)
+    svc, th = start()
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)
+    p.write(frames([0]))
+    assert wait_for(lambda: last_health(got) and last_health(got).state == "stalled", 5)
+    assert th.is_alive()
+    p.write(frames([1]))
+    assert wait_for(lambda: len(got["imu"]) == 2)
+    assert wait_for(lambda: last_health(got).state == "running")
+    p.vanish()
+
+
+def test_garbage_only_port_keeps_running_and_counts(rig):
+    link, got, start = rig
+    p = Pty(link)
+    svc, th = start()
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)
+    rng = np.random.default_rng(0)
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        p.write(rng.integers(0, 256, 500, dtype=np.uint8).tobytes() + b"\xa5\x5a\x1f\x01")
+        time.sleep(0.02)
+    assert wait_for(lambda: last_health(got).counters["skipped_bytes"] > 5000)
+    states = {h.state for h in got["health"]}
+    assert "no-frames" in states
+    assert got["imu"] == [] and th.is_alive()
+    c = last_health(got).counters
+    assert c["crc_errors"] + c["truncated"] + c["bad_header"] > 0
+    p.vanish()
+
+
+def test_thesis_text_input(rig):
+    link, got, start = rig
+    p = Pty(link)
+    svc, th = start(input_format="thesis-text")
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)
+    line = b"0 0 0 10 20 30 0 0 -1000 250 10 400 32000 32000 32250\n"
+    p.write(line * 4 + b"rubbish\n")
+    assert wait_for(lambda: len(got["imu"]) == 4 and len(got["ref"]) == 4)
+    assert got["imu"][0].gyr_rad_s == pytest.approx((0.01, 0.02, 0.03))
+    assert got["imu"][0].temp_c is None
+    assert got["ref"][0].euler_rad[2] == pytest.approx(np.pi / 20)  # 250 counts = 9°
+    assert wait_for(lambda: last_health(got).counters.get("rejected_lines") == 1)
+    p.vanish()
