@@ -1,0 +1,279 @@
+"""Every analytic Jacobian of the estimators against central finite differences of an
+independently written model function."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+
+import numpy as np
+import pytest
+from triax.services.estimate import dcm_rows
+from triax.services.estimate import kernels as K
+from triax.services.estimate.vector_obs import mag_reference, residual_jacobian
+
+from triax.conventions import quat_from_rotvec, quat_rotate, quat_to_matrix
+
+STEP = 1e-6
+
+
+def _random_unit(rng, n):
+    v = rng.normal(size=n)
+    return v / np.linalg.norm(v)
+
+
+def _fd_jacobian(f, x, step=STEP):
+    x = np.asarray(x, dtype=float)
+    f0 = np.asarray(f(x))
+    J = np.empty((f0.size, x.size))
+    for i in range(x.size):
+        dx = np.zeros_like(x)
+        dx[i] = step
+        J[:, i] = (np.asarray(f(x + dx)) - np.asarray(f(x - dx))) / (2 * step)
+    return J
+
+
+def _rot_poly(q):
+    """The body→earth matrix as the polynomial in (unnormalised) q that the residual uses."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _residual_model(q, acc_u, mag_u, b, use_mag):
+    """ε(q) = Rᵀ(q)·ᴱy − ᴮy, ᴱy = [0, 0, −1] (specific force, NED) and b (fixed)."""
+    rt = _rot_poly(q).T
+    e_acc = rt @ np.array([0.0, 0.0, -1.0]) - acc_u
+    e_mag = rt @ b - mag_u if use_mag else np.zeros(3)
+    return np.concatenate([e_acc, e_mag])
+
+
+# ---------------------------------------------------------------------------------------------
+# vector_obs.residual_jacobian
+
+
+@pytest.mark.parametrize("use_mag", [False, True])
+@pytest.mark.parametrize("seed", range(8))
+def test_residual_jacobian_vs_finite_differences(seed, use_mag):
+    rng = np.random.default_rng(seed)
+    q = _random_unit(rng, 4)
+    acc_u = _random_unit(rng, 3)
+    mag_u = _random_unit(rng, 3)
+    b = np.array([rng.uniform(0.2, 1.0), 0.0, rng.uniform(-1.0, 1.0)])
+    eps, J = residual_jacobian(q, acc_u, mag_u, b, use_mag)
+    eps = np.array(eps)
+    J = np.array(J).reshape(6, 4)
+    np.testing.assert_allclose(eps, _residual_model(q, acc_u, mag_u, b, use_mag), atol=1e-14)
+    J_fd = _fd_jacobian(lambda qq: _residual_model(qq, acc_u, mag_u, b, use_mag), q)
+    np.testing.assert_allclose(J, J_fd, rtol=1e-6, atol=1e-8)
+    if not use_mag:
+        assert np.all(J[3:] == 0.0)
+
+
+def test_residual_zero_at_truth():
+    """With the measurements generated from q itself, ε(q) = 0 (and the mag reference is b)."""
+    rng = np.random.default_rng(99)
+    q = _random_unit(rng, 4)
+    m_ned = np.array([0.2, 0.0, 0.45])
+    r = quat_to_matrix(q)
+    acc_u = r.T @ np.array([0.0, 0.0, -1.0])
+    mag_u = r.T @ m_ned / np.linalg.norm(m_ned)
+    b = np.empty(3)
+    mag_reference(q, mag_u, b)
+    np.testing.assert_allclose(b, m_ned / np.linalg.norm(m_ned), atol=1e-14)
+    eps, _ = residual_jacobian(q, acc_u, mag_u, b, True)
+    np.testing.assert_allclose(eps, 0.0, atol=1e-14)
+
+
+def test_mag_reference_removes_declination():
+    """b = [|h_horizontal|, 0, h_D] for h = R(q)·m̂ whatever the field's east component."""
+    rng = np.random.default_rng(7)
+    q = _random_unit(rng, 4)
+    mag_u = _random_unit(rng, 3)
+    b = np.empty(3)
+    mag_reference(q, mag_u, b)
+    h = quat_to_matrix(q) @ mag_u
+    np.testing.assert_allclose(b, [math.hypot(h[0], h[1]), 0.0, h[2]], atol=1e-14)
+
+
+# ---------------------------------------------------------------------------------------------
+# dcm_rows: covariance time update and its Φ
+
+
+def _row_state(rng, n):
+    x = np.zeros(n)
+    x[0:3] = _random_unit(rng, 3)
+    x[3:6] = rng.normal(scale=1.5, size=3)
+    if n > 6:
+        x[6:9] = rng.normal(scale=0.1, size=3)
+    return x
+
+
+def _random_spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T + n * np.eye(n) * 0.1
+
+
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _q_dense(x, q_alpha, q_ext, dt):
+    """The documented process noise: q_α·[[dt³/3·[c×][c×]ᵀ, dt²/2·[c×]], [·ᵀ, dt·I]], q_ext·I."""
+    n = x.shape[0]
+    s = _skew(x[0:3])
+    Q = np.zeros((n, n))
+    Q[0:3, 0:3] = q_alpha * dt**3 / 3 * s @ s.T
+    Q[0:3, 3:6] = q_alpha * dt**2 / 2 * s
+    Q[3:6, 0:3] = Q[0:3, 3:6].T
+    Q[3:6, 3:6] = q_alpha * dt * np.eye(3)
+    Q[6:, 6:] = q_ext * np.eye(n - 6)
+    return Q
+
+
+@pytest.mark.parametrize("n", [6, 9])
+@pytest.mark.parametrize("seed", range(5))
+def test_row_predict_covariance_is_phi_p_phit(n, seed):
+    rng = np.random.default_rng(100 + seed)
+    x = _row_state(rng, n)
+    P = _random_spd(rng, n)
+    dt, tau = 0.01, 0.1
+    decay = math.exp(-dt / tau) if n > 6 else 1.0
+    phi = dcm_rows.row_jacobian(x, dt, tau if n > 6 else math.inf)
+    M = np.zeros((3, 9))
+    x1, P1 = x.copy(), P.copy()
+    dcm_rows.row_predict(x1, P1, M, 0.0, decay, 0.0, dt)
+    np.testing.assert_allclose(P1, phi @ P @ phi.T, rtol=1e-12, atol=1e-12)
+    # P11 is formed row by row, so its two triangles may differ in the last bit
+    np.testing.assert_allclose(P1, P1.T, rtol=1e-14, atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [6, 9])
+@pytest.mark.parametrize("seed", range(5))
+def test_row_predict_covariance_with_process_noise(n, seed):
+    rng = np.random.default_rng(200 + seed)
+    x = _row_state(rng, n)
+    P = _random_spd(rng, n)
+    dt, tau, q_alpha, var_e = 0.005, 0.1, 50.0, 0.01
+    decay = math.exp(-dt / tau) if n > 6 else 1.0
+    q_ext = var_e * (1 - decay**2) if n > 6 else 0.0
+    phi = dcm_rows.row_jacobian(x, dt, tau if n > 6 else math.inf)
+    x1, P1 = x.copy(), P.copy()
+    dcm_rows.row_predict(x1, P1, np.zeros((3, 9)), q_alpha, decay, q_ext, dt)
+    expected = phi @ P @ phi.T + _q_dense(x, q_alpha, q_ext, dt)
+    np.testing.assert_allclose(P1, expected, rtol=1e-12, atol=1e-12)
+
+
+def _exact_transition(x, dt, tau):
+    """ċ = c × ω (c rotated by −ω·dt), ω̇ = 0, ȧe = −ae/τ — written independently."""
+    out = x.copy()
+    out[0:3] = quat_rotate(quat_from_rotvec(-x[3:6] * dt), x[0:3])
+    if x.shape[0] > 6:
+        out[6:] = x[6:] * math.exp(-dt / tau)
+    return out
+
+
+@pytest.mark.parametrize("n", [6, 9])
+@pytest.mark.parametrize("seed", range(5))
+def test_row_predict_state_is_exact_rotation(n, seed):
+    rng = np.random.default_rng(300 + seed)
+    x = _row_state(rng, n)
+    dt, tau = 0.02, 0.1
+    decay = math.exp(-dt / tau) if n > 6 else 1.0
+    x1 = x.copy()
+    dcm_rows.row_predict(x1, np.eye(n), np.zeros((3, 9)), 0.0, decay, 0.0, dt)
+    np.testing.assert_allclose(x1, _exact_transition(x, dt, tau), atol=1e-14)
+    # and the continuous model itself: dc/dt = c × ω at t = 0
+    h = 1e-6
+    dc = (_exact_transition(x, h, tau)[0:3] - _exact_transition(x, -h, tau)[0:3]) / (2 * h)
+    np.testing.assert_allclose(dc, np.cross(x[0:3], x[3:6]), rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("n", [6, 9])
+@pytest.mark.parametrize("seed", range(5))
+def test_row_jacobian_vs_finite_differences_of_transition(n, seed):
+    rng = np.random.default_rng(400 + seed)
+    x = _row_state(rng, n)
+    dt, tau = 1e-3, 0.1
+    phi = dcm_rows.row_jacobian(x, dt, tau)
+    J_fd = _fd_jacobian(lambda xx: _exact_transition(xx, dt, tau), x)
+    np.testing.assert_allclose(phi, J_fd, atol=1e-4)
+    # the linearisation error is O(dt²): the off-identity part agrees to a small fraction
+    off = phi - np.eye(n)
+    assert np.abs(off).max() > 1e-3  # the test is not vacuous
+    assert np.abs(phi - J_fd).max() < 0.05 * np.abs(off).max()
+
+
+def test_rotate_row_by_rate_matches_matrix_exponential():
+    from scipy.linalg import expm
+
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        c = _random_unit(rng, 3)
+        w = rng.normal(scale=2.0, size=3)
+        dt = 0.05
+        out = c.copy()
+        K.rotate_row_by_rate(out, w[0], w[1], w[2], dt)
+        # ċ = c × ω = −[ω×]c
+        np.testing.assert_allclose(out, expm(-_skew(w) * dt) @ c, atol=1e-13)
+
+
+# ---------------------------------------------------------------------------------------------
+# Kalman building blocks (the measurement side of the DCM filters: H rows are unit vectors)
+
+
+def _dense_joseph(x, P, h, innov, r):
+    s = h @ P @ h + r
+    k = P @ h / s
+    ikh = np.eye(len(x)) - np.outer(k, h)
+    return x + k * innov, ikh @ P @ ikh.T + r * np.outer(k, k)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_joseph_scalar_update_vs_dense(seed):
+    rng = np.random.default_rng(500 + seed)
+    n = 9
+    x = rng.normal(size=n)
+    P = _random_spd(rng, n)
+    h = rng.normal(size=n)
+    innov, r = rng.normal(), rng.uniform(0.01, 1.0)
+    x1, P1 = x.copy(), P.copy()
+    assert K.joseph_scalar_update(x1, P1, h, innov, r, np.empty(n))
+    xe, Pe = _dense_joseph(x, P, h, innov, r)
+    np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("j", [-1, 7])
+def test_joseph_sparse_update_vs_dense(j):
+    rng = np.random.default_rng(600 + j)
+    n, i = 9, 2
+    x = rng.normal(size=n)
+    P = _random_spd(rng, n)
+    h = np.zeros(n)
+    h[i] = 1.0
+    if j >= 0:
+        h[j] = 1.0
+    innov, r = 0.3, 0.05
+    x1, P1 = x.copy(), P.copy()
+    assert K.joseph_sparse_update(x1, P1, i, j, innov, r, np.empty(n))
+    xe, Pe = _dense_joseph(x, P, h, innov, r)
+    np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# ekf_quaternion (when its module exists)
+
+HAS_EKF_Q = importlib.util.find_spec("triax.services.estimate.ekf_quaternion") is not None
+
+
+@pytest.mark.skipif(not HAS_EKF_Q, reason="services.estimate.ekf_quaternion not written yet")
+def test_ekf_quaternion_module_imports():
+    mod = importlib.import_module("triax.services.estimate.ekf_quaternion")
+    assert hasattr(mod, "EkfQuaternion")
