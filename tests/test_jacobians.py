@@ -271,9 +271,80 @@ def test_joseph_sparse_update_vs_dense(j):
 # ekf_quaternion (when its module exists)
 
 HAS_EKF_Q = importlib.util.find_spec("triax.services.estimate.ekf_quaternion") is not None
+needs_ekf_q = pytest.mark.skipif(not HAS_EKF_Q, reason="ekf_quaternion not available yet")
 
 
-@pytest.mark.skipif(not HAS_EKF_Q, reason="services.estimate.ekf_quaternion not written yet")
-def test_ekf_quaternion_module_imports():
-    mod = importlib.import_module("triax.services.estimate.ekf_quaternion")
-    assert hasattr(mod, "EkfQuaternion")
+def _ekf_q():
+    return importlib.import_module("triax.services.estimate.ekf_quaternion")
+
+
+def _ekf_h_model(q, m0, use_mag):
+    """Predicted accel and mag directions: Rᵀ(q)·[0, 0, −1] and Rᵀ(q)·m0 (zeros without mag)."""
+    rt = _rot_poly(q).T
+    return np.concatenate([rt @ [0.0, 0.0, -1.0], rt @ m0 if use_mag else np.zeros(3)])
+
+
+@needs_ekf_q
+@pytest.mark.parametrize("use_mag", [False, True])
+@pytest.mark.parametrize("seed", range(6))
+def test_ekf_quaternion_measurement_jacobian(seed, use_mag):
+    mod = _ekf_q()
+    rng = np.random.default_rng(700 + seed)
+    q = _random_unit(rng, 4)
+    dip = rng.uniform(-1.2, 1.2)
+    m0 = np.array([math.cos(dip), 0.0, math.sin(dip)])
+    h, H = mod.measurement(q, _random_unit(rng, 3), _random_unit(rng, 3), m0, use_mag)
+    np.testing.assert_allclose(h, _ekf_h_model(q, m0, use_mag), atol=1e-14)
+    H_fd = _fd_jacobian(lambda qq: _ekf_h_model(qq, m0, use_mag), q)
+    np.testing.assert_allclose(H, H_fd, rtol=1e-6, atol=1e-8)
+    # and the accel prediction is the physical one for a unit quaternion
+    np.testing.assert_allclose(h[0:3], quat_to_matrix(q).T @ [0.0, 0.0, -1.0], atol=1e-14)
+
+
+def _ekf_exact_transition(x, dt, tau):
+    """ω ← e^{−dt/τ}·ω, q ← q ⊗ exp(½·ω·dt) (ω constant over the step; q not renormalised)."""
+    from triax.conventions import quat_multiply
+
+    out = np.empty(7)
+    out[0:3] = x[0:3] * math.exp(-dt / tau)
+    out[3:7] = quat_multiply(x[3:7], quat_from_rotvec(x[0:3] * dt))
+    return out
+
+
+@needs_ekf_q
+@pytest.mark.parametrize("seed", range(6))
+def test_ekf_quaternion_transition_jacobian(seed):
+    mod = _ekf_q()
+    rng = np.random.default_rng(800 + seed)
+    x = np.concatenate([rng.normal(scale=1.5, size=3), _random_unit(rng, 4)])
+    dt, tau = 1e-3, 10.0
+    phi = mod.transition_matrix(x, dt, tau)
+    J_fd = _fd_jacobian(lambda xx: _ekf_exact_transition(xx, dt, tau), x)
+    np.testing.assert_allclose(phi, J_fd, atol=1e-5)
+    off = phi - np.diag(np.diag(phi))
+    assert np.abs(off).max() > 1e-4  # not vacuous
+    assert np.abs(phi - J_fd).max() < 0.05 * np.abs(off).max()
+
+
+@needs_ekf_q
+@pytest.mark.parametrize("seed", range(4))
+def test_ekf_quaternion_predict_covariance(seed):
+    """_predict: P ← Φ P Φᵀ + diag(q_ω, q_ω, q_ω, 0, 0, 0, 0) with Φ = transition_matrix."""
+    mod = _ekf_q()
+    rng = np.random.default_rng(900 + seed)
+    x = np.concatenate([rng.normal(scale=1.5, size=3), _random_unit(rng, 4)])
+    P = _random_spd(rng, 7)
+    dt = 0.005
+    params = mod.EkfQuaternionParams()
+    prm = params.pack()
+    tau, psd = params.rate_tau_s, params.ang_acc_psd
+    phi = mod.transition_matrix(x, dt, tau)
+    decay = math.exp(-dt / tau)
+    Q = np.zeros((7, 7))
+    Q[0:3, 0:3] = psd * 0.5 * tau * (1 - decay**2) * np.eye(3)
+    x1, P1 = x.copy(), P.copy()
+    mod._predict(x1, P1, np.empty((7, 7)), prm, dt)
+    np.testing.assert_allclose(P1, phi @ P @ phi.T + Q, rtol=1e-12, atol=1e-10)
+    expected_x = _ekf_exact_transition(x, dt, tau)
+    expected_x[3:7] /= np.linalg.norm(expected_x[3:7])
+    np.testing.assert_allclose(x1, expected_x, atol=1e-14)
