@@ -5,7 +5,7 @@
 - The earth frame is NED (x north, y east, z down) unless a name says ENU.
 - Euler angles are the Z-Y-X sequence of the thesis: ``R_BE = Rz(yaw)·Ry(pitch)·Rx(roll)``, with
   roll = atan2(R32, R33), pitch = −asin(R31), yaw = atan2(R21, R11), in radians.
-- SI units everywhere: rad/s, m/s², seconds. Magnetometer readings are used for their direction only.
+- SI units everywhere: rad/s, m/s², seconds. Magnetometers are used for their direction only.
 - The accelerometer measures specific force: a sensor at rest reads +9.81 m/s² *upwards*.
 
 All functions accept a single quaternion ``(4,)`` or a batch ``(N, 4)``.

@@ -160,13 +160,15 @@ class AttitudeFilter:
         elif isinstance(params, dict):
             params = self.Params(**params)
         elif not isinstance(params, self.Params):
-            raise TypeError(f"{self.name} takes {self.Params.__name__}, got {type(params).__name__}")
+            got = type(params).__name__
+            raise TypeError(f"{self.name} takes {self.Params.__name__}, got {got}")
         self.rate_hz = float(rate_hz)
         self.params = params
         self.frame = frame
         self._prm = params.pack()
         self._state = np.zeros(self.state_size, dtype=np.float64)
         self._zero3 = np.zeros(3)
+        self._out = np.empty(7)
         self.reset(quat0)
 
     # -- state ---------------------------------------------------------------------------------
@@ -207,10 +209,9 @@ class AttitudeFilter:
         m = _vec3(mag, "mag") if mag is not None else self._zero3
         step_dt = 1.0 / self.rate_hz if dt is None else float(dt)
         flags = self._step(self._state, self._prm, g, a, m, use_mag, step_dt)
-        if not use_mag:
-            flags |= K.F_NO_MAG
-        q = self.quat
-        return Attitude(q, quat_to_euler(q), int(flags))
+        out = self._out
+        K.output(self._state, self.frame == "ENU", out)
+        return Attitude(out[0:4].copy(), out[4:7].copy(), int(flags))
 
     def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None):
         """N samples at once; identical to N successive :meth:`update` calls.
@@ -227,8 +228,6 @@ class AttitudeFilter:
         out_q = np.empty((n, 4))
         out_f = np.empty(n, dtype=np.int64)
         self._run(self._state, self._prm, g, a, m, use_mag, dts, out_q, out_f)
-        if not use_mag:
-            out_f |= K.F_NO_MAG
         if self.frame == "ENU":
             out_q = quat_multiply(Q_ENU_FROM_NED, out_q)
         return RunResult(out_q, out_f)

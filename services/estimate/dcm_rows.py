@@ -208,7 +208,9 @@ def mag_invariants(mag, c3):
 
 # parameter slots after kernels.P_CORE, filled by DcmParams.core_values()
 _R_GYR, _Q_ALPHA, _R_ACC, _R_ACC_DYN, _ACC_THR, _EXT_TAU, _EXT_VAR = range(K.P_CORE, K.P_CORE + 7)
-_R_MAG, _R_MAG_DIST, _DIP_TOL, _NORM_TOL, _VAR_TILT0, _VAR_HEAD0 = range(K.P_CORE + 7, K.P_CORE + 13)
+_R_MAG, _R_MAG_DIST, _DIP_TOL, _NORM_TOL, _VAR_TILT0, _VAR_HEAD0 = range(
+    K.P_CORE + 7, K.P_CORE + 13
+)
 _ACC_ADAPT, _ACC_ADAPT_TAU = K.P_CORE + 13, K.P_CORE + 14
 
 

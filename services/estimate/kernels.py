@@ -50,7 +50,14 @@ P_REST_MAX_S = 4
 P_GRAVITY = 5
 P_CORE = 8
 
-JIT = {"cache": True, "nogil": True, "error_model": "numpy", "boundscheck": False}
+# fastmath without "nnan"/"ninf": the NaN/inf checks on the inputs must survive.
+JIT = {
+    "cache": True,
+    "nogil": True,
+    "error_model": "numpy",
+    "boundscheck": False,
+    "fastmath": {"nsz", "arcp", "contract", "afn", "reassoc"},
+}
 
 # ---------------------------------------------------------------------------------------------
 # Small vector / quaternion algebra
@@ -204,6 +211,21 @@ def triad(acc, mag, use_mag, q):
         north_row(ex, c3, c1)
     cross_into(c3, c1, c2)
     quat_from_rows(c1, c2, c3, q)
+
+
+@njit(**JIT)
+def output(state, enu, out):
+    """``out[0:4]`` = the estimate (converted to ENU when ``enu``), ``out[4:7]`` = its Z-Y-X
+    Euler angles — what ``update()`` returns, in one compiled call."""
+    w, x, y, z = state[0], state[1], state[2], state[3]
+    if enu:
+        # Q_ENU_FROM_NED ⊗ q with Q_ENU_FROM_NED = [0, s, s, 0], s = √½
+        s = math.sqrt(0.5)
+        w, x, y, z = s * (-x - y), s * (w + z), s * (w - z), s * (y - x)
+    out[0], out[1], out[2], out[3] = w, x, y, z
+    out[4] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    out[5] = -math.asin(min(1.0, max(-1.0, 2 * (x * z - w * y))))
+    out[6] = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
 # ---------------------------------------------------------------------------------------------
