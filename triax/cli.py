@@ -14,9 +14,13 @@ from triax import __version__
 
 #: Modules that add verbs, in the order they appear in ``triax --help``.
 VERB_MODULES = (
-    "triax.services.ingest.cli",
-    "triax.services.estimate.cli",
-    "triax.services.evaluate.cli",
+    "triax.services.ingest.cli",  # ingest, sim, calibrate
+    "triax.services.ingest.replay_cli",  # replay, import
+    "triax.services.estimate.cli",  # estimate, bench
+    "triax.services.evaluate.cli",  # evaluate (offline), evaluator (live)
+    "triax.services.evaluate.recorder_cli",  # record, inspect, report
+    "triax.services.evaluate.dashboard.cli",  # dashboard
+    "triax.launch",  # up, status
 )
 
 
