@@ -32,8 +32,8 @@ from pydantic import ValidationError
 from triax.schemas import keys
 from triax.schemas.base import Message
 
-__all__ = ["Bus", "BusSettings", "TypedPublisher", "TypedSubscriber", "add_bus_arguments",
-           "keys", "open_bus"]
+__all__ = ["Bus", "BusSettings", "RawSubscription", "TypedPublisher", "TypedSubscriber",
+           "add_bus_arguments", "keys", "open_bus"]
 
 log = logging.getLogger("triax.bus")
 
@@ -183,6 +183,32 @@ class TypedSubscriber(Generic[M]):
             self._sub = None
 
 
+class RawSubscription:
+    """A subscription that hands over ``(key, payload bytes)``; see :meth:`Bus.subscribe_raw`."""
+
+    def __init__(self, key_expr: str, callback: Callable[[str, bytes], None]):
+        self.key_expr = key_expr
+        self._callback = callback
+        self.received = 0
+        self.handler_errors = 0
+        self._sub: zenoh.Subscriber | None = None
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.received += 1
+        try:
+            self._callback(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber
+            self.handler_errors += 1
+            if self.handler_errors == 1:
+                log.warning("%s: handler failed: %r — further failures are only counted",
+                            self.key_expr, exc)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+
 @dataclass
 class Bus:
     """An open Zenoh session with typed publish/subscribe."""
@@ -206,6 +232,15 @@ class Bus:
                   callback: Callable[[M], None]) -> TypedSubscriber[M]:
         sub = TypedSubscriber(schema, key, callback)
         sub._sub = self.session.declare_subscriber(key, sub._on_sample)
+        return sub
+
+    def subscribe_raw(self, key_expr: str,
+                      callback: Callable[[str, bytes], None]) -> RawSubscription:
+        """Every sample matching ``key_expr`` (e.g. ``"triax/**"``) as ``callback(key,
+        payload)``, unvalidated (recorders, tools). Callback exceptions are counted in
+        ``handler_errors`` and never stop the subscription."""
+        sub = RawSubscription(key_expr, callback)
+        sub._sub = self.session.declare_subscriber(key_expr, sub._on_sample)
         return sub
 
     def put_raw(self, key: str, payload: bytes) -> None:
