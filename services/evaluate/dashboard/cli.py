@@ -1,0 +1,77 @@
+"""``triax dashboard``: the live page (3D model, time plots, RMS and health tables)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+DESCRIPTION = """\
+Serve the live dashboard: a 3D model of the IMU oriented by a chosen variant with the reference
+as a ghost, roll/pitch/yaw and their errors over the last seconds, the RMS table per variant
+(run and window, from triax/<rig>/eval/*) and the services' health (triax/<rig>/health/*).
+
+The page gets its data over Server-Sent Events (GET /events). What the page shows is decimated
+to --rate updates per second per variant; a page that falls behind loses the oldest display
+events (counted on the page). The bus data itself is never dropped.
+"""
+
+
+def cmd_dashboard(args) -> int:
+    from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardService
+
+    from triax.bus import BusSettings, open_bus
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    if args.rate <= 0 or args.history <= 0 or args.queue < 1:
+        print("triax dashboard: --rate, --history and --queue must be positive", file=sys.stderr)
+        return 2
+    cfg = DashboardConfig(rig=args.rig, host=args.host, port=args.port, rate_hz=args.rate,
+                          history_s=args.history, queue_len=args.queue)
+    bus = open_bus(BusSettings.from_args(args))
+    try:
+        service = DashboardService(cfg, bus)
+    except OSError as exc:
+        bus.close()
+        print(f"triax dashboard: cannot serve on {args.host}:{args.port}: {exc}",
+              file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    service.start()
+    print(f"triax dashboard: {service.url} (triax/{args.rig}/…)", file=sys.stderr, flush=True)
+    try:
+        stop.wait()
+    finally:
+        service.stop()
+        bus.close()
+    return 0
+
+
+def register(subparsers) -> None:
+    from triax.bus import add_bus_arguments
+
+    p = subparsers.add_parser("dashboard", help="live browser dashboard (3D model, plots, RMS)",
+                              description=DESCRIPTION,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+    p.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys)")
+    p.add_argument("--rate", type=float, default=25.0,
+                   help="attitude updates per second per variant sent to the page (default 25)")
+    p.add_argument("--history", type=float, default=30.0,
+                   help="seconds shown in the time plots (default 30)")
+    p.add_argument("--queue", type=int, default=2000,
+                   help="events queued per page before the oldest are dropped (default 2000)")
+    p.add_argument("--log-level", default="info")
+    add_bus_arguments(p)
+    p.set_defaults(func=cmd_dashboard)

@@ -1,0 +1,540 @@
+"""The dashboard server: bus messages → decimated display events → browsers over SSE.
+
+- :class:`DashboardCore` is pure (messages in, display events out; no bus, no sockets). It
+  decimates each attitude stream (one per variant, plus the reference) to ``rate_hz`` by host
+  receive time, joins each shown estimate with the reference nearest in device time to give its
+  Z-Y-X Euler error (wrapped into [−180°, 180°), as the evaluator does), keeps the last
+  ``history_s`` of shown points, the latest statistics per variant and the latest health per
+  service, and hands a snapshot of all that to a page that connects.
+- :class:`ClientQueue` is one page's bounded queue of encoded events: when a page falls behind,
+  the oldest events are dropped (and counted) — display data only; what the bus carries is
+  never dropped (the subscriptions' callbacks only append and return).
+- :class:`DashboardApp` ties the core to the clients (one lock, so a page's snapshot and its
+  first queued event never overlap or leave a gap); :func:`make_http_server` serves the page,
+  ``/events`` (Server-Sent Events) and ``/api/snapshot`` (JSON) from the standard library's
+  ``ThreadingHTTPServer``.
+- :class:`DashboardService` subscribes on the bus and publishes the dashboard's own
+  :class:`ServiceHealth` about once a second.
+
+Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, names ``snapshot``
+(first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
+(EvaluationStats), ``health`` (ServiceHealth), ``status`` (the dashboard, once a second with this
+page's drop count); a ``: ping`` comment when idle. Angles in the events are degrees.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import logging
+import math
+import mimetypes
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from triax.schemas import (
+    AttitudeEstimate,
+    EvaluationStats,
+    ReferenceAttitude,
+    ServiceHealth,
+    keys,
+)
+
+log = logging.getLogger("triax.dashboard")
+SERVICE = "dashboard"
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+_DEG = 180.0 / math.pi
+
+
+@dataclass(frozen=True)
+class DashboardConfig:
+    rig: str = "rig1"
+    host: str = "127.0.0.1"
+    port: int = 8080
+    rate_hz: float = 25.0  # attitude updates per stream sent to the page
+    history_s: float = 30.0  # span of the time plots
+    queue_len: int = 2000  # events per page before the oldest are dropped
+    ref_match_s: float = 0.05  # max |Δt_device| between an estimate and its reference
+    health_period_s: float = 1.0
+    health_silent_s: float = 3.0  # the page marks a service silent after this long
+
+
+def _num(x: float, nd: int) -> float | None:
+    """Rounded for display; JSON has no NaN/inf, so those become null."""
+    x = float(x)
+    return round(x, nd) if math.isfinite(x) else None
+
+
+def _deg3(v) -> list[float | None]:
+    return [_num(a * _DEG, 3) for a in v]
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _rms_dict(rms) -> dict | None:
+    if rms is None:
+        return None
+    return {k: _num(v, 3) for k, v in rms.model_dump().items()}
+
+
+Event = tuple[str, dict]
+
+
+class _Stream:
+    """One attitude stream's decimation state and shown history."""
+
+    def __init__(self, maxlen: int) -> None:
+        self.last_emit = -math.inf
+        self.received = 0
+        self.shown = 0
+        self.history: deque[dict] = deque(maxlen=maxlen)
+
+    def keep(self, point: dict, history_s: float) -> None:
+        if self.history and point["t"] is not None and self.history[-1]["t"] is not None \
+                and point["t"] < self.history[-1]["t"] - 1.0:
+            self.history.clear()  # the device clock went back (rig restarted)
+        self.history.append(point)
+        while self.history and point["t"] is not None and self.history[0]["t"] is not None \
+                and self.history[0]["t"] < point["t"] - history_s:
+            self.history.popleft()
+
+
+class DashboardCore:
+    """Bus messages → display events. Not thread-safe: call under one lock."""
+
+    def __init__(self, config: DashboardConfig,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = config
+        self.clock = clock
+        self._period = 1.0 / config.rate_hz if config.rate_hz > 0 else 0.0
+        self._maxlen = int(config.rate_hz * config.history_s * 1.5) + 16
+        self.streams: dict[str, _Stream] = {}
+        self.reference = _Stream(self._maxlen)
+        # Every reference sample's device time and Euler angles (rad), for the error join.
+        self._ref_t: list[int] = []
+        self._ref_e: list[tuple[float, float, float]] = []
+        self._ref_keep = max(256, int(4.0 * 2000))  # ~4 s at 2 kHz
+        self.stats: dict[str, dict] = {}
+        self.health: dict[str, dict] = {}
+        self._health_seen: dict[str, float] = {}
+        self.counts = {"attitude": 0, "reference": 0, "stats": 0, "health": 0}
+
+    # ---- inputs --------------------------------------------------------------------------
+    def _due(self, stream: _Stream) -> bool:
+        now = self.clock()
+        if now - stream.last_emit < self._period:
+            return False
+        stream.last_emit = now
+        return True
+
+    def _ref_nearest(self, t_ns: int) -> tuple[float, float, float] | None:
+        if not self._ref_t:
+            return None
+        i = bisect.bisect_left(self._ref_t, t_ns)
+        best = None
+        for j in (i - 1, i):
+            if 0 <= j < len(self._ref_t):
+                d = abs(self._ref_t[j] - t_ns)
+                if best is None or d < best[0]:
+                    best = (d, j)
+        if best is None or best[0] > self.cfg.ref_match_s * 1e9:
+            return None
+        return self._ref_e[best[1]]
+
+    def on_reference(self, msg: ReferenceAttitude) -> Event | None:
+        self.counts["reference"] += 1
+        self.reference.received += 1
+        if self._ref_t and msg.t_device_ns < self._ref_t[-1]:
+            self._ref_t.clear()  # device clock went back: a new run
+            self._ref_e.clear()
+        self._ref_t.append(msg.t_device_ns)
+        self._ref_e.append(msg.euler_rad)
+        if len(self._ref_t) > 2 * self._ref_keep:
+            del self._ref_t[:-self._ref_keep]
+            del self._ref_e[:-self._ref_keep]
+        if not self._due(self.reference):
+            return None
+        point = {"t": _num(msg.t_device_ns * 1e-9, 4),
+                 "q": [_num(v, 5) for v in msg.quat_wxyz], "e": _deg3(msg.euler_rad)}
+        self.reference.shown += 1
+        self.reference.keep(point, self.cfg.history_s)
+        return "ref", point
+
+    def on_estimate(self, msg: AttitudeEstimate) -> Event | None:
+        self.counts["attitude"] += 1
+        stream = self.streams.get(msg.variant)
+        if stream is None:
+            stream = self.streams[msg.variant] = _Stream(self._maxlen)
+        stream.received += 1
+        if not self._due(stream):
+            return None
+        ref = self._ref_nearest(msg.input_t_device_ns)
+        err = None
+        if ref is not None:
+            err = [_num(_wrap_deg((e - r) * _DEG), 3) if math.isfinite(e - r) else None
+                   for e, r in zip(msg.euler_rad, ref, strict=True)]
+        point = {"v": msg.variant, "t": _num(msg.input_t_device_ns * 1e-9, 4),
+                 "q": [_num(v, 5) for v in msg.quat_wxyz], "e": _deg3(msg.euler_rad),
+                 "err": err, "flags": msg.flags, "lat_ms": _num(msg.latency_s * 1e3, 2)}
+        stream.shown += 1
+        stream.keep(point, self.cfg.history_s)
+        return "att", point
+
+    def on_stats(self, msg: EvaluationStats) -> Event:
+        self.counts["stats"] += 1
+        data = {"v": msg.variant, "run": _rms_dict(msg.run), "window": _rms_dict(msg.window),
+                "window_s": _num(msg.window_s, 3), "n_run": msg.n_run,
+                "n_window": msg.n_window, "n_missing": msg.n_missing, "seq": msg.seq}
+        self.stats[msg.variant] = data
+        return "stats", data
+
+    def on_health(self, msg: ServiceHealth) -> Event:
+        self.counts["health"] += 1
+        data = {"service": msg.service, "state": msg.state,
+                "rates_hz": {k: _num(v, 2) for k, v in msg.rates_hz.items()},
+                "counters": dict(msg.counters), "last_error": msg.last_error,
+                "uptime_s": _num(msg.uptime_s, 1), "seq": msg.seq, "age_s": 0.0}
+        self.health[msg.service] = data
+        self._health_seen[msg.service] = self.clock()
+        return "health", data
+
+    # ---- outputs -------------------------------------------------------------------------
+    def config_dict(self) -> dict:
+        c = asdict(self.cfg)
+        return {"rig": c["rig"], "rate_hz": c["rate_hz"], "history_s": c["history_s"],
+                "queue_len": c["queue_len"], "health_silent_s": c["health_silent_s"]}
+
+    def snapshot(self) -> dict:
+        now = self.clock()
+        health = {s: {**d, "age_s": round(now - self._health_seen[s], 2)}
+                  for s, d in self.health.items()}
+        return {"config": self.config_dict(),
+                "variants": sorted(self.streams),
+                "attitude": {v: list(s.history) for v, s in self.streams.items()},
+                "reference": list(self.reference.history),
+                "stats": dict(self.stats), "health": health,
+                "counts": dict(self.counts)}
+
+    def rates_counters(self) -> dict[str, int]:
+        out = {f"received_{k}": v for k, v in self.counts.items()}
+        out["variants"] = len(self.streams)
+        out["shown_attitude"] = sum(s.shown for s in self.streams.values())
+        out["shown_reference"] = self.reference.shown
+        return out
+
+
+def encode_event(name: str, data: dict) -> bytes:
+    """One Server-Sent Event (``data`` is one line of compact JSON)."""
+    return b"event: " + name.encode() + b"\ndata: " + \
+        json.dumps(data, separators=(",", ":"), allow_nan=False).encode() + b"\n\n"
+
+
+class ClientQueue:
+    """A page's bounded queue of encoded events; full → the oldest is dropped and counted."""
+
+    def __init__(self, maxlen: int) -> None:
+        self.maxlen = max(1, maxlen)
+        self.dropped = 0
+        self.sent = 0
+        self._q: deque[bytes] = deque()
+        self._cond = threading.Condition()
+        self.closed = False
+
+    def put(self, item: bytes) -> None:
+        with self._cond:
+            if len(self._q) >= self.maxlen:
+                self._q.popleft()
+                self.dropped += 1
+            self._q.append(item)
+            self._cond.notify()
+
+    def get_all(self, timeout: float) -> list[bytes]:
+        """Everything queued; waits up to ``timeout`` when empty (then returns [])."""
+        with self._cond:
+            if not self._q and not self.closed:
+                self._cond.wait(timeout)
+            items = list(self._q)
+            self._q.clear()
+            return items
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class DashboardApp:
+    """The core plus the connected pages, behind one lock. Thread-safe; no bus."""
+
+    def __init__(self, config: DashboardConfig,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = config
+        self.core = DashboardCore(config, clock)
+        self.lock = threading.Lock()
+        self.clients: set[ClientQueue] = set()
+        self.stop_event = threading.Event()
+        self.counters = {"clients_total": 0, "client_errors": 0, "dropped_display_events": 0}
+        self.extra_status: Callable[[], dict] = dict  # the service adds bus counters
+
+    def _publish(self, event: Event | None) -> None:
+        if event is None:
+            return
+        data = encode_event(*event)
+        for q in self.clients:
+            q.put(data)
+
+    def handle(self, message) -> None:
+        """Any of the four displayed message kinds (called from the bus's threads)."""
+        with self.lock:
+            if isinstance(message, AttitudeEstimate):
+                self._publish(self.core.on_estimate(message))
+            elif isinstance(message, ReferenceAttitude):
+                self._publish(self.core.on_reference(message))
+            elif isinstance(message, EvaluationStats):
+                self._publish(self.core.on_stats(message))
+            elif isinstance(message, ServiceHealth):
+                self._publish(self.core.on_health(message))
+            else:
+                raise TypeError(f"dashboard does not show {type(message).__name__}")
+
+    def connect(self) -> tuple[bytes, ClientQueue]:
+        q = ClientQueue(self.cfg.queue_len)
+        with self.lock:
+            snap = encode_event("snapshot", self.core.snapshot())
+            self.clients.add(q)
+            self.counters["clients_total"] += 1
+        return snap, q
+
+    def disconnect(self, q: ClientQueue) -> None:
+        with self.lock:
+            self.clients.discard(q)
+            self.counters["dropped_display_events"] += q.dropped
+        q.close()
+
+    def status(self, q: ClientQueue | None = None) -> dict:
+        with self.lock:
+            counts = dict(self.core.counts)
+            n = len(self.clients)
+            dropped_now = sum(c.dropped for c in self.clients)
+        out = {"clients": n, "received": counts, "server_time": round(time.time(), 3),
+               "dropped_all": self.counters["dropped_display_events"] + dropped_now}
+        if q is not None:
+            out["dropped"] = q.dropped
+        out.update(self.extra_status())
+        return out
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        with self.lock:
+            clients = list(self.clients)
+        for q in clients:
+            q.close()
+
+
+# ---- HTTP ---------------------------------------------------------------------------------
+def _static_files() -> dict[str, Path]:
+    return {p.name: p for p in STATIC_DIR.iterdir() if p.is_file()} if STATIC_DIR.is_dir() \
+        else {}
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server_version = "triax-dashboard"
+    app: DashboardApp  # set on the subclass made by make_http_server
+    files: dict[str, Path]
+
+    def log_message(self, fmt: str, *args) -> None:
+        log.debug("%s " + fmt, self.address_string(), *args)
+
+    def _send(self, code: int, body: bytes, ctype: str) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-cache")
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def do_HEAD(self) -> None:  # noqa: N802 — http.server's naming
+        self.do_GET()
+
+    def do_GET(self) -> None:  # noqa: N802
+        path = urlsplit(self.path).path
+        try:
+            if path in ("/", "/index.html"):
+                self._file("index.html")
+            elif path.startswith("/static/"):
+                self._file(path[len("/static/"):])
+            elif path == "/events":
+                self._events()
+            elif path == "/api/snapshot":
+                with self.app.lock:
+                    snap = self.app.core.snapshot()
+                snap["status"] = self.app.status()
+                self._send(200, json.dumps(snap, allow_nan=False).encode(),
+                           "application/json")
+            elif path == "/favicon.ico":
+                self._send(204, b"", "image/x-icon")
+            else:
+                self._send(404, b"not found\n", "text/plain; charset=utf-8")
+        except (BrokenPipeError, ConnectionResetError, ConnectionAbortedError):
+            pass  # the page went away mid-response
+
+    def _file(self, name: str) -> None:
+        p = self.files.get(name)  # only the files that are there: no paths, no '..'
+        if p is None:
+            self._send(404, b"not found\n", "text/plain; charset=utf-8")
+            return
+        ctype = mimetypes.guess_type(name)[0] or "application/octet-stream"
+        if ctype.startswith("text/") or ctype.endswith("javascript"):
+            ctype += "; charset=utf-8"
+        self._send(200, p.read_bytes(), ctype)
+
+    def _events(self) -> None:
+        app = self.app
+        snap, q = app.connect()
+        try:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream; charset=utf-8")
+            self.send_header("Cache-Control", "no-cache")
+            self.send_header("X-Accel-Buffering", "no")
+            self.end_headers()
+            self.wfile.write(b"retry: 1000\n\n" + snap)
+            self.wfile.flush()
+            last_status = 0.0
+            while not app.stop_event.is_set():
+                items = q.get_all(timeout=0.5)
+                now = time.monotonic()
+                if now - last_status >= 1.0:
+                    items.append(encode_event("status", app.status(q)))
+                    last_status = now
+                self.wfile.write(b"".join(items) if items else b": ping\n\n")
+                self.wfile.flush()
+                q.sent += len(items)
+        except (BrokenPipeError, ConnectionResetError, ConnectionAbortedError, TimeoutError):
+            pass  # the page closed: that is all
+        except OSError as exc:
+            app.counters["client_errors"] += 1
+            log.debug("event stream ended: %s", exc)
+        finally:
+            app.disconnect(q)
+
+
+class DashboardHTTPServer(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+
+    def handle_error(self, request, client_address) -> None:
+        log.debug("request from %s failed", client_address, exc_info=True)
+
+
+def make_http_server(app: DashboardApp, host: str, port: int) -> DashboardHTTPServer:
+    """Bind (port 0: any free port; ``server.server_address`` tells which)."""
+    handler = type("DashboardHandler", (_Handler,), {"app": app, "files": _static_files()})
+    return DashboardHTTPServer((host, port), handler)
+
+
+# ---- the service --------------------------------------------------------------------------
+class DashboardService:
+    """Bus subscriptions → :class:`DashboardApp` → HTTP. ``bus``: a :class:`triax.bus.Bus`."""
+
+    def __init__(self, config: DashboardConfig, bus) -> None:
+        self.cfg = config
+        self.bus = bus
+        self.app = DashboardApp(config)
+        self.app.extra_status = self._bus_status
+        self.httpd = make_http_server(self.app, config.host, config.port)
+        rig = config.rig
+        h = self.app.handle
+        self.subs = [
+            bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), h),
+            bus.subscribe(ReferenceAttitude, keys.reference(rig), h),
+            bus.subscribe(EvaluationStats, keys.evaluation(rig, "*"), h),
+            bus.subscribe(ServiceHealth, keys.health(rig, "*"), h),
+        ]
+        self.health_pub = bus.publisher(ServiceHealth, keys.health(rig, SERVICE), data=False)
+        self._threads: list[threading.Thread] = []
+        self._t_start = time.monotonic()
+        self._health_seq = 0
+        self._last_counts: dict[str, int] = {}
+        self._last_health = self._t_start
+        self.state = "starting"
+
+    @property
+    def url(self) -> str:
+        host, port = self.httpd.server_address[:2]
+        return f"http://{host}:{port}/"
+
+    def _bus_status(self) -> dict:
+        return {"invalid": sum(s.invalid for s in self.subs),
+                "handler_errors": sum(s.handler_errors for s in self.subs)}
+
+    def publish_health(self) -> ServiceHealth:
+        now = time.monotonic()
+        dt = max(now - self._last_health, 1e-9)
+        with self.app.lock:
+            counters = self.app.core.rates_counters()
+            clients = len(self.app.clients)
+            dropped = self.app.counters["dropped_display_events"] + \
+                sum(c.dropped for c in self.app.clients)
+        counters.update(clients=clients, dropped_display_events=dropped,
+                        invalid=sum(s.invalid for s in self.subs),
+                        handler_errors=sum(s.handler_errors for s in self.subs),
+                        client_errors=self.app.counters["client_errors"])
+        rates = {k[len("received_"):]: (v - self._last_counts.get(k, 0)) / dt
+                 for k, v in counters.items() if k.startswith("received_")}
+        self._last_counts = dict(counters)
+        self._last_health = now
+        last_error = None
+        if counters["invalid"] or counters["handler_errors"]:
+            kinds: dict[str, int] = {}
+            for s in self.subs:
+                kinds.update(s.invalid_by_kind)
+            last_error = "invalid messages: " + ", ".join(f"{k} ×{n}"
+                                                          for k, n in sorted(kinds.items()))
+        msg = ServiceHealth(rig=self.cfg.rig, seq=self._health_seq,
+                            t_device_ns=time.monotonic_ns(), t_host_ns=time.time_ns(),
+                            service=SERVICE, state=self.state, rates_hz=rates,
+                            counters=counters, last_error=last_error,
+                            uptime_s=now - self._t_start)
+        self._health_seq += 1
+        try:
+            self.health_pub.put(msg)
+        except Exception as exc:  # noqa: BLE001 — health must never stop the dashboard
+            log.warning("health publish failed: %s", exc)
+        return msg
+
+    def _health_loop(self) -> None:
+        while not self.app.stop_event.wait(self.cfg.health_period_s):
+            self.publish_health()
+
+    def start(self) -> None:
+        self.state = "running"
+        for target, name in ((self.httpd.serve_forever, "dashboard-http"),
+                             (self._health_loop, "dashboard-health")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        self.publish_health()
+
+    def stop(self) -> None:
+        self.state = "stopped"
+        self.app.stop()
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        for s in self.subs:
+            s.close()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.publish_health()
+        self.health_pub.close()

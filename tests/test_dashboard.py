@@ -1,0 +1,293 @@
+"""Dashboard core (decimation, error join, snapshot), per-page queues, and the HTTP/SSE server
+with real sockets: pages that vanish mid-stream, unknown paths, the CLI verb."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+from triax.schemas import (
+    AngleRms,
+    AttitudeEstimate,
+    EvaluationStats,
+    ImuSample,
+    ReferenceAttitude,
+    ServiceHealth,
+)
+from triax.services.evaluate.dashboard.server import (
+    ClientQueue,
+    DashboardApp,
+    DashboardConfig,
+    DashboardCore,
+    encode_event,
+    make_http_server,
+)
+
+from triax.cli import build_parser
+from triax.conventions import euler_to_quat
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def ref_msg(seq: int, t_s: float, euler_deg=(0.0, 0.0, 0.0)) -> ReferenceAttitude:
+    e = np.radians(euler_deg)
+    return ReferenceAttitude(rig="r", seq=seq, t_device_ns=int(round(t_s * 1e9)),
+                             t_host_ns=time.time_ns(), quat_wxyz=tuple(euler_to_quat(e)),
+                             euler_rad=tuple(e))
+
+
+def est_msg(variant: str, seq: int, t_s: float, euler_deg=(0.0, 0.0, 0.0)) -> AttitudeEstimate:
+    e = np.radians(euler_deg)
+    t = int(round(t_s * 1e9))
+    return AttitudeEstimate(rig="r", seq=seq, t_device_ns=t, t_host_ns=time.time_ns(),
+                            variant=variant, quat_wxyz=tuple(euler_to_quat(e)),
+                            euler_rad=tuple(e), input_seq=seq, input_t_device_ns=t,
+                            input_t_host_ns=time.time_ns())
+
+
+def rms(x: float) -> AngleRms:
+    return AngleRms(roll_deg=x, pitch_deg=x, yaw_deg=x, total_deg=x, heading_deg=x,
+                    inclination_deg=x)
+
+
+def stats_msg(variant: str, x: float) -> EvaluationStats:
+    return EvaluationStats(rig="r", seq=1, t_device_ns=0, t_host_ns=0, variant=variant,
+                           run=rms(x), window=rms(2 * x), window_s=10.0, n_run=5, n_window=3)
+
+
+def health_msg(service: str, state: str = "running") -> ServiceHealth:
+    return ServiceHealth(rig="r", seq=0, t_device_ns=0, t_host_ns=0, service=service,
+                         state=state, rates_hz={"imu": 2000.0}, counters={"gaps": 1})
+
+
+# ---- core ---------------------------------------------------------------------------------
+def test_a_2khz_stream_is_decimated_to_the_display_rate():
+    clock = FakeClock()
+    core = DashboardCore(DashboardConfig(rate_hz=25.0, history_s=30.0), clock)
+    shown = {"ref": 0, "att": 0}
+    for i in range(4000):  # 2 s at 2 kHz of reference and one variant
+        clock.t = 100.0 + i / 2000.0
+        for ev in (core.on_reference(ref_msg(i, i / 2000.0)),
+                   core.on_estimate(est_msg("madgwick", i, i / 2000.0))):
+            if ev is not None:
+                shown[ev[0]] += 1
+    assert 48 <= shown["ref"] <= 51 and 48 <= shown["att"] <= 51
+    assert core.streams["madgwick"].received == 4000
+    assert core.counts == {"attitude": 4000, "reference": 4000, "stats": 0, "health": 0}
+
+
+def test_error_is_the_wrapped_euler_difference_to_the_nearest_reference():
+    clock = FakeClock()
+    core = DashboardCore(DashboardConfig(rate_hz=10.0, ref_match_s=0.05), clock)
+    core.on_reference(ref_msg(0, 1.00, (10.0, -5.0, 179.0)))
+    core.on_reference(ref_msg(1, 1.10, (90.0, 90.0, 90.0)))  # farther in time: not used
+    name, ev = core.on_estimate(est_msg("v", 0, 1.01, (12.0, -4.0, -179.0)))
+    assert name == "att"
+    assert ev["err"] == pytest.approx([2.0, 1.0, 2.0], abs=1e-3)  # −179 − 179 wraps to +2
+    assert ev["e"] == pytest.approx([12.0, -4.0, -179.0], abs=1e-3)
+    assert ev["t"] == pytest.approx(1.01)
+    clock.t += 1.0
+    _, ev = core.on_estimate(est_msg("v", 1, 5.0))  # no reference within 50 ms
+    assert ev["err"] is None
+
+
+def test_no_reference_means_no_error_and_non_finite_values_become_null():
+    core = DashboardCore(DashboardConfig(), FakeClock())
+    msg = AttitudeEstimate(rig="r", seq=0, t_device_ns=0, t_host_ns=0, variant="v",
+                           quat_wxyz=(math.nan, 0.0, 0.0, 0.0),
+                           euler_rad=(math.nan, 0.0, 0.0), input_seq=0, input_t_device_ns=0,
+                           input_t_host_ns=0)
+    _, ev = core.on_estimate(msg)
+    assert ev["err"] is None and ev["q"][0] is None and ev["e"][0] is None
+    encode_event("att", ev)  # valid JSON (no NaN)
+
+
+def test_snapshot_keeps_history_stats_and_health():
+    clock = FakeClock()
+    core = DashboardCore(DashboardConfig(rate_hz=10.0, history_s=2.0), clock)
+    for i in range(100):  # 5 s of 20 Hz input, shown at 10 Hz
+        clock.t = 100.0 + i * 0.05
+        core.on_reference(ref_msg(i, i * 0.05))
+        core.on_estimate(est_msg("a", i, i * 0.05))
+    core.on_stats(stats_msg("a", 1.5))
+    core.on_health(health_msg("ingest"))
+    clock.t += 2.5
+    snap = core.snapshot()
+    assert snap["variants"] == ["a"]
+    ts = [p["t"] for p in snap["attitude"]["a"]]
+    assert ts[-1] - ts[0] <= 2.0 + 1e-9 and len(ts) >= 15  # ~2 s kept at 10 Hz
+    assert snap["stats"]["a"]["run"]["roll_deg"] == 1.5
+    assert snap["stats"]["a"]["window"]["yaw_deg"] == 3.0
+    assert snap["health"]["ingest"]["age_s"] == pytest.approx(2.5)
+    assert snap["config"]["rate_hz"] == 10.0
+    json.dumps(snap, allow_nan=False)
+
+
+def test_device_clock_going_back_starts_a_new_history():
+    clock = FakeClock()
+    core = DashboardCore(DashboardConfig(rate_hz=10.0), clock)
+    for i, t in enumerate([50.0, 50.2, 50.4, 1.0, 1.2]):
+        clock.t += 0.2
+        core.on_reference(ref_msg(i, t))
+        core.on_estimate(est_msg("a", i, t))
+    assert [p["t"] for p in core.snapshot()["attitude"]["a"]] == [1.0, 1.2]
+    assert core.snapshot()["attitude"]["a"][-1]["err"] == [0.0, 0.0, 0.0]
+
+
+def test_client_queue_drops_the_oldest_and_counts():
+    q = ClientQueue(3)
+    for i in range(5):
+        q.put(b"%d" % i)
+    assert q.get_all(0.0) == [b"2", b"3", b"4"] and q.dropped == 2
+    t0 = time.monotonic()
+    assert q.get_all(0.1) == [] and time.monotonic() - t0 >= 0.09
+    threading.Timer(0.05, q.put, args=(b"x",)).start()
+    assert q.get_all(2.0) == [b"x"]
+
+
+def test_app_rejects_other_messages():
+    app = DashboardApp(DashboardConfig())
+    with pytest.raises(TypeError):
+        app.handle(ImuSample(rig="r", seq=0, t_device_ns=0, t_host_ns=0, gyr_rad_s=(0, 0, 0),
+                             acc_m_s2=(0, 0, 0), mag_gauss=(0, 0, 0)))
+
+
+# ---- HTTP / SSE with real sockets ---------------------------------------------------------
+@pytest.fixture
+def served():
+    app = DashboardApp(DashboardConfig(rate_hz=1000.0, queue_len=50))
+    httpd = make_http_server(app, "127.0.0.1", 0)
+    t = threading.Thread(target=httpd.serve_forever, daemon=True)
+    t.start()
+    yield app, httpd.server_address[1]
+    app.stop()
+    httpd.shutdown()
+    httpd.server_close()
+
+
+def _read_events(sock: socket.socket, want: int, timeout: float = 5.0) -> list[tuple[str, dict]]:
+    sock.settimeout(timeout)
+    buf = b""
+    events: list[tuple[str, dict]] = []
+    end = time.monotonic() + timeout
+    while len(events) < want and time.monotonic() < end:
+        buf += sock.recv(65536)
+        while b"\n\n" in buf:
+            block, buf = buf.split(b"\n\n", 1)
+            lines = dict(line.split(b": ", 1) for line in block.split(b"\n")
+                         if b": " in line and not line.startswith(b":"))
+            if b"event" in lines:
+                events.append((lines[b"event"].decode(), json.loads(lines[b"data"])))
+    return events
+
+
+def _open_stream(port: int) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port))
+    s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\nAccept: text/event-stream\r\n\r\n")
+    return s
+
+
+def test_page_and_static_files_are_served(served):
+    _, port = served
+    base = f"http://127.0.0.1:{port}"
+    with urllib.request.urlopen(base + "/", timeout=5) as r:
+        html = r.read().decode()
+        assert r.headers["Content-Type"].startswith("text/html")
+    assert "waiting for data" in html and "/static/dashboard.js" in html
+    for name, ctype in (("dashboard.js", "javascript"), ("dashboard.css", "text/css")):
+        with urllib.request.urlopen(f"{base}/static/{name}", timeout=5) as r:
+            assert ctype in r.headers["Content-Type"] and len(r.read()) > 1000
+    for bad in ("/static/../server.py", "/static/%2e%2e/server.py", "/nope", "/static/"):
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(base + bad, timeout=5)
+        assert exc.value.code == 404
+
+
+def test_stream_sends_snapshot_then_live_events(served):
+    app, port = served
+    app.handle(stats_msg("a", 1.0))
+    s = _open_stream(port)
+    try:
+        first = _read_events(s, 1)
+        assert first[0][0] == "snapshot" and first[0][1]["stats"]["a"]["n_run"] == 5
+        time.sleep(0.1)
+        app.handle(ref_msg(0, 1.0))
+        app.handle(est_msg("a", 0, 1.0, (1.0, 2.0, 3.0)))
+        app.handle(health_msg("ingest", "stalled"))
+        evs = [e for e in _read_events(s, 4) if e[0] != "status"]
+        assert [e[0] for e in evs][:3] == ["ref", "att", "health"]
+        assert evs[1][1]["e"] == pytest.approx([1.0, 2.0, 3.0], abs=1e-3)
+        assert evs[2][1]["state"] == "stalled"
+    finally:
+        s.close()
+
+
+def test_pages_that_vanish_do_not_hurt_the_server(served):
+    app, port = served
+    for i in range(20):  # connect, read a little or nothing, vanish (some with a reset)
+        s = _open_stream(port)
+        if i % 2:
+            _read_events(s, 1)
+        if i % 3 == 0:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+        s.close()
+    for i in range(200):  # events keep flowing to whoever is (not) there
+        app.handle(est_msg("a", i, i * 0.01))
+    end = time.monotonic() + 5
+    while app.clients and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not app.clients
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/snapshot", timeout=5) as r:
+        snap = json.loads(r.read())
+    assert snap["status"]["clients"] == 0 and snap["counts"]["attitude"] == 200
+
+
+def test_a_slow_page_loses_old_display_events_only():
+    clock = FakeClock()
+    app = DashboardApp(DashboardConfig(rate_hz=25.0, queue_len=50), clock)
+    httpd = make_http_server(app, "127.0.0.1", 0)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect(httpd.server_address)
+    s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+    try:
+        _read_events(s, 1)
+        msgs = [est_msg("a", i, i * 0.001) for i in range(2000)]
+        for _ in range(15):  # ~30 000 shown events (~6 MB) to a page that reads nothing
+            for m in msgs:
+                clock.t += 1.0  # every message is due for display
+                app.handle(m)
+        with app.lock:
+            dropped = sum(q.dropped for q in app.clients)
+            queued = max(len(q) for q in app.clients)
+        assert queued <= 50
+        assert dropped > 0
+        assert app.core.counts["attitude"] == 30000  # everything from the bus was taken in
+    finally:
+        s.close()
+        app.stop()
+        httpd.shutdown()
+        httpd.server_close()
+
+
+def test_cli_verb_and_flags():
+    args = build_parser().parse_args(["dashboard", "--port", "9000", "--host", "0.0.0.0",
+                                      "--rig", "rigX", "--connect", "tcp/127.0.0.1:7000"])
+    assert (args.port, args.host, args.rig, args.connect) == (9000, "0.0.0.0", "rigX",
+                                                              ["tcp/127.0.0.1:7000"])
+    defaults = build_parser().parse_args(["dashboard"])
+    assert (defaults.host, defaults.port, defaults.rig) == ("127.0.0.1", 8080, "rig1")

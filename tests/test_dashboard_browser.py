@@ -1,0 +1,297 @@
+"""The dashboard page in a real headless Chromium (Debian's /usr/bin/chromium via Playwright),
+fed over a real loopback Zenoh session with synthetic, moving data: a rotating reference, three
+variants with their own errors, evaluation statistics that change, and service health.
+
+``TRIAX_DASHBOARD_SCREENSHOT=docs/dashboard.png`` also saves a screenshot of the page.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import socket
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from triax.schemas import (
+    AngleRms,
+    AttitudeEstimate,
+    EvaluationStats,
+    ReferenceAttitude,
+    ServiceHealth,
+    keys,
+)
+from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardService
+
+from triax.bus import BusSettings, open_bus
+from triax.conventions import euler_to_quat, quat_angle, quat_conj, quat_multiply
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update",
+                  "--disable-sync"]
+try:
+    from playwright.sync_api import sync_playwright
+except ImportError:  # pragma: no cover — CI installs it with the test extra
+    sync_playwright = None
+
+pytestmark = [
+    pytest.mark.skipif(sync_playwright is None,
+                       reason="playwright is not installed (pip install -e '.[test]')"),
+    pytest.mark.skipif(not (os.path.exists(CHROMIUM) or shutil.which("chromium")),
+                       reason=f"{CHROMIUM} is missing (apt-get install -y chromium)"),
+]
+
+RIG = "dashtest"
+VARIANTS = {  # name: (bias deg [roll, pitch, yaw], noise deg, drift deg/s on yaw)
+    "ekf_dcm_ext": ((0.4, -0.3, 1.0), 0.5, 0.02),
+    "madgwick": ((1.0, 0.6, -2.0), 0.9, -0.05),
+    "gauss_newton": ((-2.0, 1.5, 4.0), 1.5, 0.1),
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def reference_euler_deg(t: float) -> np.ndarray:
+    """A moving turntable: roll and pitch swing, yaw turns at 40 °/s (and wraps)."""
+    return np.array([35.0 * math.sin(2 * math.pi * 0.11 * t),
+                     20.0 * math.sin(2 * math.pi * 0.07 * t + 1.0),
+                     ((40.0 * t + 180.0) % 360.0) - 180.0])
+
+
+class SyntheticRig:
+    """Publishes reference + estimates at ``rate_hz``, stats at 2 Hz and health at 1 Hz."""
+
+    def __init__(self, bus, rate_hz: float = 200.0) -> None:
+        self.rate_hz = rate_hz
+        self.rng = np.random.default_rng(7)
+        self.ref_pub = bus.publisher(ReferenceAttitude, keys.reference(RIG))
+        self.att_pubs = {v: bus.publisher(AttitudeEstimate, keys.attitude(RIG, v))
+                         for v in VARIANTS}
+        self.stats_pubs = {v: bus.publisher(EvaluationStats, keys.evaluation(RIG, v))
+                           for v in VARIANTS}
+        self.health_pubs = {s: bus.publisher(ServiceHealth, keys.health(RIG, s), data=False)
+                            for s in ("ingest", "estimate", "evaluator")}
+        self.sq_run = {v: np.zeros(3) for v in VARIANTS}
+        self.window = {v: [] for v in VARIANTS}
+        self.n = 0
+        self.latest_q: dict[str, np.ndarray] = {}
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.t0 = time.monotonic()
+
+    def start(self) -> None:
+        self.t0 = time.monotonic()
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout=5)
+
+    def _sample(self, t: float) -> None:
+        seq = self.n
+        t_dev = int(t * 1e9)
+        common = dict(rig=RIG, seq=seq, t_device_ns=t_dev, t_host_ns=time.time_ns())
+        e_ref = reference_euler_deg(t)
+        q_ref = euler_to_quat(np.radians(e_ref))
+        self.ref_pub.put(ReferenceAttitude(**common, quat_wxyz=tuple(q_ref),
+                                           euler_rad=tuple(np.radians(e_ref))))
+        for v, (bias, noise, drift) in VARIANTS.items():
+            err = np.array(bias) + noise * self.rng.standard_normal(3)
+            err[2] += drift * t
+            e = np.radians(e_ref + err)
+            q = euler_to_quat(e)
+            self.latest_q[v] = q
+            self.att_pubs[v].put(AttitudeEstimate(
+                **common, variant=v, quat_wxyz=tuple(q), euler_rad=tuple(e), input_seq=seq,
+                input_t_device_ns=t_dev, input_t_host_ns=common["t_host_ns"], latency_s=2e-4))
+            self.sq_run[v] += err ** 2
+            self.window[v].append(err)
+        self.n += 1
+
+    def _stats(self, t: float) -> None:
+        for v in VARIANTS:
+            run = np.sqrt(self.sq_run[v] / max(self.n, 1))
+            win = np.array(self.window[v][-int(10 * self.rate_hz):])
+            w = np.sqrt((win ** 2).mean(axis=0))
+
+            def rms(r):
+                return AngleRms(roll_deg=r[0], pitch_deg=r[1], yaw_deg=r[2],
+                                total_deg=float(np.linalg.norm(r)), heading_deg=r[2],
+                                inclination_deg=float(np.hypot(r[0], r[1])))
+            self.stats_pubs[v].put(EvaluationStats(
+                rig=RIG, seq=self.n, t_device_ns=int(t * 1e9), t_host_ns=time.time_ns(),
+                variant=v, run=rms(run), window=rms(w), window_s=10.0, n_run=self.n,
+                n_window=len(win)))
+
+    def _health(self, t: float) -> None:
+        for i, (s, pub) in enumerate(self.health_pubs.items()):
+            pub.put(ServiceHealth(
+                rig=RIG, seq=int(t), t_device_ns=int(t * 1e9), t_host_ns=time.time_ns(),
+                service=s, state="running", uptime_s=t + 12.0,
+                rates_hz={"in": self.rate_hz, "out": self.rate_hz * (len(VARIANTS) if i else 1)},
+                counters={"gaps": 0, "errors": 0}))
+
+    def _run(self) -> None:
+        next_stats = next_health = 0.0
+        while not self.stop_event.is_set():
+            now = time.monotonic() - self.t0
+            while self.n / self.rate_hz <= now:
+                self._sample(self.n / self.rate_hz)
+            if now >= next_stats:
+                self._stats(now)
+                next_stats += 0.5
+            if now >= next_health:
+                self._health(now)
+                next_health += 1.0
+            time.sleep(0.005)
+
+
+@pytest.fixture(scope="module")
+def dashboard():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    dash_bus = open_bus(BusSettings(listen=(ep,)))
+    pub_bus = open_bus(BusSettings(connect=(ep,)))
+    service = DashboardService(DashboardConfig(rig=RIG, port=0, rate_hz=25.0), dash_bus)
+    service.start()
+    yield service, pub_bus
+    service.stop()
+    pub_bus.close()
+    dash_bus.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+        yield b
+        b.close()
+
+
+def _quat(page) -> np.ndarray | None:
+    text = page.get_attribute("#model", "data-quat")
+    return np.array([float(x) for x in text.split(",")]) if text else None
+
+
+def _rms_cells(page) -> dict[str, str]:
+    return page.evaluate("""() => Object.fromEntries([...document.querySelectorAll(
+        '#rms tbody tr[data-variant] td[data-field]')].map(td =>
+        [td.parentElement.dataset.variant + ':' + td.dataset.field, td.textContent]))""")
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(quat_angle(quat_multiply(a, quat_conj(b)))))
+
+
+def test_page_follows_the_bus(dashboard, browser):
+    service, pub_bus = dashboard
+    page = browser.new_page(viewport={"width": 1400, "height": 980})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(service.url)
+
+    # Before any data: the page says so.
+    page.wait_for_function("document.querySelector('#status').textContent.length > 0")
+    assert "waiting for data" in page.inner_text("#status")
+    assert "waiting for data" in page.inner_text("#rms")
+    assert page.get_attribute("#model", "data-quat") == ""
+
+    # The camera: NED drawn with z (down) pointing down the screen, seen from the south-east.
+    proj = page.evaluate("""() => [[0,0,0],[0,0,1],[1,0,0],[0,1,0],[0,0,-1]].map(
+        p => window.triaxDash.project(p))""")
+    origin, down, north, east, up = proj
+    assert down[1] > origin[1] > up[1], "NED z (down) must point down on screen"
+    assert east[2] < north[2], "east must be nearer the camera than north (view from SE)"
+
+    rig = SyntheticRig(pub_bus)
+    rig.start()
+    try:
+        page.wait_for_function("document.body.dataset.state === 'live'", timeout=10_000)
+        page.wait_for_function(
+            "document.querySelectorAll('#rms tbody tr[data-variant]').length === 3",
+            timeout=10_000)
+        page.wait_for_function(
+            "document.querySelectorAll('#health tbody tr[data-service]').length >= 4",
+            timeout=10_000)
+        assert page.get_attribute("#model", "data-variant") == "ekf_dcm_ext"  # preferred
+        q1, rms1 = _quat(page), _rms_cells(page)
+        upd1 = int(page.get_attribute("#model", "data-updates"))
+        assert q1 is not None and rms1
+        time.sleep(2.0)
+        q2, rms2 = _quat(page), _rms_cells(page)
+        upd2 = int(page.get_attribute("#model", "data-updates"))
+
+        # The orientation turned (yaw alone turns 40 °/s) and follows the published one.
+        assert _angle_deg(q1, q2) > 20.0
+        assert _angle_deg(q2, rig.latest_q["ekf_dcm_ext"]) < 15.0
+        # Decimated for display: ~25 updates/s, not the bus's 200/s.
+        assert 20 <= upd2 - upd1 <= 80, upd2 - upd1
+        # The RMS table changed, holds numbers, and shows all variants' run and window.
+        assert rms1 != rms2
+        assert len(rms2) == 3 * 12
+        assert all(float(x) >= 0 for x in rms2.values())
+        assert float(rms2["gauss_newton:run.yaw_deg"]) > float(rms2["ekf_dcm_ext:run.yaw_deg"])
+
+        # The selector picks the variant that the 3D model shows.
+        page.select_option("#variant", "madgwick")
+        page.wait_for_function("document.querySelector('#model').dataset.variant === "
+                               "'madgwick'")
+        time.sleep(0.3)
+        assert _angle_deg(_quat(page), rig.latest_q["madgwick"]) < 15.0
+        assert page.get_attribute("#model", "data-ref-quat")
+
+        # Health: every service with its state; the dashboard reports itself too.
+        health = page.inner_text("#health")
+        for name in ("ingest", "estimate", "evaluator", "dashboard"):
+            assert name in health
+        assert "running" in health
+
+        # Plots have data: the time axis' latest device time moves on.
+        t1 = page.evaluate("window.triaxDash.state.tNow")
+        time.sleep(0.5)
+        assert page.evaluate("window.triaxDash.state.tNow") > t1
+
+        shot = os.environ.get("TRIAX_DASHBOARD_SCREENSHOT")
+        if shot:
+            page.select_option("#variant", "ekf_dcm_ext")
+            time.sleep(6.0)
+            page.screenshot(path=shot, full_page=True)
+
+        # Bad messages are counted, not fatal; a vanished page does not stop the server.
+        for _ in range(3):
+            pub_bus.put_raw(keys.attitude(RIG, "broken"), b"{not json")
+        page.close()
+        time.sleep(0.5)
+        with urllib.request.urlopen(service.url + "api/snapshot", timeout=5) as r:
+            snap = json.loads(r.read())
+        assert snap["status"]["invalid"] >= 3
+        assert snap["status"]["clients"] == 0
+        assert set(snap["variants"]) == set(VARIANTS)
+        page2 = browser.new_page()
+        page2.goto(service.url)
+        page2.wait_for_function("document.body.dataset.state === 'live'", timeout=10_000)
+        page2.close()
+    finally:
+        rig.stop()
+    assert not errors, errors
+
+
+def _static_dir() -> Path:
+    from triax.services.evaluate.dashboard import server
+    return server.STATIC_DIR
+
+
+def test_static_files_need_no_internet():
+    for p in _static_dir().iterdir():
+        text = p.read_text()
+        assert "http://" not in text and "https://" not in text, p.name
