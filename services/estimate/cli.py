@@ -1,4 +1,4 @@
-"""Verbs of the estimation service: ``triax bench filters``."""
+"""Verbs of the estimation service: ``triax estimate``, ``triax bench filters``."""
 
 from __future__ import annotations
 
@@ -6,8 +6,45 @@ import argparse
 import json
 import sys
 
+ESTIMATE_DESCRIPTION = """\
+Run one attitude filter on the rig's IMU stream (triax/<rig>/imu) and publish one estimate per
+input sample on triax/<rig>/attitude/<variant> (with the input's seq and timestamps, the
+parameters' hash, a gap flag and the processing latency); health once a second on
+triax/<rig>/health/estimate-<variant>. One process per variant.
+
+dt comes from the device timestamps (the first sample uses 1/--rate), so gaps and rate changes
+are integrated with the real interval; a jump in seq sets gap=true on the estimate.
+"""
+
 
 def register(sub) -> None:
+    from triax.bus import add_bus_arguments
+
+    est = sub.add_parser(
+        "estimate",
+        help="one filter variant on the live IMU stream → attitude estimates on the bus",
+        description=ESTIMATE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    est.add_argument("--variant", required=True,
+                     help="filter name: gauss_newton, madgwick, ekf_quaternion, ekf_dcm, "
+                     "ekf_dcm_ext, or a peer (vqf, fusion, ahrs_madgwick; needs triax[peers])")
+    est.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys; default "
+                     "rig1, as triax ingest)")
+    est.add_argument("--rate", type=float, default=100.0,
+                     help="nominal sample rate, Hz: the filter's construction rate and the dt "
+                     "of the first sample (default 100)")
+    est.add_argument("--params", metavar="FILE", help="parameters of the variant, JSON or "
+                     "TOML (.toml): a flat table of its Params fields, or a table named after "
+                     "the variant")
+    est.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
+                     help="one parameter (repeatable; overrides --params)")
+    est.add_argument("--no-mag", action="store_true",
+                     help="ignore the magnetometer (6D: yaw from the gyro only)")
+    est.add_argument("--log-level", default="info")
+    add_bus_arguments(est)
+    est.set_defaults(func=_estimate)
+
     bench = sub.add_parser(
         "bench",
         help="benchmarks that print tables",
@@ -48,4 +85,58 @@ def _bench_filters(args: argparse.Namespace) -> int:
                "samples": result["samples"], "rate_hz": result["rate_hz"]}
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
+    return 0
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+
+    from pydantic import ValidationError
+
+    from triax.bus import BusSettings, open_bus
+
+    from . import filter_class
+    from .service import EstimatorConfig, EstimatorService, load_params
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+
+    def error(msg: str) -> int:
+        print(f"triax estimate: error: {msg}", file=sys.stderr)
+        return 2
+
+    if not args.rate > 0:
+        return error("--rate must be positive")
+    try:
+        filter_class(args.variant)
+    except KeyError as exc:
+        return error(str(exc.args[0]) if exc.args else str(exc))
+    except ImportError as exc:
+        return error(str(exc))
+    try:
+        params = load_params(args.variant, args.params, args.param)
+    except (OSError, ValueError) as exc:
+        return error(f"parameters: {exc}")
+    cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
+                          params=params, use_mag=not args.no_mag)
+    bus = open_bus(BusSettings.from_args(args))
+    try:
+        try:
+            service = EstimatorService(cfg, bus)
+        except (ValidationError, ValueError, TypeError, ImportError) as exc:
+            return error(f"cannot build {args.variant}: {exc}")
+
+        def on_signal(signum, frame):
+            service.stop()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        print(f"triax estimate: {args.variant} ({service.core.params_hash}) on triax/"
+              f"{args.rig}/imu → triax/{args.rig}/attitude/{args.variant}", file=sys.stderr,
+              flush=True)
+        service.run()
+    finally:
+        bus.close()
     return 0

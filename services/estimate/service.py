@@ -1,0 +1,329 @@
+"""The estimator service: one filter variant on the rig's IMU stream.
+
+:class:`EstimatorCore` is pure (ImuSample in, AttitudeEstimate out; no bus): it takes each
+sample's dt from the device timestamps, flags sequence gaps, and counts bad inputs.
+:class:`EstimatorService` is the loop around it: the Zenoh callback only puts the sample into an
+unbounded FIFO (never drops; Zenoh's callback threads never wait on the filter), the service
+thread takes samples out in order, runs the core, publishes the estimate on
+``triax/<rig>/attitude/<variant>`` and :class:`ServiceHealth` on
+``triax/<rig>/health/estimate-<variant>`` about once a second.
+
+dt rule (per sample, seconds):
+
+- the first sample fed to the filter: ``1 / rate_hz`` (the nominal rate, ``--rate``);
+- later samples: ``(t_device_ns − t_device_ns of the previous sample fed) · 1e-9`` — the real
+  interval, so a gap or a change of the device's rate is integrated correctly;
+- a device time that does not increase (a device clock reset): the nominal interval again, and
+  the sample counts in ``time_backwards``.
+
+A sample whose ``seq`` is not the previous one + 1 is published with ``gap=True`` and counted
+(``gaps``; ``lost_samples`` adds up the missing seqs of forward jumps). A sample with a
+non-finite gyro, accel or (when used) magnetometer value is not fed to the filter at all: its
+estimate repeats the previous one with ``Flag.HELD`` added (``bad_inputs``), and the next valid
+sample's dt runs from the last sample the filter saw. (The filters hold on non-finite
+gyro/accel themselves, but a sample is safest never reaching the compiled state at all.)
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
+
+from triax.conventions import quat_to_euler
+
+from . import Attitude, Flag, make_filter
+
+log = logging.getLogger("triax.estimate")
+
+
+def service_name(variant: str) -> str:
+    """The ``<service>`` part of the health key: ``estimate-<variant>``."""
+    return f"estimate-{variant}"
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    variant: str
+    rig: str = "rig1"
+    rate_hz: float = 100.0
+    params: dict = field(default_factory=dict)
+    use_mag: bool = True
+    health_period_s: float = 1.0
+    idle_after_s: float = 1.0
+
+
+class EstimatorCore:
+    """One filter; ImuSample → AttitudeEstimate. Not thread-safe: feed it from one thread."""
+
+    def __init__(self, variant: str, rig: str = "rig1", rate_hz: float = 100.0,
+                 params: dict | None = None, *, use_mag: bool = True) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        self.variant = variant
+        self.rig = rig
+        self.rate_hz = float(rate_hz)
+        self.use_mag = use_mag
+        self.filter = make_filter(variant, self.rate_hz, params or None, frame="NED")
+        self.params_hash = self.filter.params_hash()
+        self.counters = {"samples": 0, "gaps": 0, "lost_samples": 0, "time_backwards": 0,
+                         "bad_inputs": 0, "held": 0, "nonfinite_outputs": 0}
+        self._prev_seq: int | None = None
+        self._prev_t_ns: int | None = None
+        self._out_seq = 0
+        self.last_dt_s: float | None = None
+        self._last_att: Attitude | None = None
+
+    def _gap(self, sample: ImuSample) -> bool:
+        gap = self._prev_seq is not None and sample.seq != self._prev_seq + 1
+        if gap:
+            self.counters["gaps"] += 1
+            if sample.seq > self._prev_seq + 1:
+                self.counters["lost_samples"] += sample.seq - self._prev_seq - 1
+        self._prev_seq = sample.seq
+        return gap
+
+    def _dt(self, sample: ImuSample) -> float:
+        """dt in s since the previous sample fed to the filter (see the module's rule)."""
+        if self._prev_t_ns is None:
+            dt = 1.0 / self.rate_hz
+        elif sample.t_device_ns > self._prev_t_ns:
+            dt = (sample.t_device_ns - self._prev_t_ns) * 1e-9
+        else:
+            self.counters["time_backwards"] += 1
+            dt = 1.0 / self.rate_hz
+        self._prev_t_ns = sample.t_device_ns
+        return dt
+
+    def process(self, sample: ImuSample, t_receipt_ns: int | None = None
+                ) -> AttitudeEstimate | None:
+        """The estimate for one sample (``None`` only if the filter's output is not finite,
+        which the bus could not carry; counted in ``nonfinite_outputs``).
+
+        ``t_receipt_ns`` (``time.perf_counter_ns()`` when the sample was received) gives
+        ``latency_s``: receipt → this estimate is built (just before publication).
+        """
+        gap = self._gap(sample)
+        self.counters["samples"] += 1
+        gyr = np.asarray(sample.gyr_rad_s, dtype=np.float64)
+        acc = np.asarray(sample.acc_m_s2, dtype=np.float64)
+        mag = np.asarray(sample.mag_gauss, dtype=np.float64) if self.use_mag else None
+        if (np.isfinite(gyr).all() and np.isfinite(acc).all()
+                and (mag is None or np.isfinite(mag).all())):
+            dt = self._dt(sample)
+            self.last_dt_s = dt
+            att = self.filter.update(gyr, acc, mag, dt=dt)
+            self._last_att = att
+        else:  # not fed to the filter: the previous estimate again, flagged
+            self.counters["bad_inputs"] += 1
+            self.last_dt_s = None
+            prev = self._last_att
+            if prev is None:
+                q = self.filter.quat
+                att = Attitude(q, quat_to_euler(q), int(Flag.HELD | Flag.UNINITIALISED))
+            else:
+                att = Attitude(prev.quat, prev.euler_rad, int(prev.flags) | int(Flag.HELD))
+        if att.flags & Flag.HELD:
+            self.counters["held"] += 1
+        q = att.quat
+        e = att.euler_rad
+        if not (np.isfinite(q).all() and np.isfinite(e).all()):
+            self.counters["nonfinite_outputs"] += 1
+            return None
+        latency = 0.0
+        if t_receipt_ns is not None:
+            latency = max(0.0, (time.perf_counter_ns() - t_receipt_ns) * 1e-9)
+        msg = AttitudeEstimate(
+            rig=self.rig, seq=self._out_seq, t_device_ns=sample.t_device_ns,
+            t_host_ns=time.time_ns(), variant=self.variant, params_hash=self.params_hash,
+            quat_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            euler_rad=(float(e[0]), float(e[1]), float(e[2])), flags=int(att.flags),
+            input_seq=sample.seq, input_t_device_ns=sample.t_device_ns,
+            input_t_host_ns=sample.t_host_ns, latency_s=latency, gap=gap)
+        self._out_seq += 1
+        return msg
+
+
+def warm_up(variant: str, rate_hz: float, params: dict | None, use_mag: bool) -> None:
+    """One update on a throwaway filter: numba compiles (or loads its cache) now, not on the
+    first real sample."""
+    f = make_filter(variant, rate_hz, params or None, frame="NED")
+    f.update(np.zeros(3), np.array([0.0, 0.0, -9.81]),
+             np.array([0.2, 0.0, 0.4]) if use_mag else None, dt=1.0 / rate_hz)
+
+
+class EstimatorService:
+    """The loop. ``bus`` is a :class:`triax.bus.Bus`."""
+
+    def __init__(self, config: EstimatorConfig, bus) -> None:
+        self.cfg = config
+        self.bus = bus
+        self.core = EstimatorCore(config.variant, config.rig, config.rate_hz,
+                                  config.params, use_mag=config.use_mag)
+        self.service = service_name(config.variant)
+        self.pub = bus.publisher(AttitudeEstimate, keys.attitude(config.rig, config.variant))
+        self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, self.service),
+                                        data=False)
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
+        self.sub = None
+        self.stop_event = threading.Event()
+        self.state = "starting"
+        self.last_error: str | None = None
+        self.received = 0
+        self.published = 0
+        self.publish_errors = 0
+        self.process_errors = 0
+        self._latencies: list[float] = []
+        self._health_seq = 0
+        self._t_start = time.monotonic()
+        self._last_health = self._t_start
+        self._last_counts = (0, 0)
+        self._last_input = None
+
+    # ---- bus side (Zenoh threads) -----------------------------------------------------------
+    def _on_imu(self, msg: ImuSample) -> None:
+        self.queue.put((time.perf_counter_ns(), msg))
+        self.received += 1  # a plain int under the GIL; read only for health
+
+    # ---- health -----------------------------------------------------------------------------
+    def _set_error(self, text: str) -> None:
+        if text != self.last_error:
+            log.warning("%s", text)
+        self.last_error = text
+
+    def health(self) -> ServiceHealth:
+        now = time.monotonic()
+        dt = now - self._last_health
+        rx, tx = self.received, self.published
+        rates = {"imu": (rx - self._last_counts[0]) / dt if dt > 0 else 0.0,
+                 "attitude": (tx - self._last_counts[1]) / dt if dt > 0 else 0.0}
+        state = self.state
+        if state == "running" and (self._last_input is None
+                                   or now - self._last_input > self.cfg.idle_after_s):
+            state = "waiting" if self._last_input is None else "idle"
+        lat = self._latencies
+        sub = self.sub
+        counters = {
+            **self.core.counters,
+            "received": rx,
+            "published": tx,
+            "queued": self.queue.qsize(),
+            "dropped": 0,  # nothing is ever dropped: the FIFO is unbounded
+            "invalid_payloads": sub.invalid if sub is not None else 0,
+            "handler_errors": sub.handler_errors if sub is not None else 0,
+            "publish_errors": self.publish_errors,
+            "process_errors": self.process_errors,
+            "latency_us_median": int(np.median(lat) * 1e6) if lat else 0,
+            "latency_us_max": int(max(lat) * 1e6) if lat else 0,
+        }
+        self._latencies = []
+        self._last_counts = (rx, tx)
+        self._last_health = now
+        msg = ServiceHealth(
+            rig=self.cfg.rig, seq=self._health_seq, t_device_ns=time.monotonic_ns(),
+            t_host_ns=time.time_ns(), service=self.service, state=state, rates_hz=rates,
+            counters=counters, last_error=self.last_error, uptime_s=now - self._t_start)
+        self._health_seq += 1
+        return msg
+
+    def _maybe_health(self, force: bool = False) -> None:
+        if not force and time.monotonic() - self._last_health < self.cfg.health_period_s:
+            return
+        try:
+            self.health_pub.put(self.health())
+        except Exception as exc:  # noqa: BLE001 — health must never stop the estimator
+            self._set_error(f"health publish failed: {exc}")
+
+    # ---- data -------------------------------------------------------------------------------
+    def handle(self, t_receipt_ns: int, sample: ImuSample) -> None:
+        self._last_input = time.monotonic()
+        try:
+            est = self.core.process(sample, t_receipt_ns)
+        except Exception as exc:  # noqa: BLE001 — one bad sample never stops the service
+            self.process_errors += 1
+            self._set_error(f"sample seq {sample.seq}: {exc!r}")
+            return
+        if est is None:
+            return
+        try:
+            self.pub.put(est)
+        except Exception as exc:  # noqa: BLE001
+            self.publish_errors += 1
+            self._set_error(f"publish failed: {exc!r}")
+            return
+        self.published += 1
+        self._latencies.append(est.latency_s)
+
+    def run(self) -> None:
+        warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)
+        self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu)
+        self.state = "running"
+        self._maybe_health(force=True)
+        try:
+            while not self.stop_event.is_set():
+                try:
+                    item = self.queue.get(timeout=0.05)
+                except queue.Empty:
+                    self._maybe_health()
+                    continue
+                self.handle(*item)
+                self._maybe_health()
+        finally:
+            self.sub.close()
+            while True:  # what was accepted before the stop is still processed
+                try:
+                    item = self.queue.get_nowait()
+                except queue.Empty:
+                    break
+                self.handle(*item)
+            self.state = "stopped"
+            self._maybe_health(force=True)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+
+def parse_param_value(text: str):
+    """``--param name=value`` values: JSON if it parses (numbers, true/false), else the text."""
+    import json
+
+    try:
+        return json.loads(text)
+    except ValueError:
+        low = text.strip().lower()
+        if low in ("true", "false"):
+            return low == "true"
+        return text
+
+
+def load_params(variant: str, path: str | None, pairs: list[str] | None) -> dict:
+    """Parameters from a JSON/TOML file (a flat table of the variant's Params, or a table named
+    after the variant) overridden by ``name=value`` pairs. Checked against the variant's Params
+    by the filter's constructor."""
+    import json
+    import tomllib
+
+    params: dict = {}
+    if path:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh) if path.endswith(".toml") else json.loads(fh.read())
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a table of parameters")
+        if isinstance(data.get(variant), dict):
+            data = data[variant]
+        params.update(data)
+    for pair in pairs or []:
+        name, sep, value = pair.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"--param wants name=value, got {pair!r}")
+        params[name.strip()] = parse_param_value(value.strip())
+    return params
+
+
+__all__ = ["EstimatorConfig", "EstimatorCore", "EstimatorService", "load_params",
+           "parse_param_value", "service_name", "warm_up"]
