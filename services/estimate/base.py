@@ -53,6 +53,10 @@ class CommonParams(BaseModel):
     rest_acc_tol_m_s2: float = Field(
         0.5, gt=0, description="Rest ends when |acc − mean| exceeds this (m/s²)."
     )
+    rest_gyr_max_rad_s: float = Field(
+        0.1, gt=0, description="No rest while |gyr| exceeds this (rad/s): the largest gyro bias "
+        "taken for plausible, so that a steady rotation is not mistaken for one."
+    )
     rest_min_s: float = Field(
         0.5, ge=0, description="A shorter rest gives no bias estimate (s)."
     )
@@ -68,6 +72,7 @@ class CommonParams(BaseModel):
             self.rest_min_s,
             self.rest_max_s,
             self.gravity_m_s2,
+            self.rest_gyr_max_rad_s,
         ]
         common += [0.0] * (K.P_CORE - len(common))
         return np.array(common + [float(v) for v in self.core_values()], dtype=np.float64)

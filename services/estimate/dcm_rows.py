@@ -52,7 +52,11 @@ def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
     ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only.
     Costs a handful of 3×3 products: Φ is never formed.
     """
-    n = x.shape[0]
+    _row_predict(x, P, M, q_alpha, decay, q_ext, dt, x.shape[0])
+
+
+@njit(inline="always", **JIT)
+def _row_predict(x, P, M, q_alpha, decay, q_ext, dt, n):
     wx, wy, wz = x[3], x[4], x[5]
     c0, c1, c2 = x[0], x[1], x[2]
     # M = rows 0..2 of Φ·P (all n columns), from the prior c and ω
@@ -142,21 +146,32 @@ def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-@njit(**JIT)
-def fuse_rate(x, P, gyr, r_gyr, u):
-    """The gyro measures ω directly: three unit-H updates."""
-    for i in range(3):
-        K.joseph_sparse_update(x, P, 3 + i, -1, gyr[i] - x[3 + i], r_gyr, u)
+def row_fusers(n):
+    """``(predict, fuse_rate, fuse_row)`` for a row filter of n states, sized at compile time."""
+    sparse, _ = K.sized_updates(n)
+    ext = n == 9
 
+    @njit(**JIT)
+    def predict(x, P, M, q_alpha, decay, q_ext, dt):
+        _row_predict(x, P, M, q_alpha, decay, q_ext, dt, n)
 
-@njit(**JIT)
-def fuse_row(x, P, z, r, u, ext):
-    """A measured row ``z`` of C: ``z = c`` (+ ``a_e`` when ``ext``), three scalar updates."""
-    for i in range(3):
-        if ext:
-            K.joseph_sparse_update(x, P, i, 6 + i, z[i] - x[i] - x[6 + i], r, u)
-        else:
-            K.joseph_sparse_update(x, P, i, -1, z[i] - x[i], r, u)
+    @njit(**JIT)
+    def fuse_rate(x, P, gyr, r_gyr, u):
+        """The gyro measures ω directly: three unit-H updates."""
+        for i in range(3):
+            sparse(x, P, 3 + i, -1, gyr[i] - x[3 + i], r_gyr, u)
+
+    @njit(**JIT)
+    def fuse_row(x, P, z, r, u):
+        """A measured row ``z`` of C: ``z = c`` (+ ``a_e`` with the external-acceleration
+        states), three scalar updates."""
+        for i in range(3):
+            if ext:
+                sparse(x, P, i, 6 + i, z[i] - x[i] - x[6 + i], r, u)
+            else:
+                sparse(x, P, i, -1, z[i] - x[i], r, u)
+
+    return predict, fuse_rate, fuse_row
 
 
 @njit(**JIT)
@@ -231,6 +246,8 @@ def layout(n1):
 def make_cascade(n1):
     x1o, p1o, x2o, p2o, mo, uo, zo, c1o, refo, size = layout(n1)
     ext = n1 == 9
+    predict1, fuse_rate1, fuse_row1 = row_fusers(n1)
+    predict2, fuse_rate2, fuse_row2 = row_fusers(6)
 
     @njit(**JIT)
     def init(state, prm, q, mag_mean, has_mag):
@@ -264,8 +281,8 @@ def make_cascade(n1):
         decay = math.exp(-dt / prm[_EXT_TAU]) if ext else 1.0
         q_ext = prm[_EXT_VAR] * (1.0 - decay * decay)
         # KF1: tilt
-        row_predict(x1, P1, M, prm[_Q_ALPHA], decay, q_ext, dt)
-        fuse_rate(x1, P1, gyr, prm[_R_GYR], u)
+        predict1(x1, P1, M, prm[_Q_ALPHA], decay, q_ext, dt)
+        fuse_rate1(x1, P1, gyr, prm[_R_GYR], u)
         g = prm[K.P_GRAVITY]
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
         nz2 = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
@@ -281,13 +298,13 @@ def make_cascade(n1):
             if abs(nz2 - 1.0) > prm[_ACC_THR]:
                 r_acc = prm[_R_ACC_DYN]
                 flags |= K.F_ACC_DISTURBED
-            fuse_row(x1, P1, z, r_acc, u, ext)
+            fuse_row1(x1, P1, z, r_acc, u)
         else:
             flags |= K.F_ACC_REJECTED
         K.normalize3(x1[0:3])
         # KF2: heading, from the tilt-compensated magnetometer
-        row_predict(x2, P2, M, prm[_Q_ALPHA], 1.0, 0.0, dt)
-        fuse_rate(x2, P2, gyr, prm[_R_GYR], u)
+        predict2(x2, P2, M, prm[_Q_ALPHA], 1.0, 0.0, dt)
+        fuse_rate2(x2, P2, gyr, prm[_R_GYR], u)
         c3 = x1[0:3]
         if use_mag and K.north_row(mag, c3, c1) > 1e-9:
             if state[refo + 2] == 0.0:
@@ -299,7 +316,7 @@ def make_cascade(n1):
                 r_mag = prm[_R_MAG_DIST]
                 flags |= K.F_MAG_DISTURBED
             K.cross_into(c3, c1, z)  # measured row 2 = c3 × c1
-            fuse_row(x2, P2, z, r_mag, u, False)
+            fuse_row2(x2, P2, z, r_mag, u)
         else:
             flags |= K.F_NO_MAG
         orthonormal_rows(x1[0:3], x2[0:3], c1)

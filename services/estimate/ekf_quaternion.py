@@ -31,6 +31,7 @@ _M0 = _MAG + 3
 STATE_SIZE = _M0 + 3
 
 _TAU, _PSD, _R_GYR, _R_ACC, _R_MAG, _VAR_Q0 = range(K.P_CORE, K.P_CORE + 6)
+_sparse, _block = K.sized_updates(N)
 
 
 class EkfQuaternionParams(CommonParams):
@@ -142,11 +143,12 @@ def _init(state, prm, q, mag_mean, has_mag):
     m0 = state[_M0 : _M0 + 3]
     m0[0], m0[1], m0[2] = 1.0, 0.0, 0.0
     if has_mag:
-        # the reference field [cos dip, 0, sin dip] from the field seen at rest
-        c1 = np.empty(3)
-        c2 = np.empty(3)
+        # the reference field [cos dip, 0, sin dip] from the field seen at rest; the dip is
+        # measured against the accelerometer (not the initial q, which may be given and wrong)
         c3 = np.empty(3)
-        K.rows_from_quat(q, c1, c2, c3)
+        for i in range(3):
+            c3[i] = -state[K.SUM_ACC + i]
+        K.normalize3(c3)
         n = K.norm3(mag_mean)
         s = (mag_mean[0] * c3[0] + mag_mean[1] * c3[1] + mag_mean[2] * c3[2]) / n
         s = min(1.0, max(-1.0, s))
@@ -165,7 +167,7 @@ def _update(state, prm, gyr, acc, mag, use_mag, dt):
     flags = 0 if use_mag else K.F_NO_MAG
     _predict(x, P, T, prm, dt)
     for i in range(3):
-        K.joseph_sparse_update(x, P, i, -1, gyr[i] - x[i], prm[_R_GYR], u)
+        _sparse(x, P, i, -1, gyr[i] - x[i], prm[_R_GYR], u)
     acc_u = state[_ACC : _ACC + 3]
     acc_u[:] = acc
     if K.normalize3(acc_u) > 0.0:
@@ -177,13 +179,13 @@ def _update(state, prm, gyr, acc, mag, use_mag, dt):
         eps, J = residual_jacobian(x[3:7], acc_u, mag_u, state[_M0 : _M0 + 3], use_mag)
         rows = 6 if use_mag else 3
         for r in range(rows):
-            h[0] = h[1] = h[2] = 0.0
-            # innovation of the prior-linearised model at the current estimate
+            # h is ∂h_r/∂q on the quaternion states 3..6 and zero on ω; the innovation is that
+            # of the prior-linearised model at the current estimate
             innov = -eps[r]
             for j in range(4):
-                h[3 + j] = J[4 * r + j]
+                h[j] = J[4 * r + j]
                 innov -= J[4 * r + j] * (x[3 + j] - xp[3 + j])
-            K.joseph_scalar_update(x, P, h, innov, prm[_R_ACC] if r < 3 else prm[_R_MAG], u)
+            _block(x, P, h, 3, 4, innov, prm[_R_ACC] if r < 3 else prm[_R_MAG], u)
     else:
         flags |= K.F_ACC_REJECTED
     q = x[3:7]

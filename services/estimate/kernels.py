@@ -48,15 +48,17 @@ P_REST_ACC_TOL = 2
 P_REST_MIN_S = 3
 P_REST_MAX_S = 4
 P_GRAVITY = 5
+P_REST_GYR_MAX = 6
 P_CORE = 8
 
-# fastmath without "nnan"/"ninf": the NaN/inf checks on the inputs must survive.
+# Only fastmath flags that keep NaN/inf semantics: with "nnan"/"ninf", or even "nsz" together
+# with "reassoc", LLVM folds the input checks (isfinite of a sum) away.
 JIT = {
     "cache": True,
     "nogil": True,
     "error_model": "numpy",
     "boundscheck": False,
-    "fastmath": {"nsz", "arcp", "contract", "afn", "reassoc"},
+    "fastmath": {"arcp", "contract", "afn"},
 }
 
 # ---------------------------------------------------------------------------------------------
@@ -66,11 +68,6 @@ JIT = {
 @njit(**JIT)
 def norm3(v):
     return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-
-
-@njit(**JIT)
-def finite3(v):
-    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
 @njit(**JIT)
@@ -232,67 +229,87 @@ def output(state, enu, out):
 # Kalman filter building blocks
 
 
-@njit(**JIT)
-def joseph_scalar_update(x, P, h, innov, r, u):
-    """Fuse one scalar measurement ``z = h·x + v``, ``v ~ N(0, r)``, innovation ``z − h·x``.
+@njit(inline="always", **JIT)
+def _joseph_rank1(x, P, u, s, innov, n):
+    """The shared tail of the scalar updates, given ``u = P h`` and ``s = hᵀ P h + r``.
 
     Joseph form for a scalar measurement, O(n²) and allocation-free:
-    ``P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ = P − k uᵀ − u kᵀ + s k kᵀ`` with ``u = P h``,
-    ``s = hᵀ P h + r``, ``k = u / s``. Written out this way it stays symmetric to the last bit,
-    and it is the textbook Joseph form, so rounding in k cannot make P indefinite.
-    ``u`` is caller-provided scratch of length n. Returns False (and changes nothing) if s ≤ 0.
+    ``P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ = P − k uᵀ − u kᵀ + s k kᵀ`` with ``k = u / s``.
+    Written out this way, rounding in k enters P only to second order. Only the upper triangle
+    is computed and mirrored, each entry from terms that commute under the swap of its indices,
+    so P stays symmetric to the last bit.
     """
-    n = x.shape[0]
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += P[i, j] * h[j]
-        u[i] = acc
-    s = r
-    for i in range(n):
-        s += h[i] * u[i]
     if not (s > 0.0) or not math.isfinite(s):
         return False
     inv_s = 1.0 / s
     for i in range(n):
         x[i] += u[i] * inv_s * innov
-    for i in range(n):
-        ki = u[i] * inv_s
-        for j in range(i, n):
-            kj = u[j] * inv_s
-            v = P[i, j] - ki * u[j] - u[i] * kj + s * ki * kj
-            P[i, j] = v
-            P[j, i] = v
-    return True
-
-
-@njit(**JIT)
-def joseph_sparse_update(x, P, i, j, innov, r, u):
-    """:func:`joseph_scalar_update` for ``h = e_i`` (one state measured directly) or
-    ``h = e_i + e_j`` (the sum of two, ``j ≥ 0``), without the O(n²) product ``P h``."""
-    n = x.shape[0]
-    for k in range(n):
-        u[k] = P[k, i] + P[k, j] if j >= 0 else P[k, i]
-    s = u[i] + (u[j] if j >= 0 else 0.0) + r
-    if not (s > 0.0) or not math.isfinite(s):
-        return False
-    inv_s = 1.0 / s
-    for k in range(n):
-        x[k] += u[k] * inv_s * innov
     for a in range(n):
         ka = u[a] * inv_s
         for b in range(a, n):
             kb = u[b] * inv_s
-            v = P[a, b] - ka * u[b] - u[a] * kb + s * ka * kb
+            v = P[a, b] - (ka * u[b] + u[a] * kb) + s * (ka * kb)
             P[a, b] = v
             P[b, a] = v
     return True
 
 
+@njit(inline="always", **JIT)
+def _joseph_block(x, P, h, c0, m, innov, r, u, n):
+    """Scalar update with ``h`` zero outside ``c0 .. c0+m`` (``h`` holds those m entries)."""
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += P[i, c0 + j] * h[j]
+        u[i] = acc
+    s = r
+    for j in range(m):
+        s += h[j] * u[c0 + j]
+    return _joseph_rank1(x, P, u, s, innov, n)
+
+
+@njit(inline="always", **JIT)
+def _joseph_sparse(x, P, i, j, innov, r, u, n):
+    """Scalar update with ``h = e_i`` (one state measured directly) or ``h = e_i + e_j``."""
+    for k in range(n):
+        u[k] = P[k, i] + P[k, j] if j >= 0 else P[k, i]
+    s = u[i] + (u[j] if j >= 0 else 0.0) + r
+    return _joseph_rank1(x, P, u, s, innov, n)
+
+
 @njit(**JIT)
-def set_diag(P, values_start, values_stop, value):
-    for i in range(values_start, values_stop):
-        P[i, i] = value
+def joseph_scalar_update(x, P, h, innov, r, u):
+    """Fuse one scalar measurement ``z = h·x + v``, ``v ~ N(0, r)``, innovation ``z − h·x``, in
+    Joseph form (see :func:`_joseph_rank1`). ``u`` is scratch of length n. Returns False (and
+    changes nothing) if the innovation variance is not positive."""
+    return _joseph_block(x, P, h, 0, x.shape[0], innov, r, u, x.shape[0])
+
+
+@njit(**JIT)
+def joseph_sparse_update(x, P, i, j, innov, r, u):
+    """:func:`joseph_scalar_update` for ``h = e_i`` or ``h = e_i + e_j`` (``j ≥ 0``), without the
+    O(n²) product ``P h``."""
+    return _joseph_sparse(x, P, i, j, innov, r, u, x.shape[0])
+
+
+_SIZED = {}
+
+
+def sized_updates(n):
+    """``(sparse, block)``: the updates above for a state size fixed at compile time, so the
+    compiler unrolls the O(n²) loops. Same maths, same results."""
+    if n not in _SIZED:
+
+        @njit(**JIT)
+        def sparse(x, P, i, j, innov, r, u):
+            return _joseph_sparse(x, P, i, j, innov, r, u, n)
+
+        @njit(**JIT)
+        def block(x, P, h, c0, m, innov, r, u):
+            return _joseph_block(x, P, h, c0, m, innov, r, u, n)
+
+        _SIZED[n] = (sparse, block)
+    return _SIZED[n]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,11 +334,16 @@ def make_kernels(core_init, core_update):
                 return F_HELD | F_UNINITIALISED
             _rest_reset(state)
             _rest_add(state, gyr, acc, mag, mag_ok, dt)
-            if prm[P_BIAS_FROM_REST] != 0.0:
+            g2 = gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2]
+            if prm[P_BIAS_FROM_REST] != 0.0 and g2 <= prm[P_REST_GYR_MAX] ** 2:
                 state[PHASE] = 1.0
                 _rest_attitude(state)
                 return F_CALIBRATING | (0 if mag_ok else F_NO_MAG)
             _rest_finish(state, prm, False)
+            core_init(state, prm, state[INIT_Q : INIT_Q + 4], state[SUM_MAG : SUM_MAG + 3],
+                      state[N_MAG] > 0.0)
+            # the attitude comes from this very sample: no gyro step over the interval before it
+            return 0 if mag_ok else F_NO_MAG
         elif _at_rest(state, prm, gyr, acc) and state[T_REST] < prm[P_REST_MAX_S]:
             _rest_add(state, gyr, acc, mag, mag_ok, dt)
             _rest_attitude(state)
@@ -387,7 +409,10 @@ def _rest_add(state, gyr, acc, mag, mag_ok, dt):
 
 @njit(**JIT)
 def _at_rest(state, prm, gyr, acc):
-    """Still at rest: gyro and accel both within a tolerance of their means so far."""
+    """Still at rest: gyro and accel both within a tolerance of their means so far, and the
+    gyro below the largest plausible bias (a steady rotation is not a rest)."""
+    if gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2] > prm[P_REST_GYR_MAX] ** 2:
+        return False
     n = state[N_REST]
     dg = 0.0
     da = 0.0
