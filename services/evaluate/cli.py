@@ -1,4 +1,4 @@
-"""``triax evaluate``: score filters on recorded trials with ground truth."""
+"""``triax evaluate`` (offline, recorded trials) and ``triax evaluator`` (live, on the bus)."""
 
 from __future__ import annotations
 
@@ -61,6 +61,94 @@ def register(subparsers) -> None:
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+    _register_live(subparsers)
+
+
+LIVE_DESCRIPTION = """\
+Score every attitude variant on the bus (triax/<rig>/attitude/*) against the reference
+(triax/<rig>/reference), live. Estimates are joined with the reference by sequence number
+(estimate input_seq = reference seq; --join t_device: by device timestamp), never by arrival
+time; unmatched entries expire after --max-lag seconds of device time (estimates count as
+n_missing). Per variant: RMS of roll/pitch/yaw (Z-Y-X, NED, wrapped) and BROAD's total/heading/
+inclination errors (ENU), over the run and over the last --window seconds, published as
+EvaluationStats on triax/<rig>/eval/<variant> at --publish-hz; health once a second on
+triax/<rig>/health/evaluator. The metrics are the offline evaluator's (metrics.py).
+
+--align: the first --align-window seconds of each variant are not scored but used to estimate
+the constant reference-frame and mounting rotations (align.py, as offline --align); then those
+samples and all later ones are scored after alignment.
+"""
+
+
+def _register_live(subparsers) -> None:
+    from triax.bus import add_bus_arguments
+
+    p = subparsers.add_parser(
+        "evaluator",
+        help="live: score every attitude variant on the bus against the reference",
+        description=LIVE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--rig", default="rig1", help="rig id (default rig1, as triax ingest)")
+    p.add_argument("--window", type=float, default=10.0, metavar="S",
+                   help="sliding window length, s of device time (default 10)")
+    p.add_argument("--publish-hz", type=float, default=4.0,
+                   help="EvaluationStats per variant per second (default 4)")
+    p.add_argument("--align", action="store_true",
+                   help="estimate the constant reference-frame and mounting rotations over the "
+                   "first --align-window seconds and score after alignment")
+    p.add_argument("--align-window", type=float, default=10.0, metavar="S",
+                   help="initial alignment window, s of device time (default 10)")
+    p.add_argument("--max-lag", type=float, default=2.0, metavar="S",
+                   help="an estimate or reference waits at most this long (device time) for "
+                   "its partner (default 2)")
+    p.add_argument("--join", choices=("seq", "t_device"), default="seq",
+                   help="join key: the IMU seq (default) or the device timestamp")
+    p.add_argument("--wrap-rule", choices=("wrap", "zero"), default="wrap",
+                   help="Euler errors, as triax evaluate --wrap-rule")
+    p.add_argument("--variants", default=None, metavar="NAMES",
+                   help="only these variants (comma-separated; default: every one on the bus)")
+    p.add_argument("--log-level", default="info")
+    add_bus_arguments(p)
+    p.set_defaults(func=run_live)
+
+
+def run_live(args) -> int:
+    import logging
+    import signal
+
+    from triax.bus import BusSettings, open_bus
+
+    from .live import EvaluatorConfig, EvaluatorService
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
+            and args.max_lag > 0):
+        print("triax evaluator: error: --window, --publish-hz, --align-window and --max-lag "
+              "must be positive", file=sys.stderr)
+        return 2
+    variants = tuple(v for v in (args.variants or "").split(",") if v) or None
+    cfg = EvaluatorConfig(rig=args.rig, window_s=args.window, publish_hz=args.publish_hz,
+                          align=args.align, align_window_s=args.align_window,
+                          max_lag_s=args.max_lag, join=args.join, wrap_rule=args.wrap_rule,
+                          variants=variants)
+    bus = open_bus(BusSettings.from_args(args))
+    try:
+        service = EvaluatorService(cfg, bus)
+
+        def on_signal(signum, frame):
+            service.stop()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        print(f"triax evaluator: triax/{args.rig}/attitude/* vs triax/{args.rig}/reference → "
+              f"triax/{args.rig}/eval/<variant>", file=sys.stderr, flush=True)
+        service.run()
+    finally:
+        bus.close()
+    return 0
 
 
 def _error(msg: str) -> int:

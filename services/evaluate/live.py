@@ -1,0 +1,473 @@
+"""The live evaluator: every attitude variant on the bus scored against the reference.
+
+:class:`EvaluatorCore` is pure (messages in, :class:`EvaluationStats` out; no bus).
+:class:`EvaluatorService` is the loop around it: Zenoh callbacks put messages into an unbounded
+FIFO, the service thread feeds them to the core in arrival order, publishes each variant's
+statistics at ``publish_hz`` on ``triax/<rig>/eval/<variant>`` and :class:`ServiceHealth` on
+``triax/<rig>/health/evaluator`` about once a second.
+
+**Join.** An estimate is paired with the reference sample of the same join key — never by
+arrival time:
+
+- ``join="seq"`` (default): the estimate's ``input_seq`` with the reference's ``seq``. The
+  ingest service gives a ReferenceAttitude the ``seq`` and ``t_device_ns`` of the encoder sample
+  it comes from, and the rig (and the simulator) sends one encoder frame per IMU frame with the
+  same SEQ and device time, so the IMU and reference streams match 1:1 on ``seq``. A pair whose
+  device times differ is still scored but counted in ``join_time_mismatch`` (health).
+- ``join="t_device"``: the estimate's ``input_t_device_ns`` with the reference's
+  ``t_device_ns`` (exact, both from the board's clock) — for sources whose IMU and reference
+  sequence numbers are not 1:1.
+
+Either side may arrive first; the other waits in a table. **Expiry** (bounded memory): the
+evaluator's clock is the newest device time seen on any stream; a waiting estimate older than
+``max_lag_s`` behind it is dropped and counted in its variant's ``n_missing``, a reference older
+than that is dropped (counted in ``refs_unused`` if no variant used it).
+
+**Scoring** — the offline evaluator's metrics, unchanged: both quaternions (body→NED on the bus)
+are taken to ENU with :func:`triax.conventions.ned_to_enu` (what ``frame="ENU"`` filters give
+offline) and scored with :func:`.metrics.sample_errors` into :class:`.metrics.RunningRmse`: BROAD's
+total / heading / inclination and the wrapped Z-Y-X roll / pitch / yaw errors. Every matched
+pair whose quaternions are finite is scored (the live stream has no "movement" mask). The run
+statistics cover every scored pair; the window covers the scored pairs whose reference device
+time lies in ``(t_newest − window_s, t_newest]``, ``t_newest`` the newest scored device time of
+that variant.
+
+**Alignment** (``align=True``): per variant, the first ``align_window_s`` seconds (device time)
+of matched pairs are collected *without scoring*; when the window is complete, the constant
+rotations are estimated with :func:`.align.align` (the routine of the offline ``--align``, in
+ENU as offline), then applied to the collected pairs — which are scored then — and to every later
+pair. Until then the variant publishes no statistics (its run would be empty). The reported
+``q_align_earth_wxyz`` is ``q_E`` expressed in NED (the bus's earth frame), ``q_align_body_wxyz``
+is ``q_S`` (body side; frame-independent): ``q_ref ≈ q_E ⊗ q_est ⊗ q_S``.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from triax.schemas import (
+    AngleRms,
+    AttitudeEstimate,
+    EvaluationStats,
+    ReferenceAttitude,
+    ServiceHealth,
+    keys,
+)
+
+from triax.conventions import Q_ENU_FROM_NED, quat_canonical, quat_multiply
+
+from .align import Alignment
+from .align import align as estimate_alignment
+from .metrics import ERROR_KEYS, RunningRmse, WrapRule, finite_quat, sample_errors
+
+log = logging.getLogger("triax.evaluator")
+SERVICE = "evaluator"
+JOINS = ("seq", "t_device")
+
+
+def _enu(q_ned: np.ndarray) -> np.ndarray:
+    return quat_multiply(Q_ENU_FROM_NED, q_ned)
+
+
+def earth_rotation_enu_to_ned(q_e_enu: np.ndarray) -> np.ndarray:
+    """An earth-side rotation estimated in ENU, expressed in NED: ``Q⁻¹ ⊗ q_E ⊗ Q``."""
+    return quat_canonical(quat_multiply(quat_multiply(Q_ENU_FROM_NED, q_e_enu), Q_ENU_FROM_NED))
+
+
+def angle_rms(result: dict) -> AngleRms:
+    """A :meth:`RunningRmse.result` dict → :class:`AngleRms`."""
+    return AngleRms(roll_deg=result["roll_rmse_deg"], pitch_deg=result["pitch_rmse_deg"],
+                    yaw_deg=result["yaw_rmse_deg"], total_deg=result["total_rmse_deg"],
+                    heading_deg=result["heading_rmse_deg"],
+                    inclination_deg=result["inclination_rmse_deg"])
+
+
+@dataclass(frozen=True)
+class EvaluatorConfig:
+    rig: str = "rig1"
+    window_s: float = 10.0
+    publish_hz: float = 4.0
+    align: bool = False
+    align_window_s: float = 10.0
+    max_lag_s: float = 2.0
+    join: str = "seq"
+    wrap_rule: WrapRule = "wrap"
+    variants: tuple[str, ...] | None = None  #: None: every variant on the bus
+    health_period_s: float = 1.0
+    max_pending: int = 1_000_000  #: hard cap per table, whatever the clocks say
+
+
+@dataclass
+class _Variant:
+    name: str
+    run: RunningRmse = field(default_factory=RunningRmse)
+    pending: dict = field(default_factory=dict)  # key -> (t_device_ns, q_est_enu)
+    matched: list = field(default_factory=list)  # (t_ns, q_est_enu, q_ref_enu) awaiting scoring
+    window: deque = field(default_factory=deque)  # chunks (t_ns (n,), sq errors (n, 6))
+    t_newest: int | None = None
+    n_missing: int = 0
+    n_matched: int = 0
+    received: int = 0
+    params_hash: str = ""
+    alignment: Alignment | None = None
+    align_buf: list = field(default_factory=list)
+    align_t0: int | None = None
+    align_t1: int | None = None
+    stats_seq: int = 0
+
+
+class EvaluatorCore:
+    """Joins estimates with the reference and keeps per-variant RMS (run and window)."""
+
+    def __init__(self, config: EvaluatorConfig | None = None) -> None:
+        self.cfg = config or EvaluatorConfig()
+        if self.cfg.join not in JOINS:
+            raise ValueError(f"join must be one of {JOINS}, got {self.cfg.join!r}")
+        if not self.cfg.window_s > 0:
+            raise ValueError("window_s must be positive")
+        self.variants: dict[str, _Variant] = {}
+        self.refs: dict[int, list] = {}  # key -> [t_device_ns, q_ref_enu, uses]
+        self.now_ns: int | None = None  # newest device time seen on any stream
+        self._last_expiry: int | None = None
+        self.counters = {"references": 0, "estimates": 0, "matched": 0, "refs_unused": 0,
+                         "refs_expired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
+                         "duplicate_references": 0, "ignored_variants": 0,
+                         "nonfinite_pairs": 0, "alignments": 0}
+
+    # ---- input ------------------------------------------------------------------------------
+    def _variant(self, name: str) -> _Variant:
+        v = self.variants.get(name)
+        if v is None:
+            v = self.variants[name] = _Variant(name)
+        return v
+
+    def _tick(self, t_ns: int) -> None:
+        if self.now_ns is None or t_ns > self.now_ns:
+            self.now_ns = t_ns
+        lag = int(self.cfg.max_lag_s * 1e9)
+        if self._last_expiry is None:
+            self._last_expiry = self.now_ns
+        elif self.now_ns - self._last_expiry >= lag // 4:
+            self.expire()
+
+    def add_reference(self, msg: ReferenceAttitude) -> None:
+        self.counters["references"] += 1
+        key = msg.seq if self.cfg.join == "seq" else msg.t_device_ns
+        if key in self.refs:
+            self.counters["duplicate_references"] += 1
+        q_ref = _enu(np.asarray(msg.quat_wxyz, dtype=float))
+        entry = [msg.t_device_ns, q_ref, 0]
+        self.refs[key] = entry
+        for v in self.variants.values():
+            est = v.pending.pop(key, None)
+            if est is not None:
+                self._match(v, est[0], est[1], entry)
+        self._tick(msg.t_device_ns)
+        if len(self.refs) > self.cfg.max_pending:
+            self._drop_oldest_refs()
+
+    def add_estimate(self, msg: AttitudeEstimate) -> None:
+        self.counters["estimates"] += 1
+        if self.cfg.variants is not None and msg.variant not in self.cfg.variants:
+            self.counters["ignored_variants"] += 1
+            return
+        v = self._variant(msg.variant)
+        v.received += 1
+        v.params_hash = msg.params_hash
+        key = msg.input_seq if self.cfg.join == "seq" else msg.input_t_device_ns
+        q_est = _enu(np.asarray(msg.quat_wxyz, dtype=float))
+        entry = self.refs.get(key)
+        if entry is not None:
+            self._match(v, msg.input_t_device_ns, q_est, entry)
+        else:
+            v.pending[key] = (msg.input_t_device_ns, q_est)
+            if len(v.pending) > self.cfg.max_pending:
+                oldest = min(v.pending, key=lambda k: v.pending[k][0])
+                del v.pending[oldest]
+                v.n_missing += 1
+                self.counters["estimates_expired"] += 1
+        self._tick(msg.input_t_device_ns)
+
+    def _drop_oldest_refs(self) -> None:
+        items = sorted(self.refs.items(), key=lambda kv: kv[1][0])
+        for k, entry in items[: len(items) - self.cfg.max_pending]:
+            del self.refs[k]
+            self.counters["refs_expired"] += 1
+            if entry[2] == 0:
+                self.counters["refs_unused"] += 1
+
+    def _match(self, v: _Variant, t_est_ns: int, q_est_enu: np.ndarray, ref: list) -> None:
+        t_ref, q_ref, _ = ref
+        ref[2] += 1
+        if t_est_ns != t_ref:
+            self.counters["join_time_mismatch"] += 1
+        if not (finite_quat(q_est_enu) and finite_quat(q_ref)):
+            self.counters["nonfinite_pairs"] += 1
+            return
+        self.counters["matched"] += 1
+        v.n_matched += 1
+        if self.cfg.align and v.alignment is None:
+            v.align_buf.append((t_ref, q_est_enu, q_ref))
+            v.align_t0 = t_ref if v.align_t0 is None else min(v.align_t0, t_ref)
+            v.align_t1 = t_ref if v.align_t1 is None else max(v.align_t1, t_ref)
+            if v.align_t1 - v.align_t0 >= self.cfg.align_window_s * 1e9 and len(v.align_buf) >= 3:
+                self._finish_alignment(v)
+            return
+        v.matched.append((t_ref, q_est_enu, q_ref))
+        if len(v.matched) >= 512:
+            self._score(v)
+
+    def _finish_alignment(self, v: _Variant) -> None:
+        q_est = np.array([e for _, e, _ in v.align_buf])
+        q_ref = np.array([r for _, _, r in v.align_buf])
+        v.alignment = estimate_alignment(q_est, q_ref)
+        self.counters["alignments"] += 1
+        log.info("%s: aligned on %d samples: %s", v.name, len(v.align_buf),
+                 v.alignment.as_dict())
+        v.matched.extend(v.align_buf)
+        v.align_buf = []
+        self._score(v)
+
+    # ---- scoring ----------------------------------------------------------------------------
+    def _score(self, v: _Variant) -> None:
+        if not v.matched:
+            return
+        t = np.array([m[0] for m in v.matched], dtype=np.int64)
+        q_est = np.array([m[1] for m in v.matched])
+        q_ref = np.array([m[2] for m in v.matched])
+        v.matched = []
+        if v.alignment is not None:
+            q_est = v.alignment.apply(q_est)
+        errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
+        v.run.update(errs)
+        sq = np.stack([np.asarray(errs[k], dtype=float) ** 2 for k in ERROR_KEYS], axis=1)
+        v.window.append((t, sq))
+        t_max = int(t.max())
+        v.t_newest = t_max if v.t_newest is None else max(v.t_newest, t_max)
+        cut = v.t_newest - int(self.cfg.window_s * 1e9)
+        while v.window and v.window[0][0].max() <= cut:
+            v.window.popleft()
+
+    def flush(self) -> None:
+        """Score every matched pair not yet scored (stats call this)."""
+        for v in self.variants.values():
+            self._score(v)
+
+    def expire(self) -> None:
+        """Drop waiting entries older than ``max_lag_s`` behind the newest device time."""
+        if self.now_ns is None:
+            return
+        self._last_expiry = self.now_ns
+        cut = self.now_ns - int(self.cfg.max_lag_s * 1e9)
+        old = [k for k, e in self.refs.items() if e[0] < cut]
+        for k in old:
+            entry = self.refs.pop(k)
+            self.counters["refs_expired"] += 1
+            if entry[2] == 0:
+                self.counters["refs_unused"] += 1
+        for v in self.variants.values():
+            old = [k for k, e in v.pending.items() if e[0] < cut]
+            for k in old:
+                del v.pending[k]
+            v.n_missing += len(old)
+            self.counters["estimates_expired"] += len(old)
+
+    # ---- output -----------------------------------------------------------------------------
+    def window_result(self, v: _Variant) -> dict:
+        acc = RunningRmse()
+        if v.t_newest is None or not v.window:
+            return acc.result()
+        cut = v.t_newest - int(self.cfg.window_s * 1e9)
+        t = np.concatenate([c[0] for c in v.window])
+        sq = np.concatenate([c[1] for c in v.window])
+        keep = t > cut
+        sums = sq[keep].sum(axis=0)
+        acc.sumsq = {k: float(sums[i]) for i, k in enumerate(ERROR_KEYS)}
+        acc.samples = int(keep.sum())
+        return acc.result()
+
+    def stats(self, variant: str, t_host_ns: int | None = None) -> EvaluationStats | None:
+        """The variant's statistics now, or None while nothing of it has been scored."""
+        v = self.variants.get(variant)
+        if v is None:
+            return None
+        self._score(v)
+        run = v.run.result()
+        if run["samples"] == 0:
+            return None
+        win = self.window_result(v)
+        q_e = q_s = None
+        if v.alignment is not None:
+            q_e = tuple(float(x) for x in earth_rotation_enu_to_ned(v.alignment.q_E))
+            q_s = tuple(float(x) for x in v.alignment.q_S)
+        msg = EvaluationStats(
+            rig=self.cfg.rig, seq=v.stats_seq, t_device_ns=int(v.t_newest),
+            t_host_ns=time.time_ns() if t_host_ns is None else t_host_ns, variant=variant,
+            run=angle_rms(run), window=angle_rms(win) if win["samples"] else None,
+            window_s=self.cfg.window_s, n_run=run["samples"], n_window=win["samples"],
+            n_missing=v.n_missing, q_align_earth_wxyz=q_e, q_align_body_wxyz=q_s)
+        v.stats_seq += 1
+        return msg
+
+    def all_stats(self) -> list[EvaluationStats]:
+        out = []
+        for name in list(self.variants):
+            s = self.stats(name)
+            if s is not None:
+                out.append(s)
+        return out
+
+    def pending_counts(self) -> dict[str, int]:
+        return {"pending_references": len(self.refs),
+                "pending_estimates": sum(len(v.pending) for v in self.variants.values()),
+                "aligning_samples": sum(len(v.align_buf) for v in self.variants.values())}
+
+
+class EvaluatorService:
+    """The loop. ``bus`` is a :class:`triax.bus.Bus`."""
+
+    def __init__(self, config: EvaluatorConfig, bus) -> None:
+        if not config.publish_hz > 0:
+            raise ValueError("publish_hz must be positive")
+        self.cfg = config
+        self.bus = bus
+        self.core = EvaluatorCore(config)
+        self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, SERVICE),
+                                        data=False)
+        self.stats_pubs: dict[str, object] = {}
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
+        self.subs: list = []
+        self.stop_event = threading.Event()
+        self.state = "starting"
+        self.last_error: str | None = None
+        self.received = {"reference": 0, "attitude": 0}
+        self.published = 0
+        self.process_errors = 0
+        self._health_seq = 0
+        self._t_start = time.monotonic()
+        self._last_health = self._t_start
+        self._last_received = dict(self.received)
+        self._last_published = 0
+        self._last_stats = self._t_start
+
+    def _on_reference(self, msg: ReferenceAttitude) -> None:
+        self.queue.put(msg)
+        self.received["reference"] += 1
+
+    def _on_estimate(self, msg: AttitudeEstimate) -> None:
+        self.queue.put(msg)
+        self.received["attitude"] += 1
+
+    def _set_error(self, text: str) -> None:
+        if text != self.last_error:
+            log.warning("%s", text)
+        self.last_error = text
+
+    def health(self) -> ServiceHealth:
+        now = time.monotonic()
+        dt = now - self._last_health
+        rates = {k: (self.received[k] - self._last_received[k]) / dt if dt > 0 else 0.0
+                 for k in self.received}
+        rates["eval"] = (self.published - self._last_published) / dt if dt > 0 else 0.0
+        counters = {**self.core.counters, **self.core.pending_counts(),
+                    "queued": self.queue.qsize(), "dropped": 0,
+                    "received_reference": self.received["reference"],
+                    "received_attitude": self.received["attitude"],
+                    "published_eval": self.published, "process_errors": self.process_errors,
+                    "invalid_payloads": sum(s.invalid for s in self.subs),
+                    "handler_errors": sum(s.handler_errors for s in self.subs),
+                    "variants": len(self.core.variants)}
+        for name, v in self.core.variants.items():
+            counters[f"n_missing_{name}"] = v.n_missing
+        state = self.state
+        if state == "running" and rates["reference"] == 0 and rates["attitude"] == 0:
+            state = "waiting"
+        msg = ServiceHealth(
+            rig=self.cfg.rig, seq=self._health_seq, t_device_ns=time.monotonic_ns(),
+            t_host_ns=time.time_ns(), service=SERVICE, state=state, rates_hz=rates,
+            counters=counters, last_error=self.last_error, uptime_s=now - self._t_start)
+        self._health_seq += 1
+        self._last_health = now
+        self._last_received = dict(self.received)
+        self._last_published = self.published
+        return msg
+
+    def _maybe_health(self, force: bool = False) -> None:
+        if not force and time.monotonic() - self._last_health < self.cfg.health_period_s:
+            return
+        try:
+            self.health_pub.put(self.health())
+        except Exception as exc:  # noqa: BLE001 — health must never stop the evaluator
+            self._set_error(f"health publish failed: {exc}")
+
+    def publish_stats(self) -> None:
+        self._last_stats = time.monotonic()
+        for s in self.core.all_stats():
+            pub = self.stats_pubs.get(s.variant)
+            if pub is None:
+                pub = self.stats_pubs[s.variant] = self.bus.publisher(
+                    EvaluationStats, keys.evaluation(self.cfg.rig, s.variant))
+            try:
+                pub.put(s)
+                self.published += 1
+            except Exception as exc:  # noqa: BLE001
+                self._set_error(f"publish {s.variant} failed: {exc!r}")
+
+    def handle(self, msg) -> None:
+        try:
+            if isinstance(msg, ReferenceAttitude):
+                self.core.add_reference(msg)
+            else:
+                self.core.add_estimate(msg)
+        except Exception as exc:  # noqa: BLE001 — one message never stops the evaluator
+            self.process_errors += 1
+            self._set_error(f"{type(msg).__name__} seq {msg.seq}: {exc!r}")
+
+    def _periodic(self) -> None:
+        if time.monotonic() - self._last_stats >= 1.0 / self.cfg.publish_hz:
+            self.core.expire()
+            self.publish_stats()
+        self._maybe_health()
+
+    def run(self) -> None:
+        rig = self.cfg.rig
+        self.subs = [
+            self.bus.subscribe(ReferenceAttitude, keys.reference(rig), self._on_reference),
+            self.bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), self._on_estimate),
+        ]
+        self.state = "running"
+        self._maybe_health(force=True)
+        try:
+            while not self.stop_event.is_set():
+                deadline = time.monotonic() + 0.05
+                while time.monotonic() < deadline:  # drain in bursts, then the periodic work
+                    try:
+                        msg = self.queue.get(timeout=max(0.0, deadline - time.monotonic()))
+                    except queue.Empty:
+                        break
+                    self.handle(msg)
+                self._periodic()
+        finally:
+            for s in self.subs:
+                s.close()
+            while True:
+                try:
+                    self.handle(self.queue.get_nowait())
+                except queue.Empty:
+                    break
+            self.publish_stats()
+            self.state = "stopped"
+            self._maybe_health(force=True)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+
+__all__ = ["JOINS", "SERVICE", "EvaluatorConfig", "EvaluatorCore", "EvaluatorService",
+           "angle_rms", "earth_rotation_enu_to_ned"]

@@ -1,0 +1,225 @@
+"""The live evaluator's core: join by sequence number in any arrival order, run and window RMS
+equal to the offline metrics, expiry, and live alignment."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+from triax.schemas import AttitudeEstimate, EvaluationStats, ReferenceAttitude
+from triax.services.evaluate.align import align
+from triax.services.evaluate.live import EvaluatorConfig, EvaluatorCore
+from triax.services.evaluate.metrics import evaluate_quats
+
+from triax.conventions import (
+    euler_to_quat,
+    ned_to_enu,
+    quat_angle,
+    quat_canonical,
+    quat_conj,
+    quat_from_axis_angle,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_to_euler,
+)
+
+RIG = "livetest"
+RATE = 100.0
+DT_NS = 10_000_000
+
+
+def trajectory(n: int, seed: int = 0) -> np.ndarray:
+    """Body→NED reference: roll/pitch swings, yaw through ±180° (the wrap matters)."""
+    t = np.arange(n) / RATE
+    e = np.stack([np.deg2rad(35) * np.sin(0.4 * t), np.deg2rad(25) * np.sin(0.27 * t + 1),
+                  np.deg2rad(170) + np.deg2rad(60) * np.sin(0.15 * t)], axis=1)
+    return quat_canonical(euler_to_quat(e))
+
+
+def noisy(q: np.ndarray, deg: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    walk = np.cumsum(rng.normal(size=(len(q), 3)), axis=0)
+    walk = walk / np.abs(walk).max() * np.deg2rad(deg) + rng.normal(size=(len(q), 3)) * 0.003
+    return quat_multiply(q, quat_from_rotvec(walk))
+
+
+def ref_msg(k: int, q) -> ReferenceAttitude:
+    return ReferenceAttitude(rig=RIG, seq=k, t_device_ns=k * DT_NS, t_host_ns=0,
+                             quat_wxyz=tuple(q), euler_rad=tuple(quat_to_euler(q)))
+
+
+def est_msg(variant: str, k: int, q) -> AttitudeEstimate:
+    return AttitudeEstimate(rig=RIG, seq=k, t_device_ns=k * DT_NS, t_host_ns=0, variant=variant,
+                            quat_wxyz=tuple(q), euler_rad=tuple(quat_to_euler(q)), input_seq=k,
+                            input_t_device_ns=k * DT_NS, input_t_host_ns=0)
+
+
+def feed(core: EvaluatorCore, msgs) -> None:
+    for m in msgs:
+        if isinstance(m, ReferenceAttitude):
+            core.add_reference(m)
+        else:
+            core.add_estimate(m)
+
+
+def offline(q_est_ned, q_ref_ned) -> dict:
+    return evaluate_quats(ned_to_enu(q_est_ned), ned_to_enu(q_ref_ned))
+
+
+def assert_rms_equal(rms, metrics: dict, tol=1e-9):
+    pairs = {"roll_deg": "roll_rmse_deg", "pitch_deg": "pitch_rmse_deg", "yaw_deg": "yaw_rmse_deg",
+             "total_deg": "total_rmse_deg", "heading_deg": "heading_rmse_deg",
+             "inclination_deg": "inclination_rmse_deg"}
+    for a, b in pairs.items():
+        assert getattr(rms, a) == pytest.approx(metrics[b], abs=tol, rel=tol), a
+
+
+def shuffled_messages(q_ref, variants: dict, seed: int, local: int | None = None):
+    msgs = [ref_msg(k, q) for k, q in enumerate(q_ref)]
+    for name, q_est in variants.items():
+        msgs += [est_msg(name, k, q) for k, q in enumerate(q_est)]
+    rng = random.Random(seed)
+    if local is None:
+        rng.shuffle(msgs)
+    else:  # arrival order = device time + a random delay of up to `local` samples
+        msgs.sort(key=lambda m: m.t_device_ns + rng.random() * local * DT_NS)
+    return msgs
+
+
+def test_shuffled_arrival_gives_the_offline_run_rms():
+    n = 3000
+    q_ref = trajectory(n)
+    est = {"a": noisy(q_ref, 4.0, 1), "b": noisy(q_ref, 9.0, 2)}
+    core = EvaluatorCore(EvaluatorConfig(rig=RIG, window_s=5.0, max_lag_s=1e6))
+    feed(core, shuffled_messages(q_ref, est, seed=5))
+    for name, q_est in est.items():
+        s = core.stats(name)
+        assert isinstance(s, EvaluationStats) and s.variant == name
+        want = offline(q_est, q_ref)
+        assert s.n_run == n == want["samples"] and s.n_missing == 0
+        assert_rms_equal(s.run, want)
+        # the window: the last 5 s of device time (t > t_newest − 5 s)
+        t = np.arange(n) * DT_NS
+        keep = t > t[-1] - 5_000_000_000
+        assert s.n_window == keep.sum() == 500
+        assert_rms_equal(s.window, offline(q_est[keep], q_ref[keep]))
+        assert s.t_device_ns == t[-1] and s.window_s == 5.0
+        assert s.q_align_body_wxyz is None and s.q_align_earth_wxyz is None
+        # the message survives the bus encoding
+        assert EvaluationStats.from_json(s.to_json()) == s
+    # the two variants are told apart, and the wrap at ±180° yaw did not inflate the yaw RMS
+    sa, sb = core.stats("a"), core.stats("b")
+    assert sa.run.total_deg < sb.run.total_deg
+    assert sa.run.yaw_deg < 10.0
+    assert core.counters["join_time_mismatch"] == 0
+
+
+def test_sliding_window_while_streaming():
+    n = 2000
+    q_ref = trajectory(n)
+    # the estimate gets much worse after sample 1200: the window sees it, the run dilutes it
+    q_est = noisy(q_ref, 1.0, 3)
+    q_est[1200:] = quat_multiply(q_est[1200:], quat_from_axis_angle([1.0, 0, 0], np.deg2rad(8)))
+    core = EvaluatorCore(EvaluatorConfig(rig=RIG, window_s=3.0))
+    msgs = shuffled_messages(q_ref, {"v": q_est}, seed=9, local=30)
+    checked = 0
+    for i, m in enumerate(msgs):
+        feed(core, [m])
+        if i % 700 == 699:
+            s = core.stats("v")
+            t_new = s.t_device_ns
+            seen = {(m2.input_seq if isinstance(m2, AttitudeEstimate) else None)
+                    for m2 in msgs[: i + 1]} - {None}
+            refs = {m2.seq for m2 in msgs[: i + 1] if isinstance(m2, ReferenceAttitude)}
+            matched = np.array(sorted(seen & refs))
+            assert s.n_run == len(matched)
+            assert_rms_equal(s.run, offline(q_est[matched], q_ref[matched]))
+            w = matched[matched * DT_NS > t_new - 3_000_000_000]
+            assert s.n_window == len(w)
+            assert_rms_equal(s.window, offline(q_est[w], q_ref[w]))
+            checked += 1
+    assert checked >= 3
+    s = core.stats("v")
+    assert s.window.roll_deg > 7.0 > s.run.roll_deg
+
+
+def test_unmatched_entries_expire_and_count_as_missing():
+    n = 1500
+    q_ref = trajectory(n)
+    q_est = noisy(q_ref, 2.0, 4)
+    lost_refs = set(range(300, 340))
+    lost_est = set(range(800, 810))
+    msgs = [m for m in shuffled_messages(q_ref, {"v": q_est}, seed=2, local=20)
+            if not (isinstance(m, ReferenceAttitude) and m.seq in lost_refs)
+            and not (isinstance(m, AttitudeEstimate) and m.input_seq in lost_est)]
+    core = EvaluatorCore(EvaluatorConfig(rig=RIG, max_lag_s=1.0))
+    peak = 0
+    for m in msgs:
+        feed(core, [m])
+        pc = core.pending_counts()
+        peak = max(peak, pc["pending_references"] + pc["pending_estimates"])
+    core.expire()
+    s = core.stats("v")
+    assert s.n_missing == len(lost_refs)
+    assert s.n_run == n - len(lost_refs) - len(lost_est)
+    keep = np.array(sorted(set(range(n)) - lost_refs - lost_est))
+    assert_rms_equal(s.run, offline(q_est[keep], q_ref[keep]))
+    assert core.counters["refs_unused"] >= 1  # the references of the lost estimates
+    # bounded memory: about max_lag (1 s = 100 samples) plus the expiry stride
+    assert peak < 200
+
+
+def test_join_by_device_time():
+    n = 600
+    q_ref = trajectory(n)
+    q_est = noisy(q_ref, 3.0, 6)
+    # reference seqs offset (a different counter), same device clock
+    refs = [ref_msg(k, q).model_copy(update={"seq": k + 1000}) for k, q in enumerate(q_ref)]
+    ests = [est_msg("v", k, q) for k, q in enumerate(q_est)]
+    by_seq = EvaluatorCore(EvaluatorConfig(rig=RIG, join="seq"))
+    feed(by_seq, refs + ests)
+    assert by_seq.stats("v") is None  # nothing matches on seq
+    by_t = EvaluatorCore(EvaluatorConfig(rig=RIG, join="t_device", max_lag_s=1e6))
+    feed(by_t, ests + refs)
+    s = by_t.stats("v")
+    assert s.n_run == n
+    assert_rms_equal(s.run, offline(q_est, q_ref))
+
+
+def test_alignment_recovers_a_known_mounting_rotation():
+    n = 4000
+    q_ref = trajectory(n)
+    q_s = quat_from_axis_angle([0.3, -1.0, 0.5], np.deg2rad(12.0))  # mounting
+    q_e = quat_from_axis_angle([0.0, 0.0, 1.0], np.deg2rad(20.0))  # reference frame (NED)
+    # q_ref = q_E ⊗ q_est ⊗ q_S
+    q_true_est = quat_multiply(quat_multiply(quat_conj(q_e), q_ref), quat_conj(q_s))
+    q_est = noisy(q_true_est, 0.3, 7)
+    core = EvaluatorCore(EvaluatorConfig(rig=RIG, align=True, align_window_s=10.0,
+                                         window_s=5.0))
+    msgs = shuffled_messages(q_ref, {"v": q_est}, seed=1, local=10)
+    first_stats_at = None
+    for i, m in enumerate(msgs):
+        feed(core, [m])
+        if first_stats_at is None and i % 50 == 0 and core.stats("v") is not None:
+            first_stats_at = i
+    # nothing is scored before the 10 s window (≈ 2000 messages) is complete
+    assert first_stats_at is not None and first_stats_at > 1900
+    s = core.stats("v")
+    assert s.n_run == n
+    got_s = np.array(s.q_align_body_wxyz)
+    got_e = np.array(s.q_align_earth_wxyz)
+    assert np.degrees(quat_angle(quat_multiply(quat_conj(got_s), q_s))) < 0.3
+    assert np.degrees(quat_angle(quat_multiply(quat_conj(got_e), q_e))) < 0.3
+    assert s.run.total_deg < 1.0  # unaligned it would be ~25°
+    # exactly the offline routine: align() (in ENU) on the window's pairs, applied to all
+    win = np.arange(n)[np.arange(n) * DT_NS - 0 <= 10_000_000_000]
+    matched_first = sorted(win)  # the window closes at the first pair 10 s after the first one
+    a = align(ned_to_enu(q_est[matched_first]), ned_to_enu(q_ref[matched_first]))
+    want = evaluate_quats(a.apply(ned_to_enu(q_est)), ned_to_enu(q_ref))
+    # the live window closed on the first pair with t ≥ 10 s in arrival order, which may hold a
+    # few more pairs than the ideal set: the alignment agrees to well below the noise
+    assert abs(s.run.total_deg - want["total_rmse_deg"]) < 0.01
+    unaligned = EvaluatorCore(EvaluatorConfig(rig=RIG))
+    feed(unaligned, msgs)
+    assert unaligned.stats("v").run.total_deg > 15.0
