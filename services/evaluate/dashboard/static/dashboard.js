@@ -7,6 +7,8 @@
   const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
     "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"];
   const PREFERRED = ["ekf_dcm_ext", "ekf_dcm", "ekf_quaternion", "madgwick", "gauss_newton"];
+  // counters that count something going wrong (shown when nonzero; all counters in the tooltip)
+  const PROBLEM = /err|fail|invalid|drop|lost|gap|missing|expired|crc|bad|nonfinite|truncat|reconnect|mismatch|skipped|backwards|reset|stale|alarm/i;
   const RMS_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg", "heading_deg",
     "inclination_deg"];
 
@@ -356,7 +358,7 @@
       rows.push(`<tr data-variant="${v}"${v === S.selected ? ' class="selected"' : ""}>${cells.join("")}</tr>`);
     }
     tb.innerHTML = rows.join("");
-    for (const tr of tb.rows) tr.onclick = () => select(tr.dataset.variant);
+    for (const tr of tb.rows) tr.onclick = () => { S.userSelected = true; select(tr.dataset.variant); };
     $("run-n").textContent = nRun ? `(n = ${nRun})` : "";
     $("win-s").textContent = winS ? `(last ${winS} s)` : "";
     $("rms").dataset.updates = String(S.rmsUpdates);
@@ -375,10 +377,13 @@
       const state = age > S.config.health_silent_s ? `silent (${h.state})` : h.state;
       const cls = age > S.config.health_silent_s ? "silent" : h.state;
       const rates = Object.entries(h.rates_hz || {}).map(([k, v]) => `${k} ${fmt(v, 1)}`).join(", ");
-      const counters = Object.entries(h.counters || {}).map(([k, v]) => `${k} ${v}`).join(", ");
+      const all = Object.entries(h.counters || {});
+      const problems = all.filter(([k, v]) => v && PROBLEM.test(k)).map(([k, v]) => `${k} ${v}`).join(", ");
+      const counters = all.map(([k, v]) => `${k} ${v}`).join(", ");
       const esc = (t) => String(t).replace(/[&<>]/g, (ch) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;" }[ch]));
       return `<tr data-service="${esc(n)}"><td>${esc(n)}</td><td class="state ${esc(cls)}">${esc(state)}</td>` +
-        `<td class="small">${esc(rates) || "–"}</td><td class="small">${esc(counters) || "–"}</td>` +
+        `<td class="small">${esc(rates) || "–"}</td>` +
+        `<td class="small${problems ? " problem" : ""}" title="${esc(counters)}">${esc(problems) || "none"}</td>` +
         `<td class="small">${h.last_error ? esc(h.last_error) : "–"}</td>` +
         `<td class="nowrap">${fmt(h.uptime_s, 0)} s</td><td class="nowrap" data-k="seen">${ago(age)}</td></tr>`;
     }).join("");
@@ -411,8 +416,8 @@
     const sel = $("variant");
     sel.disabled = false;
     sel.innerHTML = S.variants.map((x) => `<option value="${x}">${x}</option>`).join("");
-    if (!S.selected) {
-      S.selected = PREFERRED.find((p) => S.variants.includes(p)) || v;
+    if (!S.userSelected) { // until someone picks one: the thesis's best variant if present
+      S.selected = PREFERRED.find((p) => S.variants.includes(p)) || S.variants[0];
     }
     sel.value = S.selected;
     buildLegend();
@@ -423,7 +428,7 @@
     S.selected = v; $("variant").value = v;
     renderRms(); renderReadout();
   }
-  $("variant").addEventListener("change", (e) => select(e.target.value));
+  $("variant").addEventListener("change", (e) => { S.userSelected = true; select(e.target.value); });
 
   function trim(arr) {
     if (S.tNow === null) return;
