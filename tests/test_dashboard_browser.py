@@ -295,3 +295,68 @@ def test_static_files_need_no_internet():
     for p in _static_dir().iterdir():
         text = p.read_text()
         assert "http://" not in text and "https://" not in text, p.name
+
+
+# ---- the real pipeline: sim → ingest → estimate → evaluator → dashboard -------------------
+def _verbs_available(*verbs: str) -> bool:
+    from triax.cli import build_parser
+    sub = next(a for a in build_parser()._actions if getattr(a, "choices", None))
+    return all(v in sub.choices for v in verbs)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _verbs_available("sim", "ingest", "estimate", "evaluator"),
+                    reason="needs the triax sim/ingest/estimate/evaluator verbs")
+def test_page_with_the_real_services(browser, tmp_path):
+    import subprocess
+    import sys
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    dash_bus = open_bus(BusSettings(listen=(ep,)))
+    service = DashboardService(DashboardConfig(rig="realrig", port=0), dash_bus)
+    service.start()
+    triax = [sys.executable, "-m", "triax.cli"]
+    bus = ["--connect", ep, "--listen", "tcp/127.0.0.1:0"]  # listen too, so peers meet
+    link = str(tmp_path / "rig")
+    procs: list[subprocess.Popen] = []
+
+    def spawn(*args: str) -> None:
+        with open(tmp_path / f"{args[0]}-{len(procs)}.log", "w") as log:
+            procs.append(subprocess.Popen([*triax, *args], stdout=subprocess.DEVNULL,
+                                          stderr=log))
+    try:
+        spawn("sim", "--pty", link, "--scenario", "TN2-XYZ", "--rate", "100",
+              "--duration", "60")
+        end = time.monotonic() + 10
+        while not os.path.exists(link) and time.monotonic() < end:
+            time.sleep(0.05)
+        spawn("ingest", "--port", link, "--rig", "realrig", *bus)
+        spawn("estimate", "--variant", "madgwick", "--rig", "realrig", *bus)
+        spawn("evaluator", "--rig", "realrig", "--publish-hz", "4", *bus)
+        page = browser.new_page(viewport={"width": 1400, "height": 980})
+        page.goto(service.url)
+        page.wait_for_function(
+            "document.querySelector('#model').dataset.variant === 'madgwick' && "
+            "document.querySelectorAll('#rms tbody tr[data-variant]').length === 1 && "
+            "document.body.dataset.state === 'live'", timeout=40_000)
+        q1, rms1 = _quat(page), _rms_cells(page)
+        time.sleep(2.0)
+        q2, rms2 = _quat(page), _rms_cells(page)
+        assert _angle_deg(q1, q2) > 1.0
+        assert rms1 != rms2
+        assert page.get_attribute("#model", "data-ref-quat")
+        health = page.inner_text("#health")
+        for name in ("ingest", "estimate-madgwick", "evaluator", "dashboard"):
+            assert name in health, health
+        page.close()
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        service.stop()
+        dash_bus.close()
