@@ -39,6 +39,9 @@ log = logging.getLogger("triax.bus")
 
 ENV_CONNECT = "TRIAX_ZENOH_CONNECT"
 ENV_LISTEN = "TRIAX_ZENOH_LISTEN"
+ENV_CONFIG = "TRIAX_ZENOH_CONFIG"
+ENV_MODE = "TRIAX_ZENOH_MODE"
+MODES = ("peer", "client", "router")
 DEFAULT_LOOPBACK_ENDPOINT = "tcp/127.0.0.1:7447"
 
 M = TypeVar("M", bound=Message)
@@ -50,18 +53,30 @@ def _split(text: str | None) -> list[str]:
 
 @dataclass(frozen=True)
 class BusSettings:
-    """Session settings. Empty ``connect`` and ``listen`` mean the loopback default."""
+    """Session settings. Empty ``connect`` and ``listen`` (and no config file) mean the loopback
+    default.
+
+    ``config_file`` is a Zenoh JSON5 configuration (TLS, access control, …: see
+    ``deploy/zenoh/``); it is the base, and endpoints or a mode given explicitly override it.
+    """
 
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    mode: str = "peer"
+    mode: str | None = None
     multicast_scouting: bool = False
+    config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"Zenoh mode must be one of {', '.join(MODES)}, got {self.mode!r}")
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> BusSettings:
         env = os.environ if environ is None else environ
         return cls(connect=tuple(_split(env.get(ENV_CONNECT))),
-                   listen=tuple(_split(env.get(ENV_LISTEN))))
+                   listen=tuple(_split(env.get(ENV_LISTEN))),
+                   mode=env.get(ENV_MODE) or None,
+                   config_file=env.get(ENV_CONFIG) or None)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace,
@@ -70,17 +85,33 @@ class BusSettings:
         env = cls.from_env(environ)
         connect = tuple(getattr(args, "connect", None) or ()) or env.connect
         listen = tuple(getattr(args, "listen", None) or ()) or env.listen
-        return cls(connect=connect, listen=listen)
+        mode = getattr(args, "zenoh_mode", None) or env.mode
+        config_file = getattr(args, "zenoh_config", None) or env.config_file
+        return cls(connect=connect, listen=listen, mode=mode, config_file=config_file)
+
+    @property
+    def explicit(self) -> bool:
+        """Anything given, so that the loopback default does not apply."""
+        return bool(self.connect or self.listen or self.config_file)
 
     def zenoh_config(self, listen: Sequence[str] | None = None,
                      connect: Sequence[str] | None = None) -> zenoh.Config:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(self.mode))
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-        cfg.insert_json5("listen/endpoints",
-                         json.dumps(list(self.listen if listen is None else listen)))
-        cfg.insert_json5("connect/endpoints",
-                         json.dumps(list(self.connect if connect is None else connect)))
+        if self.config_file:
+            if not os.path.isfile(self.config_file):
+                raise FileNotFoundError(f"Zenoh configuration {self.config_file} not found")
+            cfg = zenoh.Config.from_file(self.config_file)
+        else:
+            cfg = zenoh.Config()
+            cfg.insert_json5("mode", json.dumps(self.mode or "peer"))
+            cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.config_file and self.mode:
+            cfg.insert_json5("mode", json.dumps(self.mode))
+        listen = self.listen if listen is None else listen
+        connect = self.connect if connect is None else connect
+        if listen or not self.config_file:
+            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect or not self.config_file:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
         return cfg
 
 
@@ -93,10 +124,16 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--listen", action="append", metavar="ENDPOINT",
                        help=f"Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 "
                        f"(repeatable; default ${ENV_LISTEN})")
+    group.add_argument("--zenoh-config", metavar="FILE",
+                       help=f"Zenoh JSON5 configuration (TLS, access control; see deploy/zenoh/); "
+                       f"--connect/--listen override its endpoints (default ${ENV_CONFIG})")
+    group.add_argument("--zenoh-mode", choices=MODES,
+                       help=f"Zenoh session mode (default peer, or the config file's; "
+                       f"${ENV_MODE})")
 
 
 def _open_session(settings: BusSettings) -> zenoh.Session:
-    if settings.connect or settings.listen:
+    if settings.explicit:
         return zenoh.open(settings.zenoh_config())
     try:
         return zenoh.open(settings.zenoh_config(listen=[DEFAULT_LOOPBACK_ENDPOINT], connect=[]))
