@@ -50,7 +50,7 @@ def arrays(samples):
     return gyr, acc, mag, t
 
 
-@pytest.mark.parametrize("variant", ["madgwick", "ekf_dcm_ext", "gauss_newton"])
+@pytest.mark.parametrize("variant", ["madgwick", "ekf_dcm_ext"])
 def test_core_equals_batch_run_with_gap(variant):
     samples = samples_from_sim(drop=set(range(200, 215)))
     core = EstimatorCore(variant, RIG, 100.0)

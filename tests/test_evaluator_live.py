@@ -4,14 +4,26 @@ equal to the offline metrics, expiry, and live alignment."""
 from __future__ import annotations
 
 import random
+import socket
+import subprocess
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
-from triax.schemas import AttitudeEstimate, EvaluationStats, ReferenceAttitude
+from triax.schemas import (
+    AttitudeEstimate,
+    EvaluationStats,
+    ReferenceAttitude,
+    ServiceHealth,
+    keys,
+)
 from triax.services.evaluate.align import align
 from triax.services.evaluate.live import EvaluatorConfig, EvaluatorCore
 from triax.services.evaluate.metrics import evaluate_quats
 
+from triax.bus import BusSettings, open_bus
 from triax.conventions import (
     euler_to_quat,
     ned_to_enu,
@@ -223,3 +235,136 @@ def test_alignment_recovers_a_known_mounting_rotation():
     unaligned = EvaluatorCore(EvaluatorConfig(rig=RIG))
     feed(unaligned, msgs)
     assert unaligned.stats("v").run.total_deg > 15.0
+
+
+# ---- end to end: sim → ingest → estimate ×2 → evaluator, all real processes ----------------
+
+E2E_RIG = "e2elive"
+E2E_VARIANTS = ("madgwick", "ekf_dcm_ext")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_for(cond, timeout) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+def _triax(*args):
+    return [sys.executable, "-m", "triax.cli", *args]
+
+
+@pytest.mark.slow
+def test_pipeline_end_to_end(tmp_path, capsys):
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    link = str(tmp_path / "rig.pty")
+    rate, duration = 100, 8
+    n = rate * duration
+    lock = threading.Lock()
+    est: dict[str, list[AttitudeEstimate]] = {v: [] for v in E2E_VARIANTS}
+    stats: dict[str, list[EvaluationStats]] = {v: [] for v in E2E_VARIANTS}
+    health: dict[str, ServiceHealth] = {}
+
+    def on_est(m):
+        with lock:
+            est.setdefault(m.variant, []).append(m)
+
+    def on_stats(m):
+        with lock:
+            stats.setdefault(m.variant, []).append(m)
+
+    def on_health(m):
+        with lock:
+            health[m.service] = m
+
+    bus = open_bus(BusSettings(listen=(ep,)))
+    subs = [bus.subscribe(AttitudeEstimate, keys.attitude(E2E_RIG, "*"), on_est),
+            bus.subscribe(EvaluationStats, keys.evaluation(E2E_RIG, "*"), on_stats),
+            bus.subscribe(ServiceHealth, keys.health(E2E_RIG, "*"), on_health)]
+
+    def common():
+        # each service listens too, so that gossip can connect the services to each other
+        # (peers do not forward for one another)
+        return ["--rig", E2E_RIG, "--connect", ep, "--listen",
+                f"tcp/127.0.0.1:{_free_port()}", "--log-level", "warning"]
+
+    t0 = time.monotonic()
+    procs = [subprocess.Popen(_triax("ingest", "--port", link, "--backoff-max", "0.2",
+                                     *common()))]
+    procs += [subprocess.Popen(_triax("estimate", "--variant", v, "--rate", str(rate),
+                                      *common())) for v in E2E_VARIANTS]
+    procs.append(subprocess.Popen(_triax("evaluator", "--window", "3", "--publish-hz", "5",
+                                         *common())))
+    services = {"ingest", "evaluator", *(f"estimate-{v}" for v in E2E_VARIANTS)}
+    sim = None
+    try:
+        # every service is up (the estimators have compiled their filter) and reaches us
+        assert _wait_for(lambda: services <= set(health), 90), \
+            f"no health from {services - set(health)}"
+        t_up = time.monotonic() - t0
+        time.sleep(1.5)  # gossip: the services' sessions find each other
+        sim = subprocess.Popen(_triax("sim", "--pty", link, "--rate", str(rate), "--duration",
+                                      str(duration), "--scenario", "TN2-XYZ", "--seed", "4"),
+                               stdout=subprocess.DEVNULL)
+        assert sim.wait(timeout=duration + 30) == 0
+
+        def done():
+            with lock:
+                return all(len(est[v]) >= n and stats[v] and stats[v][-1].n_run >= n
+                           for v in E2E_VARIANTS)
+
+        _wait_for(done, 15)
+        time.sleep(1.2)  # one more health report of every service
+    finally:
+        if sim is not None and sim.poll() is None:
+            sim.kill()
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for s in subs:
+            s.close()
+        bus.close()
+
+    lines = []
+    for v in E2E_VARIANTS:
+        got = est[v]
+        # one estimate per IMU sample, in order, no gaps, carrying the input's identity
+        assert [e.input_seq for e in got] == list(range(n)), v
+        assert [e.seq for e in got] == list(range(n))
+        assert not any(e.gap for e in got)
+        assert len({e.params_hash for e in got}) == 1
+        assert all(np.isfinite(e.quat_wxyz).all() for e in got)
+        s = stats[v][-1]
+        assert s.n_run == n and s.n_missing == 0, (v, s.n_run, s.n_missing)
+        r = s.run
+        vals = [r.roll_deg, r.pitch_deg, r.yaw_deg, r.total_deg, r.heading_deg,
+                r.inclination_deg]
+        assert all(np.isfinite(vals)), (v, vals)
+        assert r.roll_deg < 5.0 and r.pitch_deg < 5.0 and r.inclination_deg < 5.0, (v, r)
+        assert r.yaw_deg < 15.0 and r.total_deg < 15.0, (v, r)
+        assert s.window is not None and 0 < s.n_window <= 3 * rate + 1
+        # a stats stream at a few Hz while the data ran
+        assert len(stats[v]) >= duration * 2
+        lat = np.array([e.latency_s for e in got])
+        lines.append(f"{v}: roll/pitch/yaw {r.roll_deg:.2f}/{r.pitch_deg:.2f}/{r.yaw_deg:.2f}°, "
+                     f"total {r.total_deg:.2f}°, latency median {np.median(lat) * 1e6:.0f} µs")
+        h = health[f"estimate-{v}"]
+        assert h.counters["received"] == n == h.counters["published"], h.counters
+        assert h.counters["dropped"] == 0 and h.counters["gaps"] == 0
+    he = health["evaluator"]
+    assert he.counters["matched"] == n * len(E2E_VARIANTS), he.counters
+    assert he.counters["invalid_payloads"] == 0
+    with capsys.disabled():
+        print(f"\npipeline e2e (services up in {t_up:.1f} s): " + "; ".join(lines))
