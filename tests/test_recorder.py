@@ -1,0 +1,286 @@
+"""The recorder: a `triax record` process on a loopback bus, stopped by SIGINT or killed by
+SIGKILL; the core's rotation by size; what MCAP holds (channels, JSON Schemas, Foxglove)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from triax.schemas import (
+    AttitudeEstimate,
+    EncoderSample,
+    ImuSample,
+    ReferenceAttitude,
+    ServiceHealth,
+    keys,
+)
+from triax.services.evaluate.mcap_io import (
+    FRAME_TRANSFORM_SCHEMA,
+    LogReader,
+    LogWriter,
+    read_log,
+)
+from triax.services.evaluate.recorder import RecorderCore, RotatingLog
+
+from triax.bus import BusSettings, open_bus
+from triax.conventions import Q_ENU_FROM_NED, euler_to_quat
+
+RIG = "rec"
+VARIANTS = ("madgwick", "ekf_dcm_ext")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def messages(n: int, rig: str = RIG) -> list[tuple[str, object]]:
+    """n samples of each stream (imu, encoder, reference, one estimate per variant)."""
+    out = []
+    for i in range(n):
+        e = (0.01 * i, -0.005 * i, 0.02 * i)
+        q = tuple(float(v) for v in euler_to_quat(np.array(e)))
+        common = dict(rig=rig, seq=i, t_device_ns=i * 10_000_000, t_host_ns=1_000 + i)
+        out.append((keys.imu(rig), ImuSample(**common, gyr_rad_s=(0.1 + i / 3, 0.0, 1e-7),
+                                             acc_m_s2=(0.0, 0.0, -9.81),
+                                             mag_gauss=(0.2, 0.01, 0.4))))
+        out.append((keys.encoder(rig), EncoderSample(**common, counts=(i, 2, 3),
+                                                     counts_unwrapped=(i, 2, 3),
+                                                     angles_rad=(0.1, 0.2, 0.3))))
+        out.append((keys.reference(rig), ReferenceAttitude(**common, quat_wxyz=q, euler_rad=e)))
+        for v in VARIANTS:
+            out.append((keys.attitude(rig, v), AttitudeEstimate(
+                **common, variant=v, quat_wxyz=q, euler_rad=e, input_seq=i,
+                input_t_device_ns=i * 10_000_000, input_t_host_ns=i)))
+    return out
+
+
+def _triax(*args: str) -> list[str]:
+    return [sys.executable, "-c", "import sys; from triax.cli import main; sys.exit(main())",
+            *args]
+
+
+def bus_messages(records) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = {}
+    for r in records:
+        if r.is_bus:
+            out.setdefault(r.topic, []).append(r.data)
+    return out
+
+
+class Recorder:
+    """A `triax record` subprocess listening on its own loopback endpoint."""
+
+    def __init__(self, out: Path, *extra: str):
+        self.ep = f"tcp/127.0.0.1:{free_port()}"
+        self.proc = subprocess.Popen(
+            _triax("record", "--out", str(out), "--listen", self.ep, "--rig", RIG,
+                   "--log-level", "warning", *extra),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.bus = open_bus(BusSettings(connect=(self.ep,)))
+        self.health: list[ServiceHealth] = []
+        self.bus.subscribe(ServiceHealth, keys.health(RIG, "recorder"), self.health.append)
+        assert wait_for(lambda: self.health or self.proc.poll() is not None, 20), "no health"
+        assert self.proc.poll() is None, self.proc.communicate()
+        time.sleep(0.3)  # our publishers' routes to the recorder's subscription
+
+    def publish(self, items) -> None:
+        pubs = {}
+        for key, msg in items:
+            if key not in pubs:
+                pubs[key] = self.bus.publisher(type(msg), key)
+            pubs[key].put(msg)
+
+    def stop(self, sig=signal.SIGINT, timeout=20) -> tuple[str, str]:
+        self.proc.send_signal(sig)
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        finally:
+            self.bus.close()
+        return out, err
+
+
+def test_sigint_finalises_with_channels_schemas_foxglove_and_every_message_once(tmp_path):
+    rec = Recorder(tmp_path)
+    sent = messages(300)
+    rec.publish(sent)
+    assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_attitude", 0)
+                    >= 600)
+    out, err = rec.stop(signal.SIGINT)
+    assert rec.proc.returncode == 0, err
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == 1 and out.split() == [str(files[0])]
+
+    records, reader = read_log(files[0])
+    assert reader.finalized and not reader.truncated
+    got = bus_messages(records)
+    # every message exactly once, in order, byte for byte as published
+    expected: dict[str, list[bytes]] = {}
+    for key, msg in sent:
+        expected.setdefault(key, []).append(msg.to_json())
+    for key, payloads in expected.items():
+        assert got[key] == payloads, key
+    health_key = keys.health(RIG, "recorder")
+    assert set(got) - set(expected) <= {health_key}
+
+    # one channel per key, json / jsonschema with the pydantic schema, via the indexed reader
+    from mcap.reader import make_reader
+
+    with open(files[0], "rb") as f:
+        summary = make_reader(f).get_summary()
+    by_topic = {c.topic: c for c in summary.channels.values()}
+    assert len(by_topic) == len(summary.channels)  # one channel per topic
+    for key, msg in sent[:5]:
+        ch = by_topic[key]
+        schema = summary.schemas[ch.schema_id]
+        assert ch.message_encoding == "json" and schema.encoding == "jsonschema"
+        assert schema.name == type(msg).SCHEMA_NAME
+        assert json.loads(schema.data) == json.loads(json.dumps(type(msg).json_schema()))
+        assert summary.statistics.channel_message_counts[ch.id] == len(expected[key])
+
+    # Foxglove: a FrameTransform per variant and for the reference, the official schema
+    for name in (*VARIANTS, "reference"):
+        ch = by_topic[f"/tf/{RIG}/{name}"]
+        schema = summary.schemas[ch.schema_id]
+        assert schema.name == "foxglove.FrameTransform" and schema.encoding == "jsonschema"
+        assert json.loads(schema.data) == FRAME_TRANSFORM_SCHEMA
+        assert summary.statistics.channel_message_counts[ch.id] == 300
+    tfs = [json.loads(r.data) for r in records if r.topic == f"/tf/{RIG}/madgwick"]
+    q = sent[3 + 5 * 7][1].quat_wxyz  # the 8th madgwick estimate
+    assert tfs[7]["parent_frame_id"] == "ned" and tfs[7]["child_frame_id"] == "imu_madgwick"
+    assert [tfs[7]["rotation"][k] for k in "wxyz"] == list(q)
+    assert set(tfs[7]["timestamp"]) == {"sec", "nsec"}
+    static = [json.loads(r.data) for r in records if r.topic == "/tf/static"]
+    assert static and static[0]["parent_frame_id"] == "world"
+    assert static[0]["child_frame_id"] == "ned"
+    assert [static[0]["rotation"][k] for k in "wxyz"] == list(Q_ENU_FROM_NED)
+    deg = [json.loads(r.data) for r in records if r.topic == f"/euler_deg/{RIG}/reference"]
+    assert deg[100]["yaw_deg"] == pytest.approx(np.degrees(0.02 * 100))
+
+    # times: publish time = t_host_ns, log time = receive time (now-ish)
+    imu = [r for r in records if r.topic == keys.imu(RIG)]
+    assert [r.publish_time_ns for r in imu] == [1000 + i for i in range(300)]
+    assert abs(imu[0].log_time_ns - time.time_ns()) < 120e9
+    assert rec.health[-1].counters["write_errors"] == 0
+
+
+def test_sigkill_leaves_every_complete_chunk_readable(tmp_path):
+    rec = Recorder(tmp_path, "--chunk-size", "4k", "--flush-seconds", "0.2")
+    sent = messages(400)
+    rec.publish(sent)
+    assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_attitude", 0)
+                    >= 800)
+    time.sleep(0.8)  # > flush period: the last chunk is closed and on disk
+    rec.stop(signal.SIGKILL)
+    assert rec.proc.returncode == -signal.SIGKILL
+    (path,) = tmp_path.glob("*.mcap")
+
+    records, reader = read_log(path)  # stream mode: no summary, no footer
+    assert not reader.finalized and reader.truncated
+    got = bus_messages(records)
+    for key in {k for k, _ in sent}:
+        assert got[key] == [m.to_json() for k, m in sent if k == key]
+
+    # cut the file inside a chunk: everything of the chunks before it, nothing invented
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap.part"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    part, r2 = read_log(cut)
+    assert r2.truncated and 0 < r2.chunks < reader.chunks
+    assert 0 < len(part) < len(records)
+    assert part == records[: len(part)]
+
+    from mcap.reader import NonSeekingReader
+
+    with open(cut, "rb") as f:  # the mcap package's own stream-mode reader agrees
+        n = 0
+        try:
+            for _ in NonSeekingReader(f).iter_messages(log_time_order=False):
+                n += 1
+        except Exception:  # noqa: BLE001 — it raises at the cut
+            pass
+    assert n == len(part)
+
+
+def test_rotation_by_size_splits_files_that_together_hold_every_message(tmp_path):
+    log = RotatingLog(tmp_path, max_bytes=20_000, chunk_size=4096)
+    core = RecorderCore(log)
+    sent = messages(400)
+    for i, (key, msg) in enumerate(sent):
+        assert core.handle(key, msg.to_json(), 10_000 + i)
+    log.close()
+    assert len(log.files) >= 3
+    got: dict[str, list[bytes]] = {}
+    for f in log.files:
+        records, reader = read_log(f)
+        assert reader.finalized
+        for r in records:
+            if r.is_bus:
+                got.setdefault(r.topic, []).append(r.data)
+        assert {r.topic for r in records if r.is_bus}  # no empty file
+    for key in {k for k, _ in sent}:
+        assert got[key] == [m.to_json() for k, m in sent if k == key]
+    assert core.counters["written"] == len(sent) and core.counters["write_errors"] == 0
+    assert core.handle(sent[0][0], sent[0][1].to_json(), 0) is False  # closed: counted
+    assert core.counters["write_errors"] == 1
+
+
+def test_rotation_by_duration(tmp_path):
+    clock = [0.0]
+    log = RotatingLog(tmp_path, max_seconds=1.0, clock=lambda: clock[0])
+    core = RecorderCore(log)
+    for i, (key, msg) in enumerate(messages(10)):
+        clock[0] = i * 0.1
+        core.handle(key, msg.to_json(), i)
+    clock[0] = 6.0
+    log.tick()  # nothing arrives, the file is still closed on time
+    assert log.writer is None
+    log.close()
+    # 50 messages 0.1 s apart, a new file once the open one is ≥ 1 s old
+    assert len(log.files) == 5
+    assert sum(r.is_bus for f in log.files for r in read_log(f)[0]) == 50
+
+
+def test_core_counts_invalid_and_keeps_unknown_keys(tmp_path):
+    path = tmp_path / "x.mcap"
+    w = LogWriter(path)
+    core = RecorderCore(w)
+    assert not core.handle(keys.imu(RIG), b'{"rig": "x"}', 1)
+    assert core.handle("triax/rec/something/else/deeper", b"hello", 2)
+    w.close()
+    assert core.counters["invalid"] == 1 and core.counters["unknown_keys"] == 1
+    assert "invalid triax.ImuSample" in core.last_error
+    records = list(LogReader(path))
+    assert [(r.topic, r.schema_name, r.data) for r in records] == [
+        ("triax/rec/something/else/deeper", "", b"hello")]
+
+
+def test_record_cli_flags():
+    from triax.cli import build_parser
+
+    args = build_parser().parse_args(["record", "--out", "d", "--max-bytes", "10M",
+                                      "--max-seconds", "60", "--chunk-size", "32k",
+                                      "--compression", "lz4"])
+    assert args.max_bytes == 10 << 20 and args.max_seconds == 60.0
+    assert args.chunk_size == 32 << 10 and args.compression == "lz4"
+    if os.name == "posix":
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["record", "--out", "d", "--max-bytes", "0"])
