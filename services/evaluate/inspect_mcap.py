@@ -1,0 +1,97 @@
+"""``triax inspect``: what a recording holds — topics, schemas, counts, rates, span, seq gaps.
+
+:func:`inspect_log` returns the JSON contract
+``{"topics": {TOPIC: {"schema", "count", "rate_hz", "gaps"}}, "start_ns", "end_ns"}``:
+``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
+stream (forward jumps only; a jump backwards, e.g. a restarted publisher, starts counting
+again). Bus messages use their JSON ``seq`` (for attitude topics the estimate's own seq, not
+``input_seq``); derived and foreign channels use the MCAP sequence field. ``start_ns`` /
+``end_ns`` are the first and last log time (None for an empty file).
+
+A file cut short by a kill is read up to its last complete chunk; :func:`inspect_log` also
+returns the reader, whose ``truncated``/``error`` say so.
+"""
+
+from __future__ import annotations
+
+import json
+
+from triax.schemas import ALL_SCHEMAS
+
+from .mcap_io import LogReader
+
+
+class _Stream:
+    __slots__ = ("schema", "count", "first", "last", "last_seq", "gaps")
+
+    def __init__(self, schema: str) -> None:
+        self.schema = schema
+        self.count = 0
+        self.first: int | None = None
+        self.last: int | None = None
+        self.last_seq: int | None = None
+        self.gaps = 0
+
+    def add(self, log_time: int, seq: int | None) -> None:
+        self.count += 1
+        if self.first is None or log_time < self.first:
+            self.first = log_time
+        if self.last is None or log_time > self.last:
+            self.last = log_time
+        if seq is None:
+            return
+        if self.last_seq is not None and seq > self.last_seq + 1:
+            self.gaps += seq - self.last_seq - 1
+        self.last_seq = seq
+
+    def as_dict(self) -> dict:
+        span = (self.last - self.first) * 1e-9 if self.count > 1 else 0.0
+        rate = (self.count - 1) / span if span > 0 else 0.0
+        return {"schema": self.schema, "count": self.count, "rate_hz": rate, "gaps": self.gaps}
+
+
+def _seq(record) -> int | None:
+    if record.is_bus and record.schema_name in ALL_SCHEMAS:
+        try:
+            return int(json.loads(record.data)["seq"])
+        except (ValueError, KeyError, TypeError):
+            return None
+    return record.sequence
+
+
+def inspect_log(path) -> tuple[dict, LogReader]:
+    """The summary dict (JSON contract above) of one file, and its reader."""
+    reader = LogReader(path)
+    streams: dict[str, _Stream] = {}
+    start = end = None
+    for rec in reader:
+        s = streams.get(rec.topic)
+        if s is None:
+            s = streams[rec.topic] = _Stream(rec.schema_name)
+        s.add(rec.log_time_ns, _seq(rec))
+        start = rec.log_time_ns if start is None else min(start, rec.log_time_ns)
+        end = rec.log_time_ns if end is None else max(end, rec.log_time_ns)
+    summary = {"topics": {t: s.as_dict() for t, s in streams.items()},
+               "start_ns": start, "end_ns": end}
+    return summary, reader
+
+
+def format_summary(path, summary: dict, reader: LogReader) -> str:
+    """Human-readable table."""
+    lines = [f"{path}: {reader.size} bytes, {reader.chunks} chunks"]
+    if reader.truncated:
+        lines.append(f"  TRUNCATED ({reader.error}): read up to the last complete chunk")
+    start, end = summary["start_ns"], summary["end_ns"]
+    if start is not None:
+        lines.append(f"  span {(end - start) * 1e-9:.3f} s (log time {start} … {end} ns)")
+    rows = [("topic", "schema", "count", "rate_hz", "gaps")]
+    for topic, t in summary["topics"].items():
+        rows.append((topic, t["schema"] or "-", str(t["count"]), f"{t['rate_hz']:.2f}",
+                     str(t["gaps"])))
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    for i, r in enumerate(rows):
+        lines.append("  " + "  ".join(c.ljust(w) if j < 2 else c.rjust(w)
+                                      for j, (c, w) in enumerate(zip(r, widths, strict=True))))
+        if i == 0:
+            lines.append("  " + "-" * (sum(widths) + 8))
+    return "\n".join(lines)

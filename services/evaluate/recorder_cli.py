@@ -1,0 +1,136 @@
+"""Verbs of the recording tools: ``triax record``, ``triax inspect``, ``triax report``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def _size(text: str) -> int:
+    """``1000``, ``64k``, ``10M``, ``1G`` (binary multiples)."""
+    t = text.strip().lower().rstrip("b")
+    mult = {"k": 1 << 10, "m": 1 << 20, "g": 1 << 30}.get(t[-1:], 1)
+    try:
+        value = int(float(t[:-1] if mult > 1 else t) * mult)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError("size must be positive")
+    return value
+
+
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError("must be positive")
+    return v
+
+
+def cmd_record(args) -> int:
+    from triax.bus import BusSettings, open_bus
+
+    from .recorder import RecorderConfig, RecorderService
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    cfg = RecorderConfig(out_dir=Path(args.out), rig=args.rig, prefix=args.prefix,
+                         max_bytes=args.max_bytes, max_seconds=args.max_seconds,
+                         chunk_size=args.chunk_size, compression=args.compression,
+                         flush_s=args.flush_seconds, derived=not args.no_foxglove)
+    bus = open_bus(BusSettings.from_args(args))
+    service = RecorderService(cfg, bus)
+    stopped = threading.Event()
+
+    def on_signal(signum, frame):
+        service.stop()
+        stopped.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"triax record: triax/** → {cfg.out_dir}", file=sys.stderr, flush=True)
+    try:
+        service.run()
+    finally:
+        bus.close()
+    c = service.core.counters
+    print(f"triax record: {c['written']} messages in {len(service.log.files)} file(s); "
+          f"invalid {c['invalid']}, write errors {c['write_errors']}", file=sys.stderr)
+    for f in service.log.files:
+        print(f)
+    return 1 if c["write_errors"] else 0
+
+
+def cmd_inspect(args) -> int:
+    from .inspect_mcap import format_summary, inspect_log
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"triax inspect: no such file: {path}", file=sys.stderr)
+        return 2
+    summary, reader = inspect_log(path)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        if reader.truncated:
+            print(f"triax inspect: {path} is truncated ({reader.error}); read up to its last "
+                  "complete chunk", file=sys.stderr)
+    else:
+        print(format_summary(path, summary, reader))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import make_report
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"triax report: no such file: {path}", file=sys.stderr)
+        return 2
+    results = make_report(path, args.out)
+    for name, m in results.items():
+        print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
+              f"{m['roll_rmse_deg']:.2f}° pitch {m['pitch_rmse_deg']:.2f}° yaw "
+              f"{m['yaw_rmse_deg']:.2f}°", file=sys.stderr)
+    print(Path(args.out) / "report.md")
+    return 0
+
+
+def register(subparsers) -> None:
+    from triax.bus import add_bus_arguments
+
+    from .mcap_io import COMPRESSIONS, DEFAULT_CHUNK_SIZE
+
+    p = subparsers.add_parser("record", help="record triax/** into MCAP files")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--max-bytes", type=_size, default=None,
+                   help="start a new file when the current one reaches this size (e.g. 100M)")
+    p.add_argument("--max-seconds", type=_positive, default=None,
+                   help="start a new file after this many seconds")
+    p.add_argument("--chunk-size", type=_size, default=DEFAULT_CHUNK_SIZE,
+                   help=f"MCAP chunk size (default {DEFAULT_CHUNK_SIZE // 1024}k): a kill loses "
+                   "at most the open chunk")
+    p.add_argument("--flush-seconds", type=_positive, default=1.0,
+                   help="close the open chunk at least this often (default 1 s)")
+    p.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd")
+    p.add_argument("--no-foxglove", action="store_true",
+                   help="do not write the derived /tf/… and /euler_deg/… channels")
+    p.add_argument("--prefix", default="triax", help="file name prefix")
+    p.add_argument("--rig", default="rig1", help="the <rig> of the recorder's health key")
+    p.add_argument("--log-level", default="info")
+    add_bus_arguments(p)
+    p.set_defaults(func=cmd_record)
+
+    p = subparsers.add_parser("inspect", help="topics, counts, rates, gaps of an MCAP file")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--json", action="store_true", help="print the JSON summary")
+    p.set_defaults(func=cmd_inspect)
+
+    p = subparsers.add_parser("report", help="figures and RMS table from an MCAP recording")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("-o", "--out", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_report)

@@ -1,0 +1,93 @@
+"""`triax inspect`: the JSON contract, counts, rates and seq gaps, and a truncated file."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from triax.schemas import AttitudeEstimate, ImuSample, keys
+from triax.services.evaluate.inspect_mcap import inspect_log
+from triax.services.evaluate.mcap_io import LogWriter
+
+RIG = "ins"
+T0 = 1_000_000_000_000
+
+
+def imu(seq: int) -> ImuSample:
+    return ImuSample(rig=RIG, seq=seq, t_device_ns=seq * 10_000_000, t_host_ns=T0 + seq,
+                     gyr_rad_s=(0.0, 0.0, 0.0), acc_m_s2=(0.0, 0.0, -9.81),
+                     mag_gauss=(0.2, 0.0, 0.4))
+
+
+def est(seq: int, input_seq: int) -> AttitudeEstimate:
+    return AttitudeEstimate(rig=RIG, seq=seq, t_device_ns=0, t_host_ns=T0, variant="madgwick",
+                            quat_wxyz=(1.0, 0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0),
+                            input_seq=input_seq, input_t_device_ns=0, input_t_host_ns=0)
+
+
+@pytest.fixture
+def gappy(tmp_path):
+    """1000 imu at 100 Hz (log time) with seqs 100–102 and 500–509 missing (13 gaps);
+    estimates whose own seq skips 2 while input_seq runs on."""
+    path = tmp_path / "g.mcap"
+    seqs = [s for s in range(1013) if not (100 <= s <= 102 or 500 <= s <= 509)]
+    with LogWriter(path, chunk_size=8192) as w:
+        for k, s in enumerate(seqs):
+            w.write(keys.imu(RIG), imu(s), T0 + k * 10_000_000)
+            if k < 200:
+                own = k if k < 50 else k + 2
+                w.write(keys.attitude(RIG, "madgwick"), est(own, k), T0 + k * 10_000_000)
+    return path, len(seqs)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-c",
+                           "import sys; from triax.cli import main; sys.exit(main())", *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_json_contract_counts_and_gaps(gappy):
+    path, n = gappy
+    r = _cli("inspect", str(path), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) == {"topics", "start_ns", "end_ns"}
+    imu_t = out["topics"][keys.imu(RIG)]
+    assert set(imu_t) == {"schema", "count", "rate_hz", "gaps"}
+    assert n == 1000
+    assert imu_t == {"schema": "triax.ImuSample", "count": 1000,
+                     "rate_hz": pytest.approx(100.0), "gaps": 13}
+    att = out["topics"][keys.attitude(RIG, "madgwick")]
+    assert att["schema"] == "triax.AttitudeEstimate"
+    assert att["count"] == 200 and att["gaps"] == 2  # the estimate's own seq
+    tf = out["topics"]["/tf/ins/madgwick"]
+    assert tf["schema"] == "foxglove.FrameTransform" and tf["count"] == 200
+    assert out["start_ns"] == T0 and out["end_ns"] == T0 + 999 * 10_000_000
+    assert "truncated" not in r.stderr
+
+    text = _cli("inspect", str(path))
+    assert text.returncode == 0 and "triax.ImuSample" in text.stdout
+    assert "TRUNCATED" not in text.stdout
+
+
+def test_truncated_file_is_read_and_said(gappy, tmp_path):
+    path, _ = gappy
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    summary, reader = inspect_log(cut)
+    assert reader.truncated
+    count = summary["topics"][keys.imu(RIG)]["count"]
+    assert 100 < count < 1000
+    r = _cli("inspect", str(cut), "--json")
+    assert r.returncode == 0
+    assert json.loads(r.stdout)["topics"][keys.imu(RIG)]["count"] == count
+    assert "truncated" in r.stderr
+    assert "TRUNCATED" in _cli("inspect", str(cut)).stdout
+
+
+def test_missing_file():
+    r = _cli("inspect", "/nonexistent/x.mcap")
+    assert r.returncode == 2 and "no such file" in r.stderr
