@@ -1,0 +1,134 @@
+"""``triax import``: datasets → MCAP with the bus's schemas, so they replay through the pipeline.
+
+BROAD (:func:`broad_messages`, trials via :func:`triax.services.evaluate.datasets.load_broad`):
+
+- ``ImuSample`` per sample on ``triax/<rig>/imu``: ``seq`` = sample index; ``t_device_ns`` =
+  ``round(index · 1e9 / rate)`` (BROAD's 2000/7 Hz gives exactly 3 500 000 ns, so the live
+  estimator's dt from device times equals the offline ``1/rate``); gyro rad/s and accel m/s²
+  unchanged (full float64: JSON floats round-trip exactly); **mag µT → gauss (× 0.01)**, the
+  schema's unit (filters use its direction only); ``temp_c``/``supply_v`` null.
+- ``ReferenceAttitude`` on ``triax/<rig>/reference`` with the same ``seq``/times: BROAD's
+  body→ENU ``opt_quat`` converted to body→NED (:func:`triax.conventions.enu_to_ned`, then
+  w ≥ 0), Euler angles from it, ``source = "dataset"``. **Only movement samples with a finite
+  reference are written**: the movement mask travels as the presence of a reference message,
+  so a live evaluator joining on ``input_seq == seq`` scores exactly the samples the offline
+  evaluator scores.
+- ``t_host_ns`` = ``t0_ns + t_device_ns`` (``t0_ns`` defaults to the data file's mtime, so an
+  import is reproducible); log time = publish time = ``t_host_ns``.
+
+Thesis text log (:func:`thesis_log_messages`, format of docs/wire-protocol.md): the ingest path
+itself (``ThesisLogDecoder`` + ``IngestCore``) gives ``ImuSample``, ``EncoderSample`` and the
+turntable ``ReferenceAttitude``, with ``t_device_ns = index / rate`` and the same ``t_host_ns``
+rule.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from triax.schemas import ImuSample, ReferenceAttitude, keys
+from triax.schemas.base import Message
+
+from triax.conventions import enu_to_ned, quat_canonical, quat_to_euler
+
+#: BROAD's magnetometer is in µT; ImuSample.mag_gauss is gauss: 1 µT = 0.01 G.
+UT_TO_GAUSS = 0.01
+
+KeyedMessage = tuple[str, Message]
+
+
+def device_times_ns(n: int, rate_hz: float) -> np.ndarray:
+    """``round(k · 1e9 / rate)`` for k = 0 … n − 1, as int64."""
+    return np.rint(np.arange(n, dtype=np.float64) * (1e9 / rate_hz)).astype(np.int64)
+
+
+def _t0(path, t0_ns: int | None) -> int:
+    return int(os.stat(path).st_mtime_ns) if t0_ns is None else int(t0_ns)
+
+
+def broad_messages(trial, rig: str = "rig1", t0_ns: int = 0, start: int = 0,
+                   count: int | None = None) -> Iterator[KeyedMessage]:
+    """The messages of a BROAD trial (or of samples ``start … start+count``), in time order.
+
+    ``seq`` stays the sample index in the trial, so a part keeps the trial's numbering.
+    """
+    n = len(trial)
+    stop = n if count is None else min(n, start + count)
+    t_dev = device_times_ns(n, trial.rate_hz)
+    q_ned = quat_canonical(enu_to_ned(trial.quat_ref_enu))
+    ref_ok = trial.movement & np.isfinite(trial.quat_ref_enu).all(axis=1)
+    euler = np.full((n, 3), np.nan)
+    euler[ref_ok] = quat_to_euler(q_ned[ref_ok])
+    mag = trial.mag * UT_TO_GAUSS if trial.mag is not None else np.zeros((n, 3))
+    imu_key, ref_key = keys.imu(rig), keys.reference(rig)
+    gyr, acc = trial.gyr.tolist(), trial.acc.tolist()
+    magl, ql, el = mag.tolist(), q_ned.tolist(), euler.tolist()
+    for i in range(start, stop):
+        td = int(t_dev[i])
+        common = {"rig": rig, "seq": i, "t_device_ns": td, "t_host_ns": t0_ns + td}
+        yield imu_key, ImuSample(**common, gyr_rad_s=tuple(gyr[i]), acc_m_s2=tuple(acc[i]),
+                                 mag_gauss=tuple(magl[i]), temp_c=None, supply_v=None)
+        if ref_ok[i]:
+            yield ref_key, ReferenceAttitude(**common, quat_wxyz=tuple(ql[i]),
+                                             euler_rad=tuple(el[i]), source="dataset")
+
+
+def thesis_log_messages(data: bytes, rig: str = "rig1", rate_hz: float = 100.0,
+                        t0_ns: int = 0) -> tuple[list[KeyedMessage], dict[str, int]]:
+    """Messages of a thesis text log (bytes), and the decoder's counters."""
+    from triax.services.ingest.service import IngestCore
+    from triax.services.ingest.thesis_log import ThesisLogDecoder
+
+    decoder = ThesisLogDecoder(rate_hz)
+    records = decoder.feed(data if data.endswith(b"\n") else data + b"\n")
+    decoder.flush()
+    key_of = {"imu": keys.imu(rig), "encoder": keys.encoder(rig),
+              "reference": keys.reference(rig)}
+    out = []
+    for kind, msg in IngestCore(rig).convert(records, 0):
+        out.append((key_of[kind], msg.model_copy(update={"t_host_ns":
+                                                         t0_ns + msg.t_device_ns})))
+    return out, decoder.counters_dict()
+
+
+def write_messages(messages, out_path, *, compression: str = "zstd",
+                   metadata: dict[str, str] | None = None) -> dict[str, int]:
+    """Write keyed messages to one MCAP file (log time = t_host_ns); counts per topic."""
+    from triax.services.evaluate.mcap_io import LogWriter
+
+    out_path = Path(out_path)
+    if out_path.parent:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+    with LogWriter(out_path, compression=compression, chunk_size=1 << 20,
+                   metadata=metadata) as w:
+        for key, msg in messages:
+            w.write(key, msg, msg.t_host_ns)
+        return w.topics
+
+
+def import_broad(path, out_path, *, rig: str = "rig1", t0_ns: int | None = None,
+                 start: int = 0, count: int | None = None,
+                 compression: str = "zstd") -> dict[str, int]:
+    from triax.services.evaluate.datasets import load_broad
+
+    trial = load_broad(path)
+    t0 = _t0(path, t0_ns)
+    meta = {"source": "broad", "trial": trial.name, "rate_hz": repr(trial.rate_hz),
+            "samples": str(len(trial)), "movement_samples": str(int(trial.movement.sum())),
+            "start": str(start), "mag_unit": "gauss (BROAD µT × 0.01)",
+            "reference": "movement samples with a finite opt_quat only, body→NED"}
+    return write_messages(broad_messages(trial, rig, t0, start, count), out_path,
+                          compression=compression, metadata=meta)
+
+
+def import_thesis_log(path, out_path, *, rig: str = "rig1", rate_hz: float = 100.0,
+                      t0_ns: int | None = None, compression: str = "zstd"
+                      ) -> tuple[dict[str, int], dict[str, int]]:
+    data = Path(path).read_bytes()
+    messages, counters = thesis_log_messages(data, rig, rate_hz, _t0(path, t0_ns))
+    meta = {"source": "thesis-log", "file": Path(path).name, "rate_hz": repr(rate_hz),
+            **{k: str(v) for k, v in counters.items()}}
+    return write_messages(messages, out_path, compression=compression, metadata=meta), counters
