@@ -1,0 +1,109 @@
+"""``triax replay``: a recording's sensor and reference streams back onto the bus.
+
+:func:`replay_plan` is pure: the file's ``imu``, ``encoder`` and ``reference`` messages (never
+attitude/eval/health, which the running estimators and evaluator produce again), in file order
+(= the recorder's arrival order), with their log times. :class:`Replayer` publishes them:
+
+- ``speed=None`` (``--speed max``): as fast as the bus takes them. Lossless by flow control —
+  the data publishers are reliable with blocking congestion control (:mod:`triax.bus`), so a
+  slow subscriber slows the replay; nothing sleeps.
+- ``speed=N``: message *k* goes out at ``start + (log_time_k − log_time_0) / N``.
+
+``rig`` republishes under another rig id (key and ``rig`` field). ``t_host_ns`` is set to the
+replay's host time (the replayer produces the message now) unless ``keep_host_time``.
+Subscribers must be declared before the first message (the CLI waits ``--wait`` seconds
+after joining the bus so that their declarations reach it), and the session must stay open
+until slow subscribers have drained what is still in flight (``--linger``): closing a Zenoh
+session drops data not yet delivered. Blocking congestion control bounds that backlog to the
+transport's queues and socket buffers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+from triax.schemas import ALL_SCHEMAS
+from triax.schemas.base import Message
+from triax.services.evaluate.mcap_io import REPLAY_KINDS, LogReader, key_kind, rekey
+
+
+@dataclass(frozen=True)
+class ReplayItem:
+    key: str
+    message: Message
+    log_time_ns: int
+
+
+def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None
+                ) -> Iterator[ReplayItem]:
+    """The messages to republish, in file order. ``reader_out`` receives the reader."""
+    reader = LogReader(path)
+    if reader_out is not None:
+        reader_out.append(reader)
+    for rec in reader:
+        if not rec.is_bus or key_kind(rec.topic) not in kinds:
+            continue
+        schema = ALL_SCHEMAS.get(rec.schema_name)
+        if schema is None:
+            continue
+        yield ReplayItem(rec.topic, schema.model_validate_json(rec.data), rec.log_time_ns)
+
+
+class Replayer:
+    """Publishes a plan on a :class:`triax.bus.Bus`."""
+
+    def __init__(self, bus, *, speed: float | None = None, rig: str | None = None,
+                 keep_host_time: bool = False, sleep: Callable[[float], None] = time.sleep,
+                 should_stop: Callable[[], bool] = lambda: False) -> None:
+        if speed is not None and not speed > 0:
+            raise ValueError("speed must be positive (None = max)")
+        self.bus = bus
+        self.speed = speed
+        self.rig = rig
+        self.keep_host_time = keep_host_time
+        self._sleep = sleep
+        self._should_stop = should_stop
+        self._pubs: dict[str, object] = {}
+        self.published: dict[str, int] = {}
+
+    def _publisher(self, key: str, schema: type[Message]):
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.bus.publisher(schema, key)
+        return pub
+
+    def run(self, plan) -> int:
+        """Publish every item; returns the number published."""
+        t_start = time.monotonic()
+        log0: int | None = None
+        total = 0
+        for item in plan:
+            if self._should_stop():
+                break
+            if self.speed is not None:
+                if log0 is None:
+                    log0 = item.log_time_ns
+                due = t_start + (item.log_time_ns - log0) * 1e-9 / self.speed
+                ahead = due - time.monotonic()
+                if ahead > 0.0005:
+                    self._sleep(ahead)
+            msg, key = item.message, item.key
+            update = {}
+            if self.rig is not None and self.rig != msg.rig:
+                update["rig"] = self.rig
+                key = rekey(key, self.rig)
+            if not self.keep_host_time:
+                update["t_host_ns"] = time.time_ns()
+            if update:
+                msg = msg.model_copy(update=update)
+            self._publisher(key, type(msg)).put(msg)
+            self.published[key] = self.published.get(key, 0) + 1
+            total += 1
+        return total
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            pub.close()
+        self._pubs.clear()

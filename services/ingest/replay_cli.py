@@ -1,0 +1,124 @@
+"""Verbs for logs going back in: ``triax replay FILE.mcap`` and ``triax import KIND PATH``."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def _speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("speed must be a positive number or 'max'") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError("speed must be positive or 'max'")
+    return value
+
+
+def cmd_replay(args) -> int:
+    from triax.services.ingest.replay import Replayer, replay_plan
+
+    from triax.bus import BusSettings, open_bus
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"triax replay: no such file: {path}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    readers: list = []
+    with open_bus(BusSettings.from_args(args)) as bus:
+        replayer = Replayer(bus, speed=args.speed, rig=args.rig,
+                            keep_host_time=args.keep_host_time, should_stop=stop.is_set,
+                            sleep=lambda s: stop.wait(s))
+        if args.wait > 0:
+            stop.wait(args.wait)  # let the subscribers' declarations reach this session
+        speed = "max" if args.speed is None else f"{args.speed:g}x"
+        print(f"triax replay: {path} at {speed}", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        n = replayer.run(replay_plan(path, reader_out=readers))
+        el = time.monotonic() - t0
+        if args.linger > 0 and not stop.is_set():
+            stop.wait(args.linger)  # let the last messages drain before the session closes
+        replayer.close()
+    for key, count in replayer.published.items():
+        print(f"  {key}: {count}", file=sys.stderr)
+    print(f"triax replay: {n} messages in {el:.2f} s", file=sys.stderr)
+    if readers and readers[0].truncated:
+        print(f"triax replay: {path} is truncated ({readers[0].error}); replayed up to its "
+              "last complete chunk", file=sys.stderr)
+    return 130 if stop.is_set() else 0
+
+
+def cmd_import(args) -> int:
+    from triax.services.ingest import importer
+
+    src = Path(args.path)
+    if not src.is_file():
+        print(f"triax import: no such file: {src}", file=sys.stderr)
+        return 2
+    try:
+        if args.kind == "broad":
+            topics = importer.import_broad(src, args.out, rig=args.rig, t0_ns=args.t0_ns,
+                                           start=args.start, count=args.count)
+        else:
+            topics, counters = importer.import_thesis_log(src, args.out, rig=args.rig,
+                                                          rate_hz=args.rate, t0_ns=args.t0_ns)
+            if counters["rejected_lines"]:
+                print(f"triax import: {counters['rejected_lines']} lines rejected",
+                      file=sys.stderr)
+    except (OSError, ValueError) as exc:
+        print(f"triax import: {exc}", file=sys.stderr)
+        return 2
+    for topic, count in topics.items():
+        print(f"  {topic}: {count}", file=sys.stderr)
+    print(args.out)
+    return 0
+
+
+def register(subparsers) -> None:
+    from triax.bus import add_bus_arguments
+
+    p = subparsers.add_parser("replay", help="republish a recording's imu/encoder/reference")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--speed", type=_speed, default=1.0,
+                   help="1 = recorded timing, N = N times faster, 'max' = as fast as the "
+                   "subscribers take it (lossless)")
+    p.add_argument("--rig", default=None, metavar="NAME",
+                   help="republish under this rig id (default: the recorded one)")
+    p.add_argument("--keep-host-time", action="store_true",
+                   help="keep the recorded t_host_ns instead of the replay's host time")
+    p.add_argument("--wait", type=float, default=1.0,
+                   help="seconds to wait after joining the bus before publishing (default 1)")
+    p.add_argument("--linger", type=float, default=2.0,
+                   help="seconds to stay on the bus after the last message, so that slow "
+                   "subscribers drain what is still in flight (closing the session drops it; "
+                   "default 2)")
+    add_bus_arguments(p)
+    p.set_defaults(func=cmd_replay)
+
+    p = subparsers.add_parser("import", help="dataset → MCAP with the bus schemas")
+    p.add_argument("kind", choices=("broad", "thesis-log"))
+    p.add_argument("path", metavar="PATH", help="BROAD .hdf5/.mat trial or thesis text log")
+    p.add_argument("-o", "--out", required=True, metavar="FILE.mcap")
+    p.add_argument("--rig", default="rig1")
+    p.add_argument("--rate", type=float, default=100.0,
+                   help="thesis-log sample rate, Hz (the lines carry no time)")
+    p.add_argument("--t0-ns", type=int, default=None,
+                   help="host time of the first sample, ns since the epoch (default: the "
+                   "source file's mtime)")
+    p.add_argument("--start", type=int, default=0, help="BROAD: first sample to import")
+    p.add_argument("--count", type=int, default=None, help="BROAD: number of samples")
+    p.set_defaults(func=cmd_import)
