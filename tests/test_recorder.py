@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -97,13 +98,14 @@ class Recorder:
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.bus = open_bus(BusSettings(connect=(self.ep,)))
         self.health: list[ServiceHealth] = []
+        self.pubs: dict = {}
         self.bus.subscribe(ServiceHealth, keys.health(RIG, "recorder"), self.health.append)
         assert wait_for(lambda: self.health or self.proc.poll() is not None, 20), "no health"
         assert self.proc.poll() is None, self.proc.communicate()
         time.sleep(0.3)  # our publishers' routes to the recorder's subscription
 
     def publish(self, items) -> None:
-        pubs = {}
+        pubs = self.pubs
         for key, msg in items:
             if key not in pubs:
                 pubs[key] = self.bus.publisher(type(msg), key)
@@ -118,13 +120,14 @@ class Recorder:
         return out, err
 
 
-def test_sigint_finalises_with_channels_schemas_foxglove_and_every_message_once(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tmp_path, sig):
     rec = Recorder(tmp_path)
     sent = messages(300)
     rec.publish(sent)
     assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_attitude", 0)
                     >= 600)
-    out, err = rec.stop(signal.SIGINT)
+    out, err = rec.stop(sig)
     assert rec.proc.returncode == 0, err
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) == 1 and out.split() == [str(files[0])]
@@ -218,6 +221,36 @@ def test_sigkill_leaves_every_complete_chunk_readable(tmp_path):
         except Exception:  # noqa: BLE001 — it raises at the cut
             pass
     assert n == len(part)
+
+
+def test_sigkill_mid_run_leaves_a_readable_prefix_of_every_stream(tmp_path):
+    rec = Recorder(tmp_path, "--chunk-size", "4k", "--flush-seconds", "0.2")
+    sent = messages(3000)
+    stop = threading.Event()
+
+    def publish():
+        for k in range(0, len(sent), 50):
+            if stop.is_set():
+                return
+            rec.publish(sent[k:k + 50])
+            time.sleep(0.005)
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_imu", 0) > 300)
+    rec.proc.kill()  # SIGKILL while messages are arriving
+    rec.proc.wait(10)
+    stop.set()
+    t.join(10)
+    rec.bus.close()
+    (path,) = tmp_path.glob("*.mcap")
+    records, reader = read_log(path)
+    assert reader.truncated and not reader.finalized and reader.chunks > 5
+    got = bus_messages(records)
+    for key in {k for k, _ in sent}:
+        want = [m.to_json() for k, m in sent if k == key]
+        assert 50 < len(got[key]) < len(want)
+        assert got[key] == want[: len(got[key])]  # in order, once, nothing corrupt
 
 
 def test_rotation_by_size_splits_files_that_together_hold_every_message(tmp_path):
