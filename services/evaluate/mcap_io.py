@@ -433,10 +433,3 @@ def read_log(path) -> tuple[list[LogRecord], LogReader]:
     reader = LogReader(path)
     return reader.read_all(), reader
 
-
-def log_files(path) -> list[Path]:
-    """A file, or the ``*.mcap`` files of a directory in name order (rotated recordings)."""
-    p = Path(path)
-    if p.is_dir():
-        return sorted(p.glob("*.mcap"))
-    return [p]
