@@ -30,15 +30,16 @@ def est(seq: int, input_seq: int) -> AttitudeEstimate:
 @pytest.fixture
 def gappy(tmp_path):
     """1000 imu at 100 Hz (log time) with seqs 100–102 and 500–509 missing (13 gaps);
-    estimates whose own seq skips 2 while input_seq runs on."""
+    estimates of the first 200 of them, none for imu seqs 60–69 (the estimator was down) and
+    its own seq starting again at 0 after that, as a restarted estimator's does."""
     path = tmp_path / "g.mcap"
     seqs = [s for s in range(1013) if not (100 <= s <= 102 or 500 <= s <= 509)]
     with LogWriter(path, chunk_size=8192) as w:
         for k, s in enumerate(seqs):
             w.write(keys.imu(RIG), imu(s), T0 + k * 10_000_000)
-            if k < 200:
-                own = k if k < 50 else k + 2
-                w.write(keys.attitude(RIG, "madgwick"), est(own, k), T0 + k * 10_000_000)
+            if k < 200 and not 60 <= s <= 69:
+                own = k if s < 60 else k - 70
+                w.write(keys.attitude(RIG, "madgwick"), est(own, s), T0 + k * 10_000_000)
     return path, len(seqs)
 
 
@@ -61,9 +62,10 @@ def test_json_contract_counts_and_gaps(gappy):
                      "rate_hz": pytest.approx(100.0), "gaps": 13}
     att = out["topics"][keys.attitude(RIG, "madgwick")]
     assert att["schema"] == "triax.AttitudeEstimate"
-    assert att["count"] == 200 and att["gaps"] == 2  # the estimate's own seq
+    # input_seq: 10 samples while the estimator was down + 3 the ingest never delivered
+    assert att["count"] == 190 and att["gaps"] == 13
     tf = out["topics"]["/tf/ins/madgwick"]
-    assert tf["schema"] == "foxglove.FrameTransform" and tf["count"] == 200
+    assert tf["schema"] == "foxglove.FrameTransform" and tf["count"] == 190
     assert out["start_ns"] == T0 and out["end_ns"] == T0 + 999 * 10_000_000
     assert "truncated" not in r.stderr
 

@@ -57,7 +57,8 @@ class BusSettings:
     default.
 
     ``config_file`` is a Zenoh JSON5 configuration (TLS, access control, …: see
-    ``deploy/zenoh/``); it is the base, and endpoints or a mode given explicitly override it.
+    ``deploy/zenoh/``) in which ``${VAR}`` is expanded from the environment; it is the base, and
+    endpoints or a mode given explicitly override it.
     """
 
     connect: tuple[str, ...] = ()
@@ -99,7 +100,9 @@ class BusSettings:
         if self.config_file:
             if not os.path.isfile(self.config_file):
                 raise FileNotFoundError(f"Zenoh configuration {self.config_file} not found")
-            cfg = zenoh.Config.from_file(self.config_file)
+            # ${VAR} references (certificate folders, hosts) are expanded from the environment
+            with open(self.config_file, encoding="utf-8") as fh:
+                cfg = zenoh.Config.from_json5(os.path.expandvars(fh.read()))
         else:
             cfg = zenoh.Config()
             cfg.insert_json5("mode", json.dumps(self.mode or "peer"))

@@ -3,9 +3,10 @@
 :func:`inspect_log` returns the JSON contract
 ``{"topics": {TOPIC: {"schema", "count", "rate_hz", "gaps"}}, "start_ns", "end_ns"}``:
 ``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
-stream (forward jumps only; a jump backwards, e.g. a restarted publisher, starts counting
-again). Bus messages use their JSON ``seq`` (for attitude topics the estimate's own seq, not
-``input_seq``); derived and foreign channels use the MCAP sequence field. ``start_ns`` /
+stream (forward jumps only; a jump backwards starts counting again). Bus messages use their JSON
+``seq``, except attitude estimates, which use ``input_seq``: their gaps are IMU samples that got
+no estimate — also across a restart of the estimator, whose own seq starts again at 0. Derived
+and foreign channels use the MCAP sequence field. ``start_ns`` /
 ``end_ns`` are the first and last log time (None for an empty file).
 
 A file cut short by a kill is read up to its last complete chunk; :func:`inspect_log` also
@@ -50,10 +51,13 @@ class _Stream:
         return {"schema": self.schema, "count": self.count, "rate_hz": rate, "gaps": self.gaps}
 
 
+_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq"}
+
+
 def _seq(record) -> int | None:
     if record.is_bus and record.schema_name in ALL_SCHEMAS:
         try:
-            return int(json.loads(record.data)["seq"])
+            return int(json.loads(record.data)[_SEQ_FIELD.get(record.schema_name, "seq")])
         except (ValueError, KeyError, TypeError):
             return None
     return record.sequence

@@ -1,0 +1,198 @@
+"""deploy/compose.yaml and `triax up`: the file parses, names the services up runs, and a
+whole run on the simulated rig leaves a recording with one estimate per IMU sample."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from triax.services.estimate import VARIANTS
+
+from triax import launch
+from triax.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "deploy" / "compose.yaml"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _up_args(*extra: str):
+    parser = build_parser()
+    return parser.parse_args(["up", *extra])
+
+
+def test_compose_names_the_services_triax_up_runs():
+    raw = yaml.safe_load(COMPOSE.read_text())
+    names = set(raw["services"])
+    args = _up_args()
+    args.duration_s = None
+    planned = launch.select(launch.load_compose(COMPOSE, launch.local_env(args)), args)
+    assert set(planned) == names
+    expected = {"router", "sim", "ingest", "evaluator", "recorder", "dashboard"}
+    expected |= {f"estimate-{v}" for v in VARIANTS}
+    assert names == expected
+    out = subprocess.run([sys.executable, "-m", "triax.cli", "up", "--dry-run"],
+                         capture_output=True, text=True, check=True).stdout
+    assert [line.split(":")[0] for line in out.splitlines()] == launch.start_order(planned)
+
+
+def test_every_compose_command_is_a_triax_verb_with_valid_flags():
+    args = _up_args()
+    args.duration_s = 30
+    services = launch.load_compose(COMPOSE, launch.local_env(args))
+    parser = build_parser()
+    for svc in services.values():
+        assert svc.command[0] == "triax"
+        parsed = parser.parse_args(svc.command[1:])  # argparse exits on an unknown flag
+        assert parsed.verb == svc.command[1]
+
+
+def test_compose_dependencies_start_consumers_before_the_source():
+    services = launch.load_compose(COMPOSE, launch.local_env(_up_args_with_duration()))
+    order = launch.start_order(services)
+    for name in services:
+        if name.startswith("estimate-") or name in ("evaluator", "recorder"):
+            assert order.index(name) < order.index("ingest")
+            assert services["ingest"].depends_on[name] == "service_healthy"
+    assert order[0] == "router"
+    # reversed for shut-down, the recorder stops after every estimator and the evaluator
+    for name in services:
+        if name.startswith("estimate-") or name == "evaluator":
+            assert order.index(name) < order.index("recorder")
+
+
+def _up_args_with_duration():
+    args = _up_args()
+    args.duration_s = None
+    return args
+
+
+def test_substitution_follows_compose_rules():
+    env = {"A": "1", "EMPTY": ""}
+    assert launch.substitute("${A}", env) == "1"
+    assert launch.substitute("${B:-x}", env) == "x"
+    assert launch.substitute("${EMPTY:-d}", env) == "d"
+    assert launch.substitute(["p${A}q", {"k": "${B}"}], env) == ["p1q", {"k": ""}]
+
+
+def test_start_order_puts_dependencies_first_and_refuses_cycles():
+    S = launch.Service
+    services = {"c": S("c", ["x"], depends_on={"b": "service_started"}),
+                "a": S("a", ["x"]),
+                "b": S("b", ["x"], depends_on={"a": "service_healthy"})}
+    assert launch.start_order(services) == ["a", "b", "c"]
+    services["a"].depends_on = {"c": "service_started"}
+    with pytest.raises(SystemExit, match="cycle"):
+        launch.start_order(services)
+
+
+def test_variants_selection_adds_and_removes_estimators():
+    args = _up_args("--variants", "madgwick,vqf", "--port", "/dev/ttyUSB9")
+    args.duration_s = None
+    chosen = launch.select(launch.load_compose(COMPOSE, launch.local_env(args)), args)
+    estimators = sorted(n for n in chosen if n.startswith("estimate-"))
+    assert estimators == ["estimate-madgwick", "estimate-vqf"]
+    assert "sim" not in chosen
+    assert chosen["estimate-vqf"].command[chosen["estimate-vqf"].command.index("--variant") + 1] \
+        == "vqf"
+    assert "/dev/ttyUSB9" in chosen["ingest"].command
+    assert set(chosen["ingest"].depends_on) >= {"estimate-madgwick", "estimate-vqf"}
+
+
+def test_duration_parsing():
+    assert launch._duration("30s") == 30
+    assert launch._duration("2m") == 120
+    assert launch._duration("1.5h") == 5400
+    with pytest.raises(Exception, match="duration"):
+        launch._duration("soon")
+
+
+# ---------------------------------------------------------------------------------------------
+# Whole runs
+
+
+def _inspect(out_dir: Path) -> dict:
+    files = sorted(out_dir.glob("*.mcap"))
+    assert files, f"no recording in {out_dir}"
+    assert len(files) == 1
+    res = subprocess.run([sys.executable, "-m", "triax.cli", "inspect", str(files[0]), "--json"],
+                         capture_output=True, text=True, check=True)
+    return json.loads(res.stdout)
+
+
+def _ports() -> list[str]:
+    return ["--router-port", str(free_port()), "--sim-port", str(free_port()),
+            "--dashboard-port", str(free_port())]
+
+
+@pytest.mark.slow
+def test_up_for_a_fixed_time_records_every_estimate(tmp_path):
+    out = tmp_path / "rec"
+    proc = subprocess.run(
+        [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--for", "20s",
+         "--out", str(out), *_ports()],
+        capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    topics = _inspect(out)["topics"]
+    imu = topics["triax/rig1/imu"]
+    assert imu["count"] > 1500 and imu["gaps"] == 0
+    for variant in VARIANTS:
+        est = topics[f"triax/rig1/attitude/{variant}"]
+        assert est["count"] == imu["count"], variant
+        assert est["gaps"] == 0, variant
+    assert topics["triax/rig1/reference"]["count"] == imu["count"]
+    assert all(f"triax/rig1/eval/{v}" in topics for v in VARIANTS)
+
+
+@pytest.mark.slow
+def test_up_restarts_a_killed_estimator_and_the_others_carry_on(tmp_path):
+    out = tmp_path / "rec"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--for", "25s",
+         "--variants", "madgwick,ekf_dcm_ext", "--out", str(out), *_ports()],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 300
+        while not any("services running" in ln for ln in lines):
+            assert proc.poll() is None, "".join(lines)[-3000:]
+            assert time.monotonic() < deadline, "".join(lines)[-3000:]
+            time.sleep(0.2)
+        time.sleep(5)  # data flows
+        pids = [int(m.group(1)) for ln in lines
+                if (m := re.search(r"estimate-madgwick \| started \(pid (\d+)\)", ln))]
+        assert len(pids) == 1
+        os.kill(pids[0], signal.SIGKILL)
+        assert proc.wait(timeout=300) == 0, "".join(lines)[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(timeout=5)
+    text = "".join(lines)
+    assert re.search(r"estimate-madgwick \| exited \(-9\); restarting", text), text[-3000:]
+    assert len(re.findall(r"estimate-madgwick \| started", text)) == 2
+    topics = _inspect(out)["topics"]
+    imu = topics["triax/rig1/imu"]
+    other = topics["triax/rig1/attitude/ekf_dcm_ext"]
+    killed = topics["triax/rig1/attitude/madgwick"]
+    assert other["count"] == imu["count"] and other["gaps"] == 0
+    assert killed["gaps"] > 0
+    assert killed["count"] + killed["gaps"] <= imu["count"]
+    assert killed["count"] > imu["count"] // 4  # it came back and estimated again
