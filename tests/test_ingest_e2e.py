@@ -52,7 +52,8 @@ def _triax(*args):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("rate_hz,duration_s", [(100, 5), (2000, 5)])
+# 7 s: the 2 s rest every scenario starts with, then 5 s of motion
+@pytest.mark.parametrize("rate_hz,duration_s", [(100, 7), (2000, 7)])
 def test_sim_to_ingest_to_zenoh_every_sample(tmp_path, rate_hz, duration_s, capsys):
     ep = f"tcp/127.0.0.1:{free_port()}"
     link = str(tmp_path / "rig.pty")

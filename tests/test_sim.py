@@ -65,7 +65,7 @@ def test_gyro_truth_integrates_to_the_attitude():
 
 def test_specific_force_from_the_lever_arm_path():
     # independent check: differentiate the IMU's earth-frame position twice
-    r = simulate("TN2-AX", 1000, 6, seed=3, errors=ErrorModel.none())
+    r = simulate("TN2-AX", 1000, 8, seed=3, errors=ErrorModel.none())  # 2 s rest + 6 s
     p = quat_rotate(r.quat_table, r.lever_arm_m)  # position of the IMU, NED, m
     dt = 1.0 / r.rate_hz
     a_n = (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2

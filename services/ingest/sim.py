@@ -73,9 +73,12 @@ class Scenario:
     y: Callable[[np.ndarray], np.ndarray]
     z: Callable[[np.ndarray], np.ndarray]
     magnet: bool = False
+    #: the table holds still this long before the motion starts, as a real rig does after
+    #: power-up (and as the filters' initial gyro-bias calibration expects)
+    rest_s: float = 2.0
 
     def angles(self, t: np.ndarray) -> np.ndarray:
-        t = np.asarray(t, dtype=float)
+        t = np.maximum(np.asarray(t, dtype=float) - self.rest_s, 0.0)
         return np.stack([self.x(t), self.y(t), self.z(t)], axis=-1)
 
 
