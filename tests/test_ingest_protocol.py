@@ -89,6 +89,20 @@ def test_frames_in_noise_all_recovered_in_order(frames, noise, chunks):
             for g in got] == [f[:-2] for _, _, f in frames]
 
 
+def test_a_frame_cut_before_the_end_of_the_stream_costs_only_itself():
+    # found by the property below: a header whose length reaches past the end of the stream
+    # must not swallow the whole frames that follow it
+    a = encode_imu_frame(0, 0, [0] * 12)
+    cut = encode_imu_frame(1, 0, [0] * 12)[:4]
+    b = encode_encoder_frame(2, 0, [0, 0, 0])
+    d = FrameDecoder()
+    got = d.feed(a + cut + b)
+    assert [g.seq for g in got] == [0]  # frame 2 is still inside the cut frame's span
+    got += d.flush()
+    assert [g.seq for g in got] == [0, 2]
+    assert d.counters.truncated == 1
+
+
 @SETTINGS
 @given(frames=frames_st(n_min=3), data=st.data())
 def test_a_corrupt_or_truncated_frame_costs_that_frame_alone(frames, data):
@@ -102,7 +116,7 @@ def test_a_corrupt_or_truncated_frame_costs_that_frame_alone(frames, data):
         bad = bad[:data.draw(st.integers(1, len(bad) - 1))]
     stream = b"".join(bytes(bad) if i == k else f for i, (_, _, f) in enumerate(frames))
     d, got = decode_all(stream)
-    d.flush()
+    got += d.flush()  # the end of the stream: what follows a cut frame is still recovered
     expect = [(t, s) for i, (t, s, _) in enumerate(frames) if i != k]
     assert [(g.type, g.seq) for g in got] == expect
     c = d.counters

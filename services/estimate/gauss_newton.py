@@ -16,12 +16,9 @@ from pydantic import Field
 
 from . import kernels as K
 from .base import AttitudeFilter, CommonParams
-from .vector_obs import mag_reference, residual_jacobian
+from .vector_obs import mag_reference_of, residual_jacobian, unit
 
-_B = K.CORE
-_ACC = _B + 3
-_MAG = _ACC + 3
-_QO = _MAG + 3
+_QO = K.CORE
 STATE_SIZE = _QO + 4
 
 _TAU = K.P_CORE
@@ -109,24 +106,19 @@ def _update(state, prm, gyr, acc, mag, use_mag, dt):
     q = state[0:4]
     K.quat_integrate(q, gyr[0], gyr[1], gyr[2], dt)
     flags = 0 if use_mag else K.F_NO_MAG
-    acc_u = state[_ACC : _ACC + 3]
-    acc_u[:] = acc
-    if K.normalize3(acc_u) == 0.0:
+    acc_u, acc_n = unit(acc)
+    if acc_n == 0.0:
         return flags | K.F_ACC_REJECTED
-    mag_u = state[_MAG : _MAG + 3]
-    b = state[_B : _B + 3]
-    if use_mag:
-        mag_u[:] = mag
-        K.normalize3(mag_u)
-        mag_reference(q, mag_u, b)
+    mag_u, _ = unit(mag)
+    b = mag_reference_of(q, mag_u) if use_mag else (0.0, 0.0, 0.0)
     qo = state[_QO : _QO + 4]
     qo[:] = q
     gn_observation(qo, acc_u, mag_u, b, use_mag, int(prm[_ITER]), prm[_DAMP])
-    if qo[0] * q[0] + qo[1] * q[1] + qo[2] * q[2] + qo[3] * q[3] < 0.0:
-        qo[:] = -qo  # same rotation, nearest sign
+    # blend towards the observation's nearest sign (q and −q are one rotation)
+    sign = 1.0 if qo[0] * q[0] + qo[1] * q[1] + qo[2] * q[2] + qo[3] * q[3] >= 0.0 else -1.0
     k = 1.0 - math.exp(-dt / prm[_TAU])
     for i in range(4):
-        q[i] += k * (qo[i] - q[i])
+        q[i] += k * (sign * qo[i] - q[i])
     K.normalize_quat(q)
     return flags
 

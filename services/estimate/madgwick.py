@@ -11,12 +11,9 @@ from pydantic import Field
 
 from . import kernels as K
 from .base import AttitudeFilter, CommonParams
-from .vector_obs import gradient, mag_reference, residual_jacobian
+from .vector_obs import gradient, mag_reference_of, residual_jacobian, unit
 
-_B = K.CORE
-_ACC = _B + 3
-_MAG = _ACC + 3
-STATE_SIZE = _MAG + 3
+STATE_SIZE = K.CORE
 
 _BETA = K.P_CORE
 
@@ -48,15 +45,10 @@ def _update(state, prm, gyr, acc, mag, use_mag, dt):
     dy = 0.5 * (w * gyr[1] - x * gyr[2] + z * gyr[0])
     dz = 0.5 * (w * gyr[2] + x * gyr[1] - y * gyr[0])
     flags = 0 if use_mag else K.F_NO_MAG
-    acc_u = state[_ACC : _ACC + 3]
-    acc_u[:] = acc
-    if K.normalize3(acc_u) > 0.0:
-        mag_u = state[_MAG : _MAG + 3]
-        b = state[_B : _B + 3]
-        if use_mag:
-            mag_u[:] = mag
-            K.normalize3(mag_u)
-            mag_reference(q, mag_u, b)
+    acc_u, acc_n = unit(acc)
+    if acc_n > 0.0:
+        mag_u, _ = unit(mag)
+        b = mag_reference_of(q, mag_u) if use_mag else (0.0, 0.0, 0.0)
         eps, J = residual_jacobian(q, acc_u, mag_u, b, use_mag)
         g0, g1, g2, g3 = gradient(eps, J)
         gn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3)

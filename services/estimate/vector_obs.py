@@ -15,18 +15,31 @@ from numba import njit
 from .kernels import JIT
 
 
-@njit(**JIT)
-def mag_reference(q, mag_u, b):
-    """``b = [√(h_N² + h_E²), 0, h_D]`` with ``h = R(q)·m̂``: the field direction in the earth
+@njit(inline="always", **JIT)
+def mag_reference_of(q, mag_u):
+    """``b = (√(h_N² + h_E²), 0, h_D)`` with ``h = R(q)·m̂``: the field direction in the earth
     frame with its declination removed."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     mx, my, mz = mag_u[0], mag_u[1], mag_u[2]
     hx = (1 - 2 * (y * y + z * z)) * mx + 2 * (x * y - w * z) * my + 2 * (x * z + w * y) * mz
     hy = 2 * (x * y + w * z) * mx + (1 - 2 * (x * x + z * z)) * my + 2 * (y * z - w * x) * mz
     hz = 2 * (x * z - w * y) * mx + 2 * (y * z + w * x) * my + (1 - 2 * (x * x + y * y)) * mz
-    b[0] = math.sqrt(hx * hx + hy * hy)
-    b[1] = 0.0
-    b[2] = hz
+    return math.sqrt(hx * hx + hy * hy), 0.0, hz
+
+
+@njit(**JIT)
+def mag_reference(q, mag_u, b):
+    """:func:`mag_reference_of` into the array ``b``."""
+    b[0], b[1], b[2] = mag_reference_of(q, mag_u)
+
+
+@njit(inline="always", **JIT)
+def unit(v):
+    """``(v/|v|, |v|)`` as a 3-tuple and a float; ``((0, 0, 0), 0)`` for a zero vector."""
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if n > 0.0:
+        return (v[0] / n, v[1] / n, v[2] / n), n
+    return (0.0, 0.0, 0.0), 0.0
 
 
 @njit(inline="always", **JIT)

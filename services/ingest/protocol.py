@@ -91,6 +91,9 @@ class FrameDecoder:
     def feed(self, data: bytes) -> list[Frame]:
         self.counters.bytes_in += len(data)
         self._buf += data
+        return self._scan()
+
+    def _scan(self) -> list[Frame]:
         out: list[Frame] = []
         buf = self._buf
         c = self.counters
@@ -134,16 +137,23 @@ class FrameDecoder:
             buf.clear()
         return out
 
-    def flush(self) -> None:
-        """End of stream (or port closed): a pending partial frame counts as truncated."""
+    def flush(self) -> list[Frame]:
+        """End of stream (or port closed): a pending partial frame counts as truncated, and the
+        frames after its start are still recovered (a cut frame costs only itself)."""
+        out: list[Frame] = []
         buf = self._buf
-        i = buf.find(SYNC)
-        if i >= 0 and len(buf) - i >= 3 and buf[i + 2] in FRAME_LEN.values():
-            self.counters.truncated += 1
-            self.counters.skipped_bytes += i
-        else:
-            self.counters.skipped_bytes += len(buf)
-        buf.clear()
+        while buf:
+            i = buf.find(SYNC)
+            if i < 0:
+                self.counters.skipped_bytes += len(buf)
+                buf.clear()
+                break
+            if len(buf) - i >= 3 and buf[i + 2] in FRAME_LEN.values():
+                self.counters.truncated += 1
+            self.counters.skipped_bytes += i + 1
+            del buf[: i + 1]
+            out += self._scan()
+        return out
 
 
 class _Unwrap:
@@ -221,9 +231,12 @@ class RigStreamDecoder:
         return seq, t * 1000
 
     def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
+        return self._records(self.frames.feed(data))
+
+    def _records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
         out: list[ImuRecord | EncoderRecord] = []
         c = self.counters
-        for frame in self.frames.feed(data):
+        for frame in frames:
             if frame.type == TYPE_IMU:
                 t_us, *words = _IMU.unpack(frame.payload)
                 seq, t_ns = self._track(frame, t_us, "imu")
@@ -243,13 +256,14 @@ class RigStreamDecoder:
                                          tuple(int(x) for x in unwrapped)))
         return out
 
-    def flush(self) -> None:
-        self.frames.flush()
+    def flush(self) -> list[ImuRecord | EncoderRecord]:
+        """End of stream: the records still in the buffer (see :meth:`FrameDecoder.flush`)."""
+        return self._records(self.frames.flush())
 
-    def reset_stream(self) -> None:
-        """After a reconnect: drop partial bytes (counted) but keep sequence tracking, so a
-        gap across the outage is visible."""
-        self.frames.flush()
+    def reset_stream(self) -> list[ImuRecord | EncoderRecord]:
+        """After a disconnect: what the buffered bytes still hold; partial bytes are dropped
+        (counted) but sequence tracking goes on, so a gap across the outage is visible."""
+        return self.flush()
 
     def counters_dict(self) -> dict[str, int]:
         f = self.frames.counters

@@ -182,7 +182,9 @@ class IngestService:
 
     # ---- data ----------------------------------------------------------------------------
     def handle_bytes(self, data: bytes, t_host_ns: int | None = None) -> None:
-        records = self.decoder.feed(data)
+        self._publish(self.decoder.feed(data), t_host_ns)
+
+    def _publish(self, records, t_host_ns: int | None = None) -> None:
         if not records:
             return
         t_host_ns = time.time_ns() if t_host_ns is None else t_host_ns
@@ -236,7 +238,7 @@ class IngestService:
             finally:
                 with contextlib.suppress(Exception):
                     port.close()
-                self.decoder.reset_stream()
+                self._publish(self.decoder.reset_stream())
             self._maybe_health(force=True)
             self._sleep(backoff)
         self.state = "stopped"
