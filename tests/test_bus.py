@@ -3,19 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import socket
 import time
 
 import pytest
+from support import free_port, wait_for
 from triax.schemas import ImuSample, ServiceHealth, keys
 
 from triax.bus import BusSettings, add_bus_arguments, open_bus
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
@@ -32,15 +26,6 @@ def imu(seq: int, rig: str = "rig1") -> ImuSample:
     return ImuSample(rig=rig, seq=seq, t_device_ns=seq * 10_000_000, t_host_ns=time.time_ns(),
                      gyr_rad_s=(0.001 * seq, 0.0, 0.0), acc_m_s2=(0.0, 0.0, -9.81),
                      mag_gauss=(0.2, 0.0, 0.4), temp_c=25.0, supply_v=5.0)
-
-
-def wait_for(cond, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def test_typed_publish_subscribe_in_order(two_buses):

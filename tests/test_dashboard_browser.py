@@ -11,7 +11,6 @@ import json
 import math
 import os
 import shutil
-import socket
 import threading
 import time
 import urllib.request
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import free_port
 from triax.schemas import (
     AngleRms,
     AttitudeEstimate,
@@ -54,12 +54,6 @@ VARIANTS = {  # name: (bias deg [roll, pitch, yaw], noise deg, drift deg/s on ya
     "madgwick": ((1.0, 0.6, -2.0), 0.9, -0.05),
     "gauss_newton": ((-2.0, 1.5, 4.0), 1.5, 0.1),
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def reference_euler_deg(t: float) -> np.ndarray:

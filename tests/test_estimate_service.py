@@ -4,12 +4,12 @@ and the service loop over real Zenoh sessions on loopback."""
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+from support import free_port, wait_for
 from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
 from triax.services.estimate import Flag, make_filter
 from triax.services.estimate.service import (
@@ -184,21 +184,6 @@ def test_vqf_peer_core():
 
 
 # ---- the service loop over Zenoh ------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def test_service_over_zenoh_publishes_one_estimate_per_sample():

@@ -6,12 +6,13 @@ from __future__ import annotations
 import random
 import socket
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
+from support import triax_cmd as _triax
+from support import wait_for as _wait_for
 from triax.schemas import (
     AttitudeEstimate,
     EvaluationStats,
@@ -247,19 +248,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _wait_for(cond, timeout) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
-
-
-def _triax(*args):
-    return [sys.executable, "-m", "triax.cli", *args]
 
 
 @pytest.mark.slow

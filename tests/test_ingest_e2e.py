@@ -6,14 +6,13 @@ within the ADIS16405's quantisation (and the encoders to the table angles within
 
 from __future__ import annotations
 
-import socket
 import subprocess
-import sys
 import threading
-import time
 
 import numpy as np
 import pytest
+from support import free_port, wait_for
+from support import triax_cmd as _triax
 from triax.schemas import EncoderSample, ImuSample, ReferenceAttitude, ServiceHealth, keys
 from triax.services.ingest.adis16405 import quantisation_lsb
 
@@ -23,21 +22,6 @@ from triax.conventions import quat_angle, quat_conj, quat_multiply
 RIG = "e2e"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
-
-
 class Collector:
     def __init__(self):
         self.lock = threading.Lock()
@@ -45,10 +29,6 @@ class Collector:
         self.enc: list[EncoderSample] = []
         self.ref: list[ReferenceAttitude] = []
         self.health: list[ServiceHealth] = []
-
-
-def _triax(*args):
-    return [sys.executable, "-m", "triax.cli", *args]
 
 
 @pytest.mark.slow

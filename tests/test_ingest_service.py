@@ -4,13 +4,13 @@ bytes leave it running and reporting."""
 from __future__ import annotations
 
 import os
-import socket
 import threading
 import time
 import tty
 
 import numpy as np
 import pytest
+from support import free_port, wait_for
 from triax.schemas import ImuSample, ReferenceAttitude, ServiceHealth, keys
 from triax.services.ingest.adis16405 import encode_burst
 from triax.services.ingest.magcal import MagCalibration
@@ -26,21 +26,6 @@ from triax.services.ingest.service import IngestConfig, IngestCore, IngestServic
 from triax.bus import BusSettings, open_bus
 
 RIG = "svc"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 class Pty:

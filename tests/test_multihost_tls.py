@@ -10,13 +10,14 @@ import os
 import shutil
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 import zenoh
+from support import free_port
+from support import triax_cmd as _triax
 from triax.schemas import ImuSample, keys
 
 from triax.bus import BusSettings, open_bus
@@ -26,12 +27,6 @@ ZENOH = ROOT / "deploy" / "zenoh"
 RIG = "tls"
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -76,10 +71,6 @@ def _client(monkeypatch, certs: Path, cert_name: str, port: int):
         monkeypatch.setenv(k, v)
     return open_bus(BusSettings(config_file=str(ZENOH / "client-tls.json5"),
                                 connect=(f"tls/127.0.0.1:{port}",)))
-
-
-def _triax(*args: str) -> list[str]:
-    return [sys.executable, "-m", "triax.cli", *args]
 
 
 @pytest.mark.slow

@@ -6,15 +6,15 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support import free_port, wait_for
+from support import triax_cmd as _triax
 from triax.schemas import (
     AttitudeEstimate,
     EncoderSample,
@@ -38,21 +38,6 @@ RIG = "rec"
 VARIANTS = ("madgwick", "ekf_dcm_ext")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
-
-
 def messages(n: int, rig: str = RIG) -> list[tuple[str, object]]:
     """n samples of each stream (imu, encoder, reference, one estimate per variant)."""
     out = []
@@ -72,11 +57,6 @@ def messages(n: int, rig: str = RIG) -> list[tuple[str, object]]:
                 **common, variant=v, quat_wxyz=q, euler_rad=e, input_seq=i,
                 input_t_device_ns=i * 10_000_000, input_t_host_ns=i)))
     return out
-
-
-def _triax(*args: str) -> list[str]:
-    return [sys.executable, "-c", "import sys; from triax.cli import main; sys.exit(main())",
-            *args]
 
 
 def bus_messages(records) -> dict[str, list[bytes]]:

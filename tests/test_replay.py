@@ -3,13 +3,13 @@ in order at max speed (also to a slow subscriber), roughly the recorded timing a
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import threading
 import time
 
 import pytest
+from support import free_port, wait_for
 from triax.schemas import (
     AttitudeEstimate,
     EncoderSample,
@@ -24,21 +24,6 @@ from triax.services.ingest.replay import replay_plan
 from triax.bus import BusSettings, open_bus
 
 RIG = "rp"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def write_recording(path, n: int, period_ns: int) -> dict[str, list]:

@@ -131,8 +131,11 @@ def test_pty_writer_delivers_every_sample(tmp_path):
     records = []
     assert os.path.islink(link)
 
+    # open (pyserial flushes the input on open) before the writer starts, so that the writer's
+    # time-based settle after a reader appears is not what this test depends on
+    port = serial.serial_for_url(link, timeout=0.2)
+
     def reader():
-        port = serial.serial_for_url(link, timeout=0.2)
         dec = RigStreamDecoder()
         try:
             while len(records) < 2 * len(result):
