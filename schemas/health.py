@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import ClassVar
 
 from pydantic import Field
@@ -23,3 +24,11 @@ class ServiceHealth(Message):
                                      "(frames, CRC errors, gaps, reconnects, …).")
     last_error: str | None = Field(default=None, description="Most recent error text.")
     uptime_s: float = Field(default=0.0, ge=0.0)
+
+    @classmethod
+    def stamped(cls, *, rig: str, seq: int, service: str, state: str, started_s: float,
+                **fields) -> ServiceHealth:
+        """A report stamped now: device time = this host's monotonic clock, host time = wall
+        clock, uptime since ``started_s`` (a ``time.monotonic()`` value)."""
+        return cls(rig=rig, seq=seq, t_device_ns=time.monotonic_ns(), t_host_ns=time.time_ns(),
+                   service=service, state=state, uptime_s=time.monotonic() - started_s, **fields)

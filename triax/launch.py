@@ -152,23 +152,19 @@ def select(services: dict[str, Service], args: argparse.Namespace) -> dict[str, 
                 chosen[name] = _estimator_like(template, variant)
     for svc in chosen.values():
         svc.depends_on = {d: c for d, c in svc.depends_on.items() if d in chosen}
-        if svc.name not in ("ingest",):
-            continue
-        # the source waits for every estimator, whichever the selection
+    if "ingest" in chosen:  # the source waits for every estimator, whichever the selection
         for name in chosen:
             if name.startswith(ESTIMATOR_PREFIX):
-                svc.depends_on.setdefault(name, "service_healthy")
+                chosen["ingest"].depends_on.setdefault(name, "service_healthy")
     return chosen
 
 
 def _estimator_like(template: Service, variant: str) -> Service:
-    old = template.name[len(ESTIMATOR_PREFIX):]
+    """A copy of an estimator service running another variant."""
     command = list(template.command)
-    i = command.index("--variant")
-    command[i + 1] = variant
+    command[command.index("--variant") + 1] = variant
     return Service(ESTIMATOR_PREFIX + variant, command, dict(template.environment),
-                   dict(template.depends_on), template.restart, template.healthcheck) \
-        if old != variant else template
+                   dict(template.depends_on), template.restart, template.healthcheck)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -505,9 +501,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     seq = 0
     print(f"triax router: listening on {', '.join(listen) or settings.config_file}", flush=True)
     while not stop.is_set():
-        pub.put(ServiceHealth(rig=args.rig, seq=seq, t_device_ns=time.monotonic_ns(),
-                              t_host_ns=time.time_ns(), service="router", state="running",
-                              uptime_s=time.monotonic() - t0))
+        pub.put(ServiceHealth.stamped(rig=args.rig, seq=seq, service="router",
+                                      state="running", started_s=t0))
         seq += 1
         stop.wait(1.0)
     session.close()

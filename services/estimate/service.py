@@ -224,10 +224,10 @@ class EstimatorService:
         self._latencies = []
         self._last_counts = (rx, tx)
         self._last_health = now
-        msg = ServiceHealth(
-            rig=self.cfg.rig, seq=self._health_seq, t_device_ns=time.monotonic_ns(),
-            t_host_ns=time.time_ns(), service=self.service, state=state, rates_hz=rates,
-            counters=counters, last_error=self.last_error, uptime_s=now - self._t_start)
+        msg = ServiceHealth.stamped(
+            rig=self.cfg.rig, seq=self._health_seq, service=self.service, state=state,
+            started_s=self._t_start, rates_hz=rates, counters=counters,
+            last_error=self.last_error)
         self._health_seq += 1
         return msg
 

@@ -388,10 +388,10 @@ class EvaluatorService:
         state = self.state
         if state == "running" and rates["reference"] == 0 and rates["attitude"] == 0:
             state = "waiting"
-        msg = ServiceHealth(
-            rig=self.cfg.rig, seq=self._health_seq, t_device_ns=time.monotonic_ns(),
-            t_host_ns=time.time_ns(), service=SERVICE, state=state, rates_hz=rates,
-            counters=counters, last_error=self.last_error, uptime_s=now - self._t_start)
+        msg = ServiceHealth.stamped(
+            rig=self.cfg.rig, seq=self._health_seq, service=SERVICE, state=state,
+            started_s=self._t_start, rates_hz=rates, counters=counters,
+            last_error=self.last_error)
         self._health_seq += 1
         self._last_health = now
         self._last_received = dict(self.received)

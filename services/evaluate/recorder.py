@@ -208,13 +208,13 @@ class RecorderService:
         with self.lock:
             files = len(self.log.files)
             nbytes = self.log.bytes_written
-        msg = ServiceHealth(
-            rig=self.cfg.rig, seq=self._health_seq, t_device_ns=time.monotonic_ns(),
-            t_host_ns=time.time_ns(), service=SERVICE, state=self.state,
+        msg = ServiceHealth.stamped(
+            rig=self.cfg.rig, seq=self._health_seq, service=SERVICE, state=self.state,
+            started_s=self._t_start,
             rates_hz={"written": (c["written"] - self._last_written) / dt if dt > 0 else 0.0},
             counters={**c, "files": files, "bytes": nbytes,
                       "handler_errors": self.sub.handler_errors if self.sub else 0},
-            last_error=self.core.last_error, uptime_s=now - self._t_start)
+            last_error=self.core.last_error)
         self._health_seq += 1
         self._last_health = now
         self._last_written = c["written"]

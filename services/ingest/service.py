@@ -155,12 +155,12 @@ class IngestService:
                 state = "stalled"
             elif rates["bytes"] > 0 and rates["imu"] == 0 and rates["encoder"] == 0:
                 state = "no-frames"
-        msg = ServiceHealth(
-            rig=self.cfg.rig, seq=self._health_seq, t_device_ns=time.monotonic_ns(),
-            t_host_ns=time.time_ns(), service=SERVICE, state=state, rates_hz=rates,
+        msg = ServiceHealth.stamped(
+            rig=self.cfg.rig, seq=self._health_seq, service=SERVICE, state=state,
+            started_s=self._t_start, rates_hz=rates,
             counters={**dc, **self.counters, **{f"published_{k}": v
                                                 for k, v in self.published.items()}},
-            last_error=self.last_error, uptime_s=now - self._t_start)
+            last_error=self.last_error)
         try:
             self.health_pub.put(msg)
         except Exception as exc:  # noqa: BLE001 — health must never stop ingest

@@ -502,11 +502,9 @@ class DashboardService:
                 kinds.update(s.invalid_by_kind)
             last_error = "invalid messages: " + ", ".join(f"{k} ×{n}"
                                                           for k, n in sorted(kinds.items()))
-        msg = ServiceHealth(rig=self.cfg.rig, seq=self._health_seq,
-                            t_device_ns=time.monotonic_ns(), t_host_ns=time.time_ns(),
-                            service=SERVICE, state=self.state, rates_hz=rates,
-                            counters=counters, last_error=last_error,
-                            uptime_s=now - self._t_start)
+        msg = ServiceHealth.stamped(rig=self.cfg.rig, seq=self._health_seq, service=SERVICE,
+                                    state=self.state, started_s=self._t_start, rates_hz=rates,
+                                    counters=counters, last_error=last_error)
         self._health_seq += 1
         try:
             self.health_pub.put(msg)
