@@ -190,3 +190,55 @@ def test_up_restarts_a_killed_estimator_and_the_others_carry_on(tmp_path):
     assert killed["gaps"] > 0
     assert killed["count"] + killed["gaps"] <= imu["count"]
     assert killed["count"] > imu["count"] // 4  # it came back and estimated again
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad settings get clear errors
+
+
+def test_missing_compose_file_and_service_without_command_are_clear_errors(tmp_path):
+    with pytest.raises(SystemExit, match="not found"):
+        launch.load_compose(tmp_path / "nope.yaml", {})
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("services:\n  lonely:\n    image: x\n")
+    with pytest.raises(SystemExit, match="lonely has no command"):
+        launch.load_compose(bad, {})
+
+
+def test_zenoh_config_file_is_expanded_and_overridden(tmp_path, monkeypatch):
+    from triax.bus import BusSettings
+
+    cfg_file = tmp_path / "c.json5"
+    cfg_file.write_text('{ mode: "client", connect: { endpoints: ["tcp/${ROUTER_X}:7447"] } }')
+    monkeypatch.setenv("ROUTER_X", "10.1.2.3")
+    cfg = BusSettings(config_file=str(cfg_file)).zenoh_config()
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/10.1.2.3:7447"]
+    assert json.loads(cfg.get_json("mode")) == "client"
+    cfg = BusSettings(config_file=str(cfg_file), connect=("tcp/127.0.0.1:1",),
+                      mode="peer").zenoh_config()
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    assert json.loads(cfg.get_json("mode")) == "peer"
+    with pytest.raises(FileNotFoundError, match="not found"):
+        BusSettings(config_file=str(tmp_path / "missing.json5")).zenoh_config()
+    with pytest.raises(ValueError, match="mode"):
+        BusSettings(mode="satellite")
+
+
+def test_status_check_fails_when_the_service_is_silent():
+    port = free_port()
+    router = subprocess.Popen([sys.executable, "-m", "triax.cli", "router", "--listen",
+                               f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL)
+    base = [sys.executable, "-m", "triax.cli", "status", "--connect",
+            f"tcp/127.0.0.1:{port}", "--zenoh-mode", "client", "--timeout", "5"]
+    try:
+        launch._wait_port(port, 30)
+        assert subprocess.run([*base, "--check", "router"], timeout=60).returncode == 0
+        assert subprocess.run([*base, "--check", "nobody"], timeout=60).returncode == 1
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    # no router at all: a clear message, not a traceback
+    res = subprocess.run([*base, "--check", "router"], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 1
+    assert "cannot reach the bus" in res.stderr and "Traceback" not in res.stderr

@@ -50,6 +50,14 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        # every verb that opens a Zenoh session: an unreachable router or a refused TLS
+        # handshake is a setting to fix, not a crash
+        if type(exc).__module__.startswith("zenoh"):
+            print(f"triax {args.verb}: cannot reach the bus: {str(exc).splitlines()[0]}",
+                  file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":
