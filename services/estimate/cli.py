@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from triax.runner import serve, setup_logging
+
 ESTIMATE_DESCRIPTION = """\
 Run one attitude filter on the rig's IMU stream (triax/<rig>/imu) and publish one estimate per
 input sample on triax/<rig>/attitude/<variant> (with the input's seq and timestamps, the
@@ -89,8 +91,6 @@ def _bench_filters(args: argparse.Namespace) -> int:
 
 
 def _estimate(args: argparse.Namespace) -> int:
-    import logging
-    import signal
 
     from pydantic import ValidationError
 
@@ -99,9 +99,7 @@ def _estimate(args: argparse.Namespace) -> int:
     from . import filter_class
     from .service import EstimatorConfig, EstimatorService, load_params
 
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-                        stream=sys.stderr)
+    setup_logging(args.log_level)
 
     def error(msg: str) -> int:
         print(f"triax estimate: error: {msg}", file=sys.stderr)
@@ -123,20 +121,10 @@ def _estimate(args: argparse.Namespace) -> int:
                           params=params, use_mag=not args.no_mag)
     bus = open_bus(BusSettings.from_args(args))
     try:
-        try:
-            service = EstimatorService(cfg, bus)
-        except (ValidationError, ValueError, TypeError, ImportError) as exc:
-            return error(f"cannot build {args.variant}: {exc}")
-
-        def on_signal(signum, frame):
-            service.stop()
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
-        print(f"triax estimate: {args.variant} ({service.core.params_hash}) on triax/"
-              f"{args.rig}/imu → triax/{args.rig}/attitude/{args.variant}", file=sys.stderr,
-              flush=True)
-        service.run()
-    finally:
+        service = EstimatorService(cfg, bus)
+    except (ValidationError, ValueError, TypeError, ImportError) as exc:
         bus.close()
+        return error(f"cannot build {args.variant}: {exc}")
+    serve(service, bus, f"triax estimate: {args.variant} ({service.core.params_hash}) on "
+          f"triax/{args.rig}/imu → triax/{args.rig}/attitude/{args.variant}")
     return 0

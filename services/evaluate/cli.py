@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from triax.runner import serve, setup_logging
+
 DESCRIPTION = """\
 Run attitude filters over recorded trials and score them against the reference.
 
@@ -114,16 +116,12 @@ def _register_live(subparsers) -> None:
 
 
 def run_live(args) -> int:
-    import logging
-    import signal
 
     from triax.bus import BusSettings, open_bus
 
     from .live import EvaluatorConfig, EvaluatorService
 
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-                        stream=sys.stderr)
+    setup_logging(args.log_level)
     if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
             and args.max_lag > 0):
         print("triax evaluator: error: --window, --publish-hz, --align-window and --max-lag "
@@ -137,17 +135,11 @@ def run_live(args) -> int:
     bus = open_bus(BusSettings.from_args(args))
     try:
         service = EvaluatorService(cfg, bus)
-
-        def on_signal(signum, frame):
-            service.stop()
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
-        print(f"triax evaluator: triax/{args.rig}/attitude/* vs triax/{args.rig}/reference → "
-              f"triax/{args.rig}/eval/<variant>", file=sys.stderr, flush=True)
-        service.run()
-    finally:
+    except Exception:
         bus.close()
+        raise
+    serve(service, bus, f"triax evaluator: triax/{args.rig}/attitude/* vs triax/{args.rig}/"
+          f"reference → triax/{args.rig}/eval/<variant>")
     return 0
 
 

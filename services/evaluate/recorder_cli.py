@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
-import signal
 import sys
-import threading
 from pathlib import Path
+
+from triax.runner import serve, setup_logging
 
 
 def _size(text: str) -> int:
@@ -36,28 +35,14 @@ def cmd_record(args) -> int:
 
     from .recorder import RecorderConfig, RecorderService
 
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-                        stream=sys.stderr)
+    setup_logging(args.log_level)
     cfg = RecorderConfig(out_dir=Path(args.out), rig=args.rig, prefix=args.prefix,
                          max_bytes=args.max_bytes, max_seconds=args.max_seconds,
                          chunk_size=args.chunk_size, compression=args.compression,
                          flush_s=args.flush_seconds, derived=not args.no_foxglove)
     bus = open_bus(BusSettings.from_args(args))
     service = RecorderService(cfg, bus)
-    stopped = threading.Event()
-
-    def on_signal(signum, frame):
-        service.stop()
-        stopped.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    print(f"triax record: triax/** → {cfg.out_dir}", file=sys.stderr, flush=True)
-    try:
-        service.run()
-    finally:
-        bus.close()
+    serve(service, bus, f"triax record: triax/** → {cfg.out_dir}")
     c = service.core.counters
     print(f"triax record: {c['written']} messages in {len(service.log.files)} file(s); "
           f"invalid {c['invalid']}, write errors {c['write_errors']}", file=sys.stderr)

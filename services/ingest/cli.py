@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import sys
-import threading
 import time
 
 import numpy as np
@@ -15,6 +13,8 @@ from triax.services.ingest.adis16405 import (
     GYRO_SCALE_DPS_BY_RANGE,
     AdisScales,
 )
+
+from triax.runner import serve, setup_logging
 
 
 def _scale_args(p: argparse.ArgumentParser) -> None:
@@ -27,12 +27,6 @@ def _scale_args(p: argparse.ArgumentParser) -> None:
 
 def _scales(args) -> AdisScales:
     return AdisScales.for_range(args.gyro_range, args.accel_scale_mg)
-
-
-def _logging(args) -> None:
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-                        stream=sys.stderr)
 
 
 def _sigterm_as_interrupt() -> None:
@@ -48,7 +42,7 @@ def cmd_ingest(args) -> int:
 
     from triax.bus import BusSettings, open_bus
 
-    _logging(args)
+    setup_logging(args.log_level)
     try:
         mag_cal = MagCalibration.load(args.mag_cal) if args.mag_cal else None
     except (OSError, ValueError, KeyError) as exc:
@@ -58,20 +52,7 @@ def cmd_ingest(args) -> int:
                        input_format=args.format, scales=_scales(args), mag_cal=mag_cal,
                        text_rate_hz=args.text_rate, backoff_max_s=args.backoff_max)
     bus = open_bus(BusSettings.from_args(args))
-    service = IngestService(cfg, bus)
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        service.stop()
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    print(f"triax ingest: {args.port} → triax/{args.rig}/…", file=sys.stderr, flush=True)
-    try:
-        service.run()
-    finally:
-        bus.close()
+    serve(IngestService(cfg, bus), bus, f"triax ingest: {args.port} → triax/{args.rig}/…")
     return 0
 
 

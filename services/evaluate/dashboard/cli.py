@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import sys
 import threading
+
+from triax.runner import setup_logging
 
 DESCRIPTION = """\
 Serve the live dashboard: a 3D model of the IMU oriented by a chosen variant with the reference
@@ -24,9 +25,7 @@ def cmd_dashboard(args) -> int:
 
     from triax.bus import BusSettings, open_bus
 
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-                        stream=sys.stderr)
+    setup_logging(args.log_level)
     if args.rate <= 0 or args.history <= 0 or args.queue < 1:
         print("triax dashboard: --rate, --history and --queue must be positive", file=sys.stderr)
         return 2
