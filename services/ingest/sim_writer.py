@@ -124,6 +124,9 @@ class TcpSink:
                 if should_stop():
                     return False
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # pyserial's socket:// reader discards what is already waiting right after it connects
+        # (reset_input_buffer on open), as its serial ports flush: the same settle as the pty's
+        time.sleep(SETTLE_S)
         self.conn = conn
         return True
 
