@@ -16,6 +16,14 @@ ALL_SCHEMAS: dict[str, type[Message]] = {
               ServiceHealth)
 }
 
+
+
+def schema_for_key(key: str) -> type[Message] | None:
+    """The schema a bus key carries (``triax/<rig>/imu`` → ImuSample …), or None."""
+    name = keys.schema_name(key)
+    return ALL_SCHEMAS[name] if name else None
+
+
 __all__ = [
     "ALL_SCHEMAS",
     "AngleRms",
@@ -27,4 +35,5 @@ __all__ = [
     "ReferenceAttitude",
     "ServiceHealth",
     "keys",
+    "schema_for_key",
 ]

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import re
+from typing import NamedTuple
 
 PREFIX = "triax"
 _PART = re.compile(r"^(\*|[A-Za-z0-9_.\-]+)$")
@@ -41,3 +42,50 @@ def evaluation(rig: str, variant: str) -> str:
 
 def health(rig: str, service: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/health/{_part(service, 'service')}"
+
+
+#: Per-rig streams (``triax/<rig>/<kind>``) and per-variant/service ones
+#: (``triax/<rig>/<kind>/<name>``), each with the SCHEMA_NAME it carries.
+RIG_KINDS = {"imu": "triax.ImuSample", "encoder": "triax.EncoderSample",
+             "reference": "triax.ReferenceAttitude"}
+NAMED_KINDS = {"attitude": "triax.AttitudeEstimate", "eval": "triax.EvaluationStats",
+               "health": "triax.ServiceHealth"}
+#: Streams that replay republishes (sensor and reference, not attitude/eval/health).
+REPLAY_KINDS = ("imu", "encoder", "reference")
+
+
+class KeyParts(NamedTuple):
+    rig: str
+    kind: str
+    name: str | None  #: the variant or service, for the per-name kinds
+
+
+def parse(key: str) -> KeyParts | None:
+    """The parts of a triax bus key, or None for anything that is not one."""
+    parts = key.split("/")
+    if len(parts) == 3 and parts[0] == PREFIX and parts[2] in RIG_KINDS:
+        return KeyParts(parts[1], parts[2], None)
+    if len(parts) == 4 and parts[0] == PREFIX and parts[2] in NAMED_KINDS:
+        return KeyParts(parts[1], parts[2], parts[3])
+    return None
+
+
+def kind(key: str) -> str | None:
+    """``"imu"``, ``"attitude"`` … for a bus key, None for anything else."""
+    p = parse(key)
+    return p.kind if p else None
+
+
+def schema_name(key: str) -> str | None:
+    """The SCHEMA_NAME a bus key carries, or None."""
+    p = parse(key)
+    if p is None:
+        return None
+    return RIG_KINDS.get(p.kind) or NAMED_KINDS.get(p.kind)
+
+
+def rekey(key: str, rig: str) -> str:
+    """The same key under another rig."""
+    parts = key.split("/")
+    parts[1] = _part(rig, "rig")
+    return "/".join(parts)

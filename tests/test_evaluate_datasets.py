@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from triax.services.evaluate.datasets import (
+
+from triax.datasets import (
     DatasetError,
     load_broad,
     load_broad_dir,

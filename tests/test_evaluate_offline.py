@@ -8,12 +8,12 @@ import sys
 
 import numpy as np
 import pytest
-from triax.services.evaluate.datasets import Trial, load_broad_dir
 from triax.services.evaluate.metrics import METRIC_KEYS
 from triax.services.evaluate.offline import evaluate, format_report, resolve_filters, to_jsonable
 
 from triax.cli import main
 from triax.conventions import quat_from_axis_angle, quat_multiply
+from triax.datasets import Trial, load_broad_dir
 
 TRIAL = "01_undisturbed_slow_rotation_A"  # a .mat trial
 TRIAL2 = "24_disturbed_tapping_A"  # an .hdf5 trial

@@ -14,8 +14,6 @@ import sys
 import numpy as np
 import pytest
 from triax.schemas import EncoderSample, ImuSample, ReferenceAttitude, keys
-from triax.services.evaluate.datasets import load_broad
-from triax.services.evaluate.mcap_io import read_log
 from triax.services.evaluate.offline import run_filter
 from triax.services.ingest.importer import (
     UT_TO_GAUSS,
@@ -26,6 +24,8 @@ from triax.services.ingest.importer import (
 from triax.services.ingest.thesis_log import format_line
 
 from triax.conventions import enu_to_ned, ned_to_enu, quat_canonical, quat_to_euler
+from triax.datasets import load_broad
+from triax.recording import read_log
 
 N = 20000  # the first N samples of the trial keep the test fast
 TRIAL = "03_undisturbed_slow_rotation_C.hdf5"

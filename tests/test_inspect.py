@@ -9,7 +9,8 @@ import sys
 import pytest
 from triax.schemas import AttitudeEstimate, ImuSample, keys
 from triax.services.evaluate.inspect_mcap import inspect_log
-from triax.services.evaluate.mcap_io import LogWriter
+
+from triax.recording import LogWriter
 
 RIG = "ins"
 T0 = 1_000_000_000_000

@@ -23,16 +23,16 @@ from triax.schemas import (
     ServiceHealth,
     keys,
 )
-from triax.services.evaluate.mcap_io import (
+from triax.services.evaluate.recorder import RecorderCore, RotatingLog
+
+from triax.bus import BusSettings, open_bus
+from triax.conventions import Q_ENU_FROM_NED, euler_to_quat
+from triax.recording import (
     FRAME_TRANSFORM_SCHEMA,
     LogReader,
     LogWriter,
     read_log,
 )
-from triax.services.evaluate.recorder import RecorderCore, RotatingLog
-
-from triax.bus import BusSettings, open_bus
-from triax.conventions import Q_ENU_FROM_NED, euler_to_quat
 
 RIG = "rec"
 VARIANTS = ("madgwick", "ekf_dcm_ext")

@@ -18,10 +18,10 @@ from triax.schemas import (
     ServiceHealth,
     keys,
 )
-from triax.services.evaluate.mcap_io import LogWriter
 from triax.services.ingest.replay import replay_plan
 
 from triax.bus import BusSettings, open_bus
+from triax.recording import LogWriter
 
 RIG = "rp"
 

@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 from triax.schemas import AttitudeEstimate, ReferenceAttitude, keys
-from triax.services.evaluate.mcap_io import LogWriter
 from triax.services.evaluate.metrics import evaluate_quats
 from triax.services.evaluate.report import make_report
 
 from triax.conventions import euler_to_quat, ned_to_enu, quat_canonical, quat_to_euler
+from triax.recording import LogWriter
 
 RIG = "rep"
 N = 600

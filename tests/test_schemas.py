@@ -112,3 +112,24 @@ def test_key_expressions():
     for bad in ("", "a/b", "a b", "**"):
         with pytest.raises(ValueError):
             keys.imu(bad)
+
+
+def test_keys_parse_what_the_builders_make():
+    from triax.schemas import schema_for_key
+
+    built = {keys.imu("r1"): ("imu", None, ImuSample),
+             keys.encoder("r1"): ("encoder", None, EncoderSample),
+             keys.reference("r1"): ("reference", None, ReferenceAttitude),
+             keys.attitude("r1", "madgwick"): ("attitude", "madgwick", AttitudeEstimate),
+             keys.evaluation("r1", "vqf"): ("eval", "vqf", EvaluationStats),
+             keys.health("r1", "ingest"): ("health", "ingest", ServiceHealth)}
+    for key, (kind, name, schema) in built.items():
+        assert keys.parse(key) == keys.KeyParts("r1", kind, name)
+        assert keys.kind(key) == kind
+        assert schema_for_key(key) is schema
+        assert keys.rekey(key, "r2") == key.replace("/r1/", "/r2/", 1)
+    for other in ("triax/r1", "triax/r1/imu/x", "triax/r1/attitude", "foo/r1/imu",
+                  "triax/r1/bogus", "/tf/r1/madgwick"):
+        assert keys.parse(other) is None and schema_for_key(other) is None
+    with pytest.raises(ValueError):
+        keys.rekey(keys.imu("r1"), "a/b")

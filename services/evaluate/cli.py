@@ -149,7 +149,8 @@ def _error(msg: str) -> int:
 
 
 def run(args) -> int:
-    from .datasets import DatasetError, load_broad_dir, load_repoimu_dir
+    from triax.datasets import DatasetError, load_broad_dir, load_repoimu_dir
+
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
 
     data_dir = Path(args.data_dir)

@@ -19,7 +19,7 @@ import json
 
 from triax.schemas import ALL_SCHEMAS
 
-from .mcap_io import LogReader
+from triax.recording import LogReader
 
 
 class _Stream:

@@ -17,8 +17,9 @@ from typing import TextIO
 
 import numpy as np
 
+from triax.datasets import Trial
+
 from .align import align as estimate_alignment
-from .datasets import Trial
 from .metrics import METRIC_KEYS, WrapRule, evaluate_quats, finite_quat, mean_metrics
 
 #: Groups shown first, in this order, when trials belong to them.

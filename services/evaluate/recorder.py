@@ -1,7 +1,8 @@
-"""The recorder: everything on ``triax/**`` into MCAP files (layout in :mod:`.mcap_io`).
+"""The recorder: everything on ``triax/**`` into MCAP files (layout in :mod:`triax.recording`).
 
 :class:`RecorderCore` is pure (key + payload + receive time → a validated message written to a
-sink; counters; no bus). :class:`RotatingLog` is the sink: one :class:`~.mcap_io.LogWriter` at a
+sink; counters; no bus). :class:`RotatingLog` is the sink: one
+:class:`~triax.recording.LogWriter` at a
 time in the output directory, a new file when the current one exceeds ``max_bytes`` or
 ``max_seconds``. :class:`RecorderService` is the loop: a raw subscription to ``triax/**`` (the
 Zenoh callback writes under a lock — a slow disk slows the bus instead of losing samples), a
@@ -26,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import ValidationError
-from triax.schemas import ServiceHealth, keys
+from triax.schemas import ServiceHealth, keys, schema_for_key
 from triax.schemas.base import Message
 
-from .mcap_io import DEFAULT_CHUNK_SIZE, LogWriter, key_kind, schema_for_key
+from triax.recording import DEFAULT_CHUNK_SIZE, LogWriter
 
 log = logging.getLogger("triax.recorder")
 SERVICE = "recorder"
@@ -167,7 +168,7 @@ class RecorderCore:
             self.last_error = f"{key}: write failed: {exc!r}"
             return False
         self.counters["written"] += 1
-        kind = f"written_{key_kind(key) or 'unknown'}"
+        kind = f"written_{keys.kind(key) or 'unknown'}"
         self.counters[kind] = self.counters.get(kind, 0) + 1
         self.by_key[key] = self.by_key.get(key, 0) + 1
         return True

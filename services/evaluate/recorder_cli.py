@@ -87,8 +87,7 @@ def cmd_report(args) -> int:
 
 def register(subparsers) -> None:
     from triax.bus import add_bus_arguments
-
-    from .mcap_io import COMPRESSIONS, DEFAULT_CHUNK_SIZE
+    from triax.recording import COMPRESSIONS, DEFAULT_CHUNK_SIZE
 
     p = subparsers.add_parser("record", help="record triax/** into MCAP files")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")

@@ -22,8 +22,8 @@ import numpy as np
 from triax.schemas import AttitudeEstimate, ReferenceAttitude
 
 from triax.conventions import ned_to_enu, quat_to_euler
+from triax.recording import LogReader
 
-from .mcap_io import LogReader
 from .metrics import METRIC_KEYS, euler_errors, evaluate_quats
 
 _REF = ReferenceAttitude.SCHEMA_NAME

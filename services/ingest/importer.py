@@ -1,6 +1,6 @@
 """``triax import``: datasets → MCAP with the bus's schemas, so they replay through the pipeline.
 
-BROAD (:func:`broad_messages`, trials via :func:`triax.services.evaluate.datasets.load_broad`):
+BROAD (:func:`broad_messages`, trials via :func:`triax.datasets.load_broad`):
 
 - ``ImuSample`` per sample on ``triax/<rig>/imu``: ``seq`` = sample index; ``t_device_ns`` =
   ``round(index · 1e9 / rate)`` (BROAD's 2000/7 Hz gives exactly 3 500 000 ns, so the live
@@ -97,7 +97,7 @@ def thesis_log_messages(data: bytes, rig: str = "rig1", rate_hz: float = 100.0,
 def write_messages(messages, out_path, *, compression: str = "zstd",
                    metadata: dict[str, str] | None = None) -> dict[str, int]:
     """Write keyed messages to one MCAP file (log time = t_host_ns); counts per topic."""
-    from triax.services.evaluate.mcap_io import LogWriter
+    from triax.recording import LogWriter
 
     out_path = Path(out_path)
     if out_path.parent:
@@ -112,7 +112,7 @@ def write_messages(messages, out_path, *, compression: str = "zstd",
 def import_broad(path, out_path, *, rig: str = "rig1", t0_ns: int | None = None,
                  start: int = 0, count: int | None = None,
                  compression: str = "zstd") -> dict[str, int]:
-    from triax.services.evaluate.datasets import load_broad
+    from triax.datasets import load_broad
 
     trial = load_broad(path)
     t0 = _t0(path, t0_ns)

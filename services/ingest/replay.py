@@ -26,7 +26,10 @@ from dataclasses import dataclass
 
 from triax.schemas import ALL_SCHEMAS
 from triax.schemas.base import Message
-from triax.services.evaluate.mcap_io import REPLAY_KINDS, LogReader, key_kind, rekey
+from triax.schemas.keys import REPLAY_KINDS, rekey
+from triax.schemas.keys import kind as key_kind
+
+from triax.recording import LogReader
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""MCAP logs: the shared writing and reading helpers of record, import, replay, inspect, report.
+"""MCAP recordings: the one place that writes and reads them (record, import, replay, inspect,
+report, and any service that needs a file).
 
 Layout of a triax MCAP file (docs/recording.md):
 
@@ -32,20 +33,11 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
-from triax.schemas import (
-    ALL_SCHEMAS,
-    AttitudeEstimate,
-    EncoderSample,
-    EvaluationStats,
-    ImuSample,
-    ReferenceAttitude,
-    ServiceHealth,
-    keys,
-)
-from triax.schemas.base import Message
 
 from triax import __version__
 from triax.conventions import Q_ENU_FROM_NED
+from triax.schemas import ALL_SCHEMAS, AttitudeEstimate, ReferenceAttitude
+from triax.schemas.base import Message
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -59,13 +51,6 @@ STATIC_TF_PERIOD_NS = 1_000_000_000
 PARENT_FRAME = "ned"
 WORLD_FRAME = "world"
 TF_STATIC_TOPIC = "/tf/static"
-
-#: Bus kinds (the part after the rig) with their schema; the per-variant/service ones have one
-#: more key part.
-_KIND3 = {"imu": ImuSample, "encoder": EncoderSample, "reference": ReferenceAttitude}
-_KIND4 = {"attitude": AttitudeEstimate, "eval": EvaluationStats, "health": ServiceHealth}
-#: Streams that replay republishes (sensor and reference, not attitude/eval/health).
-REPLAY_KINDS = ("imu", "encoder", "reference")
 
 #: foxglove.FrameTransform, the official JSON Schema shape (foxglove-sdk
 #: schemas/jsonschema/FrameTransform.json).
@@ -130,33 +115,6 @@ EULER_DEG_SCHEMA: dict[str, Any] = {
     },
     "required": ["timestamp", "seq", "roll_deg", "pitch_deg", "yaw_deg"],
 }
-
-
-def schema_for_key(key: str) -> type[Message] | None:
-    """The schema a bus key carries (``triax/<rig>/imu`` → ImuSample …), or None."""
-    parts = key.split("/")
-    if len(parts) < 3 or parts[0] != keys.PREFIX:
-        return None
-    if len(parts) == 3:
-        return _KIND3.get(parts[2])
-    if len(parts) == 4:
-        return _KIND4.get(parts[2])
-    return None
-
-
-def key_kind(key: str) -> str | None:
-    """``"imu"``, ``"attitude"`` … for a bus key, None for anything else."""
-    parts = key.split("/")
-    if len(parts) in (3, 4) and parts[0] == keys.PREFIX and schema_for_key(key) is not None:
-        return parts[2]
-    return None
-
-
-def rekey(key: str, rig: str) -> str:
-    """The same key under another rig."""
-    parts = key.split("/")
-    parts[1] = rig
-    return "/".join(parts)
 
 
 def _stamp(ns: int) -> dict[str, int]:
