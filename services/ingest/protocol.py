@@ -156,27 +156,76 @@ class FrameDecoder:
         return out
 
 
-class _Unwrap:
-    """Extends a wrapping counter (``bits`` wide) to 64 bits. Backward steps and repeats
-    (a board reset) are counted and the output stays strictly increasing."""
+SEQ_MOD = 1 << 16
+TIME_MOD = 1 << 32
 
-    def __init__(self, bits: int) -> None:
-        self.mod = 1 << bits
-        self.last_raw: int | None = None
-        self.value = -1
 
-    def update(self, raw: int) -> tuple[int, int, bool]:
-        """→ (unwrapped, missing_in_between, reset)."""
-        if self.last_raw is None:
-            self.last_raw, self.value = raw, raw
-            return raw, 0, False
-        d = (raw - self.last_raw) % self.mod
-        self.last_raw = raw
-        if 0 < d < self.mod // 2:
-            self.value += d
-            return self.value, d - 1, False
-        self.value += 1
-        return self.value, 0, True
+@dataclass
+class _Epoch:
+    """One run of the board between resets: the 64-bit values its raw SEQ 0 and ``t_us`` 0
+    map to. Shared by the IMU and encoder streams, so both number a frame alike."""
+
+    number: int
+    seq_base: int
+    t_base_us: int
+
+
+def clock_disagrees(ds: int, dt_us: int, period_us: float) -> bool:
+    """A forward SEQ jump of ``ds`` frames and a clock step of ``dt_us`` that cannot be the same
+    stretch of time: the clock's count of periods is off by more than 1 + ds/20 frames."""
+    return ds > 1 and period_us > 0 and abs(dt_us / period_us - ds) > 1 + ds / 20
+
+
+class _StreamClock:
+    """One stream's 16-bit SEQ and 32-bit µs clock → 64-bit sequence and µs.
+
+    Wraps are removed (less than half a range between two frames). A **board reset** — SEQ
+    repeating or going back, the clock going back, or a SEQ jump the clock does not agree with
+    (:func:`clock_disagrees`: a board up longer than half the 32-bit clock range, 36 min, comes
+    back at a clock value that looks ahead) — starts a new epoch instead of counting the jump as
+    lost frames: the 64-bit values then continue just after the largest ones any stream has
+    given, so they stay strictly increasing, and the epoch's first frame is one clock period
+    after the last one before the reset.
+    """
+
+    def __init__(self) -> None:
+        self.epoch: _Epoch | None = None
+        self.last_seq: int | None = None  # raw
+        self.last_t: int = 0  # raw
+        self.seq_u = 0  # unwrapped within the epoch
+        self.t_u = 0
+        self.out_seq = -1
+        self.out_t = -1
+        self.period_us = 0.0  # smoothed one-frame clock step
+
+    def update(self, seq: int, t_us: int, decoder: RigStreamDecoder) -> tuple[int, int, int]:
+        """→ (64-bit seq, 64-bit µs, frames missing before this one)."""
+        missing = 0
+        if self.last_seq is None:
+            self.epoch = decoder.current_epoch()
+            self.seq_u, self.t_u = seq, t_us
+        else:
+            ds = (seq - self.last_seq) % SEQ_MOD
+            dt = (t_us - self.last_t) % TIME_MOD
+            if ds == 0 or ds >= SEQ_MOD // 2 or dt >= TIME_MOD // 2 or \
+                    clock_disagrees(ds, dt, self.period_us):
+                self.epoch = decoder.epoch_after(self.epoch, self.period_us)
+                self.seq_u, self.t_u = seq, t_us
+                if self.epoch.seq_base + seq <= self.out_seq or \
+                        self.epoch.t_base_us + t_us <= self.out_t:  # frames lost around it
+                    self.epoch = decoder.new_epoch(self.period_us)
+                self.period_us = 0.0  # the rebooted board may run at another rate
+            else:
+                missing = ds - 1
+                self.seq_u += ds
+                self.t_u += dt
+                if ds == 1:
+                    self.period_us += (dt - self.period_us) / 16 if self.period_us else dt
+        self.last_seq, self.last_t = seq, t_us
+        self.out_seq = self.epoch.seq_base + self.seq_u
+        self.out_t = self.epoch.t_base_us + self.t_u
+        decoder.note(self.out_seq, self.out_t)
+        return self.out_seq, self.out_t, missing
 
 
 @dataclass(frozen=True)
@@ -203,7 +252,7 @@ class StreamCounters:
     stale_samples: int = 0  # IMU samples with any ND bit clear
     seq_gaps: int = 0  # number of jumps
     lost_frames: int = 0  # frames missing in those jumps
-    seq_resets: int = 0  # sequence went backwards or repeated
+    seq_resets: int = 0  # board resets (SEQ repeated or went back, or the clock went back)
     per_stream_gaps: dict[str, int] = field(default_factory=lambda: {"imu": 0, "encoder": 0})
 
 
@@ -214,20 +263,38 @@ class RigStreamDecoder:
         self.scales = scales
         self.frames = FrameDecoder()
         self.counters = StreamCounters()
-        self._seq = {TYPE_IMU: _Unwrap(16), TYPE_ENCODER: _Unwrap(16)}
-        self._time = {TYPE_IMU: _Unwrap(32), TYPE_ENCODER: _Unwrap(32)}
+        self._clock = {TYPE_IMU: _StreamClock(), TYPE_ENCODER: _StreamClock()}
         self._enc = EncoderUnwrapper()
+        self._epoch = _Epoch(0, 0, 0)
+        self._max_seq = -1
+        self._max_t = -1
+
+    # ---- epochs (board resets), shared by the streams -------------------------------------
+    def current_epoch(self) -> _Epoch:
+        return self._epoch
+
+    def new_epoch(self, period_us: float) -> _Epoch:
+        self.counters.seq_resets += 1
+        self._epoch = _Epoch(self._epoch.number + 1, self._max_seq + 1,
+                             self._max_t + max(round(period_us), 1))
+        return self._epoch
+
+    def epoch_after(self, epoch: _Epoch, period_us: float) -> _Epoch:
+        """The epoch a stream enters at a reset: the one another stream already entered, or
+        a new one."""
+        return self._epoch if self._epoch.number > epoch.number else self.new_epoch(period_us)
+
+    def note(self, seq: int, t_us: int) -> None:
+        self._max_seq = max(self._max_seq, seq)
+        self._max_t = max(self._max_t, t_us)
 
     def _track(self, frame: Frame, t_us: int, name: str) -> tuple[int, int]:
         c = self.counters
-        seq, missing, reset = self._seq[frame.type].update(frame.seq)
+        seq, t, missing = self._clock[frame.type].update(frame.seq, t_us, self)
         if missing:
             c.seq_gaps += 1
             c.lost_frames += missing
             c.per_stream_gaps[name] += 1
-        if reset:
-            c.seq_resets += 1
-        t, _, _ = self._time[frame.type].update(t_us)
         return seq, t * 1000
 
     def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:

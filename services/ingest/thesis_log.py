@@ -20,6 +20,9 @@ from triax.services.ingest.protocol import EncoderRecord, ImuRecord
 from triax.conventions import GRAVITY_M_S2
 
 MAX_LINE = 512
+#: A word outside a 32-bit signed integer is not a logged value (the board printed 16-bit ones);
+#: such a line is rejected, never converted.
+WORD_LIMIT = 1 << 31
 
 
 @dataclass(frozen=True)
@@ -33,7 +36,8 @@ class ThesisLine:
 
 
 def parse_line(line: str | bytes) -> ThesisLine | None:
-    """One log line → :class:`ThesisLine`, or None when it is not a data line."""
+    """One log line → :class:`ThesisLine`, or None when it is not a data line (fewer than 12
+    words, a word that is not an integer, or one outside ±2³¹)."""
     if isinstance(line, bytes):
         line = line.decode("ascii", errors="replace")
     words = line.replace(",", " ").split()
@@ -42,6 +46,8 @@ def parse_line(line: str | bytes) -> ThesisLine | None:
     try:
         v = [int(w) for w in words[:18]]
     except ValueError:
+        return None
+    if any(not -WORD_LIMIT <= x < WORD_LIMIT for x in v):
         return None
     return ThesisLine(
         est_deg=np.array(v[0:3], dtype=float) * 0.1,
@@ -71,6 +77,7 @@ class ThesisLogDecoder:
     def __init__(self, rate_hz: float = 100.0) -> None:
         self.period_ns = int(round(1e9 / rate_hz))
         self._buf = bytearray()
+        self._discarding = False  # inside a line already rejected as too long
         self._index = 0
         self._enc = EncoderUnwrapper()
         self.lines = 0
@@ -87,11 +94,17 @@ class ThesisLogDecoder:
             nl = self._buf.find(b"\n")
             if nl < 0:
                 if len(self._buf) > MAX_LINE:
-                    self.rejected_lines += 1
+                    if not self._discarding:
+                        self.rejected_lines += 1
+                        self.lines += 1
+                    self._discarding = True  # the rest of this line is no line of its own
                     self._buf.clear()
                 break
             raw = bytes(self._buf[:nl])
             del self._buf[:nl + 1]
+            if self._discarding:
+                self._discarding = False
+                continue
             self.lines += 1
             parsed = parse_line(raw) if len(raw) <= MAX_LINE else None
             if parsed is None:
@@ -115,9 +128,10 @@ class ThesisLogDecoder:
         return out
 
     def flush(self) -> None:
-        if self._buf.strip():
+        if self._buf.strip() and not self._discarding:
             self.rejected_lines += 1
         self._buf.clear()
+        self._discarding = False
 
     reset_stream = flush
 
