@@ -189,3 +189,23 @@ def test_thesis_text_input(rig):
     assert got["ref"][0].euler_rad[2] == pytest.approx(np.pi / 20)  # 250 counts = 9°
     assert wait_for(lambda: last_health(got).counters.get("rejected_lines") == 1)
     p.vanish()
+
+
+def test_thesis_text_with_huge_numbers_loses_no_good_line(rig):
+    """Words too big for any reading are rejected lines — not a port failure that reconnects
+    and drops the lines around them."""
+    link, got, start = rig
+    p = Pty(link)
+    svc, th = start(input_format="thesis-text")
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)
+    good = b"0 0 0 10 20 30 0 0 -1000 250 10 400 32000 32000 32250\n"
+    bad = b"0 0 0 10 20 30 0 0 -1000 250 10 400 99999999999999999999 1 1\n"
+    for i in range(400):
+        p.write(good + (bad if i % 40 == 20 else b""))
+    assert wait_for(lambda: len(got["imu"]) == 400, timeout=10)
+    assert wait_for(lambda: last_health(got).counters.get("rejected_lines") == 10)
+    c = last_health(got).counters
+    assert (c["port_errors"], c["reconnects"]) == (0, 0)
+    assert [m.seq for m in got["imu"]] == list(range(400))
+    p.vanish()

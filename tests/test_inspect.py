@@ -55,7 +55,10 @@ def test_json_contract_counts_and_gaps(gappy):
     r = _cli("inspect", str(path), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out) == {"topics", "start_ns", "end_ns"}
+    assert set(out) == {"file", "topics", "start_ns", "end_ns", "finalized", "truncated",
+                        "defects", "messages_lost"}
+    assert out["file"] == str(path) and out["finalized"] and not out["truncated"]
+    assert out["defects"] == [] and out["messages_lost"] == 0
     imu_t = out["topics"][keys.imu(RIG)]
     assert set(imu_t) == {"schema", "count", "rate_hz", "gaps"}
     assert n == 1000

@@ -1,7 +1,8 @@
 """``triax inspect``: what a recording holds — topics, schemas, counts, rates, span, seq gaps.
 
 :func:`inspect_log` returns the JSON contract
-``{"topics": {TOPIC: {"schema", "count", "rate_hz", "gaps"}}, "start_ns", "end_ns"}``:
+``{"file", "topics": {TOPIC: {"schema", "count", "rate_hz", "gaps"}}, "start_ns", "end_ns",
+"finalized", "truncated", "defects", "messages_lost"}``:
 ``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
 stream (forward jumps only; a jump backwards starts counting again). Bus messages use their JSON
 ``seq``, except attitude estimates, which use ``input_seq``: their gaps are IMU samples that got
@@ -9,8 +10,10 @@ no estimate — also across a restart of the estimator, whose own seq starts aga
 and foreign channels use the MCAP sequence field. ``start_ns`` /
 ``end_ns`` are the first and last log time (None for an empty file).
 
-A file cut short by a kill is read up to its last complete chunk; :func:`inspect_log` also
-returns the reader, whose ``truncated``/``error`` say so.
+The summary also says ``file``, ``finalized`` (a valid footer), ``truncated`` (cut short, e.g.
+by a kill: read up to its last complete chunk), ``defects`` (damaged chunks and records, each
+``{"offset", "what", "detail", "messages"}``, skipped — see :class:`triax.recording.LogReader`)
+and ``messages_lost`` (messages known to be in them; None when the file cannot tell).
 """
 
 from __future__ import annotations
@@ -75,16 +78,24 @@ def inspect_log(path) -> tuple[dict, LogReader]:
         s.add(rec.log_time_ns, _seq(rec))
         start = rec.log_time_ns if start is None else min(start, rec.log_time_ns)
         end = rec.log_time_ns if end is None else max(end, rec.log_time_ns)
-    summary = {"topics": {t: s.as_dict() for t, s in streams.items()},
-               "start_ns": start, "end_ns": end}
+    summary = {"file": str(path), "topics": {t: s.as_dict() for t, s in streams.items()},
+               "start_ns": start, "end_ns": end, "finalized": reader.finalized,
+               "truncated": reader.truncated, "defects": [d.as_dict() for d in reader.defects],
+               "messages_lost": reader.messages_lost}
     return summary, reader
 
 
 def format_summary(path, summary: dict, reader: LogReader) -> str:
     """Human-readable table."""
-    lines = [f"{path}: {reader.size} bytes, {reader.chunks} chunks"]
+    bad = sum(d.what.startswith("chunk") for d in reader.defects)
+    lines = [f"{path}: {reader.size} bytes, {reader.chunks} chunks"
+             + (f" (+ {bad} damaged)" if bad else "")]
     if reader.truncated:
         lines.append(f"  TRUNCATED ({reader.error}): read up to the last complete chunk")
+    lines += [f"  DAMAGED {line}" for line in reader.problems()]
+    if reader.unchecked_chunks:
+        lines.append(f"  note: {reader.unchecked_chunks} chunks carry no CRC (damage in them "
+                     "cannot be seen)")
     start, end = summary["start_ns"], summary["end_ns"]
     if start is not None:
         lines.append(f"  span {(end - start) * 1e-9:.3f} s (log time {start} … {end} ns)")

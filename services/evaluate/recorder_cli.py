@@ -52,37 +52,46 @@ def cmd_record(args) -> int:
 
 
 def cmd_inspect(args) -> int:
+    from triax.recording import inputs, warn
+
     from .inspect_mcap import format_summary, inspect_log
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"triax inspect: no such file: {path}", file=sys.stderr)
-        return 2
-    summary, reader = inspect_log(path)
-    if args.json:
-        print(json.dumps(summary, indent=2))
-        if reader.truncated:
-            print(f"triax inspect: {path} is truncated ({reader.error}); read up to its last "
-                  "complete chunk", file=sys.stderr)
-    else:
-        print(format_summary(path, summary, reader))
-    return 0
+    paths, rc = inputs("inspect", args.files)
+    summaries = []
+    for path in paths:
+        summary, reader = inspect_log(path)
+        if reader.damaged:
+            rc = max(rc, 1)
+        if args.json:
+            summaries.append(summary)
+            warn("inspect", path, reader)
+            if reader.truncated:
+                print(f"triax inspect: {path} is truncated ({reader.error}); read up to its "
+                      "last complete chunk", file=sys.stderr)
+        else:
+            print(format_summary(path, summary, reader))
+    if args.json and summaries:
+        print(json.dumps(summaries if len(args.files) > 1 else summaries[0], indent=2))
+    return rc
 
 
 def cmd_report(args) -> int:
+    from triax.recording import inputs, warn
+
     from .report import make_report
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"triax report: no such file: {path}", file=sys.stderr)
-        return 2
-    results = make_report(path, args.out)
-    for name, m in results.items():
-        print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
-              f"{m['roll_rmse_deg']:.2f}° pitch {m['pitch_rmse_deg']:.2f}° yaw "
-              f"{m['yaw_rmse_deg']:.2f}°", file=sys.stderr)
-    print(Path(args.out) / "report.md")
-    return 0
+    paths, rc = inputs("report", args.files)
+    for path in paths:
+        out = Path(args.out) if len(args.files) == 1 else Path(args.out) / path.stem
+        readers: list = []
+        results = make_report(path, out, reader_out=readers)
+        warn("report", path, readers[0])
+        for name, m in results.items():
+            print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
+                  f"{m['roll_rmse_deg']:.2f}° pitch {m['pitch_rmse_deg']:.2f}° yaw "
+                  f"{m['yaw_rmse_deg']:.2f}°", file=sys.stderr)
+        print(out / "report.md")
+    return rc
 
 
 def register(subparsers) -> None:
@@ -109,12 +118,22 @@ def register(subparsers) -> None:
     add_bus_arguments(p)
     p.set_defaults(func=cmd_record)
 
-    p = subparsers.add_parser("inspect", help="topics, counts, rates, gaps of an MCAP file")
-    p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--json", action="store_true", help="print the JSON summary")
+    p = subparsers.add_parser(
+        "inspect", help="topics, counts, rates, gaps and damage of MCAP files",
+        description="What each recording holds: topics, schemas, counts, rates, seq gaps. "
+        "Every chunk's CRC is checked; a damaged chunk or record is listed (with the messages "
+        "it cost) and the exit code is 1, as it is for a file that is not MCAP. A truncated "
+        "file (a killed recorder's) is read up to its last complete chunk and is no error.")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap")
+    p.add_argument("--json", action="store_true",
+                   help="print the JSON summary (a list of them for several files)")
     p.set_defaults(func=cmd_inspect)
 
-    p = subparsers.add_parser("report", help="figures and RMS table from an MCAP recording")
-    p.add_argument("file", metavar="FILE.mcap")
+    p = subparsers.add_parser(
+        "report", help="figures and RMS table from MCAP recordings",
+        description="Figures and an RMS table per recording. Damaged chunks are skipped with a "
+        "warning (and noted in report.md); with several files each gets its own "
+        "DIR/<file name>/.")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap")
     p.add_argument("-o", "--out", required=True, metavar="DIR")
     p.set_defaults(func=cmd_report)

@@ -44,25 +44,33 @@ class ReportData:
     reference: dict[str, _Series] = field(default_factory=dict)  #: by rig
     estimates: dict[tuple[str, str], _Series] = field(default_factory=dict)  #: by (rig, var)
     truncated: bool = False
+    invalid: int = 0  #: messages that fail their schema (left out)
+    reader: LogReader | None = None  #: for its ``defects``
 
 
 def collect(path) -> ReportData:
-    """Reference and estimates of one MCAP file (reads a truncated file up to its end)."""
+    """Reference and estimates of one MCAP file (reads a truncated file up to its end; skips
+    damaged chunks, see ``data.reader.defects``, and counts invalid messages)."""
     data = ReportData()
-    reader = LogReader(path)
+    reader = data.reader = LogReader(path)
+    schemas = {_REF: ReferenceAttitude, _EST: AttitudeEstimate}
     for rec in reader:
-        if not rec.is_bus or rec.schema_name not in (_REF, _EST):
+        if not rec.is_bus or rec.schema_name not in schemas:
             continue
-        m = json.loads(rec.data)
-        if rec.schema_name == _REF:
-            s = data.reference.setdefault(m["rig"], _Series())
-            s.seq.append(m["seq"])
-            s.t_ns.append(m["t_device_ns"])
+        try:
+            m = schemas[rec.schema_name].model_validate_json(rec.data)
+        except ValueError:
+            data.invalid += 1
+            continue
+        if isinstance(m, ReferenceAttitude):
+            s = data.reference.setdefault(m.rig, _Series())
+            s.seq.append(m.seq)
+            s.t_ns.append(m.t_device_ns)
         else:
-            s = data.estimates.setdefault((m["rig"], m["variant"]), _Series())
-            s.seq.append(m["input_seq"])
-            s.t_ns.append(m["input_t_device_ns"])
-        s.quat.append(m["quat_wxyz"])
+            s = data.estimates.setdefault((m.rig, m.variant), _Series())
+            s.seq.append(m.input_seq)
+            s.t_ns.append(m.input_t_device_ns)
+        s.quat.append(list(m.quat_wxyz))
     data.truncated = reader.truncated
     return data
 
@@ -105,12 +113,16 @@ def _plot(path: Path, title: str, t_s, series: list[tuple[str, np.ndarray, dict]
     plt.close(fig)
 
 
-def make_report(path, out_dir, *, plots: bool = True) -> dict:
+def make_report(path, out_dir, *, plots: bool = True,
+                reader_out: list | None = None) -> dict:
     """Write the figures, ``report.md`` and ``report.json``; return the numbers
-    ``{"<rig>/<variant>": metric dict}``."""
+    ``{"<rig>/<variant>": metric dict}``. ``reader_out`` receives the file's reader (its
+    ``defects`` say what was skipped)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     data = collect(path)
+    if reader_out is not None:
+        reader_out.append(data.reader)
     results: dict[str, dict] = {}
     images: dict[str, list[str]] = {}
     for (rig, variant), est in sorted(data.estimates.items()):
@@ -142,7 +154,11 @@ def make_report(path, out_dir, *, plots: bool = True) -> dict:
     (out / "report.json").write_text(json.dumps(
         {k: {m: (None if isinstance(v, float) and math.isnan(v) else v) for m, v in r.items()}
          for k, r in results.items()}, indent=2))
-    (out / "report.md").write_text(format_markdown(path, results, images, data.truncated))
+    notes = [f"*The file is damaged: {line}.*" for line in data.reader.problems()]
+    if data.invalid:
+        notes.append(f"*{data.invalid} messages failed their schema and were left out.*")
+    (out / "report.md").write_text(format_markdown(path, results, images, data.truncated,
+                                                   notes))
     return results
 
 
@@ -151,11 +167,13 @@ def _f(v) -> str:
 
 
 def format_markdown(path, results: dict[str, dict], images: dict[str, list[str]],
-                    truncated: bool = False) -> str:
+                    truncated: bool = False, notes: list[str] = ()) -> str:
     lines = [f"# Report: {Path(path).name}", ""]
     if truncated:
         lines += ["*The file is truncated (not finalised); read up to its last complete "
                   "chunk.*", ""]
+    for note in notes:
+        lines += [note, ""]
     lines += ["RMS errors in degrees over the estimates matched to a reference sample "
               "(`input_seq` = reference `seq`); roll/pitch/yaw are wrapped Z-Y-X errors in NED, "
               "total/heading/inclination BROAD's quaternion errors.", "",

@@ -39,9 +39,11 @@ class ReplayItem:
     log_time_ns: int
 
 
-def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None
-                ) -> Iterator[ReplayItem]:
-    """The messages to republish, in file order. ``reader_out`` receives the reader."""
+def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None,
+                invalid: dict[str, int] | None = None) -> Iterator[ReplayItem]:
+    """The messages to republish, in file order. ``reader_out`` receives the reader (whose
+    ``defects`` list the damaged chunks skipped); a message that fails its schema is skipped
+    and counted per key in ``invalid``."""
     reader = LogReader(path)
     if reader_out is not None:
         reader_out.append(reader)
@@ -51,7 +53,13 @@ def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None
         schema = ALL_SCHEMAS.get(rec.schema_name)
         if schema is None:
             continue
-        yield ReplayItem(rec.topic, schema.model_validate_json(rec.data), rec.log_time_ns)
+        try:
+            message = schema.model_validate_json(rec.data)
+        except ValueError:
+            if invalid is not None:
+                invalid[rec.topic] = invalid.get(rec.topic, 0) + 1
+            continue
+        yield ReplayItem(rec.topic, message, rec.log_time_ns)
 
 
 class Replayer:

@@ -26,11 +26,11 @@ def cmd_replay(args) -> int:
     from triax.services.ingest.replay import Replayer, replay_plan
 
     from triax.bus import BusSettings, open_bus
+    from triax.recording import inputs, warn
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"triax replay: no such file: {path}", file=sys.stderr)
-        return 2
+    paths, rc = inputs("replay", args.files)
+    if not paths:
+        return rc
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -38,7 +38,6 @@ def cmd_replay(args) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    readers: list = []
     with open_bus(BusSettings.from_args(args)) as bus:
         replayer = Replayer(bus, speed=args.speed, rig=args.rig,
                             keep_host_time=args.keep_host_time, should_stop=stop.is_set,
@@ -46,20 +45,31 @@ def cmd_replay(args) -> int:
         if args.wait > 0:
             stop.wait(args.wait)  # let the subscribers' declarations reach this session
         speed = "max" if args.speed is None else f"{args.speed:g}x"
-        print(f"triax replay: {path} at {speed}", file=sys.stderr, flush=True)
-        t0 = time.monotonic()
-        n = replayer.run(replay_plan(path, reader_out=readers))
-        el = time.monotonic() - t0
+        for path in paths:
+            if stop.is_set():
+                break
+            print(f"triax replay: {path} at {speed}", file=sys.stderr, flush=True)
+            readers: list = []
+            invalid: dict[str, int] = {}
+            before = dict(replayer.published)
+            t0 = time.monotonic()
+            n = replayer.run(replay_plan(path, reader_out=readers, invalid=invalid))
+            el = time.monotonic() - t0
+            for key, count in replayer.published.items():
+                if count - before.get(key, 0):
+                    print(f"  {key}: {count - before.get(key, 0)}", file=sys.stderr)
+            print(f"triax replay: {n} messages in {el:.2f} s", file=sys.stderr)
+            warn("replay", path, readers[0])
+            for key, count in invalid.items():
+                print(f"triax replay: warning: {path}: {count} messages on {key} fail their "
+                      "schema; skipped", file=sys.stderr)
+            if readers[0].truncated:
+                print(f"triax replay: {path} is truncated ({readers[0].error}); replayed up to "
+                      "its last complete chunk", file=sys.stderr)
         if args.linger > 0 and not stop.is_set():
             stop.wait(args.linger)  # let the last messages drain before the session closes
         replayer.close()
-    for key, count in replayer.published.items():
-        print(f"  {key}: {count}", file=sys.stderr)
-    print(f"triax replay: {n} messages in {el:.2f} s", file=sys.stderr)
-    if readers and readers[0].truncated:
-        print(f"triax replay: {path} is truncated ({readers[0].error}); replayed up to its "
-              "last complete chunk", file=sys.stderr)
-    return 130 if stop.is_set() else 0
+    return 130 if stop.is_set() else rc
 
 
 def cmd_import(args) -> int:
@@ -91,8 +101,12 @@ def cmd_import(args) -> int:
 def register(subparsers) -> None:
     from triax.bus import add_bus_arguments
 
-    p = subparsers.add_parser("replay", help="republish a recording's imu/encoder/reference")
-    p.add_argument("file", metavar="FILE.mcap")
+    p = subparsers.add_parser(
+        "replay", help="republish recordings' imu/encoder/reference",
+        description="Republish the imu, encoder and reference streams of one or more "
+        "recordings, one file after the other. Damaged chunks and messages that fail their "
+        "schema are skipped with a warning.")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap")
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="1 = recorded timing, N = N times faster, 'max' = as fast as the "
                    "subscribers take it (lossless)")
