@@ -2,10 +2,25 @@
 
 from __future__ import annotations
 
-from typing import ClassVar
+import math
+from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import Field, field_serializer, model_validator
 from triax.schemas.base import Message, Vec3
+
+#: ``ImuSample.missing`` bits: that vector was not measured.
+MISSING_GYR, MISSING_ACC, MISSING_MAG = 1, 2, 4
+_VECTORS = (("gyr_rad_s", MISSING_GYR), ("acc_m_s2", MISSING_ACC), ("mag_gauss", MISSING_MAG))
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
+def _not_a_number(v: Any) -> bool:
+    """A vector holding a null, NaN or infinity (anything else is left to the field's own
+    validation)."""
+    try:
+        return any(x is None or (isinstance(x, float) and not math.isfinite(x)) for x in v)
+    except TypeError:
+        return False
 
 
 class ImuSample(Message):
@@ -37,3 +52,28 @@ class ImuSample(Message):
                          "same bit order as nd_mask.")
     mag_calibrated: bool = Field(default=False, description="Hard/soft-iron calibration "
                                  "applied by ingest.")
+    missing: int = Field(default=0, ge=0, le=7, description="Vectors not measured (a NaN or "
+                         "null in the source): bit 0 gyr_rad_s, bit 1 acc_m_s2, bit 2 "
+                         "mag_gauss. On the bus such a vector is [0, 0, 0]; in the model it "
+                         "is NaN, so no consumer can take it for a reading.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _not_measured(cls, data: Any) -> Any:
+        """A vector flagged missing, or holding a NaN or null, becomes NaN and flagged."""
+        if not isinstance(data, dict):
+            return data
+        mask = data.get("missing", 0)
+        if not isinstance(mask, int) or isinstance(mask, bool):
+            return data  # the field's validation rejects it
+        out = dict(data)
+        for name, bit in _VECTORS:
+            if name in out and (mask & bit or _not_a_number(out[name])):
+                mask |= bit
+                out[name] = _NAN3
+        out["missing"] = mask
+        return out
+
+    @field_serializer("gyr_rad_s", "acc_m_s2", "mag_gauss")
+    def _zero_if_missing(self, v: Vec3) -> Vec3:
+        return v if all(math.isfinite(x) for x in v) else (0.0, 0.0, 0.0)

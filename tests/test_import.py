@@ -168,3 +168,72 @@ def test_import_cli_and_inspect(tmp_path):
     r = subprocess.run([*cli, "import", "broad", str(tmp_path / "nope.hdf5"), "-o",
                         str(out)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def _trial_with_nan_samples(n: int = 400):
+    from triax.datasets import Trial
+
+    rng = np.random.default_rng(8)
+    gyr = rng.normal(0.0, 0.05, (n, 3))
+    acc = np.tile([0.0, 0.0, 9.81], (n, 1)) + rng.normal(0.0, 0.05, (n, 3))
+    mag = np.tile([20.0, 0.0, -40.0], (n, 1))
+    nan_at = {"gyr": [50, 51, 300], "acc": [120], "mag": [200, 399]}
+    for name, rows in nan_at.items():
+        {"gyr": gyr, "acc": acc, "mag": mag}[name][rows, 1] = np.nan
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    trial = Trial("nan", 100.0, gyr, acc, mag, q, np.ones(n, dtype=bool))
+    return trial, nan_at
+
+
+def test_nan_samples_import_flagged_and_replay_into_held_estimates(tmp_path):
+    """A NaN in a source sample: on the bus that vector is [0, 0, 0] with its `missing` bit —
+    a message that passes its own schema — so replay takes it, and an estimator holds its
+    previous estimate for it (HELD, `bad_inputs`) instead of using zeros."""
+    from triax.schemas.imu import MISSING_ACC, MISSING_GYR, MISSING_MAG
+    from triax.services.estimate import Flag
+    from triax.services.estimate.service import EstimatorCore
+    from triax.services.ingest.importer import broad_messages, write_messages
+    from triax.services.ingest.replay import replay_plan
+
+    trial, nan_at = _trial_with_nan_samples()
+    out = tmp_path / "nan.mcap"
+    write_messages(broad_messages(trial, "n", 10**18), out)
+    records, _ = read_log(out)
+    raw = [json.loads(r.data) for r in records if r.topic == keys.imu("n")]
+    assert len(raw) == len(trial)
+    bits = {"gyr": MISSING_GYR, "acc": MISSING_ACC, "mag": MISSING_MAG}
+    want = {i: 0 for i in range(len(trial))}
+    for name, rows in nan_at.items():
+        for i in rows:
+            want[i] |= bits[name]
+    assert [m["missing"] for m in raw] == [want[i] for i in range(len(trial))]
+    assert raw[50]["gyr_rad_s"] == [0.0, 0.0, 0.0] and raw[52]["gyr_rad_s"][0] != 0.0
+    invalid: dict[str, int] = {}
+    plan = [item.message for item in replay_plan(out, invalid=invalid)
+            if item.key == keys.imu("n")]
+    assert invalid == {} and len(plan) == len(trial)
+    assert all(np.isnan(plan[50].gyr_rad_s)) and plan[50].missing == MISSING_GYR
+    core = EstimatorCore("madgwick", "n", rate_hz=100.0)
+    est = [core.process(m) for m in plan]
+    held = [i for i, e in enumerate(est) if e.flags & Flag.HELD]
+    assert held == sorted(i for rows in nan_at.values() for i in rows)
+    assert core.counters["bad_inputs"] == 6
+    assert est[51].quat_wxyz == est[49].quat_wxyz
+    assert np.isfinite([e.quat_wxyz for e in est]).all()
+
+
+def test_files_with_null_floats_from_before_replay_as_flagged(tmp_path):
+    """Files imported before (NaN written as JSON null) replay too: a null is not a number."""
+    from triax.services.ingest.replay import replay_plan
+
+    sample = ImuSample(rig="o", seq=0, t_device_ns=0, t_host_ns=1, gyr_rad_s=(0.1, 0.0, 0.0),
+                       acc_m_s2=(0.0, 0.0, -9.81), mag_gauss=(0.2, 0.0, 0.4))
+    old = sample.to_json().replace(b'"gyr_rad_s":[0.1,0.0,0.0]', b'"gyr_rad_s":[null,0.0,0.0]')
+    old = old.replace(b',"missing":0', b"")
+    from triax.recording import LogWriter
+    path = tmp_path / "old.mcap"
+    with LogWriter(path) as w:
+        w.write(keys.imu("o"), sample, 1, data=old)
+        w.write(keys.imu("o"), sample.model_copy(update={"seq": 1}), 2)
+    got = [item.message for item in replay_plan(path)]
+    assert [m.missing for m in got] == [1, 0]

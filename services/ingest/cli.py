@@ -113,6 +113,7 @@ def _load_mag_points(path: str) -> np.ndarray:
 
 def _live_mag_points(args) -> np.ndarray:
     from triax.schemas import ImuSample, keys
+    from triax.schemas.imu import MISSING_MAG
 
     from triax.bus import BusSettings, open_bus
 
@@ -120,6 +121,8 @@ def _live_mag_points(args) -> np.ndarray:
     skipped = [0]
 
     def on_imu(msg: ImuSample) -> None:
+        if msg.missing & MISSING_MAG:
+            return  # not measured
         if msg.mag_calibrated:
             skipped[0] += 1
         else:
