@@ -201,3 +201,58 @@ def test_cli_repoimu_with_alignment(tmp_path, capsys):
     assert "use --align" in capsys.readouterr().err
     res = json.loads(out.read_text())
     assert res["trials"]["TStick_Test01_Trial1"]["madgwick"]["total_rmse_deg"] > 20.0
+
+
+def _write_broad_h5(path, n: int = 3000, seed: int = 0) -> None:
+    """A small BROAD-format trial (gzip datasets, as BROAD's own): at rest, then turning."""
+    import h5py
+
+    from triax.conventions import quat_from_axis_angle
+
+    rng = np.random.default_rng(seed)
+    rate = 100.0
+    w = np.zeros((n, 3))
+    w[n // 3:, 2] = 0.5  # yaw rate after a rest
+    angle = np.cumsum(w[:, 2]) / rate
+    q = np.array([quat_from_axis_angle([0, 0, 1], a) for a in angle])
+    acc = np.tile([0.0, 0.0, 9.81], (n, 1)) + rng.normal(0, 0.02, (n, 3))
+    mag = np.column_stack([20 * np.cos(-angle), 20 * np.sin(-angle), np.full(n, -40.0)])
+    with h5py.File(path, "w") as f:
+        f.attrs["sampling_rate"] = rate
+        for k, v in (("imu_gyr", w + rng.normal(0, 0.002, (n, 3))), ("imu_acc", acc),
+                     ("imu_mag", mag), ("opt_quat", q), ("movement", np.arange(n) >= n // 3)):
+            f.create_dataset(k, data=v, compression="gzip")
+
+
+def test_cli_a_damaged_trial_is_skipped_and_listed_the_rest_scored(tmp_path, capsys):
+    for i, name in enumerate(("t1", "t2", "t3")):
+        _write_broad_h5(tmp_path / f"{name}.hdf5", seed=i)
+    bad = tmp_path / "t2.hdf5"
+    data = bytearray(bad.read_bytes())
+    for k in range(len(data) // 2, len(data) // 2 + 64):  # inside the compressed data
+        data[k] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "r.json"
+    rc = main(["evaluate", str(tmp_path), "--filters", "madgwick", "--quiet", "--json",
+               str(out)])
+    cap = capsys.readouterr()
+    assert rc == 1
+    assert "Traceback" not in cap.err and "skipping a trial" in cap.err and "t2.hdf5" in cap.err
+    assert "1 of 3 trials could not be read" in cap.err
+    assert "Not scored: 1 trial could not be read" in cap.out
+    res = json.loads(out.read_text())
+    assert sorted(res["trials"]) == ["t1", "t3"] and list(res["skipped_trials"]) == ["t2"]
+    assert all(np.isfinite(res["trials"][t]["madgwick"]["total_rmse_deg"]) for t in ("t1", "t3"))
+    # every trial damaged: an error, not an empty table
+    for name in ("t1", "t3"):
+        (tmp_path / f"{name}.hdf5").write_bytes(bytes(data))
+    assert main(["evaluate", str(tmp_path), "--filters", "madgwick", "--quiet"]) == 2
+    assert "none of the 3 trials" in capsys.readouterr().err
+
+
+def test_cli_a_file_instead_of_the_directory_says_so(tmp_path, capsys):
+    _write_broad_h5(tmp_path / "t1.hdf5")
+    assert main(["evaluate", str(tmp_path / "t1.hdf5"), "--filters", "madgwick"]) == 2
+    err = capsys.readouterr().err
+    assert "is a file; DATA_DIR is the directory of trials" in err
+    assert f"triax evaluate {tmp_path} --trials t1" in err

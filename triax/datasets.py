@@ -83,7 +83,12 @@ def _read_broad_arrays(path: Path) -> tuple[dict[str, np.ndarray], float]:
         missing = [k for k in _BROAD_ARRAYS if k not in f]
         if missing:
             raise DatasetError(f"{path}: not a BROAD trial, missing datasets {missing}")
-        arrays = {k: np.asarray(f[k][()]) for k in _BROAD_ARRAYS}
+        try:
+            arrays = {k: np.asarray(f[k][()]) for k in _BROAD_ARRAYS}
+        except (OSError, ValueError, TypeError) as exc:  # a damaged dataset
+            raise DatasetError(f"{path}: damaged, cannot read its data "
+                               f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+                               ) from exc
         if "sampling_rate" in f.attrs:
             rate = float(np.asarray(f.attrs["sampling_rate"]).squeeze())
         elif "sampling_rate" in f:
@@ -141,11 +146,27 @@ def _list_dir(directory, suffixes: tuple[str, ...], what: str) -> tuple[Path, li
     return directory, files
 
 
-def load_broad_dir(directory, names: list[str] | None = None) -> list[Trial]:
+def _load_each(files: list[Path], load, skipped: dict[str, str] | None) -> list[Trial]:
+    """``load(path)`` for every file, sorted by trial name. A file that cannot be read raises
+    :class:`DatasetError` — or, with ``skipped``, is left out and its reason kept there by
+    file name."""
+    trials = []
+    for p in files:
+        try:
+            trials.append(load(p))
+        except (DatasetError, OSError) as exc:
+            if skipped is None:
+                raise
+            skipped[p.stem] = str(exc)
+    return sorted(trials, key=lambda t: t.name)
+
+
+def load_broad_dir(directory, names: list[str] | None = None,
+                   skipped: dict[str, str] | None = None) -> list[Trial]:
     """All BROAD trials of a directory, sorted by name, with groups from ``trials.json``.
 
     ``names`` (file stems) restricts the selection. Without ``trials.json`` every trial is in
-    ``all_trials`` only.
+    ``all_trials`` only. ``skipped``: see :func:`_load_each`.
     """
     directory, files = _list_dir(directory, BROAD_SUFFIXES, "BROAD trial")
     if names is not None:
@@ -155,8 +176,7 @@ def load_broad_dir(directory, names: list[str] | None = None) -> list[Trial]:
         if missing:
             raise DatasetError(f"{directory}: no trial named {sorted(missing)}")
     groups = _trial_groups(directory)
-    trials = [load_broad(p, groups.get(p.stem)) for p in files]
-    return sorted(trials, key=lambda t: t.name)
+    return _load_each(files, lambda p: load_broad(p, groups.get(p.stem)), skipped)
 
 
 # -- RepoIMU ------------------------------------------------------------------------------------
@@ -211,10 +231,11 @@ def load_repoimu(path) -> Trial:
     )
 
 
-def load_repoimu_dir(directory) -> list[Trial]:
-    """All RepoIMU CSV files of a directory, sorted by name."""
+def load_repoimu_dir(directory, skipped: dict[str, str] | None = None) -> list[Trial]:
+    """All RepoIMU CSV files of a directory, sorted by name (``skipped``: see
+    :func:`_load_each`)."""
     _, files = _list_dir(directory, (".csv",), "RepoIMU .csv")
-    return sorted((load_repoimu(p) for p in files), key=lambda t: t.name)
+    return _load_each(files, load_repoimu, skipped)
 
 
 FORMATS = {"broad": load_broad_dir, "repoimu": load_repoimu_dir}

@@ -154,6 +154,9 @@ def run(args) -> int:
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
 
     data_dir = Path(args.data_dir)
+    if data_dir.is_file():
+        return _error(f"{data_dir} is a file; DATA_DIR is the directory of trials (to score "
+                      f"this one: triax evaluate {data_dir.parent} --trials {data_dir.stem})")
     if not data_dir.is_dir():
         return _error(f"data directory not found: {data_dir}")
     skipped: list[str] = []
@@ -165,21 +168,28 @@ def run(args) -> int:
         return _error(str(exc))
     for note in skipped:
         print(f"triax evaluate: note: skipping variant {note}", file=sys.stderr)
+    bad: dict[str, str] = {}
     try:
         if args.format == "broad":
             names = args.trials.split(",") if args.trials else None
-            trials = load_broad_dir(data_dir, names)
+            trials = load_broad_dir(data_dir, names, skipped=bad)
         else:
-            trials = load_repoimu_dir(data_dir)
+            trials = load_repoimu_dir(data_dir, skipped=bad)
             if args.trials:
                 wanted = set(args.trials.split(","))
                 trials = [t for t in trials if t.name in wanted]
-                if not trials:
+                bad = {k: v for k, v in bad.items() if k in wanted}
+                if not trials and not bad:
                     return _error(f"no trial named {sorted(wanted)} in {data_dir}")
     except (DatasetError, FileNotFoundError) as exc:
         return _error(str(exc))
+    for reason in bad.values():
+        print(f"triax evaluate: skipping a trial: {reason}", file=sys.stderr)
+    if not trials:
+        return _error(f"none of the {len(bad)} trials in {data_dir} could be read")
     result = evaluate(trials, filters, align=args.align, wrap_rule=args.wrap_rule,
                       progress=None if not args.quiet else False, log=sys.stderr)
+    result["skipped_trials"] = dict(bad)
     sys.stdout.write(format_report(result))
     if args.json:
         out = Path(args.json)
@@ -188,4 +198,8 @@ def run(args) -> int:
         except OSError as exc:
             return _error(f"cannot write {out}: {exc}")
         print(f"wrote {out}", file=sys.stderr)
+    if bad:
+        print(f"triax evaluate: {len(bad)} of {len(bad) + len(trials)} trials could not be "
+              f"read and are not in the results: {', '.join(sorted(bad))}", file=sys.stderr)
+        return 1
     return 0

@@ -245,6 +245,12 @@ def format_report(result: dict) -> str:
                 rows.append(f"{trial}  {f}: q_E {_fmt(a['q_E_angle_deg'])}°, q_S "
                             f"{_fmt(a['q_S_angle_deg'])}°, residual {_fmt(a['residual_deg'])}°")
         parts.append("Alignment (rotation angles of q_E, q_S; residual RMS)\n" + "\n".join(rows))
+    if result.get("skipped_trials"):
+        n_bad = len(result['skipped_trials'])
+        parts.append(f"Not scored: {n_bad} trial{'s' * (n_bad != 1)} could not be read "
+                     "(the means above leave them out)\n"
+                     + "\n".join(f"{name}: {why}" for name, why in
+                                 sorted(result["skipped_trials"].items())))
     return "\n\n".join(parts) + "\n"
 
 
