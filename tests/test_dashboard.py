@@ -196,7 +196,7 @@ def _read_events(sock: socket.socket, want: int, timeout: float = 5.0) -> list[t
 
 def _open_stream(port: int) -> socket.socket:
     s = socket.create_connection(("127.0.0.1", port))
-    s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\nAccept: text/event-stream\r\n\r\n")
+    s.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n")
     return s
 
 
@@ -263,7 +263,7 @@ def test_a_slow_page_loses_old_display_events_only():
     s = socket.socket()
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     s.connect(httpd.server_address)
-    s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+    s.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     try:
         _read_events(s, 1)
         msgs = [est_msg("a", i, i * 0.001) for i in range(2000)]
@@ -291,3 +291,122 @@ def test_cli_verb_and_flags():
                                                               ["tcp/127.0.0.1:7000"])
     defaults = build_parser().parse_args(["dashboard"])
     assert (defaults.host, defaults.port, defaults.rig) == ("127.0.0.1", 8080, "rig1")
+
+
+# ---- hostile HTTP: foreign Host names, idle and slow connections --------------------------
+def _request(port: int, host: str | None, path: str = "/") -> tuple[int, bytes]:
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(f"GET {path} HTTP/1.1\r\n".encode()
+                  + (f"Host: {host}\r\n".encode() if host is not None else b"") + b"\r\n")
+        data = b""
+        while chunk := s.recv(65536):
+            data += chunk
+    return int(data.split(b" ", 2)[1]), data
+
+
+@pytest.mark.parametrize("host,ok", [
+    ("127.0.0.1:8080", True), ("localhost:8080", True), ("LocalHost.", True), ("[::1]:80", True),
+    ("127.1.2.3", True), ("app.localhost:8080", True), (None, True),
+    ("evil.example:8080", False), ("x", False), ("127.0.0.1.evil.example", False),
+    ("localhost.evil.example", False), ("[::2]:80", False)])
+def test_only_loopback_host_names_are_answered(served, host, ok):
+    """Against DNS rebinding: a page of another site, its name pointed at 127.0.0.1, sends its
+    own name in Host — refused, for the page, the events and the API alike."""
+    app, port = served
+    for path in ("/", "/api/snapshot", "/events", "/static/dashboard.js"):
+        if ok and path == "/events":
+            continue  # a stream that stays open; its Host check is the same code path
+        code, body = _request(port, host, path)
+        assert (code != 403) == ok, (host, path, code)
+        if not ok:
+            assert b"host not allowed" in body
+    if not ok:
+        assert app.http_counters["rejected_hosts"] >= 4
+
+
+def test_allowed_hosts_come_from_the_bind_address_and_the_flag():
+    from triax.services.evaluate.dashboard.server import allowed_host_names
+
+    assert "192.168.1.5" in allowed_host_names("192.168.1.5")
+    assert "192.168.1.5" not in allowed_host_names("0.0.0.0")
+    assert {"rig.lan", "*"} <= allowed_host_names("0.0.0.0", ("Rig.LAN:8080", "*"))
+    args = build_parser().parse_args(["dashboard", "--allow-host", "rig.lan",
+                                      "--allow-host", "10.0.0.2"])
+    assert args.allow_host == ["rig.lan", "10.0.0.2"]
+
+
+@pytest.fixture
+def strict():
+    """A server with short timeouts and few connections."""
+    app = DashboardApp(DashboardConfig(idle_timeout_s=0.5, request_timeout_s=3.0,
+                                       max_connections=4))
+    httpd = make_http_server(app, "127.0.0.1", 0)
+    threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.1},
+                     daemon=True).start()
+    yield app, httpd
+    app.stop()
+    httpd.shutdown()
+    httpd.server_close()
+
+
+def _closed_after(s: socket.socket, limit: float) -> float | None:
+    """Seconds until the server closes ``s`` (None: still open after ``limit``)."""
+    t0 = time.monotonic()
+    s.settimeout(limit)
+    try:
+        while s.recv(4096):
+            pass
+    except TimeoutError:
+        return None
+    except ConnectionResetError:
+        pass
+    return time.monotonic() - t0
+
+
+def test_an_idle_connection_is_closed(strict):
+    app, httpd = strict
+    s = socket.create_connection(httpd.server_address)
+    try:
+        took = _closed_after(s, 5.0)
+        assert took is not None and took < 2.5  # the idle timeout, not the request deadline
+    finally:
+        s.close()
+
+
+def test_a_slow_request_is_closed_at_its_deadline(strict):
+    """One byte every 0.3 s keeps the socket timeout (0.5 s) from firing; the request deadline
+    (3 s) still closes it."""
+    app, httpd = strict
+    s = socket.create_connection(httpd.server_address)
+    t0 = time.monotonic()
+    try:
+        for ch in b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 40:
+            try:
+                s.sendall(bytes([ch]))
+            except OSError:
+                break
+            time.sleep(0.3)
+            if time.monotonic() - t0 > 10:
+                break
+        took = time.monotonic() - t0
+        assert 2.5 < took < 6.0, took
+        assert app.http_counters["timed_out_requests"] == 1
+    finally:
+        s.close()
+
+
+def test_connections_beyond_the_limit_are_refused_and_the_server_recovers(strict):
+    app, httpd = strict
+    idle = [socket.create_connection(httpd.server_address) for _ in range(4)]
+    try:
+        time.sleep(0.2)
+        extra = socket.create_connection(httpd.server_address)
+        assert _closed_after(extra, 2.0) is not None  # closed at once, nothing sent
+        extra.close()
+        assert app.http_counters["rejected_connections"] >= 1
+    finally:
+        for s in idle:
+            s.close()
+    time.sleep(1.0)
+    code, _ = _request(httpd.server_address[1], "127.0.0.1", "/api/snapshot")
+    assert code == 200

@@ -354,3 +354,105 @@ def test_page_with_the_real_services(browser, tmp_path):
                 p.wait()
         service.stop()
         dash_bus.close()
+
+
+# ---- hostile names from the bus ------------------------------------------------------------
+HOSTILE = {
+    "variant": '<img src=x onerror="window.__pwned=(window.__pwned||[]).concat(1)">',
+    "variant_attr": 'v" onmouseover="window.__pwned=2" data-x="',
+    "variant_proto": "__proto__",
+    "service": 's"><img src=x onerror="window.__pwned=(window.__pwned||[]).concat(3)">',
+    "counter": 'err"><img src=x onerror="window.__pwned=(window.__pwned||[]).concat(4)">',
+    "last_error": "<script>window.__pwned=5</script><b>bold</b>",
+    "state": 'running stalled" onclick="window.__pwned=6',
+}
+
+
+def _publish_hostile(bus, rig: str) -> None:
+    """Hostile strings in the payloads (the keys themselves only take safe names)."""
+    now = time.time_ns()
+    for k, name in enumerate((HOSTILE["variant"], HOSTILE["variant_attr"],
+                              HOSTILE["variant_proto"])):
+        common = dict(rig=rig, seq=k, t_device_ns=k * 10_000_000, t_host_ns=now)
+        rms = AngleRms(roll_deg=1.0 + k, pitch_deg=2.0, yaw_deg=3.0, total_deg=4.0,
+                       heading_deg=3.0, inclination_deg=2.0)
+        bus.put_raw(keys.attitude(rig, f"evil{k}"), AttitudeEstimate(
+            **common, variant=name, quat_wxyz=(1.0, 0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0),
+            input_seq=k, input_t_device_ns=k * 10_000_000, input_t_host_ns=now).to_json())
+        bus.put_raw(keys.evaluation(rig, f"evil{k}"), EvaluationStats(
+            **common, variant=name, run=rms, window=rms, window_s=10.0, n_run=10,
+            n_window=10).to_json())
+    bus.put_raw(keys.health(rig, "evil"), ServiceHealth(
+        rig=rig, seq=0, t_device_ns=0, t_host_ns=now, service=HOSTILE["service"],
+        state=HOSTILE["state"], counters={HOSTILE["counter"]: 7, "__proto__": 1},
+        rates_hz={HOSTILE["counter"]: 1.0}, last_error=HOSTILE["last_error"]).to_json())
+
+
+def test_hostile_names_from_the_bus_are_shown_as_text(browser):
+    """Markup in a variant, service, state, counter or error text on the bus: the page shows
+    it literally, nothing in it runs, and it adds no element or attribute to the page."""
+    rig = "dashevil"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    dash_bus = open_bus(BusSettings(listen=(ep,)))
+    pub_bus = open_bus(BusSettings(connect=(ep,)))
+    service = DashboardService(DashboardConfig(rig=rig, port=0), dash_bus)
+    service.start()
+    page = browser.new_page()
+    errors: list[str] = []
+    dialogs: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+    try:
+        page.goto(service.url)
+        page.wait_for_function("document.querySelector('#status').textContent.length > 0")
+        time.sleep(0.5)  # the subscriptions are declared before the data
+        for _ in range(3):
+            _publish_hostile(pub_bus, rig)
+            time.sleep(0.3)
+        page.wait_for_function(
+            "document.querySelectorAll('#rms tbody tr[data-variant]').length === 3 && "
+            "document.querySelectorAll('#health tbody tr[data-service]').length >= 2",
+            timeout=10_000)
+        page.hover("#rms")
+        page.hover("#legend")
+        page.click("#health tbody tr[data-service] td.state", timeout=5_000)
+        time.sleep(1.0)  # an <img src=x> would have failed to load and fired onerror by now
+        state = page.evaluate("""() => ({
+            pwned: window.__pwned === undefined ? null : window.__pwned,
+            imgs: document.querySelectorAll('img, script:not([src]), #health b').length,
+            handlers: [...document.querySelectorAll('*')].filter(e => [...e.attributes].some(
+                a => a.name.startsWith('on') || a.name === 'data-x')).length,
+            legend: [...document.querySelectorAll('#legend span')].map(s => s.textContent),
+            options: [...document.querySelectorAll('#variant option')].map(o => o.textContent),
+            rows: [...document.querySelectorAll('#rms tbody tr[data-variant]')].map(
+                tr => [tr.dataset.variant, tr.cells[0].textContent]),
+            services: [...document.querySelectorAll('#health tbody tr[data-service]')].map(
+                tr => tr.dataset.service),
+            health: document.querySelector('#health tbody').textContent,
+            protoOk: Object.getPrototypeOf({}) === Object.prototype && ({}).length === undefined,
+        })""")
+    finally:
+        page.close()
+        service.stop()
+        pub_bus.close()
+        dash_bus.close()
+    assert state["pwned"] is None and not dialogs
+    assert state["imgs"] == 0 and state["handlers"] == 0
+    names = sorted([HOSTILE["variant"], HOSTILE["variant_attr"], HOSTILE["variant_proto"]])
+    assert sorted(state["legend"]) == sorted([*names, "reference"])
+    assert sorted(state["options"]) == names
+    assert sorted(state["rows"]) == [[n, n] for n in names]
+    assert HOSTILE["service"] in state["services"]
+    for text in (HOSTILE["service"], HOSTILE["state"], f"{HOSTILE['counter']} 7",
+                 HOSTILE["last_error"]):
+        assert text in state["health"], text
+    assert state["protoOk"]
+    assert not errors, errors
+
+
+def test_no_markup_is_built_from_strings():
+    """The page builds its DOM with createElement/textContent only (no innerHTML & co.)."""
+    js = (_static_dir() / "dashboard.js").read_text()
+    for sink in ("innerHTML", "outerHTML", "insertAdjacentHTML", "document.write", "eval(",
+                 "new Function"):
+        assert sink not in js, sink

@@ -30,7 +30,8 @@ def cmd_dashboard(args) -> int:
         print("triax dashboard: --rate, --history and --queue must be positive", file=sys.stderr)
         return 2
     cfg = DashboardConfig(rig=args.rig, host=args.host, port=args.port, rate_hz=args.rate,
-                          history_s=args.history, queue_len=args.queue)
+                          history_s=args.history, queue_len=args.queue,
+                          allowed_hosts=tuple(args.allow_host))
     bus = open_bus(BusSettings.from_args(args))
     try:
         service = DashboardService(cfg, bus)
@@ -71,6 +72,10 @@ def register(subparsers) -> None:
                    help="seconds shown in the time plots (default 30)")
     p.add_argument("--queue", type=int, default=2000,
                    help="events queued per page before the oldest are dropped (default 2000)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also answer requests for this host name (the page is refused under "
+                   "any name but loopback's and the --host address, against DNS rebinding; "
+                   "repeatable; '*' = any)")
     p.add_argument("--log-level", default="info")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_dashboard)

@@ -25,10 +25,12 @@ page's drop count); a ``: ping`` comment when idle. Angles in the events are deg
 from __future__ import annotations
 
 import bisect
+import contextlib
 import json
 import logging
 import math
 import mimetypes
+import socket
 import threading
 import time
 from collections import deque
@@ -63,6 +65,10 @@ class DashboardConfig:
     ref_match_s: float = 0.05  # max |Δt_device| between an estimate and its reference
     health_period_s: float = 1.0
     health_silent_s: float = 3.0  # the page marks a service silent after this long
+    allowed_hosts: tuple[str, ...] = ()  # Host header names besides loopback ("*": any)
+    idle_timeout_s: float = 10.0  # a connection silent (or not reading) this long is closed
+    request_timeout_s: float = 10.0  # the request line and headers must arrive within this
+    max_connections: int = 64  # open connections (pages included) before new ones are refused
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -285,6 +291,7 @@ class DashboardApp:
         self.clients: set[ClientQueue] = set()
         self.stop_event = threading.Event()
         self.counters = {"clients_total": 0, "client_errors": 0, "dropped_display_events": 0}
+        self.http_counters: dict[str, int] = {}  # the HTTP server's (make_http_server)
         self.extra_status: Callable[[], dict] = dict  # the service adds bus counters
 
     def _publish(self, event: Event | None) -> None:
@@ -331,6 +338,7 @@ class DashboardApp:
                "dropped_all": self.counters["dropped_display_events"] + dropped_now}
         if q is not None:
             out["dropped"] = q.dropped
+        out["http"] = dict(self.http_counters)
         out.update(self.extra_status())
         return out
 
@@ -343,6 +351,32 @@ class DashboardApp:
 
 
 # ---- HTTP ---------------------------------------------------------------------------------
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+
+
+def host_name(header: str) -> str:
+    """The name of a Host header (``[::1]:8080`` → ``::1``, ``LocalHost.:80`` → ``localhost``)."""
+    h = header.strip().lower()
+    if h.startswith("["):
+        return h[1:h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0].rstrip(".") if h.count(":") == 1 else h.rstrip(".")
+
+
+def allowed_host_names(bind: str, extra: tuple[str, ...] = ()) -> frozenset[str]:
+    """Host names the server answers to: loopback, the address it is bound to (unless that is
+    every address), and ``extra``. A page that reached it under any other name came through
+    DNS rebinding (or a proxy nobody configured): refused."""
+    names = {*LOOPBACK_NAMES, *(host_name(x) for x in extra)}
+    if bind not in ("", "0.0.0.0", "::"):
+        names.add(host_name(bind))
+    return frozenset(names)
+
+
+def _is_allowed(name: str, allowed: frozenset[str]) -> bool:
+    return "*" in allowed or name in allowed or name.endswith(".localhost") \
+        or name.startswith("127.") and name.replace(".", "").isdigit()
+
+
 def _static_files() -> dict[str, Path]:
     return {p.name: p for p in STATIC_DIR.iterdir() if p.is_file()} if STATIC_DIR.is_dir() \
         else {}
@@ -352,9 +386,25 @@ class _Handler(BaseHTTPRequestHandler):
     server_version = "triax-dashboard"
     app: DashboardApp  # set on the subclass made by make_http_server
     files: dict[str, Path]
+    allowed: frozenset[str] = frozenset(LOOPBACK_NAMES)
+    timeout = 10.0  # socket timeout of every read and write: an idle or stuck peer is closed
 
     def log_message(self, fmt: str, *args) -> None:
         log.debug("%s " + fmt, self.address_string(), *args)
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()
+        self.server.request_read(self.connection)  # the request line and headers are in
+        return ok
+
+    def _host_ok(self) -> bool:
+        host = self.headers.get("Host")
+        if host is None or _is_allowed(host_name(host), self.allowed):
+            return True
+        self.server.count("rejected_hosts")
+        self._send(403, b"host not allowed: open the dashboard as http://127.0.0.1:<port>/, or "
+                   b"start it with --allow-host NAME\n", "text/plain; charset=utf-8")
+        return False
 
     def _send(self, code: int, body: bytes, ctype: str) -> None:
         self.send_response(code)
@@ -371,6 +421,8 @@ class _Handler(BaseHTTPRequestHandler):
     def do_GET(self) -> None:  # noqa: N802
         path = urlsplit(self.path).path
         try:
+            if not self._host_ok():
+                return
             if path in ("/", "/index.html"):
                 self._file("index.html")
             elif path.startswith("/static/"):
@@ -431,8 +483,61 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 class DashboardHTTPServer(ThreadingHTTPServer):
+    """One thread per connection, at most ``max_connections`` of them; a connection that has not
+    sent its request line and headers ``request_timeout_s`` after it opened is closed (a byte now
+    and then does not keep it: that is the deadline the handler's socket timeout cannot give)."""
+
     daemon_threads = True
     allow_reuse_address = True
+
+    def __init__(self, address, handler, *, max_connections: int = 64,
+                 request_timeout_s: float = 10.0) -> None:
+        self.max_connections = max_connections
+        self.request_timeout_s = request_timeout_s
+        self._lock = threading.Lock()
+        self._open: set = set()
+        self._reading: dict = {}  # connection → deadline for its request
+        self.counters = {"rejected_connections": 0, "timed_out_requests": 0,
+                         "rejected_hosts": 0}
+        super().__init__(address, handler)
+
+    def count(self, name: str) -> None:
+        with self._lock:
+            self.counters[name] += 1
+
+    def process_request(self, request, client_address) -> None:
+        with self._lock:
+            full = len(self._open) >= self.max_connections
+            if full:
+                self.counters["rejected_connections"] += 1
+            else:
+                self._open.add(request)
+                self._reading[request] = time.monotonic() + self.request_timeout_s
+        if full:
+            request.close()
+            return
+        super().process_request(request, client_address)
+
+    def request_read(self, request) -> None:
+        with self._lock:
+            self._reading.pop(request, None)
+
+    def shutdown_request(self, request) -> None:
+        with self._lock:
+            self._open.discard(request)
+            self._reading.pop(request, None)
+        super().shutdown_request(request)
+
+    def service_actions(self) -> None:  # serve_forever calls this every poll (0.5 s)
+        now = time.monotonic()
+        with self._lock:
+            late = [r for r, deadline in self._reading.items() if deadline < now]
+            for r in late:
+                del self._reading[r]
+            self.counters["timed_out_requests"] += len(late)
+        for r in late:
+            with contextlib.suppress(OSError):
+                r.shutdown(socket.SHUT_RDWR)  # its handler's read returns; the thread ends
 
     def handle_error(self, request, client_address) -> None:
         log.debug("request from %s failed", client_address, exc_info=True)
@@ -440,8 +545,14 @@ class DashboardHTTPServer(ThreadingHTTPServer):
 
 def make_http_server(app: DashboardApp, host: str, port: int) -> DashboardHTTPServer:
     """Bind (port 0: any free port; ``server.server_address`` tells which)."""
-    handler = type("DashboardHandler", (_Handler,), {"app": app, "files": _static_files()})
-    return DashboardHTTPServer((host, port), handler)
+    cfg = app.cfg
+    handler = type("DashboardHandler", (_Handler,), {
+        "app": app, "files": _static_files(), "timeout": cfg.idle_timeout_s,
+        "allowed": allowed_host_names(host, cfg.allowed_hosts)})
+    server = DashboardHTTPServer((host, port), handler, max_connections=cfg.max_connections,
+                                 request_timeout_s=cfg.request_timeout_s)
+    app.http_counters = server.counters
+    return server
 
 
 # ---- the service --------------------------------------------------------------------------

@@ -12,14 +12,32 @@
   const RMS_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg", "heading_deg",
     "inclination_deg"];
 
+  // Every name in the page comes from the bus and is hostile until shown: tables keyed by it
+  // have no prototype ("__proto__" is just a name), and it reaches the page only as text
+  // (textContent, DOM properties) — never as markup.
+  const dict = () => Object.create(null);
   const S = {
     config: { rate_hz: 25, history_s: 30, health_silent_s: 3, rig: "" },
-    variants: [], colors: {}, hidden: {}, selected: null,
-    att: {}, ref: [], stats: {}, health: {}, healthSeen: {},
+    variants: [], colors: dict(), hidden: dict(), refHidden: false, selected: null,
+    att: dict(), ref: [], stats: dict(), health: dict(), healthSeen: dict(),
     connected: false, lastData: 0, dropped: 0, updates: 0, rmsUpdates: 0,
     tNow: null,
   };
   const $ = (id) => document.getElementById(id);
+  // <tag class=cls>children…</tag>; strings become text nodes
+  function el(tag, cls, ...children) {
+    const e = document.createElement(tag);
+    if (cls) e.className = cls;
+    e.append(...children);
+    return e;
+  }
+  function swatch(color) {
+    const i = el("i");
+    i.style.background = color;
+    return i;
+  }
+  const STATES = new Set(["running", "starting", "connecting", "waiting", "idle", "stalled",
+    "no-frames", "silent", "disconnected", "stopped", "error"]); // the styled ones
 
   // ---- quaternion math -----------------------------------------------------------------
   function quatToMat(q) { // body→NED rotation matrix, rows
@@ -237,7 +255,7 @@
       if (S.hidden[v]) continue;
       out.push({ pts: S.att[v] || [], get: (p) => (p[kind] ? p[kind][axis] : null), color: S.colors[v], dash: [] });
     }
-    if (kind === "e" && !S.hidden.__ref) {
+    if (kind === "e" && !S.refHidden) {
       out.push({ pts: S.ref, get: (p) => p.e[axis], color: "#111", dash: [6, 4], width: 1.6 });
     }
     return out;
@@ -310,55 +328,64 @@
   }
 
   function buildLegend() {
-    const el = $("legend");
-    el.innerHTML = "";
+    const box = $("legend");
     if (!S.variants.length && !S.ref.length) {
-      el.innerHTML = '<span class="waiting-text">waiting for data</span>'; return;
+      box.replaceChildren(el("span", "waiting-text", "waiting for data")); return;
     }
-    const add = (key, label, html) => {
-      const s = document.createElement("span");
-      s.innerHTML = html + label; s.dataset.key = key;
-      if (S.hidden[key]) s.classList.add("off");
+    const entry = (label, mark, hidden, toggle) => {
+      const s = el("span", hidden ? "off" : "", mark, label);
       s.title = "click to hide/show";
-      s.onclick = () => { S.hidden[key] = !S.hidden[key]; buildLegend(); };
-      el.appendChild(s);
+      s.onclick = () => { toggle(); buildLegend(); };
+      return s;
     };
-    for (const v of S.variants) add(v, v, `<i style="background:${S.colors[v]}"></i>`);
-    add("__ref", "reference", '<i class="ref"></i>');
+    box.replaceChildren(
+      ...S.variants.map((v) => {
+        const s = entry(v, swatch(S.colors[v]), S.hidden[v], () => { S.hidden[v] = !S.hidden[v]; });
+        s.dataset.key = v;
+        return s;
+      }),
+      entry("reference", el("i", "ref"), S.refHidden, () => { S.refHidden = !S.refHidden; }));
   }
 
   // ---- tables --------------------------------------------------------------------------
   const fmt = (x, nd = 2) => (x === null || x === undefined || !Number.isFinite(x) ? "–" : x.toFixed(nd));
 
+  function emptyRow(cols) {
+    const td = el("td", "", "waiting for data");
+    td.colSpan = cols;
+    return el("tr", "empty", td);
+  }
+
   function renderRms() {
     const tb = $("rms").tBodies[0];
     const names = [...new Set([...S.variants, ...Object.keys(S.stats)])].sort(
       (a, b) => S.variants.indexOf(a) - S.variants.indexOf(b));
-    if (!Object.keys(S.stats).length) {
-      tb.innerHTML = '<tr class="empty"><td colspan="13">waiting for data</td></tr>'; return;
-    }
-    const best = {};
+    if (!Object.keys(S.stats).length) { tb.replaceChildren(emptyRow(13)); return; }
+    const best = dict();
     for (const part of ["run", "window"]) for (const f of RMS_FIELDS) {
       let m = Infinity;
       for (const v of names) { const x = S.stats[v] && S.stats[v][part] && S.stats[v][part][f]; if (Number.isFinite(x)) m = Math.min(m, x); }
       best[`${part}.${f}`] = m;
     }
-    const rows = [];
     let nRun = 0, winS = 0;
-    for (const v of names) {
+    const rows = names.map((v) => {
       const st = S.stats[v];
-      const cells = [`<td><i style="background:${S.colors[v] || "#999"}"></i>${v}</td>`];
+      const tr = el("tr", v === S.selected ? "selected" : "",
+        el("td", "", swatch(S.colors[v] || "#999"), v));
+      tr.dataset.variant = v;
       for (const part of ["run", "window"]) for (const f of RMS_FIELDS) {
         const x = st && st[part] ? st[part][f] : null;
         const key = `${part}.${f}`;
-        const cls = Number.isFinite(x) && x === best[key] && names.length > 1 ? ' class="best"' : "";
-        cells.push(`<td data-field="${key}"${cls}>${fmt(x)}</td>`);
+        const td = el("td", Number.isFinite(x) && x === best[key] && names.length > 1 ? "best" : "",
+          fmt(x));
+        td.dataset.field = key;
+        tr.append(td);
       }
       if (st) { nRun = Math.max(nRun, st.n_run || 0); winS = st.window_s || winS; }
-      rows.push(`<tr data-variant="${v}"${v === S.selected ? ' class="selected"' : ""}>${cells.join("")}</tr>`);
-    }
-    tb.innerHTML = rows.join("");
-    for (const tr of tb.rows) tr.onclick = () => { S.userSelected = true; select(tr.dataset.variant); };
+      tr.onclick = () => { S.userSelected = true; select(v); };
+      return tr;
+    });
+    tb.replaceChildren(...rows);
     $("run-n").textContent = nRun ? `(n = ${nRun})` : "";
     $("win-s").textContent = winS ? `(last ${winS} s)` : "";
     $("rms").dataset.updates = String(S.rmsUpdates);
@@ -369,24 +396,28 @@
   function renderHealth() {
     const tb = $("health").tBodies[0];
     const names = Object.keys(S.health).sort();
-    if (!names.length) { tb.innerHTML = '<tr class="empty"><td colspan="7">waiting for data</td></tr>'; return; }
+    if (!names.length) { tb.replaceChildren(emptyRow(7)); return; }
     const now = performance.now();
-    tb.innerHTML = names.map((n) => {
+    tb.replaceChildren(...names.map((n) => {
       const h = S.health[n];
       const age = (now - S.healthSeen[n]) / 1000;
-      const state = age > S.config.health_silent_s ? `silent (${h.state})` : h.state;
-      const cls = age > S.config.health_silent_s ? "silent" : h.state;
+      const silent = age > S.config.health_silent_s;
       const rates = Object.entries(h.rates_hz || {}).map(([k, v]) => `${k} ${fmt(v, 1)}`).join(", ");
       const all = Object.entries(h.counters || {});
       const problems = all.filter(([k, v]) => v && PROBLEM.test(k)).map(([k, v]) => `${k} ${v}`).join(", ");
-      const counters = all.map(([k, v]) => `${k} ${v}`).join(", ");
-      const esc = (t) => String(t).replace(/[&<>]/g, (ch) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;" }[ch]));
-      return `<tr data-service="${esc(n)}"><td>${esc(n)}</td><td class="state ${esc(cls)}">${esc(state)}</td>` +
-        `<td class="small">${esc(rates) || "–"}</td>` +
-        `<td class="small${problems ? " problem" : ""}" title="${esc(counters)}">${esc(problems) || "none"}</td>` +
-        `<td class="small">${h.last_error ? esc(h.last_error) : "–"}</td>` +
-        `<td class="nowrap">${fmt(h.uptime_s, 0)} s</td><td class="nowrap" data-k="seen">${ago(age)}</td></tr>`;
-    }).join("");
+      const state = el("td", "state", silent ? `silent (${h.state})` : String(h.state));
+      const cls = silent ? "silent" : String(h.state);
+      if (STATES.has(cls)) state.classList.add(cls);
+      const errors = el("td", problems ? "small problem" : "small", problems || "none");
+      errors.title = all.map(([k, v]) => `${k} ${v}`).join(", ");
+      const seen = el("td", "nowrap", ago(age));
+      seen.dataset.k = "seen";
+      const tr = el("tr", "", el("td", "", n), state, el("td", "small", rates || "–"), errors,
+        el("td", "small", h.last_error ? String(h.last_error) : "–"),
+        el("td", "nowrap", `${fmt(h.uptime_s, 0)} s`), seen);
+      tr.dataset.service = n;
+      return tr;
+    }));
   }
 
   function renderReadout() {
@@ -415,7 +446,7 @@
     colorOf(v);
     const sel = $("variant");
     sel.disabled = false;
-    sel.innerHTML = S.variants.map((x) => `<option value="${x}">${x}</option>`).join("");
+    sel.replaceChildren(...S.variants.map((x) => new Option(x, x)));
     if (!S.userSelected) { // until someone picks one: the thesis's best variant if present
       S.selected = PREFERRED.find((p) => S.variants.includes(p)) || S.variants[0];
     }
@@ -463,7 +494,7 @@
     $("rig").textContent = `rig ${S.config.rig}`;
     $("rate").textContent = String(S.config.rate_hz);
     $("plot-span").textContent = `last ${S.config.history_s} s`;
-    S.att = {}; S.ref = []; S.stats = {}; S.health = {}; S.tNow = null;
+    S.att = dict(); S.ref = []; S.stats = dict(); S.health = dict(); S.tNow = null;
     for (const v of snap.variants || []) addVariant(v);
     for (const [v, pts] of Object.entries(snap.attitude || {})) for (const p of pts) onAtt(p);
     for (const p of snap.reference || []) onRef(p);
