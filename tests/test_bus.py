@@ -109,3 +109,29 @@ def test_settings_from_flags_and_environment():
     assert s.listen == ("tcp/0.0.0.0:7448",)  # env fills the rest
     assert BusSettings.from_env({}) == BusSettings()
     assert not BusSettings().multicast_scouting
+
+
+def test_bus_errors_show_no_rust_source_path():
+    """Zenoh's error texts end in its Rust source location (`at /root/.cargo/…/x.rs:447.`):
+    stripped where they leave the bus, and by the CLI for any that reach it."""
+    import subprocess
+    import sys
+
+    from triax.bus import BusError, error_text
+
+    raw = ("Unable to connect to any of [Single(tcp/127.0.0.1:9)]!  at /root/.cargo/git/"
+           "checkouts/zenoh-9c599d5ef3e0480e/cc83980/zenoh/src/net/runtime/orchestrator.rs:447.")
+    assert error_text(Exception(raw)) == "Unable to connect to any of [Single(tcp/127.0.0.1:9)]!"
+    port = free_port()  # nobody listens there
+    with pytest.raises(BusError) as exc:
+        open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{port}",), mode="client"))
+    assert ".rs:" not in str(exc.value) and "Unable to connect" in str(exc.value)
+    cli = [sys.executable, "-m", "triax.cli"]
+    for args in (["ingest", "--port", "/nonexistent", "--rig", "rs1", "--zenoh-mode", "client",
+                  "--connect", f"tcp/127.0.0.1:{port}"],
+                 ["ingest", "--port", "/nonexistent", "--rig", "rs1", "--connect", "foo/bar"],
+                 ["router", "--listen", f"tcp/no-such-host.invalid:{port}"]):
+        r = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1, (args, r.stderr)
+        assert "Traceback" not in r.stderr and ".rs:" not in r.stderr, r.stderr
+        assert "/.cargo/" not in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr

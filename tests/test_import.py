@@ -237,3 +237,23 @@ def test_files_with_null_floats_from_before_replay_as_flagged(tmp_path):
         w.write(keys.imu("o"), sample.model_copy(update={"seq": 1}), 2)
     got = [item.message for item in replay_plan(path)]
     assert [m.missing for m in got] == [1, 0]
+
+
+def test_import_says_which_file_it_wrote(tmp_path):
+    src = tmp_path / "run7.txt"
+    src.write_text("\n".join(format_line([0, 0, 0], [0, 0, 0], [0, 0, -9.8], [0.2, 0, 0.4],
+                                         [32000, 32000, 32000]) for _ in range(5)) + "\n")
+    cli = [sys.executable, "-c", "import sys; from triax.cli import main; sys.exit(main())"]
+    outdir = tmp_path / "out"
+    outdir.mkdir()
+    for out_args, want, cwd in (([], tmp_path / "run7.mcap", tmp_path),
+                                (["-o", str(outdir)], outdir / "run7.mcap", tmp_path),
+                                (["-o", str(tmp_path / "x.mcap")], tmp_path / "x.mcap", None)):
+        r = subprocess.run([*cli, "import", "thesis-log", str(src), *out_args],
+                           capture_output=True, text=True, timeout=60, cwd=cwd)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.strip() in (str(want), want.name) and want.is_file()
+        assert f"wrote {r.stdout.strip()} (" in r.stderr
+    r = subprocess.run([*cli, "import", "thesis-log", str(src), "-o", str(src)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "is the input" in r.stderr and src.read_text()

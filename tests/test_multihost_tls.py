@@ -15,12 +15,11 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 from support import free_port
 from support import triax_cmd as _triax
 from triax.schemas import ImuSample, keys
 
-from triax.bus import BusSettings, open_bus
+from triax.bus import BusError, BusSettings, open_bus
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH = ROOT / "deploy" / "zenoh"
@@ -119,7 +118,7 @@ def test_tls_router_carries_data_and_refuses_strangers(tmp_path, certs, monkeypa
         assert [m.seq for m in got[:300]] == list(range(300))
         assert stolen == []
         # a stranger whose certificate another CA signed: no session at all
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(BusError):
             _client(monkeypatch, certs, "rogue", port)
         intruder.close()
         bus.close()

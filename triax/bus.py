@@ -21,6 +21,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -32,8 +33,8 @@ from pydantic import ValidationError
 from triax.schemas import keys
 from triax.schemas.base import Message
 
-__all__ = ["Bus", "BusSettings", "RawSubscription", "TypedPublisher", "TypedSubscriber",
-           "add_bus_arguments", "keys", "open_bus"]
+__all__ = ["Bus", "BusError", "BusSettings", "RawSubscription", "TypedPublisher",
+           "TypedSubscriber", "add_bus_arguments", "error_text", "keys", "open_bus"]
 
 log = logging.getLogger("triax.bus")
 
@@ -297,6 +298,27 @@ class Bus:
         self.close()
 
 
+class BusError(RuntimeError):
+    """A session could not be opened; the text is Zenoh's, cleaned by :func:`error_text`."""
+
+
+#: What Zenoh appends to its error texts: `` at /root/.cargo/git/…/orchestrator.rs:447.``
+_RUST_SOURCE = re.compile(r"\s*\bat (?:/|[A-Za-z]:\\)\S*?\.rs:\d+(?::\d+)?\.?")
+
+
+def error_text(exc: BaseException) -> str:
+    """An error's first line as a user should read it: without the Rust source location
+    Zenoh's errors carry (the one place that strips it: for the bus errors here, the CLI's
+    catch-all and the router)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return _RUST_SOURCE.sub("", text).strip()
+
+
 def open_bus(settings: BusSettings | None = None) -> Bus:
+    """Raises :class:`BusError` when Zenoh cannot open the session (an endpoint unreachable or
+    invalid, a TLS handshake refused)."""
     settings = settings or BusSettings.from_env()
-    return Bus(_open_session(settings), settings)
+    try:
+        return Bus(_open_session(settings), settings)
+    except zenoh.ZError as exc:
+        raise BusError(error_text(exc)) from exc

@@ -53,8 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         # every verb that opens a Zenoh session: an unreachable router or a refused TLS
         # handshake is a setting to fix, not a crash
-        if type(exc).__module__.startswith("zenoh"):
-            print(f"triax {args.verb}: cannot reach the bus: {str(exc).splitlines()[0]}",
+        from triax.bus import BusError, error_text
+
+        if isinstance(exc, BusError) or type(exc).__module__.startswith("zenoh"):
+            print(f"triax {args.verb}: cannot reach the bus: {error_text(exc)}",
                   file=sys.stderr)
             return 1
         raise

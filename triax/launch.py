@@ -480,7 +480,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from triax.bus import Bus, BusSettings, keys
+    from triax.bus import Bus, BusSettings, error_text, keys
     from triax.schemas.health import ServiceHealth
 
     settings = BusSettings.from_args(args)
@@ -490,7 +490,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:
-        print(f"triax router: cannot start: {exc}", file=sys.stderr)
+        print(f"triax router: cannot start: {error_text(exc)}", file=sys.stderr)
         return 1
     bus = Bus(session, settings)
     pub = bus.publisher(ServiceHealth, keys.health(args.rig, "router"), data=False)

@@ -79,12 +79,18 @@ def cmd_import(args) -> int:
     if not src.is_file():
         print(f"triax import: no such file: {src}", file=sys.stderr)
         return 2
+    out = Path(args.out) if args.out else Path(f"{src.stem}.mcap")
+    if out.is_dir():
+        out = out / f"{src.stem}.mcap"
+    if out.resolve() == src.resolve():
+        print(f"triax import: {out} is the input; give another -o", file=sys.stderr)
+        return 2
     try:
         if args.kind == "broad":
-            topics = importer.import_broad(src, args.out, rig=args.rig, t0_ns=args.t0_ns,
+            topics = importer.import_broad(src, out, rig=args.rig, t0_ns=args.t0_ns,
                                            start=args.start, count=args.count)
         else:
-            topics, counters = importer.import_thesis_log(src, args.out, rig=args.rig,
+            topics, counters = importer.import_thesis_log(src, out, rig=args.rig,
                                                           rate_hz=args.rate, t0_ns=args.t0_ns)
             if counters["rejected_lines"]:
                 print(f"triax import: {counters['rejected_lines']} lines rejected",
@@ -94,7 +100,9 @@ def cmd_import(args) -> int:
         return 2
     for topic, count in topics.items():
         print(f"  {topic}: {count}", file=sys.stderr)
-    print(args.out)
+    print(f"triax import: wrote {out} ({sum(topics.values())} messages on {len(topics)} "
+          f"topics)", file=sys.stderr)
+    print(out)
     return 0
 
 
@@ -123,10 +131,15 @@ def register(subparsers) -> None:
     add_bus_arguments(p)
     p.set_defaults(func=cmd_replay)
 
-    p = subparsers.add_parser("import", help="dataset → MCAP with the bus schemas")
+    p = subparsers.add_parser("import", help="dataset → MCAP with the bus schemas",
+                              description="Write a dataset file as an MCAP recording with the "
+                              "bus's schemas (so it replays through the pipeline); prints the "
+                              "file it wrote.")
     p.add_argument("kind", choices=("broad", "thesis-log"))
     p.add_argument("path", metavar="PATH", help="BROAD .hdf5/.mat trial or thesis text log")
-    p.add_argument("-o", "--out", required=True, metavar="FILE.mcap")
+    p.add_argument("-o", "--out", default=None, metavar="FILE.mcap|DIR",
+                   help="the file to write, or a directory for <PATH name>.mcap (default: "
+                   "<PATH name>.mcap here)")
     p.add_argument("--rig", default="rig1")
     p.add_argument("--rate", type=float, default=100.0,
                    help="thesis-log sample rate, Hz (the lines carry no time)")
