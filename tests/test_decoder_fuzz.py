@@ -36,9 +36,6 @@ from triax.services.ingest.thesis_log import MAX_LINE, WORD_LIMIT, ThesisLogDeco
 N_INPUTS = int(os.environ.get("TRIAX_FUZZ_INPUTS", "100000"))
 SEED = int(os.environ.get("TRIAX_FUZZ_SEED", "20240610"))
 
-pytestmark = pytest.mark.slow
-
-
 def _feed_in_pieces(rng, data: bytes, feed, max_piece: int = 300) -> list:
     out = []
     pos = 0
@@ -222,6 +219,7 @@ def _check_framed(records, decoder: RigStreamDecoder, sent: _Sent, n_bytes: int)
     assert c["seq_resets"] == len({b for b, *_ in sent.frames[TYPE_IMU]}) - 1 == sent.boots - 1
 
 
+@pytest.mark.slow
 def test_framed_decoder_fuzz():
     rng = np.random.default_rng(SEED)
     data, sent = framed_stream(rng, N_INPUTS)
@@ -318,6 +316,7 @@ def _check_thesis(records, decoder: ThesisLogDecoder, truth, n_bytes: int) -> No
     np.testing.assert_allclose(gyr, np.array([v[3:6] for v in good]).reshape(-1, 3) * 1e-3)
 
 
+@pytest.mark.slow
 def test_thesis_decoder_fuzz():
     rng = np.random.default_rng(SEED + 1)
     data, truth = thesis_stream(rng, N_INPUTS)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from support import free_port
-from triax.schemas import AttitudeEstimate, ImuSample, ReferenceAttitude, keys
+from triax.schemas import ALL_SCHEMAS, AttitudeEstimate, ImuSample, ReferenceAttitude, keys
 
 from triax.recording import LogReader, LogWriter, NotMcapError, read_log, unreadable
 
@@ -218,3 +218,25 @@ def test_read_log_keeps_its_contract(good):
     assert sum(r.is_bus for r in records) == 3 * N
     assert reader.finalized and not reader.truncated and not reader.defects
     assert reader.messages_lost == 0
+
+
+def test_messages_that_fail_their_schema_are_skipped_and_counted(tmp_path):
+    """A CRC-clean file from another writer with messages that are not what their schema says:
+    report and replay leave them out with a warning instead of a traceback."""
+    path = _write(tmp_path / "ok.mcap", n=20)
+    bad = tmp_path / "foreign.mcap"
+    with LogWriter(bad) as w:
+        for r in LogReader(path):
+            if r.is_bus:
+                msg = ALL_SCHEMAS[r.schema_name].model_validate_json(r.data)
+                w.write(r.topic, msg, r.log_time_ns,
+                        data=b'{"seq": "x"}' if msg.seq in (3, 7) else None)
+    r = _cli("report", str(bad), "-o", str(tmp_path / "rep"))
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert "18 samples" in r.stderr  # 20 estimates and references, 2 of each left out
+    assert "4 messages failed their schema" in (tmp_path / "rep" / "report.md").read_text()
+    r = _cli("replay", str(bad), "--speed", "max", "--wait", "0", "--linger", "0",
+             "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert f"2 messages on {keys.imu(RIG)} fail their schema" in r.stderr
+    assert "triax replay: 36 messages" in r.stderr
