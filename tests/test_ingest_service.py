@@ -175,14 +175,22 @@ def test_garbage_only_port_keeps_running_and_counts(rig):
     p.vanish()
 
 
-def test_thesis_text_input(rig):
+GOOD_LINE = b"0 0 0 10 20 30 0 0 -1000 250 10 400 32000 32000 32250\n"
+
+
+def _text_service(rig) -> tuple[Pty, dict]:
+    """A pty and an ingest service reading it as a thesis text log, running."""
     link, got, start = rig
     p = Pty(link)
-    svc, th = start(input_format="thesis-text")
+    svc, _ = start(input_format="thesis-text")
     assert wait_for(lambda: svc.state == "running")
     time.sleep(0.2)
-    line = b"0 0 0 10 20 30 0 0 -1000 250 10 400 32000 32000 32250\n"
-    p.write(line * 4 + b"rubbish\n")
+    return p, got
+
+
+def test_thesis_text_input(rig):
+    p, got = _text_service(rig)
+    p.write(GOOD_LINE * 4 + b"rubbish\n")
     assert wait_for(lambda: len(got["imu"]) == 4 and len(got["ref"]) == 4)
     assert got["imu"][0].gyr_rad_s == pytest.approx((0.01, 0.02, 0.03))
     assert got["imu"][0].temp_c is None
@@ -194,15 +202,10 @@ def test_thesis_text_input(rig):
 def test_thesis_text_with_huge_numbers_loses_no_good_line(rig):
     """Words too big for any reading are rejected lines — not a port failure that reconnects
     and drops the lines around them."""
-    link, got, start = rig
-    p = Pty(link)
-    svc, th = start(input_format="thesis-text")
-    assert wait_for(lambda: svc.state == "running")
-    time.sleep(0.2)
-    good = b"0 0 0 10 20 30 0 0 -1000 250 10 400 32000 32000 32250\n"
+    p, got = _text_service(rig)
     bad = b"0 0 0 10 20 30 0 0 -1000 250 10 400 99999999999999999999 1 1\n"
     for i in range(400):
-        p.write(good + (bad if i % 40 == 20 else b""))
+        p.write(GOOD_LINE + (bad if i % 40 == 20 else b""))
     assert wait_for(lambda: len(got["imu"]) == 400, timeout=10)
     assert wait_for(lambda: last_health(got).counters.get("rejected_lines") == 10)
     c = last_health(got).counters
