@@ -575,6 +575,7 @@ class LogReader:
         schemas = dict(summary.schemas) if summary else {}
         channels = dict(summary.channels) if summary else {}
         orphans: dict[int, int] = {}
+        chunk_starts = set(summary.chunk_starts) if summary else set()
         lost_chunk: Defect | None = None  # the damaged chunk whose message index follows
         n_chunk = 0
         pos = 8
@@ -603,6 +604,21 @@ class LogReader:
                 pos = nxt
                 continue
             body = bytes(mm[pos + 9:end])
+            if opcode != _OP["chunk"] and pos in chunk_starts:
+                n_chunk += 1
+                lost_chunk = Defect(pos, f"chunk {n_chunk}", f"damaged: record type "
+                                    f"{opcode:#04x} where the index has a chunk")
+                self.defects.append(lost_chunk)
+                pos = end
+                continue
+            if opcode in (_OP["schema"], _OP["channel"], _OP["message"]) and \
+                    (n_chunk or chunk_starts):
+                # a chunked file keeps these inside its (checked) chunks: one out here is a
+                # damaged record type, and trusting it could rename a channel or add a message
+                self._defect(pos, "record", f"damaged: record type {opcode:#04x} outside the "
+                             "chunks; not used")
+                pos = end
+                continue
             if opcode == _OP["chunk"]:
                 n_chunk += 1
                 try:
@@ -651,8 +667,10 @@ class LogReader:
                     yield out
             elif isinstance(rec, DataEnd):
                 data_end = True
-                if rec.data_section_crc and not self.defects and \
-                        zlib.crc32(mm[:pos]) != rec.data_section_crc:
+                with memoryview(mm) as view:
+                    crc_ok = not rec.data_section_crc or self.defects or \
+                        zlib.crc32(view[:pos]) == rec.data_section_crc
+                if not crc_ok:
                     self._defect(0, "data section", "CRC mismatch outside the chunks (an "
                                  "index or metadata record is damaged; the messages checked "
                                  "out)")
@@ -660,8 +678,8 @@ class LogReader:
             elif isinstance(rec, Footer):
                 break
             pos = end
-        if not data_end and not self.truncated:
-            self.truncated = True
+        if not data_end and not self.truncated and not self.finalized:
+            self.truncated = True  # (a finished file that breaks off has its defect listed)
             self.error = self.error or "no footer"
         elif data_end and not self.finalized:
             self._defect(pos, "footer", "missing or damaged after a complete data section")
@@ -670,24 +688,24 @@ class LogReader:
         self._count_lost(summary)
 
     def _record(self, rec: McapMessage, schemas, channels, orphans) -> LogRecord | None:
-        self.messages += 1
         ch = channels.get(rec.channel_id)
         if ch is None:
             orphans[rec.channel_id] = orphans.get(rec.channel_id, 0) + 1
             return None
+        self.messages += 1
         sch = schemas.get(ch.schema_id)
         return LogRecord(ch.topic, sch.name if sch else "", rec.log_time, rec.publish_time,
                          rec.sequence, rec.data, dict(ch.metadata))
 
     def _count_lost(self, summary: _Summary | None) -> None:
-        known = sum(d.messages or 0 for d in self.defects if d.what.startswith("chunk"))
+        """Messages in the file that were not read: by its statistics, else by what the
+        defects know (None when some defect cannot tell)."""
         if summary is not None and summary.message_count is not None:
             self.messages_lost = max(0, summary.message_count - self.messages)
-        elif self.defects and all(d.messages is not None for d in self.defects
-                                  if d.what.startswith("chunk")):
-            self.messages_lost = known
-        elif not self.defects:
-            self.messages_lost = 0
+        elif all(d.messages is not None for d in self.defects
+                 if d.what.startswith(("chunk", "messages"))) and \
+                not any(d.what == "record" for d in self.defects):
+            self.messages_lost = sum(d.messages or 0 for d in self.defects)
 
     def read_all(self) -> list[LogRecord]:
         return list(self)
