@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Annotated, ClassVar
 
 from pydantic import Field
-from triax.schemas.base import Message, Vec3
+from triax.schemas.base import MAX_SEQ, Message, Vec3
+
+Counter16 = Annotated[int, Field(ge=0, le=0xFFFF)]
+Unwrapped = Annotated[int, Field(ge=-MAX_SEQ, le=MAX_SEQ)]
 
 
 class EncoderSample(Message):
@@ -15,8 +18,9 @@ class EncoderSample(Message):
     SCHEMA_NAME: ClassVar[str] = "triax.EncoderSample"
     SCHEMA_VERSION: ClassVar[int] = 1
 
-    counts: tuple[int, int, int] = Field(description="Raw 16-bit counter values as received.")
-    counts_unwrapped: tuple[int, int, int] = Field(description="Counters with 16-bit wrap "
-                                                   "removed (continuous).")
+    counts: tuple[Counter16, Counter16, Counter16] = Field(
+        description="Raw 16-bit counter values as received.")
+    counts_unwrapped: tuple[Unwrapped, Unwrapped, Unwrapped] = Field(
+        description="Counters with 16-bit wrap removed (continuous).")
     angles_rad: Vec3 = Field(description="Table angles, rad: (counts_unwrapped − 32000)·2π/"
                              "10000; continuous (not wrapped into ±π).")

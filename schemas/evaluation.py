@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Annotated, ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
-from triax.schemas.base import Message, Quat
+from triax.schemas.base import Count, Message, Name, Quat
+
+#: An RMS error in degrees: finite, non-negative.
+Deg = Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)]
 
 
 class AngleRms(BaseModel):
@@ -13,12 +16,12 @@ class AngleRms(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    roll_deg: float
-    pitch_deg: float
-    yaw_deg: float
-    total_deg: float = Field(description="RMS of the total rotation-angle error.")
-    heading_deg: float = Field(description="RMS of the heading error.")
-    inclination_deg: float = Field(description="RMS of the inclination (tilt) error.")
+    roll_deg: Deg
+    pitch_deg: Deg
+    yaw_deg: Deg
+    total_deg: Deg = Field(description="RMS of the total rotation-angle error.")
+    heading_deg: Deg = Field(description="RMS of the heading error.")
+    inclination_deg: Deg = Field(description="RMS of the inclination (tilt) error.")
 
 
 class EvaluationStats(Message):
@@ -27,13 +30,14 @@ class EvaluationStats(Message):
     SCHEMA_NAME: ClassVar[str] = "triax.EvaluationStats"
     SCHEMA_VERSION: ClassVar[int] = 1
 
-    variant: str = Field(min_length=1)
+    variant: Name
     run: AngleRms = Field(description="Over the whole run so far.")
     window: AngleRms | None = Field(default=None, description="Over the last window_s seconds.")
-    window_s: float = Field(default=0.0, ge=0.0, description="Window length, s.")
-    n_run: int = Field(ge=0, description="Matched samples in the run.")
-    n_window: int = Field(default=0, ge=0, description="Matched samples in the window.")
-    n_missing: int = Field(default=0, ge=0, description="Estimates with no reference match.")
+    window_s: float = Field(default=0.0, ge=0.0, le=1e9, allow_inf_nan=False,
+                            description="Window length, s.")
+    n_run: Count = Field(description="Matched samples in the run.")
+    n_window: Count = Field(default=0, description="Matched samples in the window.")
+    n_missing: Count = Field(default=0, description="Estimates with no reference match.")
     q_align_earth_wxyz: Quat | None = Field(default=None, description="Earth-side alignment "
                                             "quaternion, if estimated.")
     q_align_body_wxyz: Quat | None = Field(default=None, description="Body-side alignment "

@@ -6,7 +6,7 @@ import time
 from typing import ClassVar
 
 from pydantic import Field
-from triax.schemas.base import Message
+from triax.schemas.base import MAX_TABLE_LEN, Count, Finite, Message, Name, Text
 
 
 class ServiceHealth(Message):
@@ -15,15 +15,19 @@ class ServiceHealth(Message):
     SCHEMA_NAME: ClassVar[str] = "triax.ServiceHealth"
     SCHEMA_VERSION: ClassVar[int] = 1
 
-    service: str = Field(min_length=1, description="Service name (the <service> key).")
-    state: str = Field(description="e.g. starting, running, stalled, no-frames, "
-                       "disconnected, stopped.")
-    rates_hz: dict[str, float] = Field(default_factory=dict, description="Message rates over "
-                                       "the last report interval, Hz.")
-    counters: dict[str, int] = Field(default_factory=dict, description="Cumulative counters "
-                                     "(frames, CRC errors, gaps, reconnects, …).")
-    last_error: str | None = Field(default=None, description="Most recent error text.")
-    uptime_s: float = Field(default=0.0, ge=0.0)
+    service: Name = Field(description="Service name (the <service> key).")
+    state: Name = Field(description="e.g. starting, running, waiting, idle, stalled, "
+                        "no-frames, disconnected, error, stopped.")
+    rates_hz: dict[Name, Finite] = Field(
+        default_factory=dict, max_length=MAX_TABLE_LEN,
+        description="Message rates over the last report interval, Hz (``samples``: the "
+        "service's main throughput).")
+    counters: dict[Name, Count] = Field(
+        default_factory=dict, max_length=MAX_TABLE_LEN,
+        description="Cumulative counters (frames, CRC errors, gaps, reconnects, …); the names "
+        "every service shares are in triax/health.py.")
+    last_error: Text | None = Field(default=None, description="Most recent error text.")
+    uptime_s: float = Field(default=0.0, ge=0.0, le=1e12, allow_inf_nan=False)
 
     @classmethod
     def stamped(cls, *, rig: str, seq: int, service: str, state: str, started_s: float,

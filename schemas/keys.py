@@ -12,6 +12,12 @@ from typing import NamedTuple
 
 PREFIX = "triax"
 _PART = re.compile(r"^(\*|[A-Za-z0-9_.\-]+)$")
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def is_name(text: str) -> bool:
+    """A rig, variant, service or run name: letters, digits, '_', '-', '.' (no wildcard)."""
+    return bool(_NAME.match(text))
 
 
 def _part(name: str, what: str) -> str:

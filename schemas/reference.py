@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 from pydantic import Field
-from triax.schemas.base import Message, Quat, Vec3
+from triax.schemas.base import Label, Message, Quat, Vec3
 
 
 class ReferenceAttitude(Message):
@@ -17,5 +17,5 @@ class ReferenceAttitude(Message):
     quat_wxyz: Quat = Field(description="Body→NED quaternion [w, x, y, z], w ≥ 0.")
     euler_rad: Vec3 = Field(description="Z-Y-X Euler [roll, pitch, yaw], rad (triax."
                             "conventions).")
-    source: str = Field(default="turntable-encoders", description="Where the reference comes "
+    source: Label = Field(default="turntable-encoders", description="Where the reference comes "
                         "from (turntable-encoders, reference-imu, dataset, …).")

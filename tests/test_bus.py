@@ -34,11 +34,10 @@ def test_typed_publish_subscribe_in_order(two_buses):
     sub = a.subscribe(ImuSample, keys.imu("rig1"), got.append)
     pub = b.publisher(ImuSample, keys.imu("rig1"))
     time.sleep(0.5)  # let the subscription propagate
-    sent = [imu(i) for i in range(2000)]
-    for m in sent:
-        pub.put(m)
+    sent = [pub.put(imu(i)) for i in range(2000)]  # as sent: stamped with b's source
     assert wait_for(lambda: len(got) >= len(sent))
     assert got == sent
+    assert {m.session_id for m in got} == {b.source.session_id} != {a.source.session_id}
     assert sub.received == len(sent) and sub.invalid == 0
 
 

@@ -353,6 +353,6 @@ def test_pipeline_end_to_end(tmp_path, capsys):
         assert h.counters["dropped"] == 0 and h.counters["gaps"] == 0
     he = health["evaluator"]
     assert he.counters["matched"] == n * len(E2E_VARIANTS), he.counters
-    assert he.counters["invalid_payloads"] == 0
+    assert he.counters["invalid"] == 0 and he.counters["foreign"] == 0
     with capsys.disabled():
         print(f"\npipeline e2e (services up in {t_up:.1f} s): " + "; ".join(lines))

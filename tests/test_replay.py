@@ -104,7 +104,10 @@ def test_max_speed_every_sensor_and_reference_message_in_order(tmp_path, slow_s)
         for kind, key in (("imu", keys.imu(RIG)), ("encoder", keys.encoder(RIG)),
                           ("reference", keys.reference(RIG))):
             assert wait_for(lambda k=kind, key=key: len(lis.got[k]) >= len(sent[key]), 30)
-            assert lis.got[kind] == sent[key], kind  # same count, order, content
+            # same count, order, content; published by the replay (its session's source)
+            assert {m.session_id for m in lis.got[kind]} == {lis.got["imu"][0].session_id}
+            unstamped = [m.model_copy(update={"session_id": ""}) for m in lis.got[kind]]
+            assert unstamped == sent[key], kind
         time.sleep(0.2)
         assert lis.got["other"] == []  # attitude/eval/health are not republished
     finally:

@@ -5,14 +5,22 @@
   environment (``TRIAX_ZENOH_CONNECT`` / ``TRIAX_ZENOH_LISTEN``, comma-separated endpoints).
 - :func:`open_bus` → :class:`Bus` with typed :meth:`Bus.publisher` / :meth:`Bus.subscribe`.
 - Key expressions are spelled in :mod:`triax.schemas.keys` (re-exported here as ``keys``).
+- :func:`open_router` → a :class:`Bus` whose session is a Zenoh router (``triax router``).
+
+Sources: a bus has a :class:`~triax.sources.Source` — the run id (``--run-id`` /
+``TRIAX_RUN_ID``, given by ``triax up`` to all its services) and this session's id. Every
+message a :class:`TypedPublisher` sends carries it (``run_id``, ``session_id``), and every
+:class:`TypedSubscriber` applies a :class:`~triax.sources.SourceGuard`: messages of another run,
+or of a second producer on one key, are refused and counted (``foreign``).
 
 Default (no endpoints given): loopback only. The first session on the host listens on
 ``tcp/127.0.0.1:7447``; later ones find that port busy and connect to it instead (gossip then
 introduces the peers to each other). For other hosts, or a router, pass endpoints.
 
 Data topics are published reliably with blocking congestion control, so a slow subscriber slows
-the publisher instead of losing samples. A payload that fails validation is counted and logged
-once per kind of error, and never stops the subscriber.
+the publisher instead of losing samples. A payload that fails validation (larger than
+``MAX_PAYLOAD_BYTES``, not JSON, a field out of its bounds: :mod:`triax.schemas.base`) is counted
+and logged once per kind of error, and never stops the subscriber.
 """
 
 from __future__ import annotations
@@ -30,10 +38,11 @@ import zenoh
 from pydantic import ValidationError
 
 from triax.schemas import keys
-from triax.schemas.base import Message
+from triax.schemas.base import MAX_NAME_LEN, Message, PayloadTooLarge
+from triax.sources import Source, SourceGuard
 
-__all__ = ["Bus", "BusSettings", "RawSubscription", "TypedPublisher", "TypedSubscriber",
-           "add_bus_arguments", "keys", "open_bus"]
+__all__ = ["Bus", "BusSettings", "RawSubscription", "RouterError", "TypedPublisher",
+           "TypedSubscriber", "add_bus_arguments", "keys", "open_bus", "open_router"]
 
 log = logging.getLogger("triax.bus")
 
@@ -41,6 +50,7 @@ ENV_CONNECT = "TRIAX_ZENOH_CONNECT"
 ENV_LISTEN = "TRIAX_ZENOH_LISTEN"
 ENV_CONFIG = "TRIAX_ZENOH_CONFIG"
 ENV_MODE = "TRIAX_ZENOH_MODE"
+ENV_RUN_ID = "TRIAX_RUN_ID"
 MODES = ("peer", "client", "router")
 DEFAULT_LOOPBACK_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -66,10 +76,16 @@ class BusSettings:
     mode: str | None = None
     multicast_scouting: bool = False
     config_file: str | None = None
+    run_id: str = ""  #: the run this process belongs to ("" outside a run)
+    connect_timeout_s: float | None = None  #: give up opening after this long (probes)
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"Zenoh mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.run_id and not (len(self.run_id) <= MAX_NAME_LEN
+                                and keys.is_name(self.run_id)):
+            raise ValueError(f"run id must be at most {MAX_NAME_LEN} letters, digits, '_', "
+                             f"'-' or '.', got {self.run_id!r}")
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> BusSettings:
@@ -77,7 +93,8 @@ class BusSettings:
         return cls(connect=tuple(_split(env.get(ENV_CONNECT))),
                    listen=tuple(_split(env.get(ENV_LISTEN))),
                    mode=env.get(ENV_MODE) or None,
-                   config_file=env.get(ENV_CONFIG) or None)
+                   config_file=env.get(ENV_CONFIG) or None,
+                   run_id=env.get(ENV_RUN_ID) or "")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace,
@@ -88,7 +105,9 @@ class BusSettings:
         listen = tuple(getattr(args, "listen", None) or ()) or env.listen
         mode = getattr(args, "zenoh_mode", None) or env.mode
         config_file = getattr(args, "zenoh_config", None) or env.config_file
-        return cls(connect=connect, listen=listen, mode=mode, config_file=config_file)
+        run_id = getattr(args, "run_id", None) or env.run_id
+        return cls(connect=connect, listen=listen, mode=mode, config_file=config_file,
+                   run_id=run_id)
 
     @property
     def explicit(self) -> bool:
@@ -115,6 +134,8 @@ class BusSettings:
             cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
         if connect or not self.config_file:
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if self.connect_timeout_s is not None:
+            cfg.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout_s * 1000)))
         return cfg
 
 
@@ -133,6 +154,10 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--zenoh-mode", choices=MODES,
                        help=f"Zenoh session mode (default peer, or the config file's; "
                        f"${ENV_MODE})")
+    group.add_argument("--run-id", metavar="RUN",
+                       help=f"the run this process belongs to: it stamps its messages with it "
+                       f"and takes only messages of that run (default ${ENV_RUN_ID}; triax up "
+                       f"sets it for its services and prints it)")
 
 
 def _open_session(settings: BusSettings) -> zenoh.Session:
@@ -151,36 +176,49 @@ def _encoding(schema: type[Message]) -> zenoh.Encoding:
 
 
 class TypedPublisher(Generic[M]):
-    """Publishes one schema on one key as JSON."""
+    """Publishes one schema on one key as JSON, stamped with the bus's source."""
 
-    def __init__(self, publisher: zenoh.Publisher, schema: type[M], key: str):
+    def __init__(self, publisher: zenoh.Publisher, schema: type[M], key: str,
+                 source: Source | None = None):
         self._pub = publisher
         self.schema = schema
         self.key = key
+        self.source = source or Source()
         self.sent = 0
 
-    def put(self, message: M) -> None:
+    def put(self, message: M) -> M:
+        """Publish; returns the message as sent (with this bus's source). Producers that build
+        their messages with ``**bus.source.fields`` skip the copy."""
         if not isinstance(message, self.schema):
             raise TypeError(f"{self.key} carries {self.schema.__name__}, "
                             f"not {type(message).__name__}")
+        src = self.source
+        if message.session_id != src.session_id or message.run_id != src.run_id:
+            message = message.model_copy(update=src.fields)
         self._pub.put(message.model_dump_json())
         self.sent += 1
+        return message
 
     def close(self) -> None:
         self._pub.undeclare()
 
 
 class TypedSubscriber(Generic[M]):
-    """Validates each payload into ``schema`` and hands it to ``callback(message)``.
+    """Validates each payload into ``schema``, checks its source with ``guard`` and hands it
+    to ``callback(message)``.
 
-    ``received`` counts valid messages, ``invalid`` payloads that failed validation, and
-    ``handler_errors`` exceptions raised by the callback. None of these stop the subscriber.
+    ``received`` counts valid messages, ``invalid`` payloads that failed validation,
+    ``foreign`` valid messages the guard refused (another run, or a second source on a key),
+    and ``handler_errors`` exceptions raised by the callback. None of these stop the
+    subscriber. ``guard=None`` takes every source (tools that show them all).
     """
 
-    def __init__(self, schema: type[M], key: str, callback: Callable[[M], None]):
+    def __init__(self, schema: type[M], key: str, callback: Callable[[M], None],
+                 guard: SourceGuard | None = None):
         self.schema = schema
         self.key = key
         self._callback = callback
+        self.guard = guard
         self.received = 0
         self.invalid = 0
         self.handler_errors = 0
@@ -196,9 +234,17 @@ class TypedSubscriber(Generic[M]):
             log.warning("%s: dropping payload (%s): %s — further ones of this kind are only "
                         "counted", self.key, kind, detail)
 
+    @property
+    def foreign(self) -> int:
+        return self.guard.foreign if self.guard is not None else 0
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            message = self.schema.model_validate_json(sample.payload.to_bytes())
+            message = self.schema.from_json(sample.payload.to_bytes())
+        except PayloadTooLarge as exc:
+            self.invalid += 1
+            self._count_once("too_large", str(exc))
+            return
         except ValidationError as exc:
             self.invalid += 1
             errors = exc.errors()
@@ -209,6 +255,8 @@ class TypedSubscriber(Generic[M]):
         except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber
             self.invalid += 1
             self._count_once(type(exc).__name__, str(exc))
+            return
+        if self.guard is not None and not self.guard.accept(str(sample.key_expr), message):
             return
         self.received += 1
         try:
@@ -256,6 +304,9 @@ class Bus:
     session: zenoh.Session
     settings: BusSettings = field(default_factory=BusSettings)
 
+    def __post_init__(self) -> None:
+        self.source = Source(self.settings.run_id, str(self.session.info.zid()))
+
     def publisher(self, schema: type[M], key: str, *, data: bool = True) -> TypedPublisher[M]:
         """``data=True``: reliable, blocking congestion control (no silent drops).
         ``data=False`` (health and other status): drop under congestion rather than block."""
@@ -266,11 +317,17 @@ class Bus:
                                 else zenoh.CongestionControl.DROP),
             reliability=zenoh.Reliability.RELIABLE,
         )
-        return TypedPublisher(pub, schema, key)
+        return TypedPublisher(pub, schema, key, self.source)
 
-    def subscribe(self, schema: type[M], key: str,
-                  callback: Callable[[M], None]) -> TypedSubscriber[M]:
-        sub = TypedSubscriber(schema, key, callback)
+    def guard(self) -> SourceGuard:
+        """A source guard for this bus's run (see :mod:`triax.sources`)."""
+        return SourceGuard(self.settings.run_id)
+
+    def subscribe(self, schema: type[M], key: str, callback: Callable[[M], None], *,
+                  all_sources: bool = False) -> TypedSubscriber[M]:
+        """Valid messages of this run's source on ``key`` (a guard of its own per
+        subscription); ``all_sources=True`` hands over every source's."""
+        sub = TypedSubscriber(schema, key, callback, None if all_sources else self.guard())
         sub._sub = self.session.declare_subscriber(key, sub._on_sample)
         return sub
 
@@ -300,3 +357,21 @@ class Bus:
 def open_bus(settings: BusSettings | None = None) -> Bus:
     settings = settings or BusSettings.from_env()
     return Bus(_open_session(settings), settings)
+
+
+class RouterError(RuntimeError):
+    """The router could not start with these settings (e.g. its port is taken)."""
+
+
+def open_router(settings: BusSettings) -> Bus:
+    """A Zenoh router listening on ``settings.listen`` (default the loopback endpoint) or as
+    its configuration file says; :class:`RouterError` when it cannot listen."""
+    listen = settings.listen or (() if settings.config_file else (DEFAULT_LOOPBACK_ENDPOINT,))
+    cfg = BusSettings(listen=listen, config_file=settings.config_file).zenoh_config()
+    cfg.insert_json5("mode", json.dumps("router"))
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise RouterError(str(exc).splitlines()[0]) from None
+    return Bus(session, BusSettings(listen=listen, config_file=settings.config_file,
+                                    mode="router", run_id=settings.run_id))

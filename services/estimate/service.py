@@ -5,8 +5,10 @@ sample's dt from the device timestamps, flags sequence gaps, and counts bad inpu
 :class:`EstimatorService` is the loop around it: the Zenoh callback only puts the sample into an
 unbounded FIFO (never drops; Zenoh's callback threads never wait on the filter), the service
 thread takes samples out in order, runs the core, publishes the estimate on
-``triax/<rig>/attitude/<variant>`` and :class:`ServiceHealth` on
-``triax/<rig>/health/estimate-<variant>`` about once a second.
+``triax/<rig>/attitude/<variant>`` and its health (:mod:`triax.health`) on
+``triax/<rig>/health/estimate-<variant>`` about once a second. It takes IMU samples of one
+source only (:mod:`triax.sources`): another run's, or a second ingest's, are refused and counted
+in ``foreign``.
 
 dt rule (per sample, seconds):
 
@@ -36,6 +38,8 @@ import numpy as np
 from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
 
 from triax.conventions import quat_to_euler
+from triax.health import SAMPLES, HealthFields, HealthReporter, Latencies
+from triax.sources import Source
 
 from . import Attitude, Flag, make_filter
 
@@ -62,11 +66,13 @@ class EstimatorCore:
     """One filter; ImuSample → AttitudeEstimate. Not thread-safe: feed it from one thread."""
 
     def __init__(self, variant: str, rig: str = "rig1", rate_hz: float = 100.0,
-                 params: dict | None = None, *, use_mag: bool = True) -> None:
+                 params: dict | None = None, *, use_mag: bool = True,
+                 source: Source | None = None) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         self.variant = variant
         self.rig = rig
+        self._source = (source or Source()).fields  # stamped on every estimate
         self.rate_hz = float(rate_hz)
         self.use_mag = use_mag
         self.filter = make_filter(variant, self.rate_hz, params or None, frame="NED")
@@ -140,7 +146,8 @@ class EstimatorCore:
             latency = max(0.0, (time.perf_counter_ns() - t_receipt_ns) * 1e-9)
         msg = AttitudeEstimate(
             rig=self.rig, seq=self._out_seq, t_device_ns=sample.t_device_ns,
-            t_host_ns=time.time_ns(), variant=self.variant, params_hash=self.params_hash,
+            t_host_ns=time.time_ns(), **self._source, variant=self.variant,
+            params_hash=self.params_hash,
             quat_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
             euler_rad=(float(e[0]), float(e[1]), float(e[2])), flags=int(att.flags),
             input_seq=sample.seq, input_t_device_ns=sample.t_device_ns,
@@ -164,25 +171,20 @@ class EstimatorService:
         self.cfg = config
         self.bus = bus
         self.core = EstimatorCore(config.variant, config.rig, config.rate_hz,
-                                  config.params, use_mag=config.use_mag)
+                                  config.params, use_mag=config.use_mag, source=bus.source)
         self.service = service_name(config.variant)
         self.pub = bus.publisher(AttitudeEstimate, keys.attitude(config.rig, config.variant))
-        self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, self.service),
-                                        data=False)
+        self.health = HealthReporter(bus, config.rig, self.service, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
         self.sub = None
         self.stop_event = threading.Event()
         self.state = "starting"
-        self.last_error: str | None = None
         self.received = 0
         self.published = 0
         self.publish_errors = 0
         self.process_errors = 0
-        self._latencies: list[float] = []
-        self._health_seq = 0
-        self._t_start = time.monotonic()
-        self._last_health = self._t_start
-        self._last_counts = (0, 0)
+        self.latencies = Latencies()
         self._last_input = None
 
     # ---- bus side (Zenoh threads) -----------------------------------------------------------
@@ -191,53 +193,28 @@ class EstimatorService:
         self.received += 1  # a plain int under the GIL; read only for health
 
     # ---- health -----------------------------------------------------------------------------
-    def _set_error(self, text: str) -> None:
-        if text != self.last_error:
-            log.warning("%s", text)
-        self.last_error = text
-
-    def health(self) -> ServiceHealth:
+    def _health_fields(self) -> HealthFields:
         now = time.monotonic()
-        dt = now - self._last_health
-        rx, tx = self.received, self.published
-        rates = {"imu": (rx - self._last_counts[0]) / dt if dt > 0 else 0.0,
-                 "attitude": (tx - self._last_counts[1]) / dt if dt > 0 else 0.0}
         state = self.state
         if state == "running" and (self._last_input is None
                                    or now - self._last_input > self.cfg.idle_after_s):
             state = "waiting" if self._last_input is None else "idle"
-        lat = self._latencies
-        sub = self.sub
         counters = {
             **self.core.counters,
-            "received": rx,
-            "published": tx,
+            "received": self.received,
+            "published": self.published,
             "queued": self.queue.qsize(),
             "dropped": 0,  # nothing is ever dropped: the FIFO is unbounded
-            "invalid_payloads": sub.invalid if sub is not None else 0,
-            "handler_errors": sub.handler_errors if sub is not None else 0,
             "publish_errors": self.publish_errors,
             "process_errors": self.process_errors,
-            "latency_us_median": int(np.median(lat) * 1e6) if lat else 0,
-            "latency_us_max": int(max(lat) * 1e6) if lat else 0,
+            **self.latencies.take(),
         }
-        self._latencies = []
-        self._last_counts = (rx, tx)
-        self._last_health = now
-        msg = ServiceHealth.stamped(
-            rig=self.cfg.rig, seq=self._health_seq, service=self.service, state=state,
-            started_s=self._t_start, rates_hz=rates, counters=counters,
-            last_error=self.last_error)
-        self._health_seq += 1
-        return msg
+        return HealthFields(state, counters, {SAMPLES: self.published, "imu": self.received,
+                                              "attitude": self.published})
 
-    def _maybe_health(self, force: bool = False) -> None:
-        if not force and time.monotonic() - self._last_health < self.cfg.health_period_s:
-            return
-        try:
-            self.health_pub.put(self.health())
-        except Exception as exc:  # noqa: BLE001 — health must never stop the estimator
-            self._set_error(f"health publish failed: {exc}")
+    def report(self) -> ServiceHealth | None:
+        """Publish a health report now."""
+        return self.health.report()
 
     # ---- data -------------------------------------------------------------------------------
     def handle(self, t_receipt_ns: int, sample: ImuSample) -> None:
@@ -246,7 +223,7 @@ class EstimatorService:
             est = self.core.process(sample, t_receipt_ns)
         except Exception as exc:  # noqa: BLE001 — one bad sample never stops the service
             self.process_errors += 1
-            self._set_error(f"sample seq {sample.seq}: {exc!r}")
+            self.health.error(f"sample seq {sample.seq}: {exc!r}", f"process:{type(exc)}")
             return
         if est is None:
             return
@@ -254,25 +231,26 @@ class EstimatorService:
             self.pub.put(est)
         except Exception as exc:  # noqa: BLE001
             self.publish_errors += 1
-            self._set_error(f"publish failed: {exc!r}")
+            self.health.error(f"publish failed: {exc!r}", f"publish:{type(exc)}")
             return
         self.published += 1
-        self._latencies.append(est.latency_s)
+        self.latencies.add(est.latency_s)
 
     def run(self) -> None:
         warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)
         self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu)
+        self.health.watch(self.sub)
         self.state = "running"
-        self._maybe_health(force=True)
+        self.health.report()
         try:
             while not self.stop_event.is_set():
                 try:
                     item = self.queue.get(timeout=0.05)
                 except queue.Empty:
-                    self._maybe_health()
+                    self.health.tick()
                     continue
                 self.handle(*item)
-                self._maybe_health()
+                self.health.tick()
         finally:
             self.sub.close()
             while True:  # what was accepted before the stop is still processed
@@ -282,7 +260,7 @@ class EstimatorService:
                     break
                 self.handle(*item)
             self.state = "stopped"
-            self._maybe_health(force=True)
+            self.health.report()
 
     def stop(self) -> None:
         self.stop_event.set()

@@ -3,8 +3,10 @@
 :class:`EvaluatorCore` is pure (messages in, :class:`EvaluationStats` out; no bus).
 :class:`EvaluatorService` is the loop around it: Zenoh callbacks put messages into an unbounded
 FIFO, the service thread feeds them to the core in arrival order, publishes each variant's
-statistics at ``publish_hz`` on ``triax/<rig>/eval/<variant>`` and :class:`ServiceHealth` on
-``triax/<rig>/health/evaluator`` about once a second.
+statistics at ``publish_hz`` on ``triax/<rig>/eval/<variant>`` and its health (:mod:`triax.health`)
+on ``triax/<rig>/health/evaluator`` about once a second. It scores messages of one source per key
+only (:mod:`triax.sources`): another run's estimates or references are refused and counted in
+``foreign``, never scored.
 
 **Join.** An estimate is paired with the reference sample of the same join key — never by
 arrival time:
@@ -56,11 +58,12 @@ from triax.schemas import (
     AttitudeEstimate,
     EvaluationStats,
     ReferenceAttitude,
-    ServiceHealth,
     keys,
 )
 
 from triax.conventions import Q_ENU_FROM_NED, quat_canonical, quat_multiply
+from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.sources import Source
 
 from .align import Alignment
 from .align import align as estimate_alignment
@@ -101,6 +104,7 @@ class EvaluatorConfig:
     variants: tuple[str, ...] | None = None  #: None: every variant on the bus
     health_period_s: float = 1.0
     max_pending: int = 1_000_000  #: hard cap per table, whatever the clocks say
+    max_variants: int = 64  #: variants scored at most; estimates of more count as ignored
 
 
 @dataclass
@@ -125,8 +129,10 @@ class _Variant:
 class EvaluatorCore:
     """Joins estimates with the reference and keeps per-variant RMS (run and window)."""
 
-    def __init__(self, config: EvaluatorConfig | None = None) -> None:
+    def __init__(self, config: EvaluatorConfig | None = None,
+                 source: Source | None = None) -> None:
         self.cfg = config or EvaluatorConfig()
+        self._source = (source or Source()).fields  # stamped on every EvaluationStats
         if self.cfg.join not in JOINS:
             raise ValueError(f"join must be one of {JOINS}, got {self.cfg.join!r}")
         if not self.cfg.window_s > 0:
@@ -174,7 +180,9 @@ class EvaluatorCore:
 
     def add_estimate(self, msg: AttitudeEstimate) -> None:
         self.counters["estimates"] += 1
-        if self.cfg.variants is not None and msg.variant not in self.cfg.variants:
+        if (self.cfg.variants is not None and msg.variant not in self.cfg.variants) or (
+                msg.variant not in self.variants
+                and len(self.variants) >= self.cfg.max_variants):
             self.counters["ignored_variants"] += 1
             return
         v = self._variant(msg.variant)
@@ -308,7 +316,8 @@ class EvaluatorCore:
             q_s = tuple(float(x) for x in v.alignment.q_S)
         msg = EvaluationStats(
             rig=self.cfg.rig, seq=v.stats_seq, t_device_ns=int(v.t_newest),
-            t_host_ns=time.time_ns() if t_host_ns is None else t_host_ns, variant=variant,
+            t_host_ns=time.time_ns() if t_host_ns is None else t_host_ns, **self._source,
+            variant=variant,
             run=angle_rms(run), window=angle_rms(win) if win["samples"] else None,
             window_s=self.cfg.window_s, n_run=run["samples"], n_window=win["samples"],
             n_missing=v.n_missing, q_align_earth_wxyz=q_e, q_align_body_wxyz=q_s)
@@ -337,24 +346,19 @@ class EvaluatorService:
             raise ValueError("publish_hz must be positive")
         self.cfg = config
         self.bus = bus
-        self.core = EvaluatorCore(config)
-        self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, SERVICE),
-                                        data=False)
+        self.core = EvaluatorCore(config, source=bus.source)
+        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
         self.stats_pubs: dict[str, object] = {}
         self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
         self.subs: list = []
         self.stop_event = threading.Event()
         self.state = "starting"
-        self.last_error: str | None = None
         self.received = {"reference": 0, "attitude": 0}
         self.published = 0
         self.process_errors = 0
-        self._health_seq = 0
-        self._t_start = time.monotonic()
-        self._last_health = self._t_start
-        self._last_received = dict(self.received)
-        self._last_published = 0
-        self._last_stats = self._t_start
+        self._rates_now = dict(self.received)  # at the last report: for the waiting state
+        self._last_stats = time.monotonic()
 
     def _on_reference(self, msg: ReferenceAttitude) -> None:
         self.queue.put(msg)
@@ -364,47 +368,22 @@ class EvaluatorService:
         self.queue.put(msg)
         self.received["attitude"] += 1
 
-    def _set_error(self, text: str) -> None:
-        if text != self.last_error:
-            log.warning("%s", text)
-        self.last_error = text
-
-    def health(self) -> ServiceHealth:
-        now = time.monotonic()
-        dt = now - self._last_health
-        rates = {k: (self.received[k] - self._last_received[k]) / dt if dt > 0 else 0.0
-                 for k in self.received}
-        rates["eval"] = (self.published - self._last_published) / dt if dt > 0 else 0.0
+    def _health_fields(self) -> HealthFields:
         counters = {**self.core.counters, **self.core.pending_counts(),
+                    "received": sum(self.received.values()), "published": self.published,
                     "queued": self.queue.qsize(), "dropped": 0,
                     "received_reference": self.received["reference"],
                     "received_attitude": self.received["attitude"],
                     "published_eval": self.published, "process_errors": self.process_errors,
-                    "invalid_payloads": sum(s.invalid for s in self.subs),
-                    "handler_errors": sum(s.handler_errors for s in self.subs),
                     "variants": len(self.core.variants)}
         for name, v in self.core.variants.items():
             counters[f"n_missing_{name}"] = v.n_missing
         state = self.state
-        if state == "running" and rates["reference"] == 0 and rates["attitude"] == 0:
-            state = "waiting"
-        msg = ServiceHealth.stamped(
-            rig=self.cfg.rig, seq=self._health_seq, service=SERVICE, state=state,
-            started_s=self._t_start, rates_hz=rates, counters=counters,
-            last_error=self.last_error)
-        self._health_seq += 1
-        self._last_health = now
-        self._last_received = dict(self.received)
-        self._last_published = self.published
-        return msg
-
-    def _maybe_health(self, force: bool = False) -> None:
-        if not force and time.monotonic() - self._last_health < self.cfg.health_period_s:
-            return
-        try:
-            self.health_pub.put(self.health())
-        except Exception as exc:  # noqa: BLE001 — health must never stop the evaluator
-            self._set_error(f"health publish failed: {exc}")
+        if state == "running" and self.received == self._rates_now:
+            state = "waiting"  # nothing arrived since the last report
+        self._rates_now = dict(self.received)
+        return HealthFields(state, counters, {SAMPLES: self.received["attitude"],
+                                              **self.received, "eval": self.published})
 
     def publish_stats(self) -> None:
         self._last_stats = time.monotonic()
@@ -417,7 +396,7 @@ class EvaluatorService:
                 pub.put(s)
                 self.published += 1
             except Exception as exc:  # noqa: BLE001
-                self._set_error(f"publish {s.variant} failed: {exc!r}")
+                self.health.error(f"publish {s.variant} failed: {exc!r}", "publish")
 
     def handle(self, msg) -> None:
         try:
@@ -427,13 +406,22 @@ class EvaluatorService:
                 self.core.add_estimate(msg)
         except Exception as exc:  # noqa: BLE001 — one message never stops the evaluator
             self.process_errors += 1
-            self._set_error(f"{type(msg).__name__} seq {msg.seq}: {exc!r}")
+            self.health.error(f"{type(msg).__name__} seq {msg.seq}: {exc!r}",
+                              f"process:{type(exc).__name__}")
 
     def _periodic(self) -> None:
         if time.monotonic() - self._last_stats >= 1.0 / self.cfg.publish_hz:
-            self.core.expire()
-            self.publish_stats()
-        self._maybe_health()
+            self._guarded(self.core.expire)
+            self._guarded(self.publish_stats)
+        self.health.tick()
+
+    def _guarded(self, work) -> None:
+        """Periodic work that fails is counted, never fatal (scoring runs here)."""
+        try:
+            work()
+        except Exception as exc:  # noqa: BLE001 — nothing from the bus stops the evaluator
+            self.process_errors += 1
+            self.health.error(f"{work.__name__}: {exc!r}", f"{work.__name__}:{type(exc)}")
 
     def run(self) -> None:
         rig = self.cfg.rig
@@ -441,8 +429,9 @@ class EvaluatorService:
             self.bus.subscribe(ReferenceAttitude, keys.reference(rig), self._on_reference),
             self.bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), self._on_estimate),
         ]
+        self.health.watch(*self.subs)
         self.state = "running"
-        self._maybe_health(force=True)
+        self.health.report()
         try:
             while not self.stop_event.is_set():
                 deadline = time.monotonic() + 0.05
@@ -461,9 +450,9 @@ class EvaluatorService:
                     self.handle(self.queue.get_nowait())
                 except queue.Empty:
                     break
-            self.publish_stats()
+            self._guarded(self.publish_stats)
             self.state = "stopped"
-            self._maybe_health(force=True)
+            self.health.report()
 
     def stop(self) -> None:
         self.stop_event.set()

@@ -3,8 +3,9 @@
 :class:`IngestCore` is pure (records → messages, no bus, no port). :class:`IngestService` is
 the loop around it: open the port (pyserial: a device, a pty, or a URL such as
 ``socket://host:port``), read, decode, publish; reconnect with exponential backoff when the port
-disappears; publish :class:`ServiceHealth` (rates, counters, state) about once a second, also
-while disconnected. No input stops it.
+disappears; publish its health (:mod:`triax.health`: rates, counters, state) about once a
+second, also while disconnected. No input stops it. Every message carries the bus's source
+(:mod:`triax.sources`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import serial
-from triax.schemas import EncoderSample, ImuSample, ReferenceAttitude, ServiceHealth, keys
+from triax.schemas import EncoderSample, ImuSample, ReferenceAttitude, keys
 from triax.schemas.base import Message
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
@@ -27,6 +28,8 @@ from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDe
 from triax.services.ingest.thesis_log import ThesisLogDecoder
 
 from triax.conventions import quat_to_euler
+from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.sources import Source
 
 log = logging.getLogger("triax.ingest")
 SERVICE = "ingest"
@@ -51,16 +54,18 @@ class IngestConfig:
 class IngestCore:
     """Decoded records → (kind, message) with kind in {"imu", "encoder", "reference"}."""
 
-    def __init__(self, rig: str, mag_cal: MagCalibration | None = None) -> None:
+    def __init__(self, rig: str, mag_cal: MagCalibration | None = None,
+                 source: Source | None = None) -> None:
         self.rig = rig
         self.mag_cal = mag_cal
+        self._source = (source or Source()).fields  # stamped on every message
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
         r = rec.reading
         mag = r.mag_gauss if self.mag_cal is None else self.mag_cal.apply(r.mag_gauss)
         return ImuSample(
             rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns, t_host_ns=t_host_ns,
-            gyr_rad_s=tuple(float(v) for v in r.gyr_rad_s),
+            **self._source, gyr_rad_s=tuple(float(v) for v in r.gyr_rad_s),
             acc_m_s2=tuple(float(v) for v in r.acc_m_s2),
             mag_gauss=tuple(float(v) for v in mag),
             temp_c=r.temp_c, supply_v=r.supply_v,
@@ -84,7 +89,7 @@ class IngestCore:
                 continue
             _, a, q, e = next(enc_msgs)
             common = dict(rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns,
-                          t_host_ns=t_host_ns)
+                          t_host_ns=t_host_ns, **self._source)
             out.append(("encoder", EncoderSample(
                 **common, counts=rec.counts, counts_unwrapped=rec.counts_unwrapped,
                 angles_rad=tuple(float(v) for v in a))))
@@ -103,29 +108,22 @@ class IngestService:
         self.bus = bus
         self.opener = opener or (lambda url, baud, timeout: serial.serial_for_url(
             url, baudrate=baud, timeout=timeout))
-        self.core = IngestCore(config.rig, config.mag_cal)
+        self.core = IngestCore(config.rig, config.mag_cal, source=bus.source)
         self.decoder = self._new_decoder()
         self.pubs = {
             "imu": bus.publisher(ImuSample, keys.imu(config.rig)),
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
         }
-        self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, SERVICE),
-                                        data=False)
+        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
         self.stop_event = threading.Event()
         self.state = "starting"
-        self.last_error: str | None = None
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
         self.published = {"imu": 0, "encoder": 0, "reference": 0}
-        self._health_seq = 0
-        self._t_start = time.monotonic()
-        self._last_health = self._t_start
-        self._last_published = dict(self.published)
-        self._last_bytes = 0
-        self._last_byte_time = self._t_start
-        self._frames_at_last_health = 0
-        self.health_history: list[ServiceHealth] = []  # last few, for tests and tools
+        self._last_byte_time = time.monotonic()
+        self._at_last_report = (0, 0)  # bytes in, frames published: for the no-frames state
 
     def _new_decoder(self):
         if self.cfg.input_format == "thesis-text":
@@ -135,41 +133,24 @@ class IngestService:
         return RigStreamDecoder(self.cfg.scales)
 
     # ---- health --------------------------------------------------------------------------
-    def _set_error(self, text: str) -> None:
-        if text != self.last_error:
-            log.warning("%s", text)
-        self.last_error = text
+    @property
+    def last_error(self) -> str | None:
+        return self.health.last_error
 
-    def _maybe_health(self, force: bool = False) -> None:
-        now = time.monotonic()
-        dt = now - self._last_health
-        if dt < self.cfg.health_period_s and not force:
-            return
+    def _health_fields(self) -> HealthFields:
         dc = self.decoder.counters_dict()
-        rates = {k: (self.published[k] - self._last_published[k]) / dt if dt > 0 else 0.0
-                 for k in self.published}
-        rates["bytes"] = (dc["bytes_in"] - self._last_bytes) / dt if dt > 0 else 0.0
+        frames = self.published["imu"] + self.published["encoder"]
         state = self.state
         if state == "running":
-            if now - self._last_byte_time > self.cfg.stall_after_s:
+            if time.monotonic() - self._last_byte_time > self.cfg.stall_after_s:
                 state = "stalled"
-            elif rates["bytes"] > 0 and rates["imu"] == 0 and rates["encoder"] == 0:
+            elif dc["bytes_in"] > self._at_last_report[0] and frames == self._at_last_report[1]:
                 state = "no-frames"
-        msg = ServiceHealth.stamped(
-            rig=self.cfg.rig, seq=self._health_seq, service=SERVICE, state=state,
-            started_s=self._t_start, rates_hz=rates,
-            counters={**dc, **self.counters, **{f"published_{k}": v
-                                                for k, v in self.published.items()}},
-            last_error=self.last_error)
-        try:
-            self.health_pub.put(msg)
-        except Exception as exc:  # noqa: BLE001 — health must never stop ingest
-            self._set_error(f"health publish failed: {exc}")
-        self.health_history = (self.health_history + [msg])[-10:]
-        self._health_seq += 1
-        self._last_health = now
-        self._last_published = dict(self.published)
-        self._last_bytes = dc["bytes_in"]
+        self._at_last_report = (dc["bytes_in"], frames)
+        counters = {**dc, **self.counters, "published": sum(self.published.values()),
+                    **{f"published_{k}": v for k, v in self.published.items()}}
+        return HealthFields(state, counters, {SAMPLES: self.published["imu"], **self.published,
+                                              "bytes": dc["bytes_in"]})
 
     def _sleep(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -178,7 +159,7 @@ class IngestService:
             if left <= 0:
                 return
             self.stop_event.wait(min(left, 0.05))
-            self._maybe_health()
+            self.health.tick()
 
     # ---- data ----------------------------------------------------------------------------
     def handle_bytes(self, data: bytes, t_host_ns: int | None = None) -> None:
@@ -192,7 +173,7 @@ class IngestService:
             messages = self.core.convert(records, t_host_ns)
         except Exception as exc:  # noqa: BLE001 — a record we cannot type is counted
             self.counters["convert_errors"] += 1
-            self._set_error(f"could not convert records: {exc!r}")
+            self.health.error(f"could not convert records: {exc!r}", "convert")
             return
         for kind, msg in messages:
             self.pubs[kind].put(msg)
@@ -205,7 +186,7 @@ class IngestService:
             if data:
                 self._last_byte_time = time.monotonic()
                 self.handle_bytes(data)
-            self._maybe_health()
+            self.health.tick()
 
     def run(self) -> None:
         backoff = self.cfg.backoff_min_s
@@ -217,8 +198,8 @@ class IngestService:
             except Exception as exc:  # noqa: BLE001 — any failure to open means: retry
                 self.counters["open_failures"] += 1
                 self.state = "disconnected"
-                self._set_error(f"cannot open {self.cfg.port}: {exc}")
-                self._maybe_health()
+                self.health.error(f"cannot open {self.cfg.port}: {exc}", "open")
+                self.health.tick()
                 self._sleep(backoff)
                 backoff = min(backoff * 2, self.cfg.backoff_max_s)
                 continue
@@ -234,15 +215,15 @@ class IngestService:
             except Exception as exc:  # noqa: BLE001 — port vanished or misbehaved
                 self.counters["port_errors"] += 1
                 self.state = "disconnected"
-                self._set_error(f"port {self.cfg.port} failed: {exc}")
+                self.health.error(f"port {self.cfg.port} failed: {exc}", "port")
             finally:
                 with contextlib.suppress(Exception):
                     port.close()
                 self._publish(self.decoder.reset_stream())
-            self._maybe_health(force=True)
+            self.health.report()
             self._sleep(backoff)
         self.state = "stopped"
-        self._maybe_health(force=True)
+        self.health.report()
 
     def stop(self) -> None:
         self.stop_event.set()

@@ -13,8 +13,10 @@
   first queued event never overlap or leave a gap); :func:`make_http_server` serves the page,
   ``/events`` (Server-Sent Events) and ``/api/snapshot`` (JSON) from the standard library's
   ``ThreadingHTTPServer``.
-- :class:`DashboardService` subscribes on the bus and publishes the dashboard's own
-  :class:`ServiceHealth` about once a second.
+- :class:`DashboardService` subscribes on the bus — messages of one source per key only
+  (:mod:`triax.sources`: another run's are refused and counted in ``foreign``, shown in its
+  health and in the ``status`` event) — and publishes the dashboard's own health
+  (:mod:`triax.health`) about once a second.
 
 Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, names ``snapshot``
 (first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
@@ -46,6 +48,8 @@ from triax.schemas import (
     keys,
 )
 
+from triax.health import SAMPLES, HealthFields, HealthReporter
+
 log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
 STATIC_DIR = Path(__file__).resolve().parent / "static"
@@ -63,6 +67,7 @@ class DashboardConfig:
     ref_match_s: float = 0.05  # max |Δt_device| between an estimate and its reference
     health_period_s: float = 1.0
     health_silent_s: float = 3.0  # the page marks a service silent after this long
+    run_id: str = ""  # the run shown ("" outside a run)
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -209,7 +214,8 @@ class DashboardCore:
     # ---- outputs -------------------------------------------------------------------------
     def config_dict(self) -> dict:
         c = asdict(self.cfg)
-        return {"rig": c["rig"], "rate_hz": c["rate_hz"], "history_s": c["history_s"],
+        return {"rig": c["rig"], "run_id": c["run_id"], "rate_hz": c["rate_hz"],
+                "history_s": c["history_s"],
                 "queue_len": c["queue_len"], "health_silent_s": c["health_silent_s"]}
 
     def snapshot(self) -> dict:
@@ -462,12 +468,10 @@ class DashboardService:
             bus.subscribe(EvaluationStats, keys.evaluation(rig, "*"), h),
             bus.subscribe(ServiceHealth, keys.health(rig, "*"), h),
         ]
-        self.health_pub = bus.publisher(ServiceHealth, keys.health(rig, SERVICE), data=False)
+        self.health = HealthReporter(bus, rig, SERVICE, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
+        self.health.watch(*self.subs)
         self._threads: list[threading.Thread] = []
-        self._t_start = time.monotonic()
-        self._health_seq = 0
-        self._last_counts: dict[str, int] = {}
-        self._last_health = self._t_start
         self.state = "starting"
 
     @property
@@ -476,54 +480,33 @@ class DashboardService:
         return f"http://{host}:{port}/"
 
     def _bus_status(self) -> dict:
-        return {"invalid": sum(s.invalid for s in self.subs),
-                "handler_errors": sum(s.handler_errors for s in self.subs)}
+        return {k: sum(getattr(s, k) for s in self.subs)
+                for k in ("invalid", "foreign", "handler_errors")}
 
-    def publish_health(self) -> ServiceHealth:
-        now = time.monotonic()
-        dt = max(now - self._last_health, 1e-9)
+    def _health_fields(self) -> HealthFields:
         with self.app.lock:
             counters = self.app.core.rates_counters()
             clients = len(self.app.clients)
             dropped = self.app.counters["dropped_display_events"] + \
                 sum(c.dropped for c in self.app.clients)
-        counters.update(clients=clients, dropped_display_events=dropped,
-                        invalid=sum(s.invalid for s in self.subs),
-                        handler_errors=sum(s.handler_errors for s in self.subs),
+        counters.update(received=sum(v for k, v in counters.items()
+                                     if k.startswith("received_")),
+                        clients=clients, dropped_display_events=dropped,
                         client_errors=self.app.counters["client_errors"])
-        rates = {k[len("received_"):]: (v - self._last_counts.get(k, 0)) / dt
-                 for k, v in counters.items() if k.startswith("received_")}
-        self._last_counts = dict(counters)
-        self._last_health = now
-        last_error = None
-        if counters["invalid"] or counters["handler_errors"]:
-            kinds: dict[str, int] = {}
-            for s in self.subs:
-                kinds.update(s.invalid_by_kind)
-            last_error = "invalid messages: " + ", ".join(f"{k} ×{n}"
-                                                          for k, n in sorted(kinds.items()))
-        msg = ServiceHealth.stamped(rig=self.cfg.rig, seq=self._health_seq, service=SERVICE,
-                                    state=self.state, started_s=self._t_start, rates_hz=rates,
-                                    counters=counters, last_error=last_error)
-        self._health_seq += 1
-        try:
-            self.health_pub.put(msg)
-        except Exception as exc:  # noqa: BLE001 — health must never stop the dashboard
-            log.warning("health publish failed: %s", exc)
-        return msg
+        totals = {k[len("received_"):]: v for k, v in counters.items()
+                  if k.startswith("received_")}
+        return HealthFields(self.state, counters, {SAMPLES: counters["received"], **totals})
 
-    def _health_loop(self) -> None:
-        while not self.app.stop_event.wait(self.cfg.health_period_s):
-            self.publish_health()
+    def publish_health(self) -> ServiceHealth | None:
+        return self.health.report()
 
     def start(self) -> None:
         self.state = "running"
-        for target, name in ((self.httpd.serve_forever, "dashboard-http"),
-                             (self._health_loop, "dashboard-health")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
-        self.publish_health()
+        t = threading.Thread(target=self.httpd.serve_forever, name="dashboard-http",
+                             daemon=True)
+        t.start()
+        self._threads += [t, self.health.run_every_period(self.app.stop_event)]
+        self.health.report()
 
     def stop(self) -> None:
         self.state = "stopped"
@@ -534,5 +517,4 @@ class DashboardService:
             s.close()
         for t in self._threads:
             t.join(timeout=2.0)
-        self.publish_health()
-        self.health_pub.close()
+        self.health.report()

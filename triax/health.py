@@ -1,0 +1,182 @@
+"""One health reporter for every service: :class:`ServiceHealth` on
+``triax/<rig>/health/<service>`` about once a second.
+
+A service gives :class:`HealthReporter` a function that says its state, its cumulative
+counters and the totals its rates come from; the reporter keeps the sequence number and the
+clock, turns totals into rates over the report interval, adds what the service's subscriptions
+counted (``invalid``, ``foreign``, ``handler_errors``) and the sum of every error counter
+(``errors``), keeps the latest error text (logged once per kind), and publishes without ever
+raising.
+
+Names every service shares — ``triax status`` and the dashboard read these:
+
+- ``rates_hz["samples"]`` — the service's main throughput (ingest: IMU samples published;
+  estimator: estimates; evaluator: estimates received; recorder: messages written; dashboard:
+  messages received);
+- counters ``received``, ``published``, ``queued`` (waiting in the service's FIFO now),
+  ``dropped``, ``invalid`` (payloads that failed validation), ``foreign`` (valid messages of
+  another source, refused: :mod:`triax.sources`), ``handler_errors``, ``errors`` (the sum of
+  :data:`ERROR_COUNTERS`), ``latency_p50_us`` / ``latency_p99_us`` (over the last interval);
+- states: ``starting``, ``running``, ``waiting`` (no data yet), ``idle`` (none lately),
+  ``stalled``, ``no-frames``, ``connecting``, ``disconnected``, ``error``, ``stopped``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from triax.schemas import ServiceHealth, keys
+from triax.schemas.base import MAX_COUNT, MAX_TEXT_LEN
+
+SAMPLES = "samples"
+LATENCY_P50 = "latency_p50_us"
+LATENCY_P99 = "latency_p99_us"
+#: Counters that count something going wrong; ``errors`` is their sum.
+ERROR_COUNTERS = frozenset({
+    "invalid", "foreign", "handler_errors", "dropped", "process_errors", "publish_errors",
+    "write_errors", "convert_errors", "port_errors", "open_failures", "client_errors",
+})
+READY_STATES = ("running", "waiting", "idle")  # subscribed and able to take data
+_MAX_KINDS = 100  # error kinds remembered for the log-once
+
+
+@dataclass
+class HealthFields:
+    """What a service reports: its state, counters, and the totals its rates come from."""
+
+    state: str
+    counters: dict[str, int] = field(default_factory=dict)
+    totals: dict[str, int] = field(default_factory=dict)  #: rate name → cumulative count
+
+
+class Latencies:
+    """Latencies of the current report interval → ``latency_p50_us`` / ``latency_p99_us``."""
+
+    def __init__(self) -> None:
+        self._values: list[float] = []
+
+    def add(self, seconds: float) -> None:
+        self._values.append(seconds)
+
+    def take(self) -> dict[str, int]:
+        """The interval's percentiles (0 when empty); starts a new interval."""
+        values, self._values = self._values, []
+        if not values:
+            return {LATENCY_P50: 0, LATENCY_P99: 0}
+        p50, p99 = np.percentile(np.asarray(values) * 1e6, [50, 99])
+        return {LATENCY_P50: int(p50), LATENCY_P99: int(p99)}
+
+
+class HealthReporter:
+    """Publishes one service's health. ``fields()`` is called at each report (from the thread
+    that calls :meth:`tick`/:meth:`report`)."""
+
+    def __init__(self, bus, rig: str, service: str, fields: Callable[[], HealthFields], *,
+                 period_s: float = 1.0, logger: logging.Logger | None = None,
+                 clock: Callable[[], float] = time.monotonic, history: int = 10) -> None:
+        self.rig = rig
+        self.service = service
+        self.period_s = period_s
+        self._fields = fields
+        self._log = logger or logging.getLogger(f"triax.{service}")
+        self._clock = clock
+        self._pub = bus.publisher(ServiceHealth, keys.health(rig, service), data=False)
+        self._source = bus.source.fields
+        self._subs: list = []
+        self._seq = 0
+        self._t_start = clock()
+        self._last_t = self._t_start
+        self._last_totals: dict[str, int] = {}
+        self._kinds: dict[str, int] = {}
+        self._last_foreign: str | None = None
+        self._publish_failed = False
+        self._lock = threading.Lock()
+        self.last_error: str | None = None
+        self.history: deque[ServiceHealth] = deque(maxlen=history)
+
+    # ---- inputs ---------------------------------------------------------------------------
+    def watch(self, *subscriptions) -> None:
+        """Subscriptions whose ``invalid``/``foreign``/``handler_errors`` the reports add up."""
+        self._subs.extend(subscriptions)
+
+    def error(self, text: str, kind: str | None = None) -> None:
+        """Note an error: it becomes ``last_error``; the first of each kind is logged."""
+        kind = kind or text
+        with self._lock:
+            n = self._kinds.get(kind, 0)
+            if n or len(self._kinds) < _MAX_KINDS:
+                self._kinds[kind] = n + 1
+            self.last_error = text[:MAX_TEXT_LEN]
+        if n == 0:
+            self._log.warning("%s", text)
+
+    # ---- reports --------------------------------------------------------------------------
+    def due(self) -> bool:
+        return self._clock() - self._last_t >= self.period_s
+
+    def tick(self) -> ServiceHealth | None:
+        """Report if a period has passed since the last report."""
+        return self.report() if self.due() else None
+
+    def build(self) -> ServiceHealth:
+        """The report now (starts a new rate interval)."""
+        f = self._fields()
+        now = self._clock()
+        dt = now - self._last_t
+        rates = {k: (v - self._last_totals.get(k, 0)) / dt if dt > 0 else 0.0
+                 for k, v in f.totals.items()}
+        counters = dict(f.counters)
+        self._add_subscriptions(counters)
+        counters["errors"] = sum(v for k, v in counters.items() if k in ERROR_COUNTERS)
+        counters = {k: min(max(int(v), 0), MAX_COUNT) for k, v in counters.items()}
+        msg = ServiceHealth(
+            rig=self.rig, seq=self._seq, t_device_ns=time.monotonic_ns(),
+            t_host_ns=time.time_ns(), **self._source, service=self.service, state=f.state,
+            uptime_s=max(0.0, now - self._t_start), rates_hz=rates, counters=counters,
+            last_error=self.last_error)
+        self._seq += 1
+        self._last_t = now
+        self._last_totals = dict(f.totals)
+        self.history.append(msg)
+        return msg
+
+    def report(self) -> ServiceHealth | None:
+        """Build and publish a report now; never raises (a failure is logged once)."""
+        try:
+            msg = self.build()
+            self._pub.put(msg)
+        except Exception as exc:  # noqa: BLE001 — health must never stop a service
+            if not self._publish_failed:
+                self._log.warning("health report failed: %r", exc)
+            self._publish_failed = True
+            return None
+        return msg
+
+    def run_every_period(self, stop: threading.Event) -> threading.Thread:
+        """Report once a period on a thread of its own until ``stop`` is set."""
+        def loop() -> None:
+            while not stop.wait(self.period_s):
+                self.report()
+
+        t = threading.Thread(target=loop, name=f"{self.service}-health", daemon=True)
+        t.start()
+        return t
+
+    def _add_subscriptions(self, counters: dict[str, int]) -> None:
+        if not self._subs:
+            return
+        for name in ("invalid", "foreign", "handler_errors"):
+            counters.setdefault(name, sum(getattr(s, name, 0) for s in self._subs))
+        for s in self._subs:
+            guard = getattr(s, "guard", s)  # a subscription's guard, or a guard itself
+            text = getattr(guard, "last_foreign", None)
+            if text is not None and text != self._last_foreign:
+                self._last_foreign = text
+                self.last_error = text[:MAX_TEXT_LEN]
