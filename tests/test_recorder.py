@@ -84,6 +84,10 @@ class Recorder:
         assert self.proc.poll() is None, self.proc.communicate()
         time.sleep(0.3)  # our publishers' routes to the recorder's subscription
 
+    def stamped(self, items):
+        """``items`` as this test's bus sends them (its source in every message)."""
+        return [(key, msg.model_copy(update=self.bus.source.fields)) for key, msg in items]
+
     def publish(self, items) -> None:
         pubs = self.pubs
         for key, msg in items:
@@ -103,7 +107,7 @@ class Recorder:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tmp_path, sig):
     rec = Recorder(tmp_path)
-    sent = messages(300)
+    sent = rec.stamped(messages(300))
     rec.publish(sent)
     assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_attitude", 0)
                     >= 600)
@@ -167,7 +171,7 @@ def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tm
 
 def test_sigkill_leaves_every_complete_chunk_readable(tmp_path):
     rec = Recorder(tmp_path, "--chunk-size", "4k", "--flush-seconds", "0.2")
-    sent = messages(400)
+    sent = rec.stamped(messages(400))
     rec.publish(sent)
     assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_attitude", 0)
                     >= 800)
@@ -205,7 +209,7 @@ def test_sigkill_leaves_every_complete_chunk_readable(tmp_path):
 
 def test_sigkill_mid_run_leaves_a_readable_prefix_of_every_stream(tmp_path):
     rec = Recorder(tmp_path, "--chunk-size", "4k", "--flush-seconds", "0.2")
-    sent = messages(3000)
+    sent = rec.stamped(messages(3000))
     stop = threading.Event()
 
     def publish():
@@ -253,7 +257,7 @@ def test_rotation_by_size_splits_files_that_together_hold_every_message(tmp_path
         assert got[key] == [m.to_json() for k, m in sent if k == key]
     assert core.counters["written"] == len(sent) and core.counters["write_errors"] == 0
     assert core.handle(sent[0][0], sent[0][1].to_json(), 0) is False  # closed: counted
-    assert core.counters["write_errors"] == 1
+    assert core.counters["after_stop"] == 1 and core.counters["write_errors"] == 0
 
 
 def test_rotation_by_duration(tmp_path):

@@ -14,6 +14,11 @@ Layout of a triax MCAP file (docs/recording.md):
   so a z-up ``world`` display frame shows NED correctly), and ``/euler_deg/<rig>/<variant>`` /
   ``/euler_deg/<rig>/reference`` (``triax.EulerDeg``: roll/pitch/yaw in degrees).
 
+Writing fails cleanly: when the disk is full or turns read-only, :meth:`LogWriter.abort` cuts
+the file back to its last complete record and ends it with a footer (no summary), so it stays a
+valid MCAP file holding every completed chunk; ``messages_on_disk`` says how many bus messages
+that is.
+
 Reading never needs the summary section: :class:`LogReader` streams records from the start and
 stops at the first unreadable byte, so a file cut short by a kill yields every message of its
 complete chunks (``truncated`` tells).
@@ -21,18 +26,21 @@ complete chunks (``truncated`` tells).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
 from mcap.records import Channel, Chunk, DataEnd, Footer, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from triax import __version__
 from triax.conventions import Q_ENU_FROM_NED
@@ -139,7 +147,10 @@ def child_frame(message: Message) -> str:
 
 class _DirectFile:
     """An unbuffered file for the MCAP writer: every record it writes reaches the OS at once,
-    so a killed recorder leaves every completed chunk on disk."""
+    so a killed recorder leaves every completed chunk on disk.
+
+    The writer hands over whole records in each :meth:`write`; ``count`` is the end of the last
+    one written completely, the place to cut back to when a write fails half-way."""
 
     def __init__(self, path: Path) -> None:
         self._f = open(path, "wb", buffering=0)  # noqa: SIM115 — closed by LogWriter.close
@@ -153,6 +164,11 @@ class _DirectFile:
             view = view[n:]
         self.count += total
         return total
+
+    def cut(self) -> None:
+        """Drop whatever a failed write left after the last complete record."""
+        os.ftruncate(self._f.fileno(), self.count)
+        self._f.seek(self.count)
 
     def tell(self) -> int:
         return self.count
@@ -192,11 +208,13 @@ class LogWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, _ChannelInfo] = {}
         self.messages = 0  #: bus messages written
+        self.messages_on_disk = 0  #: of those, the ones in completed chunks
         self.derived_messages = 0
         self.first_log_ns: int | None = None
         self.last_log_ns: int | None = None
         self._last_static_ns: int | None = None
         self._closed = False
+        self.aborted = False
 
     # ---- registry ---------------------------------------------------------------------------
     def _schema_id(self, name: str, schema: dict[str, Any] | None) -> int:
@@ -240,6 +258,7 @@ class LogWriter:
     def write(self, key: str, message: Message, log_time_ns: int,
               data: bytes | None = None) -> None:
         """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON)."""
+        before = self._file.count
         ch = self._channels.get(key)
         if ch is None:
             schema = type(message)
@@ -249,12 +268,20 @@ class LogWriter:
         self.messages += 1
         if self.derived and isinstance(message, (AttitudeEstimate, ReferenceAttitude)):
             self._write_derived(key, message, log_time_ns)
+        self._note_flushed(before)
+
+    def _note_flushed(self, before: int) -> None:
+        """A chunk was written during the last call: every message so far is on disk."""
+        if self._file.count != before:
+            self.messages_on_disk = self.messages
 
     def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
         """A payload on a key with no known schema: kept, on a schema-less channel."""
+        before = self._file.count
         ch = self._channel(key, None, None, {"key": key, "schema": "unknown"})
         self._add(ch, log_time_ns, payload, log_time_ns, ch.count)
         self.messages += 1
+        self._note_flushed(before)
 
     def _write_derived(self, key: str, msg: AttitudeEstimate | ReferenceAttitude,
                        log_time_ns: int) -> None:
@@ -285,6 +312,7 @@ class LogWriter:
         finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
         if finalize is not None:
             finalize()
+            self.messages_on_disk = self.messages
 
     def close(self) -> None:
         """Finish the file: last chunk, summary, footer."""
@@ -293,14 +321,54 @@ class LogWriter:
         self._closed = True
         try:
             self._writer.finish()
+            self.messages_on_disk = self.messages
         finally:
             self._file.close()
+
+    def abort(self) -> bool:
+        """After a failed write: end the file at its last complete record with a footer (no
+        summary), giving up the open chunk. True when the footer fitted; if even that fails
+        the file ends at the last complete record, which :class:`LogReader` reads as
+        truncated. Never raises."""
+        if self._closed:
+            return False
+        self._closed = self.aborted = True
+        ended = False
+        try:
+            self._file.cut()
+            builder = RecordBuilder()
+            DataEnd(data_section_crc=0).write(builder)  # 0: no CRC (the open chunk is gone)
+            Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+            self._file.write(builder.end() + MCAP0_MAGIC)
+            ended = True
+        except OSError:
+            with contextlib.suppress(OSError):
+                self._file.cut()
+        finally:
+            with contextlib.suppress(OSError):
+                self._file.close()
+        return ended
 
     def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def writable_dir_error(path) -> str | None:
+    """Why recordings cannot be written to directory ``path`` (created if missing), or None:
+    a real write is tried, so a read-only or full file system shows here, before recording."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path) as f:
+            f.write(b"\0" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        return f"cannot write to {path}: {exc.strerror or exc}"
+    return None
 
 
 # ---- reading --------------------------------------------------------------------------------

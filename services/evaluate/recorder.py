@@ -1,21 +1,26 @@
 """The recorder: everything on ``triax/**`` into MCAP files (layout in :mod:`triax.recording`).
 
-:class:`RecorderCore` is pure (key + payload + receive time → a validated message written to a
-sink; counters; no bus). :class:`RotatingLog` is the sink: one
-:class:`~triax.recording.LogWriter` at a
-time in the output directory, a new file when the current one exceeds ``max_bytes`` or
-``max_seconds``. :class:`RecorderService` is the loop: a raw subscription to ``triax/**`` (the
-Zenoh callback writes under a lock — a slow disk slows the bus instead of losing samples), a
-periodic chunk flush so a kill loses at most ``flush_s`` of data, rotation by duration, and
-:class:`ServiceHealth` on ``triax/<rig>/health/recorder`` about once a second.
+:class:`RecorderCore` is pure (key + payload + receive time → a validated message of the
+recorded source written to a sink; counters; no bus). :class:`RotatingLog` is the sink: one
+:class:`~triax.recording.LogWriter` at a time in the output directory, a new file when the
+current one exceeds ``max_bytes`` or ``max_seconds``. :class:`RecorderService` is the loop: a raw
+subscription to ``triax/**`` (the Zenoh callback writes under a lock — a slow disk slows the
+bus instead of losing samples), a periodic chunk flush so a kill loses at most ``flush_s`` of
+data, rotation by duration, and its health (:mod:`triax.health`) on
+``triax/<rig>/health/recorder`` about once a second.
 
 Health counters: ``received``, ``written`` (and ``written_<kind>`` per stream kind: imu,
-encoder, reference, attitude, eval, health, unknown), ``invalid``, ``unknown_keys``,
-``write_errors``, ``files``, ``bytes``, ``handler_errors``.
+encoder, reference, attitude, eval, health, unknown), ``invalid``, ``foreign``, ``unknown_keys``,
+``write_errors``, ``lost``, ``after_stop``, ``files``, ``bytes``, ``handler_errors``.
 
-Nothing accepted is lost silently: payloads that fail validation count in ``invalid``, keys
-without a known schema are recorded on a schema-less channel (``unknown_keys``), and a message
-that could not be written counts in ``write_errors`` (with ``last_error``).
+Nothing accepted is lost silently: payloads that fail validation count in ``invalid``, messages
+of another source (another run, a second producer on a key: :mod:`triax.sources`) are not
+recorded and count in ``foreign``, keys without a known schema are recorded on a schema-less
+channel (``unknown_keys``). A write that fails (disk full, file system read-only) ends the
+recording: the file is cut back to its last complete chunk and closed with a footer, the
+messages of the open chunk count in ``lost``, every message not written in ``write_errors``,
+health says ``error`` and the service stops (``triax record`` exits 1 with a one-line summary).
+Messages still arriving while the recorder stops count in ``after_stop`` — not errors.
 """
 
 from __future__ import annotations
@@ -27,10 +32,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import ValidationError
-from triax.schemas import ServiceHealth, keys, schema_for_key
-from triax.schemas.base import Message
+from triax.schemas import keys, schema_for_key
+from triax.schemas.base import MAX_PAYLOAD_BYTES, Message
 
+from triax.health import SAMPLES, HealthFields, HealthReporter
 from triax.recording import DEFAULT_CHUNK_SIZE, LogWriter
+from triax.sources import SourceGuard
 
 log = logging.getLogger("triax.recorder")
 SERVICE = "recorder"
@@ -51,8 +58,21 @@ class RecorderConfig:
     derived: bool = True
 
 
+class RecordingFailed(RuntimeError):
+    """The recording ended on a write error; the text says which file and why."""
+
+
+class RecordingFinished(RuntimeError):
+    """A write after :meth:`RotatingLog.close`."""
+
+
 class RotatingLog:
-    """Files ``<prefix>_<start time>_<NNNN>.mcap`` in ``out_dir``, rotated by size/duration."""
+    """Files ``<prefix>_<start time>_<NNNN>.mcap`` in ``out_dir``, rotated by size/duration.
+
+    An ``OSError`` while writing ends the recording cleanly (:meth:`LogWriter.abort`): from
+    then on every write raises :class:`RecordingFailed`, ``failure`` says why, ``lost`` counts
+    the messages of the chunk that was given up.
+    """
 
     def __init__(self, out_dir, *, prefix: str = "triax", max_bytes: int | None = None,
                  max_seconds: float | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
@@ -70,8 +90,11 @@ class RotatingLog:
         self._stamp = time.strftime("%Y%m%dT%H%M%S")
         self.files: list[Path] = []
         self.bytes_closed = 0
+        self.messages_closed = 0  #: bus messages in the files already finished
         self.writer: LogWriter | None = None
         self.closed = False
+        self.failure: str | None = None
+        self.lost = 0
         self._opened_at = 0.0
 
     def _open(self) -> LogWriter:
@@ -80,25 +103,54 @@ class RotatingLog:
         while path.exists():  # two recorders started in the same second
             self._stamp += "x"
             path = self.out_dir / f"{self.prefix}_{self._stamp}_{index:04d}.mcap"
+        self.files.append(path)
         self.writer = LogWriter(path, chunk_size=self.chunk_size,
                                 compression=self.compression, derived=self.derived,
                                 metadata={"file_index": str(index),
                                           "started_ns": str(time.time_ns())})
-        self.files.append(path)
         self._opened_at = self._clock()
         log.info("recording to %s", path)
         return self.writer
 
-    def _current(self) -> LogWriter:
+    def _guarded(self, work, *args) -> None:
+        """Run a writing step; an OSError ends the recording cleanly."""
+        if self.failure is not None:
+            raise RecordingFailed(self.failure)
         if self.closed:
-            raise RuntimeError("recording already finished")
+            raise RecordingFinished("recording already finished")
+        try:
+            work(*args)
+        except OSError as exc:
+            self._fail(exc)
+            raise RecordingFailed(self.failure) from exc
+
+    def _fail(self, exc: OSError) -> None:
+        w = self.writer
+        where = w.path if w is not None else (self.files[-1] if self.files else self.out_dir)
+        self.failure = f"write failed: {exc.strerror or exc} ({where})"
+        if w is not None:
+            ended = w.abort()
+            self.bytes_closed += w.bytes_written
+            self.messages_closed += w.messages_on_disk
+            self.lost += w.messages - w.messages_on_disk
+            self.writer = None
+            log.warning("%s; the file ends at its last complete chunk%s", self.failure,
+                        " (with a footer)" if ended else " (no room for a footer)")
+
+    def _current(self) -> LogWriter:
         return self.writer if self.writer is not None else self._open()
 
     def write(self, key: str, message: Message, log_time_ns: int, data: bytes) -> None:
+        self._guarded(self._write, key, message, log_time_ns, data)
+
+    def _write(self, key: str, message: Message, log_time_ns: int, data: bytes) -> None:
         self._current().write(key, message, log_time_ns, data)
         self._maybe_rotate()
 
     def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
+        self._guarded(self._write_unknown, key, payload, log_time_ns)
+
+    def _write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
         self._current().write_unknown(key, payload, log_time_ns)
         self._maybe_rotate()
 
@@ -110,46 +162,74 @@ class RotatingLog:
         too_old = (self.max_seconds is not None
                    and self._clock() - self._opened_at >= self.max_seconds)
         if too_big or too_old:
-            self.rotate()
+            self._rotate()
 
-    def rotate(self) -> None:
-        """Finish the current file; the next message opens a new one."""
+    def _rotate(self) -> None:
         if self.writer is not None:
             self.writer.close()
             self.bytes_closed += self.writer.bytes_written
+            self.messages_closed += self.writer.messages_on_disk
             self.writer = None
 
-    def tick(self) -> None:
-        """Periodic: rotation by duration even when nothing arrives."""
-        self._maybe_rotate()
+    def rotate(self) -> None:
+        """Finish the current file; the next message opens a new one."""
+        self._guarded(self._rotate)
 
-    def flush_chunk(self) -> None:
+    def tick(self) -> None:
+        """Periodic: close the open chunk (bounded loss on a kill when messages trickle in)
+        and rotate by duration even when nothing arrives."""
+        self._guarded(self._tick)
+
+    def _tick(self) -> None:
         if self.writer is not None:
             self.writer.flush_chunk()
+        self._maybe_rotate()
 
     @property
     def bytes_written(self) -> int:
         return self.bytes_closed + (self.writer.bytes_written if self.writer else 0)
 
+    @property
+    def messages_on_disk(self) -> int:
+        return self.messages_closed + (self.writer.messages_on_disk if self.writer else 0)
+
     def close(self) -> None:
-        self.rotate()
+        """Finish the current file (after a failure there is nothing left to finish)."""
+        if self.closed:
+            return
+        if self.failure is None:
+            try:
+                self._rotate()
+            except OSError as exc:
+                self._fail(exc)
         self.closed = True
 
 
 class RecorderCore:
-    """Bus samples → validated messages on the sink. Counters for health."""
+    """Bus samples → validated messages of the recorded source on the sink. Counters for
+    health. ``guard``: which source to record per key (default: a guard outside any run)."""
 
-    def __init__(self, sink) -> None:
+    def __init__(self, sink, guard: SourceGuard | None = None) -> None:
         self.sink = sink
+        self.guard = guard or SourceGuard()
         self.counters = {"received": 0, "written": 0, "invalid": 0, "unknown_keys": 0,
-                         "write_errors": 0}
+                         "write_errors": 0, "after_stop": 0}
         self.by_key: dict[str, int] = {}
         self.last_error: str | None = None
+
+    @property
+    def failed(self) -> bool:
+        return getattr(self.sink, "failure", None) is not None
 
     def handle(self, key: str, payload: bytes, t_receive_ns: int) -> bool:
         """Record one sample; True when it was written."""
         self.counters["received"] += 1
+        if getattr(self.sink, "closed", False) and not self.failed:
+            self.counters["after_stop"] += 1
+            return False
         schema = schema_for_key(key)
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            return self._invalid(key, f"payload of {len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
         try:
             if schema is None:
                 self.counters["unknown_keys"] += 1
@@ -158,20 +238,26 @@ class RecorderCore:
                 try:
                     message = schema.model_validate_json(payload)
                 except ValidationError as exc:
-                    self.counters["invalid"] += 1
-                    self.last_error = f"{key}: invalid {schema.SCHEMA_NAME}: " \
-                        f"{str(exc).splitlines()[0]}"
+                    return self._invalid(key, f"invalid {schema.SCHEMA_NAME}: "
+                                              f"{str(exc).splitlines()[0]}")
+                if not self.guard.accept(key, message):
                     return False
                 self.sink.write(key, message, t_receive_ns, payload)
         except Exception as exc:  # noqa: BLE001 — a write failure is counted, never fatal
             self.counters["write_errors"] += 1
-            self.last_error = f"{key}: write failed: {exc!r}"
+            self.last_error = str(exc) if isinstance(exc, RecordingFailed) else \
+                f"{key}: write failed: {exc!r}"
             return False
         self.counters["written"] += 1
         kind = f"written_{keys.kind(key) or 'unknown'}"
         self.counters[kind] = self.counters.get(kind, 0) + 1
         self.by_key[key] = self.by_key.get(key, 0) + 1
         return True
+
+    def _invalid(self, key: str, why: str) -> bool:
+        self.counters["invalid"] += 1
+        self.last_error = f"{key}: {why}"
+        return False
 
 
 class RecorderService:
@@ -184,73 +270,74 @@ class RecorderService:
                                max_bytes=config.max_bytes, max_seconds=config.max_seconds,
                                chunk_size=config.chunk_size, compression=config.compression,
                                derived=config.derived)
-        self.core = RecorderCore(self.log)
+        self.core = RecorderCore(self.log, bus.guard())
         self.lock = threading.Lock()
         self.stop_event = threading.Event()
-        self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, SERVICE),
-                                        data=False)
+        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
+        self.health.watch(self.core.guard)
         self.sub = None
         self.state = "starting"
-        self._health_seq = 0
-        self._t_start = time.monotonic()
-        self._last_health = self._t_start
-        self._last_written = 0
-        self._last_error_logged: str | None = None
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         t = time.time_ns()
         with self.lock:
             self.core.handle(key, payload, t)
 
-    def health(self) -> ServiceHealth:
-        now = time.monotonic()
-        dt = now - self._last_health
-        c = self.core.counters
+    def _health_fields(self) -> HealthFields:
         with self.lock:
+            c = dict(self.core.counters)
             files = len(self.log.files)
             nbytes = self.log.bytes_written
-        msg = ServiceHealth.stamped(
-            rig=self.cfg.rig, seq=self._health_seq, service=SERVICE, state=self.state,
-            started_s=self._t_start,
-            rates_hz={"written": (c["written"] - self._last_written) / dt if dt > 0 else 0.0},
-            counters={**c, "files": files, "bytes": nbytes,
-                      "handler_errors": self.sub.handler_errors if self.sub else 0},
-            last_error=self.core.last_error)
-        self._health_seq += 1
-        self._last_health = now
-        self._last_written = c["written"]
-        return msg
-
-    def _publish_health(self) -> None:
-        try:
-            self.health_pub.put(self.health())
-        except Exception as exc:  # noqa: BLE001 — health never stops recording
-            log.warning("health publish failed: %r", exc)
-        err = self.core.last_error
-        if err and err != self._last_error_logged:
-            log.warning("%s", err)
-            self._last_error_logged = err
+            lost = self.log.lost
+            err = self.core.last_error
+        if err is not None and err != self.health.last_error:
+            self.health.error(err, err.split(":", 1)[0])  # logged once per key / failure
+        return HealthFields(
+            "error" if self.core.failed else self.state,
+            {**c, "lost": lost, "files": files, "bytes": nbytes,
+             "handler_errors": self.sub.handler_errors if self.sub else 0},
+            {SAMPLES: c["written"], "written": c["written"]})
 
     def run(self) -> None:
         self.sub = self.bus.subscribe_raw(SUBSCRIPTION, self._on_sample)
         self.state = "running"
+        self.health.report()
         last_flush = time.monotonic()
         try:
             while not self.stop_event.wait(0.05):
                 now = time.monotonic()
                 if now - last_flush >= self.cfg.flush_s:
                     with self.lock:
-                        self.log.flush_chunk()
-                        self.log.tick()
+                        try:
+                            self.log.tick()
+                        except RecordingFailed as exc:
+                            self.core.last_error = str(exc)
                     last_flush = now
-                if now - self._last_health >= self.cfg.health_period_s:
-                    self._publish_health()
+                if self.core.failed:
+                    break  # the recording ended on a write error: report it and stop
+                self.health.tick()
         finally:
             self.sub.close()
             with self.lock:
                 self.log.close()
-            self.state = "stopped"
-            self._publish_health()
+                if self.log.failure is not None:
+                    self.core.last_error = self.log.failure
+            self.state = "error" if self.core.failed else "stopped"
+            self.health.report()
 
     def stop(self) -> None:
         self.stop_event.set()
+
+    def summary(self) -> str:
+        """One line: what is on disk, and what went wrong."""
+        c = self.core.counters
+        with self.lock:
+            kept, files, lost = self.log.messages_on_disk, len(self.log.files), self.log.lost
+            failure = self.log.failure
+        text = (f"{kept} messages in {files} file(s); invalid {c['invalid']}, "
+                f"foreign {self.core.guard.foreign}, write errors {c['write_errors']}")
+        if failure is not None:
+            text = (f"{failure}; recording stopped, the file closed at its last complete "
+                    f"chunk: {text}, lost {lost} (the open chunk)")
+        return text

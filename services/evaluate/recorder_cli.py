@@ -30,12 +30,23 @@ def _positive(text: str) -> float:
     return v
 
 
+def check_record(args) -> str | None:
+    """What is wrong with ``triax record``'s inputs before it starts, or None."""
+    from triax.recording import writable_dir_error
+
+    return writable_dir_error(args.out)
+
+
 def cmd_record(args) -> int:
     from triax.bus import BusSettings, open_bus
 
     from .recorder import RecorderConfig, RecorderService
 
     setup_logging(args.log_level)
+    problem = check_record(args)
+    if problem:
+        print(f"triax record: {problem} (--out)", file=sys.stderr)
+        return 2
     cfg = RecorderConfig(out_dir=Path(args.out), rig=args.rig, prefix=args.prefix,
                          max_bytes=args.max_bytes, max_seconds=args.max_seconds,
                          chunk_size=args.chunk_size, compression=args.compression,
@@ -43,12 +54,10 @@ def cmd_record(args) -> int:
     bus = open_bus(BusSettings.from_args(args))
     service = RecorderService(cfg, bus)
     serve(service, bus, f"triax record: triax/** → {cfg.out_dir}")
-    c = service.core.counters
-    print(f"triax record: {c['written']} messages in {len(service.log.files)} file(s); "
-          f"invalid {c['invalid']}, write errors {c['write_errors']}", file=sys.stderr)
+    print(f"triax record: {service.summary()}", file=sys.stderr)
     for f in service.log.files:
         print(f)
-    return 1 if c["write_errors"] else 0
+    return 1 if service.core.failed or service.core.counters["write_errors"] else 0
 
 
 def cmd_inspect(args) -> int:
@@ -107,7 +116,7 @@ def register(subparsers) -> None:
     p.add_argument("--rig", default="rig1", help="the <rig> of the recorder's health key")
     p.add_argument("--log-level", default="info")
     add_bus_arguments(p)
-    p.set_defaults(func=cmd_record)
+    p.set_defaults(func=cmd_record, check=check_record)
 
     p = subparsers.add_parser("inspect", help="topics, counts, rates, gaps of an MCAP file")
     p.add_argument("file", metavar="FILE.mcap")
