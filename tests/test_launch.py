@@ -18,7 +18,7 @@ import yaml
 from support import free_port
 from triax.services.estimate import VARIANTS
 
-from triax import launch
+from triax import compose, launch
 from triax.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,20 +35,20 @@ def test_compose_names_the_services_triax_up_runs():
     names = set(raw["services"])
     args = _up_args()
     args.duration_s = None
-    planned = launch.select(launch.load_compose(COMPOSE, launch.local_env(args)), args)
+    planned = compose.select(compose.load_compose(COMPOSE, compose.local_env(args)), args)
     assert set(planned) == names
     expected = {"router", "sim", "ingest", "evaluator", "recorder", "dashboard"}
     expected |= {f"estimate-{v}" for v in VARIANTS}
     assert names == expected
     out = subprocess.run([sys.executable, "-m", "triax.cli", "up", "--dry-run"],
                          capture_output=True, text=True, check=True).stdout
-    assert [line.split(":")[0] for line in out.splitlines()] == launch.start_order(planned)
+    assert [line.split(":")[0] for line in out.splitlines()] == compose.start_order(planned)
 
 
 def test_every_compose_command_is_a_triax_verb_with_valid_flags():
     args = _up_args()
     args.duration_s = 30
-    services = launch.load_compose(COMPOSE, launch.local_env(args))
+    services = compose.load_compose(COMPOSE, compose.local_env(args))
     parser = build_parser()
     for svc in services.values():
         assert svc.command[0] == "triax"
@@ -57,8 +57,8 @@ def test_every_compose_command_is_a_triax_verb_with_valid_flags():
 
 
 def test_compose_dependencies_start_consumers_before_the_source():
-    services = launch.load_compose(COMPOSE, launch.local_env(_up_args_with_duration()))
-    order = launch.start_order(services)
+    services = compose.load_compose(COMPOSE, compose.local_env(_up_args_with_duration()))
+    order = compose.start_order(services)
     for name in services:
         if name.startswith("estimate-") or name in ("evaluator", "recorder"):
             assert order.index(name) < order.index("ingest")
@@ -78,27 +78,27 @@ def _up_args_with_duration():
 
 def test_substitution_follows_compose_rules():
     env = {"A": "1", "EMPTY": ""}
-    assert launch.substitute("${A}", env) == "1"
-    assert launch.substitute("${B:-x}", env) == "x"
-    assert launch.substitute("${EMPTY:-d}", env) == "d"
-    assert launch.substitute(["p${A}q", {"k": "${B}"}], env) == ["p1q", {"k": ""}]
+    assert compose.substitute("${A}", env) == "1"
+    assert compose.substitute("${B:-x}", env) == "x"
+    assert compose.substitute("${EMPTY:-d}", env) == "d"
+    assert compose.substitute(["p${A}q", {"k": "${B}"}], env) == ["p1q", {"k": ""}]
 
 
 def test_start_order_puts_dependencies_first_and_refuses_cycles():
-    S = launch.Service
+    S = compose.Service
     services = {"c": S("c", ["x"], depends_on={"b": "service_started"}),
                 "a": S("a", ["x"]),
                 "b": S("b", ["x"], depends_on={"a": "service_healthy"})}
-    assert launch.start_order(services) == ["a", "b", "c"]
+    assert compose.start_order(services) == ["a", "b", "c"]
     services["a"].depends_on = {"c": "service_started"}
     with pytest.raises(SystemExit, match="cycle"):
-        launch.start_order(services)
+        compose.start_order(services)
 
 
 def test_variants_selection_adds_and_removes_estimators():
     args = _up_args("--variants", "madgwick,vqf", "--port", "/dev/ttyUSB9")
     args.duration_s = None
-    chosen = launch.select(launch.load_compose(COMPOSE, launch.local_env(args)), args)
+    chosen = compose.select(compose.load_compose(COMPOSE, compose.local_env(args)), args)
     estimators = sorted(n for n in chosen if n.startswith("estimate-"))
     assert estimators == ["estimate-madgwick", "estimate-vqf"]
     assert "sim" not in chosen
@@ -130,7 +130,7 @@ def _inspect(out_dir: Path) -> dict:
 
 
 def _ports() -> list[str]:
-    return ["--router-port", str(free_port()), "--sim-port", str(free_port()),
+    return ["--bus-port", str(free_port()), "--sim-port", str(free_port()),
             "--dashboard-port", str(free_port())]
 
 
@@ -198,11 +198,11 @@ def test_up_restarts_a_killed_estimator_and_the_others_carry_on(tmp_path):
 
 def test_missing_compose_file_and_service_without_command_are_clear_errors(tmp_path):
     with pytest.raises(SystemExit, match="not found"):
-        launch.load_compose(tmp_path / "nope.yaml", {})
+        compose.load_compose(tmp_path / "nope.yaml", {})
     bad = tmp_path / "bad.yaml"
     bad.write_text("services:\n  lonely:\n    image: x\n")
     with pytest.raises(SystemExit, match="lonely has no command"):
-        launch.load_compose(bad, {})
+        compose.load_compose(bad, {})
 
 
 def test_zenoh_config_file_is_expanded_and_overridden(tmp_path, monkeypatch):

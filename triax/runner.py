@@ -1,11 +1,15 @@
-"""How every long-running verb runs its service: logging set-up, and ``run()`` until SIGINT or
-SIGTERM asks the service to ``stop()`` (it then finishes what it accepted), then the bus closes."""
+"""How every long-running verb runs its service: logging set-up, the stop signals, and ``run()``
+until SIGINT or SIGTERM asks the service to ``stop()`` (it then finishes what it accepted), then
+the bus closes. Also the checks a verb makes of its inputs before it starts (``triax up`` makes
+them for every service before starting any)."""
 
 from __future__ import annotations
 
 import logging
 import signal
+import socket
 import sys
+from collections.abc import Callable
 
 
 def setup_logging(level_name: str) -> None:
@@ -14,17 +18,37 @@ def setup_logging(level_name: str) -> None:
                         stream=sys.stderr)
 
 
+def on_stop_signals(callback: Callable[[], None]) -> None:
+    """SIGINT and SIGTERM call ``callback()``. Installed explicitly for both: a process started
+    in the background by a non-interactive shell (``triax sim … &`` in a script) inherits
+    SIGINT *ignored*, and Python then never turns it into KeyboardInterrupt."""
+
+    def handler(signum, frame):
+        callback()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def serve(service, bus, banner: str) -> None:
     """``service.run()`` with SIGINT/SIGTERM mapped to ``service.stop()``; ``bus`` is closed
     afterwards whatever happens. ``banner`` goes to stderr once the handlers are in place."""
-
-    def on_signal(signum, frame):
-        service.stop()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    on_stop_signals(service.stop)
     print(banner, file=sys.stderr, flush=True)
     try:
         service.run()
     finally:
         bus.close()
+
+
+def port_free_error(host: str, port: int, flag: str) -> str | None:
+    """Why a server cannot listen on ``host:port`` (named by its ``flag``), or None."""
+    if port == 0:
+        return None
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the servers do
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            return f"cannot listen on {host}:{port} ({flag}): {exc.strerror or exc}"
+    return None

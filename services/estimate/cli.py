@@ -45,7 +45,7 @@ def register(sub) -> None:
                      help="ignore the magnetometer (6D: yaw from the gyro only)")
     est.add_argument("--log-level", default="info")
     add_bus_arguments(est)
-    est.set_defaults(func=_estimate)
+    est.set_defaults(func=_estimate, check=check_estimate)
 
     bench = sub.add_parser(
         "bench",
@@ -90,41 +90,48 @@ def _bench_filters(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estimate(args: argparse.Namespace) -> int:
-
+def check_estimate(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``triax estimate``'s inputs before it starts, or None: the rate, the
+    variant (installed?) and its parameters (the filter is built once, not run)."""
     from pydantic import ValidationError
 
-    from triax.bus import BusSettings, open_bus
-
-    from . import filter_class
-    from .service import EstimatorConfig, EstimatorService, load_params
-
-    setup_logging(args.log_level)
-
-    def error(msg: str) -> int:
-        print(f"triax estimate: error: {msg}", file=sys.stderr)
-        return 2
+    from . import filter_class, make_filter
+    from .service import load_params
 
     if not args.rate > 0:
-        return error("--rate must be positive")
+        return "--rate must be positive"
     try:
         filter_class(args.variant)
     except KeyError as exc:
-        return error(str(exc.args[0]) if exc.args else str(exc))
+        return str(exc.args[0]) if exc.args else str(exc)
     except ImportError as exc:
-        return error(str(exc))
+        return str(exc)
     try:
         params = load_params(args.variant, args.params, args.param)
     except (OSError, ValueError) as exc:
-        return error(f"parameters: {exc}")
-    cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
-                          params=params, use_mag=not args.no_mag)
-    bus = open_bus(BusSettings.from_args(args))
+        return f"parameters: {exc}"
     try:
-        service = EstimatorService(cfg, bus)
+        make_filter(args.variant, args.rate, params or None, frame="NED")
     except (ValidationError, ValueError, TypeError, ImportError) as exc:
-        bus.close()
-        return error(f"cannot build {args.variant}: {exc}")
+        return f"cannot build {args.variant}: {exc}"
+    return None
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    from triax.bus import BusSettings, open_bus
+
+    from .service import EstimatorConfig, EstimatorService, load_params
+
+    setup_logging(args.log_level)
+    problem = check_estimate(args)
+    if problem:
+        print(f"triax estimate: error: {problem}", file=sys.stderr)
+        return 2
+    cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
+                          params=load_params(args.variant, args.params, args.param),
+                          use_mag=not args.no_mag)
+    bus = open_bus(BusSettings.from_args(args))
+    service = EstimatorService(cfg, bus)
     serve(service, bus, f"triax estimate: {args.variant} ({service.core.params_hash}) on "
           f"triax/{args.rig}/imu → triax/{args.rig}/attitude/{args.variant}")
     return 0

@@ -112,20 +112,26 @@ def _register_live(subparsers) -> None:
                    help="only these variants (comma-separated; default: every one on the bus)")
     p.add_argument("--log-level", default="info")
     add_bus_arguments(p)
-    p.set_defaults(func=run_live)
+    p.set_defaults(func=run_live, check=check_live)
+
+
+def check_live(args) -> str | None:
+    """What is wrong with ``triax evaluator``'s inputs before it starts, or None."""
+    if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
+            and args.max_lag > 0):
+        return "--window, --publish-hz, --align-window and --max-lag must be positive"
+    return None
 
 
 def run_live(args) -> int:
-
     from triax.bus import BusSettings, open_bus
 
     from .live import EvaluatorConfig, EvaluatorService
 
     setup_logging(args.log_level)
-    if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
-            and args.max_lag > 0):
-        print("triax evaluator: error: --window, --publish-hz, --align-window and --max-lag "
-              "must be positive", file=sys.stderr)
+    problem = check_live(args)
+    if problem:
+        print(f"triax evaluator: error: {problem}", file=sys.stderr)
         return 2
     variants = tuple(v for v in (args.variants or "").split(",") if v) or None
     cfg = EvaluatorConfig(rig=args.rig, window_s=args.window, publish_hz=args.publish_hz,

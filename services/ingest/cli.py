@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import signal
+import os
 import sys
 import time
 
@@ -14,7 +14,7 @@ from triax.services.ingest.adis16405 import (
     AdisScales,
 )
 
-from triax.runner import serve, setup_logging
+from triax.runner import on_stop_signals, port_free_error, serve, setup_logging
 
 
 def _scale_args(p: argparse.ArgumentParser) -> None:
@@ -29,22 +29,38 @@ def _scales(args) -> AdisScales:
     return AdisScales.for_range(args.gyro_range, args.accel_scale_mg)
 
 
-def _sigterm_as_interrupt() -> None:
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, handler)
+def _interrupt() -> None:
+    raise KeyboardInterrupt
 
 
 # ---- ingest -------------------------------------------------------------------------------
-def cmd_ingest(args) -> int:
+def _load_mag_cal(args):
     from triax.services.ingest.magcal import MagCalibration
+
+    return MagCalibration.load(args.mag_cal) if args.mag_cal else None
+
+
+def check_ingest(args) -> str | None:
+    """What is wrong with ``triax ingest``'s inputs before it starts, or None: the magnetometer
+    calibration, and a --port that is a path must exist (``triax up`` checks this; ingest
+    alone waits for a device to appear)."""
+    try:
+        _load_mag_cal(args)
+    except (OSError, ValueError, KeyError) as exc:
+        return f"bad --mag-cal: {exc}"
+    if "://" not in args.port and not os.path.exists(args.port):
+        return f"--port {args.port}: no such device"
+    return None
+
+
+def cmd_ingest(args) -> int:
     from triax.services.ingest.service import IngestConfig, IngestService
 
     from triax.bus import BusSettings, open_bus
 
     setup_logging(args.log_level)
     try:
-        mag_cal = MagCalibration.load(args.mag_cal) if args.mag_cal else None
+        mag_cal = _load_mag_cal(args)
     except (OSError, ValueError, KeyError) as exc:
         print(f"triax ingest: bad --mag-cal: {exc}", file=sys.stderr)
         return 2
@@ -66,15 +82,36 @@ def _speed(text: str) -> float | None:
     return value
 
 
+def check_sim(args) -> str | None:
+    """What is wrong with ``triax sim``'s inputs before it starts, or None."""
+    if not (args.rate > 0 and args.duration > 0):
+        return "--rate and --duration must be positive"
+    if args.pty:
+        folder = os.path.dirname(os.path.abspath(args.pty))
+        if not os.path.isdir(folder):
+            return f"--pty {args.pty}: no folder {folder}"
+        return None
+    return port_free_error(args.host, args.tcp, "--tcp")
+
+
 def cmd_sim(args) -> int:
     from triax.services.ingest.sim import simulate
     from triax.services.ingest.sim_writer import PtySink, TcpSink, stream
 
-    _sigterm_as_interrupt()
+    on_stop_signals(_interrupt)  # also when started with SIGINT ignored (`… &` in a script)
+    problem = check_sim(args)
+    if problem:
+        print(f"triax sim: {problem}", file=sys.stderr)
+        return 2
     result = simulate(args.scenario, args.rate, args.duration, args.seed, scales=_scales(args))
     if args.truth_out:
         result.save(args.truth_out)
-    sink = PtySink(args.pty) if args.pty else TcpSink(args.tcp, args.host)
+    try:
+        sink = PtySink(args.pty) if args.pty else TcpSink(args.tcp, args.host)
+    except OSError as exc:
+        print(f"triax sim: cannot open {args.pty or f'{args.host}:{args.tcp}'}: {exc}",
+              file=sys.stderr)
+        return 2
     try:
         print(sink.path if args.pty else f"socket://{sink.host}:{sink.port}", flush=True)
         print(f"triax sim: {args.scenario} {len(result)} samples at {args.rate:g} Hz on "
@@ -175,7 +212,7 @@ def register(subparsers) -> None:
     p.add_argument("--log-level", default="info")
     _scale_args(p)
     add_bus_arguments(p)
-    p.set_defaults(func=cmd_ingest)
+    p.set_defaults(func=cmd_ingest, check=check_ingest)
 
     p = subparsers.add_parser("sim", help="virtual turntable rig writing frames to a pty/TCP")
     p.add_argument("--scenario", default="TN2-S", choices=sorted(SCENARIOS))
@@ -190,7 +227,7 @@ def register(subparsers) -> None:
     p.add_argument("--host", default="127.0.0.1", help="TCP address to listen on")
     p.add_argument("--truth-out", metavar="FILE.npz", help="write the simulated truth arrays")
     _scale_args(p)
-    p.set_defaults(func=cmd_sim)
+    p.set_defaults(func=cmd_sim, check=check_sim)
 
     p = subparsers.add_parser("calibrate", help="sensor calibration tools")
     sub = p.add_subparsers(dest="what", metavar="WHAT", required=True)

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 
-from triax.runner import setup_logging
+from triax.runner import on_stop_signals, setup_logging
 
 DESCRIPTION = """\
 Serve the live dashboard: a 3D model of the IMU oriented by a chosen variant with the reference
@@ -20,6 +19,15 @@ events (counted on the page). The bus data itself is never dropped.
 """
 
 
+def check_dashboard(args) -> str | None:
+    """What is wrong with ``triax dashboard``'s inputs before it starts, or None."""
+    from triax.runner import port_free_error
+
+    if args.rate <= 0 or args.history <= 0 or args.queue < 1:
+        return "--rate, --history and --queue must be positive"
+    return port_free_error(args.host, args.port, "--port")
+
+
 def cmd_dashboard(args) -> int:
     from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardService
 
@@ -29,9 +37,11 @@ def cmd_dashboard(args) -> int:
     if args.rate <= 0 or args.history <= 0 or args.queue < 1:
         print("triax dashboard: --rate, --history and --queue must be positive", file=sys.stderr)
         return 2
+    settings = BusSettings.from_args(args)
     cfg = DashboardConfig(rig=args.rig, host=args.host, port=args.port, rate_hz=args.rate,
-                          history_s=args.history, queue_len=args.queue)
-    bus = open_bus(BusSettings.from_args(args))
+                          history_s=args.history, queue_len=args.queue,
+                          run_id=settings.run_id)
+    bus = open_bus(settings)
     try:
         service = DashboardService(cfg, bus)
     except OSError as exc:
@@ -40,12 +50,7 @@ def cmd_dashboard(args) -> int:
               file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    on_stop_signals(stop.set)
     service.start()
     print(f"triax dashboard: {service.url} (triax/{args.rig}/…)", file=sys.stderr, flush=True)
     try:
@@ -73,4 +78,4 @@ def register(subparsers) -> None:
                    help="events queued per page before the oldest are dropped (default 2000)")
     p.add_argument("--log-level", default="info")
     add_bus_arguments(p)
-    p.set_defaults(func=cmd_dashboard)
+    p.set_defaults(func=cmd_dashboard, check=check_dashboard)

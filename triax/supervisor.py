@@ -1,0 +1,195 @@
+"""The supervisor of ``triax up``: runs the compose services as local processes.
+
+Services start in dependency order; a dependency with ``condition: service_healthy`` is waited
+for until its health message (of this run) says it is running. Every log line is prefixed with
+the service's name. A service that exits is restarted with exponential backoff (``restart:
+on-failure`` only after a failure) — except after a usage error (exit 2: its command line or
+its inputs are wrong, and a restart would fail the same way), which stops the run
+(:attr:`Supervisor.fatal` says why). Stopping stops the sources first, lets the pipeline drain,
+then stops the rest in reverse dependency order, so the recorder closes its file last.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from triax.compose import Service, start_order
+
+SOURCES = ("ingest", "sim")  # stopped first so that everything downstream drains
+USAGE_ERROR = 2  # argparse's exit code, and every triax verb's for bad arguments or inputs
+
+
+@dataclass
+class Proc:
+    service: Service
+    popen: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    next_start: float = 0.0
+    launched: bool = False  # started once; from then on supervised
+    finished: bool = False  # exited for good (e.g. the sim after its run)
+    tail: deque = field(default_factory=lambda: deque(maxlen=5))  # its last output lines
+    pump: threading.Thread | None = None  # copies its output to ours
+
+
+class Supervisor:
+    BACKOFF_MAX_S = 30.0
+    STABLE_S = 60.0
+
+    def __init__(self, services: dict[str, Service], env: dict[str, str], log=print):
+        self.services = services
+        self.env = env
+        self.order = start_order(services)
+        self.procs = {n: Proc(services[n]) for n in self.order}
+        self.log = log
+        self.stopping = False
+        self.fatal: str | None = None  #: why the run must stop (a service's usage error)
+        self._out_lock = threading.Lock()
+
+    # -- processes ---------------------------------------------------------------------------
+
+    def _argv(self, svc: Service) -> list[str]:
+        cmd = list(svc.command)
+        if cmd and cmd[0] == "triax":  # the same interpreter and package as this process
+            cmd = [sys.executable, "-m", "triax.cli", *cmd[1:]]
+        return cmd
+
+    def spawn(self, name: str) -> None:
+        proc = self.procs[name]
+        env = dict(self.env)
+        env.update(proc.service.environment)
+        env.update(  # compose points services at the router by host name: here it is local
+            TRIAX_ZENOH_CONNECT=f"tcp/127.0.0.1:{self.env['TRIAX_ROUTER_PORT']}",
+            PYTHONUNBUFFERED="1",
+        )
+        if name == "router":
+            env.pop("TRIAX_ZENOH_CONNECT", None)
+            env.pop("TRIAX_ZENOH_MODE", None)
+        proc.popen = subprocess.Popen(
+            self._argv(proc.service), env=env, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+        )
+        proc.started_at = time.monotonic()
+        proc.launched = True
+        proc.pump = threading.Thread(target=self._pump, args=(name, proc.popen, proc.tail),
+                                     daemon=True)
+        proc.pump.start()
+        self._say(name, f"started (pid {proc.popen.pid})")
+
+    def _pump(self, name: str, popen: subprocess.Popen, tail: deque) -> None:
+        for raw in popen.stdout:
+            line = raw.decode(errors="replace").rstrip("\n")
+            tail.append(line)
+            self._say(name, line)
+
+    def _say(self, name: str, line: str) -> None:
+        width = max(len(n) for n in self.procs)
+        with self._out_lock:
+            self.log(f"{name:>{width}} | {line}")
+
+    def check_exits(self) -> None:
+        """Restart services that exited, with backoff; called periodically."""
+        now = time.monotonic()
+        for name, proc in self.procs.items():
+            if not proc.launched or proc.finished or self.stopping:
+                continue
+            if proc.popen is None:
+                if now >= proc.next_start:
+                    self.spawn(name)
+                continue
+            code = proc.popen.poll()
+            if code is None:
+                continue
+            proc.popen.wait()
+            proc.popen = None
+            policy = proc.service.restart
+            if code == USAGE_ERROR:
+                proc.finished = True
+                if proc.pump is not None:
+                    proc.pump.join(timeout=2.0)  # its last words, still in the pipe
+                said = next((ln for ln in reversed(proc.tail) if ln.strip()), "")
+                self.fatal = f"{name} exited with a usage error ({code}): {said}".rstrip(": ")
+                self._say(name, f"exited ({code}): a usage error; not restarted")
+                continue
+            if policy == "no" or (policy == "on-failure" and code == 0):
+                proc.finished = True
+                self._say(name, f"exited ({code}); not restarted (restart: {policy})")
+                continue
+            if now - proc.started_at > self.STABLE_S:
+                proc.restarts = 0
+            delay = min(self.BACKOFF_MAX_S, 2.0 ** proc.restarts)
+            proc.restarts += 1
+            proc.next_start = now + delay
+            self._say(name, f"exited ({code}); restarting in {delay:.0f} s")
+
+    # -- start and stop ----------------------------------------------------------------------
+
+    def start(self, timeout_s: float, health_factory):
+        """Spawn every service in order, each after its ``service_healthy`` dependencies
+        report running; the health watch is opened when first needed (after the router).
+        Returns the watch (or None); stops early when a service has a usage error."""
+        health = None
+        for name in self.order:
+            for dep, cond in self.services[name].depends_on.items():
+                if cond != "service_healthy":
+                    continue
+                if health is None:
+                    health = health_factory()
+                if not self._wait_ready(dep, health, timeout_s):
+                    return health
+            self.check_exits()
+            if self.fatal:
+                return health
+            self.spawn(name)
+        return health
+
+    def _wait_ready(self, name: str, health, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        said = False
+        while not health.ready(name):
+            self.check_exits()
+            if self.fatal:
+                return False
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{name} did not report healthy within {timeout_s:.0f} s")
+            if not said:
+                self._say(name, "waiting until healthy …")
+                said = True
+            time.sleep(0.1)
+        if said:
+            self._say(name, "healthy")
+        return True
+
+    def stop(self, drain_s: float = 2.0, grace_s: float = 10.0) -> None:
+        self.stopping = True
+        sources = [n for n in reversed(self.order) if n in SOURCES]
+        rest = [n for n in reversed(self.order) if n not in SOURCES]
+        for name in sources:
+            self._stop_one(name, grace_s)
+        if sources:
+            time.sleep(drain_s)
+        for name in rest:
+            self._stop_one(name, grace_s)
+
+    def _stop_one(self, name: str, grace_s: float) -> None:
+        popen = self.procs[name].popen
+        if popen is None or popen.poll() is not None:
+            return
+        for sig, wait in ((signal.SIGINT, grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            try:
+                os.killpg(popen.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                popen.wait(timeout=wait)
+                break
+            except subprocess.TimeoutExpired:
+                self._say(name, f"still running after {signal.Signals(sig).name}")
+        self._say(name, f"stopped ({popen.returncode})")
