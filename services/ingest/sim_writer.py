@@ -52,9 +52,12 @@ class PtySink:
         """Block until someone has the slave open; True when one appeared after waiting."""
         if self._reader_present():
             return False
-        while not self._reader_present(100):
+        # POLLHUP is level-triggered: while nobody has the slave open, poll() returns at once
+        # whatever its timeout, so waiting in poll() would spin a core
+        while not self._reader_present():
             if should_stop():
                 return False
+            time.sleep(0.1)
         time.sleep(SETTLE_S)
         return True
 
