@@ -38,7 +38,7 @@ import zenoh
 from pydantic import ValidationError
 
 from triax.schemas import keys
-from triax.schemas.base import MAX_NAME_LEN, Message, PayloadTooLarge
+from triax.schemas.base import MAX_NAME_LEN, MAX_PAYLOAD_BYTES, Message, PayloadTooLarge
 from triax.sources import Source, SourceGuard
 
 __all__ = ["Bus", "BusSettings", "RawSubscription", "RouterError", "TypedPublisher",
@@ -240,6 +240,9 @@ class TypedSubscriber(Generic[M]):
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
+            if len(sample.payload) > MAX_PAYLOAD_BYTES:  # not even copied out of Zenoh
+                raise PayloadTooLarge(f"payload of {len(sample.payload)} bytes > "
+                                      f"{MAX_PAYLOAD_BYTES}")
             message = self.schema.from_json(sample.payload.to_bytes())
         except PayloadTooLarge as exc:
             self.invalid += 1
@@ -272,17 +275,22 @@ class TypedSubscriber(Generic[M]):
 
 
 class RawSubscription:
-    """A subscription that hands over ``(key, payload bytes)``; see :meth:`Bus.subscribe_raw`."""
+    """A subscription that hands over ``(key, payload bytes)``; see :meth:`Bus.subscribe_raw`.
+    Payloads over ``MAX_PAYLOAD_BYTES`` are counted in ``too_large`` and not handed over."""
 
     def __init__(self, key_expr: str, callback: Callable[[str, bytes], None]):
         self.key_expr = key_expr
         self._callback = callback
         self.received = 0
+        self.too_large = 0
         self.handler_errors = 0
         self._sub: zenoh.Subscriber | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.received += 1
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:
+            self.too_large += 1
+            return
         try:
             self._callback(str(sample.key_expr), sample.payload.to_bytes())
         except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber

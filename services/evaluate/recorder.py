@@ -293,10 +293,13 @@ class RecorderService:
             err = self.core.last_error
         if err is not None and err != self.health.last_error:
             self.health.error(err, err.split(":", 1)[0])  # logged once per key / failure
+        sub = self.sub
+        if sub is not None:
+            c["invalid"] += sub.too_large  # refused by the subscription before any copy
         return HealthFields(
             "error" if self.core.failed else self.state,
             {**c, "lost": lost, "files": files, "bytes": nbytes,
-             "handler_errors": self.sub.handler_errors if self.sub else 0},
+             "handler_errors": sub.handler_errors if sub else 0},
             {SAMPLES: c["written"], "written": c["written"]})
 
     def run(self) -> None:
@@ -335,7 +338,8 @@ class RecorderService:
         with self.lock:
             kept, files, lost = self.log.messages_on_disk, len(self.log.files), self.log.lost
             failure = self.log.failure
-        text = (f"{kept} messages in {files} file(s); invalid {c['invalid']}, "
+        invalid = c["invalid"] + (self.sub.too_large if self.sub else 0)
+        text = (f"{kept} messages in {files} file(s); invalid {invalid}, "
                 f"foreign {self.core.guard.foreign}, write errors {c['write_errors']}")
         if failure is not None:
             text = (f"{failure}; recording stopped, the file closed at its last complete "

@@ -1,0 +1,149 @@
+"""The source guard (one source per key) and the health reporter every service uses, on a real
+loopback bus; the status table reads the names they share."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import pytest
+from support import free_port, wait_for
+from triax.schemas import ImuSample, ServiceHealth, keys
+
+from triax.bus import BusSettings, open_bus
+from triax.health import SAMPLES, HealthFields, HealthReporter, Latencies
+from triax.sources import SourceGuard
+from triax.status import Seen, format_status
+
+
+def imu(seq: int, run: str = "", session: str = "s1") -> ImuSample:
+    return ImuSample(rig="h1", seq=seq, t_device_ns=seq, t_host_ns=seq, run_id=run,
+                     session_id=session, gyr_rad_s=(0, 0, 0), acc_m_s2=(0, 0, -9.81),
+                     mag_gauss=(0.2, 0, 0.4))
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_a_run_takes_only_its_run_and_a_restart_replaces_the_old_session():
+    g = SourceGuard("runA")
+    k = keys.imu("h1")
+    assert g.accept(k, imu(0, "runA", "s1"))
+    assert not g.accept(k, imu(1, "runB", "s9"))  # another run
+    assert not g.accept(k, imu(2, "", "s8"))  # a stray process outside any run
+    assert g.accept(k, imu(3, "runA", "s2"))  # restarted: the new session takes over at once
+    assert not g.accept(k, imu(4, "runA", "s1"))  # the old one is retired: no mixing
+    assert g.accept(k, imu(5, "runA", "s2"))
+    assert g.foreign == 3 and g.source_changes == 1
+    assert "runB" not in g.last_foreign and "runA" in g.last_foreign  # the latest one
+
+
+def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
+    clock = Clock()
+    g = SourceGuard(takeover_s=2.0, clock=clock)
+    k = keys.imu("h1")
+    assert g.accept(k, imu(0, "", "s1"))
+    clock.t = 1.0
+    assert not g.accept(k, imu(1, "", "s2"))  # a second source while the first publishes
+    assert g.accept(k, imu(2, "", "s1"))
+    assert g.accept(keys.encoder("h1"), imu(0, "", "s2"))  # another key: its own first source
+    clock.t = 3.5  # s1 silent for 2.5 s: a restarted producer may take over
+    assert g.accept(k, imu(3, "", "s2"))
+    assert not g.accept(k, imu(4, "", "s1"))
+    assert g.foreign == 2 and g.source_changes == 1
+    assert g.sources()[k].session_id == "s2"
+
+
+def test_reporter_rates_shared_names_errors_and_log_once(caplog):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = open_bus(BusSettings(listen=(ep,)))
+    b = open_bus(BusSettings(connect=(ep,), run_id="run7"))
+    got: list[ServiceHealth] = []
+    sub = a.subscribe(ServiceHealth, keys.health("h1", "svc"), got.append)
+    clock = Clock()
+    totals = {"n": 0}
+    state = ["running"]
+    rep = HealthReporter(b, "h1", "svc", lambda: HealthFields(
+        state[0], {"write_errors": 2, "invalid": 1, "gaps": 5, "received": totals["n"]},
+        {SAMPLES: totals["n"]}), clock=clock)
+    try:
+        time.sleep(0.5)
+        clock.t, totals["n"] = 2.0, 300
+        with caplog.at_level(logging.WARNING):
+            for _ in range(3):
+                rep.error("disk on fire", "disk")
+            rep.error("other trouble", "other")
+        m1 = rep.report()
+        clock.t, totals["n"] = 3.0, 400
+        m2 = rep.report()
+        assert wait_for(lambda: len(got) == 2)
+    finally:
+        sub.close()
+        b.close()
+        a.close()
+    assert m1.rates_hz[SAMPLES] == pytest.approx(150.0) and m2.rates_hz[SAMPLES] == 100.0
+    assert [g.seq for g in got] == [0, 1]
+    assert got[0].counters["errors"] == 3  # write_errors + invalid; gaps are not errors
+    assert got[0].run_id == "run7" and got[0].session_id == b.source.session_id
+    assert got[1].last_error == "other trouble"
+    assert [r.message for r in caplog.records].count("disk on fire") == 1
+
+
+def test_reporter_never_raises_and_bounds_what_it_sends():
+    class Broken:
+        source = None
+
+        def publisher(self, *a, **k):
+            return self
+
+        def put(self, msg):
+            raise OSError("network gone")
+
+    class Src:
+        fields = {"run_id": "", "session_id": ""}
+
+    bus = Broken()
+    bus.source = Src()
+    rep = HealthReporter(bus, "h1", "svc", lambda: HealthFields(
+        "running", {"huge": 2**80, "neg": -3}, {}))
+    assert rep.report() is None  # logged once, never raised
+    msg = rep.build()
+    assert msg.counters["huge"] == 2**63 - 1 and msg.counters["neg"] == 0
+    rep.error("x" * 5000)
+    assert len(rep.build().last_error) == 1000
+
+
+def test_latencies_give_p50_and_p99_of_the_interval():
+    lat = Latencies()
+    for i in range(1, 101):
+        lat.add(i * 1e-6)
+    got = lat.take()
+    assert got == {"latency_p50_us": 50, "latency_p99_us": 99}
+    assert lat.take() == {"latency_p50_us": 0, "latency_p99_us": 0}
+
+
+def _health(service, state="running", **kw) -> ServiceHealth:
+    return ServiceHealth(rig="h1", seq=0, t_device_ns=0, t_host_ns=0, service=service,
+                         state=state, **kw)
+
+
+def test_status_table_reads_the_shared_names_and_marks_the_silent_gone():
+    now = 100.0
+    ingest = _health("ingest", rates_hz={"bytes": 5600.0, "imu": 100.0, SAMPLES: 100.0},
+                     counters={"errors": 0})
+    est = _health("estimate-madgwick", rates_hz={SAMPLES: 99.5},
+                  counters={"latency_p50_us": 150, "latency_p99_us": 2500, "queued": 3,
+                            "errors": 4})
+    router = _health("router")
+    snap = {("r1", "ingest"): Seen(99.0, ingest, {"a": 99.0}),
+            ("r1", "estimate-madgwick"): Seen(99.5, est, {"b": 99.5, "c": 99.0}),
+            ("r1", "router"): Seen(90.0, router, {"d": 90.0})}
+    rows = {line.split()[0]: line.split() for line in format_status(snap, now).splitlines()}
+    assert rows["ingest"][2] == "100.0"  # samples, not bytes
+    assert rows["estimate-madgwick"][1:8] == ["running", "×2", "99.5", "0.15", "2.50", "3", "4"]
+    assert rows["router"][1] == "gone"  # not heard from for 10 s
