@@ -184,3 +184,52 @@ def test_tcp_writer_delivers_every_sample():
 def test_unknown_scenario_is_a_clear_error():
     with pytest.raises(ValueError, match="TN2-S"):
         simulate("nope")
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_pty_sim_idles_without_a_reader_and_stops_on_sigint_even_if_started_ignoring_it(
+        tmp_path):
+    """Issue 10 item 12: `triax sim --pty` spun at ~100 % CPU whenever nobody had the pty open
+    (POLLHUP is level-triggered, so its poll() returned at once), and started in the background
+    of a script (`triax sim … &`, which inherits SIGINT ignored) it did not stop on SIGINT —
+    hence "85 % CPU for 15 min after its reader stopped and it got SIGINT"."""
+    import signal
+    import subprocess
+
+    from support import triax_cmd, wait_for
+
+    link = tmp_path / "rig"
+    proc = subprocess.Popen(
+        triax_cmd("sim", "--pty", str(link), "--duration", "600"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # as `… &` does
+    try:
+        assert wait_for(link.exists, 30)
+        time.sleep(1.0)  # imports done: waiting for its first reader
+        c0 = _cpu_s(proc.pid)
+        time.sleep(2.0)
+        idle_before = (_cpu_s(proc.pid) - c0) / 2.0
+        fd = os.open(link, os.O_RDONLY | os.O_NOCTTY)  # a reader comes, reads, goes
+        time.sleep(1.0)
+        assert os.read(fd, 1 << 16)
+        os.close(fd)
+        time.sleep(0.5)
+        c0 = _cpu_s(proc.pid)
+        time.sleep(2.0)
+        idle_after = (_cpu_s(proc.pid) - c0) / 2.0
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            code = "still running 5 s after SIGINT"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert idle_before < 0.2 and idle_after < 0.2, (idle_before, idle_after)  # CPU-s per s
+    assert code == 130
