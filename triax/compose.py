@@ -76,6 +76,9 @@ def load_compose(path: Path, env: dict[str, str]) -> dict[str, Service]:
         doc = yaml.safe_load(Path(path).read_text())
     except FileNotFoundError:
         raise SystemExit(f"triax up: compose file {path} not found (give --file)") from None
+    except yaml.YAMLError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise SystemExit(f"triax up: compose file {path} is not valid YAML: {first}") from None
     services = {}
     for name, spec in (doc or {}).get("services", {}).items():
         spec = substitute(spec, env)

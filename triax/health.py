@@ -106,15 +106,16 @@ class HealthReporter:
         """Subscriptions whose ``invalid``/``foreign``/``handler_errors`` the reports add up."""
         self._subs.extend(subscriptions)
 
-    def error(self, text: str, kind: str | None = None) -> None:
-        """Note an error: it becomes ``last_error``; the first of each kind is logged."""
+    def error(self, text: str, kind: str | None = None, *, log: bool = True) -> None:
+        """Note an error: it becomes ``last_error``; the first of each kind is logged (unless
+        ``log=False``: the caller has said it already)."""
         kind = kind or text
         with self._lock:
             n = self._kinds.get(kind, 0)
             if n or len(self._kinds) < _MAX_KINDS:
                 self._kinds[kind] = n + 1
             self.last_error = text[:MAX_TEXT_LEN]
-        if n == 0:
+        if n == 0 and log:
             self._log.warning("%s", text)
 
     # ---- reports --------------------------------------------------------------------------

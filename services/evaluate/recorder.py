@@ -292,7 +292,8 @@ class RecorderService:
             lost = self.log.lost
             err = self.core.last_error
         if err is not None and err != self.health.last_error:
-            self.health.error(err, err.split(":", 1)[0])  # logged once per key / failure
+            # logged once per key; a failure was logged where it happened
+            self.health.error(err, err.split(":", 1)[0], log=not self.core.failed)
         sub = self.sub
         if sub is not None:
             c["invalid"] += sub.too_large  # refused by the subscription before any copy
