@@ -27,3 +27,60 @@ def wait_for(cond, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
 def triax_cmd(*args: str) -> list[str]:
     """The command line of ``triax ARGS`` with this interpreter."""
     return [sys.executable, "-m", "triax.cli", *args]
+
+
+class UpRun:
+    """A `triax up` process on ports of its own, its output collected line by line."""
+
+    def __init__(self, out, rig: str, *args: str, ports: dict[str, int] | None = None):
+        import subprocess
+        import threading
+
+        self.ports = ports or {f: free_port() for f in ("--bus-port", "--sim-port",
+                                                        "--dashboard-port")}
+        argv = triax_cmd("up", "--rig", rig, "--out", str(out), *args,
+                         *(x for f, p in self.ports.items() for x in (f, str(p))))
+        self.rig = rig
+        self.out = out
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True)
+        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout),
+                                        daemon=True)
+        self._reader.start()
+
+    @property
+    def text(self) -> str:
+        return "".join(self.lines)
+
+    @property
+    def bus_port(self) -> int:
+        return self.ports["--bus-port"]
+
+    def wait_running(self, timeout: float = 300) -> str:
+        """Until every service runs; the run id."""
+        import re
+
+        assert wait_for(lambda: "services running" in self.text or self.proc.poll() is not None,
+                        timeout), self.text[-3000:]
+        assert self.proc.poll() is None, self.text[-3000:]
+        return re.search(r"triax up: run (\S+):", self.text).group(1)
+
+    def pid(self, service: str, nth: int = -1) -> int:
+        import re
+
+        return [int(m) for m in re.findall(rf"{re.escape(service)} \| started \(pid (\d+)\)",
+                                           self.text)][nth]
+
+    def stop(self, timeout: float = 120) -> int:
+        import signal
+
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            code = self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+        self._reader.join(timeout=5)
+        return code
