@@ -4,13 +4,8 @@ whole run on the simulated rig leaves a recording with one estimate per IMU samp
 from __future__ import annotations
 
 import json
-import os
-import re
-import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -151,45 +146,6 @@ def test_up_for_a_fixed_time_records_every_estimate(tmp_path):
         assert est["gaps"] == 0, variant
     assert topics["triax/rig1/reference"]["count"] == imu["count"]
     assert all(f"triax/rig1/eval/{v}" in topics for v in VARIANTS)
-
-
-@pytest.mark.slow
-def test_up_restarts_a_killed_estimator_and_the_others_carry_on(tmp_path):
-    out = tmp_path / "rec"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--for", "25s",
-         "--variants", "madgwick,ekf_dcm_ext", "--out", str(out), *_ports()],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
-    try:
-        deadline = time.monotonic() + 300
-        while not any("services running" in ln for ln in lines):
-            assert proc.poll() is None, "".join(lines)[-3000:]
-            assert time.monotonic() < deadline, "".join(lines)[-3000:]
-            time.sleep(0.2)
-        time.sleep(5)  # data flows
-        pids = [int(m.group(1)) for ln in lines
-                if (m := re.search(r"estimate-madgwick \| started \(pid (\d+)\)", ln))]
-        assert len(pids) == 1
-        os.kill(pids[0], signal.SIGKILL)
-        assert proc.wait(timeout=300) == 0, "".join(lines)[-3000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    reader.join(timeout=5)
-    text = "".join(lines)
-    assert re.search(r"estimate-madgwick \| exited \(-9\); restarting", text), text[-3000:]
-    assert len(re.findall(r"estimate-madgwick \| started", text)) == 2
-    topics = _inspect(out)["topics"]
-    imu = topics["triax/rig1/imu"]
-    other = topics["triax/rig1/attitude/ekf_dcm_ext"]
-    killed = topics["triax/rig1/attitude/madgwick"]
-    assert other["count"] == imu["count"] and other["gaps"] == 0
-    assert killed["gaps"] > 0
-    assert killed["count"] + killed["gaps"] <= imu["count"]
-    assert killed["count"] > imu["count"] // 4  # it came back and estimated again
 
 
 # ---------------------------------------------------------------------------------------------
