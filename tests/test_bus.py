@@ -108,3 +108,14 @@ def test_settings_from_flags_and_environment():
     assert s.listen == ("tcp/0.0.0.0:7448",)  # env fills the rest
     assert BusSettings.from_env({}) == BusSettings()
     assert not BusSettings().multicast_scouting
+
+
+def test_bus_is_the_only_module_that_knows_zenoh():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    knows = sorted(str(p.relative_to(root)) for d in ("triax", "services", "schemas")
+                   for p in (root / d).rglob("*.py")
+                   if re.search(r"^\s*(import zenoh|from zenoh)", p.read_text(), re.M))
+    assert knows == ["triax/bus.py"]
