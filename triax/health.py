@@ -87,7 +87,9 @@ class HealthReporter:
         self._fields = fields
         self._log = logger or logging.getLogger(f"triax.{service}")
         self._clock = clock
-        self._pub = bus.publisher(ServiceHealth, keys.health(rig, service), data=False)
+        key = keys.health(rig, service)
+        self._pub = bus.publisher(ServiceHealth, key, data=False)  # dropped under congestion
+        self._final_pub = bus.publisher(ServiceHealth, key)  # the last word: never dropped
         self._source = bus.source.fields
         self._subs: list = []
         self._seq = 0
@@ -148,11 +150,13 @@ class HealthReporter:
         self.history.append(msg)
         return msg
 
-    def report(self) -> ServiceHealth | None:
-        """Build and publish a report now; never raises (a failure is logged once)."""
+    def report(self, *, final: bool = False) -> ServiceHealth | None:
+        """Build and publish a report now; never raises (a failure is logged once). Reports
+        are dropped under congestion, except a ``final`` one (``stopped``, ``error``), which
+        waits for the bus."""
         try:
             msg = self.build()
-            self._pub.put(msg)
+            (self._final_pub if final else self._pub).put(msg)
         except Exception as exc:  # noqa: BLE001 — health must never stop a service
             if not self._publish_failed:
                 self._log.warning("health report failed: %r", exc)

@@ -161,7 +161,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     health.report()
     health.run_every_period(stop).join()
     state[0] = "stopped"
-    health.report()
+    health.report(final=True)
     bus.close()
     return 0
 

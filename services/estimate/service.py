@@ -260,7 +260,7 @@ class EstimatorService:
                     break
                 self.handle(*item)
             self.state = "stopped"
-            self.health.report()
+            self.health.report(final=True)
 
     def stop(self) -> None:
         self.stop_event.set()

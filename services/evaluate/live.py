@@ -452,7 +452,7 @@ class EvaluatorService:
                     break
             self._guarded(self.publish_stats)
             self.state = "stopped"
-            self.health.report()
+            self.health.report(final=True)
 
     def stop(self) -> None:
         self.stop_event.set()

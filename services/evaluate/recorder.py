@@ -328,7 +328,7 @@ class RecorderService:
                 if self.log.failure is not None:
                     self.core.last_error = self.log.failure
             self.state = "error" if self.core.failed else "stopped"
-            self.health.report()
+            self.health.report(final=True)
 
     def stop(self) -> None:
         self.stop_event.set()

@@ -223,7 +223,7 @@ class IngestService:
             self.health.report()
             self._sleep(backoff)
         self.state = "stopped"
-        self.health.report()
+        self.health.report(final=True)
 
     def stop(self) -> None:
         self.stop_event.set()

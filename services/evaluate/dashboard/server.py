@@ -517,4 +517,4 @@ class DashboardService:
             s.close()
         for t in self._threads:
             t.join(timeout=2.0)
-        self.health.report()
+        self.health.report(final=True)
