@@ -13,7 +13,7 @@ class AttitudeEstimate(Message):
     ImuSample it was computed from (join key for evaluation)."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.AttitudeEstimate"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     variant: Name = Field(description="Filter variant name (the <variant> key).")
     params_hash: Label = Field(default="", description="Hash of the filter parameters.")

@@ -91,7 +91,7 @@ class Message(BaseModel):
 
     @classmethod
     def schema_id(cls) -> str:
-        """``"<SCHEMA_NAME>/<SCHEMA_VERSION>"``, e.g. ``"triax.ImuSample/1"``."""
+        """``"<SCHEMA_NAME>/<SCHEMA_VERSION>"``, e.g. ``"triax.ImuSample/2"``."""
         return f"{cls.SCHEMA_NAME}/{cls.SCHEMA_VERSION}"
 
     @classmethod

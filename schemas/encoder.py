@@ -16,7 +16,7 @@ class EncoderSample(Message):
     outer/yaw]`` (see docs/wire-protocol.md, "Turntable axis order")."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.EncoderSample"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     counts: tuple[Counter16, Counter16, Counter16] = Field(
         description="Raw 16-bit counter values as received.")

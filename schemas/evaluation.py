@@ -28,7 +28,7 @@ class EvaluationStats(Message):
     """Per-variant RMS over the whole run and over a sliding window."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.EvaluationStats"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     variant: Name
     run: AngleRms = Field(description="Over the whole run so far.")

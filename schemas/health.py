@@ -13,7 +13,7 @@ class ServiceHealth(Message):
     """Health of one service. ``t_device_ns`` is the service's monotonic clock."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.ServiceHealth"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     service: Name = Field(description="Service name (the <service> key).")
     state: Name = Field(description="e.g. starting, running, waiting, idle, stalled, "

@@ -16,7 +16,7 @@ class ImuSample(Message):
     """
 
     SCHEMA_NAME: ClassVar[str] = "triax.ImuSample"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     gyr_rad_s: Vec3 = Field(description="Angular rate, rad/s, sensor axes.")
     acc_m_s2: Vec3 = Field(description="Specific force, m/s², sensor axes.")

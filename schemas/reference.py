@@ -12,7 +12,7 @@ class ReferenceAttitude(Message):
     """Reference attitude of the IMU body, body→NED, scalar-first quaternion."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.ReferenceAttitude"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     quat_wxyz: Quat = Field(description="Body→NED quaternion [w, x, y, z], w ≥ 0.")
     euler_rad: Vec3 = Field(description="Z-Y-X Euler [roll, pitch, yaw], rad (triax."

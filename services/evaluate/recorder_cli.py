@@ -98,7 +98,12 @@ def register(subparsers) -> None:
     from triax.bus import add_bus_arguments
     from triax.recording import COMPRESSIONS, DEFAULT_CHUNK_SIZE
 
-    p = subparsers.add_parser("record", help="record triax/** into MCAP files")
+    p = subparsers.add_parser(
+        "record", help="record triax/** into MCAP files",
+        description="Record everything on triax/** (one source per key: in a run, only its "
+        "run's messages) into MCAP files in --out. Ctrl-C or SIGTERM finishes the file (exit "
+        "0). --out must be writable (exit 2 otherwise); a write that fails later (disk full, "
+        "read-only) closes the file at its last complete chunk, health says error, exit 1.")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--max-bytes", type=_size, default=None,
                    help="start a new file when the current one reaches this size (e.g. 100M)")
