@@ -19,6 +19,9 @@ x-service: &service
   environment: &bus-env
     TRIAX_ZENOH_CONNECT: tcp/${TRIAX_ROUTER_HOST:-router}:${TRIAX_ROUTER_PORT:-7447}
     TRIAX_ZENOH_MODE: client
+    # the run the services belong to: they stamp their messages with it and take only its own
+    # (triax up sets it; empty: each consumer takes the first source per key)
+    TRIAX_RUN_ID: ${TRIAX_RUN_ID:-}
 
 x-estimator: &estimator
   <<: *service
@@ -30,6 +33,7 @@ services:
     <<: *service
     environment:
       TRIAX_RIG: ${TRIAX_RIG:-rig1}
+      TRIAX_RUN_ID: ${TRIAX_RUN_ID:-}
     command: ["triax", "router", "--rig", "${TRIAX_RIG:-rig1}",
               "--listen", "tcp/${TRIAX_ROUTER_BIND:-0.0.0.0}:${TRIAX_ROUTER_PORT:-7447}"]
     ports: ["127.0.0.1:${TRIAX_ROUTER_PORT:-7447}:${TRIAX_ROUTER_PORT:-7447}"]
