@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import ClassVar
 
 from pydantic import Field
@@ -28,11 +27,3 @@ class ServiceHealth(Message):
         "every service shares are in triax/health.py.")
     last_error: Text | None = Field(default=None, description="Most recent error text.")
     uptime_s: float = Field(default=0.0, ge=0.0, le=1e12, allow_inf_nan=False)
-
-    @classmethod
-    def stamped(cls, *, rig: str, seq: int, service: str, state: str, started_s: float,
-                **fields) -> ServiceHealth:
-        """A report stamped now: device time = this host's monotonic clock, host time = wall
-        clock, uptime since ``started_s`` (a ``time.monotonic()`` value)."""
-        return cls(rig=rig, seq=seq, t_device_ns=time.monotonic_ns(), t_host_ns=time.time_ns(),
-                   service=service, state=state, uptime_s=time.monotonic() - started_s, **fields)
