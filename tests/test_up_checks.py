@@ -107,3 +107,37 @@ def test_status_prints_one_table_and_exits_and_a_stopped_router_goes_gone():
                 p.terminate()
                 p.wait(timeout=10)
     assert watch.returncode == 0  # --watch ends cleanly on SIGTERM
+
+
+def test_a_taken_port_names_its_holder():
+    """The dashboard port of another run names that run; any other program is just 'in use'."""
+    import argparse
+    import socket
+
+    from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardService
+
+    from triax.bus import BusSettings, open_bus
+    from triax.compose import Service
+    from triax.preflight import check_ports
+
+    bus = open_bus(BusSettings(listen=(f"tcp/127.0.0.1:{free_port()}",), run_id="other-run"))
+    dash = DashboardService(DashboardConfig(rig="rx", port=0, run_id="other-run"), bus)
+    dash.start()
+    squatter = socket.create_server(("127.0.0.1", 0))
+    services = {n: Service(n, ["x"]) for n in ("router", "dashboard", "sim")}
+    args = argparse.Namespace(bus_port=free_port(), sim_port=squatter.getsockname()[1],
+                              dashboard_port=dash.httpd.server_address[1], foxglove_port=1)
+    try:
+        said = check_ports(services, args)
+        assert said == (f"another run's dashboard holds 127.0.0.1:{args.dashboard_port} "
+                        "(--dashboard-port): run other-run (rig rx); stop it or choose other "
+                        "ports with --bus-port, --dashboard-port, --sim-port, --foxglove-port")
+        args.dashboard_port = free_port()
+        assert check_ports(services, args).startswith(
+            f"127.0.0.1:{args.sim_port} (--sim-port) is in use by another program;")
+        services.pop("sim")
+        assert check_ports(services, args) is None  # foxglove: no such service, not checked
+    finally:
+        squatter.close()
+        dash.stop()
+        bus.close()
