@@ -64,7 +64,8 @@ class UpRun:
         assert wait_for(lambda: "services running" in self.text or self.proc.poll() is not None,
                         timeout), self.text[-3000:]
         assert self.proc.poll() is None, self.text[-3000:]
-        return re.search(r"triax up: run (\S+):", self.text).group(1)
+        m = re.search(r"triax up: run (\S+):", self.text)
+        return m.group(1) if m else ""
 
     def pid(self, service: str, nth: int = -1) -> int:
         import re

@@ -15,7 +15,8 @@ RIG = "uc1"
 
 
 def _ports() -> list[str]:
-    return ["--bus-port", str(free_port()), "--sim-port", str(free_port()),
+    # --router-port: the old name of --bus-port, still accepted (and known to older versions)
+    return ["--router-port", str(free_port()), "--sim-port", str(free_port()),
             "--dashboard-port", str(free_port())]
 
 
