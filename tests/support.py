@@ -85,3 +85,22 @@ class UpRun:
                 self.proc.kill()
         self._reader.join(timeout=5)
         return code
+
+
+def run_up(argv: list[str], timeout: float):
+    """``subprocess.run`` for a `triax up` command line: on a timeout the run is stopped with
+    SIGTERM (it stops its services; a SIGKILL would orphan them), then the timeout is raised."""
+    import subprocess
+
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        try:
+            proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        raise
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)

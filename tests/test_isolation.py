@@ -12,7 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
-from support import UpRun, free_port, triax_cmd, wait_for
+from support import UpRun, free_port, run_up, triax_cmd, wait_for
 from triax.schemas import ALL_SCHEMAS
 
 from triax.recording import read_log
@@ -64,11 +64,9 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
 
         # the same ports: refused at once, naming the run that holds them
         t0 = time.monotonic()
-        b = subprocess.run(triax_cmd("up", "--rig", "iso-b", "--variants", "madgwick", "--for",
-                                     "15s", "--out",
-                                     str(tmp_path / "b"), *(x for f, p in a.ports.items()
-                                                            for x in (f, str(p)))),
-                           capture_output=True, text=True, timeout=120)
+        b = run_up(triax_cmd("up", "--rig", "iso-b", "--variants", "madgwick", "--for", "15s",
+                             "--out", str(tmp_path / "b"),
+                             *(x for f, p in a.ports.items() for x in (f, str(p)))), 120)
         refused_in = time.monotonic() - t0
         assert b.returncode == 2, b.stdout[-2000:] + b.stderr[-2000:]
         assert b.stderr.strip().splitlines() == [

@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from support import free_port, triax_cmd, wait_for
+from support import free_port, run_up, triax_cmd, wait_for
 
 RIG = "uc1"
 
@@ -21,8 +21,7 @@ def _ports() -> list[str]:
 
 
 def _up(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(triax_cmd("up", "--rig", RIG, "--for", "20s", *_ports(), *args),
-                          capture_output=True, text=True, timeout=timeout)
+    return run_up(triax_cmd("up", "--rig", RIG, "--for", "20s", *_ports(), *args), timeout)
 
 
 @pytest.mark.parametrize(("args", "expected"), [
