@@ -368,29 +368,42 @@ HOSTILE = {
 }
 
 
-def _publish_hostile(bus, rig: str) -> None:
-    """Hostile strings in the payloads (the keys themselves only take safe names)."""
+def _hostile_payloads(rig: str) -> list[tuple[str, bytes]]:
+    """Hostile strings in the payloads (the keys themselves only take safe names). Names that
+    the schemas bound to the key alphabet go in as raw JSON, as an attacker would send them;
+    the free-text error goes in a valid message."""
     now = time.time_ns()
+    out = []
     for k, name in enumerate((HOSTILE["variant"], HOSTILE["variant_attr"],
                               HOSTILE["variant_proto"])):
         common = dict(rig=rig, seq=k, t_device_ns=k * 10_000_000, t_host_ns=now)
         rms = AngleRms(roll_deg=1.0 + k, pitch_deg=2.0, yaw_deg=3.0, total_deg=4.0,
                        heading_deg=3.0, inclination_deg=2.0)
-        bus.put_raw(keys.attitude(rig, f"evil{k}"), AttitudeEstimate(
-            **common, variant=name, quat_wxyz=(1.0, 0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0),
-            input_seq=k, input_t_device_ns=k * 10_000_000, input_t_host_ns=now).to_json())
-        bus.put_raw(keys.evaluation(rig, f"evil{k}"), EvaluationStats(
-            **common, variant=name, run=rms, window=rms, window_s=10.0, n_run=10,
-            n_window=10).to_json())
-    bus.put_raw(keys.health(rig, "evil"), ServiceHealth(
-        rig=rig, seq=0, t_device_ns=0, t_host_ns=now, service=HOSTILE["service"],
-        state=HOSTILE["state"], counters={HOSTILE["counter"]: 7, "__proto__": 1},
-        rates_hz={HOSTILE["counter"]: 1.0}, last_error=HOSTILE["last_error"]).to_json())
+        est = AttitudeEstimate(**common, variant="ok", quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+                               euler_rad=(0.0, 0.0, 0.0), input_seq=k,
+                               input_t_device_ns=k * 10_000_000, input_t_host_ns=now)
+        stats = EvaluationStats(**common, variant="ok", run=rms, window=rms, window_s=10.0,
+                                n_run=10, n_window=10)
+        for key, msg in ((keys.attitude(rig, f"evil{k}"), est),
+                         (keys.evaluation(rig, f"evil{k}"), stats)):
+            out.append((key, json.dumps({**msg.model_dump(mode="json"),
+                                         "variant": name}).encode()))
+    health = ServiceHealth(rig=rig, seq=0, t_device_ns=0, t_host_ns=now, service="evil",
+                           state="running", counters={"errors": 7}, rates_hz={"samples": 1.0},
+                           last_error=HOSTILE["last_error"])
+    raw = health.model_dump(mode="json")
+    out.append((keys.health(rig, "evil-names"), json.dumps({
+        **raw, "service": HOSTILE["service"], "state": HOSTILE["state"],
+        "counters": {HOSTILE["counter"]: 7, "__proto__": 1},
+        "rates_hz": {HOSTILE["counter"]: 1.0}}).encode()))
+    out.append((keys.health(rig, "evil"), health.to_json()))
+    return out
 
 
 def test_hostile_names_from_the_bus_are_shown_as_text(browser):
-    """Markup in a variant, service, state, counter or error text on the bus: the page shows
-    it literally, nothing in it runs, and it adds no element or attribute to the page."""
+    """Markup in a variant, service, state or counter name on the bus is refused at the edge
+    (counted, never shown); markup in an error text is shown literally. Nothing runs, and no
+    element or attribute is added to the page."""
     rig = "dashevil"
     ep = f"tcp/127.0.0.1:{free_port()}"
     dash_bus = open_bus(BusSettings(listen=(ep,)))
@@ -402,20 +415,21 @@ def test_hostile_names_from_the_bus_are_shown_as_text(browser):
     dialogs: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+    payloads = _hostile_payloads(rig)
     try:
         page.goto(service.url)
         page.wait_for_function("document.querySelector('#status').textContent.length > 0")
         time.sleep(0.5)  # the subscriptions are declared before the data
         for _ in range(3):
-            _publish_hostile(pub_bus, rig)
+            for key, data in payloads:
+                pub_bus.put_raw(key, data)
             time.sleep(0.3)
         page.wait_for_function(
-            "document.querySelectorAll('#rms tbody tr[data-variant]').length === 3 && "
-            "document.querySelectorAll('#health tbody tr[data-service]').length >= 2",
-            timeout=10_000)
+            "[...document.querySelectorAll('#health tbody tr[data-service]')]"
+            ".some(tr => tr.dataset.service === 'evil')", timeout=10_000)
         page.hover("#rms")
         page.hover("#legend")
-        page.click("#health tbody tr[data-service] td.state", timeout=5_000)
+        page.click("#health tbody tr[data-service='evil'] td.state", timeout=5_000)
         time.sleep(1.0)  # an <img src=x> would have failed to load and fired onerror by now
         state = page.evaluate("""() => ({
             pwned: window.__pwned === undefined ? null : window.__pwned,
@@ -424,13 +438,14 @@ def test_hostile_names_from_the_bus_are_shown_as_text(browser):
                 a => a.name.startsWith('on') || a.name === 'data-x')).length,
             legend: [...document.querySelectorAll('#legend span')].map(s => s.textContent),
             options: [...document.querySelectorAll('#variant option')].map(o => o.textContent),
-            rows: [...document.querySelectorAll('#rms tbody tr[data-variant]')].map(
-                tr => [tr.dataset.variant, tr.cells[0].textContent]),
+            rows: document.querySelectorAll('#rms tbody tr[data-variant]').length,
             services: [...document.querySelectorAll('#health tbody tr[data-service]')].map(
                 tr => tr.dataset.service),
             health: document.querySelector('#health tbody').textContent,
+            body: document.body.textContent,
             protoOk: Object.getPrototypeOf({}) === Object.prototype && ({}).length === undefined,
         })""")
+        refused = service._bus_status()["invalid"]
     finally:
         page.close()
         service.stop()
@@ -438,16 +453,20 @@ def test_hostile_names_from_the_bus_are_shown_as_text(browser):
         dash_bus.close()
     assert state["pwned"] is None and not dialogs
     assert state["imgs"] == 0 and state["handlers"] == 0
-    names = sorted([HOSTILE["variant"], HOSTILE["variant_attr"], HOSTILE["variant_proto"]])
-    assert sorted(state["legend"]) == sorted([*names, "reference"])
-    assert sorted(state["options"]) == names
-    assert sorted(state["rows"]) == [[n, n] for n in names]
-    assert HOSTILE["service"] in state["services"]
-    for text in (HOSTILE["service"], HOSTILE["state"], f"{HOSTILE['counter']} 7",
-                 HOSTILE["last_error"]):
-        assert text in state["health"], text
+    # names with markup were refused: nothing of them reached the page; "__proto__" is a valid
+    # name and is shown as one (the page's tables have no prototype to overwrite)
+    assert state["rows"] == 1 and state["options"] == ["__proto__"], state
+    assert sorted(state["legend"]) == ["__proto__", "reference"]
+    assert set(state["services"]) <= {"evil", "dashboard"} and "evil" in state["services"]
+    for name in (HOSTILE["variant"], HOSTILE["service"], HOSTILE["counter"], "onerror",
+                 "onmouseover", "onclick"):
+        assert name not in state["body"], name
+    # the error text is shown literally, as text
+    assert HOSTILE["last_error"] in state["health"]
     assert state["protoOk"]
     assert not errors, errors
+    # 5 hostile-named messages per round, 3 rounds, each counted as invalid
+    assert refused >= 3 * 5, refused
 
 
 def test_no_markup_is_built_from_strings():

@@ -8,7 +8,7 @@
     "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"];
   const PREFERRED = ["ekf_dcm_ext", "ekf_dcm", "ekf_quaternion", "madgwick", "gauss_newton"];
   // counters that count something going wrong (shown when nonzero; all counters in the tooltip)
-  const PROBLEM = /err|fail|invalid|drop|lost|gap|missing|expired|crc|bad|nonfinite|truncat|reconnect|mismatch|skipped|backwards|reset|stale|alarm/i;
+  const PROBLEM = /err|fail|invalid|drop|lost|gap|missing|expired|crc|bad|nonfinite|truncat|reconnect|mismatch|skipped|backwards|reset|stale|alarm|foreign/i;
   const RMS_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg", "heading_deg",
     "inclination_deg"];
 
