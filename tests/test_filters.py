@@ -6,8 +6,6 @@ force ``Rᵀ·[0, 0, −g]`` (NED), the magnetometer ``Rᵀ·m_NED``, the gyro t
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pydantic
 import pytest
@@ -29,13 +27,8 @@ M_NED = np.array([0.2, 0.0, 0.45])
 TRUTH_EULER = np.radians([20.0, -10.0, 30.0])
 
 
-def _available(name: str) -> bool:
-    module = VARIANTS[name].split(":")[0]
-    return importlib.util.find_spec(f"triax.services.estimate.{module}") is not None
-
-
-#: every variant whose module exists (ekf_quaternion may still be missing)
-NAMES = [name for name in VARIANTS if _available(name)]
+#: every variant (one module each in services/estimate/variants/)
+NAMES = list(VARIANTS)
 MODES = ["6D", "9D"]
 
 #: faster corrections for the convergence-from-a-wrong-start test only (the defaults trust the
@@ -461,8 +454,5 @@ def test_params_hash(name):
 
 
 def test_every_variant_tested():
-    """Only a missing module may drop a variant from these tests."""
-    missing = [name for name in VARIANTS if name not in NAMES]
-    for name in missing:
-        assert not _available(name)
-    assert {"gauss_newton", "madgwick", "ekf_dcm", "ekf_dcm_ext"} <= set(NAMES)
+    """The thesis's five variants are found (one module each) and in the thesis's order."""
+    assert NAMES[:5] == ["gauss_newton", "madgwick", "ekf_quaternion", "ekf_dcm", "ekf_dcm_ext"]

@@ -3,13 +3,13 @@ independently written model function."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 
 import numpy as np
 import pytest
-from triax.services.estimate import dcm_rows
+from triax.services.estimate import dcm_rows, joseph
 from triax.services.estimate import kernels as K
+from triax.services.estimate.variants import ekf_quaternion
 from triax.services.estimate.vector_obs import mag_reference, residual_jacobian
 
 from triax.conventions import quat_from_rotvec, quat_rotate, quat_to_matrix
@@ -149,8 +149,7 @@ def test_row_predict_covariance_is_phi_p_phit(n, seed):
     x1, P1 = x.copy(), P.copy()
     dcm_rows.row_predict(x1, P1, M, 0.0, decay, 0.0, dt)
     np.testing.assert_allclose(P1, phi @ P @ phi.T, rtol=1e-12, atol=1e-12)
-    # P11 is formed row by row, so its two triangles may differ in the last bit
-    np.testing.assert_allclose(P1, P1.T, rtol=1e-14, atol=1e-15)
+    np.testing.assert_array_equal(P1, P1.T)  # one triangle kept and mirrored
 
 
 @pytest.mark.parametrize("n", [6, 9])
@@ -235,22 +234,31 @@ def _dense_joseph(x, P, h, innov, r):
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_joseph_scalar_update_vs_dense(seed):
+def test_fuse_block_vs_dense_joseph(seed):
+    """The production update (P − c cᵀ) and the kept Joseph form agree with the dense Joseph
+    formula, for an h dense on a block of the state."""
     rng = np.random.default_rng(500 + seed)
-    n = 9
+    n, c0 = 9, 3
     x = rng.normal(size=n)
     P = _random_spd(rng, n)
-    h = rng.normal(size=n)
+    hb = rng.normal(size=4)
+    h = np.zeros(n)
+    h[c0:c0 + 4] = hb
     innov, r = rng.normal(), rng.uniform(0.01, 1.0)
-    x1, P1 = x.copy(), P.copy()
-    assert K.joseph_scalar_update(x1, P1, h, innov, r, np.empty(n))
     xe, Pe = _dense_joseph(x, P, h, innov, r)
+    x1, P1 = x.copy(), P.copy()
+    assert K.fuse_block(x1, P1, np.empty(n), hb, c0, innov, r)
     np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(P1, P1.T)  # symmetric to the last bit
+    x2, P2 = x.copy(), P.copy()
+    assert joseph.joseph_update(x2, P2, h, innov, r, np.empty(n))
+    np.testing.assert_allclose(x2, xe, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(P2, Pe, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("j", [-1, 7])
-def test_joseph_sparse_update_vs_dense(j):
+def test_fuse_unit_vs_dense_joseph(j):
     rng = np.random.default_rng(600 + j)
     n, i = 9, 2
     x = rng.normal(size=n)
@@ -261,21 +269,23 @@ def test_joseph_sparse_update_vs_dense(j):
         h[j] = 1.0
     innov, r = 0.3, 0.05
     x1, P1 = x.copy(), P.copy()
-    assert K.joseph_sparse_update(x1, P1, i, j, innov, r, np.empty(n))
+    assert K.fuse_unit(x1, P1, np.empty(n), i, j, innov, r)
     xe, Pe = _dense_joseph(x, P, h, innov, r)
     np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(P1, P1.T)
+    # a non-positive innovation variance changes nothing
+    x2, P2 = x.copy(), P.copy()
+    assert not K.fuse_unit(x2, P2, np.empty(n), i, j, innov, -10.0 * P[i, i] - 10.0)
+    np.testing.assert_array_equal(P2, P)
+    np.testing.assert_array_equal(x2, x)
 
 
 # ---------------------------------------------------------------------------------------------
 # ekf_quaternion (when its module exists)
 
-HAS_EKF_Q = importlib.util.find_spec("triax.services.estimate.ekf_quaternion") is not None
-needs_ekf_q = pytest.mark.skipif(not HAS_EKF_Q, reason="ekf_quaternion not available yet")
-
-
 def _ekf_q():
-    return importlib.import_module("triax.services.estimate.ekf_quaternion")
+    return ekf_quaternion
 
 
 def _ekf_h_model(q, m0, use_mag):
@@ -284,7 +294,6 @@ def _ekf_h_model(q, m0, use_mag):
     return np.concatenate([rt @ [0.0, 0.0, -1.0], rt @ m0 if use_mag else np.zeros(3)])
 
 
-@needs_ekf_q
 @pytest.mark.parametrize("use_mag", [False, True])
 @pytest.mark.parametrize("seed", range(6))
 def test_ekf_quaternion_measurement_jacobian(seed, use_mag):
@@ -311,7 +320,6 @@ def _ekf_exact_transition(x, dt, tau):
     return out
 
 
-@needs_ekf_q
 @pytest.mark.parametrize("seed", range(6))
 def test_ekf_quaternion_transition_jacobian(seed):
     mod = _ekf_q()
@@ -326,24 +334,22 @@ def test_ekf_quaternion_transition_jacobian(seed):
     assert np.abs(phi - J_fd).max() < 0.05 * np.abs(off).max()
 
 
-@needs_ekf_q
 @pytest.mark.parametrize("seed", range(4))
 def test_ekf_quaternion_predict_covariance(seed):
-    """_predict: P ← Φ P Φᵀ + diag(q_ω, q_ω, q_ω, 0, 0, 0, 0) with Φ = transition_matrix."""
+    """predict: P ← Φ P Φᵀ + diag(q_ω, q_ω, q_ω, 0, 0, 0, 0) with Φ = transition_matrix."""
     mod = _ekf_q()
     rng = np.random.default_rng(900 + seed)
     x = np.concatenate([rng.normal(scale=1.5, size=3), _random_unit(rng, 4)])
     P = _random_spd(rng, 7)
     dt = 0.005
     params = mod.EkfQuaternionParams()
-    prm = params.pack()
     tau, psd = params.rate_tau_s, params.ang_acc_psd
     phi = mod.transition_matrix(x, dt, tau)
     decay = math.exp(-dt / tau)
     Q = np.zeros((7, 7))
     Q[0:3, 0:3] = psd * 0.5 * tau * (1 - decay**2) * np.eye(3)
     x1, P1 = x.copy(), P.copy()
-    mod._predict(x1, P1, np.empty((7, 7)), prm, dt)
+    mod.predict(x1, P1, np.empty((7, 7)), tau, psd, dt)
     np.testing.assert_allclose(P1, phi @ P @ phi.T + Q, rtol=1e-12, atol=1e-10)
     expected_x = _ekf_exact_transition(x, dt, tau)
     expected_x[3:7] /= np.linalg.norm(expected_x[3:7])

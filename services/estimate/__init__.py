@@ -1,30 +1,35 @@
-"""Attitude filters: the thesis's five variants behind one interface (:mod:`.base`).
+"""Attitude filters: our variants behind one interface (:mod:`.base`), and the peers.
 
-Variant names are used on the command line and on the bus. Peer filters (``vqf``, ``fusion``,
-``ahrs_madgwick``) live in :mod:`.peers`, need the ``triax[peers]`` extra, and are only imported
-when asked for by name.
+Every module of :mod:`.variants` declares one variant (``VARIANT``, a :class:`~.base.Variant`)
+and every module of :mod:`.peers` but ``base`` one peer class (``PEER``): adding a module adds a
+filter, and there is no other list. Names are used on the command line and on the bus. Peers
+(``vqf``, ``fusion``, ``ahrs_madgwick``) need the ``triax[peers]`` extra when constructed.
 """
 
 from __future__ import annotations
 
 import importlib
+import pkgutil
 
-from .base import Attitude, AttitudeFilter, CommonParams, Flag, RunResult
+from . import peers, variants
+from .base import Attitude, AttitudeFilter, CommonParams, FilterState, Flag, RunResult, Variant
 
-#: Our variants, in the thesis's order: name → "module:Class".
-VARIANTS = {
-    "gauss_newton": "gauss_newton:GaussNewton",
-    "madgwick": "madgwick:Madgwick",
-    "ekf_quaternion": "ekf_quaternion:EkfQuaternion",
-    "ekf_dcm": "ekf_dcm:EkfDcm",
-    "ekf_dcm_ext": "ekf_dcm_ext:EkfDcmExt",
-}
-#: Peer filters for comparison (optional extra): name → "module:Class".
-PEERS = {
-    "vqf": "peers:VqfPeer",
-    "fusion": "peers:FusionPeer",
-    "ahrs_madgwick": "peers:AhrsMadgwickPeer",
-}
+
+def _modules(package, skip=()):
+    for info in pkgutil.iter_modules(package.__path__):
+        if not info.name.startswith("_") and info.name not in skip:
+            yield importlib.import_module(f"{package.__name__}.{info.name}")
+
+
+def _discover_variants() -> dict[str, Variant]:
+    found = [m.VARIANT for m in _modules(variants)]
+    return {v.name: v for v in sorted(found, key=lambda v: (v.order, v.name))}
+
+
+#: Our variants, in the thesis's order (then by name): name → :class:`Variant`.
+VARIANTS: dict[str, Variant] = _discover_variants()
+#: Peer filters for comparison (optional extra): name → class.
+PEERS: dict[str, type] = {m.PEER.name: m.PEER for m in _modules(peers, skip=("base",))}
 
 __all__ = [
     "PEERS",
@@ -32,30 +37,24 @@ __all__ = [
     "Attitude",
     "AttitudeFilter",
     "CommonParams",
+    "FilterState",
     "Flag",
     "RunResult",
+    "Variant",
     "filter_class",
     "make_filter",
 ]
 
 
-def filter_class(name: str) -> type:
-    """The class behind a variant or peer name; a clear error for unknown or missing ones."""
+def filter_class(name: str):
+    """The :class:`Variant` or peer class behind a name (both are called as
+    ``(rate_hz, params, frame=…, quat0=…)``); a clear error for unknown names."""
     target = VARIANTS.get(name) or PEERS.get(name)
     if target is None:
         known = ", ".join([*VARIANTS, *PEERS])
         raise KeyError(f"unknown filter {name!r}; known: {known}")
-    module_name, cls_name = target.split(":")
-    try:
-        module = importlib.import_module(f"{__name__}.{module_name}")
-    except ModuleNotFoundError as exc:
-        if name in PEERS:
-            raise ModuleNotFoundError(
-                f"filter {name!r} needs the peer extra: pip install 'triax[peers]' ({exc})"
-            ) from exc
-        raise
-    return getattr(module, cls_name)
+    return target
 
 
-def make_filter(name: str, rate_hz: float, params=None, **kwargs) -> AttitudeFilter:
+def make_filter(name: str, rate_hz: float, params=None, **kwargs):
     return filter_class(name)(rate_hz, params, **kwargs)

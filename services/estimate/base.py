@@ -1,16 +1,21 @@
-"""The one interface every attitude filter offers.
+"""The one interface every attitude filter offers, and the declaration of a variant.
 
-A filter is constructed from a sample rate and a typed parameter object, keeps its state in one
-flat array, and exposes ``update`` (one sample) and ``run`` (a batch). Both call the same compiled
-``step`` (see :mod:`.kernels`), so ``run`` equals successive ``update`` calls exactly.
+A variant is declared once, in its own module under :mod:`.variants`, as a :class:`Variant`: its
+name, its pydantic ``Params``, its state and scratch (:class:`~.layout.Var`), the kernel
+parameters derived from ``Params`` (:class:`~.layout.Derived`) and its two compiled functions.
+Calling the declaration builds an :class:`AttitudeFilter`, which keeps its state, parameters and
+scratch in one record buffer (:mod:`.layout`) and exposes ``update`` (one sample), ``run`` (a
+batch) and ``state()`` (a named snapshot). ``update`` and ``run`` call the same compiled ``step``
+(see :mod:`.kernels`), so ``run`` equals successive ``update`` calls exactly.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterator, Mapping, Sequence
 from enum import IntFlag
-from typing import ClassVar, Literal, NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -18,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from triax.conventions import GRAVITY_M_S2, Q_ENU_FROM_NED, quat_multiply, quat_to_euler
 
 from . import kernels as K
+from .layout import Derived, Layout, Var
 
 Frame = Literal["NED", "ENU"]
 
@@ -32,10 +38,14 @@ class Flag(IntFlag):
     UNINITIALISED = K.F_UNINITIALISED  #: no valid sample yet; the output is the identity
     MAG_DISTURBED = K.F_MAG_DISTURBED  #: magnetometer judged disturbed, its weight reduced
     ACC_DISTURBED = K.F_ACC_DISTURBED  #: external acceleration detected, accel weight reduced
+    #: dt exceeded ``max_dt_s``: the attitude was re-initialised from this sample's accel/mag
+    #: (the gyro bias kept); during the initial rest, the interval was not counted
+    TIME_JUMP = K.F_TIME_JUMP
 
 
 class CommonParams(BaseModel):
-    """Parameters every variant shares: the initial-rest gyro-bias calibration.
+    """Parameters every variant shares: the initial-rest gyro-bias calibration and the input
+    stage (time jumps, magnetometer delay).
 
     BROAD-like recordings start at rest; averaging the gyro there removes its bias (the thesis's
     factory-calibrated ADIS16405 made this unnecessary). The rest ends at the first sample whose
@@ -62,24 +72,19 @@ class CommonParams(BaseModel):
     )
     rest_max_s: float = Field(10.0, gt=0, description="The rest phase lasts at most this long (s).")
     gravity_m_s2: float = Field(GRAVITY_M_S2, gt=0, description="Local gravity (m/s²).")
-
-    def pack(self) -> np.ndarray:
-        """Parameters as the float array the compiled kernels read (common slots first)."""
-        common = [
-            float(self.gyro_bias_from_rest),
-            self.rest_gyr_tol_rad_s,
-            self.rest_acc_tol_m_s2,
-            self.rest_min_s,
-            self.rest_max_s,
-            self.gravity_m_s2,
-            self.rest_gyr_max_rad_s,
-        ]
-        common += [0.0] * (K.P_CORE - len(common))
-        return np.array(common + [float(v) for v in self.core_values()], dtype=np.float64)
-
-    def core_values(self) -> list[float]:
-        """The variant's own parameters, in the order its kernel reads them."""
-        return []
+    max_dt_s: float = Field(
+        0.5, gt=0, description="A sample interval longer than this (s) is a time jump: the "
+        "attitude is re-initialised from that sample's accel/mag instead of integrating one "
+        "gyro reading over the gap (flag TIME_JUMP). 0.5 s is longer than the interval of any "
+        "IMU stream (≥ 2 Hz) and a short dropout, and shorter than the time over which a held "
+        "rate goes wrong by more than one accel/mag fix does (≈ 1 rad/s · 0.5 s ≫ a few "
+        "degrees)."
+    )
+    mag_delay_s: float = Field(
+        0.0, ge=0, le=K.MAX_MAG_DELAY_S, description="The magnetometer lags the gyro by this "
+        "much (s): each magnetometer sample is rotated forward by the bias-corrected gyro "
+        "rotation over this interval before the filter sees it (causal). 0 = off."
+    )
 
     def digest(self) -> str:
         """Short stable hash of the parameters (published with every estimate)."""
@@ -100,13 +105,6 @@ class RunResult(NamedTuple):
     @property
     def euler_rad(self) -> np.ndarray:
         return quat_to_euler(self.quat)
-
-
-def _vec3(v, name: str) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64).reshape(-1)
-    if a.shape != (3,):
-        raise ValueError(f"{name} must have 3 components, got shape {np.shape(v)}")
-    return a
 
 
 def _batch3(v, name: str, n: int | None) -> np.ndarray:
@@ -138,71 +136,197 @@ def sample_intervals(n: int, rate_hz: float | None, timestamps_s) -> np.ndarray:
     return np.full(n, 1.0 / rate_hz)
 
 
+class Variant:
+    """The one declaration of a filter variant.
+
+    ``init(s, p, w, q, acc_mean, mag_mean, has_mag)`` sets the variant's states around the
+    attitude ``q`` (body→NED) and the mean accel/mag seen at rest; ``update(s, p, w, gyr, acc,
+    mag, use_mag, dt) -> flags`` advances one sample (bias-corrected gyro, delay-compensated
+    magnetometer) and leaves the estimate in ``s.q``. ``state`` and ``work`` are the variant's
+    own entries of the state and scratch records (after the driver's, :data:`.kernels.
+    DRIVER_STATE`); ``derived`` its kernel parameters beyond the ``Params`` fields. ``order``
+    sorts the variants in listings (the thesis's order for its five).
+    """
+
+    def __init__(self, name: str, Params: type[CommonParams], init, update, *,
+                 state: Sequence[Var] = (), work: Sequence[Var] = (),
+                 derived: Sequence[Derived] = (), uses_mag: bool = True, order: int = 100,
+                 summary: str = ""):
+        self.name = name
+        self.Params = Params
+        self.uses_mag = uses_mag
+        self.order = order
+        self.summary = summary
+        self.layout = Layout((*K.DRIVER_STATE, *state), (*K.DRIVER_WORK, *work), Params, derived)
+        self.update_kernel, self.run_kernel = K.make_driver(init, update, name)
+
+    def __call__(self, rate_hz: float, params: CommonParams | dict | None = None, *,
+                 frame: Frame = "NED", quat0=None) -> AttitudeFilter:
+        return AttitudeFilter(self, rate_hz, params, frame=frame, quat0=quat0)
+
+    def __repr__(self) -> str:
+        return f"Variant({self.name!r})"
+
+
+_PHASES = ("uninitialised", "calibrating", "running")
+
+
+class FilterState(Mapping):
+    """A named snapshot (copies) of a filter's state, like VQF's ``getState()``: read entries as
+    attributes or keys; :meth:`describe` says what each one is."""
+
+    def __init__(self, values: dict, docs: dict):
+        self._values = values
+        self._docs = docs
+
+    def __getitem__(self, name):
+        return self._values[name]
+
+    def __getattr__(self, name):
+        try:
+            return self._values[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def doc(self, name: str) -> str:
+        return self._docs.get(name, "")
+
+    def describe(self) -> str:
+        width = max(len(k) for k in self._values)
+        return "\n".join(f"{k:{width}s}  {self._docs.get(k, '')}" for k in self._values)
+
+    def __repr__(self) -> str:
+        return f"FilterState({', '.join(self._values)})"
+
+
+def _vec3(v, name: str) -> np.ndarray:
+    if (type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64
+            and v.flags.c_contiguous):
+        return v
+    a = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have 3 components, got shape {np.shape(v)}")
+    return a
+
+
 class AttitudeFilter:
-    """Base class: a variant sets ``name``, ``Params``, ``state_size`` and its compiled kernels."""
+    """One filter instance of a :class:`Variant` (build it with ``variant(rate_hz, params)`` or
+    :func:`triax.services.estimate.make_filter`)."""
 
-    name: ClassVar[str]
-    Params: ClassVar[type[CommonParams]] = CommonParams
-    state_size: ClassVar[int]
-    uses_mag: ClassVar[bool] = True
-    _step: ClassVar = None
-    _run: ClassVar = None
-
-    def __init__(
-        self,
-        rate_hz: float,
-        params: CommonParams | dict | None = None,
-        *,
-        frame: Frame = "NED",
-        quat0=None,
-    ):
+    def __init__(self, variant: Variant, rate_hz: float,
+                 params: CommonParams | dict | None = None, *, frame: Frame = "NED",
+                 quat0=None):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         if frame not in ("NED", "ENU"):
             raise ValueError(f"frame must be 'NED' or 'ENU', got {frame!r}")
         if params is None:
-            params = self.Params()
+            params = variant.Params()
         elif isinstance(params, dict):
-            params = self.Params(**params)
-        elif not isinstance(params, self.Params):
+            params = variant.Params(**params)
+        elif not isinstance(params, variant.Params):
             got = type(params).__name__
-            raise TypeError(f"{self.name} takes {self.Params.__name__}, got {got}")
+            raise TypeError(f"{variant.name} takes {variant.Params.__name__}, got {got}")
+        K.check_mag_delay(params.mag_delay_s, 1.0 / rate_hz)
+        self.variant = variant
         self.rate_hz = float(rate_hz)
         self.params = params
         self.frame = frame
-        self._prm = params.pack()
-        self._state = np.zeros(self.state_size, dtype=np.float64)
+        self._buf = variant.layout.new_buffer(params)
         self._zero3 = np.zeros(3)
         self._out = np.empty(7)
+        self._update = variant.update_kernel
+        self._run = variant.run_kernel
         self.reset(quat0)
+
+    @property
+    def name(self) -> str:
+        return self.variant.name
+
+    @property
+    def Params(self) -> type[CommonParams]:  # noqa: N802 — the class attribute of old
+        return self.variant.Params
+
+    @property
+    def uses_mag(self) -> bool:
+        return self.variant.uses_mag
 
     # -- state ---------------------------------------------------------------------------------
 
     def reset(self, quat0=None) -> None:
         """Forget everything; start again from the next valid sample, or from ``quat0``
         (scalar-first, body→earth in this filter's frame) if given."""
-        self._state[:] = 0.0
-        self._state[0] = 1.0
+        s = self._buf["s"]
+        s[...] = np.zeros((), dtype=s.dtype)
+        s["q"] = [1.0, 0.0, 0.0, 0.0]
         if quat0 is not None:
             q = np.asarray(quat0, dtype=np.float64).reshape(4)
             q = q / np.linalg.norm(q)
             if self.frame == "ENU":
                 q = quat_multiply(Q_ENU_FROM_NED, q)
-            self._state[K.HAS_Q0] = 1.0
-            self._state[K.Q0 : K.Q0 + 4] = q
-            self._state[0:4] = q
+            s["has_q0"] = True
+            s["q0"] = q
+            s["q"] = q
+
+    def _to_frame(self, q_ned: np.ndarray) -> np.ndarray:
+        return quat_multiply(Q_ENU_FROM_NED, q_ned) if self.frame == "ENU" else q_ned
 
     @property
     def quat(self) -> np.ndarray:
-        q = self._state[0:4].copy()
-        return quat_multiply(Q_ENU_FROM_NED, q) if self.frame == "ENU" else q
+        return self._to_frame(self._buf["s"]["q"][0].copy())
 
     @property
     def gyro_bias_rad_s(self) -> np.ndarray:
-        return self._state[K.BIAS : K.BIAS + 3].copy()
+        return self._buf["s"]["bias"][0].copy()
+
+    def state(self) -> FilterState:
+        """A named, documented snapshot: the estimate, gyro bias, phase, the last sample's
+        flags and innovations, and every public state entry of the variant (its Kalman states
+        and covariance blocks, its references)."""
+        s = self._buf["s"][0]
+        flags = Flag(int(s["flags"]))
+        values = {
+            "quat": self.quat,
+            "gyro_bias_rad_s": s["bias"].copy(),
+            "phase": _PHASES[int(s["phase"])],
+            "flags": flags,
+            "mag_disturbed": bool(flags & Flag.MAG_DISTURBED),
+            "acc_disturbed": bool(flags & Flag.ACC_DISTURBED),
+            "acc_innovation": float(np.sqrt(s["acc_innov_sq"])),
+            "mag_innovation": float(np.sqrt(s["mag_innov_sq"])),
+            "time_jumps": int(s["time_jumps"]),
+        }
+        docs = {
+            "quat": f"the estimate, body→{self.frame}, scalar first",
+            "gyro_bias_rad_s": "gyro bias subtracted from the input (rad/s)",
+            "phase": "uninitialised, calibrating (initial rest) or running",
+            "flags": "the last sample's Flag bits",
+            "mag_disturbed": "the last sample's magnetometer was judged disturbed",
+            "acc_disturbed": "the last sample's accelerometer was judged disturbed",
+            "acc_innovation": "norm of the last accelerometer innovation (measured − predicted "
+            "gravity direction, before the correction)",
+            "mag_innovation": "norm of the last magnetometer innovation",
+            "time_jumps": "samples whose dt exceeded max_dt_s",
+        }
+        driver = {v.name for v in K.DRIVER_STATE}
+        for v in self.variant.layout.state_vars:
+            if v.public and v.name not in driver:
+                values[v.name] = np.array(s[v.name])
+                docs[v.name] = v.doc
+        return FilterState(values, docs)
 
     def params_hash(self) -> str:
         return self.params.digest()
+
+    def kernel_params(self) -> dict[str, float]:
+        """The parameter record the compiled kernels read, by name."""
+        return self.variant.layout.unpack_params(self._buf)
 
     # -- processing ----------------------------------------------------------------------------
 
@@ -210,12 +334,11 @@ class AttitudeFilter:
         """One sample: gyro rad/s, accel m/s² (specific force), mag any unit or None (6D)."""
         g = _vec3(gyr, "gyr")
         a = _vec3(acc, "acc")
-        use_mag = mag is not None and self.uses_mag
+        use_mag = mag is not None and self.variant.uses_mag
         m = _vec3(mag, "mag") if mag is not None else self._zero3
         step_dt = 1.0 / self.rate_hz if dt is None else float(dt)
-        flags = self._step(self._state, self._prm, g, a, m, use_mag, step_dt)
         out = self._out
-        K.output(self._state, self.frame == "ENU", out)
+        flags = self._update(self._buf, g, a, m, use_mag, step_dt, self.frame == "ENU", out)
         return Attitude(out[0:4].copy(), out[4:7].copy(), int(flags))
 
     def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None):
@@ -227,12 +350,12 @@ class AttitudeFilter:
         g = _batch3(gyr, "gyr", None)
         n = g.shape[0]
         a = _batch3(acc, "acc", n)
-        use_mag = mag is not None and self.uses_mag
+        use_mag = mag is not None and self.variant.uses_mag
         m = _batch3(mag, "mag", n) if mag is not None else np.zeros((n, 3))
         dts = sample_intervals(n, rate_hz or self.rate_hz, timestamps_s)
         out_q = np.empty((n, 4))
         out_f = np.empty(n, dtype=np.int64)
-        self._run(self._state, self._prm, g, a, m, use_mag, dts, out_q, out_f)
+        self._run(self._buf, g, a, m, use_mag, dts, out_q, out_f)
         if self.frame == "ENU":
             out_q = quat_multiply(Q_ENU_FROM_NED, out_q)
         return RunResult(out_q, out_f)

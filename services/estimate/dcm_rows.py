@@ -11,8 +11,8 @@ A *row filter* estimates one row ``c`` of ``C_b^n`` (body→NED) and the body ra
   discretisation of the white noise, ``Q = q_α·[[dt³/3·[c×][c×]ᵀ, dt²/2·[c×]], [dt²/2·[c×]ᵀ,
   dt·I]]``; the external acceleration is a first-order Gauss–Markov process of stationary
   variance ``σ_e²``, so ``Q_e = σ_e²·(1 − e^{−2dt/τ})·I``.
-- Measurements are fused one scalar at a time (R is diagonal) in Joseph form; their rows of H are
-  unit vectors (or the sum of two), so no product with a dense H is ever formed.
+- Measurements are fused one scalar at a time (R is diagonal, :func:`.kernels.fuse_unit`); their
+  rows of H are unit vectors (or the sum of two), so no product with a dense H is ever formed.
 
 KF1 (tilt) estimates row 3 (gravity direction in the body; the accelerometer, as specific force,
 measures ``−g·c3`` plus external acceleration). KF2 (heading) estimates row 2 from the
@@ -24,43 +24,38 @@ from __future__ import annotations
 import math
 
 from . import kernels as K
-from .kernels import JIT, njit
+from .jit import kernel
+from .layout import Derived, Var
 
 
-@njit(inline="always", **JIT)
-def _skew_mul_left(c, wx, wy, wz, dt, P, r0, M, m0, n):
-    """``M[:, m0:m0+3·…] = (I − [ω×]dt)·P[0:3, r0:r0+n] + [c×]dt·P[3:6, r0:r0+n]``.
-
-    Rows 0..2 of ΦP restricted to the columns r0..r0+n; M is 3×9 scratch."""
+@kernel(inline=True)
+def _phi_c_rows(c, wx, wy, wz, dt, P, M, n):
+    """``M[:, j] = (I − [ω×]dt)·P[0:3, j] + [c×]dt·P[3:6, j]`` for j < n: rows 0..2 of Φ·P."""
     for j in range(n):
-        p0, p1, p2 = P[0, r0 + j], P[1, r0 + j], P[2, r0 + j]
-        q0, q1, q2 = P[3, r0 + j], P[4, r0 + j], P[5, r0 + j]
+        p0, p1, p2 = P[0, j], P[1, j], P[2, j]
+        q0, q1, q2 = P[3, j], P[4, j], P[5, j]
         # (I − [ω×]dt)·p  with [ω×]p = ω × p
         a0 = p0 - dt * (wy * p2 - wz * p1)
         a1 = p1 - dt * (wz * p0 - wx * p2)
         a2 = p2 - dt * (wx * p1 - wy * p0)
         # [c×]dt·q = dt·(c × q)
-        M[0, m0 + j] = a0 + dt * (c[1] * q2 - c[2] * q1)
-        M[1, m0 + j] = a1 + dt * (c[2] * q0 - c[0] * q2)
-        M[2, m0 + j] = a2 + dt * (c[0] * q1 - c[1] * q0)
+        M[0, j] = a0 + dt * (c[1] * q2 - c[2] * q1)
+        M[1, j] = a1 + dt * (c[2] * q0 - c[0] * q2)
+        M[2, j] = a2 + dt * (c[0] * q1 - c[1] * q0)
 
 
-@njit(**JIT)
+@kernel
 def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
     """Time update of a row filter with state ``[c, ω]`` or ``[c, ω, a_e]`` (n = 6 or 9).
 
-    ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only.
-    Costs a handful of 3×3 products: Φ is never formed.
+    ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only; ``M`` is
+    3×9 scratch. Costs a handful of 3×3 products: Φ is never formed.
     """
-    _row_predict(x, P, M, q_alpha, decay, q_ext, dt, x.shape[0])
-
-
-@njit(inline="always", **JIT)
-def _row_predict(x, P, M, q_alpha, decay, q_ext, dt, n):
+    n = x.shape[0]
     wx, wy, wz = x[3], x[4], x[5]
     c0, c1, c2 = x[0], x[1], x[2]
     # M = rows 0..2 of Φ·P (all n columns), from the prior c and ω
-    _skew_mul_left(x, wx, wy, wz, dt, P, 0, M, 0, n)
+    _phi_c_rows(x, wx, wy, wz, dt, P, M, n)
     # P11 = M[:, 0:3]·Aᵀ + M[:, 3:6]·Bᵀ, A = I − [ω×]dt, B = [c×]dt:
     # (X·Aᵀ) row i = A·(row i of X), (X·Bᵀ) row i = B·(row i of X) = dt·(c × row)
     for i in range(3):
@@ -95,11 +90,8 @@ def _row_predict(x, P, M, q_alpha, decay, q_ext, dt, n):
     P[1, 1] += h3 * (cc - c1 * c1)
     P[2, 2] += h3 * (cc - c2 * c2)
     P[0, 1] -= h3 * c0 * c1
-    P[1, 0] -= h3 * c0 * c1
     P[0, 2] -= h3 * c0 * c2
-    P[2, 0] -= h3 * c0 * c2
     P[1, 2] -= h3 * c1 * c2
-    P[2, 1] -= h3 * c1 * c2
     # dt²/2·[c×] in the (c, ω) block and its transpose in (ω, c)
     P[0, 4] -= h2 * c2
     P[4, 0] -= h2 * c2
@@ -119,6 +111,10 @@ def _row_predict(x, P, M, q_alpha, decay, q_ext, dt, n):
     P[5, 5] += qw
     for i in range(6, n):
         P[i, i] += q_ext
+    # P11 was formed row by row: keep its upper triangle
+    P[1, 0] = P[0, 1]
+    P[2, 0] = P[0, 2]
+    P[2, 1] = P[1, 2]
     # the state: exact rotation of c, constant ω, decaying a_e
     K.rotate_row_by_rate(x, wx, wy, wz, dt)
     for i in range(6, n):
@@ -146,35 +142,13 @@ def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def row_fusers(n):
-    """``(predict, fuse_rate, fuse_row)`` for a row filter of n states, sized at compile time."""
-    sparse, _ = K.sized_updates(n)
-    ext = n == 9
+def _skew(v):
+    import numpy as np
 
-    @njit(**JIT)
-    def predict(x, P, M, q_alpha, decay, q_ext, dt):
-        _row_predict(x, P, M, q_alpha, decay, q_ext, dt, n)
-
-    @njit(**JIT)
-    def fuse_rate(x, P, gyr, r_gyr, u):
-        """The gyro measures ω directly: three unit-H updates."""
-        for i in range(3):
-            sparse(x, P, 3 + i, -1, gyr[i] - x[3 + i], r_gyr, u)
-
-    @njit(**JIT)
-    def fuse_row(x, P, z, r, u):
-        """A measured row ``z`` of C: ``z = c`` (+ ``a_e`` with the external-acceleration
-        states), three scalar updates."""
-        for i in range(3):
-            if ext:
-                sparse(x, P, i, 6 + i, z[i] - x[i] - x[6 + i], r, u)
-            else:
-                sparse(x, P, i, -1, z[i] - x[i], r, u)
-
-    return predict, fuse_rate, fuse_row
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-@njit(**JIT)
+@kernel
 def init_row(x, P, c, var_c, var_w, var_e):
     n = x.shape[0]
     for i in range(n):
@@ -189,7 +163,7 @@ def init_row(x, P, c, var_c, var_w, var_e):
         P[i, i] = var_e
 
 
-@njit(**JIT)
+@kernel
 def orthonormal_rows(c3, c2, c1):
     """Normalise c3, make c2 orthogonal to it (Gram–Schmidt) and unit, and set c1 = c2 × c3."""
     K.normalize3(c3)
@@ -201,89 +175,103 @@ def orthonormal_rows(c3, c2, c1):
     K.cross_into(c2, c3, c1)
 
 
-@njit(**JIT)
-def mag_disturbed(mag, c3, dip_ref, norm_ref, dip_tol, norm_tol):
-    """The two invariants of the earth field, its magnitude and its dip (angle below the
-    horizon, ``asin(m̂·c3)``), compared with their values at start."""
-    n = K.norm3(mag)
-    s = (mag[0] * c3[0] + mag[1] * c3[1] + mag[2] * c3[2]) / n
-    dip = math.asin(min(1.0, max(-1.0, s)))
-    return abs(dip - dip_ref) > dip_tol or abs(n / norm_ref - 1.0) > norm_tol
-
-
-@njit(**JIT)
+@kernel
 def mag_invariants(mag, c3):
+    """The two invariants of the earth field: its dip (angle below the horizon,
+    ``asin(m̂·c3)``) and its magnitude."""
     n = K.norm3(mag)
     s = (mag[0] * c3[0] + mag[1] * c3[1] + mag[2] * c3[2]) / n
     return math.asin(min(1.0, max(-1.0, s))), n
 
 
+@kernel
+def mag_disturbed(mag, c3, dip_ref, norm_ref, dip_tol, norm_tol):
+    """The field's dip or magnitude differs from the reference by more than its tolerance."""
+    dip, n = mag_invariants(mag, c3)
+    return abs(dip - dip_ref) > dip_tol or abs(n / norm_ref - 1.0) > norm_tol
+
+
 # ---------------------------------------------------------------------------------------------
-# The cascade KF1 (tilt) → KF2 (heading), for a KF1 of n1 = 6 or 9 states
+# The cascade KF1 (tilt) → KF2 (heading)
 
-# parameter slots after kernels.P_CORE, filled by DcmParams.core_values()
-_R_GYR, _Q_ALPHA, _R_ACC, _R_ACC_DYN, _ACC_THR, _EXT_TAU, _EXT_VAR = range(K.P_CORE, K.P_CORE + 7)
-_R_MAG, _R_MAG_DIST, _DIP_TOL, _NORM_TOL, _VAR_TILT0, _VAR_HEAD0 = range(
-    K.P_CORE + 7, K.P_CORE + 13
+STATE = (
+    Var("x_tilt", 6, "KF1 state [c3 (row 3 of C: gravity direction, body), ω (rad/s)]"),
+    Var("P_tilt", (6, 6), "KF1 covariance (c3 block 0:3, ω block 3:6)"),
+    Var("x_head", 6, "KF2 state [c2 (row 2 of C: east, body), ω (rad/s)]"),
+    Var("P_head", (6, 6), "KF2 covariance (c2 block 0:3, ω block 3:6)"),
+    Var("mag_ref_dip", (), "dip of the reference field (rad), taken at start"),
+    Var("mag_ref_norm", (), "magnitude of the reference field (magnetometer units)"),
+    Var("has_mag_ref", (), "a magnetometer reference has been taken", "?"),
+    Var("acc_norm_dev_lp", (), "low-passed (‖a/g‖ − 1)², the adaptive accelerometer variance "
+        "term"),
 )
-_ACC_ADAPT, _ACC_ADAPT_TAU = K.P_CORE + 13, K.P_CORE + 14
+#: ekf_dcm_ext: KF1 with the external-acceleration states
+STATE_EXT = (
+    Var("x_tilt", 9, "KF1 state [c3 (row 3 of C: gravity direction, body), ω (rad/s), a_e "
+        "(external acceleration, g)]"),
+    Var("P_tilt", (9, 9), "KF1 covariance (c3 block 0:3, ω block 3:6, a_e block 6:9)"),
+    *STATE[2:],
+)
+WORK = (
+    Var("M", (3, 9), "rows 0..2 of Φ·P during the time update"),
+    Var("c", 9, "P·h / √s of the scalar update"),
+    Var("z", 3, "a measured row of C"),
+    Var("c1", 3, "row 1 of C (north, body)"),
+    Var("c2", 3, "row 2 of C at init"),
+)
+DERIVED = (
+    Derived("r_gyr", lambda p: p.gyro_noise_rad_s**2, "gyro variance (rad/s)²"),
+    Derived("r_acc", lambda p: p.acc_noise_g**2, "accelerometer variance (g²)"),
+    Derived("r_acc_dyn", lambda p: p.acc_dynamic_noise_g**2,
+            "accelerometer variance while acceleration is detected (g²)"),
+    Derived("r_mag", lambda p: p.mag_noise**2, "variance of the magnetometer's row 2"),
+    Derived("r_mag_dist", lambda p: p.mag_disturbed_noise**2,
+            "that variance while the field looks disturbed"),
+    Derived("mag_dip_tol_rad", lambda p: math.radians(p.mag_dip_tol_deg), "dip tolerance (rad)"),
+    Derived("var_tilt0", lambda p: p.init_tilt_std**2, "initial variance of row 3"),
+    Derived("var_head0", lambda p: p.init_heading_std**2, "initial variance of row 2"),
+)
+DERIVED_EXT = (
+    *DERIVED,
+    Derived("var_ext", lambda p: p.ext_acc_std_g**2,
+            "stationary variance of the external acceleration (g²)"),
+)
 
 
-def layout(n1):
-    """Offsets of the cascade's states in the flat state array."""
-    x1 = K.CORE
-    p1 = x1 + n1
-    x2 = p1 + n1 * n1
-    p2 = x2 + 6
-    m = p2 + 36
-    u = m + 27
-    z = u + 9
-    c1 = z + 3
-    ref = c1 + 3  # dip_ref, norm_ref, has_ref, low-passed (‖a/g‖ − 1)²
-    return x1, p1, x2, p2, m, u, z, c1, ref, ref + 4
+def make_cascade(ext: bool, fuse_unit):
+    """``(init, update)`` of the cascade, KF1 with (``ext``) or without the external-
+    acceleration states, on the scalar fuser ``fuse_unit`` (:func:`.kernels.fuse_unit`)."""
 
-
-def make_cascade(n1):
-    x1o, p1o, x2o, p2o, mo, uo, zo, c1o, refo, size = layout(n1)
-    ext = n1 == 9
-    predict1, fuse_rate1, fuse_row1 = row_fusers(n1)
-    predict2, fuse_rate2, fuse_row2 = row_fusers(6)
-
-    @njit(**JIT)
-    def init(state, prm, q, mag_mean, has_mag):
-        x1 = state[x1o : x1o + n1]
-        P1 = state[p1o : p1o + n1 * n1].reshape((n1, n1))
-        x2 = state[x2o : x2o + 6]
-        P2 = state[p2o : p2o + 36].reshape((6, 6))
-        c1 = state[c1o : c1o + 3]
-        z = state[zo : zo + 3]
-        K.rows_from_quat(q, c1, z, x1[0:3])  # z holds c2 for a moment
-        init_row(x1, P1, x1[0:3].copy(), prm[_VAR_TILT0], prm[_R_GYR], prm[_EXT_VAR])
-        init_row(x2, P2, z, prm[_VAR_HEAD0] if has_mag else 1.0, prm[_R_GYR], 0.0)
-        state[refo + 2] = 0.0
-        state[refo + 3] = 0.0
+    @kernel
+    def init(s, p, w, q, acc_mean, mag_mean, has_mag):
+        x1, x2 = s.x_tilt, s.x_head
+        c1, c2, c3 = w.c1, w.c2, w.z
+        K.rows_from_quat(q, c1, c2, c3)
+        init_row(x1, s.P_tilt, c3, p.var_tilt0, p.r_gyr, p.var_ext if ext else 0.0)
+        init_row(x2, s.P_head, c2, p.var_head0 if has_mag else 1.0, p.r_gyr, 0.0)
+        s.has_mag_ref = False
+        s.acc_norm_dev_lp = 0.0
         if has_mag:
-            dip, nrm = mag_invariants(mag_mean, x1[0:3])
-            state[refo], state[refo + 1], state[refo + 2] = dip, nrm, 1.0
-        state[0:4] = q
+            s.mag_ref_dip, s.mag_ref_norm = mag_invariants(mag_mean, x1[0:3])
+            s.has_mag_ref = True
+        s.q[:] = q
 
-    @njit(**JIT)
-    def update(state, prm, gyr, acc, mag, use_mag, dt):
-        x1 = state[x1o : x1o + n1]
-        P1 = state[p1o : p1o + n1 * n1].reshape((n1, n1))
-        x2 = state[x2o : x2o + 6]
-        P2 = state[p2o : p2o + 36].reshape((6, 6))
-        M = state[mo : mo + 27].reshape((3, 9))
-        u = state[uo : uo + 9]
-        z = state[zo : zo + 3]
-        c1 = state[c1o : c1o + 3]
+    @kernel
+    def fuse_rate(x, P, c, gyr, r_gyr):
+        """The gyro measures ω directly: three unit-H updates."""
+        for i in range(3):
+            fuse_unit(x, P, c, 3 + i, -1, gyr[i] - x[3 + i], r_gyr)
+
+    @kernel
+    def tilt(s, p, w, gyr, acc, dt):
+        """KF1: row 3 from the gyro and the accelerometer (``−f/g = c3 (+ a_e)``)."""
+        x1, P1, c, z = s.x_tilt, s.P_tilt, w.c, w.z
         flags = 0
-        decay = math.exp(-dt / prm[_EXT_TAU]) if ext else 1.0
-        q_ext = prm[_EXT_VAR] * (1.0 - decay * decay)
-        # KF1: tilt
-        predict1(x1, P1, M, prm[_Q_ALPHA], decay, q_ext, dt)
-        fuse_rate1(x1, P1, gyr, prm[_R_GYR], u)
-        g = prm[K.P_GRAVITY]
+        decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
+        q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
+        row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
+        fuse_rate(x1, P1, c, gyr, p.r_gyr)
+        g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
         nz2 = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
         if nz2 > 0.0:
@@ -291,36 +279,62 @@ def make_cascade(n1):
             # squared norm deviation estimates the per-axis variance of that acceleration;
             # its low-pass keeps the estimate when A happens to be orthogonal to gravity.
             e2 = (math.sqrt(nz2) - 1.0) ** 2
-            lp = state[refo + 3]
-            lp += (1.0 - math.exp(-dt / prm[_ACC_ADAPT_TAU])) * (e2 - lp)
-            state[refo + 3] = lp
-            r_acc = prm[_R_ACC] + prm[_ACC_ADAPT] * max(e2, lp)
-            if abs(nz2 - 1.0) > prm[_ACC_THR]:
-                r_acc = prm[_R_ACC_DYN]
+            lp = s.acc_norm_dev_lp
+            lp += (1.0 - math.exp(-dt / p.acc_adaptive_tau_s)) * (e2 - lp)
+            s.acc_norm_dev_lp = lp
+            r_acc = p.r_acc + p.acc_adaptive_gain * max(e2, lp)
+            if abs(nz2 - 1.0) > p.acc_threshold:
+                r_acc = p.r_acc_dyn
                 flags |= K.F_ACC_DISTURBED
-            fuse_row1(x1, P1, z, r_acc, u)
+            innov_sq = 0.0
+            for i in range(3):
+                innov = z[i] - x1[i] - x1[6 + i] if ext else z[i] - x1[i]
+                innov_sq += innov * innov
+            s.acc_innov_sq = innov_sq
+            for i in range(3):
+                if ext:
+                    fuse_unit(x1, P1, c, i, 6 + i, z[i] - x1[i] - x1[6 + i], r_acc)
+                else:
+                    fuse_unit(x1, P1, c, i, -1, z[i] - x1[i], r_acc)
         else:
             flags |= K.F_ACC_REJECTED
         K.normalize3(x1[0:3])
-        # KF2: heading, from the tilt-compensated magnetometer
-        predict2(x2, P2, M, prm[_Q_ALPHA], 1.0, 0.0, dt)
-        fuse_rate2(x2, P2, gyr, prm[_R_GYR], u)
-        c3 = x1[0:3]
-        if use_mag and K.north_row(mag, c3, c1) > 1e-9:
-            if state[refo + 2] == 0.0:
-                dip, nrm = mag_invariants(mag, c3)
-                state[refo], state[refo + 1], state[refo + 2] = dip, nrm, 1.0
-            r_mag = prm[_R_MAG]
-            if mag_disturbed(mag, c3, state[refo], state[refo + 1], prm[_DIP_TOL],
-                             prm[_NORM_TOL]):
-                r_mag = prm[_R_MAG_DIST]
-                flags |= K.F_MAG_DISTURBED
-            K.cross_into(c3, c1, z)  # measured row 2 = c3 × c1
-            fuse_row2(x2, P2, z, r_mag, u)
-        else:
-            flags |= K.F_NO_MAG
-        orthonormal_rows(x1[0:3], x2[0:3], c1)
-        K.quat_from_rows(c1, x2[0:3], x1[0:3], state[0:4])
         return flags
 
-    return init, update, size
+    @kernel
+    def heading(s, p, w, gyr, mag, use_mag, dt):
+        """KF2: row 2 from the gyro and the tilt-compensated magnetometer."""
+        x2, P2, c, z, c1 = s.x_head, s.P_head, w.c, w.z, w.c1
+        row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
+        fuse_rate(x2, P2, c, gyr, p.r_gyr)
+        c3 = s.x_tilt[0:3]
+        if not (use_mag and K.north_row(mag, c3, c1) > 1e-9):
+            return K.F_NO_MAG
+        flags = 0
+        if not s.has_mag_ref:
+            s.mag_ref_dip, s.mag_ref_norm = mag_invariants(mag, c3)
+            s.has_mag_ref = True
+        r_mag = p.r_mag
+        if mag_disturbed(mag, c3, s.mag_ref_dip, s.mag_ref_norm, p.mag_dip_tol_rad,
+                         p.mag_norm_tol):
+            r_mag = p.r_mag_dist
+            flags |= K.F_MAG_DISTURBED
+        K.cross_into(c3, c1, z)  # measured row 2 = c3 × c1
+        innov_sq = 0.0
+        for i in range(3):
+            innov_sq += (z[i] - x2[i]) ** 2
+        s.mag_innov_sq = innov_sq
+        for i in range(3):
+            fuse_unit(x2, P2, c, i, -1, z[i] - x2[i], r_mag)
+        return flags
+
+    @kernel
+    def update(s, p, w, gyr, acc, mag, use_mag, dt):
+        flags = tilt(s, p, w, gyr, acc, dt)
+        flags |= heading(s, p, w, gyr, mag, use_mag, dt)
+        c3, c2, c1 = s.x_tilt[0:3], s.x_head[0:3], w.c1
+        orthonormal_rows(c3, c2, c1)
+        K.quat_from_rows(c1, c2, c3, s.q)
+        return flags
+
+    return init, update

@@ -1,14 +1,14 @@
-"""Compiled building blocks shared by every filter: quaternion/DCM algebra, the scalar Joseph-form
-Kalman update, TRIAD initialisation, and the per-sample driver that handles bad input, the initial
-rest (gyro-bias) calibration and the ``run`` loop.
+"""Compiled building blocks shared by every filter: quaternion/DCM algebra, the scalar Kalman
+update, TRIAD initialisation, the magnetometer-delay compensation, and the per-sample driver that
+handles bad input, time jumps, the initial rest (gyro-bias) calibration and the ``run`` loop.
 
-Every filter writes only two functions, ``core_init`` and ``core_update``; :func:`make_kernels`
-wraps them into ``step`` (one sample) and ``run`` (a batch loop calling that same ``step``), so the
-batch result is by construction the result of successive single updates.
-
-State layout (a flat float64 array, allocated once per filter instance):
-``state[0:4]`` is the output quaternion (body→NED, scalar first); ``state[4:CORE]`` is owned by the
-driver; a filter's own states start at ``CORE``. Nothing here allocates per sample.
+A variant writes two functions, ``init(s, p, w, q, acc_mean, mag_mean, has_mag)`` and
+``update(s, p, w, gyr, acc, mag, use_mag, dt) -> flags``; :func:`make_driver` wraps them into the
+compiled entry points ``update`` (one sample, then the output), ``run`` (a batch loop over the
+same ``step``) and ``output``, so the batch result is by construction the result of successive
+single updates. ``s``, ``p``, ``w`` are the records of :mod:`.layout`: the state (the driver's
+fields below plus the variant's), the parameters and the scratch. Nothing here allocates per
+sample.
 """
 
 from __future__ import annotations
@@ -16,7 +16,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from .jit import kernel
+from .layout import Var
 
 # Flags returned per sample (a bitmask); documented in base.Flag.
 F_HELD = 1
@@ -26,51 +28,60 @@ F_CALIBRATING = 8
 F_UNINITIALISED = 16
 F_MAG_DISTURBED = 32
 F_ACC_DISTURBED = 64
+F_TIME_JUMP = 128
 
-# Driver-owned state slots.
-PHASE = 4  # 0: no valid sample yet, 1: initial rest calibration, 2: running
-HAS_Q0 = 5  # 1 when an explicit initial quaternion was given (stored in Q0..Q0+4)
-Q0 = 6
-BIAS = 10  # gyro bias (3), subtracted before the filter sees the gyro
-N_REST = 13  # samples accumulated during the rest
-T_REST = 14  # seconds accumulated during the rest
-SUM_GYR = 15
-SUM_ACC = 18
-SUM_MAG = 21
-N_MAG = 24
-INIT_Q = 25  # attitude at the end of the rest, handed to core_init
-CORE = 32  # CORE-3..CORE: scratch for the bias-corrected gyro
+PHASE_UNINITIALISED, PHASE_CALIBRATING, PHASE_RUNNING = 0, 1, 2
 
-# Common parameter slots (see base.CommonParams; the order is fixed by base.pack_common).
-P_BIAS_FROM_REST = 0
-P_REST_GYR_TOL = 1
-P_REST_ACC_TOL = 2
-P_REST_MIN_S = 3
-P_REST_MAX_S = 4
-P_GRAVITY = 5
-P_REST_GYR_MAX = 6
-P_CORE = 8
+#: Gyro samples the magnetometer-delay compensation remembers (0.1 s at up to 2.5 kHz).
+DELAY_SAMPLES = 256
+#: The largest ``mag_delay_s`` accepted (s).
+MAX_MAG_DELAY_S = 0.1
 
-# Only fastmath flags that keep NaN/inf semantics: with "nnan"/"ninf", or even "nsz" together
-# with "reassoc", LLVM folds the input checks (isfinite of a sum) away.
-JIT = {
-    "cache": True,
-    "nogil": True,
-    "error_model": "numpy",
-    "boundscheck": False,
-    "fastmath": {"arcp", "contract", "afn"},
-}
+#: The driver's own state, first in every variant's state record.
+DRIVER_STATE = (
+    Var("q", 4, "the estimate: body→NED quaternion, scalar first"),
+    Var("phase", (), "0: no valid sample yet, 1: initial rest (calibrating), 2: running", "i8"),
+    Var("flags", (), "the last sample's Flag bits", "i8"),
+    Var("bias", 3, "gyro bias subtracted before the filter sees the gyro (rad/s)"),
+    Var("acc_innov_sq", (), "squared norm of the last accelerometer innovation (the "
+        "variant's measurement units: unit vector or g)"),
+    Var("mag_innov_sq", (), "squared norm of the last magnetometer innovation (unit vector)"),
+    Var("time_jumps", (), "samples whose dt exceeded max_dt_s (re-initialised)", "i8"),
+    Var("has_q0", (), "an initial quaternion was given", "?", public=False),
+    Var("q0", 4, "the initial quaternion given, body→NED", public=False),
+    Var("rest_n", (), "samples in the initial rest", public=False),
+    Var("rest_t", (), "seconds in the initial rest", public=False),
+    Var("rest_gyr_sum", 3, "sum of the gyro over the rest", public=False),
+    Var("rest_acc_sum", 3, "sum of the accelerometer over the rest", public=False),
+    Var("rest_mag_sum", 3, "sum of the magnetometer over the rest", public=False),
+    Var("rest_mag_n", (), "magnetometer samples in the rest", public=False),
+    Var("delay_head", (), "index of the newest entry of the gyro history", "i8", public=False),
+    Var("delay_count", (), "entries in the gyro history", "i8", public=False),
+    Var("delay_gyr", (DELAY_SAMPLES, 3), "recent bias-corrected gyro samples (ring)",
+        public=False),
+    Var("delay_dt", DELAY_SAMPLES, "their intervals (s)", public=False),
+)
+
+#: The driver's scratch, first in every variant's scratch record.
+DRIVER_WORK = (
+    Var("gyr_c", 3, "the bias-corrected gyro handed to the variant"),
+    Var("mag_c", 3, "the delay-compensated magnetometer handed to the variant"),
+    Var("acc_mean", 3, "mean accelerometer over the rest"),
+    Var("mag_mean", 3, "mean magnetometer over the rest"),
+    Var("q_init", 4, "the attitude handed to the variant's init"),
+    Var("rows", (3, 3), "DCM rows for TRIAD"),
+)
 
 # ---------------------------------------------------------------------------------------------
 # Small vector / quaternion algebra
 
 
-@njit(**JIT)
+@kernel
 def norm3(v):
     return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
-@njit(**JIT)
+@kernel
 def normalize_quat(q):
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if n > 0.0 and math.isfinite(n):
@@ -82,7 +93,7 @@ def normalize_quat(q):
         q[0], q[1], q[2], q[3] = 1.0, 0.0, 0.0, 0.0
 
 
-@njit(**JIT)
+@kernel
 def normalize3(v):
     n = norm3(v)
     if n > 0.0:
@@ -92,7 +103,7 @@ def normalize3(v):
     return n
 
 
-@njit(**JIT)
+@kernel
 def quat_integrate(q, wx, wy, wz, dt):
     """``q ← q ⊗ exp(½·ω·dt)``: exact for a constant body rate over the step."""
     n = math.sqrt(wx * wx + wy * wy + wz * wz)
@@ -112,11 +123,12 @@ def quat_integrate(q, wx, wy, wz, dt):
     normalize_quat(q)
 
 
-@njit(**JIT)
+@kernel
 def rotate_row_by_rate(c, wx, wy, wz, dt):
     """Propagate one row ``c`` of ``C_b^n`` through ``ċ = c × ω`` exactly (a rotation by −ω·dt).
 
     Rodrigues: ``c ← c·cosθ + (k × c)·sinθ + k(k·c)(1 − cosθ)`` with ``k = −ω/|ω|``, θ = |ω|dt.
+    Any body-frame vector fixed in the earth frame (the field, gravity) obeys the same equation.
     """
     n = math.sqrt(wx * wx + wy * wy + wz * wz)
     if n < 1e-12:
@@ -131,7 +143,7 @@ def rotate_row_by_rate(c, wx, wy, wz, dt):
     c[0], c[1], c[2] = x, y, z
 
 
-@njit(**JIT)
+@kernel
 def quat_from_rows(c1, c2, c3, q):
     """Quaternion of the DCM with rows c1, c2, c3 (body→earth), Shepperd's method."""
     r00, r01, r02 = c1[0], c1[1], c1[2]
@@ -155,7 +167,7 @@ def quat_from_rows(c1, c2, c3, q):
     normalize_quat(q)
 
 
-@njit(**JIT)
+@kernel
 def rows_from_quat(q, c1, c2, c3):
     w, x, y, z = q[0], q[1], q[2], q[3]
     c1[0], c1[1], c1[2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
@@ -163,7 +175,7 @@ def rows_from_quat(q, c1, c2, c3):
     c3[0], c3[1], c3[2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
 
 
-@njit(**JIT)
+@kernel
 def cross_into(a, b, out):
     x = a[1] * b[2] - a[2] * b[1]
     y = a[2] * b[0] - a[0] * b[2]
@@ -171,7 +183,7 @@ def cross_into(a, b, out):
     out[0], out[1], out[2] = x, y, z
 
 
-@njit(**JIT)
+@kernel
 def north_row(mag, c3, c1):
     """Tilt-compensated magnetometer: the horizontal part of ``mag`` (unit), i.e. row 1 of C.
 
@@ -186,12 +198,11 @@ def north_row(mag, c3, c1):
     return normalize3(c1)
 
 
-@njit(**JIT)
-def triad(acc, mag, use_mag, q):
-    """Attitude from one accelerometer (+ magnetometer) sample; yaw 0 without a magnetometer."""
-    c1 = np.empty(3)
-    c2 = np.empty(3)
-    c3 = np.empty(3)
+@kernel
+def triad(acc, mag, use_mag, q, rows):
+    """Attitude from one accelerometer (+ magnetometer) sample; yaw 0 without a magnetometer.
+    ``rows`` (3×3) is scratch for the DCM rows."""
+    c1, c2, c3 = rows[0], rows[1], rows[2]
     c3[0], c3[1], c3[2] = -acc[0], -acc[1], -acc[2]
     if normalize3(c3) == 0.0:
         q[0], q[1], q[2], q[3] = 1.0, 0.0, 0.0, 0.0
@@ -201,20 +212,19 @@ def triad(acc, mag, use_mag, q):
         h = north_row(mag, c3, c1)
     if h < 1e-9:
         # no heading: put body x (or y, near pitch ±90°) in the north-down plane, i.e. yaw 0
-        ex = np.zeros(3)
-        ex[0] = 1.0
+        c2[0], c2[1], c2[2] = 1.0, 0.0, 0.0
         if abs(c3[0]) > 0.95:
-            ex[0], ex[1] = 0.0, 1.0
-        north_row(ex, c3, c1)
+            c2[0], c2[1] = 0.0, 1.0
+        north_row(c2, c3, c1)
     cross_into(c3, c1, c2)
     quat_from_rows(c1, c2, c3, q)
 
 
-@njit(**JIT)
-def output(state, enu, out):
+@kernel
+def output(q, enu, out):
     """``out[0:4]`` = the estimate (converted to ENU when ``enu``), ``out[4:7]`` = its Z-Y-X
-    Euler angles — what ``update()`` returns, in one compiled call."""
-    w, x, y, z = state[0], state[1], state[2], state[3]
+    Euler angles — what ``update()`` returns."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
     if enu:
         # Q_ENU_FROM_NED ⊗ q with Q_ENU_FROM_NED = [0, s, s, 0], s = √½
         s = math.sqrt(0.5)
@@ -226,238 +236,339 @@ def output(state, enu, out):
 
 
 # ---------------------------------------------------------------------------------------------
-# Kalman filter building blocks
+# The scalar Kalman update
+#
+# For a scalar measurement z = h·x + v, v ~ N(0, r), with u = P h and s = hᵀ P h + r, the
+# optimal update is x ← x + u·ν/s and P ← P − u uᵀ/s. Written as P ← P − c cᵀ with c = u/√s,
+# entry (a, b) and entry (b, a) subtract the same product c_a·c_b, so P stays symmetric to the
+# last bit with no mirroring; the full rows are contiguous, so the compiler vectorises them.
+# This equals the Joseph form (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ algebraically for the optimal
+# gain k = u/s (tests/joseph_reference.py keeps the Joseph form; the long-run test compares).
 
 
-@njit(inline="always", **JIT)
-def _joseph_rank1(x, P, u, s, innov, n):
-    """The shared tail of the scalar updates, given ``u = P h`` and ``s = hᵀ P h + r``.
-
-    Joseph form for a scalar measurement, O(n²) and allocation-free:
-    ``P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ = P − k uᵀ − u kᵀ + s k kᵀ`` with ``k = u / s``.
-    Written out this way, rounding in k enters P only to second order. Only the upper triangle
-    is computed and mirrored, each entry from terms that commute under the swap of its indices,
-    so P stays symmetric to the last bit.
-    """
+@kernel(inline=True)
+def _apply_gain(x, P, c, innov, s):
+    """``c`` holds ``u = P h``; apply the update. False (nothing changed) unless s > 0."""
     if not (s > 0.0) or not math.isfinite(s):
         return False
-    inv_s = 1.0 / s
-    for i in range(n):
-        x[i] += u[i] * inv_s * innov
+    g = 1.0 / math.sqrt(s)
+    n = x.shape[0]
     for a in range(n):
-        ka = u[a] * inv_s
-        for b in range(a, n):
-            kb = u[b] * inv_s
-            v = P[a, b] - (ka * u[b] + u[a] * kb) + s * (ka * kb)
-            P[a, b] = v
-            P[b, a] = v
+        c[a] *= g
+    gi = innov * g
+    for a in range(n):
+        x[a] += c[a] * gi
+    for a in range(n):
+        ca = c[a]
+        for b in range(n):
+            P[a, b] -= ca * c[b]
     return True
 
 
-@njit(inline="always", **JIT)
-def _joseph_block(x, P, h, c0, m, innov, r, u, n):
-    """Scalar update with ``h`` zero outside ``c0 .. c0+m`` (``h`` holds those m entries)."""
-    for i in range(n):
+@kernel(inline=True)
+def fuse_unit(x, P, c, i, j, innov, r):
+    """Fuse a scalar measurement with ``h = e_i`` (one state measured directly; ``j < 0``) or
+    ``h = e_i + e_j``. ``c`` is scratch of the state's length. Returns False (and changes
+    nothing) if the innovation variance is not positive."""
+    n = x.shape[0]
+    if j >= 0:
+        for a in range(n):
+            c[a] = P[i, a] + P[j, a]  # = (P h)_a, P symmetric
+        s = c[i] + c[j] + r
+    else:
+        for a in range(n):
+            c[a] = P[i, a]
+        s = c[i] + r
+    return _apply_gain(x, P, c, innov, s)
+
+
+@kernel(inline=True)
+def fuse_block(x, P, c, h, c0, innov, r):
+    """Fuse a scalar measurement whose ``h`` is zero outside ``c0 .. c0+len(h)`` (``h`` holds
+    those entries)."""
+    n = x.shape[0]
+    m = h.shape[0]
+    for a in range(n):
         acc = 0.0
         for j in range(m):
-            acc += P[i, c0 + j] * h[j]
-        u[i] = acc
+            acc += P[c0 + j, a] * h[j]
+        c[a] = acc
     s = r
     for j in range(m):
-        s += h[j] * u[c0 + j]
-    return _joseph_rank1(x, P, u, s, innov, n)
+        s += h[j] * c[c0 + j]
+    return _apply_gain(x, P, c, innov, s)
 
 
-@njit(inline="always", **JIT)
-def _joseph_sparse(x, P, i, j, innov, r, u, n):
-    """Scalar update with ``h = e_i`` (one state measured directly) or ``h = e_i + e_j``."""
-    for k in range(n):
-        u[k] = P[k, i] + P[k, j] if j >= 0 else P[k, i]
-    s = u[i] + (u[j] if j >= 0 else 0.0) + r
-    return _joseph_rank1(x, P, u, s, innov, n)
+@kernel
+def symmetrize_from_upper(P):
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
 
 
-@njit(**JIT)
-def joseph_scalar_update(x, P, h, innov, r, u):
-    """Fuse one scalar measurement ``z = h·x + v``, ``v ~ N(0, r)``, innovation ``z − h·x``, in
-    Joseph form (see :func:`_joseph_rank1`). ``u`` is scratch of length n. Returns False (and
-    changes nothing) if the innovation variance is not positive."""
-    return _joseph_block(x, P, h, 0, x.shape[0], innov, r, u, x.shape[0])
+# ---------------------------------------------------------------------------------------------
+# Magnetometer delay: the sample measured the field ``delay`` seconds ago; rotate it forward by
+# the body's rotation since then. A body vector fixed in the earth frame obeys ṁ = m × ω, so m is
+# propagated through the gyro samples of the last ``delay`` seconds, oldest first (the oldest in
+# part), each with its own interval.
 
 
-@njit(**JIT)
-def joseph_sparse_update(x, P, i, j, innov, r, u):
-    """:func:`joseph_scalar_update` for ``h = e_i`` or ``h = e_i + e_j`` (``j ≥ 0``), without the
-    O(n²) product ``P h``."""
-    return _joseph_sparse(x, P, i, j, innov, r, u, x.shape[0])
+@kernel
+def delay_push(hist_gyr, hist_dt, head, count, gyr, dt):
+    """Add one gyro sample to the ring; returns the new ``(head, count)``."""
+    size = hist_dt.shape[0]
+    head = (head + 1) % size
+    hist_gyr[head, 0] = gyr[0]
+    hist_gyr[head, 1] = gyr[1]
+    hist_gyr[head, 2] = gyr[2]
+    hist_dt[head] = dt
+    return head, min(count + 1, size)
 
 
-_SIZED = {}
+@kernel
+def delay_compensate(hist_gyr, hist_dt, head, count, delay, mag, out):
+    """``out`` = ``mag`` carried forward over the last ``delay`` seconds of the ring."""
+    size = hist_dt.shape[0]
+    out[0], out[1], out[2] = mag[0], mag[1], mag[2]
+    # how far back the delay reaches: k samples in full before the partial oldest one
+    covered = 0.0
+    k = 0
+    while k < count and covered + hist_dt[(head - k) % size] < delay:
+        covered += hist_dt[(head - k) % size]
+        k += 1
+    if k < count:
+        i = (head - k) % size
+        rotate_row_by_rate(out, hist_gyr[i, 0], hist_gyr[i, 1], hist_gyr[i, 2], delay - covered)
+    for back in range(k - 1, -1, -1):
+        i = (head - back) % size
+        rotate_row_by_rate(out, hist_gyr[i, 0], hist_gyr[i, 1], hist_gyr[i, 2], hist_dt[i])
 
 
-def sized_updates(n):
-    """``(sparse, block)``: the updates above for a state size fixed at compile time, so the
-    compiler unrolls the O(n²) loops. Same maths, same results."""
-    if n not in _SIZED:
+@kernel(entry="compensate_mag_delay")
+def compensate_mag_delay_batch(gyr, mag, dts, delay, out):
+    hist_gyr = np.zeros((DELAY_SAMPLES, 3))
+    hist_dt = np.zeros(DELAY_SAMPLES)
+    head, count = 0, 0
+    for k in range(gyr.shape[0]):
+        ok = math.isfinite(gyr[k, 0] + gyr[k, 1] + gyr[k, 2] + dts[k]) and dts[k] > 0.0
+        if ok:
+            head, count = delay_push(hist_gyr, hist_dt, head, count, gyr[k], dts[k])
+        delay_compensate(hist_gyr, hist_dt, head, count, delay if ok else 0.0, mag[k], out[k])
 
-        @njit(**JIT)
-        def sparse(x, P, i, j, innov, r, u):
-            return _joseph_sparse(x, P, i, j, innov, r, u, n)
 
-        @njit(**JIT)
-        def block(x, P, h, c0, m, innov, r, u):
-            return _joseph_block(x, P, h, c0, m, innov, r, u, n)
+def compensate_mag_delay(gyr, mag, dts, delay_s: float) -> np.ndarray:
+    """The magnetometer (N, 3) carried forward by ``delay_s`` through the gyro (N, 3, rad/s;
+    bias not removed) with per-sample intervals ``dts`` (N,): the compensation every variant
+    applies at its input with ``mag_delay_s``, for filters that have none (the peers).
+    Causal; samples with a non-finite gyro or dt add no rotation."""
+    gyr = np.ascontiguousarray(gyr, dtype=np.float64)
+    mag = np.ascontiguousarray(mag, dtype=np.float64)
+    dts = np.ascontiguousarray(dts, dtype=np.float64).reshape(-1)
+    if gyr.shape != mag.shape or gyr.ndim != 2 or gyr.shape[1] != 3 or dts.shape[0] != len(gyr):
+        raise ValueError(f"gyr and mag must be (N, 3) with dts (N,), got {gyr.shape}, "
+                         f"{mag.shape}, {dts.shape}")
+    check_mag_delay(delay_s, float(np.median(dts[dts > 0])) if np.any(dts > 0) else None)
+    out = np.empty_like(mag)
+    compensate_mag_delay_batch(gyr, mag, dts, float(delay_s), out)
+    return out
 
-        _SIZED[n] = (sparse, block)
-    return _SIZED[n]
+
+def check_mag_delay(delay_s: float, dt_s: float | None) -> None:
+    """A clear error when the gyro history cannot cover ``delay_s`` at intervals of ``dt_s``."""
+    if not (0.0 <= delay_s <= MAX_MAG_DELAY_S):
+        raise ValueError(f"mag_delay_s must be within [0, {MAX_MAG_DELAY_S}] s, got {delay_s}")
+    if delay_s > 0 and dt_s is not None and delay_s / dt_s > DELAY_SAMPLES - 1:
+        raise ValueError(
+            f"mag_delay_s {delay_s} s spans {delay_s / dt_s:.0f} samples at {1 / dt_s:g} Hz; "
+            f"the gyro history holds {DELAY_SAMPLES - 1}")
 
 
 # ---------------------------------------------------------------------------------------------
 # The per-sample driver
 
 
-def make_kernels(core_init, core_update):
-    """Wrap a filter's two compiled functions into ``(step, run)``.
+@kernel
+def _rest_reset(s):
+    s.rest_n = 0.0
+    s.rest_t = 0.0
+    s.rest_mag_n = 0.0
+    for i in range(3):
+        s.rest_gyr_sum[i] = 0.0
+        s.rest_acc_sum[i] = 0.0
+        s.rest_mag_sum[i] = 0.0
+        s.bias[i] = 0.0
 
-    ``core_init(state, prm, q, mag_mean, has_mag)`` sets the filter's states from an initial
-    quaternion (and the magnetometer seen at rest). ``core_update(state, prm, gyr, acc, mag,
-    use_mag, dt) -> flags`` advances one sample with bias-corrected gyro and must leave the output
-    quaternion in ``state[0:4]``.
+
+@kernel
+def _rest_add(s, gyr, acc, mag, mag_ok, dt):
+    s.rest_n += 1.0
+    s.rest_t += dt
+    for i in range(3):
+        s.rest_gyr_sum[i] += gyr[i]
+        s.rest_acc_sum[i] += acc[i]
+    if mag_ok:
+        s.rest_mag_n += 1.0
+        for i in range(3):
+            s.rest_mag_sum[i] += mag[i]
+
+
+@kernel
+def _at_rest(s, p, gyr, acc):
+    """Still at rest: gyro and accel both within a tolerance of their means so far, and the
+    gyro below the largest plausible bias (a steady rotation is not a rest)."""
+    if gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2] > p.rest_gyr_max_rad_s ** 2:
+        return False
+    n = s.rest_n
+    dg = 0.0
+    da = 0.0
+    for i in range(3):
+        e = gyr[i] - s.rest_gyr_sum[i] / n
+        dg += e * e
+        e = acc[i] - s.rest_acc_sum[i] / n
+        da += e * e
+    return dg <= p.rest_gyr_tol_rad_s ** 2 and da <= p.rest_acc_tol_m_s2 ** 2
+
+
+@kernel
+def _rest_means(s, w):
+    """Mean accel and mag of the rest into ``w.acc_mean``, ``w.mag_mean``; True if any mag."""
+    n = s.rest_n
+    nm = max(s.rest_mag_n, 1.0)
+    for i in range(3):
+        w.acc_mean[i] = s.rest_acc_sum[i] / n
+        w.mag_mean[i] = s.rest_mag_sum[i] / nm
+    return s.rest_mag_n > 0.0
+
+
+@kernel
+def _rest_attitude(s, w):
+    """The attitude during the rest: the given q0, else TRIAD of the means so far."""
+    has_mag = _rest_means(s, w)
+    if s.has_q0:
+        s.q[:] = s.q0
+    else:
+        triad(w.acc_mean, w.mag_mean, has_mag, s.q, w.rows)
+    return has_mag
+
+
+@kernel
+def _rest_finish(s, p, w, use_bias):
+    """End the initial rest: take the gyro bias if the rest was long enough; leave the attitude
+    seen at rest in ``w.q_init`` and the means in ``w`` for the variant's init."""
+    if use_bias and s.rest_t >= p.rest_min_s:
+        for i in range(3):
+            s.bias[i] = s.rest_gyr_sum[i] / s.rest_n
+    has_mag = _rest_attitude(s, w)
+    w.q_init[:] = s.q
+    s.phase = PHASE_RUNNING
+    return has_mag
+
+
+def make_driver(core_init, core_update, name: str):
+    """The compiled entry points ``(update, run)`` of a variant from its two functions.
+
+    ``update(buf, gyr, acc, mag, use_mag, dt, enu, out) -> flags``: one sample, then
+    ``out`` = quaternion (ENU when ``enu``) and Euler angles. ``run(buf, gyr, acc, mag, use_mag,
+    dts, out_q, out_flags)``: N samples. ``buf`` is the variant's one-record buffer.
     """
 
-    @njit(**JIT)
-    def start(state, prm, gyr, acc, mag, mag_ok, dt):
+    @kernel
+    def start(s, p, w, gyr, acc, mag, mag_ok, dt):
         """Phases 0 and 1: the first valid sample, then the initial rest. Returns -1 when the
         sample should go on to the filter, else the flags to report."""
-        if state[PHASE] == 0.0:
+        nomag = 0 if mag_ok else F_NO_MAG
+        if s.phase == PHASE_UNINITIALISED:
             if acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] == 0.0:
                 return F_HELD | F_UNINITIALISED
-            _rest_reset(state)
-            _rest_add(state, gyr, acc, mag, mag_ok, dt)
+            _rest_reset(s)
+            _rest_add(s, gyr, acc, mag, mag_ok, dt)
             g2 = gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2]
-            if prm[P_BIAS_FROM_REST] != 0.0 and g2 <= prm[P_REST_GYR_MAX] ** 2:
-                state[PHASE] = 1.0
-                _rest_attitude(state)
-                return F_CALIBRATING | (0 if mag_ok else F_NO_MAG)
-            _rest_finish(state, prm, False)
-            core_init(state, prm, state[INIT_Q : INIT_Q + 4], state[SUM_MAG : SUM_MAG + 3],
-                      state[N_MAG] > 0.0)
+            if p.gyro_bias_from_rest and g2 <= p.rest_gyr_max_rad_s ** 2:
+                s.phase = PHASE_CALIBRATING
+                _rest_attitude(s, w)
+                return F_CALIBRATING | nomag
+            has_mag = _rest_finish(s, p, w, False)
+            core_init(s, p, w, w.q_init, w.acc_mean, w.mag_mean, has_mag)
             # the attitude comes from this very sample: no gyro step over the interval before it
-            return 0 if mag_ok else F_NO_MAG
-        elif _at_rest(state, prm, gyr, acc) and state[T_REST] < prm[P_REST_MAX_S]:
-            _rest_add(state, gyr, acc, mag, mag_ok, dt)
-            _rest_attitude(state)
-            return F_CALIBRATING | (0 if mag_ok else F_NO_MAG)
-        else:
-            _rest_finish(state, prm, True)
-        core_init(state, prm, state[INIT_Q : INIT_Q + 4], state[SUM_MAG : SUM_MAG + 3],
-                  state[N_MAG] > 0.0)
+            return nomag
+        if _at_rest(s, p, gyr, acc) and s.rest_t < p.rest_max_s:
+            _rest_add(s, gyr, acc, mag, mag_ok, dt)
+            _rest_attitude(s, w)
+            return F_CALIBRATING | nomag
+        has_mag = _rest_finish(s, p, w, True)
+        core_init(s, p, w, w.q_init, w.acc_mean, w.mag_mean, has_mag)
         return -1
 
-    @njit(inline="always", **JIT)
-    def step(state, prm, gyr, acc, mag, use_mag, dt):
+    @kernel
+    def restart(s, p, w, acc, mag, mag_ok):
+        """After a time jump: the attitude from this sample alone (TRIAD), the variant
+        re-initialised around it; the gyro bias is kept."""
+        triad(acc, mag, mag_ok, w.q_init, w.rows)
+        s.q[:] = w.q_init
+        s.time_jumps += 1
+        core_init(s, p, w, w.q_init, acc, mag, mag_ok)
+        return F_TIME_JUMP | (0 if mag_ok else F_NO_MAG)
+
+    @kernel
+    def step(s, p, w, gyr, acc, mag, use_mag, dt):
         # one finiteness test for six values: any NaN or ±inf makes the sum non-finite
-        s = gyr[0] + gyr[1] + gyr[2] + acc[0] + acc[1] + acc[2]
-        if not (math.isfinite(s) and math.isfinite(dt) and dt > 0.0):
-            return F_HELD | (F_UNINITIALISED if state[PHASE] == 0.0 else 0)
+        t = gyr[0] + gyr[1] + gyr[2] + acc[0] + acc[1] + acc[2]
+        if not (math.isfinite(t) and math.isfinite(dt) and dt > 0.0):
+            return F_HELD | (F_UNINITIALISED if s.phase == PHASE_UNINITIALISED else 0)
         mag_ok = (
             use_mag
             and math.isfinite(mag[0] + mag[1] + mag[2])
             and mag[0] * mag[0] + mag[1] * mag[1] + mag[2] * mag[2] > 0.0
         )
-        if state[PHASE] != 2.0:
-            f = start(state, prm, gyr, acc, mag, mag_ok, dt)
+        gc = w.gyr_c
+        for i in range(3):
+            gc[i] = gyr[i] - s.bias[i]
+        m = w.mag_c
+        if p.mag_delay_s > 0.0:
+            s.delay_head, s.delay_count = delay_push(s.delay_gyr, s.delay_dt, s.delay_head,
+                                                     s.delay_count, gc, dt)
+        if mag_ok and p.mag_delay_s > 0.0:
+            delay_compensate(s.delay_gyr, s.delay_dt, s.delay_head, s.delay_count,
+                             p.mag_delay_s, mag, m)
+        else:
+            m[0], m[1], m[2] = mag[0], mag[1], mag[2]
+        jump = dt > p.max_dt_s
+        if s.phase != PHASE_RUNNING:
+            # a jump during the rest adds no time to it; the first sample has no interval
+            jumped = jump and s.phase == PHASE_CALIBRATING
+            f = start(s, p, w, gyr, acc, m, mag_ok, 0.0 if jumped else dt)
             if f >= 0:
-                return f
-        gc = state[CORE - 3 : CORE]  # the bias-corrected gyro
-        gc[0] = gyr[0] - state[BIAS]
-        gc[1] = gyr[1] - state[BIAS + 1]
-        gc[2] = gyr[2] - state[BIAS + 2]
-        return core_update(state, prm, gc, acc, mag, mag_ok, dt)
+                return f | (F_TIME_JUMP if jumped else 0)
+            if jumped:  # the rest ended with the jump: bias taken, attitude from this sample
+                return restart(s, p, w, acc, m, mag_ok)
+            for i in range(3):  # the rest has just set the bias
+                gc[i] = gyr[i] - s.bias[i]
+        elif jump:
+            return restart(s, p, w, acc, m, mag_ok)
+        return core_update(s, p, w, gc, acc, m, mag_ok, dt)
 
-    @njit(**JIT)
-    def run(state, prm, gyr, acc, mag, use_mag, dts, out_q, out_flags):
+    @kernel(entry=name)
+    def update(buf, gyr, acc, mag, use_mag, dt, enu, out):
+        b = buf[0]
+        f = step(b.s, b.p, b.w, gyr, acc, mag, use_mag, dt)
+        b.s.flags = f
+        output(b.s.q, enu, out)
+        return f
+
+    @kernel(entry=name)
+    def run(buf, gyr, acc, mag, use_mag, dts, out_q, out_flags):
+        b = buf[0]
+        s, p, w = b.s, b.p, b.w
+        q = s.q
+        f = s.flags
         for k in range(gyr.shape[0]):
-            out_flags[k] = step(state, prm, gyr[k], acc[k], mag[k], use_mag, dts[k])
-            out_q[k, 0] = state[0]
-            out_q[k, 1] = state[1]
-            out_q[k, 2] = state[2]
-            out_q[k, 3] = state[3]
+            f = step(s, p, w, gyr[k], acc[k], mag[k], use_mag, dts[k])
+            out_flags[k] = f
+            out_q[k, 0] = q[0]
+            out_q[k, 1] = q[1]
+            out_q[k, 2] = q[2]
+            out_q[k, 3] = q[3]
+        s.flags = f
 
-    return step, run
-
-
-@njit(**JIT)
-def _rest_reset(state):
-    for i in range(N_REST, N_MAG + 1):
-        state[i] = 0.0
-    state[BIAS] = state[BIAS + 1] = state[BIAS + 2] = 0.0
-
-
-@njit(**JIT)
-def _rest_add(state, gyr, acc, mag, mag_ok, dt):
-    state[N_REST] += 1.0
-    state[T_REST] += dt
-    for i in range(3):
-        state[SUM_GYR + i] += gyr[i]
-        state[SUM_ACC + i] += acc[i]
-    if mag_ok:
-        state[N_MAG] += 1.0
-        for i in range(3):
-            state[SUM_MAG + i] += mag[i]
-
-
-@njit(**JIT)
-def _at_rest(state, prm, gyr, acc):
-    """Still at rest: gyro and accel both within a tolerance of their means so far, and the
-    gyro below the largest plausible bias (a steady rotation is not a rest)."""
-    if gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2] > prm[P_REST_GYR_MAX] ** 2:
-        return False
-    n = state[N_REST]
-    dg = 0.0
-    da = 0.0
-    for i in range(3):
-        e = gyr[i] - state[SUM_GYR + i] / n
-        dg += e * e
-        e = acc[i] - state[SUM_ACC + i] / n
-        da += e * e
-    return dg <= prm[P_REST_GYR_TOL] ** 2 and da <= prm[P_REST_ACC_TOL] ** 2
-
-
-@njit(**JIT)
-def _rest_means(state, mean_acc, mean_mag):
-    n = state[N_REST]
-    nm = max(state[N_MAG], 1.0)
-    for i in range(3):
-        mean_acc[i] = state[SUM_ACC + i] / n
-        mean_mag[i] = state[SUM_MAG + i] / nm
-    return state[N_MAG] > 0.0
-
-
-@njit(**JIT)
-def _rest_attitude(state):
-    q = state[0:4]
-    if state[HAS_Q0] != 0.0:
-        q[:] = state[Q0 : Q0 + 4]
-        return
-    mean_acc = np.empty(3)
-    mean_mag = np.empty(3)
-    has_mag = _rest_means(state, mean_acc, mean_mag)
-    triad(mean_acc, mean_mag, has_mag, q)
-
-
-@njit(**JIT)
-def _rest_finish(state, prm, use_bias):
-    """End the initial rest: take the gyro bias if the rest was long enough, and leave the
-    attitude seen at rest in ``state[INIT_Q:]`` and the mean field in ``SUM_MAG`` for the
-    filter's ``core_init``."""
-    n = state[N_REST]
-    if use_bias and state[T_REST] >= prm[P_REST_MIN_S]:
-        for i in range(3):
-            state[BIAS + i] = state[SUM_GYR + i] / n
-    _rest_attitude(state)
-    state[INIT_Q : INIT_Q + 4] = state[0:4]
-    nm = max(state[N_MAG], 1.0)
-    for i in range(3):
-        state[SUM_MAG + i] /= nm
-    state[PHASE] = 2.0
+    return update, run

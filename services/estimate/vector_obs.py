@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
-from .kernels import JIT
+from .jit import kernel
 
 
-@njit(inline="always", **JIT)
+@kernel(inline=True)
 def mag_reference_of(q, mag_u):
     """``b = (√(h_N² + h_E²), 0, h_D)`` with ``h = R(q)·m̂``: the field direction in the earth
     frame with its declination removed."""
@@ -27,13 +25,13 @@ def mag_reference_of(q, mag_u):
     return math.sqrt(hx * hx + hy * hy), 0.0, hz
 
 
-@njit(**JIT)
+@kernel
 def mag_reference(q, mag_u, b):
     """:func:`mag_reference_of` into the array ``b``."""
     b[0], b[1], b[2] = mag_reference_of(q, mag_u)
 
 
-@njit(inline="always", **JIT)
+@kernel(inline=True)
 def unit(v):
     """``(v/|v|, |v|)`` as a 3-tuple and a float; ``((0, 0, 0), 0)`` for a zero vector."""
     n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -42,7 +40,7 @@ def unit(v):
     return (0.0, 0.0, 0.0), 0.0
 
 
-@njit(inline="always", **JIT)
+@kernel(inline=True)
 def residual_jacobian(q, acc_u, mag_u, b, use_mag):
     """``(ε, J)`` with ``ε`` a 6-tuple and ``J = ∂ε/∂q`` a 24-tuple (6×4, row-major).
 
@@ -77,7 +75,7 @@ def residual_jacobian(q, acc_u, mag_u, b, use_mag):
     return (e0, e1, e2, e3, e4, e5), ja + jm
 
 
-@njit(inline="always", **JIT)
+@kernel(inline=True)
 def gradient(eps, J):
     """``Jᵀε`` (4-tuple)."""
     g0 = g1 = g2 = g3 = 0.0
@@ -87,3 +85,10 @@ def gradient(eps, J):
         g2 += J[4 * r + 2] * eps[r]
         g3 += J[4 * r + 3] * eps[r]
     return g0, g1, g2, g3
+
+
+@kernel(inline=True)
+def store_innovations(s, eps):
+    """The squared norms of the accel and mag parts of ``ε`` into the state record."""
+    s.acc_innov_sq = eps[0] * eps[0] + eps[1] * eps[1] + eps[2] * eps[2]
+    s.mag_innov_sq = eps[3] * eps[3] + eps[4] * eps[4] + eps[5] * eps[5]

@@ -14,16 +14,11 @@ import math
 
 from pydantic import Field
 
-from . import kernels as K
-from .base import AttitudeFilter, CommonParams
-from .vector_obs import mag_reference_of, residual_jacobian, unit
-
-_QO = K.CORE
-STATE_SIZE = _QO + 4
-
-_TAU = K.P_CORE
-_ITER = K.P_CORE + 1
-_DAMP = K.P_CORE + 2
+from .. import kernels as K
+from ..base import CommonParams, Variant
+from ..jit import kernel
+from ..layout import Var
+from ..vector_obs import mag_reference_of, residual_jacobian, store_innovations, unit
 
 
 class GaussNewtonParams(CommonParams):
@@ -36,16 +31,16 @@ class GaussNewtonParams(CommonParams):
         1e-3, gt=0, description="Levenberg damping λ added to JᵀJ (dimensionless)."
     )
 
-    def core_values(self):
-        return [self.tau_s, self.iterations, self.damping]
+
+WORK = (Var("q_obs", 4, "the Gauss–Newton attitude observation"),)
 
 
-@K.njit(**K.JIT)
-def _init(state, prm, q, mag_mean, has_mag):
-    state[0:4] = q
+@kernel
+def init(s, p, w, q, acc_mean, mag_mean, has_mag):
+    s.q[:] = q
 
 
-@K.njit(inline="always", **K.JIT)
+@kernel(inline=True)
 def solve4(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33, b0, b1, b2, b3):
     """Solve the symmetric positive definite 4×4 system ``A·x = b`` (Cholesky, unrolled)."""
     l00 = math.sqrt(a00)
@@ -69,11 +64,14 @@ def solve4(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33, b0, b1, b2, b3):
     return x0, x1, x2, x3
 
 
-@K.njit(inline="always", **K.JIT)
-def gn_observation(qo, acc_u, mag_u, b, use_mag, iterations, damping):
-    """Refine ``qo`` in place by Gauss–Newton steps on ``|ε(q)|²``."""
-    for _ in range(iterations):
+@kernel(inline=True)
+def gn_observation(s, qo, acc_u, mag_u, b, use_mag, iterations, damping):
+    """Refine ``qo`` in place by Gauss–Newton steps on ``|ε(q)|²``; the first step's residual
+    is the sample's innovation."""
+    for it in range(iterations):
         e, J = residual_jacobian(qo, acc_u, mag_u, b, use_mag)
+        if it == 0:
+            store_innovations(s, e)
         a00 = a01 = a02 = a03 = a11 = a12 = a13 = a22 = a23 = a33 = 0.0
         g0 = g1 = g2 = g3 = 0.0
         for r in range(6):
@@ -101,9 +99,9 @@ def gn_observation(qo, acc_u, mag_u, b, use_mag, iterations, damping):
         K.normalize_quat(qo)
 
 
-@K.njit(**K.JIT)
-def _update(state, prm, gyr, acc, mag, use_mag, dt):
-    q = state[0:4]
+@kernel
+def update(s, p, w, gyr, acc, mag, use_mag, dt):
+    q = s.q
     K.quat_integrate(q, gyr[0], gyr[1], gyr[2], dt)
     flags = 0 if use_mag else K.F_NO_MAG
     acc_u, acc_n = unit(acc)
@@ -111,24 +109,18 @@ def _update(state, prm, gyr, acc, mag, use_mag, dt):
         return flags | K.F_ACC_REJECTED
     mag_u, _ = unit(mag)
     b = mag_reference_of(q, mag_u) if use_mag else (0.0, 0.0, 0.0)
-    qo = state[_QO : _QO + 4]
+    qo = w.q_obs
     qo[:] = q
-    gn_observation(qo, acc_u, mag_u, b, use_mag, int(prm[_ITER]), prm[_DAMP])
+    gn_observation(s, qo, acc_u, mag_u, b, use_mag, p.iterations, p.damping)
     # blend towards the observation's nearest sign (q and −q are one rotation)
     sign = 1.0 if qo[0] * q[0] + qo[1] * q[1] + qo[2] * q[2] + qo[3] * q[3] >= 0.0 else -1.0
-    k = 1.0 - math.exp(-dt / prm[_TAU])
+    k = 1.0 - math.exp(-dt / p.tau_s)
     for i in range(4):
         q[i] += k * (sign * qo[i] - q[i])
     K.normalize_quat(q)
     return flags
 
 
-_step, _run = K.make_kernels(_init, _update)
-
-
-class GaussNewton(AttitudeFilter):
-    name = "gauss_newton"
-    Params = GaussNewtonParams
-    state_size = STATE_SIZE
-    _step = staticmethod(_step)
-    _run = staticmethod(_run)
+VARIANT = Variant("gauss_newton", GaussNewtonParams, init, update, work=WORK, order=1,
+                  summary="complementary filter: gyro prediction blended (time constant tau_s) "
+                  "with a Gauss–Newton attitude from accel + mag")

@@ -1,4 +1,5 @@
-"""Peer filters behind the :class:`~.base.AttitudeFilter` interface, for comparison only.
+"""Peer filters behind the :class:`~..base.AttitudeFilter` interface, for comparison only: the
+common machinery. Each peer is one module beside this one, declaring its class as ``PEER``.
 
 Each adapter imports its package (the ``triax[peers]`` extra) inside its constructor, so
 importing this module never needs the extra. Peers estimate body→ENU quaternions; with
@@ -21,19 +22,9 @@ from typing import ClassVar
 
 import numpy as np
 
-from triax.conventions import (
-    enu_to_ned,
-    ned_to_enu,
-    quat_from_axis_angle,
-    quat_multiply,
-    quat_to_euler,
-)
+from triax.conventions import enu_to_ned, ned_to_enu, quat_to_euler
 
-from .base import Attitude, Flag, Frame, RunResult, _batch3, _vec3
-
-_DEG = 180.0 / np.pi
-#: ``ahrs`` Madgwick's earth frame is x north, z up (NWU): ENU = Rz(90°) ⊗ NWU.
-_Q_ENU_FROM_NWU = quat_from_axis_angle([0.0, 0.0, 1.0], np.pi / 2)
+from ..base import Attitude, Flag, Frame, RunResult, _batch3, _vec3
 
 
 def _mean_rate(timestamps_s, n: int) -> float | None:
@@ -166,144 +157,3 @@ class PeerFilter:
             self._q_enu = out[-1].copy()
         self._seen += n
         return RunResult(self._out(out), flags)
-
-
-class VqfPeer(PeerFilter):
-    """VQF (Laidig & Seel 2023), the ``vqf`` package's C++ core, default parameters."""
-
-    name = "vqf"
-
-    def _import(self) -> None:
-        import vqf
-
-        self._vqf_mod = vqf
-
-    def _start(self, rate_hz, quat0_enu) -> None:
-        if quat0_enu is not None:
-            raise NotImplementedError("vqf: an initial quaternion is not supported")
-        self._vqf = self._vqf_mod.VQF(1.0 / rate_hz)
-
-    def _step_enu(self, g, a, m, dt):
-        g = np.ascontiguousarray(g, dtype=np.float64)
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        if m is None:
-            self._vqf.update(g, a)
-            return self._vqf.getQuat6D()
-        self._vqf.update(g, a, np.ascontiguousarray(m, dtype=np.float64))
-        return self._vqf.getQuat9D()
-
-    def _batch_enu(self, g, a, m):
-        g = np.ascontiguousarray(g, dtype=np.float64)
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        if m is None:
-            return self._vqf.updateBatch(g, a)["quat6D"]
-        return self._vqf.updateBatch(g, a, np.ascontiguousarray(m, dtype=np.float64))["quat9D"]
-
-
-class FusionPeer(PeerFilter):
-    """x-io Fusion (``imufusion``): gain 0.5, acceleration and magnetic rejection 10°.
-
-    Fusion takes the gyro in °/s and the accelerometer in g; it runs with its ENU convention.
-    """
-
-    name = "fusion"
-    defaults: ClassVar[dict] = {
-        "gain": 0.5,
-        "acceleration_rejection": 10.0,
-        "magnetic_rejection": 10.0,
-        "rejection_timeout_s": 5.0,
-        "gyroscope_range": 0.0,
-        "gravity_m_s2": 9.80665,
-    }
-
-    def _import(self) -> None:
-        import imufusion
-
-        self._fusion = imufusion
-
-    def _start(self, rate_hz, quat0_enu) -> None:
-        f = self._fusion
-        p = self.params
-        settings = f.AhrsSettings()
-        settings.sample_rate = float(rate_hz)
-        settings.convention = f.CONVENTION_ENU
-        settings.gain = float(p["gain"])
-        settings.gyroscope_range = float(p["gyroscope_range"])
-        settings.acceleration_rejection = float(p["acceleration_rejection"])
-        settings.magnetic_rejection = float(p["magnetic_rejection"])
-        settings.rejection_timeout = float(round(p["rejection_timeout_s"] * rate_hz))
-        self._ahrs = f.Ahrs()
-        self._ahrs.set_settings(settings)
-        self._period = 1.0 / rate_hz
-        if quat0_enu is not None:
-            self._ahrs.set_quaternion(np.asarray(quat0_enu, dtype=np.float64))
-            self._ahrs.skip_startup()
-
-    def _step_enu(self, g, a, m, dt):
-        period = self._period if dt is None else float(dt)
-        self._ahrs.set_sample_period(period)
-        gd = np.ascontiguousarray(g, dtype=np.float64) * _DEG
-        ag = np.ascontiguousarray(a, dtype=np.float64) / self.params["gravity_m_s2"]
-        if m is None:
-            self._ahrs.update_no_magnetometer(gd, ag)
-        else:
-            self._ahrs.update(gd, ag, np.ascontiguousarray(m, dtype=np.float64))
-        return np.asarray(self._ahrs.get_quaternion(), dtype=float)
-
-
-class AhrsMadgwickPeer(PeerFilter):
-    """The ``ahrs`` package's Madgwick (pure Python), default gains.
-
-    ``ahrs`` starts from an e-compass / accelerometer quaternion on the first sample and then
-    integrates from the second; its earth frame is x north, z up, converted with
-    ``q_ENU = [cos 45°, 0, 0, sin 45°] ⊗ q``.
-    """
-
-    name = "ahrs_madgwick"
-    defaults: ClassVar[dict] = {"gain_imu": 0.033, "gain_marg": 0.041}
-
-    def _import(self) -> None:
-        from ahrs.common.orientation import acc2q, ecompass
-        from ahrs.filters import Madgwick
-
-        self._cls = Madgwick
-        self._acc2q = acc2q
-        self._ecompass = ecompass
-
-    def _start(self, rate_hz, quat0_enu) -> None:
-        self._madg = {
-            mode: self._cls(frequency=rate_hz, gain=self.params[f"gain_{mode}"])
-            for mode in ("imu", "marg")
-        }
-        self._dt = 1.0 / rate_hz
-        # the internal (NWU) state; None: not started yet
-        self._q_nwu = None if quat0_enu is None else quat_multiply(
-            _Q_ENU_FROM_NWU * [1, -1, -1, -1], quat0_enu
-        )
-
-    def _first(self, a, m) -> np.ndarray:
-        if m is None:
-            return np.asarray(self._acc2q(a), dtype=float)
-        return np.asarray(self._ecompass(a, m, frame="NED", representation="quaternion"), float)
-
-    def _step_enu(self, g, a, m, dt):
-        if self._q_nwu is None:
-            self._q_nwu = self._first(a, m)
-        elif m is None:
-            self._q_nwu = self._madg["imu"].updateIMU(self._q_nwu, g, a, dt=dt or self._dt)
-        else:
-            self._q_nwu = self._madg["marg"].updateMARG(self._q_nwu, g, a, m, dt=dt or self._dt)
-        return quat_multiply(_Q_ENU_FROM_NWU, self._q_nwu)
-
-    def _batch_enu(self, g, a, m):
-        n = g.shape[0]
-        if n == 0:
-            return np.empty((0, 4))
-        if self._q_nwu is None and n > 1:  # the package's own batch path
-            mode = "imu" if m is None else "marg"
-            est = self._cls(gyr=g, acc=a, mag=m, frequency=self.rate_hz,
-                            gain=self.params[f"gain_{mode}"])
-            q = np.asarray(est.Q, dtype=float)
-            self._q_nwu = q[-1].copy()
-            return quat_multiply(_Q_ENU_FROM_NWU, q)
-        return super()._batch_enu(g, a, m)

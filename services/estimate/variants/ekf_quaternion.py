@@ -3,8 +3,8 @@
 State ``x = [ω, q]``: the body rate as a first-order Gauss–Markov process ``ω̇ = −ω/τ + w`` and
 the quaternion with ``q̇ = ½·q⊗ω``. Measurements: the gyro (``h = ω``), the accelerometer
 direction (``h = Rᵀ(q)·[0, 0, −1]``) and the magnetometer direction (``h = Rᵀ(q)·m₀`` with the
-field's dip taken at start) — all nine fused one scalar at a time in Joseph form, linearised at
-the prior, which equals the batch EKF update for a diagonal R.
+field's dip taken at start) — all nine fused one scalar at a time, linearised at the estimate
+after the gyro rows (which equals the batch EKF update for a diagonal R).
 """
 
 from __future__ import annotations
@@ -14,24 +14,13 @@ import math
 import numpy as np
 from pydantic import Field
 
-from . import kernels as K
-from .base import AttitudeFilter, CommonParams
-from .vector_obs import residual_jacobian
+from .. import kernels as K
+from ..base import CommonParams, Variant
+from ..jit import kernel
+from ..layout import Derived, Var
+from ..vector_obs import residual_jacobian, store_innovations
 
 N = 7
-_X = K.CORE
-_P = _X + N
-_T = _P + N * N  # scratch 7×7
-_H = _T + N * N
-_U = _H + N
-_XP = _U + N  # the prior, for linearised sequential updates
-_ACC = _XP + N
-_MAG = _ACC + 3
-_M0 = _MAG + 3
-STATE_SIZE = _M0 + 3
-
-_TAU, _PSD, _R_GYR, _R_ACC, _R_MAG, _VAR_Q0 = range(K.P_CORE, K.P_CORE + 6)
-_sparse, _block = K.sized_updates(N)
 
 
 class EkfQuaternionParams(CommonParams):
@@ -52,18 +41,29 @@ class EkfQuaternionParams(CommonParams):
     )
     init_quat_std: float = Field(0.05, gt=0, description="Initial std of each quaternion part.")
 
-    def core_values(self):
-        return [
-            self.rate_tau_s,
-            self.ang_acc_psd,
-            self.gyro_noise_rad_s**2,
-            self.acc_noise**2,
-            self.mag_noise**2,
-            self.init_quat_std**2,
-        ]
+
+STATE = (
+    Var("x", N, "the EKF state [ω (rad/s, body), q (body→NED)]"),
+    Var("P", (N, N), "its covariance (ω block 0:3, q block 3:7)"),
+    Var("mag_ref", 3, "the reference field direction [cos dip, 0, sin dip] (NED), from the rest"),
+)
+WORK = (
+    Var("T", (N, N), "Φ·P during the time update"),
+    Var("xp", N, "the state the accel/mag rows are linearised at"),
+    Var("c", N, "P·h / √s of the scalar update"),
+    Var("h", 4, "one measurement row on the quaternion states"),
+    Var("acc_u", 3, "the accelerometer direction"),
+    Var("mag_u", 3, "the magnetometer direction"),
+)
+DERIVED = (
+    Derived("r_gyr", lambda p: p.gyro_noise_rad_s**2, "gyro variance (rad/s)²"),
+    Derived("r_acc", lambda p: p.acc_noise**2, "accelerometer-direction variance"),
+    Derived("r_mag", lambda p: p.mag_noise**2, "magnetometer-direction variance"),
+    Derived("var_q0", lambda p: p.init_quat_std**2, "initial variance of each quaternion part"),
+)
 
 
-@K.njit(**K.JIT)
+@kernel
 def transition(x, dt, decay, Phi):
     """First-order Jacobian Φ = I + F·dt of the state transition (dense, 7×7)."""
     for i in range(N):
@@ -86,12 +86,11 @@ def transition(x, dt, decay, Phi):
     Phi[6, 3], Phi[6, 4], Phi[6, 5], Phi[6, 6] = h * wz, h * wy, -h * wx, 1.0
 
 
-@K.njit(**K.JIT)
-def _phi_left(x, dt, decay, A, out):
+@kernel(inline=True)
+def _phi_rows(x, h, decay, A, out):
     """``out = Φ·A`` without forming Φ: the ω rows scale, the q rows mix ω and q rows."""
     w, qx, qy, qz = x[3], x[4], x[5], x[6]
     wx, wy, wz = x[0], x[1], x[2]
-    h = 0.5 * dt
     for j in range(N):
         a0, a1, a2 = A[0, j], A[1, j], A[2, j]
         b0, b1, b2, b3 = A[3, j], A[4, j], A[5, j], A[6, j]
@@ -104,94 +103,90 @@ def _phi_left(x, dt, decay, A, out):
         out[6, j] = b3 + h * (-qy * a0 + qx * a1 + w * a2 + wz * b0 + wy * b1 - wx * b2)
 
 
-@K.njit(**K.JIT)
-def _predict(x, P, T, prm, dt):
-    tau = prm[_TAU]
+@kernel
+def predict(x, P, T, tau, psd, dt):
+    """Time update: ``P ← Φ P Φᵀ + Q`` (Φ never formed), ω decays, q integrates ω exactly."""
     decay = math.exp(-dt / tau)
-    # P ← Φ P Φᵀ = Φ (Φ P)ᵀ, P symmetric
-    _phi_left(x, dt, decay, P, T)
-    Tt = T.T
-    _phi_left(x, dt, decay, Tt, P)
-    for i in range(N):
-        for j in range(i + 1, N):
-            v = 0.5 * (P[i, j] + P[j, i])
-            P[i, j] = v
-            P[j, i] = v
+    h = 0.5 * dt
+    # P ← Φ (Φ P)ᵀ, P symmetric; the upper triangle is kept and mirrored
+    _phi_rows(x, h, decay, P, T)
+    _phi_rows(x, h, decay, T.T, P)
+    K.symmetrize_from_upper(P)
     # exact Gauss–Markov noise for ω
-    qw = prm[_PSD] * 0.5 * tau * (1.0 - decay * decay)
+    qw = psd * 0.5 * tau * (1.0 - decay * decay)
     for i in range(3):
         P[i, i] += qw
-    q = x[3:7]
-    K.quat_integrate(q, x[0], x[1], x[2], dt)
+    K.quat_integrate(x[3:7], x[0], x[1], x[2], dt)
     for i in range(3):
         x[i] *= decay
 
 
-@K.njit(**K.JIT)
-def _init(state, prm, q, mag_mean, has_mag):
-    x = state[_X : _X + N]
-    P = state[_P : _P + N * N].reshape((N, N))
+@kernel
+def init(s, p, w, q, acc_mean, mag_mean, has_mag):
+    x, P = s.x, s.P
     for i in range(N):
         x[i] = 0.0
         for j in range(N):
             P[i, j] = 0.0
     x[3:7] = q
     for i in range(3):
-        P[i, i] = prm[_R_GYR]
+        P[i, i] = p.r_gyr
     for i in range(3, N):
-        P[i, i] = prm[_VAR_Q0]
-    m0 = state[_M0 : _M0 + 3]
+        P[i, i] = p.var_q0
+    m0 = s.mag_ref
     m0[0], m0[1], m0[2] = 1.0, 0.0, 0.0
     if has_mag:
         # the reference field [cos dip, 0, sin dip] from the field seen at rest; the dip is
         # measured against the accelerometer (not the initial q, which may be given and wrong)
-        c3 = np.empty(3)
+        c3 = w.acc_u
         for i in range(3):
-            c3[i] = -state[K.SUM_ACC + i]
+            c3[i] = -acc_mean[i]
         K.normalize3(c3)
         n = K.norm3(mag_mean)
-        s = (mag_mean[0] * c3[0] + mag_mean[1] * c3[1] + mag_mean[2] * c3[2]) / n
-        s = min(1.0, max(-1.0, s))
-        m0[0], m0[2] = math.sqrt(1.0 - s * s), s
-    state[0:4] = q
+        d = (mag_mean[0] * c3[0] + mag_mean[1] * c3[1] + mag_mean[2] * c3[2]) / n
+        d = min(1.0, max(-1.0, d))
+        m0[0], m0[2] = math.sqrt(1.0 - d * d), d
+    s.q[:] = q
 
 
-@K.njit(**K.JIT)
-def _update(state, prm, gyr, acc, mag, use_mag, dt):
-    x = state[_X : _X + N]
-    P = state[_P : _P + N * N].reshape((N, N))
-    T = state[_T : _T + N * N].reshape((N, N))
-    h = state[_H : _H + N]
-    u = state[_U : _U + N]
-    xp = state[_XP : _XP + N]
-    flags = 0 if use_mag else K.F_NO_MAG
-    _predict(x, P, T, prm, dt)
-    for i in range(3):
-        _sparse(x, P, i, -1, gyr[i] - x[i], prm[_R_GYR], u)
-    acc_u = state[_ACC : _ACC + 3]
-    acc_u[:] = acc
-    if K.normalize3(acc_u) > 0.0:
-        mag_u = state[_MAG : _MAG + 3]
-        if use_mag:
-            mag_u[:] = mag
-            K.normalize3(mag_u)
-        xp[:] = x
-        eps, J = residual_jacobian(x[3:7], acc_u, mag_u, state[_M0 : _M0 + 3], use_mag)
-        rows = 6 if use_mag else 3
-        for r in range(rows):
-            # h is ∂h_r/∂q on the quaternion states 3..6 and zero on ω; the innovation is that
-            # of the prior-linearised model at the current estimate
-            innov = -eps[r]
-            for j in range(4):
-                h[j] = J[4 * r + j]
-                innov -= J[4 * r + j] * (x[3 + j] - xp[3 + j])
-            _block(x, P, h, 3, 4, innov, prm[_R_ACC] if r < 3 else prm[_R_MAG], u)
-    else:
-        flags |= K.F_ACC_REJECTED
-    q = x[3:7]
-    K.normalize_quat(q)
-    state[0:4] = q
-    return flags
+def make_update(fuse_unit, fuse_block):
+    """The measurement update built on the given scalar fusers (``kernels.fuse_unit`` /
+    ``fuse_block``; the Joseph-form reference in the tests has the same signatures)."""
+
+    @kernel
+    def update(s, p, w, gyr, acc, mag, use_mag, dt):
+        x, P, c, h, xp = s.x, s.P, w.c, w.h, w.xp
+        flags = 0 if use_mag else K.F_NO_MAG
+        predict(x, P, w.T, p.rate_tau_s, p.ang_acc_psd, dt)
+        for i in range(3):
+            fuse_unit(x, P, c, i, -1, gyr[i] - x[i], p.r_gyr)
+        acc_u = w.acc_u
+        acc_u[:] = acc
+        if K.normalize3(acc_u) > 0.0:
+            mag_u = w.mag_u
+            if use_mag:
+                mag_u[:] = mag
+                K.normalize3(mag_u)
+            xp[:] = x
+            eps, J = residual_jacobian(x[3:7], acc_u, mag_u, s.mag_ref, use_mag)
+            store_innovations(s, eps)
+            rows = 6 if use_mag else 3
+            for r in range(rows):
+                # h is ∂h_r/∂q on the quaternion states 3..6 and zero on ω; the innovation is
+                # that of the model linearised at xp, evaluated at the current estimate
+                innov = -eps[r]
+                for j in range(4):
+                    h[j] = J[4 * r + j]
+                    innov -= J[4 * r + j] * (x[3 + j] - xp[3 + j])
+                fuse_block(x, P, c, h, 3, innov, p.r_acc if r < 3 else p.r_mag)
+        else:
+            flags |= K.F_ACC_REJECTED
+        q = x[3:7]
+        K.normalize_quat(q)
+        s.q[:] = q
+        return flags
+
+    return update
 
 
 def measurement(q, acc_u, mag_u, m0, use_mag):
@@ -207,12 +202,8 @@ def transition_matrix(x, dt, tau):
     return phi
 
 
-_step, _run = K.make_kernels(_init, _update)
-
-
-class EkfQuaternion(AttitudeFilter):
-    name = "ekf_quaternion"
-    Params = EkfQuaternionParams
-    state_size = STATE_SIZE
-    _step = staticmethod(_step)
-    _run = staticmethod(_run)
+VARIANT = Variant("ekf_quaternion", EkfQuaternionParams, init,
+                  make_update(K.fuse_unit, K.fuse_block), state=STATE, work=WORK,
+                  derived=DERIVED, order=3,
+                  summary="7-state EKF [ω, q], ω as a first-order Gauss–Markov process; gyro, "
+                  "accel and mag directions fused")

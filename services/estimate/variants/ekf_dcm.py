@@ -3,18 +3,16 @@
 KF1 ``[c3, ω]`` fuses gyro and accelerometer; its accelerometer variance is switched up while
 ``|‖a/g‖² − 1|`` exceeds a threshold (acceleration present). KF2 ``[c2, ω]`` fuses gyro and the
 tilt-compensated magnetometer, so magnetic disturbances cannot reach roll and pitch. The maths
-lives in :mod:`.dcm_rows`.
+lives in :mod:`..dcm_rows`.
 """
 
 from __future__ import annotations
 
-import math
-
 from pydantic import Field
 
-from . import kernels as K
-from .base import AttitudeFilter, CommonParams
-from .dcm_rows import make_cascade
+from .. import kernels as K
+from ..base import CommonParams, Variant
+from ..dcm_rows import DERIVED, STATE, WORK, make_cascade
 
 
 class DcmParams(CommonParams):
@@ -60,35 +58,9 @@ class DcmParams(CommonParams):
     init_tilt_std: float = Field(0.05, gt=0, description="Initial std of row 3 (≈ rad).")
     init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
 
-    def ext_values(self) -> list[float]:
-        return [1.0, 0.0]
 
-    def core_values(self):
-        return [
-            self.gyro_noise_rad_s**2,
-            self.ang_acc_psd,
-            self.acc_noise_g**2,
-            self.acc_dynamic_noise_g**2,
-            self.acc_threshold,
-            *self.ext_values(),
-            self.mag_noise**2,
-            self.mag_disturbed_noise**2,
-            math.radians(self.mag_dip_tol_deg),
-            self.mag_norm_tol,
-            self.init_tilt_std**2,
-            self.init_heading_std**2,
-            self.acc_adaptive_gain,
-            self.acc_adaptive_tau_s,
-        ]
-
-
-_init, _update, STATE_SIZE = make_cascade(6)
-_step, _run = K.make_kernels(_init, _update)
-
-
-class EkfDcm(AttitudeFilter):
-    name = "ekf_dcm"
-    Params = DcmParams
-    state_size = STATE_SIZE
-    _step = staticmethod(_step)
-    _run = staticmethod(_run)
+_init, _update = make_cascade(False, K.fuse_unit)
+VARIANT = Variant("ekf_dcm", DcmParams, _init, _update, state=STATE, work=WORK,
+                  derived=DERIVED, order=4,
+                  summary="two cascaded KFs on DCM rows 3 (tilt, [c3, ω]) and 2 (heading, "
+                  "[c2, ω]); accel variance switched up when |‖a/g‖² − 1| exceeds a threshold")

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from . import kernels as K
-from .base import AttitudeFilter
-from .dcm_rows import make_cascade
+from .. import kernels as K
+from ..base import Variant
+from ..dcm_rows import DERIVED_EXT, STATE_EXT, WORK, make_cascade
 from .ekf_dcm import DcmParams
 
 
@@ -33,17 +33,8 @@ class DcmExtParams(DcmParams):
         "switch unnecessary, so it is off by default."
     )
 
-    def ext_values(self) -> list[float]:
-        return [self.ext_acc_tau_s, self.ext_acc_std_g**2]
 
-
-_init, _update, STATE_SIZE = make_cascade(9)
-_step, _run = K.make_kernels(_init, _update)
-
-
-class EkfDcmExt(AttitudeFilter):
-    name = "ekf_dcm_ext"
-    Params = DcmExtParams
-    state_size = STATE_SIZE
-    _step = staticmethod(_step)
-    _run = staticmethod(_run)
+_init, _update = make_cascade(True, K.fuse_unit)
+VARIANT = Variant("ekf_dcm_ext", DcmExtParams, _init, _update, state=STATE_EXT, work=WORK,
+                  derived=DERIVED_EXT, order=5,
+                  summary="KF1 with external-acceleration states [c3, ω, a_e], KF2 unchanged")

@@ -1,0 +1,84 @@
+"""The Joseph-form scalar update the Kalman variants used before, kept as the reference the
+tests compare the production update (:func:`.kernels.fuse_unit`) with — never on a hot path.
+
+``P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ = P − k uᵀ − u kᵀ + s k kᵀ`` with ``u = P h``,
+``s = hᵀ P h + r``, ``k = u / s``: algebraically equal to ``P − u uᵀ/s`` for the optimal gain.
+:func:`reference_variant` builds a Kalman variant with it (same state, parameters and
+everything else), so whole runs can be compared.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .base import Variant
+from .jit import kernel
+
+
+@kernel(inline=True)
+def _joseph_rank1(x, P, u, s, innov):
+    """The shared tail, given ``u = P h`` and ``s``: only the upper triangle is computed and
+    mirrored, each entry from terms that commute under the swap of its indices."""
+    if not (s > 0.0) or not math.isfinite(s):
+        return False
+    n = x.shape[0]
+    inv_s = 1.0 / s
+    for i in range(n):
+        x[i] += u[i] * inv_s * innov
+    for a in range(n):
+        ka = u[a] * inv_s
+        for b in range(a, n):
+            kb = u[b] * inv_s
+            v = P[a, b] - (ka * u[b] + u[a] * kb) + s * (ka * kb)
+            P[a, b] = v
+            P[b, a] = v
+    return True
+
+
+@kernel(inline=True)
+def joseph_unit(x, P, u, i, j, innov, r):
+    """As :func:`.kernels.fuse_unit` (``h = e_i`` or ``e_i + e_j``), in Joseph form."""
+    n = x.shape[0]
+    for k in range(n):
+        u[k] = P[k, i] + P[k, j] if j >= 0 else P[k, i]
+    s = u[i] + (u[j] if j >= 0 else 0.0) + r
+    return _joseph_rank1(x, P, u, s, innov)
+
+
+@kernel(inline=True)
+def joseph_block(x, P, u, h, c0, innov, r):
+    """As :func:`.kernels.fuse_block` (``h`` dense on ``c0 .. c0+len(h)``), in Joseph form."""
+    n = x.shape[0]
+    m = h.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += P[i, c0 + j] * h[j]
+        u[i] = acc
+    s = r
+    for j in range(m):
+        s += h[j] * u[c0 + j]
+    return _joseph_rank1(x, P, u, s, innov)
+
+
+@kernel
+def joseph_update(x, P, h, innov, r, u):
+    """One scalar measurement with a dense ``h`` (NumPy-callable, for tests)."""
+    return joseph_block(x, P, u, h, 0, innov, r)
+
+
+def reference_variant(name: str) -> Variant:
+    """The Kalman variant ``name`` with the Joseph-form update (named ``joseph_<name>``)."""
+    from .dcm_rows import DERIVED, DERIVED_EXT, STATE, STATE_EXT, WORK, make_cascade
+    from .variants import ekf_dcm, ekf_dcm_ext, ekf_quaternion
+
+    v = {"ekf_quaternion": ekf_quaternion, "ekf_dcm": ekf_dcm, "ekf_dcm_ext": ekf_dcm_ext}[name]
+    if name == "ekf_quaternion":
+        init, update = v.init, v.make_update(joseph_unit, joseph_block)
+        return Variant(f"joseph_{name}", v.EkfQuaternionParams, init, update, state=v.STATE,
+                       work=v.WORK, derived=v.DERIVED)
+    ext = name == "ekf_dcm_ext"
+    init, update = make_cascade(ext, joseph_unit)
+    return Variant(f"joseph_{name}", v.VARIANT.Params, init, update,
+                   state=STATE_EXT if ext else STATE, work=WORK,
+                   derived=DERIVED_EXT if ext else DERIVED)
