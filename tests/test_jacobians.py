@@ -233,52 +233,66 @@ def _dense_joseph(x, P, h, innov, r):
     return x + k * innov, ikh @ P @ ikh.T + r * np.outer(k, k)
 
 
+def _dense_sequence(x, P, rows, innovations, variances):
+    """Dense Joseph updates one after another, each innovation taken at the current state
+    (``innovations[k]`` is z_k; the innovation is z_k − h_k·x)."""
+    for h, z, r in zip(rows, innovations, variances, strict=True):
+        x, P = _dense_joseph(x, P, h, z - h @ x, r)
+    return x, P
+
+
 @pytest.mark.parametrize("seed", range(5))
-def test_fuse_block_vs_dense_joseph(seed):
-    """The production update (P − c cᵀ) and the kept Joseph form agree with the dense Joseph
-    formula, for an h dense on a block of the state."""
+def test_batched_updates_vs_dense_joseph(seed):
+    """A batch of scalar measurements (gain_unit/gain_block, then one downdate) equals dense
+    Joseph updates one after another; P comes out symmetric to the last bit."""
     rng = np.random.default_rng(500 + seed)
     n, c0 = 9, 3
     x = rng.normal(size=n)
     P = _random_spd(rng, n)
+    rows, z, r = [], rng.normal(size=5), rng.uniform(0.01, 1.0, size=5)
+    for i, j in ((3, -1), (4, -1), (0, 6), (1, 7)):
+        h = np.zeros(n)
+        h[i] = 1.0
+        if j >= 0:
+            h[j] = 1.0
+        rows.append(h)
     hb = rng.normal(size=4)
     h = np.zeros(n)
     h[c0:c0 + 4] = hb
-    innov, r = rng.normal(), rng.uniform(0.01, 1.0)
-    xe, Pe = _dense_joseph(x, P, h, innov, r)
+    rows.append(h)
+    xe, Pe = _dense_sequence(x, P, rows, z, r)
     x1, P1 = x.copy(), P.copy()
-    assert K.fuse_block(x1, P1, np.empty(n), hb, c0, innov, r)
+    U, W = np.zeros((5, n)), np.zeros((5, n))
+    for k, (i, j) in enumerate(((3, -1), (4, -1), (0, 6), (1, 7))):
+        hk = rows[k]
+        assert K.gain_unit(x1, P1, U, W, k, i, j, z[k] - hk @ x1, r[k])
+    assert K.gain_block(x1, P1, U, W, 4, hb, c0, z[4] - rows[4] @ x1, r[4])
+    np.testing.assert_array_equal(P1, P)  # P waits for the downdate
+    K.downdate(P1, U, W, 5)
     np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(P1, P1.T)  # symmetric to the last bit
+    np.testing.assert_array_equal(P1, P1.T)
+    # the kept Joseph form, one measurement at a time
     x2, P2 = x.copy(), P.copy()
-    assert joseph.joseph_update(x2, P2, h, innov, r, np.empty(n))
+    for k in range(5):
+        assert joseph.joseph_update(x2, P2, rows[k], z[k] - rows[k] @ x2, r[k])
     np.testing.assert_allclose(x2, xe, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(P2, Pe, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("j", [-1, 7])
-def test_fuse_unit_vs_dense_joseph(j):
-    rng = np.random.default_rng(600 + j)
-    n, i = 9, 2
+def test_non_positive_innovation_variance_drops_the_measurement():
+    rng = np.random.default_rng(601)
+    n = 6
     x = rng.normal(size=n)
     P = _random_spd(rng, n)
-    h = np.zeros(n)
-    h[i] = 1.0
-    if j >= 0:
-        h[j] = 1.0
-    innov, r = 0.3, 0.05
+    U, W = np.zeros((2, n)), np.zeros((2, n))
     x1, P1 = x.copy(), P.copy()
-    assert K.fuse_unit(x1, P1, np.empty(n), i, j, innov, r)
-    xe, Pe = _dense_joseph(x, P, h, innov, r)
+    assert not K.gain_unit(x1, P1, U, W, 0, 2, -1, 0.5, -10.0 * P[2, 2] - 10.0)
+    assert K.gain_unit(x1, P1, U, W, 1, 3, -1, 0.5, 0.1)
+    K.downdate(P1, U, W, 2)
+    xe, Pe = _dense_joseph(x, P, np.eye(n)[3], 0.5, 0.1)
     np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(P1, P1.T)
-    # a non-positive innovation variance changes nothing
-    x2, P2 = x.copy(), P.copy()
-    assert not K.fuse_unit(x2, P2, np.empty(n), i, j, innov, -10.0 * P[i, i] - 10.0)
-    np.testing.assert_array_equal(P2, P)
-    np.testing.assert_array_equal(x2, x)
 
 
 # ---------------------------------------------------------------------------------------------

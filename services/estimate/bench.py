@@ -1,13 +1,18 @@
 """``triax bench filters``: cost per sample of every variant, beside VQF measured in the same run.
 
-Timings are the best of several repeats (the machine is shared and noisy; the minimum is the
-least disturbed run), and the ratio to VQF's C++ ``updateBatch`` is what to compare across
-machines.
+Each repeat times every filter once, in turn (VQF among them), so that a slow spell of the shared
+machine hits all of them alike; the table shows the median over the repeats and the ratio to
+VQF's C++ ``updateBatch`` of the same repeat (the median of those ratios), which is what to
+compare across machines. The spread (min–max of the ratio) says how noisy the run was.
+Also: ``run()`` on 10⁶ samples (seconds) and the peak memory it allocates beyond its input
+(``tracemalloc``: NumPy's allocations, i.e. the output arrays).
 """
 
 from __future__ import annotations
 
+import statistics
 import time
+import tracemalloc
 
 import numpy as np
 
@@ -39,57 +44,100 @@ def synthetic_motion(n: int, rate_hz: float, seed: int = 0):
     return gyr + 0.002 * rng.standard_normal((n, 3)), acc, mag
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def _tile(x: np.ndarray, n: int) -> np.ndarray:
+    return np.ascontiguousarray(np.resize(x, (n, 3)))
+
+
+def _big_run(name: str, gyr, acc, mag, rate_hz: float, n: int) -> dict:
+    g, a, m = _tile(gyr, n), _tile(acc, n), _tile(mag, n)
+    f = make_filter(name, rate_hz)
+    tracemalloc.start()
+    t = _timed(lambda: f.run(g, a, m))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return {"samples": n, "seconds": t, "peak_mb": peak / 1e6}
 
 
 def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int = 5,
-                  update_calls: int = 5_000, with_vqf: bool = True) -> dict:
+                  update_calls: int = 5_000, with_vqf: bool = True,
+                  big_n: int = 1_000_000) -> dict:
     gyr, acc, mag = synthetic_motion(n, rate_hz)
-    result: dict = {"samples": n, "rate_hz": rate_hz, "filters": {}, "peers": {}}
-    for name in names:
-        make_filter(name, rate_hz).run(gyr[:100], acc[:100], mag[:100])  # compile
-        batch = _best(lambda name=name: make_filter(name, rate_hz).run(gyr, acc, mag), repeats)
-        f = make_filter(name, rate_hz)
-        f.run(gyr[:1000], acc[:1000], mag[:1000])
-
-        def calls(f=f):
-            for i in range(update_calls):
-                f.update(gyr[i], acc[i], mag[i])
-
-        upd = _best(calls, repeats)
-        result["filters"][name] = {
-            "batch_us_per_sample": batch / n * 1e6,
-            "update_us": upd / update_calls * 1e6,
-        }
+    result: dict = {"samples": n, "rate_hz": rate_hz, "repeats": repeats, "filters": {},
+                    "peers": {}}
+    vqf = None
     if with_vqf:
         try:
             import vqf
         except ModuleNotFoundError:
             result["peers"]["vqf"] = None
-        else:
-            g, a, m = (np.ascontiguousarray(x) for x in (gyr, acc, mag))
-            t = _best(lambda: vqf.VQF(1.0 / rate_hz).updateBatch(g, a, m), repeats)
-            result["peers"]["vqf"] = {"batch_us_per_sample": t / n * 1e6}
+    g, a, m = (np.ascontiguousarray(x) for x in (gyr, acc, mag))
+    updaters = {}
+    for name in names:
+        make_filter(name, rate_hz).run(gyr[:100], acc[:100], mag[:100])  # compile
+        f = make_filter(name, rate_hz)
+        f.run(gyr[:1000], acc[:1000], mag[:1000])
+        updaters[name] = f
+    batch = {name: [] for name in names}
+    upd = {name: [] for name in names}
+    ratio = {name: [] for name in names}
+    vqf_t = []
+    for _ in range(repeats):
+        tv = _timed(lambda: vqf.VQF(1.0 / rate_hz).updateBatch(g, a, m)) if vqf else None
+        for name in names:
+            tb = _timed(lambda name=name: make_filter(name, rate_hz).run(gyr, acc, mag))
+            f = updaters[name]
+
+            def calls(f=f):
+                for i in range(update_calls):
+                    f.update(gyr[i], acc[i], mag[i])
+
+            batch[name].append(tb / n * 1e6)
+            upd[name].append(_timed(calls) / update_calls * 1e6)
+            if tv:
+                ratio[name].append(tb / tv)
+        if tv:
+            vqf_t.append(tv / n * 1e6)
+    for name in names:
+        r = ratio[name]
+        result["filters"][name] = {
+            "batch_us_per_sample": statistics.median(batch[name]),
+            "update_us": statistics.median(upd[name]),
+            "ratio_vqf": statistics.median(r) if r else None,
+            "ratio_vqf_min": min(r) if r else None,
+            "ratio_vqf_max": max(r) if r else None,
+        }
+        if big_n:
+            result["filters"][name]["run_1e6"] = _big_run(name, gyr, acc, mag, rate_hz, big_n)
+    if vqf_t:
+        result["peers"]["vqf"] = {"batch_us_per_sample": statistics.median(vqf_t)}
     return result
 
 
 def format_table(result: dict) -> str:
     vqf = (result["peers"].get("vqf") or {}).get("batch_us_per_sample")
     lines = [
-        f"{result['samples']} samples at {result['rate_hz']:.1f} Hz, best of repeats",
-        f"{'filter':16s} {'batch µs/sample':>16s} {'÷ vqf':>8s} {'update() µs':>12s}",
+        f"{result['samples']} samples at {result['rate_hz']:.1f} Hz, median of "
+        f"{result['repeats']} interleaved repeats",
+        f"{'filter':16s} {'batch µs/sample':>16s} {'÷ vqf':>7s} {'(min–max)':>12s} "
+        f"{'update() µs':>12s} {'run(1e6) s':>11s} {'peak MB':>8s}",
     ]
     for name, r in result["filters"].items():
-        ratio = f"{r['batch_us_per_sample'] / vqf:8.2f}" if vqf else f"{'—':>8s}"
-        lines.append(f"{name:16s} {r['batch_us_per_sample']:16.3f} {ratio} {r['update_us']:12.2f}")
+        if r["ratio_vqf"] is not None:
+            ratio = f"{r['ratio_vqf']:7.2f} {r['ratio_vqf_min']:5.2f}–{r['ratio_vqf_max']:<6.2f}"
+        else:
+            ratio = f"{'—':>7s} {'':12s}"
+        big = r.get("run_1e6")
+        tail = f" {big['seconds']:11.3f} {big['peak_mb']:8.1f}" if big else ""
+        lines.append(f"{name:16s} {r['batch_us_per_sample']:16.3f} {ratio} "
+                     f"{r['update_us']:12.2f}{tail}")
     if vqf:
-        lines.append(f"{'vqf (C++)':16s} {vqf:16.3f} {1.0:8.2f} {'':>12s}")
+        lines.append(f"{'vqf (C++)':16s} {vqf:16.3f} {1.0:7.2f}")
     else:
         lines.append("vqf not installed (pip install 'triax[peers]'): no ratio")
     return "\n".join(lines)

@@ -11,8 +11,9 @@ A *row filter* estimates one row ``c`` of ``C_b^n`` (body→NED) and the body ra
   discretisation of the white noise, ``Q = q_α·[[dt³/3·[c×][c×]ᵀ, dt²/2·[c×]], [dt²/2·[c×]ᵀ,
   dt·I]]``; the external acceleration is a first-order Gauss–Markov process of stationary
   variance ``σ_e²``, so ``Q_e = σ_e²·(1 − e^{−2dt/τ})·I``.
-- Measurements are fused one scalar at a time (R is diagonal, :func:`.kernels.fuse_unit`); their
-  rows of H are unit vectors (or the sum of two), so no product with a dense H is ever formed.
+- Measurements are fused one scalar at a time (R is diagonal, :func:`.kernels.gain_unit`), P
+  written once per filter and sample (:func:`.kernels.downdate`); their rows of H are unit
+  vectors (or the sum of two), so no product with a dense H is ever formed.
 
 KF1 (tilt) estimates row 3 (gravity direction in the body; the accelerometer, as specific force,
 measures ``−g·c3`` plus external acceleration). KF2 (heading) estimates row 2 from the
@@ -214,7 +215,11 @@ STATE_EXT = (
 )
 WORK = (
     Var("M", (3, 9), "rows 0..2 of Φ·P during the time update"),
-    Var("c", 9, "P·h / √s of the scalar update"),
+    Var("U_tilt", (6, 9), "KF1: P·h of each scalar measurement of a sample "
+        "(kernels.gain_unit)"),
+    Var("W_tilt", (6, 9), "KF1: P·h / s of each"),
+    Var("U_head", (6, 6), "KF2: P·h of each scalar measurement of a sample"),
+    Var("W_head", (6, 6), "KF2: P·h / s of each"),
     Var("z", 3, "a measured row of C"),
     Var("c1", 3, "row 1 of C (north, body)"),
     Var("c2", 3, "row 2 of C at init"),
@@ -238,9 +243,10 @@ DERIVED_EXT = (
 )
 
 
-def make_cascade(ext: bool, fuse_unit):
+def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
     """``(init, update)`` of the cascade, KF1 with (``ext``) or without the external-
-    acceleration states, on the scalar fuser ``fuse_unit`` (:func:`.kernels.fuse_unit`)."""
+    acceleration states, on the measurement update ``gain_unit``/``downdate`` (of
+    :mod:`.kernels`; :mod:`.joseph` has the reference)."""
 
     @kernel
     def init(s, p, w, q, acc_mean, mag_mean, has_mag):
@@ -256,21 +262,22 @@ def make_cascade(ext: bool, fuse_unit):
             s.has_mag_ref = True
         s.q[:] = q
 
-    @kernel
-    def fuse_rate(x, P, c, gyr, r_gyr):
-        """The gyro measures ω directly: three unit-H updates."""
+    @kernel(inline=True)
+    def fuse_rate(x, P, U, W, gyr, r_gyr):
+        """The gyro measures ω directly: three unit-H measurements, 0..2 of the batch."""
         for i in range(3):
-            fuse_unit(x, P, c, 3 + i, -1, gyr[i] - x[3 + i], r_gyr)
+            gain_unit(x, P, U, W, i, 3 + i, -1, gyr[i] - x[3 + i], r_gyr)
 
     @kernel
     def tilt(s, p, w, gyr, acc, dt):
         """KF1: row 3 from the gyro and the accelerometer (``−f/g = c3 (+ a_e)``)."""
-        x1, P1, c, z = s.x_tilt, s.P_tilt, w.c, w.z
+        x1, P1, U, W, z = s.x_tilt, s.P_tilt, w.U_tilt, w.W_tilt, w.z
         flags = 0
         decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
-        fuse_rate(x1, P1, c, gyr, p.r_gyr)
+        fuse_rate(x1, P1, U, W, gyr, p.r_gyr)
+        m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
         nz2 = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
@@ -293,22 +300,25 @@ def make_cascade(ext: bool, fuse_unit):
             s.acc_innov_sq = innov_sq
             for i in range(3):
                 if ext:
-                    fuse_unit(x1, P1, c, i, 6 + i, z[i] - x1[i] - x1[6 + i], r_acc)
+                    gain_unit(x1, P1, U, W, 3 + i, i, 6 + i, z[i] - x1[i] - x1[6 + i], r_acc)
                 else:
-                    fuse_unit(x1, P1, c, i, -1, z[i] - x1[i], r_acc)
+                    gain_unit(x1, P1, U, W, 3 + i, i, -1, z[i] - x1[i], r_acc)
+            m = 6
         else:
             flags |= K.F_ACC_REJECTED
+        downdate(P1, U, W, m)
         K.normalize3(x1[0:3])
         return flags
 
     @kernel
     def heading(s, p, w, gyr, mag, use_mag, dt):
         """KF2: row 2 from the gyro and the tilt-compensated magnetometer."""
-        x2, P2, c, z, c1 = s.x_head, s.P_head, w.c, w.z, w.c1
+        x2, P2, U, W, z, c1 = s.x_head, s.P_head, w.U_head, w.W_head, w.z, w.c1
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
-        fuse_rate(x2, P2, c, gyr, p.r_gyr)
+        fuse_rate(x2, P2, U, W, gyr, p.r_gyr)
         c3 = s.x_tilt[0:3]
         if not (use_mag and K.north_row(mag, c3, c1) > 1e-9):
+            downdate(P2, U, W, 3)
             return K.F_NO_MAG
         flags = 0
         if not s.has_mag_ref:
@@ -325,7 +335,8 @@ def make_cascade(ext: bool, fuse_unit):
             innov_sq += (z[i] - x2[i]) ** 2
         s.mag_innov_sq = innov_sq
         for i in range(3):
-            fuse_unit(x2, P2, c, i, -1, z[i] - x2[i], r_mag)
+            gain_unit(x2, P2, U, W, 3 + i, i, -1, z[i] - x2[i], r_mag)
+        downdate(P2, U, W, 6)
         return flags
 
     @kernel

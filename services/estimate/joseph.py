@@ -1,5 +1,5 @@
 """The Joseph-form scalar update the Kalman variants used before, kept as the reference the
-tests compare the production update (:func:`.kernels.fuse_unit`) with — never on a hot path.
+tests compare the production update (:func:`.kernels.gain_unit`) with — never on a hot path.
 
 ``P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ = P − k uᵀ − u kᵀ + s k kᵀ`` with ``u = P h``,
 ``s = hᵀ P h + r``, ``k = u / s``: algebraically equal to ``P − u uᵀ/s`` for the optimal gain.
@@ -10,6 +10,8 @@ everything else), so whole runs can be compared.
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from .base import Variant
 from .jit import kernel
@@ -36,35 +38,55 @@ def _joseph_rank1(x, P, u, s, innov):
 
 
 @kernel(inline=True)
-def joseph_unit(x, P, u, i, j, innov, r):
-    """As :func:`.kernels.fuse_unit` (``h = e_i`` or ``e_i + e_j``), in Joseph form."""
+def joseph_unit(x, P, U, W, k, i, j, innov, r):
+    """As :func:`.kernels.gain_unit` (``h = e_i`` or ``e_i + e_j``), but P updated at once in
+    Joseph form (rows ``k`` of U and W left zero, so :func:`.kernels.downdate` changes nothing)."""
     n = x.shape[0]
-    for k in range(n):
-        u[k] = P[k, i] + P[k, j] if j >= 0 else P[k, i]
+    u = U[k]
+    for a in range(n):
+        u[a] = P[a, i] + P[a, j] if j >= 0 else P[a, i]
     s = u[i] + (u[j] if j >= 0 else 0.0) + r
-    return _joseph_rank1(x, P, u, s, innov)
+    ok = _joseph_rank1(x, P, u, s, innov)
+    for a in range(n):
+        u[a] = 0.0
+        W[k, a] = 0.0
+    return ok
 
 
 @kernel(inline=True)
-def joseph_block(x, P, u, h, c0, innov, r):
-    """As :func:`.kernels.fuse_block` (``h`` dense on ``c0 .. c0+len(h)``), in Joseph form."""
+def joseph_block(x, P, U, W, k, h, c0, innov, r):
+    """As :func:`.kernels.gain_block` (``h`` dense on ``c0 .. c0+len(h)``), in Joseph form."""
     n = x.shape[0]
     m = h.shape[0]
-    for i in range(n):
+    u = U[k]
+    for a in range(n):
         acc = 0.0
         for j in range(m):
-            acc += P[i, c0 + j] * h[j]
-        u[i] = acc
+            acc += P[a, c0 + j] * h[j]
+        u[a] = acc
     s = r
     for j in range(m):
         s += h[j] * u[c0 + j]
-    return _joseph_rank1(x, P, u, s, innov)
+    ok = _joseph_rank1(x, P, u, s, innov)
+    for a in range(n):
+        u[a] = 0.0
+        W[k, a] = 0.0
+    return ok
 
 
 @kernel
-def joseph_update(x, P, h, innov, r, u):
+def joseph_update(x, P, h, innov, r):
     """One scalar measurement with a dense ``h`` (NumPy-callable, for tests)."""
-    return joseph_block(x, P, u, h, 0, innov, r)
+    n = x.shape[0]
+    u = np.empty(n)
+    s = r
+    for a in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += P[a, j] * h[j]
+        u[a] = acc
+        s += h[a] * acc
+    return _joseph_rank1(x, P, u, s, innov)
 
 
 def reference_variant(name: str) -> Variant:

@@ -236,67 +236,99 @@ def output(q, enu, out):
 
 
 # ---------------------------------------------------------------------------------------------
-# The scalar Kalman update
+# The Kalman measurement update, one scalar at a time, P written once per batch
 #
 # For a scalar measurement z = h·x + v, v ~ N(0, r), with u = P h and s = hᵀ P h + r, the
-# optimal update is x ← x + u·ν/s and P ← P − u uᵀ/s. Written as P ← P − c cᵀ with c = u/√s,
-# entry (a, b) and entry (b, a) subtract the same product c_a·c_b, so P stays symmetric to the
-# last bit with no mirroring; the full rows are contiguous, so the compiler vectorises them.
-# This equals the Joseph form (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ algebraically for the optimal
-# gain k = u/s (tests/joseph_reference.py keeps the Joseph form; the long-run test compares).
+# optimal update is x ← x + u·ν/s and P ← P − u uᵀ/s. This equals the Joseph form
+# (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ algebraically for the optimal gain k = u/s (joseph.py keeps
+# the Joseph form; the long-run test compares whole runs). A sample's m measurements are fused
+# in order, each against the state the previous ones left (sequential = batch for a diagonal
+# R), but P is written once: measurement k's u_k = P_{k−1} h_k = P h_k − Σ_{l<k} u_l (w_l·h_k)
+# with w_l = u_l/s_l, and the batch ends with P ← P − Σ_k u_k w_kᵀ, computed on the upper
+# triangle and written to both (P stays symmetric to the last bit). One division per measurement
+# and one pass over P, instead of m passes.
 
 
 @kernel(inline=True)
-def _apply_gain(x, P, c, innov, s):
-    """``c`` holds ``u = P h``; apply the update. False (nothing changed) unless s > 0."""
-    if not (s > 0.0) or not math.isfinite(s):
-        return False
-    g = 1.0 / math.sqrt(s)
+def _gain_tail(x, U, W, k, s, innov):
+    """``U[k]`` holds u_k: finish measurement k (``W[k]``, the state). A non-positive ``s``
+    drops the measurement (zero row)."""
     n = x.shape[0]
+    uk, wk = U[k], W[k]
+    if not (s > 0.0) or not math.isfinite(s):
+        for a in range(n):
+            uk[a] = 0.0
+            wk[a] = 0.0
+        return False
+    inv = 1.0 / s
+    g = innov * inv
     for a in range(n):
-        c[a] *= g
-    gi = innov * g
-    for a in range(n):
-        x[a] += c[a] * gi
-    for a in range(n):
-        ca = c[a]
-        for b in range(n):
-            P[a, b] -= ca * c[b]
+        wk[a] = uk[a] * inv
+        x[a] += uk[a] * g
     return True
 
 
 @kernel(inline=True)
-def fuse_unit(x, P, c, i, j, innov, r):
-    """Fuse a scalar measurement with ``h = e_i`` (one state measured directly; ``j < 0``) or
-    ``h = e_i + e_j``. ``c`` is scratch of the state's length. Returns False (and changes
-    nothing) if the innovation variance is not positive."""
+def gain_unit(x, P, U, W, k, i, j, innov, r):
+    """Measurement ``k`` of a batch with ``h = e_i`` (one state measured directly; ``j < 0``)
+    or ``h = e_i + e_j``; ``innov`` = z − h·x at the current x. Updates x; P waits for
+    :func:`downdate`. False if dropped (innovation variance not positive)."""
     n = x.shape[0]
+    uk = U[k]
     if j >= 0:
         for a in range(n):
-            c[a] = P[i, a] + P[j, a]  # = (P h)_a, P symmetric
-        s = c[i] + c[j] + r
+            uk[a] = P[i, a] + P[j, a]  # = (P h)_a, P symmetric
+        for l in range(k):
+            d = W[l, i] + W[l, j]
+            for a in range(n):
+                uk[a] -= U[l, a] * d
+        s = uk[i] + uk[j] + r
     else:
         for a in range(n):
-            c[a] = P[i, a]
-        s = c[i] + r
-    return _apply_gain(x, P, c, innov, s)
+            uk[a] = P[i, a]
+        for l in range(k):
+            d = W[l, i]
+            for a in range(n):
+                uk[a] -= U[l, a] * d
+        s = uk[i] + r
+    return _gain_tail(x, U, W, k, s, innov)
 
 
 @kernel(inline=True)
-def fuse_block(x, P, c, h, c0, innov, r):
-    """Fuse a scalar measurement whose ``h`` is zero outside ``c0 .. c0+len(h)`` (``h`` holds
+def gain_block(x, P, U, W, k, h, c0, innov, r):
+    """As :func:`gain_unit` for an ``h`` that is zero outside ``c0 .. c0+len(h)`` (``h`` holds
     those entries)."""
     n = x.shape[0]
     m = h.shape[0]
+    uk = U[k]
     for a in range(n):
         acc = 0.0
         for j in range(m):
             acc += P[c0 + j, a] * h[j]
-        c[a] = acc
+        uk[a] = acc
+    for l in range(k):
+        d = 0.0
+        for j in range(m):
+            d += W[l, c0 + j] * h[j]
+        for a in range(n):
+            uk[a] -= U[l, a] * d
     s = r
     for j in range(m):
-        s += h[j] * c[c0 + j]
-    return _apply_gain(x, P, c, innov, s)
+        s += h[j] * uk[c0 + j]
+    return _gain_tail(x, U, W, k, s, innov)
+
+
+@kernel(inline=True)
+def downdate(P, U, W, m):
+    """End of a batch of ``m`` measurements: ``P ← P − Σ_k u_k w_kᵀ``."""
+    n = P.shape[0]
+    for a in range(n):
+        for b in range(a, n):
+            v = P[a, b]
+            for k in range(m):
+                v -= U[k, a] * W[k, b]
+            P[a, b] = v
+            P[b, a] = v
 
 
 @kernel

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from .. import kernels as K
 from ..base import CommonParams, Variant
 from ..dcm_rows import DERIVED, STATE, WORK, make_cascade
 
@@ -59,7 +58,7 @@ class DcmParams(CommonParams):
     init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
 
 
-_init, _update = make_cascade(False, K.fuse_unit)
+_init, _update = make_cascade(False)
 VARIANT = Variant("ekf_dcm", DcmParams, _init, _update, state=STATE, work=WORK,
                   derived=DERIVED, order=4,
                   summary="two cascaded KFs on DCM rows 3 (tilt, [c3, ω]) and 2 (heading, "

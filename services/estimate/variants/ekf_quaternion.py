@@ -50,7 +50,8 @@ STATE = (
 WORK = (
     Var("T", (N, N), "Φ·P during the time update"),
     Var("xp", N, "the state the accel/mag rows are linearised at"),
-    Var("c", N, "P·h / √s of the scalar update"),
+    Var("U", (9, N), "P·h of each scalar measurement of a sample (kernels.gain_unit)"),
+    Var("W", (9, N), "P·h / s of each"),
     Var("h", 4, "one measurement row on the quaternion states"),
     Var("acc_u", 3, "the accelerometer direction"),
     Var("mag_u", 3, "the magnetometer direction"),
@@ -149,17 +150,18 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
     s.q[:] = q
 
 
-def make_update(fuse_unit, fuse_block):
-    """The measurement update built on the given scalar fusers (``kernels.fuse_unit`` /
-    ``fuse_block``; the Joseph-form reference in the tests has the same signatures)."""
+def make_update(gain_unit=K.gain_unit, gain_block=K.gain_block, downdate=K.downdate):
+    """The update built on the given measurement update (of :mod:`..kernels`; :mod:`..joseph`
+    has the reference)."""
 
     @kernel
     def update(s, p, w, gyr, acc, mag, use_mag, dt):
-        x, P, c, h, xp = s.x, s.P, w.c, w.h, w.xp
+        x, P, U, W, h, xp = s.x, s.P, w.U, w.W, w.h, w.xp
         flags = 0 if use_mag else K.F_NO_MAG
         predict(x, P, w.T, p.rate_tau_s, p.ang_acc_psd, dt)
         for i in range(3):
-            fuse_unit(x, P, c, i, -1, gyr[i] - x[i], p.r_gyr)
+            gain_unit(x, P, U, W, i, i, -1, gyr[i] - x[i], p.r_gyr)
+        m = 3
         acc_u = w.acc_u
         acc_u[:] = acc
         if K.normalize3(acc_u) > 0.0:
@@ -178,9 +180,11 @@ def make_update(fuse_unit, fuse_block):
                 for j in range(4):
                     h[j] = J[4 * r + j]
                     innov -= J[4 * r + j] * (x[3 + j] - xp[3 + j])
-                fuse_block(x, P, c, h, 3, innov, p.r_acc if r < 3 else p.r_mag)
+                gain_block(x, P, U, W, 3 + r, h, 3, innov, p.r_acc if r < 3 else p.r_mag)
+            m = 3 + rows
         else:
             flags |= K.F_ACC_REJECTED
+        downdate(P, U, W, m)
         q = x[3:7]
         K.normalize_quat(q)
         s.q[:] = q
@@ -203,7 +207,7 @@ def transition_matrix(x, dt, tau):
 
 
 VARIANT = Variant("ekf_quaternion", EkfQuaternionParams, init,
-                  make_update(K.fuse_unit, K.fuse_block), state=STATE, work=WORK,
+                  make_update(), state=STATE, work=WORK,
                   derived=DERIVED, order=3,
                   summary="7-state EKF [ω, q], ω as a first-order Gauss–Markov process; gyro, "
                   "accel and mag directions fused")
