@@ -186,10 +186,22 @@ def mag_invariants(mag, c3):
 
 
 @kernel
-def mag_disturbed(mag, c3, dip_ref, norm_ref, dip_tol, norm_tol):
-    """The field's dip or magnitude differs from the reference by more than its tolerance."""
+def set_mag_reference(s, p, mag, c3):
+    """Take the field's invariants as the reference, and the bounds of ``m̂·c3 = sin(dip)``
+    that keep the dip within its tolerance (asin is monotonic: no asin per sample)."""
     dip, n = mag_invariants(mag, c3)
-    return abs(dip - dip_ref) > dip_tol or abs(n / norm_ref - 1.0) > norm_tol
+    s.mag_ref_dip, s.mag_ref_norm, s.has_mag_ref = dip, n, True
+    s.mag_ref_sin_lo = math.sin(max(dip - p.mag_dip_tol_rad, -0.5 * math.pi))
+    s.mag_ref_sin_hi = math.sin(min(dip + p.mag_dip_tol_rad, 0.5 * math.pi))
+
+
+@kernel
+def mag_disturbed(s, p, mag, c3):
+    """The field's dip or magnitude differs from the reference by more than its tolerance."""
+    n = K.norm3(mag)
+    d = (mag[0] * c3[0] + mag[1] * c3[1] + mag[2] * c3[2]) / n
+    return (d < s.mag_ref_sin_lo or d > s.mag_ref_sin_hi
+            or abs(n / s.mag_ref_norm - 1.0) > p.mag_norm_tol)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -205,6 +217,11 @@ STATE = (
     Var("has_mag_ref", (), "a magnetometer reference has been taken", "?"),
     Var("acc_norm_dev_lp", (), "low-passed (‖a/g‖ − 1)², the adaptive accelerometer variance "
         "term"),
+    Var("mag_ref_sin_lo", (), "sin of the smallest dip taken as undisturbed", public=False),
+    Var("mag_ref_sin_hi", (), "sin of the largest", public=False),
+    Var("dt_prev", (), "the interval the factors below are for (s)", public=False),
+    Var("ext_decay", (), "e^(−dt/ext_acc_tau_s)", public=False),
+    Var("adapt_alpha", (), "1 − e^(−dt/acc_adaptive_tau_s)", public=False),
 )
 #: ekf_dcm_ext: KF1 with the external-acceleration states
 STATE_EXT = (
@@ -257,9 +274,9 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
         init_row(x2, s.P_head, c2, p.var_head0 if has_mag else 1.0, p.r_gyr, 0.0)
         s.has_mag_ref = False
         s.acc_norm_dev_lp = 0.0
+        s.dt_prev = 0.0
         if has_mag:
-            s.mag_ref_dip, s.mag_ref_norm = mag_invariants(mag_mean, x1[0:3])
-            s.has_mag_ref = True
+            set_mag_reference(s, p, mag_mean, x1[0:3])
         s.q[:] = q
 
     @kernel(inline=True)
@@ -273,7 +290,11 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
         """KF1: row 3 from the gyro and the accelerometer (``−f/g = c3 (+ a_e)``)."""
         x1, P1, U, W, z = s.x_tilt, s.P_tilt, w.U_tilt, w.W_tilt, w.z
         flags = 0
-        decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
+        if dt != s.dt_prev:  # the same dt sample after sample: two exp() saved
+            s.dt_prev = dt
+            s.ext_decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
+            s.adapt_alpha = 1.0 - math.exp(-dt / p.acc_adaptive_tau_s)
+        decay = s.ext_decay
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, p.r_gyr)
@@ -287,7 +308,7 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
             # its low-pass keeps the estimate when A happens to be orthogonal to gravity.
             e2 = (math.sqrt(nz2) - 1.0) ** 2
             lp = s.acc_norm_dev_lp
-            lp += (1.0 - math.exp(-dt / p.acc_adaptive_tau_s)) * (e2 - lp)
+            lp += s.adapt_alpha * (e2 - lp)
             s.acc_norm_dev_lp = lp
             r_acc = p.r_acc + p.acc_adaptive_gain * max(e2, lp)
             if abs(nz2 - 1.0) > p.acc_threshold:
@@ -322,11 +343,9 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
             return K.F_NO_MAG
         flags = 0
         if not s.has_mag_ref:
-            s.mag_ref_dip, s.mag_ref_norm = mag_invariants(mag, c3)
-            s.has_mag_ref = True
+            set_mag_reference(s, p, mag, c3)
         r_mag = p.r_mag
-        if mag_disturbed(mag, c3, s.mag_ref_dip, s.mag_ref_norm, p.mag_dip_tol_rad,
-                         p.mag_norm_tol):
+        if mag_disturbed(s, p, mag, c3):
             r_mag = p.r_mag_dist
             flags |= K.F_MAG_DISTURBED
         K.cross_into(c3, c1, z)  # measured row 2 = c3 × c1

@@ -46,6 +46,9 @@ STATE = (
     Var("x", N, "the EKF state [ω (rad/s, body), q (body→NED)]"),
     Var("P", (N, N), "its covariance (ω block 0:3, q block 3:7)"),
     Var("mag_ref", 3, "the reference field direction [cos dip, 0, sin dip] (NED), from the rest"),
+    Var("dt_prev", (), "the interval the factors below are for (s)", public=False),
+    Var("decay", (), "e^(−dt/rate_tau_s)", public=False),
+    Var("q_rate", (), "the process noise of ω over dt", public=False),
 )
 WORK = (
     Var("T", (N, N), "Φ·P during the time update"),
@@ -104,22 +107,26 @@ def _phi_rows(x, h, decay, A, out):
         out[6, j] = b3 + h * (-qy * a0 + qx * a1 + w * a2 + wz * b0 + wy * b1 - wx * b2)
 
 
-@kernel
-def predict(x, P, T, tau, psd, dt):
-    """Time update: ``P ← Φ P Φᵀ + Q`` (Φ never formed), ω decays, q integrates ω exactly."""
-    decay = math.exp(-dt / tau)
+@kernel(inline=True)
+def _predict(x, P, T, decay, qw, dt):
     h = 0.5 * dt
     # P ← Φ (Φ P)ᵀ, P symmetric; the upper triangle is kept and mirrored
     _phi_rows(x, h, decay, P, T)
     _phi_rows(x, h, decay, T.T, P)
     K.symmetrize_from_upper(P)
-    # exact Gauss–Markov noise for ω
-    qw = psd * 0.5 * tau * (1.0 - decay * decay)
     for i in range(3):
         P[i, i] += qw
     K.quat_integrate(x[3:7], x[0], x[1], x[2], dt)
     for i in range(3):
         x[i] *= decay
+
+
+@kernel
+def predict(x, P, T, tau, psd, dt):
+    """Time update: ``P ← Φ P Φᵀ + Q`` (Φ never formed; Q the exact Gauss–Markov noise of ω),
+    ω decays, q integrates ω exactly."""
+    decay = math.exp(-dt / tau)
+    _predict(x, P, T, decay, psd * 0.5 * tau * (1.0 - decay * decay), dt)
 
 
 @kernel
@@ -134,6 +141,7 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
         P[i, i] = p.r_gyr
     for i in range(3, N):
         P[i, i] = p.var_q0
+    s.dt_prev = 0.0
     m0 = s.mag_ref
     m0[0], m0[1], m0[2] = 1.0, 0.0, 0.0
     if has_mag:
@@ -158,7 +166,11 @@ def make_update(gain_unit=K.gain_unit, gain_block=K.gain_block, downdate=K.downd
     def update(s, p, w, gyr, acc, mag, use_mag, dt):
         x, P, U, W, h, xp = s.x, s.P, w.U, w.W, w.h, w.xp
         flags = 0 if use_mag else K.F_NO_MAG
-        predict(x, P, w.T, p.rate_tau_s, p.ang_acc_psd, dt)
+        if dt != s.dt_prev:  # the same dt sample after sample: exp() saved
+            s.dt_prev = dt
+            s.decay = math.exp(-dt / p.rate_tau_s)
+            s.q_rate = p.ang_acc_psd * 0.5 * p.rate_tau_s * (1.0 - s.decay * s.decay)
+        _predict(x, P, w.T, s.decay, s.q_rate, dt)
         for i in range(3):
             gain_unit(x, P, U, W, i, i, -1, gyr[i] - x[i], p.r_gyr)
         m = 3
