@@ -64,6 +64,9 @@ DRIVER_STATE = (
 
 #: The driver's scratch, first in every variant's scratch record.
 DRIVER_WORK = (
+    Var("gyr_in", 3, "the sample's gyro (rad/s)"),
+    Var("acc_in", 3, "the sample's accelerometer (m/s², specific force)"),
+    Var("mag_in", 3, "the sample's magnetometer"),
     Var("gyr_c", 3, "the bias-corrected gyro handed to the variant"),
     Var("mag_c", 3, "the delay-compensated magnetometer handed to the variant"),
     Var("acc_mean", 3, "mean accelerometer over the rest"),
@@ -542,8 +545,11 @@ def make_driver(core_init, core_update, name: str):
         core_init(s, p, w, w.q_init, acc, mag, mag_ok)
         return F_TIME_JUMP | (0 if mag_ok else F_NO_MAG)
 
-    @kernel
-    def step(s, p, w, gyr, acc, mag, use_mag, dt):
+    @kernel(inline=True)
+    def step(s, p, w, use_mag, dt):
+        """One sample, from ``w.gyr_in``, ``w.acc_in``, ``w.mag_in`` (copied there by the
+        entry points, so that no array view is made per sample)."""
+        gyr, acc, mag = w.gyr_in, w.acc_in, w.mag_in
         # one finiteness test for six values: any NaN or ±inf makes the sum non-finite
         t = gyr[0] + gyr[1] + gyr[2] + acc[0] + acc[1] + acc[2]
         if not (math.isfinite(t) and math.isfinite(dt) and dt > 0.0):
@@ -583,7 +589,12 @@ def make_driver(core_init, core_update, name: str):
     @kernel(entry=name)
     def update(buf, gyr, acc, mag, use_mag, dt, enu, out):
         b = buf[0]
-        f = step(b.s, b.p, b.w, gyr, acc, mag, use_mag, dt)
+        w = b.w
+        for i in range(3):
+            w.gyr_in[i] = gyr[i]
+            w.acc_in[i] = acc[i]
+            w.mag_in[i] = mag[i]
+        f = step(b.s, b.p, w, use_mag, dt)
         b.s.flags = f
         output(b.s.q, enu, out)
         return f
@@ -592,10 +603,15 @@ def make_driver(core_init, core_update, name: str):
     def run(buf, gyr, acc, mag, use_mag, dts, out_q, out_flags):
         b = buf[0]
         s, p, w = b.s, b.p, b.w
+        gi, ai, mi = w.gyr_in, w.acc_in, w.mag_in
         q = s.q
         f = s.flags
         for k in range(gyr.shape[0]):
-            f = step(s, p, w, gyr[k], acc[k], mag[k], use_mag, dts[k])
+            for i in range(3):
+                gi[i] = gyr[k, i]
+                ai[i] = acc[k, i]
+                mi[i] = mag[k, i]
+            f = step(s, p, w, use_mag, dts[k])
             out_flags[k] = f
             out_q[k, 0] = q[0]
             out_q[k, 1] = q[1]
