@@ -3,7 +3,8 @@
 Each repeat times every filter once, in turn (VQF among them), so that a slow spell of the shared
 machine hits all of them alike; the table shows the median over the repeats and the ratio to
 VQF's C++ ``updateBatch`` of the same repeat (the median of those ratios), which is what to
-compare across machines. The spread (min–max of the ratio) says how noisy the run was.
+compare across machines. The spread (min–max of the ratio) says how noisy the run was. Times are
+the thread's CPU time, so that time spent waiting for a core of a shared machine is not counted.
 Also: ``run()`` on 10⁶ samples (seconds) and the peak memory it allocates beyond its input
 (``tracemalloc``: NumPy's allocations, i.e. the output arrays).
 """
@@ -45,9 +46,11 @@ def synthetic_motion(n: int, rate_hz: float, seed: int = 0):
 
 
 def _timed(fn) -> float:
-    t0 = time.perf_counter()
+    """CPU seconds of this thread: on a shared machine, the time the process waited for a core
+    is not counted (wall time is, by the 10⁶-sample run)."""
+    t0 = time.thread_time()
     fn()
-    return time.perf_counter() - t0
+    return time.thread_time() - t0
 
 
 def _tile(x: np.ndarray, n: int) -> np.ndarray:
@@ -58,7 +61,9 @@ def _big_run(name: str, gyr, acc, mag, rate_hz: float, n: int) -> dict:
     g, a, m = _tile(gyr, n), _tile(acc, n), _tile(mag, n)
     f = make_filter(name, rate_hz)
     tracemalloc.start()
-    t = _timed(lambda: f.run(g, a, m))
+    t0 = time.perf_counter()
+    f.run(g, a, m)
+    t = time.perf_counter() - t0
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return {"samples": n, "seconds": t, "peak_mb": peak / 1e6}

@@ -11,7 +11,7 @@ A *row filter* estimates one row ``c`` of ``C_b^n`` (body→NED) and the body ra
   discretisation of the white noise, ``Q = q_α·[[dt³/3·[c×][c×]ᵀ, dt²/2·[c×]], [dt²/2·[c×]ᵀ,
   dt·I]]``; the external acceleration is a first-order Gauss–Markov process of stationary
   variance ``σ_e²``, so ``Q_e = σ_e²·(1 − e^{−2dt/τ})·I``.
-- Measurements are fused one scalar at a time (R is diagonal, :func:`.kernels.gain_unit`), P
+- Measurements are fused one scalar at a time (R is diagonal, :func:`.kernels.gain_triple`), P
   written once per filter and sample (:func:`.kernels.downdate`); their rows of H are unit
   vectors (or the sum of two), so no product with a dense H is ever formed.
 
@@ -166,8 +166,7 @@ def init_row(x, P, c, var_c, var_w, var_e):
 
 @kernel
 def orthonormal_rows(c3, c2, c1):
-    """Normalise c3, make c2 orthogonal to it (Gram–Schmidt) and unit, and set c1 = c2 × c3."""
-    K.normalize3(c3)
+    """Make c2 orthogonal to the unit c3 (Gram–Schmidt) and unit, and set c1 = c2 × c3."""
     d = c2[0] * c3[0] + c2[1] * c3[1] + c2[2] * c3[2]
     c2[0] -= d * c3[0]
     c2[1] -= d * c3[1]
@@ -260,9 +259,9 @@ DERIVED_EXT = (
 )
 
 
-def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
+def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
     """``(init, update)`` of the cascade, KF1 with (``ext``) or without the external-
-    acceleration states, on the measurement update ``gain_unit``/``downdate`` (of
+    acceleration states, on the measurement update ``gain_triple``/``downdate`` (of
     :mod:`.kernels`; :mod:`.joseph` has the reference)."""
 
     @kernel
@@ -282,8 +281,7 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
     @kernel(inline=True)
     def fuse_rate(x, P, U, W, gyr, r_gyr):
         """The gyro measures ω directly: three unit-H measurements, 0..2 of the batch."""
-        for i in range(3):
-            gain_unit(x, P, U, W, i, 3 + i, -1, gyr[i] - x[3 + i], r_gyr)
+        gain_triple(x, P, U, W, 0, 3, -1, gyr[0], gyr[1], gyr[2], r_gyr)
 
     @kernel
     def tilt(s, p, w, gyr, acc, dt):
@@ -319,11 +317,7 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
                 innov = z[i] - x1[i] - x1[6 + i] if ext else z[i] - x1[i]
                 innov_sq += innov * innov
             s.acc_innov_sq = innov_sq
-            for i in range(3):
-                if ext:
-                    gain_unit(x1, P1, U, W, 3 + i, i, 6 + i, z[i] - x1[i] - x1[6 + i], r_acc)
-                else:
-                    gain_unit(x1, P1, U, W, 3 + i, i, -1, z[i] - x1[i], r_acc)
+            gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
             m = 6
         else:
             flags |= K.F_ACC_REJECTED
@@ -353,8 +347,7 @@ def make_cascade(ext: bool, gain_unit=K.gain_unit, downdate=K.downdate):
         for i in range(3):
             innov_sq += (z[i] - x2[i]) ** 2
         s.mag_innov_sq = innov_sq
-        for i in range(3):
-            gain_unit(x2, P2, U, W, 3 + i, i, -1, z[i] - x2[i], r_mag)
+        gain_triple(x2, P2, U, W, 3, 0, -1, z[0], z[1], z[2], r_mag)
         downdate(P2, U, W, 6)
         return flags
 

@@ -54,6 +54,15 @@ def joseph_unit(x, P, U, W, k, i, j, innov, r):
 
 
 @kernel(inline=True)
+def joseph_triple(x, P, U, W, k0, i, j, z0, z1, z2, r):
+    """As :func:`.kernels.gain_triple`: three :func:`joseph_unit` updates in turn."""
+    for t in range(3):
+        z = z0 if t == 0 else (z1 if t == 1 else z2)
+        innov = z - (x[i + t] + x[j + t] if j >= 0 else x[i + t])
+        joseph_unit(x, P, U, W, k0 + t, i + t, j + t if j >= 0 else -1, innov, r)
+
+
+@kernel(inline=True)
 def joseph_block(x, P, U, W, k, h, c0, innov, r):
     """As :func:`.kernels.gain_block` (``h`` dense on ``c0 .. c0+len(h)``), in Joseph form."""
     n = x.shape[0]
@@ -96,11 +105,11 @@ def reference_variant(name: str) -> Variant:
 
     v = {"ekf_quaternion": ekf_quaternion, "ekf_dcm": ekf_dcm, "ekf_dcm_ext": ekf_dcm_ext}[name]
     if name == "ekf_quaternion":
-        init, update = v.init, v.make_update(joseph_unit, joseph_block)
+        init, update = v.init, v.make_update(joseph_triple, joseph_block)
         return Variant(f"joseph_{name}", v.EkfQuaternionParams, init, update, state=v.STATE,
                        work=v.WORK, derived=v.DERIVED)
     ext = name == "ekf_dcm_ext"
-    init, update = make_cascade(ext, joseph_unit)
+    init, update = make_cascade(ext, joseph_triple)
     return Variant(f"joseph_{name}", v.VARIANT.Params, init, update,
                    state=STATE_EXT if ext else STATE, work=WORK,
                    derived=DERIVED_EXT if ext else DERIVED)

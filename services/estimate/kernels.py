@@ -112,8 +112,8 @@ def quat_integrate(q, wx, wy, wz, dt):
     n = math.sqrt(wx * wx + wy * wy + wz * wz)
     half = 0.5 * n * dt
     if n > 1e-12:
-        s = math.sin(half) / n
-        c = math.cos(half)
+        c, s = cos_sin(half)
+        s /= n
     else:
         s = 0.5 * dt
         c = 1.0
@@ -124,6 +124,19 @@ def quat_integrate(q, wx, wy, wz, dt):
     q[2] = w * dy - x * dz + y * dw + z * dx
     q[3] = w * dz + x * dy - y * dx + z * dw
     normalize_quat(q)
+
+
+@kernel(inline=True)
+def cos_sin(th):
+    """``(cos θ, sin θ)``; for |θ| < 0.1 (a rotation in one sample) by their Taylor series, whose
+    truncation error (< θ¹¹/11! ≈ 3e-19) is below the rounding of the library functions, at a
+    fraction of their cost."""
+    if abs(th) < 0.1:
+        t2 = th * th
+        c = 1.0 - t2 * (1 / 2 - t2 * (1 / 24 - t2 * (1 / 720 - t2 * (1 / 40320 - t2 / 3628800))))
+        s = th * (1.0 - t2 * (1 / 6 - t2 * (1 / 120 - t2 * (1 / 5040 - t2 / 362880))))
+        return c, s
+    return math.cos(th), math.sin(th)
 
 
 @kernel
@@ -138,7 +151,7 @@ def rotate_row_by_rate(c, wx, wy, wz, dt):
         return
     th = n * dt
     kx, ky, kz = -wx / n, -wy / n, -wz / n
-    ct, st = math.cos(th), math.sin(th)
+    ct, st = cos_sin(th)
     kc = kx * c[0] + ky * c[1] + kz * c[2]
     x = c[0] * ct + (ky * c[2] - kz * c[1]) * st + kx * kc * (1.0 - ct)
     y = c[1] * ct + (kz * c[0] - kx * c[2]) * st + ky * kc * (1.0 - ct)
@@ -298,6 +311,76 @@ def gain_unit(x, P, U, W, k, i, j, innov, r):
 
 
 @kernel(inline=True)
+def _hv(v, i, j, t):
+    """``h_t·v`` for ``h_t = e_{i+t}`` (+ ``e_{j+t}``)."""
+    return v[i + t] + v[j + t] if j >= 0 else v[i + t]
+
+
+@kernel(inline=True)
+def _row(P, U, i, j, t, c, k0, d0, d1, d2):
+    """``(P_{k0} h_t)_c``: ``(P h_t)_c`` less the batch's earlier three measurements
+    (``k0`` = 3, ``d_l = w_l·h_t``) — none for ``k0`` = 0."""
+    v = P[i + t, c] + P[j + t, c] if j >= 0 else P[i + t, c]
+    if k0 > 0:
+        v -= U[0, c] * d0 + U[1, c] * d1 + U[2, c] * d2
+    return v
+
+
+@kernel(inline=True)
+def gain_triple(x, P, U, W, k0, i, j, z0, z1, z2, r):
+    """Measurements ``k0 .. k0+2`` (k0 = 0 or 3) of a batch: ``h_t = e_{i+t}`` (+ ``e_{j+t}``
+    when j ≥ 0) for t = 0, 1, 2, each of variance ``r``, measured ``z_t`` — the three gyro axes,
+    or one measured row of C. Equal to three :func:`gain_unit` calls, but the three gains are
+    solved on their 3×3 block in registers and the state and batch rows written in one pass."""
+    n = x.shape[0]
+    # w_l·h_t of the earlier three measurements (k0 = 3)
+    d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = 0.0
+    if k0 > 0:
+        d00, d01, d02 = _hv(W[0], i, j, 0), _hv(W[1], i, j, 0), _hv(W[2], i, j, 0)
+        d10, d11, d12 = _hv(W[0], i, j, 1), _hv(W[1], i, j, 1), _hv(W[2], i, j, 1)
+        d20, d21, d22 = _hv(W[0], i, j, 2), _hv(W[1], i, j, 2), _hv(W[2], i, j, 2)
+    # the block h_t·P_{k0}·h_t' (entries of rows t' at the measured states)
+    b00 = _row(P, U, i, j, 0, i, k0, d00, d01, d02)
+    b01 = _row(P, U, i, j, 0, i + 1, k0, d00, d01, d02)
+    b02 = _row(P, U, i, j, 0, i + 2, k0, d00, d01, d02)
+    b11 = _row(P, U, i, j, 1, i + 1, k0, d10, d11, d12)
+    b12 = _row(P, U, i, j, 1, i + 2, k0, d10, d11, d12)
+    b22 = _row(P, U, i, j, 2, i + 2, k0, d20, d21, d22)
+    if j >= 0:
+        b00 += _row(P, U, i, j, 0, j, k0, d00, d01, d02)
+        b01 += _row(P, U, i, j, 0, j + 1, k0, d00, d01, d02)
+        b02 += _row(P, U, i, j, 0, j + 2, k0, d00, d01, d02)
+        b11 += _row(P, U, i, j, 1, j + 1, k0, d10, d11, d12)
+        b12 += _row(P, U, i, j, 1, j + 2, k0, d10, d11, d12)
+        b22 += _row(P, U, i, j, 2, j + 2, k0, d20, d21, d22)
+    v0, v1, v2 = z0 - _hv(x, i, j, 0), z1 - _hv(x, i, j, 1), z2 - _hv(x, i, j, 2)
+    # measurement 0, then 1 and 2 against what the earlier ones left (a dropped one: inverse 0)
+    s0 = b00 + r
+    i0 = 1.0 / s0 if s0 > 0.0 and math.isfinite(s0) else 0.0
+    a1, a2, g0 = b01 * i0, b02 * i0, v0 * i0
+    s1 = b11 - b01 * a1 + r
+    i1 = 1.0 / s1 if s1 > 0.0 and math.isfinite(s1) else 0.0
+    e12 = b12 - b02 * a1
+    c2, g1 = e12 * i1, (v1 - b01 * g0) * i1
+    s2 = b22 - b02 * a2 - e12 * c2 + r
+    i2 = 1.0 / s2 if s2 > 0.0 and math.isfinite(s2) else 0.0
+    g2 = (v2 - b02 * g0 - e12 * g1) * i2
+    U0, U1, U2 = U[k0], U[k0 + 1], U[k0 + 2]
+    W0, W1, W2 = W[k0], W[k0 + 1], W[k0 + 2]
+    for a in range(n):
+        u0 = _row(P, U, i, j, 0, a, k0, d00, d01, d02)
+        u1 = _row(P, U, i, j, 1, a, k0, d10, d11, d12) - u0 * a1
+        u2 = _row(P, U, i, j, 2, a, k0, d20, d21, d22) - u0 * a2 - u1 * c2
+        U0[a] = u0
+        U1[a] = u1
+        U2[a] = u2
+        W0[a] = u0 * i0
+        W1[a] = u1 * i1
+        W2[a] = u2 * i2
+        x[a] += u0 * g0 + u1 * g1 + u2 * g2
+
+
+@kernel(inline=True)
 def gain_block(x, P, U, W, k, h, c0, innov, r):
     """As :func:`gain_unit` for an ``h`` that is zero outside ``c0 .. c0+len(h)`` (``h`` holds
     those entries)."""
@@ -322,16 +405,40 @@ def gain_block(x, P, U, W, k, h, c0, innov, r):
 
 
 @kernel(inline=True)
-def downdate(P, U, W, m):
-    """End of a batch of ``m`` measurements: ``P ← P − Σ_k u_k w_kᵀ``."""
+def _downdate3(P, U, W, k0):
+    """``P ← P − Σ_{k0 ≤ k < k0+3} u_k w_kᵀ`` on the upper triangle, mirrored. The u entries of
+    row a are held in locals: P's stores could alias them (one record), so the compiler would
+    reload them for every entry."""
     n = P.shape[0]
     for a in range(n):
+        u0, u1, u2 = U[k0, a], U[k0 + 1, a], U[k0 + 2, a]
         for b in range(a, n):
-            v = P[a, b]
-            for k in range(m):
-                v -= U[k, a] * W[k, b]
+            v = P[a, b] - u0 * W[k0, b] - u1 * W[k0 + 1, b] - u2 * W[k0 + 2, b]
             P[a, b] = v
             P[b, a] = v
+
+
+@kernel(inline=True)
+def _downdate6(P, U, W):
+    n = P.shape[0]
+    for a in range(n):
+        u0, u1, u2 = U[0, a], U[1, a], U[2, a]
+        u3, u4, u5 = U[3, a], U[4, a], U[5, a]
+        for b in range(a, n):
+            v = (P[a, b] - u0 * W[0, b] - u1 * W[1, b] - u2 * W[2, b]
+                 - u3 * W[3, b] - u4 * W[4, b] - u5 * W[5, b])
+            P[a, b] = v
+            P[b, a] = v
+
+
+@kernel(inline=True)
+def downdate(P, U, W, m):
+    """End of a batch of ``m`` (a multiple of 3) measurements: ``P ← P − Σ_k u_k w_kᵀ``."""
+    if m == 6:
+        _downdate6(P, U, W)
+        return
+    for k0 in range(0, m, 3):
+        _downdate3(P, U, W, k0)
 
 
 @kernel

@@ -158,7 +158,7 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
     s.q[:] = q
 
 
-def make_update(gain_unit=K.gain_unit, gain_block=K.gain_block, downdate=K.downdate):
+def make_update(gain_triple=K.gain_triple, gain_block=K.gain_block, downdate=K.downdate):
     """The update built on the given measurement update (of :mod:`..kernels`; :mod:`..joseph`
     has the reference)."""
 
@@ -171,8 +171,7 @@ def make_update(gain_unit=K.gain_unit, gain_block=K.gain_block, downdate=K.downd
             s.decay = math.exp(-dt / p.rate_tau_s)
             s.q_rate = p.ang_acc_psd * 0.5 * p.rate_tau_s * (1.0 - s.decay * s.decay)
         _predict(x, P, w.T, s.decay, s.q_rate, dt)
-        for i in range(3):
-            gain_unit(x, P, U, W, i, i, -1, gyr[i] - x[i], p.r_gyr)
+        gain_triple(x, P, U, W, 0, 0, -1, gyr[0], gyr[1], gyr[2], p.r_gyr)
         m = 3
         acc_u = w.acc_u
         acc_u[:] = acc
