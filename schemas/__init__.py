@@ -5,6 +5,7 @@ from triax.schemas.attitude import AttitudeEstimate
 from triax.schemas.base import Message
 from triax.schemas.encoder import EncoderSample
 from triax.schemas.evaluation import AngleRms, EvaluationStats
+from triax.schemas.filter_state import FilterStateSample
 from triax.schemas.health import ServiceHealth
 from triax.schemas.imu import ImuSample
 from triax.schemas.reference import ReferenceAttitude
@@ -13,7 +14,7 @@ from triax.schemas.reference import ReferenceAttitude
 ALL_SCHEMAS: dict[str, type[Message]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth)
+              ServiceHealth, FilterStateSample)
 }
 
 
@@ -30,6 +31,7 @@ __all__ = [
     "AttitudeEstimate",
     "EncoderSample",
     "EvaluationStats",
+    "FilterStateSample",
     "ImuSample",
     "Message",
     "ReferenceAttitude",

@@ -2,7 +2,8 @@
 
 ``triax/<rig>/imu``, ``triax/<rig>/encoder``, ``triax/<rig>/reference``,
 ``triax/<rig>/attitude/<variant>``, ``triax/<rig>/eval/<variant>``,
-``triax/<rig>/health/<service>``. Use ``"*"`` for any rig/variant/service in a subscription.
+``triax/<rig>/health/<service>``, ``triax/<rig>/filter_state/<variant>``. Use ``"*"`` for any
+rig/variant/service in a subscription.
 """
 
 from __future__ import annotations
@@ -44,12 +45,16 @@ def health(rig: str, service: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/health/{_part(service, 'service')}"
 
 
+def filter_state(rig: str, variant: str) -> str:
+    return f"{PREFIX}/{_part(rig, 'rig')}/filter_state/{_part(variant, 'variant')}"
+
+
 #: Per-rig streams (``triax/<rig>/<kind>``) and per-variant/service ones
 #: (``triax/<rig>/<kind>/<name>``), each with the SCHEMA_NAME it carries.
 RIG_KINDS = {"imu": "triax.ImuSample", "encoder": "triax.EncoderSample",
              "reference": "triax.ReferenceAttitude"}
 NAMED_KINDS = {"attitude": "triax.AttitudeEstimate", "eval": "triax.EvaluationStats",
-               "health": "triax.ServiceHealth"}
+               "health": "triax.ServiceHealth", "filter_state": "triax.FilterState"}
 #: Streams that replay republishes (sensor and reference, not attitude/eval/health).
 REPLAY_KINDS = ("imu", "encoder", "reference")
 

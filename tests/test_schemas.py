@@ -13,6 +13,7 @@ from triax.schemas import (
     AttitudeEstimate,
     EncoderSample,
     EvaluationStats,
+    FilterStateSample,
     ImuSample,
     Message,
     ReferenceAttitude,
@@ -38,6 +39,10 @@ EXAMPLES: list[Message] = [
                     n_run=100, q_align_earth_wxyz=(1, 0, 0, 0)),
     ServiceHealth(**COMMON, service="ingest", state="running", rates_hz={"imu": 100.0},
                   counters={"crc_errors": 2}, last_error="x"),
+    FilterStateSample(**COMMON, variant="ekf_dcm", input_seq=6, phase="running",
+                      gyro_bias_rad_s=(0.01, -0.02, 0.0), acc_innovation=0.1,
+                      mag_innovation=0.2, mag_disturbed=True, acc_disturbed=False, flags=32,
+                      time_jumps=0),
 ]
 
 

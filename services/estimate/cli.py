@@ -43,6 +43,15 @@ def register(sub) -> None:
                      help="one parameter (repeatable; overrides --params)")
     est.add_argument("--no-mag", action="store_true",
                      help="ignore the magnetometer (6D: yaw from the gyro only)")
+    est.add_argument("--mag-delay-s", type=float, default=None, metavar="S",
+                     help="the magnetometer lags the gyro by S seconds: the filter rotates each "
+                     "magnetometer sample forward by the gyro over S (its parameter "
+                     "mag_delay_s; our variants only; at most 0.1)")
+    est.add_argument("--filter-state", action="store_true",
+                     help="also publish the filter's state (gyro bias, innovation norms, "
+                     "disturbance flags) on triax/<rig>/filter_state/<variant>")
+    est.add_argument("--filter-state-hz", type=float, default=10.0, metavar="HZ",
+                     help="at most this many filter_state messages a second (default 10)")
     est.add_argument("--log-level", default="info")
     add_bus_arguments(est)
     est.set_defaults(func=_estimate)
@@ -120,8 +129,18 @@ def _estimate(args: argparse.Namespace) -> int:
         params = load_params(args.variant, args.params, args.param)
     except (OSError, ValueError) as exc:
         return error(f"parameters: {exc}")
+    if args.mag_delay_s is not None:
+        from . import VARIANTS
+
+        if args.variant not in VARIANTS:
+            return error(f"--mag-delay-s: {args.variant} is a peer; only our variants "
+                         "compensate the magnetometer delay live")
+        params["mag_delay_s"] = args.mag_delay_s
+    if not args.filter_state_hz > 0:
+        return error("--filter-state-hz must be positive")
     cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
-                          params=params, use_mag=not args.no_mag)
+                          params=params, use_mag=not args.no_mag,
+                          filter_state_hz=args.filter_state_hz if args.filter_state else 0.0)
     bus = open_bus(BusSettings.from_args(args))
     try:
         service = EstimatorService(cfg, bus)

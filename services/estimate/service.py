@@ -33,7 +33,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
+from triax.schemas import AttitudeEstimate, FilterStateSample, ImuSample, ServiceHealth, keys
 
 from triax.conventions import quat_to_euler
 
@@ -56,6 +56,9 @@ class EstimatorConfig:
     use_mag: bool = True
     health_period_s: float = 1.0
     idle_after_s: float = 1.0
+    #: publish FilterStateSample on triax/<rig>/filter_state/<variant> at most this often
+    #: (Hz); 0 = not at all
+    filter_state_hz: float = 0.0
 
 
 class EstimatorCore:
@@ -99,6 +102,22 @@ class EstimatorCore:
             dt = 1.0 / self.rate_hz
         self._prev_t_ns = sample.t_device_ns
         return dt
+
+    def filter_state(self, seq: int) -> FilterStateSample | None:
+        """The filter's state after the last sample, as a message (None for a peer, or before
+        any sample)."""
+        state = getattr(self.filter, "state", None)
+        if state is None or self._prev_seq is None:
+            return None
+        st = state()
+        bias = st.gyro_bias_rad_s
+        return FilterStateSample(
+            rig=self.rig, seq=seq, t_device_ns=self._prev_t_ns or 0, t_host_ns=time.time_ns(),
+            variant=self.variant, input_seq=self._prev_seq, phase=st.phase,
+            gyro_bias_rad_s=(float(bias[0]), float(bias[1]), float(bias[2])),
+            acc_innovation=st.acc_innovation, mag_innovation=st.mag_innovation,
+            mag_disturbed=st.mag_disturbed, acc_disturbed=st.acc_disturbed,
+            flags=int(st.flags), time_jumps=st.time_jumps)
 
     def process(self, sample: ImuSample, t_receipt_ns: int | None = None
                 ) -> AttitudeEstimate | None:
@@ -169,6 +188,13 @@ class EstimatorService:
         self.pub = bus.publisher(AttitudeEstimate, keys.attitude(config.rig, config.variant))
         self.health_pub = bus.publisher(ServiceHealth, keys.health(config.rig, self.service),
                                         data=False)
+        self.state_pub = None
+        if config.filter_state_hz > 0 and hasattr(self.core.filter, "state"):
+            self.state_pub = bus.publisher(FilterStateSample,
+                                           keys.filter_state(config.rig, config.variant),
+                                           data=False)
+        self._state_seq = 0
+        self._last_state = -float("inf")
         self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
         self.sub = None
         self.stop_event = threading.Event()
@@ -218,6 +244,7 @@ class EstimatorService:
             "handler_errors": sub.handler_errors if sub is not None else 0,
             "publish_errors": self.publish_errors,
             "process_errors": self.process_errors,
+            "filter_states": self._state_seq,
             "latency_us_median": int(np.median(lat) * 1e6) if lat else 0,
             "latency_us_max": int(max(lat) * 1e6) if lat else 0,
         }
@@ -258,6 +285,23 @@ class EstimatorService:
             return
         self.published += 1
         self._latencies.append(est.latency_s)
+        self._maybe_filter_state()
+
+    def _maybe_filter_state(self) -> None:
+        """At most ``filter_state_hz`` messages a second (the newest state each time)."""
+        if self.state_pub is None:
+            return
+        now = time.monotonic()
+        if now - self._last_state < 1.0 / self.cfg.filter_state_hz:
+            return
+        self._last_state = now
+        try:
+            msg = self.core.filter_state(self._state_seq)
+            if msg is not None:
+                self.state_pub.put(msg)
+                self._state_seq += 1
+        except Exception as exc:  # noqa: BLE001 — inspection never stops the estimator
+            self._set_error(f"filter_state publish failed: {exc!r}")
 
     def run(self) -> None:
         warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)

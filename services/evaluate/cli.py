@@ -34,6 +34,7 @@ comma-separated list of names. Peers need the extra: pip install 'triax[peers]'.
 EPILOG = """\
 examples:
   triax evaluate ../shared/data/broad --filters madgwick,vqf
+  triax evaluate ../shared/data/broad --filters all,vqf --mag-delay-s 0.014
   triax evaluate ../shared/data/broad --filters all,peers --json results.json
   triax evaluate RepoIMU/ --format repoimu --align
 """
@@ -60,6 +61,10 @@ def register(subparsers) -> None:
     p.add_argument("--wrap-rule", choices=("wrap", "zero"), default="wrap",
                    help="Euler errors: wrap into [-180°, 180°) (default) or count ±180° wrap "
                    "errors as 0 (the thesis's rule)")
+    p.add_argument("--mag-delay-s", type=float, default=0.0, metavar="S",
+                   help="the magnetometer lags the gyro by S seconds: every filter gets it "
+                   "compensated (our variants at their input, parameter mag_delay_s; peers on "
+                   "the data before they see it); default 0 = off, at most 0.1")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -149,6 +154,8 @@ def _error(msg: str) -> int:
 
 
 def run(args) -> int:
+    from triax.services.estimate.kernels import MAX_MAG_DELAY_S
+
     from triax.datasets import DatasetError, load_broad_dir, load_repoimu_dir
 
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
@@ -156,6 +163,8 @@ def run(args) -> int:
     data_dir = Path(args.data_dir)
     if not data_dir.is_dir():
         return _error(f"data directory not found: {data_dir}")
+    if not 0.0 <= args.mag_delay_s <= MAX_MAG_DELAY_S:
+        return _error(f"--mag-delay-s must be within [0, {MAX_MAG_DELAY_S}] s")
     skipped: list[str] = []
     try:
         filters = resolve_filters(args.filters, skipped)
@@ -179,7 +188,8 @@ def run(args) -> int:
     except (DatasetError, FileNotFoundError) as exc:
         return _error(str(exc))
     result = evaluate(trials, filters, align=args.align, wrap_rule=args.wrap_rule,
-                      progress=None if not args.quiet else False, log=sys.stderr)
+                      progress=None if not args.quiet else False, log=sys.stderr,
+                      mag_delay_s=args.mag_delay_s)
     sys.stdout.write(format_report(result))
     if args.json:
         out = Path(args.json)

@@ -9,6 +9,7 @@ removes reference-frame and mounting offsets).
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -64,12 +65,29 @@ def resolve_filters(spec: str | Iterable[str], skipped: list[str] | None = None)
     return out
 
 
-def run_filter(name: str, trial: Trial, params=None) -> np.ndarray:
-    """The filter's body→ENU estimate over the whole trial, (N, 4)."""
-    from triax.services.estimate import make_filter
+def run_filter(name: str, trial: Trial, params=None, *, mag_delay_s: float = 0.0) -> np.ndarray:
+    """The filter's body→ENU estimate over the whole trial, (N, 4).
 
+    ``mag_delay_s`` > 0: the magnetometer lags the gyro by that much. Our variants compensate it
+    at their input (parameter ``mag_delay_s``); for a peer the same compensation
+    (:func:`~triax.services.estimate.kernels.compensate_mag_delay`) is applied to the
+    magnetometer before it is fed, so every filter can be compared with it.
+    """
+    from triax.services.estimate import VARIANTS, make_filter
+    from triax.services.estimate.base import sample_intervals
+    from triax.services.estimate.kernels import compensate_mag_delay
+
+    mag = trial.mag
+    if mag_delay_s and name in VARIANTS:
+        if params is None or isinstance(params, dict):
+            params = {**(params or {}), "mag_delay_s": mag_delay_s}
+        else:
+            params = params.model_copy(update={"mag_delay_s": mag_delay_s})
+    elif mag_delay_s and mag is not None:
+        dts = sample_intervals(len(trial.gyr), trial.rate_hz, trial.timestamps_s)
+        mag = compensate_mag_delay(trial.gyr, mag, dts, mag_delay_s)
     f = make_filter(name, trial.rate_hz, params, frame="ENU")
-    res = f.run(trial.gyr, trial.acc, trial.mag, rate_hz=trial.rate_hz,
+    res = f.run(trial.gyr, trial.acc, mag, rate_hz=trial.rate_hz,
                 timestamps_s=trial.timestamps_s)
     return np.asarray(res.quat, dtype=float)
 
@@ -138,6 +156,7 @@ def evaluate(
     progress: bool | None = None,
     log: TextIO | None | str = "stderr",
     runner: Callable[[str, Trial, object], np.ndarray] = run_filter,
+    mag_delay_s: float = 0.0,
 ) -> dict:
     """Score every filter on every trial; returns the JSON contract (see docs/evaluation.md).
 
@@ -149,6 +168,8 @@ def evaluate(
         raise ValueError("no trials to evaluate")
     if not filters:
         raise ValueError("no filters to evaluate")
+    if mag_delay_s:
+        runner = functools.partial(runner, mag_delay_s=mag_delay_s)
     params = params or {}
     if log == "stderr":
         log = sys.stderr
@@ -188,7 +209,8 @@ def evaluate(
         }
     out["mean"] = {f: mean_metrics([out["trials"][t.name][f] for t in trials]) for f in filters}
     out["group_members"] = {g: [t.name for t in trials if g in t.groups] for g in out["groups"]}
-    out["settings"] = {"align": bool(align), "wrap_rule": wrap_rule, "frame": "ENU"}
+    out["settings"] = {"align": bool(align), "wrap_rule": wrap_rule, "frame": "ENU",
+                       "mag_delay_s": float(mag_delay_s)}
     out["runtime_s"] = runtime
     if align:
         out["alignment"] = alignment
