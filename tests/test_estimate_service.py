@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 from support import free_port, wait_for
-from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
+from triax.schemas import AttitudeEstimate, FilterStateSample, ImuSample, ServiceHealth, keys
 from triax.services.estimate import Flag, make_filter
 from triax.services.estimate.service import (
     EstimatorConfig,
@@ -228,3 +228,57 @@ def test_service_over_zenoh_publishes_one_estimate_per_sample():
     assert last.counters["dropped"] == 0 and last.counters["gaps"] == 1
     assert last.counters["lost_samples"] == 1
     assert any(h.rates_hz["imu"] > 0 for h in health)
+
+
+def test_service_publishes_filter_state_rate_limited():
+    """--filter-state: FilterStateSample on triax/<rig>/filter_state/<variant>, at most
+    filter_state_hz per second, carrying f.state()'s bias and flags."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    test_bus = open_bus(BusSettings(listen=(ep,)))
+    svc_bus = open_bus(BusSettings(connect=(ep,)))
+    rig = "fstest"
+    got: list[AttitudeEstimate] = []
+    states: list[FilterStateSample] = []
+    health: list[ServiceHealth] = []
+    subs = [test_bus.subscribe(AttitudeEstimate, keys.attitude(rig, "ekf_dcm"), got.append),
+            test_bus.subscribe(FilterStateSample, keys.filter_state(rig, "ekf_dcm"),
+                               states.append),
+            test_bus.subscribe(ServiceHealth, keys.health(rig, service_name("ekf_dcm")),
+                               health.append)]
+    svc = EstimatorService(EstimatorConfig("ekf_dcm", rig=rig, health_period_s=0.2,
+                                           filter_state_hz=5.0), svc_bus)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    try:
+        assert wait_for(lambda: health, 60), "no health from the estimator (compiling?)"
+        pub = test_bus.publisher(ImuSample, keys.imu(rig))
+        samples = [s.model_copy(update={"rig": rig}) for s in samples_from_sim(n_s=3.0)]
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        for s in samples:
+            pub.put(s)
+            time.sleep(0.004)  # ≈ 1.2 s in all
+        assert wait_for(lambda: len(got) >= len(samples), 10)
+        elapsed = time.monotonic() - t0
+        time.sleep(0.3)
+    finally:
+        svc.stop()
+        th.join(timeout=5)
+        for s in subs:
+            s.close()
+        svc_bus.close()
+        test_bus.close()
+    assert 2 <= len(states) <= 5.0 * elapsed + 1
+    assert [m.seq for m in states] == list(range(len(states)))
+    assert all(m.variant == "ekf_dcm" and m.phase in ("calibrating", "running") for m in states)
+    # the last one is the state after some sample: equal to a filter run up to it
+    last = states[-1]
+    n = last.input_seq + 1
+    gyr, acc, mag, t = arrays(samples[:n])
+    f = make_filter("ekf_dcm", 100.0)
+    f.run(gyr, acc, mag, timestamps_s=t)
+    st = f.state()
+    np.testing.assert_allclose(last.gyro_bias_rad_s, st.gyro_bias_rad_s, atol=1e-12)
+    assert last.flags == int(st.flags) and last.phase == st.phase
+    assert last.acc_innovation == pytest.approx(st.acc_innovation, abs=1e-12)
+    assert health[-1].counters["filter_states"] == len(states)

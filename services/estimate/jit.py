@@ -10,8 +10,8 @@ and a captured ``Dispatcher`` pickles with a per-process UUID, so every process 
 entry for the closure-built kernels (the cache had grown to 933 files); and numba stamps a cached
 function with its own file only, so a change in a function it inlines from another file left the
 cache stale. Here the key names captured dispatchers by module and qualified name, the stamp is
-a hash of every source file of this package (any change invalidates every entry, and the files
-of the stale entries are reused), and an entry point's file name carries its variant.
+a hash of every kernel source file of this package (any change invalidates every entry, and the
+files of the stale entries are reused), and an entry point's file name carries its variant.
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ OPTIONS = {
 }
 
 _PACKAGE = Path(__file__).resolve().parent
+#: Files of this package that no kernel is compiled from: changing them keeps the cache.
+_NOT_KERNELS = {"__init__.py", "bench.py", "cli.py", "service.py"}
 
 # Every state record starts with the driver's fields (kernels.DRIVER_STATE), so a driver function
 # compiled for one variant's record serves another's by numba's record subtyping (the same
@@ -47,11 +49,18 @@ warnings.filterwarnings("ignore", message=r".*has been considered a subtype of.*
                         category=NumbaExperimentalFeatureWarning)
 
 
+def kernel_sources() -> list[Path]:
+    """The source files the compiled kernels come from: every ``.py`` file of this package but
+    the service, its command line, the benchmark and the peers."""
+    return sorted(p for p in _PACKAGE.rglob("*.py")
+                  if p.name not in _NOT_KERNELS and "peers" not in p.relative_to(_PACKAGE).parts)
+
+
 @lru_cache(maxsize=1)
 def source_stamp() -> str:
-    """SHA-256 over every ``.py`` file of this package (paths and contents)."""
+    """SHA-256 over :func:`kernel_sources` (paths and contents)."""
     h = hashlib.sha256()
-    for path in sorted(_PACKAGE.rglob("*.py")):
+    for path in kernel_sources():
         h.update(str(path.relative_to(_PACKAGE)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()

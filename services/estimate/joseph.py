@@ -17,7 +17,7 @@ from .base import Variant
 from .jit import kernel
 
 
-@kernel(inline=True)
+@kernel
 def _joseph_rank1(x, P, u, s, innov):
     """The shared tail, given ``u = P h`` and ``s``: only the upper triangle is computed and
     mirrored, each entry from terms that commute under the swap of its indices."""
@@ -37,7 +37,7 @@ def _joseph_rank1(x, P, u, s, innov):
     return True
 
 
-@kernel(inline=True)
+@kernel
 def joseph_unit(x, P, U, W, k, i, j, innov, r):
     """As :func:`.kernels.gain_unit` (``h = e_i`` or ``e_i + e_j``), but P updated at once in
     Joseph form (rows ``k`` of U and W left zero, so :func:`.kernels.downdate` changes nothing)."""
@@ -53,7 +53,7 @@ def joseph_unit(x, P, U, W, k, i, j, innov, r):
     return ok
 
 
-@kernel(inline=True)
+@kernel
 def joseph_triple(x, P, U, W, k0, i, j, z0, z1, z2, r):
     """As :func:`.kernels.gain_triple`: three :func:`joseph_unit` updates in turn."""
     for t in range(3):
@@ -62,7 +62,7 @@ def joseph_triple(x, P, U, W, k0, i, j, z0, z1, z2, r):
         joseph_unit(x, P, U, W, k0 + t, i + t, j + t if j >= 0 else -1, innov, r)
 
 
-@kernel(inline=True)
+@kernel
 def joseph_block(x, P, U, W, k, h, c0, innov, r):
     """As :func:`.kernels.gain_block` (``h`` dense on ``c0 .. c0+len(h)``), in Joseph form."""
     n = x.shape[0]

@@ -311,49 +311,48 @@ def gain_unit(x, P, U, W, k, i, j, innov, r):
 
 
 @kernel(inline=True)
-def _hv(v, i, j, t):
-    """``h_t·v`` for ``h_t = e_{i+t}`` (+ ``e_{j+t}``)."""
-    return v[i + t] + v[j + t] if j >= 0 else v[i + t]
-
-
-@kernel(inline=True)
-def _row(P, U, i, j, t, c, k0, d0, d1, d2):
-    """``(P_{k0} h_t)_c``: ``(P h_t)_c`` less the batch's earlier three measurements
-    (``k0`` = 3, ``d_l = w_l·h_t``) — none for ``k0`` = 0."""
-    v = P[i + t, c] + P[j + t, c] if j >= 0 else P[i + t, c]
-    if k0 > 0:
-        v -= U[0, c] * d0 + U[1, c] * d1 + U[2, c] * d2
-    return v
-
-
-@kernel(inline=True)
 def gain_triple(x, P, U, W, k0, i, j, z0, z1, z2, r):
     """Measurements ``k0 .. k0+2`` (k0 = 0 or 3) of a batch: ``h_t = e_{i+t}`` (+ ``e_{j+t}``
     when j ≥ 0) for t = 0, 1, 2, each of variance ``r``, measured ``z_t`` — the three gyro axes,
     or one measured row of C. Equal to three :func:`gain_unit` calls, but the three gains are
-    solved on their 3×3 block in registers and the state and batch rows written in one pass."""
+    solved on their 3×3 block in registers and the state and batch rows written in two passes.
+    """
     n = x.shape[0]
-    # w_l·h_t of the earlier three measurements (k0 = 3)
-    d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = 0.0
+    jj = j if j >= 0 else i  # h_t·v = v[i+t] + wj·v[jj+t]
+    wj = 1.0 if j >= 0 else 0.0
+    U0, U1, U2 = U[k0], U[k0 + 1], U[k0 + 2]
+    W0, W1, W2 = W[k0], W[k0 + 1], W[k0 + 2]
+    # P_{k0} h_t: the rows of P, less the batch's earlier three measurements (k0 = 3)
     if k0 > 0:
-        d00, d01, d02 = _hv(W[0], i, j, 0), _hv(W[1], i, j, 0), _hv(W[2], i, j, 0)
-        d10, d11, d12 = _hv(W[0], i, j, 1), _hv(W[1], i, j, 1), _hv(W[2], i, j, 1)
-        d20, d21, d22 = _hv(W[0], i, j, 2), _hv(W[1], i, j, 2), _hv(W[2], i, j, 2)
-    # the block h_t·P_{k0}·h_t' (entries of rows t' at the measured states)
-    b00 = _row(P, U, i, j, 0, i, k0, d00, d01, d02)
-    b01 = _row(P, U, i, j, 0, i + 1, k0, d00, d01, d02)
-    b02 = _row(P, U, i, j, 0, i + 2, k0, d00, d01, d02)
-    b11 = _row(P, U, i, j, 1, i + 1, k0, d10, d11, d12)
-    b12 = _row(P, U, i, j, 1, i + 2, k0, d10, d11, d12)
-    b22 = _row(P, U, i, j, 2, i + 2, k0, d20, d21, d22)
-    if j >= 0:
-        b00 += _row(P, U, i, j, 0, j, k0, d00, d01, d02)
-        b01 += _row(P, U, i, j, 0, j + 1, k0, d00, d01, d02)
-        b02 += _row(P, U, i, j, 0, j + 2, k0, d00, d01, d02)
-        b11 += _row(P, U, i, j, 1, j + 1, k0, d10, d11, d12)
-        b12 += _row(P, U, i, j, 1, j + 2, k0, d10, d11, d12)
-        b22 += _row(P, U, i, j, 2, j + 2, k0, d20, d21, d22)
-    v0, v1, v2 = z0 - _hv(x, i, j, 0), z1 - _hv(x, i, j, 1), z2 - _hv(x, i, j, 2)
+        d00 = W[0, i] + wj * W[0, jj]
+        d01 = W[1, i] + wj * W[1, jj]
+        d02 = W[2, i] + wj * W[2, jj]
+        d10 = W[0, i + 1] + wj * W[0, jj + 1]
+        d11 = W[1, i + 1] + wj * W[1, jj + 1]
+        d12 = W[2, i + 1] + wj * W[2, jj + 1]
+        d20 = W[0, i + 2] + wj * W[0, jj + 2]
+        d21 = W[1, i + 2] + wj * W[1, jj + 2]
+        d22 = W[2, i + 2] + wj * W[2, jj + 2]
+        for a in range(n):
+            p0, p1, p2 = U[0, a], U[1, a], U[2, a]
+            U0[a] = P[i, a] + wj * P[jj, a] - p0 * d00 - p1 * d01 - p2 * d02
+            U1[a] = P[i + 1, a] + wj * P[jj + 1, a] - p0 * d10 - p1 * d11 - p2 * d12
+            U2[a] = P[i + 2, a] + wj * P[jj + 2, a] - p0 * d20 - p1 * d21 - p2 * d22
+    else:
+        for a in range(n):
+            U0[a] = P[i, a] + wj * P[jj, a]
+            U1[a] = P[i + 1, a] + wj * P[jj + 1, a]
+            U2[a] = P[i + 2, a] + wj * P[jj + 2, a]
+    # the block h_t·P_{k0}·h_t' and the innovations at the current state
+    b00 = U0[i] + wj * U0[jj]
+    b01 = U0[i + 1] + wj * U0[jj + 1]
+    b02 = U0[i + 2] + wj * U0[jj + 2]
+    b11 = U1[i + 1] + wj * U1[jj + 1]
+    b12 = U1[i + 2] + wj * U1[jj + 2]
+    b22 = U2[i + 2] + wj * U2[jj + 2]
+    v0 = z0 - (x[i] + wj * x[jj])
+    v1 = z1 - (x[i + 1] + wj * x[jj + 1])
+    v2 = z2 - (x[i + 2] + wj * x[jj + 2])
     # measurement 0, then 1 and 2 against what the earlier ones left (a dropped one: inverse 0)
     s0 = b00 + r
     i0 = 1.0 / s0 if s0 > 0.0 and math.isfinite(s0) else 0.0
@@ -365,13 +364,10 @@ def gain_triple(x, P, U, W, k0, i, j, z0, z1, z2, r):
     s2 = b22 - b02 * a2 - e12 * c2 + r
     i2 = 1.0 / s2 if s2 > 0.0 and math.isfinite(s2) else 0.0
     g2 = (v2 - b02 * g0 - e12 * g1) * i2
-    U0, U1, U2 = U[k0], U[k0 + 1], U[k0 + 2]
-    W0, W1, W2 = W[k0], W[k0 + 1], W[k0 + 2]
     for a in range(n):
-        u0 = _row(P, U, i, j, 0, a, k0, d00, d01, d02)
-        u1 = _row(P, U, i, j, 1, a, k0, d10, d11, d12) - u0 * a1
-        u2 = _row(P, U, i, j, 2, a, k0, d20, d21, d22) - u0 * a2 - u1 * c2
-        U0[a] = u0
+        u0 = U0[a]
+        u1 = U1[a] - u0 * a1
+        u2 = U2[a] - u0 * a2 - u1 * c2
         U1[a] = u1
         U2[a] = u2
         W0[a] = u0 * i0
@@ -433,12 +429,13 @@ def _downdate6(P, U, W):
 
 @kernel(inline=True)
 def downdate(P, U, W, m):
-    """End of a batch of ``m`` (a multiple of 3) measurements: ``P ← P − Σ_k u_k w_kᵀ``."""
-    if m == 6:
+    """End of a batch of ``m`` (3, 6 or 9) measurements: ``P ← P − Σ_k u_k w_kᵀ``."""
+    if m >= 6:
         _downdate6(P, U, W)
-        return
-    for k0 in range(0, m, 3):
-        _downdate3(P, U, W, k0)
+        if m == 9:
+            _downdate3(P, U, W, 6)
+    elif m == 3:
+        _downdate3(P, U, W, 0)
 
 
 @kernel
