@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 import pytest
-from triax.services.estimate import make_filter
 from triax.services.estimate import kernels as K
+from triax.services.estimate import make_filter
 from triax.services.estimate.jit import kernel
 from triax.services.estimate.joseph import reference_variant
 

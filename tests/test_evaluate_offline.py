@@ -9,7 +9,13 @@ import sys
 import numpy as np
 import pytest
 from triax.services.evaluate.metrics import METRIC_KEYS
-from triax.services.evaluate.offline import evaluate, format_report, resolve_filters, to_jsonable
+from triax.services.evaluate.offline import (
+    evaluate,
+    format_report,
+    resolve_filters,
+    run_filter,
+    to_jsonable,
+)
 
 from triax.cli import main
 from triax.conventions import quat_from_axis_angle, quat_multiply
@@ -201,3 +207,29 @@ def test_cli_repoimu_with_alignment(tmp_path, capsys):
     assert "use --align" in capsys.readouterr().err
     res = json.loads(out.read_text())
     assert res["trials"]["TStick_Test01_Trial1"]["madgwick"]["total_rmse_deg"] > 20.0
+
+
+def test_mag_delay_reaches_variants_and_peers():
+    """--mag-delay-s: our variants get the parameter, a peer the compensated magnetometer."""
+    pytest.importorskip("vqf")
+    from test_driver import _turning
+    from triax.services.estimate import make_filter
+    from triax.services.estimate.kernels import compensate_mag_delay
+
+    from triax.conventions import ned_to_enu
+
+    rate, d = 285.714, 4
+    t, gyr, acc, delayed, _, q = _turning(1500, rate, d)
+    trial = Trial("turning", rate, gyr, acc, delayed, ned_to_enu(q), np.ones(len(t), bool))
+    delay = d / rate
+    ours = run_filter("madgwick", trial, mag_delay_s=delay)
+    want = make_filter("madgwick", rate, {"mag_delay_s": delay}, frame="ENU").run(
+        gyr, acc, delayed).quat
+    np.testing.assert_array_equal(ours, want)
+    peer = run_filter("vqf", trial, mag_delay_s=delay)
+    comp = compensate_mag_delay(gyr, delayed, np.full(len(t), 1 / rate), delay)
+    np.testing.assert_array_equal(peer, make_filter("vqf", rate, frame="ENU").run(
+        gyr, acc, comp).quat)
+    assert np.abs(peer - run_filter("vqf", trial)).max() > 1e-6
+    res = evaluate([trial], ["madgwick", "vqf"], log=None, mag_delay_s=delay)
+    assert res["settings"]["mag_delay_s"] == delay

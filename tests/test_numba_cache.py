@@ -1,0 +1,54 @@
+"""The compiled kernels are cached once: a second start of every variant loads them all from
+the cache and writes no file (issue 11: each warm start used to add 18–19 files)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import triax.services.estimate as estimate
+
+PACKAGE = Path(estimate.__file__).resolve().parent
+
+SCRIPT = r"""
+import json, numpy as np
+from triax.services.estimate import VARIANTS, make_filter
+from triax.services.estimate.kernels import compensate_mag_delay, compensate_mag_delay_batch
+g, a, m = np.zeros((5, 3)), np.tile([0.0, 0.0, -9.81], (5, 1)), np.tile([0.2, 0.0, 0.4], (5, 1))
+entries = {}
+for name, v in VARIANTS.items():
+    f = make_filter(name, 100.0)
+    f.update(g[0], a[0], m[0])
+    f.run(g, a, m)
+    entries[name + ".update"] = v.update_kernel
+    entries[name + ".run"] = v.run_kernel
+compensate_mag_delay(g, m, np.full(5, 0.01), 0.02)
+entries["compensate_mag_delay"] = compensate_mag_delay_batch
+print(json.dumps({k: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values())]
+                  for k, d in entries.items()}))
+"""
+
+
+def _cache_files() -> set[Path]:
+    return {p for p in PACKAGE.rglob("__pycache__/*") if p.suffix in (".nbi", ".nbc")}
+
+
+def _run() -> dict:
+    out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
+                         timeout=900, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_second_start_loads_everything_and_writes_nothing():
+    _run()  # compiles what is not cached yet
+    before = {p: p.stat().st_mtime_ns for p in _cache_files()}
+    stats = _run()
+    after = {p: p.stat().st_mtime_ns for p in _cache_files()}
+    assert set(after) == set(before), sorted(str(p.name) for p in set(after) ^ set(before))
+    assert after == before, "cache files rewritten"
+    for entry, (hits, misses) in stats.items():
+        assert misses == 0 and hits >= 1, (entry, hits, misses)
