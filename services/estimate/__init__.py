@@ -29,7 +29,11 @@ def _discover_variants() -> dict[str, Variant]:
 #: Our variants, in the thesis's order (then by name): name → :class:`Variant`.
 VARIANTS: dict[str, Variant] = _discover_variants()
 #: Peer filters for comparison (optional extra): name → class.
-PEERS: dict[str, type] = {m.PEER.name: m.PEER for m in _modules(peers, skip=("base",))}
+PEERS: dict[str, type] = {
+    c.name: c
+    for c in sorted((m.PEER for m in _modules(peers, skip=("base",))),
+                    key=lambda c: (c.order, c.name))
+}
 
 __all__ = [
     "PEERS",

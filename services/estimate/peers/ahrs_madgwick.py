@@ -22,6 +22,8 @@ class AhrsMadgwickPeer(PeerFilter):
     ``q_ENU = [cos 45°, 0, 0, sin 45°] ⊗ q``.
     """
 
+    order = 3
+
     name = "ahrs_madgwick"
     defaults: ClassVar[dict] = {"gain_imu": 0.033, "gain_marg": 0.041}
 

@@ -44,6 +44,8 @@ class PeerFilter:
 
     name: ClassVar[str]
     defaults: ClassVar[dict] = {}
+    #: sorts the peers in listings (VQF, the reference, first)
+    order: ClassVar[int] = 100
 
     def __init__(self, rate_hz: float, params: dict | None = None, *, frame: Frame = "NED",
                  quat0=None):

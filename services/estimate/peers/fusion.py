@@ -17,6 +17,8 @@ class FusionPeer(PeerFilter):
     Fusion takes the gyro in °/s and the accelerometer in g; it runs with its ENU convention.
     """
 
+    order = 2
+
     name = "fusion"
     defaults: ClassVar[dict] = {
         "gain": 0.5,

@@ -10,6 +10,8 @@ from .base import PeerFilter
 class VqfPeer(PeerFilter):
     """VQF (Laidig & Seel 2023), the ``vqf`` package's C++ core, default parameters."""
 
+    order = 1
+
     name = "vqf"
 
     def _import(self) -> None:
