@@ -280,6 +280,28 @@ def test_batched_updates_vs_dense_joseph(seed):
     np.testing.assert_allclose(P2, Pe, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("k0, i, j", [(0, 3, -1), (3, 0, 6), (3, 0, -1)])
+def test_gain_triple_equals_three_scalar_gains(k0, i, j):
+    """The 3×3-block form of three unit measurements (the gyro axes, a measured row of C)."""
+    rng = np.random.default_rng(700 + k0 + i)
+    n = 9
+    x = rng.normal(size=n)
+    P = _random_spd(rng, n)
+    z = rng.normal(size=3)
+    U1, W1 = np.zeros((6, n)), np.zeros((6, n))
+    x1 = x.copy()
+    for k in range(k0):  # earlier measurements of the batch
+        assert K.gain_unit(x1, P, U1, W1, k, 3 + k, -1, 0.1 * k, 0.05)
+    U2, W2, x2 = U1.copy(), W1.copy(), x1.copy()
+    for t in range(3):
+        hx = x1[i + t] + (x1[j + t] if j >= 0 else 0.0)
+        K.gain_unit(x1, P, U1, W1, k0 + t, i + t, j + t if j >= 0 else -1, z[t] - hx, 0.02)
+    K.gain_triple(x2, P, U2, W2, k0, i, j, z[0], z[1], z[2], 0.02)
+    np.testing.assert_allclose(x2, x1, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(U2, U1, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(W2, W1, rtol=1e-12, atol=1e-13)
+
+
 def test_non_positive_innovation_variance_drops_the_measurement():
     rng = np.random.default_rng(601)
     n = 6

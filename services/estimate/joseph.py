@@ -38,6 +38,16 @@ def _joseph_rank1(x, P, u, s, innov):
 
 
 @kernel
+def _joseph_batch_row(x, P, U, W, k, s, innov):
+    """Row ``k`` of the batch holds u = P h: update P at once, then leave the row zero."""
+    ok = _joseph_rank1(x, P, U[k], s, innov)
+    for a in range(x.shape[0]):
+        U[k, a] = 0.0
+        W[k, a] = 0.0
+    return ok
+
+
+@kernel
 def joseph_unit(x, P, U, W, k, i, j, innov, r):
     """As :func:`.kernels.gain_unit` (``h = e_i`` or ``e_i + e_j``), but P updated at once in
     Joseph form (rows ``k`` of U and W left zero, so :func:`.kernels.downdate` changes nothing)."""
@@ -46,11 +56,7 @@ def joseph_unit(x, P, U, W, k, i, j, innov, r):
     for a in range(n):
         u[a] = P[a, i] + P[a, j] if j >= 0 else P[a, i]
     s = u[i] + (u[j] if j >= 0 else 0.0) + r
-    ok = _joseph_rank1(x, P, u, s, innov)
-    for a in range(n):
-        u[a] = 0.0
-        W[k, a] = 0.0
-    return ok
+    return _joseph_batch_row(x, P, U, W, k, s, innov)
 
 
 @kernel
@@ -76,11 +82,7 @@ def joseph_block(x, P, U, W, k, h, c0, innov, r):
     s = r
     for j in range(m):
         s += h[j] * u[c0 + j]
-    ok = _joseph_rank1(x, P, u, s, innov)
-    for a in range(n):
-        u[a] = 0.0
-        W[k, a] = 0.0
-    return ok
+    return _joseph_batch_row(x, P, U, W, k, s, innov)
 
 
 @kernel

@@ -429,13 +429,23 @@ def _downdate6(P, U, W):
 
 @kernel(inline=True)
 def downdate(P, U, W, m):
-    """End of a batch of ``m`` (3, 6 or 9) measurements: ``P ← P − Σ_k u_k w_kᵀ``."""
-    if m >= 6:
+    """End of a batch of ``m`` measurements: ``P ← P − Σ_k u_k w_kᵀ`` (unrolled for the
+    batches of whole triples the variants make)."""
+    if m == 6 or m == 9:
         _downdate6(P, U, W)
         if m == 9:
             _downdate3(P, U, W, 6)
     elif m == 3:
         _downdate3(P, U, W, 0)
+    else:
+        n = P.shape[0]
+        for a in range(n):
+            for b in range(a, n):
+                v = P[a, b]
+                for k in range(m):
+                    v -= U[k, a] * W[k, b]
+                P[a, b] = v
+                P[b, a] = v
 
 
 @kernel
