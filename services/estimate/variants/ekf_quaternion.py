@@ -91,28 +91,35 @@ def transition(x, dt, decay, Phi):
 
 
 @kernel(inline=True)
-def _phi_rows(x, h, decay, A, out):
-    """``out = Φ·A`` without forming Φ: the ω rows scale, the q rows mix ω and q rows."""
+def _phi_rows(x, h, decay, A, out, upper):
+    """``out = Φ·A`` without forming Φ: the ω rows scale, the q rows mix ω and q rows. With
+    ``upper``, only the entries on and above the diagonal (of a symmetric product)."""
     w, qx, qy, qz = x[3], x[4], x[5], x[6]
     wx, wy, wz = x[0], x[1], x[2]
     for j in range(N):
         a0, a1, a2 = A[0, j], A[1, j], A[2, j]
         b0, b1, b2, b3 = A[3, j], A[4, j], A[5, j], A[6, j]
         out[0, j] = decay * a0
-        out[1, j] = decay * a1
-        out[2, j] = decay * a2
-        out[3, j] = b0 + h * (-qx * a0 - qy * a1 - qz * a2 - wx * b1 - wy * b2 - wz * b3)
-        out[4, j] = b1 + h * (w * a0 - qz * a1 + qy * a2 + wx * b0 + wz * b2 - wy * b3)
-        out[5, j] = b2 + h * (qz * a0 + w * a1 - qx * a2 + wy * b0 - wz * b1 + wx * b3)
-        out[6, j] = b3 + h * (-qy * a0 + qx * a1 + w * a2 + wz * b0 + wy * b1 - wx * b2)
+        if not upper or j >= 1:
+            out[1, j] = decay * a1
+        if not upper or j >= 2:
+            out[2, j] = decay * a2
+        if not upper or j >= 3:
+            out[3, j] = b0 + h * (-qx * a0 - qy * a1 - qz * a2 - wx * b1 - wy * b2 - wz * b3)
+        if not upper or j >= 4:
+            out[4, j] = b1 + h * (w * a0 - qz * a1 + qy * a2 + wx * b0 + wz * b2 - wy * b3)
+        if not upper or j >= 5:
+            out[5, j] = b2 + h * (qz * a0 + w * a1 - qx * a2 + wy * b0 - wz * b1 + wx * b3)
+        if not upper or j >= 6:
+            out[6, j] = b3 + h * (-qy * a0 + qx * a1 + w * a2 + wz * b0 + wy * b1 - wx * b2)
 
 
 @kernel(inline=True)
 def _predict(x, P, T, decay, qw, dt):
     h = 0.5 * dt
-    # P ← Φ (Φ P)ᵀ, P symmetric; the upper triangle is kept and mirrored
-    _phi_rows(x, h, decay, P, T)
-    _phi_rows(x, h, decay, T.T, P)
+    # P ← Φ (Φ P)ᵀ, P symmetric: the upper triangle computed and mirrored
+    _phi_rows(x, h, decay, P, T, False)
+    _phi_rows(x, h, decay, T.T, P, True)
     K.symmetrize_from_upper(P)
     for i in range(3):
         P[i, i] += qw
