@@ -45,7 +45,7 @@ def _phi_c_rows(c, wx, wy, wz, dt, P, M, n):
         M[2, j] = a2 + dt * (c[0] * q1 - c[1] * q0)
 
 
-@kernel
+@kernel(inline=True)
 def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
     """Time update of a row filter with state ``[c, ω]`` or ``[c, ω, a_e]`` (n = 6 or 9).
 
@@ -164,7 +164,7 @@ def init_row(x, P, c, var_c, var_w, var_e):
         P[i, i] = var_e
 
 
-@kernel
+@kernel(inline=True)
 def orthonormal_rows(c3, c2, c1):
     """Make c2 orthogonal to the unit c3 (Gram–Schmidt) and unit, and set c1 = c2 × c3."""
     d = c2[0] * c3[0] + c2[1] * c3[1] + c2[2] * c3[2]
@@ -194,7 +194,7 @@ def set_mag_reference(s, p, mag, c3):
     s.mag_ref_sin_hi = math.sin(min(dip + p.mag_dip_tol_rad, 0.5 * math.pi))
 
 
-@kernel
+@kernel(inline=True)
 def mag_disturbed(s, p, mag, c3):
     """The field's dip or magnitude differs from the reference by more than its tolerance."""
     n = K.norm3(mag)
@@ -283,7 +283,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         """The gyro measures ω directly: three unit-H measurements, 0..2 of the batch."""
         gain_triple(x, P, U, W, 0, 3, -1, gyr[0], gyr[1], gyr[2], r_gyr)
 
-    @kernel
+    @kernel(inline=True)
     def tilt(s, p, w, gyr, acc, dt):
         """KF1: row 3 from the gyro and the accelerometer (``−f/g = c3 (+ a_e)``)."""
         x1, P1, U, W, z = s.x_tilt, s.P_tilt, w.U_tilt, w.W_tilt, w.z
@@ -325,7 +325,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         K.normalize3(x1[0:3])
         return flags
 
-    @kernel
+    @kernel(inline=True)
     def heading(s, p, w, gyr, mag, use_mag, dt):
         """KF2: row 2 from the gyro and the tilt-compensated magnetometer."""
         x2, P2, U, W, z, c1 = s.x_head, s.P_head, w.U_head, w.W_head, w.z, w.c1

@@ -79,12 +79,12 @@ DRIVER_WORK = (
 # Small vector / quaternion algebra
 
 
-@kernel
+@kernel(inline=True)
 def norm3(v):
     return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
-@kernel
+@kernel(inline=True)
 def normalize_quat(q):
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if n > 0.0 and math.isfinite(n):
@@ -96,7 +96,7 @@ def normalize_quat(q):
         q[0], q[1], q[2], q[3] = 1.0, 0.0, 0.0, 0.0
 
 
-@kernel
+@kernel(inline=True)
 def normalize3(v):
     n = norm3(v)
     if n > 0.0:
@@ -106,7 +106,7 @@ def normalize3(v):
     return n
 
 
-@kernel
+@kernel(inline=True)
 def quat_integrate(q, wx, wy, wz, dt):
     """``q ← q ⊗ exp(½·ω·dt)``: exact for a constant body rate over the step."""
     n = math.sqrt(wx * wx + wy * wy + wz * wz)
@@ -139,7 +139,7 @@ def cos_sin(th):
     return math.cos(th), math.sin(th)
 
 
-@kernel
+@kernel(inline=True)
 def rotate_row_by_rate(c, wx, wy, wz, dt):
     """Propagate one row ``c`` of ``C_b^n`` through ``ċ = c × ω`` exactly (a rotation by −ω·dt).
 
@@ -159,7 +159,7 @@ def rotate_row_by_rate(c, wx, wy, wz, dt):
     c[0], c[1], c[2] = x, y, z
 
 
-@kernel
+@kernel(inline=True)
 def quat_from_rows(c1, c2, c3, q):
     """Quaternion of the DCM with rows c1, c2, c3 (body→earth), Shepperd's method."""
     r00, r01, r02 = c1[0], c1[1], c1[2]
@@ -191,7 +191,7 @@ def rows_from_quat(q, c1, c2, c3):
     c3[0], c3[1], c3[2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
 
 
-@kernel
+@kernel(inline=True)
 def cross_into(a, b, out):
     x = a[1] * b[2] - a[2] * b[1]
     y = a[2] * b[0] - a[0] * b[2]
@@ -199,7 +199,7 @@ def cross_into(a, b, out):
     out[0], out[1], out[2] = x, y, z
 
 
-@kernel
+@kernel(inline=True)
 def north_row(mag, c3, c1):
     """Tilt-compensated magnetometer: the horizontal part of ``mag`` (unit), i.e. row 1 of C.
 
