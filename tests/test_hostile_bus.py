@@ -15,6 +15,7 @@ from triax.schemas import (
     AttitudeEstimate,
     EncoderSample,
     EvaluationStats,
+    FilterStateSample,
     ImuSample,
     ReferenceAttitude,
     ServiceHealth,
@@ -38,6 +39,10 @@ VALID = {
                                                "heading_deg", "inclination_deg")}},
     ServiceHealth: {"service": "ingest", "state": "running", "counters": {"frames": 1},
                     "rates_hz": {"imu": 100.0}},
+    FilterStateSample: {"variant": "madgwick", "input_seq": 1, "phase": "running",
+                        "gyro_bias_rad_s": [0, 0, 0], "acc_innovation": 0.0,
+                        "mag_innovation": 0.0, "mag_disturbed": False, "acc_disturbed": False,
+                        "flags": 0, "time_jumps": 0},
 }
 HUGE = 10**30
 
@@ -58,6 +63,10 @@ OUT_OF_BOUNDS = [(s, f, v) for s in VALID for f, v in (
     (ServiceHealth, "counters", {f"c{i}": 1 for i in range(257)}),
     (ServiceHealth, "counters", {"frames": 2**64}), (ServiceHealth, "counters", {"k" * 65: 1}),
     (ServiceHealth, "rates_hz", {"imu": 1e300}),
+    (FilterStateSample, "variant", "<b>"), (FilterStateSample, "input_seq", 2**64),
+    (FilterStateSample, "gyro_bias_rad_s", [1e300, 0, 0]),
+    (FilterStateSample, "acc_innovation", float("nan")), (FilterStateSample, "flags", 2**40),
+    (FilterStateSample, "time_jumps", 2**64), (FilterStateSample, "phase", "x"),
 ]
 
 

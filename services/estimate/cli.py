@@ -43,6 +43,15 @@ def register(sub) -> None:
                      help="one parameter (repeatable; overrides --params)")
     est.add_argument("--no-mag", action="store_true",
                      help="ignore the magnetometer (6D: yaw from the gyro only)")
+    est.add_argument("--mag-delay-s", type=float, default=None, metavar="S",
+                     help="the magnetometer lags the gyro by S seconds: the filter rotates each "
+                     "magnetometer sample forward by the gyro over S (its parameter "
+                     "mag_delay_s; our variants only; at most 0.1)")
+    est.add_argument("--filter-state", action="store_true",
+                     help="also publish the filter's state (gyro bias, innovation norms, "
+                     "disturbance flags) on triax/<rig>/filter_state/<variant>")
+    est.add_argument("--filter-state-hz", type=float, default=10.0, metavar="HZ",
+                     help="at most this many filter_state messages a second (default 10)")
     est.add_argument("--log-level", default="info")
     add_bus_arguments(est)
     est.set_defaults(func=_estimate, check=check_estimate)
@@ -50,7 +59,7 @@ def register(sub) -> None:
     bench = sub.add_parser(
         "bench",
         help="benchmarks that print tables",
-        description="Benchmarks. Timings are best-of-N on a shared machine: compare ratios.",
+        description="Benchmarks. Timings are medians on a shared machine: compare ratios.",
     )
     what = bench.add_subparsers(dest="bench_target", metavar="TARGET", required=True)
     filters = what.add_parser(
@@ -58,11 +67,16 @@ def register(sub) -> None:
         help="µs per sample of every variant's run() and µs per update() call, beside vqf",
         description="Cost of every variant: run() on a synthetic BROAD-sized input (µs per "
         "sample) and a single update() call from Python (µs), with vqf's C++ updateBatch "
-        "measured in the same run (needs pip install 'triax[peers]') and the ratio to it.",
+        "measured in the same run (needs pip install 'triax[peers]') and the ratio to it; "
+        "repeats are interleaved across filters and the medians shown. Also run() on 10⁶ "
+        "samples: seconds and peak memory.",
     )
     filters.add_argument("--filters", default="all", help="all or a comma list of variants")
     filters.add_argument("--samples", type=int, default=60_000, help="input length (≥ 50000)")
-    filters.add_argument("--repeats", type=int, default=5, help="repeats; the best is kept")
+    filters.add_argument("--repeats", type=int, default=7,
+                         help="interleaved repeats; the median is shown (default 7)")
+    filters.add_argument("--big", type=int, default=1_000_000, metavar="N",
+                         help="also time run() on N samples and its peak memory (0: skip)")
     filters.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     filters.set_defaults(func=_bench_filters)
 
@@ -80,13 +94,11 @@ def _bench_filters(args: argparse.Namespace) -> int:
     if args.samples < 1000 or args.repeats < 1:
         print("triax bench: --samples must be ≥ 1000 and --repeats ≥ 1", file=sys.stderr)
         return 2
-    result = bench_filters(names, n=args.samples, repeats=args.repeats)
+    result = bench_filters(names, n=args.samples, repeats=args.repeats, big_n=args.big)
     print(format_table(result))
     if args.json:
-        out = {"filters": result["filters"], "peers": result["peers"],
-               "samples": result["samples"], "rate_hz": result["rate_hz"]}
         with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+            json.dump(result, fh, indent=2)
     return 0
 
 
@@ -95,7 +107,7 @@ def check_estimate(args: argparse.Namespace) -> str | None:
     variant (installed?) and its parameters (the filter is built once, not run)."""
     from pydantic import ValidationError
 
-    from . import filter_class, make_filter
+    from . import VARIANTS, filter_class, make_filter
     from .service import load_params
 
     if not args.rate > 0:
@@ -110,11 +122,24 @@ def check_estimate(args: argparse.Namespace) -> str | None:
         params = load_params(args.variant, args.params, args.param)
     except (OSError, ValueError) as exc:
         return f"parameters: {exc}"
+    if args.mag_delay_s is not None and args.variant not in VARIANTS:
+        return (f"--mag-delay-s: {args.variant} is a peer; only our variants compensate the "
+                "magnetometer delay live")
+    if not args.filter_state_hz > 0:
+        return "--filter-state-hz must be positive"
+    params = _with_mag_delay(args, params)
     try:
         make_filter(args.variant, args.rate, params or None, frame="NED")
     except (ValidationError, ValueError, TypeError, ImportError) as exc:
         return f"cannot build {args.variant}: {exc}"
     return None
+
+
+def _with_mag_delay(args: argparse.Namespace, params: dict) -> dict:
+    """``--mag-delay-s`` as the filter parameter ``mag_delay_s``."""
+    if args.mag_delay_s is None:
+        return params
+    return {**params, "mag_delay_s": args.mag_delay_s}
 
 
 def _estimate(args: argparse.Namespace) -> int:
@@ -127,9 +152,10 @@ def _estimate(args: argparse.Namespace) -> int:
     if problem:
         print(f"triax estimate: error: {problem}", file=sys.stderr)
         return 2
+    params = _with_mag_delay(args, load_params(args.variant, args.params, args.param))
     cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
-                          params=load_params(args.variant, args.params, args.param),
-                          use_mag=not args.no_mag)
+                          params=params, use_mag=not args.no_mag,
+                          filter_state_hz=args.filter_state_hz if args.filter_state else 0.0)
     bus = open_bus(BusSettings.from_args(args))
     service = EstimatorService(cfg, bus)
     serve(service, bus, f"triax estimate: {args.variant} ({service.core.params_hash}) on "
