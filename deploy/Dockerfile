@@ -21,5 +21,5 @@ USER triax
 RUN python -c "from triax.services.estimate import VARIANTS, make_filter; \
 [make_filter(v, 100.0).update([0, 0, 0], [0, 0, -9.81], [0.2, 0, 0.4]) for v in VARIANTS]"
 
-EXPOSE 7447 8080
+EXPOSE 7447 8080 8765
 CMD ["triax", "--help"]

@@ -7,10 +7,12 @@
 # the same way, with local defaults (127.0.0.1 for every host) and its own flags.
 #
 # Data flow: sim → ingest → estimate-<variant> (one per filter) → evaluator → recorder,
-# dashboard — all through the Zenoh router. The dependencies order start-up (every consumer is
-# subscribed before ingest starts the data) and, reversed, shut-down (the recorder closes last).
-
-name: triax
+# dashboard, foxglove — all through the Zenoh router. The dependencies order start-up (every
+# consumer is subscribed before ingest starts the data) and, reversed, shut-down (the recorder
+# closes last).
+#
+# Kept within what Debian's docker-compose 1.29 accepts (tested: `docker-compose -f
+# deploy/compose.yaml config -q`): no top-level `name:` — give the project name with `-p triax`.
 
 x-service: &service
   image: triax:latest
@@ -119,6 +121,19 @@ services:
     ports: ["127.0.0.1:${TRIAX_DASHBOARD_PORT:-8080}:${TRIAX_DASHBOARD_PORT:-8080}"]
     depends_on:
       router: { condition: service_healthy }
+
+  # The live bus for Foxglove or Lichtblick: ws://127.0.0.1:8765 (docs/foxglove-layout.json)
+  foxglove:
+    <<: *service
+    command: ["triax", "foxglove", "--rig", "${TRIAX_RIG:-rig1}",
+              "--host", "${TRIAX_FOXGLOVE_BIND:-0.0.0.0}",
+              "--port", "${TRIAX_FOXGLOVE_PORT:-8765}"]
+    ports: ["127.0.0.1:${TRIAX_FOXGLOVE_PORT:-8765}:${TRIAX_FOXGLOVE_PORT:-8765}"]
+    depends_on:
+      router: { condition: service_healthy }
+    healthcheck:
+      <<: *estimator-health
+      test: ["CMD-SHELL", "triax status --check foxglove --rig ${TRIAX_RIG:-rig1}"]
 
   # The simulated rig: a TCP byte stream, as a board on a serial-to-network bridge would send.
   # It streams once ingest connects, for TRIAX_SIM_DURATION seconds, then exits (no restart).

@@ -28,7 +28,7 @@ class EvaluationStats(Message):
     """Per-variant RMS over the whole run and over a sliding window."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.EvaluationStats"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
 
     variant: Name
     run: AngleRms = Field(description="Over the whole run so far.")
@@ -38,6 +38,10 @@ class EvaluationStats(Message):
     n_run: Count = Field(description="Matched samples in the run.")
     n_window: Count = Field(default=0, description="Matched samples in the window.")
     n_missing: Count = Field(default=0, description="Estimates with no reference match.")
+    declination_deg: float = Field(default=0.0, ge=-180.0, le=180.0, allow_inf_nan=False,
+                                   description="Magnetic declination (east positive) added to "
+                                   "every estimate's heading before scoring: magnetic north "
+                                   "turned to the reference's true north.")
     q_align_earth_wxyz: Quat | None = Field(default=None, description="Earth-side alignment "
                                             "quaternion, if estimated.")
     q_align_body_wxyz: Quat | None = Field(default=None, description="Body-side alignment "

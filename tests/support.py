@@ -24,6 +24,17 @@ def wait_for(cond, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
     return bool(cond())
 
 
+def up_ports() -> dict[str, int]:
+    """A free port for each of ``triax up``'s port flags (never the defaults)."""
+    from triax.compose import PORTS
+
+    return {p.flag: free_port() for p in PORTS}
+
+
+def up_port_args() -> list[str]:
+    return [x for f, p in up_ports().items() for x in (f, str(p))]
+
+
 def triax_cmd(*args: str) -> list[str]:
     """The command line of ``triax ARGS`` with this interpreter."""
     return [sys.executable, "-m", "triax.cli", *args]
@@ -36,8 +47,7 @@ class UpRun:
         import subprocess
         import threading
 
-        self.ports = ports or {f: free_port() for f in ("--bus-port", "--sim-port",
-                                                        "--dashboard-port")}
+        self.ports = ports or up_ports()
         argv = triax_cmd("up", "--rig", rig, "--out", str(out), *args,
                          *(x for f, p in self.ports.items() for x in (f, str(p))))
         self.rig = rig
@@ -104,3 +114,30 @@ def run_up(argv: list[str], timeout: float):
                 proc.kill()
         raise
     return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: bytes,
+                       payload: bytes) -> dict:
+    """A message decoded against the schema its channel declares, as Foxglove would: protobuf
+    through the FileDescriptorSet, JSON validated against its JSON Schema. Raises when the
+    payload does not match."""
+    import json
+
+    if schema_encoding == "protobuf":
+        from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory
+
+        fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
+        pool = descriptor_pool.DescriptorPool()
+        for f in fds.file:
+            pool.Add(f)
+        cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
+        msg = cls.FromString(payload)
+        return json_format.MessageToDict(msg, preserving_proto_field_name=True,
+                                         always_print_fields_with_no_presence=True)
+    if schema_encoding == "jsonschema":
+        import jsonschema
+
+        doc = json.loads(payload)
+        jsonschema.validate(doc, json.loads(schema_data))
+        return doc
+    raise ValueError(f"unknown schema encoding {schema_encoding!r}")

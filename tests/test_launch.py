@@ -4,13 +4,14 @@ whole run on the simulated rig leaves a recording with one estimate per IMU samp
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import yaml
-from support import free_port
+from support import free_port, up_port_args
 from triax.services.estimate import VARIANTS
 
 from triax import compose, launch
@@ -32,12 +33,26 @@ def test_compose_names_the_services_triax_up_runs():
     args.duration_s = None
     planned = compose.select(compose.load_compose(COMPOSE, compose.local_env(args)), args)
     assert set(planned) == names
-    expected = {"router", "sim", "ingest", "evaluator", "recorder", "dashboard"}
+    expected = {"router", "sim", "ingest", "evaluator", "recorder", "dashboard", "foxglove"}
     expected |= {f"estimate-{v}" for v in VARIANTS}
     assert names == expected
     out = subprocess.run([sys.executable, "-m", "triax.cli", "up", "--dry-run"],
                          capture_output=True, text=True, check=True).stdout
     assert [line.split(":")[0] for line in out.splitlines()] == compose.start_order(planned)
+
+
+def test_docker_compose_accepts_the_compose_file():
+    """Debian's docker-compose (1.29) validates the file as Docker would (.ci/run installs it):
+    e.g. it refuses a top-level `name:`, which the newer Compose specification allows."""
+    tool = shutil.which("docker-compose")
+    if tool is None:
+        pytest.skip("docker-compose is not installed (apt-get install docker-compose)")
+    res = subprocess.run([tool, "-f", str(COMPOSE), "config", "-q"], capture_output=True,
+                         text=True, timeout=120, cwd=ROOT)
+    assert res.returncode == 0, res.stdout + res.stderr
+    rendered = subprocess.run([tool, "-f", str(COMPOSE), "config", "--services"],
+                              capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert set(rendered.stdout.split()) == set(yaml.safe_load(COMPOSE.read_text())["services"])
 
 
 def test_every_compose_command_is_a_triax_verb_with_valid_flags():
@@ -125,8 +140,7 @@ def _inspect(out_dir: Path) -> dict:
 
 
 def _ports() -> list[str]:
-    return ["--bus-port", str(free_port()), "--sim-port", str(free_port()),
-            "--dashboard-port", str(free_port())]
+    return up_port_args()
 
 
 @pytest.mark.slow

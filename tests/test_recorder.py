@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import free_port, wait_for
+from support import decode_with_schema, free_port, wait_for
 from support import triax_cmd as _triax
 from triax.schemas import (
     AttitudeEstimate,
@@ -27,12 +27,7 @@ from triax.services.evaluate.recorder import RecorderCore, RotatingLog
 
 from triax.bus import BusSettings, open_bus
 from triax.conventions import Q_ENU_FROM_NED, euler_to_quat
-from triax.recording import (
-    FRAME_TRANSFORM_SCHEMA,
-    LogReader,
-    LogWriter,
-    read_log,
-)
+from triax.recording import LogReader, LogWriter, read_log
 
 RIG = "rec"
 VARIANTS = ("madgwick", "ekf_dcm_ext")
@@ -143,24 +138,37 @@ def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tm
         assert json.loads(schema.data) == json.loads(json.dumps(type(msg).json_schema()))
         assert summary.statistics.channel_message_counts[ch.id] == len(expected[key])
 
-    # Foxglove: a FrameTransform per variant and for the reference, the official schema
+    # Foxglove: a FrameTransform per variant and for the reference, the SDK's protobuf type
+    from foxglove.messages import FrameTransform
+
+    def decoded(topic):
+        ch = by_topic[topic]
+        schema = summary.schemas[ch.schema_id]
+        return [decode_with_schema(schema.name, schema.encoding, schema.data, r.data)
+                for r in records if r.topic == topic]
+
+    sdk = FrameTransform.get_schema()
     for name in (*VARIANTS, "reference"):
         ch = by_topic[f"/tf/{RIG}/{name}"]
         schema = summary.schemas[ch.schema_id]
-        assert schema.name == "foxglove.FrameTransform" and schema.encoding == "jsonschema"
-        assert json.loads(schema.data) == FRAME_TRANSFORM_SCHEMA
+        assert (schema.name, schema.encoding, ch.message_encoding) == \
+            ("foxglove.FrameTransform", "protobuf", "protobuf")
+        assert schema.data == sdk.data
         assert summary.statistics.channel_message_counts[ch.id] == 300
-    tfs = [json.loads(r.data) for r in records if r.topic == f"/tf/{RIG}/madgwick"]
+    tfs = decoded(f"/tf/{RIG}/madgwick")
     q = sent[3 + 5 * 7][1].quat_wxyz  # the 8th madgwick estimate
     assert tfs[7]["parent_frame_id"] == "ned" and tfs[7]["child_frame_id"] == "imu_madgwick"
-    assert [tfs[7]["rotation"][k] for k in "wxyz"] == list(q)
-    assert set(tfs[7]["timestamp"]) == {"sec", "nsec"}
-    static = [json.loads(r.data) for r in records if r.topic == "/tf/static"]
+    assert [tfs[7]["rotation"][k] for k in "wxyz"] == pytest.approx(list(q), abs=1e-15)
+    assert tfs[7]["timestamp"].endswith("Z")  # a google.protobuf.Timestamp: the log time
+    static = decoded("/tf/static")
     assert static and static[0]["parent_frame_id"] == "world"
     assert static[0]["child_frame_id"] == "ned"
-    assert [static[0]["rotation"][k] for k in "wxyz"] == list(Q_ENU_FROM_NED)
-    deg = [json.loads(r.data) for r in records if r.topic == f"/euler_deg/{RIG}/reference"]
+    assert [static[0]["rotation"][k] for k in "wxyz"] == pytest.approx(list(Q_ENU_FROM_NED))
+    deg = decoded(f"/euler_deg/{RIG}/reference")
     assert deg[100]["yaw_deg"] == pytest.approx(np.degrees(0.02 * 100))
+    # estimate − reference of the same sample: here the same angles, so zero
+    err = decoded(f"/euler_err_deg/{RIG}/madgwick")
+    assert len(err) == 300 and all(abs(e["yaw_deg"]) < 1e-9 for e in err)
 
     # times: publish time = t_host_ns, log time = receive time (now-ish)
     imu = [r for r in records if r.topic == keys.imu(RIG)]

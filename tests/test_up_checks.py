@@ -17,7 +17,7 @@ RIG = "uc1"
 def _ports() -> list[str]:
     # --router-port: the old name of --bus-port, still accepted (and known to older versions)
     return ["--router-port", str(free_port()), "--sim-port", str(free_port()),
-            "--dashboard-port", str(free_port())]
+            "--dashboard-port", str(free_port()), "--foxglove-port", str(free_port())]
 
 
 def _up(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -20,6 +20,7 @@ VERB_MODULES = (
     "triax.services.evaluate.cli",  # evaluate (offline), evaluator (live)
     "triax.services.evaluate.recorder_cli",  # record, inspect, report
     "triax.services.evaluate.dashboard.cli",  # dashboard
+    "triax.services.evaluate.foxglove_cli",  # foxglove
     "triax.launch",  # up, status
 )
 

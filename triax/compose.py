@@ -43,7 +43,7 @@ PORTS = (
     Port("--dashboard-port", "TRIAX_DASHBOARD_PORT", 8080, "dashboard", "the dashboard"),
     Port("--sim-port", "TRIAX_SIM_PORT", 5760, "sim", "the simulated rig's TCP stream"),
     Port("--foxglove-port", "TRIAX_FOXGLOVE_PORT", 8765, "foxglove",
-         "a foxglove service's WebSocket, when the compose file has one"),
+         "the Foxglove WebSocket (triax foxglove)"),
 )
 PORT_FLAGS = ", ".join(p.flag for p in PORTS)
 

@@ -106,6 +106,9 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
             if "dashboard" in services:
                 print(f"triax up: dashboard on http://127.0.0.1:{args.dashboard_port}/",
                       flush=True)
+            if "foxglove" in services:
+                print(f"triax up: Foxglove/Lichtblick on ws://127.0.0.1:{args.foxglove_port} "
+                      "(layout: docs/foxglove-layout.json)", flush=True)
             print(f"triax up: run {args.run_id}: {len(services)} services running; recordings "
                   f"in {Path(args.out).resolve()}" + (f"; stopping after {args.for_:g} s"
                                                       if args.for_ else "; Ctrl-C stops"),
@@ -174,9 +177,9 @@ def register(sub) -> None:
         "up", help="run the whole pipeline (deploy/compose.yaml) as local processes",
         description="Run deploy/compose.yaml's services as local processes — no Docker: a "
         "Zenoh router, the simulated rig (or your IMU with --port), ingest, one estimator per "
-        "variant, the evaluator, the MCAP recorder and the dashboard. First checks every "
-        "service's command line and inputs and that no other run holds its ports (exit 2 with "
-        "a one-line error otherwise), then starts them in dependency order, prefixes each log "
+        "variant, the evaluator, the MCAP recorder, the dashboard and the Foxglove bridge. "
+        "First checks every service's command line and inputs and that no other run holds its "
+        "ports (exit 2 with a one-line error otherwise), then starts them in dependency order, prefixes each log "
         "line with the service name, restarts a crashed service with backoff (a usage error, "
         "exit 2, stops the run instead), and on Ctrl-C/SIGTERM stops them in order (the "
         "recorder closes its file). The run has an id (printed; --run-id to choose it): its "

@@ -8,11 +8,11 @@ Layout of a triax MCAP file (docs/recording.md):
   = ``SCHEMA_NAME`` (``triax.ImuSample`` …); channel metadata ``{"key": KEY}``;
 - log time = host receive time, publish time = the message's ``t_host_ns``, MCAP sequence = the
   message's ``seq`` (mod 2³²);
-- derived channels for Foxglove/Lichtblick (channel metadata ``{"derived_from": KEY}``):
-  ``/tf/<rig>/<variant>`` and ``/tf/<rig>/reference`` (``foxglove.FrameTransform``, parent
-  ``ned``, child ``imu_<variant>`` / ``imu_reference``), ``/tf/static`` (``world`` → ``ned``,
-  so a z-up ``world`` display frame shows NED correctly), and ``/euler_deg/<rig>/<variant>`` /
-  ``/euler_deg/<rig>/reference`` (``triax.EulerDeg``: roll/pitch/yaw in degrees).
+- derived channels for Foxglove/Lichtblick (channel metadata ``{"derived_from": KEY}``), the
+  same that ``triax foxglove`` streams live (:mod:`triax.derived`): ``/tf/<rig>/<variant>``,
+  ``/tf/<rig>/reference`` and ``/tf/static`` (the SDK's ``foxglove.FrameTransform``, protobuf),
+  ``/euler_deg/…``, ``/euler_err_deg/…`` (``triax.EulerDeg``) and ``/rms/<rig>``
+  (``triax.RmsTable``).
 
 Writing fails cleanly: when the disk is full or turns read-only, :meth:`LogWriter.abort` cuts
 the file back to its last complete record and ends it with a footer (no summary), so it stays a
@@ -33,8 +33,6 @@ from __future__ import annotations
 import bisect
 import contextlib
 import io
-import json
-import math
 import mmap
 import os
 import sys
@@ -68,106 +66,14 @@ from mcap.records import Message as McapMessage
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from triax import __version__
-from triax.conventions import Q_ENU_FROM_NED
-from triax.schemas import ALL_SCHEMAS, AttitudeEstimate, ReferenceAttitude
+from triax.derived import ChannelSpec, Deriver, bus_channel, unknown_channel
+from triax.schemas import ALL_SCHEMAS
 from triax.schemas.base import Message
 
-SCHEMA_ENCODING = "jsonschema"
-MESSAGE_ENCODING = "json"
 #: A modest chunk: a kill loses at most this much (plus what arrived since the last flush).
 DEFAULT_CHUNK_SIZE = 64 * 1024
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
-#: How often (log time) the static world → ned transform is repeated.
-STATIC_TF_PERIOD_NS = 1_000_000_000
-
-PARENT_FRAME = "ned"
-WORLD_FRAME = "world"
-TF_STATIC_TOPIC = "/tf/static"
-
-#: foxglove.FrameTransform, the official JSON Schema shape (foxglove-sdk
-#: schemas/jsonschema/FrameTransform.json).
-FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space. The transform defines "
-    "the position and orientation of a child frame within a parent frame.",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-            },
-            "description": "Timestamp of transform",
-        },
-        "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
-        "child_frame_id": {"type": "string", "description": "Name of the child frame"},
-        "translation": {
-            "title": "foxglove.Vector3",
-            "description": "Translation component of the transform, representing the position "
-            "of the child frame's origin in the parent frame.",
-            "type": "object",
-            "properties": {
-                "x": {"type": "number", "description": "x coordinate length"},
-                "y": {"type": "number", "description": "y coordinate length"},
-                "z": {"type": "number", "description": "z coordinate length"},
-            },
-            "required": ["x", "y", "z"],
-        },
-        "rotation": {
-            "title": "foxglove.Quaternion",
-            "description": "Rotation component of the transform, representing the orientation "
-            "of the child frame in the parent frame",
-            "type": "object",
-            "properties": {
-                "x": {"type": "number", "description": "x value"},
-                "y": {"type": "number", "description": "y value"},
-                "z": {"type": "number", "description": "z value"},
-                "w": {"type": "number", "description": "w value"},
-            },
-            "required": ["x", "y", "z", "w"],
-        },
-    },
-    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
-}
-
-#: Euler angles in degrees beside each attitude/reference stream (plots without a transform).
-EULER_DEG_SCHEMA: dict[str, Any] = {
-    "title": "triax.EulerDeg",
-    "description": "Z-Y-X Euler angles of a body→NED attitude, degrees (derived by the "
-    "recorder from euler_rad).",
-    "type": "object",
-    "properties": {
-        "timestamp": FRAME_TRANSFORM_SCHEMA["properties"]["timestamp"],
-        "seq": {"type": "integer", "minimum": 0, "description": "seq of the source message"},
-        "roll_deg": {"type": "number"},
-        "pitch_deg": {"type": "number"},
-        "yaw_deg": {"type": "number"},
-    },
-    "required": ["timestamp", "seq", "roll_deg", "pitch_deg", "yaw_deg"],
-}
-
-
-def _stamp(ns: int) -> dict[str, int]:
-    ns = max(0, int(ns))
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
-def frame_transform(log_time_ns: int, parent: str, child: str, quat_wxyz) -> dict[str, Any]:
-    """A foxglove.FrameTransform: the child frame's orientation in the parent frame."""
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    return {"timestamp": _stamp(log_time_ns), "parent_frame_id": parent,
-            "child_frame_id": child, "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-            "rotation": {"x": x, "y": y, "z": z, "w": w}}
-
-
-def child_frame(message: Message) -> str:
-    """``imu_<variant>`` for an estimate, ``imu_reference`` for the reference."""
-    if isinstance(message, AttitudeEstimate):
-        return f"imu_{message.variant}"
-    return "imu_reference"
 
 
 class _DirectFile:
@@ -230,33 +136,31 @@ class LogWriter:
         self._writer.start(profile="", library=f"triax {__version__}")
         if metadata:
             self._writer.add_metadata("triax", {k: str(v) for k, v in metadata.items()})
-        self._schemas: dict[str, int] = {}
+        self._schemas: dict[tuple, int] = {}
         self._channels: dict[str, _ChannelInfo] = {}
         self.messages = 0  #: bus messages written
         self.messages_on_disk = 0  #: of those, the ones in completed chunks
         self.derived_messages = 0
         self.first_log_ns: int | None = None
         self.last_log_ns: int | None = None
-        self._last_static_ns: int | None = None
+        self._deriver = Deriver()
         self._closed = False
         self.aborted = False
 
     # ---- registry ---------------------------------------------------------------------------
-    def _schema_id(self, name: str, schema: dict[str, Any] | None) -> int:
-        sid = self._schemas.get(name)
-        if sid is None:
-            data = json.dumps(schema, sort_keys=True).encode() if schema is not None else b""
-            sid = self._writer.register_schema(name, SCHEMA_ENCODING if data else "", data)
-            self._schemas[name] = sid
-        return sid
-
-    def _channel(self, topic: str, schema_name: str | None, schema: dict[str, Any] | None,
-                 metadata: dict[str, str]) -> _ChannelInfo:
-        ch = self._channels.get(topic)
+    def _channel(self, spec: ChannelSpec) -> _ChannelInfo:
+        ch = self._channels.get(spec.topic)
         if ch is None:
-            sid = self._schema_id(schema_name, schema) if schema_name else 0
-            cid = self._writer.register_channel(topic, MESSAGE_ENCODING, sid, metadata)
-            ch = self._channels[topic] = _ChannelInfo(cid)
+            sid = 0
+            if spec.schema_name:
+                skey = (spec.schema_name, spec.schema_encoding, spec.schema_data)
+                sid = self._schemas.get(skey)
+                if sid is None:
+                    sid = self._schemas[skey] = self._writer.register_schema(
+                        spec.schema_name, spec.schema_encoding, spec.schema_data)
+            cid = self._writer.register_channel(spec.topic, spec.message_encoding, sid,
+                                                dict(spec.metadata))
+            ch = self._channels[spec.topic] = _ChannelInfo(cid)
         return ch
 
     @property
@@ -284,15 +188,15 @@ class LogWriter:
               data: bytes | None = None) -> None:
         """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON)."""
         before = self._file.count
-        ch = self._channels.get(key)
-        if ch is None:
-            schema = type(message)
-            ch = self._channel(key, schema.SCHEMA_NAME, schema.json_schema(), {"key": key})
+        ch = self._channels.get(key) or self._channel(bus_channel(key, type(message)))
         self._add(ch, log_time_ns, message.to_json() if data is None else data,
                   message.t_host_ns, message.seq)
         self.messages += 1
-        if self.derived and isinstance(message, (AttitudeEstimate, ReferenceAttitude)):
-            self._write_derived(key, message, log_time_ns)
+        if self.derived:
+            for out in self._deriver.derive(key, message, log_time_ns):
+                self._add(self._channel(out.channel), log_time_ns, out.data,
+                          out.publish_time_ns, out.sequence)
+                self.derived_messages += 1
         self._note_flushed(before)
 
     def _note_flushed(self, before: int) -> None:
@@ -303,34 +207,10 @@ class LogWriter:
     def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
         """A payload on a key with no known schema: kept, on a schema-less channel."""
         before = self._file.count
-        ch = self._channel(key, None, None, {"key": key, "schema": "unknown"})
+        ch = self._channel(unknown_channel(key))
         self._add(ch, log_time_ns, payload, log_time_ns, ch.count)
         self.messages += 1
         self._note_flushed(before)
-
-    def _write_derived(self, key: str, msg: AttitudeEstimate | ReferenceAttitude,
-                       log_time_ns: int) -> None:
-        if self._last_static_ns is None or log_time_ns - self._last_static_ns >= \
-                STATIC_TF_PERIOD_NS:
-            ch = self._channel(TF_STATIC_TOPIC, "foxglove.FrameTransform",
-                               FRAME_TRANSFORM_SCHEMA, {"derived_from": "static"})
-            tf = frame_transform(log_time_ns, WORLD_FRAME, PARENT_FRAME, Q_ENU_FROM_NED)
-            self._add(ch, log_time_ns, json.dumps(tf).encode(), log_time_ns, ch.count)
-            self.derived_messages += 1
-            self._last_static_ns = log_time_ns
-        name = msg.variant if isinstance(msg, AttitudeEstimate) else "reference"
-        meta = {"derived_from": key}
-        ch = self._channel(f"/tf/{msg.rig}/{name}", "foxglove.FrameTransform",
-                           FRAME_TRANSFORM_SCHEMA, meta)
-        tf = frame_transform(log_time_ns, PARENT_FRAME, child_frame(msg), msg.quat_wxyz)
-        self._add(ch, log_time_ns, json.dumps(tf).encode(), msg.t_host_ns, msg.seq)
-        ch = self._channel(f"/euler_deg/{msg.rig}/{name}", EULER_DEG_SCHEMA["title"],
-                           EULER_DEG_SCHEMA, meta)
-        r, p, y = (math.degrees(v) for v in msg.euler_rad)
-        deg = {"timestamp": _stamp(log_time_ns), "seq": msg.seq, "roll_deg": r,
-               "pitch_deg": p, "yaw_deg": y}
-        self._add(ch, log_time_ns, json.dumps(deg).encode(), msg.t_host_ns, msg.seq)
-        self.derived_messages += 2
 
     def flush_chunk(self) -> None:
         """Close the open chunk now (bounded loss on a kill when messages trickle in)."""

@@ -9,6 +9,8 @@ raw points and returns ``m = A·(m_raw − b)`` mapping it onto a sphere of radi
 from __future__ import annotations
 
 import json
+import math
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,3 +97,193 @@ def fit(points, field_gauss: float | None = None, offsets_only: bool = False) ->
     resid = np.linalg.norm(cal.apply(p), axis=1) - cal.field_gauss
     return MagCalibration(b, cal_a, cal.field_gauss, float(np.sqrt(np.mean(resid ** 2))),
                           len(p), "offsets" if offsets_only else "ellipsoid")
+
+
+# ---- self-calibration while the sensor turns ---------------------------------------------------
+def _sym(p) -> np.ndarray:
+    a, b, c, d, e, f = p
+    return np.array([[a, d, e], [d, b, f], [e, f, c]])
+
+
+def offset_uncertainty(cal: MagCalibration, points) -> np.ndarray:
+    """1σ of the fitted hard-iron offset per axis (gauss), from the geometric residuals
+    ``‖A(m − b)‖ − field`` linearised at the fit: ``σ²·(JᵀJ)⁻¹`` over the 9 parameters (b and the
+    symmetric A). Large along an axis the directions do not span (a sensor turned about one
+    axis only determines nothing along it). ``inf`` when the fit is not determined at all."""
+    p = np.asarray(points, dtype=float)
+    a = cal.matrix
+    x0 = np.concatenate([cal.offset_gauss, [a[0, 0], a[1, 1], a[2, 2], a[0, 1], a[0, 2],
+                                            a[1, 2]]])
+
+    def residuals(x):
+        return np.linalg.norm((p - x[:3]) @ _sym(x[3:]).T, axis=1) - cal.field_gauss
+
+    r0 = residuals(x0)
+    jac = np.empty((len(p), 9))
+    for i in range(9):
+        h = 1e-7 * max(1.0, abs(x0[i]))
+        dx = np.zeros(9)
+        dx[i] = h
+        jac[:, i] = (residuals(x0 + dx) - r0) / h
+    s2 = float(r0 @ r0) / max(1, len(p) - 9)
+    try:
+        cov = s2 * np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return np.full(3, np.inf)
+    var = np.diag(cov)[:3]
+    return np.where(var >= 0, np.sqrt(np.abs(var)), np.inf)
+
+
+@dataclass(frozen=True)
+class AutoCalSettings:
+    """When a self-calibration is tried, and when it is good enough to apply. Ratios are of
+    the field's magnitude (any unit)."""
+
+    cells_per_face: int = 4  #: the sphere of directions in 6·k² cells (k = 4: ~20° each)
+    points_per_cell: int = 3  #: a cell counts as covered with this many samples
+    max_points_per_cell: int = 100  #: the newest this many are kept per cell (bounded memory)
+    min_coverage: float = 0.2  #: fraction of cells covered before a fit is tried
+    min_points: int = 300
+    refit_s: float = 5.0  #: seconds of sensor time between fits
+    max_residual: float = 0.02  #: RMS of ‖m‖ − field after calibration
+    max_residual_p99: float = 0.06  #: its 99th percentile: a field disturbance
+    max_offset_sd: float = 0.003  #: 1σ of each offset component: the directions determine it
+    max_axis_ratio: float = 1.5  #: soft iron: longest / shortest axis of the ellipsoid
+    disturbance_gate: float = 0.15  #: a sample this far off the median norm is not collected
+
+
+def direction_cell(m, k: int) -> int:
+    """The cube-map cell (0 … 6k² − 1, equal angles on each face) of direction ``m``."""
+    x, y, z = (float(v) for v in m)
+    ax = max(range(3), key=lambda i: abs((x, y, z)[i]))
+    v = (x, y, z)
+    big = abs(v[ax])
+    u1, u2 = v[(ax + 1) % 3] / big, v[(ax + 2) % 3] / big
+    face = 2 * ax + (v[ax] > 0)
+
+    def index(u: float) -> int:
+        return min(k - 1, max(0, int((math.atan(u) / (math.pi / 4) + 1) / 2 * k)))
+
+    return (face * k + index(u1)) * k + index(u2)
+
+
+class AutoCalibrator:
+    """Collects raw magnetometer samples while the sensor turns, fits hard and soft iron
+    (:func:`fit`) once their directions cover enough of the sphere, and hands out the accepted
+    calibration; keeps collecting and refits every ``refit_s`` of sensor time, replacing the
+    calibration only by a better-determined one. Pure: samples in, calibrations out.
+
+    A fit is **refused** (never applied; the reason in ``last_refusal``) when the directions
+    do not determine it (an offset's 1σ over ``max_offset_sd``, or a degenerate ellipsoid), the
+    calibrated norm scatters (``max_residual``) or has outliers (``max_residual_p99``: the field
+    was disturbed while collecting — the collection then starts afresh), or the soft iron is
+    implausible (``max_axis_ratio``). Samples far off the median norm (``disturbance_gate``)
+    are not collected but counted (``disturbed``).
+    """
+
+    def __init__(self, settings: AutoCalSettings | None = None) -> None:
+        self.s = settings or AutoCalSettings()
+        self.cells: dict[int, deque] = {}
+        self.calibration: MagCalibration | None = None
+        self.offset_sd: np.ndarray | None = None  #: of the applied calibration
+        self.fits = 0  #: accepted fits
+        self.refusals = 0
+        self.disturbed = 0
+        self.last_refusal: str | None = None
+        self.collected = 0
+        self._norms: deque = deque(maxlen=501)
+        self._next_fit_ns: int | None = None
+
+    @property
+    def n_cells(self) -> int:
+        return 6 * self.s.cells_per_face ** 2
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the sphere's cells with enough samples."""
+        full = sum(1 for c in self.cells.values() if len(c) >= self.s.points_per_cell)
+        return full / self.n_cells
+
+    @property
+    def n_points(self) -> int:
+        return sum(len(c) for c in self.cells.values())
+
+    def points(self) -> np.ndarray:
+        return np.array([p for c in self.cells.values() for p in c], dtype=float).reshape(-1, 3)
+
+    def apply(self, m_raw):
+        """The calibrated field, or ``m_raw`` while no calibration is accepted."""
+        return m_raw if self.calibration is None else self.calibration.apply(m_raw)
+
+    def add(self, m_raw, t_ns: int) -> bool:
+        """One raw sample at sensor time ``t_ns``; True when a new calibration was accepted."""
+        m = tuple(float(v) for v in m_raw)
+        n = math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2)
+        if not math.isfinite(n) or n == 0.0:
+            return False
+        if len(self._norms) >= 50:
+            med = sorted(self._norms)[len(self._norms) // 2]
+            if abs(n / med - 1.0) > self.s.disturbance_gate:
+                self.disturbed += 1
+                return False
+        self._norms.append(n)
+        cell = self.cells.get(c := direction_cell(m, self.s.cells_per_face))
+        if cell is None:
+            cell = self.cells[c] = deque(maxlen=self.s.max_points_per_cell)
+        cell.append(m)
+        self.collected += 1
+        if self._next_fit_ns is None:
+            self._next_fit_ns = t_ns
+        if t_ns < self._next_fit_ns or self.coverage < self.s.min_coverage \
+                or self.n_points < self.s.min_points:
+            return False
+        self._next_fit_ns = t_ns + int(self.s.refit_s * 1e9)
+        return self._try_fit()
+
+    def _try_fit(self) -> bool:
+        pts = self.points()
+        try:
+            cal = fit(pts)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            return self._refuse(f"the directions do not determine an ellipsoid yet ({exc})")
+        reason, sd = judge(cal, pts, self.s)
+        if reason is not None:
+            if "disturbed" in reason or "scatters" in reason:
+                self.cells.clear()  # those samples are not of one field: start afresh
+            return self._refuse(reason)
+        if self.offset_sd is not None and sd.max() > self.offset_sd.max():
+            return False  # not better determined than the one applied: keep that one
+        self.calibration, self.offset_sd = cal, sd
+        self.fits += 1
+        return True
+
+    def _refuse(self, reason: str) -> bool:
+        self.refusals += 1
+        self.last_refusal = reason
+        return False
+
+
+def judge(cal: MagCalibration, points, s: AutoCalSettings) -> tuple[str | None, np.ndarray]:
+    """Why ``cal`` (fitted to ``points``) must not be applied — or None — and its offsets' 1σ."""
+    f = cal.field_gauss
+    if not (math.isfinite(f) and f > 0):
+        return "the fit has no field magnitude", np.full(3, np.inf)
+    sd = offset_uncertainty(cal, points)
+    resid = np.abs(np.linalg.norm(cal.apply(points), axis=1) - f) / f
+    rms = float(np.sqrt(np.mean(resid ** 2)))
+    if rms > s.max_residual:
+        return (f"the calibrated field scatters (residual {rms:.2%} of the field > "
+                f"{s.max_residual:.2%}): disturbed while collecting?"), sd
+    p99 = float(np.percentile(resid, 99))
+    if p99 > s.max_residual_p99:
+        return (f"field disturbed while collecting (1 % of the samples off by more than "
+                f"{p99:.1%} of the field)"), sd
+    radii = np.linalg.eigvalsh(cal.matrix)
+    if radii.min() <= 0 or radii.max() / radii.min() > s.max_axis_ratio:
+        return (f"implausible soft iron (axis ratio {radii.max() / max(radii.min(), 1e-12):.2f}"
+                f" > {s.max_axis_ratio})"), sd
+    if not np.all(sd <= s.max_offset_sd * f):
+        worst = float(sd.max() / f)
+        return (f"the directions do not determine the offsets yet (1σ {worst:.2%} of the field"
+                f" > {s.max_offset_sd:.2%}): turn the sensor through more orientations"), sd
+    return None, sd

@@ -1,0 +1,213 @@
+"""``triax foxglove``: the bus, live, in Foxglove or Lichtblick, through the official SDK's
+WebSocket server (``foxglove.start_server``).
+
+:class:`BridgeCore` is pure: (key, payload, receive time) → the channels and payloads of
+:mod:`triax.derived` — the bus message on its key's channel (its bytes, JSON, the model's JSON
+Schema) and the derived Foxglove channels (``/tf/…`` as the SDK's ``foxglove.FrameTransform``,
+``/euler_deg/…``, ``/euler_err_deg/…``, ``/rms/<rig>``) — the same the recorder writes into
+its MCAP files. It treats the bus as hostile, like every consumer: payloads over 64 KiB, keys
+of another rig or without a schema, payloads that fail their schema, or that name another rig
+or variant than their key are counted and dropped; one source per key (:mod:`triax.sources`:
+in a run, only its messages; the others count as ``foreign``); at most ``max_topics`` channels
+(more count as ``ignored_topics``).
+
+:class:`FoxgloveBridge` is the loop: a raw subscription to ``triax/<rig>/**``, one SDK channel
+per topic (advertised to clients when its first message arrives), each message logged with its
+receive time, health on ``triax/<rig>/health/foxglove``. The SDK drops the oldest messages for
+a client that cannot keep up (display data only; the bus is never slowed by a viewer).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from triax.schemas import keys, schema_for_key
+from triax.schemas.base import MAX_PAYLOAD_BYTES, Message
+
+from triax.derived import Deriver, Output, bus_channel
+from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.sources import SourceGuard
+
+log = logging.getLogger("triax.foxglove")
+SERVICE = "foxglove"
+DEFAULT_PORT = 8765
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    rig: str = "rig1"
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+    max_topics: int = 256
+    health_period_s: float = 1.0
+
+
+def names_match(parts: keys.KeyParts, msg: Message) -> bool:
+    """The message names the rig (and variant or service) of its key."""
+    name = getattr(msg, "variant", None) or getattr(msg, "service", None)
+    return msg.rig == parts.rig and (parts.name is None or name == parts.name)
+
+
+class BridgeCore:
+    """Bus samples of one rig → Foxglove channel messages. Not thread-safe."""
+
+    def __init__(self, rig: str, guard: SourceGuard | None = None,
+                 max_topics: int = 256) -> None:
+        self.rig = rig
+        self.guard = guard or SourceGuard()
+        self.max_topics = max_topics
+        self.deriver = Deriver()
+        self.topics: set[str] = set()
+        self.counters = {"received": 0, "forwarded": 0, "published": 0, "invalid": 0,
+                         "unknown_keys": 0, "ignored_topics": 0}
+        self.last_error: str | None = None
+
+    def handle(self, key: str, payload: bytes, t_receive_ns: int) -> list[Output]:
+        self.counters["received"] += 1
+        parts = keys.parse(key)
+        schema = schema_for_key(key)
+        if parts is None or schema is None or parts.rig != self.rig:
+            self.counters["unknown_keys"] += 1
+            return []
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            return self._invalid(key, f"payload of {len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+        try:
+            msg = schema.model_validate_json(payload)
+        except ValueError as exc:
+            return self._invalid(key, f"invalid {schema.SCHEMA_NAME}: "
+                                 f"{str(exc).splitlines()[0]}")
+        if not names_match(parts, msg):
+            return self._invalid(key, "the message names another rig or name than its key")
+        if not self.guard.accept(key, msg):
+            return []
+        self.counters["forwarded"] += 1
+        out = [Output(bus_channel(key, schema), payload, msg.t_host_ns, msg.seq)]
+        out += self.deriver.derive(key, msg, t_receive_ns)
+        kept = [o for o in out if self._room_for(o.channel.topic)]
+        self.counters["published"] += len(kept)
+        return kept
+
+    def _room_for(self, topic: str) -> bool:
+        if topic in self.topics:
+            return True
+        if len(self.topics) >= self.max_topics:
+            self.counters["ignored_topics"] += 1
+            return False
+        self.topics.add(topic)
+        return True
+
+    def _invalid(self, key: str, why: str) -> list[Output]:
+        self.counters["invalid"] += 1
+        self.last_error = f"{key}: {why}"
+        return []
+
+
+class _Listener:
+    """Counts the clients' subscriptions (for health)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subscriptions: set[tuple[int, int]] = set()
+        self.subscribed_total = 0
+
+    def on_subscribe(self, client, channel) -> None:
+        with self.lock:
+            self.subscriptions.add((client.id, channel.id))
+            self.subscribed_total += 1
+
+    def on_unsubscribe(self, client, channel) -> None:
+        with self.lock:
+            self.subscriptions.discard((client.id, channel.id))
+
+    def counts(self) -> dict[str, int]:
+        with self.lock:
+            return {"subscriptions": len(self.subscriptions),
+                    "clients": len({c for c, _ in self.subscriptions}),
+                    "subscribed_total": self.subscribed_total}
+
+
+class FoxgloveBridge:
+    """The loop around :class:`BridgeCore`. ``bus`` is a :class:`triax.bus.Bus`. Raises
+    ``RuntimeError`` (the SDK's) when the WebSocket server cannot listen."""
+
+    def __init__(self, config: BridgeConfig, bus) -> None:
+        import foxglove
+
+        self.cfg = config
+        self.bus = bus
+        self.core = BridgeCore(config.rig, bus.guard(), config.max_topics)
+        self.lock = threading.Lock()
+        self.stop_event = threading.Event()
+        self.listener = _Listener()
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(
+            name=f"triax {config.rig}", host=config.host, port=config.port,
+            context=self.context, server_listener=self.listener)
+        self.channels: dict[str, object] = {}
+        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
+        self.health.watch(self.core.guard)
+        self.sub = None
+        self.state = "starting"
+        self.log_errors = 0
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.cfg.host}:{self.server.port}"
+
+    def _channel(self, spec):
+        import foxglove
+
+        ch = self.channels.get(spec.topic)
+        if ch is None:
+            schema = foxglove.Schema(name=spec.schema_name, encoding=spec.schema_encoding,
+                                     data=spec.schema_data)
+            ch = self.channels[spec.topic] = foxglove.Channel(
+                spec.topic, schema=schema, message_encoding=spec.message_encoding,
+                context=self.context, metadata=dict(spec.metadata))
+        return ch
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        t = time.time_ns()
+        with self.lock:
+            for out in self.core.handle(key, payload, t):
+                try:
+                    self._channel(out.channel).log(out.data, log_time=t)
+                except Exception as exc:  # noqa: BLE001 — a viewer never stops the bridge
+                    self.log_errors += 1
+                    self.core.last_error = f"{out.channel.topic}: {exc!r}"
+
+    def _health_fields(self) -> HealthFields:
+        with self.lock:
+            c = dict(self.core.counters)
+            c["channels"] = len(self.channels)
+            c["publish_errors"] = self.log_errors
+            err = self.core.last_error
+        if err is not None and err != self.health.last_error:
+            self.health.error(err, err.split(":", 1)[0])
+        sub = self.sub
+        if sub is not None:
+            c["invalid"] += sub.too_large
+            c["handler_errors"] = sub.handler_errors
+        c.update(self.listener.counts())
+        return HealthFields(self.state, c, {SAMPLES: c["forwarded"],
+                                            "published": c["published"]})
+
+    def run(self) -> None:
+        self.sub = self.bus.subscribe_raw(f"{keys.PREFIX}/{self.cfg.rig}/**", self._on_sample)
+        self.state = "running"
+        self.health.report()
+        try:
+            while not self.stop_event.wait(0.1):
+                self.health.tick()
+        finally:
+            self.sub.close()
+            self.server.stop()
+            self.state = "stopped"
+            self.health.report(final=True)
+
+    def stop(self) -> None:
+        self.stop_event.set()
