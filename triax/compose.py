@@ -103,6 +103,17 @@ def load_compose(path: Path, env: dict[str, str]) -> dict[str, Service]:
     return services
 
 
+def compose_variants(path: Path = DEFAULT_COMPOSE) -> list[str]:
+    """The variants of the compose file's estimators (``estimate-<variant>``), in file order."""
+    import yaml
+
+    try:
+        names = (yaml.safe_load(Path(path).read_text()) or {}).get("services", {})
+    except (OSError, yaml.YAMLError):
+        return []
+    return [n[len(ESTIMATOR_PREFIX):] for n in names if n.startswith(ESTIMATOR_PREFIX)]
+
+
 def start_order(services: dict[str, Service]) -> list[str]:
     """Topological order (dependencies first), stable in file order; cycles are an error."""
     order: list[str] = []

@@ -176,14 +176,14 @@ def register(sub) -> None:
     up = sub.add_parser(
         "up", help="run the whole pipeline (deploy/compose.yaml) as local processes",
         description="Run deploy/compose.yaml's services as local processes — no Docker: a "
-        "Zenoh router, the simulated rig (or your IMU with --port), ingest, one estimator per "
-        "variant, the evaluator, the MCAP recorder, the dashboard and the Foxglove bridge. "
-        "First checks every service's command line and inputs and that no other run holds its "
-        "ports (exit 2 with a one-line error otherwise), then starts them in dependency order, prefixes each log "
-        "line with the service name, restarts a crashed service with backoff (a usage error, "
-        "exit 2, stops the run instead), and on Ctrl-C/SIGTERM stops them in order (the "
-        "recorder closes its file). The run has an id (printed; --run-id to choose it): its "
-        "services take only messages of their own run.",
+        "Zenoh router, the simulated rig (or your IMU with --port), ingest, one estimator "
+        "per variant, the evaluator, the MCAP recorder, the dashboard and the Foxglove "
+        "bridge. First checks every service's command line and inputs and that no other run "
+        "holds its ports (exit 2 with a one-line error otherwise), then starts them in "
+        "dependency order, prefixes each log line with the service name, restarts a crashed "
+        "service with backoff (a usage error, exit 2, stops the run instead), and on "
+        "Ctrl-C/SIGTERM stops them in order (the recorder closes its file). The run has an id "
+        "(printed; --run-id to choose it): its services take only messages of their own run.",
     )
     up.add_argument("--file", default=str(DEFAULT_COMPOSE), help="compose file")
     up.add_argument("--sim", default="TN2-XYZ", metavar="SCENARIO",
