@@ -90,7 +90,9 @@ services:
 
   evaluator:
     <<: *service
-    command: ["triax", "evaluator", "--rig", "${TRIAX_RIG:-rig1}"]
+    # --declination: the site's (the simulated rig's is 3°; triax up passes it)
+    command: ["triax", "evaluator", "--rig", "${TRIAX_RIG:-rig1}",
+              "--declination", "${TRIAX_DECLINATION_DEG:-0}"]
     depends_on:
       router: { condition: service_healthy }
       estimate-gauss_newton: { condition: service_started }
@@ -149,8 +151,10 @@ services:
   # container with `devices:`), or `triax up --port /dev/ttyUSB0`.
   ingest:
     <<: *service
+    # --mag-cal auto: the magnetometer calibrates itself while the sensor turns
     command: ["triax", "ingest", "--rig", "${TRIAX_RIG:-rig1}",
-              "--port", "${TRIAX_INGEST_PORT:-socket://sim:5760}"]
+              "--port", "${TRIAX_INGEST_PORT:-socket://sim:5760}",
+              "--mag-cal", "${TRIAX_MAG_CAL:-auto}"]
     depends_on:
       router: { condition: service_healthy }
       sim: { condition: service_started }

@@ -7,16 +7,15 @@ from triax.schemas.encoder import EncoderSample
 from triax.schemas.evaluation import AngleRms, EvaluationStats
 from triax.schemas.health import ServiceHealth
 from triax.schemas.imu import ImuSample
+from triax.schemas.magcal import MagCalibrationState
 from triax.schemas.reference import ReferenceAttitude
 
 #: Every message schema, by SCHEMA_NAME.
 ALL_SCHEMAS: dict[str, type[Message]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth)
+              ServiceHealth, MagCalibrationState)
 }
-
-
 
 def schema_for_key(key: str) -> type[Message] | None:
     """The schema a bus key carries (``triax/<rig>/imu`` → ImuSample …), or None."""
@@ -31,6 +30,7 @@ __all__ = [
     "EncoderSample",
     "EvaluationStats",
     "ImuSample",
+    "MagCalibrationState",
     "Message",
     "ReferenceAttitude",
     "ServiceHealth",

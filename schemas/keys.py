@@ -1,6 +1,6 @@
 """Key expressions — the one place they are spelled.
 
-``triax/<rig>/imu``, ``triax/<rig>/encoder``, ``triax/<rig>/reference``,
+``triax/<rig>/imu``, ``triax/<rig>/encoder``, ``triax/<rig>/reference``, ``triax/<rig>/magcal``,
 ``triax/<rig>/attitude/<variant>``, ``triax/<rig>/eval/<variant>``,
 ``triax/<rig>/health/<service>``. Use ``"*"`` for any rig/variant/service in a subscription.
 """
@@ -38,6 +38,10 @@ def reference(rig: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/reference"
 
 
+def magcal(rig: str) -> str:
+    return f"{PREFIX}/{_part(rig, 'rig')}/magcal"
+
+
 def attitude(rig: str, variant: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/attitude/{_part(variant, 'variant')}"
 
@@ -53,7 +57,7 @@ def health(rig: str, service: str) -> str:
 #: Per-rig streams (``triax/<rig>/<kind>``) and per-variant/service ones
 #: (``triax/<rig>/<kind>/<name>``), each with the SCHEMA_NAME it carries.
 RIG_KINDS = {"imu": "triax.ImuSample", "encoder": "triax.EncoderSample",
-             "reference": "triax.ReferenceAttitude"}
+             "reference": "triax.ReferenceAttitude", "magcal": "triax.MagCalibration"}
 NAMED_KINDS = {"attitude": "triax.AttitudeEstimate", "eval": "triax.EvaluationStats",
                "health": "triax.ServiceHealth"}
 #: Streams that replay republishes (sensor and reference, not attitude/eval/health).

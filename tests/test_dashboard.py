@@ -86,7 +86,8 @@ def test_a_2khz_stream_is_decimated_to_the_display_rate():
                 shown[ev[0]] += 1
     assert 48 <= shown["ref"] <= 51 and 48 <= shown["att"] <= 51
     assert core.streams["madgwick"].received == 4000
-    assert core.counts == {"attitude": 4000, "reference": 4000, "stats": 0, "health": 0}
+    assert core.counts == {"attitude": 4000, "reference": 4000, "stats": 0, "health": 0,
+                           "magcal": 0}
 
 
 def test_error_is_the_wrapped_euler_difference_to_the_nearest_reference():
@@ -410,3 +411,62 @@ def test_connections_beyond_the_limit_are_refused_and_the_server_recovers(strict
     time.sleep(1.0)
     code, _ = _request(httpd.server_address[1], "127.0.0.1", "/api/snapshot")
     assert code == 200
+
+
+def test_a_healthy_evaluator_shows_no_problem():
+    """Every reference is retired after --max-lag, used or not: on a healthy run that total
+    grows with the stream and must not look like an alarm (it was `refs_expired 8049`)."""
+    from triax.services.evaluate.live import EvaluatorConfig, EvaluatorCore
+
+    ev = EvaluatorCore(EvaluatorConfig(rig="r", max_lag_s=1.0))
+    for i in range(500):  # 5 s at 100 Hz, every estimate matched
+        ev.add_reference(ref_msg(i, i * 0.01))
+        for v in ("madgwick", "ekf_dcm"):
+            ev.add_estimate(est_msg(v, i, i * 0.01))
+    counters = {**ev.counters, **ev.pending_counts(), "errors": 0}  # as the service reports
+    assert counters["references"] == 500 and counters["matched"] == 1000
+    assert counters["refs_retired"] > 300  # retired, each one used
+    core = DashboardCore(DashboardConfig(rig="r"))
+    _, data = core.on_health(ServiceHealth(rig="r", seq=0, t_device_ns=0, t_host_ns=0,
+                                           service="evaluator", state="running",
+                                           counters=counters))
+    assert data["problems"] == {}
+    # a real problem does show
+    _, data = core.on_health(ServiceHealth(rig="r", seq=1, t_device_ns=0, t_host_ns=0,
+                                           service="evaluator", state="running",
+                                           counters={**counters, "estimates_expired": 3}))
+    assert data["problems"] == {"estimates_expired": 3}
+
+
+def test_names_from_the_bus_are_bounded():
+    clock = FakeClock()
+    app = DashboardApp(DashboardConfig(rig="r", max_variants=4, max_services=3), clock)
+    for i in range(50):
+        clock.t += 0.1
+        app.handle(est_msg(f"v{i}", 1, 0.01))
+        app.handle(ServiceHealth(rig="r", seq=0, t_device_ns=0, t_host_ns=0, service=f"s{i}",
+                                 state="running"))
+    snap = app.core.snapshot()
+    assert snap["variants"] == ["v46", "v47", "v48", "v49"]  # the newest: the oldest went
+    assert sorted(snap["health"]) == ["s47", "s48", "s49"]
+    assert snap["evicted"] == {"variants": 46, "services": 47}
+    assert app.core.rates_counters()["evicted_variants"] == 46
+    # a variant that keeps talking stays; the silent one goes
+    clock.t += 1
+    app.handle(est_msg("v46", 2, 0.02))
+    app.handle(est_msg("new", 1, 0.01))
+    assert sorted(app.core.snapshot()["variants"]) == ["new", "v46", "v48", "v49"]
+
+
+def test_the_magnetometer_calibration_is_shown():
+    from triax.schemas import MagCalibrationState
+
+    core = DashboardCore(DashboardConfig(rig="r"))
+    name, data = core.on_magcal(MagCalibrationState(
+        rig="r", seq=0, t_device_ns=0, t_host_ns=0, mode="auto", state="applied",
+        coverage=0.29, min_coverage=0.2, fits=2, offset_gauss=(0.025, 0.0251, 0.0086),
+        matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), field_gauss=0.4412,
+        rms_residual_gauss=0.00127))
+    assert name == "magcal" and data["coverage_pct"] == 29.0
+    assert data["residual_mgauss"] == 1.27 and data["offset_mgauss"] == [25.0, 25.1, 8.6]
+    assert core.snapshot()["magcal"] == data

@@ -94,7 +94,12 @@ def test_core_converts_records_and_applies_mag_calibration():
     cal = MagCalibration(np.array([0.1, 0.0, 0.0]), np.eye(3) * 2.0)
     out = IngestCore("r", cal).convert(recs, 123)
     kinds = [k for k, _ in out]
-    assert kinds == ["imu", "encoder", "reference", "imu", "encoder", "reference"]
+    # the calibration's state goes with the first sample (then once a second of sensor time)
+    assert kinds == ["imu", "magcal", "encoder", "reference", "imu", "encoder", "reference"]
+    state = out[1][1]
+    assert (state.mode, state.state, state.applied_from_seq) == ("file", "applied", 0)
+    assert state.offset_gauss == (0.1, 0.0, 0.0) and state.matrix[0] == (2.0, 0.0, 0.0)
+    out = [o for o in out if o[0] != "magcal"]
     imu = out[0][1]
     assert imu.mag_calibrated and imu.mag_gauss == pytest.approx((0.2, 0.0, 0.8), abs=1e-3)
     assert imu.t_host_ns == 123 and imu.seq == 0

@@ -14,6 +14,7 @@ from triax.schemas import (
     EncoderSample,
     EvaluationStats,
     ImuSample,
+    MagCalibrationState,
     Message,
     ReferenceAttitude,
     ServiceHealth,
@@ -38,6 +39,10 @@ EXAMPLES: list[Message] = [
                     n_run=100, q_align_earth_wxyz=(1, 0, 0, 0)),
     ServiceHealth(**COMMON, service="ingest", state="running", rates_hz={"imu": 100.0},
                   counters={"crc_errors": 2}, last_error="x"),
+    MagCalibrationState(**COMMON, mode="auto", state="applied", coverage=0.3, n_points=2000,
+                        fits=2, offset_gauss=(0.025, 0.025, 0.01),
+                        matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), field_gauss=0.44,
+                        rms_residual_gauss=0.0013, applied_from_seq=4400),
 ]
 
 

@@ -150,6 +150,10 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
         TRIAX_SIM_SCENARIO=args.sim,
         TRIAX_INGEST_PORT=args.port or f"socket://127.0.0.1:{args.sim_port}",
     )
+    mag_cal = getattr(args, "mag_cal", None) or "auto"
+    env["TRIAX_MAG_CAL"] = mag_cal if mag_cal in ("auto", "off") else str(Path(mag_cal).resolve())
+    if getattr(args, "declination", None) is not None:
+        env["TRIAX_DECLINATION_DEG"] = f"{args.declination:g}"
     env.update({p.env: str(getattr(args, p.dest)) for p in PORTS})
     if getattr(args, "run_id", None):
         env[RUN_ID_ENV] = args.run_id

@@ -67,6 +67,10 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     args.duration_s = args.for_
     args.run_id = args.run_id or new_run_id(args.rig)
+    if args.declination is None:  # the simulated site's, or none known for a real IMU
+        from triax.services.ingest.sim import SITE_DECLINATION_DEG
+
+        args.declination = 0.0 if args.port else SITE_DECLINATION_DEG
     if not (is_name(args.run_id) and len(args.run_id) <= 64):
         print(f"triax up: --run-id {args.run_id!r}: at most 64 letters, digits, '_', '-', '.'",
               file=sys.stderr)
@@ -192,7 +196,14 @@ def register(sub) -> None:
                     "pyserial URL instead of the simulator")
     up.add_argument("--variants", help="comma list of estimator variants (default: those in "
                     "the compose file); peers such as vqf need triax[peers]")
-    up.add_argument("--out", default="recordings", help="folder for the MCAP recordings")
+    up.add_argument("--out", default="recordings", help="folder for the MCAP recordings (and "
+                    "the magnetometer calibrations the run fits)")
+    up.add_argument("--mag-cal", default="auto", metavar="auto|off|FILE",
+                    help="ingest's magnetometer calibration: 'auto' (default) fits hard and "
+                    "soft iron while the sensor turns, 'off', or a file (triax calibrate mag)")
+    up.add_argument("--declination", type=float, default=None, metavar="DEG",
+                    help="the site's magnetic declination, degrees east, for the evaluator "
+                    "(default: the simulated site's 3°; 0 with --port)")
     up.add_argument("--for", dest="for_", type=_duration, metavar="DURATION",
                     help="run this long (30s, 5m, 1h), then stop and exit 0")
     up.add_argument("--rig", default="rig1", help="rig id")

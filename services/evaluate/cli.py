@@ -108,9 +108,13 @@ def _register_live(subparsers) -> None:
                    help="join key: the IMU seq (default) or the device timestamp")
     p.add_argument("--wrap-rule", choices=("wrap", "zero"), default="wrap",
                    help="Euler errors, as triax evaluate --wrap-rule")
+    p.add_argument("--declination", type=float, default=0.0, metavar="DEG",
+                   help="the site's magnetic declination, degrees east (default 0): added to "
+                   "every estimate's heading before scoring (the filters' north is magnetic, "
+                   "the reference's true); triax up passes the simulated site's 3°")
     p.add_argument("--variants", default=None, metavar="NAMES",
                    help="only these variants (comma-separated; default: every one on the bus)")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(p)
     p.set_defaults(func=run_live, check=check_live)
 
@@ -120,6 +124,8 @@ def check_live(args) -> str | None:
     if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
             and args.max_lag > 0):
         return "--window, --publish-hz, --align-window and --max-lag must be positive"
+    if not -180.0 <= args.declination <= 180.0:
+        return "--declination must be within ±180°"
     return None
 
 
@@ -137,7 +143,7 @@ def run_live(args) -> int:
     cfg = EvaluatorConfig(rig=args.rig, window_s=args.window, publish_hz=args.publish_hz,
                           align=args.align, align_window_s=args.align_window,
                           max_lag_s=args.max_lag, join=args.join, wrap_rule=args.wrap_rule,
-                          variants=variants)
+                          declination_deg=args.declination, variants=variants)
     bus = open_bus(BusSettings.from_args(args))
     try:
         service = EvaluatorService(cfg, bus)

@@ -23,7 +23,9 @@ arrival time:
 Either side may arrive first; the other waits in a table. **Expiry** (bounded memory): the
 evaluator's clock is the newest device time seen on any stream; a waiting estimate older than
 ``max_lag_s`` behind it is dropped and counted in its variant's ``n_missing``, a reference older
-than that is dropped (counted in ``refs_unused`` if no variant used it).
+than that is retired: every reference is, used or not, so ``refs_retired`` grows with the
+reference stream on a healthy run (no alarm); ``refs_unused`` counts the retired ones no
+variant used.
 
 **Scoring** — the offline evaluator's metrics, unchanged: both quaternions (body→NED on the bus)
 are taken to ENU with :func:`triax.conventions.ned_to_enu` (what ``frame="ENU"`` filters give
@@ -33,6 +35,10 @@ pair whose quaternions are finite is scored (the live stream has no "movement" m
 statistics cover every scored pair; the window covers the scored pairs whose reference device
 time lies in ``(t_newest − window_s, t_newest]``, ``t_newest`` the newest scored device time of
 that variant.
+
+**Declination** (``declination_deg``): the filters' heading is magnetic; the reference's is
+true north (the turntable's). The site's declination is added to every estimate's heading
+(``q_z(δ) ⊗ q_est`` in NED) before the join, and reported in every EvaluationStats.
 
 **Alignment** (``align=True``): per variant, the first ``align_window_s`` seconds (device time)
 of matched pairs are collected *without scoring*; when the window is complete, the constant
@@ -61,7 +67,12 @@ from triax.schemas import (
     keys,
 )
 
-from triax.conventions import Q_ENU_FROM_NED, quat_canonical, quat_multiply
+from triax.conventions import (
+    Q_ENU_FROM_NED,
+    quat_canonical,
+    quat_from_axis_angle,
+    quat_multiply,
+)
 from triax.health import SAMPLES, HealthFields, HealthReporter
 from triax.sources import Source
 
@@ -101,6 +112,9 @@ class EvaluatorConfig:
     max_lag_s: float = 2.0
     join: str = "seq"
     wrap_rule: WrapRule = "wrap"
+    #: the site's magnetic declination (east positive): added to every estimate's heading
+    #: (magnetic north → the reference's true north) before scoring
+    declination_deg: float = 0.0
     variants: tuple[str, ...] | None = None  #: None: every variant on the bus
     health_period_s: float = 1.0
     max_pending: int = 1_000_000  #: hard cap per table, whatever the clocks say
@@ -138,11 +152,15 @@ class EvaluatorCore:
         if not self.cfg.window_s > 0:
             raise ValueError("window_s must be positive")
         self.variants: dict[str, _Variant] = {}
+        # magnetic → true north: a rotation about NED's down axis, applied on the earth side
+        self._q_decl = quat_from_axis_angle(np.array([0.0, 0.0, 1.0]),
+                                            np.radians(self.cfg.declination_deg)) \
+            if self.cfg.declination_deg else None
         self.refs: dict[int, list] = {}  # key -> [t_device_ns, q_ref_enu, uses]
         self.now_ns: int | None = None  # newest device time seen on any stream
         self._last_expiry: int | None = None
         self.counters = {"references": 0, "estimates": 0, "matched": 0, "refs_unused": 0,
-                         "refs_expired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
+                         "refs_retired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
                          "duplicate_references": 0, "ignored_variants": 0,
                          "nonfinite_pairs": 0, "alignments": 0}
 
@@ -189,7 +207,10 @@ class EvaluatorCore:
         v.received += 1
         v.params_hash = msg.params_hash
         key = msg.input_seq if self.cfg.join == "seq" else msg.input_t_device_ns
-        q_est = _enu(np.asarray(msg.quat_wxyz, dtype=float))
+        q_ned = np.asarray(msg.quat_wxyz, dtype=float)
+        if self._q_decl is not None:
+            q_ned = quat_multiply(self._q_decl, q_ned)
+        q_est = _enu(q_ned)
         entry = self.refs.get(key)
         if entry is not None:
             self._match(v, msg.input_t_device_ns, q_est, entry)
@@ -206,7 +227,7 @@ class EvaluatorCore:
         items = sorted(self.refs.items(), key=lambda kv: kv[1][0])
         for k, entry in items[: len(items) - self.cfg.max_pending]:
             del self.refs[k]
-            self.counters["refs_expired"] += 1
+            self.counters["refs_retired"] += 1
             if entry[2] == 0:
                 self.counters["refs_unused"] += 1
 
@@ -276,7 +297,7 @@ class EvaluatorCore:
         old = [k for k, e in self.refs.items() if e[0] < cut]
         for k in old:
             entry = self.refs.pop(k)
-            self.counters["refs_expired"] += 1
+            self.counters["refs_retired"] += 1
             if entry[2] == 0:
                 self.counters["refs_unused"] += 1
         for v in self.variants.values():
@@ -320,7 +341,8 @@ class EvaluatorCore:
             variant=variant,
             run=angle_rms(run), window=angle_rms(win) if win["samples"] else None,
             window_s=self.cfg.window_s, n_run=run["samples"], n_window=win["samples"],
-            n_missing=v.n_missing, q_align_earth_wxyz=q_e, q_align_body_wxyz=q_s)
+            n_missing=v.n_missing, declination_deg=self.cfg.declination_deg,
+            q_align_earth_wxyz=q_e, q_align_body_wxyz=q_s)
         v.stats_seq += 1
         return msg
 

@@ -25,6 +25,7 @@ Messages still arriving while the recorder stops count in ``after_stop`` — not
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import ValidationError
-from triax.schemas import keys, schema_for_key
+from triax.schemas import MagCalibrationState, keys, schema_for_key
 from triax.schemas.base import MAX_PAYLOAD_BYTES, Message
 
 from triax.health import SAMPLES, HealthFields, HealthReporter
@@ -87,7 +88,7 @@ class RotatingLog:
         self.compression = compression
         self.derived = derived
         self._clock = clock
-        self._stamp = time.strftime("%Y%m%dT%H%M%S")
+        self.stamp = time.strftime("%Y%m%dT%H%M%S")
         self.files: list[Path] = []
         self.bytes_closed = 0
         self.messages_closed = 0  #: bus messages in the files already finished
@@ -99,10 +100,10 @@ class RotatingLog:
 
     def _open(self) -> LogWriter:
         index = len(self.files)
-        path = self.out_dir / f"{self.prefix}_{self._stamp}_{index:04d}.mcap"
+        path = self.out_dir / f"{self.prefix}_{self.stamp}_{index:04d}.mcap"
         while path.exists():  # two recorders started in the same second
-            self._stamp += "x"
-            path = self.out_dir / f"{self.prefix}_{self._stamp}_{index:04d}.mcap"
+            self.stamp += "x"
+            path = self.out_dir / f"{self.prefix}_{self.stamp}_{index:04d}.mcap"
         self.files.append(path)
         self.writer = LogWriter(path, chunk_size=self.chunk_size,
                                 compression=self.compression, derived=self.derived,
@@ -209,9 +210,11 @@ class RecorderCore:
     """Bus samples → validated messages of the recorded source on the sink. Counters for
     health. ``guard``: which source to record per key (default: a guard outside any run)."""
 
-    def __init__(self, sink, guard: SourceGuard | None = None) -> None:
+    def __init__(self, sink, guard: SourceGuard | None = None, on_calibration=None) -> None:
         self.sink = sink
         self.guard = guard or SourceGuard()
+        #: called with each MagCalibrationState written (the service saves fitted ones)
+        self.on_calibration = on_calibration
         self.counters = {"received": 0, "written": 0, "invalid": 0, "unknown_keys": 0,
                          "write_errors": 0, "after_stop": 0}
         self.by_key: dict[str, int] = {}
@@ -249,6 +252,8 @@ class RecorderCore:
                 f"{key}: write failed: {exc!r}"
             return False
         self.counters["written"] += 1
+        if self.on_calibration is not None and isinstance(message, MagCalibrationState):
+            self.on_calibration(message)
         kind = f"written_{keys.kind(key) or 'unknown'}"
         self.counters[kind] = self.counters.get(kind, 0) + 1
         self.by_key[key] = self.by_key.get(key, 0) + 1
@@ -270,7 +275,9 @@ class RecorderService:
                                max_bytes=config.max_bytes, max_seconds=config.max_seconds,
                                chunk_size=config.chunk_size, compression=config.compression,
                                derived=config.derived)
-        self.core = RecorderCore(self.log, bus.guard())
+        self.core = RecorderCore(self.log, bus.guard(), self._save_calibration)
+        self._saved_fits: dict[str, int] = {}
+        self.calibration_files: list[Path] = []
         self.lock = threading.Lock()
         self.stop_event = threading.Event()
         self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
@@ -283,6 +290,27 @@ class RecorderService:
         t = time.time_ns()
         with self.lock:
             self.core.handle(key, payload, t)
+
+    def _save_calibration(self, msg: MagCalibrationState) -> None:
+        """A self-fitted magnetometer calibration, saved beside the recording (the file
+        ``triax ingest --mag-cal FILE`` and ``triax up --mag-cal FILE`` take), each time ingest
+        accepts a better one."""
+        content = msg.file()
+        if msg.mode != "auto" or content is None or self._saved_fits.get(msg.rig) == msg.fits:
+            return
+        path = self.log.out_dir / f"{self.log.prefix}_{self.log.stamp}_magcal_{msg.rig}.json"
+        tmp = path.with_suffix(".json.tmp")
+        try:
+            tmp.write_text(json.dumps(content, indent=2) + "\n")
+            tmp.replace(path)
+        except OSError as exc:
+            self.core.counters["write_errors"] += 1
+            self.core.last_error = f"{path}: cannot save the magnetometer calibration: {exc}"
+            return
+        self._saved_fits[msg.rig] = msg.fits
+        if path not in self.calibration_files:
+            self.calibration_files.append(path)
+        log.info("magnetometer calibration (fit %d) saved to %s", msg.fits, path)
 
     def _health_fields(self) -> HealthFields:
         with self.lock:

@@ -55,7 +55,7 @@ def cmd_record(args) -> int:
     service = RecorderService(cfg, bus)
     serve(service, bus, f"triax record: triax/** → {cfg.out_dir}")
     print(f"triax record: {service.summary()}", file=sys.stderr)
-    for f in service.log.files:
+    for f in [*service.log.files, *service.calibration_files]:
         print(f)
     return 1 if service.core.failed or service.core.counters["write_errors"] else 0
 

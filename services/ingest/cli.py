@@ -34,10 +34,18 @@ def _interrupt() -> None:
 
 
 # ---- ingest -------------------------------------------------------------------------------
-def _load_mag_cal(args):
-    from triax.services.ingest.magcal import MagCalibration
+MAG_CAL_MODES = ("auto", "off")
 
-    return MagCalibration.load(args.mag_cal) if args.mag_cal else None
+
+def _load_mag_cal(args):
+    """``--mag-cal``: a self-calibrator (auto), None (off), or the file's calibration."""
+    from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
+
+    if args.mag_cal in (None, "off"):
+        return None
+    if args.mag_cal == "auto":
+        return AutoCalibrator()
+    return MagCalibration.load(args.mag_cal)
 
 
 def check_ingest(args) -> str | None:
@@ -208,8 +216,11 @@ def register(subparsers) -> None:
                    "log lines")
     p.add_argument("--text-rate", type=float, default=100.0,
                    help="sample rate assumed for thesis-text lines (they carry no time)")
-    p.add_argument("--mag-cal", metavar="FILE", help="magnetometer calibration "
-                   "(from `triax calibrate mag`) to apply")
+    p.add_argument("--mag-cal", metavar="auto|off|FILE", default="off",
+                   help="magnetometer hard/soft-iron calibration: 'auto' fits it while the "
+                   "sensor turns and applies it once the directions cover enough of the sphere "
+                   "(triax up's default), 'off' sends the field raw (default), or a file from "
+                   "`triax calibrate mag`")
     p.add_argument("--backoff-max", type=float, default=2.0,
                    help="longest wait between reconnect attempts, s")
     p.add_argument("--log-level", default="info")

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from triax.schemas.magcal import FILE_KIND, calibration_file
 
 
 @dataclass(frozen=True)
@@ -35,10 +36,8 @@ class MagCalibration:
         return cls(np.zeros(3), np.eye(3), method="identity")
 
     def to_dict(self) -> dict:
-        return {"kind": "triax.MagCalibration", "version": 1, "method": self.method,
-                "offset_gauss": self.offset_gauss.tolist(), "matrix": self.matrix.tolist(),
-                "field_gauss": self.field_gauss, "rms_residual_gauss": self.rms_residual_gauss,
-                "n_points": self.n_points}
+        return calibration_file(self.offset_gauss, self.matrix, self.field_gauss,
+                                self.rms_residual_gauss, self.n_points, self.method)
 
     def save(self, path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -46,7 +45,7 @@ class MagCalibration:
     @classmethod
     def load(cls, path) -> MagCalibration:
         d = json.loads(Path(path).read_text())
-        if d.get("kind") != "triax.MagCalibration":
+        if d.get("kind") != FILE_KIND:
             raise ValueError(f"{path}: not a triax magnetometer calibration file")
         off = np.asarray(d["offset_gauss"], dtype=float)
         mat = np.asarray(d["matrix"], dtype=float)
@@ -192,6 +191,8 @@ class AutoCalibrator:
         self.last_refusal: str | None = None
         self.collected = 0
         self._norms: deque = deque(maxlen=501)
+        self._median = 0.0  #: of the recent norms, updated every 50 samples
+        self._off_norm = 0  #: consecutive samples off the median
         self._next_fit_ns: int | None = None
 
     @property
@@ -221,12 +222,17 @@ class AutoCalibrator:
         n = math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2)
         if not math.isfinite(n) or n == 0.0:
             return False
-        if len(self._norms) >= 50:
-            med = sorted(self._norms)[len(self._norms) // 2]
-            if abs(n / med - 1.0) > self.s.disturbance_gate:
-                self.disturbed += 1
-                return False
+        if self._median > 0.0 and abs(n / self._median - 1.0) > self.s.disturbance_gate:
+            self.disturbed += 1
+            self._off_norm += 1
+            if self._off_norm >= self._norms.maxlen:  # not a passing disturbance: a new field
+                self._norms.clear()
+                self._median = 0.0
+            return False
+        self._off_norm = 0
         self._norms.append(n)
+        if (self.collected + self.disturbed) % 50 == 0:
+            self._median = float(np.median(self._norms))
         cell = self.cells.get(c := direction_cell(m, self.s.cells_per_face))
         if cell is None:
             cell = self.cells[c] = deque(maxlen=self.s.max_points_per_cell)
@@ -234,8 +240,8 @@ class AutoCalibrator:
         self.collected += 1
         if self._next_fit_ns is None:
             self._next_fit_ns = t_ns
-        if t_ns < self._next_fit_ns or self.coverage < self.s.min_coverage \
-                or self.n_points < self.s.min_points:
+        if t_ns < self._next_fit_ns or self.n_points < self.s.min_points \
+                or self.coverage < self.s.min_coverage:
             return False
         self._next_fit_ns = t_ns + int(self.s.refit_s * 1e9)
         return self._try_fit()

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import serial
-from triax.schemas import EncoderSample, ImuSample, ReferenceAttitude, keys
+from triax.schemas import EncoderSample, ImuSample, MagCalibrationState, ReferenceAttitude, keys
 from triax.schemas.base import Message
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
-from triax.services.ingest.magcal import MagCalibration
+from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
 from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
 from triax.services.ingest.thesis_log import ThesisLogDecoder
 
@@ -42,7 +42,7 @@ class IngestConfig:
     rig: str = "rig1"
     input_format: str = "binary"  # or "thesis-text"
     scales: AdisScales = DEFAULT_SCALES
-    mag_cal: MagCalibration | None = None
+    mag_cal: MagCalibration | AutoCalibrator | None = None  #: a file's, self-calibrating, none
     text_rate_hz: float = 100.0
     backoff_min_s: float = 0.1
     backoff_max_s: float = 2.0
@@ -52,17 +52,49 @@ class IngestConfig:
 
 
 class IngestCore:
-    """Decoded records → (kind, message) with kind in {"imu", "encoder", "reference"}."""
+    """Decoded records → (kind, message) with kind in {"imu", "encoder", "reference",
+    "magcal"}. ``mag_cal``: a fixed calibration (a file's), an :class:`AutoCalibrator` (fed
+    every raw field; its calibration applied from the sample it is accepted at), or None (the
+    field raw). The calibration's state goes out as a MagCalibrationState when it changes and
+    every :data:`MAGCAL_PERIOD_NS` of sensor time."""
 
-    def __init__(self, rig: str, mag_cal: MagCalibration | None = None,
+    MAGCAL_PERIOD_NS = 1_000_000_000
+
+    def __init__(self, rig: str, mag_cal: MagCalibration | AutoCalibrator | None = None,
                  source: Source | None = None) -> None:
         self.rig = rig
         self.mag_cal = mag_cal
+        self.auto = mag_cal if isinstance(mag_cal, AutoCalibrator) else None
         self._source = (source or Source()).fields  # stamped on every message
+        self._magcal_seq = 0
+        self._magcal_due = True
+        self._magcal_last_ns: int | None = None
+        self._refusals_seen = 0
+        self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
+            else 0
+
+    def _mag(self, rec: ImuRecord) -> tuple[object, bool]:
+        raw = rec.reading.mag_gauss
+        auto = self.auto
+        if auto is None:
+            return (raw, False) if self.mag_cal is None else (self.mag_cal.apply(raw), True)
+        if auto.add(raw, rec.t_device_ns):
+            self.applied_from_seq = rec.seq
+            self._magcal_due = True
+            c = auto.calibration
+            log.info("magnetometer calibrated from seq %d: offset %s G, field %.4f G, residual "
+                     "%.2f mG (%d samples, %.0f %% of the sphere)", rec.seq,
+                     np.round(c.offset_gauss, 4), c.field_gauss, c.rms_residual_gauss * 1e3,
+                     c.n_points, 100 * auto.coverage)
+        if auto.refusals != self._refusals_seen:
+            self._refusals_seen = auto.refusals
+            self._magcal_due = True
+            log.info("magnetometer fit refused: %s", auto.last_refusal)
+        return auto.apply(raw), auto.calibration is not None
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
         r = rec.reading
-        mag = r.mag_gauss if self.mag_cal is None else self.mag_cal.apply(r.mag_gauss)
+        mag, calibrated = self._mag(rec)
         return ImuSample(
             rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns, t_host_ns=t_host_ns,
             **self._source, gyr_rad_s=tuple(float(v) for v in r.gyr_rad_s),
@@ -71,8 +103,42 @@ class IngestCore:
             temp_c=r.temp_c, supply_v=r.supply_v,
             aux_adc_v=0.0 if r.aux_adc_v is None else r.aux_adc_v,
             stale=r.stale, alarm=r.alarm, nd_mask=r.nd_mask, ea_mask=r.ea_mask,
-            mag_calibrated=self.mag_cal is not None,
+            mag_calibrated=calibrated,
         )
+
+    def magcal_message(self, t_device_ns: int, t_host_ns: int) -> MagCalibrationState:
+        """The calibration's state now."""
+        auto, cal = self.auto, self.mag_cal
+        fields: dict = dict(mode="off", state="off")
+        if auto is not None:
+            cal = auto.calibration
+            fields = dict(mode="auto", state="collecting" if cal is None else "applied",
+                          coverage=min(1.0, auto.coverage), min_coverage=auto.s.min_coverage,
+                          n_points=auto.n_points, fits=auto.fits, refusals=auto.refusals,
+                          disturbed=auto.disturbed, last_refusal=auto.last_refusal)
+            if auto.offset_sd is not None:
+                fields["offset_sd_gauss"] = tuple(float(v) for v in auto.offset_sd)
+        elif cal is not None:
+            fields = dict(mode="file", state="applied")
+        if cal is not None:
+            fields.update(method=cal.method, applied_from_seq=self.applied_from_seq,
+                          offset_gauss=tuple(float(v) for v in cal.offset_gauss),
+                          matrix=tuple(tuple(float(v) for v in row) for row in cal.matrix),
+                          field_gauss=cal.field_gauss,
+                          rms_residual_gauss=cal.rms_residual_gauss)
+            fields.setdefault("n_points", cal.n_points)
+        msg = MagCalibrationState(rig=self.rig, seq=self._magcal_seq, t_device_ns=t_device_ns,
+                                  t_host_ns=t_host_ns, **self._source, **fields)
+        self._magcal_seq += 1
+        return msg
+
+    def _magcal_now(self, t_device_ns: int) -> bool:
+        due = self._magcal_due or self._magcal_last_ns is None or \
+            not 0 <= t_device_ns - self._magcal_last_ns < self.MAGCAL_PERIOD_NS
+        if due:
+            self._magcal_due = False
+            self._magcal_last_ns = t_device_ns
+        return due
 
     def convert(self, records: list[ImuRecord | EncoderRecord],
                 t_host_ns: int) -> list[tuple[str, Message]]:
@@ -86,6 +152,8 @@ class IngestCore:
         for rec in records:
             if isinstance(rec, ImuRecord):
                 out.append(("imu", self.imu_message(rec, t_host_ns)))
+                if self._magcal_now(rec.t_device_ns):
+                    out.append(("magcal", self.magcal_message(rec.t_device_ns, t_host_ns)))
                 continue
             _, a, q, e = next(enc_msgs)
             common = dict(rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns,
@@ -114,6 +182,7 @@ class IngestService:
             "imu": bus.publisher(ImuSample, keys.imu(config.rig)),
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
+            "magcal": bus.publisher(MagCalibrationState, keys.magcal(config.rig)),
         }
         self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
                                      period_s=config.health_period_s, logger=log)
@@ -121,7 +190,7 @@ class IngestService:
         self.state = "starting"
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
-        self.published = {"imu": 0, "encoder": 0, "reference": 0}
+        self.published = {"imu": 0, "encoder": 0, "reference": 0, "magcal": 0}
         self._last_byte_time = time.monotonic()
         self._at_last_report = (0, 0)  # bytes in, frames published: for the no-frames state
 
@@ -148,9 +217,19 @@ class IngestService:
                 state = "no-frames"
         self._at_last_report = (dc["bytes_in"], frames)
         counters = {**dc, **self.counters, "published": sum(self.published.values()),
-                    **{f"published_{k}": v for k, v in self.published.items()}}
+                    **{f"published_{k}": v for k, v in self.published.items()},
+                    **self._magcal_counters()}
         return HealthFields(state, counters, {SAMPLES: self.published["imu"], **self.published,
                                               "bytes": dc["bytes_in"]})
+
+    def _magcal_counters(self) -> dict[str, int]:
+        auto = self.core.auto
+        if auto is None:
+            return {"magcal_applied": int(self.core.mag_cal is not None)}
+        return {"magcal_applied": int(auto.calibration is not None),
+                "magcal_coverage_pct": int(100 * auto.coverage), "magcal_points": auto.n_points,
+                "magcal_fits": auto.fits, "magcal_refusals": auto.refusals,
+                "magcal_disturbed": auto.disturbed}
 
     def _sleep(self, seconds: float) -> None:
         end = time.monotonic() + seconds

@@ -36,9 +36,12 @@ from triax.conventions import (
     quat_to_euler,
 )
 
+#: The simulated site's magnetic declination (east of true north): the filters' heading is
+#: magnetic, the turntable's (the reference's) true — the evaluator adds this back.
+SITE_DECLINATION_DEG = 3.0
 #: Earth field (gauss, NED): 0.44 G total, inclination 60°, declination 3° — mid-latitude
 #: (about central Europe); the ADIS16405 range is ±2.5 G.
-_INC, _DEC, _TOT = np.deg2rad(60.0), np.deg2rad(3.0), 0.44
+_INC, _DEC, _TOT = np.deg2rad(60.0), np.deg2rad(SITE_DECLINATION_DEG), 0.44
 EARTH_FIELD_GAUSS = _TOT * np.array([np.cos(_INC) * np.cos(_DEC), np.cos(_INC) * np.sin(_DEC),
                                      np.sin(_INC)])
 #: TN2-M magnet (earth frame, gauss) and the part of the run it is present.

@@ -20,8 +20,15 @@
 
 Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, names ``snapshot``
 (first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
-(EvaluationStats), ``health`` (ServiceHealth), ``status`` (the dashboard, once a second with this
-page's drop count); a ``: ping`` comment when idle. Angles in the events are degrees.
+(EvaluationStats), ``health`` (ServiceHealth, with its ``problems``: the nonzero counters of
+something going wrong, :data:`PROBLEM`), ``magcal`` (ingest's magnetometer calibration),
+``forget`` (a variant or service dropped to keep the page bounded), ``status`` (the dashboard,
+once a second with this page's drop count); a ``: ping`` comment when idle. Angles in the
+events are degrees.
+
+The bus may be hostile, so what the core keeps is bounded: at most ``max_variants`` variants
+and ``max_services`` services — a new name beyond them evicts the one silent longest (counted:
+``evicted_variants``, ``evicted_services``).
 """
 
 from __future__ import annotations
@@ -32,10 +39,11 @@ import json
 import logging
 import math
 import mimetypes
+import re
 import socket
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -45,6 +53,7 @@ from urllib.parse import urlsplit
 from triax.schemas import (
     AttitudeEstimate,
     EvaluationStats,
+    MagCalibrationState,
     ReferenceAttitude,
     ServiceHealth,
     keys,
@@ -56,6 +65,17 @@ log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _DEG = 180.0 / math.pi
+#: Counters that count something going wrong — errors, losses, gaps, doubts about the data:
+#: the page shows them when nonzero. (Totals that grow on a healthy run, such as the
+#: evaluator's ``refs_retired``, must not match.)
+PROBLEM = re.compile(r"err|fail|invalid|drop|lost|gap|missing|expired|crc|bad|nonfinite|"
+                     r"truncat|reconnect|mismatch|skipped|backwards|reset|stale|alarm|foreign",
+                     re.IGNORECASE)
+
+
+def problems(counters: dict[str, int]) -> dict[str, int]:
+    """The nonzero problem counters (:data:`PROBLEM`) of a health report."""
+    return {k: v for k, v in counters.items() if v and PROBLEM.search(k)}
 
 
 @dataclass(frozen=True)
@@ -74,6 +94,8 @@ class DashboardConfig:
     idle_timeout_s: float = 10.0  # a connection silent (or not reading) this long is closed
     request_timeout_s: float = 10.0  # the request line and headers must arrive within this
     max_connections: int = 64  # open connections (pages included) before new ones are refused
+    max_variants: int = 32  # variants kept (streams, statistics); beyond: the longest silent goes
+    max_services: int = 64  # services kept in the health table, likewise
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -133,10 +155,31 @@ class DashboardCore:
         self._ref_t: list[int] = []
         self._ref_e: list[tuple[float, float, float]] = []
         self._ref_keep = max(256, int(4.0 * 2000))  # ~4 s at 2 kHz
+        self._declination: dict[str, float] = {}  # the evaluator's, per variant (degrees)
         self.stats: dict[str, dict] = {}
         self.health: dict[str, dict] = {}
-        self._health_seen: dict[str, float] = {}
-        self.counts = {"attitude": 0, "reference": 0, "stats": 0, "health": 0}
+        self._health_seen: OrderedDict[str, float] = OrderedDict()  # oldest-silent first
+        self._variant_seen: OrderedDict[str, float] = OrderedDict()
+        self.magcal: dict | None = None
+        self.counts = {"attitude": 0, "reference": 0, "stats": 0, "health": 0, "magcal": 0}
+        self.evicted = {"variants": 0, "services": 0}
+        self.outbox: list[Event] = []  # events besides the one returned (evictions)
+
+    def _seen(self, table: OrderedDict, name: str, limit: int, kind: str) -> None:
+        """``name`` was heard from now; beyond ``limit`` names the longest silent is dropped."""
+        table[name] = self.clock()
+        table.move_to_end(name)
+        while len(table) > limit:
+            old, _ = table.popitem(last=False)
+            self.evicted[kind] += 1
+            if kind == "variants":
+                self.streams.pop(old, None)
+                self.stats.pop(old, None)
+                self._declination.pop(old, None)
+                self.outbox.append(("forget", {"variant": old}))
+            else:
+                self.health.pop(old, None)
+                self.outbox.append(("forget", {"service": old}))
 
     # ---- inputs --------------------------------------------------------------------------
     def _due(self, stream: _Stream) -> bool:
@@ -181,6 +224,7 @@ class DashboardCore:
 
     def on_estimate(self, msg: AttitudeEstimate) -> Event | None:
         self.counts["attitude"] += 1
+        self._seen(self._variant_seen, msg.variant, self.cfg.max_variants, "variants")
         stream = self.streams.get(msg.variant)
         if stream is None:
             stream = self.streams[msg.variant] = _Stream(self._maxlen)
@@ -189,9 +233,10 @@ class DashboardCore:
             return None
         ref = self._ref_nearest(msg.input_t_device_ns)
         err = None
-        if ref is not None:
-            err = [_num(_wrap_deg((e - r) * _DEG), 3) if math.isfinite(e - r) else None
-                   for e, r in zip(msg.euler_rad, ref, strict=True)]
+        if ref is not None:  # scored as the evaluator scores: its declination on the heading
+            decl = (0.0, 0.0, math.radians(self._declination.get(msg.variant, 0.0)))
+            err = [_num(_wrap_deg((e + d - r) * _DEG), 3) if math.isfinite(e - r) else None
+                   for e, d, r in zip(msg.euler_rad, decl, ref, strict=True)]
         point = {"v": msg.variant, "t": _num(msg.input_t_device_ns * 1e-9, 4),
                  "q": [_num(v, 5) for v in msg.quat_wxyz], "e": _deg3(msg.euler_rad),
                  "err": err, "flags": msg.flags, "lat_ms": _num(msg.latency_s * 1e3, 2)}
@@ -201,7 +246,10 @@ class DashboardCore:
 
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
-        data = {"v": msg.variant, "run": _rms_dict(msg.run), "window": _rms_dict(msg.window),
+        self._seen(self._variant_seen, msg.variant, self.cfg.max_variants, "variants")
+        self._declination[msg.variant] = msg.declination_deg
+        data = {"v": msg.variant, "decl": _num(msg.declination_deg, 3),
+                "run": _rms_dict(msg.run), "window": _rms_dict(msg.window),
                 "window_s": _num(msg.window_s, 3), "n_run": msg.n_run,
                 "n_window": msg.n_window, "n_missing": msg.n_missing, "seq": msg.seq}
         self.stats[msg.variant] = data
@@ -211,11 +259,28 @@ class DashboardCore:
         self.counts["health"] += 1
         data = {"service": msg.service, "state": msg.state,
                 "rates_hz": {k: _num(v, 2) for k, v in msg.rates_hz.items()},
-                "counters": dict(msg.counters), "last_error": msg.last_error,
+                "counters": dict(msg.counters), "problems": problems(msg.counters),
+                "last_error": msg.last_error,
                 "uptime_s": _num(msg.uptime_s, 1), "seq": msg.seq, "age_s": 0.0}
         self.health[msg.service] = data
-        self._health_seen[msg.service] = self.clock()
+        self._seen(self._health_seen, msg.service, self.cfg.max_services, "services")
         return "health", data
+
+    def on_magcal(self, msg: MagCalibrationState) -> Event:
+        self.counts["magcal"] += 1
+        mg = 1e3
+        data = {"mode": msg.mode, "state": msg.state,
+                "coverage_pct": _num(100 * msg.coverage, 1),
+                "min_coverage_pct": _num(100 * msg.min_coverage, 1), "n_points": msg.n_points,
+                "fits": msg.fits, "refusals": msg.refusals, "disturbed": msg.disturbed,
+                "last_refusal": msg.last_refusal, "applied_from_seq": msg.applied_from_seq,
+                "field_gauss": None if msg.field_gauss is None else _num(msg.field_gauss, 4),
+                "residual_mgauss": None if msg.rms_residual_gauss is None
+                else _num(msg.rms_residual_gauss * mg, 2),
+                "offset_mgauss": None if msg.offset_gauss is None
+                else [_num(v * mg, 1) for v in msg.offset_gauss]}
+        self.magcal = data
+        return "magcal", data
 
     # ---- outputs -------------------------------------------------------------------------
     def config_dict(self) -> dict:
@@ -232,12 +297,14 @@ class DashboardCore:
                 "variants": sorted(self.streams),
                 "attitude": {v: list(s.history) for v, s in self.streams.items()},
                 "reference": list(self.reference.history),
-                "stats": dict(self.stats), "health": health,
-                "counts": dict(self.counts)}
+                "stats": dict(self.stats), "health": health, "magcal": self.magcal,
+                "counts": dict(self.counts), "evicted": dict(self.evicted)}
 
     def rates_counters(self) -> dict[str, int]:
         out = {f"received_{k}": v for k, v in self.counts.items()}
         out["variants"] = len(self.streams)
+        out["evicted_variants"] = self.evicted["variants"]
+        out["evicted_services"] = self.evicted["services"]
         out["shown_attitude"] = sum(s.shown for s in self.streams.values())
         out["shown_reference"] = self.reference.shown
         return out
@@ -307,6 +374,11 @@ class DashboardApp:
         for q in self.clients:
             q.put(data)
 
+    def _publish_outbox(self) -> None:
+        out, self.core.outbox = self.core.outbox, []
+        for event in out:
+            self._publish(event)
+
     def handle(self, message) -> None:
         """Any of the four displayed message kinds (called from the bus's threads)."""
         with self.lock:
@@ -318,8 +390,11 @@ class DashboardApp:
                 self._publish(self.core.on_stats(message))
             elif isinstance(message, ServiceHealth):
                 self._publish(self.core.on_health(message))
+            elif isinstance(message, MagCalibrationState):
+                self._publish(self.core.on_magcal(message))
             else:
                 raise TypeError(f"dashboard does not show {type(message).__name__}")
+            self._publish_outbox()
 
     def connect(self) -> tuple[bytes, ClientQueue]:
         q = ClientQueue(self.cfg.queue_len)
@@ -578,6 +653,7 @@ class DashboardService:
             bus.subscribe(ReferenceAttitude, keys.reference(rig), h),
             bus.subscribe(EvaluationStats, keys.evaluation(rig, "*"), h),
             bus.subscribe(ServiceHealth, keys.health(rig, "*"), h),
+            bus.subscribe(MagCalibrationState, keys.magcal(rig), h),
         ]
         self.health = HealthReporter(bus, rig, SERVICE, self._health_fields,
                                      period_s=config.health_period_s, logger=log)

@@ -7,8 +7,13 @@
   const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
     "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"];
   const PREFERRED = ["ekf_dcm_ext", "ekf_dcm", "ekf_quaternion", "madgwick", "gauss_newton"];
-  // counters that count something going wrong (shown when nonzero; all counters in the tooltip)
-  const PROBLEM = /err|fail|invalid|drop|lost|gap|missing|expired|crc|bad|nonfinite|truncat|reconnect|mismatch|skipped|backwards|reset|stale|alarm|foreign/i;
+  // what the health table's "problems" cell shows, and its tooltip (the server picks the
+  // problem counters: server.py PROBLEM)
+  const PROBLEMS_HELP = "Counters of something going wrong (errors, drops, losses, gaps, " +
+    "invalid or foreign messages, …), shown when nonzero; 'none' on a healthy run. " +
+    "Totals that grow on a healthy run are not problems: e.g. the evaluator's refs_retired " +
+    "counts every reference retired after --max-lag, used or not; refs_unused the ones no " +
+    "variant used.";
   const RMS_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg", "heading_deg",
     "inclination_deg"];
 
@@ -17,7 +22,7 @@
   // (textContent, DOM properties) — never as markup.
   const dict = () => Object.create(null);
   const S = {
-    config: { rate_hz: 25, history_s: 30, health_silent_s: 3, rig: "" },
+    config: { rate_hz: 25, history_s: 30, health_silent_s: 3, rig: "" }, magcal: null,
     variants: [], colors: dict(), hidden: dict(), refHidden: false, selected: null,
     att: dict(), ref: [], stats: dict(), health: dict(), healthSeen: dict(),
     connected: false, lastData: 0, dropped: 0, updates: 0, rmsUpdates: 0,
@@ -391,6 +396,28 @@
     $("rms").dataset.updates = String(S.rmsUpdates);
   }
 
+  // the magnetometer calibration: collecting n % / applied (residual, field) / refused (why)
+  function renderMagcal() {
+    const m = S.magcal, box = $("magcal");
+    if (!m) return;
+    let text, cls;
+    if (m.state === "collecting") {
+      text = `collecting: ${fmt(m.coverage_pct, 0)} % of the sphere covered (a fit waits for ` +
+        `${fmt(m.min_coverage_pct, 0)} %), ${m.n_points} samples`;
+      cls = "collecting";
+    } else if (m.state === "applied") {
+      text = `${m.mode === "auto" ? `calibrated (fit ${m.fits}, refining)` : "calibrated from a file"}: ` +
+        `residual ${fmt(m.residual_mgauss, 2)} mG, field ${fmt(m.field_gauss, 3)} G, ` +
+        `offset ${(m.offset_mgauss || []).map((v) => fmt(v, 1)).join(" / ")} mG`;
+      cls = "applied";
+    } else { text = "raw (no calibration: ingest --mag-cal off)"; cls = "off"; }
+    if (m.refusals) text += ` · ${m.refusals} fit${m.refusals === 1 ? "" : "s"} refused`;
+    box.replaceChildren(el("b", "", "magnetometer "), el("span", cls, text));
+    box.title = m.last_refusal ? `last refusal: ${m.last_refusal}` :
+      "hard and soft iron, fitted while the sensor turns (ingest --mag-cal auto)";
+    box.dataset.state = String(m.state);
+  }
+
   function ago(s) { return s < 1 ? "now" : s < 60 ? `${s.toFixed(0)} s ago` : `${(s / 60).toFixed(0)} min ago`; }
 
   function renderHealth() {
@@ -404,12 +431,13 @@
       const silent = age > S.config.health_silent_s;
       const rates = Object.entries(h.rates_hz || {}).map(([k, v]) => `${k} ${fmt(v, 1)}`).join(", ");
       const all = Object.entries(h.counters || {});
-      const problems = all.filter(([k, v]) => v && PROBLEM.test(k)).map(([k, v]) => `${k} ${v}`).join(", ");
+      const problems = Object.entries(h.problems || {}).map(([k, v]) => `${k} ${v}`).join(", ");
       const state = el("td", "state", silent ? `silent (${h.state})` : String(h.state));
       const cls = silent ? "silent" : String(h.state);
       if (STATES.has(cls)) state.classList.add(cls);
       const errors = el("td", problems ? "small problem" : "small", problems || "none");
-      errors.title = all.map(([k, v]) => `${k} ${v}`).join(", ");
+      errors.title = `${PROBLEMS_HELP}\n\nAll counters of ${n}:\n` +
+        all.map(([k, v]) => `${k} ${v}`).join("\n");
       const seen = el("td", "nowrap", ago(age));
       seen.dataset.k = "seen";
       const tr = el("tr", "", el("td", "", n), state, el("td", "small", rates || "–"), errors,
@@ -484,6 +512,20 @@
   }
   function onRef(p) { pushPoint(S.ref, p); S.lastData = performance.now(); if (S.ref.length === 1) buildLegend(); }
   function onStats(s) { addVariant(s.v); S.stats[s.v] = s; S.rmsUpdates++; dirtyTables = true; }
+  function onMagcal(m) { S.magcal = m; renderMagcal(); }
+  function onForget(f) { // the server dropped a name to stay bounded: so does the page
+    if (f.variant !== undefined) {
+      const v = f.variant;
+      S.variants = S.variants.filter((x) => x !== v);
+      delete S.att[v]; delete S.stats[v]; delete S.colors[v];
+      if (S.selected === v) S.selected = PREFERRED.find((p) => S.variants.includes(p)) || S.variants[0] || null;
+      $("variant").replaceChildren(...S.variants.map((x) => new Option(x, x)));
+      if (S.selected) $("variant").value = S.selected;
+      buildLegend();
+    }
+    if (f.service !== undefined) { delete S.health[f.service]; delete S.healthSeen[f.service]; }
+    dirtyTables = true;
+  }
   function onHealth(h) {
     S.health[h.service] = h; S.healthSeen[h.service] = performance.now() - 1000 * (h.age_s || 0);
     dirtyTables = true;
@@ -500,6 +542,7 @@
     for (const p of snap.reference || []) onRef(p);
     for (const s of Object.values(snap.stats || {})) onStats(s);
     for (const h of Object.values(snap.health || {})) onHealth(h);
+    if (snap.magcal) onMagcal(snap.magcal);
     buildLegend();
   }
 
@@ -528,6 +571,8 @@
   on("ref", onRef);
   on("stats", onStats);
   on("health", onHealth);
+  on("magcal", onMagcal);
+  on("forget", onForget);
   on("status", (s) => { S.dropped = s.dropped || 0; $("dropped").textContent = String(S.dropped); });
 
   // ---- drawing loop --------------------------------------------------------------------
