@@ -64,3 +64,142 @@ def test_cli_calibrate_mag_from_a_sim_recording(tmp_path):
     assert after < 0.5 * before
     assert main(["calibrate", "mag", "--input", str(tmp_path / "missing.npz"),
                  "--out", str(out)]) == 2
+
+
+# ---- self-calibration (AutoCalibrator): pure, samples in, calibrations out ---------------------
+from triax.services.ingest.magcal import (  # noqa: E402
+    AutoCalibrator,
+    AutoCalSettings,
+    direction_cell,
+    offset_uncertainty,
+)
+
+HARD = np.array([0.025, 0.025, 0.01])
+
+
+def _feed(auto: AutoCalibrator, raw, rate_hz: float = 100.0) -> list[int]:
+    """Every sample at ``rate_hz``; the indices at which a calibration was accepted."""
+    accepted = []
+    for i, m in enumerate(raw):
+        if auto.add(m, int(i * 1e9 / rate_hz)):
+            accepted.append(i)
+    return accepted
+
+
+FIELD = np.array([0.22, 0.0, 0.381])  # 0.44 G, 60° dip (NED)
+
+
+def _turning(n: int, seed: int = 0, soft_sigma: float = 0.02, dirs=None, disturbance=None):
+    """Raw samples of the earth field seen by a sensor turning through every orientation
+    (``dirs``: the field's body directions instead); ``disturbance(i)``: an earth-frame field
+    added at sample i (a magnet near the rig)."""
+    from triax.conventions import quat_conj, quat_normalize, quat_rotate
+
+    rng = np.random.default_rng(seed)
+    q = quat_normalize(rng.normal(size=(n, 4)))
+    a = rng.normal(size=(3, 3)) * soft_sigma
+    soft = np.eye(3) + 0.5 * (a + a.T)
+    earth = np.tile(FIELD, (n, 1))
+    if disturbance is not None:
+        earth = earth + np.array([disturbance(i) for i in range(n)])
+    body = quat_rotate(quat_conj(q), earth)
+    if dirs is not None:
+        body = 0.44 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    return body @ soft.T + HARD + rng.normal(size=(n, 3)) * 1.25e-3, soft
+
+
+def test_cells_tile_the_sphere_evenly():
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(60_000, 3))
+    cells = np.bincount([direction_cell(v, 4) for v in u], minlength=96)
+    assert len(cells) == 96 and cells.min() > 0.5 * cells.mean()
+    assert direction_cell((0, 0, 1), 4) != direction_cell((0, 0, -1), 4)
+
+
+def test_a_turning_sensor_is_calibrated_and_refined():
+    raw, soft = _turning(6000)
+    auto = AutoCalibrator()
+    m = raw[0]
+    assert auto.apply(m) is m  # raw until a calibration is accepted
+    accepted = _feed(auto, raw)
+    assert accepted and accepted[0] < 1000  # all orientations: accepted within seconds
+    cal = auto.calibration
+    assert cal.offset_gauss == pytest.approx(HARD, abs=1e-3)
+    norms = np.linalg.norm(auto.apply(raw), axis=1)
+    assert np.std(norms) < 1.5e-3 < np.std(np.linalg.norm(raw, axis=1))
+    assert auto.coverage > 0.9 and auto.n_points <= 96 * auto.s.max_points_per_cell
+    # refits only replace it by a better-determined one
+    assert auto.fits >= 1 and auto.offset_sd.max() <= 0.003 * cal.field_gauss
+
+
+def test_a_sensor_turned_about_one_axis_is_never_calibrated():
+    t = np.linspace(0, 60 * 2 * np.pi * 0.05, 6000)  # level, turning about the vertical
+    dirs = np.column_stack([np.cos(0.9) * np.cos(t), np.cos(0.9) * np.sin(t),
+                            np.full_like(t, np.sin(0.9))])
+    raw, _ = _turning(6000, dirs=dirs)
+    auto = AutoCalibrator()
+    assert _feed(auto, raw) == [] and auto.calibration is None
+    assert auto.coverage < auto.s.min_coverage  # a ring: too little of the sphere to try
+    # even told to try at that coverage, the fit is refused: nothing determines it
+    eager = AutoCalibrator(AutoCalSettings(min_coverage=0.01))
+    assert _feed(eager, raw) == [] and eager.calibration is None
+    assert eager.refusals > 0 and "determine" in eager.last_refusal
+
+
+def test_a_field_disturbance_while_collecting_is_refused_and_collection_starts_afresh():
+    # a magnet near the rig for 1.5 s while collecting: 18 % of the field (a constant one
+    # all along would just be another earth field — the calibration would be right anyway)
+    magnet = np.array([0.06, -0.05, 0.0])
+    raw, _ = _turning(4000, seed=3,
+                      disturbance=lambda i: magnet if 100 <= i < 250 else np.zeros(3))
+    auto = AutoCalibrator(AutoCalSettings(min_coverage=0.6))
+    accepted = _feed(auto, raw[:800])
+    assert accepted == [] and auto.calibration is None
+    assert auto.refusals >= 1 and ("disturbed" in auto.last_refusal
+                                   or "scatters" in auto.last_refusal)
+    # the disturbed samples are gone; clean ones then give a calibration
+    accepted = _feed(auto, raw[800:])
+    assert auto.calibration is not None
+    assert auto.calibration.offset_gauss == pytest.approx(HARD, abs=2e-3)
+
+
+def test_samples_far_off_the_field_are_not_collected():
+    raw, _ = _turning(3000, seed=4)
+    raw[1000:1100] *= 1.6  # a strong magnet passing by
+    auto = AutoCalibrator()
+    _feed(auto, raw)
+    assert auto.disturbed == 100
+    assert auto.calibration.offset_gauss == pytest.approx(HARD, abs=1.5e-3)
+
+
+def test_implausible_soft_iron_is_refused():
+    rng = np.random.default_rng(5)
+    u = rng.normal(size=(4000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    raw = 0.44 * u * np.array([1.0, 1.0, 0.45]) + HARD  # flattened by half: not a sensor's
+    auto = AutoCalibrator(AutoCalSettings(disturbance_gate=1.0))
+    assert _feed(auto, raw) == [] and auto.calibration is None
+    assert "soft iron" in auto.last_refusal
+
+
+def test_offset_uncertainty_follows_coverage():
+    raw, _ = _turning(4000, seed=6)
+    cal = fit(raw)
+    full = offset_uncertainty(cal, raw)
+    cap = raw[(raw - HARD)[:, 2] > 0.3]  # only where the field points well "down"
+    partial = offset_uncertainty(fit(cap), cap)
+    assert full.max() < 0.3e-3 and partial.max() > 3 * full.max()
+
+
+@pytest.mark.slow
+def test_the_simulated_turntable_calibrates_itself():
+    """TN2-XYZ (the default demo): accepted once its rotations have covered enough directions;
+    offsets within 2 mG of the simulated hard iron. TN2-M (static, a magnet): never."""
+    r = simulate("TN2-XYZ", 100, 90, seed=0)
+    auto = AutoCalibrator()
+    accepted = _feed(auto, r.mag)
+    assert accepted and 20 < r.t_s[accepted[0]] < 60
+    assert auto.calibration.offset_gauss == pytest.approx(r.hard_iron, abs=2e-3)
+    auto = AutoCalibrator()
+    r = simulate("TN2-M", 100, 60, seed=0)
+    assert _feed(auto, r.mag) == [] and auto.calibration is None

@@ -108,6 +108,38 @@ def test_core_converts_records_and_applies_mag_calibration():
     assert isinstance(recs[0], ImuRecord) and isinstance(recs[1], EncoderRecord)
 
 
+def test_core_calibrates_the_magnetometer_while_the_rig_turns():
+    """--mag-cal auto on the simulated turntable's wire bytes: raw until the fit is accepted,
+    calibrated from that sample on; the state goes out once a second and at each change."""
+    from triax.services.ingest.magcal import AutoCalibrator
+    from triax.services.ingest.sim import encode_sample, simulate
+
+    r = simulate("TN2-XYZ", 100, 60, seed=0)
+    core = IngestCore("r", AutoCalibrator())
+    dec = RigStreamDecoder()
+    imus, states = [], []
+    for k in range(len(r)):
+        for kind, msg in core.convert(dec.feed(encode_sample(r, k)), k):
+            (imus if kind == "imu" else states if kind == "magcal" else []).append(msg)
+    assert len(imus) == len(r)
+    applied = [s for s in states if s.state == "applied"]
+    assert applied, states[-1]
+    first = applied[0].applied_from_seq
+    assert 2000 < first < 5500  # once TN2-XYZ has turned through enough directions
+    assert not any(m.mag_calibrated for m in imus[:first])
+    assert all(m.mag_calibrated for m in imus[first:])
+    # x and y within 2 mG of the simulated hard iron; z, the axis TN2-XYZ's motion determines
+    # least (its 1σ ≈ 1.1 mG), within 6 mG
+    err = np.abs(np.subtract(applied[-1].offset_gauss, r.hard_iron))
+    assert err[0] < 2e-3 and err[1] < 2e-3 and err[2] < 6e-3, err
+    assert states[0].state == "collecting" and states[0].coverage < 0.1
+    assert 58 <= len(states) <= 60 + 2 * (applied[-1].fits + applied[-1].refusals)
+    # calibrated, the field's magnitude no longer depends on the orientation
+    after = np.linalg.norm([m.mag_gauss for m in imus[first:]], axis=1)
+    before = np.linalg.norm([m.mag_gauss for m in imus[:first]], axis=1)
+    assert np.std(after) < 0.3 * np.std(before)
+
+
 def test_missing_port_then_appears(rig):
     link, got, start = rig
     svc, th = start()

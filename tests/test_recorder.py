@@ -309,3 +309,33 @@ def test_record_cli_flags():
     if os.name == "posix":
         with pytest.raises(SystemExit):
             build_parser().parse_args(["record", "--out", "d", "--max-bytes", "0"])
+
+
+def test_a_fitted_magnetometer_calibration_is_saved_beside_the_recording(tmp_path):
+    from triax.schemas import MagCalibrationState
+    from triax.services.ingest.magcal import MagCalibration
+
+    rec = Recorder(tmp_path)
+    common = dict(rig=RIG, t_device_ns=0, t_host_ns=0, mode="auto")
+    collecting = MagCalibrationState(**common, seq=0, state="collecting", coverage=0.1)
+    applied = [MagCalibrationState(**common, seq=1 + i, state="applied", fits=1 + i,
+                                   coverage=0.3, offset_gauss=(0.025, 0.025, 0.01 + i * 1e-3),
+                                   matrix=((1.01, 0, 0), (0, 0.99, 0), (0, 0, 1)),
+                                   field_gauss=0.44, rms_residual_gauss=0.0013, n_points=2000)
+               for i in range(2)]
+    rec.publish(rec.stamped([(keys.magcal(RIG), m) for m in (collecting, applied[0])]))
+    assert wait_for(lambda: list(tmp_path.glob("*_magcal_*.json")), 10)
+    rec.publish(rec.stamped([(keys.magcal(RIG), applied[1])]))  # a better fit replaces it
+    assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_magcal") == 3)
+    out, err = rec.stop()
+    assert rec.proc.returncode == 0, err
+    (saved,) = tmp_path.glob("*_magcal_*.json")
+    mcap = next(tmp_path.glob("*.mcap"))
+    assert saved.name == mcap.name.replace("_0000.mcap", f"_magcal_{RIG}.json")
+    assert str(saved) in out.split()
+    cal = MagCalibration.load(saved)  # the file triax ingest --mag-cal FILE takes
+    assert cal.offset_gauss == pytest.approx([0.025, 0.025, 0.011])
+    assert cal.matrix[0, 0] == pytest.approx(1.01) and cal.n_points == 2000
+    # and the calibration's state is in the recording
+    records, _ = read_log(mcap)
+    assert len(bus_messages(records)[keys.magcal(RIG)]) == 3

@@ -144,8 +144,8 @@ class AutoCalSettings:
     min_coverage: float = 0.2  #: fraction of cells covered before a fit is tried
     min_points: int = 300
     refit_s: float = 5.0  #: seconds of sensor time between fits
-    max_residual: float = 0.02  #: RMS of ‖m‖ − field after calibration
-    max_residual_p99: float = 0.06  #: its 99th percentile: a field disturbance
+    max_residual: float = 0.01  #: RMS of ‖m‖ − field after calibration (noise: ~0.3 %)
+    max_residual_p99: float = 0.03  #: its 99th percentile: a field disturbance
     max_offset_sd: float = 0.003  #: 1σ of each offset component: the directions determine it
     max_axis_ratio: float = 1.5  #: soft iron: longest / shortest axis of the ellipsoid
     disturbance_gate: float = 0.15  #: a sample this far off the median norm is not collected
@@ -279,7 +279,8 @@ def judge(cal: MagCalibration, points, s: AutoCalSettings) -> tuple[str | None, 
     rms = float(np.sqrt(np.mean(resid ** 2)))
     if rms > s.max_residual:
         return (f"the calibrated field scatters (residual {rms:.2%} of the field > "
-                f"{s.max_residual:.2%}): disturbed while collecting?"), sd
+                f"{s.max_residual:.2%}): the field was disturbed while collecting, or the "
+                f"directions do not determine an ellipsoid"), sd
     p99 = float(np.percentile(resid, 99))
     if p99 > s.max_residual_p99:
         return (f"field disturbed while collecting (1 % of the samples off by more than "
