@@ -51,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `triax … | head`: the reader is gone, and that is fine
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as exc:
         # every verb that opens a Zenoh session: an unreachable router or a refused TLS
         # handshake is a setting to fix, not a crash

@@ -43,7 +43,7 @@ def register(sub) -> None:
                      help="one parameter (repeatable; overrides --params)")
     est.add_argument("--no-mag", action="store_true",
                      help="ignore the magnetometer (6D: yaw from the gyro only)")
-    est.add_argument("--log-level", default="info")
+    est.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(est)
     est.set_defaults(func=_estimate, check=check_estimate)
 

@@ -123,12 +123,13 @@ def register(subparsers) -> None:
                    "at most the open chunk")
     p.add_argument("--flush-seconds", type=_positive, default=1.0,
                    help="close the open chunk at least this often (default 1 s)")
-    p.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd")
+    p.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd",
+                   help="chunk compression (default zstd)")
     p.add_argument("--no-foxglove", action="store_true",
                    help="do not write the derived /tf/… and /euler_deg/… channels")
     p.add_argument("--prefix", default="triax", help="file name prefix")
     p.add_argument("--rig", default="rig1", help="the <rig> of the recorder's health key")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_record, check=check_record)
 
@@ -138,7 +139,7 @@ def register(subparsers) -> None:
         "Every chunk's CRC is checked; a damaged chunk or record is listed (with the messages "
         "it cost) and the exit code is 1, as it is for a file that is not MCAP. A truncated "
         "file (a killed recorder's) is read up to its last complete chunk and is no error.")
-    p.add_argument("files", nargs="+", metavar="FILE.mcap")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recordings to inspect")
     p.add_argument("--json", action="store_true",
                    help="print the JSON summary (a list of them for several files)")
     p.set_defaults(func=cmd_inspect)
@@ -148,6 +149,7 @@ def register(subparsers) -> None:
         description="Figures and an RMS table per recording. Damaged chunks are skipped with a "
         "warning (and noted in report.md); with several files each gets its own "
         "DIR/<file name>/.")
-    p.add_argument("files", nargs="+", metavar="FILE.mcap")
-    p.add_argument("-o", "--out", required=True, metavar="DIR")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recordings to report on")
+    p.add_argument("-o", "--out", required=True, metavar="DIR",
+                   help="folder for the figures, report.md and report.json")
     p.set_defaults(func=cmd_report)

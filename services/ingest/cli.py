@@ -92,6 +92,10 @@ def _speed(text: str) -> float | None:
 
 def check_sim(args) -> str | None:
     """What is wrong with ``triax sim``'s inputs before it starts, or None."""
+    if args.list:
+        return None
+    if not (args.pty or args.tcp is not None):
+        return "one of --pty or --tcp is required (or --list)"
     if not (args.rate > 0 and args.duration > 0):
         return "--rate and --duration must be positive"
     if args.pty:
@@ -106,6 +110,11 @@ def cmd_sim(args) -> int:
     from triax.services.ingest.sim import simulate
     from triax.services.ingest.sim_writer import PtySink, TcpSink, stream
 
+    if args.list:
+        from triax.services.ingest.sim import scenario_table
+
+        print(scenario_table())
+        return 0
     on_stop_signals(_interrupt)  # also when started with SIGINT ignored (`… &` in a script)
     problem = check_sim(args)
     if problem:
@@ -206,10 +215,16 @@ def register(subparsers) -> None:
 
     from triax.bus import add_bus_arguments
 
-    p = subparsers.add_parser("ingest", help="serial/pty/socket frames → Zenoh messages")
+    p = subparsers.add_parser(
+        "ingest", help="serial/pty/socket frames → Zenoh messages",
+        description="Read the rig's frames (docs/wire-protocol.md) from a serial device, a pty "
+        "or a socket and publish ImuSample, EncoderSample and ReferenceAttitude on "
+        "triax/<rig>/…; with --mag-cal, the magnetometer calibrated (its state on "
+        "triax/<rig>/magcal). Reconnects when the port goes away; health once a second.")
     p.add_argument("--port", required=True,
                    help="device path, pty path or pyserial URL (socket://host:port)")
-    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--baud", type=int, default=115200,
+                   help="serial baud rate (default 115200; ignored for sockets)")
     p.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys)")
     p.add_argument("--format", choices=("binary", "thesis-text"), default="binary",
                    help="framed binary protocol (docs/wire-protocol.md) or the thesis's text "
@@ -223,19 +238,28 @@ def register(subparsers) -> None:
                    "`triax calibrate mag`")
     p.add_argument("--backoff-max", type=float, default=2.0,
                    help="longest wait between reconnect attempts, s")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="logging level (default info)")
     _scale_args(p)
     add_bus_arguments(p)
     p.set_defaults(func=cmd_ingest, check=check_ingest)
 
-    p = subparsers.add_parser("sim", help="virtual turntable rig writing frames to a pty/TCP")
-    p.add_argument("--scenario", default="TN2-S", choices=sorted(SCENARIOS))
+    p = subparsers.add_parser(
+        "sim", help="virtual turntable rig writing frames to a pty/TCP",
+        description="The thesis's turntable with an ADIS16405-like IMU (noise, biases, the "
+        "thesis's uncalibrated hard iron), simulated: it streams the rig's frames on a pty or "
+        "a TCP port. --list describes the scenarios (the thesis's TN2 tests).")
+    p.add_argument("--list", action="store_true",
+                   help="describe each scenario (axes, amplitudes, rates, the thesis's result) "
+                   "and exit")
+    p.add_argument("--scenario", default="TN2-S", choices=sorted(SCENARIOS),
+                   help="the motion (default TN2-S; see --list)")
     p.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz")
     p.add_argument("--duration", type=float, default=60.0, help="run length, s")
     p.add_argument("--speed", type=_speed, default=1.0, help="1 = real time, 'max' = as fast "
                    "as the reader takes it, or any factor")
-    p.add_argument("--seed", type=int, default=0)
-    out = p.add_mutually_exclusive_group(required=True)
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the sensor errors (default 0: reproducible)")
+    out = p.add_mutually_exclusive_group()
     out.add_argument("--pty", metavar="LINK", help="create a pty and symlink LINK to it")
     out.add_argument("--tcp", metavar="PORT", type=int, help="serve the stream on a TCP port")
     p.add_argument("--host", default="127.0.0.1", help="TCP address to listen on")
@@ -243,19 +267,27 @@ def register(subparsers) -> None:
     _scale_args(p)
     p.set_defaults(func=cmd_sim, check=check_sim)
 
-    p = subparsers.add_parser("calibrate", help="sensor calibration tools")
+    p = subparsers.add_parser(
+        "calibrate", help="sensor calibration tools",
+        description="Calibrate a sensor offline or from the bus (for `triax ingest --mag-cal "
+        "auto`, ingest does it by itself while the sensor turns).")
     sub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
-    m = sub.add_parser("mag", help="hard/soft-iron (ellipsoid) magnetometer calibration")
+    m = sub.add_parser(
+        "mag", help="hard/soft-iron (ellipsoid) magnetometer calibration",
+        description="Fit the magnetometer's hard and soft iron (an ellipsoid) to recorded "
+        "samples, or to triax/<rig>/imu while you turn the sensor (--live), and write the "
+        "file `triax ingest --mag-cal FILE` applies.")
     src = m.add_mutually_exclusive_group(required=True)
     src.add_argument("--input", metavar="FILE", help="recording: sim --truth-out .npz, a "
                      "thesis text log, or rows of 'mx my mz' in gauss")
     src.add_argument("--live", action="store_true", help="collect from triax/<rig>/imu")
-    m.add_argument("--rig", default="rig1")
+    m.add_argument("--rig", default="rig1", help="rig whose triax/<rig>/imu --live reads")
     m.add_argument("--duration", type=float, default=30.0, help="live collection time, s")
     m.add_argument("--field", type=float, default=None,
                    help="field magnitude to scale to, gauss (default: as fitted)")
     m.add_argument("--offsets-only", action="store_true",
                    help="fit hard-iron offsets only, as the thesis did")
-    m.add_argument("--out", required=True, metavar="FILE.json")
+    m.add_argument("--out", required=True, metavar="FILE.json",
+                   help="where to write the calibration (for ingest --mag-cal FILE)")
     add_bus_arguments(m)
     m.set_defaults(func=cmd_calibrate_mag)

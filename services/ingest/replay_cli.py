@@ -114,7 +114,7 @@ def register(subparsers) -> None:
         description="Republish the imu, encoder and reference streams of one or more "
         "recordings, one file after the other. Damaged chunks and messages that fail their "
         "schema are skipped with a warning.")
-    p.add_argument("files", nargs="+", metavar="FILE.mcap")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recordings to replay, in order")
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="1 = recorded timing, N = N times faster, 'max' = as fast as the "
                    "subscribers take it (lossless)")
@@ -135,12 +135,13 @@ def register(subparsers) -> None:
                               description="Write a dataset file as an MCAP recording with the "
                               "bus's schemas (so it replays through the pipeline); prints the "
                               "file it wrote.")
-    p.add_argument("kind", choices=("broad", "thesis-log"))
+    p.add_argument("kind", choices=("broad", "thesis-log"),
+                   help="broad: a BROAD trial; thesis-log: the thesis's text log")
     p.add_argument("path", metavar="PATH", help="BROAD .hdf5/.mat trial or thesis text log")
     p.add_argument("-o", "--out", default=None, metavar="FILE.mcap|DIR",
                    help="the file to write, or a directory for <PATH name>.mcap (default: "
                    "<PATH name>.mcap here)")
-    p.add_argument("--rig", default="rig1")
+    p.add_argument("--rig", default="rig1", help="rig id of the written keys (default rig1)")
     p.add_argument("--rate", type=float, default=100.0,
                    help="thesis-log sample rate, Hz (the lines carry no time)")
     p.add_argument("--t0-ns", type=int, default=None,

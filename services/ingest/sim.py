@@ -19,7 +19,6 @@ quantisation (in the burst words). Encoders: the table angles quantised to 10000
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,32 +49,79 @@ MAGNET_WINDOW = (0.3, 0.6)
 DEFAULT_LEVER_ARM_M = np.array([0.08, -0.05, 0.03])
 
 
-def _sin(amp_deg: float, f_hz: float, phase: float = 0.0) -> Callable[[np.ndarray], np.ndarray]:
-    return lambda t: np.deg2rad(amp_deg) * np.sin(2 * np.pi * f_hz * t + phase)
+@dataclass(frozen=True)
+class _Sin:
+    """``amp·sin(2π f t + phase)``."""
+
+    amp_deg: float
+    f_hz: float
+    phase: float = 0.0
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        return np.deg2rad(self.amp_deg) * np.sin(2 * np.pi * self.f_hz * t + self.phase)
+
+    @property
+    def peak_rate_dps(self) -> float:
+        return 2 * np.pi * self.f_hz * self.amp_deg
+
+    def describe(self) -> str:
+        return f"±{self.amp_deg:g}° at {self.f_hz:g} Hz (≤ {self.peak_rate_dps:.0f}°/s)"
 
 
-def _aggr(amp_deg: float, f_hz: float, f_mod: float = 0.05):
+@dataclass(frozen=True)
+class _Aggressive(_Sin):
     """Aggressive: a fast oscillation whose amplitude swells and fades (accelerating)."""
-    return lambda t: (np.deg2rad(amp_deg) * 0.5 * (1 - np.cos(2 * np.pi * f_mod * t))
-                      * np.sin(2 * np.pi * f_hz * t))
+
+    f_mod: float = 0.05
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        return (np.deg2rad(self.amp_deg) * 0.5 * (1 - np.cos(2 * np.pi * self.f_mod * t))
+                * np.sin(2 * np.pi * self.f_hz * t))
+
+    def describe(self) -> str:
+        return (f"±{self.amp_deg:g}° at {self.f_hz:g} Hz, swelling and fading every "
+                f"{1 / self.f_mod:.0f} s (≤ {self.peak_rate_dps:.0f}°/s)")
 
 
-def _const(deg: float):
-    return lambda t: np.full_like(t, np.deg2rad(deg), dtype=float)
+@dataclass(frozen=True)
+class _Const:
+    deg: float
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        return np.full_like(t, np.deg2rad(self.deg), dtype=float)
+
+    peak_rate_dps = 0.0
+
+    def describe(self) -> str:
+        return f"held at {self.deg:g}°"
 
 
-def _ramp(rate_dps: float):
-    return lambda t: np.deg2rad(rate_dps) * t
+@dataclass(frozen=True)
+class _Ramp:
+    rate_dps: float
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        return np.deg2rad(self.rate_dps) * t
+
+    @property
+    def peak_rate_dps(self) -> float:
+        return abs(self.rate_dps)
+
+    def describe(self) -> str:
+        return f"turning at {self.rate_dps:g}°/s"
 
 
 @dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
-    x: Callable[[np.ndarray], np.ndarray]
-    y: Callable[[np.ndarray], np.ndarray]
-    z: Callable[[np.ndarray], np.ndarray]
+    x: _Sin | _Const | _Ramp
+    y: _Sin | _Const | _Ramp
+    z: _Sin | _Const | _Ramp
     magnet: bool = False
+    #: the thesis's RMS errors of its improved EKF-DCM on this test (table 4.2: roll, pitch,
+    #: yaw in degrees)
+    thesis_rms_deg: tuple[float, float, float] | None = None
     #: the table holds still this long before the motion starts, as a real rig does after
     #: power-up (and as the filters' initial gyro-bias calibration expects)
     rest_s: float = 2.0
@@ -84,25 +130,53 @@ class Scenario:
         t = np.maximum(np.asarray(t, dtype=float) - self.rest_s, 0.0)
         return np.stack([self.x(t), self.y(t), self.z(t)], axis=-1)
 
+    def axes(self) -> list[str]:
+        """Each table axis's motion that is not 0°, e.g. ``x ±60° at 0.1 Hz (≤ 38°/s)``."""
+        moving = [(n, a) for n, a in zip("xyz", (self.x, self.y, self.z), strict=True)
+                  if not isinstance(a, _Const) or a.deg]
+        return [f"{n} {a.describe()}" for n, a in moving] or ["all axes held at 0°"]
+
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
-    Scenario("TN2-S", "static, slightly tilted", _const(1.0), _const(-0.5), _const(20.0)),
-    Scenario("TN2-X", "rotation about x: ±60° at 0.1 Hz", _sin(60, 0.1), _const(0), _const(0)),
-    Scenario("TN2-Y", "rotation about y: ±45° at 0.1 Hz", _const(0), _sin(45, 0.1), _const(0)),
-    Scenario("TN2-Z", "continuous rotation about z at 30°/s", _const(0), _const(0), _ramp(30)),
-    Scenario("TN2-XYZ", "free rotation about all three axes", _sin(40, 0.07),
-             _sin(30, 0.05, 1.0), _sin(90, 0.03, 0.5)),
-    Scenario("TN2-AX", "aggressive accelerating rotation about x (±80°, 0.5 Hz)",
-             _aggr(80, 0.5), _const(0), _const(0)),
-    Scenario("TN2-AY", "aggressive accelerating rotation about y (±60°, 0.5 Hz)",
-             _const(0), _aggr(60, 0.5), _const(0)),
-    Scenario("TN2-AZ", "aggressive accelerating rotation about z (±100°, 0.4 Hz)",
-             _const(0), _const(0), _aggr(100, 0.4)),
-    Scenario("TN2-AXYZ", "aggressive rotation about all three axes", _aggr(50, 0.5),
-             _aggr(40, 0.4, 0.04), _aggr(80, 0.3, 0.03)),
-    Scenario("TN2-M", "static, a magnet disturbs the field for 30–60 % of the run",
-             _const(0), _const(0), _const(0), magnet=True),
+    Scenario("TN2-S", "static, slightly tilted", _Const(1.0), _Const(-0.5), _Const(20.0),
+             thesis_rms_deg=(0.09, 0.05, 0.21)),
+    Scenario("TN2-X", "rotation about x (roll)", _Sin(60, 0.1), _Const(0), _Const(0),
+             thesis_rms_deg=(0.87, 0.85, 0.49)),
+    Scenario("TN2-Y", "rotation about y (pitch)", _Const(0), _Sin(45, 0.1), _Const(0),
+             thesis_rms_deg=(0.69, 0.66, 0.24)),
+    Scenario("TN2-Z", "continuous rotation about z (yaw)", _Const(0), _Const(0), _Ramp(30),
+             thesis_rms_deg=(0.24, 0.47, 0.45)),
+    Scenario("TN2-XYZ", "free rotation about all three axes", _Sin(40, 0.07),
+             _Sin(30, 0.05, 1.0), _Sin(90, 0.03, 0.5), thesis_rms_deg=(0.68, 0.60, 0.42)),
+    Scenario("TN2-AX", "aggressive accelerating rotation about x", _Aggressive(80, 0.5),
+             _Const(0), _Const(0), thesis_rms_deg=(2.01, 0.52, 0.38)),
+    Scenario("TN2-AY", "aggressive accelerating rotation about y", _Const(0),
+             _Aggressive(60, 0.5), _Const(0), thesis_rms_deg=(0.68, 1.35, 0.28)),
+    Scenario("TN2-AZ", "aggressive accelerating rotation about z", _Const(0), _Const(0),
+             _Aggressive(100, 0.4), thesis_rms_deg=(0.38, 0.52, 1.00)),
+    Scenario("TN2-AXYZ", "aggressive rotation about all three axes", _Aggressive(50, 0.5),
+             _Aggressive(40, 0.4, f_mod=0.04), _Aggressive(80, 0.3, f_mod=0.03),
+             thesis_rms_deg=(1.08, 1.18, 0.48)),
+    Scenario("TN2-M", "static; a magnet disturbs the field for 30–60 % of the run",
+             _Const(0), _Const(0), _Const(0), magnet=True, thesis_rms_deg=(0.26, 0.30, 1.86)),
 )}
+
+
+def scenario_table() -> str:
+    """``triax sim --list``: each scenario, its motion per axis, and the thesis's result."""
+    lines = ["Table axes x (inner, roll), y (middle, pitch), z (outer, yaw); the motion starts "
+             "after 2 s at rest.", "The thesis names these tests and gives its results; the "
+             "amplitudes and rates are this simulator's.", ""]
+    for s in SCENARIOS.values():
+        rms = "" if s.thesis_rms_deg is None else \
+            "thesis (improved EKF-DCM, table 4.2): roll/pitch/yaw RMS " + \
+            " / ".join(f"{v:.2f}" for v in s.thesis_rms_deg) + "°"
+        lines += [f"{s.name}: {s.description}", *(f"    {a}" for a in s.axes())]
+        if s.magnet:
+            lines.append(f"    magnet {np.round(MAGNET_GAUSS, 2).tolist()} G (earth frame)")
+        if rms:
+            lines.append(f"    {rms}")
+    return "\n".join(lines)
 
 
 @dataclass(frozen=True)

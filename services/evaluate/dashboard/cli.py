@@ -80,6 +80,6 @@ def register(subparsers) -> None:
                    help="also answer requests for this host name (the page is refused under "
                    "any name but loopback's and the --host address, against DNS rebinding; "
                    "repeatable; '*' = any)")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_dashboard, check=check_dashboard)
