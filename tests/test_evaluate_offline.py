@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import sys
 
 import numpy as np
@@ -256,3 +257,24 @@ def test_cli_a_file_instead_of_the_directory_says_so(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "is a file; DATA_DIR is the directory of trials" in err
     assert f"triax evaluate {tmp_path} --trials t1" in err
+
+
+def test_the_report_fits_a_100_column_terminal_and_json_keeps_everything(tmp_path):
+    """Every filter there is (ours and the peers), trials with BROAD's long names: no line
+    over 100 characters (it was 353 with six filters); the JSON has every metric."""
+    import io
+
+    filters = ["gauss_newton", "madgwick", "ekf_quaternion", "ekf_dcm", "ekf_dcm_ext", "vqf",
+               "fusion", "ahrs_madgwick", "x"]
+    trials = _fake_trials()
+    for t, name in zip(trials, ("09_undisturbed_fast_rotation_with_breaks_B",
+                                "34_disturbed_attached_magnet_3cm"), strict=True):
+        t.name = name
+    log = io.StringIO()
+    res = evaluate(trials, filters, runner=_offset_runner(3.0), log=log)
+    text = format_report(res) + log.getvalue()
+    assert max(len(line) for line in text.splitlines()) <= 100
+    for name in filters:  # each filter's row with all six metrics
+        assert re.search(rf"\n  {name} +(\d+\.\d\d +){{5}}\d+\.\d\d\n", text), name
+    doc = json.loads(json.dumps(to_jsonable(res)))
+    assert set(doc["trials"]["34_disturbed_attached_magnet_3cm"]["fusion"]) == set(METRIC_KEYS)

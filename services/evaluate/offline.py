@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Iterable
 from typing import TextIO
@@ -20,7 +21,7 @@ import numpy as np
 from triax.datasets import Trial
 
 from .align import align as estimate_alignment
-from .metrics import METRIC_KEYS, WrapRule, evaluate_quats, finite_quat, mean_metrics
+from .metrics import WrapRule, evaluate_quats, finite_quat, mean_metrics
 
 #: Groups shown first, in this order, when trials belong to them.
 _GROUP_ORDER = ("all_trials", "undisturbed", "disturbed")
@@ -172,13 +173,11 @@ def evaluate(
         out["trials"][trial.name] = per
         if log is not None:
             bar.clear()
-            cells = "  ".join(
-                f"{n} {m['total_rmse_deg']:.2f}/{m['heading_rmse_deg']:.2f}/"
-                f"{m['inclination_rmse_deg']:.2f}°" for n, m in per.items()
-            )
-            warn = "" if trial.reference_frame_known or align else "  (reference frame unknown: "\
-                "use --align)"
-            log.write(f"{trial.name} ({len(trial)} samples): {cells}{warn}\n")
+            cells = ", ".join(f"{n} {m['total_rmse_deg']:.2f}°" for n, m in per.items())
+            warn = "" if trial.reference_frame_known or align else \
+                "    (reference frame unknown: use --align)\n"
+            log.write(_wrap(f"{trial.name} ({len(trial)} samples), total RMSE: {cells}")
+                      + "\n" + warn)
             log.flush()
     bar.clear()
     for g in ordered_groups(trials):
@@ -202,55 +201,57 @@ def _fmt(v, nd=2) -> str:
     return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
 
 
-def _cell(m: dict) -> tuple[str, str]:
-    bro = "/".join(_fmt(m[k]) for k in METRIC_KEYS[:3])
-    eul = "/".join(_fmt(m[k]) for k in METRIC_KEYS[3:6])
-    return bro, eul
+#: The table's columns: BROAD's total, heading and inclination errors, the Z-Y-X Euler errors.
+_COLUMNS = (("total", "total_rmse_deg"), ("heading", "heading_rmse_deg"),
+            ("incl.", "inclination_rmse_deg"), ("roll", "roll_rmse_deg"),
+            ("pitch", "pitch_rmse_deg"), ("yaw", "yaw_rmse_deg"))
+WIDTH = 100  #: every line of the report fits a terminal this wide (--json has everything)
+
+
+def _wrap(text: str) -> str:
+    return textwrap.fill(text, WIDTH, subsequent_indent="    ", break_on_hyphens=False,
+                         break_long_words=False)
 
 
 def format_table(title: str, rows: dict[str, dict[str, dict]], filters: list[str]) -> str:
-    """Plain-text table: one row per key of ``rows``, per filter 'tot/head/incl' and 'r/p/y'."""
-    header = [""]
-    for f in filters:
-        header += [f"{f} tot/head/incl", f"{f} roll/pitch/yaw"]
-    body = []
+    """Plain text, one block per key of ``rows`` (a trial, a group): a row per filter, a
+    column per metric; at most :data:`WIDTH` characters a line."""
+    name_w = max(len("filter"), *(len(f) for f in filters))
+    header = "  " + "filter".ljust(name_w) + "".join(f"{c:>9}" for c, _ in _COLUMNS)
+    lines = [title]
     for key, per in rows.items():
-        row = [key]
+        lines += ["", key[:WIDTH], header]
         for f in filters:
-            row += list(_cell(per[f]))
-        body.append(row)
-    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
-    lines = [title, "  ".join(h.ljust(w) if i == 0 else h.rjust(w)
-                              for i, (h, w) in enumerate(zip(header, widths, strict=True)))]
-    lines.append("-" * len(lines[-1]))
-    for r in body:
-        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
-                               for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+            lines.append(("  " + f.ljust(name_w) + "".join(
+                f"{_fmt(per[f][k]):>9}" for _, k in _COLUMNS))[:WIDTH])
     return "\n".join(lines)
 
 
 def format_report(result: dict) -> str:
+    """The text report (every line at most :data:`WIDTH` wide; ``--json`` has everything)."""
     filters = result["filters"]
-    unit = "RMSE in degrees"
     parts = [
-        format_table(f"Per trial ({unit})", result["trials"], filters),
-        format_table(f"Per group (mean of trial RMSEs, {unit})", result["groups"], filters),
-        format_table(f"Mean over {len(result['trials'])} trials ({unit})",
+        "RMSE in degrees. total, heading, incl.: BROAD's quaternion errors; roll, pitch, yaw:\n"
+        "Z-Y-X Euler errors (wrapped). Scored on each trial's movement samples.",
+        format_table("Per trial", result["trials"], filters),
+        format_table("Per group (mean of the trials' RMSEs)", result["groups"], filters),
+        format_table(f"Mean over {len(result['trials'])} trials",
                      {"mean": {f: result["mean"][f] for f in filters}}, filters),
     ]
     if "alignment" in result:
         rows = []
         for trial, per in result["alignment"].items():
             for f, a in per.items():
-                rows.append(f"{trial}  {f}: q_E {_fmt(a['q_E_angle_deg'])}°, q_S "
-                            f"{_fmt(a['q_S_angle_deg'])}°, residual {_fmt(a['residual_deg'])}°")
+                rows.append(textwrap.fill(
+                    f"{trial}  {f}: q_E {_fmt(a['q_E_angle_deg'])}°, q_S "
+                    f"{_fmt(a['q_S_angle_deg'])}°, residual {_fmt(a['residual_deg'])}°"))
         parts.append("Alignment (rotation angles of q_E, q_S; residual RMS)\n" + "\n".join(rows))
     if result.get("skipped_trials"):
         n_bad = len(result['skipped_trials'])
         parts.append(f"Not scored: {n_bad} trial{'s' * (n_bad != 1)} could not be read "
                      "(the means above leave them out)\n"
-                     + "\n".join(f"{name}: {why}" for name, why in
-                                 sorted(result["skipped_trials"].items())))
+                     + "\n".join(_wrap(f"{name}: {why}")
+                                 for name, why in sorted(result["skipped_trials"].items())))
     return "\n\n".join(parts) + "\n"
 
 
