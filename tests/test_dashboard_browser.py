@@ -134,7 +134,9 @@ class SyntheticRig:
                 rig=RIG, seq=int(t), t_device_ns=int(t * 1e9), t_host_ns=time.time_ns(),
                 service=s, state="running", uptime_s=t + 12.0,
                 rates_hz={"in": self.rate_hz, "out": self.rate_hz * (len(VARIANTS) if i else 1)},
-                counters={"gaps": 0, "errors": 0}))
+                # the evaluator retires every reference, used or not: no problem to show
+                counters={"gaps": 0, "errors": 0, **({"refs_retired": 8049, "refs_unused": 0}
+                                                    if s == "evaluator" else {})}))
 
     def _run(self) -> None:
         next_stats = next_health = 0.0
@@ -249,6 +251,11 @@ def test_page_follows_the_bus(dashboard, browser):
         for name in ("ingest", "estimate", "evaluator", "dashboard"):
             assert name in health
         assert "running" in health
+        # the problems cell: none on a healthy service, and a tooltip that says what it shows
+        cell = page.locator("#health tbody tr[data-service='evaluator'] td.small").nth(1)
+        assert cell.inner_text() == "none"
+        tip = cell.get_attribute("title")
+        assert "going wrong" in tip and "refs_retired" in tip and "All counters" in tip
 
         # Plots have data: the time axis' latest device time moves on.
         t1 = page.evaluate("window.triaxDash.state.tNow")

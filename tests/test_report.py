@@ -91,6 +91,38 @@ def test_rms_table_and_pngs(recording, tmp_path):
             assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
             assert png.stat().st_size > 10_000
             assert f"]({png.name})" in md
+    # as the thesis's figures: each angle of every variant over the reference, and the error
+    # distribution of every variant
+    for name in ("roll", "pitch", "yaw", "error_cdf"):
+        png = out / f"{RIG}_{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+        assert f"]({png.name})" in md
+    assert md.index(f"{RIG}_yaw.png") < md.index(f"{RIG}_offset_angles.png")
+
+
+def test_the_runs_declination_is_applied_as_the_evaluator_did(recording, tmp_path):
+    """The recording's EvaluationStats say the evaluator added −2° to 'offset''s heading (its
+    estimates are 2° east of the reference): the report scores them the same way."""
+    from triax.schemas import AngleRms, EvaluationStats
+
+    path, _ = recording
+    rms = AngleRms(roll_deg=0, pitch_deg=0, yaw_deg=0, total_deg=0, heading_deg=0,
+                   inclination_deg=0)
+    stats = EvaluationStats(rig=RIG, seq=0, t_device_ns=1, t_host_ns=1, variant="offset",
+                            run=rms, n_run=1, declination_deg=-2.0)
+    with_stats = tmp_path / "s.mcap"
+    with LogWriter(with_stats) as w:
+        from triax.recording import LogReader
+
+        for rec in LogReader(path):
+            if rec.is_bus:
+                w.write(rec.topic, rec.decode(), rec.log_time_ns, rec.data)
+        w.write(keys.evaluation(RIG, "offset"), stats, N * 10_000_000)
+    res = make_report(with_stats, tmp_path / "a", plots=False)
+    assert res[f"{RIG}/offset"]["yaw_rmse_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert "declination (-2°" in (tmp_path / "a" / "report.md").read_text()
+    res = make_report(with_stats, tmp_path / "b", plots=False, declination_deg=0.0)
+    assert res[f"{RIG}/offset"]["yaw_rmse_deg"] == pytest.approx(2.0, abs=1e-9)
 
 
 def test_report_cli(recording, tmp_path):

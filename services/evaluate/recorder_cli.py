@@ -93,7 +93,7 @@ def cmd_report(args) -> int:
     for path in paths:
         out = Path(args.out) if len(args.files) == 1 else Path(args.out) / path.stem
         readers: list = []
-        results = make_report(path, out, reader_out=readers)
+        results = make_report(path, out, declination_deg=args.declination, reader_out=readers)
         warn("report", path, readers[0])
         for name, m in results.items():
             print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
@@ -146,10 +146,15 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser(
         "report", help="figures and RMS table from MCAP recordings",
-        description="Figures and an RMS table per recording. Damaged chunks are skipped with a "
-        "warning (and noted in report.md); with several files each gets its own "
+        description="Figures and an RMS table per recording: each angle of every variant over "
+        "the reference and their errors (as the thesis's figures), the error distribution "
+        "(CDF) of every variant, and per-variant plots, in report.md. Damaged chunks are "
+        "skipped with a warning (and noted in report.md); with several files each gets its own "
         "DIR/<file name>/.")
     p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recordings to report on")
     p.add_argument("-o", "--out", required=True, metavar="DIR",
                    help="folder for the figures, report.md and report.json")
+    p.add_argument("--declination", type=float, default=None, metavar="DEG",
+                   help="the site's magnetic declination, degrees east, added to the "
+                   "estimates' heading (default: what the run's evaluator used, else 0)")
     p.set_defaults(func=cmd_report)
