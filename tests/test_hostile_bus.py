@@ -16,6 +16,7 @@ from triax.schemas import (
     EncoderSample,
     EvaluationStats,
     ImuSample,
+    MagCalibrationState,
     ReferenceAttitude,
     ServiceHealth,
     keys,
@@ -38,6 +39,9 @@ VALID = {
                                                "heading_deg", "inclination_deg")}},
     ServiceHealth: {"service": "ingest", "state": "running", "counters": {"frames": 1},
                     "rates_hz": {"imu": 100.0}},
+    MagCalibrationState: {"mode": "auto", "state": "applied", "coverage": 0.3,
+                          "offset_gauss": [0.02, 0.02, 0.01],
+                          "matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]},
 }
 HUGE = 10**30
 
@@ -58,6 +62,11 @@ OUT_OF_BOUNDS = [(s, f, v) for s in VALID for f, v in (
     (ServiceHealth, "counters", {f"c{i}": 1 for i in range(257)}),
     (ServiceHealth, "counters", {"frames": 2**64}), (ServiceHealth, "counters", {"k" * 65: 1}),
     (ServiceHealth, "rates_hz", {"imu": 1e300}),
+    (MagCalibrationState, "coverage", 1.5), (MagCalibrationState, "state", "s" * 65),
+    (MagCalibrationState, "last_refusal", "r" * 1001),
+    (MagCalibrationState, "offset_gauss", [1e300, 0, 0]),
+    (MagCalibrationState, "matrix", [[1, 0, 0], [0, 1, 0]]),
+    (MagCalibrationState, "applied_from_seq", 2**64),
 ]
 
 
@@ -104,7 +113,9 @@ def test_hostile_messages_are_counted_and_crash_no_service():
     procs = {"estimate-madgwick": subprocess.Popen(
                  triax_cmd("estimate", "--variant", "madgwick", *common)),
              "evaluator": subprocess.Popen(triax_cmd("evaluator", "--publish-hz", "10",
-                                                     *common))}
+                                                     *common)),
+             "foxglove": subprocess.Popen(triax_cmd("foxglove", "--port", str(free_port()),
+                                                    *common))}
     try:
         assert wait_for(lambda: set(procs) <= set(health), 120), "services did not start"
         time.sleep(0.5)
@@ -126,14 +137,17 @@ def test_hostile_messages_are_counted_and_crash_no_service():
 
         def settled():
             e, v = health["estimate-madgwick"].counters, health["evaluator"].counters
+            f = health["foxglove"].counters
             return e.get("invalid", 0) >= 4 and v.get("invalid", 0) >= 3 \
-                and v.get("matched", 0) >= 5
+                and v.get("matched", 0) >= 5 and f.get("invalid", 0) >= 7 \
+                and f.get("forwarded", 0) >= 15
         wait_for(settled, 15)
         time.sleep(1.5)  # a few more stats and health rounds after the hostile ones
         for name, p in procs.items():
             assert p.poll() is None, f"{name} died ({p.returncode})"
         rss1 = _rss_mb(procs["estimate-madgwick"].pid)
-        assert settled(), (health["estimate-madgwick"].counters, health["evaluator"].counters)
+        assert settled(), (health["estimate-madgwick"].counters, health["evaluator"].counters,
+                           health["foxglove"].counters)
     finally:
         for p in procs.values():
             p.terminate()
@@ -145,4 +159,6 @@ def test_hostile_messages_are_counted_and_crash_no_service():
     assert est["lost_samples"] == 0 and est["gaps"] == 0 and est["published"] == 5
     ev = health["evaluator"].counters
     assert ev["process_errors"] == 0 and ev["matched"] == 5
+    fox = health["foxglove"].counters  # every valid message forwarded, the rest counted
+    assert fox["invalid"] == 7 and fox["handler_errors"] == 0
     print(f"\nestimator RSS {rss0:.0f} → {rss1:.0f} MB across three 10 MB payloads")

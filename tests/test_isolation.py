@@ -121,6 +121,7 @@ def test_foreign_samples_are_refused_by_every_consumer_in_process():
     from test_recorder import messages
     from triax.schemas import ImuSample, ReferenceAttitude, keys
     from triax.services.estimate.service import EstimatorConfig, EstimatorService
+    from triax.services.evaluate.foxglove_bridge import BridgeCore
     from triax.services.evaluate.live import EvaluatorConfig, EvaluatorService
     from triax.services.evaluate.recorder import RecorderCore
 
@@ -136,8 +137,15 @@ def test_foreign_samples_are_refused_by_every_consumer_in_process():
     ev = EvaluatorService(EvaluatorConfig(rig=rig, publish_hz=20), mine)
     writer = LogWriter(Path("/dev/null"))
     rec = RecorderCore(writer, hub.guard())
-    raw = hub.subscribe_raw(f"triax/{rig}/**",
-                            lambda k, p: rec.handle(k, p, time.time_ns()))
+    bridge = BridgeCore(rig, hub.guard())
+    lock = threading.Lock()
+
+    def on_raw(k, p):
+        with lock:
+            rec.handle(k, p, time.time_ns())
+            bridge.handle(k, p, time.time_ns())
+
+    raw = hub.subscribe_raw(f"triax/{rig}/**", on_raw)
     threads = [threading.Thread(target=s.run, daemon=True) for s in (est, ev)]
     for t in threads:
         t.start()
@@ -169,3 +177,4 @@ def test_foreign_samples_are_refused_by_every_consumer_in_process():
     assert rec.guard.foreign == 400
     assert rec.by_key[keys.imu(rig)] == 200 and rec.by_key[keys.reference(rig)] == 200
     assert rec.by_key[keys.attitude(rig, "madgwick")] == 200  # its own run's estimates
+    assert bridge.guard.foreign == 400  # the Foxglove bridge shows its run's only
