@@ -190,7 +190,7 @@ def _live_mag_points(args) -> np.ndarray:
         sub.close()
     if skipped[0]:
         print(f"triax calibrate mag: ignored {skipped[0]} already-calibrated samples (run "
-              "ingest without --mag-cal)", file=sys.stderr)
+              "ingest with --mag-cal off)", file=sys.stderr)
     return np.array(points, dtype=float).reshape(-1, 3)
 
 

@@ -89,6 +89,8 @@ def thesis_log_messages(data: bytes, rig: str = "rig1", rate_hz: float = 100.0,
               "reference": keys.reference(rig)}
     out = []
     for kind, msg in IngestCore(rig).convert(records, 0):
+        if kind not in key_of:  # the (absent) magnetometer calibration's state
+            continue
         out.append((key_of[kind], msg.model_copy(update={"t_host_ns":
                                                          t0_ns + msg.t_device_ns})))
     return out, decoder.counters_dict()
