@@ -96,9 +96,13 @@ def test_core_puts_each_message_on_the_recordings_channels():
     out = _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 4, np.radians(2.0)))
     err = _decoded(next(o for o in out if o.channel.topic.startswith("/euler_err")))
     assert err["yaw_deg"] == pytest.approx(0.0, abs=1e-9)
-    # no reference for that sample: no error message
-    out = _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 99))
+    # an estimate before its reference (another publisher, another path): the error comes with
+    # the reference
+    out = _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 99, np.radians(1.0)))
     assert not any(o.channel.topic.startswith("/euler_err") for o in out)
+    out = _feed(core, keys.reference(RIG), _att(ReferenceAttitude, 99))
+    (err,) = [_decoded(o) for o in out if o.channel.topic.startswith("/euler_err")]
+    assert err["yaw_deg"] == pytest.approx(-1.0) and err["seq"] == 99
 
 
 def test_core_builds_one_rms_table_of_every_variant():
@@ -241,5 +245,6 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
     for v in VARIANTS:
         for topic in (f"/tf/{RIG}/{v}", keys.attitude(RIG, v)):
             assert len(got[topic]) == pytest.approx(len(imu), rel=0.05), topic
+        assert len(got[f"/euler_err_deg/{RIG}/{v}"]) == pytest.approx(len(imu), rel=0.05), v
     assert len(got[f"/tf/{RIG}/reference"]) == pytest.approx(len(imu), rel=0.05)
     assert got["/tf/static"] and got[f"/rms/{RIG}"]

@@ -19,8 +19,9 @@ bus's bytes, unchanged), schema = the model's JSON Schema (``jsonschema``) named
 - ``/euler_err_deg/<rig>/<variant>``: ``triax.EulerDeg``, the estimate minus the reference of
   the same sample (its ``input_seq`` = the reference's ``seq``), wrapped into [−180°, 180°),
   with the evaluator's declination (``EvaluationStats.declination_deg``) added to the heading
-  as the evaluator scores it; only when that reference has been seen (the last
-  :data:`MAX_REFERENCES` are kept);
+  as the evaluator scores it. Whichever of the two arrives second makes it (the estimate's
+  stamp and seq): the last :data:`MAX_REFERENCES` references and as many waiting estimates
+  are kept;
 - ``/rms/<rig>``: ``triax.RmsTable``, every variant's latest run and window RMS, one row each
   (at most :data:`MAX_VARIANTS` per rig), on each EvaluationStats.
 
@@ -129,6 +130,11 @@ def _finite(*values) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _bound(table: OrderedDict) -> None:
+    while len(table) > MAX_REFERENCES:
+        table.popitem(last=False)
+
+
 def _row(s: EvaluationStats) -> RmsRow:
     w = s.window
     return RmsRow(variant=s.variant, n_run=s.n_run, run_roll_deg=s.run.roll_deg,
@@ -146,6 +152,8 @@ class Deriver:
     def __init__(self) -> None:
         self._last_static_ns: int | None = None
         self._refs: OrderedDict[tuple[str, int], tuple[float, float, float]] = OrderedDict()
+        #: estimates whose reference has not arrived: (rig, input_seq) → [(key, estimate)]
+        self._waiting: OrderedDict[tuple[str, int], list] = OrderedDict()
         self._stats: OrderedDict[tuple[str, str], tuple[RmsRow, float, float]] = OrderedDict()
         self.dropped_variants = 0  #: statistics of variants beyond an RMS table's rows
 
@@ -173,32 +181,44 @@ class Deriver:
     def _attitude(self, key: str, msg, log_time_ns: int) -> list[Output]:
         is_est = isinstance(msg, AttitudeEstimate)
         name = msg.variant if is_est else "reference"
-        stamp = Time.of(log_time_ns)
         r, p, y = (v * _DEG for v in msg.euler_rad)
         out = [
             Output(frame_transform_channel(f"/tf/{msg.rig}/{name}", key),
                    frame_transform(log_time_ns, PARENT_FRAME, child_frame(msg), msg.quat_wxyz),
                    msg.t_host_ns, msg.seq),
             Output(_display_channel(f"/euler_deg/{msg.rig}/{name}", EulerDeg, key),
-                   EulerDeg(timestamp=stamp, seq=msg.seq, roll_deg=r, pitch_deg=p,
-                            yaw_deg=y).model_dump_json().encode(), msg.t_host_ns, msg.seq),
+                   EulerDeg(timestamp=Time.of(log_time_ns), seq=msg.seq, roll_deg=r,
+                            pitch_deg=p, yaw_deg=y).model_dump_json().encode(),
+                   msg.t_host_ns, msg.seq),
         ]
+        join = (msg.rig, msg.input_seq if is_est else msg.seq)
         if not is_est:
-            self._refs[(msg.rig, msg.seq)] = (r, p, y)
-            self._refs.move_to_end((msg.rig, msg.seq))
-            while len(self._refs) > MAX_REFERENCES:
-                self._refs.popitem(last=False)
+            self._refs[join] = (r, p, y)
+            self._refs.move_to_end(join)
+            _bound(self._refs)
+            for est_key, est in self._waiting.pop(join, ()):
+                out.append(self._error(est_key, est, (r, p, y), log_time_ns))
             return out
-        ref = self._refs.get((msg.rig, msg.input_seq))
+        ref = self._refs.get(join)
         if ref is not None:
-            decl = self._stats.get((msg.rig, msg.variant), (None, 0.0))[1]
-            err = EulerDeg(timestamp=stamp, seq=msg.seq, roll_deg=_wrap_deg(r - ref[0]),
-                           pitch_deg=_wrap_deg(p - ref[1]),
-                           yaw_deg=_wrap_deg(y + decl - ref[2]))
-            out.append(Output(_display_channel(f"/euler_err_deg/{msg.rig}/{msg.variant}",
-                                               EulerDeg, key),
-                              err.model_dump_json().encode(), msg.t_host_ns, msg.seq))
+            out.append(self._error(key, msg, ref, log_time_ns))
+        else:
+            waiting = self._waiting.setdefault(join, [])
+            if len(waiting) < MAX_VARIANTS:
+                waiting.append((key, msg))
+            _bound(self._waiting)
         return out
+
+    def _error(self, key: str, est: AttitudeEstimate, ref, log_time_ns: int) -> Output:
+        """The estimate's Euler error against the reference angles ``ref`` (degrees)."""
+        r, p, y = (v * _DEG for v in est.euler_rad)
+        decl = self._stats.get((est.rig, est.variant), (None, 0.0))[1]
+        err = EulerDeg(timestamp=Time.of(log_time_ns), seq=est.seq,
+                       roll_deg=_wrap_deg(r - ref[0]), pitch_deg=_wrap_deg(p - ref[1]),
+                       yaw_deg=_wrap_deg(y + decl - ref[2]))
+        return Output(_display_channel(f"/euler_err_deg/{est.rig}/{est.variant}", EulerDeg,
+                                       key),
+                      err.model_dump_json().encode(), est.t_host_ns, est.seq)
 
     def _table(self, s: EvaluationStats, log_time_ns: int) -> list[Output]:
         k = (s.rig, s.variant)
