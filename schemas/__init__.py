@@ -8,16 +8,15 @@ from triax.schemas.evaluation import AngleRms, EvaluationStats
 from triax.schemas.filter_state import FilterStateSample
 from triax.schemas.health import ServiceHealth
 from triax.schemas.imu import ImuSample
+from triax.schemas.magcal import MagCalibrationState
 from triax.schemas.reference import ReferenceAttitude
 
 #: Every message schema, by SCHEMA_NAME.
 ALL_SCHEMAS: dict[str, type[Message]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth, FilterStateSample)
+              ServiceHealth, FilterStateSample, MagCalibrationState)
 }
-
-
 
 def schema_for_key(key: str) -> type[Message] | None:
     """The schema a bus key carries (``triax/<rig>/imu`` → ImuSample …), or None."""
@@ -33,6 +32,7 @@ __all__ = [
     "EvaluationStats",
     "FilterStateSample",
     "ImuSample",
+    "MagCalibrationState",
     "Message",
     "ReferenceAttitude",
     "ServiceHealth",

@@ -94,13 +94,50 @@ def test_core_converts_records_and_applies_mag_calibration():
     cal = MagCalibration(np.array([0.1, 0.0, 0.0]), np.eye(3) * 2.0)
     out = IngestCore("r", cal).convert(recs, 123)
     kinds = [k for k, _ in out]
-    assert kinds == ["imu", "encoder", "reference", "imu", "encoder", "reference"]
+    # the calibration's state goes with the first sample (then once a second of sensor time)
+    assert kinds == ["imu", "magcal", "encoder", "reference", "imu", "encoder", "reference"]
+    state = out[1][1]
+    assert (state.mode, state.state, state.applied_from_seq) == ("file", "applied", 0)
+    assert state.offset_gauss == (0.1, 0.0, 0.0) and state.matrix[0] == (2.0, 0.0, 0.0)
+    out = [o for o in out if o[0] != "magcal"]
     imu = out[0][1]
     assert imu.mag_calibrated and imu.mag_gauss == pytest.approx((0.2, 0.0, 0.8), abs=1e-3)
     assert imu.t_host_ns == 123 and imu.seq == 0
     ref = out[5][1]
     assert ref.seq == 1 and ref.euler_rad[2] == pytest.approx(np.deg2rad(0.036))
     assert isinstance(recs[0], ImuRecord) and isinstance(recs[1], EncoderRecord)
+
+
+def test_core_calibrates_the_magnetometer_while_the_rig_turns():
+    """--mag-cal auto on the simulated turntable's wire bytes: raw until the fit is accepted,
+    calibrated from that sample on; the state goes out once a second and at each change."""
+    from triax.services.ingest.magcal import AutoCalibrator
+    from triax.services.ingest.sim import encode_sample, simulate
+
+    r = simulate("TN2-XYZ", 100, 60, seed=0)
+    core = IngestCore("r", AutoCalibrator())
+    dec = RigStreamDecoder()
+    imus, states = [], []
+    for k in range(len(r)):
+        for kind, msg in core.convert(dec.feed(encode_sample(r, k)), k):
+            (imus if kind == "imu" else states if kind == "magcal" else []).append(msg)
+    assert len(imus) == len(r)
+    applied = [s for s in states if s.state == "applied"]
+    assert applied, states[-1]
+    first = applied[0].applied_from_seq
+    assert 2000 < first < 5500  # once TN2-XYZ has turned through enough directions
+    assert not any(m.mag_calibrated for m in imus[:first])
+    assert all(m.mag_calibrated for m in imus[first:])
+    # x and y within 2 mG of the simulated hard iron; z, the axis TN2-XYZ's motion determines
+    # least (its 1σ ≈ 1.1 mG), within 6 mG
+    err = np.abs(np.subtract(applied[-1].offset_gauss, r.hard_iron))
+    assert err[0] < 2e-3 and err[1] < 2e-3 and err[2] < 6e-3, err
+    assert states[0].state == "collecting" and states[0].coverage < 0.1
+    assert 58 <= len(states) <= 60 + 2 * (applied[-1].fits + applied[-1].refusals)
+    # calibrated, the field's magnitude no longer depends on the orientation
+    after = np.linalg.norm([m.mag_gauss for m in imus[first:]], axis=1)
+    before = np.linalg.norm([m.mag_gauss for m in imus[:first]], axis=1)
+    assert np.std(after) < 0.3 * np.std(before)
 
 
 def test_missing_port_then_appears(rig):

@@ -15,6 +15,7 @@ from triax.schemas import (
     EvaluationStats,
     FilterStateSample,
     ImuSample,
+    MagCalibrationState,
     Message,
     ReferenceAttitude,
     ServiceHealth,
@@ -43,6 +44,10 @@ EXAMPLES: list[Message] = [
                       gyro_bias_rad_s=(0.01, -0.02, 0.0), acc_innovation=0.1,
                       mag_innovation=0.2, mag_disturbed=True, acc_disturbed=False, flags=32,
                       time_jumps=0),
+    MagCalibrationState(**COMMON, mode="auto", state="applied", coverage=0.3, n_points=2000,
+                        fits=2, offset_gauss=(0.025, 0.025, 0.01),
+                        matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), field_gauss=0.44,
+                        rms_residual_gauss=0.0013, applied_from_seq=4400),
 ]
 
 

@@ -67,6 +67,10 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     args.duration_s = args.for_
     args.run_id = args.run_id or new_run_id(args.rig)
+    if args.declination is None:  # the simulated site's, or none known for a real IMU
+        from triax.services.ingest.sim import SITE_DECLINATION_DEG
+
+        args.declination = 0.0 if args.port else SITE_DECLINATION_DEG
     if not (is_name(args.run_id) and len(args.run_id) <= 64):
         print(f"triax up: --run-id {args.run_id!r}: at most 64 letters, digits, '_', '-', '.'",
               file=sys.stderr)
@@ -106,6 +110,9 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
             if "dashboard" in services:
                 print(f"triax up: dashboard on http://127.0.0.1:{args.dashboard_port}/",
                       flush=True)
+            if "foxglove" in services:
+                print(f"triax up: Foxglove/Lichtblick on ws://127.0.0.1:{args.foxglove_port} "
+                      "(layout: docs/foxglove-layout.json)", flush=True)
             print(f"triax up: run {args.run_id}: {len(services)} services running; recordings "
                   f"in {Path(args.out).resolve()}" + (f"; stopping after {args.for_:g} s"
                                                       if args.for_ else "; Ctrl-C stops"),
@@ -173,14 +180,14 @@ def register(sub) -> None:
     up = sub.add_parser(
         "up", help="run the whole pipeline (deploy/compose.yaml) as local processes",
         description="Run deploy/compose.yaml's services as local processes — no Docker: a "
-        "Zenoh router, the simulated rig (or your IMU with --port), ingest, one estimator per "
-        "variant, the evaluator, the MCAP recorder and the dashboard. First checks every "
-        "service's command line and inputs and that no other run holds its ports (exit 2 with "
-        "a one-line error otherwise), then starts them in dependency order, prefixes each log "
-        "line with the service name, restarts a crashed service with backoff (a usage error, "
-        "exit 2, stops the run instead), and on Ctrl-C/SIGTERM stops them in order (the "
-        "recorder closes its file). The run has an id (printed; --run-id to choose it): its "
-        "services take only messages of their own run.",
+        "Zenoh router, the simulated rig (or your IMU with --port), ingest, one estimator "
+        "per variant, the evaluator, the MCAP recorder, the dashboard and the Foxglove "
+        "bridge. First checks every service's command line and inputs and that no other run "
+        "holds its ports (exit 2 with a one-line error otherwise), then starts them in "
+        "dependency order, prefixes each log line with the service name, restarts a crashed "
+        "service with backoff (a usage error, exit 2, stops the run instead), and on "
+        "Ctrl-C/SIGTERM stops them in order (the recorder closes its file). The run has an id "
+        "(printed; --run-id to choose it): its services take only messages of their own run.",
     )
     up.add_argument("--file", default=str(DEFAULT_COMPOSE), help="compose file")
     up.add_argument("--sim", default="TN2-XYZ", metavar="SCENARIO",
@@ -189,7 +196,14 @@ def register(sub) -> None:
                     "pyserial URL instead of the simulator")
     up.add_argument("--variants", help="comma list of estimator variants (default: those in "
                     "the compose file); peers such as vqf need triax[peers]")
-    up.add_argument("--out", default="recordings", help="folder for the MCAP recordings")
+    up.add_argument("--out", default="recordings", help="folder for the MCAP recordings (and "
+                    "the magnetometer calibrations the run fits)")
+    up.add_argument("--mag-cal", default="auto", metavar="auto|off|FILE",
+                    help="ingest's magnetometer calibration: 'auto' (default) fits hard and "
+                    "soft iron while the sensor turns, 'off', or a file (triax calibrate mag)")
+    up.add_argument("--declination", type=float, default=None, metavar="DEG",
+                    help="the site's magnetic declination, degrees east, for the evaluator "
+                    "(default: the simulated site's 3°; 0 with --port)")
     up.add_argument("--for", dest="for_", type=_duration, metavar="DURATION",
                     help="run this long (30s, 5m, 1h), then stop and exit 0")
     up.add_argument("--rig", default="rig1", help="rig id")

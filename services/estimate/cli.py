@@ -52,7 +52,7 @@ def register(sub) -> None:
                      "disturbance flags) on triax/<rig>/filter_state/<variant>")
     est.add_argument("--filter-state-hz", type=float, default=10.0, metavar="HZ",
                      help="at most this many filter_state messages a second (default 10)")
-    est.add_argument("--log-level", default="info")
+    est.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(est)
     est.set_defaults(func=_estimate, check=check_estimate)
 

@@ -55,7 +55,7 @@ def cmd_record(args) -> int:
     service = RecorderService(cfg, bus)
     serve(service, bus, f"triax record: triax/** → {cfg.out_dir}")
     print(f"triax record: {service.summary()}", file=sys.stderr)
-    for f in service.log.files:
+    for f in [*service.log.files, *service.calibration_files]:
         print(f)
     return 1 if service.core.failed or service.core.counters["write_errors"] else 0
 
@@ -93,7 +93,7 @@ def cmd_report(args) -> int:
     for path in paths:
         out = Path(args.out) if len(args.files) == 1 else Path(args.out) / path.stem
         readers: list = []
-        results = make_report(path, out, reader_out=readers)
+        results = make_report(path, out, declination_deg=args.declination, reader_out=readers)
         warn("report", path, readers[0])
         for name, m in results.items():
             print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
@@ -123,12 +123,13 @@ def register(subparsers) -> None:
                    "at most the open chunk")
     p.add_argument("--flush-seconds", type=_positive, default=1.0,
                    help="close the open chunk at least this often (default 1 s)")
-    p.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd")
+    p.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd",
+                   help="chunk compression (default zstd)")
     p.add_argument("--no-foxglove", action="store_true",
                    help="do not write the derived /tf/… and /euler_deg/… channels")
     p.add_argument("--prefix", default="triax", help="file name prefix")
     p.add_argument("--rig", default="rig1", help="the <rig> of the recorder's health key")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_record, check=check_record)
 
@@ -138,16 +139,22 @@ def register(subparsers) -> None:
         "Every chunk's CRC is checked; a damaged chunk or record is listed (with the messages "
         "it cost) and the exit code is 1, as it is for a file that is not MCAP. A truncated "
         "file (a killed recorder's) is read up to its last complete chunk and is no error.")
-    p.add_argument("files", nargs="+", metavar="FILE.mcap")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recordings to inspect")
     p.add_argument("--json", action="store_true",
                    help="print the JSON summary (a list of them for several files)")
     p.set_defaults(func=cmd_inspect)
 
     p = subparsers.add_parser(
         "report", help="figures and RMS table from MCAP recordings",
-        description="Figures and an RMS table per recording. Damaged chunks are skipped with a "
-        "warning (and noted in report.md); with several files each gets its own "
+        description="Figures and an RMS table per recording: each angle of every variant over "
+        "the reference and their errors (as the thesis's figures), the error distribution "
+        "(CDF) of every variant, and per-variant plots, in report.md. Damaged chunks are "
+        "skipped with a warning (and noted in report.md); with several files each gets its own "
         "DIR/<file name>/.")
-    p.add_argument("files", nargs="+", metavar="FILE.mcap")
-    p.add_argument("-o", "--out", required=True, metavar="DIR")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recordings to report on")
+    p.add_argument("-o", "--out", required=True, metavar="DIR",
+                   help="folder for the figures, report.md and report.json")
+    p.add_argument("--declination", type=float, default=None, metavar="DEG",
+                   help="the site's magnetic declination, degrees east, added to the "
+                   "estimates' heading (default: what the run's evaluator used, else 0)")
     p.set_defaults(func=cmd_report)
