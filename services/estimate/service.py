@@ -305,17 +305,20 @@ def load_params(variant: str, path: str | None, pairs: list[str] | None) -> dict
     """Parameters from a JSON/TOML file (a flat table of the variant's Params, or a table named
     after the variant) overridden by ``name=value`` pairs. Checked against the variant's Params
     by the filter's constructor."""
-    import json
-    import tomllib
+    from . import PEERS, VARIANTS
+    from .params_file import METADATA_KEYS, read_tables
 
     params: dict = {}
     if path:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh) if path.endswith(".toml") else json.loads(fh.read())
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a table of parameters")
+        data = read_tables(path)
         if isinstance(data.get(variant), dict):
             data = data[variant]
+        else:
+            named = [k for k in data if k in VARIANTS or k in PEERS]
+            if named:
+                raise ValueError(f"{path} has parameters for {', '.join(named)}, not for "
+                                 f"{variant}")
+            data = {k: v for k, v in data.items() if k not in METADATA_KEYS}
         params.update(data)
     for pair in pairs or []:
         name, sep, value = pair.partition("=")

@@ -1,4 +1,5 @@
-"""``triax evaluate`` (offline, recorded trials) and ``triax evaluator`` (live, on the bus)."""
+"""``triax evaluate`` (offline, recorded trials), ``triax tune`` (one parameter set per variant,
+cross-validated) and ``triax evaluator`` (live, on the bus)."""
 
 from __future__ import annotations
 
@@ -60,10 +61,152 @@ def register(subparsers) -> None:
     p.add_argument("--wrap-rule", choices=("wrap", "zero"), default="wrap",
                    help="Euler errors: wrap into [-180°, 180°) (default) or count ±180° wrap "
                    "errors as 0 (the thesis's rule)")
+    p.add_argument("--params", action="append", default=[], metavar="FILE",
+                   help="parameters: a JSON/TOML file of tables named after filters (what "
+                   "triax tune -o writes); repeatable, later files win")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+    _register_tune(subparsers)
     _register_live(subparsers)
+
+
+TUNE_DESCRIPTION = """\
+Search one common parameter set for a filter variant (as BROAD's "TAGP": the same parameters for
+every trial) that minimises the mean total RMSE over the trials, and cross-validate it.
+
+The search is a deterministic pattern search (seeded) over the variant's search space — a
+small table per variant in services/evaluate/tune.py (field, range, log or linear) — starting
+from the variant's defaults (or --params). Each evaluation runs the compiled filter over every
+trial on --jobs threads.
+
+Cross-validation: the trials are dealt into --folds folds (disturbed and undisturbed spread
+evenly; no trial in two folds); the search runs again on each K−1 folds, from the same start, and
+is scored on the held fold. The cross-validated figure (every trial scored by parameters fitted
+without it) beside the in-sample one shows how much of the gain is overfitting. Cost: about
+--budget × (folds + 1) evaluations.
+
+-o writes the parameters fitted on all trials, as a file triax evaluate --params and
+triax estimate --params read: {"<variant>": {...all fields...}, "tune": {...provenance...}}.
+"""
+
+TUNE_EPILOG = """\
+example:
+  triax tune --filter madgwick ../shared/data/broad --folds 5 --budget 60 -o madgwick.json
+  triax evaluate ../shared/data/broad --filters madgwick --params madgwick.json
+"""
+
+
+def _register_tune(subparsers) -> None:
+    import os
+
+    p = subparsers.add_parser(
+        "tune", help="search one parameter set for a variant over recorded trials, "
+        "cross-validated", description=TUNE_DESCRIPTION, epilog=TUNE_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--filter", required=True, metavar="NAME", help="the variant to tune")
+    p.add_argument("data_dirs", nargs="+", metavar="DATA_DIR", help="directories of trials")
+    p.add_argument("--format", choices=("broad", "repoimu"), default="broad",
+                   help="trial format (default: broad)")
+    p.add_argument("--trials", default=None, metavar="NAMES",
+                   help="only these trials (comma-separated names)")
+    p.add_argument("--folds", type=int, default=5, metavar="K",
+                   help="cross-validation folds (default 5; 0 = no cross-validation)")
+    p.add_argument("--budget", type=int, default=150, metavar="N",
+                   help="evaluations per search (default 150)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
+                   help="threads running trials (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="seed of folds and search (default 0)")
+    p.add_argument("--align", action="store_true", help="score after alignment, as triax "
+                   "evaluate --align (for references in an unknown frame)")
+    p.add_argument("--params", metavar="FILE", default=None,
+                   help="start from these parameters (a file as -o writes) instead of the "
+                   "defaults; fields outside the search space keep these values")
+    p.add_argument("-o", "--out", metavar="PARAMS.json", default=None,
+                   help="write the fitted parameters here")
+    p.add_argument("--json", metavar="REPORT.json", default=None,
+                   help="write the whole report (per trial, per fold) as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_tune)
+
+
+def _load_trials(args, data_dirs):
+    from triax.datasets import load_broad_dir, load_repoimu_dir
+
+    trials = []
+    for d in data_dirs:
+        if not Path(d).is_dir():
+            raise FileNotFoundError(f"data directory not found: {d}")
+        if args.format == "broad":
+            trials += load_broad_dir(d)
+        else:
+            trials += load_repoimu_dir(d)
+    if args.trials:
+        wanted = set(args.trials.split(","))
+        missing = wanted - {t.name for t in trials}
+        if missing:
+            raise FileNotFoundError(f"no trial named {sorted(missing)}")
+        trials = [t for t in trials if t.name in wanted]
+    return trials
+
+
+def run_tune(args) -> int:
+    import shlex
+
+    from triax.services.estimate import VARIANTS, filter_class
+    from triax.services.estimate.params_file import variant_tables
+
+    from triax.datasets import DatasetError
+
+    from .offline import to_jsonable
+    from .tune import SPACES, format_report, tune
+
+    def error(msg: str) -> int:
+        print(f"triax tune: error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.filter not in VARIANTS:
+        return error(f"unknown variant {args.filter!r}; known: {', '.join(VARIANTS)}")
+    if args.filter not in SPACES:
+        return error(f"no search space for {args.filter!r}; tunable: {', '.join(SPACES)}")
+    if args.budget < 1 or args.jobs < 1:
+        return error("--budget and --jobs must be at least 1")
+    try:
+        filter_class(args.filter)
+        base = variant_tables(args.params).get(args.filter, {}) if args.params else {}
+        trials = _load_trials(args, args.data_dirs)
+        if args.folds and not 2 <= args.folds <= len(trials):
+            return error(f"--folds must be 0 or between 2 and the number of trials "
+                         f"({len(trials)})")
+    except (DatasetError, FileNotFoundError, ValueError, ImportError) as exc:
+        return error(str(exc))
+    report = tune(args.filter, trials, folds=args.folds, budget=args.budget, jobs=args.jobs,
+                  seed=args.seed, align=args.align, base=base, log=sys.stderr,
+                  progress=not args.quiet and sys.stderr.isatty())
+    command = "triax " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else ""
+    report["command"] = command
+    sys.stdout.write(format_report(report))
+    if args.out:
+        full = filter_class(args.filter).Params(**{**base, **report["params"]})
+        meta = {"command": command, "trials": report["trials"],
+                "in_sample_total_deg": report["in_sample"]["mean"]["total_rmse_deg"],
+                "searched": [d["name"] for d in report["search"]["dims"]],
+                "budget": args.budget, "seed": args.seed, "folds": args.folds}
+        if "cross_validated" in report:
+            meta["cross_validated_total_deg"] = \
+                report["cross_validated"]["mean"]["total_rmse_deg"]
+        doc = {args.filter: full.model_dump(mode="json"), "tune": meta}
+        try:
+            Path(args.out).write_text(json.dumps(to_jsonable(doc), indent=1) + "\n")
+        except OSError as exc:
+            return error(f"cannot write {args.out}: {exc}")
+        print(f"wrote {args.out}", file=sys.stderr)
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(to_jsonable(report), indent=1) + "\n")
+        except OSError as exc:
+            return error(f"cannot write {args.json}: {exc}")
+    return 0
 
 
 LIVE_DESCRIPTION = """\
@@ -165,6 +308,18 @@ def run(args) -> int:
         return _error(str(exc))
     for note in skipped:
         print(f"triax evaluate: note: skipping variant {note}", file=sys.stderr)
+    params: dict = {}
+    try:
+        from triax.services.estimate.params_file import variant_tables
+
+        for path in args.params:
+            params.update(variant_tables(path))
+    except ValueError as exc:
+        return _error(str(exc))
+    unused = sorted(set(params) - set(filters))
+    if unused:
+        print(f"triax evaluate: note: parameters for {', '.join(unused)} unused (not in "
+              "--filters)", file=sys.stderr)
     try:
         if args.format == "broad":
             names = args.trials.split(",") if args.trials else None
@@ -179,7 +334,9 @@ def run(args) -> int:
     except (DatasetError, FileNotFoundError) as exc:
         return _error(str(exc))
     result = evaluate(trials, filters, align=args.align, wrap_rule=args.wrap_rule,
-                      progress=None if not args.quiet else False, log=sys.stderr)
+                      params=params, progress=None if not args.quiet else False, log=sys.stderr)
+    if params:
+        result["settings"]["params"] = {k: v for k, v in params.items() if k in filters}
     sys.stdout.write(format_report(result))
     if args.json:
         out = Path(args.json)

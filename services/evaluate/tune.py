@@ -1,0 +1,357 @@
+"""``triax tune``: one common parameter set per variant (BROAD's "TAGP"), cross-validated.
+
+The objective is the mean total RMSE over a set of trials (:mod:`.offline`: the filter runs
+causally over each whole trial and is scored on its movement samples). Every evaluation runs the
+compiled batch kernels of all trials on a thread pool — the kernels release the GIL, so the
+threads use every core.
+
+Search: a deterministic pattern (compass) search in normalised coordinates — each searched field
+is mapped to [0, 1] over its range, linearly or in log space — starting from the variant's
+defaults: coordinates are visited in a seeded random order, each tried one step up and down,
+the first improvement kept; a sweep without improvement halves the step. It needs no
+gradients, copes with the thresholds inside the filters, and the same seed gives the same
+result.
+
+Cross-validation: the trials are dealt into K folds (stratified by undisturbed/disturbed,
+seeded); for each fold the search runs on the other K − 1 folds from the defaults and the result
+is scored on the held fold, so every trial is scored once by a parameter set fitted without it.
+The cross-validated figure is the mean of those held-out scores; beside the in-sample figure
+(the fit on all trials, scored on the same trials) it shows how much of a gain is overfitting.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import TextIO
+
+import numpy as np
+
+from triax.datasets import Trial
+
+from .metrics import mean_metrics
+from .offline import Progress, run_filter, score_trial
+
+
+@dataclass(frozen=True)
+class Dim:
+    """One searched parameter: its field name, range and scale."""
+
+    name: str
+    lo: float
+    hi: float
+    log: bool = True
+
+    def value(self, x: float) -> float:
+        x = min(1.0, max(0.0, x))
+        if self.log:
+            return float(self.lo * (self.hi / self.lo) ** x)
+        return float(self.lo + x * (self.hi - self.lo))
+
+    def coord(self, value: float) -> float:
+        value = min(self.hi, max(self.lo, float(value)))
+        if self.log:
+            return math.log(value / self.lo) / math.log(self.hi / self.lo)
+        return (value - self.lo) / (self.hi - self.lo)
+
+
+#: The search space of each variant: (field, low, high, log scale?). Ranges are physical and
+#: wide; the search starts from the defaults.
+SPACES: dict[str, tuple[Dim, ...]] = {
+    "gauss_newton": (
+        Dim("tau_s", 0.1, 100.0),
+    ),
+    "madgwick": (
+        Dim("beta_rad_s", 1e-3, 1.0),
+    ),
+    "ekf_quaternion": (
+        Dim("gyro_noise_rad_s", 1e-4, 0.1),
+        Dim("acc_noise", 0.01, 3.0),
+        Dim("mag_noise", 0.01, 3.0),
+        Dim("ang_acc_psd", 1.0, 1e5),
+    ),
+    "ekf_dcm": (
+        Dim("gyro_noise_rad_s", 1e-4, 0.1),
+        Dim("acc_noise_g", 0.01, 3.0),
+        Dim("acc_dynamic_noise_g", 0.1, 10.0),
+        Dim("acc_threshold", 0.01, 1.0),
+        Dim("mag_noise", 0.01, 3.0),
+        Dim("mag_disturbed_noise", 0.1, 30.0),
+        Dim("ang_acc_psd", 1.0, 1e5),
+    ),
+    "ekf_dcm_ext": (
+        Dim("gyro_noise_rad_s", 1e-4, 0.1),
+        Dim("acc_noise_g", 0.01, 3.0),
+        Dim("ext_acc_tau_s", 0.01, 10.0),
+        Dim("ext_acc_std_g", 0.01, 1.0),
+        Dim("acc_adaptive_gain", 1.0, 1e4),
+        Dim("mag_noise", 0.01, 3.0),
+        Dim("mag_disturbed_noise", 0.1, 30.0),
+        Dim("ang_acc_psd", 1.0, 1e5),
+    ),
+    "eskf": (
+        Dim("gyro_noise_rad_rts", 1e-5, 1e-2),
+        Dim("gyro_rate_noise_rts", 0.0, 0.02, log=False),
+        Dim("acc_tau_s", 0.0, 10.0, log=False),
+        Dim("tilt_noise_rad_rts", 1e-4, 0.3),
+        Dim("heading_noise_rad_rts", 1e-3, 1.0),
+        Dim("mag_heading_disturbance_deg", 0.0, 20.0, log=False),
+        Dim("mag_heading_disturbance_tau_s", 1.0, 100.0),
+        Dim("mag_norm_tol", 0.02, 0.5),
+        Dim("mag_dip_tol_deg", 1.0, 30.0),
+    ),
+}
+
+
+def space(variant: str) -> tuple[Dim, ...]:
+    try:
+        return SPACES[variant]
+    except KeyError:
+        raise KeyError(f"no search space for {variant!r}; tunable: {', '.join(SPACES)}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# the objective
+
+
+class Objective:
+    """Mean total RMSE of a variant over trials, for parameter dicts; every run of every trial
+    on a thread pool; counts evaluations and reports each one to ``on_eval``."""
+
+    def __init__(self, variant: str, trials: Sequence[Trial], *, jobs: int = 1,
+                 align: bool = False, base: dict | None = None,
+                 runner: Callable = run_filter):
+        self.variant, self.trials = variant, list(trials)
+        self.jobs, self.align, self.runner = max(1, jobs), align, runner
+        self.base = dict(base or {})
+        self.evaluations = 0
+        self.on_eval: Callable[[], None] | None = None
+        self._pool = ThreadPoolExecutor(self.jobs) if self.jobs > 1 else None
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+    def metrics(self, params: dict, trials: Sequence[Trial] | None = None) -> list[dict]:
+        trials = self.trials if trials is None else list(trials)
+        full = {**self.base, **params}
+
+        def one(trial):
+            q = self.runner(self.variant, trial, full)
+            return score_trial(q, trial, align=self.align)[0]
+
+        if self._pool is None:
+            return [one(t) for t in trials]
+        return list(self._pool.map(one, trials))
+
+    def __call__(self, params: dict, trials: Sequence[Trial] | None = None) -> float:
+        ms = self.metrics(params, trials)
+        self.evaluations += 1
+        if self.on_eval is not None:
+            self.on_eval()
+        return total_of(ms)
+
+
+def total_of(ms: list[dict]) -> float:
+    vals = [m["total_rmse_deg"] for m in ms]
+    if not vals or not all(math.isfinite(v) for v in vals):
+        return math.inf
+    return float(np.mean(vals))
+
+
+# ---------------------------------------------------------------------------------------------
+# the search
+
+
+@dataclass
+class SearchResult:
+    params: dict  #: the searched fields' values
+    score: float
+    evaluations: int
+    history: list[tuple[int, float]] = field(default_factory=list)  #: (evaluation, best)
+
+
+def pattern_search(fn: Callable[[dict], float], dims: Sequence[Dim], start: dict, *,
+                   budget: int, seed: int = 0, step: float = 0.25,
+                   min_step: float = 1.0 / 128) -> SearchResult:
+    """Compass search in normalised coordinates from ``start`` (field → value), at most
+    ``budget`` evaluations of ``fn``. Deterministic for a given seed."""
+    rng = np.random.default_rng(seed)
+    x = np.array([d.coord(start[d.name]) for d in dims], dtype=float)
+    cache: dict[tuple, float] = {}
+    evals = 0
+
+    def params_of(xv) -> dict:
+        return {d.name: d.value(v) for d, v in zip(dims, xv, strict=True)}
+
+    def f(xv) -> float:
+        nonlocal evals
+        key = tuple(np.round(xv, 9))
+        if key not in cache:
+            evals += 1
+            cache[key] = fn(params_of(xv))
+        return cache[key]
+
+    best = f(x)
+    history = [(evals, best)]
+    while evals < budget and step >= min_step:
+        improved = False
+        for i in rng.permutation(len(dims)):
+            for sign in (1.0, -1.0):
+                if evals >= budget:
+                    break
+                y = x.copy()
+                y[i] = min(1.0, max(0.0, y[i] + sign * step))
+                if y[i] == x[i]:
+                    continue
+                v = f(y)
+                if v < best:
+                    x, best, improved = y, v, True
+                    history.append((evals, best))
+                    break
+        if not improved:
+            step *= 0.5
+    return SearchResult(params_of(x), best, evals, history)
+
+
+# ---------------------------------------------------------------------------------------------
+# folds and the whole procedure
+
+
+def make_folds(trials: Sequence[Trial], k: int, seed: int = 0) -> list[list[int]]:
+    """Indices of ``trials`` dealt into ``k`` folds: no trial in two folds, every trial in one;
+    disturbed and undisturbed trials spread evenly (each group shuffled with the seed, then
+    dealt in turn)."""
+    n = len(trials)
+    if not 2 <= k <= n:
+        raise ValueError(f"--folds must be between 2 and the number of trials ({n}), got {k}")
+    rng = np.random.default_rng(seed)
+    strata: dict[str, list[int]] = {}
+    for i, t in enumerate(trials):
+        key = "disturbed" if "disturbed" in t.groups else "other"
+        strata.setdefault(key, []).append(i)
+    order: list[int] = []
+    for key in sorted(strata):
+        idx = strata[key]
+        order += [idx[j] for j in rng.permutation(len(idx))]
+    folds: list[list[int]] = [[] for _ in range(k)]
+    for pos, i in enumerate(order):
+        folds[pos % k].append(i)
+    return [sorted(f) for f in folds]
+
+
+def default_values(variant: str, dims: Sequence[Dim], base: dict | None = None) -> dict:
+    from triax.services.estimate import filter_class
+
+    params = filter_class(variant).Params(**(base or {}))
+    return {d.name: getattr(params, d.name) for d in dims}
+
+
+def group_means(trials: Sequence[Trial], metrics: Sequence[dict]) -> dict[str, dict]:
+    from .offline import ordered_groups
+
+    out = {}
+    for g in ordered_groups(list(trials)):
+        sel = [m for m, t in zip(metrics, trials, strict=True) if g in t.groups]
+        out[g] = mean_metrics(sel)
+    return out
+
+
+def tune(variant: str, trials: Sequence[Trial], *, folds: int = 5, budget: int = 150,
+         jobs: int = 1, seed: int = 0, align: bool = False, base: dict | None = None,
+         log: TextIO | None = None, progress: bool = False,
+         runner: Callable = run_filter) -> dict:
+    """Fit on all trials and cross-validate; returns the report (see docs/evaluation.md)."""
+    trials = list(trials)
+    dims = space(variant)
+    fold_idx = make_folds(trials, folds, seed) if folds else []
+    total_budget = budget * (1 + len(fold_idx)) + 1 + len(fold_idx)
+    bar = Progress(total_budget, log, bool(progress and log is not None))
+    obj = Objective(variant, trials, jobs=jobs, align=align, base=base, runner=runner)
+    phase = ["defaults"]
+    obj.on_eval = lambda: bar.step(f"{variant} {phase[0]}")
+    start = default_values(variant, dims, base)
+    t0 = time.monotonic()
+    try:
+        default_metrics = obj.metrics(start)
+        phase[0] = "all trials"
+        fit = pattern_search(obj, dims, start, budget=budget, seed=seed)
+        in_sample = obj.metrics(fit.params)
+        held: list[dict | None] = [None] * len(trials)
+        fold_reports = []
+        for k, idx in enumerate(fold_idx):
+            phase[0] = f"fold {k + 1}/{len(fold_idx)}"
+            train = [t for i, t in enumerate(trials) if i not in idx]
+            test = [trials[i] for i in idx]
+            r = pattern_search(lambda p, train=train: obj(p, train), dims, start,
+                               budget=budget, seed=seed)
+            ms = obj.metrics(r.params, test)
+            for i, m in zip(idx, ms, strict=True):
+                held[i] = m
+            fold_reports.append({"held_out": [trials[i].name for i in idx],
+                                 "train_total_deg": r.score, "held_total_deg": total_of(ms),
+                                 "params": r.params, "evaluations": r.evaluations})
+    finally:
+        obj.close()
+        bar.clear()
+    report = {
+        "variant": variant,
+        "trials": [t.name for t in trials],
+        "search": {"dims": [d.__dict__ for d in dims], "budget": budget, "seed": seed,
+                   "folds": len(fold_idx), "evaluations": obj.evaluations,
+                   "seconds": time.monotonic() - t0, "start": start, "base": dict(base or {})},
+        "params": fit.params,
+        "defaults": {"mean": mean_metrics(default_metrics),
+                     "groups": group_means(trials, default_metrics)},
+        "in_sample": {"mean": mean_metrics(in_sample), "groups": group_means(trials, in_sample),
+                      "per_trial": dict(zip([t.name for t in trials], in_sample, strict=True))},
+        "history": fit.history,
+    }
+    if fold_idx:
+        cv = [m for m in held if m is not None]
+        report["cross_validated"] = {
+            "mean": mean_metrics(cv), "groups": group_means(trials, cv),
+            "per_trial": {t.name: m for t, m in zip(trials, held, strict=True)},
+            "folds": fold_reports,
+        }
+    return report
+
+
+#: Groups shown in the text summary (all are in the JSON report).
+REPORT_GROUPS = ("undisturbed", "disturbed", "tapping", "vibration", "stationary_magnet",
+                 "attached_magnet")
+
+
+def format_report(report: dict) -> str:
+    """The text summary ``triax tune`` prints."""
+    v = report["variant"]
+    rows = [("defaults", report["defaults"]), ("in-sample (fit on all)", report["in_sample"])]
+    if "cross_validated" in report:
+        rows.append((f"cross-validated ({report['search']['folds']} folds)",
+                     report["cross_validated"]))
+    groups = [g for g in REPORT_GROUPS if g in report["in_sample"]["groups"]]
+    head = f"{'':26s} {'total':>7s} {'heading':>8s} {'incl':>6s}   " + " ".join(
+        f"{g[:12]:>12s}" for g in groups)
+    lines = [f"triax tune {v}: mean RMSE over {len(report['trials'])} trials (degrees)", head,
+             "-" * len(head)]
+    for label, r in rows:
+        m = r["mean"]
+        cells = " ".join(f"{r['groups'][g]['total_rmse_deg']:12.3f}" for g in groups)
+        lines.append(f"{label:26s} {m['total_rmse_deg']:7.3f} {m['heading_rmse_deg']:8.3f} "
+                     f"{m['inclination_rmse_deg']:6.3f}   {cells}")
+    lines.append("")
+    lines.append("parameters (fit on all trials):")
+    for name, value in report["params"].items():
+        lines.append(f"  {name} = {value:.6g}")
+    if "cross_validated" in report:
+        lines.append("")
+        lines.append("folds (fit on the others → held-out total):")
+        for k, f in enumerate(report["cross_validated"]["folds"]):
+            lines.append(f"  {k + 1}: train {f['train_total_deg']:.3f} → held "
+                         f"{f['held_total_deg']:.3f}  ({', '.join(f['held_out'])})")
+    s = report["search"]
+    lines.append(f"\n{s['evaluations']} evaluations in {s['seconds']:.0f} s")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,222 @@
+"""``triax tune``: folds, the search, cross-validation without leakage, the params file."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from triax.services.evaluate import tune as T
+from triax.services.ingest.sim import simulate
+
+from triax.cli import main
+from triax.conventions import ned_to_enu, quat_from_rotvec, quat_multiply
+from triax.datasets import Trial
+
+
+def _trial(name, groups, n=50):
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    z = np.zeros((n, 3))
+    return Trial(name=name, rate_hz=100.0, gyr=z, acc=z, mag=z, quat_ref_enu=q,
+                 movement=np.ones(n, bool), groups=["all_trials", *groups])
+
+
+def _trials(n_undisturbed=9, n_disturbed=6):
+    return ([_trial(f"u{i:02d}", ["undisturbed"]) for i in range(n_undisturbed)]
+            + [_trial(f"d{i:02d}", ["disturbed", "magnet"]) for i in range(n_disturbed)])
+
+
+# ---------------------------------------------------------------------------------------------
+# folds
+
+
+@pytest.mark.parametrize("k", [2, 3, 5, 15])
+@pytest.mark.parametrize("seed", [0, 1, 7])
+def test_folds_never_share_a_trial(k, seed):
+    trials = _trials()
+    folds = T.make_folds(trials, k, seed)
+    flat = [i for f in folds for i in f]
+    assert len(folds) == k
+    assert sorted(flat) == list(range(len(trials)))  # every trial exactly once
+    for a in range(k):
+        for b in range(a + 1, k):
+            assert not set(folds[a]) & set(folds[b])
+    sizes = [len(f) for f in folds]
+    assert max(sizes) - min(sizes) <= 1
+    # disturbed trials spread evenly over the folds
+    dist = [sum("disturbed" in trials[i].groups for i in f) for f in folds]
+    assert max(dist) - min(dist) <= 1
+
+
+def test_folds_deterministic_and_seeded():
+    trials = _trials()
+    assert T.make_folds(trials, 5, 3) == T.make_folds(trials, 5, 3)
+    assert T.make_folds(trials, 5, 3) != T.make_folds(trials, 5, 4)
+
+
+def test_folds_bad_k():
+    with pytest.raises(ValueError):
+        T.make_folds(_trials(2, 1), 4)
+    with pytest.raises(ValueError):
+        T.make_folds(_trials(), 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# the search
+
+
+def test_dim_maps_both_ways():
+    d = T.Dim("x", 1e-3, 10.0)
+    for v in (1e-3, 0.02, 3.0, 10.0):
+        assert d.value(d.coord(v)) == pytest.approx(v)
+    assert d.value(0.5) == pytest.approx(math.sqrt(1e-3 * 10.0))
+    lin = T.Dim("y", -1.0, 3.0, log=False)
+    assert lin.value(0.25) == pytest.approx(0.0)
+    assert lin.coord(5.0) == 1.0  # clipped into the range
+
+
+def test_pattern_search_finds_minimum_deterministically():
+    dims = (T.Dim("a", 1e-3, 1e3), T.Dim("b", -5.0, 5.0, log=False))
+
+    def f(p):
+        return (math.log10(p["a"]) - 1.3) ** 2 + (p["b"] + 2.2) ** 2
+
+    r1 = T.pattern_search(f, dims, {"a": 1.0, "b": 0.0}, budget=300, seed=1)
+    r2 = T.pattern_search(f, dims, {"a": 1.0, "b": 0.0}, budget=300, seed=1)
+    assert r1.params == r2.params
+    assert math.log10(r1.params["a"]) == pytest.approx(1.3, abs=0.05)
+    assert r1.params["b"] == pytest.approx(-2.2, abs=0.1)
+    assert r1.evaluations <= 300
+    assert [h[1] for h in r1.history] == sorted((h[1] for h in r1.history), reverse=True)
+
+
+def test_pattern_search_respects_budget():
+    calls = []
+
+    def f(p):
+        calls.append(p)
+        return p["a"]
+
+    T.pattern_search(f, (T.Dim("a", 1.0, 2.0),), {"a": 1.5}, budget=4)
+    assert len(calls) <= 4
+
+
+# ---------------------------------------------------------------------------------------------
+# cross-validation with a runner whose error is known
+
+
+def _fake_runner(optimum_of):
+    """A 'filter' whose estimate is off by |log10(β/β*)| degrees about x, β* per trial."""
+
+    def run(name, trial, params):
+        err = abs(math.log10(params["beta_rad_s"] / optimum_of(trial)))
+        rot = quat_from_rotvec(np.array([math.radians(err), 0.0, 0.0]))
+        return quat_multiply(trial.quat_ref_enu, np.tile(rot, (len(trial), 1)))
+
+    return run
+
+
+def test_cross_validation_scores_each_trial_without_it():
+    """All trials want β = 0.01 except one outlier that wants 1.0. In-sample the fit is 0.01;
+    the outlier's cross-validated score is its error at the others' optimum (2°), and the other
+    trials' are ~0 — so nothing of a trial leaked into the parameters that scored it."""
+    trials = _trials()
+    outlier = trials[4].name
+
+    def optimum(t):
+        return 1.0 if t.name == outlier else 0.01
+
+    rep = T.tune("madgwick", trials, folds=5, budget=60, runner=_fake_runner(optimum))
+    assert rep["params"]["beta_rad_s"] == pytest.approx(0.01, rel=0.05)
+    cv = rep["cross_validated"]["per_trial"]
+    assert cv[outlier]["total_rmse_deg"] == pytest.approx(2.0, abs=0.03)
+    others = [m["total_rmse_deg"] for n, m in cv.items() if n != outlier]
+    assert max(others) < 0.03
+    held = [n for f in rep["cross_validated"]["folds"] for n in f["held_out"]]
+    assert sorted(held) == sorted(t.name for t in trials)
+    insample = rep["in_sample"]["mean"]["total_rmse_deg"]
+    assert rep["cross_validated"]["mean"]["total_rmse_deg"] >= insample - 1e-9
+    assert rep["defaults"]["mean"]["total_rmse_deg"] > insample
+
+
+def test_overfitting_shows():
+    """Each trial wants its own β: in-sample fits a compromise, cross-validation is worse."""
+    trials = _trials()
+    opt = {t.name: 10 ** (-3 + 0.2 * i) for i, t in enumerate(trials)}
+    rep = T.tune("madgwick", trials, folds=3, budget=60,
+                 runner=_fake_runner(lambda t: opt[t.name]))
+    assert (rep["cross_validated"]["mean"]["total_rmse_deg"]
+            > rep["in_sample"]["mean"]["total_rmse_deg"] + 0.01)
+    fits = {round(f["params"]["beta_rad_s"], 9) for f in rep["cross_validated"]["folds"]}
+    assert len(fits) > 1  # the folds found different optima
+
+
+# ---------------------------------------------------------------------------------------------
+# the verb, on small BROAD-format files written here
+
+
+@pytest.fixture(scope="module")
+def broad_dir(tmp_path_factory):
+    h5py = pytest.importorskip("h5py")
+    d = tmp_path_factory.mktemp("broad")
+    for i, scn in enumerate(("TN2-XYZ", "TN2-AX", "TN2-AY", "TN2-M")):
+        r = simulate(scn, 100.0, 12.0, seed=i)
+        with h5py.File(d / f"{i:02d}_sim_{scn}.hdf5", "w") as f:
+            f["imu_gyr"], f["imu_acc"], f["imu_mag"] = r.gyr, r.acc, r.mag
+            f["opt_quat"] = ned_to_enu(r.quat_true_ned)
+            f["movement"] = r.t_s > 2.5
+            f.attrs["sampling_rate"] = 100.0
+    return d
+
+
+def test_cli_tune_writes_params_that_evaluate_and_estimate_read(broad_dir, tmp_path, capsys):
+    from triax.services.estimate.service import load_params
+
+    out = tmp_path / "madgwick.json"
+    report = tmp_path / "report.json"
+    rc = main(["tune", "--filter", "madgwick", str(broad_dir), "--folds", "2", "--budget", "4",
+               "--jobs", "2", "-o", str(out), "--json", str(report), "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "cross-validated (2 folds)" in text and "in-sample" in text
+    doc = json.loads(out.read_text())
+    assert set(doc) == {"madgwick", "tune"}
+    beta = doc["madgwick"]["beta_rad_s"]
+    assert doc["tune"]["searched"] == ["beta_rad_s"]
+    assert json.loads(report.read_text())["params"]["beta_rad_s"] == pytest.approx(beta)
+    # evaluate takes the file and really uses it
+    js = tmp_path / "eval.json"
+    assert main(["evaluate", str(broad_dir), "--filters", "madgwick", "--params", str(out),
+                 "--json", str(js), "--quiet"]) == 0
+    res = json.loads(js.read_text())
+    assert res["settings"]["params"]["madgwick"]["beta_rad_s"] == pytest.approx(beta)
+    assert res["mean"]["madgwick"]["total_rmse_deg"] == pytest.approx(
+        doc["tune"]["in_sample_total_deg"], rel=1e-9)
+    # and so does the estimator service's loader
+    assert load_params("madgwick", str(out), None)["beta_rad_s"] == pytest.approx(beta)
+    with pytest.raises(ValueError, match="not for ekf_dcm"):
+        load_params("ekf_dcm", str(out), None)
+
+
+@pytest.mark.parametrize("content, message", [
+    ({"madgwick": {"beta_rad_s": -1.0}}, "beta_rad_s"),
+    ({"madgwick": {"no_such_field": 1.0}}, "no_such_field"),
+    ({"not_a_filter": {}}, "not a filter name"),
+    ([1, 2], "expected a table"),
+])
+def test_evaluate_rejects_bad_params_file(broad_dir, tmp_path, capsys, content, message):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(content))
+    assert main(["evaluate", str(broad_dir), "--filters", "madgwick", "--params", str(bad),
+                 "--quiet"]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_tune_errors(broad_dir, capsys):
+    assert main(["tune", "--filter", "nope", str(broad_dir)]) == 2
+    assert "unknown variant" in capsys.readouterr().err
+    assert main(["tune", "--filter", "madgwick", str(broad_dir), "--folds", "9"]) == 2
+    assert "--folds" in capsys.readouterr().err
+    assert main(["tune", "--filter", "madgwick", "/no/such/dir"]) == 2
+    assert "not found" in capsys.readouterr().err
