@@ -226,3 +226,75 @@ def load_dir(directory, fmt: str = "broad") -> list[Trial]:
     except KeyError:
         raise DatasetError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}") from None
     return loader(directory)
+
+
+# -- triax MCAP recordings ----------------------------------------------------------------------
+
+
+def load_recording(path, rig: str | None = None) -> Trial:
+    """The IMU stream of a triax MCAP recording as a :class:`Trial` (rig ``rig``, or the only
+    one). The reference (``ReferenceAttitude``, body→NED) is joined by ``seq`` and converted to
+    ENU; samples without one are NaN there and not in ``movement``. Timestamps are the device
+    times; the rate is their median."""
+    from triax.conventions import ned_to_enu
+    from triax.recording import LogReader
+    from triax.schemas import ImuSample, ReferenceAttitude
+
+    path = _check_file(Path(path), (".mcap",), "triax MCAP recording (.mcap)")
+    imu: dict[str, list] = {}
+    ref: dict[str, dict[int, list[float]]] = {}
+    for rec in LogReader(path):
+        if not rec.is_bus:
+            continue
+        if rec.schema_name == ImuSample.SCHEMA_NAME:
+            m = json.loads(rec.data)
+            imu.setdefault(m["rig"], []).append(
+                (m["seq"], m["t_device_ns"], m["gyr_rad_s"], m["acc_m_s2"], m["mag_gauss"]))
+        elif rec.schema_name == ReferenceAttitude.SCHEMA_NAME:
+            m = json.loads(rec.data)
+            ref.setdefault(m["rig"], {})[m["seq"]] = m["quat_wxyz"]
+    if not imu:
+        raise DatasetError(f"{path}: no {ImuSample.SCHEMA_NAME} messages")
+    if rig is None:
+        if len(imu) > 1:
+            raise DatasetError(f"{path}: several rigs ({', '.join(sorted(imu))}); choose one")
+        rig = next(iter(imu))
+    if rig not in imu:
+        raise DatasetError(f"{path}: no IMU samples of rig {rig!r}; rigs: {', '.join(imu)}")
+    rows = sorted(imu[rig], key=lambda r: r[1])
+    t_s = np.array([r[1] for r in rows], dtype=np.float64) * 1e-9
+    dts = np.diff(t_s)
+    good = dts[dts > 0]
+    if good.size == 0:
+        raise DatasetError(f"{path}: fewer than two IMU samples with increasing device time")
+    refs = ref.get(rig, {})
+    q = np.full((len(rows), 4), np.nan)
+    for i, r in enumerate(rows):
+        if r[0] in refs:
+            q[i] = refs[r[0]]
+    has = np.isfinite(q).all(axis=1)
+    q[has] = ned_to_enu(q[has])
+    return Trial(
+        name=path.stem,
+        rate_hz=float(1.0 / np.median(good)),
+        gyr=np.array([r[2] for r in rows], dtype=np.float64),
+        acc=np.array([r[3] for r in rows], dtype=np.float64),
+        mag=np.array([r[4] for r in rows], dtype=np.float64),
+        quat_ref_enu=q,
+        movement=has,
+        source=str(path),
+        timestamps_s=t_s - t_s[0],
+    )
+
+
+def load_any(path) -> Trial:
+    """One trial from a BROAD file, a RepoIMU CSV or a triax MCAP recording, by its suffix."""
+    suffix = Path(path).suffix.lower()
+    if suffix in BROAD_SUFFIXES:
+        return load_broad(path)
+    if suffix == ".csv":
+        return load_repoimu(path)
+    if suffix == ".mcap":
+        return load_recording(path)
+    raise DatasetError(f"{path}: expected a BROAD trial ({', '.join(BROAD_SUFFIXES)}), a RepoIMU "
+                       ".csv or a triax .mcap recording")

@@ -1,4 +1,4 @@
-"""Verbs of the ingest package: ``triax ingest``, ``triax sim``, ``triax calibrate mag``."""
+"""Verbs of the ingest package: ``triax ingest``, ``triax sim``, ``triax calibrate mag|lag``."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from triax.services.ingest.adis16405 import (
@@ -153,6 +154,76 @@ def cmd_calibrate_mag(args) -> int:
     return 0
 
 
+# ---- calibrate lag ------------------------------------------------------------------------
+LAG_DESCRIPTION = """\
+Estimate how long the magnetometer lags the gyro, from a recording: a BROAD trial (.hdf5/.mat),
+a RepoIMU .csv or a triax .mcap recording (IMU samples, and the reference when it holds one).
+
+Two methods, each a scan of candidate delays (whole samples, refined by a parabola):
+  reference    with a reference attitude: the tilt-compensated magnetometer heading against the
+               reference heading; its residual RMS is smallest at the right delay.
+  consistency  without one: the magnetometer in the gyro's own strapdown frame is constant at
+               the right delay (high-passed over --window s, on samples that turn).
+
+Does the reference-free method work? Measured on the 15 BROAD trials here (285.7 Hz): the
+reference scan gives 15.4-16.2 ms on 12 trials (8.8-12.3 ms on three slow ones whose curve is
+flat); the consistency scan gives 12.2-12.9 ms on all 13 trials without an attached magnet,
+within one sample (3.5 ms) of the reference, and the same at 100 Hz. It fails with a magnet
+attached to the sensor (a body-fixed field turns with the gyro at every delay) and cannot see a
+delay while the rotation rate is constant; 'depth' (score at zero delay / score at the best)
+near 1 means the recording does not show its delay.
+"""
+
+
+def cmd_calibrate_lag(args) -> int:
+    import json
+
+    from triax.services.ingest.lag import default_lags, scan_consistency, scan_reference
+
+    from triax.datasets import DatasetError, load_any
+
+    out = []
+    for path in args.files:
+        try:
+            trial = load_any(path)
+        except (DatasetError, FileNotFoundError, OSError) as exc:
+            print(f"triax calibrate lag: {exc}", file=sys.stderr)
+            return 2
+        lags = default_lags(trial.rate_hz, args.max_lag_ms * 1e-3)
+        row = {"file": str(path), "rate_hz": trial.rate_hz, "samples": len(trial)}
+        has_ref = bool(np.isfinite(trial.quat_ref_enu).all(axis=1).sum() >= 10)
+        scans = []
+        try:
+            if args.method in ("both", "reference") and has_ref:
+                scans.append(scan_reference(trial.mag, trial.quat_ref_enu, trial.rate_hz,
+                                            trial.movement, lags,
+                                            vertical_known=trial.reference_frame_known))
+            if args.method in ("both", "consistency"):
+                scans.append(scan_consistency(trial.gyr, trial.mag, trial.rate_hz,
+                                              trial.movement, lags, window_s=args.window))
+        except ValueError as exc:
+            print(f"triax calibrate lag: {path}: {exc}", file=sys.stderr)
+            return 2
+        if args.method == "reference" and not has_ref:
+            print(f"triax calibrate lag: {path}: no reference attitude in this file",
+                  file=sys.stderr)
+            return 2
+        for sc in scans:
+            row[sc.method] = {"delay_s": sc.delay_s, "delay_samples": sc.delay_samples,
+                              "depth": sc.depth, "samples_used": sc.samples}
+            print(f"{Path(path).name}: {sc.method:11s} {sc.delay_s * 1e3:7.2f} ms "
+                  f"({sc.delay_samples:5.2f} samples at {trial.rate_hz:.1f} Hz), depth "
+                  f"{sc.depth:.3f}")
+        out.append(row)
+    for method in ("reference", "consistency"):
+        vals = [r[method]["delay_s"] for r in out if method in r]
+        if len(vals) > 1:
+            print(f"median {method}: {np.median(vals) * 1e3:.2f} ms over {len(vals)} files")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
 def register(subparsers) -> None:
     from triax.services.ingest.sim import SCENARIOS
 
@@ -208,3 +279,17 @@ def register(subparsers) -> None:
     m.add_argument("--out", required=True, metavar="FILE.json")
     add_bus_arguments(m)
     m.set_defaults(func=cmd_calibrate_mag)
+
+    lag = sub.add_parser("lag", help="magnetometer delay relative to the gyro, from a recording",
+                         description=LAG_DESCRIPTION,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    lag.add_argument("files", nargs="+", metavar="RECORDING_OR_TRIAL",
+                     help="BROAD .hdf5/.mat, RepoIMU .csv or triax .mcap")
+    lag.add_argument("--method", choices=("both", "reference", "consistency"), default="both",
+                     help="both (default; reference only when the file has one), or one")
+    lag.add_argument("--max-lag-ms", type=float, default=50.0,
+                     help="scan delays within ± this (ms, default 50)")
+    lag.add_argument("--window", type=float, default=2.0, metavar="S",
+                     help="high-pass window of the consistency method (s, default 2)")
+    lag.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    lag.set_defaults(func=cmd_calibrate_lag)

@@ -192,8 +192,11 @@ def _magnet_profile(t: np.ndarray, duration_s: float, ramp_s: float = 1.0) -> np
 def simulate(scenario: str = "TN2-S", rate_hz: float = 100.0, duration_s: float = 10.0,
              seed: int = 0, *, errors: ErrorModel | None = None,
              scales: AdisScales = DEFAULT_SCALES,
-             lever_arm_m=DEFAULT_LEVER_ARM_M) -> SimResult:
-    """Run the rig model. Reproducible for a given (scenario, rate, duration, seed)."""
+             lever_arm_m=DEFAULT_LEVER_ARM_M, mag_delay_s: float = 0.0) -> SimResult:
+    """Run the rig model. Reproducible for a given (scenario, rate, duration, seed).
+
+    ``mag_delay_s``: the magnetometer reads the field of ``mag_delay_s`` earlier (a sensor
+    whose magnetometer lags its gyro, as BROAD's does by ~14 ms)."""
     try:
         scn = SCENARIOS[scenario]
     except KeyError:
@@ -220,7 +223,8 @@ def simulate(scenario: str = "TN2-S", rate_hz: float = 100.0, duration_s: float 
                  else _magnet_profile(t, n * dt) > 0)
     field_n = EARTH_FIELD_GAUSS + (_magnet_profile(t, n * dt)[:, None] * MAGNET_GAUSS
                                    if scn.magnet else 0.0)
-    m_b = quat_rotate(quat_conj(q_table), field_n)
+    q_mag = q_table if mag_delay_s == 0 else table_quat(scn.angles(t - mag_delay_s))
+    m_b = quat_rotate(quat_conj(q_mag), field_n)
 
     # --- mounting misalignment: sensor → table body ---
     q_mount = quat_from_rotvec(rng.normal(0.0, np.deg2rad(em.misalignment_deg), 3))
@@ -259,6 +263,7 @@ def simulate(scenario: str = "TN2-S", rate_hz: float = 100.0, duration_s: float 
         words=words, encoder_counts=counts, encoder_counts_raw=wrap_counts(counts),
         q_mount=q_mount, lever_arm_m=r, gyro_bias=gyro_bias, accel_bias=accel_bias,
         hard_iron=hard, soft_iron=soft, magnet_on=magnet_on,
+        extra={"mag_delay_s": float(mag_delay_s)} if mag_delay_s else {},
     )
 
 
