@@ -44,7 +44,11 @@ FAST = {
     "gauss_newton": {"tau_s": 0.5},
     "madgwick": {"beta_rad_s": 0.3},
     "ekf_quaternion": {"mag_noise": 0.1},
+    "eskf": {"init_tilt_std": 1.0, "init_heading_std": 1.0},
 }
+#: switches a variant's own online bias learning off, for the control that shows an
+#: uncorrected bias (eskf learns it at any rest it detects)
+NO_ONLINE_BIAS = {"eskf": {"rest_detect_min_s": 1e9}}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -202,7 +206,8 @@ def test_uncorrected_bias_would_show(name):
     q0 = euler_to_quat([0.0, 0.0, 0.0])
     acc, _ = sensors(np.tile(q0, (n, 1)))
     gyr = np.tile([0.0, 0.0, bias_z], (n, 1))
-    f = make_filter(name, RATE, params={"gyro_bias_from_rest": False}, quat0=q0)
+    params = {"gyro_bias_from_rest": False, **NO_ONLINE_BIAS.get(name, {})}
+    f = make_filter(name, RATE, params=params, quat0=q0)
     res = f.run(gyr, acc)
     yaw_drift = np.degrees(res.euler_rad[-1, 2])
     assert yaw_drift == pytest.approx(np.degrees(bias_z * n / RATE), rel=0.05)

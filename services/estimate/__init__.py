@@ -1,4 +1,4 @@
-"""Attitude filters: the thesis's five variants behind one interface (:mod:`.base`).
+"""Attitude filters: the thesis's five variants and ``eskf`` behind one interface (:mod:`.base`).
 
 Variant names are used on the command line and on the bus. Peer filters (``vqf``, ``fusion``,
 ``ahrs_madgwick``) live in :mod:`.peers`, need the ``triax[peers]`` extra, and are only imported
@@ -18,6 +18,7 @@ VARIANTS = {
     "ekf_quaternion": "ekf_quaternion:EkfQuaternion",
     "ekf_dcm": "ekf_dcm:EkfDcm",
     "ekf_dcm_ext": "ekf_dcm_ext:EkfDcmExt",
+    "eskf": "eskf:Eskf",
 }
 #: Peer filters for comparison (optional extra): name → "module:Class".
 PEERS = {
