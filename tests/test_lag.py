@@ -20,8 +20,8 @@ RATE = 200.0
 ERRORS = dataclasses.replace(ErrorModel(), hard_iron_gauss=(0.0, 0.0, 0.0), soft_iron_sigma=0.0)
 
 
-def _sim(delay_s, scenario="TN2-AXYZ", seed=3):
-    return simulate(scenario, RATE, 40.0, seed, errors=ERRORS, mag_delay_s=delay_s)
+def _sim(delay_s, scenario="TN2-AXYZ", seed=3, seconds=40.0):
+    return simulate(scenario, RATE, seconds, seed, errors=ERRORS, mag_delay_s=delay_s)
 
 
 @pytest.mark.parametrize("delay_samples", [0.0, 2.0, 4.0, 6.5])
@@ -85,3 +85,33 @@ def test_cli_bad_file(tmp_path, capsys):
     bad.write_text("nothing")
     assert main(["calibrate", "lag", str(bad)]) == 2
     assert "expected" in capsys.readouterr().err
+
+
+def test_cli_on_an_mcap_recording(tmp_path, capsys):
+    """A triax recording (IMU samples and the reference, written with the recorder's writer and
+    read back) with a known magnetometer delay: both methods find it."""
+    from triax.schemas import ImuSample, ReferenceAttitude, keys
+
+    from triax.conventions import quat_canonical, quat_to_euler
+    from triax.recording import LogWriter
+
+    d = 4.0 / RATE
+    r = _sim(d, seconds=25.0)
+    path = tmp_path / "rec.mcap"
+    with LogWriter(path) as w:
+        for k in range(len(r)):
+            t_ns = int(r.t_us[k]) * 1000
+            w.write(keys.imu("lagrig"), ImuSample(
+                rig="lagrig", seq=k, t_device_ns=t_ns, t_host_ns=t_ns,
+                gyr_rad_s=tuple(r.gyr[k]), acc_m_s2=tuple(r.acc[k]),
+                mag_gauss=tuple(r.mag[k])), t_ns)
+            q = quat_canonical(r.quat_true_ned[k])
+            w.write(keys.reference("lagrig"), ReferenceAttitude(
+                rig="lagrig", seq=k, t_device_ns=t_ns, t_host_ns=t_ns,
+                quat_wxyz=tuple(q), euler_rad=tuple(quat_to_euler(q))), t_ns)
+    out = tmp_path / "lag.json"
+    assert main(["calibrate", "lag", str(path), "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert rows[0]["rate_hz"] == pytest.approx(RATE, rel=1e-3)
+    for method in ("reference", "consistency"):
+        assert abs(rows[0][method]["delay_samples"] - 4.0) < 1.0, rows[0][method]

@@ -30,7 +30,8 @@ def register(sub) -> None:
     )
     est.add_argument("--variant", required=True,
                      help="filter name: gauss_newton, madgwick, ekf_quaternion, ekf_dcm, "
-                     "ekf_dcm_ext, or a peer (vqf, fusion, ahrs_madgwick; needs triax[peers])")
+                     "ekf_dcm_ext, eskf, or a peer (vqf, fusion, ahrs_madgwick; needs "
+                     "triax[peers])")
     est.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys; default "
                      "rig1, as triax ingest)")
     est.add_argument("--rate", type=float, default=100.0,
@@ -38,7 +39,7 @@ def register(sub) -> None:
                      "of the first sample (default 100)")
     est.add_argument("--params", metavar="FILE", help="parameters of the variant, JSON or "
                      "TOML (.toml): a flat table of its Params fields, or a table named after "
-                     "the variant")
+                     "the variant (as triax tune -o writes)")
     est.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
                      help="one parameter (repeatable; overrides --params)")
     est.add_argument("--no-mag", action="store_true",
