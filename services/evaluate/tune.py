@@ -98,9 +98,7 @@ SPACES: dict[str, tuple[Dim, ...]] = {
         Dim("acc_tau_s", 0.0, 10.0, log=False),
         Dim("tilt_noise_rad_rts", 1e-4, 0.3),
         Dim("heading_noise_rad_rts", 1e-3, 1.0),
-        Dim("mag_heading_disturbance_deg", 0.0, 20.0, log=False),
-        Dim("mag_heading_disturbance_tau_s", 1.0, 100.0),
-        Dim("mag_norm_tol", 0.02, 0.5),
+        Dim("mag_norm_tol", 0.02, 0.3),
         Dim("mag_dip_tol_deg", 1.0, 30.0),
     ),
 }
