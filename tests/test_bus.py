@@ -34,11 +34,10 @@ def test_typed_publish_subscribe_in_order(two_buses):
     sub = a.subscribe(ImuSample, keys.imu("rig1"), got.append)
     pub = b.publisher(ImuSample, keys.imu("rig1"))
     time.sleep(0.5)  # let the subscription propagate
-    sent = [imu(i) for i in range(2000)]
-    for m in sent:
-        pub.put(m)
+    sent = [pub.put(imu(i)) for i in range(2000)]  # as sent: stamped with b's source
     assert wait_for(lambda: len(got) >= len(sent))
     assert got == sent
+    assert {m.session_id for m in got} == {b.source.session_id} != {a.source.session_id}
     assert sub.received == len(sent) and sub.invalid == 0
 
 
@@ -109,3 +108,41 @@ def test_settings_from_flags_and_environment():
     assert s.listen == ("tcp/0.0.0.0:7448",)  # env fills the rest
     assert BusSettings.from_env({}) == BusSettings()
     assert not BusSettings().multicast_scouting
+
+
+def test_bus_is_the_only_module_that_knows_zenoh():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    knows = sorted(str(p.relative_to(root)) for d in ("triax", "services", "schemas")
+                   for p in (root / d).rglob("*.py")
+                   if re.search(r"^\s*(import zenoh|from zenoh)", p.read_text(), re.M))
+    assert knows == ["triax/bus.py"]
+
+
+def test_bus_errors_show_no_rust_source_path():
+    """Zenoh's error texts end in its Rust source location (`at /root/.cargo/…/x.rs:447.`):
+    stripped where they leave the bus, and by the CLI for any that reach it."""
+    import subprocess
+    import sys
+
+    from triax.bus import BusError, error_text
+
+    raw = ("Unable to connect to any of [Single(tcp/127.0.0.1:9)]!  at /root/.cargo/git/"
+           "checkouts/zenoh-9c599d5ef3e0480e/cc83980/zenoh/src/net/runtime/orchestrator.rs:447.")
+    assert error_text(Exception(raw)) == "Unable to connect to any of [Single(tcp/127.0.0.1:9)]!"
+    port = free_port()  # nobody listens there
+    with pytest.raises(BusError) as exc:
+        open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{port}",), mode="client"))
+    assert ".rs:" not in str(exc.value) and "Unable to connect" in str(exc.value)
+    cli = [sys.executable, "-m", "triax.cli"]
+    for args in (["ingest", "--port", "/nonexistent", "--rig", "rs1", "--zenoh-mode", "client",
+                  "--connect", f"tcp/127.0.0.1:{port}"],
+                 ["ingest", "--port", "/nonexistent", "--rig", "rs1", "--connect", "foo/bar"],
+                 ["router", "--listen", f"tcp/no-such-host.invalid:{port}"]):
+        r = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=60)
+        # the router cannot listen: exit 2, as every verb with settings it cannot work with
+        assert r.returncode == (2 if args[0] == "router" else 1), (args, r.stderr)
+        assert "Traceback" not in r.stderr and ".rs:" not in r.stderr, r.stderr
+        assert "/.cargo/" not in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr

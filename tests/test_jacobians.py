@@ -3,13 +3,13 @@ independently written model function."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 
 import numpy as np
 import pytest
-from triax.services.estimate import dcm_rows
+from triax.services.estimate import dcm_rows, joseph
 from triax.services.estimate import kernels as K
+from triax.services.estimate.variants import ekf_quaternion
 from triax.services.estimate.vector_obs import mag_reference, residual_jacobian
 
 from triax.conventions import quat_from_rotvec, quat_rotate, quat_to_matrix
@@ -149,8 +149,7 @@ def test_row_predict_covariance_is_phi_p_phit(n, seed):
     x1, P1 = x.copy(), P.copy()
     dcm_rows.row_predict(x1, P1, M, 0.0, decay, 0.0, dt)
     np.testing.assert_allclose(P1, phi @ P @ phi.T, rtol=1e-12, atol=1e-12)
-    # P11 is formed row by row, so its two triangles may differ in the last bit
-    np.testing.assert_allclose(P1, P1.T, rtol=1e-14, atol=1e-15)
+    np.testing.assert_array_equal(P1, P1.T)  # one triangle kept and mirrored
 
 
 @pytest.mark.parametrize("n", [6, 9])
@@ -234,35 +233,86 @@ def _dense_joseph(x, P, h, innov, r):
     return x + k * innov, ikh @ P @ ikh.T + r * np.outer(k, k)
 
 
+def _dense_sequence(x, P, rows, innovations, variances):
+    """Dense Joseph updates one after another, each innovation taken at the current state
+    (``innovations[k]`` is z_k; the innovation is z_k − h_k·x)."""
+    for h, z, r in zip(rows, innovations, variances, strict=True):
+        x, P = _dense_joseph(x, P, h, z - h @ x, r)
+    return x, P
+
+
 @pytest.mark.parametrize("seed", range(5))
-def test_joseph_scalar_update_vs_dense(seed):
+def test_batched_updates_vs_dense_joseph(seed):
+    """A batch of scalar measurements (gain_unit/gain_block, then one downdate) equals dense
+    Joseph updates one after another; P comes out symmetric to the last bit."""
     rng = np.random.default_rng(500 + seed)
+    n, c0 = 9, 3
+    x = rng.normal(size=n)
+    P = _random_spd(rng, n)
+    rows, z, r = [], rng.normal(size=5), rng.uniform(0.01, 1.0, size=5)
+    for i, j in ((3, -1), (4, -1), (0, 6), (1, 7)):
+        h = np.zeros(n)
+        h[i] = 1.0
+        if j >= 0:
+            h[j] = 1.0
+        rows.append(h)
+    hb = rng.normal(size=4)
+    h = np.zeros(n)
+    h[c0:c0 + 4] = hb
+    rows.append(h)
+    xe, Pe = _dense_sequence(x, P, rows, z, r)
+    x1, P1 = x.copy(), P.copy()
+    U, W = np.zeros((5, n)), np.zeros((5, n))
+    for k, (i, j) in enumerate(((3, -1), (4, -1), (0, 6), (1, 7))):
+        hk = rows[k]
+        assert K.gain_unit(x1, P1, U, W, k, i, j, z[k] - hk @ x1, r[k])
+    assert K.gain_block(x1, P1, U, W, 4, hb, c0, z[4] - rows[4] @ x1, r[4])
+    np.testing.assert_array_equal(P1, P)  # P waits for the downdate
+    K.downdate(P1, U, W, 5)
+    np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(P1, P1.T)
+    # the kept Joseph form, one measurement at a time
+    x2, P2 = x.copy(), P.copy()
+    for k in range(5):
+        assert joseph.joseph_update(x2, P2, rows[k], z[k] - rows[k] @ x2, r[k])
+    np.testing.assert_allclose(x2, xe, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(P2, Pe, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("k0, i, j", [(0, 3, -1), (3, 0, 6), (3, 0, -1)])
+def test_gain_triple_equals_three_scalar_gains(k0, i, j):
+    """The 3×3-block form of three unit measurements (the gyro axes, a measured row of C)."""
+    rng = np.random.default_rng(700 + k0 + i)
     n = 9
     x = rng.normal(size=n)
     P = _random_spd(rng, n)
-    h = rng.normal(size=n)
-    innov, r = rng.normal(), rng.uniform(0.01, 1.0)
-    x1, P1 = x.copy(), P.copy()
-    assert K.joseph_scalar_update(x1, P1, h, innov, r, np.empty(n))
-    xe, Pe = _dense_joseph(x, P, h, innov, r)
-    np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
+    z = rng.normal(size=3)
+    U1, W1 = np.zeros((6, n)), np.zeros((6, n))
+    x1 = x.copy()
+    for k in range(k0):  # earlier measurements of the batch
+        assert K.gain_unit(x1, P, U1, W1, k, 3 + k, -1, 0.1 * k, 0.05)
+    U2, W2, x2 = U1.copy(), W1.copy(), x1.copy()
+    for t in range(3):
+        hx = x1[i + t] + (x1[j + t] if j >= 0 else 0.0)
+        K.gain_unit(x1, P, U1, W1, k0 + t, i + t, j + t if j >= 0 else -1, z[t] - hx, 0.02)
+    K.gain_triple(x2, P, U2, W2, k0, i, j, z[0], z[1], z[2], 0.02)
+    np.testing.assert_allclose(x2, x1, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(U2, U1, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(W2, W1, rtol=1e-12, atol=1e-13)
 
 
-@pytest.mark.parametrize("j", [-1, 7])
-def test_joseph_sparse_update_vs_dense(j):
-    rng = np.random.default_rng(600 + j)
-    n, i = 9, 2
+def test_non_positive_innovation_variance_drops_the_measurement():
+    rng = np.random.default_rng(601)
+    n = 6
     x = rng.normal(size=n)
     P = _random_spd(rng, n)
-    h = np.zeros(n)
-    h[i] = 1.0
-    if j >= 0:
-        h[j] = 1.0
-    innov, r = 0.3, 0.05
+    U, W = np.zeros((2, n)), np.zeros((2, n))
     x1, P1 = x.copy(), P.copy()
-    assert K.joseph_sparse_update(x1, P1, i, j, innov, r, np.empty(n))
-    xe, Pe = _dense_joseph(x, P, h, innov, r)
+    assert not K.gain_unit(x1, P1, U, W, 0, 2, -1, 0.5, -10.0 * P[2, 2] - 10.0)
+    assert K.gain_unit(x1, P1, U, W, 1, 3, -1, 0.5, 0.1)
+    K.downdate(P1, U, W, 2)
+    xe, Pe = _dense_joseph(x, P, np.eye(n)[3], 0.5, 0.1)
     np.testing.assert_allclose(x1, xe, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(P1, Pe, rtol=1e-10, atol=1e-12)
 
@@ -270,12 +320,8 @@ def test_joseph_sparse_update_vs_dense(j):
 # ---------------------------------------------------------------------------------------------
 # ekf_quaternion (when its module exists)
 
-HAS_EKF_Q = importlib.util.find_spec("triax.services.estimate.ekf_quaternion") is not None
-needs_ekf_q = pytest.mark.skipif(not HAS_EKF_Q, reason="ekf_quaternion not available yet")
-
-
 def _ekf_q():
-    return importlib.import_module("triax.services.estimate.ekf_quaternion")
+    return ekf_quaternion
 
 
 def _ekf_h_model(q, m0, use_mag):
@@ -284,7 +330,6 @@ def _ekf_h_model(q, m0, use_mag):
     return np.concatenate([rt @ [0.0, 0.0, -1.0], rt @ m0 if use_mag else np.zeros(3)])
 
 
-@needs_ekf_q
 @pytest.mark.parametrize("use_mag", [False, True])
 @pytest.mark.parametrize("seed", range(6))
 def test_ekf_quaternion_measurement_jacobian(seed, use_mag):
@@ -311,7 +356,6 @@ def _ekf_exact_transition(x, dt, tau):
     return out
 
 
-@needs_ekf_q
 @pytest.mark.parametrize("seed", range(6))
 def test_ekf_quaternion_transition_jacobian(seed):
     mod = _ekf_q()
@@ -326,24 +370,22 @@ def test_ekf_quaternion_transition_jacobian(seed):
     assert np.abs(phi - J_fd).max() < 0.05 * np.abs(off).max()
 
 
-@needs_ekf_q
 @pytest.mark.parametrize("seed", range(4))
 def test_ekf_quaternion_predict_covariance(seed):
-    """_predict: P ← Φ P Φᵀ + diag(q_ω, q_ω, q_ω, 0, 0, 0, 0) with Φ = transition_matrix."""
+    """predict: P ← Φ P Φᵀ + diag(q_ω, q_ω, q_ω, 0, 0, 0, 0) with Φ = transition_matrix."""
     mod = _ekf_q()
     rng = np.random.default_rng(900 + seed)
     x = np.concatenate([rng.normal(scale=1.5, size=3), _random_unit(rng, 4)])
     P = _random_spd(rng, 7)
     dt = 0.005
     params = mod.EkfQuaternionParams()
-    prm = params.pack()
     tau, psd = params.rate_tau_s, params.ang_acc_psd
     phi = mod.transition_matrix(x, dt, tau)
     decay = math.exp(-dt / tau)
     Q = np.zeros((7, 7))
     Q[0:3, 0:3] = psd * 0.5 * tau * (1 - decay**2) * np.eye(3)
     x1, P1 = x.copy(), P.copy()
-    mod._predict(x1, P1, np.empty((7, 7)), prm, dt)
+    mod.predict(x1, P1, np.empty((7, 7)), tau, psd, dt)
     np.testing.assert_allclose(P1, phi @ P @ phi.T + Q, rtol=1e-12, atol=1e-10)
     expected_x = _ekf_exact_transition(x, dt, tau)
     expected_x[3:7] /= np.linalg.norm(expected_x[3:7])

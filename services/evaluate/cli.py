@@ -35,6 +35,7 @@ comma-separated list of names. Peers need the extra: pip install 'triax[peers]'.
 EPILOG = """\
 examples:
   triax evaluate ../shared/data/broad --filters madgwick,vqf
+  triax evaluate ../shared/data/broad --filters all,vqf --mag-delay-s 0.014
   triax evaluate ../shared/data/broad --filters all,peers --json results.json
   triax evaluate RepoIMU/ --format repoimu --align
 """
@@ -64,6 +65,10 @@ def register(subparsers) -> None:
     p.add_argument("--params", action="append", default=[], metavar="FILE",
                    help="parameters: a JSON/TOML file of tables named after filters (what "
                    "triax tune -o writes); repeatable, later files win")
+    p.add_argument("--mag-delay-s", type=float, default=0.0, metavar="S",
+                   help="the magnetometer lags the gyro by S seconds: every filter gets it "
+                   "compensated (our variants at their input, parameter mag_delay_s; peers on "
+                   "the data before they see it); default 0 = off, at most 0.1")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -255,20 +260,26 @@ def _register_live(subparsers) -> None:
                    help="only these variants (comma-separated; default: every one on the bus)")
     p.add_argument("--log-level", default="info")
     add_bus_arguments(p)
-    p.set_defaults(func=run_live)
+    p.set_defaults(func=run_live, check=check_live)
+
+
+def check_live(args) -> str | None:
+    """What is wrong with ``triax evaluator``'s inputs before it starts, or None."""
+    if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
+            and args.max_lag > 0):
+        return "--window, --publish-hz, --align-window and --max-lag must be positive"
+    return None
 
 
 def run_live(args) -> int:
-
     from triax.bus import BusSettings, open_bus
 
     from .live import EvaluatorConfig, EvaluatorService
 
     setup_logging(args.log_level)
-    if not (args.window > 0 and args.publish_hz > 0 and args.align_window > 0
-            and args.max_lag > 0):
-        print("triax evaluator: error: --window, --publish-hz, --align-window and --max-lag "
-              "must be positive", file=sys.stderr)
+    problem = check_live(args)
+    if problem:
+        print(f"triax evaluator: error: {problem}", file=sys.stderr)
         return 2
     variants = tuple(v for v in (args.variants or "").split(",") if v) or None
     cfg = EvaluatorConfig(rig=args.rig, window_s=args.window, publish_hz=args.publish_hz,
@@ -292,13 +303,20 @@ def _error(msg: str) -> int:
 
 
 def run(args) -> int:
+    from triax.services.estimate.kernels import MAX_MAG_DELAY_S
+
     from triax.datasets import DatasetError, load_broad_dir, load_repoimu_dir
 
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
 
     data_dir = Path(args.data_dir)
+    if data_dir.is_file():
+        return _error(f"{data_dir} is a file; DATA_DIR is the directory of trials (to score "
+                      f"this one: triax evaluate {data_dir.parent} --trials {data_dir.stem})")
     if not data_dir.is_dir():
         return _error(f"data directory not found: {data_dir}")
+    if not 0.0 <= args.mag_delay_s <= MAX_MAG_DELAY_S:
+        return _error(f"--mag-delay-s must be within [0, {MAX_MAG_DELAY_S}] s")
     skipped: list[str] = []
     try:
         filters = resolve_filters(args.filters, skipped)
@@ -320,21 +338,29 @@ def run(args) -> int:
     if unused:
         print(f"triax evaluate: note: parameters for {', '.join(unused)} unused (not in "
               "--filters)", file=sys.stderr)
+    bad: dict[str, str] = {}
     try:
         if args.format == "broad":
             names = args.trials.split(",") if args.trials else None
-            trials = load_broad_dir(data_dir, names)
+            trials = load_broad_dir(data_dir, names, skipped=bad)
         else:
-            trials = load_repoimu_dir(data_dir)
+            trials = load_repoimu_dir(data_dir, skipped=bad)
             if args.trials:
                 wanted = set(args.trials.split(","))
                 trials = [t for t in trials if t.name in wanted]
-                if not trials:
+                bad = {k: v for k, v in bad.items() if k in wanted}
+                if not trials and not bad:
                     return _error(f"no trial named {sorted(wanted)} in {data_dir}")
     except (DatasetError, FileNotFoundError) as exc:
         return _error(str(exc))
+    for reason in bad.values():
+        print(f"triax evaluate: skipping a trial: {reason}", file=sys.stderr)
+    if not trials:
+        return _error(f"none of the {len(bad)} trials in {data_dir} could be read")
     result = evaluate(trials, filters, align=args.align, wrap_rule=args.wrap_rule,
-                      params=params, progress=None if not args.quiet else False, log=sys.stderr)
+                      params=params, progress=None if not args.quiet else False, log=sys.stderr,
+                      mag_delay_s=args.mag_delay_s)
+    result["skipped_trials"] = dict(bad)
     if params:
         result["settings"]["params"] = {k: v for k, v in params.items() if k in filters}
     sys.stdout.write(format_report(result))
@@ -345,4 +371,8 @@ def run(args) -> int:
         except OSError as exc:
             return _error(f"cannot write {out}: {exc}")
         print(f"wrote {out}", file=sys.stderr)
+    if bad:
+        print(f"triax evaluate: {len(bad)} of {len(bad) + len(trials)} trials could not be "
+              f"read and are not in the results: {', '.join(sorted(bad))}", file=sys.stderr)
+        return 1
     return 0

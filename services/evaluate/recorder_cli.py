@@ -30,12 +30,23 @@ def _positive(text: str) -> float:
     return v
 
 
+def check_record(args) -> str | None:
+    """What is wrong with ``triax record``'s inputs before it starts, or None."""
+    from triax.recording import writable_dir_error
+
+    return writable_dir_error(args.out)
+
+
 def cmd_record(args) -> int:
     from triax.bus import BusSettings, open_bus
 
     from .recorder import RecorderConfig, RecorderService
 
     setup_logging(args.log_level)
+    problem = check_record(args)
+    if problem:
+        print(f"triax record: {problem} (--out)", file=sys.stderr)
+        return 2
     cfg = RecorderConfig(out_dir=Path(args.out), rig=args.rig, prefix=args.prefix,
                          max_bytes=args.max_bytes, max_seconds=args.max_seconds,
                          chunk_size=args.chunk_size, compression=args.compression,
@@ -43,53 +54,65 @@ def cmd_record(args) -> int:
     bus = open_bus(BusSettings.from_args(args))
     service = RecorderService(cfg, bus)
     serve(service, bus, f"triax record: triax/** → {cfg.out_dir}")
-    c = service.core.counters
-    print(f"triax record: {c['written']} messages in {len(service.log.files)} file(s); "
-          f"invalid {c['invalid']}, write errors {c['write_errors']}", file=sys.stderr)
+    print(f"triax record: {service.summary()}", file=sys.stderr)
     for f in service.log.files:
         print(f)
-    return 1 if c["write_errors"] else 0
+    return 1 if service.core.failed or service.core.counters["write_errors"] else 0
 
 
 def cmd_inspect(args) -> int:
+    from triax.recording import inputs, warn
+
     from .inspect_mcap import format_summary, inspect_log
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"triax inspect: no such file: {path}", file=sys.stderr)
-        return 2
-    summary, reader = inspect_log(path)
-    if args.json:
-        print(json.dumps(summary, indent=2))
-        if reader.truncated:
-            print(f"triax inspect: {path} is truncated ({reader.error}); read up to its last "
-                  "complete chunk", file=sys.stderr)
-    else:
-        print(format_summary(path, summary, reader))
-    return 0
+    paths, rc = inputs("inspect", args.files)
+    summaries = []
+    for path in paths:
+        summary, reader = inspect_log(path)
+        if reader.damaged:
+            rc = max(rc, 1)
+        if args.json:
+            summaries.append(summary)
+            warn("inspect", path, reader)
+            if reader.truncated:
+                print(f"triax inspect: {path} is truncated ({reader.error}); read up to its "
+                      "last complete chunk", file=sys.stderr)
+        else:
+            print(format_summary(path, summary, reader))
+    if args.json and summaries:
+        print(json.dumps(summaries if len(args.files) > 1 else summaries[0], indent=2))
+    return rc
 
 
 def cmd_report(args) -> int:
+    from triax.recording import inputs, warn
+
     from .report import make_report
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"triax report: no such file: {path}", file=sys.stderr)
-        return 2
-    results = make_report(path, args.out)
-    for name, m in results.items():
-        print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
-              f"{m['roll_rmse_deg']:.2f}° pitch {m['pitch_rmse_deg']:.2f}° yaw "
-              f"{m['yaw_rmse_deg']:.2f}°", file=sys.stderr)
-    print(Path(args.out) / "report.md")
-    return 0
+    paths, rc = inputs("report", args.files)
+    for path in paths:
+        out = Path(args.out) if len(args.files) == 1 else Path(args.out) / path.stem
+        readers: list = []
+        results = make_report(path, out, reader_out=readers)
+        warn("report", path, readers[0])
+        for name, m in results.items():
+            print(f"{name}: {m['samples']} samples, total {m['total_rmse_deg']:.2f}°, roll "
+                  f"{m['roll_rmse_deg']:.2f}° pitch {m['pitch_rmse_deg']:.2f}° yaw "
+                  f"{m['yaw_rmse_deg']:.2f}°", file=sys.stderr)
+        print(out / "report.md")
+    return rc
 
 
 def register(subparsers) -> None:
     from triax.bus import add_bus_arguments
     from triax.recording import COMPRESSIONS, DEFAULT_CHUNK_SIZE
 
-    p = subparsers.add_parser("record", help="record triax/** into MCAP files")
+    p = subparsers.add_parser(
+        "record", help="record triax/** into MCAP files",
+        description="Record everything on triax/** (one source per key: in a run, only its "
+        "run's messages) into MCAP files in --out. Ctrl-C or SIGTERM finishes the file (exit "
+        "0). --out must be writable (exit 2 otherwise); a write that fails later (disk full, "
+        "read-only) closes the file at its last complete chunk, health says error, exit 1.")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--max-bytes", type=_size, default=None,
                    help="start a new file when the current one reaches this size (e.g. 100M)")
@@ -107,14 +130,24 @@ def register(subparsers) -> None:
     p.add_argument("--rig", default="rig1", help="the <rig> of the recorder's health key")
     p.add_argument("--log-level", default="info")
     add_bus_arguments(p)
-    p.set_defaults(func=cmd_record)
+    p.set_defaults(func=cmd_record, check=check_record)
 
-    p = subparsers.add_parser("inspect", help="topics, counts, rates, gaps of an MCAP file")
-    p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--json", action="store_true", help="print the JSON summary")
+    p = subparsers.add_parser(
+        "inspect", help="topics, counts, rates, gaps and damage of MCAP files",
+        description="What each recording holds: topics, schemas, counts, rates, seq gaps. "
+        "Every chunk's CRC is checked; a damaged chunk or record is listed (with the messages "
+        "it cost) and the exit code is 1, as it is for a file that is not MCAP. A truncated "
+        "file (a killed recorder's) is read up to its last complete chunk and is no error.")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap")
+    p.add_argument("--json", action="store_true",
+                   help="print the JSON summary (a list of them for several files)")
     p.set_defaults(func=cmd_inspect)
 
-    p = subparsers.add_parser("report", help="figures and RMS table from an MCAP recording")
-    p.add_argument("file", metavar="FILE.mcap")
+    p = subparsers.add_parser(
+        "report", help="figures and RMS table from MCAP recordings",
+        description="Figures and an RMS table per recording. Damaged chunks are skipped with a "
+        "warning (and noted in report.md); with several files each gets its own "
+        "DIR/<file name>/.")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap")
     p.add_argument("-o", "--out", required=True, metavar="DIR")
     p.set_defaults(func=cmd_report)

@@ -26,11 +26,11 @@ def cmd_replay(args) -> int:
     from triax.services.ingest.replay import Replayer, replay_plan
 
     from triax.bus import BusSettings, open_bus
+    from triax.recording import inputs, warn
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"triax replay: no such file: {path}", file=sys.stderr)
-        return 2
+    paths, rc = inputs("replay", args.files)
+    if not paths:
+        return rc
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -38,7 +38,6 @@ def cmd_replay(args) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    readers: list = []
     with open_bus(BusSettings.from_args(args)) as bus:
         replayer = Replayer(bus, speed=args.speed, rig=args.rig,
                             keep_host_time=args.keep_host_time, should_stop=stop.is_set,
@@ -46,20 +45,31 @@ def cmd_replay(args) -> int:
         if args.wait > 0:
             stop.wait(args.wait)  # let the subscribers' declarations reach this session
         speed = "max" if args.speed is None else f"{args.speed:g}x"
-        print(f"triax replay: {path} at {speed}", file=sys.stderr, flush=True)
-        t0 = time.monotonic()
-        n = replayer.run(replay_plan(path, reader_out=readers))
-        el = time.monotonic() - t0
+        for path in paths:
+            if stop.is_set():
+                break
+            print(f"triax replay: {path} at {speed}", file=sys.stderr, flush=True)
+            readers: list = []
+            invalid: dict[str, int] = {}
+            before = dict(replayer.published)
+            t0 = time.monotonic()
+            n = replayer.run(replay_plan(path, reader_out=readers, invalid=invalid))
+            el = time.monotonic() - t0
+            for key, count in replayer.published.items():
+                if count - before.get(key, 0):
+                    print(f"  {key}: {count - before.get(key, 0)}", file=sys.stderr)
+            print(f"triax replay: {n} messages in {el:.2f} s", file=sys.stderr)
+            warn("replay", path, readers[0])
+            for key, count in invalid.items():
+                print(f"triax replay: warning: {path}: {count} messages on {key} fail their "
+                      "schema; skipped", file=sys.stderr)
+            if readers[0].truncated:
+                print(f"triax replay: {path} is truncated ({readers[0].error}); replayed up to "
+                      "its last complete chunk", file=sys.stderr)
         if args.linger > 0 and not stop.is_set():
             stop.wait(args.linger)  # let the last messages drain before the session closes
         replayer.close()
-    for key, count in replayer.published.items():
-        print(f"  {key}: {count}", file=sys.stderr)
-    print(f"triax replay: {n} messages in {el:.2f} s", file=sys.stderr)
-    if readers and readers[0].truncated:
-        print(f"triax replay: {path} is truncated ({readers[0].error}); replayed up to its "
-              "last complete chunk", file=sys.stderr)
-    return 130 if stop.is_set() else 0
+    return 130 if stop.is_set() else rc
 
 
 def cmd_import(args) -> int:
@@ -69,12 +79,18 @@ def cmd_import(args) -> int:
     if not src.is_file():
         print(f"triax import: no such file: {src}", file=sys.stderr)
         return 2
+    out = Path(args.out) if args.out else Path(f"{src.stem}.mcap")
+    if out.is_dir():
+        out = out / f"{src.stem}.mcap"
+    if out.resolve() == src.resolve():
+        print(f"triax import: {out} is the input; give another -o", file=sys.stderr)
+        return 2
     try:
         if args.kind == "broad":
-            topics = importer.import_broad(src, args.out, rig=args.rig, t0_ns=args.t0_ns,
+            topics = importer.import_broad(src, out, rig=args.rig, t0_ns=args.t0_ns,
                                            start=args.start, count=args.count)
         else:
-            topics, counters = importer.import_thesis_log(src, args.out, rig=args.rig,
+            topics, counters = importer.import_thesis_log(src, out, rig=args.rig,
                                                           rate_hz=args.rate, t0_ns=args.t0_ns)
             if counters["rejected_lines"]:
                 print(f"triax import: {counters['rejected_lines']} lines rejected",
@@ -84,15 +100,21 @@ def cmd_import(args) -> int:
         return 2
     for topic, count in topics.items():
         print(f"  {topic}: {count}", file=sys.stderr)
-    print(args.out)
+    print(f"triax import: wrote {out} ({sum(topics.values())} messages on {len(topics)} "
+          f"topics)", file=sys.stderr)
+    print(out)
     return 0
 
 
 def register(subparsers) -> None:
     from triax.bus import add_bus_arguments
 
-    p = subparsers.add_parser("replay", help="republish a recording's imu/encoder/reference")
-    p.add_argument("file", metavar="FILE.mcap")
+    p = subparsers.add_parser(
+        "replay", help="republish recordings' imu/encoder/reference",
+        description="Republish the imu, encoder and reference streams of one or more "
+        "recordings, one file after the other. Damaged chunks and messages that fail their "
+        "schema are skipped with a warning.")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap")
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="1 = recorded timing, N = N times faster, 'max' = as fast as the "
                    "subscribers take it (lossless)")
@@ -109,10 +131,15 @@ def register(subparsers) -> None:
     add_bus_arguments(p)
     p.set_defaults(func=cmd_replay)
 
-    p = subparsers.add_parser("import", help="dataset → MCAP with the bus schemas")
+    p = subparsers.add_parser("import", help="dataset → MCAP with the bus schemas",
+                              description="Write a dataset file as an MCAP recording with the "
+                              "bus's schemas (so it replays through the pipeline); prints the "
+                              "file it wrote.")
     p.add_argument("kind", choices=("broad", "thesis-log"))
     p.add_argument("path", metavar="PATH", help="BROAD .hdf5/.mat trial or thesis text log")
-    p.add_argument("-o", "--out", required=True, metavar="FILE.mcap")
+    p.add_argument("-o", "--out", default=None, metavar="FILE.mcap|DIR",
+                   help="the file to write, or a directory for <PATH name>.mcap (default: "
+                   "<PATH name>.mcap here)")
     p.add_argument("--rig", default="rig1")
     p.add_argument("--rate", type=float, default=100.0,
                    help="thesis-log sample rate, Hz (the lines carry no time)")

@@ -13,8 +13,10 @@
   first queued event never overlap or leave a gap); :func:`make_http_server` serves the page,
   ``/events`` (Server-Sent Events) and ``/api/snapshot`` (JSON) from the standard library's
   ``ThreadingHTTPServer``.
-- :class:`DashboardService` subscribes on the bus and publishes the dashboard's own
-  :class:`ServiceHealth` about once a second.
+- :class:`DashboardService` subscribes on the bus — messages of one source per key only
+  (:mod:`triax.sources`: another run's are refused and counted in ``foreign``, shown in its
+  health and in the ``status`` event) — and publishes the dashboard's own health
+  (:mod:`triax.health`) about once a second.
 
 Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, names ``snapshot``
 (first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
@@ -25,10 +27,12 @@ page's drop count); a ``: ping`` comment when idle. Angles in the events are deg
 from __future__ import annotations
 
 import bisect
+import contextlib
 import json
 import logging
 import math
 import mimetypes
+import socket
 import threading
 import time
 from collections import deque
@@ -45,6 +49,8 @@ from triax.schemas import (
     ServiceHealth,
     keys,
 )
+
+from triax.health import SAMPLES, HealthFields, HealthReporter
 
 log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
@@ -63,6 +69,11 @@ class DashboardConfig:
     ref_match_s: float = 0.05  # max |Δt_device| between an estimate and its reference
     health_period_s: float = 1.0
     health_silent_s: float = 3.0  # the page marks a service silent after this long
+    run_id: str = ""  # the run shown ("" outside a run)
+    allowed_hosts: tuple[str, ...] = ()  # Host header names besides loopback ("*": any)
+    idle_timeout_s: float = 10.0  # a connection silent (or not reading) this long is closed
+    request_timeout_s: float = 10.0  # the request line and headers must arrive within this
+    max_connections: int = 64  # open connections (pages included) before new ones are refused
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -209,7 +220,8 @@ class DashboardCore:
     # ---- outputs -------------------------------------------------------------------------
     def config_dict(self) -> dict:
         c = asdict(self.cfg)
-        return {"rig": c["rig"], "rate_hz": c["rate_hz"], "history_s": c["history_s"],
+        return {"rig": c["rig"], "run_id": c["run_id"], "rate_hz": c["rate_hz"],
+                "history_s": c["history_s"],
                 "queue_len": c["queue_len"], "health_silent_s": c["health_silent_s"]}
 
     def snapshot(self) -> dict:
@@ -285,6 +297,7 @@ class DashboardApp:
         self.clients: set[ClientQueue] = set()
         self.stop_event = threading.Event()
         self.counters = {"clients_total": 0, "client_errors": 0, "dropped_display_events": 0}
+        self.http_counters: dict[str, int] = {}  # the HTTP server's (make_http_server)
         self.extra_status: Callable[[], dict] = dict  # the service adds bus counters
 
     def _publish(self, event: Event | None) -> None:
@@ -331,6 +344,7 @@ class DashboardApp:
                "dropped_all": self.counters["dropped_display_events"] + dropped_now}
         if q is not None:
             out["dropped"] = q.dropped
+        out["http"] = dict(self.http_counters)
         out.update(self.extra_status())
         return out
 
@@ -343,6 +357,32 @@ class DashboardApp:
 
 
 # ---- HTTP ---------------------------------------------------------------------------------
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+
+
+def host_name(header: str) -> str:
+    """The name of a Host header (``[::1]:8080`` → ``::1``, ``LocalHost.:80`` → ``localhost``)."""
+    h = header.strip().lower()
+    if h.startswith("["):
+        return h[1:h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0].rstrip(".") if h.count(":") == 1 else h.rstrip(".")
+
+
+def allowed_host_names(bind: str, extra: tuple[str, ...] = ()) -> frozenset[str]:
+    """Host names the server answers to: loopback, the address it is bound to (unless that is
+    every address), and ``extra``. A page that reached it under any other name came through
+    DNS rebinding (or a proxy nobody configured): refused."""
+    names = {*LOOPBACK_NAMES, *(host_name(x) for x in extra)}
+    if bind not in ("", "0.0.0.0", "::"):
+        names.add(host_name(bind))
+    return frozenset(names)
+
+
+def _is_allowed(name: str, allowed: frozenset[str]) -> bool:
+    return "*" in allowed or name in allowed or name.endswith(".localhost") \
+        or name.startswith("127.") and name.replace(".", "").isdigit()
+
+
 def _static_files() -> dict[str, Path]:
     return {p.name: p for p in STATIC_DIR.iterdir() if p.is_file()} if STATIC_DIR.is_dir() \
         else {}
@@ -352,9 +392,25 @@ class _Handler(BaseHTTPRequestHandler):
     server_version = "triax-dashboard"
     app: DashboardApp  # set on the subclass made by make_http_server
     files: dict[str, Path]
+    allowed: frozenset[str] = frozenset(LOOPBACK_NAMES)
+    timeout = 10.0  # socket timeout of every read and write: an idle or stuck peer is closed
 
     def log_message(self, fmt: str, *args) -> None:
         log.debug("%s " + fmt, self.address_string(), *args)
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()
+        self.server.request_read(self.connection)  # the request line and headers are in
+        return ok
+
+    def _host_ok(self) -> bool:
+        host = self.headers.get("Host")
+        if host is None or _is_allowed(host_name(host), self.allowed):
+            return True
+        self.server.count("rejected_hosts")
+        self._send(403, b"host not allowed: open the dashboard as http://127.0.0.1:<port>/, or "
+                   b"start it with --allow-host NAME\n", "text/plain; charset=utf-8")
+        return False
 
     def _send(self, code: int, body: bytes, ctype: str) -> None:
         self.send_response(code)
@@ -371,6 +427,8 @@ class _Handler(BaseHTTPRequestHandler):
     def do_GET(self) -> None:  # noqa: N802
         path = urlsplit(self.path).path
         try:
+            if not self._host_ok():
+                return
             if path in ("/", "/index.html"):
                 self._file("index.html")
             elif path.startswith("/static/"):
@@ -431,8 +489,61 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 class DashboardHTTPServer(ThreadingHTTPServer):
+    """One thread per connection, at most ``max_connections`` of them; a connection that has not
+    sent its request line and headers ``request_timeout_s`` after it opened is closed (a byte now
+    and then does not keep it: that is the deadline the handler's socket timeout cannot give)."""
+
     daemon_threads = True
     allow_reuse_address = True
+
+    def __init__(self, address, handler, *, max_connections: int = 64,
+                 request_timeout_s: float = 10.0) -> None:
+        self.max_connections = max_connections
+        self.request_timeout_s = request_timeout_s
+        self._lock = threading.Lock()
+        self._open: set = set()
+        self._reading: dict = {}  # connection → deadline for its request
+        self.counters = {"rejected_connections": 0, "timed_out_requests": 0,
+                         "rejected_hosts": 0}
+        super().__init__(address, handler)
+
+    def count(self, name: str) -> None:
+        with self._lock:
+            self.counters[name] += 1
+
+    def process_request(self, request, client_address) -> None:
+        with self._lock:
+            full = len(self._open) >= self.max_connections
+            if full:
+                self.counters["rejected_connections"] += 1
+            else:
+                self._open.add(request)
+                self._reading[request] = time.monotonic() + self.request_timeout_s
+        if full:
+            request.close()
+            return
+        super().process_request(request, client_address)
+
+    def request_read(self, request) -> None:
+        with self._lock:
+            self._reading.pop(request, None)
+
+    def shutdown_request(self, request) -> None:
+        with self._lock:
+            self._open.discard(request)
+            self._reading.pop(request, None)
+        super().shutdown_request(request)
+
+    def service_actions(self) -> None:  # serve_forever calls this every poll (0.5 s)
+        now = time.monotonic()
+        with self._lock:
+            late = [r for r, deadline in self._reading.items() if deadline < now]
+            for r in late:
+                del self._reading[r]
+            self.counters["timed_out_requests"] += len(late)
+        for r in late:
+            with contextlib.suppress(OSError):
+                r.shutdown(socket.SHUT_RDWR)  # its handler's read returns; the thread ends
 
     def handle_error(self, request, client_address) -> None:
         log.debug("request from %s failed", client_address, exc_info=True)
@@ -440,8 +551,14 @@ class DashboardHTTPServer(ThreadingHTTPServer):
 
 def make_http_server(app: DashboardApp, host: str, port: int) -> DashboardHTTPServer:
     """Bind (port 0: any free port; ``server.server_address`` tells which)."""
-    handler = type("DashboardHandler", (_Handler,), {"app": app, "files": _static_files()})
-    return DashboardHTTPServer((host, port), handler)
+    cfg = app.cfg
+    handler = type("DashboardHandler", (_Handler,), {
+        "app": app, "files": _static_files(), "timeout": cfg.idle_timeout_s,
+        "allowed": allowed_host_names(host, cfg.allowed_hosts)})
+    server = DashboardHTTPServer((host, port), handler, max_connections=cfg.max_connections,
+                                 request_timeout_s=cfg.request_timeout_s)
+    app.http_counters = server.counters
+    return server
 
 
 # ---- the service --------------------------------------------------------------------------
@@ -462,12 +579,10 @@ class DashboardService:
             bus.subscribe(EvaluationStats, keys.evaluation(rig, "*"), h),
             bus.subscribe(ServiceHealth, keys.health(rig, "*"), h),
         ]
-        self.health_pub = bus.publisher(ServiceHealth, keys.health(rig, SERVICE), data=False)
+        self.health = HealthReporter(bus, rig, SERVICE, self._health_fields,
+                                     period_s=config.health_period_s, logger=log)
+        self.health.watch(*self.subs)
         self._threads: list[threading.Thread] = []
-        self._t_start = time.monotonic()
-        self._health_seq = 0
-        self._last_counts: dict[str, int] = {}
-        self._last_health = self._t_start
         self.state = "starting"
 
     @property
@@ -476,54 +591,33 @@ class DashboardService:
         return f"http://{host}:{port}/"
 
     def _bus_status(self) -> dict:
-        return {"invalid": sum(s.invalid for s in self.subs),
-                "handler_errors": sum(s.handler_errors for s in self.subs)}
+        return {k: sum(getattr(s, k) for s in self.subs)
+                for k in ("invalid", "foreign", "handler_errors")}
 
-    def publish_health(self) -> ServiceHealth:
-        now = time.monotonic()
-        dt = max(now - self._last_health, 1e-9)
+    def _health_fields(self) -> HealthFields:
         with self.app.lock:
             counters = self.app.core.rates_counters()
             clients = len(self.app.clients)
             dropped = self.app.counters["dropped_display_events"] + \
                 sum(c.dropped for c in self.app.clients)
-        counters.update(clients=clients, dropped_display_events=dropped,
-                        invalid=sum(s.invalid for s in self.subs),
-                        handler_errors=sum(s.handler_errors for s in self.subs),
+        counters.update(received=sum(v for k, v in counters.items()
+                                     if k.startswith("received_")),
+                        clients=clients, dropped_display_events=dropped,
                         client_errors=self.app.counters["client_errors"])
-        rates = {k[len("received_"):]: (v - self._last_counts.get(k, 0)) / dt
-                 for k, v in counters.items() if k.startswith("received_")}
-        self._last_counts = dict(counters)
-        self._last_health = now
-        last_error = None
-        if counters["invalid"] or counters["handler_errors"]:
-            kinds: dict[str, int] = {}
-            for s in self.subs:
-                kinds.update(s.invalid_by_kind)
-            last_error = "invalid messages: " + ", ".join(f"{k} ×{n}"
-                                                          for k, n in sorted(kinds.items()))
-        msg = ServiceHealth.stamped(rig=self.cfg.rig, seq=self._health_seq, service=SERVICE,
-                                    state=self.state, started_s=self._t_start, rates_hz=rates,
-                                    counters=counters, last_error=last_error)
-        self._health_seq += 1
-        try:
-            self.health_pub.put(msg)
-        except Exception as exc:  # noqa: BLE001 — health must never stop the dashboard
-            log.warning("health publish failed: %s", exc)
-        return msg
+        totals = {k[len("received_"):]: v for k, v in counters.items()
+                  if k.startswith("received_")}
+        return HealthFields(self.state, counters, {SAMPLES: counters["received"], **totals})
 
-    def _health_loop(self) -> None:
-        while not self.app.stop_event.wait(self.cfg.health_period_s):
-            self.publish_health()
+    def publish_health(self) -> ServiceHealth | None:
+        return self.health.report()
 
     def start(self) -> None:
         self.state = "running"
-        for target, name in ((self.httpd.serve_forever, "dashboard-http"),
-                             (self._health_loop, "dashboard-health")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
-        self.publish_health()
+        t = threading.Thread(target=self.httpd.serve_forever, name="dashboard-http",
+                             daemon=True)
+        t.start()
+        self._threads += [t, self.health.run_every_period(self.app.stop_event)]
+        self.health.report()
 
     def stop(self) -> None:
         self.state = "stopped"
@@ -534,5 +628,4 @@ class DashboardService:
             s.close()
         for t in self._threads:
             t.join(timeout=2.0)
-        self.publish_health()
-        self.health_pub.close()
+        self.health.report(final=True)

@@ -1,0 +1,35 @@
+"""Inspection of one filter variant's internal state, published at a limited rate."""
+
+from __future__ import annotations
+
+from typing import ClassVar, Literal
+
+from pydantic import Field
+from triax.schemas.base import Count, Finite, Message, Name, Seq
+
+
+class FilterStateSample(Message):
+    """A subset of ``AttitudeFilter.state()``: what the filter believes besides its attitude.
+    ``seq`` counts these messages; ``t_device_ns`` and ``input_seq`` are those of the IMU sample
+    the state is after."""
+
+    SCHEMA_NAME: ClassVar[str] = "triax.FilterState"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    variant: Name = Field(description="Filter variant name (the <variant> key).")
+    input_seq: Seq = Field(description="seq of the last ImuSample processed.")
+    phase: Literal["uninitialised", "calibrating", "running"] = Field(
+        description="Initial rest calibration, or running.")
+    gyro_bias_rad_s: tuple[Finite, Finite, Finite] = Field(
+        description="Gyro bias subtracted from the input, rad/s.")
+    acc_innovation: float = Field(ge=0.0, le=1e12, allow_inf_nan=False,
+                                  description="Norm of the last accelerometer innovation "
+                                  "(measured − predicted gravity direction).")
+    mag_innovation: float = Field(ge=0.0, le=1e12, allow_inf_nan=False,
+                                  description="Norm of the last magnetometer innovation.")
+    mag_disturbed: bool = Field(description="The last magnetometer sample was judged "
+                                "disturbed.")
+    acc_disturbed: bool = Field(description="The last accelerometer sample was judged "
+                                "disturbed (external acceleration).")
+    flags: int = Field(ge=0, le=2**32 - 1, description="The last sample's Flag bits.")
+    time_jumps: Count = Field(description="Samples whose dt exceeded max_dt_s so far.")
