@@ -16,6 +16,9 @@ from triax.services.estimate.joseph import reference_variant
 from triax.conventions import GRAVITY_M_S2, quat_conj, quat_multiply, quat_rotate
 
 KALMAN = ["ekf_quaternion", "ekf_dcm", "ekf_dcm_ext"]
+#: with the error-state filter, whose own updates (Schmidt heading, fused tilt) have no Joseph
+#: reference variant
+LONG_RUN = [*KALMAN, "eskf"]
 RATE = 1000.0
 N = 1_000_000
 CHUNK = 20_000
@@ -53,7 +56,7 @@ def fast_motion(n: int, rate: float, seed: int = 0):
 
 
 def _covariances(st, name):
-    return [st.P] if name == "ekf_quaternion" else [st.P_tilt, st.P_head]
+    return [st.P] if name in ("ekf_quaternion", "eskf") else [st.P_tilt, st.P_head]
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +65,7 @@ def motion():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", KALMAN)
+@pytest.mark.parametrize("name", LONG_RUN)
 def test_covariance_symmetric_positive_definite_over_a_million_samples(name, motion):
     gyr, acc, mag, q = motion
     f = make_filter(name, RATE)

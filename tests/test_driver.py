@@ -144,7 +144,8 @@ def _heading_rms_deg(q_est, q_true, skip):
 
 FAST_MAG = {"gauss_newton": {"tau_s": 0.2}, "madgwick": {"beta_rad_s": 0.5},
             "ekf_quaternion": {"mag_noise": 0.05}, "ekf_dcm": {"mag_noise": 0.05},
-            "ekf_dcm_ext": {"mag_noise": 0.05}}
+            "ekf_dcm_ext": {"mag_noise": 0.05},
+            "eskf": {"heading_noise_rad_rts": 0.01, "mag_delay_adapt_s": 0.0}}
 
 
 @pytest.mark.parametrize("name", NAMES)

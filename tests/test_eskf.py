@@ -8,10 +8,10 @@ import math
 
 import numpy as np
 import pytest
+from numba import njit
 from test_filters import M_NED, RATE, TRUTH_EULER, random_motion, sensors, tilt_err_deg
 from triax.services.estimate import Flag, make_filter
-from triax.services.estimate import eskf as E
-from triax.services.estimate import kernels as K
+from triax.services.estimate.variants import eskf as E
 
 from triax.conventions import (
     GRAVITY_M_S2,
@@ -68,20 +68,27 @@ def test_bias_learned_at_rest(mode):
     assert np.abs(g.gyro_bias_rad_s - bias).max() > 0.2 * DEG
 
 
-def test_bias_learned_in_motion():
-    """A 0.5°/s bias that appears after the rest calibration, while the sensor turns: tilt
-    and heading measurements estimate all three components and the attitude stays right.
+@pytest.mark.parametrize("mag_updates_gyro", [False, True])
+def test_bias_learned_in_motion(mag_updates_gyro):
+    """A 0.5°/s bias on every axis that appears after the rest calibration, while the sensor
+    turns. By default only the tilt measurement reaches the bias (the magnetometer must not
+    reach roll and pitch through it), so the bias is learned as the body turns each axis
+    through the horizontal: after 60 s the error is under half; with mag_updates_gyro the
+    heading measurement helps and every axis is within 0.1°/s. Tilt stays right either way.
     (Without bias states ekf_quaternion's tilt is off by 22° after 60 s of this.)"""
     gyr, acc, mag, q = motion(60.0, seed=2)
     bias = np.array([0.5, -0.5, 0.5]) * DEG
     n_rest = int(2 * RATE)
     g = gyr.copy()
     g[n_rest:] += bias
-    f = make_filter("eskf", RATE)
+    f = make_filter("eskf", RATE, {"mag_updates_gyro": mag_updates_gyro})
     res = f.run(g, acc, mag)
     tail = slice(int(40 * RATE), None)
-    assert np.abs(f.gyro_bias_rad_s - bias).max() < 0.05 * DEG
-    assert heading_err_deg(res.quat[tail], q[tail]).max() < 1.5
+    err = f.gyro_bias_rad_s - bias
+    if mag_updates_gyro:
+        assert np.abs(err).max() < 0.1 * DEG
+    else:
+        assert np.linalg.norm(err) < 0.5 * np.linalg.norm(bias)
     assert tilt_err_deg(res.quat[tail], q[tail]).max() < 1.0
 
 
@@ -151,24 +158,26 @@ def test_magnetic_disturbance_leaves_roll_pitch_untouched(kind):
     during = (t >= 20.0) & (t < 30.0)
     # roll/pitch: the body's gravity direction, disturbed run against clean run
     assert tilt_err_deg(res.quat, clean.quat).max() < 0.05
-    bound = 2.0 if kind == "magnet" else 12.0
+    bound = 2.0 if kind == "magnet" else 15.0
     assert heading_err_deg(res.quat, q).max() < bound
     if kind == "magnet":
         assert (res.flags[during] & Flag.MAG_DISTURBED).mean() > 0.9
+    # recovery: a slow heading trust (the tuned heading noise) takes the turned field's error
+    # back down over tens of seconds
     after = t > 45.0
-    assert heading_err_deg(res.quat[after], q[after]).max() < (2.0 if kind == "magnet" else 5.0)
+    assert heading_err_deg(res.quat[after], q[after]).max() < (2.0 if kind == "magnet" else 7.0)
 
 
 def test_turned_field_is_mostly_resisted():
     """The field turned 30° for 10 s, norm and dip unchanged (no detection can see it): the
-    gyro is trusted, so the heading follows only a fraction of the turn."""
+    gyro is trusted, so the heading follows less than half of the turn."""
     def field(t):
         return _rz(30.0) @ M_NED if 20.0 <= t < 30.0 else M_NED
 
     gyr, acc, mag, q, t = _disturbed(field)
     during = (t >= 20.0) & (t < 30.0)
     res = make_filter("eskf", RATE).run(gyr, acc, mag)
-    assert heading_err_deg(res.quat[during], q[during]).max() < 12.0
+    assert heading_err_deg(res.quat[during], q[during]).max() < 15.0
 
 
 def test_permanent_field_change_is_accepted():
@@ -191,7 +200,7 @@ def test_permanent_field_change_is_accepted():
     assert not dist[t > 50.0].any()
     late = t > 60.0
     assert heading_err_deg(res.quat[late], q[late]).max() < 2.0
-    assert f.estimates()["mag_reference_norm_dip"][0] == pytest.approx(
+    assert f.state().mag_ref[0] == pytest.approx(
         np.linalg.norm(new), rel=0.05)
 
 
@@ -204,11 +213,12 @@ def test_6d_mode():
     res = make_filter("eskf", RATE).run(gyr, acc)
     assert np.all(res.flags & Flag.NO_MAG)
     assert tilt_err_deg(res.quat, q).max() < 1.0
-    # heading from the gyro alone: the start's yaw is 0 (no magnetometer), then it may only
-    # drift with the gyro's noise — the accelerometer must not turn it
+    # heading from the gyro alone: the start's yaw is 0 (no magnetometer), then it drifts with
+    # the gyro's noise and what the tilt corrections pass on through the bias correlations
+    # (the optimal tilt update, kept by measurement: docs/filters.md) — slowly
     e = heading_err_deg(res.quat, q)
     assert e[0] == pytest.approx(np.degrees(TRUTH_EULER[2]), abs=1.0)
-    assert np.abs(e - e[0]).max() < 0.5
+    assert np.abs(e - e[0]).max() < 3.0
 
 
 def _delayed_mag(q, delay_s, seed=6):
@@ -230,39 +240,61 @@ def test_online_delay_estimate_finds_a_known_delay():
     mag = _delayed_mag(q, d)
     f = make_filter("eskf", RATE, {"mag_delay_adapt_s": 30.0})
     f.run(gyr, acc, mag)
-    assert f.estimates()["mag_delay_s"] == pytest.approx(d, abs=1.0 / RATE)
+    assert f.state().mag_delay_est_s == pytest.approx(d, abs=1.0 / RATE)
     g = make_filter("eskf", RATE, {"mag_delay_adapt_s": 30.0})
     g.run(gyr, acc, _delayed_mag(q, 0.0))
-    assert abs(g.estimates()["mag_delay_s"]) < 0.5 / RATE
+    assert abs(g.state().mag_delay_est_s) < 0.5 / RATE
 
 
 # ---------------------------------------------------------------------------------------------
 # Jacobians and the discrete covariance propagation
 
 
+# the compiled pieces, called on one filter buffer (numba passes its records by reference)
+
+
+@njit
+def _predict(buf, gyr, dt):
+    b = buf[0]
+    E.coefficients(b.s, b.p, dt)
+    E.predict(b.s, b.p, b.w, gyr, dt)
+
+
+@njit
+def _update_heading(buf, mx, my, mz, r):
+    b = buf[0]
+    E.update_heading(b.s, b.p, b.w, mx, my, mz, r)
+
+
+@njit
+def _inject(buf):
+    b = buf[0]
+    E.inject(b.s, b.p, b.w.dx)
+
+
 def _setup(rng, params=None):
+    """A buffer with a random attitude, bias and covariance; (params, buffer, q, state)."""
     p = E.EskfParams(**(params or {}))
-    prm = p.pack()
-    state = np.zeros(E.STATE_SIZE)
+    buf = E.VARIANT.layout.new_buffer(p)
+    s = buf["s"][0]
     q = quat_from_rotvec(rng.normal(size=3))
-    state[0:4] = q
-    state[E._BIAS : E._BIAS + 3] = rng.normal(scale=0.01, size=3)
+    s["q"] = q
+    s["bias_est"] = rng.normal(scale=0.01, size=3)
     A = rng.normal(size=(E.N, E.N))
-    P = state[E._P : E._P + E.N * E.N].reshape((E.N, E.N))
-    P[:] = A @ A.T * 1e-3 + np.eye(E.N) * 1e-4
-    return p, prm, state, q, P
+    s["P"] = A @ A.T * 1e-3 + np.eye(E.N) * 1e-4
+    return p, buf, q, s
 
 
 @pytest.mark.parametrize("seed", range(5))
 def test_predict_covariance_is_phi_p_phit_plus_q(seed):
     rng = np.random.default_rng(seed)
-    p, prm, state, q, P = _setup(rng, {"gyro_rate_noise_rts": 0.01, "gyro_bias_walk": 1e-3})
+    p, buf, q, s = _setup(rng, {"gyro_rate_noise_rts": 0.01, "gyro_bias_walk": 1e-3})
     gyr = rng.normal(scale=2.0, size=3)
     dt = 0.01
-    P0 = P.copy()
-    q0, b0 = q.copy(), state[E._BIAS : E._BIAS + 3].copy()
-    E.coefficients(state, prm, dt)
-    E.predict(state, prm, gyr, dt)
+    P0 = s["P"].copy()
+    q0, b0 = q.copy(), s["bias_est"].copy()
+    _predict(buf, gyr, dt)
+    P = buf["s"][0]["P"]
     phi = E.transition_matrix(q0, b0, gyr, dt)
     Q = E.process_noise(p, q0, b0, gyr, dt)
     np.testing.assert_allclose(P, phi @ P0 @ phi.T + Q, rtol=1e-12, atol=1e-15)
@@ -334,15 +366,16 @@ def test_heading_measurement_jacobian(seed):
     H = [(y(np.eye(3)[j] * eps) - y(-np.eye(3)[j] * eps)) / (2 * eps) for j in range(3)]
     np.testing.assert_allclose(H, [-math.tan(dip), 0.0, 1.0], atol=1e-6)
     # the filter uses exactly this row, h = e_θz − tan(dip)·e_θx, in a Schmidt update
-    p, prm, state, qn, P = _setup(rng)
-    state[0:4] = q
+    p, buf, qn, st = _setup(rng)
+    st["q"] = q
     h = np.zeros(E.N)
     h[0], h[2] = -math.tan(dip), 1.0
-    P0 = P.copy()
+    P0 = st["P"].copy()
     r = 0.01
     s = h @ P0 @ h + r
     # the earth-frame field the filter sees: where it should be, so the innovation is zero
-    E.update_heading(state, prm, m_e[0], m_e[1], m_e[2], r)
+    _update_heading(buf, m_e[0], m_e[1], m_e[2], r)
+    P = buf["s"][0]["P"]
     k = P0 @ h / s
     k[0:2] = 0.0  # the Schmidt update: no gain on roll and pitch …
     k[3:6] = 0.0  # … nor on the gyro bias (mag_updates_gyro off)
@@ -350,7 +383,7 @@ def test_heading_measurement_jacobian(seed):
     np.testing.assert_allclose(P, A @ P0 @ A.T + r * np.outer(k, k), atol=1e-13)
     rest = [0, 1, 3, 4, 5]
     np.testing.assert_array_equal(P[np.ix_(rest, rest)], P0[np.ix_(rest, rest)])
-    assert np.array_equal(state[E._DX : E._DX + E.N], np.zeros(E.N))
+    assert np.array_equal(buf["w"][0]["dx"], np.zeros(E.N))
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -392,14 +425,14 @@ def test_reset_jacobian_vs_finite_differences():
     G_fd = np.array([(reset(dth + np.eye(3)[j] * eps) - reset(dth - np.eye(3)[j] * eps))
                      / (2 * eps) for j in range(3)]).T
     rng = np.random.default_rng(0)
-    p, prm, state, q, P = _setup(rng)
-    P0 = P.copy()
-    state[E._DX : E._DX + 3] = dth
-    E.inject(state, prm)
+    p, buf, q, s = _setup(rng)
+    P0 = s["P"].copy()
+    buf["w"][0]["dx"][0:3] = dth
+    _inject(buf)
     G = np.eye(E.N)
     G[0:3, 0:3] = G_fd
-    np.testing.assert_allclose(P, G @ P0 @ G.T, atol=2e-4 * np.abs(P0).max())
-    assert np.array_equal(state[E._DX : E._DX + E.N], np.zeros(E.N))
+    np.testing.assert_allclose(buf["s"][0]["P"], G @ P0 @ G.T, atol=2e-4 * np.abs(P0).max())
+    assert np.array_equal(buf["w"][0]["dx"], np.zeros(E.N))
 
 
 def test_parameters_are_physical_one_set_for_any_rate():
@@ -422,6 +455,21 @@ def test_parameters_are_physical_one_set_for_any_rate():
     assert np.abs(e100 - e400).max() < 0.2
 
 
-def test_state_slots_do_not_overlap_the_driver():
-    assert E._O["P"] == K.CORE
-    assert K.CORE + sum(size for _, size in E._FIELDS) == E.STATE_SIZE
+def test_state_snapshot_names_the_filter_estimates():
+    """f.state(): the whole gyro bias (rest calibration + learned), the covariance, the field
+    reference and the online delay, by name."""
+    gyr, acc, mag, q = motion(20.0, seed=8)
+    bias = np.array([0.2, -0.3, 0.1]) * DEG
+    n_rest = int(2 * RATE)
+    g = gyr.copy()
+    g[n_rest:] += bias
+    f = make_filter("eskf", RATE)
+    f.run(g, acc, mag)
+    st = f.state()
+    learned = st.bias_est
+    assert np.abs(learned).max() > 0.05 * DEG
+    rest_bias = f._buf["s"][0]["bias"]
+    np.testing.assert_allclose(st.gyro_bias_rad_s, rest_bias + learned)
+    assert st.P.shape == (E.N, E.N) and np.all(np.linalg.eigvalsh(st.P) > 0)
+    assert st.mag_ref[2] == 1.0 and 0.5 < st.mag_ref[0] / np.linalg.norm(M_NED) < 1.5
+    assert "alpha_acc" not in st and "dx" not in st

@@ -94,16 +94,36 @@ _NEEDS = {
     "rest_max_s": {"rest_max_s": 0.6},
     "rest_min_s": {"rest_min_s": 0.5},
     "mag_delay_s": {},
+    # eskf: the initial bias std matters when no rest calibration has narrowed it
+    "gyro_bias_std_rad_s": {"gyro_bias_from_rest": False},
+    # its own rest detection works after the initial rest (without it, during that rest, which
+    # is 1.5 s long)
+    **{f"rest_{k}": {"gyro_bias_from_rest": False, "rest_detect_min_s": 0.5} for k in (
+        "detect_tau_s", "detect_gyr_rad_s", "detect_acc_m_s2", "bias_noise_factor")},
+    "rest_detect_min_s": {"gyro_bias_from_rest": False},
+    # a low-pass so fast that it follows the noise detects rest where a threshold at the
+    # noise's level does not
+    "rest_detect_tau_s": {"gyro_bias_from_rest": False, "rest_detect_min_s": 0.5,
+                          "rest_detect_gyr_rad_s": 0.004},
+    # its magnet handling: the 2 s magnet of the data outlasts a short rejection, or is
+    # accepted as a new field
+    "mag_reject_factor": {"mag_max_reject_s": 0.2},
+    "mag_new_field_s": {"mag_new_min_rate_rad_s": 0.0},
+    "mag_new_min_rate_rad_s": {"mag_new_field_s": 0.5},
 }
 _VALUES = {"rest_max_s": 0.8, "rest_min_s": 5.0, "mag_delay_s": 0.02, "max_dt_s": 5.0,
            "gravity_m_s2": 9.6, "rest_gyr_max_rad_s": 0.005, "rest_gyr_tol_rad_s": 0.001,
            "rest_acc_tol_m_s2": 0.02, "acc_threshold": 0.02, "mag_dip_tol_deg": 0.5,
-           "mag_norm_tol": 0.01, "rate_tau_s": 0.01}
+           "mag_norm_tol": 0.01, "rate_tau_s": 0.01, "gyro_bias_clip_rad_s": 1e-4,
+           "mag_delay_max_s": 1e-4, "mag_ref_tau_s": 0.05, "mag_max_reject_s": 0.5,
+           "mag_new_field_s": 0.5, "mag_new_min_rate_rad_s": 100.0,
+           "rest_detect_tau_s": 0.001, "rest_detect_gyr_rad_s": 0.003,
+           "rest_detect_acc_m_s2": 0.01}
 
 
 #: common parameters a variant does not use (it normalises the accelerometer): asserted to
 #: have no effect, so that this list stays true
-_UNUSED = {"gravity_m_s2": {"gauss_newton", "madgwick", "ekf_quaternion"}}
+_UNUSED = {"gravity_m_s2": {"gauss_newton", "madgwick", "ekf_quaternion", "eskf"}}
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -111,7 +131,7 @@ def test_every_parameter_changes_the_output(name):
     t, gyr, acc, mag = _rich_data()
     cls = VARIANTS[name].Params
     for field in cls.model_fields:
-        setup = _NEEDS.get(field, {})
+        setup = {k: v for k, v in _NEEDS.get(field, {}).items() if k in cls.model_fields}
         base = make_filter(name, RATE, setup).run(gyr, acc, mag, timestamps_s=t)
         value = _VALUES.get(field, _perturbed(cls(**setup), field))
         if field in setup and setup[field] == value:

@@ -145,18 +145,21 @@ class Variant:
     magnetometer) and leaves the estimate in ``s.q``. ``state`` and ``work`` are the variant's
     own entries of the state and scratch records (after the driver's, :data:`.kernels.
     DRIVER_STATE`); ``derived`` its kernel parameters beyond the ``Params`` fields. ``order``
-    sorts the variants in listings (the thesis's order for its five).
+    sorts the variants in listings (the thesis's order for its five). ``bias_state`` names a
+    state entry (3,) holding a gyro bias the variant learns on top of the driver's (reported
+    with it as ``gyro_bias_rad_s``).
     """
 
     def __init__(self, name: str, Params: type[CommonParams], init, update, *,
                  state: Sequence[Var] = (), work: Sequence[Var] = (),
                  derived: Sequence[Derived] = (), uses_mag: bool = True, order: int = 100,
-                 summary: str = ""):
+                 summary: str = "", bias_state: str | None = None):
         self.name = name
         self.Params = Params
         self.uses_mag = uses_mag
         self.order = order
         self.summary = summary
+        self.bias_state = bias_state
         self.layout = Layout((*K.DRIVER_STATE, *state), (*K.DRIVER_WORK, *work), Params, derived)
         self.update_kernel, self.run_kernel = K.make_driver(init, update, name)
 
@@ -283,7 +286,12 @@ class AttitudeFilter:
 
     @property
     def gyro_bias_rad_s(self) -> np.ndarray:
-        return self._buf["s"]["bias"][0].copy()
+        """The whole gyro bias: the rest calibration's plus what the variant learns."""
+        s = self._buf["s"][0]
+        bias = s["bias"].copy()
+        if self.variant.bias_state is not None:
+            bias += s[self.variant.bias_state]
+        return bias
 
     def state(self) -> FilterState:
         """A named, documented snapshot: the estimate, gyro bias, phase, the last sample's
@@ -293,7 +301,7 @@ class AttitudeFilter:
         flags = Flag(int(s["flags"]))
         values = {
             "quat": self.quat,
-            "gyro_bias_rad_s": s["bias"].copy(),
+            "gyro_bias_rad_s": self.gyro_bias_rad_s,
             "phase": _PHASES[int(s["phase"])],
             "flags": flags,
             "mag_disturbed": bool(flags & Flag.MAG_DISTURBED),
@@ -304,7 +312,8 @@ class AttitudeFilter:
         }
         docs = {
             "quat": f"the estimate, body→{self.frame}, scalar first",
-            "gyro_bias_rad_s": "gyro bias subtracted from the input (rad/s)",
+            "gyro_bias_rad_s": "gyro bias subtracted from the input (rad/s), with the "
+            "variant's own estimate",
             "phase": "uninitialised, calibrating (initial rest) or running",
             "flags": "the last sample's Flag bits",
             "mag_disturbed": "the last sample's magnetometer was judged disturbed",
