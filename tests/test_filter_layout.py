@@ -87,9 +87,8 @@ def _rich_data(n=1600):
 _NEEDS = {
     "acc_dynamic_noise_g": {"acc_threshold": 0.05},
     "mag_disturbed_noise": {"mag_disturbed_noise": 3.0},
-    # the dip/norm tests decide the magnetometer's weight only when the disturbed noise differs
-    "mag_dip_tol_deg": {"mag_disturbed_noise": 3.0},
-    "mag_norm_tol": {"mag_disturbed_noise": 3.0},
+    # (the dip/norm tests decide the magnetometer's weight only when the disturbed noise differs
+    # from mag_noise: it does by default, 30 against 3)
     "acc_adaptive_tau_s": {"acc_adaptive_gain": 100.0},
     "rest_max_s": {"rest_max_s": 0.6},
     "rest_min_s": {"rest_min_s": 0.5},

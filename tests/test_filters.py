@@ -37,6 +37,9 @@ FAST = {
     "gauss_newton": {"tau_s": 0.5},
     "madgwick": {"beta_rad_s": 0.3},
     "ekf_quaternion": {"mag_noise": 0.1},
+    # the tuned heading trusts the gyro for minutes (mag_noise 3 per sample at 286 Hz)
+    "ekf_dcm": {"mag_noise": 0.3},
+    "ekf_dcm_ext": {"mag_noise": 0.3},
     "eskf": {"init_tilt_std": 1.0, "init_heading_std": 1.0},
 }
 #: switches a variant's own online bias learning off, for the control that shows an

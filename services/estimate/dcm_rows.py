@@ -275,7 +275,12 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         s.acc_norm_dev_lp = 0.0
         s.dt_prev = 0.0
         if has_mag:
-            set_mag_reference(s, p, mag_mean, x1[0:3])
+            # the reference against the gravity seen at rest, not through q (which may be given,
+            # and wrong: every later field would then look disturbed)
+            for i in range(3):
+                c1[i] = -acc_mean[i]
+            if K.normalize3(c1) > 0.0:
+                set_mag_reference(s, p, mag_mean, c1)
         s.q[:] = q
 
     @kernel(inline=True)

@@ -98,8 +98,12 @@ SPACES: dict[str, tuple[Dim, ...]] = {
         Dim("acc_tau_s", 0.0, 10.0, log=False),
         Dim("tilt_noise_rad_rts", 1e-4, 0.3),
         Dim("heading_noise_rad_rts", 1e-3, 1.0),
+        Dim("gyro_bias_walk", 1e-6, 1e-3),
         Dim("mag_norm_tol", 0.02, 0.3),
         Dim("mag_dip_tol_deg", 1.0, 30.0),
+        Dim("mag_current_tau_s", 0.01, 1.0),
+        Dim("mag_ref_tau_s", 1.0, 100.0),
+        Dim("mag_min_undisturbed_s", 0.05, 5.0),
     ),
 }
 

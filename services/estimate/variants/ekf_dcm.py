@@ -18,28 +18,28 @@ class DcmParams(CommonParams):
     """Noise model of the row filters. Variances of unit vectors are dimensionless."""
 
     gyro_noise_rad_s: float = Field(
-        0.005, gt=0, description="Gyro white-noise std per sample (rad/s)."
+        0.06668, gt=0, description="Gyro white-noise std per sample (rad/s)."
     )
     ang_acc_psd: float = Field(
-        1000.0, gt=0, description="Spectral density of the angular acceleration driving ω, "
+        56.23, gt=0, description="Spectral density of the angular acceleration driving ω, "
         "(rad/s²)²/Hz; large values let ω follow the gyro."
     )
     acc_noise_g: float = Field(
-        0.3, gt=0, description="Accelerometer std (g) outside detected acceleration: sensor "
+        0.7314, gt=0, description="Accelerometer std (g) outside detected acceleration: sensor "
         "noise plus the unmodelled motion acceleration."
     )
     acc_dynamic_noise_g: float = Field(
-        1.0, gt=0, description="Accelerometer std used while acceleration is detected (g)."
+        1.075, gt=0, description="Accelerometer std used while acceleration is detected (g)."
     )
     acc_threshold: float = Field(
-        0.1, gt=0, description="Acceleration detected when |‖a/g‖² − 1| exceeds this."
+        0.01, gt=0, description="Acceleration detected when |‖a/g‖² − 1| exceeds this."
     )
     mag_noise: float = Field(
-        1.0, gt=0, description="Std of the measured DCM row 2 from the magnetometer (unit "
+        3.0, gt=0, description="Std of the measured DCM row 2 from the magnetometer (unit "
         "vector; ≈ heading noise in rad)."
     )
     mag_disturbed_noise: float = Field(
-        1.0, gt=0, description="Std of that row while the field looks disturbed."
+        30.0, gt=0, description="Std of that row while the field looks disturbed."
     )
     mag_dip_tol_deg: float = Field(
         5.0, gt=0, description="Disturbed when the field's dip differs this much from start (°)."

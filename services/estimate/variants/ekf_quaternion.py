@@ -28,16 +28,16 @@ class EkfQuaternionParams(CommonParams):
         10.0, gt=0, description="Correlation time τ of the body rate's Gauss–Markov model (s)."
     )
     ang_acc_psd: float = Field(
-        1000.0, gt=0, description="Spectral density of the angular acceleration driving ω, "
+        1e5, gt=0, description="Spectral density of the angular acceleration driving ω, "
         "(rad/s²)²/Hz."
     )
-    gyro_noise_rad_s: float = Field(0.005, gt=0, description="Gyro std per sample (rad/s).")
+    gyro_noise_rad_s: float = Field(0.03132, gt=0, description="Gyro std per sample (rad/s).")
     acc_noise: float = Field(
-        0.3, gt=0, description="Std of the measured accelerometer direction (unit vector), "
+        0.3137, gt=0, description="Std of the measured accelerometer direction (unit vector), "
         "including unmodelled motion acceleration."
     )
     mag_noise: float = Field(
-        0.5, gt=0, description="Std of the measured magnetometer direction (unit vector)."
+        0.5228, gt=0, description="Std of the measured magnetometer direction (unit vector)."
     )
     init_quat_std: float = Field(0.05, gt=0, description="Initial std of each quaternion part.")
 

@@ -23,7 +23,7 @@ from ..vector_obs import mag_reference_of, residual_jacobian, store_innovations,
 
 class GaussNewtonParams(CommonParams):
     tau_s: float = Field(
-        10.0, gt=0, description="Time constant of the accel/mag correction (s): larger trusts "
+        69.78, gt=0, description="Time constant of the accel/mag correction (s): larger trusts "
         "the gyro longer."
     )
     iterations: int = Field(1, ge=1, le=10, description="Gauss–Newton steps per sample.")

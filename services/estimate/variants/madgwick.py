@@ -17,7 +17,7 @@ from ..vector_obs import gradient, mag_reference_of, residual_jacobian, store_in
 
 class MadgwickParams(CommonParams):
     beta_rad_s: float = Field(
-        0.041,
+        0.01552,
         ge=0,
         description="Gradient step β (rad/s); Madgwick's value for MARG sensors: √(3/4)·gyro "
         "error of ≈ 2.7°/s.",
