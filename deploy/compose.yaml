@@ -86,6 +86,14 @@ services:
       <<: *estimator-health
       test: ["CMD-SHELL", "triax status --check estimate-ekf_dcm_ext --rig ${TRIAX_RIG:-rig1}"]
 
+  estimate-eskf:
+    <<: *estimator
+    command: ["triax", "estimate", "--variant", "eskf", "--rig", "${TRIAX_RIG:-rig1}",
+              "--rate", "${TRIAX_RATE_HZ:-100}"]
+    healthcheck:
+      <<: *estimator-health
+      test: ["CMD-SHELL", "triax status --check estimate-eskf --rig ${TRIAX_RIG:-rig1}"]
+
   evaluator:
     <<: *service
     command: ["triax", "evaluator", "--rig", "${TRIAX_RIG:-rig1}"]
@@ -96,6 +104,7 @@ services:
       estimate-ekf_quaternion: { condition: service_started }
       estimate-ekf_dcm: { condition: service_started }
       estimate-ekf_dcm_ext: { condition: service_started }
+      estimate-eskf: { condition: service_started }
     healthcheck:
       <<: *estimator-health
       test: ["CMD-SHELL", "triax status --check evaluator --rig ${TRIAX_RIG:-rig1}"]
@@ -144,6 +153,7 @@ services:
       estimate-ekf_quaternion: { condition: service_healthy }
       estimate-ekf_dcm: { condition: service_healthy }
       estimate-ekf_dcm_ext: { condition: service_healthy }
+      estimate-eskf: { condition: service_healthy }
       evaluator: { condition: service_healthy }
       recorder: { condition: service_healthy }
     healthcheck:
