@@ -45,12 +45,12 @@ class EskfParams(CommonParams):
     """Noise densities are per √s (per-sample variances follow from dt), times in seconds."""
 
     gyro_noise_rad_rts: float = Field(
-        1.8e-4, gt=0, description="Gyro white-noise density (rad/√s = rad/s/√Hz), including "
+        1.451e-4, gt=0, description="Gyro white-noise density (rad/√s = rad/s/√Hz), including "
         "unmodelled gyro error.")
     gyro_rate_noise_rts: float = Field(
         0.003, ge=0, description="Gyro error growing with the rotation rate (scale factor, "
         "misalignment): adds k²·|ω|² to the noise density² (k in √s).")
-    gyro_bias_walk: float = Field(1e-4, ge=0, description="Gyro bias random walk, rad/s/√s.")
+    gyro_bias_walk: float = Field(1e-6, ge=0, description="Gyro bias random walk, rad/s/√s.")
     gyro_bias_std_rad_s: float = Field(
         0.01, gt=0, description="Initial std of the gyro bias without a rest calibration "
         "(rad/s); after one it is the gyro noise averaged over the rest.")
@@ -84,16 +84,16 @@ class EskfParams(CommonParams):
     init_tilt_std: float = Field(0.02, gt=0, description="Initial tilt std (rad).")
     init_heading_std: float = Field(0.1, gt=0, description="Initial heading std (rad).")
     mag_current_tau_s: float = Field(
-        0.05, ge=0, description="Low-pass of the field's norm and dip before disturbance "
+        0.02812, ge=0, description="Low-pass of the field's norm and dip before disturbance "
         "detection (s).")
     mag_ref_tau_s: float = Field(
-        20.0, gt=0, description="Adaptation time of the reference norm and dip (s).")
+        3.557, gt=0, description="Adaptation time of the reference norm and dip (s).")
     mag_norm_tol: float = Field(
         0.3, gt=0, description="Disturbed when |‖m‖/‖m_ref‖ − 1| exceeds this.")
     mag_dip_tol_deg: float = Field(
         6.2, gt=0, description="Disturbed when the dip differs from the reference by this (°).")
     mag_min_undisturbed_s: float = Field(
-        0.5, ge=0, description="The field must look undisturbed this long before it is used "
+        0.7165, ge=0, description="The field must look undisturbed this long before it is used "
         "again (s).")
     mag_max_reject_s: float = Field(
         60.0, ge=0, description="Longest rejection (s); after it a disturbed field is used "
