@@ -115,6 +115,26 @@ def test_external_acceleration_leaves_tilt_within_bound():
     assert tilt_err_deg(res.quat, q).max() < 2.5
 
 
+def test_a_shock_does_not_tilt_the_filter():
+    """The simulated turntable (TN2-XYZ, 100 Hz) starts turning with a rate step, which its
+    lever arm makes one ≈ 14 g accelerometer sample. Ungated, that sample entered the tilt
+    low-pass and eskf's inclination reached 17° (5° RMS over the run); gated, it stays
+    within 1.5°."""
+    from triax.services.ingest.sim import simulate
+
+    sim = simulate("TN2-XYZ", 100.0, 30.0, seed=1)
+    dev = np.abs(np.linalg.norm(sim.acc, axis=1) - GRAVITY_M_S2)
+    assert dev.max() > 100.0  # the shock is there
+    mag = sim.mag_true / np.linalg.norm(sim.mag_true, axis=1, keepdims=True)
+
+    def worst(params):
+        res = make_filter("eskf", 100.0, params).run(sim.gyr, sim.acc, mag)
+        return tilt_err_deg(res.quat, sim.quat_true_ned).max()
+
+    assert worst(None) < 1.5
+    assert worst({"acc_shock_m_s2": 1e9}) > 5.0  # what the gate prevents
+
+
 # ---------------------------------------------------------------------------------------------
 # magnetic disturbance
 

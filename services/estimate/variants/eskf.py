@@ -62,6 +62,10 @@ class EskfParams(CommonParams):
     acc_tau_s: float = Field(
         1.3, ge=0, description="Time constant of the accelerometer low-pass in the earth frame "
         "(s); 0 uses each sample directly.")
+    acc_shock_m_s2: float = Field(
+        100.0, gt=0, description="A sample whose specific force departs from gravity by more "
+        "than this (m/s²) is a shock (an impact, a tap, a rate step) and does not enter the "
+        "tilt low-pass: one 15 g sample tilts a τ = 1.3 s low-pass at 100 Hz by ≈ 12°.")
     tilt_noise_rad_rts: float = Field(
         0.023, gt=0, description="Noise density of the tilt measured by the low-passed "
         "accelerometer (rad·√s): sensor noise and what is left of external acceleration.")
@@ -371,7 +375,8 @@ def update_tilt(s, p, w, acc, dt):
     """The low-passed earth-frame specific force measures δθx, δθy: the rotation taking its
     direction to "up" ``(0, 0, −1)``. Returns False for a zero accelerometer."""
     ax, ay, az = _rot(w.rot, acc[0], acc[1], acc[2])
-    if ax * ax + ay * ay + az * az == 0.0:
+    a2 = ax * ax + ay * ay + az * az
+    if a2 == 0.0 or abs(math.sqrt(a2) - p.gravity_m_s2) > p.acc_shock_m_s2:
         return False
     l0, l1, l2 = _low_pass2(s.acc_lp1, s.acc_lp2, s.alpha_acc, ax, ay, az)
     inv = 1.0 / math.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
