@@ -1,39 +1,48 @@
 """Message schemas: the contract every service imports."""
 
 from triax.schemas import keys
-from triax.schemas.attitude import AttitudeEstimate
-from triax.schemas.base import Message
-from triax.schemas.encoder import EncoderSample
+from triax.schemas.attitude import AttitudeBatch, AttitudeEstimate
+from triax.schemas.base import MAX_BATCH, Batch, Message, Schema
+from triax.schemas.encoder import EncoderBatch, EncoderSample
 from triax.schemas.evaluation import AngleRms, EvaluationStats
 from triax.schemas.health import ServiceHealth
-from triax.schemas.imu import ImuSample
-from triax.schemas.reference import ReferenceAttitude
+from triax.schemas.imu import ImuBatch, ImuSample
+from triax.schemas.reference import ReferenceAttitude, ReferenceBatch
+from triax.schemas.stream import StreamEnd
 
-#: Every message schema, by SCHEMA_NAME.
-ALL_SCHEMAS: dict[str, type[Message]] = {
+#: Every message schema, by SCHEMA_NAME (the per-sample ones, their batches, the stream end).
+ALL_SCHEMAS: dict[str, type[Schema]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth)
+              ServiceHealth, ImuBatch, EncoderBatch, ReferenceBatch, AttitudeBatch, StreamEnd)
 }
 
 
-
 def schema_for_key(key: str) -> type[Message] | None:
-    """The schema a bus key carries (``triax/<rig>/imu`` → ImuSample …), or None."""
+    """The (per-sample) schema a bus key carries (``triax/<rig>/imu`` → ImuSample …), or None.
+    A data key also carries its batch form (``ImuSample.BATCH``) and :class:`StreamEnd`."""
     name = keys.schema_name(key)
     return ALL_SCHEMAS[name] if name else None
 
 
 __all__ = [
     "ALL_SCHEMAS",
+    "MAX_BATCH",
     "AngleRms",
+    "AttitudeBatch",
     "AttitudeEstimate",
+    "Batch",
+    "EncoderBatch",
     "EncoderSample",
     "EvaluationStats",
+    "ImuBatch",
     "ImuSample",
     "Message",
     "ReferenceAttitude",
+    "ReferenceBatch",
+    "Schema",
     "ServiceHealth",
+    "StreamEnd",
     "keys",
     "schema_for_key",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 from pydantic import Field
-from triax.schemas.base import Label, Message, Name, Quat, Seq, TimeNs, Vec3
+from triax.schemas.base import Label, Message, Name, Quat, Seq, TimeNs, Vec3, batch_of
 
 
 class AttitudeEstimate(Message):
@@ -27,3 +27,8 @@ class AttitudeEstimate(Message):
                              description="Host time from input receipt to publication, s.")
     gap: bool = Field(default=False, description="The input seq did not follow the previous "
                       "one (samples missing before this one).")
+
+
+#: AttitudeEstimates of one variant in one message (``variant`` and ``params_hash`` once).
+AttitudeBatch = batch_of(AttitudeEstimate, "triax.AttitudeBatch", 1,
+                         shared=("variant", "params_hash"))

@@ -15,9 +15,10 @@ payload outside them fails validation and is counted as invalid by whoever recei
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Self
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, create_model, model_validator
 
 #: Largest payload any triax message may have (the biggest, a ServiceHealth with every counter,
 #: is a few kB): checked before the JSON is parsed.
@@ -57,26 +58,14 @@ class PayloadTooLarge(ValueError):
     """A payload over :data:`MAX_PAYLOAD_BYTES`, refused before parsing."""
 
 
-class Message(BaseModel):
-    """Fields shared by every message. Timestamps are integer nanoseconds."""
+class Schema(BaseModel):
+    """A payload the bus carries: named (``SCHEMA_NAME``), versioned (``SCHEMA_VERSION``), JSON
+    on the wire and in recordings."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    SCHEMA_NAME: ClassVar[str] = "triax.Message"
+    SCHEMA_NAME: ClassVar[str] = "triax.Schema"
     SCHEMA_VERSION: ClassVar[int] = 1
-
-    rig: Name = Field(description="Rig identifier; the <rig> part of the key.")
-    seq: Seq = Field(description="Per-stream sequence number, +1 per message; a jump is a "
-                     "gap.")
-    t_device_ns: TimeNs = Field(description="Device (board) clock of the sample, nanoseconds "
-                                "since the device's epoch (its boot); monotonic per stream.")
-    t_host_ns: TimeNs = Field(description="Host wall clock (time.time_ns()) when the host "
-                              "received or produced the message, nanoseconds since the Unix "
-                              "epoch.")
-    run_id: SourceId = Field(default="", description="The run that published it (triax up's "
-                             "run id, --run-id); empty outside a run.")
-    session_id: SourceId = Field(default="", description="The bus session that published it "
-                                 "(one per process start); stamped by the publisher.")
 
     # ---- encoding ---------------------------------------------------------------------------
     def to_json(self) -> bytes:
@@ -107,3 +96,119 @@ class Message(BaseModel):
     @classmethod
     def json_schema_text(cls) -> str:
         return json.dumps(cls.json_schema(), sort_keys=True)
+
+
+class Message(Schema):
+    """Fields shared by every message. Timestamps are integer nanoseconds."""
+
+    SCHEMA_NAME: ClassVar[str] = "triax.Message"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    #: The batch form of this schema (:func:`batch_of`), where it has one.
+    BATCH: ClassVar[type[Batch] | None] = None
+
+    rig: Name = Field(description="Rig identifier; the <rig> part of the key.")
+    seq: Seq = Field(description="Per-stream sequence number, +1 per message; a jump is a "
+                     "gap.")
+    t_device_ns: TimeNs = Field(description="Device (board) clock of the sample, nanoseconds "
+                                "since the device's epoch (its boot); monotonic per stream.")
+    t_host_ns: TimeNs = Field(description="Host wall clock (time.time_ns()) when the host "
+                              "received or produced the message, nanoseconds since the Unix "
+                              "epoch.")
+    run_id: SourceId = Field(default="", description="The run that published it (triax up's "
+                             "run id, --run-id); empty outside a run.")
+    session_id: SourceId = Field(default="", description="The bus session that published it "
+                                 "(one per process start); stamped by the publisher.")
+
+
+#: Samples in one batch message at most: every batch stays far below MAX_PAYLOAD_BYTES.
+MAX_BATCH = 128
+#: The fields every batch carries once: the rig and the source.
+BATCH_SHARED = ("rig", "run_id", "session_id")
+
+
+class Batch(Schema):
+    """Consecutive samples of one stream in one message, column by column.
+
+    A batch schema is generated from its sample schema by :func:`batch_of`: the fields in
+    ``SHARED`` (the rig, the source, and e.g. an estimate's variant) once, every other field as
+    a list with one entry per sample, each entry bounded as the sample's field is. Floats must
+    be finite (JSON has no NaN; a sample's "not measured" vector travels as its sample's wire
+    form does). Sample *i* of the batch is exactly the message :meth:`samples` gives.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    SAMPLE: ClassVar[type[Message]]
+    SHARED: ClassVar[tuple[str, ...]] = BATCH_SHARED
+    COLUMNS: ClassVar[tuple[str, ...]] = ()
+
+    rig: Name = Field(description="Rig identifier; the <rig> part of the key.")
+    run_id: SourceId = Field(default="", description="The run that published it.")
+    session_id: SourceId = Field(default="", description="The bus session that published it.")
+
+    @model_validator(mode="after")
+    def _columns_match(self) -> Self:
+        n = len(self.seq)
+        for name in self.COLUMNS:
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"column {name} has {len(getattr(self, name))} entries, "
+                                 f"seq has {n}")
+        return self
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+    @classmethod
+    def from_samples(cls, samples: Sequence[Message]) -> Self:
+        """The samples (of one stream and one source) as one batch."""
+        if not samples:
+            raise ValueError("a batch holds at least one sample")
+        rows = [s.model_dump(mode="json") for s in samples]  # the wire form of each
+        first = rows[0]
+        return cls(**{k: first[k] for k in cls.SHARED},
+                   **{c: [r[c] for r in rows] for c in cls.COLUMNS})
+
+    @classmethod
+    def of_one(cls, message: Message) -> Self:
+        """One valid message as a batch of one, without validating it again."""
+        row = message.model_dump()  # its wire values ("not measured" vectors as zeros)
+        return cls.model_construct(**{k: row[k] for k in cls.SHARED},
+                                   **{c: [row[c]] for c in cls.COLUMNS})
+
+    def samples(self) -> list[Message]:
+        """Each sample as its own message (validated as one)."""
+        shared = {k: getattr(self, k) for k in self.SHARED}
+        cols = [(c, getattr(self, c)) for c in self.COLUMNS]
+        return [self.SAMPLE.model_validate({**shared, **{c: v[i] for c, v in cols}})
+                for i in range(len(self))]
+
+
+def batch_of(sample: type[Message], name: str, version: int,
+             shared: tuple[str, ...] = ()) -> type[Batch]:
+    """The batch schema of ``sample`` (see :class:`Batch`), named ``name``/``version``; the
+    fields in ``shared`` (besides rig and source) are carried once per batch."""
+    shared = (*BATCH_SHARED, *shared)
+    fields: dict[str, Any] = {}
+    columns = []
+    for fname, info in sample.model_fields.items():
+        if fname in BATCH_SHARED:
+            continue
+        if fname in shared:
+            fields[fname] = (info.annotation, info)
+            continue
+        element = Annotated[info.annotation, *info.metadata] if info.metadata else \
+            info.annotation
+        fields[fname] = (list[element], Field(min_length=1, max_length=MAX_BATCH,
+                                              description=info.description))
+        columns.append(fname)
+    cls = create_model(name.rsplit(".", 1)[-1], __base__=Batch, __module__=sample.__module__,
+                       __doc__=f"A batch of {sample.SCHEMA_NAME} (see triax.schemas.base."
+                       f"Batch): {', '.join(shared)} once, every other field per sample.",
+                       **fields)
+    cls.SCHEMA_NAME = name
+    cls.SCHEMA_VERSION = version
+    cls.SAMPLE = sample
+    cls.SHARED = shared
+    cls.COLUMNS = tuple(columns)
+    sample.BATCH = cls
+    return cls

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated, ClassVar
 
 from pydantic import Field
-from triax.schemas.base import MAX_SEQ, Message, Vec3
+from triax.schemas.base import MAX_SEQ, Message, Vec3, batch_of
 
 Counter16 = Annotated[int, Field(ge=0, le=0xFFFF)]
 Unwrapped = Annotated[int, Field(ge=-MAX_SEQ, le=MAX_SEQ)]
@@ -24,3 +24,7 @@ class EncoderSample(Message):
         description="Counters with 16-bit wrap removed (continuous).")
     angles_rad: Vec3 = Field(description="Table angles, rad: (counts_unwrapped − 32000)·2π/"
                              "10000; continuous (not wrapped into ±π).")
+
+
+#: EncoderSamples in one message (every field per sample; see schemas/base.py Batch).
+EncoderBatch = batch_of(EncoderSample, "triax.EncoderBatch", 1)

@@ -6,7 +6,7 @@ import math
 from typing import Any, ClassVar
 
 from pydantic import Field, field_serializer, model_validator
-from triax.schemas.base import Message, Vec3
+from triax.schemas.base import Message, Vec3, batch_of
 
 #: ``ImuSample.missing`` bits: that vector was not measured.
 MISSING_GYR, MISSING_ACC, MISSING_MAG = 1, 2, 4
@@ -77,3 +77,7 @@ class ImuSample(Message):
     @field_serializer("gyr_rad_s", "acc_m_s2", "mag_gauss")
     def _zero_if_missing(self, v: Vec3) -> Vec3:
         return v if all(math.isfinite(x) for x in v) else (0.0, 0.0, 0.0)
+
+
+#: ImuSamples of one read in one message (every field per sample; see schemas/base.py Batch).
+ImuBatch = batch_of(ImuSample, "triax.ImuBatch", 1)

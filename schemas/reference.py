@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 from pydantic import Field
-from triax.schemas.base import Label, Message, Quat, Vec3
+from triax.schemas.base import Label, Message, Quat, Vec3, batch_of
 
 
 class ReferenceAttitude(Message):
@@ -19,3 +19,7 @@ class ReferenceAttitude(Message):
                             "conventions).")
     source: Label = Field(default="turntable-encoders", description="Where the reference comes "
                         "from (turntable-encoders, reference-imu, dataset, …).")
+
+
+#: ReferenceAttitudes of one source in one message (``source`` once, the rest per sample).
+ReferenceBatch = batch_of(ReferenceAttitude, "triax.ReferenceBatch", 1, shared=("source",))

@@ -31,6 +31,7 @@ import logging
 import os
 import re
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
@@ -38,8 +39,16 @@ from typing import Generic, TypeVar
 import zenoh
 from pydantic import ValidationError
 
-from triax.schemas import keys
-from triax.schemas.base import MAX_NAME_LEN, MAX_PAYLOAD_BYTES, Message, PayloadTooLarge
+from triax.schemas import StreamEnd, keys
+from triax.schemas.base import (
+    MAX_NAME_LEN,
+    MAX_PAYLOAD_BYTES,
+    MAX_SEQ,
+    Batch,
+    Message,
+    PayloadTooLarge,
+    Schema,
+)
 from triax.sources import Source, SourceGuard
 
 __all__ = ["Bus", "BusError", "BusSettings", "RawSubscription", "RouterError", "TypedPublisher",
@@ -173,12 +182,29 @@ def _open_session(settings: BusSettings) -> zenoh.Session:
                                                 connect=[DEFAULT_LOOPBACK_ENDPOINT]))
 
 
-def _encoding(schema: type[Message]) -> zenoh.Encoding:
+def _encoding(schema: type[Schema]) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_JSON.with_schema(schema.schema_id())
 
 
+def _forms(schema: type[Message]) -> dict[type[Schema], zenoh.Encoding]:
+    """The schemas one data key carries — the message, its batch, the stream end — and the
+    Zenoh encoding that names each on the wire."""
+    forms = [schema, StreamEnd] + ([schema.BATCH] if schema.BATCH is not None else [])
+    return {f: _encoding(f) for f in forms}
+
+
+def encoding_text(schema: type[Schema]) -> str:
+    """The Zenoh encoding of a schema as text (``application/json;triax.ImuBatch/1``)."""
+    return str(_encoding(schema))
+
+
 class TypedPublisher(Generic[M]):
-    """Publishes one schema on one key as JSON, stamped with the bus's source."""
+    """Publishes one schema on one key as JSON — single messages, their batch form
+    (``schema.BATCH``) or the stream's :class:`StreamEnd` (:meth:`end`), each with the
+    encoding that names it — stamped with the bus's source.
+
+    ``sent`` counts messages, ``samples`` the samples in them, ``next_seq`` is the seq after
+    the last sample sent."""
 
     def __init__(self, publisher: zenoh.Publisher, schema: type[M], key: str,
                  source: Source | None = None):
@@ -186,42 +212,72 @@ class TypedPublisher(Generic[M]):
         self.schema = schema
         self.key = key
         self.source = source or Source()
+        self._encodings = _forms(schema)
         self.sent = 0
+        self.samples = 0
+        self.next_seq = 0
 
-    def put(self, message: M) -> M:
-        """Publish; returns the message as sent (with this bus's source). Producers that build
-        their messages with ``**bus.source.fields`` skip the copy."""
-        if not isinstance(message, self.schema):
-            raise TypeError(f"{self.key} carries {self.schema.__name__}, "
+    def put(self, message):
+        """Publish a message or a batch; returns it as sent (with this bus's source).
+        Producers that build their messages with ``**bus.source.fields`` skip the copy."""
+        encoding = self._encodings.get(type(message))
+        if encoding is None or type(message) is StreamEnd:
+            raise TypeError(f"{self.key} carries {self.schema.__name__} (or its batch), "
                             f"not {type(message).__name__}")
         src = self.source
         if message.session_id != src.session_id or message.run_id != src.run_id:
             message = message.model_copy(update=src.fields)
-        self._pub.put(message.model_dump_json())
+        self._pub.put(message.model_dump_json(), encoding=encoding)
         self.sent += 1
+        if isinstance(message, Batch):
+            self.samples += len(message)
+            self.next_seq = message.seq[-1] + 1
+        else:
+            self.samples += 1
+            self.next_seq = message.seq + 1
         return message
+
+    def end(self, rig: str | None = None) -> StreamEnd:
+        """Publish the end of this stream: what this session sent on the key."""
+        parts = keys.parse(self.key)
+        msg = StreamEnd(rig=rig or (parts.rig if parts else "unknown"), **self.source.fields,
+                        t_host_ns=time.time_ns(), samples=self.samples,
+                        next_seq=min(self.next_seq, MAX_SEQ))
+        self._pub.put(msg.model_dump_json(), encoding=self._encodings[StreamEnd])
+        return msg
 
     def close(self) -> None:
         self._pub.undeclare()
 
 
 class TypedSubscriber(Generic[M]):
-    """Validates each payload into ``schema``, checks its source with ``guard`` and hands it
-    to ``callback(message)``.
+    """Validates each payload into ``schema`` — or its batch form or a :class:`StreamEnd`, as
+    the payload's encoding names it — checks its source with ``guard`` and hands it over.
 
-    ``received`` counts valid messages, ``invalid`` payloads that failed validation,
+    ``batches=False``: ``callback(message)`` per sample (a batch is handed over sample by
+    sample); ``batches=True``: ``callback(batch)`` with the batch form (a single message as a
+    batch of one); ``batches="as-sent"``: whichever arrived. A stream end goes to
+    ``on_end(key, end)`` (when given) in order with the data.
+
+    ``received`` counts valid samples, ``invalid`` payloads that failed validation,
     ``foreign`` valid messages the guard refused (another run, or a second source on a key),
     and ``handler_errors`` exceptions raised by the callback. None of these stop the
     subscriber. ``guard=None`` takes every source (tools that show them all).
     """
 
-    def __init__(self, schema: type[M], key: str, callback: Callable[[M], None],
-                 guard: SourceGuard | None = None):
+    def __init__(self, schema: type[M], key: str, callback: Callable, guard: SourceGuard
+                 | None = None, *, batches: bool | str = False,
+                 on_end: Callable[[str, StreamEnd], None] | None = None):
         self.schema = schema
         self.key = key
         self._callback = callback
+        self._batches = bool(batches) and schema.BATCH is not None
+        self._wrap = batches is True and schema.BATCH is not None
+        self._on_end = on_end
+        self._by_encoding = {enc: form for form, enc in _forms(schema).items()}
         self.guard = guard
         self.received = 0
+        self.ends = 0
         self.invalid = 0
         self.handler_errors = 0
         self.invalid_by_kind: dict[str, int] = {}
@@ -245,7 +301,9 @@ class TypedSubscriber(Generic[M]):
             if len(sample.payload) > MAX_PAYLOAD_BYTES:  # not even copied out of Zenoh
                 raise PayloadTooLarge(f"payload of {len(sample.payload)} bytes > "
                                       f"{MAX_PAYLOAD_BYTES}")
-            message = self.schema.from_json(sample.payload.to_bytes())
+            # the form the encoding names; anything else (no schema given) as the message
+            form = self._by_encoding.get(sample.encoding, self.schema)
+            message = form.from_json(sample.payload.to_bytes())
         except PayloadTooLarge as exc:
             self.invalid += 1
             self._count_once("too_large", str(exc))
@@ -261,11 +319,25 @@ class TypedSubscriber(Generic[M]):
             self.invalid += 1
             self._count_once(type(exc).__name__, str(exc))
             return
-        if self.guard is not None and not self.guard.accept(str(sample.key_expr), message):
+        key = str(sample.key_expr)
+        if self.guard is not None and not self.guard.accept(key, message):
             return
-        self.received += 1
         try:
-            self._callback(message)
+            if form is StreamEnd:
+                self.ends += 1
+                if self._on_end is not None:
+                    self._on_end(key, message)
+            elif form is self.schema:
+                self.received += 1
+                self._callback(self.schema.BATCH.of_one(message) if self._wrap
+                               else message)
+            elif self._batches:
+                self.received += len(message)
+                self._callback(message)
+            else:
+                for one in message.samples():
+                    self.received += 1
+                    self._callback(one)
         except Exception as exc:  # noqa: BLE001
             self.handler_errors += 1
             self._count_once(f"handler:{type(exc).__name__}", repr(exc))
@@ -277,12 +349,14 @@ class TypedSubscriber(Generic[M]):
 
 
 class RawSubscription:
-    """A subscription that hands over ``(key, payload bytes)``; see :meth:`Bus.subscribe_raw`.
-    Payloads over ``MAX_PAYLOAD_BYTES`` are counted in ``too_large`` and not handed over."""
+    """A subscription that hands over ``(key, payload bytes)`` — and the payload's encoding as
+    text with ``with_encoding``; see :meth:`Bus.subscribe_raw`. Payloads over
+    ``MAX_PAYLOAD_BYTES`` are counted in ``too_large`` and not handed over."""
 
-    def __init__(self, key_expr: str, callback: Callable[[str, bytes], None]):
+    def __init__(self, key_expr: str, callback: Callable, with_encoding: bool = False):
         self.key_expr = key_expr
         self._callback = callback
+        self._with_encoding = with_encoding
         self.received = 0
         self.too_large = 0
         self.handler_errors = 0
@@ -294,7 +368,11 @@ class RawSubscription:
             self.too_large += 1
             return
         try:
-            self._callback(str(sample.key_expr), sample.payload.to_bytes())
+            if self._with_encoding:
+                self._callback(str(sample.key_expr), sample.payload.to_bytes(),
+                               str(sample.encoding))
+            else:
+                self._callback(str(sample.key_expr), sample.payload.to_bytes())
         except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber
             self.handler_errors += 1
             if self.handler_errors == 1:
@@ -319,7 +397,9 @@ class Bus:
 
     def publisher(self, schema: type[M], key: str, *, data: bool = True) -> TypedPublisher[M]:
         """``data=True``: reliable, blocking congestion control (no silent drops).
-        ``data=False`` (health and other status): drop under congestion rather than block."""
+        ``data=False`` (health and other status): drop under congestion rather than block.
+        ``schema`` may be a batch schema: the publisher is its message's (and carries both)."""
+        schema = getattr(schema, "SAMPLE", schema)
         pub = self.session.declare_publisher(
             key,
             encoding=_encoding(schema),
@@ -333,20 +413,25 @@ class Bus:
         """A source guard for this bus's run (see :mod:`triax.sources`)."""
         return SourceGuard(self.settings.run_id)
 
-    def subscribe(self, schema: type[M], key: str, callback: Callable[[M], None], *,
-                  all_sources: bool = False) -> TypedSubscriber[M]:
+    def subscribe(self, schema: type[M], key: str, callback: Callable, *,
+                  all_sources: bool = False, batches: bool | str = False,
+                  on_end: Callable[[str, StreamEnd], None] | None = None
+                  ) -> TypedSubscriber[M]:
         """Valid messages of this run's source on ``key`` (a guard of its own per
-        subscription); ``all_sources=True`` hands over every source's."""
-        sub = TypedSubscriber(schema, key, callback, None if all_sources else self.guard())
+        subscription); ``all_sources=True`` hands over every source's. ``batches=True``: the
+        callback takes batches (:class:`TypedSubscriber`); ``on_end`` takes stream ends."""
+        sub = TypedSubscriber(schema, key, callback, None if all_sources else self.guard(),
+                              batches=batches, on_end=on_end)
         sub._sub = self.session.declare_subscriber(key, sub._on_sample)
         return sub
 
-    def subscribe_raw(self, key_expr: str,
-                      callback: Callable[[str, bytes], None]) -> RawSubscription:
+    def subscribe_raw(self, key_expr: str, callback: Callable, *,
+                      with_encoding: bool = False) -> RawSubscription:
         """Every sample matching ``key_expr`` (e.g. ``"triax/**"``) as ``callback(key,
-        payload)``, unvalidated (recorders, tools). Callback exceptions are counted in
+        payload)`` (``callback(key, payload, encoding)`` with ``with_encoding``),
+        unvalidated (recorders, tools). Callback exceptions are counted in
         ``handler_errors`` and never stop the subscription."""
-        sub = RawSubscription(key_expr, callback)
+        sub = RawSubscription(key_expr, callback, with_encoding)
         sub._sub = self.session.declare_subscriber(key_expr, sub._on_sample)
         return sub
 

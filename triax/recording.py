@@ -70,7 +70,8 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from triax import __version__
 from triax.conventions import Q_ENU_FROM_NED
 from triax.schemas import ALL_SCHEMAS, AttitudeEstimate, ReferenceAttitude
-from triax.schemas.base import Message
+from triax.schemas.base import Batch, Message
+from triax.schemas.base import Schema as BusSchema
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -412,9 +413,31 @@ class LogRecord:
         """A bus message (not a derived Foxglove channel)."""
         return "derived_from" not in self.channel_metadata
 
-    def decode(self) -> Message:
+    def decode(self) -> BusSchema:
         """The triax message (raises KeyError for a non-triax schema)."""
         return ALL_SCHEMAS[self.schema_name].model_validate_json(self.data)
+
+    def messages(self) -> list[Message]:
+        """The bus messages in the record: one, or each sample of a batch; none for a stream
+        end. Raises KeyError for a non-triax schema, ValueError when it fails its schema."""
+        msg = self.decode()
+        if isinstance(msg, Batch):
+            return msg.samples()
+        return [msg] if isinstance(msg, Message) else []
+
+    def batch(self) -> Batch | None:
+        """The record's samples as a batch (a single message as a batch of one), or None for
+        anything that has no batch form or fails its schema."""
+        schema = ALL_SCHEMAS.get(self.schema_name)
+        try:
+            msg = schema.model_validate_json(self.data) if schema is not None else None
+        except ValueError:
+            return None
+        if isinstance(msg, Batch):
+            return msg
+        if isinstance(msg, Message) and msg.BATCH is not None:
+            return msg.BATCH.from_samples([msg])
+        return None
 
 
 class NotMcapError(ValueError):

@@ -66,6 +66,10 @@ def register(sub) -> None:
     filters.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     filters.set_defaults(func=_bench_filters)
 
+    from triax.bench import register as register_pipeline_benches
+
+    register_pipeline_benches(what)  # pipeline, replay: the whole system, not one filter
+
 
 def _bench_filters(args: argparse.Namespace) -> int:
     from . import VARIANTS

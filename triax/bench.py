@@ -1,0 +1,582 @@
+"""``triax bench pipeline`` and ``triax bench replay``: the live pipeline measured end to end.
+
+:func:`bench_pipeline` runs the pipeline as ``triax up`` does — the same compose file, selection,
+preflight checks and supervisor — on ports, a rig name and a run id of its own, with the
+simulated rig streaming ``rate_hz × duration_s`` samples. An observer in this process
+subscribes to every data stream before the rig starts; per stream it counts what arrived and
+the latency from ingest's host timestamp (``t_host_ns`` of the IMU sample, the estimate's
+``input_t_host_ns``) to its arrival here. The recorder's row comes from its MCAP file: log time
+(its receive time) − ingest's host time. CPU % and peak RSS per service come from ``/proc``
+over the data window. ``sent`` is what each producer says it published (its final health),
+``lost`` = sent − received.
+
+:func:`bench_replay` imports a BROAD trial (or takes a recording) and replays it at max speed
+through the five estimators and the recorder (``triax replay``, with its end-of-stream
+handshake), then checks that every sample was estimated by every variant and recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from triax.compose import DEFAULT_COMPOSE, ESTIMATOR_PREFIX, load_compose, local_env, select
+
+#: Rate search (--rate max): lossless, rig at ≥ 99 % of nominal and p99 ingest→estimate below.
+MAX_P99_MS = 5.0
+MIN_ACHIEVED = 0.99
+_CLK = os.sysconf("SC_CLK_TCK")
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---- /proc ---------------------------------------------------------------------------------
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process, s (None once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / _CLK
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            return int(f.read().split()[1]) * _PAGE / 2**20
+    except OSError:
+        return None
+
+
+@dataclass
+class ProcStats:
+    """CPU over a window and RSS samples of one service process."""
+
+    pid: int
+    cpu0: float | None = None
+    cpu1: float | None = None
+    rss: list[tuple[float, float]] = field(default_factory=list)  #: (monotonic, MB)
+
+    def sample(self, now: float) -> None:
+        """RSS now, and the CPU time so far (the last value stays when the process ends)."""
+        v = rss_mb(self.pid)
+        if v is not None:
+            self.rss.append((now, v))
+        cpu = cpu_seconds(self.pid)
+        if cpu is not None and self.cpu0 is not None:
+            self.cpu1 = cpu
+
+
+# ---- the observer --------------------------------------------------------------------------
+class StreamStats:
+    """Arrivals of one stream: sequence numbers and latency (ms) per sample."""
+
+    def __init__(self) -> None:
+        self.seqs: list[np.ndarray] = []
+        self.lat_ms: list[np.ndarray] = []
+        self.received = 0
+
+    def add(self, seqs, t_ingest_ns, t_now_ns: int) -> None:
+        s = np.asarray(seqs, dtype=np.int64)
+        self.seqs.append(s)
+        self.lat_ms.append((t_now_ns - np.asarray(t_ingest_ns, dtype=np.int64)) * 1e-6)
+        self.received += len(s)
+
+    def latencies(self) -> np.ndarray:
+        return np.concatenate(self.lat_ms) if self.lat_ms else np.zeros(0)
+
+    def unique(self) -> int:
+        return len(np.unique(np.concatenate(self.seqs))) if self.seqs else 0
+
+
+def _column(v) -> list:
+    """A batch's column, or a single message's value as one."""
+    return v if isinstance(v, list) else [v]
+
+
+class Observer:
+    """Subscribes to the rig's data streams (of one run) and keeps :class:`StreamStats`."""
+
+    def __init__(self, bus, rig: str) -> None:
+        from triax.schemas import (
+            AttitudeEstimate,
+            EncoderSample,
+            ImuSample,
+            ReferenceAttitude,
+            keys,
+        )
+
+        self.streams: dict[str, StreamStats] = {}
+        self.first_ns: int | None = None  #: ingest host time of the first IMU sample seen
+        self.last_ns: int | None = None
+        self._lock = threading.Lock()
+        self.subs = [bus.subscribe(schema, key, cb, batches="as-sent")
+                     for schema, key, cb in (
+            (ImuSample, keys.imu(rig), self._on_imu),
+            (EncoderSample, keys.encoder(rig), self._on_plain("encoder")),
+            (ReferenceAttitude, keys.reference(rig), self._on_plain("reference")),
+            (AttitudeEstimate, keys.attitude(rig, "*"), self._on_attitude))]
+
+    def _stream(self, name: str) -> StreamStats:
+        s = self.streams.get(name)
+        if s is None:
+            s = self.streams[name] = StreamStats()
+        return s
+
+    def _on_imu(self, m) -> None:  # a message or a batch, as sent
+        now = time.time_ns()
+        t = _column(m.t_host_ns)
+        with self._lock:
+            self._stream("imu").add(_column(m.seq), t, now)
+            if self.first_ns is None:
+                self.first_ns = t[0]
+            self.last_ns = t[-1]
+
+    def _on_plain(self, name: str) -> Callable:
+        def on(m) -> None:
+            now = time.time_ns()
+            with self._lock:
+                self._stream(name).add(_column(m.seq), _column(m.t_host_ns), now)
+        return on
+
+    def _on_attitude(self, m) -> None:
+        now = time.time_ns()
+        with self._lock:
+            self._stream(f"attitude/{m.variant}").add(_column(m.input_seq),
+                                                      _column(m.input_t_host_ns), now)
+
+    def received(self, name: str) -> int:
+        with self._lock:
+            s = self.streams.get(name)
+            return s.received if s else 0
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.close()
+
+
+def percentiles(lat_ms: np.ndarray) -> dict[str, float | None]:
+    if lat_ms.size == 0:
+        return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+    p50, p99 = np.percentile(lat_ms, [50, 99])
+    return {"p50_ms": round(float(p50), 3), "p99_ms": round(float(p99), 3),
+            "max_ms": round(float(lat_ms.max()), 3)}
+
+
+def recorder_row(out_dir: Path, rig: str) -> tuple[int, np.ndarray]:
+    """Data samples in the recordings (imu, encoder, reference, attitude) and their latency
+    from ingest's host time to the recorder's receipt (log time), ms."""
+    from triax.recording import LogReader
+    from triax.schemas import keys
+
+    n = 0
+    lat: list[np.ndarray] = []
+    for path in sorted(out_dir.glob("*.mcap")):
+        for rec in LogReader(path):
+            kind = keys.kind(rec.topic)
+            if not rec.is_bus or kind not in ("imu", "encoder", "reference", "attitude"):
+                continue
+            parts = keys.parse(rec.topic)
+            if parts is None or parts.rig != rig:
+                continue
+            batch = rec.batch()
+            if batch is None:
+                continue
+            t_in = batch.input_t_host_ns if kind == "attitude" else batch.t_host_ns
+            n += len(batch)
+            lat.append((rec.log_time_ns - np.asarray(t_in, dtype=np.int64)) * 1e-6)
+    return n, (np.concatenate(lat) if lat else np.zeros(0))
+
+
+# ---- one run ---------------------------------------------------------------------------------
+@dataclass
+class PipelineRun:
+    rate_hz: float
+    duration_s: float
+    variants: list[str] | None = None  #: None: the compose file's estimators
+    record: bool = True
+    dashboard: bool = True
+    scenario: str = "TN2-XYZ"
+    compose: Path = DEFAULT_COMPOSE
+    start_timeout_s: float = 180.0
+    log: Callable[[str], None] = lambda line: None
+    rss_period_s: float = 1.0
+
+
+def _args(run: PipelineRun, out: str, rig: str) -> argparse.Namespace:
+    from triax.compose import PORTS
+    from triax.launch import new_run_id
+
+    ns = argparse.Namespace(out=out, rig=rig, sim=run.scenario, port=None, duration_s=None,
+                            variants=",".join(run.variants) if run.variants else None,
+                            run_id=new_run_id(rig), file=str(run.compose))
+    for p in PORTS:
+        setattr(ns, p.dest, free_port())
+    return ns
+
+
+def _services(run: PipelineRun, args: argparse.Namespace, env: dict[str, str]):
+    services = load_compose(Path(args.file), env)
+    if not run.record:
+        services.pop("recorder", None)
+    if not run.dashboard:
+        services.pop("dashboard", None)
+    return select(services, args)
+
+
+def bench_pipeline(run: PipelineRun) -> dict:
+    """One measured run; the JSON contract of ``triax bench pipeline``."""
+    from triax.bus import BusSettings, open_bus
+    from triax.preflight import check_run
+    from triax.status import HealthWatch
+    from triax.supervisor import Supervisor
+
+    rig = f"bench{secrets.token_hex(3)}"
+    with tempfile.TemporaryDirectory(prefix="triax-bench-") as out:
+        args = _args(run, out, rig)
+        env = local_env(args)
+        n_samples = max(1, int(round(run.duration_s * run.rate_hz)))
+        env.update(TRIAX_RATE_HZ=f"{run.rate_hz:g}", TRIAX_SIM_DURATION=f"{run.duration_s:g}")
+        services = _services(run, args, env)
+        problem = check_run(services, args)
+        if problem:
+            raise RuntimeError(problem)
+        sup = Supervisor(services, env, log=run.log)
+        buses: list = []
+        state: dict = {}
+
+        def watch():
+            from triax.launch import _wait_port
+
+            _wait_port(args.bus_port, run.start_timeout_s)
+            bus = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
+                                       mode="client", run_id=args.run_id))
+            buses.append(bus)
+            state["observer"] = Observer(bus, rig)
+            state["health"] = HealthWatch(bus, rig, args.run_id)
+            return state["health"]
+
+        try:
+            sup.start(run.start_timeout_s, watch)
+            if sup.fatal:
+                raise RuntimeError(sup.fatal)
+            result = _measure(run, sup, state, n_samples)
+        finally:
+            sup.stop()
+            obs = state.get("observer")
+            if obs is not None:
+                obs.close()
+            health = state.get("health")
+            for bus in buses:
+                bus.close()
+        result["sent"] = _sent(health, result["variants"]) if health else {}
+        if run.record:
+            n_rec, lat = recorder_row(Path(out), rig)
+            result["recorder"] = (n_rec, lat)
+        return _report(run, result, obs, n_samples)
+
+
+def _measure(run: PipelineRun, sup, state: dict, n_samples: int) -> dict:
+    """From the first sample until every stream is complete (or stalls)."""
+    obs: Observer = state["observer"]
+    procs = {name: ProcStats(p.popen.pid) for name, p in sup.procs.items()
+             if p.popen is not None}
+    variants = [n[len(ESTIMATOR_PREFIX):] for n in sup.procs if n.startswith(ESTIMATOR_PREFIX)]
+    wanted = ["imu", "encoder", "reference", *(f"attitude/{v}" for v in variants)]
+    t_first = None
+    last_progress = time.monotonic()
+    last_total = -1
+    next_rss = 0.0
+    deadline = time.monotonic() + run.duration_s * 3 + 120
+    while True:
+        sup.check_exits()
+        now = time.monotonic()
+        if t_first is None and obs.first_ns is not None:
+            t_first = now
+            for p in procs.values():
+                p.cpu0 = cpu_seconds(p.pid)
+        if now >= next_rss:
+            for p in procs.values():
+                p.sample(now)
+            next_rss = now + run.rss_period_s
+        total = sum(obs.received(s) for s in wanted)
+        if total != last_total:
+            last_total, last_progress = total, now
+        if all(obs.received(s) >= n_samples for s in wanted):
+            break
+        if t_first is not None and now - last_progress > 15.0:
+            run.log("bench: no progress for 15 s; ending the run")
+            break
+        if now > deadline:
+            run.log("bench: deadline passed; ending the run")
+            break
+        if sup.fatal:
+            raise RuntimeError(sup.fatal)
+        time.sleep(0.05)
+    t_end = time.monotonic()
+    for p in procs.values():
+        p.sample(t_end)
+    return {"procs": procs, "window_s": t_end - (t_first or t_end), "variants": variants,
+            "wanted": wanted}
+
+
+def _sent(health, variants: list[str]) -> dict[str, int]:
+    """What each producer says it published (its latest, normally final, health)."""
+    snap = health.snapshot()
+    by_service = {svc: seen.msg for (_, svc), seen in snap.items()}
+    sent: dict[str, int] = {}
+    ingest = by_service.get("ingest")
+    if ingest is not None:
+        for kind in ("imu", "encoder", "reference"):
+            sent[kind] = ingest.counters.get(f"published_{kind}", 0)
+    for v in variants:
+        est = by_service.get(f"{ESTIMATOR_PREFIX}{v}")
+        if est is not None:
+            sent[f"attitude/{v}"] = est.counters.get("published", 0)
+    return sent
+
+
+def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int) -> dict:
+    streams: dict[str, dict] = {}
+    for name in result["wanted"]:
+        st = obs.streams.get(name) if obs else None
+        received = st.unique() if st else 0
+        sent = result["sent"].get(name, n_samples)
+        streams[name] = {"sent": int(sent), "received": int(received),
+                         "lost": int(max(0, sent - received)),
+                         **percentiles(st.latencies() if st else np.zeros(0))}
+    if "recorder" in result:
+        n_rec, lat = result["recorder"]
+        sent = sum(v["sent"] for v in streams.values())
+        streams["recorder"] = {"sent": int(sent), "received": int(n_rec),
+                               "lost": int(max(0, sent - n_rec)), **percentiles(lat)}
+    window = max(result["window_s"], 1e-9)
+    services = {}
+    rss_series = {}
+    for name, p in result["procs"].items():
+        cpu = None if p.cpu0 is None or p.cpu1 is None else (p.cpu1 - p.cpu0) / window * 100
+        services[name] = {"cpu_pct": None if cpu is None else round(cpu, 1),
+                          "rss_peak_mb": round(max((v for _, v in p.rss), default=0.0), 1)}
+        rss_series[name] = p.rss
+    achieved = 0.0
+    if obs is not None and obs.first_ns is not None and obs.last_ns is not None:
+        imu = obs.streams.get("imu")
+        span = (obs.last_ns - obs.first_ns) * 1e-9
+        if imu is not None and span > 0:
+            achieved = (imu.unique() - 1) / span
+    out = {"rate_hz": run.rate_hz, "achieved_rate_hz": round(achieved, 2),
+           "duration_s": run.duration_s, "streams": streams, "services": services}
+    out["_rss"] = rss_series  # for the flatness table; not part of the JSON contract
+    return out
+
+
+# ---- verdicts and tables ----------------------------------------------------------------------
+def passes(result: dict, max_p99_ms: float = MAX_P99_MS) -> bool:
+    """Lossless, the rig at ≥ 99 % of nominal, p99 ingest→estimate below ``max_p99_ms``."""
+    streams = result["streams"]
+    if any(s["lost"] or s["received"] < s["sent"] for s in streams.values()):
+        return False
+    if result["achieved_rate_hz"] < MIN_ACHIEVED * result["rate_hz"]:
+        return False
+    return all((s["p99_ms"] or 0.0) < max_p99_ms for k, s in streams.items()
+               if k.startswith("attitude/"))
+
+
+def rss_flatness(series: dict[str, list[tuple[float, float]]], skip_s: float = 10.0
+                 ) -> dict[str, tuple[float, float, float]]:
+    """Per service: RSS (MB) after the first ``skip_s`` (warm-up), at the end, and the change
+    in % of the first."""
+    out = {}
+    for name, pts in series.items():
+        if not pts:
+            continue
+        t0 = pts[0][0]
+        steady = [v for t, v in pts if t - t0 >= skip_s] or [pts[-1][1]]
+        first, last = steady[0], steady[-1]
+        out[name] = (first, last, (last - first) / first * 100 if first else 0.0)
+    return out
+
+
+def format_pipeline(result: dict) -> str:
+    lines = [f"triax bench pipeline: {result['rate_hz']:g} Hz nominal for "
+             f"{result['duration_s']:g} s — rig reached {result['achieved_rate_hz']:.1f} Hz "
+             f"({result['achieved_rate_hz'] / result['rate_hz'] * 100:.1f} %)", "",
+             f"{'stream':28s} {'sent':>8s} {'received':>9s} {'lost':>6s} {'p50 ms':>8s} "
+             f"{'p99 ms':>8s} {'max ms':>8s}"]
+
+    def ms(v):
+        return "—" if v is None else f"{v:.2f}"
+
+    for name, s in result["streams"].items():
+        lines.append(f"{name:28s} {s['sent']:8d} {s['received']:9d} {s['lost']:6d} "
+                     f"{ms(s['p50_ms']):>8s} {ms(s['p99_ms']):>8s} {ms(s['max_ms']):>8s}")
+    lines += ["", f"{'service':28s} {'CPU %':>7s} {'RSS peak MB':>12s} {'RSS start→end MB':>18s}"]
+    flat = rss_flatness(result.get("_rss", {}))
+    for name, s in result["services"].items():
+        f = flat.get(name)
+        drift = f"{f[0]:.0f} → {f[1]:.0f} ({f[2]:+.1f} %)" if f else ""
+        cpu = "—" if s["cpu_pct"] is None else f"{s['cpu_pct']:.1f}"
+        lines.append(f"{name:28s} {cpu:>7s} {s['rss_peak_mb']:12.1f} {drift:>18s}")
+    total = sum(s["cpu_pct"] or 0.0 for s in result["services"].values())
+    lines.append(f"{'(all services)':28s} {total:7.1f}")
+    return "\n".join(lines)
+
+
+def public(result: dict) -> dict:
+    """The JSON contract only."""
+    return {k: result[k] for k in ("rate_hz", "achieved_rate_hz", "duration_s", "streams",
+                                   "services")}
+
+
+def search_max_rate(make_run: Callable[[float], PipelineRun], start_hz: float = 500.0,
+                    resolution: float = 0.05, say: Callable[[str], None] = print
+                    ) -> tuple[dict | None, list[dict]]:
+    """The highest rate that :func:`passes`: doubling from ``start_hz`` until a failure, then
+    bisection to ``resolution`` (relative). Returns the best passing run and every trial."""
+    trials: list[dict] = []
+
+    def trial(rate: float) -> dict:
+        r = bench_pipeline(make_run(rate))
+        ok = passes(r)
+        worst = max((s["p99_ms"] or 0.0 for k, s in r["streams"].items()
+                     if k.startswith("attitude/")), default=0.0)
+        lost = sum(s["lost"] for s in r["streams"].values())
+        say(f"  {rate:8.0f} Hz: {'pass' if ok else 'FAIL'} — rig {r['achieved_rate_hz']:.0f} Hz, "
+            f"lost {lost}, worst p99 ingest→estimate {worst:.2f} ms")
+        r["_pass"] = ok
+        trials.append(r)
+        return r
+
+    best = None
+    lo, hi = None, None
+    rate = start_hz
+    while hi is None:
+        r = trial(rate)
+        if r["_pass"]:
+            best, lo = r, rate
+            rate *= 2
+        else:
+            hi = rate
+            if lo is None:  # the start already fails: search below it
+                lo_try = rate / 2
+                while lo_try >= 25:
+                    r = trial(lo_try)
+                    if r["_pass"]:
+                        best, lo = r, lo_try
+                        break
+                    hi, lo_try = lo_try, lo_try / 2
+                if lo is None:
+                    return None, trials
+    while (hi - lo) / lo > resolution:
+        mid = round((lo + hi) / 2)
+        r = trial(mid)
+        if r["_pass"]:
+            best, lo = r, mid
+        else:
+            hi = mid
+    return best, trials
+
+
+# ---- the verbs ---------------------------------------------------------------------------------
+def _variants(text: str) -> list[str] | None:
+    if text == "all":
+        return None
+    names = [v for v in text.split(",") if v]
+    if not names:
+        raise argparse.ArgumentTypeError("give 'all' or a comma list of variants")
+    return names
+
+
+def _rate(text: str) -> float | None:
+    if text == "max":
+        return None
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError("rate must be positive or 'max'")
+    return v
+
+
+def cmd_bench_pipeline(args: argparse.Namespace) -> int:
+    lines: list[str] = []
+
+    def keep(line: str) -> None:
+        lines.append(line)
+        if args.verbose:
+            print(line, file=sys.stderr, flush=True)
+
+    def make_run(rate: float) -> PipelineRun:
+        return PipelineRun(rate_hz=rate, duration_s=args.duration, variants=args.variants,
+                           record=not args.no_record, dashboard=not args.no_dashboard,
+                           scenario=args.scenario, log=keep)
+
+    load = os.getloadavg()
+    print(f"triax bench pipeline: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+          f"on {os.cpu_count()} cores", flush=True)
+    try:
+        if args.rate is None:
+            print(f"searching the highest rate that is lossless with the rig at ≥ "
+                  f"{MIN_ACHIEVED * 100:.0f} % and p99 ingest→estimate < {MAX_P99_MS:g} ms "
+                  f"({args.duration:g} s per trial):", flush=True)
+            result, _ = search_max_rate(make_run, start_hz=args.start_rate)
+            if result is None:
+                print("triax bench pipeline: no rate passed", file=sys.stderr)
+                return 1
+            print(f"max lossless rate: {result['rate_hz']:g} Hz\n")
+        else:
+            result = bench_pipeline(make_run(args.rate))
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"triax bench pipeline: {exc}", file=sys.stderr)
+        for line in lines[-30:]:
+            print(f"  {line}", file=sys.stderr)
+        return 1
+    print(format_pipeline(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(public(result), indent=2) + "\n")
+    return 0
+
+
+def register(what) -> None:
+    """``pipeline`` and ``replay`` under ``triax bench``."""
+    p = what.add_parser(
+        "pipeline", help="the live pipeline on the simulated rig: loss, latency, CPU, memory",
+        description="Run the pipeline as triax up would (router, simulated rig, ingest, the "
+        "estimators, evaluator, recorder, dashboard) on ports, a rig name and a run id of its "
+        "own, the rig streaming --rate × --duration samples. Prints per stream sent / "
+        "received / lost and the latency from ingest's host timestamp to its arrival at a "
+        "subscriber (the recorder's row: to its receipt, from its MCAP file), CPU % and peak "
+        "RSS per service over the data window, and the rate the rig reached. --rate max "
+        "searches the highest rate that is lossless with the rig at ≥ 99 % of nominal and "
+        f"p99 ingest→estimate < {MAX_P99_MS:g} ms for every variant.")
+    p.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ|max",
+                   help="the rig's sample rate (default 1000), or 'max'")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="seconds of data (default 30; per trial with --rate max)")
+    p.add_argument("--variants", type=_variants, default=None, metavar="all|a,b",
+                   help="estimators to run (default all: the compose file's five)")
+    p.add_argument("--no-record", action="store_true", help="without the recorder")
+    p.add_argument("--no-dashboard", action="store_true", help="without the dashboard")
+    p.add_argument("--scenario", default="TN2-XYZ", help="the simulated rig's scenario")
+    p.add_argument("--start-rate", type=float, default=500.0,
+                   help="--rate max: the first rate tried (default 500)")
+    p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="show the services' output while running")
+    p.set_defaults(func=cmd_bench_pipeline)
