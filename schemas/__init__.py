@@ -10,11 +10,18 @@ from triax.schemas.imu import ImuBatch, ImuSample
 from triax.schemas.reference import ReferenceAttitude, ReferenceBatch
 from triax.schemas.stream import StreamEnd
 
-#: Every message schema, by SCHEMA_NAME (the per-sample ones, their batches, the stream end).
-ALL_SCHEMAS: dict[str, type[Schema]] = {
+#: Every message schema, by SCHEMA_NAME.
+ALL_SCHEMAS: dict[str, type[Message]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth, ImuBatch, EncoderBatch, ReferenceBatch, AttitudeBatch, StreamEnd)
+              ServiceHealth)
+}
+#: Everything the bus carries, by SCHEMA_NAME: the messages, the batch forms of the data
+#: streams' messages, and the stream end.
+BUS_SCHEMAS: dict[str, type[Schema]] = {
+    **ALL_SCHEMAS,
+    **{m.SCHEMA_NAME: m for m in (ImuBatch, EncoderBatch, ReferenceBatch, AttitudeBatch,
+                                  StreamEnd)},
 }
 
 
@@ -27,6 +34,7 @@ def schema_for_key(key: str) -> type[Message] | None:
 
 __all__ = [
     "ALL_SCHEMAS",
+    "BUS_SCHEMAS",
     "MAX_BATCH",
     "AngleRms",
     "AttitudeBatch",

@@ -69,7 +69,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from triax import __version__
 from triax.conventions import Q_ENU_FROM_NED
-from triax.schemas import ALL_SCHEMAS, AttitudeEstimate, ReferenceAttitude
+from triax.schemas import BUS_SCHEMAS, AttitudeEstimate, ReferenceAttitude
 from triax.schemas.base import Batch, Message
 from triax.schemas.base import Schema as BusSchema
 
@@ -415,7 +415,7 @@ class LogRecord:
 
     def decode(self) -> BusSchema:
         """The triax message (raises KeyError for a non-triax schema)."""
-        return ALL_SCHEMAS[self.schema_name].model_validate_json(self.data)
+        return BUS_SCHEMAS[self.schema_name].model_validate_json(self.data)
 
     def messages(self) -> list[Message]:
         """The bus messages in the record: one, or each sample of a batch; none for a stream
@@ -428,7 +428,7 @@ class LogRecord:
     def batch(self) -> Batch | None:
         """The record's samples as a batch (a single message as a batch of one), or None for
         anything that has no batch form or fails its schema."""
-        schema = ALL_SCHEMAS.get(self.schema_name)
+        schema = BUS_SCHEMAS.get(self.schema_name)
         try:
             msg = schema.model_validate_json(self.data) if schema is not None else None
         except ValueError:
