@@ -170,10 +170,16 @@ class Batch(Schema):
 
     @classmethod
     def of_one(cls, message: Message) -> Self:
-        """One valid message as a batch of one, without validating it again."""
-        row = message.model_dump()  # its wire values ("not measured" vectors as zeros)
-        return cls.model_construct(**{k: row[k] for k in cls.SHARED},
-                                   **{c: [row[c]] for c in cls.COLUMNS})
+        """One message as a batch of one, for a consumer that takes batches: its values as
+        they are (not validated again; a "not measured" vector stays NaN, so such a batch is
+        for reading, not for the bus)."""
+        return cls.model_construct(**{k: getattr(message, k) for k in cls.SHARED},
+                                   **{c: [getattr(message, c)] for c in cls.COLUMNS})
+
+    def at(self, i: int) -> Message:
+        """Sample ``i`` as its message, not validated again (the batch was)."""
+        return self.SAMPLE.model_construct(**{k: getattr(self, k) for k in self.SHARED},
+                                           **{c: getattr(self, c)[i] for c in self.COLUMNS})
 
     def samples(self) -> list[Message]:
         """Each sample as its own message (validated as one)."""

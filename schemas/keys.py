@@ -90,6 +90,15 @@ def schema_name(key: str) -> str | None:
     return RIG_KINDS.get(p.kind) or NAMED_KINDS.get(p.kind)
 
 
+def stream(key: str) -> str | None:
+    """The stream a data key names, as a health-counter name: ``imu``, ``encoder``,
+    ``reference``, ``attitude.<variant>`` (None for any other key)."""
+    p = parse(key)
+    if p is None or p.kind not in ("imu", "encoder", "reference", "attitude"):
+        return None
+    return p.kind if p.name is None else f"{p.kind}.{p.name}"
+
+
 def rekey(key: str, rig: str) -> str:
     """The same key under another rig."""
     parts = key.split("/")

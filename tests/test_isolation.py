@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from support import UpRun, free_port, run_up, triax_cmd, wait_for
-from triax.schemas import ALL_SCHEMAS
+from triax.schemas import BUS_SCHEMAS
 
 from triax.recording import read_log
 
@@ -21,15 +21,16 @@ CONSUMERS = ("estimate-madgwick", "evaluator", "recorder", "dashboard")
 
 
 def recorded(out: Path) -> dict[str, list]:
-    """Every bus message of every recording in ``out``, decoded, per topic."""
+    """Every bus message of every recording in ``out``, decoded, per topic (a batch record
+    gives each of its samples)."""
     topics: dict[str, list] = defaultdict(list)
     files = sorted(out.glob("*.mcap"))
     assert files, f"no recording in {out}"
     for f in files:
         records, _ = read_log(f)
         for r in records:
-            if r.is_bus and r.schema_name in ALL_SCHEMAS:
-                topics[r.topic].append(r.decode())
+            if r.is_bus and r.schema_name in BUS_SCHEMAS:
+                topics[r.topic].extend(r.messages())
     return topics
 
 

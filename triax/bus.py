@@ -66,6 +66,7 @@ MODES = ("peer", "client", "router")
 DEFAULT_LOOPBACK_ENDPOINT = "tcp/127.0.0.1:7447"
 
 M = TypeVar("M", bound=Message)
+_MAX_SOURCES = 256  # (key, session) pairs a subscription counts samples of
 
 
 def _split(text: str | None) -> list[str]:
@@ -257,7 +258,9 @@ class TypedSubscriber(Generic[M]):
     ``batches=False``: ``callback(message)`` per sample (a batch is handed over sample by
     sample); ``batches=True``: ``callback(batch)`` with the batch form (a single message as a
     batch of one); ``batches="as-sent"``: whichever arrived. A stream end goes to
-    ``on_end(key, end)`` (when given) in order with the data.
+    ``on_end(key, end, taken)`` (when given) in order with the data, ``taken`` = the samples
+    this subscription took on that key from that end's session (``taken`` per key and session
+    is also kept: :attr:`taken`).
 
     ``received`` counts valid samples, ``invalid`` payloads that failed validation,
     ``foreign`` valid messages the guard refused (another run, or a second source on a key),
@@ -267,7 +270,7 @@ class TypedSubscriber(Generic[M]):
 
     def __init__(self, schema: type[M], key: str, callback: Callable, guard: SourceGuard
                  | None = None, *, batches: bool | str = False,
-                 on_end: Callable[[str, StreamEnd], None] | None = None):
+                 on_end: Callable[[str, StreamEnd, int], None] | None = None):
         self.schema = schema
         self.key = key
         self._callback = callback
@@ -278,6 +281,7 @@ class TypedSubscriber(Generic[M]):
         self.guard = guard
         self.received = 0
         self.ends = 0
+        self.taken: dict[tuple[str, str], int] = {}  #: (key, session) → samples taken
         self.invalid = 0
         self.handler_errors = 0
         self.invalid_by_kind: dict[str, int] = {}
@@ -326,17 +330,19 @@ class TypedSubscriber(Generic[M]):
             if form is StreamEnd:
                 self.ends += 1
                 if self._on_end is not None:
-                    self._on_end(key, message)
-            elif form is self.schema:
-                self.received += 1
-                self._callback(self.schema.BATCH.of_one(message) if self._wrap
-                               else message)
+                    self._on_end(key, message, self.taken.get((key, message.session_id), 0))
+                return
+            n = 1 if form is self.schema else len(message)
+            src = (key, message.session_id)
+            if src in self.taken or len(self.taken) < _MAX_SOURCES:
+                self.taken[src] = self.taken.get(src, 0) + n
+            self.received += n
+            if form is self.schema:
+                self._callback(self.schema.BATCH.of_one(message) if self._wrap else message)
             elif self._batches:
-                self.received += len(message)
                 self._callback(message)
             else:
                 for one in message.samples():
-                    self.received += 1
                     self._callback(one)
         except Exception as exc:  # noqa: BLE001
             self.handler_errors += 1
@@ -415,7 +421,7 @@ class Bus:
 
     def subscribe(self, schema: type[M], key: str, callback: Callable, *,
                   all_sources: bool = False, batches: bool | str = False,
-                  on_end: Callable[[str, StreamEnd], None] | None = None
+                   on_end: Callable[[str, StreamEnd, int], None] | None = None
                   ) -> TypedSubscriber[M]:
         """Valid messages of this run's source on ``key`` (a guard of its own per
         subscription); ``all_sources=True`` hands over every source's. ``batches=True``: the

@@ -13,10 +13,17 @@ Names every service shares — ``triax status`` and the dashboard read these:
 - ``rates_hz["samples"]`` — the service's main throughput (ingest: IMU samples published;
   estimator: estimates; evaluator: estimates received; recorder: messages written; dashboard:
   messages received);
-- counters ``received``, ``published``, ``queued`` (waiting in the service's FIFO now),
-  ``dropped``, ``invalid`` (payloads that failed validation), ``foreign`` (valid messages of
-  another source, refused: :mod:`triax.sources`), ``handler_errors``, ``errors`` (the sum of
-  :data:`ERROR_COUNTERS`), ``latency_p50_us`` / ``latency_p99_us`` (over the last interval);
+- counters ``received``, ``published`` (samples: a batch counts its samples), ``queued``
+  (samples waiting in the service's queue now), ``queued_peak``, ``lag_ms`` (the longest a
+  sample waited in that queue over the last interval), ``dropped``, ``invalid`` (payloads
+  that failed validation), ``foreign`` (valid messages of another source, refused:
+  :mod:`triax.sources`), ``handler_errors``, ``errors`` (the sum of :data:`ERROR_COUNTERS`),
+  ``latency_p50_us`` / ``latency_p99_us`` (over the last interval);
+- per input stream (``imu``, ``reference``, ``attitude.<variant>`` …, :func:`keys.stream`):
+  ``in_<stream>`` (samples taken) and, once its publisher has ended it, ``eos_<stream>`` (the
+  ``next_seq`` of the :class:`~triax.schemas.StreamEnd` processed), ``eos_<stream>_taken``
+  (the samples taken from that publisher when its end was processed) and
+  ``eos_<stream>_source`` (whose end: :func:`source_tag` of its session): :class:`EndAcks`;
 - states: ``starting``, ``running``, ``waiting`` (no data yet), ``idle`` (none lately),
   ``stalled``, ``no-frames``, ``connecting``, ``disconnected``, ``error``, ``stopped``.
 """
@@ -33,11 +40,26 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from triax.schemas import ServiceHealth, keys
-from triax.schemas.base import MAX_COUNT, MAX_TEXT_LEN
+from triax.schemas.base import MAX_COUNT, MAX_NAME_LEN, MAX_TEXT_LEN
 
 SAMPLES = "samples"
 LATENCY_P50 = "latency_p50_us"
 LATENCY_P99 = "latency_p99_us"
+QUEUED = "queued"
+LAG_MS = "lag_ms"
+IN_PREFIX = "in_"
+EOS_PREFIX = "eos_"
+EOS_TAKEN_SUFFIX = "_taken"
+EOS_SOURCE_SUFFIX = "_source"
+
+
+def source_tag(session_id: str) -> int:
+    """A session id as a counter value (its first 12 hex digits; 0 if it is not hex), so an
+    acknowledgement says whose stream end it is."""
+    try:
+        return int(session_id[:12], 16)
+    except ValueError:
+        return 0
 #: Counters that count something going wrong; ``errors`` is their sum.
 ERROR_COUNTERS = frozenset({
     "invalid", "foreign", "handler_errors", "dropped", "process_errors", "publish_errors",
@@ -45,6 +67,8 @@ ERROR_COUNTERS = frozenset({
 })
 READY_STATES = ("running", "waiting", "idle")  # subscribed and able to take data
 _MAX_KINDS = 100  # error kinds remembered for the log-once
+_MAX_LATENCIES = 100_000  # latencies kept per interval
+_MAX_STREAMS = 64  # input streams acknowledged per service
 
 
 @dataclass
@@ -65,6 +89,11 @@ class Latencies:
     def add(self, seconds: float) -> None:
         self._values.append(seconds)
 
+    def extend(self, seconds) -> None:
+        self._values.extend(seconds)
+        if len(self._values) > _MAX_LATENCIES:  # a long interval: keep a bounded sample
+            del self._values[: len(self._values) - _MAX_LATENCIES]
+
     def take(self) -> dict[str, int]:
         """The interval's percentiles (0 when empty); starts a new interval."""
         values, self._values = self._values, []
@@ -72,6 +101,47 @@ class Latencies:
             return {LATENCY_P50: 0, LATENCY_P99: 0}
         p50, p99 = np.percentile(np.asarray(values) * 1e6, [50, 99])
         return {LATENCY_P50: int(p50), LATENCY_P99: int(p99)}
+
+
+def queue_fields(q) -> dict[str, int]:
+    """A service's :class:`~triax.flow.BoundedQueue` as health counters (``queued``,
+    ``queued_peak``, ``lag_ms``, ``dropped``, ``blocked``; ``lag_ms`` starts a new interval)."""
+    return {QUEUED: q.depth, "queued_peak": q.peak, LAG_MS: int(q.take_lag_s() * 1000),
+            "dropped": q.dropped, "blocked": q.blocked, "after_stop": q.after_close}
+
+
+class EndAcks:
+    """A consumer's acknowledgements of stream ends, and its input per stream, as health
+    counters (see the module's names). ``watch`` the subscriptions; call :meth:`done` when a
+    :class:`~triax.schemas.StreamEnd` has been *processed* (everything before it is), then
+    report at once (``report(reliable=True)``)."""
+
+    def __init__(self) -> None:
+        self._subs: list = []
+        self._done: dict[str, tuple[int, int, int]] = {}  # stream → (next_seq, taken, src)
+
+    def watch(self, *subscriptions) -> None:
+        """Subscriptions with a ``taken`` table ((key, session) → samples)."""
+        self._subs.extend(subscriptions)
+
+    def done(self, key: str, end, taken: int) -> None:
+        name = keys.stream(key)
+        if name is not None and (name in self._done or len(self._done) < _MAX_STREAMS):
+            self._done[name] = (end.next_seq, taken, source_tag(end.session_id))
+
+    def counters(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for sub in self._subs:
+            for (key, _), n in list(getattr(sub, "taken", {}).items()):
+                name = keys.stream(key)
+                if name is not None:
+                    c = IN_PREFIX + name
+                    out[c] = out.get(c, 0) + n
+        for name, (next_seq, taken, src) in list(self._done.items()):
+            out[EOS_PREFIX + name] = next_seq
+            out[EOS_PREFIX + name + EOS_TAKEN_SUFFIX] = taken
+            out[EOS_PREFIX + name + EOS_SOURCE_SUFFIX] = src
+        return {k: v for k, v in out.items() if len(k) <= MAX_NAME_LEN}
 
 
 class HealthReporter:
@@ -150,13 +220,13 @@ class HealthReporter:
         self.history.append(msg)
         return msg
 
-    def report(self, *, final: bool = False) -> ServiceHealth | None:
+    def report(self, *, final: bool = False, reliable: bool = False) -> ServiceHealth | None:
         """Build and publish a report now; never raises (a failure is logged once). Reports
-        are dropped under congestion, except a ``final`` one (``stopped``, ``error``), which
-        waits for the bus."""
+        are dropped under congestion, except a ``final`` one (``stopped``, ``error``) and a
+        ``reliable`` one (a stream end acknowledged), which wait for the bus."""
         try:
             msg = self.build()
-            (self._final_pub if final else self._pub).put(msg)
+            (self._final_pub if final or reliable else self._pub).put(msg)
         except Exception as exc:  # noqa: BLE001 — health must never stop a service
             if not self._publish_failed:
                 self._log.warning("health report failed: %r", exc)

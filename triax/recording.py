@@ -69,7 +69,14 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from triax import __version__
 from triax.conventions import Q_ENU_FROM_NED
-from triax.schemas import BUS_SCHEMAS, AttitudeEstimate, ReferenceAttitude
+from triax.schemas import (
+    BUS_SCHEMAS,
+    AttitudeBatch,
+    AttitudeEstimate,
+    ReferenceAttitude,
+    ReferenceBatch,
+    StreamEnd,
+)
 from triax.schemas.base import Batch, Message
 from triax.schemas.base import Schema as BusSchema
 
@@ -164,9 +171,10 @@ def frame_transform(log_time_ns: int, parent: str, child: str, quat_wxyz) -> dic
             "rotation": {"x": x, "y": y, "z": z, "w": w}}
 
 
-def child_frame(message: Message) -> str:
-    """``imu_<variant>`` for an estimate, ``imu_reference`` for the reference."""
-    if isinstance(message, AttitudeEstimate):
+def child_frame(message) -> str:
+    """``imu_<variant>`` for an estimate (or a batch of them), ``imu_reference`` for the
+    reference."""
+    if isinstance(message, (AttitudeEstimate, AttitudeBatch)):
         return f"imu_{message.variant}"
     return "imu_reference"
 
@@ -232,7 +240,7 @@ class LogWriter:
         if metadata:
             self._writer.add_metadata("triax", {k: str(v) for k, v in metadata.items()})
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, _ChannelInfo] = {}
+        self._channels: dict[tuple[str, str | None], _ChannelInfo] = {}
         self.messages = 0  #: bus messages written
         self.messages_on_disk = 0  #: of those, the ones in completed chunks
         self.derived_messages = 0
@@ -253,17 +261,28 @@ class LogWriter:
 
     def _channel(self, topic: str, schema_name: str | None, schema: dict[str, Any] | None,
                  metadata: dict[str, str]) -> _ChannelInfo:
-        ch = self._channels.get(topic)
+        """The channel of ``topic`` and ``schema_name``: a bus key that carries several
+        schemas (a message, its batch form, its stream end) has one channel per schema."""
+        ch = self._channels.get((topic, schema_name))
         if ch is None:
             sid = self._schema_id(schema_name, schema) if schema_name else 0
             cid = self._writer.register_channel(topic, MESSAGE_ENCODING, sid, metadata)
-            ch = self._channels[topic] = _ChannelInfo(cid)
+            ch = self._channels[(topic, schema_name)] = _ChannelInfo(cid)
+        return ch
+
+    def _bus_channel(self, key: str, schema: type[BusSchema]) -> _ChannelInfo:
+        ch = self._channels.get((key, schema.SCHEMA_NAME))
+        if ch is None:
+            ch = self._channel(key, schema.SCHEMA_NAME, schema.json_schema(), {"key": key})
         return ch
 
     @property
     def topics(self) -> dict[str, int]:
         """Messages written per topic."""
-        return {t: c.count for t, c in self._channels.items()}
+        out: dict[str, int] = {}
+        for (topic, _), c in self._channels.items():
+            out[topic] = out.get(topic, 0) + c.count
+        return out
 
     @property
     def bytes_written(self) -> int:
@@ -281,19 +300,33 @@ class LogWriter:
             self.first_log_ns = log_time_ns
         self.last_log_ns = log_time_ns
 
-    def write(self, key: str, message: Message, log_time_ns: int,
+    def write(self, key: str, message: BusSchema, log_time_ns: int,
               data: bytes | None = None) -> None:
-        """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON)."""
+        """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON).
+        A batch's publish time is its log time and its sequence its first sample's seq; its
+        derived channels get its last sample."""
+        if isinstance(message, Batch):
+            publish, sequence = log_time_ns, message.seq[0]
+        elif isinstance(message, StreamEnd):
+            publish, sequence = message.t_host_ns, message.next_seq
+        else:
+            publish, sequence = message.t_host_ns, message.seq
         before = self._file.count
-        ch = self._channels.get(key)
-        if ch is None:
-            schema = type(message)
-            ch = self._channel(key, schema.SCHEMA_NAME, schema.json_schema(), {"key": key})
-        self._add(ch, log_time_ns, message.to_json() if data is None else data,
-                  message.t_host_ns, message.seq)
+        self._add(self._bus_channel(key, type(message)), log_time_ns,
+                  message.to_json() if data is None else data, publish, sequence)
         self.messages += 1
-        if self.derived and isinstance(message, (AttitudeEstimate, ReferenceAttitude)):
+        if self.derived and isinstance(message, (AttitudeEstimate, ReferenceAttitude,
+                                                 AttitudeBatch, ReferenceBatch)):
             self._write_derived(key, message, log_time_ns)
+        self._note_flushed(before)
+
+    def write_encoded(self, key: str, schema: type[BusSchema], data: bytes, log_time_ns: int,
+                      sequence: int) -> None:
+        """A message's bus bytes as they are, on channel ``key`` of ``schema``, not decoded
+        (no derived channels; publish time = log time)."""
+        before = self._file.count
+        self._add(self._bus_channel(key, schema), log_time_ns, data, log_time_ns, sequence)
+        self.messages += 1
         self._note_flushed(before)
 
     def _note_flushed(self, before: int) -> None:
@@ -309,8 +342,9 @@ class LogWriter:
         self.messages += 1
         self._note_flushed(before)
 
-    def _write_derived(self, key: str, msg: AttitudeEstimate | ReferenceAttitude,
-                       log_time_ns: int) -> None:
+    def _write_derived(self, key: str, msg, log_time_ns: int) -> None:
+        """The Foxglove channels of an attitude or reference message (of a batch: its last
+        sample)."""
         if self._last_static_ns is None or log_time_ns - self._last_static_ns >= \
                 STATIC_TF_PERIOD_NS:
             ch = self._channel(TF_STATIC_TOPIC, "foxglove.FrameTransform",
@@ -319,18 +353,24 @@ class LogWriter:
             self._add(ch, log_time_ns, json.dumps(tf).encode(), log_time_ns, ch.count)
             self.derived_messages += 1
             self._last_static_ns = log_time_ns
-        name = msg.variant if isinstance(msg, AttitudeEstimate) else "reference"
+        if isinstance(msg, Batch):
+            quat, euler, seq, t_host = (msg.quat_wxyz[-1], msg.euler_rad[-1], msg.seq[-1],
+                                        log_time_ns)
+        else:
+            quat, euler, seq, t_host = msg.quat_wxyz, msg.euler_rad, msg.seq, msg.t_host_ns
+        estimate = isinstance(msg, (AttitudeEstimate, AttitudeBatch))
+        name = msg.variant if estimate else "reference"
         meta = {"derived_from": key}
         ch = self._channel(f"/tf/{msg.rig}/{name}", "foxglove.FrameTransform",
                            FRAME_TRANSFORM_SCHEMA, meta)
-        tf = frame_transform(log_time_ns, PARENT_FRAME, child_frame(msg), msg.quat_wxyz)
-        self._add(ch, log_time_ns, json.dumps(tf).encode(), msg.t_host_ns, msg.seq)
+        tf = frame_transform(log_time_ns, PARENT_FRAME, child_frame(msg), quat)
+        self._add(ch, log_time_ns, json.dumps(tf).encode(), t_host, seq)
         ch = self._channel(f"/euler_deg/{msg.rig}/{name}", EULER_DEG_SCHEMA["title"],
                            EULER_DEG_SCHEMA, meta)
-        r, p, y = (math.degrees(v) for v in msg.euler_rad)
-        deg = {"timestamp": _stamp(log_time_ns), "seq": msg.seq, "roll_deg": r,
+        r, p, y = (math.degrees(v) for v in euler)
+        deg = {"timestamp": _stamp(log_time_ns), "seq": seq, "roll_deg": r,
                "pitch_deg": p, "yaw_deg": y}
-        self._add(ch, log_time_ns, json.dumps(deg).encode(), msg.t_host_ns, msg.seq)
+        self._add(ch, log_time_ns, json.dumps(deg).encode(), t_host, seq)
         self.derived_messages += 2
 
     def flush_chunk(self) -> None:

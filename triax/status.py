@@ -2,9 +2,12 @@
 health watch ``triax up`` waits on.
 
 The table reads the names every service shares (:mod:`triax.health`): ``rates_hz["samples"]``,
-``latency_p50_us`` / ``latency_p99_us``, ``queued``, ``errors``. A service not heard from for
-:data:`GONE_S` shows as ``gone``; one service heard from two sessions at once (two processes on
-one key) is flagged. Rows are per run and service, so two runs on one bus show as two.
+``latency_p50_us`` / ``latency_p99_us``, ``queued`` and ``lag_ms`` (the backlog in a service's
+queue and the longest wait in it), ``errors``. :func:`wait_for_ends` reads the stream-end
+acknowledgements (``in_<stream>``, ``eos_<stream>…``) for ``triax replay`` and the bench. A
+service not heard from for :data:`GONE_S` shows as ``gone``; one service heard from two
+sessions at once (two processes on one key) is flagged. Rows are per run and service, so two
+runs on one bus show as two.
 """
 
 from __future__ import annotations
@@ -16,7 +19,19 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from triax.health import LATENCY_P50, LATENCY_P99, READY_STATES, SAMPLES
+from triax.health import (
+    EOS_PREFIX,
+    EOS_SOURCE_SUFFIX,
+    EOS_TAKEN_SUFFIX,
+    IN_PREFIX,
+    LAG_MS,
+    LATENCY_P50,
+    LATENCY_P99,
+    QUEUED,
+    READY_STATES,
+    SAMPLES,
+    source_tag,
+)
 from triax.runner import on_stop_signals
 
 GONE_S = 3.0  #: a service silent this long is shown as gone
@@ -38,6 +53,7 @@ class HealthWatch:
         from triax.schemas import ServiceHealth, keys
 
         self.run_id = run_id
+        self.opened_at = time.monotonic()
         self.latest: dict[tuple[str, str], Seen] = {}  # (run id, service) → what was seen
         self.rigs: dict[str, str] = {}  # run id → rig
         self._lock = threading.Lock()
@@ -72,6 +88,83 @@ class HealthWatch:
         self._sub.close()
 
 
+@dataclass
+class EndReport:
+    """Who acknowledged which stream end (see :func:`wait_for_ends`)."""
+
+    #: consumer → stream → samples it took (None: it has not acknowledged the end)
+    taken: dict[str, dict[str, int | None]] = field(default_factory=dict)
+    #: stream → samples its publisher sent
+    sent: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        return all(n is not None for streams in self.taken.values() for n in streams.values())
+
+    def lost(self) -> dict[tuple[str, str], int | None]:
+        """(consumer, stream) → samples it lacks (None: not acknowledged, amount unknown);
+        only the pairs that lack something."""
+        out: dict[tuple[str, str], int | None] = {}
+        for consumer, streams in self.taken.items():
+            for stream, n in streams.items():
+                if n is None:
+                    out[(consumer, stream)] = None
+                elif n < self.sent[stream]:
+                    out[(consumer, stream)] = self.sent[stream] - n
+        return out
+
+    def describe(self) -> str:
+        if not self.taken:
+            return "no consumer reported taking these streams"
+        parts = []
+        for consumer, streams in sorted(self.taken.items()):
+            got = ", ".join(f"{s} {'—' if n is None else n}" for s, n in sorted(streams.items()))
+            parts.append(f"{consumer} ({got})")
+        return "; ".join(parts)
+
+
+def end_report(snapshot: dict, ends: dict[str, object]) -> EndReport:
+    """What the consumers in ``snapshot`` (a :meth:`HealthWatch.snapshot`) acknowledged of
+    ``ends`` (key → :class:`~triax.schemas.StreamEnd` published). A consumer of a stream is a
+    service that reports ``in_<stream>``; it has the stream when it reports
+    ``eos_<stream>`` = the end's ``next_seq`` from the end's session."""
+    from triax.schemas import keys
+
+    report = EndReport()
+    streams = {}
+    for key, end in ends.items():
+        name = keys.stream(key)
+        if name is not None:
+            streams[name] = end
+            report.sent[name] = end.samples
+    for (_, service), seen in snapshot.items():
+        c = seen.msg.counters
+        for name, end in streams.items():
+            if IN_PREFIX + name not in c:
+                continue
+            eos = EOS_PREFIX + name
+            mine = (c.get(eos) == end.next_seq
+                    and c.get(eos + EOS_SOURCE_SUFFIX) == source_tag(end.session_id))
+            report.taken.setdefault(service, {})[name] = \
+                c.get(eos + EOS_TAKEN_SUFFIX) if mine else None
+    return report
+
+
+def wait_for_ends(watch: HealthWatch, ends: dict[str, object], timeout_s: float,
+                  min_watch_s: float = 1.5, stop=None) -> EndReport:
+    """Wait until every consumer of ``ends`` has acknowledged them, or ``timeout_s``. The
+    consumers are known from their health, so the watch must have listened for at least
+    ``min_watch_s`` (a report period and a half) before the answer counts."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        report = end_report(watch.snapshot(), ends)
+        listened = time.monotonic() - watch.opened_at >= min_watch_s
+        if (listened and report.complete) or time.monotonic() >= deadline or \
+                (stop is not None and stop()):
+            return report
+        time.sleep(0.05)
+
+
 def runs_on(endpoint: str, listen_s: float = 2.0) -> dict[str, str] | None:
     """The runs heard on the bus at ``endpoint`` within ``listen_s`` (run id → rig; ``""``
     for services outside any run), or None when no Zenoh session answers there."""
@@ -101,7 +194,7 @@ def format_status(snapshot: dict[tuple[str, str], Seen], now: float | None = Non
     now = time.monotonic() if now is None else now
     runs = {run for run, _ in snapshot}
     header = (f"{'service':24s} {'state':12s} {'samples/s':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
-              f"{'queued':>6s} {'errors':>6s} {'last seen':>9s}")
+              f"{'queued':>6s} {'errors':>6s} {'lag ms':>6s} {'last seen':>9s}")
     if len(runs) > 1:
         header = f"{'run':28s} " + header
     rows = [header + "  last error"]
@@ -114,11 +207,12 @@ def format_status(snapshot: dict[tuple[str, str], Seen], now: float | None = Non
             state += f" ×{live}"  # two processes report as this service
         rate = msg.rates_hz.get(SAMPLES)
         c = msg.counters
-        queued = c.get("queued")
+        queued = c.get(QUEUED)
+        lag = c.get(LAG_MS)
         row = (f"{name:24s} {state:12s} {'—' if rate is None else f'{rate:.1f}':>9s} "
                f"{_ms(c.get(LATENCY_P50)):>7s} {_ms(c.get(LATENCY_P99)):>7s} "
                f"{'—' if queued is None else queued:>6} {c.get('errors', 0):>6d} "
-               f"{age:8.1f}s  {msg.last_error or ''}")
+               f"{'—' if lag is None else lag:>6} {age:8.1f}s  {msg.last_error or ''}")
         rows.append((f"{run or '(no run)':28s} " if len(runs) > 1 else "") + row)
     return "\n".join(rows)
 
@@ -166,7 +260,8 @@ def register(sub) -> None:
         "status", help="the running services' health: one table, or --watch",
         description="Listen to triax/<rig>/health/* for --timeout seconds, print one table and "
         "exit (1 if no service was heard): per service its state, samples/s, latency p50/p99, "
-        f"queue depth, error count and when it was last heard from; silent for {GONE_S:g} s "
+        "queue depth (samples), error count, the longest wait in the queue (lag ms) and when "
+        f"it was last heard from; silent for {GONE_S:g} s "
         "means gone. --watch refreshes the table every second until Ctrl-C. Without --run-id "
         "every run on the bus is shown; without bus flags it connects to "
         f"{DEFAULT_ENDPOINT} (triax up's default).",

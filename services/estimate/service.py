@@ -28,22 +28,37 @@ gyro/accel themselves, but a sample is safest never reaching the compiled state 
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
+from triax.schemas import (
+    MAX_BATCH,
+    AttitudeBatch,
+    AttitudeEstimate,
+    ImuBatch,
+    ImuSample,
+    ServiceHealth,
+    StreamEnd,
+    keys,
+)
+from triax.schemas.imu import MISSING_ACC, MISSING_GYR, MISSING_MAG
 
 from triax.conventions import quat_to_euler
-from triax.health import SAMPLES, HealthFields, HealthReporter, Latencies
+from triax.flow import BoundedQueue
+from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter, Latencies, queue_fields
 from triax.sources import Source
 
-from . import Attitude, Flag, make_filter
+from . import VARIANTS, Attitude, Flag, make_filter
 
 log = logging.getLogger("triax.estimate")
+#: A batch goes through the filter's run() when its dts are what run() gives them; before that,
+#: at most this many samples go through update() one by one (a jittery clock).
+_MAX_PEEL = 8
+_DT_TOL_S = 1e-12  # |dt run() takes for the first sample − the rule's dt| accepted
 
 
 def service_name(variant: str) -> str:
@@ -60,6 +75,8 @@ class EstimatorConfig:
     use_mag: bool = True
     health_period_s: float = 1.0
     idle_after_s: float = 1.0
+    queue_samples: int = 8192  #: input samples queued at most (then the bus waits)
+    batch_samples: int = MAX_BATCH  #: samples estimated in one go (one message out) at most
 
 
 class EstimatorCore:
@@ -76,6 +93,7 @@ class EstimatorCore:
         self.rate_hz = float(rate_hz)
         self.use_mag = use_mag
         self.filter = make_filter(variant, self.rate_hz, params or None, frame="NED")
+        self._batch_run = variant in VARIANTS  # peers run() at one fixed rate only
         self.params_hash = self.filter.params_hash()
         self.counters = {"samples": 0, "gaps": 0, "lost_samples": 0, "time_backwards": 0,
                          "bad_inputs": 0, "held": 0, "nonfinite_outputs": 0}
@@ -85,27 +103,7 @@ class EstimatorCore:
         self.last_dt_s: float | None = None
         self._last_att: Attitude | None = None
 
-    def _gap(self, sample: ImuSample) -> bool:
-        gap = self._prev_seq is not None and sample.seq != self._prev_seq + 1
-        if gap:
-            self.counters["gaps"] += 1
-            if sample.seq > self._prev_seq + 1:
-                self.counters["lost_samples"] += sample.seq - self._prev_seq - 1
-        self._prev_seq = sample.seq
-        return gap
-
-    def _dt(self, sample: ImuSample) -> float:
-        """dt in s since the previous sample fed to the filter (see the module's rule)."""
-        if self._prev_t_ns is None:
-            dt = 1.0 / self.rate_hz
-        elif sample.t_device_ns > self._prev_t_ns:
-            dt = (sample.t_device_ns - self._prev_t_ns) * 1e-9
-        else:
-            self.counters["time_backwards"] += 1
-            dt = 1.0 / self.rate_hz
-        self._prev_t_ns = sample.t_device_ns
-        return dt
-
+    # ---- one sample (the reference semantics; the service goes by batches) ------------------
     def process(self, sample: ImuSample, t_receipt_ns: int | None = None
                 ) -> AttitudeEstimate | None:
         """The estimate for one sample (``None`` only if the filter's output is not finite,
@@ -114,46 +112,148 @@ class EstimatorCore:
         ``t_receipt_ns`` (``time.perf_counter_ns()`` when the sample was received) gives
         ``latency_s``: receipt → this estimate is built (just before publication).
         """
-        gap = self._gap(sample)
-        self.counters["samples"] += 1
-        gyr = np.asarray(sample.gyr_rad_s, dtype=np.float64)
-        acc = np.asarray(sample.acc_m_s2, dtype=np.float64)
-        mag = np.asarray(sample.mag_gauss, dtype=np.float64) if self.use_mag else None
-        if (np.isfinite(gyr).all() and np.isfinite(acc).all()
-                and (mag is None or np.isfinite(mag).all())):
-            dt = self._dt(sample)
-            self.last_dt_s = dt
-            att = self.filter.update(gyr, acc, mag, dt=dt)
-            self._last_att = att
-        else:  # not fed to the filter: the previous estimate again, flagged
-            self.counters["bad_inputs"] += 1
-            self.last_dt_s = None
-            prev = self._last_att
+        out = self.process_batch(ImuBatch.of_one(sample),
+                                 None if t_receipt_ns is None else [t_receipt_ns])
+        return out.samples()[0] if out is not None else None
+
+    # ---- a batch ----------------------------------------------------------------------------
+    def process_batch(self, batch: ImuBatch, t_receipt_ns=None) -> AttitudeBatch | None:
+        """The estimates of a batch of samples, one per sample in order (samples whose output
+        is not finite are left out and counted), exactly as :meth:`process` one by one.
+        ``t_receipt_ns``: per sample, ``time.perf_counter_ns()`` at receipt (for
+        ``latency_s``)."""
+        n = len(batch)
+        seq = np.asarray(batch.seq, dtype=np.int64)
+        t_dev = np.asarray(batch.t_device_ns, dtype=np.int64)
+        gap = self._gaps(seq)
+        self.counters["samples"] += n
+        gyr = np.asarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
+        acc = np.asarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
+        mag = np.asarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) if self.use_mag \
+            else None
+        need = MISSING_GYR | MISSING_ACC | (MISSING_MAG if self.use_mag else 0)
+        good = (np.asarray(batch.missing, dtype=np.int64) & need) == 0
+        good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
+        if mag is not None:
+            good &= np.isfinite(mag).all(axis=1)
+        quat = np.empty((n, 4))
+        euler = np.empty((n, 3))
+        flags = np.empty(n, dtype=np.int64)
+        prev = self._last_att
+        idx = np.flatnonzero(good)
+        if idx.size:
+            dts = self._dts(t_dev[idx])
+            q, e, f = self._filter(gyr[idx], acc[idx], None if mag is None else mag[idx], dts)
+            quat[idx], euler[idx], flags[idx] = q, e, f
+            self.last_dt_s = float(dts[-1]) if good[-1] else None
+            self._last_att = Attitude(q[-1].copy(), e[-1].copy(), int(f[-1]))
+        if idx.size < n:
+            self._hold(~good, prev, quat, euler, flags)
+            self.counters["bad_inputs"] += n - idx.size
+            if not good[-1]:
+                self.last_dt_s = None
+        self.counters["held"] += int(np.count_nonzero(flags & int(Flag.HELD)))
+        ok = np.isfinite(quat).all(axis=1) & np.isfinite(euler).all(axis=1)
+        if not ok.all():
+            self.counters["nonfinite_outputs"] += int(n - np.count_nonzero(ok))
+            if not ok.any():
+                return None
+        return self._estimates(batch, ok, seq, t_dev, quat, euler, flags, gap, t_receipt_ns)
+
+    def _gaps(self, seq: np.ndarray) -> np.ndarray:
+        """Per sample: its seq is not the previous one + 1 (counted: gaps, lost_samples)."""
+        expected = np.empty_like(seq)
+        expected[1:] = seq[:-1] + 1
+        expected[0] = seq[0] if self._prev_seq is None else self._prev_seq + 1
+        gap = seq != expected
+        if gap.any():
+            jump = (seq - expected)[gap]
+            self.counters["gaps"] += int(gap.sum())
+            self.counters["lost_samples"] += int(jump[jump > 0].sum())
+        self._prev_seq = int(seq[-1])
+        return gap
+
+    def _dts(self, t_ns: np.ndarray) -> np.ndarray:
+        """dt in s of each sample fed to the filter (see the module's rule)."""
+        prev = np.empty_like(t_ns)
+        prev[1:] = t_ns[:-1]
+        prev[0] = t_ns[0] - 1 if self._prev_t_ns is None else self._prev_t_ns
+        step = t_ns - prev
+        dts = step * 1e-9
+        back = step <= 0
+        if self._prev_t_ns is None:
+            dts[0] = 1.0 / self.rate_hz
+        if back.any():
+            self.counters["time_backwards"] += int(back.sum())
+            dts[back] = 1.0 / self.rate_hz
+        self._prev_t_ns = int(t_ns[-1])
+        return dts
+
+    def _filter(self, gyr, acc, mag, dts):
+        """The filter over consecutive samples with these dts: ``run()`` where it gives the
+        same dts (it takes the first one from the others' median), ``update()`` otherwise."""
+        n = len(dts)
+        q = np.empty((n, 4))
+        e = np.empty((n, 3))
+        f = np.empty(n, dtype=np.int64)
+        i = 0
+        peeled = 0
+        while i < n:
+            rest = dts[i + 1:]
+            if (self._batch_run and n - i >= 2 and peeled < _MAX_PEEL
+                    and abs(float(np.median(rest)) - dts[i]) <= _DT_TOL_S):
+                t = np.concatenate(([0.0], np.cumsum(rest)))  # diffs = dts[i + 1:]
+                res = self.filter.run(gyr[i:], acc[i:], None if mag is None else mag[i:],
+                                      rate_hz=self.rate_hz, timestamps_s=t)
+                q[i:], e[i:], f[i:] = res.quat, res.euler_rad, res.flags
+                return q, e, f
+            att = self.filter.update(gyr[i], acc[i], None if mag is None else mag[i],
+                                     dt=float(dts[i]))
+            q[i], e[i], f[i] = att.quat, att.euler_rad, att.flags
+            i += 1
+            peeled += 1
+        return q, e, f
+
+    def _hold(self, bad, prev: Attitude | None, quat, euler, flags) -> None:
+        """Samples not fed to the filter repeat the estimate before them (``prev`` before the
+        batch), flagged HELD; before any valid sample: the identity, also UNINITIALISED."""
+        n = len(bad)
+        src = np.maximum.accumulate(np.where(~bad, np.arange(n), -1))
+        first = np.flatnonzero(bad & (src < 0))
+        if first.size:
             if prev is None:
-                q = self.filter.quat
-                att = Attitude(q, quat_to_euler(q), int(Flag.HELD | Flag.UNINITIALISED))
+                q0 = self.filter.quat
+                quat[first], euler[first] = q0, quat_to_euler(q0)
+                flags[first] = int(Flag.HELD | Flag.UNINITIALISED)
             else:
-                att = Attitude(prev.quat, prev.euler_rad, int(prev.flags) | int(Flag.HELD))
-        if att.flags & Flag.HELD:
-            self.counters["held"] += 1
-        q = att.quat
-        e = att.euler_rad
-        if not (np.isfinite(q).all() and np.isfinite(e).all()):
-            self.counters["nonfinite_outputs"] += 1
-            return None
-        latency = 0.0
-        if t_receipt_ns is not None:
-            latency = max(0.0, (time.perf_counter_ns() - t_receipt_ns) * 1e-9)
-        msg = AttitudeEstimate(
-            rig=self.rig, seq=self._out_seq, t_device_ns=sample.t_device_ns,
-            t_host_ns=time.time_ns(), **self._source, variant=self.variant,
-            params_hash=self.params_hash,
-            quat_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-            euler_rad=(float(e[0]), float(e[1]), float(e[2])), flags=int(att.flags),
-            input_seq=sample.seq, input_t_device_ns=sample.t_device_ns,
-            input_t_host_ns=sample.t_host_ns, latency_s=latency, gap=gap)
-        self._out_seq += 1
-        return msg
+                quat[first], euler[first] = prev.quat, prev.euler_rad
+                flags[first] = int(prev.flags) | int(Flag.HELD)
+        later = np.flatnonzero(bad & (src >= 0))
+        if later.size:
+            quat[later], euler[later] = quat[src[later]], euler[src[later]]
+            flags[later] = flags[src[later]] | int(Flag.HELD)
+
+    def _estimates(self, batch, ok, seq, t_dev, quat, euler, flags, gap, t_receipt_ns
+                   ) -> AttitudeBatch:
+        m = int(np.count_nonzero(ok))
+        now = time.perf_counter_ns()
+        if t_receipt_ns is None:
+            latency = [0.0] * m
+        else:
+            lat = np.maximum(0.0, (now - np.asarray(t_receipt_ns, dtype=np.int64)) * 1e-9)
+            latency = lat[ok].tolist() if m < len(ok) else lat.tolist()
+        sel = slice(None) if m == len(ok) else ok
+        t_host = np.asarray(batch.t_host_ns, dtype=np.int64)
+        out = AttitudeBatch(
+            rig=self.rig, **self._source, variant=self.variant, params_hash=self.params_hash,
+            seq=list(range(self._out_seq, self._out_seq + m)),
+            t_device_ns=t_dev[sel].tolist(), t_host_ns=[time.time_ns()] * m,
+            quat_wxyz=quat[sel].tolist(), euler_rad=euler[sel].tolist(),
+            flags=flags[sel].tolist(), input_seq=seq[sel].tolist(),
+            input_t_device_ns=t_dev[sel].tolist(), input_t_host_ns=t_host[sel].tolist(),
+            latency_s=latency, gap=gap[sel].tolist())
+        self._out_seq += m
+        return out
 
 
 def warm_up(variant: str, rate_hz: float, params: dict | None, use_mag: bool) -> None:
@@ -176,7 +276,9 @@ class EstimatorService:
         self.pub = bus.publisher(AttitudeEstimate, keys.attitude(config.rig, config.variant))
         self.health = HealthReporter(bus, config.rig, self.service, self._health_fields,
                                      period_s=config.health_period_s, logger=log)
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
+        # bounded: a full queue makes the bus callback wait (backpressure, nothing dropped)
+        self.queue = BoundedQueue(config.queue_samples)
+        self.acks = EndAcks()
         self.sub = None
         self.stop_event = threading.Event()
         self.state = "starting"
@@ -188,9 +290,12 @@ class EstimatorService:
         self._last_input = None
 
     # ---- bus side (Zenoh threads) -----------------------------------------------------------
-    def _on_imu(self, msg: ImuSample) -> None:
-        self.queue.put((time.perf_counter_ns(), msg))
-        self.received += 1  # a plain int under the GIL; read only for health
+    def _on_imu(self, batch: ImuBatch) -> None:
+        self.received += len(batch)  # a plain int under the GIL; read only for health
+        self.queue.put((time.perf_counter_ns(), batch), len(batch))
+
+    def _on_end(self, key: str, end: StreamEnd, taken: int) -> None:
+        self.queue.put((key, end, taken), 1)
 
     # ---- health -----------------------------------------------------------------------------
     def _health_fields(self) -> HealthFields:
@@ -203,10 +308,10 @@ class EstimatorService:
             **self.core.counters,
             "received": self.received,
             "published": self.published,
-            "queued": self.queue.qsize(),
-            "dropped": 0,  # nothing is ever dropped: the FIFO is unbounded
+            **queue_fields(self.queue),
             "publish_errors": self.publish_errors,
             "process_errors": self.process_errors,
+            **self.acks.counters(),
             **self.latencies.take(),
         }
         return HealthFields(state, counters, {SAMPLES: self.published, "imu": self.received,
@@ -217,13 +322,23 @@ class EstimatorService:
         return self.health.report()
 
     # ---- data -------------------------------------------------------------------------------
-    def handle(self, t_receipt_ns: int, sample: ImuSample) -> None:
+    def handle(self, t_receipt_ns: int, sample) -> None:
+        """One sample or batch received at ``t_receipt_ns`` (``perf_counter_ns``)."""
+        batch = sample if isinstance(sample, ImuBatch) else ImuBatch.of_one(sample)
+        self.handle_batches([(t_receipt_ns, batch)])
+
+    def handle_batches(self, items: list) -> None:
+        """Batches as queued, ``(t_receipt_ns, batch)``, estimated in one go."""
         self._last_input = time.monotonic()
+        batches = [b for _, b in items]
+        batch = batches[0] if len(batches) == 1 else _concat(batches)
+        receipt = [t for t, b in items for _ in range(len(b))]
         try:
-            est = self.core.process(sample, t_receipt_ns)
-        except Exception as exc:  # noqa: BLE001 — one bad sample never stops the service
+            est = self.core.process_batch(batch, receipt)
+        except Exception as exc:  # noqa: BLE001 — one bad batch never stops the service
             self.process_errors += 1
-            self.health.error(f"sample seq {sample.seq}: {exc!r}", f"process:{type(exc)}")
+            self.health.error(f"samples seq {batch.seq[0]}…{batch.seq[-1]}: {exc!r}",
+                              f"process:{type(exc)}")
             return
         if est is None:
             return
@@ -233,37 +348,65 @@ class EstimatorService:
             self.publish_errors += 1
             self.health.error(f"publish failed: {exc!r}", f"publish:{type(exc)}")
             return
-        self.published += 1
-        self.latencies.add(est.latency_s)
+        self.published += len(est)
+        self.latencies.extend(est.latency_s)
+
+    def _take(self, timeout: float) -> bool:
+        """Process what is queued (data in batches, stream ends in order); False if empty."""
+        items = self.queue.get_many(self.cfg.batch_samples, timeout)
+        data = []
+        for item in items:
+            if len(item) == 3:  # a stream end: everything before it first
+                if data:
+                    self.handle_batches(data)
+                    data = []
+                self._end(*item)
+            else:
+                data.append(item)
+        if data:
+            self.handle_batches(data)
+        return bool(items)
+
+    def _end(self, key: str, end: StreamEnd, taken: int) -> None:
+        """The input stream ended: acknowledge it (health, at once) and end ours too."""
+        self.acks.done(key, end, taken)
+        try:
+            self.pub.end(self.cfg.rig)
+        except Exception as exc:  # noqa: BLE001
+            self.health.error(f"could not end {self.pub.key}: {exc!r}", "end")
+        self.health.report(reliable=True)
 
     def run(self) -> None:
         warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)
-        self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu)
+        self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu,
+                                      batches=True, on_end=self._on_end)
+        self.acks.watch(self.sub)
         self.health.watch(self.sub)
         self.state = "running"
         self.health.report()
         try:
             while not self.stop_event.is_set():
-                try:
-                    item = self.queue.get(timeout=0.05)
-                except queue.Empty:
-                    self.health.tick()
-                    continue
-                self.handle(*item)
+                self._take(0.05)
                 self.health.tick()
         finally:
+            self.queue.close()  # the callback stops queueing (and waiting)
             self.sub.close()
-            while True:  # what was accepted before the stop is still processed
-                try:
-                    item = self.queue.get_nowait()
-                except queue.Empty:
-                    break
-                self.handle(*item)
+            while self._take(0):  # what was accepted before the stop is still processed
+                pass
+            with contextlib.suppress(Exception):  # the bus is closing
+                self.pub.end(self.cfg.rig)
             self.state = "stopped"
             self.health.report(final=True)
 
     def stop(self) -> None:
         self.stop_event.set()
+
+
+def _concat(batches: list[ImuBatch]) -> ImuBatch:
+    """Consecutive batches of one source as one (for the filter; never published)."""
+    first = batches[0]
+    cols = {c: [v for b in batches for v in getattr(b, c)] for c in ImuBatch.COLUMNS}
+    return ImuBatch.model_construct(**{k: getattr(first, k) for k in ImuBatch.SHARED}, **cols)
 
 
 def parse_param_value(text: str):

@@ -46,7 +46,6 @@ is ``q_S`` (body side; frame-independent): ``q_ref ≈ q_E ⊗ q_est ⊗ q_S``.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import deque
@@ -55,14 +54,19 @@ from dataclasses import dataclass, field
 import numpy as np
 from triax.schemas import (
     AngleRms,
+    AttitudeBatch,
     AttitudeEstimate,
     EvaluationStats,
     ReferenceAttitude,
+    ReferenceBatch,
+    StreamEnd,
     keys,
 )
+from triax.schemas.base import MAX_BATCH
 
 from triax.conventions import Q_ENU_FROM_NED, quat_canonical, quat_multiply
-from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.flow import BoundedQueue
+from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter, queue_fields
 from triax.sources import Source
 
 from .align import Alignment
@@ -103,18 +107,21 @@ class EvaluatorConfig:
     wrap_rule: WrapRule = "wrap"
     variants: tuple[str, ...] | None = None  #: None: every variant on the bus
     health_period_s: float = 1.0
-    max_pending: int = 1_000_000  #: hard cap per table, whatever the clocks say
+    hold_s: float = 30.0  #: references wait this long for a variant that falls behind
+    max_pending: int = 200_000  #: hard cap per table, whatever the clocks say
     max_variants: int = 64  #: variants scored at most; estimates of more count as ignored
+    queue_samples: int = 16384  #: samples queued at most (then the bus waits)
 
 
 @dataclass
 class _Variant:
     name: str
     run: RunningRmse = field(default_factory=RunningRmse)
-    pending: dict = field(default_factory=dict)  # key -> (t_device_ns, q_est_enu)
+    pending: dict = field(default_factory=dict)  # key -> (t_device_ns, q_est_enu, finite)
     matched: list = field(default_factory=list)  # (t_ns, q_est_enu, q_ref_enu) awaiting scoring
     window: deque = field(default_factory=deque)  # chunks (t_ns (n,), sq errors (n, 6))
     t_newest: int | None = None
+    t_input_ns: int | None = None  # newest input device time of its estimates
     n_missing: int = 0
     n_matched: int = 0
     received: int = 0
@@ -138,8 +145,9 @@ class EvaluatorCore:
         if not self.cfg.window_s > 0:
             raise ValueError("window_s must be positive")
         self.variants: dict[str, _Variant] = {}
-        self.refs: dict[int, list] = {}  # key -> [t_device_ns, q_ref_enu, uses]
+        self.refs: dict[int, list] = {}  # key -> [t_device_ns, q_ref_enu, uses, finite]
         self.now_ns: int | None = None  # newest device time seen on any stream
+        self.ref_now_ns: int | None = None  # newest device time of the reference stream
         self._last_expiry: int | None = None
         self.counters = {"references": 0, "estimates": 0, "matched": 0, "refs_unused": 0,
                          "refs_expired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
@@ -163,59 +171,87 @@ class EvaluatorCore:
             self.expire()
 
     def add_reference(self, msg: ReferenceAttitude) -> None:
-        self.counters["references"] += 1
-        key = msg.seq if self.cfg.join == "seq" else msg.t_device_ns
-        if key in self.refs:
-            self.counters["duplicate_references"] += 1
-        q_ref = _enu(np.asarray(msg.quat_wxyz, dtype=float))
-        entry = [msg.t_device_ns, q_ref, 0]
-        self.refs[key] = entry
-        for v in self.variants.values():
-            est = v.pending.pop(key, None)
-            if est is not None:
-                self._match(v, est[0], est[1], entry)
-        self._tick(msg.t_device_ns)
-        if len(self.refs) > self.cfg.max_pending:
+        self.add_reference_batch(ReferenceBatch.of_one(msg))
+
+    def add_reference_batch(self, batch: ReferenceBatch) -> None:
+        n = len(batch)
+        self.counters["references"] += n
+        q_ref = _enu(np.asarray(batch.quat_wxyz, dtype=float).reshape(n, 4))
+        ok = finite_quat(q_ref)
+        join = batch.seq if self.cfg.join == "seq" else batch.t_device_ns
+        t = batch.t_device_ns
+        refs = self.refs
+        variants = list(self.variants.values())
+        for i in range(n):
+            key = join[i]
+            if key in refs:
+                self.counters["duplicate_references"] += 1
+            entry = [t[i], q_ref[i], 0, bool(ok[i])]
+            refs[key] = entry
+            for v in variants:
+                est = v.pending.pop(key, None)
+                if est is not None:
+                    self._match(v, est[0], est[1], est[2], entry)
+        t_max = max(t)
+        if self.ref_now_ns is None or t_max > self.ref_now_ns:
+            self.ref_now_ns = t_max
+        self._tick(t_max)
+        if len(refs) > self.cfg.max_pending:
             self._drop_oldest_refs()
 
     def add_estimate(self, msg: AttitudeEstimate) -> None:
-        self.counters["estimates"] += 1
-        if (self.cfg.variants is not None and msg.variant not in self.cfg.variants) or (
-                msg.variant not in self.variants
-                and len(self.variants) >= self.cfg.max_variants):
-            self.counters["ignored_variants"] += 1
+        self.add_estimate_batch(AttitudeBatch.of_one(msg))
+
+    def add_estimate_batch(self, batch: AttitudeBatch) -> None:
+        n = len(batch)
+        self.counters["estimates"] += n
+        name = batch.variant
+        if (self.cfg.variants is not None and name not in self.cfg.variants) or (
+                name not in self.variants and len(self.variants) >= self.cfg.max_variants):
+            self.counters["ignored_variants"] += n
             return
-        v = self._variant(msg.variant)
-        v.received += 1
-        v.params_hash = msg.params_hash
-        key = msg.input_seq if self.cfg.join == "seq" else msg.input_t_device_ns
-        q_est = _enu(np.asarray(msg.quat_wxyz, dtype=float))
-        entry = self.refs.get(key)
-        if entry is not None:
-            self._match(v, msg.input_t_device_ns, q_est, entry)
-        else:
-            v.pending[key] = (msg.input_t_device_ns, q_est)
-            if len(v.pending) > self.cfg.max_pending:
-                oldest = min(v.pending, key=lambda k: v.pending[k][0])
-                del v.pending[oldest]
-                v.n_missing += 1
-                self.counters["estimates_expired"] += 1
-        self._tick(msg.input_t_device_ns)
+        v = self._variant(name)
+        v.received += n
+        v.params_hash = batch.params_hash
+        q_est = _enu(np.asarray(batch.quat_wxyz, dtype=float).reshape(n, 4))
+        ok = finite_quat(q_est)
+        join = batch.input_seq if self.cfg.join == "seq" else batch.input_t_device_ns
+        t = batch.input_t_device_ns
+        refs = self.refs
+        pending = v.pending
+        for i in range(n):
+            key = join[i]
+            entry = refs.get(key)
+            if entry is not None:
+                self._match(v, t[i], q_est[i], bool(ok[i]), entry)
+            else:
+                pending[key] = (t[i], q_est[i], bool(ok[i]))
+                if len(pending) > self.cfg.max_pending:
+                    del pending[next(iter(pending))]  # the oldest waiting
+                    v.n_missing += 1
+                    self.counters["estimates_expired"] += 1
+        t_max = max(t)
+        if v.t_input_ns is None or t_max > v.t_input_ns:
+            v.t_input_ns = t_max
+        self._tick(t_max)
 
     def _drop_oldest_refs(self) -> None:
-        items = sorted(self.refs.items(), key=lambda kv: kv[1][0])
-        for k, entry in items[: len(items) - self.cfg.max_pending]:
-            del self.refs[k]
+        """Over the hard cap: the oldest references go (O(1) each: the table keeps arrival
+        order)."""
+        refs = self.refs
+        while len(refs) > self.cfg.max_pending:
+            entry = refs.pop(next(iter(refs)))
             self.counters["refs_expired"] += 1
             if entry[2] == 0:
                 self.counters["refs_unused"] += 1
 
-    def _match(self, v: _Variant, t_est_ns: int, q_est_enu: np.ndarray, ref: list) -> None:
-        t_ref, q_ref, _ = ref
+    def _match(self, v: _Variant, t_est_ns: int, q_est_enu: np.ndarray, est_ok: bool,
+               ref: list) -> None:
+        t_ref, q_ref, _, ref_ok = ref
         ref[2] += 1
         if t_est_ns != t_ref:
             self.counters["join_time_mismatch"] += 1
-        if not (finite_quat(q_est_enu) and finite_quat(q_ref)):
+        if not (est_ok and ref_ok):
             self.counters["nonfinite_pairs"] += 1
             return
         self.counters["matched"] += 1
@@ -268,23 +304,42 @@ class EvaluatorCore:
             self._score(v)
 
     def expire(self) -> None:
-        """Drop waiting entries older than ``max_lag_s`` behind the newest device time."""
+        """Drop what can no longer be paired (O(1) per entry: the tables keep arrival order,
+        which follows device time; an entry out of order waits behind an older one).
+
+        A reference goes once every variant still estimating has passed it by ``max_lag_s``
+        (a variant more than ``hold_s`` behind the newest device time counts as stopped; with
+        no variant yet, references wait ``hold_s``): a variant that falls behind finds its
+        references still there. An estimate goes once the reference stream has passed it by
+        ``max_lag_s``: its reference is not coming (``n_missing``).
+        """
         if self.now_ns is None:
             return
         self._last_expiry = self.now_ns
-        cut = self.now_ns - int(self.cfg.max_lag_s * 1e9)
-        old = [k for k, e in self.refs.items() if e[0] < cut]
-        for k in old:
-            entry = self.refs.pop(k)
+        lag = int(self.cfg.max_lag_s * 1e9)
+        hold = int(max(self.cfg.hold_s, self.cfg.max_lag_s) * 1e9)
+        active = [v.t_input_ns for v in self.variants.values()
+                  if v.t_input_ns is not None and self.now_ns - v.t_input_ns <= hold]
+        ref_cut = (min(active) if active else self.now_ns - hold + lag) - lag
+        refs = self.refs
+        while refs:
+            key = next(iter(refs))
+            if refs[key][0] >= ref_cut:
+                break
+            entry = refs.pop(key)
             self.counters["refs_expired"] += 1
             if entry[2] == 0:
                 self.counters["refs_unused"] += 1
+        est_cut = (self.ref_now_ns if self.ref_now_ns is not None else self.now_ns) - lag
         for v in self.variants.values():
-            old = [k for k, e in v.pending.items() if e[0] < cut]
-            for k in old:
-                del v.pending[k]
-            v.n_missing += len(old)
-            self.counters["estimates_expired"] += len(old)
+            pending = v.pending
+            while pending:
+                key = next(iter(pending))
+                if pending[key][0] >= est_cut:
+                    break
+                del pending[key]
+                v.n_missing += 1
+                self.counters["estimates_expired"] += 1
 
     # ---- output -----------------------------------------------------------------------------
     def window_result(self, v: _Variant) -> dict:
@@ -350,7 +405,9 @@ class EvaluatorService:
         self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
                                      period_s=config.health_period_s, logger=log)
         self.stats_pubs: dict[str, object] = {}
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
+        # bounded: a full queue makes the bus callbacks wait (backpressure, nothing dropped)
+        self.queue = BoundedQueue(config.queue_samples)
+        self.acks = EndAcks()
         self.subs: list = []
         self.stop_event = threading.Event()
         self.state = "starting"
@@ -360,22 +417,25 @@ class EvaluatorService:
         self._rates_now = dict(self.received)  # at the last report: for the waiting state
         self._last_stats = time.monotonic()
 
-    def _on_reference(self, msg: ReferenceAttitude) -> None:
-        self.queue.put(msg)
-        self.received["reference"] += 1
+    def _on_reference(self, batch: ReferenceBatch) -> None:
+        self.received["reference"] += len(batch)
+        self.queue.put(batch, len(batch))
 
-    def _on_estimate(self, msg: AttitudeEstimate) -> None:
-        self.queue.put(msg)
-        self.received["attitude"] += 1
+    def _on_estimate(self, batch: AttitudeBatch) -> None:
+        self.received["attitude"] += len(batch)
+        self.queue.put(batch, len(batch))
+
+    def _on_end(self, key: str, end: StreamEnd, taken: int) -> None:
+        self.queue.put((key, end, taken), 1)
 
     def _health_fields(self) -> HealthFields:
         counters = {**self.core.counters, **self.core.pending_counts(),
                     "received": sum(self.received.values()), "published": self.published,
-                    "queued": self.queue.qsize(), "dropped": 0,
+                    **queue_fields(self.queue),
                     "received_reference": self.received["reference"],
                     "received_attitude": self.received["attitude"],
                     "published_eval": self.published, "process_errors": self.process_errors,
-                    "variants": len(self.core.variants)}
+                    "variants": len(self.core.variants), **self.acks.counters()}
         for name, v in self.core.variants.items():
             counters[f"n_missing_{name}"] = v.n_missing
         state = self.state
@@ -399,15 +459,27 @@ class EvaluatorService:
                 self.health.error(f"publish {s.variant} failed: {exc!r}", "publish")
 
     def handle(self, msg) -> None:
+        """One queued item: a reference or estimate (a message or a batch), or a stream end."""
         try:
-            if isinstance(msg, ReferenceAttitude):
+            if isinstance(msg, tuple):
+                self._end(*msg)
+            elif isinstance(msg, ReferenceBatch):
+                self.core.add_reference_batch(msg)
+            elif isinstance(msg, AttitudeBatch):
+                self.core.add_estimate_batch(msg)
+            elif isinstance(msg, ReferenceAttitude):
                 self.core.add_reference(msg)
             else:
                 self.core.add_estimate(msg)
         except Exception as exc:  # noqa: BLE001 — one message never stops the evaluator
             self.process_errors += 1
-            self.health.error(f"{type(msg).__name__} seq {msg.seq}: {exc!r}",
-                              f"process:{type(exc).__name__}")
+            what = type(msg).__name__
+            self.health.error(f"{what}: {exc!r}", f"process:{type(exc).__name__}")
+
+    def _end(self, key: str, end: StreamEnd, taken: int) -> None:
+        self.acks.done(key, end, taken)
+        self._guarded(self.publish_stats)  # the scores with everything of that stream
+        self.health.report(reliable=True)
 
     def _periodic(self) -> None:
         if time.monotonic() - self._last_stats >= 1.0 / self.cfg.publish_hz:
@@ -423,33 +495,40 @@ class EvaluatorService:
             self.process_errors += 1
             self.health.error(f"{work.__name__}: {exc!r}", f"{work.__name__}:{type(exc)}")
 
+    def _drain(self, seconds: float) -> bool:
+        """Process queued items for up to ``seconds``; False when the queue was empty."""
+        deadline = time.monotonic() + seconds
+        took = False
+        while True:
+            items = self.queue.get_many(4 * MAX_BATCH, max(0.0, deadline - time.monotonic()))
+            for item in items:
+                self.handle(item)
+            took |= bool(items)
+            if not items or time.monotonic() >= deadline:
+                return took
+
     def run(self) -> None:
         rig = self.cfg.rig
         self.subs = [
-            self.bus.subscribe(ReferenceAttitude, keys.reference(rig), self._on_reference),
-            self.bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), self._on_estimate),
+            self.bus.subscribe(ReferenceAttitude, keys.reference(rig), self._on_reference,
+                               batches=True, on_end=self._on_end),
+            self.bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), self._on_estimate,
+                               batches=True, on_end=self._on_end),
         ]
         self.health.watch(*self.subs)
+        self.acks.watch(*self.subs)
         self.state = "running"
         self.health.report()
         try:
             while not self.stop_event.is_set():
-                deadline = time.monotonic() + 0.05
-                while time.monotonic() < deadline:  # drain in bursts, then the periodic work
-                    try:
-                        msg = self.queue.get(timeout=max(0.0, deadline - time.monotonic()))
-                    except queue.Empty:
-                        break
-                    self.handle(msg)
+                self._drain(0.05)  # in bursts, then the periodic work
                 self._periodic()
         finally:
+            self.queue.close()
             for s in self.subs:
                 s.close()
-            while True:
-                try:
-                    self.handle(self.queue.get_nowait())
-                except queue.Empty:
-                    break
+            while self._drain(0):
+                pass
             self._guarded(self.publish_stats)
             self.state = "stopped"
             self.health.report(final=True)

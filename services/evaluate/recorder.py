@@ -26,22 +26,27 @@ Messages still arriving while the recorder stops count in ``after_stop`` — not
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from pydantic import ValidationError
-from triax.schemas import keys, schema_for_key
-from triax.schemas.base import MAX_PAYLOAD_BYTES, Message
+from triax.schemas import Batch, StreamEnd, keys, schema_for_key
+from triax.schemas.base import MAX_BATCH, MAX_PAYLOAD_BYTES, Message
 
-from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.bus import encoding_text
+from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter
 from triax.recording import DEFAULT_CHUNK_SIZE, LogWriter
 from triax.sources import SourceGuard
 
 log = logging.getLogger("triax.recorder")
 SERVICE = "recorder"
 SUBSCRIPTION = f"{keys.PREFIX}/**"
+_DERIVED_KINDS = ("attitude", "reference")  # keys whose validated messages give derived ones
+_MAX_KEYS = 4096  # keys (and key × session) the recorder keeps counts for
 
 
 @dataclass(frozen=True)
@@ -147,6 +152,15 @@ class RotatingLog:
         self._current().write(key, message, log_time_ns, data)
         self._maybe_rotate()
 
+    def write_encoded(self, key: str, schema, data: bytes, log_time_ns: int,
+                      sequence: int) -> None:
+        self._guarded(self._write_encoded, key, schema, data, log_time_ns, sequence)
+
+    def _write_encoded(self, key: str, schema, data: bytes, log_time_ns: int,
+                       sequence: int) -> None:
+        self._current().write_encoded(key, schema, data, log_time_ns, sequence)
+        self._maybe_rotate()
+
     def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
         self._guarded(self._write_unknown, key, payload, log_time_ns)
 
@@ -205,24 +219,77 @@ class RotatingLog:
         self.closed = True
 
 
-class RecorderCore:
-    """Bus samples → validated messages of the recorded source on the sink. Counters for
-    health. ``guard``: which source to record per key (default: a guard outside any run)."""
+#: How triax's publishers begin a batch's JSON (pydantic keeps the field order): the source
+#: and the seq column, read without decoding the rest.
+_BATCH_HEAD = re.compile(
+    rb'\{"rig":"[A-Za-z0-9_.\-]{1,64}","run_id":"([A-Za-z0-9_.\-]{0,64})",'
+    rb'"session_id":"([A-Za-z0-9_.\-]{0,64})","seq":\[(\d{1,15}(?:,\d{1,15}){0,%d})\]'
+    % (MAX_BATCH - 1))
 
-    def __init__(self, sink, guard: SourceGuard | None = None) -> None:
+
+class _Head(NamedTuple):
+    """The source of a batch read from its head (what the guard looks at)."""
+
+    run_id: str
+    session_id: str
+
+
+class RecorderCore:
+    """Bus samples → messages of the recorded source on the sink. Counters for health.
+    ``guard``: which source to record per key (default: a guard outside any run).
+
+    Single messages and stream ends are validated, each. Batches are written as the bytes
+    that arrived when their head is the canonical one (:data:`_BATCH_HEAD`: source and seqs
+    read from it, the source checked), validated in full only as a sample: the first of each
+    key and then one every ``check_s`` of log time (``check_derived_s`` on the attitude and
+    reference keys, whose validated batches also give the derived Foxglove channels). A batch
+    without that head is validated. Counters ``checked`` and ``unchecked`` say how many
+    batches went which way.
+    """
+
+    def __init__(self, sink, guard: SourceGuard | None = None, *, check_s: float = 0.2,
+                 check_derived_s: float = 0.04) -> None:
         self.sink = sink
         self.guard = guard or SourceGuard()
         self.counters = {"received": 0, "written": 0, "invalid": 0, "unknown_keys": 0,
-                         "write_errors": 0, "after_stop": 0}
-        self.by_key: dict[str, int] = {}
+                         "write_errors": 0, "after_stop": 0, "checked": 0, "unchecked": 0,
+                         "ends": 0}
+        self.by_key: dict[str, int] = {}  #: samples written per key
+        self.taken: dict[tuple[str, str], int] = {}  #: samples written per (key, session)
+        self.acks = EndAcks()
+        self.acks.watch(self)
+        self.ack_pending = False  #: a stream end was recorded: report health now
         self.last_error: str | None = None
+        self._check_ns = int(check_s * 1e9)
+        self._check_derived_ns = int(check_derived_s * 1e9)
+        self._last_check: dict[str, int] = {}
+        self._forms: dict[str, dict[str, type]] = {}
 
     @property
     def failed(self) -> bool:
         return getattr(self.sink, "failure", None) is not None
 
-    def handle(self, key: str, payload: bytes, t_receive_ns: int) -> bool:
-        """Record one sample; True when it was written."""
+    def _forms_of(self, schema) -> dict[str, type]:
+        forms = self._forms.get(schema.SCHEMA_NAME)
+        if forms is None:
+            kinds = [schema, StreamEnd] + ([schema.BATCH] if schema.BATCH else [])
+            forms = self._forms[schema.SCHEMA_NAME] = {encoding_text(f): f for f in kinds}
+        return forms
+
+    def _check_due(self, key: str, t_ns: int) -> bool:
+        last = self._last_check.get(key)
+        period = self._check_derived_ns if keys.kind(key) in _DERIVED_KINDS else \
+            self._check_ns
+        if last is not None and t_ns - last < period:
+            return False
+        if last is not None or len(self._last_check) < _MAX_KEYS:
+            self._last_check[key] = t_ns
+        return True
+
+    def handle(self, key: str, payload: bytes, t_receive_ns: int,
+               encoding: str | None = None) -> bool:
+        """Record one sample (``encoding``: the payload's Zenoh encoding, which names its
+        schema; without it the key's schemas are tried); True when it was written."""
         self.counters["received"] += 1
         if getattr(self.sink, "closed", False) and not self.failed:
             self.counters["after_stop"] += 1
@@ -234,25 +301,74 @@ class RecorderCore:
             if schema is None:
                 self.counters["unknown_keys"] += 1
                 self.sink.write_unknown(key, payload, t_receive_ns)
-            else:
-                try:
-                    message = schema.model_validate_json(payload)
-                except ValidationError as exc:
-                    return self._invalid(key, f"invalid {schema.SCHEMA_NAME}: "
-                                              f"{str(exc).splitlines()[0]}")
-                if not self.guard.accept(key, message):
-                    return False
-                self.sink.write(key, message, t_receive_ns, payload)
+                self._count(key, "", 1)
+                return True
+            form = self._forms_of(schema).get(encoding) if encoding else None
+            if form is not None and form is schema.BATCH and \
+                    not self._check_due(key, t_receive_ns):
+                head = _BATCH_HEAD.match(payload)
+                if head is not None:
+                    return self._write_unchecked(key, form, payload, t_receive_ns, head)
+            try:
+                message = self._validate(schema, form, payload)
+            except ValidationError as exc:
+                name = (form or schema).SCHEMA_NAME
+                return self._invalid(key, f"invalid {name}: {str(exc).splitlines()[0]}")
+            if not self.guard.accept(key, message):
+                return False
+            self.sink.write(key, message, t_receive_ns, payload)
         except Exception as exc:  # noqa: BLE001 — a write failure is counted, never fatal
             self.counters["write_errors"] += 1
             self.last_error = str(exc) if isinstance(exc, RecordingFailed) else \
                 f"{key}: write failed: {exc!r}"
             return False
-        self.counters["written"] += 1
-        kind = f"written_{keys.kind(key) or 'unknown'}"
-        self.counters[kind] = self.counters.get(kind, 0) + 1
-        self.by_key[key] = self.by_key.get(key, 0) + 1
+        if isinstance(message, StreamEnd):
+            self.counters["ends"] += 1
+            self.acks.done(key, message, self.taken.get((key, message.session_id), 0))
+            self.ack_pending = True
+            return True
+        if isinstance(message, Batch):
+            self.counters["checked"] += 1
+        self._count(key, message.session_id, len(message) if isinstance(message, Batch) else 1)
         return True
+
+    @staticmethod
+    def _validate(schema, form, payload: bytes):
+        """The payload as ``form``, or (no encoding) as the first of the key's schemas it
+        fits; raises the message schema's ValidationError when none does."""
+        if form is not None:
+            return form.model_validate_json(payload)
+        try:
+            return schema.model_validate_json(payload)
+        except ValidationError as first:
+            for other in (schema.BATCH, StreamEnd):
+                if other is None:
+                    continue
+                try:
+                    return other.model_validate_json(payload)
+                except ValidationError:
+                    pass
+            raise first from None
+
+    def _write_unchecked(self, key: str, form, payload: bytes, t_ns: int, head) -> bool:
+        run_id, session_id, seqs = (g.decode() for g in head.groups())
+        if not self.guard.accept(key, _Head(run_id, session_id)):
+            return False
+        seq = seqs.split(",")
+        self.sink.write_encoded(key, form, payload, t_ns, int(seq[0]))
+        self.counters["unchecked"] += 1
+        self._count(key, session_id, len(seq))
+        return True
+
+    def _count(self, key: str, session_id: str, n: int) -> None:
+        self.counters["written"] += n
+        kind = f"written_{keys.kind(key) or 'unknown'}"
+        self.counters[kind] = self.counters.get(kind, 0) + n
+        if key in self.by_key or len(self.by_key) < _MAX_KEYS:
+            self.by_key[key] = self.by_key.get(key, 0) + n
+        src = (key, session_id)
+        if src in self.taken or len(self.taken) < _MAX_KEYS:
+            self.taken[src] = self.taken.get(src, 0) + n
 
     def _invalid(self, key: str, why: str) -> bool:
         self.counters["invalid"] += 1
@@ -279,10 +395,10 @@ class RecorderService:
         self.sub = None
         self.state = "starting"
 
-    def _on_sample(self, key: str, payload: bytes) -> None:
+    def _on_sample(self, key: str, payload: bytes, encoding: str | None = None) -> None:
         t = time.time_ns()
         with self.lock:
-            self.core.handle(key, payload, t)
+            self.core.handle(key, payload, t, encoding)
 
     def _health_fields(self) -> HealthFields:
         with self.lock:
@@ -297,14 +413,16 @@ class RecorderService:
         sub = self.sub
         if sub is not None:
             c["invalid"] += sub.too_large  # refused by the subscription before any copy
+        with self.lock:
+            acks = self.core.acks.counters()
         return HealthFields(
             "error" if self.core.failed else self.state,
             {**c, "lost": lost, "files": files, "bytes": nbytes,
-             "handler_errors": sub.handler_errors if sub else 0},
+             "handler_errors": sub.handler_errors if sub else 0, **acks},
             {SAMPLES: c["written"], "written": c["written"]})
 
     def run(self) -> None:
-        self.sub = self.bus.subscribe_raw(SUBSCRIPTION, self._on_sample)
+        self.sub = self.bus.subscribe_raw(SUBSCRIPTION, self._on_sample, with_encoding=True)
         self.state = "running"
         self.health.report()
         last_flush = time.monotonic()
@@ -320,6 +438,9 @@ class RecorderService:
                     last_flush = now
                 if self.core.failed:
                     break  # the recording ended on a write error: report it and stop
+                if self.core.ack_pending:  # a stream end is on disk: say so at once
+                    self.core.ack_pending = False
+                    self.health.report(reliable=True)
                 self.health.tick()
         finally:
             self.sub.close()

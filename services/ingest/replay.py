@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from triax.schemas import ALL_SCHEMAS
+from triax.schemas import BUS_SCHEMAS, MAX_BATCH, Batch, StreamEnd
 from triax.schemas.base import Message
 from triax.schemas.keys import REPLAY_KINDS, rekey
 from triax.schemas.keys import kind as key_kind
@@ -41,17 +41,18 @@ class ReplayItem:
 
 def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None,
                 invalid: dict[str, int] | None = None) -> Iterator[ReplayItem]:
-    """The messages to republish, in file order. ``reader_out`` receives the reader (whose
-    ``defects`` list the damaged chunks skipped); a message that fails its schema is skipped
-    and counted per key in ``invalid``."""
+    """The messages to republish, in file order (single messages and batches as recorded;
+    recorded stream ends are left out: the replay ends its own streams). ``reader_out``
+    receives the reader (whose ``defects`` list the damaged chunks skipped); a message that
+    fails its schema is skipped and counted per key in ``invalid``."""
     reader = LogReader(path)
     if reader_out is not None:
         reader_out.append(reader)
     for rec in reader:
         if not rec.is_bus or key_kind(rec.topic) not in kinds:
             continue
-        schema = ALL_SCHEMAS.get(rec.schema_name)
-        if schema is None:
+        schema = BUS_SCHEMAS.get(rec.schema_name)
+        if schema is None or schema is StreamEnd:
             continue
         try:
             message = schema.model_validate_json(rec.data)
@@ -62,8 +63,18 @@ def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None,
         yield ReplayItem(rec.topic, message, rec.log_time_ns)
 
 
+class _Pending:
+    """Single messages of one key waiting to go out as one batch."""
+
+    def __init__(self) -> None:
+        self.messages: list[Message] = []
+        self.shared: tuple = ()
+
+
 class Replayer:
-    """Publishes a plan on a :class:`triax.bus.Bus`."""
+    """Publishes a plan on a :class:`triax.bus.Bus`, in batches: a recorded batch as it is,
+    consecutive single messages of a key gathered into one (at most ``MAX_BATCH``; paced, only
+    those already due)."""
 
     def __init__(self, bus, *, speed: float | None = None, rig: str | None = None,
                  keep_host_time: bool = False, sleep: Callable[[float], None] = time.sleep,
@@ -77,7 +88,8 @@ class Replayer:
         self._sleep = sleep
         self._should_stop = should_stop
         self._pubs: dict[str, object] = {}
-        self.published: dict[str, int] = {}
+        self._pending: dict[str, _Pending] = {}
+        self.published: dict[str, int] = {}  #: samples per key
 
     def _publisher(self, key: str, schema: type[Message]):
         pub = self._pubs.get(key)
@@ -86,7 +98,7 @@ class Replayer:
         return pub
 
     def run(self, plan) -> int:
-        """Publish every item; returns the number published."""
+        """Publish every item; returns the number of samples published."""
         t_start = time.monotonic()
         log0: int | None = None
         total = 0
@@ -99,20 +111,50 @@ class Replayer:
                 due = t_start + (item.log_time_ns - log0) * 1e-9 / self.speed
                 ahead = due - time.monotonic()
                 if ahead > 0.0005:
+                    total += self.flush()  # what is due goes out before we wait
                     self._sleep(ahead)
-            msg, key = item.message, item.key
-            update = {}
-            if self.rig is not None and self.rig != msg.rig:
-                update["rig"] = self.rig
-                key = rekey(key, self.rig)
-            if not self.keep_host_time:
-                update["t_host_ns"] = time.time_ns()
-            if update:
-                msg = msg.model_copy(update=update)
-            self._publisher(key, type(msg)).put(msg)
-            self.published[key] = self.published.get(key, 0) + 1
-            total += 1
+            msg = item.message
+            if isinstance(msg, Batch):
+                total += self.flush(item.key) + self._put(item.key, msg)
+                continue
+            pending = self._pending.setdefault(item.key, _Pending())
+            shared = tuple(getattr(msg, k) for k in msg.BATCH.SHARED[3:])
+            if pending.messages and shared != pending.shared:
+                total += self.flush(item.key)
+            pending.shared = shared
+            pending.messages.append(msg)
+            if len(pending.messages) >= MAX_BATCH:
+                total += self.flush(item.key)
+        return total + self.flush()
+
+    def flush(self, key: str | None = None) -> int:
+        """Publish the gathered messages (of ``key``, or of every key); samples published."""
+        total = 0
+        for k in [key] if key is not None else list(self._pending):
+            pending = self._pending.get(k)
+            if pending is None or not pending.messages:
+                continue
+            batch = type(pending.messages[0]).BATCH.from_samples(pending.messages)
+            pending.messages = []
+            total += self._put(k, batch)
         return total
+
+    def _put(self, key: str, batch: Batch) -> int:
+        update: dict = {}
+        if self.rig is not None and self.rig != batch.rig:
+            update["rig"] = self.rig
+            key = rekey(key, self.rig)
+        if not self.keep_host_time:
+            update["t_host_ns"] = [time.time_ns()] * len(batch)
+        if update:
+            batch = batch.model_copy(update=update)
+        self._publisher(key, batch.SAMPLE).put(batch)
+        self.published[key] = self.published.get(key, 0) + len(batch)
+        return len(batch)
+
+    def end(self) -> dict[str, StreamEnd]:
+        """End every stream published (:class:`StreamEnd` on each key), by key."""
+        return {key: pub.end() for key, pub in self._pubs.items()}
 
     def close(self) -> None:
         for pub in self._pubs.values():

@@ -27,6 +27,7 @@ def cmd_replay(args) -> int:
 
     from triax.bus import BusSettings, open_bus
     from triax.recording import inputs, warn
+    from triax.status import HealthWatch, wait_for_ends
 
     paths, rc = inputs("replay", args.files)
     if not paths:
@@ -38,7 +39,10 @@ def cmd_replay(args) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    with open_bus(BusSettings.from_args(args)) as bus:
+    settings = BusSettings.from_args(args)
+    with open_bus(settings) as bus:
+        # the consumers of this run say in their health what they took: listen from the start
+        watch = HealthWatch(bus, "*", settings.run_id)
         replayer = Replayer(bus, speed=args.speed, rig=args.rig,
                             keep_host_time=args.keep_host_time, should_stop=stop.is_set,
                             sleep=lambda s: stop.wait(s))
@@ -66,10 +70,32 @@ def cmd_replay(args) -> int:
             if readers[0].truncated:
                 print(f"triax replay: {path} is truncated ({readers[0].error}); replayed up to "
                       "its last complete chunk", file=sys.stderr)
-        if args.linger > 0 and not stop.is_set():
-            stop.wait(args.linger)  # let the last messages drain before the session closes
+        if not stop.is_set():
+            rc = max(rc, _finish(replayer, watch, args, stop, wait_for_ends))
+        watch.close()
         replayer.close()
     return 130 if stop.is_set() else rc
+
+
+def _finish(replayer, watch, args, stop, wait_for_ends) -> int:
+    """End every stream, then wait until each consumer has acknowledged all of it (or
+    ``--timeout``); 1 when one lacks samples or did not answer."""
+    t0 = time.monotonic()
+    ends = replayer.end()
+    report = wait_for_ends(watch, ends, args.timeout, stop=stop.is_set)
+    el = time.monotonic() - t0
+    if args.linger > 0 and not stop.is_set():
+        stop.wait(args.linger)  # for subscribers that report no health
+    lost = report.lost()
+    if not lost:
+        print(f"triax replay: every consumer has every sample ({el:.2f} s after the last): "
+              f"{report.describe()}", file=sys.stderr)
+        return 0
+    for (consumer, stream), n in sorted(lost.items()):
+        what = f"lacks {n} samples" if n is not None else \
+            f"did not acknowledge the end within {args.timeout:g} s (loss unknown)"
+        print(f"triax replay: {consumer} {what} of {stream}", file=sys.stderr)
+    return 1
 
 
 def cmd_import(args) -> int:
@@ -112,8 +138,10 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "replay", help="republish recordings' imu/encoder/reference",
         description="Republish the imu, encoder and reference streams of one or more "
-        "recordings, one file after the other. Damaged chunks and messages that fail their "
-        "schema are skipped with a warning.")
+        "recordings, one file after the other, in batches. Damaged chunks and messages that "
+        "fail their schema are skipped with a warning. At the end every stream is ended "
+        "(StreamEnd) and the replay waits until every consumer has acknowledged having all "
+        "of it (docs/architecture.md, \"End of stream\").")
     p.add_argument("files", nargs="+", metavar="FILE.mcap")
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="1 = recorded timing, N = N times faster, 'max' = as fast as the "
@@ -124,10 +152,14 @@ def register(subparsers) -> None:
                    help="keep the recorded t_host_ns instead of the replay's host time")
     p.add_argument("--wait", type=float, default=1.0,
                    help="seconds to wait after joining the bus before publishing (default 1)")
-    p.add_argument("--linger", type=float, default=2.0,
-                   help="seconds to stay on the bus after the last message, so that slow "
-                   "subscribers drain what is still in flight (closing the session drops it; "
-                   "default 2)")
+    p.add_argument("--timeout", type=float, default=60.0, metavar="S",
+                   help="after the last message, wait at most this long for every consumer "
+                   "(every service whose health reports taking a replayed stream) to "
+                   "acknowledge the end of each stream; a consumer that lacks samples or "
+                   "does not answer is reported as loss, exit 1 (default 60)")
+    p.add_argument("--linger", type=float, default=0.0, metavar="S",
+                   help="then stay this much longer, for subscribers that report no health "
+                   "(default 0)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_replay)
 

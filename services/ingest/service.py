@@ -19,7 +19,17 @@ from dataclasses import dataclass
 
 import numpy as np
 import serial
-from triax.schemas import EncoderSample, ImuSample, ReferenceAttitude, keys
+from triax.schemas import (
+    MAX_BATCH,
+    Batch,
+    EncoderBatch,
+    EncoderSample,
+    ImuBatch,
+    ImuSample,
+    ReferenceAttitude,
+    ReferenceBatch,
+    keys,
+)
 from triax.schemas.base import Message
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
@@ -52,7 +62,8 @@ class IngestConfig:
 
 
 class IngestCore:
-    """Decoded records → (kind, message) with kind in {"imu", "encoder", "reference"}."""
+    """Decoded records → messages of kind "imu", "encoder", "reference": as batches (one per
+    kind and read, the service's form) or one message per sample (:meth:`convert`)."""
 
     def __init__(self, rig: str, mag_cal: MagCalibration | None = None,
                  source: Source | None = None) -> None:
@@ -61,42 +72,103 @@ class IngestCore:
         self._source = (source or Source()).fields  # stamped on every message
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
-        r = rec.reading
-        mag = r.mag_gauss if self.mag_cal is None else self.mag_cal.apply(r.mag_gauss)
-        return ImuSample(
-            rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns, t_host_ns=t_host_ns,
-            **self._source, gyr_rad_s=tuple(float(v) for v in r.gyr_rad_s),
-            acc_m_s2=tuple(float(v) for v in r.acc_m_s2),
-            mag_gauss=tuple(float(v) for v in mag),
-            temp_c=r.temp_c, supply_v=r.supply_v,
-            aux_adc_v=0.0 if r.aux_adc_v is None else r.aux_adc_v,
-            stale=r.stale, alarm=r.alarm, nd_mask=r.nd_mask, ea_mask=r.ea_mask,
-            mag_calibrated=self.mag_cal is not None,
-        )
+        return self._imu_batch([rec], t_host_ns).samples()[0]
+
+    def _imu_batch(self, imu: list[ImuRecord], t_host_ns: int) -> ImuBatch:
+        readings = [r.reading for r in imu]
+        mag = np.array([r.mag_gauss for r in readings], dtype=float)
+        if self.mag_cal is not None:
+            mag = self.mag_cal.apply(mag)
+        n = len(imu)
+        return ImuBatch(
+            rig=self.rig, **self._source, seq=[r.seq for r in imu],
+            t_device_ns=[r.t_device_ns for r in imu], t_host_ns=[t_host_ns] * n,
+            gyr_rad_s=np.array([r.gyr_rad_s for r in readings], dtype=float).tolist(),
+            acc_m_s2=np.array([r.acc_m_s2 for r in readings], dtype=float).tolist(),
+            mag_gauss=mag.tolist(), temp_c=[r.temp_c for r in readings],
+            supply_v=[r.supply_v for r in readings],
+            aux_adc_v=[0.0 if r.aux_adc_v is None else r.aux_adc_v for r in readings],
+            stale=[r.stale for r in readings], alarm=[r.alarm for r in readings],
+            nd_mask=[r.nd_mask for r in readings], ea_mask=[r.ea_mask for r in readings],
+            mag_calibrated=[self.mag_cal is not None] * n, missing=[0] * n)
+
+    def _encoder_batches(self, enc: list[EncoderRecord],
+                         t_host_ns: int) -> tuple[EncoderBatch, ReferenceBatch]:
+        # the attitude math, vectorised over the chunk
+        angles = counts_to_rad(np.array([r.counts_unwrapped for r in enc]))
+        quats = table_quat(angles)
+        eulers = quat_to_euler(quats)
+        common = dict(rig=self.rig, **self._source, seq=[r.seq for r in enc],
+                      t_device_ns=[r.t_device_ns for r in enc],
+                      t_host_ns=[t_host_ns] * len(enc))
+        return (EncoderBatch(**common, counts=[r.counts for r in enc],
+                             counts_unwrapped=[r.counts_unwrapped for r in enc],
+                             angles_rad=angles.tolist()),
+                ReferenceBatch(**common, quat_wxyz=quats.tolist(), euler_rad=eulers.tolist(),
+                               source="turntable-encoders"))
+
+    def batches(self, records: list[ImuRecord | EncoderRecord],
+                t_host_ns: int) -> list[tuple[str, Batch]]:
+        """The records as batches of at most ``MAX_BATCH`` samples each: imu, then encoder and
+        reference (the encoders' attitude)."""
+        imu = [r for r in records if isinstance(r, ImuRecord)]
+        enc = [r for r in records if isinstance(r, EncoderRecord)]
+        out: list[tuple[str, Batch]] = []
+        for i in range(0, len(imu), MAX_BATCH):
+            out.append(("imu", self._imu_batch(imu[i:i + MAX_BATCH], t_host_ns)))
+        for i in range(0, len(enc), MAX_BATCH):
+            e, r = self._encoder_batches(enc[i:i + MAX_BATCH], t_host_ns)
+            out += [("encoder", e), ("reference", r)]
+        return out
 
     def convert(self, records: list[ImuRecord | EncoderRecord],
                 t_host_ns: int) -> list[tuple[str, Message]]:
+        """One message per sample, in record order (an encoder record gives its encoder
+        sample, then its reference)."""
+        samples: dict[str, list[Message]] = {}
+        for kind, batch in self.batches(records, t_host_ns):
+            samples.setdefault(kind, []).extend(batch.samples())
+        per_kind = {k: iter(v) for k, v in samples.items()}
         out: list[tuple[str, Message]] = []
-        enc = [r for r in records if isinstance(r, EncoderRecord)]
-        if enc:  # the attitude math, vectorised over the chunk
-            angles = counts_to_rad(np.array([r.counts_unwrapped for r in enc]))
-            quats = table_quat(angles)
-            eulers = quat_to_euler(quats)
-            enc_msgs = iter(zip(enc, angles, quats, eulers, strict=True))
         for rec in records:
-            if isinstance(rec, ImuRecord):
-                out.append(("imu", self.imu_message(rec, t_host_ns)))
-                continue
-            _, a, q, e = next(enc_msgs)
-            common = dict(rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns,
-                          t_host_ns=t_host_ns, **self._source)
-            out.append(("encoder", EncoderSample(
-                **common, counts=rec.counts, counts_unwrapped=rec.counts_unwrapped,
-                angles_rad=tuple(float(v) for v in a))))
-            out.append(("reference", ReferenceAttitude(
-                **common, quat_wxyz=tuple(float(v) for v in q),
-                euler_rad=tuple(float(v) for v in e), source="turntable-encoders")))
+            kinds = ("imu",) if isinstance(rec, ImuRecord) else ("encoder", "reference")
+            out += [(k, next(per_kind[k])) for k in kinds]
         return out
+
+
+#: Bytes taken from the port per read at most.
+READ_LIMIT = 1 << 16
+
+
+class PortReader:
+    """``read()`` → the bytes the port has now: waits up to the port's timeout for the first,
+    then takes everything else that is there in the same call.
+
+    A device or pty reports how much is waiting (``in_waiting``). pyserial's ``socket://``
+    reports only 0 or 1, so after the first byte the rest is taken with a non-blocking read
+    (timeout 0, pyserial's documented non-blocking mode) — one read per chunk instead of one
+    per byte.
+    """
+
+    def __init__(self, port, url: str = "") -> None:
+        self.port = port
+        self.drain = url.startswith("socket://")
+        self.reads = 0  #: calls that returned bytes
+
+    def __call__(self) -> bytes:
+        port = self.port
+        waiting = port.in_waiting
+        data = port.read(min(waiting, READ_LIMIT) if waiting > 0 else 1)
+        if data and self.drain:
+            timeout = port.timeout
+            port.timeout = 0
+            try:
+                data += port.read(READ_LIMIT - len(data))
+            finally:
+                port.timeout = timeout
+        if data:
+            self.reads += 1
+        return data
 
 
 class IngestService:
@@ -170,23 +242,31 @@ class IngestService:
             return
         t_host_ns = time.time_ns() if t_host_ns is None else t_host_ns
         try:
-            messages = self.core.convert(records, t_host_ns)
+            batches = self.core.batches(records, t_host_ns)
         except Exception as exc:  # noqa: BLE001 — a record we cannot type is counted
             self.counters["convert_errors"] += 1
             self.health.error(f"could not convert records: {exc!r}", "convert")
             return
-        for kind, msg in messages:
-            self.pubs[kind].put(msg)
-            self.published[kind] += 1
+        for kind, batch in batches:  # one message per kind and read
+            self.pubs[kind].put(batch)
+            self.published[kind] += len(batch)
 
     def _read_loop(self, port) -> None:
+        read = PortReader(port, self.cfg.port)
         while not self.stop_event.is_set():
-            waiting = port.in_waiting
-            data = port.read(waiting if waiting > 0 else 1)
+            data = read()
             if data:
                 self._last_byte_time = time.monotonic()
                 self.handle_bytes(data)
             self.health.tick()
+
+    def end_streams(self) -> None:
+        """Say on every key what was published (:class:`StreamEnd`), after the last sample."""
+        for pub in self.pubs.values():
+            try:
+                pub.end(self.cfg.rig)
+            except Exception as exc:  # noqa: BLE001 — the bus is closing
+                self.health.error(f"could not end {pub.key}: {exc!r}", "end")
 
     def run(self) -> None:
         backoff = self.cfg.backoff_min_s
@@ -222,6 +302,7 @@ class IngestService:
                 self._publish(self.decoder.reset_stream())
             self.health.report()
             self._sleep(backoff)
+        self.end_streams()
         self.state = "stopped"
         self.health.report(final=True)
 

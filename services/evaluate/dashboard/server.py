@@ -43,14 +43,19 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from triax.schemas import (
+    MAX_BATCH,
+    AttitudeBatch,
     AttitudeEstimate,
+    Batch,
     EvaluationStats,
     ReferenceAttitude,
+    ReferenceBatch,
     ServiceHealth,
     keys,
 )
 
-from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.flow import BoundedQueue
+from triax.health import SAMPLES, HealthFields, HealthReporter, queue_fields
 
 log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
@@ -74,6 +79,7 @@ class DashboardConfig:
     idle_timeout_s: float = 10.0  # a connection silent (or not reading) this long is closed
     request_timeout_s: float = 10.0  # the request line and headers must arrive within this
     max_connections: int = 64  # open connections (pages included) before new ones are refused
+    queue_samples: int = 8192  # bus samples waiting for the display before more are dropped
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -160,17 +166,37 @@ class DashboardCore:
             return None
         return self._ref_e[best[1]]
 
-    def on_reference(self, msg: ReferenceAttitude) -> Event | None:
-        self.counts["reference"] += 1
-        self.reference.received += 1
-        if self._ref_t and msg.t_device_ns < self._ref_t[-1]:
+    def _remember_ref(self, t_ns: int, euler_rad) -> None:
+        if self._ref_t and t_ns < self._ref_t[-1]:
             self._ref_t.clear()  # device clock went back: a new run
             self._ref_e.clear()
-        self._ref_t.append(msg.t_device_ns)
-        self._ref_e.append(msg.euler_rad)
+        self._ref_t.append(t_ns)
+        self._ref_e.append(euler_rad)
         if len(self._ref_t) > 2 * self._ref_keep:
             del self._ref_t[:-self._ref_keep]
             del self._ref_e[:-self._ref_keep]
+
+    def on_reference_batch(self, batch: ReferenceBatch) -> Event | None:
+        """Every sample joins the error table; the last one is shown (when due)."""
+        n = len(batch)
+        for t, e in zip(batch.t_device_ns[:-1], batch.euler_rad[:-1], strict=True):
+            self._remember_ref(t, e)
+        self.counts["reference"] += n - 1
+        self.reference.received += n - 1
+        return self.on_reference(batch.at(n - 1))
+
+    def on_estimate_batch(self, batch: AttitudeBatch) -> Event | None:
+        """The last sample is shown (when due); the others only count."""
+        n = len(batch)
+        event = self.on_estimate(batch.at(n - 1))
+        self.counts["attitude"] += n - 1
+        self.streams[batch.variant].received += n - 1
+        return event
+
+    def on_reference(self, msg: ReferenceAttitude) -> Event | None:
+        self.counts["reference"] += 1
+        self.reference.received += 1
+        self._remember_ref(msg.t_device_ns, msg.euler_rad)
         if not self._due(self.reference):
             return None
         point = {"t": _num(msg.t_device_ns * 1e-9, 4),
@@ -310,7 +336,11 @@ class DashboardApp:
     def handle(self, message) -> None:
         """Any of the four displayed message kinds (called from the bus's threads)."""
         with self.lock:
-            if isinstance(message, AttitudeEstimate):
+            if isinstance(message, AttitudeBatch):
+                self._publish(self.core.on_estimate_batch(message))
+            elif isinstance(message, ReferenceBatch):
+                self._publish(self.core.on_reference_batch(message))
+            elif isinstance(message, AttitudeEstimate):
                 self._publish(self.core.on_estimate(message))
             elif isinstance(message, ReferenceAttitude):
                 self._publish(self.core.on_reference(message))
@@ -572,10 +602,12 @@ class DashboardService:
         self.app.extra_status = self._bus_status
         self.httpd = make_http_server(self.app, config.host, config.port)
         rig = config.rig
-        h = self.app.handle
+        # display only: what does not fit in the queue is dropped, and counted
+        self.queue = BoundedQueue(config.queue_samples)
+        h = self._on_message
         self.subs = [
-            bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), h),
-            bus.subscribe(ReferenceAttitude, keys.reference(rig), h),
+            bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), h, batches="as-sent"),
+            bus.subscribe(ReferenceAttitude, keys.reference(rig), h, batches="as-sent"),
             bus.subscribe(EvaluationStats, keys.evaluation(rig, "*"), h),
             bus.subscribe(ServiceHealth, keys.health(rig, "*"), h),
         ]
@@ -583,6 +615,7 @@ class DashboardService:
                                      period_s=config.health_period_s, logger=log)
         self.health.watch(*self.subs)
         self._threads: list[threading.Thread] = []
+        self.handle_errors = 0
         self.state = "starting"
 
     @property
@@ -590,9 +623,25 @@ class DashboardService:
         host, port = self.httpd.server_address[:2]
         return f"http://{host}:{port}/"
 
+    def _on_message(self, message) -> None:  # the bus's threads
+        self.queue.put(message, len(message) if isinstance(message, Batch) else 1,
+                       block=False)
+
+    def _work(self) -> None:
+        """The queue → the app, in order."""
+        while not self.app.stop_event.is_set():
+            for message in self.queue.get_many(MAX_BATCH, 0.1):
+                try:
+                    self.app.handle(message)
+                except Exception as exc:  # noqa: BLE001 — nothing from the bus stops it
+                    self.handle_errors += 1
+                    self.health.error(f"{type(message).__name__}: {exc!r}", "handle")
+
     def _bus_status(self) -> dict:
-        return {k: sum(getattr(s, k) for s in self.subs)
-                for k in ("invalid", "foreign", "handler_errors")}
+        out = {k: sum(getattr(s, k) for s in self.subs)
+               for k in ("invalid", "foreign", "handler_errors")}
+        out["handler_errors"] += self.handle_errors
+        return out
 
     def _health_fields(self) -> HealthFields:
         with self.app.lock:
@@ -603,7 +652,10 @@ class DashboardService:
         counters.update(received=sum(v for k, v in counters.items()
                                      if k.startswith("received_")),
                         clients=clients, dropped_display_events=dropped,
-                        client_errors=self.app.counters["client_errors"])
+                        client_errors=self.app.counters["client_errors"],
+                        **queue_fields(self.queue))
+        counters["handler_errors"] = sum(s.handler_errors for s in self.subs) + \
+            self.handle_errors
         totals = {k[len("received_"):]: v for k, v in counters.items()
                   if k.startswith("received_")}
         return HealthFields(self.state, counters, {SAMPLES: counters["received"], **totals})
@@ -616,7 +668,9 @@ class DashboardService:
         t = threading.Thread(target=self.httpd.serve_forever, name="dashboard-http",
                              daemon=True)
         t.start()
-        self._threads += [t, self.health.run_every_period(self.app.stop_event)]
+        w = threading.Thread(target=self._work, name="dashboard-bus", daemon=True)
+        w.start()
+        self._threads += [t, w, self.health.run_every_period(self.app.stop_event)]
         self.health.report()
 
     def stop(self) -> None:
@@ -624,6 +678,7 @@ class DashboardService:
         self.app.stop()
         self.httpd.shutdown()
         self.httpd.server_close()
+        self.queue.close()
         for s in self.subs:
             s.close()
         for t in self._threads:
