@@ -87,24 +87,28 @@ class ProcStats:
 
 # ---- the observer --------------------------------------------------------------------------
 class StreamStats:
-    """Arrivals of one stream: sequence numbers and latency (ms) per sample."""
+    """Arrivals of one stream: sequence numbers, ingest host times and arrival times (plain
+    lists while running: the observer must stay cheap)."""
 
     def __init__(self) -> None:
-        self.seqs: list[np.ndarray] = []
-        self.lat_ms: list[np.ndarray] = []
+        self.seqs: list[int] = []
+        self.t_in: list[int] = []
+        self.t_arrival: list[int] = []  # one per sample
         self.received = 0
 
     def add(self, seqs, t_ingest_ns, t_now_ns: int) -> None:
-        s = np.asarray(seqs, dtype=np.int64)
-        self.seqs.append(s)
-        self.lat_ms.append((t_now_ns - np.asarray(t_ingest_ns, dtype=np.int64)) * 1e-6)
-        self.received += len(s)
+        self.seqs += seqs
+        self.t_in += t_ingest_ns
+        self.t_arrival += [t_now_ns] * len(seqs)
+        self.received += len(seqs)
 
     def latencies(self) -> np.ndarray:
-        return np.concatenate(self.lat_ms) if self.lat_ms else np.zeros(0)
+        """Arrival − ingest host time per sample, ms."""
+        return (np.asarray(self.t_arrival, dtype=np.int64)
+                - np.asarray(self.t_in, dtype=np.int64)) * 1e-6
 
     def unique(self) -> int:
-        return len(np.unique(np.concatenate(self.seqs))) if self.seqs else 0
+        return len(set(self.seqs))
 
 
 def _column(v) -> list:
@@ -113,27 +117,18 @@ def _column(v) -> list:
 
 
 class Observer:
-    """Subscribes to the rig's data streams (of one run) and keeps :class:`StreamStats`."""
+    """Subscribes to the rig's data streams and keeps :class:`StreamStats`: a measuring tool
+    in its own run, so it reads the JSON as it is (no validation: it must stay cheap)."""
 
     def __init__(self, bus, rig: str) -> None:
-        from triax.schemas import (
-            AttitudeEstimate,
-            EncoderSample,
-            ImuSample,
-            ReferenceAttitude,
-            keys,
-        )
+        from triax.schemas import keys
 
         self.streams: dict[str, StreamStats] = {}
         self.first_ns: int | None = None  #: ingest host time of the first IMU sample seen
         self.last_ns: int | None = None
         self._lock = threading.Lock()
-        self.subs = [bus.subscribe(schema, key, cb, batches="as-sent")
-                     for schema, key, cb in (
-            (ImuSample, keys.imu(rig), self._on_imu),
-            (EncoderSample, keys.encoder(rig), self._on_plain("encoder")),
-            (ReferenceAttitude, keys.reference(rig), self._on_plain("reference")),
-            (AttitudeEstimate, keys.attitude(rig, "*"), self._on_attitude))]
+        self._keys = keys
+        self.subs = [bus.subscribe_raw(f"{keys.PREFIX}/{rig}/**", self._on)]
 
     def _stream(self, name: str) -> StreamStats:
         s = self.streams.get(name)
@@ -141,27 +136,25 @@ class Observer:
             s = self.streams[name] = StreamStats()
         return s
 
-    def _on_imu(self, m) -> None:  # a message or a batch, as sent
+    def _on(self, key: str, payload: bytes) -> None:
         now = time.time_ns()
-        t = _column(m.t_host_ns)
+        name = self._keys.stream(key)
+        if name is None:
+            return
+        m = json.loads(payload)
+        if "seq" not in m:  # a stream end
+            return
         with self._lock:
-            self._stream("imu").add(_column(m.seq), t, now)
-            if self.first_ns is None:
-                self.first_ns = t[0]
-            self.last_ns = t[-1]
-
-    def _on_plain(self, name: str) -> Callable:
-        def on(m) -> None:
-            now = time.time_ns()
-            with self._lock:
-                self._stream(name).add(_column(m.seq), _column(m.t_host_ns), now)
-        return on
-
-    def _on_attitude(self, m) -> None:
-        now = time.time_ns()
-        with self._lock:
-            self._stream(f"attitude/{m.variant}").add(_column(m.input_seq),
-                                                      _column(m.input_t_host_ns), now)
+            if name.startswith("attitude."):
+                self._stream(name.replace(".", "/", 1)).add(
+                    _column(m["input_seq"]), _column(m["input_t_host_ns"]), now)
+                return
+            t = _column(m["t_host_ns"])
+            self._stream(name).add(_column(m["seq"]), t, now)
+            if name == "imu":
+                if self.first_ns is None:
+                    self.first_ns = t[0]
+                self.last_ns = t[-1]
 
     def received(self, name: str) -> int:
         with self._lock:
@@ -299,6 +292,7 @@ def _measure(run: PipelineRun, sup, state: dict, n_samples: int) -> dict:
     obs: Observer = state["observer"]
     procs = {name: ProcStats(p.popen.pid) for name, p in sup.procs.items()
              if p.popen is not None}
+    procs["bench (observer)"] = ProcStats(os.getpid())
     variants = [n[len(ESTIMATOR_PREFIX):] for n in sup.procs if n.startswith(ESTIMATOR_PREFIX)]
     wanted = ["imu", "encoder", "reference", *(f"attitude/{v}" for v in variants)]
     t_first = None

@@ -29,7 +29,9 @@ gyro/accel themselves, but a sample is safest never reaching the compiled state 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -59,6 +61,17 @@ log = logging.getLogger("triax.estimate")
 #: at most this many samples go through update() one by one (a jittery clock).
 _MAX_PEEL = 8
 _DT_TOL_S = 1e-12  # |dt run() takes for the first sample − the rule's dt| accepted
+_VECTOR_MIN = 16  # batches this long go through numpy and run(); shorter ones sample by sample
+_HELD = int(Flag.HELD)
+
+
+def _finite(v) -> bool:
+    return all(map(math.isfinite, v))
+
+
+def _rows(vectors, n: int) -> np.ndarray:
+    """A column of 3-vectors as an (n, 3) array."""
+    return np.fromiter(itertools.chain.from_iterable(vectors), np.float64, 3 * n).reshape(n, 3)
 
 
 def service_name(variant: str) -> str:
@@ -121,16 +134,85 @@ class EstimatorCore:
         """The estimates of a batch of samples, one per sample in order (samples whose output
         is not finite are left out and counted), exactly as :meth:`process` one by one.
         ``t_receipt_ns``: per sample, ``time.perf_counter_ns()`` at receipt (for
-        ``latency_s``)."""
+        ``latency_s``). A small batch goes sample by sample (``update()``), a larger one
+        through numpy and the filter's ``run()``."""
+        n = len(batch)
+        self.counters["samples"] += n
+        if n < _VECTOR_MIN:
+            quat, euler, flags, gap = self._small(batch)
+            self.counters["held"] += sum(1 for f in flags if f & _HELD)
+            keep = [i for i in range(n) if _finite(quat[i]) and _finite(euler[i])]
+        else:
+            q, e, f, g = self._vector(batch)
+            self.counters["held"] += int(np.count_nonzero(f & _HELD))
+            ok = np.isfinite(q).all(axis=1) & np.isfinite(e).all(axis=1)
+            keep = list(range(n)) if ok.all() else np.flatnonzero(ok).tolist()
+            quat, euler, flags, gap = q.tolist(), e.tolist(), f.tolist(), g.tolist()
+        if len(keep) < n:
+            self.counters["nonfinite_outputs"] += n - len(keep)
+            if not keep:
+                return None
+        return self._estimates(batch, keep, quat, euler, flags, gap, t_receipt_ns)
+
+    def _small(self, batch: ImuBatch):
+        """Sample by sample: the rule of the module's docstring, literally."""
+        need = MISSING_GYR | MISSING_ACC | (MISSING_MAG if self.use_mag else 0)
+        mags = batch.mag_gauss if self.use_mag else None
+        quat, euler, flags, gaps = [], [], [], []
+        for i, seq in enumerate(batch.seq):
+            gaps.append(self._gap_one(seq))
+            g, a = batch.gyr_rad_s[i], batch.acc_m_s2[i]
+            m = mags[i] if mags is not None else None
+            if not batch.missing[i] & need and _finite(g) and _finite(a) and \
+                    (m is None or _finite(m)):
+                dt = self._dt_one(batch.t_device_ns[i])
+                self.last_dt_s = dt
+                att = self.filter.update(g, a, m, dt=dt)
+                self._last_att = att
+            else:  # not fed to the filter: the previous estimate again, flagged
+                self.counters["bad_inputs"] += 1
+                self.last_dt_s = None
+                att = self._held(self._last_att)
+            quat.append(tuple(att.quat.tolist()))
+            euler.append(tuple(att.euler_rad.tolist()))
+            flags.append(int(att.flags))
+        return quat, euler, flags, gaps
+
+    def _held(self, prev: Attitude | None) -> Attitude:
+        if prev is None:
+            q = self.filter.quat
+            return Attitude(q, quat_to_euler(q), int(Flag.HELD | Flag.UNINITIALISED))
+        return Attitude(prev.quat, prev.euler_rad, int(prev.flags) | int(Flag.HELD))
+
+    def _gap_one(self, seq: int) -> bool:
+        gap = self._prev_seq is not None and seq != self._prev_seq + 1
+        if gap:
+            self.counters["gaps"] += 1
+            if seq > self._prev_seq + 1:
+                self.counters["lost_samples"] += seq - self._prev_seq - 1
+        self._prev_seq = seq
+        return gap
+
+    def _dt_one(self, t_ns: int) -> float:
+        if self._prev_t_ns is None:
+            dt = 1.0 / self.rate_hz
+        elif t_ns > self._prev_t_ns:
+            dt = (t_ns - self._prev_t_ns) * 1e-9
+        else:
+            self.counters["time_backwards"] += 1
+            dt = 1.0 / self.rate_hz
+        self._prev_t_ns = t_ns
+        return dt
+
+    def _vector(self, batch: ImuBatch):
+        """The same rule with numpy over the batch, the good samples through run()."""
         n = len(batch)
         seq = np.asarray(batch.seq, dtype=np.int64)
         t_dev = np.asarray(batch.t_device_ns, dtype=np.int64)
         gap = self._gaps(seq)
-        self.counters["samples"] += n
-        gyr = np.asarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
-        acc = np.asarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
-        mag = np.asarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) if self.use_mag \
-            else None
+        gyr = _rows(batch.gyr_rad_s, n)
+        acc = _rows(batch.acc_m_s2, n)
+        mag = _rows(batch.mag_gauss, n) if self.use_mag else None
         need = MISSING_GYR | MISSING_ACC | (MISSING_MAG if self.use_mag else 0)
         good = (np.asarray(batch.missing, dtype=np.int64) & need) == 0
         good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
@@ -152,13 +234,7 @@ class EstimatorCore:
             self.counters["bad_inputs"] += n - idx.size
             if not good[-1]:
                 self.last_dt_s = None
-        self.counters["held"] += int(np.count_nonzero(flags & int(Flag.HELD)))
-        ok = np.isfinite(quat).all(axis=1) & np.isfinite(euler).all(axis=1)
-        if not ok.all():
-            self.counters["nonfinite_outputs"] += int(n - np.count_nonzero(ok))
-            if not ok.any():
-                return None
-        return self._estimates(batch, ok, seq, t_dev, quat, euler, flags, gap, t_receipt_ns)
+        return quat, euler, flags, gap
 
     def _gaps(self, seq: np.ndarray) -> np.ndarray:
         """Per sample: its seq is not the previous one + 1 (counted: gaps, lost_samples)."""
@@ -221,47 +297,47 @@ class EstimatorCore:
         src = np.maximum.accumulate(np.where(~bad, np.arange(n), -1))
         first = np.flatnonzero(bad & (src < 0))
         if first.size:
-            if prev is None:
-                q0 = self.filter.quat
-                quat[first], euler[first] = q0, quat_to_euler(q0)
-                flags[first] = int(Flag.HELD | Flag.UNINITIALISED)
-            else:
-                quat[first], euler[first] = prev.quat, prev.euler_rad
-                flags[first] = int(prev.flags) | int(Flag.HELD)
+            att = self._held(prev)
+            quat[first], euler[first], flags[first] = att.quat, att.euler_rad, att.flags
         later = np.flatnonzero(bad & (src >= 0))
         if later.size:
             quat[later], euler[later] = quat[src[later]], euler[src[later]]
             flags[later] = flags[src[later]] | int(Flag.HELD)
 
-    def _estimates(self, batch, ok, seq, t_dev, quat, euler, flags, gap, t_receipt_ns
+    def _estimates(self, batch, keep: list[int], quat, euler, flags, gap, t_receipt_ns
                    ) -> AttitudeBatch:
-        m = int(np.count_nonzero(ok))
+        """The output batch (validated: the bounds hold before it goes on the bus)."""
+        m = len(keep)
         now = time.perf_counter_ns()
+        every = m == len(quat)
         if t_receipt_ns is None:
             latency = [0.0] * m
         else:
-            lat = np.maximum(0.0, (now - np.asarray(t_receipt_ns, dtype=np.int64)) * 1e-9)
-            latency = lat[ok].tolist() if m < len(ok) else lat.tolist()
-        sel = slice(None) if m == len(ok) else ok
-        t_host = np.asarray(batch.t_host_ns, dtype=np.int64)
+            latency = [max(0.0, (now - t_receipt_ns[i]) * 1e-9) for i in keep]
+
+        def pick(col):
+            return list(col) if every else [col[i] for i in keep]
+
+        t_dev = pick(batch.t_device_ns)
         out = AttitudeBatch(
             rig=self.rig, **self._source, variant=self.variant, params_hash=self.params_hash,
-            seq=list(range(self._out_seq, self._out_seq + m)),
-            t_device_ns=t_dev[sel].tolist(), t_host_ns=[time.time_ns()] * m,
-            quat_wxyz=quat[sel].tolist(), euler_rad=euler[sel].tolist(),
-            flags=flags[sel].tolist(), input_seq=seq[sel].tolist(),
-            input_t_device_ns=t_dev[sel].tolist(), input_t_host_ns=t_host[sel].tolist(),
-            latency_s=latency, gap=gap[sel].tolist())
+            seq=list(range(self._out_seq, self._out_seq + m)), t_device_ns=t_dev,
+            t_host_ns=[time.time_ns()] * m, quat_wxyz=pick(quat), euler_rad=pick(euler),
+            flags=pick(flags), input_seq=pick(batch.seq), input_t_device_ns=t_dev,
+            input_t_host_ns=pick(batch.t_host_ns), latency_s=latency, gap=pick(gap))
         self._out_seq += m
         return out
 
 
 def warm_up(variant: str, rate_hz: float, params: dict | None, use_mag: bool) -> None:
-    """One update on a throwaway filter: numba compiles (or loads its cache) now, not on the
-    first real sample."""
+    """One update and one run on a throwaway filter, called as the service calls them: numba
+    compiles (or loads its cache) now, not on the first real samples."""
     f = make_filter(variant, rate_hz, params or None, frame="NED")
-    f.update(np.zeros(3), np.array([0.0, 0.0, -9.81]),
-             np.array([0.2, 0.0, 0.4]) if use_mag else None, dt=1.0 / rate_hz)
+    gyr = np.zeros((2, 3))
+    acc = np.tile([0.0, 0.0, -9.81], (2, 1))
+    mag = np.tile([0.2, 0.0, 0.4], (2, 1)) if use_mag else None
+    f.update(gyr[0], acc[0], None if mag is None else mag[0], dt=1.0 / rate_hz)
+    f.run(gyr, acc, mag, rate_hz=rate_hz, timestamps_s=np.array([0.0, 1.0 / rate_hz]))
 
 
 class EstimatorService:

@@ -94,31 +94,38 @@ class AdisReading:
         return self.ea_mask != 0
 
 
-def _signed(value: int, bits: int) -> int:
-    value &= (1 << bits) - 1
-    return value - (1 << bits) if value & (1 << (bits - 1)) else value
-
-
 def decode_burst(words, scales: AdisScales = DEFAULT_SCALES) -> AdisReading:
     """12 unsigned 16-bit words → :class:`AdisReading`. Raises ValueError on a wrong count."""
-    w = [int(x) & 0xFFFF for x in words]
-    if len(w) != N_WORDS:
-        raise ValueError(f"an ADIS16405 burst has {N_WORDS} words, got {len(w)}")
-    nd = sum(1 << i for i, x in enumerate(w) if x & ND_BIT)
-    ea = sum(1 << i for i, x in enumerate(w) if x & EA_BIT)
-    g = [_signed(x, 14) for x in w[1:4]]
-    a = [_signed(x, 14) for x in w[4:7]]
-    m = [_signed(x, 14) for x in w[7:10]]
-    return AdisReading(
-        supply_v=(w[0] & 0x3FFF) * scales.supply_mv * 1e-3,
-        gyr_rad_s=np.array(g, dtype=float) * scales.gyro_rad_s,
-        acc_m_s2=np.array(a, dtype=float) * scales.accel_m_s2,
-        mag_gauss=np.array(m, dtype=float) * scales.mag_gauss,
-        temp_c=25.0 + _signed(w[10], 12) * scales.temp_c,
-        aux_adc_v=(w[11] & 0x0FFF) * scales.aux_mv * 1e-3,
-        nd_mask=nd,
-        ea_mask=ea,
-    )
+    w = np.asarray([int(x) & 0xFFFF for x in words], dtype=np.int64)
+    if w.shape != (N_WORDS,):
+        raise ValueError(f"an ADIS16405 burst has {N_WORDS} words, got {w.size}")
+    return decode_bursts(w[None, :], scales)[0]
+
+
+def _signed_array(w: np.ndarray, bits: int) -> np.ndarray:
+    v = w & ((1 << bits) - 1)
+    return np.where(v & (1 << (bits - 1)), v - (1 << bits), v)
+
+
+_BIT = 1 << np.arange(N_WORDS)
+
+
+def decode_bursts(words: np.ndarray, scales: AdisScales = DEFAULT_SCALES) -> list[AdisReading]:
+    """(N, 12) unsigned 16-bit words → N :class:`AdisReading`, decoded together."""
+    w = np.asarray(words, dtype=np.int64) & 0xFFFF
+    nd = ((w & ND_BIT) != 0) @ _BIT
+    ea = ((w & EA_BIT) != 0) @ _BIT
+    supply = (w[:, 0] & 0x3FFF) * (scales.supply_mv * 1e-3)
+    gyr = _signed_array(w[:, 1:4], 14) * scales.gyro_rad_s
+    acc = _signed_array(w[:, 4:7], 14) * scales.accel_m_s2
+    mag = _signed_array(w[:, 7:10], 14) * scales.mag_gauss
+    temp = 25.0 + _signed_array(w[:, 10], 12) * scales.temp_c
+    aux = (w[:, 11] & 0x0FFF) * (scales.aux_mv * 1e-3)
+    return [AdisReading(supply_v=s_, gyr_rad_s=g, acc_m_s2=a, mag_gauss=m, temp_c=t,
+                        aux_adc_v=x, nd_mask=n, ea_mask=e)
+            for s_, g, a, m, t, x, n, e in zip(supply.tolist(), gyr, acc, mag, temp.tolist(),
+                                                aux.tolist(), nd.tolist(), ea.tolist(),
+                                                strict=True)]
 
 
 def _signed_fields(values, lsb: float, bits: int) -> np.ndarray:

@@ -50,6 +50,8 @@ def check_ingest(args) -> str | None:
         return f"bad --mag-cal: {exc}"
     if "://" not in args.port and not os.path.exists(args.port):
         return f"--port {args.port}: no such device"
+    if not 0 <= args.batch_ms <= 1000:
+        return "--batch-ms must be between 0 and 1000"
     return None
 
 
@@ -66,7 +68,8 @@ def cmd_ingest(args) -> int:
         return 2
     cfg = IngestConfig(port=args.port, baud=args.baud, rig=args.rig,
                        input_format=args.format, scales=_scales(args), mag_cal=mag_cal,
-                       text_rate_hz=args.text_rate, backoff_max_s=args.backoff_max)
+                       text_rate_hz=args.text_rate, backoff_max_s=args.backoff_max,
+                       batch_s=args.batch_ms * 1e-3)
     bus = open_bus(BusSettings.from_args(args))
     serve(IngestService(cfg, bus), bus, f"triax ingest: {args.port} → triax/{args.rig}/…")
     return 0
@@ -212,6 +215,10 @@ def register(subparsers) -> None:
                    "(from `triax calibrate mag`) to apply")
     p.add_argument("--backoff-max", type=float, default=2.0,
                    help="longest wait between reconnect attempts, s")
+    p.add_argument("--batch-ms", type=float, default=2.0, metavar="MS",
+                   help="publish what was read at most every MS milliseconds, one batch "
+                   "message per stream (default 2): fewer, larger messages at high rates for "
+                   "at most MS of delay; 0 publishes every read at once")
     p.add_argument("--log-level", default="info")
     _scale_args(p)
     add_bus_arguments(p)

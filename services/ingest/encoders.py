@@ -47,22 +47,28 @@ class EncoderUnwrapper:
     """Removes the 16-bit wrap of each counter, sample by sample."""
 
     def __init__(self) -> None:
-        self._last: np.ndarray | None = None  # last raw
-        self._acc: np.ndarray | None = None  # last unwrapped
+        self._last: tuple[int, ...] | None = None  # last raw
+        self._acc: tuple[int, ...] | None = None  # last unwrapped
 
     def reset(self) -> None:
         self._last = self._acc = None
 
     def update(self, raw_counts) -> np.ndarray:
-        raw = np.asarray(raw_counts, dtype=np.int64) % COUNTER_MODULUS
+        return np.array(self.update_counts(raw_counts), dtype=np.int64)
+
+    def update_counts(self, raw_counts) -> tuple[int, ...]:
+        """:meth:`update` in plain ints (the decoder's per-frame path)."""
+        raw = tuple(int(c) % COUNTER_MODULUS for c in raw_counts)
         if self._last is None:
-            self._acc = raw.copy()
+            self._acc = raw
         else:
-            d = (raw - self._last) % COUNTER_MODULUS
-            d = np.where(d >= COUNTER_MODULUS // 2, d - COUNTER_MODULUS, d)
-            self._acc = self._acc + d
+            half = COUNTER_MODULUS // 2
+            steps = ((r - last) % COUNTER_MODULUS for r, last in zip(raw, self._last,
+                                                                     strict=True))
+            self._acc = tuple(a + (d - COUNTER_MODULUS if d >= half else d)
+                              for a, d in zip(self._acc, steps, strict=True))
         self._last = raw
-        return self._acc.copy()
+        return self._acc
 
 
 def table_quat(angles_rad) -> np.ndarray:

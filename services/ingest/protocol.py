@@ -24,7 +24,12 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
-from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisReading, AdisScales, decode_burst
+from triax.services.ingest.adis16405 import (
+    DEFAULT_SCALES,
+    AdisReading,
+    AdisScales,
+    decode_bursts,
+)
 from triax.services.ingest.encoders import EncoderUnwrapper
 
 SYNC = b"\xa5\x5a"
@@ -301,26 +306,31 @@ class RigStreamDecoder:
         return self._records(self.frames.feed(data))
 
     def _records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
-        out: list[ImuRecord | EncoderRecord] = []
+        out: list = []
+        imu: list[tuple[int, int, int, tuple[int, ...]]] = []  # (index, seq, t_ns, words)
         c = self.counters
-        for frame in frames:
+        for frame in frames:  # sequence and clock tracking, frame by frame, in order
             if frame.type == TYPE_IMU:
                 t_us, *words = _IMU.unpack(frame.payload)
                 seq, t_ns = self._track(frame, t_us, "imu")
-                reading = decode_burst(words, self.scales)
+                imu.append((len(out), seq, t_ns, tuple(words)))
+                out.append(None)
+            elif frame.type == TYPE_ENCODER:
+                t_us, *counts = _ENC.unpack(frame.payload)
+                seq, t_ns = self._track(frame, t_us, "encoder")
+                unwrapped = self._enc.update_counts(counts)
+                c.encoder_samples += 1
+                out.append(EncoderRecord(seq, t_ns, tuple(counts), unwrapped))
+        if imu:  # the bursts of the read, decoded together
+            readings = decode_bursts(np.array([w for *_, w in imu], dtype=np.int64),
+                                     self.scales)
+            for (i, seq, t_ns, words), reading in zip(imu, readings, strict=True):
                 c.imu_samples += 1
                 if reading.alarm:
                     c.ea_samples += 1
                 if reading.stale:
                     c.stale_samples += 1
-                out.append(ImuRecord(seq, t_ns, reading, tuple(words)))
-            elif frame.type == TYPE_ENCODER:
-                t_us, *counts = _ENC.unpack(frame.payload)
-                seq, t_ns = self._track(frame, t_us, "encoder")
-                unwrapped = self._enc.update(counts)
-                c.encoder_samples += 1
-                out.append(EncoderRecord(seq, t_ns, tuple(counts),
-                                         tuple(int(x) for x in unwrapped)))
+                out[i] = ImuRecord(seq, t_ns, reading, words)
         return out
 
     def flush(self) -> list[ImuRecord | EncoderRecord]:

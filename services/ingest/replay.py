@@ -12,10 +12,11 @@ attitude/eval/health, which the running estimators and evaluator produce again),
 ``rig`` republishes under another rig id (key and ``rig`` field). ``t_host_ns`` is set to the
 replay's host time (the replayer produces the message now) unless ``keep_host_time``.
 Subscribers must be declared before the first message (the CLI waits ``--wait`` seconds
-after joining the bus so that their declarations reach it), and the session must stay open
-until slow subscribers have drained what is still in flight (``--linger``): closing a Zenoh
-session drops data not yet delivered. Blocking congestion control bounds that backlog to the
-transport's queues and socket buffers.
+after joining the bus so that their declarations reach it). At the end :meth:`Replayer.end`
+puts a :class:`StreamEnd` on every key (how many samples went out) and the CLI keeps the
+session open until every consumer has acknowledged, in its health, having all of them (or
+``--timeout`` passes, reported as loss): closing a Zenoh session drops data not yet
+delivered, so no fixed linger can be right.
 """
 
 from __future__ import annotations

@@ -59,6 +59,9 @@ class IngestConfig:
     health_period_s: float = 1.0
     read_timeout_s: float = 0.05
     stall_after_s: float = 1.0
+    #: publish what was read at most this often (one batch per stream): fewer, larger messages
+    #: at high rates for at most this much delay; a slower stream goes out sample by sample
+    batch_s: float = 0.002
 
 
 class IngestCore:
@@ -72,9 +75,9 @@ class IngestCore:
         self._source = (source or Source()).fields  # stamped on every message
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
-        return self._imu_batch([rec], t_host_ns).samples()[0]
+        return self._imu_batch([rec], [t_host_ns]).samples()[0]
 
-    def _imu_batch(self, imu: list[ImuRecord], t_host_ns: int) -> ImuBatch:
+    def _imu_batch(self, imu: list[ImuRecord], t_host_ns: list[int]) -> ImuBatch:
         readings = [r.reading for r in imu]
         mag = np.array([r.mag_gauss for r in readings], dtype=float)
         if self.mag_cal is not None:
@@ -82,7 +85,7 @@ class IngestCore:
         n = len(imu)
         return ImuBatch(
             rig=self.rig, **self._source, seq=[r.seq for r in imu],
-            t_device_ns=[r.t_device_ns for r in imu], t_host_ns=[t_host_ns] * n,
+            t_device_ns=[r.t_device_ns for r in imu], t_host_ns=t_host_ns,
             gyr_rad_s=np.array([r.gyr_rad_s for r in readings], dtype=float).tolist(),
             acc_m_s2=np.array([r.acc_m_s2 for r in readings], dtype=float).tolist(),
             mag_gauss=mag.tolist(), temp_c=[r.temp_c for r in readings],
@@ -93,14 +96,14 @@ class IngestCore:
             mag_calibrated=[self.mag_cal is not None] * n, missing=[0] * n)
 
     def _encoder_batches(self, enc: list[EncoderRecord],
-                         t_host_ns: int) -> tuple[EncoderBatch, ReferenceBatch]:
+                         t_host_ns: list[int]) -> tuple[EncoderBatch, ReferenceBatch]:
         # the attitude math, vectorised over the chunk
         angles = counts_to_rad(np.array([r.counts_unwrapped for r in enc]))
         quats = table_quat(angles)
         eulers = quat_to_euler(quats)
         common = dict(rig=self.rig, **self._source, seq=[r.seq for r in enc],
                       t_device_ns=[r.t_device_ns for r in enc],
-                      t_host_ns=[t_host_ns] * len(enc))
+                      t_host_ns=t_host_ns)
         return (EncoderBatch(**common, counts=[r.counts for r in enc],
                              counts_unwrapped=[r.counts_unwrapped for r in enc],
                              angles_rad=angles.tolist()),
@@ -108,16 +111,21 @@ class IngestCore:
                                source="turntable-encoders"))
 
     def batches(self, records: list[ImuRecord | EncoderRecord],
-                t_host_ns: int) -> list[tuple[str, Batch]]:
+                t_host_ns: int | list[int]) -> list[tuple[str, Batch]]:
         """The records as batches of at most ``MAX_BATCH`` samples each: imu, then encoder and
-        reference (the encoders' attitude)."""
-        imu = [r for r in records if isinstance(r, ImuRecord)]
-        enc = [r for r in records if isinstance(r, EncoderRecord)]
+        reference (the encoders' attitude). ``t_host_ns``: when the records were read (one
+        time for all, or one per record)."""
+        hosts = t_host_ns if isinstance(t_host_ns, list) else [t_host_ns] * len(records)
+        imu = [(r, t) for r, t in zip(records, hosts, strict=True) if isinstance(r, ImuRecord)]
+        enc = [(r, t) for r, t in zip(records, hosts, strict=True)
+               if isinstance(r, EncoderRecord)]
         out: list[tuple[str, Batch]] = []
         for i in range(0, len(imu), MAX_BATCH):
-            out.append(("imu", self._imu_batch(imu[i:i + MAX_BATCH], t_host_ns)))
+            part = imu[i:i + MAX_BATCH]
+            out.append(("imu", self._imu_batch([r for r, _ in part], [t for _, t in part])))
         for i in range(0, len(enc), MAX_BATCH):
-            e, r = self._encoder_batches(enc[i:i + MAX_BATCH], t_host_ns)
+            part = enc[i:i + MAX_BATCH]
+            e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
             out += [("encoder", e), ("reference", r)]
         return out
 
@@ -155,10 +163,21 @@ class PortReader:
         self.drain = url.startswith("socket://")
         self.reads = 0  #: calls that returned bytes
 
-    def __call__(self) -> bytes:
+    def __call__(self, timeout: float | None = None) -> bytes:
+        """``timeout``: wait at most this long for the first byte (default: the port's)."""
         port = self.port
         waiting = port.in_waiting
-        data = port.read(min(waiting, READ_LIMIT) if waiting > 0 else 1)
+        if waiting > 0:
+            data = port.read(min(waiting, READ_LIMIT))
+        elif timeout is not None and timeout < port.timeout:
+            saved = port.timeout
+            port.timeout = timeout
+            try:
+                data = port.read(1)
+            finally:
+                port.timeout = saved
+        else:
+            data = port.read(1)
         if data and self.drain:
             timeout = port.timeout
             port.timeout = 0
@@ -237,7 +256,7 @@ class IngestService:
     def handle_bytes(self, data: bytes, t_host_ns: int | None = None) -> None:
         self._publish(self.decoder.feed(data), t_host_ns)
 
-    def _publish(self, records, t_host_ns: int | None = None) -> None:
+    def _publish(self, records, t_host_ns: int | list[int] | None = None) -> None:
         if not records:
             return
         t_host_ns = time.time_ns() if t_host_ns is None else t_host_ns
@@ -252,13 +271,32 @@ class IngestService:
             self.published[kind] += len(batch)
 
     def _read_loop(self, port) -> None:
+        """Read, decode; publish what has been read at most every ``batch_s`` (at once when
+        the previous publication is older than that: a slow stream is never held back)."""
         read = PortReader(port, self.cfg.port)
-        while not self.stop_event.is_set():
-            data = read()
-            if data:
-                self._last_byte_time = time.monotonic()
-                self.handle_bytes(data)
-            self.health.tick()
+        window = self.cfg.batch_s
+        records: list = []
+        hosts: list[int] = []
+        last_pub = 0.0
+        try:
+            while not self.stop_event.is_set():
+                wait = None
+                if records:
+                    wait = max(0.0, last_pub + window - time.monotonic())
+                data = read(wait)
+                if data:
+                    self._last_byte_time = time.monotonic()
+                    t_host = time.time_ns()
+                    got = self.decoder.feed(data)
+                    records += got
+                    hosts += [t_host] * len(got)
+                if records and time.monotonic() - last_pub >= window:
+                    self._publish(records, hosts)
+                    records, hosts = [], []
+                    last_pub = time.monotonic()
+                self.health.tick()
+        finally:
+            self._publish(records, hosts)
 
     def end_streams(self) -> None:
         """Say on every key what was published (:class:`StreamEnd`), after the last sample."""
