@@ -5,6 +5,7 @@ from triax.schemas.attitude import AttitudeBatch, AttitudeEstimate
 from triax.schemas.base import MAX_BATCH, Batch, Message, Schema
 from triax.schemas.encoder import EncoderBatch, EncoderSample
 from triax.schemas.evaluation import AngleRms, EvaluationStats
+from triax.schemas.filter_state import FilterStateSample
 from triax.schemas.health import ServiceHealth
 from triax.schemas.imu import ImuBatch, ImuSample
 from triax.schemas.reference import ReferenceAttitude, ReferenceBatch
@@ -14,7 +15,7 @@ from triax.schemas.stream import StreamEnd
 ALL_SCHEMAS: dict[str, type[Message]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth)
+              ServiceHealth, FilterStateSample)
 }
 #: Everything the bus carries, by SCHEMA_NAME: the messages, the batch forms of the data
 #: streams' messages, and the stream end.
@@ -43,6 +44,7 @@ __all__ = [
     "EncoderBatch",
     "EncoderSample",
     "EvaluationStats",
+    "FilterStateSample",
     "ImuBatch",
     "ImuSample",
     "Message",

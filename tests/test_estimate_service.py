@@ -10,7 +10,15 @@ import time
 import numpy as np
 import pytest
 from support import free_port, wait_for
-from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
+from triax.schemas import (
+    AttitudeEstimate,
+    FilterStateSample,
+    ImuBatch,
+    ImuSample,
+    ServiceHealth,
+    keys,
+)
+from triax.schemas.imu import MISSING_MAG
 from triax.services.estimate import Flag, make_filter
 from triax.services.estimate.service import (
     EstimatorConfig,
@@ -107,7 +115,7 @@ def test_core_rate_change_uses_device_dt():
 def test_core_bad_samples_do_not_crash():
     samples = samples_from_sim(n_s=3.0)
     nan = float("nan")
-    bad_seqs = {50: "gyr_rad_s", 51: "gyr_rad_s", 60: "acc_m_s2", 70: "mag_gauss"}
+    bad_seqs = {50: "gyr_rad_s", 51: "gyr_rad_s", 60: "acc_m_s2", 70: "acc_m_s2"}
     stream = [s.model_copy(update={bad_seqs[s.seq]: (nan, 0.0, 0.0)}) if s.seq in bad_seqs
               else s for s in samples]
     core = EstimatorCore("ekf_dcm_ext", RIG, 100.0)
@@ -138,6 +146,54 @@ def test_core_bad_samples_do_not_crash():
     # the messages survive the bus encoding
     for o in out:
         assert AttitudeEstimate.from_json(o.to_json()) == o
+
+
+def _mag_lost(stream, seqs, how):
+    nan = float("nan")
+    if how == "nan":
+        return [s.model_copy(update={"mag_gauss": (nan, 0.0, 0.0)}) if s.seq in seqs else s
+                for s in stream]
+    return [ImuSample(**{**s.model_dump(), "missing": MISSING_MAG}) if s.seq in seqs else s
+            for s in stream]
+
+
+@pytest.mark.parametrize("how", ["nan", "missing"])
+def test_core_runs_a_sample_without_its_magnetometer_6d(how):
+    """Only the magnetometer missing: the sample still goes through the filter, without it
+    (NO_MAG, not HELD) — the estimate equals update(gyr, acc, None) there."""
+    stream = _mag_lost(samples_from_sim(n_s=3.0), {70, 71, 150}, how)
+    core = EstimatorCore("ekf_dcm_ext", RIG, 100.0)
+    out = [core.process(s) for s in stream]
+    assert core.counters["bad_inputs"] == 0 and core.counters["mag_missing"] == 3
+    assert [o.input_seq for o in out if o.flags & Flag.NO_MAG] == [70, 71, 150]
+    assert not any(o.flags & Flag.HELD for o in out)
+    ref = make_filter("ekf_dcm_ext", 100.0)
+    for s in stream:
+        mag = None if s.seq in (70, 71, 150) else s.mag_gauss
+        att = ref.update(s.gyr_rad_s, s.acc_m_s2, mag, dt=0.01)
+    assert np.max(np.abs(np.array(out[-1].quat_wxyz) - att.quat)) < 1e-12
+
+
+@pytest.mark.parametrize("variant", ["madgwick", "vqf"])
+def test_core_batches_equal_one_by_one(variant):
+    """process_batch (numpy and run(), in batches of 64) gives exactly what process() gives
+    sample by sample: over a gap, bad gyro/accel samples and a lost magnetometer."""
+    nan = float("nan")
+    stream = samples_from_sim(n_s=4.0, drop=set(range(100, 110)))
+    stream = [ImuSample(**{**s.model_dump(), "gyr_rad_s": (nan, 0.0, 0.0)})
+              if s.seq in (40, 41, 300) else s for s in stream]  # validated: missing set
+    stream = _mag_lost(stream, {60, 61, 62, 250}, "missing")
+    one = EstimatorCore(variant, RIG, 100.0)
+    want = [one.process(s) for s in stream]
+    many = EstimatorCore(variant, RIG, 100.0)
+    got = []
+    for i in range(0, len(stream), 64):
+        got += many.process_batch(ImuBatch.from_samples(stream[i:i + 64])).samples()
+    assert many.counters == one.counters
+    assert [o.flags for o in got] == [o.flags for o in want]
+    assert [o.gap for o in got] == [o.gap for o in want]
+    assert np.max(np.abs(np.array([o.quat_wxyz for o in got])
+                         - np.array([o.quat_wxyz for o in want]))) < 1e-12
 
 
 def test_core_time_backwards_and_duplicates():
@@ -228,3 +284,57 @@ def test_service_over_zenoh_publishes_one_estimate_per_sample():
     assert last.counters["dropped"] == 0 and last.counters["gaps"] == 1
     assert last.counters["lost_samples"] == 1
     assert any(h.rates_hz["imu"] > 0 for h in health)
+
+
+def test_service_publishes_filter_state_rate_limited():
+    """--filter-state: FilterStateSample on triax/<rig>/filter_state/<variant>, at most
+    filter_state_hz per second, carrying f.state()'s bias and flags."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    test_bus = open_bus(BusSettings(listen=(ep,)))
+    svc_bus = open_bus(BusSettings(connect=(ep,)))
+    rig = "fstest"
+    got: list[AttitudeEstimate] = []
+    states: list[FilterStateSample] = []
+    health: list[ServiceHealth] = []
+    subs = [test_bus.subscribe(AttitudeEstimate, keys.attitude(rig, "ekf_dcm"), got.append),
+            test_bus.subscribe(FilterStateSample, keys.filter_state(rig, "ekf_dcm"),
+                               states.append),
+            test_bus.subscribe(ServiceHealth, keys.health(rig, service_name("ekf_dcm")),
+                               health.append)]
+    svc = EstimatorService(EstimatorConfig("ekf_dcm", rig=rig, health_period_s=0.2,
+                                           filter_state_hz=5.0), svc_bus)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    try:
+        assert wait_for(lambda: health, 60), "no health from the estimator (compiling?)"
+        pub = test_bus.publisher(ImuSample, keys.imu(rig))
+        samples = [s.model_copy(update={"rig": rig}) for s in samples_from_sim(n_s=3.0)]
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        for s in samples:
+            pub.put(s)
+            time.sleep(0.004)  # ≈ 1.2 s in all
+        assert wait_for(lambda: len(got) >= len(samples), 10)
+        elapsed = time.monotonic() - t0
+        time.sleep(0.3)
+    finally:
+        svc.stop()
+        th.join(timeout=5)
+        for s in subs:
+            s.close()
+        svc_bus.close()
+        test_bus.close()
+    assert 2 <= len(states) <= 5.0 * elapsed + 1
+    assert [m.seq for m in states] == list(range(len(states)))
+    assert all(m.variant == "ekf_dcm" and m.phase in ("calibrating", "running") for m in states)
+    # the last one is the state after some sample: equal to a filter run up to it
+    last = states[-1]
+    n = last.input_seq + 1
+    gyr, acc, mag, t = arrays(samples[:n])
+    f = make_filter("ekf_dcm", 100.0)
+    f.run(gyr, acc, mag, timestamps_s=t)
+    st = f.state()
+    np.testing.assert_allclose(last.gyro_bias_rad_s, st.gyro_bias_rad_s, atol=1e-12)
+    assert last.flags == int(st.flags) and last.phase == st.phase
+    assert last.acc_innovation == pytest.approx(st.acc_innovation, abs=1e-12)
+    assert health[-1].counters["filter_states"] == len(states)

@@ -20,10 +20,13 @@ dt rule (per sample, seconds):
 
 A sample whose ``seq`` is not the previous one + 1 is published with ``gap=True`` and counted
 (``gaps``; ``lost_samples`` adds up the missing seqs of forward jumps). A sample with a
-non-finite gyro, accel or (when used) magnetometer value is not fed to the filter at all: its
-estimate repeats the previous one with ``Flag.HELD`` added (``bad_inputs``), and the next valid
+missing or non-finite gyro or accel value is not fed to the filter at all: its estimate
+repeats the previous one with ``Flag.HELD`` added (``bad_inputs``), and the next valid
 sample's dt runs from the last sample the filter saw. (The filters hold on non-finite
-gyro/accel themselves, but a sample is safest never reaching the compiled state at all.)
+gyro/accel themselves, but a sample is safest never reaching the compiled state at all.) A
+sample whose magnetometer alone is missing or non-finite still runs, without it (6D: the
+filter flags it ``NO_MAG``; counted in ``mag_missing``), as a dropped-out magnetometer should
+not stop the gyro integration.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from triax.schemas import (
     MAX_BATCH,
     AttitudeBatch,
     AttitudeEstimate,
+    FilterStateSample,
     ImuBatch,
     ImuSample,
     ServiceHealth,
@@ -90,6 +94,9 @@ class EstimatorConfig:
     idle_after_s: float = 1.0
     queue_samples: int = 8192  #: input samples queued at most (then the bus waits)
     batch_samples: int = MAX_BATCH  #: samples estimated in one go (one message out) at most
+    #: publish FilterStateSample on triax/<rig>/filter_state/<variant> at most this often
+    #: (Hz); 0 = not at all
+    filter_state_hz: float = 0.0
 
 
 class EstimatorCore:
@@ -109,12 +116,28 @@ class EstimatorCore:
         self._batch_run = variant in VARIANTS  # peers run() at one fixed rate only
         self.params_hash = self.filter.params_hash()
         self.counters = {"samples": 0, "gaps": 0, "lost_samples": 0, "time_backwards": 0,
-                         "bad_inputs": 0, "held": 0, "nonfinite_outputs": 0}
+                         "bad_inputs": 0, "mag_missing": 0, "held": 0, "nonfinite_outputs": 0}
         self._prev_seq: int | None = None
         self._prev_t_ns: int | None = None
         self._out_seq = 0
         self.last_dt_s: float | None = None
         self._last_att: Attitude | None = None
+
+    def filter_state(self, seq: int) -> FilterStateSample | None:
+        """The filter's state after the last sample, as a message (None for a peer, or before
+        any sample)."""
+        state = getattr(self.filter, "state", None)
+        if state is None or self._prev_seq is None:
+            return None
+        st = state()
+        bias = st.gyro_bias_rad_s
+        return FilterStateSample(
+            rig=self.rig, seq=seq, t_device_ns=self._prev_t_ns or 0, t_host_ns=time.time_ns(),
+            **self._source, variant=self.variant, input_seq=self._prev_seq, phase=st.phase,
+            gyro_bias_rad_s=(float(bias[0]), float(bias[1]), float(bias[2])),
+            acc_innovation=st.acc_innovation, mag_innovation=st.mag_innovation,
+            mag_disturbed=st.mag_disturbed, acc_disturbed=st.acc_disturbed,
+            flags=int(st.flags), time_jumps=st.time_jumps)
 
     # ---- one sample (the reference semantics; the service goes by batches) ------------------
     def process(self, sample: ImuSample, t_receipt_ns: int | None = None
@@ -156,15 +179,17 @@ class EstimatorCore:
 
     def _small(self, batch: ImuBatch):
         """Sample by sample: the rule of the module's docstring, literally."""
-        need = MISSING_GYR | MISSING_ACC | (MISSING_MAG if self.use_mag else 0)
         mags = batch.mag_gauss if self.use_mag else None
         quat, euler, flags, gaps = [], [], [], []
         for i, seq in enumerate(batch.seq):
             gaps.append(self._gap_one(seq))
             g, a = batch.gyr_rad_s[i], batch.acc_m_s2[i]
             m = mags[i] if mags is not None else None
-            if not batch.missing[i] & need and _finite(g) and _finite(a) and \
-                    (m is None or _finite(m)):
+            if m is not None and (batch.missing[i] & MISSING_MAG or not _finite(m)):
+                self.counters["mag_missing"] += 1
+                m = None
+            if not batch.missing[i] & (MISSING_GYR | MISSING_ACC) and _finite(g) and \
+                    _finite(a):
                 dt = self._dt_one(batch.t_device_ns[i])
                 self.last_dt_s = dt
                 att = self.filter.update(g, a, m, dt=dt)
@@ -213,11 +238,16 @@ class EstimatorCore:
         gyr = _rows(batch.gyr_rad_s, n)
         acc = _rows(batch.acc_m_s2, n)
         mag = _rows(batch.mag_gauss, n) if self.use_mag else None
-        need = MISSING_GYR | MISSING_ACC | (MISSING_MAG if self.use_mag else 0)
-        good = (np.asarray(batch.missing, dtype=np.int64) & need) == 0
+        missing = np.asarray(batch.missing, dtype=np.int64)
+        good = (missing & (MISSING_GYR | MISSING_ACC)) == 0
         good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
+        mag_ok = None
         if mag is not None:
-            good &= np.isfinite(mag).all(axis=1)
+            mag_ok = ((missing & MISSING_MAG) == 0) & np.isfinite(mag).all(axis=1)
+            if mag_ok.all():
+                mag_ok = None
+            else:
+                self.counters["mag_missing"] += int(n - np.count_nonzero(mag_ok))
         quat = np.empty((n, 4))
         euler = np.empty((n, 3))
         flags = np.empty(n, dtype=np.int64)
@@ -225,7 +255,8 @@ class EstimatorCore:
         idx = np.flatnonzero(good)
         if idx.size:
             dts = self._dts(t_dev[idx])
-            q, e, f = self._filter(gyr[idx], acc[idx], None if mag is None else mag[idx], dts)
+            q, e, f = self._segments(gyr[idx], acc[idx], None if mag is None else mag[idx],
+                                     None if mag_ok is None else mag_ok[idx], dts)
             quat[idx], euler[idx], flags[idx] = q, e, f
             self.last_dt_s = float(dts[-1]) if good[-1] else None
             self._last_att = Attitude(q[-1].copy(), e[-1].copy(), int(f[-1]))
@@ -264,6 +295,21 @@ class EstimatorCore:
             dts[back] = 1.0 / self.rate_hz
         self._prev_t_ns = int(t_ns[-1])
         return dts
+
+    def _segments(self, gyr, acc, mag, mag_ok, dts):
+        """:meth:`_filter` over each run of consecutive samples with, and without, their
+        magnetometer (``mag_ok``: per sample; None: all have it)."""
+        if mag_ok is None:
+            return self._filter(gyr, acc, mag, dts)
+        n = len(dts)
+        q = np.empty((n, 4))
+        e = np.empty((n, 3))
+        f = np.empty(n, dtype=np.int64)
+        cuts = [0, *(np.flatnonzero(np.diff(mag_ok.astype(np.int8))) + 1).tolist(), n]
+        for i, j in itertools.pairwise(cuts):
+            m = mag[i:j] if mag_ok[i] else None
+            q[i:j], e[i:j], f[i:j] = self._filter(gyr[i:j], acc[i:j], m, dts[i:j])
+        return q, e, f
 
     def _filter(self, gyr, acc, mag, dts):
         """The filter over consecutive samples with these dts: ``run()`` where it gives the
@@ -355,6 +401,13 @@ class EstimatorService:
         # bounded: a full queue makes the bus callback wait (backpressure, nothing dropped)
         self.queue = BoundedQueue(config.queue_samples)
         self.acks = EndAcks()
+        self.state_pub = None
+        if config.filter_state_hz > 0 and hasattr(self.core.filter, "state"):
+            self.state_pub = bus.publisher(FilterStateSample,
+                                           keys.filter_state(config.rig, config.variant),
+                                           data=False)
+        self._state_seq = 0
+        self._last_state = -float("inf")
         self.sub = None
         self.stop_event = threading.Event()
         self.state = "starting"
@@ -389,6 +442,7 @@ class EstimatorService:
             "process_errors": self.process_errors,
             **self.acks.counters(),
             **self.latencies.take(),
+            "filter_states": self._state_seq,
         }
         return HealthFields(state, counters, {SAMPLES: self.published, "imu": self.received,
                                               "attitude": self.published})
@@ -426,6 +480,23 @@ class EstimatorService:
             return
         self.published += len(est)
         self.latencies.extend(est.latency_s)
+        self._maybe_filter_state()
+
+    def _maybe_filter_state(self) -> None:
+        """At most ``filter_state_hz`` messages a second (the newest state each time)."""
+        if self.state_pub is None:
+            return
+        now = time.monotonic()
+        if now - self._last_state < 1.0 / self.cfg.filter_state_hz:
+            return
+        self._last_state = now
+        try:
+            msg = self.core.filter_state(self._state_seq)
+            if msg is not None:
+                self.state_pub.put(msg)
+                self._state_seq += 1
+        except Exception as exc:  # noqa: BLE001 — inspection never stops the estimator
+            self.health.error(f"filter_state publish failed: {exc!r}", "filter_state")
 
     def _take(self, timeout: float) -> bool:
         """Process what is queued (data in batches, stream ends in order); False if empty."""
