@@ -102,30 +102,29 @@ def decode_burst(words, scales: AdisScales = DEFAULT_SCALES) -> AdisReading:
     return decode_bursts(w[None, :], scales)[0]
 
 
-def _signed_array(w: np.ndarray, bits: int) -> np.ndarray:
-    v = w & ((1 << bits) - 1)
-    return np.where(v & (1 << (bits - 1)), v - (1 << bits), v)
+def _sign_extend(v: np.ndarray, bits: int) -> np.ndarray:
+    """Two's complement of the low ``bits`` bits (already masked)."""
+    return v - ((v & (1 << (bits - 1))) << 1)
 
 
 _BIT = 1 << np.arange(N_WORDS)
 
 
 def decode_bursts(words: np.ndarray, scales: AdisScales = DEFAULT_SCALES) -> list[AdisReading]:
-    """(N, 12) unsigned 16-bit words → N :class:`AdisReading`, decoded together."""
+    """(N, 12) unsigned 16-bit words → N :class:`AdisReading`, decoded together (few array
+    operations per call, whatever N: a read of one burst costs little more than its call)."""
     w = np.asarray(words, dtype=np.int64) & 0xFFFF
-    nd = ((w & ND_BIT) != 0) @ _BIT
-    ea = ((w & EA_BIT) != 0) @ _BIT
-    supply = (w[:, 0] & 0x3FFF) * (scales.supply_mv * 1e-3)
-    gyr = _signed_array(w[:, 1:4], 14) * scales.gyro_rad_s
-    acc = _signed_array(w[:, 4:7], 14) * scales.accel_m_s2
-    mag = _signed_array(w[:, 7:10], 14) * scales.mag_gauss
-    temp = 25.0 + _signed_array(w[:, 10], 12) * scales.temp_c
-    aux = (w[:, 11] & 0x0FFF) * (scales.aux_mv * 1e-3)
-    return [AdisReading(supply_v=s_, gyr_rad_s=g, acc_m_s2=a, mag_gauss=m, temp_c=t,
-                        aux_adc_v=x, nd_mask=n, ea_mask=e)
-            for s_, g, a, m, t, x, n, e in zip(supply.tolist(), gyr, acc, mag, temp.tolist(),
-                                                aux.tolist(), nd.tolist(), ea.tolist(),
-                                                strict=True)]
+    nd = (((w & ND_BIT) != 0) @ _BIT).tolist()
+    ea = (((w & EA_BIT) != 0) @ _BIT).tolist()
+    vec = _sign_extend(w[:, 1:10] & 0x3FFF, 14) * np.repeat(
+        [scales.gyro_rad_s, scales.accel_m_s2, scales.mag_gauss], 3)
+    supply = ((w[:, 0] & 0x3FFF) * (scales.supply_mv * 1e-3)).tolist()
+    temp = (25.0 + _sign_extend(w[:, 10] & 0x0FFF, 12) * scales.temp_c).tolist()
+    aux = ((w[:, 11] & 0x0FFF) * (scales.aux_mv * 1e-3)).tolist()
+    return [AdisReading(supply_v=supply[i], gyr_rad_s=v[0:3], acc_m_s2=v[3:6],
+                        mag_gauss=v[6:9], temp_c=temp[i], aux_adc_v=aux[i], nd_mask=nd[i],
+                        ea_mask=ea[i])
+            for i, v in enumerate(vec)]
 
 
 def _signed_fields(values, lsb: float, bits: int) -> np.ndarray:

@@ -303,9 +303,17 @@ class RigStreamDecoder:
         return seq, t * 1000
 
     def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
-        return self._records(self.frames.feed(data))
+        return self.records(self.scan(data))
 
-    def _records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
+    def scan(self, data: bytes) -> list[Frame]:
+        """The complete frames in ``data`` (and what came before it), not yet decoded: a
+        reader that publishes every few ms scans each read and decodes what it publishes at
+        once (:meth:`records`), in order."""
+        return self.frames.feed(data)
+
+    def records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
+        """Scanned frames → records, one per frame, in order (sequence and clock tracking
+        run here)."""
         out: list = []
         imu: list[tuple[int, int, int, tuple[int, ...]]] = []  # (index, seq, t_ns, words)
         c = self.counters
@@ -335,7 +343,7 @@ class RigStreamDecoder:
 
     def flush(self) -> list[ImuRecord | EncoderRecord]:
         """End of stream: the records still in the buffer (see :meth:`FrameDecoder.flush`)."""
-        return self._records(self.frames.flush())
+        return self.records(self.frames.flush())
 
     def reset_stream(self) -> list[ImuRecord | EncoderRecord]:
         """After a disconnect: what the buffered bytes still hold; partial bytes are dropped

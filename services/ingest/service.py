@@ -271,32 +271,38 @@ class IngestService:
             self.published[kind] += len(batch)
 
     def _read_loop(self, port) -> None:
-        """Read, decode; publish what has been read at most every ``batch_s`` (at once when
-        the previous publication is older than that: a slow stream is never held back)."""
+        """Read and scan for frames; decode and publish what has been read at most every
+        ``batch_s`` (at once when the previous publication is older than that: a slow stream
+        is never held back). Each sample's ``t_host_ns`` is when its last byte was read."""
         read = PortReader(port, self.cfg.port)
         window = self.cfg.batch_s
-        records: list = []
+        frames: list = []
         hosts: list[int] = []
         last_pub = 0.0
+
+        def publish() -> None:
+            self._publish(self.decoder.records(frames), hosts)
+            frames.clear()
+            hosts.clear()
+
         try:
             while not self.stop_event.is_set():
                 wait = None
-                if records:
+                if frames:
                     wait = max(0.0, last_pub + window - time.monotonic())
                 data = read(wait)
                 if data:
                     self._last_byte_time = time.monotonic()
                     t_host = time.time_ns()
-                    got = self.decoder.feed(data)
-                    records += got
+                    got = self.decoder.scan(data)
+                    frames += got
                     hosts += [t_host] * len(got)
-                if records and time.monotonic() - last_pub >= window:
-                    self._publish(records, hosts)
-                    records, hosts = [], []
+                if frames and time.monotonic() - last_pub >= window:
+                    publish()
                     last_pub = time.monotonic()
                 self.health.tick()
         finally:
-            self._publish(records, hosts)
+            publish()
 
     def end_streams(self) -> None:
         """Say on every key what was published (:class:`StreamEnd`), after the last sample."""

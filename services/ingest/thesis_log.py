@@ -86,6 +86,14 @@ class ThesisLogDecoder:
         self.encoder_samples = 0
         self.bytes_in = 0
 
+    def scan(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
+        """As the binary decoder's ``scan``: here each line is decoded as it is read."""
+        return self.feed(data)
+
+    @staticmethod
+    def records(items: list[ImuRecord | EncoderRecord]) -> list[ImuRecord | EncoderRecord]:
+        return items
+
     def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
         self.bytes_in += len(data)
         self._buf += data
