@@ -8,6 +8,7 @@ from triax.schemas.evaluation import AngleRms, EvaluationStats
 from triax.schemas.filter_state import FilterStateSample
 from triax.schemas.health import ServiceHealth
 from triax.schemas.imu import ImuBatch, ImuSample
+from triax.schemas.magcal import MagCalibrationState
 from triax.schemas.reference import ReferenceAttitude, ReferenceBatch
 from triax.schemas.stream import StreamEnd
 
@@ -15,7 +16,7 @@ from triax.schemas.stream import StreamEnd
 ALL_SCHEMAS: dict[str, type[Message]] = {
     m.SCHEMA_NAME: m
     for m in (ImuSample, EncoderSample, ReferenceAttitude, AttitudeEstimate, EvaluationStats,
-              ServiceHealth, FilterStateSample)
+              ServiceHealth, FilterStateSample, MagCalibrationState)
 }
 #: Everything the bus carries, by SCHEMA_NAME: the messages, the batch forms of the data
 #: streams' messages, and the stream end.
@@ -47,6 +48,7 @@ __all__ = [
     "FilterStateSample",
     "ImuBatch",
     "ImuSample",
+    "MagCalibrationState",
     "Message",
     "ReferenceAttitude",
     "ReferenceBatch",

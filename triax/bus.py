@@ -26,6 +26,7 @@ and logged once per kind of error, and never stops the subscriber.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -197,6 +198,32 @@ def _forms(schema: type[Message]) -> dict[type[Schema], zenoh.Encoding]:
 def encoding_text(schema: type[Schema]) -> str:
     """The Zenoh encoding of a schema as text (``application/json;triax.ImuBatch/1``)."""
     return str(_encoding(schema))
+
+
+@functools.cache
+def forms_by_encoding(schema: type[Message]) -> dict[str, type[Schema]]:
+    """The schemas a key of ``schema`` carries, by their encoding as text."""
+    return {str(enc): form for form, enc in _forms(schema).items()}
+
+
+def decode_payload(schema: type[Message], payload: bytes, encoding: str | None = None):
+    """A raw payload of a key of ``schema``, validated as the form its ``encoding`` (as text)
+    names — the message, its batch, the stream end — or, without a known encoding, as the
+    first of them it fits. Raises the message schema's ValidationError when none does."""
+    form = forms_by_encoding(schema).get(encoding) if encoding else None
+    if form is not None:
+        return form.model_validate_json(payload)
+    try:
+        return schema.model_validate_json(payload)
+    except ValidationError as first:
+        for other in (schema.BATCH, StreamEnd):
+            if other is None:
+                continue
+            try:
+                return other.model_validate_json(payload)
+            except ValidationError:
+                pass
+        raise first from None
 
 
 class TypedPublisher(Generic[M]):

@@ -43,7 +43,7 @@ PORTS = (
     Port("--dashboard-port", "TRIAX_DASHBOARD_PORT", 8080, "dashboard", "the dashboard"),
     Port("--sim-port", "TRIAX_SIM_PORT", 5760, "sim", "the simulated rig's TCP stream"),
     Port("--foxglove-port", "TRIAX_FOXGLOVE_PORT", 8765, "foxglove",
-         "a foxglove service's WebSocket, when the compose file has one"),
+         "the Foxglove WebSocket (triax foxglove)"),
 )
 PORT_FLAGS = ", ".join(p.flag for p in PORTS)
 
@@ -103,6 +103,17 @@ def load_compose(path: Path, env: dict[str, str]) -> dict[str, Service]:
     return services
 
 
+def compose_variants(path: Path = DEFAULT_COMPOSE) -> list[str]:
+    """The variants of the compose file's estimators (``estimate-<variant>``), in file order."""
+    import yaml
+
+    try:
+        names = (yaml.safe_load(Path(path).read_text()) or {}).get("services", {})
+    except (OSError, yaml.YAMLError):
+        return []
+    return [n[len(ESTIMATOR_PREFIX):] for n in names if n.startswith(ESTIMATOR_PREFIX)]
+
+
 def start_order(services: dict[str, Service]) -> list[str]:
     """Topological order (dependencies first), stable in file order; cycles are an error."""
     order: list[str] = []
@@ -139,6 +150,10 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
         TRIAX_SIM_SCENARIO=args.sim,
         TRIAX_INGEST_PORT=args.port or f"socket://127.0.0.1:{args.sim_port}",
     )
+    mag_cal = getattr(args, "mag_cal", None) or "auto"
+    env["TRIAX_MAG_CAL"] = mag_cal if mag_cal in ("auto", "off") else str(Path(mag_cal).resolve())
+    if getattr(args, "declination", None) is not None:
+        env["TRIAX_DECLINATION_DEG"] = f"{args.declination:g}"
     env.update({p.env: str(getattr(args, p.dest)) for p in PORTS})
     if getattr(args, "run_id", None):
         env[RUN_ID_ENV] = args.run_id

@@ -23,7 +23,9 @@ arrival time:
 Either side may arrive first; the other waits in a table. **Expiry** (bounded memory): the
 evaluator's clock is the newest device time seen on any stream; a waiting estimate older than
 ``max_lag_s`` behind it is dropped and counted in its variant's ``n_missing``, a reference older
-than that is dropped (counted in ``refs_unused`` if no variant used it).
+than that is retired: every reference is, used or not, so ``refs_retired`` grows with the
+reference stream on a healthy run (no alarm); ``refs_unused`` counts the retired ones no
+variant used.
 
 **Scoring** — the offline evaluator's metrics, unchanged: both quaternions (body→NED on the bus)
 are taken to ENU with :func:`triax.conventions.ned_to_enu` (what ``frame="ENU"`` filters give
@@ -33,6 +35,10 @@ pair whose quaternions are finite is scored (the live stream has no "movement" m
 statistics cover every scored pair; the window covers the scored pairs whose reference device
 time lies in ``(t_newest − window_s, t_newest]``, ``t_newest`` the newest scored device time of
 that variant.
+
+**Declination** (``declination_deg``): the filters' heading is magnetic; the reference's is
+true north (the turntable's). The site's declination is added to every estimate's heading
+(``q_z(δ) ⊗ q_est`` in NED) before the join, and reported in every EvaluationStats.
 
 **Alignment** (``align=True``): per variant, the first ``align_window_s`` seconds (device time)
 of matched pairs are collected *without scoring*; when the window is complete, the constant
@@ -64,7 +70,12 @@ from triax.schemas import (
 )
 from triax.schemas.base import MAX_BATCH
 
-from triax.conventions import Q_ENU_FROM_NED, quat_canonical, quat_multiply
+from triax.conventions import (
+    Q_ENU_FROM_NED,
+    quat_canonical,
+    quat_from_axis_angle,
+    quat_multiply,
+)
 from triax.flow import BoundedQueue
 from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter, queue_fields
 from triax.sources import Source
@@ -105,6 +116,9 @@ class EvaluatorConfig:
     max_lag_s: float = 2.0
     join: str = "seq"
     wrap_rule: WrapRule = "wrap"
+    #: the site's magnetic declination (east positive): added to every estimate's heading
+    #: (magnetic north → the reference's true north) before scoring
+    declination_deg: float = 0.0
     variants: tuple[str, ...] | None = None  #: None: every variant on the bus
     health_period_s: float = 1.0
     hold_s: float = 30.0  #: references wait this long for a variant that falls behind
@@ -145,12 +159,16 @@ class EvaluatorCore:
         if not self.cfg.window_s > 0:
             raise ValueError("window_s must be positive")
         self.variants: dict[str, _Variant] = {}
+        # magnetic → true north: a rotation about NED's down axis, applied on the earth side
+        self._q_decl = quat_from_axis_angle(np.array([0.0, 0.0, 1.0]),
+                                            np.radians(self.cfg.declination_deg)) \
+            if self.cfg.declination_deg else None
         self.refs: dict[int, list] = {}  # key -> [t_device_ns, q_ref_enu, uses, finite]
         self.now_ns: int | None = None  # newest device time seen on any stream
         self.ref_now_ns: int | None = None  # newest device time of the reference stream
         self._last_expiry: int | None = None
         self.counters = {"references": 0, "estimates": 0, "matched": 0, "refs_unused": 0,
-                         "refs_expired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
+                         "refs_retired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
                          "duplicate_references": 0, "ignored_variants": 0,
                          "nonfinite_pairs": 0, "alignments": 0}
 
@@ -213,7 +231,10 @@ class EvaluatorCore:
         v = self._variant(name)
         v.received += n
         v.params_hash = batch.params_hash
-        q_est = _enu(np.asarray(batch.quat_wxyz, dtype=float).reshape(n, 4))
+        q_ned = np.asarray(batch.quat_wxyz, dtype=float).reshape(n, 4)
+        if self._q_decl is not None:
+            q_ned = quat_multiply(self._q_decl, q_ned)
+        q_est = _enu(q_ned)
         ok = finite_quat(q_est)
         join = batch.input_seq if self.cfg.join == "seq" else batch.input_t_device_ns
         t = batch.input_t_device_ns
@@ -241,7 +262,7 @@ class EvaluatorCore:
         refs = self.refs
         while len(refs) > self.cfg.max_pending:
             entry = refs.pop(next(iter(refs)))
-            self.counters["refs_expired"] += 1
+            self.counters["refs_retired"] += 1
             if entry[2] == 0:
                 self.counters["refs_unused"] += 1
 
@@ -327,7 +348,7 @@ class EvaluatorCore:
             if refs[key][0] >= ref_cut:
                 break
             entry = refs.pop(key)
-            self.counters["refs_expired"] += 1
+            self.counters["refs_retired"] += 1
             if entry[2] == 0:
                 self.counters["refs_unused"] += 1
         est_cut = (self.ref_now_ns if self.ref_now_ns is not None else self.now_ns) - lag
@@ -375,7 +396,8 @@ class EvaluatorCore:
             variant=variant,
             run=angle_rms(run), window=angle_rms(win) if win["samples"] else None,
             window_s=self.cfg.window_s, n_run=run["samples"], n_window=win["samples"],
-            n_missing=v.n_missing, q_align_earth_wxyz=q_e, q_align_body_wxyz=q_s)
+            n_missing=v.n_missing, declination_deg=self.cfg.declination_deg,
+            q_align_earth_wxyz=q_e, q_align_body_wxyz=q_s)
         v.stats_seq += 1
         return msg
 

@@ -25,6 +25,7 @@ Messages still arriving while the recorder stops count in ``after_stop`` — not
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import threading
@@ -34,10 +35,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 from pydantic import ValidationError
-from triax.schemas import Batch, StreamEnd, keys, schema_for_key
+from triax.schemas import Batch, MagCalibrationState, StreamEnd, keys, schema_for_key
 from triax.schemas.base import MAX_BATCH, MAX_PAYLOAD_BYTES, Message
 
-from triax.bus import encoding_text
+from triax.bus import decode_payload, forms_by_encoding
 from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter
 from triax.recording import DEFAULT_CHUNK_SIZE, LogWriter
 from triax.sources import SourceGuard
@@ -45,7 +46,6 @@ from triax.sources import SourceGuard
 log = logging.getLogger("triax.recorder")
 SERVICE = "recorder"
 SUBSCRIPTION = f"{keys.PREFIX}/**"
-_DERIVED_KINDS = ("attitude", "reference")  # keys whose validated messages give derived ones
 _MAX_KEYS = 4096  # keys (and key × session) the recorder keeps counts for
 
 
@@ -92,7 +92,7 @@ class RotatingLog:
         self.compression = compression
         self.derived = derived
         self._clock = clock
-        self._stamp = time.strftime("%Y%m%dT%H%M%S")
+        self.stamp = time.strftime("%Y%m%dT%H%M%S")
         self.files: list[Path] = []
         self.bytes_closed = 0
         self.messages_closed = 0  #: bus messages in the files already finished
@@ -104,10 +104,10 @@ class RotatingLog:
 
     def _open(self) -> LogWriter:
         index = len(self.files)
-        path = self.out_dir / f"{self.prefix}_{self._stamp}_{index:04d}.mcap"
+        path = self.out_dir / f"{self.prefix}_{self.stamp}_{index:04d}.mcap"
         while path.exists():  # two recorders started in the same second
-            self._stamp += "x"
-            path = self.out_dir / f"{self.prefix}_{self._stamp}_{index:04d}.mcap"
+            self.stamp += "x"
+            path = self.out_dir / f"{self.prefix}_{self.stamp}_{index:04d}.mcap"
         self.files.append(path)
         self.writer = LogWriter(path, chunk_size=self.chunk_size,
                                 compression=self.compression, derived=self.derived,
@@ -151,6 +151,12 @@ class RotatingLog:
     def _write(self, key: str, message: Message, log_time_ns: int, data: bytes) -> None:
         self._current().write(key, message, log_time_ns, data)
         self._maybe_rotate()
+
+    def wants_derived(self, key: str, payload: bytes) -> bool:
+        """Whether this batch payload holds a sample the derived channels take (then it is
+        decoded and written with :meth:`write`)."""
+        writer = self.writer
+        return self.derived and (writer is None or writer.wants_derived(key, payload))
 
     def write_encoded(self, key: str, schema, data: bytes, log_time_ns: int,
                       sequence: int) -> None:
@@ -241,16 +247,18 @@ class RecorderCore:
     Single messages and stream ends are validated, each. Batches are written as the bytes
     that arrived when their head is the canonical one (:data:`_BATCH_HEAD`: source and seqs
     read from it, the source checked), validated in full only as a sample: the first of each
-    key and then one every ``check_s`` of log time (``check_derived_s`` on the attitude and
-    reference keys, whose validated batches also give the derived Foxglove channels). A batch
-    without that head is validated. Counters ``checked`` and ``unchecked`` say how many
-    batches went which way.
+    key and then one every ``check_s`` of log time — and every batch that holds a sample the
+    derived Foxglove channels take (:meth:`triax.derived.Deriver.wants`: above 100 Hz a few
+    of the attitude and reference samples). A batch without that head is validated. Counters
+    ``checked`` and ``unchecked`` say how many batches went which way.
     """
 
-    def __init__(self, sink, guard: SourceGuard | None = None, *, check_s: float = 0.2,
-                 check_derived_s: float = 0.04) -> None:
+    def __init__(self, sink, guard: SourceGuard | None = None, on_calibration=None, *,
+                 check_s: float = 0.2) -> None:
         self.sink = sink
         self.guard = guard or SourceGuard()
+        #: called with each MagCalibrationState written (the service saves fitted ones)
+        self.on_calibration = on_calibration
         self.counters = {"received": 0, "written": 0, "invalid": 0, "unknown_keys": 0,
                          "write_errors": 0, "after_stop": 0, "checked": 0, "unchecked": 0,
                          "ends": 0}
@@ -261,26 +269,15 @@ class RecorderCore:
         self.ack_pending = False  #: a stream end was recorded: report health now
         self.last_error: str | None = None
         self._check_ns = int(check_s * 1e9)
-        self._check_derived_ns = int(check_derived_s * 1e9)
         self._last_check: dict[str, int] = {}
-        self._forms: dict[str, dict[str, type]] = {}
 
     @property
     def failed(self) -> bool:
         return getattr(self.sink, "failure", None) is not None
 
-    def _forms_of(self, schema) -> dict[str, type]:
-        forms = self._forms.get(schema.SCHEMA_NAME)
-        if forms is None:
-            kinds = [schema, StreamEnd] + ([schema.BATCH] if schema.BATCH else [])
-            forms = self._forms[schema.SCHEMA_NAME] = {encoding_text(f): f for f in kinds}
-        return forms
-
     def _check_due(self, key: str, t_ns: int) -> bool:
         last = self._last_check.get(key)
-        period = self._check_derived_ns if keys.kind(key) in _DERIVED_KINDS else \
-            self._check_ns
-        if last is not None and t_ns - last < period:
+        if last is not None and t_ns - last < self._check_ns:
             return False
         if last is not None or len(self._last_check) < _MAX_KEYS:
             self._last_check[key] = t_ns
@@ -303,14 +300,14 @@ class RecorderCore:
                 self.sink.write_unknown(key, payload, t_receive_ns)
                 self._count(key, "", 1)
                 return True
-            form = self._forms_of(schema).get(encoding) if encoding else None
+            form = forms_by_encoding(schema).get(encoding) if encoding else None
             if form is not None and form is schema.BATCH and \
-                    not self._check_due(key, t_receive_ns):
+                    not self._check_due(key, t_receive_ns) and not self._derives(key, payload):
                 head = _BATCH_HEAD.match(payload)
                 if head is not None:
                     return self._write_unchecked(key, form, payload, t_receive_ns, head)
             try:
-                message = self._validate(schema, form, payload)
+                message = decode_payload(schema, payload, encoding)
             except ValidationError as exc:
                 name = (form or schema).SCHEMA_NAME
                 return self._invalid(key, f"invalid {name}: {str(exc).splitlines()[0]}")
@@ -329,26 +326,14 @@ class RecorderCore:
             return True
         if isinstance(message, Batch):
             self.counters["checked"] += 1
+        elif self.on_calibration is not None and isinstance(message, MagCalibrationState):
+            self.on_calibration(message)
         self._count(key, message.session_id, len(message) if isinstance(message, Batch) else 1)
         return True
 
-    @staticmethod
-    def _validate(schema, form, payload: bytes):
-        """The payload as ``form``, or (no encoding) as the first of the key's schemas it
-        fits; raises the message schema's ValidationError when none does."""
-        if form is not None:
-            return form.model_validate_json(payload)
-        try:
-            return schema.model_validate_json(payload)
-        except ValidationError as first:
-            for other in (schema.BATCH, StreamEnd):
-                if other is None:
-                    continue
-                try:
-                    return other.model_validate_json(payload)
-                except ValidationError:
-                    pass
-            raise first from None
+    def _derives(self, key: str, payload: bytes) -> bool:
+        wants = getattr(self.sink, "wants_derived", None)
+        return wants is not None and wants(key, payload)
 
     def _write_unchecked(self, key: str, form, payload: bytes, t_ns: int, head) -> bool:
         run_id, session_id, seqs = (g.decode() for g in head.groups())
@@ -386,7 +371,9 @@ class RecorderService:
                                max_bytes=config.max_bytes, max_seconds=config.max_seconds,
                                chunk_size=config.chunk_size, compression=config.compression,
                                derived=config.derived)
-        self.core = RecorderCore(self.log, bus.guard())
+        self.core = RecorderCore(self.log, bus.guard(), self._save_calibration)
+        self._saved_fits: dict[str, int] = {}
+        self.calibration_files: list[Path] = []
         self.lock = threading.Lock()
         self.stop_event = threading.Event()
         self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
@@ -399,6 +386,27 @@ class RecorderService:
         t = time.time_ns()
         with self.lock:
             self.core.handle(key, payload, t, encoding)
+
+    def _save_calibration(self, msg: MagCalibrationState) -> None:
+        """A self-fitted magnetometer calibration, saved beside the recording (the file
+        ``triax ingest --mag-cal FILE`` and ``triax up --mag-cal FILE`` take), each time ingest
+        accepts a better one."""
+        content = msg.file()
+        if msg.mode != "auto" or content is None or self._saved_fits.get(msg.rig) == msg.fits:
+            return
+        path = self.log.out_dir / f"{self.log.prefix}_{self.log.stamp}_magcal_{msg.rig}.json"
+        tmp = path.with_suffix(".json.tmp")
+        try:
+            tmp.write_text(json.dumps(content, indent=2) + "\n")
+            tmp.replace(path)
+        except OSError as exc:
+            self.core.counters["write_errors"] += 1
+            self.core.last_error = f"{path}: cannot save the magnetometer calibration: {exc}"
+            return
+        self._saved_fits[msg.rig] = msg.fits
+        if path not in self.calibration_files:
+            self.calibration_files.append(path)
+        log.info("magnetometer calibration (fit %d) saved to %s", msg.fits, path)
 
     def _health_fields(self) -> HealthFields:
         with self.lock:

@@ -26,6 +26,7 @@ from triax.schemas import (
     EncoderSample,
     ImuBatch,
     ImuSample,
+    MagCalibrationState,
     ReferenceAttitude,
     ReferenceBatch,
     keys,
@@ -33,7 +34,7 @@ from triax.schemas import (
 from triax.schemas.base import Message
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
-from triax.services.ingest.magcal import MagCalibration
+from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
 from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
 from triax.services.ingest.thesis_log import ThesisLogDecoder
 
@@ -52,7 +53,7 @@ class IngestConfig:
     rig: str = "rig1"
     input_format: str = "binary"  # or "thesis-text"
     scales: AdisScales = DEFAULT_SCALES
-    mag_cal: MagCalibration | None = None
+    mag_cal: MagCalibration | AutoCalibrator | None = None  #: a file's, self-calibrating, none
     text_rate_hz: float = 100.0
     backoff_min_s: float = 0.1
     backoff_max_s: float = 2.0
@@ -65,23 +66,75 @@ class IngestConfig:
 
 
 class IngestCore:
-    """Decoded records → messages of kind "imu", "encoder", "reference": as batches (one per
-    kind and read, the service's form) or one message per sample (:meth:`convert`)."""
+    """Decoded records → messages of kind "imu", "encoder", "reference" and "magcal": as
+    batches (one per kind and read, the service's form; :meth:`batches`) or one message per
+    sample (:meth:`convert`). ``mag_cal``: a fixed calibration (a file's), an
+    :class:`AutoCalibrator` (fed every raw field; its calibration applied from the sample it is
+    accepted at, within a batch too), or None (the field raw). The calibration's state goes out
+    as a MagCalibrationState when it changes and every :data:`MAGCAL_PERIOD_NS` of sensor
+    time (after the batch of the sample it is due at)."""
 
-    def __init__(self, rig: str, mag_cal: MagCalibration | None = None,
+    MAGCAL_PERIOD_NS = 1_000_000_000
+
+    def __init__(self, rig: str, mag_cal: MagCalibration | AutoCalibrator | None = None,
                  source: Source | None = None) -> None:
         self.rig = rig
         self.mag_cal = mag_cal
+        self.auto = mag_cal if isinstance(mag_cal, AutoCalibrator) else None
         self._source = (source or Source()).fields  # stamped on every message
+        self._magcal_seq = 0
+        self._magcal_due = True
+        self._magcal_last_ns: int | None = None
+        self._refusals_seen = 0
+        self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
+            else 0
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
-        return self._imu_batch([rec], [t_host_ns]).samples()[0]
+        return self._imu_batch([rec], [t_host_ns])[0].samples()[0]
 
-    def _imu_batch(self, imu: list[ImuRecord], t_host_ns: list[int]) -> ImuBatch:
+    def _mags(self, imu: list[ImuRecord]) -> tuple[np.ndarray, list[bool], list[int]]:
+        """The batch's magnetometer rows (calibrated as each sample's calibration says),
+        whether each is calibrated, and the indices after which a magcal message is due."""
+        raw = np.array([r.reading.mag_gauss for r in imu], dtype=float).reshape(-1, 3)
+        auto = self.auto
+        if auto is None:
+            calibrated = self.mag_cal is not None
+            mag = raw if self.mag_cal is None else self.mag_cal.apply(raw)
+            due = [i for i, r in enumerate(imu) if self._magcal_now(r.t_device_ns)]
+            return mag, [calibrated] * len(imu), due
+        mag = raw.copy()
+        flags: list[bool] = []
+        due: list[int] = []
+        for i, rec in enumerate(imu):  # the calibrator takes every sample, in order
+            self._feed_auto(rec)
+            cal = auto.calibration
+            if cal is not None:
+                mag[i] = cal.apply(raw[i])
+            flags.append(cal is not None)
+            if self._magcal_now(rec.t_device_ns):
+                due.append(i)
+        return mag, flags, due
+
+    def _feed_auto(self, rec: ImuRecord) -> None:
+        auto = self.auto
+        if auto.add(rec.reading.mag_gauss, rec.t_device_ns):
+            self.applied_from_seq = rec.seq
+            self._magcal_due = True
+            c = auto.calibration
+            log.info("magnetometer calibrated from seq %d: offset %s G, field %.4f G, residual "
+                     "%.2f mG (%d samples, %.0f %% of the sphere)", rec.seq,
+                     np.round(c.offset_gauss, 4), c.field_gauss, c.rms_residual_gauss * 1e3,
+                     c.n_points, 100 * auto.coverage)
+        if auto.refusals != self._refusals_seen:
+            self._refusals_seen = auto.refusals
+            self._magcal_due = True
+            log.info("magnetometer fit refused: %s", auto.last_refusal)
+
+    def _imu_batch(self, imu: list[ImuRecord], t_host_ns: list[int]
+                   ) -> tuple[ImuBatch, list[int]]:
+        """The batch, and the indices after which a magcal message is due."""
         readings = [r.reading for r in imu]
-        mag = np.array([r.mag_gauss for r in readings], dtype=float)
-        if self.mag_cal is not None:
-            mag = self.mag_cal.apply(mag)
+        mag, calibrated, due = self._mags(imu)
         n = len(imu)
         return ImuBatch(
             rig=self.rig, **self._source, seq=[r.seq for r in imu],
@@ -93,7 +146,7 @@ class IngestCore:
             aux_adc_v=[0.0 if r.aux_adc_v is None else r.aux_adc_v for r in readings],
             stale=[r.stale for r in readings], alarm=[r.alarm for r in readings],
             nd_mask=[r.nd_mask for r in readings], ea_mask=[r.ea_mask for r in readings],
-            mag_calibrated=[self.mag_cal is not None] * n, missing=[0] * n)
+            mag_calibrated=calibrated, missing=[0] * n), due
 
     def _encoder_batches(self, enc: list[EncoderRecord],
                          t_host_ns: list[int]) -> tuple[EncoderBatch, ReferenceBatch]:
@@ -111,36 +164,82 @@ class IngestCore:
                                source="turntable-encoders"))
 
     def batches(self, records: list[ImuRecord | EncoderRecord],
-                t_host_ns: int | list[int]) -> list[tuple[str, Batch]]:
-        """The records as batches of at most ``MAX_BATCH`` samples each: imu, then encoder and
-        reference (the encoders' attitude). ``t_host_ns``: when the records were read (one
-        time for all, or one per record)."""
+                t_host_ns: int | list[int]) -> list[tuple[str, Batch | Message]]:
+        """The records as batches of at most ``MAX_BATCH`` samples each: imu (each followed
+        by the magcal messages due in it), then encoder and reference (the encoders'
+        attitude). ``t_host_ns``: when the records were read (one time for all, or one per
+        record)."""
         hosts = t_host_ns if isinstance(t_host_ns, list) else [t_host_ns] * len(records)
         imu = [(r, t) for r, t in zip(records, hosts, strict=True) if isinstance(r, ImuRecord)]
         enc = [(r, t) for r, t in zip(records, hosts, strict=True)
                if isinstance(r, EncoderRecord)]
-        out: list[tuple[str, Batch]] = []
+        out: list[tuple[str, Batch | Message]] = []
         for i in range(0, len(imu), MAX_BATCH):
             part = imu[i:i + MAX_BATCH]
-            out.append(("imu", self._imu_batch([r for r, _ in part], [t for _, t in part])))
+            batch, due = self._imu_batch([r for r, _ in part], [t for _, t in part])
+            out.append(("imu", batch))
+            out += [("magcal", self.magcal_message(part[k][0].t_device_ns, part[k][1]))
+                    for k in due]
         for i in range(0, len(enc), MAX_BATCH):
             part = enc[i:i + MAX_BATCH]
             e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
             out += [("encoder", e), ("reference", r)]
         return out
 
+    def magcal_message(self, t_device_ns: int, t_host_ns: int) -> MagCalibrationState:
+        """The calibration's state now."""
+        auto, cal = self.auto, self.mag_cal
+        fields: dict = dict(mode="off", state="off")
+        if auto is not None:
+            cal = auto.calibration
+            fields = dict(mode="auto", state="collecting" if cal is None else "applied",
+                          coverage=min(1.0, auto.coverage), min_coverage=auto.s.min_coverage,
+                          n_points=auto.n_points, fits=auto.fits, refusals=auto.refusals,
+                          disturbed=auto.disturbed, last_refusal=auto.last_refusal)
+            if auto.offset_sd is not None:
+                fields["offset_sd_gauss"] = tuple(float(v) for v in auto.offset_sd)
+        elif cal is not None:
+            fields = dict(mode="file", state="applied")
+        if cal is not None:
+            fields.update(method=cal.method, applied_from_seq=self.applied_from_seq,
+                          offset_gauss=tuple(float(v) for v in cal.offset_gauss),
+                          matrix=tuple(tuple(float(v) for v in row) for row in cal.matrix),
+                          field_gauss=cal.field_gauss,
+                          rms_residual_gauss=cal.rms_residual_gauss)
+            fields.setdefault("n_points", cal.n_points)
+        msg = MagCalibrationState(rig=self.rig, seq=self._magcal_seq, t_device_ns=t_device_ns,
+                                  t_host_ns=t_host_ns, **self._source, **fields)
+        self._magcal_seq += 1
+        return msg
+
+    def _magcal_now(self, t_device_ns: int) -> bool:
+        due = self._magcal_due or self._magcal_last_ns is None or \
+            not 0 <= t_device_ns - self._magcal_last_ns < self.MAGCAL_PERIOD_NS
+        if due:
+            self._magcal_due = False
+            self._magcal_last_ns = t_device_ns
+        return due
+
     def convert(self, records: list[ImuRecord | EncoderRecord],
                 t_host_ns: int) -> list[tuple[str, Message]]:
         """One message per sample, in record order (an encoder record gives its encoder
-        sample, then its reference)."""
+        sample, then its reference; an imu sample, the magcal message due at it)."""
         samples: dict[str, list[Message]] = {}
+        magcal: list[MagCalibrationState] = []
         for kind, batch in self.batches(records, t_host_ns):
-            samples.setdefault(kind, []).extend(batch.samples())
+            if kind == "magcal":
+                magcal.append(batch)
+            else:
+                samples.setdefault(kind, []).extend(batch.samples())
         per_kind = {k: iter(v) for k, v in samples.items()}
         out: list[tuple[str, Message]] = []
         for rec in records:
-            kinds = ("imu",) if isinstance(rec, ImuRecord) else ("encoder", "reference")
-            out += [(k, next(per_kind[k])) for k in kinds]
+            if isinstance(rec, ImuRecord):
+                out.append(("imu", next(per_kind["imu"])))
+                while magcal and magcal[0].t_device_ns == rec.t_device_ns:
+                    out.append(("magcal", magcal.pop(0)))
+                continue
+            out += [(k, next(per_kind[k])) for k in ("encoder", "reference")]
         return out
 
 
@@ -205,6 +304,7 @@ class IngestService:
             "imu": bus.publisher(ImuSample, keys.imu(config.rig)),
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
+            "magcal": bus.publisher(MagCalibrationState, keys.magcal(config.rig)),
         }
         self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
                                      period_s=config.health_period_s, logger=log)
@@ -212,7 +312,7 @@ class IngestService:
         self.state = "starting"
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
-        self.published = {"imu": 0, "encoder": 0, "reference": 0}
+        self.published = {"imu": 0, "encoder": 0, "reference": 0, "magcal": 0}
         self._last_byte_time = time.monotonic()
         self._at_last_report = (0, 0)  # bytes in, frames published: for the no-frames state
 
@@ -239,9 +339,19 @@ class IngestService:
                 state = "no-frames"
         self._at_last_report = (dc["bytes_in"], frames)
         counters = {**dc, **self.counters, "published": sum(self.published.values()),
-                    **{f"published_{k}": v for k, v in self.published.items()}}
+                    **{f"published_{k}": v for k, v in self.published.items()},
+                    **self._magcal_counters()}
         return HealthFields(state, counters, {SAMPLES: self.published["imu"], **self.published,
                                               "bytes": dc["bytes_in"]})
+
+    def _magcal_counters(self) -> dict[str, int]:
+        auto = self.core.auto
+        if auto is None:
+            return {"magcal_applied": int(self.core.mag_cal is not None)}
+        return {"magcal_applied": int(auto.calibration is not None),
+                "magcal_coverage_pct": int(100 * auto.coverage), "magcal_points": auto.n_points,
+                "magcal_fits": auto.fits, "magcal_refusals": auto.refusals,
+                "magcal_disturbed": auto.disturbed}
 
     def _sleep(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -268,7 +378,7 @@ class IngestService:
             return
         for kind, batch in batches:  # one message per kind and read
             self.pubs[kind].put(batch)
-            self.published[kind] += len(batch)
+            self.published[kind] += len(batch) if isinstance(batch, Batch) else 1
 
     def _read_loop(self, port) -> None:
         """Read and scan for frames; decode and publish what has been read at most every
