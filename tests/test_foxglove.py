@@ -105,6 +105,66 @@ def test_core_puts_each_message_on_the_recordings_channels():
     assert err["yaw_deg"] == pytest.approx(-1.0) and err["seq"] == 99
 
 
+def _batch(cls, msgs):
+    return cls.BATCH.from_samples(msgs)
+
+
+def _khz(cls, i: int, **kw):
+    """A 1 kHz sample (reference or estimate, by ``cls``)."""
+    m = _att(cls, i, **kw) if cls is ReferenceAttitude else _est("madgwick", i)
+    t = i * 1_000_000
+    if cls is ReferenceAttitude:
+        return m.model_copy(update={"t_device_ns": t})
+    return m.model_copy(update={"t_device_ns": t, "input_t_device_ns": t})
+
+
+def test_core_takes_batches_and_thins_the_derived_channels_above_100_hz():
+    """What the live bus carries: a batch on its key's channel of the batch schema (its bytes),
+    a stream end shown nowhere; at 1 kHz the derived channels keep every 10th seq — the same
+    seqs for estimate and reference, so every kept estimate has its error."""
+    from triax.schemas import StreamEnd
+
+    from triax.bus import encoding_text
+
+    core = BridgeCore(RIG)
+    refs = _batch(ReferenceAttitude, [_khz(ReferenceAttitude, i) for i in range(0, 4)])
+    payload = refs.to_json()
+    out = core.handle(keys.reference(RIG), payload, time.time_ns(),
+                      encoding_text(type(refs)))
+    bus = out[0]
+    assert bus.channel.topic == keys.reference(RIG) and bus.data == payload
+    assert bus.channel.schema_name == "triax.ReferenceBatch"
+    assert json.loads(bus.channel.schema_data) == json.loads(
+        json.dumps(ReferenceAttitude.BATCH.json_schema()))
+    assert core.deriver.stride(RIG) == 10  # learnt from the batch's seqs over its device times
+    assert [_decoded(o)["seq"] for o in out if o.channel.topic.startswith("/euler_deg")] == [0]
+    seen = {"ref": [], "err": [], "est": []}
+    for start in range(4, 200, 7):  # batches of 7 that do not line up with the stride
+        seqs = range(start, min(start + 7, 200))
+        for cls, name in ((ReferenceAttitude, "ref"), (AttitudeEstimate, "est")):
+            b = _batch(cls, [_khz(cls, i) for i in seqs])
+            key = keys.reference(RIG) if name == "ref" else keys.attitude(RIG, "madgwick")
+            for o in core.handle(key, b.to_json(), time.time_ns(), encoding_text(type(b))):
+                t = o.channel.topic
+                if t.startswith("/euler_err_deg"):
+                    seen["err"].append(_decoded(o)["seq"])
+                elif t.startswith("/euler_deg"):
+                    seen[name].append(_decoded(o)["seq"])
+    assert seen["ref"] == list(range(10, 200, 10))
+    assert seen["est"] == seen["err"] == list(range(10, 200, 10))
+    end = StreamEnd(rig=RIG, t_host_ns=1, samples=200, next_seq=200)
+    assert core.handle(keys.reference(RIG), end.to_json(), 1, encoding_text(StreamEnd)) == []
+    assert core.counters["ends"] == 1 and core.counters["invalid"] == 0
+    assert core.counters["samples"] == 4 + 2 * 196  # every sample of every batch forwarded
+    # at 100 Hz nothing is thinned
+    slow = BridgeCore(RIG)
+    b = _batch(ReferenceAttitude, [_att(ReferenceAttitude, i) for i in range(5)])
+    out = slow.handle(keys.reference(RIG), b.to_json(), 1, encoding_text(type(b)))
+    assert slow.deriver.stride(RIG) == 1
+    assert [_decoded(o)["seq"] for o in out if o.channel.topic.startswith("/euler_deg")] == \
+        list(range(5))
+
+
 def test_core_builds_one_rms_table_of_every_variant():
     core = BridgeCore(RIG)
     _feed(core, keys.evaluation(RIG, "madgwick"), _stats("madgwick", 3.0))

@@ -140,6 +140,34 @@ def test_core_calibrates_the_magnetometer_while_the_rig_turns():
     assert np.std(after) < 0.3 * np.std(before)
 
 
+def test_self_calibration_is_the_same_in_batches_as_sample_by_sample():
+    """The service publishes batches: the calibrator still takes every sample in order, a
+    batch's rows before the accepted sample stay raw and the rest are calibrated, and the
+    states go out after the batch they fell in — the same messages as one by one."""
+    from triax.services.ingest.magcal import AutoCalibrator
+    from triax.services.ingest.sim import encode_sample, simulate
+
+    r = simulate("TN2-XYZ", 100, 60, seed=0)
+    wire = [encode_sample(r, k) for k in range(len(r))]
+    one, many = IngestCore("r", AutoCalibrator()), IngestCore("r", AutoCalibrator())
+    dec1, dec2 = RigStreamDecoder(), RigStreamDecoder()
+    want = []
+    for w in wire:
+        want += [(kind, m) for kind, m in one.convert(dec1.feed(w), 7) if kind in
+                 ("imu", "magcal")]
+    got = []
+    for k in range(0, len(wire), 37):  # batches across the acceptance
+        got += [(kind, m) for kind, m in many.batches(dec2.feed(b"".join(wire[k:k + 37])), 7)
+                if kind in ("imu", "magcal")]
+    imu_want = [m for kind, m in want if kind == "imu"]
+    imu_got = [s for kind, b in got if kind == "imu" for s in b.samples()]
+    assert [m.mag_gauss for m in imu_got] == [m.mag_gauss for m in imu_want]
+    flags = [m.mag_calibrated for m in imu_got]
+    assert flags == [m.mag_calibrated for m in imu_want] and any(flags) and not all(flags)
+    assert [m for kind, m in got if kind == "magcal"] == \
+        [m for kind, m in want if kind == "magcal"]
+
+
 def test_missing_port_then_appears(rig):
     link, got, start = rig
     svc, th = start()

@@ -100,6 +100,28 @@ def test_rms_table_and_pngs(recording, tmp_path):
     assert md.index(f"{RIG}_yaw.png") < md.index(f"{RIG}_offset_angles.png")
 
 
+def test_a_recording_of_batches_reports_as_one_of_single_messages(recording, tmp_path):
+    """The live bus records batches: the same samples in batch records give the same report."""
+    from triax.recording import LogReader
+
+    path, _ = recording
+    by_key: dict[str, list] = {}
+    for rec in LogReader(path):
+        if rec.is_bus:
+            by_key.setdefault(rec.topic, []).append(rec.decode())
+    batched = tmp_path / "b.mcap"
+    with LogWriter(batched) as w:
+        for key, msgs in by_key.items():
+            for i in range(0, len(msgs), 16):
+                part = msgs[i:i + 16]
+                w.write(key, type(part[0]).BATCH.from_samples(part), (i + 1) * 10_000_000)
+    assert {r.schema_name for r in LogReader(batched) if r.is_bus} == {"triax.ReferenceBatch",
+                                                           "triax.AttitudeBatch"}
+    want = make_report(path, tmp_path / "singles")
+    got = make_report(batched, tmp_path / "batches")
+    assert got == want and got[f"{RIG}/offset"]["samples"] == N - 100
+
+
 def test_the_runs_declination_is_applied_as_the_evaluator_did(recording, tmp_path):
     """The recording's EvaluationStats say the evaluator added −2° to 'offset''s heading (its
     estimates are 2° east of the reference): the report scores them the same way."""

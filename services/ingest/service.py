@@ -92,28 +92,32 @@ class IngestCore:
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
         return self._imu_batch([rec], [t_host_ns])[0].samples()[0]
 
-    def _mags(self, imu: list[ImuRecord]) -> tuple[np.ndarray, list[bool], list[int]]:
+    def _mags(self, imu: list[ImuRecord], t_host_ns: list[int]
+              ) -> tuple[np.ndarray, list[bool], list[MagCalibrationState]]:
         """The batch's magnetometer rows (calibrated as each sample's calibration says),
-        whether each is calibrated, and the indices after which a magcal message is due."""
+        whether each is calibrated, and the magcal messages due in it (each the state at its
+        sample)."""
         raw = np.array([r.reading.mag_gauss for r in imu], dtype=float).reshape(-1, 3)
         auto = self.auto
+        states: list[MagCalibrationState] = []
         if auto is None:
             calibrated = self.mag_cal is not None
             mag = raw if self.mag_cal is None else self.mag_cal.apply(raw)
-            due = [i for i, r in enumerate(imu) if self._magcal_now(r.t_device_ns)]
-            return mag, [calibrated] * len(imu), due
+            for rec, t_host in zip(imu, t_host_ns, strict=True):
+                if self._magcal_now(rec.t_device_ns):
+                    states.append(self.magcal_message(rec.t_device_ns, t_host))
+            return mag, [calibrated] * len(imu), states
         mag = raw.copy()
         flags: list[bool] = []
-        due: list[int] = []
-        for i, rec in enumerate(imu):  # the calibrator takes every sample, in order
-            self._feed_auto(rec)
+        for i, (rec, t_host) in enumerate(zip(imu, t_host_ns, strict=True)):
+            self._feed_auto(rec)  # the calibrator takes every sample, in order
             cal = auto.calibration
             if cal is not None:
                 mag[i] = cal.apply(raw[i])
             flags.append(cal is not None)
             if self._magcal_now(rec.t_device_ns):
-                due.append(i)
-        return mag, flags, due
+                states.append(self.magcal_message(rec.t_device_ns, t_host))
+        return mag, flags, states
 
     def _feed_auto(self, rec: ImuRecord) -> None:
         auto = self.auto
@@ -131,10 +135,10 @@ class IngestCore:
             log.info("magnetometer fit refused: %s", auto.last_refusal)
 
     def _imu_batch(self, imu: list[ImuRecord], t_host_ns: list[int]
-                   ) -> tuple[ImuBatch, list[int]]:
-        """The batch, and the indices after which a magcal message is due."""
+                   ) -> tuple[ImuBatch, list[MagCalibrationState]]:
+        """The batch, and the magcal messages due in it."""
         readings = [r.reading for r in imu]
-        mag, calibrated, due = self._mags(imu)
+        mag, calibrated, states = self._mags(imu, t_host_ns)
         n = len(imu)
         return ImuBatch(
             rig=self.rig, **self._source, seq=[r.seq for r in imu],
@@ -146,7 +150,7 @@ class IngestCore:
             aux_adc_v=[0.0 if r.aux_adc_v is None else r.aux_adc_v for r in readings],
             stale=[r.stale for r in readings], alarm=[r.alarm for r in readings],
             nd_mask=[r.nd_mask for r in readings], ea_mask=[r.ea_mask for r in readings],
-            mag_calibrated=calibrated, missing=[0] * n), due
+            mag_calibrated=calibrated, missing=[0] * n), states
 
     def _encoder_batches(self, enc: list[EncoderRecord],
                          t_host_ns: list[int]) -> tuple[EncoderBatch, ReferenceBatch]:
@@ -176,10 +180,9 @@ class IngestCore:
         out: list[tuple[str, Batch | Message]] = []
         for i in range(0, len(imu), MAX_BATCH):
             part = imu[i:i + MAX_BATCH]
-            batch, due = self._imu_batch([r for r, _ in part], [t for _, t in part])
+            batch, states = self._imu_batch([r for r, _ in part], [t for _, t in part])
             out.append(("imu", batch))
-            out += [("magcal", self.magcal_message(part[k][0].t_device_ns, part[k][1]))
-                    for k in due]
+            out += [("magcal", m) for m in states]
         for i in range(0, len(enc), MAX_BATCH):
             part = enc[i:i + MAX_BATCH]
             e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
