@@ -15,8 +15,12 @@ in a run, only its messages; the others count as ``foreign``); at most ``max_top
 
 :class:`FoxgloveBridge` is the loop: a raw subscription to ``triax/<rig>/**``, one SDK channel
 per topic (advertised to clients when its first message arrives), each message logged with its
-receive time, health on ``triax/<rig>/health/foxglove``. The SDK drops the oldest messages for
-a client that cannot keep up (display data only; the bus is never slowed by a viewer).
+receive time, health on ``triax/<rig>/health/foxglove``. While no client subscribes to any
+channel, only one message in :data:`UNWATCHED_EVERY` per key is handled (enough to advertise
+every channel; the reference stream always, so that the error channels find their pairs), the
+others count in ``unwatched``: a bridge nobody watches costs the pipeline little. The SDK
+drops the oldest messages for a client that cannot keep up (display data only; the bus is never
+slowed by a viewer).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from triax.sources import SourceGuard
 log = logging.getLogger("triax.foxglove")
 SERVICE = "foxglove"
 DEFAULT_PORT = 8765
+UNWATCHED_EVERY = 10  #: with no subscription: one message in this many per key is handled
 
 
 @dataclass(frozen=True)
@@ -138,6 +143,9 @@ class _Listener:
         with self.lock:
             self.subscriptions.discard((client.id, channel.id))
 
+    def watched(self) -> bool:
+        return bool(self.subscriptions)  # a read of a set's size: no lock needed
+
     def counts(self) -> dict[str, int]:
         with self.lock:
             return {"subscriptions": len(self.subscriptions),
@@ -169,6 +177,22 @@ class FoxgloveBridge:
         self.sub = None
         self.state = "starting"
         self.log_errors = 0
+        self.unwatched = 0  #: messages left alone while no client subscribed
+        self._arrivals: dict[str, int] = {}  #: per key, while unwatched
+
+    def _skip(self, key: str) -> bool:
+        """Nobody watches: handle one message in UNWATCHED_EVERY per key (every reference)."""
+        if self.listener.watched():
+            return False
+        arrivals = self._arrivals
+        n = arrivals.get(key, 0)
+        if n == 0 and len(arrivals) >= 2 * self.cfg.max_topics:
+            arrivals.clear()  # a hostile bus's many keys: bounded
+        arrivals[key] = n + 1
+        if n % UNWATCHED_EVERY == 0 or keys.kind(key) == "reference":
+            return False
+        self.unwatched += 1
+        return True
 
     @property
     def url(self) -> str:
@@ -189,6 +213,8 @@ class FoxgloveBridge:
     def _on_sample(self, key: str, payload: bytes, encoding: str | None = None) -> None:
         t = time.time_ns()
         with self.lock:
+            if self._skip(key):
+                return
             for out in self.core.handle(key, payload, t, encoding):
                 try:
                     self._channel(out.channel).log(out.data, log_time=t)
@@ -201,6 +227,7 @@ class FoxgloveBridge:
             c = dict(self.core.counters)
             c["channels"] = len(self.channels)
             c["publish_errors"] = self.log_errors
+            c["unwatched"] = self.unwatched
             err = self.core.last_error
         if err is not None and err != self.health.last_error:
             self.health.error(err, err.split(":", 1)[0])
