@@ -265,6 +265,17 @@ class TypedPublisher(Generic[M]):
             self.next_seq = message.seq + 1
         return message
 
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Wait until Zenoh knows a subscriber matching this publisher (at most ``timeout_s``):
+        what a publisher declared a moment ago puts before the subscribers' declarations
+        reach it goes nowhere. True when matched."""
+        deadline = time.monotonic() + timeout_s
+        while not self._pub.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
     def end(self, rig: str | None = None) -> StreamEnd:
         """Publish the end of this stream: what this session sent on the key."""
         parts = keys.parse(self.key)

@@ -79,7 +79,8 @@ class Replayer:
 
     def __init__(self, bus, *, speed: float | None = None, rig: str | None = None,
                  keep_host_time: bool = False, sleep: Callable[[float], None] = time.sleep,
-                 should_stop: Callable[[], bool] = lambda: False) -> None:
+                 should_stop: Callable[[], bool] = lambda: False,
+                 match_wait_s: float = 0.0) -> None:
         if speed is not None and not speed > 0:
             raise ValueError("speed must be positive (None = max)")
         self.bus = bus
@@ -91,11 +92,16 @@ class Replayer:
         self._pubs: dict[str, object] = {}
         self._pending: dict[str, _Pending] = {}
         self.published: dict[str, int] = {}  #: samples per key
+        #: a new key's publisher waits this long for a matching subscriber before its first put
+        self.match_wait_s = match_wait_s
+        self.unmatched: list[str] = []  #: keys whose publisher found no subscriber in time
 
     def _publisher(self, key: str, schema: type[Message]):
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.bus.publisher(schema, key)
+            if self.match_wait_s > 0 and not pub.wait_matched(self.match_wait_s):
+                self.unmatched.append(key)
         return pub
 
     def run(self, plan) -> int:

@@ -45,7 +45,7 @@ def cmd_replay(args) -> int:
         watch = HealthWatch(bus, "*", settings.run_id)
         replayer = Replayer(bus, speed=args.speed, rig=args.rig,
                             keep_host_time=args.keep_host_time, should_stop=stop.is_set,
-                            sleep=lambda s: stop.wait(s))
+                            sleep=lambda s: stop.wait(s), match_wait_s=args.wait)
         if args.wait > 0:
             stop.wait(args.wait)  # let the subscribers' declarations reach this session
         speed = "max" if args.speed is None else f"{args.speed:g}x"
@@ -151,7 +151,9 @@ def register(subparsers) -> None:
     p.add_argument("--keep-host-time", action="store_true",
                    help="keep the recorded t_host_ns instead of the replay's host time")
     p.add_argument("--wait", type=float, default=1.0,
-                   help="seconds to wait after joining the bus before publishing (default 1)")
+                   help="seconds to wait after joining the bus before publishing, and at "
+                   "most this long for each stream's first subscriber before its first message "
+                   "(a message put before Zenoh knows of a subscriber goes nowhere; default 1)")
     p.add_argument("--timeout", type=float, default=60.0, metavar="S",
                    help="after the last message, wait at most this long for every consumer "
                    "(every service whose health reports taking a replayed stream) to "
