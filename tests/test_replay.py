@@ -59,9 +59,10 @@ def write_recording(path, n: int, period_ns: int) -> dict[str, list]:
 class Listener:
     """Subscribers in this process, on a bus the replay process connects to."""
 
-    def __init__(self, rig: str, slow_s: float = 0.0):
+    def __init__(self, rig: str, slow_s: float = 0.0, connect: str | None = None):
         self.ep = f"tcp/127.0.0.1:{free_port()}"
-        self.bus = open_bus(BusSettings(listen=(self.ep,)))
+        self.bus = open_bus(BusSettings(listen=(self.ep,)) if connect is None else
+                            BusSettings(connect=(connect,), mode="client"))
         self.got: dict[str, list] = {"imu": [], "encoder": [], "reference": [], "other": []}
         self.arrival: list[float] = []
         self._lock = threading.Lock()
@@ -113,6 +114,33 @@ def test_max_speed_every_sensor_and_reference_message_in_order(tmp_path, slow_s)
     finally:
         lis.close()
     assert "triax replay: 7500 messages" in r.stderr
+
+
+def test_a_new_streams_first_messages_wait_for_a_subscriber(tmp_path):
+    """A publisher declared at its stream's first message waits until Zenoh reports a
+    matching subscriber (no sleep here; through a router, as in a run): nothing is lost and
+    no stream is reported unmatched."""
+    from triax.services.ingest.replay import Replayer, replay_plan
+
+    path = tmp_path / "rec.mcap"
+    sent = write_recording(path, 400, 1_000_000)
+    router_ep = f"tcp/127.0.0.1:{free_port()}"  # as triax up: a router, every service a client
+    router = open_bus(BusSettings(listen=(router_ep,), mode="router"))
+    bus = open_bus(BusSettings(connect=(router_ep,), mode="client"))
+    lis = Listener(RIG, connect=router_ep)  # subscribed after the replayer joined, as in a run
+    try:
+        replayer = Replayer(bus, speed=None, match_wait_s=5.0)
+        replayer.run(replay_plan(path))
+        assert replayer.unmatched == []
+        for kind, key in (("imu", keys.imu(RIG)), ("reference", keys.reference(RIG))):
+            assert wait_for(lambda k=kind, key=key: len(lis.got[k]) >= len(sent[key]), 10), \
+                (kind, len(lis.got[kind]))
+            assert [m.seq for m in lis.got[kind]] == [m.seq for m in sent[key]]
+        replayer.close()
+    finally:
+        bus.close()
+        lis.close()
+        router.close()
 
 
 def test_speed_n_keeps_recorded_timing_divided_and_renames_rig(tmp_path):
