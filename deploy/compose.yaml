@@ -151,10 +151,12 @@ services:
   # container with `devices:`), or `triax up --port /dev/ttyUSB0`.
   ingest:
     <<: *service
-    # --mag-cal auto: the magnetometer calibrates itself while the sensor turns
+    # --mag-cal auto: the magnetometer calibrates itself while the sensor turns;
+    # --batch-ms: what was read goes out at most this often, one batch message per stream
     command: ["triax", "ingest", "--rig", "${TRIAX_RIG:-rig1}",
               "--port", "${TRIAX_INGEST_PORT:-socket://sim:5760}",
-              "--mag-cal", "${TRIAX_MAG_CAL:-auto}"]
+              "--mag-cal", "${TRIAX_MAG_CAL:-auto}",
+              "--batch-ms", "${TRIAX_INGEST_BATCH_MS:-5}"]
     depends_on:
       router: { condition: service_healthy }
       sim: { condition: service_started }

@@ -208,6 +208,7 @@ class PipelineRun:
     record: bool = True
     dashboard: bool = True
     scenario: str = "TN2-XYZ"
+    batch_ms: float = 5.0  #: ingest's --batch-ms
     compose: Path = DEFAULT_COMPOSE
     start_timeout_s: float = 180.0
     log: Callable[[str], None] = lambda line: None
@@ -247,7 +248,8 @@ def bench_pipeline(run: PipelineRun) -> dict:
         args = _args(run, out, rig)
         env = local_env(args)
         n_samples = max(1, int(round(run.duration_s * run.rate_hz)))
-        env.update(TRIAX_RATE_HZ=f"{run.rate_hz:g}", TRIAX_SIM_DURATION=f"{run.duration_s:g}")
+        env.update(TRIAX_RATE_HZ=f"{run.rate_hz:g}", TRIAX_SIM_DURATION=f"{run.duration_s:g}",
+                   TRIAX_INGEST_BATCH_MS=f"{run.batch_ms:g}")
         services = _services(run, args, env)
         problem = check_run(services, args)
         if problem:
@@ -719,7 +721,7 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> int:
     def make_run(rate: float) -> PipelineRun:
         return PipelineRun(rate_hz=rate, duration_s=args.duration, variants=args.variants,
                            record=not args.no_record, dashboard=not args.no_dashboard,
-                           scenario=args.scenario, log=keep)
+                           scenario=args.scenario, batch_ms=args.batch_ms, log=keep)
 
     load = os.getloadavg()
     print(f"triax bench pipeline: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
@@ -802,6 +804,9 @@ def register(what) -> None:
     p.add_argument("--no-record", action="store_true", help="without the recorder")
     p.add_argument("--no-dashboard", action="store_true", help="without the dashboard")
     p.add_argument("--scenario", default="TN2-XYZ", help="the simulated rig's scenario")
+    p.add_argument("--batch-ms", type=float, default=5.0, metavar="MS",
+                   help="ingest's --batch-ms: what it read goes out at most every MS ms, one "
+                   "batch per stream (default 5, as triax up)")
     p.add_argument("--start-rate", type=float, default=500.0,
                    help="--rate max: the first rate tried (default 500)")
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON")

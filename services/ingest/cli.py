@@ -241,10 +241,11 @@ def register(subparsers) -> None:
                    "`triax calibrate mag`")
     p.add_argument("--backoff-max", type=float, default=2.0,
                    help="longest wait between reconnect attempts, s")
-    p.add_argument("--batch-ms", type=float, default=2.0, metavar="MS",
+    p.add_argument("--batch-ms", type=float, default=5.0, metavar="MS",
                    help="publish what was read at most every MS milliseconds, one batch "
-                   "message per stream (default 2): fewer, larger messages at high rates for "
-                   "at most MS of delay; 0 publishes every read at once")
+                   "message per stream (default 5): fewer, larger messages above 1000/MS Hz "
+                   "for at most MS of delay (a slower stream goes out sample by sample); 0 "
+                   "publishes every read at once")
     p.add_argument("--log-level", default="info", help="logging level (default info)")
     _scale_args(p)
     add_bus_arguments(p)

@@ -62,7 +62,7 @@ class IngestConfig:
     stall_after_s: float = 1.0
     #: publish what was read at most this often (one batch per stream): fewer, larger messages
     #: at high rates for at most this much delay; a slower stream goes out sample by sample
-    batch_s: float = 0.002
+    batch_s: float = 0.005
 
 
 class IngestCore:
