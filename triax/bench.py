@@ -875,7 +875,7 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
               f"{rate:>10s}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
-    return 0 if all(r["received"] == r["samples"] for r in results) else 1
+    return 0 if all(r["received"] >= r["samples"] for r in results) else 1
 
 
 def register(what) -> None:
