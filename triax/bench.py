@@ -302,6 +302,7 @@ def _measure(run: PipelineRun, sup, state: dict, n_samples: int) -> dict:
     variants = [n[len(ESTIMATOR_PREFIX):] for n in sup.procs if n.startswith(ESTIMATOR_PREFIX)]
     wanted = ["imu", "encoder", "reference", *(f"attitude/{v}" for v in variants)]
     t_first = None
+    backlog: dict[str, list[int]] = {}  #: service → [most queued, longest lag ms] in health
     last_progress = time.monotonic()
     last_total = -1
     next_rss = 0.0
@@ -316,6 +317,7 @@ def _measure(run: PipelineRun, sup, state: dict, n_samples: int) -> dict:
         if now >= next_rss:
             for p in procs.values():
                 p.sample(now)
+            _note_backlog(state.get("health"), backlog)
             next_rss = now + run.rss_period_s
         total = sum(obs.received(s) for s in wanted)
         if total != last_total:
@@ -334,8 +336,23 @@ def _measure(run: PipelineRun, sup, state: dict, n_samples: int) -> dict:
     t_end = time.monotonic()
     for p in procs.values():
         p.sample(t_end)
+    _note_backlog(state.get("health"), backlog)
     return {"procs": procs, "window_s": t_end - (t_first or t_end), "variants": variants,
-            "wanted": wanted}
+            "wanted": wanted, "backlog": backlog}
+
+
+def _note_backlog(health, backlog: dict[str, list[int]]) -> None:
+    """The deepest queue (``queued_peak``) and longest wait (``lag_ms``) each service's health
+    has reported so far."""
+    if health is None:
+        return
+    for (_, service), seen in health.snapshot().items():
+        c = seen.msg.counters
+        if "queued" not in c:
+            continue
+        b = backlog.setdefault(service, [0, 0])
+        b[0] = max(b[0], c.get("queued_peak", c["queued"]))
+        b[1] = max(b[1], c.get("lag_ms", 0))
 
 
 def _sent(health, variants: list[str]) -> dict[str, int]:
@@ -375,6 +392,9 @@ def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int
         cpu = None if p.cpu0 is None or p.cpu1 is None else (p.cpu1 - p.cpu0) / window * 100
         services[name] = {"cpu_pct": None if cpu is None else round(cpu, 1),
                           "rss_peak_mb": round(max((v for _, v in p.rss), default=0.0), 1)}
+        if name in result.get("backlog", {}):
+            services[name]["queued_peak"], services[name]["lag_ms_max"] = \
+                result["backlog"][name]
         rss_series[name] = p.rss
     achieved = 0.0
     if obs is not None and obs.first_ns is not None and obs.last_ns is not None:
@@ -701,13 +721,17 @@ def format_pipeline(result: dict) -> str:
     for name, s in result["streams"].items():
         lines.append(f"{name:28s} {s['sent']:8d} {s['received']:9d} {s['lost']:6d} "
                      f"{ms(s['p50_ms']):>8s} {ms(s['p99_ms']):>8s} {ms(s['max_ms']):>8s}")
-    lines += ["", f"{'service':28s} {'CPU %':>7s} {'RSS peak MB':>12s} {'RSS start→end MB':>18s}"]
+    lines += ["", f"{'service':28s} {'CPU %':>7s} {'RSS peak MB':>12s} {'RSS start→end MB':>18s} "
+              f"{'queued max':>10s} {'lag ms max':>10s}"]
     flat = rss_flatness(result.get("_rss", {}))
     for name, s in result["services"].items():
         f = flat.get(name)
         drift = f"{f[0]:.0f} → {f[1]:.0f} ({f[2]:+.1f} %)" if f else ""
         cpu = "—" if s["cpu_pct"] is None else f"{s['cpu_pct']:.1f}"
-        lines.append(f"{name:28s} {cpu:>7s} {s['rss_peak_mb']:12.1f} {drift:>18s}")
+        queued = s.get("queued_peak")
+        lag = s.get("lag_ms_max")
+        lines.append(f"{name:28s} {cpu:>7s} {s['rss_peak_mb']:12.1f} {drift:>18s} "
+                     f"{'' if queued is None else queued:>10} {'' if lag is None else lag:>10}")
     total = sum(s["cpu_pct"] or 0.0 for s in result["services"].values())
     lines.append(f"{'(all services)':28s} {total:7.1f}")
     return "\n".join(lines)
@@ -720,15 +744,15 @@ def public(result: dict) -> dict:
 
 
 def search_max_rate(make_run: Callable[[float], PipelineRun], start_hz: float = 500.0,
-                    resolution: float = 0.05, say: Callable[[str], None] = print
-                    ) -> tuple[dict | None, list[dict]]:
+                    resolution: float = 0.05, say: Callable[[str], None] = print,
+                    max_p99_ms: float = MAX_P99_MS) -> tuple[dict | None, list[dict]]:
     """The highest rate that :func:`passes`: doubling from ``start_hz`` until a failure, then
     bisection to ``resolution`` (relative). Returns the best passing run and every trial."""
     trials: list[dict] = []
 
     def trial(rate: float) -> dict:
         r = bench_pipeline(make_run(rate))
-        ok = passes(r)
+        ok = passes(r, max_p99_ms)
         worst = max((s["p99_ms"] or 0.0 for k, s in r["streams"].items()
                      if k.startswith("attitude/")), default=0.0)
         lost = sum(s["lost"] for s in r["streams"].values())
@@ -806,9 +830,10 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> int:
     try:
         if args.rate is None:
             print(f"searching the highest rate that is lossless with the rig at ≥ "
-                  f"{MIN_ACHIEVED * 100:.0f} % and p99 ingest→estimate < {MAX_P99_MS:g} ms "
+                  f"{MIN_ACHIEVED * 100:.0f} % and p99 ingest→estimate < {args.max_p99_ms:g} ms "
                   f"({args.duration:g} s per trial):", flush=True)
-            result, _ = search_max_rate(make_run, start_hz=args.start_rate)
+            result, _ = search_max_rate(make_run, start_hz=args.start_rate,
+                                        max_p99_ms=args.max_p99_ms)
             if result is None:
                 print("triax bench pipeline: no rate passed", file=sys.stderr)
                 return 1
@@ -887,7 +912,8 @@ def register(what) -> None:
         "own, the rig streaming --rate × --duration samples. Prints per stream sent / "
         "received / lost and the latency from ingest's host timestamp to its arrival at a "
         "subscriber (the recorder's row: to its receipt, from its MCAP file), CPU % and peak "
-        "RSS per service over the data window, and the rate the rig reached. --rate max "
+        "RSS per service over the data window, the deepest queue and longest queue wait "
+        "each service's health reported, and the rate the rig reached. --rate max "
         "searches the highest rate that is lossless with the rig at ≥ 99 % of nominal and "
         f"p99 ingest→estimate < {MAX_P99_MS:g} ms for every variant.")
     p.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ|max",
@@ -904,6 +930,9 @@ def register(what) -> None:
                    "batch per stream (default 5, as triax up)")
     p.add_argument("--start-rate", type=float, default=500.0,
                    help="--rate max: the first rate tried (default 500)")
+    p.add_argument("--max-p99-ms", type=float, default=MAX_P99_MS, metavar="MS",
+                   help=f"--rate max: the p99 ingest→estimate a passing rate stays under "
+                   f"(default {MAX_P99_MS:g}; 'inf': lossless and the rig at ≥ 99 %% only)")
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     p.add_argument("-v", "--verbose", action="store_true",
                    help="show the services' output while running")
