@@ -147,3 +147,49 @@ def test_status_table_reads_the_shared_names_and_marks_the_silent_gone():
     assert rows["ingest"][2] == "100.0"  # samples, not bytes
     assert rows["estimate-madgwick"][1:8] == ["running", "×2", "99.5", "0.15", "2.50", "3", "4"]
     assert rows["router"][1] == "gone"  # not heard from for 10 s
+
+
+class _Watch:
+    """A HealthWatch's snapshot, set by hand."""
+
+    def __init__(self, seen):
+        self.opened_at = time.monotonic() - 10.0
+        self.seen = seen
+
+    def snapshot(self):
+        return dict(self.seen)
+
+
+def test_an_end_waits_for_a_consumer_that_has_not_yet_said_it_takes_the_stream():
+    """A short replay: the estimator has acknowledged, the recorder's last report predates
+    the end and does not yet say it takes the stream. The end is not complete until every live
+    service has reported after it — then the recorder's acknowledgement is waited for."""
+    from triax.schemas import StreamEnd
+
+    from triax.health import source_tag
+    from triax.status import wait_for_ends
+
+    end = StreamEnd(rig="r", session_id="ab12", t_host_ns=1, samples=1500, next_seq=1500)
+    ends = {keys.imu("r"): end}
+    acked = {"in_imu": 1500, "eos_imu": 1500, "eos_imu_taken": 1500,
+             "eos_imu_source": source_tag("ab12")}
+
+    def seen(service, counters, at):
+        return Seen(at, ServiceHealth(rig="r", seq=0, t_device_ns=0, t_host_ns=1,
+                                      service=service, state="running", counters=counters))
+
+    now = time.monotonic()
+    watch = _Watch({("", "estimate-m"): seen("estimate-m", acked, now + 1.0),
+                    ("", "recorder"): seen("recorder", {}, now - 0.5)})
+    t0 = time.monotonic()
+    report = wait_for_ends(watch, ends, timeout_s=0.6)
+    assert time.monotonic() - t0 >= 0.55  # not answered while the recorder was unheard
+    # the recorder reports taking it, not yet its end: incomplete, and said so
+    watch.seen[("", "recorder")] = seen("recorder", {"in_imu": 1280}, time.monotonic() + 1)
+    report = wait_for_ends(watch, ends, timeout_s=0.3)
+    assert not report.complete and report.taken["recorder"] == {"imu": None}
+    # acknowledged: complete at once
+    watch.seen[("", "recorder")] = seen("recorder", acked, time.monotonic() + 1)
+    t0 = time.monotonic()
+    report = wait_for_ends(watch, ends, timeout_s=5.0)
+    assert report.complete and not report.lost() and time.monotonic() - t0 < 1.0

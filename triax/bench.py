@@ -22,6 +22,7 @@ a counting subscriber.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import secrets
@@ -240,12 +241,46 @@ def _services(run: PipelineRun, args: argparse.Namespace, env: dict[str, str]):
     return select(services, args)
 
 
-def bench_pipeline(run: PipelineRun) -> dict:
-    """One measured run; the JSON contract of ``triax bench pipeline``."""
+@contextlib.contextmanager
+def _running(services: dict, env: dict[str, str], args: argparse.Namespace, rig: str,
+             timeout_s: float, log: Callable[[str], None], observe: bool = False):
+    """The services under a supervisor, and a client session of this process on their router
+    with a health watch (``state["health"]``) and, with ``observe``, an :class:`Observer`
+    (``state["observer"]``) opened before the first service after the router starts; yields
+    ``(supervisor, state)`` and stops it all after."""
     from triax.bus import BusSettings, open_bus
-    from triax.preflight import check_run
+    from triax.launch import _wait_port
     from triax.status import HealthWatch
     from triax.supervisor import Supervisor
+
+    sup = Supervisor(services, env, log=log)
+    state: dict = {}
+
+    def watch():
+        _wait_port(args.bus_port, timeout_s)
+        bus = state["bus"] = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
+                                                  mode="client", run_id=args.run_id))
+        if observe:
+            state["observer"] = Observer(bus, rig)
+        state["health"] = HealthWatch(bus, rig, args.run_id)
+        return state["health"]
+
+    try:
+        sup.start(timeout_s, watch)
+        if sup.fatal:
+            raise RuntimeError(sup.fatal)
+        yield sup, state
+    finally:
+        sup.stop()
+        if "observer" in state:
+            state["observer"].close()
+        if "bus" in state:
+            state["bus"].close()
+
+
+def bench_pipeline(run: PipelineRun) -> dict:
+    """One measured run; the JSON contract of ``triax bench pipeline``."""
+    from triax.preflight import check_run
 
     rig = f"bench{secrets.token_hex(3)}"
     with tempfile.TemporaryDirectory(prefix="triax-bench-") as out:
@@ -258,34 +293,11 @@ def bench_pipeline(run: PipelineRun) -> dict:
         problem = check_run(services, args)
         if problem:
             raise RuntimeError(problem)
-        sup = Supervisor(services, env, log=run.log)
-        buses: list = []
-        state: dict = {}
-
-        def watch():
-            from triax.launch import _wait_port
-
-            _wait_port(args.bus_port, run.start_timeout_s)
-            bus = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
-                                       mode="client", run_id=args.run_id))
-            buses.append(bus)
-            state["observer"] = Observer(bus, rig)
-            state["health"] = HealthWatch(bus, rig, args.run_id)
-            return state["health"]
-
-        try:
-            sup.start(run.start_timeout_s, watch)
-            if sup.fatal:
-                raise RuntimeError(sup.fatal)
+        with _running(services, env, args, rig, run.start_timeout_s, run.log,
+                      observe=True) as (sup, state):
             result = _measure(run, sup, state, n_samples)
-        finally:
-            sup.stop()
-            obs = state.get("observer")
-            if obs is not None:
-                obs.close()
-            health = state.get("health")
-            for bus in buses:
-                bus.close()
+        obs = state.get("observer")
+        health = state.get("health")
         result["sent"] = _sent(health, result["variants"]) if health else {}
         if run.record:
             n_rec, lat = recorder_row(Path(out), rig)
@@ -428,11 +440,9 @@ def bench_replay(run: ReplayRun) -> dict:
     """One replay of ``run.recording`` at max speed through the estimators and the recorder:
     ``{"samples", "seconds", "samples_per_s", "variants": {NAME: {"estimates"}}, "recorded",
     "complete"}`` — seconds from the first message put to the last end acknowledged."""
-    from triax.bus import BusSettings, open_bus
     from triax.schemas import keys
     from triax.services.ingest.replay import Replayer, replay_plan
-    from triax.status import HealthWatch, wait_for_ends
-    from triax.supervisor import Supervisor
+    from triax.status import wait_for_ends
 
     rig = f"bench{secrets.token_hex(3)}"
     with tempfile.TemporaryDirectory(prefix="triax-bench-replay-") as out:
@@ -444,43 +454,22 @@ def bench_replay(run: ReplayRun) -> dict:
         for svc in services.values():
             svc.depends_on = {d: c for d, c in svc.depends_on.items() if d in services}
         variants = [n[len(ESTIMATOR_PREFIX):] for n in services if n.startswith(ESTIMATOR_PREFIX)]
-        sup = Supervisor(services, env, log=run.log)
-        buses: list = []
-        state: dict = {}
-
-        def watch():
-            from triax.launch import _wait_port
-
-            _wait_port(args.bus_port, run.start_timeout_s)
-            bus = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
-                                       mode="client", run_id=args.run_id))
-            buses.append(bus)
-            state["watch"] = HealthWatch(bus, rig, args.run_id)
-            return state["watch"]
-
-        try:
-            sup.start(run.start_timeout_s, watch)
-            if sup.fatal:
-                raise RuntimeError(sup.fatal)
-            bus = buses[0]
-            _wait_running(state["watch"], [n for n in services if n != "router"],
-                          run.start_timeout_s)
+        with _running(services, env, args, rig, run.start_timeout_s, run.log) as (_, state):
+            bus, watch = state["bus"], state["health"]
+            _wait_running(watch, [n for n in services if n != "router"], run.start_timeout_s)
             estimator_ends = _EndsOf(bus, keys.attitude(rig, "*"))
             replayer = Replayer(bus, speed=None, rig=rig, match_wait_s=10.0)
             t0 = time.monotonic()
             n_msgs = replayer.run(replay_plan(run.recording))
-            report = wait_for_ends(state["watch"], replayer.end(), run.timeout_s)
+            consumers = [n for n in services if n != "router"]
+            report = wait_for_ends(watch, replayer.end(), run.timeout_s, consumers=consumers)
             # then the recorder must have every estimate: the estimators' own stream ends
             ends = estimator_ends.wait(len(variants), run.timeout_s)
-            recorded_ends = wait_for_ends(state["watch"], ends, run.timeout_s)
+            recorded_ends = wait_for_ends(watch, ends, run.timeout_s, consumers=["recorder"])
             seconds = time.monotonic() - t0
             estimator_ends.close()
             samples = replayer.published.get(keys.imu(rig), 0)
             replayer.close()
-        finally:
-            sup.stop()
-            for b in buses:
-                b.close()
         estimates, recorded = _recorded(Path(out), rig, variants)
     run.log(f"bench replay: {n_msgs} messages put")
     return {"samples": samples, "seconds": round(seconds, 3),

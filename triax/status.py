@@ -151,15 +151,27 @@ def end_report(snapshot: dict, ends: dict[str, object]) -> EndReport:
 
 
 def wait_for_ends(watch: HealthWatch, ends: dict[str, object], timeout_s: float,
-                  min_watch_s: float = 1.5, stop=None) -> EndReport:
+                  min_watch_s: float = 1.5, stop=None,
+                  consumers: list[str] | None = None) -> EndReport:
     """Wait until every consumer of ``ends`` has acknowledged them, or ``timeout_s``. The
-    consumers are known from their health, so the watch must have listened for at least
-    ``min_watch_s`` (a report period and a half) before the answer counts."""
-    deadline = time.monotonic() + timeout_s
+    consumers are known from their health (``in_<stream>``), so the answer counts only once the
+    watch has listened for at least ``min_watch_s`` (a report period and a half) and every
+    service still alive has reported since the ends were published: a consumer that had not
+    yet said it takes a stream — a short replay, a slow consumer — is not overlooked.
+    ``consumers``: the services known to take some of these streams; then the answer counts as
+    soon as each of them has acknowledged what it takes."""
+    start = time.monotonic()
+    deadline = start + timeout_s
     while True:
-        report = end_report(watch.snapshot(), ends)
-        listened = time.monotonic() - watch.opened_at >= min_watch_s
-        if (listened and report.complete) or time.monotonic() >= deadline or \
+        snap = watch.snapshot()
+        report = end_report(snap, ends)
+        now = time.monotonic()
+        if consumers is not None:  # each has said it takes some of them (and .complete)
+            listened = all(c in report.taken for c in consumers)
+        else:
+            listened = now - watch.opened_at >= min_watch_s and all(
+                seen.at >= start or now - seen.at > GONE_S for seen in snap.values())
+        if (listened and report.complete) or now >= deadline or \
                 (stop is not None and stop()):
             return report
         time.sleep(0.05)
