@@ -97,3 +97,34 @@ def test_truncated_file_is_read_and_said(gappy, tmp_path):
 def test_missing_file():
     r = _cli("inspect", "/nonexistent/x.mcap")
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_batches_count_their_samples_and_gaps(gappy, tmp_path):
+    """What the live bus records: batches (of 1–7 samples here) and stream ends — the same
+    counts and gaps as the single messages, the message schema named."""
+    from triax.schemas import StreamEnd
+
+    from triax.recording import LogReader
+
+    path, _ = gappy
+    by_key: dict[str, list] = {}
+    for rec in LogReader(path):
+        if rec.is_bus:
+            by_key.setdefault(rec.topic, []).append((rec.log_time_ns, rec.decode()))
+    batched = tmp_path / "b.mcap"
+    with LogWriter(batched) as w:
+        for key, items in by_key.items():
+            i, size = 0, 1
+            while i < len(items):
+                part = items[i:i + size]
+                msgs = [m for _, m in part]
+                w.write(key, type(msgs[0]).BATCH.from_samples(msgs), part[-1][0])
+                i, size = i + size, size % 7 + 1
+            w.write(key, StreamEnd(rig=RIG, t_host_ns=T0, samples=len(items),
+                                   next_seq=msgs[-1].seq + 1), part[-1][0])
+    want = inspect_log(path)[0]["topics"]
+    got = inspect_log(batched)[0]["topics"]
+    for key in (keys.imu(RIG), keys.attitude(RIG, "madgwick")):
+        assert {k: got[key][k] for k in ("schema", "count", "gaps")} == \
+            {k: want[key][k] for k in ("schema", "count", "gaps")}, key
+    assert got[keys.imu(RIG)]["gaps"] == 13 and got[keys.imu(RIG)]["schema"] == "triax.ImuSample"

@@ -6,8 +6,10 @@
 ``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
 stream (forward jumps only; a jump backwards starts counting again). Bus messages use their JSON
 ``seq``, except attitude estimates, which use ``input_seq``: their gaps are IMU samples that got
-no estimate — also across a restart of the estimator, whose own seq starts again at 0. Derived
-and foreign channels use the MCAP sequence field. ``start_ns`` /
+no estimate — also across a restart of the estimator, whose own seq starts again at 0. A batch
+record (``triax.ImuBatch`` …, what the live bus carries) counts its samples, each with its seq;
+a stream end (``triax.StreamEnd``) is no sample. ``schema`` is the message's (a key's batches
+are its messages). Derived and foreign channels use the MCAP sequence field. ``start_ns`` /
 ``end_ns`` are the first and last log time (None for an empty file).
 
 The summary also says ``file``, ``finalized`` (a valid footer), ``truncated`` (cut short, e.g.
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import json
 
-from triax.schemas import ALL_SCHEMAS
+from triax.schemas import ALL_SCHEMAS, BUS_SCHEMAS, Batch, StreamEnd
 
 from triax.recording import LogReader
 
@@ -54,16 +56,25 @@ class _Stream:
         return {"schema": self.schema, "count": self.count, "rate_hz": rate, "gaps": self.gaps}
 
 
-_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq"}
+_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq"}
+#: batch schema name → its message's
+_BATCHES = {name: s.SAMPLE.SCHEMA_NAME for name, s in BUS_SCHEMAS.items()
+            if isinstance(s, type) and issubclass(s, Batch)}
 
 
-def _seq(record) -> int | None:
-    if record.is_bus and record.schema_name in ALL_SCHEMAS:
-        try:
-            return int(json.loads(record.data)[_SEQ_FIELD.get(record.schema_name, "seq")])
-        except (ValueError, KeyError, TypeError):
-            return None
-    return record.sequence
+def _seqs(record) -> list[int | None]:
+    """The seq of each sample in the record (None where it cannot be read); [] for a stream
+    end."""
+    name = record.schema_name
+    if not record.is_bus or (name not in ALL_SCHEMAS and name not in _BATCHES):
+        return [] if name == StreamEnd.SCHEMA_NAME else [record.sequence]
+    try:
+        value = json.loads(record.data)[_SEQ_FIELD.get(name, "seq")]
+        if name in _BATCHES:
+            return [int(v) for v in value]
+        return [int(value)]
+    except (ValueError, KeyError, TypeError):
+        return [None]
 
 
 def inspect_log(path) -> tuple[dict, LogReader]:
@@ -72,10 +83,14 @@ def inspect_log(path) -> tuple[dict, LogReader]:
     streams: dict[str, _Stream] = {}
     start = end = None
     for rec in reader:
+        seqs = _seqs(rec)
+        if not seqs:  # a stream end
+            continue
         s = streams.get(rec.topic)
         if s is None:
-            s = streams[rec.topic] = _Stream(rec.schema_name)
-        s.add(rec.log_time_ns, _seq(rec))
+            s = streams[rec.topic] = _Stream(_BATCHES.get(rec.schema_name, rec.schema_name))
+        for seq in seqs:
+            s.add(rec.log_time_ns, seq)
         start = rec.log_time_ns if start is None else min(start, rec.log_time_ns)
         end = rec.log_time_ns if end is None else max(end, rec.log_time_ns)
     summary = {"file": str(path), "topics": {t: s.as_dict() for t, s in streams.items()},
