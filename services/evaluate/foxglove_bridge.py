@@ -16,9 +16,10 @@ in a run, only its messages; the others count as ``foreign``); at most ``max_top
 :class:`FoxgloveBridge` is the loop: a raw subscription to ``triax/<rig>/**``, one SDK channel
 per topic (advertised to clients when its first message arrives), each message logged with its
 receive time, health on ``triax/<rig>/health/foxglove``. While no client subscribes to any
-channel, only one message in :data:`UNWATCHED_EVERY` per key is handled (enough to advertise
-every channel; the reference stream always, so that the error channels find their pairs), the
-others count in ``unwatched``: a bridge nobody watches costs the pipeline little. The SDK
+channel, only one batch in :data:`UNWATCHED_EVERY` per key is handled (enough to advertise
+every channel; the reference stream always, so that the error channels find their pairs; every
+single message, stream end and health report too), the other batches count in ``unwatched``
+and are neither decoded nor shown: a bridge nobody watches costs the pipeline little. The SDK
 drops the oldest messages for a client that cannot keep up (display data only; the bus is never
 slowed by a viewer).
 """
@@ -30,10 +31,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-from triax.schemas import StreamEnd, keys, schema_for_key
+from triax.schemas import ALL_SCHEMAS, StreamEnd, keys, schema_for_key
 from triax.schemas.base import MAX_PAYLOAD_BYTES, Batch, Message
 
-from triax.bus import decode_payload
+from triax.bus import decode_payload, encoding_text
 from triax.derived import Deriver, Output, bus_channel
 from triax.health import SAMPLES, HealthFields, HealthReporter
 from triax.sources import SourceGuard
@@ -41,7 +42,9 @@ from triax.sources import SourceGuard
 log = logging.getLogger("triax.foxglove")
 SERVICE = "foxglove"
 DEFAULT_PORT = 8765
-UNWATCHED_EVERY = 10  #: with no subscription: one message in this many per key is handled
+UNWATCHED_EVERY = 10  #: with no subscription: one batch in this many per key is handled
+_BATCH_ENCODINGS = frozenset(encoding_text(s.BATCH) for s in ALL_SCHEMAS.values()
+                             if s.BATCH is not None)
 
 
 @dataclass(frozen=True)
@@ -180,9 +183,9 @@ class FoxgloveBridge:
         self.unwatched = 0  #: messages left alone while no client subscribed
         self._arrivals: dict[str, int] = {}  #: per key, while unwatched
 
-    def _skip(self, key: str) -> bool:
-        """Nobody watches: handle one message in UNWATCHED_EVERY per key (every reference)."""
-        if self.listener.watched():
+    def _skip(self, key: str, encoding: str | None) -> bool:
+        """Nobody watches: handle one batch in UNWATCHED_EVERY per key (every reference)."""
+        if encoding not in _BATCH_ENCODINGS or self.listener.watched():
             return False
         arrivals = self._arrivals
         n = arrivals.get(key, 0)
@@ -213,7 +216,7 @@ class FoxgloveBridge:
     def _on_sample(self, key: str, payload: bytes, encoding: str | None = None) -> None:
         t = time.time_ns()
         with self.lock:
-            if self._skip(key):
+            if self._skip(key, encoding):
                 return
             for out in self.core.handle(key, payload, t, encoding):
                 try:
