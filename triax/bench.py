@@ -800,7 +800,19 @@ def _rate(text: str) -> float | None:
     return v
 
 
+def _interrupt_on_stop_signals() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt, so that the services a bench started are
+    stopped (the supervisor's ``finally``) instead of orphaned."""
+    from triax.runner import on_stop_signals
+
+    def interrupt() -> None:
+        raise KeyboardInterrupt
+
+    on_stop_signals(interrupt)
+
+
 def cmd_bench_pipeline(args: argparse.Namespace) -> int:
+    _interrupt_on_stop_signals()
     lines: list[str] = []
 
     def keep(line: str) -> None:
@@ -841,6 +853,7 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_replay(args: argparse.Namespace) -> int:
+    _interrupt_on_stop_signals()
     def keep(line: str) -> None:
         if args.verbose:
             print(line, file=sys.stderr, flush=True)
