@@ -188,7 +188,8 @@ def _trial_with_nan_samples(n: int = 400):
 def test_nan_samples_import_flagged_and_replay_into_held_estimates(tmp_path):
     """A NaN in a source sample: on the bus that vector is [0, 0, 0] with its `missing` bit —
     a message that passes its own schema — so replay takes it, and an estimator holds its
-    previous estimate for it (HELD, `bad_inputs`) instead of using zeros."""
+    previous estimate for a missing gyro or accel (HELD, `bad_inputs`) instead of using zeros,
+    and runs a sample whose magnetometer alone is missing without it (6D: NO_MAG)."""
     from triax.schemas.imu import MISSING_ACC, MISSING_GYR, MISSING_MAG
     from triax.services.estimate import Flag
     from triax.services.estimate.service import EstimatorCore
@@ -216,8 +217,10 @@ def test_nan_samples_import_flagged_and_replay_into_held_estimates(tmp_path):
     core = EstimatorCore("madgwick", "n", rate_hz=100.0)
     est = [core.process(m) for m in plan]
     held = [i for i, e in enumerate(est) if e.flags & Flag.HELD]
-    assert held == sorted(i for rows in nan_at.values() for i in rows)
-    assert core.counters["bad_inputs"] == 6
+    assert held == sorted(nan_at["gyr"] + nan_at["acc"])
+    assert core.counters["bad_inputs"] == 4 and core.counters["mag_missing"] == 2
+    assert all(est[i].flags & Flag.NO_MAG for i in nan_at["mag"])
+    assert not est[198].flags & Flag.NO_MAG
     assert est[51].quat_wxyz == est[49].quat_wxyz
     assert np.isfinite([e.quat_wxyz for e in est]).all()
 

@@ -25,6 +25,14 @@ bus's bytes, unchanged), schema = the model's JSON Schema (``jsonschema``) named
 - ``/rms/<rig>``: ``triax.RmsTable``, every variant's latest run and window RMS, one row each
   (at most :data:`MAX_VARIANTS` per rig), on each EvaluationStats.
 
+**Batches** (``AttitudeBatch``, ``ReferenceBatch``: what the live bus carries) give the
+channels of their samples. Above :data:`MAX_DERIVED_HZ` a rig's derived channels are thinned:
+only the samples whose ``seq`` (an estimate's ``input_seq``) is a multiple of the rig's
+*stride* — ``round(rate / MAX_DERIVED_HZ)``, set from the first batch that shows the rate (its
+seqs over its device times) — so an estimate and its reference are kept together and give
+their error. A display needs no more, and deriving every sample of six 1 kHz streams would
+cost more than estimating them. The bus channels themselves carry everything.
+
 Every derived message's log time is the bus message's; state is bounded whatever the bus
 sends. Not thread-safe: one caller at a time.
 """
@@ -34,14 +42,22 @@ from __future__ import annotations
 import functools
 import json
 import math
+import re
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
 
 from triax.conventions import Q_ENU_FROM_NED
-from triax.schemas import AttitudeEstimate, EvaluationStats, ReferenceAttitude, keys
-from triax.schemas.base import Message
+from triax.schemas import (
+    AttitudeBatch,
+    AttitudeEstimate,
+    EvaluationStats,
+    ReferenceAttitude,
+    ReferenceBatch,
+    keys,
+)
+from triax.schemas.base import Batch, Message
 from triax.schemas.derived import EulerDeg, RmsRow, RmsTable, Time
 
 JSON = "json"
@@ -53,7 +69,13 @@ TF_STATIC_TOPIC = "/tf/static"
 STATIC_TF_PERIOD_NS = 1_000_000_000
 MAX_REFERENCES = 4096  #: reference samples kept for the error channels (all rigs)
 MAX_VARIANTS = 64  #: rows of an RMS table; statistics kept at most for 4× as many (rig, variant)
+MAX_DERIVED_HZ = 100.0  #: samples a second per derived stream, about, at most (see the module)
+MAX_RIGS = 64  #: rigs whose stride is kept
 _DEG = 180.0 / math.pi
+#: The join column of an attitude or reference batch, read without decoding it.
+_JOIN_COLUMN = {"attitude": re.compile(rb'"input_seq":\[([0-9,]{1,2100})\]'),
+                "reference": re.compile(rb'"seq":\[([0-9,]{1,2100})\]')}
+_RIG = re.compile(rb'^\{"rig":"([A-Za-z0-9_.\-]{1,64})"')
 
 
 @dataclass(frozen=True)
@@ -122,6 +144,10 @@ def child_frame(message: AttitudeEstimate | ReferenceAttitude) -> str:
     return "imu_reference"
 
 
+def _join_seq(msg: AttitudeEstimate | ReferenceAttitude) -> int:
+    return msg.input_seq if isinstance(msg, AttitudeEstimate) else msg.seq
+
+
 def _wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
@@ -156,9 +182,14 @@ class Deriver:
         self._waiting: OrderedDict[tuple[str, int], list] = OrderedDict()
         self._stats: OrderedDict[tuple[str, str], tuple[RmsRow, float, float]] = OrderedDict()
         self.dropped_variants = 0  #: statistics of variants beyond an RMS table's rows
+        self._stride: OrderedDict[str, int] = OrderedDict()  #: rig → derive every n-th seq
 
-    def derive(self, key: str, msg: Message, log_time_ns: int) -> list[Output]:
+    def derive(self, key: str, msg: Message | Batch, log_time_ns: int) -> list[Output]:
+        if isinstance(msg, (AttitudeBatch, ReferenceBatch)):
+            return self._batch(key, msg, log_time_ns)
         if isinstance(msg, (AttitudeEstimate, ReferenceAttitude)):
+            if not self._kept(msg.rig, _join_seq(msg)):
+                return []
             if not _finite(*msg.quat_wxyz, *msg.euler_rad):
                 return []
             out = self._static(log_time_ns)
@@ -167,6 +198,49 @@ class Deriver:
         if isinstance(msg, EvaluationStats):
             return self._table(msg, log_time_ns)
         return []
+
+    def _batch(self, key: str, batch, log_time_ns: int) -> list[Output]:
+        self._learn_stride(batch)
+        seqs = batch.input_seq if isinstance(batch, AttitudeBatch) else batch.seq
+        out: list[Output] = []
+        for i, s in enumerate(seqs):
+            if self._kept(batch.rig, s):
+                out += self.derive(key, batch.at(i), log_time_ns)
+        return out
+
+    def stride(self, rig: str) -> int:
+        """Every how many seqs a sample of ``rig`` is derived (1 until its rate is known)."""
+        return self._stride.get(rig, 1)
+
+    def _kept(self, rig: str, seq: int) -> bool:
+        return seq % self._stride.get(rig, 1) == 0
+
+    def _learn_stride(self, batch) -> None:
+        if batch.rig in self._stride or len(batch) < 2:
+            return
+        est = isinstance(batch, AttitudeBatch)
+        seq = batch.input_seq if est else batch.seq
+        t = batch.input_t_device_ns if est else batch.t_device_ns
+        if seq[-1] > seq[0] and t[-1] > t[0]:
+            rate_hz = (seq[-1] - seq[0]) / ((t[-1] - t[0]) * 1e-9)
+            self._stride[batch.rig] = max(1, round(rate_hz / MAX_DERIVED_HZ))
+            while len(self._stride) > MAX_RIGS:
+                self._stride.popitem(last=False)
+
+    def wants(self, kind: str | None, payload: bytes) -> bool:
+        """Whether a batch's JSON on a key of ``kind`` holds a sample to derive (read from its
+        text, without decoding it): False only when it surely does not."""
+        column = _JOIN_COLUMN.get(kind or "")
+        if column is None:
+            return False
+        rig = _RIG.match(payload)
+        found = column.search(payload)
+        if rig is None or found is None:
+            return True
+        stride = self._stride.get(rig.group(1).decode())
+        if stride is None:
+            return True
+        return any(int(s) % stride == 0 for s in found.group(1).split(b","))
 
     def _static(self, log_time_ns: int) -> list[Output]:
         if self._last_static_ns is not None and \

@@ -67,8 +67,9 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from triax import __version__
 from triax.derived import ChannelSpec, Deriver, bus_channel, unknown_channel
-from triax.schemas import ALL_SCHEMAS
-from triax.schemas.base import Message
+from triax.schemas import BUS_SCHEMAS, StreamEnd, keys
+from triax.schemas.base import Batch, Message
+from triax.schemas.base import Schema as BusSchema
 
 #: A modest chunk: a kill loses at most this much (plus what arrived since the last flush).
 DEFAULT_CHUNK_SIZE = 64 * 1024
@@ -137,7 +138,9 @@ class LogWriter:
         if metadata:
             self._writer.add_metadata("triax", {k: str(v) for k, v in metadata.items()})
         self._schemas: dict[tuple, int] = {}
-        self._channels: dict[str, _ChannelInfo] = {}
+        #: by (topic, schema name): a bus key that carries several schemas (a message, its
+        #: batch form, its stream end) has one channel per schema
+        self._channels: dict[tuple[str, str], _ChannelInfo] = {}
         self.messages = 0  #: bus messages written
         self.messages_on_disk = 0  #: of those, the ones in completed chunks
         self.derived_messages = 0
@@ -149,7 +152,7 @@ class LogWriter:
 
     # ---- registry ---------------------------------------------------------------------------
     def _channel(self, spec: ChannelSpec) -> _ChannelInfo:
-        ch = self._channels.get(spec.topic)
+        ch = self._channels.get((spec.topic, spec.schema_name))
         if ch is None:
             sid = 0
             if spec.schema_name:
@@ -160,13 +163,20 @@ class LogWriter:
                         spec.schema_name, spec.schema_encoding, spec.schema_data)
             cid = self._writer.register_channel(spec.topic, spec.message_encoding, sid,
                                                 dict(spec.metadata))
-            ch = self._channels[spec.topic] = _ChannelInfo(cid)
+            ch = self._channels[(spec.topic, spec.schema_name)] = _ChannelInfo(cid)
         return ch
+
+    def _bus_channel(self, key: str, schema: type[BusSchema]) -> _ChannelInfo:
+        return self._channels.get((key, schema.SCHEMA_NAME)) or \
+            self._channel(bus_channel(key, schema))
 
     @property
     def topics(self) -> dict[str, int]:
         """Messages written per topic."""
-        return {t: c.count for t, c in self._channels.items()}
+        out: dict[str, int] = {}
+        for (topic, _), c in self._channels.items():
+            out[topic] = out.get(topic, 0) + c.count
+        return out
 
     @property
     def bytes_written(self) -> int:
@@ -184,19 +194,37 @@ class LogWriter:
             self.first_log_ns = log_time_ns
         self.last_log_ns = log_time_ns
 
-    def write(self, key: str, message: Message, log_time_ns: int,
+    def write(self, key: str, message: BusSchema, log_time_ns: int,
               data: bytes | None = None) -> None:
-        """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON)."""
+        """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON).
+        A batch's publish time is its log time and its sequence its first sample's seq; its
+        derived channels get its last sample."""
+        if isinstance(message, Batch):
+            publish, sequence = log_time_ns, message.seq[0]
+        elif isinstance(message, StreamEnd):
+            publish, sequence = message.t_host_ns, message.next_seq
+        else:
+            publish, sequence = message.t_host_ns, message.seq
         before = self._file.count
-        ch = self._channels.get(key) or self._channel(bus_channel(key, type(message)))
-        self._add(ch, log_time_ns, message.to_json() if data is None else data,
-                  message.t_host_ns, message.seq)
+        self._add(self._bus_channel(key, type(message)), log_time_ns,
+                  message.to_json() if data is None else data, publish, sequence)
         self.messages += 1
         if self.derived:
-            for out in self._deriver.derive(key, message, log_time_ns):
-                self._add(self._channel(out.channel), log_time_ns, out.data,
-                          out.publish_time_ns, out.sequence)
-                self.derived_messages += 1
+            self._write_derived(key, message, log_time_ns)
+        self._note_flushed(before)
+
+    def wants_derived(self, key: str, payload: bytes) -> bool:
+        """Whether a batch payload on ``key`` holds a sample for the derived channels (see
+        :meth:`triax.derived.Deriver.wants`)."""
+        return self.derived and self._deriver.wants(keys.kind(key), payload)
+
+    def write_encoded(self, key: str, schema: type[BusSchema], data: bytes, log_time_ns: int,
+                      sequence: int) -> None:
+        """A message's bus bytes as they are, on channel ``key`` of ``schema``, not decoded
+        (no derived channels; publish time = log time)."""
+        before = self._file.count
+        self._add(self._bus_channel(key, schema), log_time_ns, data, log_time_ns, sequence)
+        self.messages += 1
         self._note_flushed(before)
 
     def _note_flushed(self, before: int) -> None:
@@ -211,6 +239,12 @@ class LogWriter:
         self._add(ch, log_time_ns, payload, log_time_ns, ch.count)
         self.messages += 1
         self._note_flushed(before)
+
+    def _write_derived(self, key: str, message, log_time_ns: int) -> None:
+        for out in self._deriver.derive(key, message, log_time_ns):
+            self._add(self._channel(out.channel), log_time_ns, out.data,
+                      out.publish_time_ns, out.sequence)
+            self.derived_messages += 1
 
     def flush_chunk(self) -> None:
         """Close the open chunk now (bounded loss on a kill when messages trickle in)."""
@@ -292,9 +326,31 @@ class LogRecord:
         """A bus message (not a derived Foxglove channel)."""
         return "derived_from" not in self.channel_metadata
 
-    def decode(self) -> Message:
+    def decode(self) -> BusSchema:
         """The triax message (raises KeyError for a non-triax schema)."""
-        return ALL_SCHEMAS[self.schema_name].model_validate_json(self.data)
+        return BUS_SCHEMAS[self.schema_name].model_validate_json(self.data)
+
+    def messages(self) -> list[Message]:
+        """The bus messages in the record: one, or each sample of a batch; none for a stream
+        end. Raises KeyError for a non-triax schema, ValueError when it fails its schema."""
+        msg = self.decode()
+        if isinstance(msg, Batch):
+            return msg.samples()
+        return [msg] if isinstance(msg, Message) else []
+
+    def batch(self) -> Batch | None:
+        """The record's samples as a batch (a single message as a batch of one), or None for
+        anything that has no batch form or fails its schema."""
+        schema = BUS_SCHEMAS.get(self.schema_name)
+        try:
+            msg = schema.model_validate_json(self.data) if schema is not None else None
+        except ValueError:
+            return None
+        if isinstance(msg, Batch):
+            return msg
+        if isinstance(msg, Message) and msg.BATCH is not None:
+            return msg.BATCH.from_samples([msg])
+        return None
 
 
 class NotMcapError(ValueError):

@@ -20,30 +20,62 @@ dt rule (per sample, seconds):
 
 A sample whose ``seq`` is not the previous one + 1 is published with ``gap=True`` and counted
 (``gaps``; ``lost_samples`` adds up the missing seqs of forward jumps). A sample with a
-non-finite gyro, accel or (when used) magnetometer value is not fed to the filter at all: its
-estimate repeats the previous one with ``Flag.HELD`` added (``bad_inputs``), and the next valid
+missing or non-finite gyro or accel value is not fed to the filter at all: its estimate
+repeats the previous one with ``Flag.HELD`` added (``bad_inputs``), and the next valid
 sample's dt runs from the last sample the filter saw. (The filters hold on non-finite
-gyro/accel themselves, but a sample is safest never reaching the compiled state at all.)
+gyro/accel themselves, but a sample is safest never reaching the compiled state at all.) A
+sample whose magnetometer alone is missing or non-finite still runs, without it (6D: the
+filter flags it ``NO_MAG``; counted in ``mag_missing``), as a dropped-out magnetometer should
+not stop the gyro integration.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import logging
-import queue
+import math
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from triax.schemas import AttitudeEstimate, FilterStateSample, ImuSample, ServiceHealth, keys
+from triax.schemas import (
+    MAX_BATCH,
+    AttitudeBatch,
+    AttitudeEstimate,
+    FilterStateSample,
+    ImuBatch,
+    ImuSample,
+    ServiceHealth,
+    StreamEnd,
+    keys,
+)
+from triax.schemas.imu import MISSING_ACC, MISSING_GYR, MISSING_MAG
 
 from triax.conventions import quat_to_euler
-from triax.health import SAMPLES, HealthFields, HealthReporter, Latencies
+from triax.flow import BoundedQueue
+from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter, Latencies, queue_fields
 from triax.sources import Source
 
-from . import Attitude, Flag, make_filter
+from . import VARIANTS, Attitude, Flag, make_filter
 
 log = logging.getLogger("triax.estimate")
+#: A batch goes through the filter's run() when its dts are what run() gives them; before that,
+#: at most this many samples go through update() one by one (a jittery clock).
+_MAX_PEEL = 8
+_DT_TOL_S = 1e-12  # |dt run() takes for the first sample − the rule's dt| accepted
+_VECTOR_MIN = 16  # batches this long go through numpy and run(); shorter ones sample by sample
+_HELD = int(Flag.HELD)
+
+
+def _finite(v) -> bool:
+    return all(map(math.isfinite, v))
+
+
+def _rows(vectors, n: int) -> np.ndarray:
+    """A column of 3-vectors as an (n, 3) array."""
+    return np.fromiter(itertools.chain.from_iterable(vectors), np.float64, 3 * n).reshape(n, 3)
 
 
 def service_name(variant: str) -> str:
@@ -60,6 +92,8 @@ class EstimatorConfig:
     use_mag: bool = True
     health_period_s: float = 1.0
     idle_after_s: float = 1.0
+    queue_samples: int = 8192  #: input samples queued at most (then the bus waits)
+    batch_samples: int = MAX_BATCH  #: samples estimated in one go (one message out) at most
     #: publish FilterStateSample on triax/<rig>/filter_state/<variant> at most this often
     #: (Hz); 0 = not at all
     filter_state_hz: float = 0.0
@@ -79,35 +113,15 @@ class EstimatorCore:
         self.rate_hz = float(rate_hz)
         self.use_mag = use_mag
         self.filter = make_filter(variant, self.rate_hz, params or None, frame="NED")
+        self._batch_run = variant in VARIANTS  # peers run() at one fixed rate only
         self.params_hash = self.filter.params_hash()
         self.counters = {"samples": 0, "gaps": 0, "lost_samples": 0, "time_backwards": 0,
-                         "bad_inputs": 0, "held": 0, "nonfinite_outputs": 0}
+                         "bad_inputs": 0, "mag_missing": 0, "held": 0, "nonfinite_outputs": 0}
         self._prev_seq: int | None = None
         self._prev_t_ns: int | None = None
         self._out_seq = 0
         self.last_dt_s: float | None = None
         self._last_att: Attitude | None = None
-
-    def _gap(self, sample: ImuSample) -> bool:
-        gap = self._prev_seq is not None and sample.seq != self._prev_seq + 1
-        if gap:
-            self.counters["gaps"] += 1
-            if sample.seq > self._prev_seq + 1:
-                self.counters["lost_samples"] += sample.seq - self._prev_seq - 1
-        self._prev_seq = sample.seq
-        return gap
-
-    def _dt(self, sample: ImuSample) -> float:
-        """dt in s since the previous sample fed to the filter (see the module's rule)."""
-        if self._prev_t_ns is None:
-            dt = 1.0 / self.rate_hz
-        elif sample.t_device_ns > self._prev_t_ns:
-            dt = (sample.t_device_ns - self._prev_t_ns) * 1e-9
-        else:
-            self.counters["time_backwards"] += 1
-            dt = 1.0 / self.rate_hz
-        self._prev_t_ns = sample.t_device_ns
-        return dt
 
     def filter_state(self, seq: int) -> FilterStateSample | None:
         """The filter's state after the last sample, as a message (None for a peer, or before
@@ -125,6 +139,7 @@ class EstimatorCore:
             mag_disturbed=st.mag_disturbed, acc_disturbed=st.acc_disturbed,
             flags=int(st.flags), time_jumps=st.time_jumps)
 
+    # ---- one sample (the reference semantics; the service goes by batches) ------------------
     def process(self, sample: ImuSample, t_receipt_ns: int | None = None
                 ) -> AttitudeEstimate | None:
         """The estimate for one sample (``None`` only if the filter's output is not finite,
@@ -133,54 +148,242 @@ class EstimatorCore:
         ``t_receipt_ns`` (``time.perf_counter_ns()`` when the sample was received) gives
         ``latency_s``: receipt → this estimate is built (just before publication).
         """
-        gap = self._gap(sample)
-        self.counters["samples"] += 1
-        gyr = np.asarray(sample.gyr_rad_s, dtype=np.float64)
-        acc = np.asarray(sample.acc_m_s2, dtype=np.float64)
-        mag = np.asarray(sample.mag_gauss, dtype=np.float64) if self.use_mag else None
-        if (np.isfinite(gyr).all() and np.isfinite(acc).all()
-                and (mag is None or np.isfinite(mag).all())):
-            dt = self._dt(sample)
-            self.last_dt_s = dt
-            att = self.filter.update(gyr, acc, mag, dt=dt)
-            self._last_att = att
-        else:  # not fed to the filter: the previous estimate again, flagged
-            self.counters["bad_inputs"] += 1
-            self.last_dt_s = None
-            prev = self._last_att
-            if prev is None:
-                q = self.filter.quat
-                att = Attitude(q, quat_to_euler(q), int(Flag.HELD | Flag.UNINITIALISED))
+        out = self.process_batch(ImuBatch.of_one(sample),
+                                 None if t_receipt_ns is None else [t_receipt_ns])
+        return out.samples()[0] if out is not None else None
+
+    # ---- a batch ----------------------------------------------------------------------------
+    def process_batch(self, batch: ImuBatch, t_receipt_ns=None) -> AttitudeBatch | None:
+        """The estimates of a batch of samples, one per sample in order (samples whose output
+        is not finite are left out and counted), exactly as :meth:`process` one by one.
+        ``t_receipt_ns``: per sample, ``time.perf_counter_ns()`` at receipt (for
+        ``latency_s``). A small batch goes sample by sample (``update()``), a larger one
+        through numpy and the filter's ``run()``."""
+        n = len(batch)
+        self.counters["samples"] += n
+        if n < _VECTOR_MIN:
+            quat, euler, flags, gap = self._small(batch)
+            self.counters["held"] += sum(1 for f in flags if f & _HELD)
+            keep = [i for i in range(n) if _finite(quat[i]) and _finite(euler[i])]
+        else:
+            q, e, f, g = self._vector(batch)
+            self.counters["held"] += int(np.count_nonzero(f & _HELD))
+            ok = np.isfinite(q).all(axis=1) & np.isfinite(e).all(axis=1)
+            keep = list(range(n)) if ok.all() else np.flatnonzero(ok).tolist()
+            quat, euler, flags, gap = q.tolist(), e.tolist(), f.tolist(), g.tolist()
+        if len(keep) < n:
+            self.counters["nonfinite_outputs"] += n - len(keep)
+            if not keep:
+                return None
+        return self._estimates(batch, keep, quat, euler, flags, gap, t_receipt_ns)
+
+    def _small(self, batch: ImuBatch):
+        """Sample by sample: the rule of the module's docstring, literally."""
+        mags = batch.mag_gauss if self.use_mag else None
+        quat, euler, flags, gaps = [], [], [], []
+        for i, seq in enumerate(batch.seq):
+            gaps.append(self._gap_one(seq))
+            g, a = batch.gyr_rad_s[i], batch.acc_m_s2[i]
+            m = mags[i] if mags is not None else None
+            if m is not None and (batch.missing[i] & MISSING_MAG or not _finite(m)):
+                self.counters["mag_missing"] += 1
+                m = None
+            if not batch.missing[i] & (MISSING_GYR | MISSING_ACC) and _finite(g) and \
+                    _finite(a):
+                dt = self._dt_one(batch.t_device_ns[i])
+                self.last_dt_s = dt
+                att = self.filter.update(g, a, m, dt=dt)
+                self._last_att = att
+            else:  # not fed to the filter: the previous estimate again, flagged
+                self.counters["bad_inputs"] += 1
+                self.last_dt_s = None
+                att = self._held(self._last_att)
+            quat.append(tuple(att.quat.tolist()))
+            euler.append(tuple(att.euler_rad.tolist()))
+            flags.append(int(att.flags))
+        return quat, euler, flags, gaps
+
+    def _held(self, prev: Attitude | None) -> Attitude:
+        if prev is None:
+            q = self.filter.quat
+            return Attitude(q, quat_to_euler(q), int(Flag.HELD | Flag.UNINITIALISED))
+        return Attitude(prev.quat, prev.euler_rad, int(prev.flags) | int(Flag.HELD))
+
+    def _gap_one(self, seq: int) -> bool:
+        gap = self._prev_seq is not None and seq != self._prev_seq + 1
+        if gap:
+            self.counters["gaps"] += 1
+            if seq > self._prev_seq + 1:
+                self.counters["lost_samples"] += seq - self._prev_seq - 1
+        self._prev_seq = seq
+        return gap
+
+    def _dt_one(self, t_ns: int) -> float:
+        if self._prev_t_ns is None:
+            dt = 1.0 / self.rate_hz
+        elif t_ns > self._prev_t_ns:
+            dt = (t_ns - self._prev_t_ns) * 1e-9
+        else:
+            self.counters["time_backwards"] += 1
+            dt = 1.0 / self.rate_hz
+        self._prev_t_ns = t_ns
+        return dt
+
+    def _vector(self, batch: ImuBatch):
+        """The same rule with numpy over the batch, the good samples through run()."""
+        n = len(batch)
+        seq = np.asarray(batch.seq, dtype=np.int64)
+        t_dev = np.asarray(batch.t_device_ns, dtype=np.int64)
+        gap = self._gaps(seq)
+        gyr = _rows(batch.gyr_rad_s, n)
+        acc = _rows(batch.acc_m_s2, n)
+        mag = _rows(batch.mag_gauss, n) if self.use_mag else None
+        missing = np.asarray(batch.missing, dtype=np.int64)
+        good = (missing & (MISSING_GYR | MISSING_ACC)) == 0
+        good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
+        mag_ok = None
+        if mag is not None:
+            mag_ok = ((missing & MISSING_MAG) == 0) & np.isfinite(mag).all(axis=1)
+            if mag_ok.all():
+                mag_ok = None
             else:
-                att = Attitude(prev.quat, prev.euler_rad, int(prev.flags) | int(Flag.HELD))
-        if att.flags & Flag.HELD:
-            self.counters["held"] += 1
-        q = att.quat
-        e = att.euler_rad
-        if not (np.isfinite(q).all() and np.isfinite(e).all()):
-            self.counters["nonfinite_outputs"] += 1
-            return None
-        latency = 0.0
-        if t_receipt_ns is not None:
-            latency = max(0.0, (time.perf_counter_ns() - t_receipt_ns) * 1e-9)
-        msg = AttitudeEstimate(
-            rig=self.rig, seq=self._out_seq, t_device_ns=sample.t_device_ns,
-            t_host_ns=time.time_ns(), **self._source, variant=self.variant,
-            params_hash=self.params_hash,
-            quat_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-            euler_rad=(float(e[0]), float(e[1]), float(e[2])), flags=int(att.flags),
-            input_seq=sample.seq, input_t_device_ns=sample.t_device_ns,
-            input_t_host_ns=sample.t_host_ns, latency_s=latency, gap=gap)
-        self._out_seq += 1
-        return msg
+                self.counters["mag_missing"] += int(n - np.count_nonzero(mag_ok))
+        quat = np.empty((n, 4))
+        euler = np.empty((n, 3))
+        flags = np.empty(n, dtype=np.int64)
+        prev = self._last_att
+        idx = np.flatnonzero(good)
+        if idx.size:
+            dts = self._dts(t_dev[idx])
+            q, e, f = self._segments(gyr[idx], acc[idx], None if mag is None else mag[idx],
+                                     None if mag_ok is None else mag_ok[idx], dts)
+            quat[idx], euler[idx], flags[idx] = q, e, f
+            self.last_dt_s = float(dts[-1]) if good[-1] else None
+            self._last_att = Attitude(q[-1].copy(), e[-1].copy(), int(f[-1]))
+        if idx.size < n:
+            self._hold(~good, prev, quat, euler, flags)
+            self.counters["bad_inputs"] += n - idx.size
+            if not good[-1]:
+                self.last_dt_s = None
+        return quat, euler, flags, gap
+
+    def _gaps(self, seq: np.ndarray) -> np.ndarray:
+        """Per sample: its seq is not the previous one + 1 (counted: gaps, lost_samples)."""
+        expected = np.empty_like(seq)
+        expected[1:] = seq[:-1] + 1
+        expected[0] = seq[0] if self._prev_seq is None else self._prev_seq + 1
+        gap = seq != expected
+        if gap.any():
+            jump = (seq - expected)[gap]
+            self.counters["gaps"] += int(gap.sum())
+            self.counters["lost_samples"] += int(jump[jump > 0].sum())
+        self._prev_seq = int(seq[-1])
+        return gap
+
+    def _dts(self, t_ns: np.ndarray) -> np.ndarray:
+        """dt in s of each sample fed to the filter (see the module's rule)."""
+        prev = np.empty_like(t_ns)
+        prev[1:] = t_ns[:-1]
+        prev[0] = t_ns[0] - 1 if self._prev_t_ns is None else self._prev_t_ns
+        step = t_ns - prev
+        dts = step * 1e-9
+        back = step <= 0
+        if self._prev_t_ns is None:
+            dts[0] = 1.0 / self.rate_hz
+        if back.any():
+            self.counters["time_backwards"] += int(back.sum())
+            dts[back] = 1.0 / self.rate_hz
+        self._prev_t_ns = int(t_ns[-1])
+        return dts
+
+    def _segments(self, gyr, acc, mag, mag_ok, dts):
+        """:meth:`_filter` over each run of consecutive samples with, and without, their
+        magnetometer (``mag_ok``: per sample; None: all have it)."""
+        if mag_ok is None:
+            return self._filter(gyr, acc, mag, dts)
+        n = len(dts)
+        q = np.empty((n, 4))
+        e = np.empty((n, 3))
+        f = np.empty(n, dtype=np.int64)
+        cuts = [0, *(np.flatnonzero(np.diff(mag_ok.astype(np.int8))) + 1).tolist(), n]
+        for i, j in itertools.pairwise(cuts):
+            m = mag[i:j] if mag_ok[i] else None
+            q[i:j], e[i:j], f[i:j] = self._filter(gyr[i:j], acc[i:j], m, dts[i:j])
+        return q, e, f
+
+    def _filter(self, gyr, acc, mag, dts):
+        """The filter over consecutive samples with these dts: ``run()`` where it gives the
+        same dts (it takes the first one from the others' median), ``update()`` otherwise."""
+        n = len(dts)
+        q = np.empty((n, 4))
+        e = np.empty((n, 3))
+        f = np.empty(n, dtype=np.int64)
+        i = 0
+        peeled = 0
+        while i < n:
+            rest = dts[i + 1:]
+            if (self._batch_run and n - i >= 2 and peeled < _MAX_PEEL
+                    and abs(float(np.median(rest)) - dts[i]) <= _DT_TOL_S):
+                t = np.concatenate(([0.0], np.cumsum(rest)))  # diffs = dts[i + 1:]
+                res = self.filter.run(gyr[i:], acc[i:], None if mag is None else mag[i:],
+                                      rate_hz=self.rate_hz, timestamps_s=t)
+                q[i:], e[i:], f[i:] = res.quat, res.euler_rad, res.flags
+                return q, e, f
+            att = self.filter.update(gyr[i], acc[i], None if mag is None else mag[i],
+                                     dt=float(dts[i]))
+            q[i], e[i], f[i] = att.quat, att.euler_rad, att.flags
+            i += 1
+            peeled += 1
+        return q, e, f
+
+    def _hold(self, bad, prev: Attitude | None, quat, euler, flags) -> None:
+        """Samples not fed to the filter repeat the estimate before them (``prev`` before the
+        batch), flagged HELD; before any valid sample: the identity, also UNINITIALISED."""
+        n = len(bad)
+        src = np.maximum.accumulate(np.where(~bad, np.arange(n), -1))
+        first = np.flatnonzero(bad & (src < 0))
+        if first.size:
+            att = self._held(prev)
+            quat[first], euler[first], flags[first] = att.quat, att.euler_rad, att.flags
+        later = np.flatnonzero(bad & (src >= 0))
+        if later.size:
+            quat[later], euler[later] = quat[src[later]], euler[src[later]]
+            flags[later] = flags[src[later]] | int(Flag.HELD)
+
+    def _estimates(self, batch, keep: list[int], quat, euler, flags, gap, t_receipt_ns
+                   ) -> AttitudeBatch:
+        """The output batch (validated: the bounds hold before it goes on the bus)."""
+        m = len(keep)
+        now = time.perf_counter_ns()
+        every = m == len(quat)
+        if t_receipt_ns is None:
+            latency = [0.0] * m
+        else:
+            latency = [max(0.0, (now - t_receipt_ns[i]) * 1e-9) for i in keep]
+
+        def pick(col):
+            return list(col) if every else [col[i] for i in keep]
+
+        t_dev = pick(batch.t_device_ns)
+        out = AttitudeBatch(
+            rig=self.rig, **self._source, variant=self.variant, params_hash=self.params_hash,
+            seq=list(range(self._out_seq, self._out_seq + m)), t_device_ns=t_dev,
+            t_host_ns=[time.time_ns()] * m, quat_wxyz=pick(quat), euler_rad=pick(euler),
+            flags=pick(flags), input_seq=pick(batch.seq), input_t_device_ns=t_dev,
+            input_t_host_ns=pick(batch.t_host_ns), latency_s=latency, gap=pick(gap))
+        self._out_seq += m
+        return out
 
 
 def warm_up(variant: str, rate_hz: float, params: dict | None, use_mag: bool) -> None:
-    """One update on a throwaway filter: numba compiles (or loads its cache) now, not on the
-    first real sample."""
+    """One update and one run on a throwaway filter, called as the service calls them: numba
+    compiles (or loads its cache) now, not on the first real samples."""
     f = make_filter(variant, rate_hz, params or None, frame="NED")
-    f.update(np.zeros(3), np.array([0.0, 0.0, -9.81]),
-             np.array([0.2, 0.0, 0.4]) if use_mag else None, dt=1.0 / rate_hz)
+    gyr = np.zeros((2, 3))
+    acc = np.tile([0.0, 0.0, -9.81], (2, 1))
+    mag = np.tile([0.2, 0.0, 0.4], (2, 1)) if use_mag else None
+    f.update(gyr[0], acc[0], None if mag is None else mag[0], dt=1.0 / rate_hz)
+    f.run(gyr, acc, mag, rate_hz=rate_hz, timestamps_s=np.array([0.0, 1.0 / rate_hz]))
 
 
 class EstimatorService:
@@ -195,6 +398,9 @@ class EstimatorService:
         self.pub = bus.publisher(AttitudeEstimate, keys.attitude(config.rig, config.variant))
         self.health = HealthReporter(bus, config.rig, self.service, self._health_fields,
                                      period_s=config.health_period_s, logger=log)
+        # bounded: a full queue makes the bus callback wait (backpressure, nothing dropped)
+        self.queue = BoundedQueue(config.queue_samples)
+        self.acks = EndAcks()
         self.state_pub = None
         if config.filter_state_hz > 0 and hasattr(self.core.filter, "state"):
             self.state_pub = bus.publisher(FilterStateSample,
@@ -202,7 +408,6 @@ class EstimatorService:
                                            data=False)
         self._state_seq = 0
         self._last_state = -float("inf")
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()  # unbounded FIFO: never drops
         self.sub = None
         self.stop_event = threading.Event()
         self.state = "starting"
@@ -214,9 +419,12 @@ class EstimatorService:
         self._last_input = None
 
     # ---- bus side (Zenoh threads) -----------------------------------------------------------
-    def _on_imu(self, msg: ImuSample) -> None:
-        self.queue.put((time.perf_counter_ns(), msg))
-        self.received += 1  # a plain int under the GIL; read only for health
+    def _on_imu(self, batch: ImuBatch) -> None:
+        self.received += len(batch)  # a plain int under the GIL; read only for health
+        self.queue.put((time.perf_counter_ns(), batch), len(batch))
+
+    def _on_end(self, key: str, end: StreamEnd, taken: int) -> None:
+        self.queue.put((key, end, taken), 1)
 
     # ---- health -----------------------------------------------------------------------------
     def _health_fields(self) -> HealthFields:
@@ -229,10 +437,10 @@ class EstimatorService:
             **self.core.counters,
             "received": self.received,
             "published": self.published,
-            "queued": self.queue.qsize(),
-            "dropped": 0,  # nothing is ever dropped: the FIFO is unbounded
+            **queue_fields(self.queue),
             "publish_errors": self.publish_errors,
             "process_errors": self.process_errors,
+            **self.acks.counters(),
             **self.latencies.take(),
             "filter_states": self._state_seq,
         }
@@ -244,13 +452,23 @@ class EstimatorService:
         return self.health.report()
 
     # ---- data -------------------------------------------------------------------------------
-    def handle(self, t_receipt_ns: int, sample: ImuSample) -> None:
+    def handle(self, t_receipt_ns: int, sample) -> None:
+        """One sample or batch received at ``t_receipt_ns`` (``perf_counter_ns``)."""
+        batch = sample if isinstance(sample, ImuBatch) else ImuBatch.of_one(sample)
+        self.handle_batches([(t_receipt_ns, batch)])
+
+    def handle_batches(self, items: list) -> None:
+        """Batches as queued, ``(t_receipt_ns, batch)``, estimated in one go."""
         self._last_input = time.monotonic()
+        batches = [b for _, b in items]
+        batch = batches[0] if len(batches) == 1 else _concat(batches)
+        receipt = [t for t, b in items for _ in range(len(b))]
         try:
-            est = self.core.process(sample, t_receipt_ns)
-        except Exception as exc:  # noqa: BLE001 — one bad sample never stops the service
+            est = self.core.process_batch(batch, receipt)
+        except Exception as exc:  # noqa: BLE001 — one bad batch never stops the service
             self.process_errors += 1
-            self.health.error(f"sample seq {sample.seq}: {exc!r}", f"process:{type(exc)}")
+            self.health.error(f"samples seq {batch.seq[0]}…{batch.seq[-1]}: {exc!r}",
+                              f"process:{type(exc)}")
             return
         if est is None:
             return
@@ -260,8 +478,8 @@ class EstimatorService:
             self.publish_errors += 1
             self.health.error(f"publish failed: {exc!r}", f"publish:{type(exc)}")
             return
-        self.published += 1
-        self.latencies.add(est.latency_s)
+        self.published += len(est)
+        self.latencies.extend(est.latency_s)
         self._maybe_filter_state()
 
     def _maybe_filter_state(self) -> None:
@@ -280,34 +498,62 @@ class EstimatorService:
         except Exception as exc:  # noqa: BLE001 — inspection never stops the estimator
             self.health.error(f"filter_state publish failed: {exc!r}", "filter_state")
 
+    def _take(self, timeout: float) -> bool:
+        """Process what is queued (data in batches, stream ends in order); False if empty."""
+        items = self.queue.get_many(self.cfg.batch_samples, timeout)
+        data = []
+        for item in items:
+            if len(item) == 3:  # a stream end: everything before it first
+                if data:
+                    self.handle_batches(data)
+                    data = []
+                self._end(*item)
+            else:
+                data.append(item)
+        if data:
+            self.handle_batches(data)
+        return bool(items)
+
+    def _end(self, key: str, end: StreamEnd, taken: int) -> None:
+        """The input stream ended: acknowledge it (health, at once) and end ours too."""
+        self.acks.done(key, end, taken)
+        try:
+            self.pub.end(self.cfg.rig)
+        except Exception as exc:  # noqa: BLE001
+            self.health.error(f"could not end {self.pub.key}: {exc!r}", "end")
+        self.health.report(reliable=True)
+
     def run(self) -> None:
         warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)
-        self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu)
+        self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu,
+                                      batches=True, on_end=self._on_end)
+        self.acks.watch(self.sub)
         self.health.watch(self.sub)
         self.state = "running"
         self.health.report()
         try:
             while not self.stop_event.is_set():
-                try:
-                    item = self.queue.get(timeout=0.05)
-                except queue.Empty:
-                    self.health.tick()
-                    continue
-                self.handle(*item)
+                self._take(0.05)
                 self.health.tick()
         finally:
+            self.queue.close()  # the callback stops queueing (and waiting)
             self.sub.close()
-            while True:  # what was accepted before the stop is still processed
-                try:
-                    item = self.queue.get_nowait()
-                except queue.Empty:
-                    break
-                self.handle(*item)
+            while self._take(0):  # what was accepted before the stop is still processed
+                pass
+            with contextlib.suppress(Exception):  # the bus is closing
+                self.pub.end(self.cfg.rig)
             self.state = "stopped"
             self.health.report(final=True)
 
     def stop(self) -> None:
         self.stop_event.set()
+
+
+def _concat(batches: list[ImuBatch]) -> ImuBatch:
+    """Consecutive batches of one source as one (for the filter; never published)."""
+    first = batches[0]
+    cols = {c: [v for b in batches for v in getattr(b, c)] for c in ImuBatch.COLUMNS}
+    return ImuBatch.model_construct(**{k: getattr(first, k) for k in ImuBatch.SHARED}, **cols)
 
 
 def parse_param_value(text: str):

@@ -35,9 +35,9 @@ from triax.recording import LogReader
 
 from .metrics import METRIC_KEYS, broad_errors, euler_errors, evaluate_quats
 
-_REF = ReferenceAttitude.SCHEMA_NAME
-_EST = AttitudeEstimate.SCHEMA_NAME
-_EVAL = EvaluationStats.SCHEMA_NAME
+#: the records read: reference, estimates (and their batch forms), the evaluator's statistics
+_WANTED = {s.SCHEMA_NAME for s in (ReferenceAttitude, ReferenceAttitude.BATCH, AttitudeEstimate,
+                                   AttitudeEstimate.BATCH, EvaluationStats)}
 ANGLES = ("roll", "pitch", "yaw")
 
 
@@ -66,29 +66,33 @@ def collect(path) -> ReportData:
     damaged chunks, see ``data.reader.defects``, and counts invalid messages)."""
     data = ReportData()
     reader = data.reader = LogReader(path)
-    schemas = {_REF: ReferenceAttitude, _EST: AttitudeEstimate, _EVAL: EvaluationStats}
     for rec in reader:
-        if not rec.is_bus or rec.schema_name not in schemas:
+        if not rec.is_bus or rec.schema_name not in _WANTED:
             continue
         try:
-            m = schemas[rec.schema_name].model_validate_json(rec.data)
+            msgs = rec.messages()  # a batch's samples, each
         except ValueError:
             data.invalid += 1
             continue
-        if isinstance(m, EvaluationStats):
-            data.declination[(m.rig, m.variant)] = m.declination_deg
-            continue
-        if isinstance(m, ReferenceAttitude):
-            s = data.reference.setdefault(m.rig, _Series())
-            s.seq.append(m.seq)
-            s.t_ns.append(m.t_device_ns)
-        else:
-            s = data.estimates.setdefault((m.rig, m.variant), _Series())
-            s.seq.append(m.input_seq)
-            s.t_ns.append(m.input_t_device_ns)
-        s.quat.append(list(m.quat_wxyz))
+        for m in msgs:
+            _collect(data, m)
     data.truncated = reader.truncated
     return data
+
+
+def _collect(data: ReportData, m) -> None:
+    if isinstance(m, EvaluationStats):
+        data.declination[(m.rig, m.variant)] = m.declination_deg
+        return
+    if isinstance(m, ReferenceAttitude):
+        s = data.reference.setdefault(m.rig, _Series())
+        s.seq.append(m.seq)
+        s.t_ns.append(m.t_device_ns)
+    else:
+        s = data.estimates.setdefault((m.rig, m.variant), _Series())
+        s.seq.append(m.input_seq)
+        s.t_ns.append(m.input_t_device_ns)
+    s.quat.append(list(m.quat_wxyz))
 
 
 def join(est: _Series, ref: _Series) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -94,31 +94,37 @@ class AdisReading:
         return self.ea_mask != 0
 
 
-def _signed(value: int, bits: int) -> int:
-    value &= (1 << bits) - 1
-    return value - (1 << bits) if value & (1 << (bits - 1)) else value
-
-
 def decode_burst(words, scales: AdisScales = DEFAULT_SCALES) -> AdisReading:
     """12 unsigned 16-bit words → :class:`AdisReading`. Raises ValueError on a wrong count."""
-    w = [int(x) & 0xFFFF for x in words]
-    if len(w) != N_WORDS:
-        raise ValueError(f"an ADIS16405 burst has {N_WORDS} words, got {len(w)}")
-    nd = sum(1 << i for i, x in enumerate(w) if x & ND_BIT)
-    ea = sum(1 << i for i, x in enumerate(w) if x & EA_BIT)
-    g = [_signed(x, 14) for x in w[1:4]]
-    a = [_signed(x, 14) for x in w[4:7]]
-    m = [_signed(x, 14) for x in w[7:10]]
-    return AdisReading(
-        supply_v=(w[0] & 0x3FFF) * scales.supply_mv * 1e-3,
-        gyr_rad_s=np.array(g, dtype=float) * scales.gyro_rad_s,
-        acc_m_s2=np.array(a, dtype=float) * scales.accel_m_s2,
-        mag_gauss=np.array(m, dtype=float) * scales.mag_gauss,
-        temp_c=25.0 + _signed(w[10], 12) * scales.temp_c,
-        aux_adc_v=(w[11] & 0x0FFF) * scales.aux_mv * 1e-3,
-        nd_mask=nd,
-        ea_mask=ea,
-    )
+    w = np.asarray([int(x) & 0xFFFF for x in words], dtype=np.int64)
+    if w.shape != (N_WORDS,):
+        raise ValueError(f"an ADIS16405 burst has {N_WORDS} words, got {w.size}")
+    return decode_bursts(w[None, :], scales)[0]
+
+
+def _sign_extend(v: np.ndarray, bits: int) -> np.ndarray:
+    """Two's complement of the low ``bits`` bits (already masked)."""
+    return v - ((v & (1 << (bits - 1))) << 1)
+
+
+_BIT = 1 << np.arange(N_WORDS)
+
+
+def decode_bursts(words: np.ndarray, scales: AdisScales = DEFAULT_SCALES) -> list[AdisReading]:
+    """(N, 12) unsigned 16-bit words → N :class:`AdisReading`, decoded together (few array
+    operations per call, whatever N: a read of one burst costs little more than its call)."""
+    w = np.asarray(words, dtype=np.int64) & 0xFFFF
+    nd = (((w & ND_BIT) != 0) @ _BIT).tolist()
+    ea = (((w & EA_BIT) != 0) @ _BIT).tolist()
+    vec = _sign_extend(w[:, 1:10] & 0x3FFF, 14) * np.repeat(
+        [scales.gyro_rad_s, scales.accel_m_s2, scales.mag_gauss], 3)
+    supply = ((w[:, 0] & 0x3FFF) * (scales.supply_mv * 1e-3)).tolist()
+    temp = (25.0 + _sign_extend(w[:, 10] & 0x0FFF, 12) * scales.temp_c).tolist()
+    aux = ((w[:, 11] & 0x0FFF) * (scales.aux_mv * 1e-3)).tolist()
+    return [AdisReading(supply_v=supply[i], gyr_rad_s=v[0:3], acc_m_s2=v[3:6],
+                        mag_gauss=v[6:9], temp_c=temp[i], aux_adc_v=aux[i], nd_mask=nd[i],
+                        ea_mask=ea[i])
+            for i, v in enumerate(vec)]
 
 
 def _signed_fields(values, lsb: float, bits: int) -> np.ndarray:

@@ -24,7 +24,12 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
-from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisReading, AdisScales, decode_burst
+from triax.services.ingest.adis16405 import (
+    DEFAULT_SCALES,
+    AdisReading,
+    AdisScales,
+    decode_bursts,
+)
 from triax.services.ingest.encoders import EncoderUnwrapper
 
 SYNC = b"\xa5\x5a"
@@ -298,34 +303,47 @@ class RigStreamDecoder:
         return seq, t * 1000
 
     def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
-        return self._records(self.frames.feed(data))
+        return self.records(self.scan(data))
 
-    def _records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
-        out: list[ImuRecord | EncoderRecord] = []
+    def scan(self, data: bytes) -> list[Frame]:
+        """The complete frames in ``data`` (and what came before it), not yet decoded: a
+        reader that publishes every few ms scans each read and decodes what it publishes at
+        once (:meth:`records`), in order."""
+        return self.frames.feed(data)
+
+    def records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
+        """Scanned frames → records, one per frame, in order (sequence and clock tracking
+        run here)."""
+        out: list = []
+        imu: list[tuple[int, int, int, tuple[int, ...]]] = []  # (index, seq, t_ns, words)
         c = self.counters
-        for frame in frames:
+        for frame in frames:  # sequence and clock tracking, frame by frame, in order
             if frame.type == TYPE_IMU:
                 t_us, *words = _IMU.unpack(frame.payload)
                 seq, t_ns = self._track(frame, t_us, "imu")
-                reading = decode_burst(words, self.scales)
+                imu.append((len(out), seq, t_ns, tuple(words)))
+                out.append(None)
+            elif frame.type == TYPE_ENCODER:
+                t_us, *counts = _ENC.unpack(frame.payload)
+                seq, t_ns = self._track(frame, t_us, "encoder")
+                unwrapped = self._enc.update_counts(counts)
+                c.encoder_samples += 1
+                out.append(EncoderRecord(seq, t_ns, tuple(counts), unwrapped))
+        if imu:  # the bursts of the read, decoded together
+            readings = decode_bursts(np.array([w for *_, w in imu], dtype=np.int64),
+                                     self.scales)
+            for (i, seq, t_ns, words), reading in zip(imu, readings, strict=True):
                 c.imu_samples += 1
                 if reading.alarm:
                     c.ea_samples += 1
                 if reading.stale:
                     c.stale_samples += 1
-                out.append(ImuRecord(seq, t_ns, reading, tuple(words)))
-            elif frame.type == TYPE_ENCODER:
-                t_us, *counts = _ENC.unpack(frame.payload)
-                seq, t_ns = self._track(frame, t_us, "encoder")
-                unwrapped = self._enc.update(counts)
-                c.encoder_samples += 1
-                out.append(EncoderRecord(seq, t_ns, tuple(counts),
-                                         tuple(int(x) for x in unwrapped)))
+                out[i] = ImuRecord(seq, t_ns, reading, words)
         return out
 
     def flush(self) -> list[ImuRecord | EncoderRecord]:
         """End of stream: the records still in the buffer (see :meth:`FrameDecoder.flush`)."""
-        return self._records(self.frames.flush())
+        return self.records(self.frames.flush())
 
     def reset_stream(self) -> list[ImuRecord | EncoderRecord]:
         """After a disconnect: what the buffered bytes still hold; partial bytes are dropped

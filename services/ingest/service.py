@@ -19,7 +19,18 @@ from dataclasses import dataclass
 
 import numpy as np
 import serial
-from triax.schemas import EncoderSample, ImuSample, MagCalibrationState, ReferenceAttitude, keys
+from triax.schemas import (
+    MAX_BATCH,
+    Batch,
+    EncoderBatch,
+    EncoderSample,
+    ImuBatch,
+    ImuSample,
+    MagCalibrationState,
+    ReferenceAttitude,
+    ReferenceBatch,
+    keys,
+)
 from triax.schemas.base import Message
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
@@ -49,14 +60,19 @@ class IngestConfig:
     health_period_s: float = 1.0
     read_timeout_s: float = 0.05
     stall_after_s: float = 1.0
+    #: publish what was read at most this often (one batch per stream): fewer, larger messages
+    #: at high rates for at most this much delay; a slower stream goes out sample by sample
+    batch_s: float = 0.005
 
 
 class IngestCore:
-    """Decoded records → (kind, message) with kind in {"imu", "encoder", "reference",
-    "magcal"}. ``mag_cal``: a fixed calibration (a file's), an :class:`AutoCalibrator` (fed
-    every raw field; its calibration applied from the sample it is accepted at), or None (the
-    field raw). The calibration's state goes out as a MagCalibrationState when it changes and
-    every :data:`MAGCAL_PERIOD_NS` of sensor time."""
+    """Decoded records → messages of kind "imu", "encoder", "reference" and "magcal": as
+    batches (one per kind and read, the service's form; :meth:`batches`) or one message per
+    sample (:meth:`convert`). ``mag_cal``: a fixed calibration (a file's), an
+    :class:`AutoCalibrator` (fed every raw field; its calibration applied from the sample it is
+    accepted at, within a batch too), or None (the field raw). The calibration's state goes out
+    as a MagCalibrationState when it changes and every :data:`MAGCAL_PERIOD_NS` of sensor
+    time (after the batch of the sample it is due at)."""
 
     MAGCAL_PERIOD_NS = 1_000_000_000
 
@@ -73,12 +89,39 @@ class IngestCore:
         self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
             else 0
 
-    def _mag(self, rec: ImuRecord) -> tuple[object, bool]:
-        raw = rec.reading.mag_gauss
+    def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
+        return self._imu_batch([rec], [t_host_ns])[0].samples()[0]
+
+    def _mags(self, imu: list[ImuRecord], t_host_ns: list[int]
+              ) -> tuple[np.ndarray, list[bool], list[MagCalibrationState]]:
+        """The batch's magnetometer rows (calibrated as each sample's calibration says),
+        whether each is calibrated, and the magcal messages due in it (each the state at its
+        sample)."""
+        raw = np.array([r.reading.mag_gauss for r in imu], dtype=float).reshape(-1, 3)
         auto = self.auto
+        states: list[MagCalibrationState] = []
         if auto is None:
-            return (raw, False) if self.mag_cal is None else (self.mag_cal.apply(raw), True)
-        if auto.add(raw, rec.t_device_ns):
+            calibrated = self.mag_cal is not None
+            mag = raw if self.mag_cal is None else self.mag_cal.apply(raw)
+            for rec, t_host in zip(imu, t_host_ns, strict=True):
+                if self._magcal_now(rec.t_device_ns):
+                    states.append(self.magcal_message(rec.t_device_ns, t_host))
+            return mag, [calibrated] * len(imu), states
+        mag = raw.copy()
+        flags: list[bool] = []
+        for i, (rec, t_host) in enumerate(zip(imu, t_host_ns, strict=True)):
+            self._feed_auto(rec)  # the calibrator takes every sample, in order
+            cal = auto.calibration
+            if cal is not None:
+                mag[i] = cal.apply(raw[i])
+            flags.append(cal is not None)
+            if self._magcal_now(rec.t_device_ns):
+                states.append(self.magcal_message(rec.t_device_ns, t_host))
+        return mag, flags, states
+
+    def _feed_auto(self, rec: ImuRecord) -> None:
+        auto = self.auto
+        if auto.add(rec.reading.mag_gauss, rec.t_device_ns):
             self.applied_from_seq = rec.seq
             self._magcal_due = True
             c = auto.calibration
@@ -90,21 +133,61 @@ class IngestCore:
             self._refusals_seen = auto.refusals
             self._magcal_due = True
             log.info("magnetometer fit refused: %s", auto.last_refusal)
-        return auto.apply(raw), auto.calibration is not None
 
-    def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
-        r = rec.reading
-        mag, calibrated = self._mag(rec)
-        return ImuSample(
-            rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns, t_host_ns=t_host_ns,
-            **self._source, gyr_rad_s=tuple(float(v) for v in r.gyr_rad_s),
-            acc_m_s2=tuple(float(v) for v in r.acc_m_s2),
-            mag_gauss=tuple(float(v) for v in mag),
-            temp_c=r.temp_c, supply_v=r.supply_v,
-            aux_adc_v=0.0 if r.aux_adc_v is None else r.aux_adc_v,
-            stale=r.stale, alarm=r.alarm, nd_mask=r.nd_mask, ea_mask=r.ea_mask,
-            mag_calibrated=calibrated,
-        )
+    def _imu_batch(self, imu: list[ImuRecord], t_host_ns: list[int]
+                   ) -> tuple[ImuBatch, list[MagCalibrationState]]:
+        """The batch, and the magcal messages due in it."""
+        readings = [r.reading for r in imu]
+        mag, calibrated, states = self._mags(imu, t_host_ns)
+        n = len(imu)
+        return ImuBatch(
+            rig=self.rig, **self._source, seq=[r.seq for r in imu],
+            t_device_ns=[r.t_device_ns for r in imu], t_host_ns=t_host_ns,
+            gyr_rad_s=np.array([r.gyr_rad_s for r in readings], dtype=float).tolist(),
+            acc_m_s2=np.array([r.acc_m_s2 for r in readings], dtype=float).tolist(),
+            mag_gauss=mag.tolist(), temp_c=[r.temp_c for r in readings],
+            supply_v=[r.supply_v for r in readings],
+            aux_adc_v=[0.0 if r.aux_adc_v is None else r.aux_adc_v for r in readings],
+            stale=[r.stale for r in readings], alarm=[r.alarm for r in readings],
+            nd_mask=[r.nd_mask for r in readings], ea_mask=[r.ea_mask for r in readings],
+            mag_calibrated=calibrated, missing=[0] * n), states
+
+    def _encoder_batches(self, enc: list[EncoderRecord],
+                         t_host_ns: list[int]) -> tuple[EncoderBatch, ReferenceBatch]:
+        # the attitude math, vectorised over the chunk
+        angles = counts_to_rad(np.array([r.counts_unwrapped for r in enc]))
+        quats = table_quat(angles)
+        eulers = quat_to_euler(quats)
+        common = dict(rig=self.rig, **self._source, seq=[r.seq for r in enc],
+                      t_device_ns=[r.t_device_ns for r in enc],
+                      t_host_ns=t_host_ns)
+        return (EncoderBatch(**common, counts=[r.counts for r in enc],
+                             counts_unwrapped=[r.counts_unwrapped for r in enc],
+                             angles_rad=angles.tolist()),
+                ReferenceBatch(**common, quat_wxyz=quats.tolist(), euler_rad=eulers.tolist(),
+                               source="turntable-encoders"))
+
+    def batches(self, records: list[ImuRecord | EncoderRecord],
+                t_host_ns: int | list[int]) -> list[tuple[str, Batch | Message]]:
+        """The records as batches of at most ``MAX_BATCH`` samples each: imu (each followed
+        by the magcal messages due in it), then encoder and reference (the encoders'
+        attitude). ``t_host_ns``: when the records were read (one time for all, or one per
+        record)."""
+        hosts = t_host_ns if isinstance(t_host_ns, list) else [t_host_ns] * len(records)
+        imu = [(r, t) for r, t in zip(records, hosts, strict=True) if isinstance(r, ImuRecord)]
+        enc = [(r, t) for r, t in zip(records, hosts, strict=True)
+               if isinstance(r, EncoderRecord)]
+        out: list[tuple[str, Batch | Message]] = []
+        for i in range(0, len(imu), MAX_BATCH):
+            part = imu[i:i + MAX_BATCH]
+            batch, states = self._imu_batch([r for r, _ in part], [t for _, t in part])
+            out.append(("imu", batch))
+            out += [("magcal", m) for m in states]
+        for i in range(0, len(enc), MAX_BATCH):
+            part = enc[i:i + MAX_BATCH]
+            e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
+            out += [("encoder", e), ("reference", r)]
+        return out
 
     def magcal_message(self, t_device_ns: int, t_host_ns: int) -> MagCalibrationState:
         """The calibration's state now."""
@@ -142,29 +225,71 @@ class IngestCore:
 
     def convert(self, records: list[ImuRecord | EncoderRecord],
                 t_host_ns: int) -> list[tuple[str, Message]]:
+        """One message per sample, in record order (an encoder record gives its encoder
+        sample, then its reference; an imu sample, the magcal message due at it)."""
+        samples: dict[str, list[Message]] = {}
+        magcal: list[MagCalibrationState] = []
+        for kind, batch in self.batches(records, t_host_ns):
+            if kind == "magcal":
+                magcal.append(batch)
+            else:
+                samples.setdefault(kind, []).extend(batch.samples())
+        per_kind = {k: iter(v) for k, v in samples.items()}
         out: list[tuple[str, Message]] = []
-        enc = [r for r in records if isinstance(r, EncoderRecord)]
-        if enc:  # the attitude math, vectorised over the chunk
-            angles = counts_to_rad(np.array([r.counts_unwrapped for r in enc]))
-            quats = table_quat(angles)
-            eulers = quat_to_euler(quats)
-            enc_msgs = iter(zip(enc, angles, quats, eulers, strict=True))
         for rec in records:
             if isinstance(rec, ImuRecord):
-                out.append(("imu", self.imu_message(rec, t_host_ns)))
-                if self._magcal_now(rec.t_device_ns):
-                    out.append(("magcal", self.magcal_message(rec.t_device_ns, t_host_ns)))
+                out.append(("imu", next(per_kind["imu"])))
+                while magcal and magcal[0].t_device_ns == rec.t_device_ns:
+                    out.append(("magcal", magcal.pop(0)))
                 continue
-            _, a, q, e = next(enc_msgs)
-            common = dict(rig=self.rig, seq=rec.seq, t_device_ns=rec.t_device_ns,
-                          t_host_ns=t_host_ns, **self._source)
-            out.append(("encoder", EncoderSample(
-                **common, counts=rec.counts, counts_unwrapped=rec.counts_unwrapped,
-                angles_rad=tuple(float(v) for v in a))))
-            out.append(("reference", ReferenceAttitude(
-                **common, quat_wxyz=tuple(float(v) for v in q),
-                euler_rad=tuple(float(v) for v in e), source="turntable-encoders")))
+            out += [(k, next(per_kind[k])) for k in ("encoder", "reference")]
         return out
+
+
+#: Bytes taken from the port per read at most.
+READ_LIMIT = 1 << 16
+
+
+class PortReader:
+    """``read()`` → the bytes the port has now: waits up to the port's timeout for the first,
+    then takes everything else that is there in the same call.
+
+    A device or pty reports how much is waiting (``in_waiting``). pyserial's ``socket://``
+    reports only 0 or 1, so after the first byte the rest is taken with a non-blocking read
+    (timeout 0, pyserial's documented non-blocking mode) — one read per chunk instead of one
+    per byte.
+    """
+
+    def __init__(self, port, url: str = "") -> None:
+        self.port = port
+        self.drain = url.startswith("socket://")
+        self.reads = 0  #: calls that returned bytes
+
+    def __call__(self, timeout: float | None = None) -> bytes:
+        """``timeout``: wait at most this long for the first byte (default: the port's)."""
+        port = self.port
+        waiting = port.in_waiting
+        if waiting > 0:
+            data = port.read(min(waiting, READ_LIMIT))
+        elif timeout is not None and timeout < port.timeout:
+            saved = port.timeout
+            port.timeout = timeout
+            try:
+                data = port.read(1)
+            finally:
+                port.timeout = saved
+        else:
+            data = port.read(1)
+        if data and self.drain:
+            timeout = port.timeout
+            port.timeout = 0
+            try:
+                data += port.read(READ_LIMIT - len(data))
+            finally:
+                port.timeout = timeout
+        if data:
+            self.reads += 1
+        return data
 
 
 class IngestService:
@@ -244,28 +369,61 @@ class IngestService:
     def handle_bytes(self, data: bytes, t_host_ns: int | None = None) -> None:
         self._publish(self.decoder.feed(data), t_host_ns)
 
-    def _publish(self, records, t_host_ns: int | None = None) -> None:
+    def _publish(self, records, t_host_ns: int | list[int] | None = None) -> None:
         if not records:
             return
         t_host_ns = time.time_ns() if t_host_ns is None else t_host_ns
         try:
-            messages = self.core.convert(records, t_host_ns)
+            batches = self.core.batches(records, t_host_ns)
         except Exception as exc:  # noqa: BLE001 — a record we cannot type is counted
             self.counters["convert_errors"] += 1
             self.health.error(f"could not convert records: {exc!r}", "convert")
             return
-        for kind, msg in messages:
-            self.pubs[kind].put(msg)
-            self.published[kind] += 1
+        for kind, batch in batches:  # one message per kind and read
+            self.pubs[kind].put(batch)
+            self.published[kind] += len(batch) if isinstance(batch, Batch) else 1
 
     def _read_loop(self, port) -> None:
-        while not self.stop_event.is_set():
-            waiting = port.in_waiting
-            data = port.read(waiting if waiting > 0 else 1)
-            if data:
-                self._last_byte_time = time.monotonic()
-                self.handle_bytes(data)
-            self.health.tick()
+        """Read and scan for frames; decode and publish what has been read at most every
+        ``batch_s`` (at once when the previous publication is older than that: a slow stream
+        is never held back). Each sample's ``t_host_ns`` is when its last byte was read."""
+        read = PortReader(port, self.cfg.port)
+        window = self.cfg.batch_s
+        frames: list = []
+        hosts: list[int] = []
+        last_pub = 0.0
+
+        def publish() -> None:
+            self._publish(self.decoder.records(frames), hosts)
+            frames.clear()
+            hosts.clear()
+
+        try:
+            while not self.stop_event.is_set():
+                wait = None
+                if frames:
+                    wait = max(0.0, last_pub + window - time.monotonic())
+                data = read(wait)
+                if data:
+                    self._last_byte_time = time.monotonic()
+                    t_host = time.time_ns()
+                    got = self.decoder.scan(data)
+                    frames += got
+                    hosts += [t_host] * len(got)
+                if frames and time.monotonic() - last_pub >= window:
+                    publish()
+                    last_pub = time.monotonic()
+                self.health.tick()
+        finally:
+            publish()
+
+    def end_streams(self) -> None:
+        """Say on every key what was published (:class:`StreamEnd`), after the last sample."""
+        for pub in self.pubs.values():
+            try:
+                pub.end(self.cfg.rig)
+            except Exception as exc:  # noqa: BLE001 — the bus is closing
+                self.health.error(f"could not end {pub.key}: {exc!r}", "end")
 
     def run(self) -> None:
         backoff = self.cfg.backoff_min_s
@@ -301,6 +459,7 @@ class IngestService:
                 self._publish(self.decoder.reset_stream())
             self.health.report()
             self._sleep(backoff)
+        self.end_streams()
         self.state = "stopped"
         self.health.report(final=True)
 
