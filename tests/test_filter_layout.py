@@ -109,6 +109,8 @@ _NEEDS = {
     "mag_reject_factor": {"mag_max_reject_s": 0.2},
     "mag_new_field_s": {"mag_new_min_rate_rad_s": 0.0},
     "mag_new_min_rate_rad_s": {"mag_new_field_s": 0.5},
+    # eskf: gravity only sets the shock gate's centre, which a tight gate makes matter here
+    "gravity_m_s2": {"acc_shock_m_s2": 0.15},
 }
 _VALUES = {"rest_max_s": 0.8, "rest_min_s": 5.0, "mag_delay_s": 0.02, "max_dt_s": 5.0,
            "gravity_m_s2": 9.6, "rest_gyr_max_rad_s": 0.005, "rest_gyr_tol_rad_s": 0.001,
@@ -117,12 +119,12 @@ _VALUES = {"rest_max_s": 0.8, "rest_min_s": 5.0, "mag_delay_s": 0.02, "max_dt_s"
            "mag_delay_max_s": 1e-4, "mag_ref_tau_s": 0.05, "mag_max_reject_s": 0.5,
            "mag_new_field_s": 0.5, "mag_new_min_rate_rad_s": 100.0,
            "rest_detect_tau_s": 0.001, "rest_detect_gyr_rad_s": 0.003,
-           "rest_detect_acc_m_s2": 0.01}
+           "rest_detect_acc_m_s2": 0.01, "acc_shock_m_s2": 0.5}
 
 
 #: common parameters a variant does not use (it normalises the accelerometer): asserted to
 #: have no effect, so that this list stays true
-_UNUSED = {"gravity_m_s2": {"gauss_newton", "madgwick", "ekf_quaternion", "eskf"}}
+_UNUSED = {"gravity_m_s2": {"gauss_newton", "madgwick", "ekf_quaternion"}}
 
 
 @pytest.mark.parametrize("name", NAMES)
