@@ -112,3 +112,15 @@ def test_repoimu_errors(tmp_path):
         load_repoimu_dir(tmp_path / "empty_dir")
     with pytest.raises(FileNotFoundError, match="RepoIMU"):
         load_repoimu(tmp_path / "missing.csv")
+
+
+def test_the_default_broad_dir_is_beside_the_repository(monkeypatch):
+    """Without TRIAX_BROAD_DIR the benches and verbs look in <repo>/../shared/data/broad, where
+    the tests look (it once resolved to /shared/data/broad)."""
+    from pathlib import Path
+
+    from triax import datasets
+
+    monkeypatch.delenv("TRIAX_BROAD_DIR", raising=False)
+    repo = Path(__file__).resolve().parents[1]
+    assert datasets.broad_dir_from_env() == repo.parent / "shared" / "data" / "broad"

@@ -19,7 +19,7 @@ BROAD_SUFFIXES = (".hdf5", ".h5", ".mat")
 _BROAD_ARRAYS = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement")
 REPOIMU_RATE_HZ = 100.0
 #: Where tests and examples look for BROAD when ``TRIAX_BROAD_DIR`` is not set.
-DEFAULT_BROAD_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "broad"
+DEFAULT_BROAD_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "broad"
 
 
 class DatasetError(ValueError):
