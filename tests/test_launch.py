@@ -4,9 +4,12 @@ whole run on the simulated rig leaves a recording with one estimate per IMU samp
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -212,3 +215,35 @@ def test_status_check_fails_when_the_service_is_silent():
                          timeout=60)
     assert res.returncode == 1
     assert "cannot reach the bus" in res.stderr and "Traceback" not in res.stderr
+
+
+def _children_of_run(rig: str) -> list[int]:
+    out = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
+    return [int(line.split()[0]) for line in out.splitlines()
+            if f"--rig {rig}" in line and "triax.cli" in line and " up " not in line]
+
+
+@pytest.mark.slow
+def test_services_stop_when_triax_up_is_killed(tmp_path):
+    """kill -9 of `triax up` itself: its services (in sessions of their own) stop by themselves
+    within a few seconds instead of living on as orphans holding the run's ports."""
+    rig = f"orph{os.getpid()}"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--rig", rig,
+         "--out", str(tmp_path / "rec"), *_ports()],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in up.stdout:
+            if "services running" in line:
+                break
+        assert len(_children_of_run(rig)) >= 5
+    finally:
+        up.kill()
+        up.wait()
+    deadline = time.monotonic() + 20.0
+    while _children_of_run(rig) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    left = _children_of_run(rig)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"orphans: {left}"

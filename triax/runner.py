@@ -6,9 +6,12 @@ them for every service before starting any)."""
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import socket
 import sys
+import threading
+import time
 from collections.abc import Callable
 
 
@@ -28,6 +31,30 @@ def on_stop_signals(callback: Callable[[], None]) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    _stop_with_supervisor()
+
+
+#: set by ``triax up`` in each service's environment: the supervisor's pid
+SUPERVISOR_PID_ENV = "TRIAX_SUPERVISOR_PID"
+
+
+def _stop_with_supervisor(poll_s: float = 0.5) -> None:
+    """Under ``triax up`` (its pid in :data:`SUPERVISOR_PID_ENV`), a service whose supervisor
+    is gone (killed, crashed) stops as on SIGTERM, instead of living on as an orphan that holds
+    the run's ports. The services run in sessions of their own, so nothing else would tell them."""
+    try:
+        supervisor = int(os.environ.get(SUPERVISOR_PID_ENV, ""))
+    except ValueError:
+        return
+    if os.getppid() != supervisor:
+        return
+
+    def watch() -> None:
+        while os.getppid() == supervisor:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="supervisor-watch", daemon=True).start()
 
 
 def serve(service, bus, banner: str) -> None:

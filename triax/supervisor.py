@@ -21,6 +21,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from triax.compose import Service, start_order
+from triax.runner import SUPERVISOR_PID_ENV
 
 SOURCES = ("ingest", "sim")  # stopped first so that everything downstream drains
 USAGE_ERROR = 2  # argparse's exit code, and every triax verb's for bad arguments or inputs
@@ -69,6 +70,7 @@ class Supervisor:
             TRIAX_ZENOH_CONNECT=f"tcp/127.0.0.1:{self.env['TRIAX_ROUTER_PORT']}",
             PYTHONUNBUFFERED="1",
         )
+        env[SUPERVISOR_PID_ENV] = str(os.getpid())  # a service stops when this process is gone
         if name == "router":
             env.pop("TRIAX_ZENOH_CONNECT", None)
             env.pop("TRIAX_ZENOH_MODE", None)
