@@ -186,7 +186,8 @@ def register(sub) -> None:
         "holds its ports (exit 2 with a one-line error otherwise), then starts them in "
         "dependency order, prefixes each log line with the service name, restarts a crashed "
         "service with backoff (a usage error, exit 2, stops the run instead), and on "
-        "Ctrl-C/SIGTERM stops them in order (the recorder closes its file). The run has an id "
+        "Ctrl-C/SIGTERM stops them in order (the recorder closes its file); if triax up itself "
+        "is killed, each service stops by itself within a second. The run has an id "
         "(printed; --run-id to choose it): its services take only messages of their own run.",
     )
     up.add_argument("--file", default=str(DEFAULT_COMPOSE), help="compose file")
