@@ -12,7 +12,7 @@ over the data window. ``sent`` is what each producer says it published (its fina
 ``lost`` = sent − received.
 
 :func:`bench_replay` imports a BROAD trial (or takes a recording) and replays it at max speed
-through the five estimators and the recorder (``triax replay``, with its end-of-stream
+through the compose file's estimators and the recorder (``triax replay``, with its end-of-stream
 handshake), then checks that every sample was estimated by every variant and recorded.
 
 :func:`bench_ingest` measures ingest alone: the simulator at max speed over TCP or a pty, into
@@ -923,7 +923,7 @@ def register(what) -> None:
     p.add_argument("--duration", type=float, default=30.0, metavar="S",
                    help="seconds of data (default 30; per trial with --rate max)")
     p.add_argument("--variants", type=_variants, default=None, metavar="all|a,b",
-                   help="estimators to run (default all: the compose file's five)")
+                   help="estimators to run (default all: the compose file's estimators)")
     p.add_argument("--no-record", action="store_true", help="without the recorder")
     p.add_argument("--no-dashboard", action="store_true", help="without the dashboard")
     p.add_argument("--scenario", default="TN2-XYZ", help="the simulated rig's scenario")
@@ -943,18 +943,18 @@ def register(what) -> None:
     p = what.add_parser(
         "replay", help="a recording at max speed through the estimators and the recorder",
         description="Replay a recording (--file) or a BROAD trial (--broad, imported first) "
-        "at max speed through the five estimators and the recorder, as triax up runs them, on "
-        "ports, a rig name and a run id of its own; the replay ends its streams and waits for "
-        "every consumer's acknowledgement. Prints per run the samples, the seconds from the "
-        "first message to the last acknowledgement, samples/s, and whether every sample was "
-        "estimated by every variant and recorded (exit 1 if not).")
+        "at max speed through the compose file's estimators and the recorder, as triax up "
+        "runs them, on ports, a rig name and a run id of its own; the replay ends its streams "
+        "and waits for every consumer's acknowledgement. Prints per run the samples, the "
+        "seconds from the first message to the last acknowledgement, samples/s, and whether "
+        "every sample was estimated by every variant and recorded (exit 1 if not).")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--file", metavar="F.mcap", help="a recording")
     src.add_argument("--broad", metavar="TRIAL",
                      help="a BROAD trial: its file name or its start (e.g. 01), in "
                      "$TRIAX_BROAD_DIR")
     p.add_argument("--variants", type=_variants, default=None, metavar="all|a,b",
-                   help="estimators to run (default all: the compose file's five)")
+                   help="estimators to run (default all: the compose file's estimators)")
     p.add_argument("--runs", type=int, default=1, help="runs, each on a fresh pipeline")
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     p.add_argument("-v", "--verbose", action="store_true",
