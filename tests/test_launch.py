@@ -217,33 +217,38 @@ def test_status_check_fails_when_the_service_is_silent():
     assert "cannot reach the bus" in res.stderr and "Traceback" not in res.stderr
 
 
-def _children_of_run(rig: str) -> list[int]:
-    out = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
-    return [int(line.split()[0]) for line in out.splitlines()
-            if f"--rig {rig}" in line and "triax.cli" in line and " up " not in line]
+def _children_of(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-eo", "pid=,ppid="], capture_output=True, text=True).stdout
+    return [int(c) for c, p in (line.split() for line in out.splitlines()) if int(p) == pid]
+
+
+def _alive(pids: list[int]) -> list[int]:
+    out = subprocess.run(["ps", "-eo", "pid="], capture_output=True, text=True).stdout
+    running = {int(x) for x in out.split()}
+    return [p for p in pids if p in running]
 
 
 @pytest.mark.slow
 def test_services_stop_when_triax_up_is_killed(tmp_path):
     """kill -9 of `triax up` itself: its services (in sessions of their own) stop by themselves
     within a few seconds instead of living on as orphans holding the run's ports."""
-    rig = f"orph{os.getpid()}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--rig", rig,
-         "--out", str(tmp_path / "rec"), *_ports()],
+        [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--rig",
+         f"orph{os.getpid()}", "--out", str(tmp_path / "rec"), *_ports()],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         for line in up.stdout:
             if "services running" in line:
                 break
-        assert len(_children_of_run(rig)) >= 5
+        services = _children_of(up.pid)
+        assert len(services) >= 10, services
     finally:
         up.kill()
         up.wait()
     deadline = time.monotonic() + 20.0
-    while _children_of_run(rig) and time.monotonic() < deadline:
+    while _alive(services) and time.monotonic() < deadline:
         time.sleep(0.5)
-    left = _children_of_run(rig)
+    left = _alive(services)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"orphans: {left}"
