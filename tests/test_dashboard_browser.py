@@ -23,6 +23,7 @@ from triax.schemas import (
     AngleRms,
     AttitudeEstimate,
     EvaluationStats,
+    MagCalibrationState,
     ReferenceAttitude,
     ServiceHealth,
     keys,
@@ -238,6 +239,29 @@ def test_page_follows_the_bus(dashboard, browser):
         assert all(float(x) >= 0 for x in rms2.values())
         assert float(rms2["gauss_newton:run.yaw_deg"]) > float(rms2["ekf_dcm_ext:run.yaw_deg"])
 
+        # Above the table: which variant leads, and by how much (window totals, as shown)
+        lead = page.evaluate("""() => { const l = document.querySelector('#leader');
+            const cells = Object.fromEntries([...document.querySelectorAll(
+              '#rms tbody tr[data-variant] td[data-field="window.total_deg"]')].map(
+              td => [td.parentElement.dataset.variant, Number(td.textContent)]));
+            return {text: l.textContent, variant: l.dataset.variant, next: l.dataset.next,
+                    ratio: Number(l.dataset.ratio), cells}; }""")
+        ranked = sorted(lead["cells"], key=lead["cells"].get)
+        assert (lead["variant"], lead["next"]) == (ranked[0], ranked[1]), lead
+        assert lead["ratio"] == pytest.approx(
+            lead["cells"][ranked[1]] / lead["cells"][ranked[0]], rel=0.03), lead
+        assert lead["text"].startswith(f"{ranked[0]} leads: total ")
+        assert "RMS over the last 10" in lead["text"]
+        assert f"better than the next, {ranked[1]}" in lead["text"], lead["text"]
+        # what head. and incl. mean: a tooltip on each header and a legend line under the table
+        tips = page.evaluate("""() => Object.fromEntries([...document.querySelectorAll(
+            '#rms th[data-f]')].map(th => [th.dataset.f, th.title]))""")
+        assert "about the vertical" in tips["heading_deg"]
+        assert "tilt" in tips["inclination_deg"] and all(tips.values()), tips
+        legend = page.inner_text("#rms-legend")
+        assert "heading error, the rotation about the vertical" in legend
+        assert "inclination, the tilt error" in legend
+
         # The selector picks the variant that the 3D model shows.
         page.select_option("#variant", "madgwick")
         page.wait_for_function("document.querySelector('#model').dataset.variant === "
@@ -284,6 +308,104 @@ def test_page_follows_the_bus(dashboard, browser):
         page2.close()
     finally:
         rig.stop()
+    assert not errors, errors
+
+
+# ---- what a newcomer reads: the magnetometer line, plots broken at missing samples -------
+def _refusal_of_a_turntable_turning_about_too_few_axes() -> tuple[str, float]:
+    """The refusal ingest's self-calibration gives on the simulated TN2-AXYZ turntable (whose
+    motion never determines the offsets), and the coverage it had reached."""
+    from triax.services.ingest.magcal import AutoCalibrator
+    from triax.services.ingest.sim import simulate
+
+    r = simulate("TN2-AXYZ", 50.0, 25.0, seed=0)
+    auto = AutoCalibrator()
+    for k in range(len(r.t_s)):
+        auto.add(r.mag[k], int(r.t_s[k] * 1e9))
+    assert auto.refusals and auto.calibration is None
+    return auto.last_refusal, auto.coverage
+
+
+def test_magnetometer_line_says_what_it_waits_for_and_plots_break_at_gaps(browser):
+    rig = "dashgap"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    dash_bus = open_bus(BusSettings(listen=(ep,)))
+    pub_bus = open_bus(BusSettings(connect=(ep,)))
+    service = DashboardService(DashboardConfig(rig=rig, port=0, rate_hz=25.0), dash_bus)
+    service.start()
+    page = browser.new_page(viewport={"width": 1400, "height": 980})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        page.goto(service.url)
+        page.wait_for_function("document.querySelector('#status').textContent.length > 0")
+        time.sleep(0.5)  # the dashboard's subscriptions are declared before the data
+        magcal = pub_bus.publisher(MagCalibrationState, keys.magcal(rig), data=False)
+        common = dict(rig=rig, mode="auto", min_coverage=0.2)
+
+        def line(n: int, **fields) -> str:
+            """The magnetometer line once the page has state n (n_points marks which)."""
+            magcal.put(MagCalibrationState(**common, seq=n, t_device_ns=n, t_host_ns=n,
+                                           n_points=n, **fields))
+            page.wait_for_function(f"window.triaxDash.state.magcal && "
+                                   f"window.triaxDash.state.magcal.n_points === {n}")
+            return page.inner_text("#magcal")
+
+        text = line(1, state="collecting", coverage=0.12)
+        assert "12 % of the sphere of directions seen" in text
+        assert "a fit is tried from 20 %" in text and "keep turning" in text, text
+        reason, coverage = _refusal_of_a_turntable_turning_about_too_few_axes()
+        text = line(2, state="collecting", coverage=coverage, refusals=9, last_refusal=reason)
+        # no "waits for 20 %" beside a coverage above it: what it waits for now, and why
+        assert "waits for" not in text
+        assert "enough to try a fit, but the last one was refused" in text, text
+        assert "do not determine the offsets" in text and "another axis" in text, text
+        assert "9 fits refused so far" in text
+        text = line(3, state="applied", coverage=0.3, fits=1, refusals=9,
+                    last_refusal=reason, offset_gauss=(0.025, 0.025, 0.01),
+                    matrix=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+                    field_gauss=0.5, rms_residual_gauss=0.0005)
+        assert text.startswith("magnetometer calibrated (fit 1, refining)"), text
+        assert "refused" not in text and "refused" in page.get_attribute("#magcal", "title")
+
+        # 2 s of samples at 50 Hz, then 5 s of device time missing, then 2 s more
+        ref_pub = pub_bus.publisher(ReferenceAttitude, keys.reference(rig))
+        att_pub = pub_bus.publisher(AttitudeEstimate, keys.attitude(rig, "madgwick"))
+
+        def publish(k: int, t: float) -> None:
+            e = np.radians(reference_euler_deg(t))
+            q = tuple(euler_to_quat(e))
+            c = dict(rig=rig, seq=k, t_device_ns=int(t * 1e9), t_host_ns=time.time_ns())
+            ref_pub.put(ReferenceAttitude(**c, quat_wxyz=q, euler_rad=tuple(e)))
+            att_pub.put(AttitudeEstimate(**c, variant="madgwick", quat_wxyz=q,
+                                         euler_rad=tuple(e), input_seq=k,
+                                         input_t_device_ns=c["t_device_ns"],
+                                         input_t_host_ns=c["t_host_ns"]))
+
+        def gaps() -> list[int]:
+            return page.evaluate("() => [...document.querySelectorAll('canvas.plot')].map("
+                                 "c => Number(c.dataset.gaps))")
+
+        for k in range(100):
+            publish(k, k / 50.0)
+            time.sleep(0.02)
+        page.wait_for_function("window.triaxDash.state.tNow > 1.5", timeout=10_000)
+        time.sleep(0.3)
+        assert gaps() == [0] * 6  # evenly spaced samples: one line each
+        for k in range(100, 200):
+            publish(k, 5.0 + k / 50.0)
+            time.sleep(0.02)
+        page.wait_for_function("window.triaxDash.state.tNow > 8.5", timeout=10_000)
+        time.sleep(0.3)
+        g = gaps()
+        # every plot breaks its lines at the gap: the angle plots the estimate's and the
+        # reference's, the error plots the estimate's error
+        assert all(n >= 1 for n in g) and g[0] >= 2 and g[4] >= 2, g
+    finally:
+        page.close()
+        service.stop()
+        pub_bus.close()
+        dash_bus.close()
     assert not errors, errors
 
 

@@ -140,6 +140,36 @@ def test_core_calibrates_the_magnetometer_while_the_rig_turns():
     assert np.std(after) < 0.3 * np.std(before)
 
 
+@pytest.mark.parametrize("scenario", ["TN2-AXYZ", "TN2-XYZ"])
+def test_the_self_calibration_logs_each_change_once_not_every_refit(scenario, caplog):
+    """TN2-AXYZ never determines the offsets: its fits are refused every 5 s, for one reason,
+    said once. TN2-XYZ's first fit is accepted and refined every few seconds: said once too
+    (before, each refusal and each refinement was logged: "turn the sensor through more
+    orientations" every 5 s on the simulated rig)."""
+    import logging
+
+    from triax.services.ingest.magcal import AutoCalibrator
+    from triax.services.ingest.sim import encode_sample, simulate
+
+    r = simulate(scenario, 100, 75, seed=0)
+    core = IngestCore("r", AutoCalibrator())
+    dec = RigStreamDecoder()
+    with caplog.at_level(logging.INFO, logger="triax.ingest"):
+        for k in range(len(r)):
+            core.convert(dec.feed(encode_sample(r, k)), k)
+    said = [rec.getMessage() for rec in caplog.records if rec.levelno >= logging.INFO]
+    refused = [m for m in said if "fit refused" in m]
+    calibrated = [m for m in said if "magnetometer calibrated" in m]
+    auto = core.auto
+    if scenario == "TN2-AXYZ":
+        assert auto.calibration is None and auto.refusals >= 8
+        assert len(refused) == 1 and not calibrated, said
+        assert "another axis" in refused[0] and "said again only when" in refused[0]
+    else:
+        assert auto.fits >= 5 and auto.refusals >= 1
+        assert len(calibrated) == 1 and len(refused) == 1, said
+
+
 def test_self_calibration_is_the_same_in_batches_as_sample_by_sample():
     """The service publishes batches: the calibrator still takes every sample in order, a
     batch's rows before the accepted sample stay raw and the rest are calibrated, and the

@@ -166,6 +166,15 @@ def direction_cell(m, k: int) -> int:
     return (face * k + index(u1)) * k + index(u2)
 
 
+@dataclass(frozen=True)
+class Refusal:
+    """Why a fit was not applied, in words a user can act on."""
+
+    kind: str  #: the reason's name: the same kind again is no news (ingest logs each change)
+    text: str  #: what was wrong, with the numbers, then what to do
+    restart: bool = False  #: the samples were not of one field: the collection starts afresh
+
+
 class AutoCalibrator:
     """Collects raw magnetometer samples while the sensor turns, fits hard and soft iron
     (:func:`fit`) once their directions cover enough of the sphere, and hands out the accepted
@@ -189,6 +198,7 @@ class AutoCalibrator:
         self.refusals = 0
         self.disturbed = 0
         self.last_refusal: str | None = None
+        self.last_refusal_kind: str | None = None  #: None again once a fit is accepted
         self.collected = 0
         self._norms: deque = deque(maxlen=501)
         self._median = 0.0  #: of the recent norms, updated every 50 samples
@@ -250,47 +260,60 @@ class AutoCalibrator:
         pts = self.points()
         try:
             cal = fit(pts)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            return self._refuse(f"the directions do not determine an ellipsoid yet ({exc})")
-        reason, sd = judge(cal, pts, self.s)
-        if reason is not None:
-            if "disturbed" in reason or "scatters" in reason:
+        except (ValueError, np.linalg.LinAlgError):
+            return self._refuse(Refusal(
+                "undetermined", "the directions seen so far do not determine an ellipsoid yet: "
+                "turn the sensor through more orientations"))
+        refusal, sd = judge(cal, pts, self.s)
+        if refusal is not None:
+            if refusal.restart:
                 self.cells.clear()  # those samples are not of one field: start afresh
-            return self._refuse(reason)
+            return self._refuse(refusal)
         if self.offset_sd is not None and sd.max() > self.offset_sd.max():
             return False  # not better determined than the one applied: keep that one
         self.calibration, self.offset_sd = cal, sd
         self.fits += 1
+        self.last_refusal_kind = None
         return True
 
-    def _refuse(self, reason: str) -> bool:
+    def _refuse(self, refusal: Refusal) -> bool:
         self.refusals += 1
-        self.last_refusal = reason
+        self.last_refusal = refusal.text
+        self.last_refusal_kind = refusal.kind
         return False
 
 
-def judge(cal: MagCalibration, points, s: AutoCalSettings) -> tuple[str | None, np.ndarray]:
+def judge(cal: MagCalibration, points, s: AutoCalSettings) -> tuple[Refusal | None, np.ndarray]:
     """Why ``cal`` (fitted to ``points``) must not be applied — or None — and its offsets' 1σ."""
     f = cal.field_gauss
     if not (math.isfinite(f) and f > 0):
-        return "the fit has no field magnitude", np.full(3, np.inf)
+        return Refusal("no_field", "the fit has no field magnitude: keep turning the sensor"), \
+            np.full(3, np.inf)
     sd = offset_uncertainty(cal, points)
     resid = np.abs(np.linalg.norm(cal.apply(points), axis=1) - f) / f
     rms = float(np.sqrt(np.mean(resid ** 2)))
     if rms > s.max_residual:
-        return (f"the calibrated field scatters (residual {rms:.2%} of the field > "
-                f"{s.max_residual:.2%}): the field was disturbed while collecting, or the "
-                f"directions do not determine an ellipsoid"), sd
+        return Refusal("scatters", (
+            f"the calibrated field scatters (residual {rms:.2%} of the field, at most "
+            f"{s.max_residual:.2%} allowed): the field was disturbed while collecting, or the "
+            f"directions do not determine an ellipsoid; collecting afresh: keep magnets and "
+            f"iron away and turn the sensor through more orientations"), restart=True), sd
     p99 = float(np.percentile(resid, 99))
     if p99 > s.max_residual_p99:
-        return (f"field disturbed while collecting (1 % of the samples off by more than "
-                f"{p99:.1%} of the field)"), sd
+        return Refusal("disturbed", (
+            f"the field was disturbed while collecting (1 % of the samples off by more than "
+            f"{p99:.1%} of the field); collecting afresh: keep magnets and iron away from the "
+            f"sensor"), restart=True), sd
     radii = np.linalg.eigvalsh(cal.matrix)
     if radii.min() <= 0 or radii.max() / radii.min() > s.max_axis_ratio:
-        return (f"implausible soft iron (axis ratio {radii.max() / max(radii.min(), 1e-12):.2f}"
-                f" > {s.max_axis_ratio})"), sd
+        return Refusal("soft_iron", (
+            f"implausible soft iron (the field's ellipsoid is "
+            f"{radii.max() / max(radii.min(), 1e-12):.2f}× longer one way than another, at most "
+            f"{s.max_axis_ratio} for a sensor): is iron or a magnet fixed near it?")), sd
     if not np.all(sd <= s.max_offset_sd * f):
         worst = float(sd.max() / f)
-        return (f"the directions do not determine the offsets yet (1σ {worst:.2%} of the field"
-                f" > {s.max_offset_sd:.2%}): turn the sensor through more orientations"), sd
+        return Refusal("offsets", (
+            f"the directions seen so far do not determine the offsets yet (their 1σ is "
+            f"{worst:.2%} of the field, at most {s.max_offset_sd:.2%} allowed): turn the "
+            f"sensor through more orientations, about another axis too")), sd
     return None, sd

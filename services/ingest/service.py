@@ -86,6 +86,7 @@ class IngestCore:
         self._magcal_due = True
         self._magcal_last_ns: int | None = None
         self._refusals_seen = 0
+        self._refusal_logged: str | None = None  #: the kind of refusal last logged
         self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
             else 0
 
@@ -124,15 +125,26 @@ class IngestCore:
         if auto.add(rec.reading.mag_gauss, rec.t_device_ns):
             self.applied_from_seq = rec.seq
             self._magcal_due = True
+            self._refusal_logged = None  # a refusal after this is news again
             c = auto.calibration
-            log.info("magnetometer calibrated from seq %d: offset %s G, field %.4f G, residual "
-                     "%.2f mG (%d samples, %.0f %% of the sphere)", rec.seq,
-                     np.round(c.offset_gauss, 4), c.field_gauss, c.rms_residual_gauss * 1e3,
-                     c.n_points, 100 * auto.coverage)
+            # the first fit is news; the refinements that follow every few seconds are not
+            # (each is on triax/<rig>/magcal and the dashboard)
+            log.log(logging.INFO if auto.fits == 1 else logging.DEBUG,
+                    "magnetometer calibrated from seq %d (fit %d): offset %s G, field %.4f G, "
+                    "residual %.2f mG (%d samples, %.0f %% of the sphere)%s", rec.seq, auto.fits,
+                    np.round(c.offset_gauss, 4), c.field_gauss, c.rms_residual_gauss * 1e3,
+                    c.n_points, 100 * auto.coverage,
+                    "; later, better-determined fits replace it quietly" if auto.fits == 1
+                    else "")
         if auto.refusals != self._refusals_seen:
             self._refusals_seen = auto.refusals
             self._magcal_due = True
-            log.info("magnetometer fit refused: %s", auto.last_refusal)
+            # a state change is news, the same refusal every refit_s is not (the bus and
+            # health carry the count and the latest reason)
+            if auto.last_refusal_kind != self._refusal_logged:
+                self._refusal_logged = auto.last_refusal_kind
+                log.info("magnetometer fit refused: %s (%d so far; said again only when the "
+                         "reason changes)", auto.last_refusal, auto.refusals)
 
     def _imu_batch(self, imu: list[ImuRecord], t_host_ns: list[int]
                    ) -> tuple[ImuBatch, list[MagCalibrationState]]:

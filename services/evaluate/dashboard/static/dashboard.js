@@ -16,6 +16,17 @@
     "variant used.";
   const RMS_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg", "heading_deg",
     "inclination_deg"];
+  // the RMS table's column headers, explained (BROAD's definitions: docs/evaluation.md)
+  const RMS_HELP = {
+    roll_deg: "roll error: the estimate's Z-Y-X roll minus the reference's, wrapped",
+    pitch_deg: "pitch error: the estimate's Z-Y-X pitch minus the reference's",
+    yaw_deg: "yaw error: the estimate's Z-Y-X yaw (with the declination) minus the reference's, wrapped",
+    total_deg: "total error: the angle of the whole rotation between estimate and reference",
+    heading_deg: "heading error: the rotation about the vertical between estimate and " +
+      "reference (BROAD's heading)",
+    inclination_deg: "inclination error: the tilt error, the angle between the estimate's " +
+      "vertical and the reference's (BROAD's inclination)",
+  };
 
   // Every name in the page comes from the bus and is hostile until shown: tables keyed by it
   // have no prototype ("__proto__" is just a name), and it reaches the page only as text
@@ -266,6 +277,26 @@
     return out;
   }
 
+  // Where a series has no samples for longer than a few of its sample periods (its median
+  // spacing), the line breaks: nothing is drawn across a gap. Not under GAP_MIN_S: the shown
+  // points are picked by arrival time, so a late batch (a loaded machine) spaces them unevenly.
+  const GAP_PERIODS = 4, GAP_MIN_S = 1.0;
+  const gapMemo = new WeakMap(); // series → [length, last t, threshold]: once per change
+  function gapAfter(pts) {
+    const m = gapMemo.get(pts), last = pts.length ? pts.at(-1).t : null;
+    if (m && m[0] === pts.length && m[1] === last) return m[2];
+    const g = medianGap(pts);
+    gapMemo.set(pts, [pts.length, last, g]);
+    return g;
+  }
+  function medianGap(pts) {
+    const dts = [];
+    for (let i = 1; i < pts.length; i++) { const d = pts[i].t - pts[i - 1].t; if (d > 0) dts.push(d); }
+    if (dts.length < 3) return Infinity;
+    dts.sort((a, b) => a - b);
+    return Math.max(GAP_MIN_S, GAP_PERIODS * dts[Math.floor(dts.length / 2)]);
+  }
+
   function drawPlot(cv) {
     const ctx = fitCanvas(cv);
     const W = cv.clientWidth, H = cv.clientHeight;
@@ -311,21 +342,27 @@
     ctx.fillText(cv.dataset.title, L + 2, 11);
     // series
     ctx.save(); ctx.beginPath(); ctx.rect(L, T, pw, ph); ctx.clip();
+    let gaps = 0;
     for (const s of list) {
       ctx.strokeStyle = s.color; ctx.lineWidth = s.width || 1.4; ctx.setLineDash(s.dash);
       ctx.beginPath();
-      let prev = null;
+      const maxDt = gapAfter(s.pts);
+      let prev = null, tPrev = null;
       for (const p of s.pts) {
         if (p.t < t0 - 1) continue;
         const y = s.get(p);
         if (y === null || !Number.isFinite(y)) { prev = null; continue; }
-        // a jump of more than 180° is the ±180° wrap: break the line there
-        if (prev === null || Math.abs(y - prev) > 180) ctx.moveTo(X(p.t), Y(y)); else ctx.lineTo(X(p.t), Y(y));
-        prev = y;
+        const gap = tPrev !== null && p.t - tPrev > maxDt;
+        if (gap && p.t >= t0) gaps++;
+        // a jump of more than 180° is the ±180° wrap: break the line there too
+        if (prev === null || gap || Math.abs(y - prev) > 180) ctx.moveTo(X(p.t), Y(y));
+        else ctx.lineTo(X(p.t), Y(y));
+        prev = y; tPrev = p.t;
       }
       ctx.stroke();
     }
     ctx.restore();
+    cv.dataset.gaps = String(gaps); // lines broken at missing samples (for tests)
     if (t1 === null) {
       ctx.fillStyle = "#6b7385"; ctx.font = "italic 12px system-ui, sans-serif"; ctx.textAlign = "center";
       ctx.fillText("waiting for data", L + pw / 2, T + ph / 2 + 4); ctx.textAlign = "left";
@@ -393,28 +430,70 @@
     tb.replaceChildren(...rows);
     $("run-n").textContent = nRun ? `(n = ${nRun})` : "";
     $("win-s").textContent = winS ? `(last ${winS} s)` : "";
+    renderLeader(names, winS);
     $("rms").dataset.updates = String(S.rmsUpdates);
   }
 
-  // the magnetometer calibration: collecting n % / applied (residual, field) / refused (why)
+  // Which variant leads and by how much: the lowest total RMS over the window (the run's
+  // when no variant has a window yet), against the next best.
+  function leader(names, winS) {
+    const part = names.some((v) => S.stats[v] && S.stats[v].window) ? "window" : "run";
+    const ranked = names.map((v) => [v, S.stats[v] && S.stats[v][part] && S.stats[v][part].total_deg])
+      .filter(([, x]) => Number.isFinite(x)).sort((a, b) => a[1] - b[1]);
+    if (!ranked.length) return null;
+    const over = part === "window" && winS ? `over the last ${winS} s` : "over the run";
+    const [v, x] = ranked[0];
+    const out = { variant: v, total: x, over, next: null, ratio: null };
+    if (ranked.length > 1) { out.next = ranked[1][0]; out.ratio = x > 0 ? ranked[1][1] / x : Infinity; }
+    return out;
+  }
+
+  function renderLeader(names, winS) {
+    const box = $("leader"), L = leader(names, winS);
+    if (!L) { box.textContent = "waiting for the evaluator's statistics"; box.dataset.variant = ""; return; }
+    const ratio = (r) => (!Number.isFinite(r) ? "∞" : r < 1.1 ? r.toFixed(2) : r.toFixed(1));
+    box.replaceChildren(el("b", "", L.variant), ` leads: total ${fmt(L.total)}° RMS ${L.over}` +
+      (L.next === null ? " (the only variant scored)" :
+        `, ${ratio(L.ratio)}× better than the next, ${L.next}`));
+    box.dataset.variant = L.variant;
+    box.dataset.next = L.next || "";
+    box.dataset.ratio = L.ratio === null ? "" : String(L.ratio);
+  }
+
+  // the magnetometer calibration: what it waits for now, and why the last fit was refused
+  function magcalText(m) {
+    const cov = `${fmt(m.coverage_pct, 0)} % of the sphere of directions seen`;
+    const refused = m.refusals ? `${m.refusals} fit${m.refusals === 1 ? "" : "s"} refused so far` : "";
+    if (m.state === "collecting") {
+      let text;
+      if (!(m.coverage_pct >= m.min_coverage_pct)) {
+        text = `collecting: ${cov}; a fit is tried from ${fmt(m.min_coverage_pct, 0)} %: ` +
+          "keep turning the sensor through new orientations";
+      } else if (m.refusals && m.last_refusal) {
+        text = `collecting: ${cov}, enough to try a fit, but the last one was refused: ` +
+          `${m.last_refusal}`;
+      } else {
+        text = `collecting: ${cov}, enough to try a fit: fitting every few seconds`;
+      }
+      if (m.refusals) text += ` (${refused})`;
+      return [text, "collecting"];
+    }
+    if (m.state === "applied") {
+      return [`${m.mode === "auto" ? `calibrated (fit ${m.fits}, refining)` : "calibrated from a file"}: ` +
+        `residual ${fmt(m.residual_mgauss, 2)} mG, field ${fmt(m.field_gauss, 3)} G, ` +
+        `offset ${(m.offset_mgauss || []).map((v) => fmt(v, 1)).join(" / ")} mG`, "applied"];
+    }
+    return ["raw (no calibration: ingest --mag-cal off)", "off"];
+  }
+
   function renderMagcal() {
     const m = S.magcal, box = $("magcal");
     if (!m) return;
-    let text, cls;
-    if (m.state === "collecting") {
-      text = `collecting: ${fmt(m.coverage_pct, 0)} % of the sphere covered (a fit waits for ` +
-        `${fmt(m.min_coverage_pct, 0)} %), ${m.n_points} samples`;
-      cls = "collecting";
-    } else if (m.state === "applied") {
-      text = `${m.mode === "auto" ? `calibrated (fit ${m.fits}, refining)` : "calibrated from a file"}: ` +
-        `residual ${fmt(m.residual_mgauss, 2)} mG, field ${fmt(m.field_gauss, 3)} G, ` +
-        `offset ${(m.offset_mgauss || []).map((v) => fmt(v, 1)).join(" / ")} mG`;
-      cls = "applied";
-    } else { text = "raw (no calibration: ingest --mag-cal off)"; cls = "off"; }
-    if (m.refusals) text += ` · ${m.refusals} fit${m.refusals === 1 ? "" : "s"} refused`;
+    const [text, cls] = magcalText(m);
     box.replaceChildren(el("b", "", "magnetometer "), el("span", cls, text));
-    box.title = m.last_refusal ? `last refusal: ${m.last_refusal}` :
-      "hard and soft iron, fitted while the sensor turns (ingest --mag-cal auto)";
+    box.title = "hard and soft iron, fitted while the sensor turns (ingest --mag-cal auto); " +
+      `${m.n_points} samples held` + (m.refusals && m.last_refusal ?
+      `; ${m.refusals} fit(s) refused, the last: ${m.last_refusal}` : "");
     box.dataset.state = String(m.state);
   }
 
@@ -457,6 +536,8 @@
     $("readout-name").textContent = S.selected || "estimate";
     $("model-variant").textContent = S.selected || "–";
   }
+
+  for (const th of document.querySelectorAll("#rms th[data-f]")) th.title = RMS_HELP[th.dataset.f];
 
   // ---- state updates -------------------------------------------------------------------
   function colorOf(v) {
