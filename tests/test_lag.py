@@ -39,7 +39,7 @@ def test_delay_changes_the_score():
     the true lag, and an undelayed one the other way round)."""
     r = _sim(4.0 / RATE)
     con = scan_consistency(r.gyr, r.mag, RATE)
-    assert con.depth > 1.2
+    assert con.contrast > 1.2
     zero = _sim(0.0)
     ref0 = scan_reference(zero.mag, ned_to_enu(zero.quat_true_ned), RATE)
     assert ref0.delay_samples == pytest.approx(0.0, abs=0.5)
@@ -51,7 +51,7 @@ def test_constant_rate_hides_the_delay_from_consistency():
     r = simulate("TN2-Z", RATE, 30.0, 1, errors=ERRORS, mag_delay_s=4.0 / RATE)
     moving = r.t_s > 3.0
     con = scan_consistency(r.gyr[moving], r.mag[moving], RATE)
-    assert con.depth < 1.05
+    assert con.contrast < 1.05 and con.verdict == "not shown"
 
 
 def test_advance_interpolates():
@@ -75,9 +75,13 @@ def test_cli_on_a_broad_like_file(tmp_path, capsys):
     assert main(["calibrate", "lag", str(path), "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "reference" in text and "consistency" in text
+    # the delay's contrast, named, judged and explained (it was "depth 3.303", unexplained)
+    assert "contrast" in text and ": clear" in text and "does not show its delay" in text
+    assert "depth" not in text
     rows = json.loads(out.read_text())
     for method in ("reference", "consistency"):
         assert abs(rows[0][method]["delay_samples"] - 3.0) < 1.0
+        assert rows[0][method]["contrast"] >= 1.3 and rows[0][method]["verdict"] == "clear"
 
 
 def test_cli_bad_file(tmp_path, capsys):

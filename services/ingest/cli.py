@@ -230,15 +230,30 @@ reference scan gives 15.4-16.2 ms on 12 trials (8.8-12.3 ms on three slow ones w
 flat); the consistency scan gives 12.2-12.9 ms on all 13 trials without an attached magnet,
 within one sample (3.5 ms) of the reference, and the same at 100 Hz. It fails with a magnet
 attached to the sensor (a body-fixed field turns with the gyro at every delay) and cannot see a
-delay while the rotation rate is constant; 'depth' (score at zero delay / score at the best)
-near 1 means the recording does not show its delay.
+delay while the rotation rate is constant.
+
+Each delay comes with its contrast: the scan's residual with no delay divided by its residual at
+the delay found — how much better that delay explains the recording than none. On those BROAD
+trials:
+  >= 1.3       clear: the recording shows its delay (fast rotation and translation 1.3-3.3,
+               tapping 1.3-1.4, a magnet beside the sensor 2.0)
+  1.05 - 1.3   weak: slow motion; the delay is right to a few ms (slow rotation 1.06-1.14)
+  < 1.05       not shown: the number means nothing (slow translation 1.03-1.05; an attached
+               magnet 1.00, giving -49 ms); record faster, varied turns and run it again.
+A clear delay goes to `triax estimate --mag-delay-s` (or `triax evaluate --mag-delay-s`).
 """
 
 
 def cmd_calibrate_lag(args) -> int:
     import json
 
-    from triax.services.ingest.lag import default_lags, scan_consistency, scan_reference
+    from triax.services.ingest.lag import (
+        CLEAR_CONTRAST,
+        WEAK_CONTRAST,
+        default_lags,
+        scan_consistency,
+        scan_reference,
+    )
 
     from triax.datasets import DatasetError, load_any
 
@@ -270,15 +285,22 @@ def cmd_calibrate_lag(args) -> int:
             return 2
         for sc in scans:
             row[sc.method] = {"delay_s": sc.delay_s, "delay_samples": sc.delay_samples,
-                              "depth": sc.depth, "samples_used": sc.samples}
+                              "contrast": sc.contrast, "verdict": sc.verdict,
+                              "samples_used": sc.samples}
             print(f"{Path(path).name}: {sc.method:11s} {sc.delay_s * 1e3:7.2f} ms "
-                  f"({sc.delay_samples:5.2f} samples at {trial.rate_hz:.1f} Hz), depth "
-                  f"{sc.depth:.3f}")
+                  f"({sc.delay_samples:5.2f} samples at {trial.rate_hz:.1f} Hz), contrast "
+                  f"{sc.contrast:.2f}: {sc.verdict}")
         out.append(row)
     for method in ("reference", "consistency"):
-        vals = [r[method]["delay_s"] for r in out if method in r]
-        if len(vals) > 1:
-            print(f"median {method}: {np.median(vals) * 1e3:.2f} ms over {len(vals)} files")
+        rows = [r[method] for r in out if method in r]
+        vals = [r["delay_s"] for r in rows if r["contrast"] >= WEAK_CONTRAST]
+        if len(rows) > 1 and vals:
+            unseen = len(rows) - len(vals)
+            print(f"median {method}: {np.median(vals) * 1e3:.2f} ms over {len(vals)} files"
+                  + (f" (left out: {unseen} that show no delay)" if unseen else ""))
+    print(f"contrast: the residual with no delay / at the delay found: >= {CLEAR_CONTRAST} "
+          f"clear, >= {WEAK_CONTRAST} weak, below it the recording does not show its delay "
+          "(--help)")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
     return 0

@@ -43,11 +43,29 @@ class LagScan:
         return self.delay_s * self.rate_hz
 
     @property
-    def depth(self) -> float:
-        """How much the best delay improves on none: score(0) / score(best) (≥ 1)."""
+    def contrast(self) -> float:
+        """How much better the delay found explains the recording than none: score(0) /
+        score(best) (≥ 1; near 1, the recording does not show its delay)."""
         zero = float(np.interp(0.0, self.lags_s, self.score))
         best = float(np.min(self.score))
         return zero / best if best > 0 else math.inf
+
+    @property
+    def verdict(self) -> str:
+        return contrast_verdict(self.contrast)
+
+
+#: contrast thresholds, from the BROAD trials here: the fast ones 1.3–3.3 (clear), slow rotation
+#: 1.06–1.14 (a delay within 2 ms of the fast trials'), slow translation 1.03–1.05 and attached
+#: magnets ≤ 1.05 (delays 3–64 ms off)
+CLEAR_CONTRAST = 1.3
+WEAK_CONTRAST = 1.05
+
+
+def contrast_verdict(contrast: float) -> str:
+    if contrast >= CLEAR_CONTRAST:
+        return "clear"
+    return "weak" if contrast >= WEAK_CONTRAST else "not shown"
 
 
 def advance(x: np.ndarray, d_samples: float) -> np.ndarray:
