@@ -372,11 +372,12 @@ def test_magnetometer_line_says_what_it_waits_for_and_plots_break_at_gaps(browse
         ref_pub = pub_bus.publisher(ReferenceAttitude, keys.reference(rig))
         att_pub = pub_bus.publisher(AttitudeEstimate, keys.attitude(rig, "madgwick"))
 
-        def publish(k: int, t: float) -> None:
+        def publish(k: int, t: float, reference: bool = True) -> None:
             e = np.radians(reference_euler_deg(t))
             q = tuple(euler_to_quat(e))
             c = dict(rig=rig, seq=k, t_device_ns=int(t * 1e9), t_host_ns=time.time_ns())
-            ref_pub.put(ReferenceAttitude(**c, quat_wxyz=q, euler_rad=tuple(e)))
+            if reference:
+                ref_pub.put(ReferenceAttitude(**c, quat_wxyz=q, euler_rad=tuple(e)))
             att_pub.put(AttitudeEstimate(**c, variant="madgwick", quat_wxyz=q,
                                          euler_rad=tuple(e), input_seq=k,
                                          input_t_device_ns=c["t_device_ns"],
@@ -386,7 +387,11 @@ def test_magnetometer_line_says_what_it_waits_for_and_plots_break_at_gaps(browse
             return page.evaluate("() => [...document.querySelectorAll('canvas.plot')].map("
                                  "c => Number(c.dataset.gaps))")
 
-        for k in range(100):
+        # an estimate and no reference yet (a board on its own): the page says why no errors
+        publish(0, 0.0, reference=False)
+        page.wait_for_function("document.querySelector('#leader').textContent.startsWith("
+                               "'no reference on the bus')", timeout=10_000)
+        for k in range(1, 100):
             publish(k, k / 50.0)
             time.sleep(0.02)
         page.wait_for_function("window.triaxDash.state.tNow > 1.5", timeout=10_000)

@@ -402,7 +402,7 @@
     const tb = $("rms").tBodies[0];
     const names = [...new Set([...S.variants, ...Object.keys(S.stats)])].sort(
       (a, b) => S.variants.indexOf(a) - S.variants.indexOf(b));
-    if (!Object.keys(S.stats).length) { tb.replaceChildren(emptyRow(13)); return; }
+    if (!Object.keys(S.stats).length) { tb.replaceChildren(emptyRow(13)); renderLeader([], 0); return; }
     const best = dict();
     for (const part of ["run", "window"]) for (const f of RMS_FIELDS) {
       let m = Infinity;
@@ -450,7 +450,13 @@
 
   function renderLeader(names, winS) {
     const box = $("leader"), L = leader(names, winS);
-    if (!L) { box.textContent = "waiting for the evaluator's statistics"; box.dataset.variant = ""; return; }
+    if (!L) {
+      box.textContent = S.variants.length && !S.ref.length ?
+        "no reference on the bus: the attitudes are shown, but there is nothing to score them against" :
+        "waiting for the evaluator's statistics";
+      box.dataset.variant = "";
+      return;
+    }
     const ratio = (r) => (!Number.isFinite(r) ? "∞" : r < 1.1 ? r.toFixed(2) : r.toFixed(1));
     box.replaceChildren(el("b", "", L.variant), ` leads: total ${fmt(L.total)}° RMS ${L.over}` +
       (L.next === null ? " (the only variant scored)" :
@@ -553,6 +559,7 @@
     if (S.variants.includes(v)) return;
     S.variants.push(v); S.variants.sort();
     colorOf(v);
+    dirtyTables = true;
     const sel = $("variant");
     sel.disabled = false;
     sel.replaceChildren(...S.variants.map((x) => new Option(x, x)));
