@@ -157,13 +157,16 @@ services:
               "--tcp", "${TRIAX_SIM_PORT:-5760}", "--host", "${TRIAX_SIM_BIND:-0.0.0.0}"]
 
   # The source. A real IMU: TRIAX_INGEST_PORT=/dev/ttyUSB0 (and map the device into the
-  # container with `devices:`), or `triax up --port /dev/ttyUSB0`.
+  # container with `devices:`) and TRIAX_INGEST_FORMAT (binary, csv, mavlink, vectornav:
+  # docs/inputs.md; a format's own options go on this command line), or
+  # `triax up --port /dev/ttyUSB0 --format csv --columns …`, which appends them here.
   ingest:
     <<: *service
     # --mag-cal auto: the magnetometer calibrates itself while the sensor turns;
     # --batch-ms: what was read goes out at most this often, one batch message per stream
     command: ["triax", "ingest", "--rig", "${TRIAX_RIG:-rig1}",
               "--port", "${TRIAX_INGEST_PORT:-socket://sim:5760}",
+              "--format", "${TRIAX_INGEST_FORMAT:-binary}",
               "--mag-cal", "${TRIAX_MAG_CAL:-auto}",
               "--batch-ms", "${TRIAX_INGEST_BATCH_MS:-5}"]
     depends_on:

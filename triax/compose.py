@@ -149,6 +149,7 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
         TRIAX_RIG=args.rig,
         TRIAX_SIM_SCENARIO=args.sim,
         TRIAX_INGEST_PORT=args.port or f"socket://127.0.0.1:{args.sim_port}",
+        TRIAX_INGEST_FORMAT=getattr(args, "format", None) or "binary",
     )
     mag_cal = getattr(args, "mag_cal", None) or "auto"
     env["TRIAX_MAG_CAL"] = mag_cal if mag_cal in ("auto", "off") else str(Path(mag_cal).resolve())
@@ -164,8 +165,12 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
 
 
 def select(services: dict[str, Service], args: argparse.Namespace) -> dict[str, Service]:
-    """Apply --port (no simulator) and --variants (the estimator set) to the compose services."""
+    """Apply --port (no simulator), --variants (the estimator set) and the ingest options
+    given (``args.ingest_args``, after the compose file's own) to the compose services."""
     chosen = dict(services)
+    extra = [a for a in getattr(args, "ingest_args", None) or ()]
+    if extra and "ingest" in chosen:
+        chosen["ingest"].command = [*chosen["ingest"].command, *_without_format(extra)]
     if args.port:
         chosen.pop("sim", None)
     if args.variants:
@@ -187,6 +192,19 @@ def select(services: dict[str, Service], args: argparse.Namespace) -> dict[str, 
             if name.startswith(ESTIMATOR_PREFIX):
                 chosen["ingest"].depends_on.setdefault(name, "service_healthy")
     return chosen
+
+
+def _without_format(words: list[str]) -> list[str]:
+    """The ingest options but --format, which the compose file has (${TRIAX_INGEST_FORMAT})."""
+    out, skip = [], False
+    for w in words:
+        if skip:
+            skip = False
+        elif w == "--format":
+            skip = True
+        else:
+            out.append(w)
+    return out
 
 
 def _estimator_like(template: Service, variant: str) -> Service:

@@ -51,6 +51,10 @@ IN_PREFIX = "in_"
 EOS_PREFIX = "eos_"
 EOS_TAKEN_SUFFIX = "_taken"
 EOS_SOURCE_SUFFIX = "_source"
+#: A source's input counted and skipped as unusable (ingest: bad lines, CRC errors, frames of
+#: another system …; the format's own counters say which): not in ``errors`` — a board's
+#: banner and header lines are no fault — but shown by ``triax status`` ("bad in").
+BAD_INPUT = "bad_input"
 
 
 def source_tag(session_id: str) -> int:

@@ -75,6 +75,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"triax up: --run-id {args.run_id!r}: at most 64 letters, digits, '_', '-', '.'",
               file=sys.stderr)
         return USAGE_ERROR
+    problem = _ingest_args(args)
+    if problem:
+        print(f"triax up: {problem}", file=sys.stderr)
+        return USAGE_ERROR
     env = local_env(args)
     services = select(load_compose(Path(args.file), env), args)
     if args.dry_run:
@@ -86,6 +90,19 @@ def cmd_up(args: argparse.Namespace) -> int:
         return USAGE_ERROR
     Path(args.out).mkdir(parents=True, exist_ok=True)
     return _supervise(Supervisor(services, env), services, args)
+
+
+def _ingest_args(args: argparse.Namespace) -> str | None:
+    """Sets ``args.ingest_args`` (the ingest options given, for its command line) and
+    ``args.format``; what is wrong with them, or None."""
+    from triax.services.ingest.cli import ingest_passthrough
+
+    args.ingest_args = ingest_passthrough(args, args.ingest_actions)
+    args.format = getattr(args, "format", None) or "binary"
+    if args.format != "binary" and not args.port:
+        return f"--format {args.format} reads your IMU: give its --port (the simulator " \
+            "speaks the rig's binary protocol)"
+    return None
 
 
 def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
@@ -218,6 +235,12 @@ def register(sub) -> None:
         ports.add_argument(*names, dest=port.dest, type=int, default=port.default,
                            metavar="PORT", help=f"{port.what} (default {port.default}; "
                            f"${port.env} in the compose file)")
+    from triax.services.ingest.cli import add_ingest_options
+
+    ingest = up.add_argument_group(
+        "ingest", "passed to triax ingest as given (see triax ingest --help and "
+        "docs/inputs.md): your IMU's --format and its options")
+    up.set_defaults(ingest_actions=add_ingest_options(ingest, passthrough=True))
     up.add_argument("--timeout", type=float, default=180.0,
                     help="seconds a service may take to report healthy")
     up.add_argument("--dry-run", action="store_true",

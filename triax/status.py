@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 from triax.health import (
+    BAD_INPUT,
     EOS_PREFIX,
     EOS_SOURCE_SUFFIX,
     EOS_TAKEN_SUFFIX,
@@ -206,7 +207,7 @@ def format_status(snapshot: dict[tuple[str, str], Seen], now: float | None = Non
     now = time.monotonic() if now is None else now
     runs = {run for run, _ in snapshot}
     header = (f"{'service':24s} {'state':12s} {'samples/s':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
-              f"{'queued':>6s} {'errors':>6s} {'lag ms':>6s} {'last seen':>9s}")
+              f"{'queued':>6s} {'errors':>6s} {'bad in':>6s} {'lag ms':>6s} {'last seen':>9s}")
     if len(runs) > 1:
         header = f"{'run':28s} " + header
     rows = [header + "  last error"]
@@ -221,9 +222,11 @@ def format_status(snapshot: dict[tuple[str, str], Seen], now: float | None = Non
         c = msg.counters
         queued = c.get(QUEUED)
         lag = c.get(LAG_MS)
+        bad = c.get(BAD_INPUT)
         row = (f"{name:24s} {state:12s} {'—' if rate is None else f'{rate:.1f}':>9s} "
                f"{_ms(c.get(LATENCY_P50)):>7s} {_ms(c.get(LATENCY_P99)):>7s} "
                f"{'—' if queued is None else queued:>6} {c.get('errors', 0):>6d} "
+               f"{'—' if bad is None else bad:>6} "
                f"{'—' if lag is None else lag:>6} {age:8.1f}s  {msg.last_error or ''}")
         rows.append((f"{run or '(no run)':28s} " if len(runs) > 1 else "") + row)
     return "\n".join(rows)
@@ -272,7 +275,9 @@ def register(sub) -> None:
         "status", help="the running services' health: one table, or --watch",
         description="Listen to triax/<rig>/health/* for --timeout seconds, print one table and "
         "exit (1 if no service was heard): per service its state, samples/s, latency p50/p99, "
-        "queue depth (samples), error count, the longest wait in the queue (lag ms) and when "
+        "queue depth (samples), error count, the input it counted and skipped as unusable (bad "
+        "in: ingest's bad lines, CRC errors, frames of another system …), the longest wait in "
+        "the queue (lag ms) and when "
         f"it was last heard from; silent for {GONE_S:g} s "
         "means gone. --watch refreshes the table every second until Ctrl-C. Without --run-id "
         "every run on the bus is shown; without bus flags it connects to "

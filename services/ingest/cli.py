@@ -18,12 +18,14 @@ from triax.services.ingest.adis16405 import (
 from triax.runner import on_stop_signals, port_free_error, serve, setup_logging
 
 
-def _scale_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--accel-scale-mg", type=float, default=ACCEL_SCALE_DATASHEET_MG,
-                   help="accelerometer LSB in mg (datasheet 3.33, the thesis's table 10)")
-    p.add_argument("--gyro-range", type=int, default=300,
-                   choices=sorted(GYRO_SCALE_DPS_BY_RANGE),
-                   help="gyro dynamic range in °/s (sets the LSB: 0.05/0.025/0.0125 °/s)")
+def _scale_args(p: argparse.ArgumentParser) -> list:
+    return [
+        p.add_argument("--accel-scale-mg", type=float, default=ACCEL_SCALE_DATASHEET_MG,
+                       help="accelerometer LSB in mg (datasheet 3.33, the thesis's table 10)"),
+        p.add_argument("--gyro-range", type=int, default=300,
+                       choices=sorted(GYRO_SCALE_DPS_BY_RANGE),
+                       help="gyro dynamic range in °/s (sets the LSB: 0.05/0.025/0.0125 °/s)"),
+    ]
 
 
 def _scales(args) -> AdisScales:
@@ -53,15 +55,27 @@ def check_ingest(args) -> str | None:
     """What is wrong with ``triax ingest``'s inputs before it starts, or None: the magnetometer
     calibration, and a --port that is a path must exist (``triax up`` checks this; ingest
     alone waits for a device to appear)."""
+    from triax.services.ingest import formats
+    from triax.services.ingest.formats.transport import is_network
+
     try:
         _load_mag_cal(args)
     except (OSError, ValueError, KeyError) as exc:
         return f"bad --mag-cal: {exc}"
-    if "://" not in args.port and not os.path.exists(args.port):
+    if not is_network(args.port) and not os.path.exists(args.port):
         return f"--port {args.port}: no such device"
     if not 0 <= args.batch_ms <= 1000:
         return "--batch-ms must be between 0 and 1000"
-    return None
+    check = getattr(formats.module(args.format), "check", None)
+    return check(args) if check else None
+
+
+def _format_options(args):
+    """The --format's own options as its decoder takes them (None: it has none)."""
+    from triax.services.ingest import formats
+
+    make = getattr(formats.module(args.format), "options", None)
+    return make(args) if make else None
 
 
 def cmd_ingest(args) -> int:
@@ -75,8 +89,16 @@ def cmd_ingest(args) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"triax ingest: bad --mag-cal: {exc}", file=sys.stderr)
         return 2
+    from triax.services.ingest import formats
+
+    check = getattr(formats.module(args.format), "check", None)  # (the port: it may appear)
+    problem = check(args) if check else None
+    if problem:
+        print(f"triax ingest: {problem}", file=sys.stderr)
+        return 2
     cfg = IngestConfig(port=args.port, baud=args.baud, rig=args.rig,
-                       input_format=args.format, scales=_scales(args), mag_cal=mag_cal,
+                       input_format=args.format, format_options=_format_options(args),
+                       scales=_scales(args), mag_cal=mag_cal,
                        text_rate_hz=args.text_rate, backoff_max_s=args.backoff_max,
                        batch_s=args.batch_ms * 1e-3)
     bus = open_bus(BusSettings.from_args(args))
@@ -284,41 +306,81 @@ def cmd_calibrate_lag(args) -> int:
     return 0
 
 
+def add_ingest_options(p: argparse.ArgumentParser, passthrough: bool = False) -> list:
+    """Ingest's options besides --port, --rig, --mag-cal and the bus's: the input format and
+    each format's own (the same on ``triax up``, which passes the ones given through;
+    ``passthrough``: no defaults there, so only what was given goes to ingest). → the
+    actions."""
+    from triax.services.ingest import formats
+
+    acts = [
+        p.add_argument("--baud", type=int, default=115200,
+                       help="serial baud rate (default 115200; ignored for sockets)"),
+        p.add_argument("--format", choices=formats.names(), default=formats.DEFAULT,
+                       help=f"the input format (default {formats.DEFAULT}) — "
+                       f"{formats.help_text()}; docs/inputs.md"),
+        p.add_argument("--text-rate", type=float, default=100.0,
+                       help="sample rate assumed for thesis-text lines (they carry no time)"),
+        p.add_argument("--backoff-max", type=float, default=2.0,
+                       help="longest wait between reconnect attempts, s"),
+        p.add_argument("--batch-ms", type=float, default=5.0, metavar="MS",
+                       help="publish what was read at most every MS milliseconds, one batch "
+                       "message per stream (default 5): fewer, larger messages above 1000/MS "
+                       "Hz for at most MS of delay (a slower stream goes out sample by "
+                       "sample); 0 publishes every read at once"),
+        *_scale_args(p),
+    ]
+    for name in formats.names():
+        add = getattr(formats.module(name), "add_arguments", None)
+        if add is not None:
+            acts += add(p)
+    if passthrough:
+        for a in acts:
+            a.default = argparse.SUPPRESS
+    return acts
+
+
+def ingest_passthrough(args, actions) -> list[str]:
+    """The ingest options given on ``args`` (parsed with :func:`add_ingest_options`'s
+    ``passthrough``) as command-line words for ``triax ingest``."""
+    words: list[str] = []
+    for a in actions:
+        if not hasattr(args, a.dest):
+            continue
+        value = getattr(args, a.dest)
+        if a.nargs == 0:  # a flag
+            words += [a.option_strings[0]] if value else []
+        else:
+            words += [a.option_strings[0], str(value)]
+    return words
+
+
 def register(subparsers) -> None:
     from triax.services.ingest.sim import SCENARIOS
 
     from triax.bus import add_bus_arguments
 
     p = subparsers.add_parser(
-        "ingest", help="serial/pty/socket frames → Zenoh messages",
-        description="Read the rig's frames (docs/wire-protocol.md) from a serial device, a pty "
-        "or a socket and publish ImuSample, EncoderSample and ReferenceAttitude on "
-        "triax/<rig>/…; with --mag-cal, the magnetometer calibrated (its state on "
-        "triax/<rig>/magcal). Reconnects when the port goes away; health once a second.")
+        "ingest", help="serial/pty/socket/UDP input → Zenoh messages",
+        description="Read a sensor's stream — the rig's frames (docs/wire-protocol.md), or "
+        "your own IMU: CSV lines, MAVLink, VectorNav ASCII (--format, docs/inputs.md) — from a "
+        "serial device, a pty, a socket or UDP and publish ImuSample (and, from the rig, "
+        "EncoderSample and ReferenceAttitude; from a source with its own attitude filter, its "
+        "estimate as variant 'board') on triax/<rig>/…; with --mag-cal, the magnetometer "
+        "calibrated (its state on triax/<rig>/magcal). Input it cannot use is counted and "
+        "skipped (health: bad_input and the format's counters). Reconnects when the port "
+        "goes away; health once a second.")
     p.add_argument("--port", required=True,
-                   help="device path, pty path or pyserial URL (socket://host:port)")
-    p.add_argument("--baud", type=int, default=115200,
-                   help="serial baud rate (default 115200; ignored for sockets)")
+                   help="device path, pty path, pyserial URL (socket://host:port), "
+                   "udpin:HOST:PORT, udpout:HOST:PORT or tcp:HOST:PORT")
     p.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys)")
-    p.add_argument("--format", choices=("binary", "thesis-text"), default="binary",
-                   help="framed binary protocol (docs/wire-protocol.md) or the thesis's text "
-                   "log lines")
-    p.add_argument("--text-rate", type=float, default=100.0,
-                   help="sample rate assumed for thesis-text lines (they carry no time)")
     p.add_argument("--mag-cal", metavar="auto|off|FILE", default="off",
                    help="magnetometer hard/soft-iron calibration: 'auto' fits it while the "
                    "sensor turns and applies it once the directions cover enough of the sphere "
                    "(triax up's default), 'off' sends the field raw (default), or a file from "
                    "`triax calibrate mag`")
-    p.add_argument("--backoff-max", type=float, default=2.0,
-                   help="longest wait between reconnect attempts, s")
-    p.add_argument("--batch-ms", type=float, default=5.0, metavar="MS",
-                   help="publish what was read at most every MS milliseconds, one batch "
-                   "message per stream (default 5): fewer, larger messages above 1000/MS Hz "
-                   "for at most MS of delay (a slower stream goes out sample by sample); 0 "
-                   "publishes every read at once")
     p.add_argument("--log-level", default="info", help="logging level (default info)")
-    _scale_args(p)
+    add_ingest_options(p)
     add_bus_arguments(p)
     p.set_defaults(func=cmd_ingest, check=check_ingest)
 

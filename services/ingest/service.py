@@ -21,6 +21,8 @@ import numpy as np
 import serial
 from triax.schemas import (
     MAX_BATCH,
+    AttitudeBatch,
+    AttitudeEstimate,
     Batch,
     EncoderBatch,
     EncoderSample,
@@ -32,14 +34,17 @@ from triax.schemas import (
     keys,
 )
 from triax.schemas.base import Message
+from triax.schemas.imu import MISSING_MAG
+from triax.services.ingest import formats
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
 from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
-from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
-from triax.services.ingest.thesis_log import ThesisLogDecoder
+from triax.services.ingest.protocol import EncoderRecord, ImuRecord
+from triax.services.ingest.formats.transport import open_port
+from triax.services.ingest.records import BOARD_VARIANT, BoardAttitudeRecord
 
 from triax.conventions import quat_to_euler
-from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.health import BAD_INPUT, SAMPLES, HealthFields, HealthReporter
 from triax.sources import Source
 
 log = logging.getLogger("triax.ingest")
@@ -51,7 +56,9 @@ class IngestConfig:
     port: str
     baud: int = 115200
     rig: str = "rig1"
-    input_format: str = "binary"  # or "thesis-text"
+    input_format: str = formats.DEFAULT  #: a name in formats.FORMATS
+    #: the format's own options (its module's ``options(args)``); None: its defaults
+    format_options: object | None = None
     scales: AdisScales = DEFAULT_SCALES
     mag_cal: MagCalibration | AutoCalibrator | None = None  #: a file's, self-calibrating, none
     text_rate_hz: float = 100.0
@@ -88,6 +95,8 @@ class IngestCore:
         self._refusals_seen = 0
         self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
             else 0
+        self._board_seq = 0
+        self._last_imu_host: tuple[int, int] = (-1, 0)  # (seq, t_host_ns) of the latest sample
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
         return self._imu_batch([rec], [t_host_ns])[0].samples()[0]
@@ -139,7 +148,10 @@ class IngestCore:
         """The batch, and the magcal messages due in it."""
         readings = [r.reading for r in imu]
         mag, calibrated, states = self._mags(imu, t_host_ns)
-        n = len(imu)
+        # a source without a magnetometer: "not measured" (zeros and the flag on the wire)
+        no_mag = ~np.all(np.isfinite(mag), axis=1)
+        mag[no_mag] = 0.0
+        self._last_imu_host = (imu[-1].seq, t_host_ns[-1])
         return ImuBatch(
             rig=self.rig, **self._source, seq=[r.seq for r in imu],
             t_device_ns=[r.t_device_ns for r in imu], t_host_ns=t_host_ns,
@@ -150,7 +162,28 @@ class IngestCore:
             aux_adc_v=[0.0 if r.aux_adc_v is None else r.aux_adc_v for r in readings],
             stale=[r.stale for r in readings], alarm=[r.alarm for r in readings],
             nd_mask=[r.nd_mask for r in readings], ea_mask=[r.ea_mask for r in readings],
-            mag_calibrated=calibrated, missing=[0] * n), states
+            mag_calibrated=[c and not m for c, m in zip(calibrated, no_mag, strict=True)],
+            missing=[MISSING_MAG if m else 0 for m in no_mag.tolist()]), states
+
+    def _board_batch(self, recs: list[BoardAttitudeRecord], t_host_ns: list[int]
+                     ) -> AttitudeBatch:
+        """The source's own estimates, as an estimator's: variant ``board``, ``input_seq``
+        the IMU sample's (its host time when that sample is the latest one published)."""
+        quats = np.array([r.quat_wxyz for r in recs], dtype=float).reshape(-1, 4)
+        last_seq, last_host = self._last_imu_host
+        inputs_host = [last_host if r.seq == last_seq else t for r, t in
+                       zip(recs, t_host_ns, strict=True)]
+        seqs = list(range(self._board_seq, self._board_seq + len(recs)))
+        self._board_seq += len(recs)
+        return AttitudeBatch(
+            rig=self.rig, **self._source, variant=BOARD_VARIANT, seq=seqs,
+            t_device_ns=[r.t_device_ns for r in recs], t_host_ns=t_host_ns,
+            quat_wxyz=quats.tolist(), euler_rad=quat_to_euler(quats).tolist(),
+            flags=[r.flags for r in recs], input_seq=[r.seq for r in recs],
+            input_t_device_ns=[r.t_device_ns for r in recs], input_t_host_ns=inputs_host,
+            latency_s=[max(0.0, (t - h) * 1e-9) for t, h in zip(t_host_ns, inputs_host,
+                                                              strict=True)],
+            gap=[False] * len(recs))
 
     def _encoder_batches(self, enc: list[EncoderRecord],
                          t_host_ns: list[int]) -> tuple[EncoderBatch, ReferenceBatch]:
@@ -167,12 +200,12 @@ class IngestCore:
                 ReferenceBatch(**common, quat_wxyz=quats.tolist(), euler_rad=eulers.tolist(),
                                source="turntable-encoders"))
 
-    def batches(self, records: list[ImuRecord | EncoderRecord],
+    def batches(self, records: list[ImuRecord | EncoderRecord | BoardAttitudeRecord],
                 t_host_ns: int | list[int]) -> list[tuple[str, Batch | Message]]:
         """The records as batches of at most ``MAX_BATCH`` samples each: imu (each followed
         by the magcal messages due in it), then encoder and reference (the encoders'
-        attitude). ``t_host_ns``: when the records were read (one time for all, or one per
-        record)."""
+        attitude), then the source's own estimates ("board"). ``t_host_ns``: when the records
+        were read (one time for all, or one per record)."""
         hosts = t_host_ns if isinstance(t_host_ns, list) else [t_host_ns] * len(records)
         imu = [(r, t) for r, t in zip(records, hosts, strict=True) if isinstance(r, ImuRecord)]
         enc = [(r, t) for r, t in zip(records, hosts, strict=True)
@@ -187,6 +220,11 @@ class IngestCore:
             part = enc[i:i + MAX_BATCH]
             e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
             out += [("encoder", e), ("reference", r)]
+        board = [(r, t) for r, t in zip(records, hosts, strict=True)
+                 if isinstance(r, BoardAttitudeRecord)]
+        for i in range(0, len(board), MAX_BATCH):
+            part = board[i:i + MAX_BATCH]
+            out.append(("board", self._board_batch([r for r, _ in part], [t for _, t in part])))
         return out
 
     def magcal_message(self, t_device_ns: int, t_host_ns: int) -> MagCalibrationState:
@@ -241,8 +279,10 @@ class IngestCore:
                 out.append(("imu", next(per_kind["imu"])))
                 while magcal and magcal[0].t_device_ns == rec.t_device_ns:
                     out.append(("magcal", magcal.pop(0)))
-                continue
-            out += [(k, next(per_kind[k])) for k in ("encoder", "reference")]
+            elif isinstance(rec, BoardAttitudeRecord):
+                out.append(("board", next(per_kind["board"])))
+            else:
+                out += [(k, next(per_kind[k])) for k in ("encoder", "reference")]
         return out
 
 
@@ -262,7 +302,7 @@ class PortReader:
 
     def __init__(self, port, url: str = "") -> None:
         self.port = port
-        self.drain = url.startswith("socket://")
+        self.drain = url.startswith(("socket://", "tcp:"))
         self.reads = 0  #: calls that returned bytes
 
     def __call__(self, timeout: float | None = None) -> bytes:
@@ -299,10 +339,11 @@ class IngestService:
                  opener: Callable[..., serial.SerialBase] | None = None) -> None:
         self.cfg = config
         self.bus = bus
-        self.opener = opener or (lambda url, baud, timeout: serial.serial_for_url(
-            url, baudrate=baud, timeout=timeout))
+        self.format = formats.module(config.input_format)
+        self.decoder = self.format.decoder(config)
+        self.bad_input = getattr(self.format, "BAD_INPUT", ())
+        self.opener = opener or self._open
         self.core = IngestCore(config.rig, config.mag_cal, source=bus.source)
-        self.decoder = self._new_decoder()
         self.pubs = {
             "imu": bus.publisher(ImuSample, keys.imu(config.rig)),
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
@@ -316,15 +357,25 @@ class IngestService:
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
         self.published = {"imu": 0, "encoder": 0, "reference": 0, "magcal": 0}
+        self.board_key = keys.attitude(config.rig, BOARD_VARIANT)
         self._last_byte_time = time.monotonic()
         self._at_last_report = (0, 0)  # bytes in, frames published: for the no-frames state
 
-    def _new_decoder(self):
-        if self.cfg.input_format == "thesis-text":
-            return ThesisLogDecoder(self.cfg.text_rate_hz)
-        if self.cfg.input_format != "binary":
-            raise ValueError(f"unknown input format {self.cfg.input_format!r}")
-        return RigStreamDecoder(self.cfg.scales)
+    def _open(self, url: str, baud: int, timeout: float):
+        """The format's port (MAVLink's talks back), else a plain one (formats.transport)."""
+        opener = getattr(self.format, "open", None)
+        if opener is not None:
+            return opener(url, baud, timeout, self.decoder)
+        return open_port(url, baud, timeout)
+
+    def _publisher(self, kind: str):
+        """The kind's publisher; the board's estimates get theirs when the first comes (a
+        source without its own attitude never announces one)."""
+        pub = self.pubs.get(kind)
+        if pub is None and kind == "board":
+            pub = self.pubs["board"] = self.bus.publisher(AttitudeEstimate, self.board_key)
+            self.published["board"] = 0
+        return pub
 
     # ---- health --------------------------------------------------------------------------
     @property
@@ -342,6 +393,7 @@ class IngestService:
                 state = "no-frames"
         self._at_last_report = (dc["bytes_in"], frames)
         counters = {**dc, **self.counters, "published": sum(self.published.values()),
+                    BAD_INPUT: sum(dc.get(k, 0) for k in self.bad_input),
                     **{f"published_{k}": v for k, v in self.published.items()},
                     **self._magcal_counters()}
         return HealthFields(state, counters, {SAMPLES: self.published["imu"], **self.published,
@@ -380,7 +432,7 @@ class IngestService:
             self.health.error(f"could not convert records: {exc!r}", "convert")
             return
         for kind, batch in batches:  # one message per kind and read
-            self.pubs[kind].put(batch)
+            self._publisher(kind).put(batch)
             self.published[kind] += len(batch) if isinstance(batch, Batch) else 1
 
     def _read_loop(self, port) -> None:
