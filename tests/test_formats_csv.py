@@ -61,8 +61,9 @@ def test_units_and_a_sample_in_si():
 
 
 def test_header_line_names_the_columns():
-    assert header_columns("time_ms,AccX,AccY,AccZ,GyroX,GyroY,GyroZ,MagX,MagY,MagZ".split(",")) \
-        == list(FULL)
+    names = ["time_ms", "AccX", "AccY", "AccZ", "GyroX", "GyroY", "GyroZ", "MagX", "MagY",
+             "MagZ"]
+    assert header_columns(names) == list(FULL)
     assert header_columns(["acc_x", "acc_y", "acc_z", "gyro x", "gyro y", "gyro z", "temp"]) \
         == ["ax", "ay", "az", "gx", "gy", "gz", "temp_c"]
     assert header_columns(["Initializing", "MPU6050"]) is None  # a banner is no header

@@ -98,7 +98,8 @@ def test_other_sentences_errors_and_the_serial_count_suffix():
     d, out = feed(YPR, YPR_COUNT, ERR, b"$VNRRG,11*73")
     assert out == []
     assert (d.c["other_messages"], d.c["sensor_errors"]) == (3, 1)
-    d, out = feed(YMR_27.replace(b"*4F", b",T1162704*" + f"{checksum8(YMR_27[1:-3] + b',T1162704'):02X}".encode()))
+    body = YMR_27[1:-3] + b",T1162704"
+    d, out = feed(b"$" + body + f"*{checksum8(body):02X}".encode())
     assert len(out) == 2 and d.c["bad_lines"] == 0
 
 

@@ -9,6 +9,7 @@ Nothing in a decoder raises on input.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 
@@ -127,3 +128,11 @@ class OnceLog:
                 log.warning("%s (counted, not logged again)", text)
             else:
                 log.info("%s", text)
+
+
+def option_group(parser, title: str, description: str):
+    """A group of a format's options in ``parser``'s help; in a group already (``triax up``'s
+    "ingest" one), that group."""
+    if isinstance(parser, argparse.ArgumentParser):
+        return parser.add_argument_group(title, description)
+    return parser

@@ -18,7 +18,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-from triax.services.ingest.formats.base import LineSplitter, OnceLog, sensor_record
+from triax.services.ingest.formats.base import LineSplitter, OnceLog, option_group, sensor_record
 from triax.services.ingest.formats.clock import DeviceClock, HostClock
 
 from triax.conventions import GRAVITY_M_S2
@@ -30,7 +30,7 @@ MAG_UNITS = {"uT": 0.01, "gauss": 1.0, "nT": 1e-5, "raw": 1.0}
 TIME_COLUMNS = {"t_ms": (1e6, 1 << 32), "t_us": (1e3, 1 << 32), "t_s": (1e9, None)}
 VECTOR_COLUMNS = {f"{v}{a}": (v, i) for v in "agm" for i, a in enumerate("xyz")}
 OTHER_COLUMNS = ("temp_c", "_")
-DELIMITERS = {",": ",", ";": ";", "tab": "\t", "space": None, "auto": "auto"}
+DELIMITERS = {"comma": ",", "semicolon": ";", "tab": "\t", "space": None, "auto": "auto"}
 MAX_LINE = 512
 
 #: header names (lower case, letters and digits only) → column
@@ -282,7 +282,7 @@ BAD_INPUT = ("bad_lines",)
 
 # ---- command line ---------------------------------------------------------------------------
 def add_arguments(parser) -> list:
-    g = parser.add_argument_group("--format csv", "text lines as Arduino sketches print them "
+    g = option_group(parser, "--format csv", "text lines as Arduino sketches print them "
                                   "(docs/inputs.md)")
     return [
         g.add_argument("--columns", metavar="NAMES",
@@ -291,8 +291,8 @@ def add_arguments(parser) -> list:
                        "without them every variant runs 6D), temp_c, _ (skip); -name negates "
                        "(default: from a header line)"),
         g.add_argument("--delimiter", choices=sorted(DELIMITERS), default="auto",
-                       help="field separator (default auto: ',' ';' or tab if the line has "
-                       "one, else spaces)"),
+                       help="field separator (default auto: a comma, semicolon or tab if the "
+                       "line has one, else spaces)"),
         g.add_argument("--gyr-unit", choices=sorted(GYR_UNITS), default="deg/s",
                        help="gyro unit (default deg/s)"),
         g.add_argument("--acc-unit", choices=sorted(ACC_UNITS), default="g",

@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from triax.services.ingest.formats.base import OnceLog, sensor_record, unit_quat
+from triax.services.ingest.formats.base import OnceLog, option_group, sensor_record, unit_quat
 from triax.services.ingest.formats.clock import DeviceClock
 from triax.services.ingest.formats.transport import open_port
 from triax.services.ingest.records import BoardAttitudeRecord
@@ -345,7 +345,7 @@ class MavlinkPort:
 
 # ---- command line ---------------------------------------------------------------------------
 def add_arguments(parser) -> list:
-    g = parser.add_argument_group("--format mavlink", "a MAVLink flight controller on --port "
+    g = option_group(parser, "--format mavlink", "a MAVLink flight controller on --port "
                                   "/dev/ttyACM0, udpin:HOST:PORT, udpout:HOST:PORT or "
                                   "tcp:HOST:PORT (docs/inputs.md)")
     return [
