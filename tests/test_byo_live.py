@@ -126,6 +126,8 @@ def test_up_with_a_mavlink_stream_over_udp_stopped_and_restarted(tmp_path):
     sent: list[int] = []
     try:
         run.wait_running()
+        # UDP keeps nothing for a socket not yet bound: send once ingest listens
+        assert wait_for(lambda: _ingest_logged(run, "reading udpin"), 60), run.text[-2000:]
         _mavlink_sender(port, 300, 5_000_000, sent)
         time.sleep(2.0)  # the sender is gone: ingest stalls, and goes on
         _mavlink_sender(port, 200, 0, sent)  # restarted: its clock from 0
