@@ -24,7 +24,7 @@ from triax.schemas import (
 )
 from triax.services.estimate import VARIANTS
 from triax.services.evaluate.foxglove_bridge import BridgeCore
-from triax.services.evaluate.foxglove_layout import layout
+from triax.services.evaluate.foxglove_layout import layout, layout_variants
 
 from triax.conventions import euler_to_quat
 from triax.sources import SourceGuard
@@ -199,13 +199,15 @@ def test_core_counts_hostile_input_and_bounds_its_channels():
 
 def test_docs_layout_is_the_generated_one_and_names_only_real_topics():
     text = (ROOT / "docs" / "foxglove-layout.json").read_text()
-    assert text == layout("rig1", VARIANTS), "regenerate: triax foxglove --layout " \
+    variants = layout_variants()
+    assert variants[:-1] == list(VARIANTS) and variants[-1] == "board"
+    assert text == layout("rig1", variants), "regenerate: triax foxglove --layout " \
         "docs/foxglove-layout.json"
     doc = json.loads(text)
     # every topic the layout shows is one the bridge (and the recorder) produces
     core = BridgeCore("rig1")
     topics = set()
-    for v in VARIANTS:
+    for v in variants:
         core.rig = "rig1"
         ref = _att(ReferenceAttitude, 1).model_copy(update={"rig": "rig1"})
         est = _est(v, 1).model_copy(update={"rig": "rig1"})
@@ -219,7 +221,7 @@ def test_docs_layout_is_the_generated_one_and_names_only_real_topics():
     assert panels.count("ThreeDee") == 1 and panels.count("Table") == 1
     assert panels.count("Plot") == 6
     frames = doc["content"]["items"][0]["content"]["items"][0]["content"]["config"]["transforms"]
-    assert set(frames) == {"frame:imu_reference", *(f"frame:imu_{v}" for v in VARIANTS)}
+    assert set(frames) == {"frame:imu_reference", *(f"frame:imu_{v}" for v in variants)}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -57,9 +57,9 @@ def cmd_foxglove(args) -> int:
 
 def register(subparsers) -> None:
     from triax.bus import add_bus_arguments
-    from triax.compose import compose_variants
 
     from .foxglove_bridge import DEFAULT_PORT
+    from .foxglove_layout import layout_variants
 
     p = subparsers.add_parser(
         "foxglove", help="live bus → Foxglove/Lichtblick over WebSocket (3-D, plots, RMS)",
@@ -71,9 +71,9 @@ def register(subparsers) -> None:
     p.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys)")
     p.add_argument("--layout", metavar="FILE.json",
                    help="write the Foxglove layout for --rig and --variants to FILE and exit")
-    p.add_argument("--variants", default=",".join(compose_variants()), metavar="NAMES",
+    p.add_argument("--variants", default=",".join(layout_variants()), metavar="NAMES",
                    help="variants in the --layout (comma-separated; default the estimators of "
-                   "deploy/compose.yaml)")
+                   "deploy/compose.yaml and 'board', a source's own attitude filter)")
     p.add_argument("--log-level", default="info", help="logging level (default info)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_foxglove, check=check_foxglove)

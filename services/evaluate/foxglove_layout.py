@@ -2,7 +2,9 @@
 ``foxglove.layouts``: a 3-D panel with the reference and every variant side by side (each
 ``imu_<variant>`` frame shifted east of the reference's by the layout, not in the data), the RMS
 table, roll/pitch/yaw of every variant over the reference, and their errors.
-``docs/foxglove-layout.json`` is this for the default rig and variants (a test keeps it so)."""
+``docs/foxglove-layout.json`` is this for the default rig and variants — the compose file's
+estimators and ``board`` (a source's own filter: a flight controller's, a VectorNav's; absent
+from the simulated rig's runs) — a test keeps it so."""
 
 from __future__ import annotations
 
@@ -13,6 +15,15 @@ SPACING_M = 1.5  #: between the frames in the 3-D panel
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
            "#17becf", "#bcbd22", "#7f7f7f")
 ANGLES = ("roll", "pitch", "yaw")
+
+
+def layout_variants() -> list[str]:
+    """The default layout's variants: the compose file's estimators, then ``board``."""
+    from triax.services.ingest.records import BOARD_VARIANT
+
+    from triax.compose import compose_variants
+
+    return [*compose_variants(), BOARD_VARIANT]
 
 
 def _plot(fl, title: str, topic: str, field: str, variants, reference: bool):
