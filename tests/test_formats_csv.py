@@ -120,6 +120,14 @@ def test_millis_wrap_and_board_reset():
     c = d.counters_dict()
     assert (c["clock_wraps"], c["clock_resets"]) == (1, 1)
     # micros(): wraps at 2³² µs
+    # a 64-bit counter in a t_ms column is taken as it is, not folded into 32 bits
+    d = dec()
+    out = d.feed(b"".join(f"{t},0,0,1,0,0,0,20,0,40\n".encode()
+                          for t in (5_000_000_000, 5_000_000_010)))
+    assert [r.t_device_ns for r in out] == [5_000_000_000_000_000, 5_000_000_010_000_000]
+    # a time beyond the bus's range (2⁶² ns, 146 years) is a bad line
+    d = dec(("t_s", "ax", "ay", "az", "gx", "gy", "gz"))
+    assert d.feed(b"1e10,0,0,1,0,0,0\n") == [] and d.counters_dict()["bad_lines"] == 1
     c2 = DeviceClock(1e3, 1 << 32)
     a, b = c2((1 << 32) - 100), c2(900)
     assert b - a == 1_000_000 and c2.wraps == 1

@@ -140,6 +140,30 @@ def test_frames_from_another_system_bad_crc_and_other_types_are_counted_and_skip
     assert [r.t_device_ns for r in d.feed(good + highres(stranger, 3000))] == [3_000_000]
 
 
+def test_another_component_of_the_locked_system_is_counted():
+    autopilot, companion = board(1, 1), board(1, 191)
+    d = MavlinkDecoder()
+    out = d.feed(highres(autopilot, 1000) + highres(companion, 1500) + quat(companion, 1)
+                 + highres(autopilot, 2000))
+    assert [r.t_device_ns for r in out] == [1_000_000, 2_000_000]
+    assert d.counters_dict()["foreign_component"] == 2
+
+
+def test_a_refused_stream_request_is_counted_and_resent():
+    tx = board(1, 1)
+    d = MavlinkDecoder(MavlinkOptions(request_rate_hz=50, system_id=1))
+    first = [m.get_type() for m in board(9).parse_buffer(d.outgoing(0.0))]
+    assert first.count("COMMAND_LONG") == 2  # --system-id: the target is known at once
+    d.feed(tx.command_ack_encode(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                 mavlink.MAV_RESULT_UNSUPPORTED).pack(tx))
+    assert d.counters_dict()["requests_refused"] == 1
+    again = [m.get_type() for m in board(9).parse_buffer(d.outgoing(5.0))]
+    assert again.count("COMMAND_LONG") == 2
+    for t in range(10, 100, 5):  # at most 5 tries of both
+        d.outgoing(float(t))
+    assert d.counters_dict()["requests_sent"] == 10
+
+
 def test_non_finite_values_are_counted():
     tx = board()
     d = MavlinkDecoder()

@@ -46,8 +46,8 @@ class DeviceClock:
         (negative, not finite, beyond the bus's range)."""
         if not (raw == raw and 0 <= raw < 1e30):  # NaN, negative, absurd
             return None
-        if self.wrap_ticks is not None:
-            raw = raw % self.wrap_ticks
+        if self.wrap_ticks is not None and raw >= self.wrap_ticks:
+            self.wrap_ticks = None  # not a 32-bit counter after all: a 64-bit one never wraps
         if self._last_raw is not None and raw < self._last_raw:
             step_ns = (raw + (self.wrap_ticks or 0) - self._last_raw) * self.ns_per_tick
             if self.wrap_ticks is not None and step_ns <= WRAP_WINDOW_NS:
