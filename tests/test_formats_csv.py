@@ -70,7 +70,7 @@ def test_header_line_names_the_columns():
     assert header_columns(["1", "2", "3", "4", "5", "6"]) is None
     d = CsvDecoder()
     out = d.feed(b"Adafruit MPU6050 test!\nMPU6050 Found!\nax;ay;az;gx;gy;gz\n0;0;1;1;2;3\n")
-    assert len(out) == 1 and d.counters["bad_lines"] == 3 and d.counters["headers"] == 1
+    assert len(out) == 1 and d.c["bad_lines"] == 3 and d.c["headers"] == 1
     assert np.isnan(out[0].reading.mag_gauss).all()  # no magnetometer columns: 6D
 
 

@@ -115,6 +115,36 @@ class LineSplitter:
         return rest.strip()
 
 
+class DecoderBase:
+    """A decoder that decodes while it scans: :meth:`records` gives the scanned items back."""
+
+    @staticmethod
+    def records(items: list) -> list:
+        return items
+
+    def feed(self, data: bytes) -> list:
+        return self.scan(data)
+
+
+class LineDecoder(DecoderBase):
+    """A decoder of text lines: its counters ``c`` (``lines``, ``bad_lines`` …), the splitter's
+    overlong lines counted as bad lines, an unterminated line at the port's closing too."""
+
+    def __init__(self, max_line: int, **counters: int) -> None:
+        self.lines = LineSplitter(max_line)
+        self.c = {"lines": 0, "bad_lines": 0, **counters}
+
+    def reset_stream(self) -> list:
+        if self.lines.flush():
+            self.c["bad_lines"] += 1
+        return []
+
+    def counters_dict(self) -> dict[str, int]:
+        c = dict(self.c)
+        c["bad_lines"] += self.lines.overlong
+        return {"bytes_in": self.lines.bytes_in, **c}
+
+
 class OnceLog:
     """Logs each kind of skipped input once (the counters carry the totals), with an example."""
 

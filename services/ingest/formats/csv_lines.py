@@ -18,7 +18,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-from triax.services.ingest.formats.base import LineSplitter, OnceLog, option_group, sensor_record
+from triax.services.ingest.formats.base import LineDecoder, OnceLog, option_group, sensor_record
 from triax.services.ingest.formats.clock import DeviceClock, HostClock
 
 from triax.conventions import GRAVITY_M_S2
@@ -117,27 +117,22 @@ def header_columns(fields: list[str]) -> list[str] | None:
     return cols
 
 
-class CsvDecoder:
+class CsvDecoder(LineDecoder):
     """Bytes of CSV lines → IMU records. Never raises on input."""
 
     def __init__(self, opts: CsvOptions | None = None, host_clock: HostClock | None = None):
+        super().__init__(MAX_LINE, headers=0, imu_samples=0)
         self.opts = opts = opts or CsvOptions()
         self.layout = parse_columns(opts.columns) if opts.columns else None
         self.from_header = opts.columns is None
         self.delimiter = DELIMITERS[opts.delimiter]
         self.scale = {"g": GYR_UNITS[opts.gyr_unit], "a": ACC_UNITS[opts.acc_unit],
                       "m": MAG_UNITS[opts.mag_unit]}
-        self.lines = LineSplitter(MAX_LINE)
         self.host = host_clock or HostClock()
         self.clock: DeviceClock | None = None
         self._seq = 0
         self._acc_norms: list[float] = []
         self.once = OnceLog()
-        self.counters = {"lines": 0, "bad_lines": 0, "headers": 0, "imu_samples": 0}
-
-    @property
-    def bytes_in(self) -> int:
-        return self.lines.bytes_in
 
     def _split(self, line: str) -> list[str]:
         d = self.delimiter
@@ -149,18 +144,18 @@ class CsvDecoder:
         return fields
 
     def _bad(self, kind: str, text: str) -> None:
-        self.counters["bad_lines"] += 1
+        self.c["bad_lines"] += 1
         self.once(f"csv-{kind}", f"csv: skipped a {text}")
 
     def _header(self, fields: list[str], line: str) -> bool:
         cols = header_columns(fields)
         if cols is None:
             return False
-        self.counters["headers"] += 1
+        self.c["headers"] += 1
         if not self.from_header:
             self._bad("header", f"header line (--columns given): {line[:80]!r}")
             return True
-        self.counters["bad_lines"] += 1  # not data either
+        self.c["bad_lines"] += 1  # not data either
         layout = parse_columns(cols)
         if layout != self.layout:
             self.layout, self.clock = layout, None
@@ -177,7 +172,7 @@ class CsvDecoder:
             return None
         if not text:
             return None
-        self.counters["lines"] += 1
+        self.c["lines"] += 1
         fields = self._split(text)
         if self._header(fields, text):
             return None
@@ -231,7 +226,7 @@ class CsvDecoder:
         if host_pending:
             for i, t in zip(host_pending, self.host.times(len(host_pending)), strict=True):
                 out[i] = _with_time(out[i], t)
-        self.counters["imu_samples"] += len(out)
+        self.c["imu_samples"] += len(out)
         self._check_units(out)
         return out
 
@@ -250,23 +245,8 @@ class CsvDecoder:
             self.once("csv-unit", f"csv: the accelerometer reads {g * GRAVITY_M_S2:.2f} m/s² at "
                       "the median: is it g? (--acc-unit g)")
 
-    @staticmethod
-    def records(items: list) -> list:
-        return items
-
-    def feed(self, data: bytes) -> list:
-        return self.scan(data)
-
-    def reset_stream(self) -> list:
-        """The port closed: an unterminated last line is a bad line."""
-        if self.lines.flush():
-            self.counters["bad_lines"] += 1
-        return []
-
     def counters_dict(self) -> dict[str, int]:
-        c = dict(self.counters)
-        c["bad_lines"] += self.lines.overlong
-        return {"bytes_in": self.lines.bytes_in, **c,
+        return {**super().counters_dict(),
                 "clock_resets": self.clock.resets if self.clock else 0,
                 "clock_wraps": self.clock.wraps if self.clock else 0}
 

@@ -27,7 +27,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from triax.services.ingest.formats.base import OnceLog, option_group, sensor_record, unit_quat
+from triax.services.ingest.formats.base import (
+    DecoderBase,
+    OnceLog,
+    option_group,
+    sensor_record,
+    unit_quat,
+)
 from triax.services.ingest.formats.clock import DeviceClock
 from triax.services.ingest.formats.transport import open_port
 from triax.services.ingest.records import BoardAttitudeRecord
@@ -89,7 +95,7 @@ def _imu_kind(msg_type: str, msg, imu_id: int) -> str | None:
     return None
 
 
-class MavlinkDecoder:
+class MavlinkDecoder(DecoderBase):
     """Bytes of a MAVLink stream → IMU and board-attitude records (see the module). Never
     raises on input."""
 
@@ -139,13 +145,6 @@ class MavlinkDecoder:
             if rec is not None:
                 out.append(rec)
         return out
-
-    @staticmethod
-    def records(items: list) -> list:
-        return items
-
-    def feed(self, data: bytes) -> list:
-        return self.scan(data)
 
     def _message(self, msg):
         kind = msg.get_type()

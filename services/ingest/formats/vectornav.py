@@ -29,7 +29,7 @@ from dataclasses import replace
 from functools import reduce
 
 import numpy as np
-from triax.services.ingest.formats.base import LineSplitter, OnceLog, sensor_record, unit_quat
+from triax.services.ingest.formats.base import LineDecoder, OnceLog, sensor_record, unit_quat
 from triax.services.ingest.formats.clock import HostClock
 from triax.services.ingest.records import BoardAttitudeRecord
 
@@ -56,18 +56,16 @@ def crc16(body: bytes) -> int:
     return binascii.crc_hqx(body, 0)
 
 
-class VectorNavDecoder:
+class VectorNavDecoder(LineDecoder):
     """Bytes of VectorNav ASCII output → IMU and board-attitude records. Never raises on
     input."""
 
     def __init__(self, host_clock: HostClock | None = None) -> None:
-        self.lines = LineSplitter(MAX_LINE)
+        super().__init__(MAX_LINE, imu_samples=0, board_samples=0, checksum_errors=0,
+                         unchecked_lines=0, bad_values=0, other_messages=0, sensor_errors=0)
         self.host = host_clock or HostClock()
         self._seq = 0
         self.once = OnceLog()
-        self.c = {"lines": 0, "imu_samples": 0, "board_samples": 0, "checksum_errors": 0,
-                  "unchecked_lines": 0, "bad_lines": 0, "bad_values": 0, "other_messages": 0,
-                  "sensor_errors": 0}
 
     def _checked(self, line: bytes):
         """(sentence name, fields) of a line whose checksum holds, or None (counted)."""
@@ -156,23 +154,6 @@ class VectorNavDecoder:
         self.c["imu_samples"] += len(parsed)
         self.c["board_samples"] += len(out) - len(parsed)
         return out
-
-    @staticmethod
-    def records(items: list) -> list:
-        return items
-
-    def feed(self, data: bytes) -> list:
-        return self.scan(data)
-
-    def reset_stream(self) -> list:
-        if self.lines.flush():
-            self.c["bad_lines"] += 1
-        return []
-
-    def counters_dict(self) -> dict[str, int]:
-        c = dict(self.c)
-        c["bad_lines"] += self.lines.overlong
-        return {"bytes_in": self.lines.bytes_in, **c}
 
 
 def decoder(cfg) -> VectorNavDecoder:
