@@ -149,8 +149,12 @@ class IngestCore:
         readings = [r.reading for r in imu]
         mag, calibrated, states = self._mags(imu, t_host_ns)
         # a source without a magnetometer: "not measured" (zeros and the flag on the wire)
-        no_mag = ~np.all(np.isfinite(mag), axis=1)
-        mag[no_mag] = 0.0
+        no_mag = ~np.isfinite(mag).all(axis=1)
+        missing = [0] * len(imu)
+        if no_mag.any():
+            mag[no_mag] = 0.0
+            missing = [MISSING_MAG if m else 0 for m in no_mag.tolist()]
+            calibrated = [c and not m for c, m in zip(calibrated, no_mag, strict=True)]
         self._last_imu_host = (imu[-1].seq, t_host_ns[-1])
         return ImuBatch(
             rig=self.rig, **self._source, seq=[r.seq for r in imu],
@@ -162,8 +166,7 @@ class IngestCore:
             aux_adc_v=[0.0 if r.aux_adc_v is None else r.aux_adc_v for r in readings],
             stale=[r.stale for r in readings], alarm=[r.alarm for r in readings],
             nd_mask=[r.nd_mask for r in readings], ea_mask=[r.ea_mask for r in readings],
-            mag_calibrated=[c and not m for c, m in zip(calibrated, no_mag, strict=True)],
-            missing=[MISSING_MAG if m else 0 for m in no_mag.tolist()]), states
+            mag_calibrated=calibrated, missing=missing), states
 
     def _board_batch(self, recs: list[BoardAttitudeRecord], t_host_ns: list[int]
                      ) -> AttitudeBatch:
@@ -207,9 +210,10 @@ class IngestCore:
         attitude), then the source's own estimates ("board"). ``t_host_ns``: when the records
         were read (one time for all, or one per record)."""
         hosts = t_host_ns if isinstance(t_host_ns, list) else [t_host_ns] * len(records)
-        imu = [(r, t) for r, t in zip(records, hosts, strict=True) if isinstance(r, ImuRecord)]
-        enc = [(r, t) for r, t in zip(records, hosts, strict=True)
-               if isinstance(r, EncoderRecord)]
+        by_kind: dict[type, list] = {ImuRecord: [], EncoderRecord: [], BoardAttitudeRecord: []}
+        for r, t in zip(records, hosts, strict=True):
+            by_kind[type(r)].append((r, t))
+        imu, enc, board = by_kind.values()
         out: list[tuple[str, Batch | Message]] = []
         for i in range(0, len(imu), MAX_BATCH):
             part = imu[i:i + MAX_BATCH]
@@ -220,8 +224,6 @@ class IngestCore:
             part = enc[i:i + MAX_BATCH]
             e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
             out += [("encoder", e), ("reference", r)]
-        board = [(r, t) for r, t in zip(records, hosts, strict=True)
-                 if isinstance(r, BoardAttitudeRecord)]
         for i in range(0, len(board), MAX_BATCH):
             part = board[i:i + MAX_BATCH]
             out.append(("board", self._board_batch([r for r, _ in part], [t for _, t in part])))
