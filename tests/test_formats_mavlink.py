@@ -3,6 +3,7 @@ UDP stream is sent by pymavlink's own ``mavutil`` connection."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -209,6 +210,53 @@ def test_heartbeat_and_stream_request_decode_with_pymavlink_and_stop_once_acknow
     d.feed(ack + ack)
     assert [m.get_type() for m in rx.parse_buffer(d.outgoing(10.0))] == ["HEARTBEAT"]
     assert d.counters_dict()["requests_accepted"] == 2
+
+
+def test_serial_link_on_a_pty_both_ways(tmp_path):
+    """A board on a (pty) serial port: its pymavlink frames in, our heartbeat and stream
+    request out — read back from the board's side and parsed by pymavlink."""
+    import os
+    import tty
+
+    rig = f"mavpty{free_port()}"
+    link = str(tmp_path / "ttyACM0")
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.symlink(os.ttyname(slave), link)
+    os.close(slave)
+    os.set_blocking(master, False)
+    bus = open_bus(BusSettings(listen=(f"tcp/127.0.0.1:{free_port()}",)))
+    imu = []
+    bus.subscribe(ImuSample, keys.imu(rig), imu.append)
+    opts = MavlinkOptions(request_rate_hz=100)
+    svc = IngestService(IngestConfig(port=link, baud=921600, rig=rig, input_format="mavlink",
+                                     format_options=opts, health_period_s=0.2), bus)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    tx = board(1, 1)
+    heard = board(9)
+    got = []
+
+    def from_ingest():
+        with contextlib.suppress(BlockingIOError):
+            got.extend(m.get_type() for m in heard.parse_buffer(os.read(master, 4096)) or [])
+        return "COMMAND_LONG" in got
+
+    try:
+        assert wait_for(lambda: svc.state == "running")
+        time.sleep(0.3)  # pyserial flushes what waits when it opens the port
+        os.write(master, tx.heartbeat_encode(2, 12, 0, 0, 4).pack(tx))
+        for i in range(20):
+            os.write(master, highres(tx, 1000 + i * 5000) + quat(tx, i))
+        assert wait_for(lambda: len(imu) == 20)
+        assert wait_for(from_ingest, 10), got
+        assert "HEARTBEAT" in got
+    finally:
+        svc.stop()
+        th.join(5)
+        os.close(master)
+        bus.close()
+    assert not th.is_alive()
 
 
 def test_udp_stream_from_pymavlink_through_the_service_with_board_estimates():

@@ -122,7 +122,7 @@ class MavlinkDecoder(DecoderBase):
                   "foreign_component": 0, "other_messages": 0, "other_imu_messages": 0,
                   "bad_values": 0, "board_unpaired": 0, "parser_errors": 0,
                   "requests_sent": 0, "requests_accepted": 0, "requests_refused": 0,
-                  "heartbeats_sent": 0, "clock_resets": 0}
+                  "heartbeats_sent": 0, "send_failures": 0, "clock_resets": 0}
 
     def _parser(self):
         rx = self.mod.MAVLink(None)
@@ -315,7 +315,6 @@ class MavlinkPort:
     def __init__(self, port, decoder: MavlinkDecoder) -> None:
         self.port = port
         self.decoder = decoder
-        self.send_failures = 0
 
     @property
     def in_waiting(self) -> int:
@@ -335,7 +334,7 @@ class MavlinkPort:
             try:
                 self.port.write(data)
             except Exception:  # noqa: BLE001 — a full or gone link: the read will tell
-                self.send_failures += 1
+                self.decoder.c["send_failures"] += 1
         return self.port.read(n)
 
     def close(self) -> None:
