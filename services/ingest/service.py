@@ -1,5 +1,10 @@
 """The ingest service: serial bytes → typed messages on the bus.
 
+The bytes are decoded by the ``--format``'s decoder (:mod:`triax.services.ingest.formats`: the
+rig's framed protocol, the thesis log, CSV, MAVLink, VectorNav …); its records — IMU samples,
+the rig's encoders, the source's own attitude (published as variant ``board``) — are what the
+rest of this module turns into messages, whatever the format.
+
 :class:`IngestCore` is pure (records → messages, no bus, no port). :class:`IngestService` is
 the loop around it: open the port (pyserial: a device, a pty, or a URL such as
 ``socket://host:port``), read, decode, publish; reconnect with exponential backoff when the port
