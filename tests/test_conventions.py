@@ -220,3 +220,53 @@ def test_wrap_pi_range():
     np.testing.assert_allclose(k, np.round(k), atol=1e-12)
     assert C.wrap_pi(np.pi) == pytest.approx(-np.pi)
     assert C.wrap_pi(0.5) == pytest.approx(0.5)
+
+
+# -- ROS (REP-103/105: ENU earth, FLU body) → ours (NED, FRD) ------------------------------------
+
+
+def test_ros_identity_faces_east_level():
+    """A ROS body at the identity has x forward pointing east and z up: in ours it is level,
+    heading 90° (east), and its FRD right axis points south."""
+    q = C.ros_quat_to_ned(np.array([1.0, 0, 0, 0]))
+    np.testing.assert_allclose(np.degrees(C.quat_to_euler(q)), [0, 0, 90], atol=1e-12)
+    np.testing.assert_allclose(C.quat_rotate(q, [0, 1.0, 0]), [-1, 0, 0], atol=1e-15)  # south
+    np.testing.assert_allclose(C.quat_rotate(q, [0, 0, 1.0]), [0, 0, 1], atol=1e-15)  # down
+
+
+def test_ros_yaw_pitch_roll_signs():
+    """REP-103's yaw is counter-clockwise from east seen from above, ours clockwise from north;
+    its pitch about the left axis puts the nose down, ours about the right axis up."""
+    yaw90 = C.quat_from_axis_angle([0, 0, 1.0], np.pi / 2)  # ROS: faces north
+    np.testing.assert_allclose(np.degrees(C.quat_to_euler(C.ros_quat_to_ned(yaw90))), [0, 0, 0],
+                               atol=1e-12)
+    nose_down = C.quat_from_axis_angle([0, 1.0, 0], np.radians(20))  # ROS: +20° about y (left)
+    np.testing.assert_allclose(np.degrees(C.quat_to_euler(C.ros_quat_to_ned(nose_down))),
+                               [0, -20, 90], atol=1e-12)
+    right_down = C.quat_from_axis_angle([1.0, 0, 0], np.radians(15))  # ROS: left side up
+    np.testing.assert_allclose(np.degrees(C.quat_to_euler(C.ros_quat_to_ned(right_down))),
+                               [15, 0, 90], atol=1e-12)
+
+
+def test_ros_gravity_reading_is_ours():
+    """REP-145: a level IMU at rest reads +9.81 on its z (up) axis; ours reads −9.81 on z
+    (down): the accelerometer measures specific force, upwards."""
+    np.testing.assert_allclose(C.ros_vector_to_frd([0.0, 0, 9.81]), [0, 0, -9.81])
+    np.testing.assert_allclose(C.ros_vector_to_frd(C.ros_vector_to_frd([1.0, 2, 3])), [1, 2, 3])
+
+
+def test_ros_mapping_keeps_every_world_vector():
+    """For any attitude and body vector: the ROS earth image (ENU) of the FLU vector equals ours
+    (NED) of the FRD vector, axes swapped; and back with quat_to_ros."""
+    rng = np.random.default_rng(RNG_SEED + 13)
+    q_ros = _random_quats(rng, 50)
+    v_flu = rng.normal(size=(50, 3))
+    enu = C.quat_rotate(q_ros, v_flu)
+    ned = C.quat_rotate(C.ros_quat_to_ned(q_ros), C.ros_vector_to_frd(v_flu))
+    np.testing.assert_allclose(ned, np.stack([enu[:, 1], enu[:, 0], -enu[:, 2]], 1), atol=1e-13)
+    np.testing.assert_allclose(C.quat_rotate(C.ros_quat_to_enu(q_ros), C.ros_vector_to_frd(v_flu)),
+                               enu, atol=1e-13)
+    assert _same_rotation(C.quat_to_ros(C.ros_quat_to_ned(q_ros)), q_ros)
+    assert _same_rotation(C.quat_to_ros(C.ros_quat_to_enu(q_ros), earth="ENU"), q_ros)
+    with pytest.raises(ValueError, match="earth"):
+        C.quat_to_ros(q_ros, earth="NWU")

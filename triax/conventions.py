@@ -7,6 +7,9 @@
   roll = atan2(R32, R33), pitch = −asin(R31), yaw = atan2(R21, R11), in radians.
 - SI units everywhere: rad/s, m/s², seconds. Magnetometers are used for their direction only.
 - The accelerometer measures specific force: a sensor at rest reads +9.81 m/s² *upwards*.
+- Body axes are the sensor's own; where a source names its body frame, ours is FRD (x forward,
+  y right, z down). ROS (REP-103/105) uses ENU earth and FLU body (x forward, y left, z up):
+  the ``ros_*`` functions below are the only place that mapping is made.
 
 All functions accept a single quaternion ``(4,)`` or a batch ``(N, 4)``.
 """
@@ -168,6 +171,37 @@ def ned_to_enu(q_ned: np.ndarray) -> np.ndarray:
 def enu_to_ned(q_enu: np.ndarray) -> np.ndarray:
     """Body→ENU quaternion → body→NED quaternion (the body frame is unchanged)."""
     return quat_multiply(Q_ENU_FROM_NED, q_enu)
+
+
+#: π about x: FRD body axes ↔ FLU body axes (y and z flip sign); the same rotation both ways.
+Q_FLU_FROM_FRD = np.array([0.0, 1.0, 0.0, 0.0])
+_FLU_FRD_SIGNS = np.array([1.0, -1.0, -1.0])
+
+
+def ros_vector_to_frd(v_flu: np.ndarray) -> np.ndarray:
+    """A body vector in ROS's FLU axes (an ``Imu``'s rates and accelerations, a
+    ``MagneticField``) in FRD axes: ``(x, −y, −z)``. Its own inverse."""
+    return np.asarray(v_flu, dtype=float) * _FLU_FRD_SIGNS
+
+
+def ros_quat_to_enu(q_enu_flu: np.ndarray) -> np.ndarray:
+    """A ROS orientation (FLU body → ENU, ``[w, x, y, z]``) as FRD body → ENU:
+    ``q ⊗ Q_FLU_FROM_FRD`` (an FRD vector is first put in FLU axes, then rotated into ENU)."""
+    return quat_multiply(q_enu_flu, Q_FLU_FROM_FRD)
+
+
+def ros_quat_to_ned(q_enu_flu: np.ndarray) -> np.ndarray:
+    """A ROS orientation (FLU body → ENU) as ours: FRD body → NED."""
+    return enu_to_ned(ros_quat_to_enu(q_enu_flu))
+
+
+def quat_to_ros(q: np.ndarray, earth: str = "NED") -> np.ndarray:
+    """Inverse of :func:`ros_quat_to_ned` (``earth="NED"``) or :func:`ros_quat_to_enu`
+    (``earth="ENU"``): an FRD body → earth quaternion as ROS's FLU body → ENU."""
+    if earth not in ("NED", "ENU"):
+        raise ValueError(f"earth must be 'NED' or 'ENU', got {earth!r}")
+    q_enu = ned_to_enu(q) if earth == "NED" else np.asarray(q, dtype=float)
+    return quat_multiply(q_enu, Q_FLU_FROM_FRD)  # Q_FLU_FROM_FRD is a half turn: its inverse ≡ it
 
 
 def wrap_pi(angle_rad: np.ndarray) -> np.ndarray:

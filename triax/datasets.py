@@ -2,7 +2,9 @@
 
 A :class:`Trial` holds the raw IMU arrays (SI units) and the reference as body→**ENU**
 quaternions (``quat_ref_enu``; for RepoIMU the reference frame is unknown and only meaningful
-after alignment, see :mod:`.align`).
+after alignment, see :mod:`.align`). Every source of trials gives this one structure — these
+loaders, the recording readers of :mod:`triax.readers` (ROS 2 bags, EuRoC folders, CSV files)
+— so ``triax evaluate``, ``triax tune`` and ``triax import`` treat them all alike.
 """
 
 from __future__ import annotations
@@ -12,8 +14,12 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from triax.pairing import Pairing
 
 BROAD_SUFFIXES = (".hdf5", ".h5", ".mat")
 _BROAD_ARRAYS = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement")
@@ -28,6 +34,13 @@ class DatasetError(ValueError):
 
 @dataclass
 class Trial:
+    """One recording, per IMU sample (N samples).
+
+    The reference is already at the IMU samples (a recording whose reference has its own times
+    is paired by :func:`triax.pairing.pair_reference` when it is read, and says how in
+    ``pairing``); ``movement`` marks the samples that are scored.
+    """
+
     name: str
     rate_hz: float
     gyr: np.ndarray  #: (N, 3) rad/s
@@ -39,6 +52,9 @@ class Trial:
     source: str = ""
     timestamps_s: np.ndarray | None = None
     reference_frame_known: bool = True  #: False: the reference needs alignment to be scored
+    t0_ns: int = 0  #: stamp of the first sample, ns (its source's clock); timestamps_s from it
+    pairing: Pairing | None = None  #: how a reference with its own times was paired
+    notes: list[str] = field(default_factory=list)  #: what reading it did, for the user
 
     def __len__(self) -> int:
         return self.gyr.shape[0]

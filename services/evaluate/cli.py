@@ -23,10 +23,20 @@ and the thesis's Euler errors: roll/pitch/yaw (Z-Y-X, NED), differences wrapped 
 [−180°, 180°) (--wrap-rule zero: an error caused by the ±180° wrap counts as 0).
 'nan_outputs' counts estimate samples that are not finite (left out of the RMSE).
 
-Formats:
+Formats (docs/inputs.md):
   broad    a directory of BROAD trials (.hdf5 / .mat; trials.json gives the groups)
   repoimu  a directory of RepoIMU .csv files (';'-separated, 2 header lines, 100 Hz); the Vicon
            reference frame is unknown, so use --align
+  rosbag2  a ROS 2 bag (its folder, or a .mcap / .db3 file): --imu-topic, --mag-topic,
+           --reference-topic [--reference-frame CHILD]; ROS's ENU/FLU frames made ours
+  euroc    an ASL folder (EuRoC MAV, TUM-VI: DIR/mav0/...): no magnetometer, every filter runs
+           6D: inclination is meaningful, heading only with --align
+  csv      a CSV file: --columns t_s,gx,gy,gz,ax,ay,az,mx,my,mz,qw,qx,qy,qz (or a header
+           line), units --gyr-unit/--acc-unit/--mag-unit, --reference-earth NED|ENU
+  For these three PATH may also be a directory of recordings. Their reference is paired with
+  each IMU sample at its time: slerped between the reference samples around it when both lie
+  within --reference-tolerance (default 1.5 reference intervals); a sample without is not
+  scored, and counted.
 
 Filters: 'all' = our variants (those that import), 'peers' = vqf, fusion, ahrs_madgwick, or a
 comma-separated list of names. Peers need the extra: pip install 'triax[peers]'.
@@ -38,19 +48,30 @@ examples:
   triax evaluate ../shared/data/broad --filters all,vqf --mag-delay-s 0.014
   triax evaluate ../shared/data/broad --filters all,peers --json results.json
   triax evaluate RepoIMU/ --format repoimu --align
+  triax evaluate run.bag --format rosbag2 --imu-topic /imu/data --mag-topic /imu/mag \
+      --reference-topic /vicon/imu/pose --filters all,vqf
+  triax evaluate MH_01_easy/ --format euroc --filters all,vqf --align
+  triax evaluate log.csv --format csv --gyr-unit deg/s --acc-unit g
 """
+
+#: The formats read by triax.readers (one recording per trial, its reference paired by time).
+RECORDING_FORMATS = ("rosbag2", "euroc", "csv")
+FORMATS = ("broad", "repoimu", *RECORDING_FORMATS)
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
-        help="score filters on recorded trials (BROAD, RepoIMU) against ground truth",
+        help="score filters on recorded trials (BROAD, RepoIMU, ROS 2 bags, EuRoC, CSV) "
+        "against ground truth",
         description=DESCRIPTION,
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("data_dir", metavar="DATA_DIR", help="directory of trials")
-    p.add_argument("--format", choices=("broad", "repoimu"), default="broad",
+    p.add_argument("data_dir", metavar="DATA_DIR",
+                   help="directory of trials; rosbag2, euroc, csv: a recording or a directory "
+                   "of them")
+    p.add_argument("--format", choices=FORMATS, default="broad",
                    help="trial format (default: broad)")
     p.add_argument("--filters", default="all",
                    help="'all' (our variants), 'peers', or names a,b,... (default: all)")
@@ -71,6 +92,7 @@ def register(subparsers) -> None:
                    "the data before they see it); default 0 = off, at most 0.1")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_recording_arguments(p)
     p.set_defaults(func=run)
     _register_tune(subparsers)
     _register_live(subparsers)
@@ -102,6 +124,12 @@ example:
 """
 
 
+def add_recording_arguments(p) -> None:
+    from triax.readers import add_arguments
+
+    add_arguments(p)
+
+
 def _register_tune(subparsers) -> None:
     import os
 
@@ -110,8 +138,9 @@ def _register_tune(subparsers) -> None:
         "cross-validated", description=TUNE_DESCRIPTION, epilog=TUNE_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--filter", required=True, metavar="NAME", help="the variant to tune")
-    p.add_argument("data_dirs", nargs="+", metavar="DATA_DIR", help="directories of trials")
-    p.add_argument("--format", choices=("broad", "repoimu"), default="broad",
+    p.add_argument("data_dirs", nargs="+", metavar="DATA_DIR",
+                   help="directories of trials (rosbag2, euroc, csv: recordings too)")
+    p.add_argument("--format", choices=FORMATS, default="broad",
                    help="trial format (default: broad)")
     p.add_argument("--trials", default=None, metavar="NAMES",
                    help="only these trials (comma-separated names)")
@@ -132,7 +161,62 @@ def _register_tune(subparsers) -> None:
     p.add_argument("--json", metavar="REPORT.json", default=None,
                    help="write the whole report (per trial, per fold) as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_recording_arguments(p)
     p.set_defaults(func=run_tune)
+
+
+def load_recordings(args, path, names=None):
+    """The scorable trials of a recording format at ``path`` and, by name, why the others are
+    not; every trial's notes (what reading did: skipped lines, pairing) go to stderr."""
+    from triax.readers import load_recordings as load
+    from triax.readers import options_from_args
+
+    bad: dict[str, str] = {}
+    trials = load(args.format, path, options_from_args(args), names, skipped=bad)
+    scorable = []
+    for t in trials:
+        for note in t.notes + ([t.pairing.describe()] if t.pairing else []):
+            print(_wrap_note(f"{t.name}: {note}"), file=sys.stderr)
+        why = unscorable(t)
+        if why:
+            bad[t.name] = why
+        else:
+            scorable.append(t)
+    return scorable, bad
+
+
+def unscorable(trial) -> str | None:
+    """Why a recording's trial cannot be scored (no reference, none paired), or None."""
+    if trial.pairing is None:
+        return (f"{trial.source}: cannot score, no reference ("
+                + "; ".join(n for n in trial.notes if "reference" in n or "truth" in n)
+                + "); triax import still converts it")
+    if trial.pairing.paired < 3:
+        return f"{trial.source}: cannot score, {trial.pairing.describe()}"
+    return None
+
+
+def _wrap_note(text: str) -> str:
+    import textwrap
+
+    return textwrap.fill(text, 100, subsequent_indent="    ", break_on_hyphens=False,
+                         break_long_words=False)
+
+
+def recordings_summary(trials, align: bool) -> str:
+    """The text report's preface for recordings: each trial's pairing, and what the metrics
+    mean where there was no magnetometer."""
+    lines = [_wrap_note(f"{t.name}: {t.pairing.describe()}") for t in trials if t.pairing]
+    six = [t.name for t in trials if t.mag is None]
+    if six:
+        which = "every trial" if len(six) == len(trials) else ", ".join(six)
+        lines.append(_wrap_note(
+            f"No magnetometer in {which}: every filter ran 6D (gyro + accelerometer). "
+            "Meaningful: incl., roll, pitch. heading, total and yaw hold each filter's arbitrary "
+            "start heading and its drift: " + (
+                "--align removed the constant offset, they show the drift." if align else
+                "give --align to score them (it removes the constant offset).")))
+    return "\n".join(lines) + "\n\n" if lines else ""
 
 
 def _load_trials(args, data_dirs):
@@ -140,6 +224,12 @@ def _load_trials(args, data_dirs):
 
     trials = []
     for d in data_dirs:
+        if args.format in RECORDING_FORMATS:
+            got, bad = load_recordings(args, d)
+            for why in bad.values():
+                print(f"triax tune: skipping a trial: {why}", file=sys.stderr)
+            trials += got
+            continue
         if not Path(d).is_dir():
             raise FileNotFoundError(f"data directory not found: {d}")
         if args.format == "broad":
@@ -316,7 +406,9 @@ def run(args) -> int:
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
 
     data_dir = Path(args.data_dir)
-    if data_dir.is_file():
+    if args.format in RECORDING_FORMATS:
+        pass  # a file or a directory: the reader says what it needs
+    elif data_dir.is_file():
         return _error(f"{data_dir} is a file; DATA_DIR is the directory of trials (to score "
                       f"this one: triax evaluate {data_dir.parent} --trials {data_dir.stem})")
     if not data_dir.is_dir():
@@ -346,7 +438,10 @@ def run(args) -> int:
               "--filters)", file=sys.stderr)
     bad: dict[str, str] = {}
     try:
-        if args.format == "broad":
+        if args.format in RECORDING_FORMATS:
+            trials, bad = load_recordings(args, data_dir,
+                                          args.trials.split(",") if args.trials else None)
+        elif args.format == "broad":
             names = args.trials.split(",") if args.trials else None
             trials = load_broad_dir(data_dir, names, skipped=bad)
         else:
@@ -369,6 +464,11 @@ def run(args) -> int:
     result["skipped_trials"] = dict(bad)
     if params:
         result["settings"]["params"] = {k: v for k, v in params.items() if k in filters}
+    if args.format in RECORDING_FORMATS:
+        result["recordings"] = {t.name: {"source": t.source, "notes": t.notes, "pairing":
+                                         t.pairing.as_dict() if t.pairing else None,
+                                         "magnetometer": t.mag is not None} for t in trials}
+        sys.stdout.write(recordings_summary(trials, args.align))
     sys.stdout.write(format_report(result))
     if args.json:
         out = Path(args.json)

@@ -16,6 +16,12 @@ BROAD (:func:`broad_messages`, trials via :func:`triax.datasets.load_broad`):
 - ``t_host_ns`` = ``t0_ns + t_device_ns`` (``t0_ns`` defaults to the data file's mtime, so an
   import is reproducible); log time = publish time = ``t_host_ns``.
 
+Recordings (:func:`import_recording`: ROS 2 bags, EuRoC folders, CSV files, read by
+:mod:`triax.readers`): the same messages from the trial, with ``t_device_ns`` = the sample's
+stamp minus the first's, and the reference *paired with the IMU samples by time*
+(:mod:`triax.pairing`) written with their ``seq``; a trial without a magnetometer has its
+``mag_gauss`` flagged missing.
+
 Thesis text log (:func:`thesis_log_messages`, format of docs/wire-protocol.md): the ingest path
 itself (``ThesisLogDecoder`` + ``IngestCore``) gives ``ImuSample``, ``EncoderSample`` and the
 turntable ``ReferenceAttitude``, with ``t_device_ns = index / rate`` and the same ``t_host_ns``
@@ -49,20 +55,31 @@ def _t0(path, t0_ns: int | None) -> int:
     return int(os.stat(path).st_mtime_ns) if t0_ns is None else int(t0_ns)
 
 
+def trial_device_times_ns(trial) -> np.ndarray:
+    """Device time of each sample from the trial's first: its timestamps (a recording's
+    stamps, to the ns) or, without, ``index / rate``."""
+    if trial.timestamps_s is None:
+        return device_times_ns(len(trial), trial.rate_hz)
+    return np.rint(np.asarray(trial.timestamps_s) * 1e9).astype(np.int64)
+
+
 def broad_messages(trial, rig: str = "rig1", t0_ns: int = 0, start: int = 0,
                    count: int | None = None) -> Iterator[KeyedMessage]:
-    """The messages of a BROAD trial (or of samples ``start … start+count``), in time order.
+    """The messages of a trial (or of samples ``start … start+count``), in time order: BROAD's
+    or any recording's (:mod:`triax.readers`), whose reference is already paired with the IMU
+    samples.
 
-    ``seq`` stays the sample index in the trial, so a part keeps the trial's numbering.
+    ``seq`` stays the sample index in the trial, so a part keeps the trial's numbering. A trial
+    without a magnetometer gets its vector flagged missing (``ImuSample.missing``).
     """
     n = len(trial)
     stop = n if count is None else min(n, start + count)
-    t_dev = device_times_ns(n, trial.rate_hz)
+    t_dev = trial_device_times_ns(trial)
     q_ned = quat_canonical(enu_to_ned(trial.quat_ref_enu))
     ref_ok = trial.movement & np.isfinite(trial.quat_ref_enu).all(axis=1)
     euler = np.full((n, 3), np.nan)
     euler[ref_ok] = quat_to_euler(q_ned[ref_ok])
-    mag = trial.mag * UT_TO_GAUSS if trial.mag is not None else np.zeros((n, 3))
+    mag = trial.mag * UT_TO_GAUSS if trial.mag is not None else np.full((n, 3), np.nan)
     imu_key, ref_key = keys.imu(rig), keys.reference(rig)
     gyr, acc = trial.gyr.tolist(), trial.acc.tolist()
     magl, ql, el = mag.tolist(), q_ned.tolist(), euler.tolist()
@@ -124,6 +141,39 @@ def import_broad(path, out_path, *, rig: str = "rig1", t0_ns: int | None = None,
             "reference": "movement samples with a finite opt_quat only, body→NED"}
     return write_messages(broad_messages(trial, rig, t0, start, count), out_path,
                           compression=compression, metadata=meta)
+
+
+#: A stamp later than this (2001-09-09) is a wall-clock time: an import keeps it as host time.
+_EPOCH_NS = 10**18
+
+
+def import_recording(fmt: str, path, out_path, options=None, *, rig: str = "rig1",
+                     t0_ns: int | None = None, compression: str = "zstd"):
+    """A recording (``rosbag2``, ``euroc``, ``csv``: :mod:`triax.readers`) as triax MCAP; the
+    reference is the one paired with the IMU samples, written with their ``seq``. Returns the
+    topic counts and the trial (its notes and pairing say what reading did).
+
+    ``t_host_ns`` = ``t0_ns`` + the sample's time from the first; ``t0_ns`` defaults to the
+    first stamp when it is a wall-clock time (bags, EuRoC), else to the file's mtime.
+    """
+    from triax.readers import RecordingOptions, find, reader
+
+    paths = find(fmt, path)
+    if len(paths) != 1:
+        raise ValueError(f"{path} holds {len(paths)} recordings; import one at a time")
+    trial = reader(fmt).load(paths[0], options or RecordingOptions())
+    if t0_ns is None:
+        t0_ns = trial.t0_ns if trial.t0_ns >= _EPOCH_NS else _t0(path, None)
+    meta = {"source": fmt, "trial": trial.name, "path": str(path), "rate_hz": repr(trial.rate_hz),
+            "samples": str(len(trial)), "first_stamp_ns": str(trial.t0_ns),
+            "reference_samples": str(int(trial.movement.sum())),
+            "magnetometer": "gauss" if trial.mag is not None else "none (6D)",
+            "reference": "paired with the IMU samples by time (same seq), body→NED",
+            "pairing": trial.pairing.describe() if trial.pairing else "no reference",
+            "notes": " | ".join(trial.notes)}
+    topics = write_messages(broad_messages(trial, rig, t0_ns), out_path,
+                            compression=compression, metadata=meta)
+    return topics, trial
 
 
 def import_thesis_log(path, out_path, *, rig: str = "rig1", rate_hz: float = 100.0,

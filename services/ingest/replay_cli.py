@@ -98,11 +98,19 @@ def _finish(replayer, watch, args, stop, wait_for_ends) -> int:
     return 1
 
 
+#: Import kinds read by triax.readers (a bag or ASL folder is a directory).
+RECORDING_KINDS = ("rosbag2", "euroc", "csv")
+
+
 def cmd_import(args) -> int:
     from triax.services.ingest import importer
 
     src = Path(args.path)
-    if not src.is_file():
+    if args.kind in RECORDING_KINDS:
+        if not src.exists():
+            print(f"triax import: not found: {src}", file=sys.stderr)
+            return 2
+    elif not src.is_file():
         print(f"triax import: no such file: {src}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path(f"{src.stem}.mcap")
@@ -112,7 +120,9 @@ def cmd_import(args) -> int:
         print(f"triax import: {out} is the input; give another -o", file=sys.stderr)
         return 2
     try:
-        if args.kind == "broad":
+        if args.kind in RECORDING_KINDS:
+            topics = _import_recording(args, src, out)
+        elif args.kind == "broad":
             topics = importer.import_broad(src, out, rig=args.rig, t0_ns=args.t0_ns,
                                            start=args.start, count=args.count)
         else:
@@ -121,7 +131,7 @@ def cmd_import(args) -> int:
             if counters["rejected_lines"]:
                 print(f"triax import: {counters['rejected_lines']} lines rejected",
                       file=sys.stderr)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError) as exc:  # DatasetError is a ValueError
         print(f"triax import: {exc}", file=sys.stderr)
         return 2
     for topic, count in topics.items():
@@ -130,6 +140,26 @@ def cmd_import(args) -> int:
           f"topics)", file=sys.stderr)
     print(out)
     return 0
+
+
+def _import_recording(args, src: Path, out: Path) -> dict[str, int]:
+    """A bag, ASL folder or CSV file → MCAP; what reading did (skipped lines, pairing) on
+    stderr."""
+    import textwrap
+
+    from triax.services.ingest import importer
+
+    from triax.readers import options_from_args
+
+    topics, trial = importer.import_recording(args.kind, src, out, options_from_args(args),
+                                              rig=args.rig, t0_ns=args.t0_ns)
+    lines = trial.notes + [trial.pairing.describe() if trial.pairing else
+                           "no reference: the file has IMU samples only (replay runs the "
+                           "estimators; nothing scores them)"]
+    for line in lines:
+        print(textwrap.fill(f"triax import: {line}", 100, subsequent_indent="    "),
+              file=sys.stderr)
+    return topics
 
 
 def register(subparsers) -> None:
@@ -165,13 +195,25 @@ def register(subparsers) -> None:
     add_bus_arguments(p)
     p.set_defaults(func=cmd_replay)
 
-    p = subparsers.add_parser("import", help="dataset → MCAP with the bus schemas",
-                              description="Write a dataset file as an MCAP recording with the "
-                              "bus's schemas (so it replays through the pipeline); prints the "
-                              "file it wrote.")
-    p.add_argument("kind", choices=("broad", "thesis-log"),
-                   help="broad: a BROAD trial; thesis-log: the thesis's text log")
-    p.add_argument("path", metavar="PATH", help="BROAD .hdf5/.mat trial or thesis text log")
+    p = subparsers.add_parser("import", help="dataset or recording (BROAD, ROS 2 bag, EuRoC, "
+                              "CSV) → MCAP with the bus schemas",
+                              description="Write a dataset file or recording as an MCAP "
+                              "recording with the bus's schemas (so it replays through the "
+                              "pipeline and the live evaluator scores it); prints the file it "
+                              "wrote. A recording's reference is paired with the IMU samples by "
+                              "time (slerp within --reference-tolerance) and written with their "
+                              "seq. Formats and options: docs/inputs.md.",
+                              epilog="examples:\n  triax import rosbag2 run_bag/ --imu-topic "
+                              "/imu/data --mag-topic /imu/mag --reference-topic /mocap/pose "
+                              "-o run.mcap\n  triax replay run.mcap --speed max\n  triax import "
+                              "euroc MH_01_easy/ -o mh01.mcap",
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("kind", choices=("broad", "thesis-log", *RECORDING_KINDS),
+                   help="broad: a BROAD trial; thesis-log: the thesis's text log; rosbag2: a "
+                   "ROS 2 bag (folder, .mcap or .db3); euroc: an ASL folder (EuRoC, TUM-VI); "
+                   "csv: a CSV file with --columns or a header line")
+    p.add_argument("path", metavar="PATH", help="BROAD .hdf5/.mat trial, thesis text log, bag, "
+                   "ASL folder or CSV file")
     p.add_argument("-o", "--out", default=None, metavar="FILE.mcap|DIR",
                    help="the file to write, or a directory for <PATH name>.mcap (default: "
                    "<PATH name>.mcap here)")
@@ -180,7 +222,11 @@ def register(subparsers) -> None:
                    help="thesis-log sample rate, Hz (the lines carry no time)")
     p.add_argument("--t0-ns", type=int, default=None,
                    help="host time of the first sample, ns since the epoch (default: the "
-                   "source file's mtime)")
+                   "source file's mtime; a bag's or EuRoC folder's first stamp when it is a "
+                   "wall-clock time)")
     p.add_argument("--start", type=int, default=0, help="BROAD: first sample to import")
     p.add_argument("--count", type=int, default=None, help="BROAD: number of samples")
+    from triax.readers import add_arguments
+
+    add_arguments(p)
     p.set_defaults(func=cmd_import)
