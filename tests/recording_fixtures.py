@@ -212,7 +212,7 @@ def write_csv(path: Path, header: list[str] | None, rows, *, delimiter=",", befo
         if header:
             w.writerow(header)
         for i, r in enumerate(rows):
-            w.writerow(["" if v is None or (isinstance(v, float) and np.isnan(v)) else repr(v)
+            w.writerow(["" if v is None or np.isnan(v) else repr(float(v))
                         for v in r])
             if garbled_every and (i + 1) % garbled_every == 0:
                 f.write("0.1,0.2,garbage,,\n" if i % 2 else "\x00\x17\xff~~\n")
