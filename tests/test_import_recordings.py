@@ -98,7 +98,8 @@ def test_import_csv_and_bad_input(tmp_path, capsys):
     path = write_csv(tmp_path / "b.csv", ["t_us", "gx", "gy", "gz", "ax", "ay", "az"],
                      [[(s - t[0]) / 1000, *g, *a] for s, g, a in zip(t, gyr, acc, strict=True)],
                      garbled_every=100)
-    assert main(["import", "csv", str(path), "-o", str(tmp_path / "c.mcap")]) == 0
+    assert main(["import", "csv", str(path), "--gyr-unit", "rad/s", "--acc-unit", "m/s2", "-o",
+                 str(tmp_path / "c.mcap")]) == 0
     err = " ".join(capsys.readouterr().err.split())
     assert "4 lines that do not fit the columns" in err and "no reference" in err
     records, _ = read_log(tmp_path / "c.mcap")

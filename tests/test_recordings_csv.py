@@ -7,19 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from recording_fixtures import attitude, readings, stamps, write_csv
-from triax.services.ingest.formats.columns import (
-    ColumnError,
-    CounterUnwrap,
-    Units,
-    columns_from_header,
-    parse_columns,
-)
+from triax.services.ingest.formats.columns import header_columns, parse_columns, scales
 
 from triax.conventions import enu_to_ned, quat_angle, quat_conj, quat_multiply
 from triax.datasets import DatasetError
 from triax.readers import RecordingOptions, load_recordings
 
 RATE, DURATION = 100.0, 4.0
+SI = RecordingOptions(gyr_unit="rad/s", acc_unit="m/s2")
 HEADER = ["t_s", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz", "qw", "qx", "qy", "qz"]
 
 
@@ -44,7 +39,7 @@ def test_header_units_and_a_slower_reference(tmp_path):
     path = write_csv(tmp_path / "board.csv", HEADER,
                      _rows(t, ref_every=4, gyr_scale=180 / np.pi, acc_scale=1 / 9.80665),
                      before=["MPU-9250 ready", "calibrating... done"])
-    (trial,) = load_recordings("csv", path, RecordingOptions(gyr_unit="deg/s", acc_unit="g"))
+    (trial,) = load_recordings("csv", path)  # deg/s and g: the defaults, as the live format's
     gyr, acc, mag = readings(t)
     np.testing.assert_allclose(trial.gyr, gyr, rtol=1e-12)
     np.testing.assert_allclose(trial.acc, acc, rtol=1e-12)
@@ -62,7 +57,7 @@ def test_header_units_and_a_slower_reference(tmp_path):
 def test_garbled_lines_are_counted_and_skipped(tmp_path):
     t = stamps(RATE, DURATION)
     path = write_csv(tmp_path / "g.csv", HEADER, _rows(t), garbled_every=50)
-    (trial,) = load_recordings("csv", path)
+    (trial,) = load_recordings("csv", path, SI)
     assert len(trial) == len(t)
     assert any("8 lines that do not fit the columns" in n for n in trial.notes)
     np.testing.assert_allclose(trial.gyr, readings(t)[0], rtol=1e-12)
@@ -72,8 +67,9 @@ def test_columns_option_reference_in_enu_and_no_magnetometer(tmp_path):
     t = stamps(RATE, DURATION)
     rows = [[r[0] * 1000.0, *r[4:7], *r[1:4], 0.0, *r[10:]] for r in _rows(t, earth="ENU")]
     path = write_csv(tmp_path / "x.csv", None, rows, delimiter=";")
-    opts = RecordingOptions(columns="t_ms,ax,ay,az,gx,gy,gz,_,qw,qx,qy,qz", delimiter=";",
-                            reference_earth="ENU")
+    opts = RecordingOptions(columns="t_ms,ax,ay,az,gx,gy,gz,_,qw,qx,qy,qz",
+                            delimiter="semicolon", reference_earth="ENU", gyr_unit="rad/s",
+                            acc_unit="m/s2")
     (trial,) = load_recordings("csv", path, opts)
     assert trial.mag is None and any("6D" in n for n in trial.notes)
     assert trial.pairing.exact == len(t)
@@ -93,44 +89,39 @@ def test_millis_wrap_and_no_time_column(tmp_path):
     ms = [(start + round(r[0] * 1000)) % 2**32 for r in rows]
     path = write_csv(tmp_path / "w.csv", ["t_ms", *HEADER[1:]],
                      [[m, *r[1:]] for m, r in zip(ms, rows, strict=True)])
-    (trial,) = load_recordings("csv", path)
+    (trial,) = load_recordings("csv", path, SI)
     assert len(trial) == len(t) and np.all(np.diff(trial.timestamps_s) > 0)
     np.testing.assert_allclose(trial.timestamps_s, (t - t[0]) * 1e-9, atol=1e-9)
-    u = CounterUnwrap()
-    assert [u(x) for x in (2**32 - 2, 2**32 - 1, 0, 3)] == [2**32 - 2, 2**32 - 1, 2**32,
-                                                           2**32 + 3]
     no_time = write_csv(tmp_path / "n.csv", HEADER[1:], [r[1:] for r in rows])
     with pytest.raises(DatasetError, match="no time column.*--csv-rate"):
-        load_recordings("csv", no_time)
-    (trial,) = load_recordings("csv", no_time, RecordingOptions(rate_hz=RATE))
+        load_recordings("csv", no_time, SI)
+    (trial,) = load_recordings("csv", no_time, RecordingOptions(**{**SI.__dict__,
+                                                                   "rate_hz": RATE}))
     assert trial.rate_hz == pytest.approx(RATE) and trial.pairing.exact == len(t)
 
 
-def test_column_map_errors():
-    with pytest.raises(ColumnError, match="unknown column name 'gyro_x'"):
-        parse_columns("t_s,gyro_x,gy,gz,ax,ay,az")
-    with pytest.raises(ColumnError, match="mag needs all of mx,my,mz"):
-        parse_columns("t_s,gx,gy,gz,ax,ay,az,mx,my")
-    with pytest.raises(ColumnError, match="no acc columns"):
-        parse_columns("t_s,gx,gy,gz")
-    with pytest.raises(ColumnError, match="given twice"):
-        parse_columns("gx,gy,gz,ax,ay,az,gx")
-    with pytest.raises(ColumnError, match="unknown column name 'qw'"):
+def test_the_live_column_map_with_reference_columns():
+    """The live format's map (aliases, negation) and, for recordings only, qw,qx,qy,qz."""
+    lay = parse_columns("t_s,gx,gy,gz,-ax,ay,-az,qw,qx,qy,qz", quaternion=True)
+    assert lay.quat == (7, 8, 9, 10) and lay.time == (0, "t_s") and not lay.has_mag
+    assert (4, "a", 0, -1.0) in lay.vectors
+    with pytest.raises(ValueError, match="unknown column 'qw'"):
         parse_columns("gx,gy,gz,ax,ay,az,qw,qx,qy,qz")  # live: no reference columns
-    assert parse_columns("gx,gy,gz,ax,ay,az,qw,qx,qy,qz", quaternion=True).has_quaternion
-    assert columns_from_header(["Time", "foo"]) is None
-    cmap = columns_from_header([" T_MS", "GX", "gy", "gz", "ax", "ay", "az", "temp"])
-    assert cmap.names == ("t_ms", "gx", "gy", "gz", "ax", "ay", "az", "_")
-    assert cmap.values(["1", "2", "3", "4", "5", "6", "7", "x"])[1] == 2.0
-    assert cmap.values(["1", "2", "3", "4", "5", "6", "inf", "x"]) is None
-    assert cmap.values(["1", "2"]) is None
-    with pytest.raises(ColumnError, match="unknown gyro unit"):
-        Units(gyr="rpm")
+    with pytest.raises(ValueError, match="all four quaternion columns"):
+        parse_columns("gx,gy,gz,ax,ay,az,qw,qx", quaternion=True)
+    with pytest.raises(ValueError, match="unknown column '-qw'"):
+        parse_columns("gx,gy,gz,ax,ay,az,-qw,qx,qy,qz", quaternion=True)
+    assert header_columns(["time_ns", "GyroX", "gyro y", "gyr_z", "AccX", "acc y", "az",
+                           "quat_w", "quat x", "q_y", "qz"], quaternion=True) == \
+        ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "qw", "qx", "qy", "qz"]
+    assert header_columns(["Initializing", "MPU6050"]) is None
+    with pytest.raises(ValueError, match="unknown unit 'rpm'"):
+        scales("rpm", "g", "uT")
 
 
 def test_a_file_without_header_or_columns_is_refused(tmp_path):
     path = write_csv(tmp_path / "h.csv", None, [[1.0, 2.0, 3.0]] * 5)
     with pytest.raises(DatasetError, match="no --columns and no header line"):
         load_recordings("csv", path)
-    with pytest.raises(DatasetError, match="--columns: unknown column name"):
+    with pytest.raises(DatasetError, match="--columns: unknown column 'a'"):
         load_recordings("csv", path, RecordingOptions(columns="a,b,c"))

@@ -62,8 +62,7 @@ FORMATS = ("broad", "repoimu", *RECORDING_FORMATS)
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
-        help="score filters on recorded trials (BROAD, RepoIMU, ROS 2 bags, EuRoC, CSV) "
-        "against ground truth",
+        help="score filters against ground truth: BROAD, RepoIMU, ROS 2 bags, EuRoC, CSV",
         description=DESCRIPTION,
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,

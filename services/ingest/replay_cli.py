@@ -196,7 +196,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_replay)
 
     p = subparsers.add_parser("import", help="dataset or recording (BROAD, ROS 2 bag, EuRoC, "
-                              "CSV) → MCAP with the bus schemas",
+                              "CSV) → MCAP",
                               description="Write a dataset file or recording as an MCAP "
                               "recording with the bus's schemas (so it replays through the "
                               "pipeline and the live evaluator scores it); prints the file it "

@@ -43,9 +43,9 @@ class RecordingOptions:
     reference_sensor: str | None = None  #: the ASL sensor folder of the reference
     # csv
     columns: str | None = None
-    delimiter: str = ","
-    gyr_unit: str = "rad/s"
-    acc_unit: str = "m/s2"
+    delimiter: str = "auto"  #: a name of columns.DELIMITERS
+    gyr_unit: str = "deg/s"  #: the live CSV format's defaults (columns.DEFAULT_UNITS)
+    acc_unit: str = "g"
     mag_unit: str = "uT"
     reference_earth: str = "NED"  #: the earth frame of the CSV's reference quaternions
     rate_hz: float | None = None  #: a CSV without a time column
@@ -101,6 +101,14 @@ def load_recordings(fmt: str, path, options: RecordingOptions | None = None,
 
 def add_arguments(parser) -> None:
     """The recording formats' options (``triax evaluate``, ``tune``, ``import``)."""
+    from triax.services.ingest.formats.columns import (
+        ACC_UNITS,
+        DEFAULT_UNITS,
+        DELIMITERS,
+        GYR_UNITS,
+        MAG_UNITS,
+    )
+
     g = parser.add_argument_group("recordings (--format rosbag2|euroc|csv; docs/inputs.md)")
     g.add_argument("--imu-topic", metavar="TOPIC",
                    help="rosbag2: the sensor_msgs/Imu topic (default: the bag's only one)")
@@ -120,15 +128,17 @@ def add_arguments(parser) -> None:
                    "state_groundtruth_estimate0, else vicon0, mocap0)")
     g.add_argument("--columns", metavar="NAMES",
                    help="csv: a name per field, e.g. t_s,gx,gy,gz,ax,ay,az,mx,my,mz,qw,qx,qy,qz "
-                   "(_ skips one; default: from the header line)")
-    g.add_argument("--delimiter", default=",",
-                   help="csv: field delimiter (default ','; ' ' = any run of spaces/tabs)")
-    g.add_argument("--gyr-unit", default="rad/s", choices=("rad/s", "deg/s"),
-                   help="csv: gyro unit (default rad/s)")
-    g.add_argument("--acc-unit", default="m/s2", choices=("m/s2", "g"),
-                   help="csv: accelerometer unit (default m/s2)")
-    g.add_argument("--mag-unit", default="uT", choices=("uT", "gauss", "nT", "raw"),
-                   help="csv: magnetometer unit (default uT; only its direction is used)")
+                   "(_ skips one, -name negates; default: from the header line)")
+    g.add_argument("--delimiter", choices=sorted(DELIMITERS), default="auto",
+                   help="csv: field separator (default auto: a comma, semicolon or tab if the "
+                   "line has one, else spaces)")
+    g.add_argument("--gyr-unit", choices=sorted(GYR_UNITS), default=DEFAULT_UNITS["gyr_unit"],
+                   help=f"csv: gyro unit (default {DEFAULT_UNITS['gyr_unit']})")
+    g.add_argument("--acc-unit", choices=sorted(ACC_UNITS), default=DEFAULT_UNITS["acc_unit"],
+                   help=f"csv: accelerometer unit (default {DEFAULT_UNITS['acc_unit']})")
+    g.add_argument("--mag-unit", choices=sorted(MAG_UNITS), default=DEFAULT_UNITS["mag_unit"],
+                   help=f"csv: magnetometer unit (default {DEFAULT_UNITS['mag_unit']}; only its "
+                   "direction is used)")
     g.add_argument("--reference-earth", default="NED", choices=("NED", "ENU"),
                    help="csv: the earth frame of the qw,qx,qy,qz columns (body = the IMU's "
                    "axes; default NED)")

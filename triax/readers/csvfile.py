@@ -1,12 +1,13 @@
 """CSV files: the live CSV format's column map (:mod:`triax.services.ingest.formats.columns`)
 plus reference quaternion columns ``qw,qx,qy,qz``.
 
-- ``--columns`` names each field; without it the first line that is not a number line is
-  taken as the header (the same names; others are skipped). Lines before it (a banner) and
+- ``--columns`` names each field; without it a header line before the first sample gives the
+  names (the live format's aliases too: ``AccX``, ``gyro_x`` …). Lines before it (a banner) and
   lines that do not fit the map (another number of fields, a needed field that is not a number)
   are counted and skipped; blank and ``#`` lines are ignored.
-- Units: ``--gyr-unit``, ``--acc-unit``, ``--mag-unit`` (to rad/s, m/s², µT). Time: ``t_s``,
-  ``t_ms``, ``t_us`` (32-bit counters unwrapped) or ``t_ns``; without one, ``--csv-rate``.
+- Units: ``--gyr-unit``, ``--acc-unit``, ``--mag-unit`` (defaults deg/s, g, µT, as the live
+  format's). Time: ``t_s``, ``t_ms``, ``t_us`` (32-bit counters unwrapped) or ``t_ns``; without
+  one, ``--csv-rate``.
 - Reference: the rows whose four quaternion cells are numbers (empty or ``nan`` cells: no
   reference at that row), body (the IMU's axes) → ``--reference-earth`` (NED by default, ENU).
   Paired with the IMU samples by time like every reference (:mod:`triax.pairing`).
@@ -14,6 +15,7 @@ plus reference quaternion columns ``qw,qx,qy,qz``.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,8 @@ from triax.conventions import ned_to_enu
 from triax.datasets import DatasetError, Trial
 
 from .streams import build_trial
+
+GAUSS_TO_UT = 100.0  # a trial's magnetometer is in µT (BROAD's unit)
 
 
 def trial_name(path: Path) -> str:
@@ -37,98 +41,129 @@ def find(path: Path) -> list[Path]:
     return files
 
 
-def _units(options):
-    from triax.services.ingest.formats.columns import ColumnError, Units
+def _unwrap(ticks: np.ndarray, wrap: int) -> np.ndarray:
+    """A 32-bit ``millis()``/``micros()`` column without its wraps: a step back of more than
+    half the range is one wrap (integer ticks only; other values are left as they are)."""
+    if not np.all((ticks >= 0) & (ticks < wrap) & (ticks == np.rint(ticks))):
+        return ticks
+    wraps = np.concatenate([[0], np.cumsum(np.diff(ticks) < -wrap / 2)])
+    return ticks + wraps * float(wrap)
 
+
+def _row(lay, fields: list[str], scale: dict[str, float]) -> list[float] | None:
+    """One line → [t, gyro ×3, acc ×3, mag ×3, quaternion ×4] (NaN: no time, magnetometer or
+    reference), or None when it does not fit the layout."""
+    if len(fields) == lay.n_fields + 1 and fields[-1] == "":
+        fields = fields[:-1]  # a trailing delimiter
+    if len(fields) != lay.n_fields:
+        return None
+    vec = {v: [0.0, 0.0, 0.0] for v in "gam"}
     try:
-        return Units(options.gyr_unit, options.acc_unit, options.mag_unit)
-    except ColumnError as exc:
-        raise DatasetError(str(exc)) from None
+        for i, v, axis, sign in lay.vectors:
+            vec[v][axis] = sign * float(fields[i]) * scale[v]
+        t = float(fields[lay.time[0]]) if lay.time else math.nan
+    except (ValueError, OverflowError):
+        return None
+    if not all(math.isfinite(x) for x in (*vec["g"], *vec["a"])):
+        return None
+    q = [math.nan] * 4
+    if lay.quat is not None:
+        cells = [fields[i].strip() for i in lay.quat]
+        if not all(c.lower() in ("", "nan") for c in cells):  # blank: no reference here
+            try:
+                q = [float(c) for c in cells]
+            except ValueError:
+                return None
+    mag = vec["m"] if lay.has_mag else [math.nan] * 3
+    return [t, *vec["g"], *vec["a"], *mag, *q]
 
 
 def read_rows(path: Path, options, notes: list[str]):
-    """The column map and the numbers of every line that fits it (rows × fields)."""
+    """The layout and the rows (:func:`_row`) of every line that fits it; a banner before the
+    header and lines that do not fit are counted in ``notes``."""
     from triax.services.ingest.formats.columns import (
-        ColumnError,
-        columns_from_header,
-        is_header,
+        DELIMITERS,
+        header_columns,
         parse_columns,
+        scales,
         split_fields,
     )
 
     try:
-        cmap = parse_columns(options.columns, quaternion=True) if options.columns else None
-    except ColumnError as exc:
-        raise DatasetError(f"--columns: {exc}") from None
-    rows, bad, first_bad, header_at = [], 0, None, None
+        lay = parse_columns(options.columns, quaternion=True) if options.columns else None
+        scale = scales(options.gyr_unit, options.acc_unit, options.mag_unit)
+        delimiter = DELIMITERS[options.delimiter]
+    except ValueError as exc:
+        raise DatasetError(f"--columns: {exc}" if "column" in str(exc) else str(exc)) from None
+    except KeyError:
+        raise DatasetError(f"unknown --delimiter {options.delimiter!r}; known: "
+                           f"{', '.join(DELIMITERS)}") from None
+    rows, bad, first_bad, header = [], 0, None, None
     with open(path, encoding="utf-8", errors="replace") as f:
         for lineno, line in enumerate(f, 1):
             if not line.strip() or line.lstrip().startswith("#"):
                 continue
-            fields = split_fields(line, options.delimiter)
-            if header_at is None and not rows and is_header(fields):
-                found = columns_from_header(fields, quaternion=True)
-                if found is not None:  # the header (--columns, when given, wins)
-                    cmap, header_at = cmap or found, lineno
+            fields = split_fields(line.strip(), delimiter, drop_trailing=False)
+            if header is None and not rows:
+                cols = header_columns(fields, quaternion=True)
+                if cols is not None:  # the header (--columns, when given, wins)
+                    header = cols
+                    lay = lay or parse_columns(cols, quaternion=True)
                     continue
-            values = cmap.values(fields) if cmap is not None else None
-            if values is None:
+            row = _row(lay, fields, scale) if lay is not None else None
+            if row is None:
                 bad += 1
                 first_bad = first_bad or lineno
                 continue
-            rows.append(values)
-    if cmap is None:
-        raise DatasetError(f"{path}: no --columns and no header line naming gx,gy,gz and "
-                           "ax,ay,az")
+            rows.append(row)
+    if lay is None:
+        raise DatasetError(f"{path}: no --columns and no header line naming the gyro and "
+                           "accelerometer (e.g. gx,gy,gz,ax,ay,az)")
     if bad:
-        notes.append(f"{path.name}: {bad} lines that do not fit the columns "
-                     f"({cmap.describe()}) skipped, the first: line {first_bad}")
-    return cmap, np.array(rows, dtype=float).reshape(-1, cmap.width)
+        notes.append(f"{path.name}: {bad} lines that do not fit the columns skipped (banner, "
+                     f"garbled, another number of fields), the first: line {first_bad}")
+    if header is not None and options.columns:
+        notes.append(f"{path.name}: its header line skipped (--columns given)")
+    return lay, np.array(rows, dtype=float).reshape(-1, 14)
 
 
-def _times_ns(cmap, data: np.ndarray, options, path: Path) -> np.ndarray:
-    from triax.services.ingest.formats.columns import COUNTER_COLUMNS, TIME_COLUMNS, CounterUnwrap
+def _times_ns(lay, t: np.ndarray, options, path: Path) -> np.ndarray:
+    from triax.services.ingest.formats.columns import RECORDING_TIME_COLUMNS
 
-    name = cmap.time
-    if name is None:
+    if lay.time is None:
         if not options.rate_hz or options.rate_hz <= 0:
             raise DatasetError(f"{path}: no time column (t_s, t_ms, t_us, t_ns): give "
                                "--csv-rate HZ")
-        return np.rint(np.arange(data.shape[0]) * (1e9 / options.rate_hz)).astype(np.int64)
-    t = data[:, cmap.index(name)]
-    if name in COUNTER_COLUMNS and np.all((t >= 0) & (t < 2.0**32) & (t == np.rint(t))):
-        t = CounterUnwrap().many(t).astype(float)
-    return np.rint(t * TIME_COLUMNS[name]).astype(np.int64)
+        return np.rint(np.arange(t.shape[0]) * (1e9 / options.rate_hz)).astype(np.int64)
+    ns_per_tick, wrap = RECORDING_TIME_COLUMNS[lay.time[1]]
+    if wrap is not None:
+        t = _unwrap(t, wrap)
+    return np.rint(t * ns_per_tick).astype(np.int64)
 
 
 def load(path: Path, options) -> Trial:
-    from triax.services.ingest.formats.columns import GAUSS_TO_UT, QUATERNION, VECTORS
+    from triax.services.ingest.formats.columns import GRAVITY_M_S2
 
     if not path.is_file():
         raise DatasetError(f"{path}: not a file")
-    units = _units(options)
     notes: list[str] = []
-    cmap, data = read_rows(path, options, notes)
+    lay, data = read_rows(path, options, notes)
     if data.shape[0] < 2:
-        raise DatasetError(f"{path}: fewer than two lines fit the columns ({cmap.describe()})")
-    t_ns = _times_ns(cmap, data, options, path)
-    gyr = data[:, cmap.fields(VECTORS["gyr"])] * units.gyr_to_rad_s
-    acc = data[:, cmap.fields(VECTORS["acc"])] * units.acc_to_m_s2
-    mag = None
-    if cmap.has_mag:
-        mag = data[:, cmap.fields(VECTORS["mag"])] * (units.mag_to_gauss * GAUSS_TO_UT)
-    else:
+        raise DatasetError(f"{path}: fewer than two lines fit the columns")
+    t_ns = _times_ns(lay, data[:, 0], options, path)
+    gyr, acc = data[:, 1:4], data[:, 4:7]
+    mag = data[:, 7:10] * GAUSS_TO_UT if lay.has_mag else None
+    if mag is None:
         notes.append("no magnetometer columns (mx,my,mz): every filter runs 6D")
-    g = float(np.median(np.linalg.norm(acc, axis=1)))
-    if units.acc == "m/s2" and 0.5 < g < 2.0:
-        notes.append(f"the accelerometer's median magnitude is {g:.2f} m/s²: in g? "
-                     "(--acc-unit g)")
+    g = float(np.median(np.linalg.norm(acc, axis=1))) / GRAVITY_M_S2
+    if not 0.5 < g < 2.0:
+        notes.append(f"the accelerometer reads {g:.2f} g at the median: another unit? "
+                     f"(--acc-unit, now {options.acc_unit})")
     t_ref = q_ref = None
-    if cmap.has_quaternion:
-        q = data[:, cmap.fields(QUATERNION)]
-        has = np.isfinite(q).all(axis=1)
-        t_ref = t_ns[has]
-        q_ref = q[has] if options.reference_earth == "ENU" else ned_to_enu(q[has])
+    if lay.quat is not None:
+        has = np.isfinite(data[:, 10:14]).all(axis=1)
+        t_ref, q = t_ns[has], data[has, 10:14]
+        q_ref = q if options.reference_earth == "ENU" else ned_to_enu(q)
     else:
         notes.append("no reference columns (qw,qx,qy,qz)")
     return build_trial(path.stem, t_imu_ns=t_ns, gyr=gyr, acc=acc, mag=mag, t_ref_ns=t_ref,

@@ -1,207 +1,154 @@
-"""The CSV column map: which field of a text line holds what, and in which unit.
+"""The CSV column map, one definition for every reader of CSV lines: live (``triax ingest
+--format csv``) and offline (``triax evaluate|import --format csv``, :mod:`triax.readers.
+csvfile`).
 
-One definition for every reader of CSV lines — live (``triax ingest --format csv``) and
-offline (``triax evaluate|import --format csv``, :mod:`triax.readers.csvfile`):
-
-- ``--columns t_ms,ax,ay,az,gx,gy,gz,mx,my,mz``: one name per field, in order. Time: ``t_s``,
-  ``t_ms``, ``t_us`` or ``t_ns``; ``gx gy gz`` the gyro, ``ax ay az`` the accelerometer,
-  ``mx my mz`` the magnetometer, and (recordings only) ``qw qx qy qz`` a reference quaternion;
-  ``_`` skips a field. A vector has all its names or none; gyro and accelerometer are needed.
-- Or the names from a header line (:func:`columns_from_header`; other names are skipped).
-- Units (:class:`Units`): gyro ``rad/s`` or ``deg/s``, accelerometer ``m/s2`` or ``g``,
-  magnetometer ``uT``, ``gauss``, ``nT`` or ``raw`` (the filters use its direction only).
-- ``t_ms`` / ``t_us`` are taken for the 32-bit ``millis()`` / ``micros()`` counters of a
-  microcontroller: :class:`CounterUnwrap` undoes their wrap.
+``--columns t_ms,ax,ay,az,gx,gy,gz,mx,my,mz`` names each field: a time (``t_ms``, ``t_us``,
+``t_s``; offline also ``t_ns``), the accelerometer (``ax ay az``), the gyro (``gx gy gz``), the
+magnetometer (``mx my mz``, optional: without it every filter runs 6D), the temperature
+(``temp_c``), ``_`` to skip a field; a leading ``-`` negates a field (``-az``: a z-up sensor's
+axis turned into the z-down one of ours). Recordings may also name a reference quaternion,
+``qw qx qy qz`` (:func:`parse_columns` with ``quaternion=True``). Without ``--columns`` the names
+come from a header line (:func:`header_columns`: ``ax,ay,az,…``, ``AccX``, ``gyro_x``, ``mag x``
+…). Units: :data:`GYR_UNITS`, :data:`ACC_UNITS`, :data:`MAG_UNITS` (to rad/s, m/s², gauss).
+A ``t_ms``/``t_us`` column is an integer ``millis()``/``micros()`` that wraps at 2³²
+(:data:`TIME_COLUMNS`).
 """
 
 from __future__ import annotations
 
-import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
 from triax.conventions import GRAVITY_M_S2
 
-#: Time column → nanoseconds per unit.
-TIME_COLUMNS = {"t_s": 1e9, "t_ms": 1e6, "t_us": 1e3, "t_ns": 1.0}
-#: Time columns that are 32-bit tick counters on the boards that print them.
-COUNTER_COLUMNS = ("t_ms", "t_us")
-VECTORS = {"gyr": ("gx", "gy", "gz"), "acc": ("ax", "ay", "az"), "mag": ("mx", "my", "mz")}
-QUATERNION = ("qw", "qx", "qy", "qz")
-SKIP = "_"
+GYR_UNITS = {"deg/s": np.pi / 180.0, "rad/s": 1.0}
+ACC_UNITS = {"g": GRAVITY_M_S2, "m/s2": 1.0}
+MAG_UNITS = {"uT": 0.01, "gauss": 1.0, "nT": 1e-5, "raw": 1.0}  #: → gauss
+#: The defaults of both readers (what sketches print).
+DEFAULT_UNITS = {"gyr_unit": "deg/s", "acc_unit": "g", "mag_unit": "uT"}
+#: time column → (ns per tick, counter range: an integer millis()/micros() wraps at 2³²)
+TIME_COLUMNS = {"t_ms": (1e6, 1 << 32), "t_us": (1e3, 1 << 32), "t_s": (1e9, None)}
+#: offline only: a recording's nanosecond stamps (EuRoC-style)
+RECORDING_TIME_COLUMNS = {**TIME_COLUMNS, "t_ns": (1.0, None)}
+VECTOR_COLUMNS = {f"{v}{a}": (v, i) for v in "agm" for i, a in enumerate("xyz")}
+QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
+OTHER_COLUMNS = ("temp_c", "_")
+DELIMITERS = {"comma": ",", "semicolon": ";", "tab": "\t", "space": None, "auto": "auto"}
 
-#: Unit → SI factor (rad/s, m/s²); magnetometer unit → gauss (the bus's ``mag_gauss``).
-GYR_UNITS = {"rad/s": 1.0, "deg/s": math.pi / 180.0}
-ACC_UNITS = {"m/s2": 1.0, "g": GRAVITY_M_S2}
-MAG_UNITS = {"uT": 0.01, "gauss": 1.0, "nT": 1e-5, "raw": 1.0}
-GAUSS_TO_UT = 100.0
-
-
-class ColumnError(ValueError):
-    """A column map or unit that cannot be used."""
-
-
-@dataclass(frozen=True)
-class Units:
-    gyr: str = "rad/s"
-    acc: str = "m/s2"
-    mag: str = "uT"
-
-    def __post_init__(self):
-        for what, unit, table in (("gyro", self.gyr, GYR_UNITS), ("accelerometer", self.acc,
-                                                                   ACC_UNITS),
-                                  ("magnetometer", self.mag, MAG_UNITS)):
-            if unit not in table:
-                raise ColumnError(f"unknown {what} unit {unit!r}; known: {', '.join(table)}")
-
-    @property
-    def gyr_to_rad_s(self) -> float:
-        return GYR_UNITS[self.gyr]
-
-    @property
-    def acc_to_m_s2(self) -> float:
-        return ACC_UNITS[self.acc]
-
-    @property
-    def mag_to_gauss(self) -> float:
-        return MAG_UNITS[self.mag]
+#: header names (lower case, letters and digits only) → column
+_ALIASES = {
+    **{f"{p}{a}": f"a{a}" for p in ("a", "acc", "accel", "acceleration", "accelerometer")
+       for a in "xyz"},
+    **{f"{a}{p}": f"a{a}" for p in ("acc", "accel") for a in "xyz"},
+    **{f"{p}{a}": f"g{a}" for p in ("g", "gyr", "gyro", "gyroscope", "rot", "rotation", "w")
+       for a in "xyz"},
+    **{f"{a}{p}": f"g{a}" for p in ("gyr", "gyro") for a in "xyz"},
+    **{f"{p}{a}": f"m{a}" for p in ("m", "mag", "magn", "magnetic", "magnetometer", "compass")
+       for a in "xyz"},
+    **{f"{a}{p}": f"m{a}" for p in ("mag", "magn") for a in "xyz"},
+    **{n: "t_ms" for n in ("tms", "ms", "millis", "timems", "timestampms")},
+    **{n: "t_us" for n in ("tus", "us", "micros", "timeus", "timestampus")},
+    **{n: "t_s" for n in ("ts", "times", "seconds", "timestamps")},
+    **{n: "temp_c" for n in ("temp", "tempc", "temperature", "temperaturec")},
+}
+_QUATERNION_ALIASES = {
+    **{n: "t_ns" for n in ("tns", "ns", "timens", "timestampns")},
+    **{f"{p}{a}": f"q{a}" for p in ("q", "quat", "quaternion", "orientation") for a in "wxyz"},
+}
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 
 
 @dataclass(frozen=True)
-class ColumnMap:
-    """One name per field (``_``: not read)."""
+class _Layout:
+    """Columns resolved: per field index, what it is."""
 
-    names: tuple[str, ...]
-
-    @property
-    def width(self) -> int:
-        return len(self.names)
-
-    def index(self, name: str) -> int | None:
-        return self.names.index(name) if name in self.names else None
-
-    @property
-    def time(self) -> str | None:
-        return next((n for n in self.names if n in TIME_COLUMNS), None)
-
-    @property
-    def has_mag(self) -> bool:
-        return VECTORS["mag"][0] in self.names
-
-    @property
-    def has_quaternion(self) -> bool:
-        return QUATERNION[0] in self.names
-
-    def fields(self, names: tuple[str, ...]) -> list[int]:
-        return [self.names.index(n) for n in names]
-
-    def describe(self) -> str:
-        return ",".join(self.names)
-
-    def values(self, fields: list[str], optional: tuple[str, ...] = QUATERNION
-               ) -> np.ndarray | None:
-        """The numbers of one line split into fields (NaN for ``_`` and for an empty or
-        ``nan`` field of an ``optional`` column), or None when the line does not fit: another
-        number of fields, or a needed field that is not a finite number."""
-        if len(fields) != len(self.names):
-            return None
-        out = np.full(len(fields), np.nan)
-        for i, (name, text) in enumerate(zip(self.names, fields, strict=True)):
-            if name == SKIP:
-                continue
-            text = text.strip()
-            try:
-                v = float(text)
-            except ValueError:
-                if name in optional and text.lower() in ("", "nan"):
-                    continue
-                return None
-            if not math.isfinite(v):
-                if name in optional:
-                    continue
-                return None
-            out[i] = v
-        return out
+    n_fields: int
+    vectors: tuple[tuple[int, str, int, float], ...]  # (field, vector a/g/m, axis, sign)
+    time: tuple[int, str] | None  # (field, t_ms|t_us|t_s|t_ns)
+    temp: int | None
+    has_mag: bool
+    quat: tuple[int, int, int, int] | None = None  # fields of qw, qx, qy, qz (recordings)
 
 
-def _known(quaternion: bool) -> set[str]:
-    names = set(TIME_COLUMNS) | {n for v in VECTORS.values() for n in v}
-    return names | set(QUATERNION) if quaternion else names
+def parse_columns(text: str | tuple[str, ...] | list[str], *, quaternion: bool = False
+                  ) -> _Layout:
+    """``t_ms,ax,…`` → the layout; ValueError naming what is wrong. ``quaternion``: a
+    recording's names too (``qw qx qy qz``, ``t_ns``)."""
+    names = [c.strip() for c in text.split(",")] if isinstance(text, str) else list(text)
+    times = RECORDING_TIME_COLUMNS if quaternion else TIME_COLUMNS
+    vectors, time, temp, seen, quat = [], None, None, set(), {}
+    for i, name in enumerate(names):
+        sign, base = (-1.0, name[1:]) if name.startswith("-") else (1.0, name)
+        if base in VECTOR_COLUMNS:
+            if base in seen:
+                raise ValueError(f"column {base} named twice")
+            seen.add(base)
+            vectors.append((i, *VECTOR_COLUMNS[base], sign))
+        elif base in times and sign > 0:
+            if time is not None:
+                raise ValueError("more than one time column")
+            time = (i, base)
+        elif base == "temp_c" and sign > 0:
+            temp = i
+        elif quaternion and base in QUATERNION_COLUMNS and sign > 0:
+            if base in quat:
+                raise ValueError(f"column {base} named twice")
+            quat[base] = i
+        elif base != "_":
+            raise ValueError(f"unknown column {name!r} (use {', '.join(times)}, ax ay az, gx gy "
+                             "gz, mx my mz, temp_c, " + ("qw qx qy qz, " if quaternion else "")
+                             + "_ to skip; -name negates)")
+    need = {f"{v}{a}" for v in "ag" for a in "xyz"}
+    if not need <= seen:
+        raise ValueError(f"columns lack {', '.join(sorted(need - seen))}")
+    mags = {f"m{a}" for a in "xyz"} & seen
+    if mags and len(mags) != 3:
+        raise ValueError("give all three magnetometer columns or none")
+    if quat and len(quat) != 4:
+        raise ValueError("give all four quaternion columns (qw,qx,qy,qz) or none")
+    return _Layout(len(names), tuple(vectors), time, temp, bool(mags),
+                   tuple(quat[n] for n in QUATERNION_COLUMNS) if quat else None)
 
 
-def _check(names: tuple[str, ...], quaternion: bool) -> ColumnMap:
-    used = [n for n in names if n != SKIP]
-    dup = sorted({n for n in used if used.count(n) > 1})
-    if dup:
-        raise ColumnError(f"column {', '.join(dup)} given twice")
-    if sum(n in TIME_COLUMNS for n in used) > 1:
-        raise ColumnError(f"more than one time column ({', '.join(TIME_COLUMNS)})")
-    groups = dict(VECTORS, **({"quaternion": QUATERNION} if quaternion else {}))
-    for what, group in groups.items():
-        have = [n for n in group if n in used]
-        if have and len(have) != len(group):
-            raise ColumnError(f"{what} needs all of {','.join(group)} (got {','.join(have)})")
-    for need in ("gyr", "acc"):
-        if VECTORS[need][0] not in used:
-            raise ColumnError(f"no {need} columns ({','.join(VECTORS[need])})")
-    return ColumnMap(tuple(names))
-
-
-def parse_columns(spec: str, *, quaternion: bool = False) -> ColumnMap:
-    """A map from ``--columns`` (comma-separated names; ``quaternion``: ``qw qx qy qz`` too)."""
-    names = tuple(n.strip() for n in spec.split(","))
-    known = _known(quaternion)
-    unknown = [n for n in names if n != SKIP and n not in known]
-    if unknown or not names:
-        raise ColumnError(f"unknown column name {', '.join(map(repr, unknown)) or '(none)'}; "
-                          f"known: {', '.join(sorted(known))} and {SKIP} (skip)")
-    return _check(names, quaternion)
-
-
-def columns_from_header(fields: list[str], *, quaternion: bool = False) -> ColumnMap | None:
-    """A map from a header line's fields (case and spaces ignored, other names skipped), or
-    None when it names no gyro or accelerometer."""
-    known = _known(quaternion)
-    names = tuple(n if n in known else SKIP for n in (f.strip().lower() for f in fields))
-    try:
-        return _check(names, quaternion)
-    except ColumnError:
+def header_columns(fields: list[str], *, quaternion: bool = False) -> list[str] | None:
+    """A header line's fields → column names (unknown ones ``_``), or None when it is no
+    header (a field is a number, or the gyro and accelerometer are not all named)."""
+    if any(_NUMBER.match(f.strip()) for f in fields):
         return None
-
-
-def split_fields(line: str, delimiter: str = ",") -> list[str]:
-    """A line's fields; delimiter ``" "`` splits on any run of spaces or tabs."""
-    line = line.strip()
-    return line.split() if delimiter == " " else line.split(delimiter)
-
-
-def is_header(fields: list[str]) -> bool:
-    """True when no field is a number (a header or banner line)."""
+    aliases = {**_ALIASES, **_QUATERNION_ALIASES} if quaternion else _ALIASES
+    cols = []
     for f in fields:
-        try:
-            float(f)
-            return False
-        except ValueError:
-            continue
-    return True
+        name = aliases.get(re.sub(r"[^a-z0-9]", "", f.lower()), "_")
+        cols.append("_" if name in cols else name)
+    try:
+        parse_columns(cols, quaternion=quaternion)
+    except ValueError:
+        return None
+    return cols
 
 
-class CounterUnwrap:
-    """Undoes the wrap of a 32-bit tick counter (``millis()`` after 49.7 days, ``micros()``
-    after 71.6 minutes): a step back of more than half the range is taken as one wrap."""
+def split_fields(line: str, delimiter: str | None, *, drop_trailing: bool = True) -> list[str]:
+    """A line's fields; ``delimiter`` a value of :data:`DELIMITERS` (``"auto"``: a comma,
+    semicolon or tab if the line has one, else spaces; None: spaces). A trailing delimiter
+    (``print(x); print(",")``) adds no field — unless ``drop_trailing`` is false (a recording
+    whose last cells may be empty)."""
+    d = delimiter
+    if d == "auto":
+        d = next((c for c in ",;\t" if c in line), None)
+    fields = [f.strip() for f in line.split(d)]
+    if drop_trailing and len(fields) > 1 and fields[-1] == "":
+        fields.pop()
+    return fields
 
-    RANGE = 1 << 32
 
-    def __init__(self) -> None:
-        self.prev: int | None = None
-        self.offset = 0
-
-    def __call__(self, ticks: int) -> int:
-        if self.prev is not None and self.prev - ticks > self.RANGE // 2:
-            self.offset += self.RANGE
-        self.prev = ticks
-        return ticks + self.offset
-
-    def many(self, ticks: np.ndarray) -> np.ndarray:
-        return np.array([self(int(t)) for t in ticks], dtype=np.int64)
+def scales(gyr_unit: str, acc_unit: str, mag_unit: str) -> dict[str, float]:
+    """Per vector (``g``, ``a``, ``m``): the factor to rad/s, m/s², gauss; ValueError for an
+    unknown unit."""
+    try:
+        return {"g": GYR_UNITS[gyr_unit], "a": ACC_UNITS[acc_unit], "m": MAG_UNITS[mag_unit]}
+    except KeyError as exc:
+        raise ValueError(f"unknown unit {exc.args[0]!r}; gyro {', '.join(GYR_UNITS)}, "
+                         f"accelerometer {', '.join(ACC_UNITS)}, magnetometer "
+                         f"{', '.join(MAG_UNITS)}") from None
