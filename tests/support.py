@@ -35,6 +35,19 @@ def up_port_args() -> list[str]:
     return [x for f, p in up_ports().items() for x in (f, str(p))]
 
 
+def stop_processes(procs, timeout: float = 10.0) -> None:
+    """SIGTERM every process, then wait for each (SIGKILL after ``timeout`` seconds)."""
+    import subprocess
+
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def triax_cmd(*args: str) -> list[str]:
     """The command line of ``triax ARGS`` with this interpreter."""
     return [sys.executable, "-m", "triax.cli", *args]

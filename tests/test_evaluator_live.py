@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from support import stop_processes
 from support import triax_cmd as _triax
 from support import wait_for as _wait_for
 from triax.schemas import (
@@ -314,13 +315,7 @@ def test_pipeline_end_to_end(tmp_path, capsys):
     finally:
         if sim is not None and sim.poll() is None:
             sim.kill()
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
         for s in subs:
             s.close()
         bus.close()

@@ -23,7 +23,7 @@ from recording_fixtures import (
     write_bag,
     write_csv,
 )
-from support import free_port, triax_cmd, wait_for
+from support import free_port, stop_processes, triax_cmd, wait_for
 from triax.schemas import EvaluationStats, ReferenceAttitude, ServiceHealth, keys
 
 from triax.bus import BusSettings, open_bus
@@ -157,13 +157,7 @@ def test_replayed_bag_is_scored_by_the_live_evaluator(tmp_path, capsys):
         assert wait_for(lambda: stats and stats[-1].n_run >= n_ref, 20), \
             (stats[-1] if stats else None, n_ref)
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
         for s in subs:
             s.close()
         bus.close()
