@@ -23,6 +23,22 @@ from triax.readers import RecordingOptions, load_recordings
 from triax.recording import read_log
 
 RATE, DURATION = 200.0, 5.0
+EUROC_VICON0_T_BS = [0.33638, -0.01749, 0.94156, 0.06901,
+                     -0.02078, -0.99972, -0.01114, -0.02781,
+                     0.94150, -0.01582, -0.33665, -0.12395,
+                     0.0, 0.0, 0.0, 1.0]
+EUROC_VICON0_YAML = """%YAML:1.0
+# Sensor extrinsics wrt. the body-frame.
+sensor_type: visual-inertial
+comment: Vicon markers
+T_BS:
+  cols: 4
+  rows: 4
+  data: [0.33638, -0.01749,  0.94156,  0.06901,
+         -0.02078, -0.99972, -0.01114, -0.02781,
+          0.94150, -0.01582, -0.33665, -0.12395,
+          0.0,      0.0,      0.0,      1.0]
+"""
 
 
 def _angle_deg(a, b):
@@ -78,6 +94,13 @@ def test_vicon_markers_are_taken_to_the_imu_by_t_bs(tmp_path):
     assert err.max() < 0.01
     assert any("T_BS rotates by 110.00°: applied" in n for n in trial.notes)
     np.testing.assert_allclose(matrix_to_quat(t_bs[:3, :3]), q_bs, atol=1e-12)
+    # EuRoC's own vicon0/sensor.yaml (Vicon room sequences), five digits a number
+    (root / "mav0" / "vicon0" / "sensor.yaml").write_text(EUROC_VICON0_YAML)
+    (trial,) = load_recordings("euroc", root)
+    r = np.array(EUROC_VICON0_T_BS).reshape(4, 4)[:3, :3]
+    angle = np.degrees(np.arccos((np.trace(r) - 1) / 2))  # 179.82° (ill-conditioned near 180°)
+    note = next(n for n in trial.notes if "T_BS rotates by" in n)
+    assert float(note.split("rotates by ")[1].split("°")[0]) == pytest.approx(angle, abs=0.05)
     (root / "mav0" / "vicon0" / "sensor.yaml").write_text("%YAML:1.0\nT_BS:\n  data: [1, 2]\n")
     with pytest.raises(DatasetError, match="T_BS is not a 4×4 matrix"):
         load_recordings("euroc", root)
@@ -129,6 +152,10 @@ def test_evaluate_says_what_6d_metrics_mean(tmp_path, capsys):
         res = json.loads(out.read_text())
         assert res["recordings"]["seq"]["magnetometer"] is False
         assert res["trials"]["seq"]["madgwick"]["inclination_rmse_deg"] < 1.0
+    # triax tune takes the same trials
+    assert main(["tune", "--filter", "madgwick", str(root), "--format", "euroc", "--folds", "0",
+                 "--budget", "2", "--quiet"]) == 0
+    assert "in-sample (fit on all)" in capsys.readouterr().out
 
 
 def test_missing_layout_is_a_clear_error(tmp_path):
