@@ -48,10 +48,10 @@ examples:
   triax evaluate ../shared/data/broad --filters all,vqf --mag-delay-s 0.014
   triax evaluate ../shared/data/broad --filters all,peers --json results.json
   triax evaluate RepoIMU/ --format repoimu --align
-  triax evaluate run.bag --format rosbag2 --imu-topic /imu/data --mag-topic /imu/mag \
+  triax evaluate run_bag/ --format rosbag2 --imu-topic /imu/data --mag-topic /imu/mag \\
       --reference-topic /vicon/imu/pose --filters all,vqf
   triax evaluate MH_01_easy/ --format euroc --filters all,vqf --align
-  triax evaluate log.csv --format csv --gyr-unit deg/s --acc-unit g
+  triax evaluate log.csv --format csv --columns t_ms,ax,ay,az,gx,gy,gz,qw,qx,qy,qz
 """
 
 #: The formats read by triax.readers (one recording per trial, its reference paired by time).

@@ -204,9 +204,9 @@ def register(subparsers) -> None:
                               "time (slerp within --reference-tolerance) and written with their "
                               "seq. Formats and options: docs/inputs.md.",
                               epilog="examples:\n  triax import rosbag2 run_bag/ --imu-topic "
-                              "/imu/data --mag-topic /imu/mag --reference-topic /mocap/pose "
-                              "-o run.mcap\n  triax replay run.mcap --speed max\n  triax import "
-                              "euroc MH_01_easy/ -o mh01.mcap",
+                              "/imu/data --mag-topic /imu/mag \\\n      --reference-topic "
+                              "/mocap/pose -o run.mcap\n  triax replay run.mcap --speed max\n"
+                              "  triax import euroc MH_01_easy/ -o mh01.mcap",
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=("broad", "thesis-log", *RECORDING_KINDS),
                    help="broad: a BROAD trial; thesis-log: the thesis's text log; rosbag2: a "
