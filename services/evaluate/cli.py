@@ -456,7 +456,8 @@ def run(args) -> int:
     for reason in bad.values():
         print(f"triax evaluate: skipping a trial: {reason}", file=sys.stderr)
     if not trials:
-        return _error(f"none of the {len(bad)} trials in {data_dir} could be read")
+        return _error(f"none of the {len(bad)} trials in {data_dir} could be "
+                      + ("read or scored" if args.format in RECORDING_FORMATS else "read"))
     result = evaluate(trials, filters, align=args.align, wrap_rule=args.wrap_rule,
                       params=params, progress=None if not args.quiet else False, log=sys.stderr,
                       mag_delay_s=args.mag_delay_s)
@@ -477,7 +478,8 @@ def run(args) -> int:
             return _error(f"cannot write {out}: {exc}")
         print(f"wrote {out}", file=sys.stderr)
     if bad:
+        how = "read or scored" if args.format in RECORDING_FORMATS else "read"
         print(f"triax evaluate: {len(bad)} of {len(bad) + len(trials)} trials could not be "
-              f"read and are not in the results: {', '.join(sorted(bad))}", file=sys.stderr)
+              f"{how} and are not in the results: {', '.join(sorted(bad))}", file=sys.stderr)
         return 1
     return 0
