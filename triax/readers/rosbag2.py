@@ -218,6 +218,7 @@ def _load(bag: _Bag, options) -> Trial:
             raise DatasetError(f"{bag.path}: {'no' if not imus else 'several'} {IMU} topics: "
                                f"give --imu-topic; the bag holds: {bag.listing()}")
         imu_topic = imus[0]
+        notes.append(f"IMU: {imu_topic}, the bag's only {IMU} topic")
     else:
         imu_topic = bag.topic(options.imu_topic, "--imu-topic", (IMU,))
     mag_topic = bag.topic(options.mag_topic, "--mag-topic", (MAG,)) if options.mag_topic \
