@@ -18,7 +18,8 @@ NAME. A format module provides:
 
 Modules are imported when used, so ``triax --help`` does not import pymavlink. Adding a format:
 a module here, a row in :data:`FORMATS`, a section in docs/inputs.md; nothing after ingest
-changes (its records are the ones above).
+changes (its records are the ones above). ``columns`` is the column map shared by the live
+CSV decoder and the offline CSV reader (:mod:`triax.readers.csvfile`).
 """
 
 from __future__ import annotations
