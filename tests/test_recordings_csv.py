@@ -100,6 +100,23 @@ def test_millis_wrap_and_no_time_column(tmp_path):
     assert trial.rate_hz == pytest.approx(RATE) and trial.pairing.exact == len(t)
 
 
+def test_a_board_reset_in_the_time_column_is_a_new_epoch_as_live(tmp_path):
+    """millis() from 0 again halfway (the board reset while logging): the live format's
+    device clock continues one period after the last time, so no sample is lost (the offline
+    reader used to drop the second half as stamps that go back)."""
+    t = stamps(RATE, DURATION)
+    rows = _rows(t)
+    half = len(rows) // 2
+    ms = [round(r[0] * 1000) for r in rows]
+    ms = ms[:half] + [m - ms[half] for m in ms[half:]]  # 0 again at the reset
+    path = write_csv(tmp_path / "r.csv", ["t_ms", *HEADER[1:]],
+                     [[m, *r[1:]] for m, r in zip(ms, rows, strict=True)])
+    (trial,) = load_recordings("csv", path, SI)
+    assert len(trial) == len(t)
+    np.testing.assert_allclose(trial.timestamps_s, np.arange(len(t)) / RATE, atol=1e-9)
+    assert any("went back 1 times (a board reset)" in n for n in trial.notes)
+
+
 def test_the_live_column_map_with_reference_columns():
     """The live format's map (aliases, negation) and, for recordings only, qw,qx,qy,qz."""
     lay = parse_columns("t_s,gx,gy,gz,-ax,ay,-az,qw,qx,qy,qz", quaternion=True)

@@ -101,13 +101,7 @@ def load_recordings(fmt: str, path, options: RecordingOptions | None = None,
 
 def add_arguments(parser) -> None:
     """The recording formats' options (``triax evaluate``, ``tune``, ``import``)."""
-    from triax.services.ingest.formats.columns import (
-        ACC_UNITS,
-        DEFAULT_UNITS,
-        DELIMITERS,
-        GYR_UNITS,
-        MAG_UNITS,
-    )
+    from triax.services.ingest.formats.columns import add_arguments as add_column_arguments
 
     g = parser.add_argument_group("recordings (--format rosbag2|euroc|csv; docs/inputs.md)")
     g.add_argument("--imu-topic", metavar="TOPIC",
@@ -126,19 +120,8 @@ def add_arguments(parser) -> None:
     g.add_argument("--reference-sensor", metavar="NAME",
                    help="euroc: the mav0/ folder of the reference (default: "
                    "state_groundtruth_estimate0, else vicon0, mocap0)")
-    g.add_argument("--columns", metavar="NAMES",
-                   help="csv: a name per field, e.g. t_s,gx,gy,gz,ax,ay,az,mx,my,mz,qw,qx,qy,qz "
-                   "(_ skips one, -name negates; default: from the header line)")
-    g.add_argument("--delimiter", choices=sorted(DELIMITERS), default="auto",
-                   help="csv: field separator (default auto: a comma, semicolon or tab if the "
-                   "line has one, else spaces)")
-    g.add_argument("--gyr-unit", choices=sorted(GYR_UNITS), default=DEFAULT_UNITS["gyr_unit"],
-                   help=f"csv: gyro unit (default {DEFAULT_UNITS['gyr_unit']})")
-    g.add_argument("--acc-unit", choices=sorted(ACC_UNITS), default=DEFAULT_UNITS["acc_unit"],
-                   help=f"csv: accelerometer unit (default {DEFAULT_UNITS['acc_unit']})")
-    g.add_argument("--mag-unit", choices=sorted(MAG_UNITS), default=DEFAULT_UNITS["mag_unit"],
-                   help=f"csv: magnetometer unit (default {DEFAULT_UNITS['mag_unit']}; only its "
-                   "direction is used)")
+    add_column_arguments(g, "a name per field, e.g. t_s,gx,gy,gz,ax,ay,az,mx,my,mz,qw,qx,qy,qz "
+                         "(_ skips one, -name negates; default: from the header line)", "csv: ")
     g.add_argument("--reference-earth", default="NED", choices=("NED", "ENU"),
                    help="csv: the earth frame of the qw,qx,qy,qz columns (body = the IMU's "
                    "axes; default NED)")

@@ -6,8 +6,8 @@ plus reference quaternion columns ``qw,qx,qy,qz``.
   lines that do not fit the map (another number of fields, a needed field that is not a number)
   are counted and skipped; blank and ``#`` lines are ignored.
 - Units: ``--gyr-unit``, ``--acc-unit``, ``--mag-unit`` (defaults deg/s, g, µT, as the live
-  format's). Time: ``t_s``, ``t_ms``, ``t_us`` (32-bit counters unwrapped) or ``t_ns``; without
-  one, ``--csv-rate``.
+  format's). Time: ``t_s``, ``t_ms``, ``t_us`` or ``t_ns``, read by the live format's device
+  clock (32-bit counters unwrapped, a board reset a new epoch); without one, ``--csv-rate``.
 - Reference: the rows whose four quaternion cells are numbers (empty or ``nan`` cells: no
   reference at that row), body (the IMU's axes) → ``--reference-earth`` (NED by default, ENU).
   Paired with the IMU samples by time like every reference (:mod:`triax.pairing`).
@@ -39,15 +39,6 @@ def find(path: Path) -> list[Path]:
     if not files:
         raise DatasetError(f"{path}: no .csv files")
     return files
-
-
-def _unwrap(ticks: np.ndarray, wrap: int) -> np.ndarray:
-    """A 32-bit ``millis()``/``micros()`` column without its wraps: a step back of more than
-    half the range is one wrap (integer ticks only; other values are left as they are)."""
-    if not np.all((ticks >= 0) & (ticks < wrap) & (ticks == np.rint(ticks))):
-        return ticks
-    wraps = np.concatenate([[0], np.cumsum(np.diff(ticks) < -wrap / 2)])
-    return ticks + wraps * float(wrap)
 
 
 def _row(lay, fields: list[str], scale: dict[str, float]) -> list[float] | None:
@@ -127,22 +118,40 @@ def read_rows(path: Path, options, notes: list[str]):
     return lay, np.array(rows, dtype=float).reshape(-1, 14)
 
 
-def _times_ns(lay, t: np.ndarray, options, path: Path) -> np.ndarray:
+def _times_ns(lay, t: np.ndarray, options, path: Path, notes: list[str]
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's time (ns) and which rows have one: the time column through the live
+    format's device clock (:class:`~triax.services.ingest.formats.clock.DeviceClock`: a
+    32-bit ``millis()``/``micros()`` wrap removed, a board reset a new epoch that continues
+    after the last time; a negative or absurd time is no time), else ``--csv-rate``."""
+    from triax.services.ingest.formats.clock import DeviceClock
     from triax.services.ingest.formats.columns import RECORDING_TIME_COLUMNS
 
     if lay.time is None:
         if not options.rate_hz or options.rate_hz <= 0:
             raise DatasetError(f"{path}: no time column (t_s, t_ms, t_us, t_ns): give "
                                "--csv-rate HZ")
-        return np.rint(np.arange(t.shape[0]) * (1e9 / options.rate_hz)).astype(np.int64)
-    ns_per_tick, wrap = RECORDING_TIME_COLUMNS[lay.time[1]]
-    if wrap is not None:
-        t = _unwrap(t, wrap)
-    return np.rint(t * ns_per_tick).astype(np.int64)
+        n = t.shape[0]
+        return np.rint(np.arange(n) * (1e9 / options.rate_hz)).astype(np.int64), \
+            np.ones(n, dtype=bool)
+    clock = DeviceClock(*RECORDING_TIME_COLUMNS[lay.time[1]])
+    times = [clock(float(x)) for x in t]
+    keep = np.array([x is not None for x in times], dtype=bool)
+    t_ns = np.array([x if x is not None else -1 for x in times], dtype=np.int64)
+    if clock.wraps:
+        notes.append(f"{path.name}: the {lay.time[1]} counter wrapped {clock.wraps} times "
+                     "(32 bits): undone")
+    if clock.resets:
+        notes.append(f"{path.name}: the time went back {clock.resets} times (a board reset): "
+                     "each a new epoch continuing one sample period after the last time")
+    if not keep.all():
+        notes.append(f"{path.name}: {int((~keep).sum())} lines with a negative or absurd time "
+                     "skipped")
+    return t_ns, keep
 
 
 def load(path: Path, options) -> Trial:
-    from triax.services.ingest.formats.columns import GRAVITY_M_S2
+    from triax.services.ingest.formats.columns import acc_unit_hint
 
     if not path.is_file():
         raise DatasetError(f"{path}: not a file")
@@ -150,15 +159,15 @@ def load(path: Path, options) -> Trial:
     lay, data = read_rows(path, options, notes)
     if data.shape[0] < 2:
         raise DatasetError(f"{path}: fewer than two lines fit the columns")
-    t_ns = _times_ns(lay, data[:, 0], options, path)
+    t_ns, keep = _times_ns(lay, data[:, 0], options, path, notes)
+    t_ns, data = t_ns[keep], data[keep]
     gyr, acc = data[:, 1:4], data[:, 4:7]
     mag = data[:, 7:10] * GAUSS_TO_UT if lay.has_mag else None
     if mag is None:
         notes.append("no magnetometer columns (mx,my,mz): every filter runs 6D")
-    g = float(np.median(np.linalg.norm(acc, axis=1))) / GRAVITY_M_S2
-    if not 0.5 < g < 2.0:
-        notes.append(f"the accelerometer reads {g:.2f} g at the median: another unit? "
-                     f"(--acc-unit, now {options.acc_unit})")
+    hint = acc_unit_hint(float(np.median(np.linalg.norm(acc, axis=1))), options.acc_unit)
+    if hint:
+        notes.append(hint)
     t_ref = q_ref = None
     if lay.quat is not None:
         has = np.isfinite(data[:, 10:14]).all(axis=1)

@@ -152,3 +152,36 @@ def scales(gyr_unit: str, acc_unit: str, mag_unit: str) -> dict[str, float]:
         raise ValueError(f"unknown unit {exc.args[0]!r}; gyro {', '.join(GYR_UNITS)}, "
                          f"accelerometer {', '.join(ACC_UNITS)}, magnetometer "
                          f"{', '.join(MAG_UNITS)}") from None
+
+
+def add_arguments(group, columns_help: str, prefix: str = "") -> list:
+    """The column map's options (``--columns``, ``--delimiter``, the units) in ``group``, with
+    both readers' defaults; ``prefix`` starts each help text (``"csv: "`` among other
+    formats' options). Returns the actions."""
+    u = DEFAULT_UNITS
+    return [
+        group.add_argument("--columns", metavar="NAMES", help=prefix + columns_help),
+        group.add_argument("--delimiter", choices=sorted(DELIMITERS), default="auto",
+                           help=f"{prefix}field separator (default auto: a comma, semicolon or "
+                           "tab if the line has one, else spaces)"),
+        group.add_argument("--gyr-unit", choices=sorted(GYR_UNITS), default=u["gyr_unit"],
+                           help=f"{prefix}gyro unit (default {u['gyr_unit']})"),
+        group.add_argument("--acc-unit", choices=sorted(ACC_UNITS), default=u["acc_unit"],
+                           help=f"{prefix}accelerometer unit (default {u['acc_unit']}; "
+                           "specific force: +1 g up at rest)"),
+        group.add_argument("--mag-unit", choices=sorted(MAG_UNITS), default=u["mag_unit"],
+                           help=f"{prefix}magnetometer unit (default {u['mag_unit']}; raw: "
+                           "counts, only the direction matters to the filters)"),
+    ]
+
+
+def acc_unit_hint(median_norm_m_s2: float, acc_unit: str) -> str | None:
+    """What an accelerometer's median norm (in m/s², as read with ``acc_unit``) says of the
+    unit: a question naming the other unit when it reads ~9.8 g or ~0.1 g, else None."""
+    g = median_norm_m_s2 / GRAVITY_M_S2
+    if acc_unit == "g" and 7 < g < 12:
+        return f"the accelerometer reads {g:.1f} g at the median: is it m/s²? (--acc-unit m/s2)"
+    if acc_unit == "m/s2" and 0.07 < g < 0.13:
+        return (f"the accelerometer reads {median_norm_m_s2:.2f} m/s² at the median: is it g? "
+                "(--acc-unit g)")
+    return None
