@@ -101,12 +101,12 @@ def test_build_trial_skips_and_counts_stamps_that_go_back():
 def test_build_trial_holds_the_magnetometer_and_pairs_the_reference():
     t, gyr, acc = _imu(100)
     t_mag = t[::4] + 1  # 50 Hz, 1 ns after the IMU samples
-    mag = np.arange(t_mag.shape[0], dtype=float)[:, None] * np.ones(3)
+    mag = np.arange(1, t_mag.shape[0] + 1, dtype=float)[:, None] * np.ones(3)  # never all 0
     t_ref = t[::2] + 2_500_000
     trial = build_trial("x", t_imu_ns=t, gyr=gyr, acc=acc, mag=mag, t_mag_ns=t_mag,
                         t_ref_ns=t_ref, q_ref_enu=_spin(t_ref))
     # the latest magnetometer sample at or before each IMU stamp; the first before it: held
-    want = np.r_[0, np.floor((np.arange(1, 100) - 1) / 4)]
+    want = 1 + np.r_[0, np.floor((np.arange(1, 100) - 1) / 4)]
     np.testing.assert_array_equal(trial.mag[:, 0], want)
     assert any("the 1 IMU samples before its first sample take that one" in n
                for n in trial.notes)

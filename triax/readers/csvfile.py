@@ -48,14 +48,12 @@ def _row(lay, fields: list[str], scale: dict[str, float]) -> list[float] | None:
         fields = fields[:-1]  # a trailing delimiter
     if len(fields) != lay.n_fields:
         return None
-    vec = {v: [0.0, 0.0, 0.0] for v in "gam"}
+    from triax.services.ingest.formats.columns import read_vectors
+
     try:
-        for i, v, axis, sign in lay.vectors:
-            vec[v][axis] = sign * float(fields[i]) * scale[v]
+        vec = read_vectors(lay, fields, scale)
         t = float(fields[lay.time[0]]) if lay.time else math.nan
     except (ValueError, OverflowError):
-        return None
-    if not all(math.isfinite(x) for x in (*vec["g"], *vec["a"])):
         return None
     q = [math.nan] * 4
     if lay.quat is not None:

@@ -10,6 +10,41 @@ from triax.pairing import increasing, pair_reference
 
 #: More stamps than this fraction out of order: the stamps are not a clock, say so.
 _MAX_DROPPED_FRACTION = 0.5
+UT_TO_GAUSS = 0.01  #: a trial's magnetometer is in µT; the live bounds are in gauss
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def _bounded(gyr, acc, mag, notes: list[str]) -> tuple[np.ndarray, np.ndarray | None]:
+    """The live formats' rule (:func:`triax.services.ingest.formats.base.usable`): the
+    samples whose gyro and accelerometer are finite and within bounds, and the magnetometer
+    with NaN where it is not (those samples run 6D, as live ones flagged "mag missing");
+    what was not used is counted in ``notes``."""
+    from triax.services.ingest.formats.base import (
+        MAX_ACC_M_S2,
+        MAX_GYR_RAD_S,
+        MAX_MAG_GAUSS,
+        usable,
+    )
+
+    ok, mag_ok = usable(gyr, acc, None if mag is None else mag * UT_TO_GAUSS)
+    if not ok.all():
+        bad = ~ok
+        notes.append(f"IMU: {int(bad.sum())} samples with a gyro or accelerometer value that "
+                     f"is not finite or beyond ±{MAX_GYR_RAD_S:g} rad/s, ±{MAX_ACC_M_S2:g} m/s² "
+                     f"not used (the first at sample {_first(bad)})")
+    if mag is not None and not mag_ok[ok].all():
+        bad = ok & ~mag_ok
+        notes.append(f"magnetometer: {int(bad.sum())} samples not finite, zero or beyond "
+                     f"±{MAX_MAG_GAUSS:g} gauss: those run 6D (the first at sample "
+                     f"{_first(bad)})")
+        mag = np.where(mag_ok[:, None], mag, np.nan)
+        if not mag_ok[ok].any():
+            notes.append("no usable magnetometer sample: every filter runs 6D")
+            mag = None
+    return ok, mag
 
 
 def _ordered(what: str, t_ns: np.ndarray, notes: list[str], hint: str = "") -> np.ndarray:
@@ -59,18 +94,20 @@ def build_trial(name: str, *, t_imu_ns, gyr, acc, mag=None, t_mag_ns=None, t_ref
     if not t_imu.shape[0] == gyr.shape[0] == acc.shape[0] or (
             mag is not None and t_mag_ns is None and mag.shape[0] != t_imu.shape[0]):
         raise ValueError("IMU stamps and arrays differ in length")
-    keep = _ordered("IMU", t_imu, notes, stamp_hint)
-    t_imu, gyr, acc = t_imu[keep], gyr[keep], acc[keep]
-    if t_imu.shape[0] < 2:
-        raise DatasetError(f"{source or name}: fewer than two IMU samples")
-    if mag is not None and t_mag_ns is None:
-        mag = mag[keep]
-    elif mag is not None:
+    if mag is not None and t_mag_ns is not None:
         t_mag = np.asarray(t_mag_ns, dtype=np.int64).reshape(-1)
         if t_mag.shape[0] == 0:
             raise DatasetError(f"{source or name}: no magnetometer samples")
         k = _ordered("magnetometer", t_mag, notes, stamp_hint)
         mag = _hold(t_imu, t_mag[k], mag[k], "magnetometer", notes)
+    used, mag = _bounded(gyr, acc, mag, notes)
+    t_imu, gyr, acc = t_imu[used], gyr[used], acc[used]
+    mag = None if mag is None else mag[used]
+    keep = _ordered("IMU", t_imu, notes, stamp_hint)
+    t_imu, gyr, acc = t_imu[keep], gyr[keep], acc[keep]
+    if t_imu.shape[0] < 2:
+        raise DatasetError(f"{source or name}: fewer than two IMU samples")
+    mag = None if mag is None else mag[keep]
     pairing = None
     n = t_imu.shape[0]
     q = np.full((n, 4), np.nan)

@@ -27,15 +27,31 @@ MAX_MAG_GAUSS = 100.0
 _NAN3 = np.full(3, np.nan)
 
 
-def _vector(values, limit: float) -> np.ndarray | None:
-    """Three finite values within ±limit, or None."""
+def within(v, limit: float) -> np.ndarray:
+    """Per row of ``v`` (…, 3): every value finite and within ±limit."""
+    return (np.abs(np.asarray(v, dtype=float)) <= limit).all(axis=-1)  # NaN compares False
+
+
+def usable(gyr_rad_s, acc_m_s2, mag_gauss=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The rule :func:`sensor_record` applies, over rows (N, 3): which samples are usable (gyro
+    and accelerometer within :data:`MAX_GYR_RAD_S`, :data:`MAX_ACC_M_S2`), and which of their
+    magnetometers (within :data:`MAX_MAG_GAUSS` and not exactly zero: a board without one sends
+    zeros; None without a magnetometer). Recordings are read with it too
+    (:func:`triax.readers.streams.build_trial`)."""
+    ok = within(gyr_rad_s, MAX_GYR_RAD_S) & within(acc_m_s2, MAX_ACC_M_S2)
+    if mag_gauss is None:
+        return ok, None
+    mag = np.asarray(mag_gauss, dtype=float)
+    return ok, within(mag, MAX_MAG_GAUSS) & np.any(mag != 0.0, axis=-1)
+
+
+def _vector(values) -> np.ndarray | None:
+    """Three numbers as a float array, or None."""
     try:
         v = np.array([float(x) for x in values], dtype=float)
     except (TypeError, ValueError, OverflowError):
         return None
-    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > limit):
-        return None
-    return v
+    return v if v.shape == (3,) else None
 
 
 def sensor_record(seq: int, t_device_ns: int, gyr_rad_s, acc_m_s2, mag_gauss=None,
@@ -43,13 +59,16 @@ def sensor_record(seq: int, t_device_ns: int, gyr_rad_s, acc_m_s2, mag_gauss=Non
     """One sample in SI units (gyro rad/s, specific force m/s², field gauss), or None when the
     gyro or the accelerometer is missing, not finite or out of bounds. A magnetometer that is
     absent, not finite, out of bounds or exactly zero (a board without one sends zeros) becomes
-    NaN, which ingest publishes as "not measured" (ImuSample.missing): the filters run 6D."""
-    gyr = _vector(gyr_rad_s, MAX_GYR_RAD_S)
-    acc = _vector(acc_m_s2, MAX_ACC_M_S2)
+    NaN, which ingest publishes as "not measured" (ImuSample.missing): the filters run 6D.
+    The rule is :func:`usable`'s."""
+    gyr, acc = _vector(gyr_rad_s), _vector(acc_m_s2)
     if gyr is None or acc is None:
         return None
-    mag = None if mag_gauss is None else _vector(mag_gauss, MAX_MAG_GAUSS)
-    if mag is None or not np.any(mag):
+    mag = None if mag_gauss is None else _vector(mag_gauss)
+    ok, mag_ok = usable(gyr, acc, mag)
+    if not ok:
+        return None
+    if mag is None or not mag_ok:
         mag = _NAN3.copy()
     if temp_c is not None and not (math.isfinite(temp_c) and -100.0 <= temp_c <= 300.0):
         temp_c = None
@@ -58,20 +77,26 @@ def sensor_record(seq: int, t_device_ns: int, gyr_rad_s, acc_m_s2, mag_gauss=Non
     return ImuRecord(seq, t_device_ns, reading)
 
 
+def unit_quats(q) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``[w, x, y, z]`` (N, 4) normalised (NaN where not), and which are quaternions:
+    finite and near unit length (not a source's "no estimate yet" zeros, a garbled value)."""
+    q = np.asarray(q, dtype=float).reshape(-1, 4)
+    with np.errstate(invalid="ignore", over="ignore"):
+        n = np.linalg.norm(q, axis=1)
+    ok = np.isfinite(q).all(axis=1) & (n > 0.5) & (n < 1.5)
+    return np.where(ok[:, None], q / np.where(ok, n, 1.0)[:, None], np.nan), ok
+
+
 def unit_quat(q) -> tuple[float, float, float, float] | None:
-    """``[w, x, y, z]`` normalised, or None when it is not finite or far from unit length (a
-    source's "no estimate yet" zeros, a garbled value)."""
-    v = _vector(q[1:], 2.0)
+    """One ``[w, x, y, z]`` normalised, or None (:func:`unit_quats`'s rule)."""
     try:
-        w = float(q[0])
+        v = np.array([float(x) for x in q], dtype=float)
     except (TypeError, ValueError, OverflowError):
         return None
-    if v is None or not math.isfinite(w):
+    if v.shape != (4,):
         return None
-    n = math.sqrt(w * w + float(v @ v))
-    if not 0.5 < n < 1.5:
-        return None
-    return (w / n, *(float(x) / n for x in v))
+    out, ok = unit_quats(v)
+    return tuple(float(x) for x in out[0]) if ok[0] else None
 
 
 class LineSplitter:

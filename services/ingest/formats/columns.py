@@ -129,6 +129,17 @@ def header_columns(fields: list[str], *, quaternion: bool = False) -> list[str] 
     return cols
 
 
+def read_vectors(lay: _Layout, fields: list[str], scale: dict[str, float]
+                 ) -> dict[str, list[float]]:
+    """A line's accelerometer, gyro and magnetometer (``a``, ``g``, ``m``; zeros where the
+    layout has none) in rad/s, m/s², gauss, signs applied; ValueError (or OverflowError) when
+    a field is no number."""
+    vec = {v: [0.0, 0.0, 0.0] for v in "agm"}
+    for i, v, axis, sign in lay.vectors:
+        vec[v][axis] = sign * float(fields[i]) * scale[v]
+    return vec
+
+
 def split_fields(line: str, delimiter: str | None, *, drop_trailing: bool = True) -> list[str]:
     """A line's fields; ``delimiter`` a value of :data:`DELIMITERS` (``"auto"``: a comma,
     semicolon or tab if the line has one, else spaces; None: spaces). A trailing delimiter

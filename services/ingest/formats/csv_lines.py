@@ -31,6 +31,7 @@ from triax.services.ingest.formats.columns import (  # noqa: F401 — this forma
     acc_unit_hint,
     header_columns,
     parse_columns,
+    read_vectors,
     scales,
     split_fields,
 )
@@ -106,9 +107,7 @@ class CsvDecoder(LineDecoder):
                       f"{lay.n_fields}: {text[:80]!r}")
             return None
         try:
-            vec = {v: [0.0, 0.0, 0.0] for v in "agm"}
-            for i, v, axis, sign in lay.vectors:
-                vec[v][axis] = sign * float(fields[i]) * self.scale[v]
+            vec = read_vectors(lay, fields, self.scale)
             raw_t = float(fields[lay.time[0]]) if lay.time else None
             temp = float(fields[lay.temp]) if lay.temp is not None else None
         except (ValueError, OverflowError):
