@@ -3,7 +3,8 @@
 ``triax/<rig>/imu``, ``triax/<rig>/encoder``, ``triax/<rig>/reference``, ``triax/<rig>/magcal``,
 ``triax/<rig>/attitude/<variant>``, ``triax/<rig>/eval/<variant>``,
 ``triax/<rig>/health/<service>``, ``triax/<rig>/filter_state/<variant>``. Use ``"*"`` for any
-rig/variant/service in a subscription.
+rig/variant/service in a subscription. Liveliness tokens (one per bus session, not data):
+``triax/live/<session>``.
 """
 
 from __future__ import annotations
@@ -57,6 +58,11 @@ def health(rig: str, service: str) -> str:
 
 def filter_state(rig: str, variant: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/filter_state/{_part(variant, 'variant')}"
+
+
+def live(session: str) -> str:
+    """The liveliness token of a bus session (``"*"``: every session's)."""
+    return f"{PREFIX}/live/{_part(session, 'session')}"
 
 
 #: Per-rig streams (``triax/<rig>/<kind>``) and per-variant/service ones

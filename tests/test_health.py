@@ -12,7 +12,7 @@ from triax.schemas import ImuSample, ServiceHealth, keys
 
 from triax.bus import BusSettings, open_bus
 from triax.health import SAMPLES, HealthFields, HealthReporter, Latencies
-from triax.sources import SourceGuard
+from triax.sources import Liveness, SourceGuard
 from triax.status import Seen, format_status
 
 
@@ -30,17 +30,36 @@ class Clock:
         return self.t
 
 
-def test_a_run_takes_only_its_run_and_a_restart_replaces_the_old_session():
-    g = SourceGuard("runA")
+def test_a_run_takes_only_its_run_and_one_live_producer_per_key():
+    """Issue 20: a new session on a key took it over at once — one message from a new session
+    id left the real producer refused for the rest of the run."""
+    live = Liveness()
+    live.update("s1", True)
+    g = SourceGuard("runA", liveness=live)
     k = keys.imu("h1")
     assert g.accept(k, imu(0, "runA", "s1"))
     assert not g.accept(k, imu(1, "runB", "s9"))  # another run
     assert not g.accept(k, imu(2, "", "s8"))  # a stray process outside any run
-    assert g.accept(k, imu(3, "runA", "s2"))  # restarted: the new session takes over at once
-    assert not g.accept(k, imu(4, "runA", "s1"))  # the old one is retired: no mixing
-    assert g.accept(k, imu(5, "runA", "s2"))
-    assert g.foreign == 3 and g.source_changes == 1
-    assert "runB" not in g.last_foreign and "runA" in g.last_foreign  # the latest one
+    assert not g.accept(k, imu(3, "runA", "s2"))  # a second producer while s1 lives: intruder
+    assert g.accept(k, imu(4, "runA", "s1"))  # the owner keeps the key
+    assert g.foreign == 2 and g.intruders == 1 and g.handovers == 0
+    assert "intruder" in g.last_foreign and "s1" in g.last_foreign
+    live.update("s1", False)  # its token is lost: crashed, restarted
+    assert g.accept(k, imu(5, "runA", "s2"))  # the next one takes over, a counted event
+    assert g.handovers == 1 and "gone" in g.last_handover
+    assert not g.accept(k, imu(6, "runA", "s1"))  # the old one is retired: no mixing
+    assert g.intruders == 2
+
+
+def test_only_the_runs_variants_are_taken():
+    g = SourceGuard("runA", variants=["madgwick"])
+    assert g.accept(keys.attitude("h1", "madgwick"), imu(0, "runA", "s1"))
+    assert g.accept(keys.attitude("h1", "board"), imu(0, "runA", "s2"))  # the source's own
+    for key in (keys.attitude("h1", "fake"), keys.evaluation("h1", "fake"),
+                keys.filter_state("h1", "fake")):
+        assert not g.accept(key, imu(0, "runA", "s3"))
+    assert g.accept(keys.imu("h1"), imu(0, "runA", "s4"))  # not a variant's key
+    assert g.intruders == 3 and keys.attitude("h1", "fake") not in g.sources()
 
 
 def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
@@ -55,7 +74,7 @@ def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
     clock.t = 3.5  # s1 silent for 2.5 s: a restarted producer may take over
     assert g.accept(k, imu(3, "", "s2"))
     assert not g.accept(k, imu(4, "", "s1"))
-    assert g.foreign == 2 and g.source_changes == 1
+    assert g.intruders == 2 and g.handovers == 1
     assert g.sources()[k].session_id == "s2"
 
 

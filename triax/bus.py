@@ -50,7 +50,7 @@ from triax.schemas.base import (
     PayloadTooLarge,
     Schema,
 )
-from triax.sources import Source, SourceGuard
+from triax.sources import Liveness, Source, SourceGuard
 
 __all__ = ["Bus", "BusError", "BusSettings", "RawSubscription", "RouterError", "TypedPublisher",
            "TypedSubscriber", "add_bus_arguments", "error_text", "keys", "open_bus",
@@ -63,6 +63,8 @@ ENV_LISTEN = "TRIAX_ZENOH_LISTEN"
 ENV_CONFIG = "TRIAX_ZENOH_CONFIG"
 ENV_MODE = "TRIAX_ZENOH_MODE"
 ENV_RUN_ID = "TRIAX_RUN_ID"
+ENV_AUTH = "TRIAX_ZENOH_AUTH"  # a file "user:password" (triax up writes one per service)
+ENV_VARIANTS = "TRIAX_VARIANTS"  # the run's variants: estimates of others are refused
 MODES = ("peer", "client", "router")
 DEFAULT_LOOPBACK_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -91,6 +93,8 @@ class BusSettings:
     config_file: str | None = None
     run_id: str = ""  #: the run this process belongs to ("" outside a run)
     connect_timeout_s: float | None = None  #: give up opening after this long (probes)
+    auth_file: str | None = None  #: the user and password this session shows the router
+    variants: tuple[str, ...] | None = None  #: the run's variants (None: any)
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -107,7 +111,9 @@ class BusSettings:
                    listen=tuple(_split(env.get(ENV_LISTEN))),
                    mode=env.get(ENV_MODE) or None,
                    config_file=env.get(ENV_CONFIG) or None,
-                   run_id=env.get(ENV_RUN_ID) or "")
+                   run_id=env.get(ENV_RUN_ID) or "",
+                   auth_file=env.get(ENV_AUTH) or None,
+                   variants=tuple(_split(env.get(ENV_VARIANTS))) or None)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace,
@@ -119,13 +125,14 @@ class BusSettings:
         mode = getattr(args, "zenoh_mode", None) or env.mode
         config_file = getattr(args, "zenoh_config", None) or env.config_file
         run_id = getattr(args, "run_id", None) or env.run_id
+        auth_file = getattr(args, "zenoh_auth", None) or env.auth_file
         return cls(connect=connect, listen=listen, mode=mode, config_file=config_file,
-                   run_id=run_id)
+                   run_id=run_id, auth_file=auth_file, variants=env.variants)
 
     @property
     def explicit(self) -> bool:
         """Anything given, so that the loopback default does not apply."""
-        return bool(self.connect or self.listen or self.config_file)
+        return bool(self.connect or self.listen or self.config_file or self.auth_file)
 
     def zenoh_config(self, listen: Sequence[str] | None = None,
                      connect: Sequence[str] | None = None) -> zenoh.Config:
@@ -149,6 +156,13 @@ class BusSettings:
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if self.connect_timeout_s is not None:
             cfg.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout_s * 1000)))
+        from triax.credentials import read_auth, reader_auth
+
+        auth_file = self.auth_file or reader_auth(connect)  # a local run's, read-only
+        if auth_file:
+            user, password = read_auth(auth_file)
+            cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user,
+                                                                   "password": password}))
         return cfg
 
 
@@ -167,6 +181,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--zenoh-mode", choices=MODES,
                        help=f"Zenoh session mode (default peer, or the config file's; "
                        f"${ENV_MODE})")
+    group.add_argument("--zenoh-auth", metavar="FILE",
+                       help=f"a file 'user:password' to authenticate to the router with (triax "
+                       f"up writes one per service; default ${ENV_AUTH})")
     group.add_argument("--run-id", metavar="RUN",
                        help=f"the run this process belongs to: it stamps its messages with it "
                        f"and takes only messages of that run (default ${ENV_RUN_ID}; triax up "
@@ -338,6 +355,14 @@ class TypedSubscriber(Generic[M]):
     def foreign(self) -> int:
         return self.guard.foreign if self.guard is not None else 0
 
+    @property
+    def intruders(self) -> int:
+        return self.guard.intruders if self.guard is not None else 0
+
+    @property
+    def handovers(self) -> int:
+        return self.guard.handovers if self.guard is not None else 0
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             if len(sample.payload) > MAX_PAYLOAD_BYTES:  # not even copied out of Zenoh
@@ -438,6 +463,8 @@ class Bus:
 
     def __post_init__(self) -> None:
         self.source = Source(self.settings.run_id, str(self.session.info.zid()))
+        self.liveness = Liveness()
+        self._live = _declare_liveliness(self.session, self.source.session_id, self.liveness)
 
     def publisher(self, schema: type[M], key: str, *, data: bool = True) -> TypedPublisher[M]:
         """``data=True``: reliable, blocking congestion control (no silent drops).
@@ -454,8 +481,10 @@ class Bus:
         return TypedPublisher(pub, schema, key, self.source)
 
     def guard(self) -> SourceGuard:
-        """A source guard for this bus's run (see :mod:`triax.sources`)."""
-        return SourceGuard(self.settings.run_id)
+        """A source guard for this bus's run, its variants and the sessions alive on it (see
+        :mod:`triax.sources`)."""
+        return SourceGuard(self.settings.run_id, liveness=self.liveness,
+                           variants=self.settings.variants)
 
     def subscribe(self, schema: type[M], key: str, callback: Callable, *,
                   all_sources: bool = False, batches: bool | str = False,
@@ -484,13 +513,29 @@ class Bus:
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
-        self.session.close()
+        self.session.close()  # and with it the token and its subscriber (self._live)
 
     def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _declare_liveliness(session: zenoh.Session, session_id: str, liveness: Liveness) -> list:
+    """This session's liveliness token (lost when the process dies or its link is cut), and a
+    subscriber that keeps ``liveness`` up to date with every session's token. A router that
+    refuses the token (access control) leaves the guards on the silence rule."""
+    prefix = f"{keys.PREFIX}/live/"
+
+    def on_token(sample: zenoh.Sample) -> None:
+        session = str(sample.key_expr)[len(prefix):]
+        if keys.is_name(session) and len(session) <= MAX_NAME_LEN:
+            liveness.update(session, sample.kind == zenoh.SampleKind.PUT)
+
+    liveliness = session.liveliness()
+    return [liveliness.declare_token(keys.live(session_id)),
+            liveliness.declare_subscriber(keys.live("*"), on_token, history=True)]
 
 
 class BusError(RuntimeError):
@@ -512,11 +557,15 @@ def error_text(exc: BaseException) -> str:
 def open_bus(settings: BusSettings | None = None) -> Bus:
     """Raises :class:`BusError` when Zenoh cannot open the session (an endpoint unreachable or
     invalid, a TLS handshake refused)."""
+    from triax.credentials import CredentialError
+
     settings = settings or BusSettings.from_env()
     try:
         return Bus(_open_session(settings), settings)
     except zenoh.ZError as exc:
         raise BusError(error_text(exc)) from exc
+    except CredentialError as exc:
+        raise BusError(str(exc)) from None
 
 
 class RouterError(BusError):

@@ -17,6 +17,7 @@ from pathlib import Path
 DEFAULT_COMPOSE = Path(__file__).resolve().parents[1] / "deploy" / "compose.yaml"
 ESTIMATOR_PREFIX = "estimate-"
 RUN_ID_ENV = "TRIAX_RUN_ID"
+VARIANTS_ENV = "TRIAX_VARIANTS"
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
 
@@ -112,6 +113,11 @@ def compose_variants(path: Path = DEFAULT_COMPOSE) -> list[str]:
     except (OSError, yaml.YAMLError):
         return []
     return [n[len(ESTIMATOR_PREFIX):] for n in names if n.startswith(ESTIMATOR_PREFIX)]
+
+
+def run_variants(services: dict[str, Service]) -> list[str]:
+    """The variants a run's estimators compute (``estimate-<variant>``)."""
+    return [n[len(ESTIMATOR_PREFIX):] for n in services if n.startswith(ESTIMATOR_PREFIX)]
 
 
 def start_order(services: dict[str, Service]) -> list[str]:

@@ -17,7 +17,9 @@ Names every service shares — ``triax status`` and the dashboard read these:
   (samples waiting in the service's queue now), ``queued_peak``, ``lag_ms`` (the longest a
   sample waited in that queue over the last interval), ``dropped``, ``invalid`` (payloads
   that failed validation), ``foreign`` (valid messages of another source, refused:
-  :mod:`triax.sources`), ``handler_errors``, ``errors`` (the sum of :data:`ERROR_COUNTERS`),
+  :mod:`triax.sources`), ``intruders`` (a second producer on an owned key, an unlisted
+  variant: refused), ``handovers`` (a key passed to a new producer, its old one gone),
+  ``handler_errors``, ``errors`` (the sum of :data:`ERROR_COUNTERS`),
   ``latency_p50_us`` / ``latency_p99_us`` (over the last interval);
 - per input stream (``imu``, ``reference``, ``attitude.<variant>`` …, :func:`keys.stream`):
   ``in_<stream>`` (samples taken) and, once its publisher has ended it, ``eos_<stream>`` (the
@@ -62,7 +64,8 @@ def source_tag(session_id: str) -> int:
         return 0
 #: Counters that count something going wrong; ``errors`` is their sum.
 ERROR_COUNTERS = frozenset({
-    "invalid", "foreign", "handler_errors", "dropped", "process_errors", "publish_errors",
+    "invalid", "foreign", "intruders", "handler_errors", "dropped", "process_errors",
+    "publish_errors",
     "write_errors", "convert_errors", "port_errors", "open_failures", "client_errors",
 })
 READY_STATES = ("running", "waiting", "idle")  # subscribed and able to take data
@@ -247,7 +250,7 @@ class HealthReporter:
     def _add_subscriptions(self, counters: dict[str, int]) -> None:
         if not self._subs:
             return
-        for name in ("invalid", "foreign", "handler_errors"):
+        for name in ("invalid", "foreign", "intruders", "handovers", "handler_errors"):
             counters.setdefault(name, sum(getattr(s, name, 0) for s in self._subs))
         for s in self._subs:
             guard = getattr(s, "guard", s)  # a subscription's guard, or a guard itself

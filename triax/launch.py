@@ -22,8 +22,10 @@ from pathlib import Path
 from triax.compose import (
     DEFAULT_COMPOSE,
     PORTS,
+    VARIANTS_ENV,
     load_compose,
     local_env,
+    run_variants,
     select,
     start_order,
 )
@@ -77,6 +79,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         return USAGE_ERROR
     env = local_env(args)
     services = select(load_compose(Path(args.file), env), args)
+    env[VARIANTS_ENV] = ",".join(run_variants(services))  # estimates of others are refused
     if args.dry_run:
         _print_plan(services)
         return 0
@@ -85,7 +88,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"triax up: {problem}", file=sys.stderr, flush=True)
         return USAGE_ERROR
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    return _supervise(Supervisor(services, env), services, args)
+    creds = None
+    if not args.open_bus:
+        from triax.credentials import RunCredentials
+
+        creds = RunCredentials(args.bus_port, args.rig, [*services, "up"])
+    try:
+        return _supervise(Supervisor(services, env, credentials=creds), services, args)
+    finally:
+        if creds is not None:
+            creds.remove()
 
 
 def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
@@ -100,8 +112,9 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
 
     def watch():
         _wait_port(args.bus_port, args.timeout)
+        auth = str(sup.credentials.auth_file("up")) if sup.credentials else None
         buses.append(open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
-                                          mode="client", run_id=args.run_id)))
+                                          mode="client", run_id=args.run_id, auth_file=auth)))
         return HealthWatch(buses[0], args.rig, args.run_id)
 
     try:
@@ -218,6 +231,10 @@ def register(sub) -> None:
         ports.add_argument(*names, dest=port.dest, type=int, default=port.default,
                            metavar="PORT", help=f"{port.what} (default {port.default}; "
                            f"${port.env} in the compose file)")
+    up.add_argument("--open-bus", action="store_true",
+                    help="no authentication on the run's router: any local process may "
+                    "connect and publish (by default every service has a password of its own "
+                    "for this run and may put only its own keys; docs/deploy.md)")
     up.add_argument("--timeout", type=float, default=180.0,
                     help="seconds a service may take to report healthy")
     up.add_argument("--dry-run", action="store_true",

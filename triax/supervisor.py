@@ -44,9 +44,11 @@ class Supervisor:
     BACKOFF_MAX_S = 30.0
     STABLE_S = 60.0
 
-    def __init__(self, services: dict[str, Service], env: dict[str, str], log=print):
+    def __init__(self, services: dict[str, Service], env: dict[str, str], log=print,
+                 credentials=None):
         self.services = services
         self.env = env
+        self.credentials = credentials  #: the run's RunCredentials (None: an open bus)
         self.order = start_order(services)
         self.procs = {n: Proc(services[n]) for n in self.order}
         self.log = log
@@ -58,8 +60,9 @@ class Supervisor:
 
     def _argv(self, svc: Service) -> list[str]:
         cmd = list(svc.command)
-        if cmd and cmd[0] == "triax":  # the same interpreter and package as this process
-            cmd = [sys.executable, "-m", "triax.cli", *cmd[1:]]
+        if cmd and cmd[0] == "triax":  # the same interpreter and package as this process;
+            # -P: never import from the current folder (a stray http.py there is not ours)
+            cmd = [sys.executable, "-P", "-m", "triax.cli", *cmd[1:]]
         return cmd
 
     def spawn(self, name: str) -> None:
@@ -71,9 +74,15 @@ class Supervisor:
             PYTHONUNBUFFERED="1",
         )
         env[SUPERVISOR_PID_ENV] = str(os.getpid())  # a service stops when this process is gone
+        env.pop("PYTHONSTARTUP", None)
+        if self.credentials is not None:  # its own password only, in a file only we can read
+            env["TRIAX_ZENOH_AUTH"] = str(self.credentials.auth_file(name))
         if name == "router":
             env.pop("TRIAX_ZENOH_CONNECT", None)
             env.pop("TRIAX_ZENOH_MODE", None)
+            env.pop("TRIAX_ZENOH_AUTH", None)
+            if self.credentials is not None:  # authentication and the per-service key rules
+                env["TRIAX_ZENOH_CONFIG"] = str(self.credentials.router_config)
         proc.popen = subprocess.Popen(
             self._argv(proc.service), env=env, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,

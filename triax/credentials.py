@@ -1,0 +1,177 @@
+"""Who may say what on the bus: per-service identities the router enforces, and the key rules.
+
+The identity of a publisher is not what its payload says (any process can write a run id and
+a session id) but what the router it connects through has checked: a user name and password
+(``triax up``: new for every run, :class:`RunCredentials`) or a TLS certificate's common name
+(``triax certs``: one certificate per service). The router's access control
+(:func:`access_control`) then lets each service put only its own keys:
+
+- ``ingest``: ``imu``, ``encoder``, ``reference``, ``magcal`` and ``attitude/board`` (the
+  source's own estimate);
+- ``estimate-<variant>``: ``attitude/<variant>`` and ``filter_state/<variant>``;
+- ``evaluator``: ``eval/*``;
+- every service: its own ``health/<service>`` and a liveliness token (``triax/live/*``);
+- everyone may subscribe to (and receive) all of ``triax/**``. ``up`` (triax up's health
+  watch) and ``reader`` (``triax status``, ``triax inspect`` on the bus) put nothing else.
+
+A run's secrets live in a folder only its user can read (``0700``, files ``0600``), one per
+bus port (:func:`run_dir`); each service is given the path of its own file at start
+(``TRIAX_ZENOH_AUTH``), never the others'.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import shutil
+import stat
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+
+from triax.schemas import keys
+
+ESTIMATOR_PREFIX = "estimate-"
+#: Subjects that put nothing but their health and their token.
+READERS = ("up", "reader")
+_LOOPBACK = re.compile(r"tcp/(?:127\.0\.0\.1|localhost):(\d+)$")
+
+
+class CredentialError(ValueError):
+    """A credentials file that is missing, malformed or readable by others."""
+
+
+def service_keys(rig: str, service: str) -> list[str]:
+    """The keys ``service`` may put (besides its liveliness token)."""
+    own = [keys.health(rig, service)]
+    if service == "ingest":
+        return own + [keys.imu(rig), keys.encoder(rig), keys.reference(rig), keys.magcal(rig),
+                      keys.attitude(rig, "board")]
+    if service.startswith(ESTIMATOR_PREFIX):
+        variant = service[len(ESTIMATOR_PREFIX):]
+        return own + [keys.attitude(rig, variant), keys.filter_state(rig, variant)]
+    if service == "evaluator":
+        return own + [keys.evaluation(rig, "*")]
+    if service in READERS:
+        return []
+    return own
+
+
+def access_control(rig: str, services: Iterable[str], subject_field: str = "usernames") -> dict:
+    """The router's ``access_control`` section: deny by default; everyone reads ``triax/**``
+    and holds a liveliness token; each service puts only :func:`service_keys`. Subjects are
+    the services, by user name (``usernames``) or certificate (``cert_common_names``)."""
+    services = list(dict.fromkeys([*services, *READERS]))
+    rules = [
+        {"id": "read", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber",
+                      "liveliness_query"], "key_exprs": [f"{keys.PREFIX}/**"]},
+        {"id": "receive", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "delete", "liveliness_token", "declare_liveliness_subscriber",
+                      "declare_subscriber"], "key_exprs": [f"{keys.PREFIX}/**"]},
+        {"id": "alive", "permission": "allow", "flows": ["ingress"],
+         "messages": ["liveliness_token"], "key_exprs": [keys.live("*")]},
+    ]
+    subjects = [{"id": "everyone", subject_field: services}]
+    policies = [{"rules": ["read", "receive", "alive"], "subjects": ["everyone"]}]
+    for svc in services:
+        puts = service_keys(rig, svc)
+        if not puts:
+            continue
+        rules.append({"id": f"put-{svc}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put"], "key_exprs": puts})
+        subjects.append({"id": svc, subject_field: [svc]})
+        policies.append({"rules": [f"put-{svc}"], "subjects": [svc]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def read_auth(path: str | os.PathLike) -> tuple[str, str]:
+    """``(user, password)`` from a file holding ``user:password``; refuses a file that others
+    than its owner may read (as ssh does with keys)."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+        text = p.read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise CredentialError(f"credentials {p}: {exc.strerror or exc}") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise CredentialError(f"credentials {p} may be read by others "
+                              f"({stat.filemode(mode)}); chmod 600 it")
+    user, sep, password = text.partition(":")
+    if not sep or not user or not password or "\n" in text:
+        raise CredentialError(f"credentials {p}: expected one line user:password")
+    return user, password
+
+
+def _private_dir(path: Path) -> Path:
+    """``path`` made (or found) as a folder of this user's that nobody else may enter."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = path.lstat()
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid():
+        raise CredentialError(f"{path} is not a folder of this user's: refusing to keep "
+                              "secrets there")
+    os.chmod(path, 0o700)
+    return path
+
+
+def runs_root() -> Path:
+    """Where this user's runs keep their secrets (``$XDG_RUNTIME_DIR`` or the temp folder)."""
+    base = Path(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir())
+    return base / f"triax-{os.getuid()}"
+
+
+def run_dir(bus_port: int) -> Path:
+    """The secrets of the run on ``bus_port`` (one run per port on a host)."""
+    return runs_root() / f"bus-{bus_port}"
+
+
+def reader_auth(endpoints: Iterable[str]) -> str | None:
+    """The read-only credentials of a local run whose bus one of ``endpoints`` is, when this
+    user started it (``triax status``, ``triax inspect`` on its bus find it by the port)."""
+    for ep in endpoints:
+        m = _LOOPBACK.match(ep)
+        if m:
+            path = run_dir(int(m.group(1))) / "reader.auth"
+            if path.is_file() and path.stat().st_uid == os.getuid():
+                return str(path)
+    return None
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write(text)
+
+
+class RunCredentials:
+    """A run's secrets: a password per service, the router's dictionary and configuration
+    (user/password authentication and :func:`access_control`), in :func:`run_dir`."""
+
+    def __init__(self, bus_port: int, rig: str, services: Iterable[str]) -> None:
+        self.dir = run_dir(bus_port)
+        _private_dir(self.dir.parent)
+        if self.dir.exists():  # a run that was killed: its secrets are void now
+            shutil.rmtree(self.dir)
+        _private_dir(self.dir)
+        self.services = list(dict.fromkeys([*services, *READERS]))
+        passwords = {s: secrets.token_urlsafe(24) for s in [*self.services, "router"]}
+        for svc in self.services:
+            _write_private(self.auth_file(svc), f"{svc}:{passwords[svc]}\n")
+        dictionary = self.dir / "router.dict"
+        _write_private(dictionary, "".join(f"{s}:{passwords[s]}\n" for s in self.services))
+        config = {"transport": {"auth": {"usrpwd": {
+            "user": "router", "password": passwords["router"],
+            "dictionary_file": str(dictionary)}}},
+            "scouting": {"multicast": {"enabled": False}},
+            "access_control": access_control(rig, self.services)}
+        self.router_config = self.dir / "router.json5"
+        _write_private(self.router_config, json.dumps(config, indent=1))
+
+    def auth_file(self, service: str) -> Path:
+        return self.dir / f"{service}.auth"
+
+    def remove(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
