@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 import sys
 import time
+from pathlib import Path
 
 
 def free_port() -> int:
@@ -114,6 +115,37 @@ def run_up(argv: list[str], timeout: float):
                 proc.kill()
         raise
     return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+ATTACKER = Path(__file__).resolve().parent / "attacker.py"
+
+
+def wire(message) -> tuple[bytes, str]:
+    """A message as bytes on the bus and the encoding that names it — the one place tests
+    make wire payloads for a hostile publisher (our public encoder, as an attacker could)."""
+    from triax.bus import encoding_text
+
+    return message.model_dump_json().encode(), encoding_text(type(message))
+
+
+def attack(endpoint: str, steps: list[tuple[str, object, int]], tmp, *, auth: str | None = None,
+           interval_s: float = 0.01, timeout: float = 60):
+    """Run :file:`attacker.py` — a separate process with plain ``zenoh`` — putting each
+    ``(key, message, repeat)`` of ``steps``; the finished process."""
+    import json
+    import subprocess
+
+    plan = []
+    for key, message, repeat in steps:
+        payload, encoding = wire(message)
+        plan.append({"key": key, "encoding": encoding, "payload_hex": payload.hex(),
+                     "repeat": repeat, "interval_s": interval_s})
+    plan_file = Path(tmp) / f"plan-{time.monotonic_ns()}.json"
+    plan_file.write_text(json.dumps(plan))
+    argv = [sys.executable, "-I", str(ATTACKER), endpoint, str(plan_file)]
+    if auth:
+        argv += ["--auth", auth]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
 
 
 def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: bytes,
