@@ -1,7 +1,8 @@
 """Two runs on one host never mix (issue 10 item 3): a second `triax up` on the same ports is
 refused with the other run's name; a second on other ports runs beside the first without
-interference; a stray `triax ingest` on the first run's bus is refused by its estimator,
-evaluator, recorder and dashboard — counted, never scored or recorded. Real processes, real
+interference; a stray `triax ingest` on the first run's bus holds none of its passwords and
+gets nothing through its router (issue 20; without credentials, the consumers' own rule
+refuses another run's messages: the in-process test below). Real processes, real
 Zenoh, real recordings."""
 
 from __future__ import annotations
@@ -89,11 +90,13 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
         stray = subprocess.Popen(triax_cmd("ingest", "--rig", "iso-a", "--port",
                                            f"socket://127.0.0.1:{sim_port}", "--connect",
                                            f"tcp/127.0.0.1:{a.bus_port}", "--zenoh-mode",
-                                           "client", "--log-level", "error"))
+                                           "client", "--log-level", "warning"),
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         time.sleep(10)
         for p in (stray, stray_sim):
             p.terminate()
             p.wait(timeout=20)
+        stray_code, stray_out = stray.returncode, stray.stdout.read()
         time.sleep(2)
         assert a.stop() == 0, a.text[-3000:]
         assert c.stop() == 0, c.text[-3000:]
@@ -108,10 +111,12 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
     n_a = check_run(topics_a, "iso-a", run_a)
     n_c = check_run(topics_c, "iso-b", run_c)
     foreign_a, foreign_c = foreign_seen(topics_a, "iso-a"), foreign_seen(topics_c, "iso-b")
-    assert all(n > 0 for n in foreign_a.values()), foreign_a  # the stray: refused, counted
+    # the stray holds no password of run a's: its router never passed a message of it on
+    assert foreign_a == dict.fromkeys(CONSUMERS, 0), foreign_a
     assert foreign_c == dict.fromkeys(CONSUMERS, 0), foreign_c
-    print(f"\nrun a: {n_a} IMU samples = madgwick estimates; foreign refused {foreign_a}; "
-          f"run c: {n_c} = {n_c}, foreign {foreign_c}; second up refused in {refused_in:.1f} s")
+    assert stray_code != 0 or "refused" in stray_out, stray_out
+    print(f"\nrun a: {n_a} IMU samples = madgwick estimates; the stray refused by the router; "
+          f"run c: {n_c} = {n_c}; second up refused in {refused_in:.1f} s")
 
 
 def test_foreign_samples_are_refused_by_every_consumer_in_process():
