@@ -1,8 +1,9 @@
-"""Several hosts through a router, with mutual TLS and access control (deploy/zenoh/*-tls.json5):
-data flows between services that hold certificates from the triax CA, a client whose
-certificate comes from another CA gets no session, and a client with a valid certificate but
-another name is denied by the access control. Router and services are separate processes on
-loopback, as they would be on separate hosts."""
+"""Several hosts through a router with mutual TLS and per-service key rules (`triax certs`,
+deploy/zenoh/client-tls.json5): data flows between services holding certificates of the run's
+CA; the estimator's certificate cannot put `imu` (the router refuses it); a certificate of the
+right CA with an unknown name gets a session but no data; one from another CA gets no session.
+Router and services are separate processes on loopback, as they would be on separate hosts
+(test_netns.py runs them on three network namespaces)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support import free_port
+from support import free_port, wait_for
 from support import triax_cmd as _triax
 from triax.schemas import ImuSample, keys
 
@@ -25,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 ZENOH = ROOT / "deploy" / "zenoh"
 RIG = "tls"
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
+pytestmark = [pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed"),
+              pytest.mark.bus]
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -47,13 +49,13 @@ def _sign(certs: Path, name: str, cn: str, ca: str = "ca") -> None:
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("certs")
-    subprocess.run(["bash", str(ZENOH / "gen-certs.sh"), str(out)], check=True,
-                   capture_output=True)
-    _sign(out, "intruder", "someone-else")  # the right CA, the wrong name
+    subprocess.run(_triax("certs", str(out), "--rig", RIG, "--variants", "madgwick"),
+                   check=True, capture_output=True)
+    _sign(out, "intruder", "someone-else")  # the right CA, a name no rule knows
     _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
              "-keyout", "rogue-ca.key", "-out", "rogue-ca.pem", "-days", "2", "-subj",
              "/CN=rogue CA", cwd=out)
-    _sign(out, "rogue", "triax-service", ca="rogue-ca")  # the right name, another CA
+    _sign(out, "rogue", "ingest", ca="rogue-ca")  # the right name, another CA
     return out
 
 
@@ -73,11 +75,12 @@ def _client(monkeypatch, certs: Path, cert_name: str, port: int):
 
 
 @pytest.mark.slow
-def test_tls_router_carries_data_and_refuses_strangers(tmp_path, certs, monkeypatch):
+def test_tls_router_carries_data_and_keeps_each_service_to_its_keys(tmp_path, certs,
+                                                                      monkeypatch):
     port = free_port()
     sim_port = free_port()
     router = subprocess.Popen(_triax("router", "--rig", RIG, "--zenoh-config",
-                                     str(ZENOH / "router-tls.json5")),
+                                     str(certs / "router-tls.json5")),
                               env=_env(certs, "router", port))
     procs = [router]
     try:
@@ -91,13 +94,13 @@ def test_tls_router_carries_data_and_refuses_strangers(tmp_path, certs, monkeypa
         got: list[ImuSample] = []
         stolen: list[ImuSample] = []
         lock = threading.Lock()
-        bus = _client(monkeypatch, certs, "service", port)
+        bus = _client(monkeypatch, certs, "recorder", port)
 
         def keep(m):
             with lock:
                 got.append(m)
 
-        bus.subscribe(ImuSample, keys.imu(RIG), keep)
+        bus.subscribe(ImuSample, keys.imu(RIG), keep, all_sources=True)
         # a stranger with a valid certificate of another name: a session, but no data
         intruder = _client(monkeypatch, certs, "intruder", port)
         intruder.subscribe(ImuSample, keys.imu(RIG), stolen.append)
@@ -105,18 +108,25 @@ def test_tls_router_carries_data_and_refuses_strangers(tmp_path, certs, monkeypa
                       "--connect", f"tls/127.0.0.1:{port}")
         sim = subprocess.Popen(_triax("sim", "--tcp", str(sim_port), "--rate", "100",
                                       "--duration", "3", "--speed", "max"),
-                               env=_env(certs, "service", port), stdout=subprocess.DEVNULL)
+                               env=_env(certs, "sim", port), stdout=subprocess.DEVNULL)
         procs.append(sim)
         ingest = subprocess.Popen(_triax("ingest", "--rig", RIG, "--port",
                                          f"socket://127.0.0.1:{sim_port}", *client_cfg,
                                          "--log-level", "error"),
-                                  env=_env(certs, "service", port))
+                                  env=_env(certs, "ingest", port))
         procs.append(ingest)
-        deadline = time.monotonic() + 60
-        while len(got) < 300 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        assert wait_for(lambda: len(got) >= 300, 60), len(got)
         assert [m.seq for m in got[:300]] == list(range(300))
         assert stolen == []
+        # the estimator's certificate: a session, its own keys only — not imu
+        estimator = _client(monkeypatch, certs, "estimate-madgwick", port)
+        n = len(got)
+        forged = got[0].model_copy(update={"seq": 10**6})
+        for _ in range(5):
+            estimator.put_raw(keys.imu(RIG), forged.model_dump_json().encode())
+        time.sleep(1.0)
+        assert all(m.seq != 10**6 for m in got[n:])
+        estimator.close()
         # a stranger whose certificate another CA signed: no session at all
         with pytest.raises(BusError):
             _client(monkeypatch, certs, "rogue", port)

@@ -27,6 +27,7 @@ import re
 import secrets
 import shutil
 import stat
+import subprocess
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -175,3 +176,77 @@ class RunCredentials:
 
     def remove(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
+
+
+# ---- TLS: a CA and one certificate per service (``triax certs``) ---------------------------
+
+def _openssl(*args: str, cwd: Path) -> None:
+    res = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True)
+    if res.returncode:
+        raise CredentialError(f"openssl {args[0]}: {res.stderr.strip().splitlines()[-1:]}")
+
+
+def _key(name: str, cwd: Path) -> None:
+    _openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out",
+             f"{name}.key", cwd=cwd)
+    os.chmod(cwd / f"{name}.key", 0o600)
+
+
+def _certificate(name: str, common_name: str, hosts: Iterable[str], cwd: Path,
+                 days: int) -> None:
+    _key(name, cwd)
+    _openssl("req", "-new", "-key", f"{name}.key", "-out", f"{name}.csr", "-subj",
+             f"/CN={common_name}", cwd=cwd)
+    san = ",".join([f"DNS:{h}" for h in hosts if not _is_ip(h)]
+                   + [f"IP:{h}" for h in hosts if _is_ip(h)])
+    (cwd / f"{name}.ext").write_text(f"subjectAltName={san}\n"
+                                     "extendedKeyUsage=serverAuth,clientAuth\n")
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+             "-CAcreateserial", "-out", f"{name}.pem", "-days", str(days), "-extfile",
+             f"{name}.ext", cwd=cwd)
+    (cwd / f"{name}.csr").unlink()
+    (cwd / f"{name}.ext").unlink()
+
+
+def _is_ip(host: str) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
+
+
+def make_certificates(out: Path, rig: str, services: Iterable[str], hosts: Iterable[str] = (),
+                      days: int = 365) -> Path:
+    """A CA, a router certificate (for ``hosts``, localhost and 127.0.0.1) and one certificate
+    per service (its common name the service's name: the access control's subject), and the
+    router's configuration ``router-tls.json5`` (mutual TLS, :func:`access_control` on the
+    certificates' names). Returns that configuration's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    services = list(dict.fromkeys([*services, *READERS]))
+    if not (out / "ca.key").exists():
+        _key("ca", out)
+        _openssl("req", "-x509", "-new", "-key", "ca.key", "-out", "ca.pem", "-days",
+                 str(days), "-subj", "/CN=triax CA", cwd=out)
+    names = ["localhost", "router", "127.0.0.1", *hosts]
+    _certificate("router", "triax-router", names, out, days)
+    for svc in services:
+        _certificate(svc, svc, names, out, days)
+    config = {
+        "mode": "router",
+        "listen": {"endpoints": ["${TRIAX_ROUTER_LISTEN}"]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str((out / "ca.pem").resolve()),
+            "listen_private_key": str((out / "router.key").resolve()),
+            "listen_certificate": str((out / "router.pem").resolve()),
+            "enable_mtls": True, "verify_name_on_connect": True}}},
+        "access_control": access_control(rig, services, "cert_common_names"),
+    }
+    path = out / "router-tls.json5"
+    path.write_text("// made by triax certs: mutual TLS, each service puts only its own keys\n"
+                    + json.dumps(config, indent=1) + "\n")
+    return path

@@ -186,6 +186,25 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certs(args: argparse.Namespace) -> int:
+    from triax.compose import compose_variants
+    from triax.credentials import CredentialError, make_certificates
+
+    variants = [v for v in (args.variants or ",".join(compose_variants())).split(",") if v]
+    services = ["sim", "ingest", *(f"estimate-{v}" for v in variants), "evaluator",
+                "recorder", "dashboard", "foxglove", *(args.service or ())]
+    try:
+        config = make_certificates(Path(args.dir), args.rig, services, args.host or (),
+                                   args.days)
+    except CredentialError as exc:
+        print(f"triax certs: {exc}", file=sys.stderr)
+        return 1
+    made = sorted(p.stem for p in Path(args.dir).glob("*.pem") if p.stem != "ca")
+    print(f"triax certs: a CA and certificates for {', '.join(made)} in "
+          f"{Path(args.dir).resolve()}; the router's configuration: {config}")
+    return 0
+
+
 def register(sub) -> None:
     from triax.bus import add_bus_arguments
     from triax.status import register as register_status
@@ -243,10 +262,29 @@ def register(sub) -> None:
 
     register_status(sub)
 
+    certs = sub.add_parser(
+        "certs", help="a CA and one TLS certificate per service, and the router's rules",
+        description="Make test certificates for a multi-host run with mutual TLS: a CA "
+        "(kept in DIR: a real deployment keeps its key elsewhere), a router certificate valid "
+        "for --host names, one certificate per service whose common name is the service "
+        "(ingest, estimate-<variant>, evaluator …, and up/reader for triax status), and "
+        "DIR/router-tls.json5: the router's TLS and access control, each service putting "
+        "only its own keys (docs/deploy.md). Needs openssl.")
+    certs.add_argument("dir", metavar="DIR", help="folder for the keys and certificates")
+    certs.add_argument("--rig", default="rig1", help="the rig whose keys the rules name")
+    certs.add_argument("--variants", help="the estimators' variants (default: the compose "
+                       "file's)")
+    certs.add_argument("--host", action="append", metavar="NAME",
+                       help="a name or address the router is reached by (repeatable)")
+    certs.add_argument("--service", action="append", metavar="NAME",
+                       help="another subject with a certificate (health only; repeatable)")
+    certs.add_argument("--days", type=int, default=365, help="validity (default 365)")
+    certs.set_defaults(func=cmd_certs)
+
     router = sub.add_parser(
         "router", help="a Zenoh router for multi-host set-ups (and triax up)",
         description="Run a Zenoh router. Services on other hosts connect to it with "
-        "TRIAX_ZENOH_CONNECT=tcp/HOST:7447; with --zenoh-config deploy/zenoh/router-tls.json5 "
+        "TRIAX_ZENOH_CONNECT=tcp/HOST:7447; with --zenoh-config CERTS/router-tls.json5 (triax certs) "
         "it requires mutual TLS and applies access control. Exits 2 when it cannot listen.",
     )
     router.add_argument("--rig", default="rig1", help="rig whose health key it reports on")
