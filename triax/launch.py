@@ -284,8 +284,9 @@ def register(sub) -> None:
     router = sub.add_parser(
         "router", help="a Zenoh router for multi-host set-ups (and triax up)",
         description="Run a Zenoh router. Services on other hosts connect to it with "
-        "TRIAX_ZENOH_CONNECT=tcp/HOST:7447; with --zenoh-config CERTS/router-tls.json5 (triax certs) "
-        "it requires mutual TLS and applies access control. Exits 2 when it cannot listen.",
+        "TRIAX_ZENOH_CONNECT=tcp/HOST:7447; with --zenoh-config CERTS/router-tls.json5 "
+        "(triax certs) it requires mutual TLS and keeps each service to its own keys. Exits 2 "
+        "when it cannot listen.",
     )
     router.add_argument("--rig", default="rig1", help="rig whose health key it reports on")
     add_bus_arguments(router)
