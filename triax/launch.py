@@ -78,8 +78,16 @@ def cmd_up(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return USAGE_ERROR
     env = local_env(args)
-    services = select(load_compose(Path(args.file), env), args)
-    env[VARIANTS_ENV] = ",".join(run_variants(services))  # estimates of others are refused
+    every = select(load_compose(Path(args.file), env), args)
+    # the run's variants, wherever their estimators run: estimates of others are refused
+    env[VARIANTS_ENV] = ",".join(run_variants(every))
+    try:
+        services = only(every, args.services)
+    except ValueError as exc:
+        print(f"triax up: {exc}", file=sys.stderr, flush=True)
+        return USAGE_ERROR
+    if args.router_listen and "router" in services:
+        _set_option(services["router"].command, "--listen", args.router_listen)
     if args.dry_run:
         _print_plan(services)
         return 0
@@ -88,20 +96,55 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"triax up: {problem}", file=sys.stderr, flush=True)
         return USAGE_ERROR
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    creds = None
-    if not args.open_bus:
+    bus = _run_bus(args, services)
+    try:
+        return _supervise(Supervisor(services, env, bus=bus), services, args)
+    finally:
+        if bus.credentials is not None:
+            bus.credentials.remove()
+
+
+def only(services: dict, names: str | None) -> dict:
+    """The services named in ``names`` (comma list; None: all), without dependencies on the
+    others (they run elsewhere)."""
+    if not names:
+        return services
+    wanted = [n for n in names.split(",") if n]
+    unknown = [n for n in wanted if n not in services]
+    if unknown:
+        raise ValueError(f"--services: no service {', '.join(unknown)} in this run (it has "
+                         f"{', '.join(services)})")
+    chosen = {n: s for n, s in services.items() if n in wanted}
+    for svc in chosen.values():
+        svc.depends_on = {d: c for d, c in svc.depends_on.items() if d in chosen}
+    return chosen
+
+
+def _set_option(command: list[str], flag: str, value: str) -> None:
+    if flag in command:
+        command[command.index(flag) + 1] = value
+    else:
+        command += [flag, value]
+
+
+def _run_bus(args: argparse.Namespace, services: dict):
+    """Where this run's services find the bus, and who they are on it: per-run passwords when
+    this ``up`` runs the router without TLS (unless ``--open-bus``), certificates with
+    ``--zenoh-config``, whatever the router elsewhere wants with ``--connect``."""
+    from triax.supervisor import RunBus
+
+    bus = RunBus(args.connect or f"tcp/127.0.0.1:{args.bus_port}",
+                 client_config=args.zenoh_config and str(Path(args.zenoh_config).resolve()),
+                 router_config=args.router_config and str(Path(args.router_config).resolve()),
+                 router_listen=args.router_listen or f"tcp/127.0.0.1:{args.bus_port}")
+    if "router" in services and not (args.open_bus or args.zenoh_config or args.router_config):
         from triax.credentials import RunCredentials
 
-        creds = RunCredentials(args.bus_port, args.rig, [*services, "up"])
-    try:
-        return _supervise(Supervisor(services, env, credentials=creds), services, args)
-    finally:
-        if creds is not None:
-            creds.remove()
+        bus.credentials = RunCredentials(args.bus_port, args.rig, [*services, "up"])
+    return bus
 
 
 def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
-    from triax.bus import BusSettings, open_bus
     from triax.status import HealthWatch
 
     stop = threading.Event()
@@ -111,10 +154,9 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
     code = 0
 
     def watch():
-        _wait_port(args.bus_port, args.timeout)
-        auth = str(sup.credentials.auth_file("up")) if sup.credentials else None
-        buses.append(open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
-                                          mode="client", run_id=args.run_id, auth_file=auth)))
+        if "router" in services:
+            _wait_port(args.bus_port, args.timeout)
+        buses.append(_open_watch_bus(sup.bus, args))
         return HealthWatch(buses[0], args.rig, args.run_id)
 
     try:
@@ -148,6 +190,29 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
         for bus in buses:
             bus.close()
     return code
+
+
+def _open_watch_bus(run_bus, args: argparse.Namespace):
+    """triax up's own session (subject ``up``: reads, puts nothing), retried until
+    ``--timeout`` (a router on another host may come up later)."""
+    import os
+
+    from triax.bus import BusError, BusSettings, open_bus
+
+    creds = run_bus.credentials
+    if run_bus.client_config:
+        os.environ["TRIAX_CERT_NAME"] = "up"  # its certificate, named in the client config
+    settings = BusSettings(connect=(run_bus.connect,), mode="client", run_id=args.run_id,
+                           config_file=run_bus.client_config,
+                           auth_file=str(creds.auth_file("up")) if creds else None)
+    deadline = time.monotonic() + args.timeout
+    while True:
+        try:
+            return open_bus(settings)
+        except BusError as exc:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"cannot reach the bus at {run_bus.connect}: {exc}") from None
+            time.sleep(1.0)
 
 
 def check_router(args: argparse.Namespace) -> str | None:
@@ -250,6 +315,25 @@ def register(sub) -> None:
         ports.add_argument(*names, dest=port.dest, type=int, default=port.default,
                            metavar="PORT", help=f"{port.what} (default {port.default}; "
                            f"${port.env} in the compose file)")
+    where = up.add_argument_group(
+        "several hosts", "one run over several machines: each runs `triax up --services …` "
+        "with the same --run-id (docs/deploy.md, 'Across machines')")
+    where.add_argument("--services", metavar="A,B,…",
+                       help="run only these of the compose file's services (the others run "
+                       "elsewhere); e.g. sim,ingest")
+    where.add_argument("--connect", metavar="ENDPOINT",
+                       help="the bus every service connects to, e.g. tls/10.0.0.1:7447 "
+                       "(default tcp/127.0.0.1:--bus-port, the router this up starts)")
+    where.add_argument("--zenoh-config", metavar="FILE",
+                       help="every service's Zenoh client configuration, e.g. "
+                       "deploy/zenoh/client-tls.json5 (with $TRIAX_CERTS: each service uses "
+                       "the certificate named as itself, from triax certs)")
+    where.add_argument("--router-config", metavar="FILE",
+                       help="the router's configuration, e.g. CERTS/router-tls.json5 (triax "
+                       "certs)")
+    where.add_argument("--router-listen", metavar="ENDPOINT",
+                       help="where the router listens, e.g. tls/0.0.0.0:7447 (default "
+                       "tcp/127.0.0.1:--bus-port)")
     up.add_argument("--open-bus", action="store_true",
                     help="no authentication on the run's router: any local process may "
                     "connect and publish (by default every service has a password of its own "

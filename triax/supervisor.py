@@ -28,6 +28,36 @@ USAGE_ERROR = 2  # argparse's exit code, and every triax verb's for bad argument
 
 
 @dataclass
+class RunBus:
+    """How a run's services reach its bus: the endpoint they connect to (compose names the
+    router by host name; ``triax up`` says where it is), a Zenoh configuration for every
+    client (TLS: ``TRIAX_CERT_NAME`` is then the service's name, its certificate), the
+    router's own configuration and listen endpoint, and the run's passwords (one per service,
+    :class:`~triax.credentials.RunCredentials`)."""
+
+    connect: str
+    client_config: str | None = None
+    router_config: str | None = None
+    router_listen: str | None = None
+    credentials: object = None
+
+    def env_for(self, name: str) -> dict[str, str | None]:
+        """The bus settings of service ``name`` (None: unset)."""
+        creds = self.credentials
+        if name == "router":
+            config = str(creds.router_config) if creds is not None else self.router_config
+            return {"TRIAX_ZENOH_CONNECT": None, "TRIAX_ZENOH_MODE": None,
+                    "TRIAX_ZENOH_AUTH": None, "TRIAX_ZENOH_CONFIG": config,
+                    "TRIAX_ROUTER_LISTEN": self.router_listen}
+        env: dict[str, str | None] = {"TRIAX_ZENOH_CONNECT": self.connect}
+        if self.client_config:
+            env.update(TRIAX_ZENOH_CONFIG=self.client_config, TRIAX_CERT_NAME=name)
+        if creds is not None:  # its own password only, in a file only this user can read
+            env["TRIAX_ZENOH_AUTH"] = str(creds.auth_file(name))
+        return env
+
+
+@dataclass
 class Proc:
     service: Service
     popen: subprocess.Popen | None = None
@@ -45,10 +75,10 @@ class Supervisor:
     STABLE_S = 60.0
 
     def __init__(self, services: dict[str, Service], env: dict[str, str], log=print,
-                 credentials=None):
+                 bus: RunBus | None = None):
         self.services = services
         self.env = env
-        self.credentials = credentials  #: the run's RunCredentials (None: an open bus)
+        self.bus = bus or RunBus(f"tcp/127.0.0.1:{env['TRIAX_ROUTER_PORT']}")
         self.order = start_order(services)
         self.procs = {n: Proc(services[n]) for n in self.order}
         self.log = log
@@ -69,20 +99,14 @@ class Supervisor:
         proc = self.procs[name]
         env = dict(self.env)
         env.update(proc.service.environment)
-        env.update(  # compose points services at the router by host name: here it is local
-            TRIAX_ZENOH_CONNECT=f"tcp/127.0.0.1:{self.env['TRIAX_ROUTER_PORT']}",
-            PYTHONUNBUFFERED="1",
-        )
+        env["PYTHONUNBUFFERED"] = "1"
         env[SUPERVISOR_PID_ENV] = str(os.getpid())  # a service stops when this process is gone
         env.pop("PYTHONSTARTUP", None)
-        if self.credentials is not None:  # its own password only, in a file only we can read
-            env["TRIAX_ZENOH_AUTH"] = str(self.credentials.auth_file(name))
-        if name == "router":
-            env.pop("TRIAX_ZENOH_CONNECT", None)
-            env.pop("TRIAX_ZENOH_MODE", None)
-            env.pop("TRIAX_ZENOH_AUTH", None)
-            if self.credentials is not None:  # authentication and the per-service key rules
-                env["TRIAX_ZENOH_CONFIG"] = str(self.credentials.router_config)
+        for k, v in self.bus.env_for(name).items():
+            if v is None:
+                env.pop(k, None)
+            else:
+                env[k] = v
         proc.popen = subprocess.Popen(
             self._argv(proc.service), env=env, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
