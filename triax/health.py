@@ -49,6 +49,10 @@ LATENCY_P50 = "latency_p50_us"
 LATENCY_P99 = "latency_p99_us"
 QUEUED = "queued"
 LAG_MS = "lag_ms"
+ERROR_AGE = "error_age_s"  #: seconds since ``last_error`` was noted (absent: no error)
+#: States a service is in while something is wrong; an error noted in one of them is over
+#: (cleared) once the service runs again.
+TROUBLE_STATES = ("connecting", "disconnected", "error", "stalled", "no-frames", "starting")
 IN_PREFIX = "in_"
 EOS_PREFIX = "eos_"
 EOS_TAKEN_SUFFIX = "_taken"
@@ -171,6 +175,9 @@ class HealthReporter:
         self._last_totals: dict[str, int] = {}
         self._kinds: dict[str, int] = {}
         self._last_foreign: str | None = None
+        self._error_at: float | None = None  # when last_error was noted
+        self._error_in_trouble = False  # noted while the service was in a TROUBLE_STATE
+        self._prev_state: str | None = None
         self._publish_failed = False
         self._lock = threading.Lock()
         self.last_error: str | None = None
@@ -189,9 +196,25 @@ class HealthReporter:
             n = self._kinds.get(kind, 0)
             if n or len(self._kinds) < _MAX_KINDS:
                 self._kinds[kind] = n + 1
-            self.last_error = text[:MAX_TEXT_LEN]
+            self._note(text)
         if n == 0 and log:
             self._log.warning("%s", text)
+
+    def _note(self, text: str) -> None:
+        self.last_error = text[:MAX_TEXT_LEN]
+        self._error_at = self._clock()
+        self._error_in_trouble = self._prev_state in TROUBLE_STATES
+
+    def _recover(self, state: str) -> None:
+        """An error noted while the service was in trouble (e.g. connecting: the rig refused)
+        is cleared once it runs again; any other stays, with its age."""
+        if state == "running" and self._prev_state != "running" and self._error_in_trouble:
+            self.last_error = None
+            self._error_at = None
+            self._error_in_trouble = False
+        if state in TROUBLE_STATES and self.last_error is not None:
+            self._error_in_trouble = True  # the error belongs to this spell of trouble
+        self._prev_state = state
 
     # ---- reports --------------------------------------------------------------------------
     def due(self) -> bool:
@@ -210,6 +233,9 @@ class HealthReporter:
                  for k, v in f.totals.items()}
         counters = dict(f.counters)
         self._add_subscriptions(counters)
+        self._recover(f.state)
+        if self._error_at is not None and self.last_error is not None:
+            counters[ERROR_AGE] = int(now - self._error_at)
         counters["errors"] = sum(v for k, v in counters.items() if k in ERROR_COUNTERS)
         counters = {k: min(max(int(v), 0), MAX_COUNT) for k, v in counters.items()}
         msg = ServiceHealth(
@@ -257,4 +283,4 @@ class HealthReporter:
             text = getattr(guard, "last_foreign", None)
             if text is not None and text != self._last_foreign:
                 self._last_foreign = text
-                self.last_error = text[:MAX_TEXT_LEN]
+                self._note(text)

@@ -40,9 +40,9 @@ def _duration(text: str) -> float:
     return float(m.group(1)) * {"s": 1, "m": 60, "h": 3600, None: 1}[m.group(2)]
 
 
-def _wait_port(port: int, timeout_s: float) -> None:
+def _wait_port(port: int, timeout_s: float, given_up=lambda: False) -> None:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not given_up():
         with socket.socket() as s:
             if s.connect_ex(("127.0.0.1", port)) == 0:
                 return
@@ -154,8 +154,11 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
     code = 0
 
     def watch():
-        if "router" in services:
-            _wait_port(args.bus_port, args.timeout)
+        if "router" in services:  # unless it has failed meanwhile (a usage error)
+            _wait_port(args.bus_port, args.timeout,
+                       lambda: sup.check_exits() or sup.fatal is not None)
+            if sup.fatal:
+                raise TimeoutError(sup.fatal)
         buses.append(_open_watch_bus(sup.bus, args))
         return HealthWatch(buses[0], args.rig, args.run_id)
 
@@ -181,8 +184,9 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
             print(f"triax up: {sup.fatal}; stopping the run", file=sys.stderr, flush=True)
             code = USAGE_ERROR
     except TimeoutError as exc:
-        print(f"triax up: {exc}; stopping", file=sys.stderr, flush=True)
-        code = 1
+        print(f"triax up: {exc}; stopping" + ("" if not sup.fatal else " the run"),
+              file=sys.stderr, flush=True)
+        code = USAGE_ERROR if sup.fatal else 1
     finally:
         sup.stop()
         if health is not None:

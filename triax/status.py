@@ -23,6 +23,7 @@ from triax.health import (
     EOS_PREFIX,
     EOS_SOURCE_SUFFIX,
     EOS_TAKEN_SUFFIX,
+    ERROR_AGE,
     IN_PREFIX,
     LAG_MS,
     LATENCY_P50,
@@ -200,13 +201,31 @@ def _ms(us) -> str:
     return f"{us / 1000:.2f}" if isinstance(us, int) and us > 0 else "—"
 
 
+#: Counters of samples that never arrived (seq gaps, a restarted producer's, a rig's reset).
+LOST_COUNTERS = ("lost_samples", "lost_frames", "restart_gaps")
+
+
+def lost(counters: dict[str, int]) -> int:
+    """Samples a service knows it missed."""
+    return sum(counters.get(k, 0) for k in LOST_COUNTERS)
+
+
+def last_error(msg, heard_s_ago: float = 0.0) -> str:
+    """The service's last error with its age (``error_age_s``: how long before that report)."""
+    if not msg.last_error:
+        return ""
+    age = msg.counters.get(ERROR_AGE)
+    return msg.last_error if age is None else f"{msg.last_error} ({age + heard_s_ago:.0f} s ago)"
+
+
 def format_status(snapshot: dict[tuple[str, str], Seen], now: float | None = None) -> str:
     if not snapshot:
         return "no health messages (is the pipeline running? see triax up)"
     now = time.monotonic() if now is None else now
     runs = {run for run, _ in snapshot}
     header = (f"{'service':24s} {'state':12s} {'samples/s':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
-              f"{'queued':>6s} {'errors':>6s} {'lag ms':>6s} {'last seen':>9s}")
+              f"{'queued':>6s} {'errors':>6s} {'lost':>6s} {'intruders':>9s} {'lag ms':>6s} "
+              f"{'last seen':>9s}")
     if len(runs) > 1:
         header = f"{'run':28s} " + header
     rows = [header + "  last error"]
@@ -224,7 +243,8 @@ def format_status(snapshot: dict[tuple[str, str], Seen], now: float | None = Non
         row = (f"{name:24s} {state:12s} {'—' if rate is None else f'{rate:.1f}':>9s} "
                f"{_ms(c.get(LATENCY_P50)):>7s} {_ms(c.get(LATENCY_P99)):>7s} "
                f"{'—' if queued is None else queued:>6} {c.get('errors', 0):>6d} "
-               f"{'—' if lag is None else lag:>6} {age:8.1f}s  {msg.last_error or ''}")
+               f"{lost(c):>6d} {c.get('intruders', 0):>9d} "
+               f"{'—' if lag is None else lag:>6} {age:8.1f}s  {last_error(msg, age)}")
         rows.append((f"{run or '(no run)':28s} " if len(runs) > 1 else "") + row)
     return "\n".join(rows)
 
