@@ -44,18 +44,20 @@ def triax_cmd(*args: str) -> list[str]:
 class UpRun:
     """A `triax up` process on ports of its own, its output collected line by line."""
 
-    def __init__(self, out, rig: str, *args: str, ports: dict[str, int] | None = None):
+    def __init__(self, out, rig: str, *args: str, ports: dict[str, int] | None = None,
+                 cwd=None, command: list[str] | None = None):
         import subprocess
         import threading
 
         self.ports = ports or up_ports()
-        argv = triax_cmd("up", "--rig", rig, "--out", str(out), *args,
-                         *(x for f, p in self.ports.items() for x in (f, str(p))))
+        argv = (command or triax_cmd())[:] + [
+            "up", "--rig", rig, "--out", str(out), *args,
+            *(x for f, p in self.ports.items() for x in (f, str(p)))]
         self.rig = rig
         self.out = out
         self.lines: list[str] = []
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True)
+                                     text=True, cwd=cwd)
         self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout),
                                         daemon=True)
         self._reader.start()
