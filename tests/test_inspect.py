@@ -44,6 +44,32 @@ def gappy(tmp_path):
     return path, len(seqs)
 
 
+def test_a_restarted_evaluator_is_a_gap(tmp_path):
+    """Issue 20: a restarted evaluator's seq starts again at 0 — inspect showed 0 gaps."""
+    from triax.schemas import EvaluationStats
+
+    def stats(seq: int, session: str) -> EvaluationStats:
+        return EvaluationStats(rig=RIG, seq=seq, t_device_ns=0, t_host_ns=T0, variant="m",
+                               session_id=session, n_run=seq + 1,
+                               run={k: 1.0 for k in ("roll_deg", "pitch_deg", "yaw_deg",
+                                                      "total_deg", "heading_deg",
+                                                      "inclination_deg")})
+
+    path = tmp_path / "e.mcap"
+    with LogWriter(path) as w:
+        for k, (seq, session) in enumerate([(i, "aa01") for i in range(10)]
+                                           + [(i, "bb02") for i in range(5)]):
+            w.write(keys.evaluation(RIG, "m"), stats(seq, session), T0 + k * 10_000_000)
+            w.write(keys.attitude(RIG, "m"), est(k % 10, k).model_copy(
+                update={"session_id": "aa01" if k < 10 else "bb02"}), T0 + k * 10_000_000)
+    topics = inspect_log(path)[0]["topics"]
+    assert topics[keys.evaluation(RIG, "m")]["gaps"] == 1
+    assert topics[keys.evaluation(RIG, "m")]["restarts"] == 1
+    # an estimator's restart shows in input_seq, not as one more gap
+    assert topics[keys.attitude(RIG, "m")] | {"rate_hz": 0} == {
+        "schema": "triax.AttitudeEstimate", "count": 15, "rate_hz": 0, "gaps": 0, "restarts": 1}
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-c",
                            "import sys; from triax.cli import main; sys.exit(main())", *args],
@@ -60,10 +86,10 @@ def test_json_contract_counts_and_gaps(gappy):
     assert out["file"] == str(path) and out["finalized"] and not out["truncated"]
     assert out["defects"] == [] and out["messages_lost"] == 0
     imu_t = out["topics"][keys.imu(RIG)]
-    assert set(imu_t) == {"schema", "count", "rate_hz", "gaps"}
+    assert set(imu_t) == {"schema", "count", "rate_hz", "gaps", "restarts"}
     assert n == 1000
     assert imu_t == {"schema": "triax.ImuSample", "count": 1000,
-                     "rate_hz": pytest.approx(100.0), "gaps": 13}
+                     "rate_hz": pytest.approx(100.0), "gaps": 13, "restarts": 0}
     att = out["topics"][keys.attitude(RIG, "madgwick")]
     assert att["schema"] == "triax.AttitudeEstimate"
     # input_seq: 10 samples while the estimator was down + 3 the ingest never delivered

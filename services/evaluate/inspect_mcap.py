@@ -1,10 +1,13 @@
 """``triax inspect``: what a recording holds — topics, schemas, counts, rates, span, seq gaps.
 
 :func:`inspect_log` returns the JSON contract
-``{"file", "topics": {TOPIC: {"schema", "count", "rate_hz", "gaps"}}, "start_ns", "end_ns",
+``{"file", "topics": {TOPIC: {"schema", "count", "rate_hz", "gaps", "restarts"}}, "start_ns",
+"end_ns",
 "finalized", "truncated", "defects", "messages_lost"}``:
 ``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
-stream (forward jumps only; a jump backwards starts counting again). Bus messages use their JSON
+stream (forward jumps only; a jump backwards starts counting again) plus one for each restart of
+its producer whose seq starts again (``restarts`` counts the new sessions: what a restarted
+evaluator would have scored while it was away is lost, however much that was). Bus messages use their JSON
 ``seq``, except attitude estimates, which use ``input_seq``: their gaps are IMU samples that got
 no estimate — also across a restart of the estimator, whose own seq starts again at 0. A batch
 record (``triax.ImuBatch`` …, what the live bus carries) counts its samples, each with its seq;
@@ -28,7 +31,7 @@ from triax.recording import LogReader
 
 
 class _Stream:
-    __slots__ = ("schema", "count", "first", "last", "last_seq", "gaps")
+    __slots__ = ("schema", "count", "first", "last", "last_seq", "gaps", "session", "restarts")
 
     def __init__(self, schema: str) -> None:
         self.schema = schema
@@ -37,8 +40,10 @@ class _Stream:
         self.last: int | None = None
         self.last_seq: int | None = None
         self.gaps = 0
+        self.session: str | None = None
+        self.restarts = 0
 
-    def add(self, log_time: int, seq: int | None) -> None:
+    def add(self, log_time: int, seq: int | None, session: str | None = None) -> None:
         self.count += 1
         if self.first is None or log_time < self.first:
             self.first = log_time
@@ -46,14 +51,21 @@ class _Stream:
             self.last = log_time
         if seq is None:
             return
+        restarted = session is not None and self.session is not None and session != self.session
+        if session is not None:
+            self.session = session
+        self.restarts += restarted
         if self.last_seq is not None and seq > self.last_seq + 1:
             self.gaps += seq - self.last_seq - 1
+        elif restarted and self.last_seq is not None and seq <= self.last_seq:
+            self.gaps += 1  # a new producer counting from 0 again: a gap of unknown size
         self.last_seq = seq
 
     def as_dict(self) -> dict:
         span = (self.last - self.first) * 1e-9 if self.count > 1 else 0.0
         rate = (self.count - 1) / span if span > 0 else 0.0
-        return {"schema": self.schema, "count": self.count, "rate_hz": rate, "gaps": self.gaps}
+        return {"schema": self.schema, "count": self.count, "rate_hz": rate, "gaps": self.gaps,
+                "restarts": self.restarts}
 
 
 _SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq"}
@@ -62,19 +74,21 @@ _BATCHES = {name: s.SAMPLE.SCHEMA_NAME for name, s in BUS_SCHEMAS.items()
             if isinstance(s, type) and issubclass(s, Batch)}
 
 
-def _seqs(record) -> list[int | None]:
-    """The seq of each sample in the record (None where it cannot be read); [] for a stream
-    end."""
+def _seqs(record) -> tuple[list[int | None], str | None]:
+    """The seq of each sample in the record (None where it cannot be read; [] for a stream
+    end) and the session that sent it (None when not a bus message)."""
     name = record.schema_name
     if not record.is_bus or (name not in ALL_SCHEMAS and name not in _BATCHES):
-        return [] if name == StreamEnd.SCHEMA_NAME else [record.sequence]
+        return ([] if name == StreamEnd.SCHEMA_NAME else [record.sequence]), None
     try:
-        value = json.loads(record.data)[_SEQ_FIELD.get(name, "seq")]
+        doc = json.loads(record.data)
+        value = doc[_SEQ_FIELD.get(name, "seq")]
+        session = doc.get("session_id") or None
         if name in _BATCHES:
-            return [int(v) for v in value]
-        return [int(value)]
-    except (ValueError, KeyError, TypeError):
-        return [None]
+            return [int(v) for v in value], session
+        return [int(value)], session
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return [None], None
 
 
 def inspect_log(path) -> tuple[dict, LogReader]:
@@ -83,14 +97,14 @@ def inspect_log(path) -> tuple[dict, LogReader]:
     streams: dict[str, _Stream] = {}
     start = end = None
     for rec in reader:
-        seqs = _seqs(rec)
+        seqs, session = _seqs(rec)
         if not seqs:  # a stream end
             continue
         s = streams.get(rec.topic)
         if s is None:
             s = streams[rec.topic] = _Stream(_BATCHES.get(rec.schema_name, rec.schema_name))
         for seq in seqs:
-            s.add(rec.log_time_ns, seq)
+            s.add(rec.log_time_ns, seq, session)
         start = rec.log_time_ns if start is None else min(start, rec.log_time_ns)
         end = rec.log_time_ns if end is None else max(end, rec.log_time_ns)
     summary = {"file": str(path), "topics": {t: s.as_dict() for t, s in streams.items()},
