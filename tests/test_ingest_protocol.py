@@ -172,6 +172,23 @@ def test_sequence_reset_is_counted_and_stays_monotonic():
     assert d.counters.seq_resets == 1
 
 
+def test_a_rig_that_restarts_is_a_reset_with_the_samples_missing_around_it():
+    """Issue 20: a rig that restarted its seq (1 s without frames, 100 Hz) went on as if
+    nothing was lost; now the frames the host clock says are missing are a gap in the seq."""
+    w = encode_burst([0, 0, 0], [0, 0, 0], [0, 0, 0])
+    d = RigStreamDecoder()
+    before = [encode_imu_frame(s, 10_000 * s, w) for s in range(100, 150)]
+    after = [encode_imu_frame(s, 10_000 * s, w) for s in range(0, 20)]  # rebooted: 0 again
+    frames = d.scan(b"".join(before + after))
+    host = [10_000_000 * k for k in range(50)] + [490_000_000 + 1_000_000_000 + 10_000_000 * k
+                                                  for k in range(20)]
+    seqs = [r.seq for r in d.records(frames, host)]
+    assert seqs[:50] == list(range(100, 150)) and d.counters.seq_resets == 1
+    assert d.counters.reset_lost_frames == 99 == seqs[50] - seqs[49] - 1  # 1 s at 100 Hz
+    assert seqs[50:] == list(range(seqs[50], seqs[50] + 20))
+    assert d.counters.lost_frames == 99
+
+
 def test_encoder_frames_decode_and_unwrap():
     d = RigStreamDecoder()
     counts = [[65000, 32000, 100], [65535, 32001, 0], [500, 31999, 65500]]

@@ -2,14 +2,14 @@
 
 :func:`inspect_log` returns the JSON contract
 ``{"file", "topics": {TOPIC: {"schema", "count", "rate_hz", "gaps", "restarts"}}, "start_ns",
-"end_ns",
-"finalized", "truncated", "defects", "messages_lost"}``:
+"end_ns", "finalized", "truncated", "defects", "messages_lost"}``:
 ``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
 stream (forward jumps only; a jump backwards starts counting again) plus one for each restart of
 its producer whose seq starts again (``restarts`` counts the new sessions: what a restarted
-evaluator would have scored while it was away is lost, however much that was). Bus messages use their JSON
-``seq``, except attitude estimates, which use ``input_seq``: their gaps are IMU samples that got
-no estimate — also across a restart of the estimator, whose own seq starts again at 0. A batch
+evaluator would have scored while it was away is lost, however much that was). Bus messages
+use their JSON ``seq``, except attitude estimates, which use ``input_seq``: their gaps are
+IMU samples that got no estimate — also across a restart of the estimator, whose own seq starts
+again at 0. A batch
 record (``triax.ImuBatch`` …, what the live bus carries) counts its samples, each with its seq;
 a stream end (``triax.StreamEnd``) is no sample. ``schema`` is the message's (a key's batches
 are its messages). Derived and foreign channels use the MCAP sequence field. ``start_ns`` /

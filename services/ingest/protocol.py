@@ -258,6 +258,7 @@ class StreamCounters:
     seq_gaps: int = 0  # number of jumps
     lost_frames: int = 0  # frames missing in those jumps
     seq_resets: int = 0  # board resets (SEQ repeated or went back, or the clock went back)
+    reset_lost_frames: int = 0  # frames missing around those resets, by the host's clock
     per_stream_gaps: dict[str, int] = field(default_factory=lambda: {"imu": 0, "encoder": 0})
 
 
@@ -273,16 +274,31 @@ class RigStreamDecoder:
         self._epoch = _Epoch(0, 0, 0)
         self._max_seq = -1
         self._max_t = -1
+        #: the host time (ns) the frames being decoded were read at, when the reader says
+        self.host_ns: int | None = None
+        self._last_host_ns: int | None = None
 
     # ---- epochs (board resets), shared by the streams -------------------------------------
     def current_epoch(self) -> _Epoch:
         return self._epoch
 
     def new_epoch(self, period_us: float) -> _Epoch:
+        """A board reset. The frames missing around it — sent before it that never arrived,
+        and after it before the reader was back — are estimated from the host's clock (the
+        time without frames over the stream's period) and left as a gap in the 64-bit seq,
+        so every consumer counts them as lost."""
         self.counters.seq_resets += 1
-        self._epoch = _Epoch(self._epoch.number + 1, self._max_seq + 1,
-                             self._max_t + max(round(period_us), 1))
+        missing = self._missing_by_host_clock(period_us)
+        self.counters.reset_lost_frames += missing
+        self.counters.lost_frames += missing
+        self._epoch = _Epoch(self._epoch.number + 1, self._max_seq + 1 + missing,
+                             self._max_t + max(round(period_us), 1) * (missing + 1))
         return self._epoch
+
+    def _missing_by_host_clock(self, period_us: float) -> int:
+        if self.host_ns is None or self._last_host_ns is None or period_us <= 0:
+            return 0
+        return max(0, round((self.host_ns - self._last_host_ns) / 1000 / period_us) - 1)
 
     def epoch_after(self, epoch: _Epoch, period_us: float) -> _Epoch:
         """The epoch a stream enters at a reset: the one another stream already entered, or
@@ -292,6 +308,8 @@ class RigStreamDecoder:
     def note(self, seq: int, t_us: int) -> None:
         self._max_seq = max(self._max_seq, seq)
         self._max_t = max(self._max_t, t_us)
+        if self.host_ns is not None:
+            self._last_host_ns = self.host_ns
 
     def _track(self, frame: Frame, t_us: int, name: str) -> tuple[int, int]:
         c = self.counters
@@ -311,13 +329,17 @@ class RigStreamDecoder:
         once (:meth:`records`), in order."""
         return self.frames.feed(data)
 
-    def records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
+    def records(self, frames: list[Frame], host_ns: list[int] | None = None
+                ) -> list[ImuRecord | EncoderRecord]:
         """Scanned frames → records, one per frame, in order (sequence and clock tracking
-        run here)."""
+        run here). ``host_ns``: when each frame was read (what a board reset's missing frames
+        are estimated from)."""
         out: list = []
         imu: list[tuple[int, int, int, tuple[int, ...]]] = []  # (index, seq, t_ns, words)
         c = self.counters
-        for frame in frames:  # sequence and clock tracking, frame by frame, in order
+        for i, frame in enumerate(frames):  # sequence and clock tracking, frame by frame
+            if host_ns is not None:
+                self.host_ns = host_ns[i]
             if frame.type == TYPE_IMU:
                 t_us, *words = _IMU.unpack(frame.payload)
                 seq, t_ns = self._track(frame, t_us, "imu")
@@ -360,6 +382,7 @@ class RigStreamDecoder:
             "encoder_samples": c.encoder_samples, "ea_samples": c.ea_samples,
             "stale_samples": c.stale_samples, "seq_gaps": c.seq_gaps,
             "lost_frames": c.lost_frames, "seq_resets": c.seq_resets,
+            "reset_lost_frames": c.reset_lost_frames,
             "imu_seq_gaps": c.per_stream_gaps["imu"],
             "encoder_seq_gaps": c.per_stream_gaps["encoder"],
         }

@@ -394,7 +394,7 @@ class IngestService:
         last_pub = 0.0
 
         def publish() -> None:
-            self._publish(self.decoder.records(frames), hosts)
+            self._publish(self._records(frames, hosts), hosts)
             frames.clear()
             hosts.clear()
 
@@ -416,6 +416,11 @@ class IngestService:
                 self.health.tick()
         finally:
             publish()
+
+    def _records(self, frames: list, hosts: list[int]) -> list:
+        if isinstance(self.decoder, RigStreamDecoder):  # it estimates a reset's losses
+            return self.decoder.records(frames, hosts)
+        return self.decoder.records(frames)
 
     def end_streams(self) -> None:
         """Say on every key what was published (:class:`StreamEnd`), after the last sample."""
