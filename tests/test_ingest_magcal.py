@@ -203,3 +203,31 @@ def test_the_simulated_turntable_calibrates_itself():
     auto = AutoCalibrator()
     r = simulate("TN2-M", 100, 60, seed=0)
     assert _feed(auto, r.mag) == [] and auto.calibration is None
+
+
+def test_a_restarted_ingest_resumes_the_runs_saved_fit(tmp_path, monkeypatch):
+    """Issue 20: a restarted ingest refitted from scratch although the recorder had saved the
+    run's fit; now it starts from it (and only from its own run's)."""
+    import argparse
+    import json
+
+    from triax.schemas.magcal import calibration_file
+    from triax.services.ingest.cli import _load_mag_cal
+    from triax.services.ingest.service import IngestCore
+
+    def save(name: str, run_id: str, offset_x: float) -> None:
+        doc = calibration_file((offset_x, 0.02, 0.01), ((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
+                               0.44, 0.001, 2000, "ellipsoid")
+        (tmp_path / name).write_text(json.dumps({**doc, "run_id": run_id}))
+
+    save("triax_20260101T000000_magcal_r9.json", "other-run", 0.5)
+    save("triax_20260101T000100_magcal_r9.json", "run-9", 0.03)
+    monkeypatch.setenv("TRIAX_MAGCAL_DIR", str(tmp_path))
+    monkeypatch.setenv("TRIAX_RUN_ID", "run-9")
+    auto = _load_mag_cal(argparse.Namespace(mag_cal="auto", rig="r9", run_id=None))
+    assert auto.resumed and auto.calibration.offset_gauss[0] == pytest.approx(0.03)
+    core = IngestCore("r9", auto)
+    assert core.applied_from_seq == 0  # calibrated from the first sample on
+    monkeypatch.setenv("TRIAX_RUN_ID", "a-new-run")  # another run's fit is not ours
+    fresh = _load_mag_cal(argparse.Namespace(mag_cal="auto", rig="r9", run_id=None))
+    assert not fresh.resumed and fresh.calibration is None

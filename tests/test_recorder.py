@@ -334,6 +334,7 @@ def test_a_fitted_magnetometer_calibration_is_saved_beside_the_recording(tmp_pat
     assert saved.name == mcap.name.replace("_0000.mcap", f"_magcal_{RIG}.json")
     assert str(saved) in out.split()
     cal = MagCalibration.load(saved)  # the file triax ingest --mag-cal FILE takes
+    assert json.loads(saved.read_text())["run_id"] == rec.bus.source.run_id  # whose fit
     assert cal.offset_gauss == pytest.approx([0.025, 0.025, 0.011])
     assert cal.matrix[0, 0] == pytest.approx(1.01) and cal.n_points == 2000
     # and the calibration's state is in the recording

@@ -152,6 +152,7 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
         TRIAX_DASHBOARD_BIND="127.0.0.1",
         TRIAX_FOXGLOVE_BIND="127.0.0.1",
         TRIAX_OUT=str(Path(args.out).resolve()),
+        TRIAX_MAGCAL_DIR=str(Path(args.out).resolve()),  # a restarted ingest resumes its fit
         TRIAX_RIG=args.rig,
         TRIAX_SIM_SCENARIO=args.sim,
         TRIAX_INGEST_PORT=args.port or f"socket://127.0.0.1:{args.sim_port}",

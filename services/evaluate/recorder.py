@@ -394,6 +394,7 @@ class RecorderService:
         content = msg.file()
         if msg.mode != "auto" or content is None or self._saved_fits.get(msg.rig) == msg.fits:
             return
+        content["run_id"] = msg.run_id  # a restarted ingest of this run resumes from it
         path = self.log.out_dir / f"{self.log.prefix}_{self.log.stamp}_magcal_{msg.rig}.json"
         tmp = path.with_suffix(".json.tmp")
         try:

@@ -45,8 +45,29 @@ def _load_mag_cal(args):
     if args.mag_cal in (None, "off"):
         return None
     if args.mag_cal == "auto":
-        return AutoCalibrator()
+        return _resumed(AutoCalibrator(), args)
     return MagCalibration.load(args.mag_cal)
+
+
+def _resumed(auto, args):
+    """A restarted ingest of a run starts from the fit the run's recorder saved
+    (``$TRIAX_MAGCAL_DIR``, which triax up sets to its --out) instead of from scratch."""
+    import os
+
+    from triax.services.ingest.magcal import MagCalibration, run_calibration
+
+    run_id = getattr(args, "run_id", None) or os.environ.get("TRIAX_RUN_ID", "")
+    path = run_calibration(os.environ.get("TRIAX_MAGCAL_DIR"), args.rig, run_id)
+    if path is not None:
+        try:
+            auto.resume(MagCalibration.load(path))
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"triax ingest: not resuming the magnetometer calibration {path}: {exc}",
+                  file=sys.stderr)
+        else:
+            print(f"triax ingest: magnetometer calibration of run {run_id} resumed from {path}",
+                  file=sys.stderr)
+    return auto
 
 
 def check_ingest(args) -> str | None:

@@ -56,6 +56,21 @@ class MagCalibration:
                    str(d.get("method", "ellipsoid")))
 
 
+def run_calibration(folder, rig: str, run_id: str) -> Path | None:
+    """The newest calibration the recorder saved for ``rig`` in run ``run_id`` in ``folder``
+    (``*_magcal_<rig>.json`` with that ``run_id``), or None."""
+    if not run_id or not folder:
+        return None
+    found = []
+    for path in Path(folder).glob(f"*_magcal_{rig}.json"):
+        try:
+            if json.loads(path.read_text()).get("run_id") == run_id:
+                found.append((path.stat().st_mtime, path))
+        except (OSError, ValueError, AttributeError):
+            continue
+    return max(found)[1] if found else None
+
+
 def fit(points, field_gauss: float | None = None, offsets_only: bool = False) -> MagCalibration:
     """Least-squares ellipsoid (or sphere, ``offsets_only``) through raw magnetometer points."""
     p = np.asarray(points, dtype=float)
@@ -189,6 +204,7 @@ class AutoCalibrator:
         self.refusals = 0
         self.disturbed = 0
         self.last_refusal: str | None = None
+        self.resumed = False  #: started from this run's saved fit (:meth:`resume`)
         self.collected = 0
         self._norms: deque = deque(maxlen=501)
         self._median = 0.0  #: of the recent norms, updated every 50 samples
@@ -211,6 +227,12 @@ class AutoCalibrator:
 
     def points(self) -> np.ndarray:
         return np.array([p for c in self.cells.values() for p in c], dtype=float).reshape(-1, 3)
+
+    def resume(self, cal: MagCalibration) -> None:
+        """Start from a calibration this run already fitted (a restarted ingest): applied
+        from the first sample; any accepted fit replaces it."""
+        self.calibration, self.offset_sd = cal, None
+        self.resumed = True
 
     def apply(self, m_raw):
         """The calibrated field, or ``m_raw`` while no calibration is accepted."""

@@ -86,8 +86,8 @@ class IngestCore:
         self._magcal_due = True
         self._magcal_last_ns: int | None = None
         self._refusals_seen = 0
-        self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
-            else 0
+        self.applied_from_seq: int | None = None if mag_cal is None or (
+            self.auto is not None and not self.auto.resumed) else 0
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
         return self._imu_batch([rec], [t_host_ns])[0].samples()[0]
@@ -352,6 +352,7 @@ class IngestService:
         if auto is None:
             return {"magcal_applied": int(self.core.mag_cal is not None)}
         return {"magcal_applied": int(auto.calibration is not None),
+                "magcal_resumed": int(auto.resumed),
                 "magcal_coverage_pct": int(100 * auto.coverage), "magcal_points": auto.n_points,
                 "magcal_fits": auto.fits, "magcal_refusals": auto.refusals,
                 "magcal_disturbed": auto.disturbed}
