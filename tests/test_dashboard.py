@@ -13,6 +13,7 @@ import urllib.request
 
 import numpy as np
 import pytest
+from support import wait_for
 from triax.schemas import (
     AngleRms,
     AttitudeEstimate,
@@ -411,6 +412,38 @@ def test_connections_beyond_the_limit_are_refused_and_the_server_recovers(strict
     time.sleep(1.0)
     code, _ = _request(httpd.server_address[1], "127.0.0.1", "/api/snapshot")
     assert code == 200
+
+
+def test_500_held_connections_do_not_lock_a_second_client_out(served):
+    """Issue 20: 500 connections held open by one client locked the page out for seconds (64
+    allowed, backlog 5). Now one address holds at most max_per_client, the next ones get 503 at
+    once, and the page loads for a client from another address."""
+    app, port = served
+    held = []
+    try:
+        for _ in range(500):
+            s = socket.socket()
+            s.setblocking(False)
+            s.connect_ex(("127.0.0.1", port))
+            held.append(s)
+        wait_for(lambda: app.http_counters["rejected_connections"]
+                 >= 500 - DashboardConfig().max_per_client, 20)
+        busy = socket.create_connection(("127.0.0.1", port), timeout=5)
+        answer = busy.recv(4096)  # 503 without a request: the server does not wait for one
+        busy.close()
+        assert answer.startswith(b"HTTP/1.1 503"), answer
+        other = socket.create_connection(("127.0.0.1", port), timeout=5,
+                                         source_address=("127.0.0.2", 0))
+        with other:
+            other.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+            data = b""
+            while chunk := other.recv(65536):
+                data += chunk
+        assert data.startswith(b"HTTP/1.0 200") or data.startswith(b"HTTP/1.1 200"), data[:200]
+        assert b"<html" in data.lower()
+    finally:
+        for s in held:
+            s.close()
 
 
 def test_a_healthy_evaluator_shows_no_problem():

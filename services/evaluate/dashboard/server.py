@@ -98,7 +98,8 @@ class DashboardConfig:
     allowed_hosts: tuple[str, ...] = ()  # Host header names besides loopback ("*": any)
     idle_timeout_s: float = 10.0  # a connection silent (or not reading) this long is closed
     request_timeout_s: float = 10.0  # the request line and headers must arrive within this
-    max_connections: int = 64  # open connections (pages included) before new ones are refused
+    max_connections: int = 256  # open connections (pages included) before new ones get 503
+    max_per_client: int = 16  # open connections of one address before its new ones get 503
     queue_samples: int = 8192  # bus samples waiting for the display before more are dropped
     max_variants: int = 32  # variants kept (streams, statistics); beyond: the longest silent goes
     max_services: int = 64  # services kept in the health table, likewise
@@ -593,20 +594,33 @@ class _Handler(BaseHTTPRequestHandler):
             app.disconnect(q)
 
 
+#: What a connection beyond the limits gets at once, before it is closed.
+BUSY = (b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\nConnection: close\r\n"
+        b"Content-Type: text/plain\r\nContent-Length: 31\r\n\r\ntoo many connections; retry 1 s\n")
+
+
 class DashboardHTTPServer(ThreadingHTTPServer):
-    """One thread per connection, at most ``max_connections`` of them; a connection that has not
-    sent its request line and headers ``request_timeout_s`` after it opened is closed (a byte now
-    and then does not keep it: that is the deadline the handler's socket timeout cannot give)."""
+    """One thread per connection, at most ``max_connections`` of them and ``max_per_client``
+    of one address (so that one client holding hundreds of connections open cannot lock the
+    others out); a connection beyond either limit is answered 503 at once and closed. A
+    connection that has not sent its request line and headers ``request_timeout_s`` after it
+    opened is closed (a byte now and then does not keep it: that is the deadline the handler's
+    socket timeout cannot give). The listen backlog holds a burst of connections instead of
+    dropping them (socketserver's default of 5 left clients waiting for SYN retries)."""
 
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = 512
 
-    def __init__(self, address, handler, *, max_connections: int = 64,
-                 request_timeout_s: float = 10.0) -> None:
+    def __init__(self, address, handler, *, max_connections: int = 256,
+                 max_per_client: int = 16, request_timeout_s: float = 10.0) -> None:
         self.max_connections = max_connections
+        self.max_per_client = max_per_client
         self.request_timeout_s = request_timeout_s
         self._lock = threading.Lock()
         self._open: set = set()
+        self._per_client: dict[str, int] = {}
+        self._client_of: dict = {}  # connection → its address
         self._reading: dict = {}  # connection → deadline for its request
         self.counters = {"rejected_connections": 0, "timed_out_requests": 0,
                          "rejected_hosts": 0}
@@ -617,15 +631,19 @@ class DashboardHTTPServer(ThreadingHTTPServer):
             self.counters[name] += 1
 
     def process_request(self, request, client_address) -> None:
+        addr = client_address[0] if isinstance(client_address, tuple) else str(client_address)
         with self._lock:
-            full = len(self._open) >= self.max_connections
+            full = len(self._open) >= self.max_connections \
+                or self._per_client.get(addr, 0) >= self.max_per_client
             if full:
                 self.counters["rejected_connections"] += 1
             else:
                 self._open.add(request)
+                self._per_client[addr] = self._per_client.get(addr, 0) + 1
+                self._client_of[request] = addr
                 self._reading[request] = time.monotonic() + self.request_timeout_s
         if full:
-            request.close()
+            _refuse(request)
             return
         super().process_request(request, client_address)
 
@@ -637,6 +655,13 @@ class DashboardHTTPServer(ThreadingHTTPServer):
         with self._lock:
             self._open.discard(request)
             self._reading.pop(request, None)
+            addr = self._client_of.pop(request, None)
+            if addr is not None:
+                n = self._per_client.get(addr, 1) - 1
+                if n > 0:
+                    self._per_client[addr] = n
+                else:
+                    self._per_client.pop(addr, None)
         super().shutdown_request(request)
 
     def service_actions(self) -> None:  # serve_forever calls this every poll (0.5 s)
@@ -654,6 +679,16 @@ class DashboardHTTPServer(ThreadingHTTPServer):
         log.debug("request from %s failed", client_address, exc_info=True)
 
 
+def _refuse(request) -> None:
+    """503 without waiting for the request (the peer may never send one), then close."""
+    with contextlib.suppress(OSError):
+        request.setblocking(False)
+        request.send(BUSY)
+        request.shutdown(socket.SHUT_WR)
+    with contextlib.suppress(OSError):
+        request.close()
+
+
 def make_http_server(app: DashboardApp, host: str, port: int) -> DashboardHTTPServer:
     """Bind (port 0: any free port; ``server.server_address`` tells which)."""
     cfg = app.cfg
@@ -661,6 +696,7 @@ def make_http_server(app: DashboardApp, host: str, port: int) -> DashboardHTTPSe
         "app": app, "files": _static_files(), "timeout": cfg.idle_timeout_s,
         "allowed": allowed_host_names(host, cfg.allowed_hosts)})
     server = DashboardHTTPServer((host, port), handler, max_connections=cfg.max_connections,
+                                 max_per_client=cfg.max_per_client,
                                  request_timeout_s=cfg.request_timeout_s)
     app.http_counters = server.counters
     return server
