@@ -86,7 +86,8 @@ class Listener:
     def replay(self, path, *args: str, timeout=60) -> subprocess.CompletedProcess:
         return subprocess.run(
             [sys.executable, "-c", "import sys; from triax.cli import main; sys.exit(main())",
-             "replay", str(path), "--connect", self.ep, "--wait", "1.0", *args],
+             "replay", str(path), "--connect", self.ep, "--wait", "1.0",
+             "--allow-no-consumer", *args],  # these subscribers report no health
             capture_output=True, text=True, timeout=timeout)
 
     def close(self):
@@ -141,6 +142,27 @@ def test_a_new_streams_first_messages_wait_for_a_subscriber(tmp_path):
         bus.close()
         lis.close()
         router.close()
+
+
+def test_a_replay_nobody_listened_to_says_so_and_fails(tmp_path):
+    """Issue 20: with no pipeline listening, replay printed "every consumer has every sample"
+    and exited 0."""
+    path = tmp_path / "rec.mcap"
+    write_recording(path, 50, 1_000_000)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_bus(BusSettings(listen=(ep,)))
+    try:
+        argv = [sys.executable, "-m", "triax.cli", "replay", str(path), "--connect", ep,
+                "--wait", "0.5", "--speed", "max", "--timeout", "2"]
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1, r.stderr
+        assert "no consumer reported taking these streams" in r.stderr
+        assert "triax up" in r.stderr and "every consumer has every sample" not in r.stderr
+        r = subprocess.run(argv + ["--allow-no-consumer"], capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0, r.stderr
+    finally:
+        hub.close()
 
 
 def test_speed_n_keeps_recorded_timing_divided_and_renames_rig(tmp_path):

@@ -87,6 +87,11 @@ def _finish(replayer, watch, args, stop, wait_for_ends) -> int:
     if args.linger > 0 and not stop.is_set():
         stop.wait(args.linger)  # for subscribers that report no health
     lost = report.lost()
+    if not report.taken:  # nobody listened: nothing happened, and that is not a success
+        print("triax replay: no consumer reported taking these streams — nothing estimated, "
+              "scored or recorded; start the pipeline first (triax up, and replay with its "
+              "--run-id), or pass --allow-no-consumer", file=sys.stderr)
+        return 0 if args.allow_no_consumer else 1
     if not lost:
         print(f"triax replay: every consumer has every sample ({el:.2f} s after the last): "
               f"{report.describe()}", file=sys.stderr)
@@ -162,6 +167,9 @@ def register(subparsers) -> None:
     p.add_argument("--linger", type=float, default=0.0, metavar="S",
                    help="then stay this much longer, for subscribers that report no health "
                    "(default 0)")
+    p.add_argument("--allow-no-consumer", action="store_true",
+                   help="exit 0 even when no consumer (estimator, evaluator, recorder) reported "
+                   "taking the streams (default: exit 1 — nothing happened)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_replay)
 
