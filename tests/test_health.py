@@ -212,3 +212,39 @@ def test_an_end_waits_for_a_consumer_that_has_not_yet_said_it_takes_the_stream()
     t0 = time.monotonic()
     report = wait_for_ends(watch, ends, timeout_s=5.0)
     assert report.complete and not report.lost() and time.monotonic() - t0 < 1.0
+
+
+def test_an_error_has_an_age_and_one_of_a_spell_of_trouble_clears_on_recovery():
+    """Issue 20: triax status kept ingest's start-up "Connection refused" as its last error
+    after it recovered, with no age."""
+    from triax.health import ERROR_AGE
+
+    class Bus:
+        class source:  # noqa: N801
+            fields = {"run_id": "", "session_id": ""}
+
+        def publisher(self, *a, **k):
+            return self
+
+        def put(self, msg):
+            pass
+
+    clock = Clock()
+    state = ["connecting"]
+    rep = HealthReporter(Bus(), "h1", "ingest", lambda: HealthFields(state[0]), clock=clock)
+    rep.build()
+    rep.error("cannot open socket://127.0.0.1:5760: Connection refused")
+    clock.t = 5.0
+    msg = rep.build()
+    assert "refused" in msg.last_error and msg.counters[ERROR_AGE] == 5
+    seen = Seen(0.0, msg)
+    assert format_status({("", "ingest"): seen}, now=1.0).rstrip().endswith(
+        "Connection refused (6 s ago)")  # its age when reported, plus since it was heard
+    state[0] = "running"  # connected: the start-up error is over
+    clock.t = 6.0
+    msg = rep.build()
+    assert msg.last_error is None and ERROR_AGE not in msg.counters
+    rep.error("could not convert records: bad")  # an error while running stays, with its age
+    clock.t = 9.0
+    msg = rep.build()
+    assert msg.last_error.startswith("could not convert") and msg.counters[ERROR_AGE] == 3
