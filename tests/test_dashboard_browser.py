@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import free_port
+from support import free_port, wait_for
 from triax.schemas import (
     AngleRms,
     AttitudeEstimate,
@@ -259,8 +259,7 @@ def test_page_follows_the_bus(dashboard, browser):
 
         # Plots have data: the time axis' latest device time moves on.
         t1 = page.evaluate("window.triaxDash.state.tNow")
-        time.sleep(0.5)
-        assert page.evaluate("window.triaxDash.state.tNow") > t1
+        assert wait_for(lambda: page.evaluate("window.triaxDash.state.tNow") > t1, 20)
 
         shot = os.environ.get("TRIAX_DASHBOARD_SCREENSHOT")
         if shot:
@@ -272,11 +271,13 @@ def test_page_follows_the_bus(dashboard, browser):
         for _ in range(3):
             pub_bus.put_raw(keys.attitude(RIG, "broken"), b"{not json")
         page.close()
-        time.sleep(0.5)
-        with urllib.request.urlopen(service.url + "api/snapshot", timeout=5) as r:
-            snap = json.loads(r.read())
-        assert snap["status"]["invalid"] >= 3
-        assert snap["status"]["clients"] == 0
+
+        def snapshot() -> dict:
+            with urllib.request.urlopen(service.url + "api/snapshot", timeout=5) as r:
+                return json.loads(r.read())
+        assert wait_for(lambda: (s := snapshot()["status"])["invalid"] >= 3
+                        and s["clients"] == 0, 20, poll_s=0.2), snapshot()["status"]
+        snap = snapshot()
         assert set(snap["variants"]) == set(VARIANTS)
         page2 = browser.new_page()
         page2.goto(service.url)

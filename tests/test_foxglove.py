@@ -226,9 +226,10 @@ def test_docs_layout_is_the_generated_one_and_names_only_real_topics():
 # A real client, speaking the protocol, against the running pipeline
 
 
-async def _client(url: str, wanted: set[str], listen_s: float, timeout_s: float = 60.0):
+async def _client(url: str, wanted: set[str], enough, timeout_s: float = 120.0):
     """Connect, wait until every topic in ``wanted`` is advertised, subscribe to them, and
-    collect the binary message frames for ``listen_s``. Returns (subprotocol, server info,
+    collect the binary message frames until ``enough(got)`` (a count, not a time: under load
+    fewer arrive in a fixed window), at most ``timeout_s``. Returns (subprotocol, server info,
     advertised channels by topic, payloads by topic)."""
     import websockets
 
@@ -251,12 +252,11 @@ async def _client(url: str, wanted: set[str], listen_s: float, timeout_s: float 
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": c["id"]} for i, c in subs.items()]}))
         got: dict[str, list[tuple[int, bytes]]] = {t: [] for t in wanted}
-        end = time.monotonic() + listen_s
-        while (left := end - time.monotonic()) > 0:
-            try:
-                msg = await asyncio.wait_for(ws.recv(), left)
-            except TimeoutError:
-                break
+        while not enough(got):
+            left = deadline - time.monotonic()
+            assert left > 0, f"not enough within {timeout_s:g} s: " + str(
+                {t: len(m) for t, m in got.items()})
+            msg = await asyncio.wait_for(ws.recv(), left)
             if isinstance(msg, bytes):
                 opcode, sub_id, t_ns = struct.unpack_from("<BIQ", msg)
                 assert opcode == 1  # message data
@@ -281,30 +281,41 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
                   *(f"/tf/{RIG}/{v}" for v in VARIANTS),
                   *(keys.attitude(RIG, v) for v in VARIANTS),
                   *(f"/euler_err_deg/{RIG}/{v}" for v in VARIANTS)}
-        proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted, 8.0))
+        per_sample = wanted - {"/tf/static", f"/rms/{RIG}"}
+
+        def enough(got) -> bool:  # 7 s of the stream on every per-sample topic, and the rest
+            return all(len(got[t]) >= 700 for t in per_sample) and all(got.values())
+        proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted,
+                                                         enough))
     finally:
         assert up.stop() == 0, up.text[-3000:]
     assert proto in SUBPROTOCOLS and info["name"] == f"triax {RIG}"
     for v in VARIANTS:
         ch = channels[f"/tf/{RIG}/{v}"]
         assert (ch["encoding"], ch["schemaName"]) == ("protobuf", "foxglove.FrameTransform")
-    # every message decodes against the schema its channel advertised
+    # messages decode against the schema their channel advertised (100 of each topic, spread
+    # over what arrived: a JSON Schema validation costs ~ms, and there are ~20 000)
     for topic, msgs in got.items():
         ch = channels[topic]
-        for _, data in msgs:
+        for _, data in msgs[::max(1, len(msgs) // 100)]:
             doc = decode_with_schema(ch["schemaName"], ch["schemaEncoding"], _schema_bytes(ch),
                                      data)
             if topic.startswith(f"/tf/{RIG}/"):
                 name = topic.rsplit("/", 1)[1]
                 assert doc["child_frame_id"] == f"imu_{name}"
-    # the counts follow the IMU rate: 100 Hz, one transform per sample and variant
-    imu = got[keys.imu(RIG)]
-    span_s = (imu[-1][0] - imu[0][0]) * 1e-9
+    # the stream is the rig's, 100 Hz by its own clock, with an estimate per sample and variant
+    # (checked by content: how fast messages arrive depends on the machine's load; issue 20)
     print("foxglove client:", {t: len(m) for t, m in sorted(got.items())})
-    assert 600 < len(imu) < 1000 and len(imu) / span_s == pytest.approx(100, rel=0.15)
-    for v in VARIANTS:
-        for topic in (f"/tf/{RIG}/{v}", keys.attitude(RIG, v)):
-            assert len(got[topic]) == pytest.approx(len(imu), rel=0.05), topic
-        assert len(got[f"/euler_err_deg/{RIG}/{v}"]) == pytest.approx(len(imu), rel=0.05), v
-    assert len(got[f"/tf/{RIG}/reference"]) == pytest.approx(len(imu), rel=0.05)
+    # the bus topics carry batches (more samples each under load): count their samples
+    imu = [json.loads(d) for _, d in got[keys.imu(RIG)]]
+    seq = [s for d in imu for s in np.atleast_1d(d["seq"]).tolist()]
+    t_dev = [t for d in imu for t in np.atleast_1d(d["t_device_ns"]).tolist()]
+    assert seq == list(range(seq[0], seq[0] + len(seq)))  # every sample, in order
+    assert (len(t_dev) - 1) / ((t_dev[-1] - t_dev[0]) * 1e-9) == pytest.approx(100, rel=0.02)
+    # the estimates' topics are stamped as they come (an estimator lags under load): each
+    # has enough messages (enough()), and the estimates follow the IMU samples one by one
+    for topic in (keys.attitude(RIG, v) for v in VARIANTS):
+        seqs = [s for _, d in got[topic]  # batches or single estimates: one per IMU sample
+                for s in np.atleast_1d(json.loads(d)["input_seq"]).tolist()]
+        assert seqs == sorted(set(seqs)) and seqs[-1] - seqs[0] < 1.05 * len(seqs), topic
     assert got["/tf/static"] and got[f"/rms/{RIG}"]

@@ -227,8 +227,8 @@ def test_garbage_only_port_keeps_running_and_counts(rig):
     assert wait_for(lambda: svc.state == "running")
     time.sleep(0.2)
     rng = np.random.default_rng(0)
-    end = time.monotonic() + 1.0
-    while time.monotonic() < end:
+    end = time.monotonic() + 30.0  # garbage until a health report has said so (or 30 s)
+    while time.monotonic() < end and not any(h.state == "no-frames" for h in got["health"]):
         p.write(rng.integers(0, 256, 500, dtype=np.uint8).tobytes() + b"\xa5\x5a\x1f\x01")
         time.sleep(0.02)
     assert wait_for(lambda: last_health(got).counters["skipped_bytes"] > 5000)

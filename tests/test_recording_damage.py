@@ -19,6 +19,9 @@ from triax.recording import LogReader, LogWriter, NotMcapError, read_log, unread
 RIG = "dmg"
 N = 600
 
+#: nothing listens in these tests (triax replay says so and would exit 1)
+REPLAY = ("replay", "--allow-no-consumer")
+
 
 def _write(path: Path, n: int = N, chunk_size: int = 4096) -> Path:
     with LogWriter(path, chunk_size=chunk_size) as w:
@@ -97,7 +100,7 @@ def test_a_flipped_bit_in_a_chunk_skips_that_chunk_only(good, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "warning" in r.stderr and "chunk 11" in r.stderr and "Traceback" not in r.stderr
     assert "damaged" in (tmp_path / "rep" / "report.md").read_text()
-    r = _cli("replay", "--allow-no-consumer", str(bad), "--speed", "max", "--wait", "0", "--linger", "0",
+    r = _cli(*REPLAY, str(bad), "--speed", "max", "--wait", "0", "--linger", "0",
              "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert r.returncode == 0, r.stderr
     assert "warning" in r.stderr and "chunk 11" in r.stderr
@@ -203,7 +206,7 @@ def test_several_files_at_once(good, tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == [str(tmp_path / "rep" / "good" / "report.md"),
                                 str(tmp_path / "rep" / "second" / "report.md")]
-    r = _cli("replay", "--allow-no-consumer", str(good), str(second), "--speed", "max", "--wait", "0", "--linger",
+    r = _cli(*REPLAY, str(good), str(second), "--speed", "max", "--wait", "0", "--linger",
              "0", "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert r.returncode == 0, r.stderr
     assert f"triax replay: {2 * N} messages" in r.stderr
@@ -235,7 +238,7 @@ def test_messages_that_fail_their_schema_are_skipped_and_counted(tmp_path):
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     assert "18 samples" in r.stderr  # 20 estimates and references, 2 of each left out
     assert "4 messages failed their schema" in (tmp_path / "rep" / "report.md").read_text()
-    r = _cli("replay", "--allow-no-consumer", str(bad), "--speed", "max", "--wait", "0", "--linger", "0",
+    r = _cli(*REPLAY, str(bad), "--speed", "max", "--wait", "0", "--linger", "0",
              "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     assert f"2 messages on {keys.imu(RIG)} fail their schema" in r.stderr
