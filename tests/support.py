@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 import sys
 import time
+from pathlib import Path
 
 
 def free_port() -> int:
@@ -56,18 +57,20 @@ def triax_cmd(*args: str) -> list[str]:
 class UpRun:
     """A `triax up` process on ports of its own, its output collected line by line."""
 
-    def __init__(self, out, rig: str, *args: str, ports: dict[str, int] | None = None):
+    def __init__(self, out, rig: str, *args: str, ports: dict[str, int] | None = None,
+                 cwd=None, command: list[str] | None = None):
         import subprocess
         import threading
 
         self.ports = ports or up_ports()
-        argv = triax_cmd("up", "--rig", rig, "--out", str(out), *args,
-                         *(x for f, p in self.ports.items() for x in (f, str(p))))
+        argv = (command or triax_cmd())[:] + [
+            "up", "--rig", rig, "--out", str(out), *args,
+            *(x for f, p in self.ports.items() for x in (f, str(p)))]
         self.rig = rig
         self.out = out
         self.lines: list[str] = []
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True)
+                                     text=True, cwd=cwd)
         self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout),
                                         daemon=True)
         self._reader.start()
@@ -127,6 +130,37 @@ def run_up(argv: list[str], timeout: float):
                 proc.kill()
         raise
     return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+ATTACKER = Path(__file__).resolve().parent / "attacker.py"
+
+
+def wire(message) -> tuple[bytes, str]:
+    """A message as bytes on the bus and the encoding that names it — the one place tests
+    make wire payloads for a hostile publisher (our public encoder, as an attacker could)."""
+    from triax.bus import encoding_text
+
+    return message.model_dump_json().encode(), encoding_text(type(message))
+
+
+def attack(endpoint: str, steps: list[tuple[str, object, int]], tmp, *, auth: str | None = None,
+           interval_s: float = 0.01, timeout: float = 60):
+    """Run :file:`attacker.py` — a separate process with plain ``zenoh`` — putting each
+    ``(key, message, repeat)`` of ``steps``; the finished process."""
+    import json
+    import subprocess
+
+    plan = []
+    for key, message, repeat in steps:
+        payload, encoding = wire(message)
+        plan.append({"key": key, "encoding": encoding, "payload_hex": payload.hex(),
+                     "repeat": repeat, "interval_s": interval_s})
+    plan_file = Path(tmp) / f"plan-{time.monotonic_ns()}.json"
+    plan_file.write_text(json.dumps(plan))
+    argv = [sys.executable, "-I", str(ATTACKER), endpoint, str(plan_file)]
+    if auth:
+        argv += ["--auth", auth]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
 
 
 def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: bytes,

@@ -12,7 +12,7 @@ from triax.schemas import ImuSample, ServiceHealth, keys
 
 from triax.bus import BusSettings, open_bus
 from triax.health import SAMPLES, HealthFields, HealthReporter, Latencies
-from triax.sources import SourceGuard
+from triax.sources import Liveness, SourceGuard
 from triax.status import Seen, format_status
 
 
@@ -30,17 +30,36 @@ class Clock:
         return self.t
 
 
-def test_a_run_takes_only_its_run_and_a_restart_replaces_the_old_session():
-    g = SourceGuard("runA")
+def test_a_run_takes_only_its_run_and_one_live_producer_per_key():
+    """Issue 20: a new session on a key took it over at once — one message from a new session
+    id left the real producer refused for the rest of the run."""
+    live = Liveness()
+    live.update("s1", True)
+    g = SourceGuard("runA", liveness=live)
     k = keys.imu("h1")
     assert g.accept(k, imu(0, "runA", "s1"))
     assert not g.accept(k, imu(1, "runB", "s9"))  # another run
     assert not g.accept(k, imu(2, "", "s8"))  # a stray process outside any run
-    assert g.accept(k, imu(3, "runA", "s2"))  # restarted: the new session takes over at once
-    assert not g.accept(k, imu(4, "runA", "s1"))  # the old one is retired: no mixing
-    assert g.accept(k, imu(5, "runA", "s2"))
-    assert g.foreign == 3 and g.source_changes == 1
-    assert "runB" not in g.last_foreign and "runA" in g.last_foreign  # the latest one
+    assert not g.accept(k, imu(3, "runA", "s2"))  # a second producer while s1 lives: intruder
+    assert g.accept(k, imu(4, "runA", "s1"))  # the owner keeps the key
+    assert g.foreign == 2 and g.intruders == 1 and g.handovers == 0
+    assert "intruder" in g.last_foreign and "s1" in g.last_foreign
+    live.update("s1", False)  # its token is lost: crashed, restarted
+    assert g.accept(k, imu(5, "runA", "s2"))  # the next one takes over, a counted event
+    assert g.handovers == 1 and "gone" in g.last_handover
+    assert not g.accept(k, imu(6, "runA", "s1"))  # the old one is retired: no mixing
+    assert g.intruders == 2
+
+
+def test_only_the_runs_variants_are_taken():
+    g = SourceGuard("runA", variants=["madgwick"])
+    assert g.accept(keys.attitude("h1", "madgwick"), imu(0, "runA", "s1"))
+    assert g.accept(keys.attitude("h1", "board"), imu(0, "runA", "s2"))  # the source's own
+    for key in (keys.attitude("h1", "fake"), keys.evaluation("h1", "fake"),
+                keys.filter_state("h1", "fake")):
+        assert not g.accept(key, imu(0, "runA", "s3"))
+    assert g.accept(keys.imu("h1"), imu(0, "runA", "s4"))  # not a variant's key
+    assert g.intruders == 3 and keys.attitude("h1", "fake") not in g.sources()
 
 
 def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
@@ -55,7 +74,7 @@ def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
     clock.t = 3.5  # s1 silent for 2.5 s: a restarted producer may take over
     assert g.accept(k, imu(3, "", "s2"))
     assert not g.accept(k, imu(4, "", "s1"))
-    assert g.foreign == 2 and g.source_changes == 1
+    assert g.intruders == 2 and g.handovers == 1
     assert g.sources()[k].session_id == "s2"
 
 
@@ -193,3 +212,39 @@ def test_an_end_waits_for_a_consumer_that_has_not_yet_said_it_takes_the_stream()
     t0 = time.monotonic()
     report = wait_for_ends(watch, ends, timeout_s=5.0)
     assert report.complete and not report.lost() and time.monotonic() - t0 < 1.0
+
+
+def test_an_error_has_an_age_and_one_of_a_spell_of_trouble_clears_on_recovery():
+    """Issue 20: triax status kept ingest's start-up "Connection refused" as its last error
+    after it recovered, with no age."""
+    from triax.health import ERROR_AGE
+
+    class Bus:
+        class source:  # noqa: N801
+            fields = {"run_id": "", "session_id": ""}
+
+        def publisher(self, *a, **k):
+            return self
+
+        def put(self, msg):
+            pass
+
+    clock = Clock()
+    state = ["connecting"]
+    rep = HealthReporter(Bus(), "h1", "ingest", lambda: HealthFields(state[0]), clock=clock)
+    rep.build()
+    rep.error("cannot open socket://127.0.0.1:5760: Connection refused")
+    clock.t = 5.0
+    msg = rep.build()
+    assert "refused" in msg.last_error and msg.counters[ERROR_AGE] == 5
+    seen = Seen(0.0, msg)
+    assert format_status({("", "ingest"): seen}, now=1.0).rstrip().endswith(
+        "Connection refused (6 s ago)")  # its age when reported, plus since it was heard
+    state[0] = "running"  # connected: the start-up error is over
+    clock.t = 6.0
+    msg = rep.build()
+    assert msg.last_error is None and ERROR_AGE not in msg.counters
+    rep.error("could not convert records: bad")  # an error while running stays, with its age
+    clock.t = 9.0
+    msg = rep.build()
+    assert msg.last_error.startswith("could not convert") and msg.counters[ERROR_AGE] == 3

@@ -17,6 +17,7 @@ from pathlib import Path
 DEFAULT_COMPOSE = Path(__file__).resolve().parents[1] / "deploy" / "compose.yaml"
 ESTIMATOR_PREFIX = "estimate-"
 RUN_ID_ENV = "TRIAX_RUN_ID"
+VARIANTS_ENV = "TRIAX_VARIANTS"
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
 
@@ -114,6 +115,11 @@ def compose_variants(path: Path = DEFAULT_COMPOSE) -> list[str]:
     return [n[len(ESTIMATOR_PREFIX):] for n in names if n.startswith(ESTIMATOR_PREFIX)]
 
 
+def run_variants(services: dict[str, Service]) -> list[str]:
+    """The variants a run's estimators compute (``estimate-<variant>``)."""
+    return [n[len(ESTIMATOR_PREFIX):] for n in services if n.startswith(ESTIMATOR_PREFIX)]
+
+
 def start_order(services: dict[str, Service]) -> list[str]:
     """Topological order (dependencies first), stable in file order; cycles are an error."""
     order: list[str] = []
@@ -146,6 +152,7 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
         TRIAX_DASHBOARD_BIND="127.0.0.1",
         TRIAX_FOXGLOVE_BIND="127.0.0.1",
         TRIAX_OUT=str(Path(args.out).resolve()),
+        TRIAX_MAGCAL_DIR=str(Path(args.out).resolve()),  # a restarted ingest resumes its fit
         TRIAX_RIG=args.rig,
         TRIAX_SIM_SCENARIO=args.sim,
         TRIAX_INGEST_PORT=args.port or f"socket://127.0.0.1:{args.sim_port}",

@@ -17,7 +17,9 @@ Names every service shares — ``triax status`` and the dashboard read these:
   (samples waiting in the service's queue now), ``queued_peak``, ``lag_ms`` (the longest a
   sample waited in that queue over the last interval), ``dropped``, ``invalid`` (payloads
   that failed validation), ``foreign`` (valid messages of another source, refused:
-  :mod:`triax.sources`), ``handler_errors``, ``errors`` (the sum of :data:`ERROR_COUNTERS`),
+  :mod:`triax.sources`), ``intruders`` (a second producer on an owned key, an unlisted
+  variant: refused), ``handovers`` (a key passed to a new producer, its old one gone),
+  ``handler_errors``, ``errors`` (the sum of :data:`ERROR_COUNTERS`),
   ``latency_p50_us`` / ``latency_p99_us`` (over the last interval);
 - per input stream (``imu``, ``reference``, ``attitude.<variant>`` …, :func:`keys.stream`):
   ``in_<stream>`` (samples taken) and, once its publisher has ended it, ``eos_<stream>`` (the
@@ -47,6 +49,10 @@ LATENCY_P50 = "latency_p50_us"
 LATENCY_P99 = "latency_p99_us"
 QUEUED = "queued"
 LAG_MS = "lag_ms"
+ERROR_AGE = "error_age_s"  #: seconds since ``last_error`` was noted (absent: no error)
+#: States a service is in while something is wrong; an error noted in one of them is over
+#: (cleared) once the service runs again.
+TROUBLE_STATES = ("connecting", "disconnected", "error", "stalled", "no-frames", "starting")
 IN_PREFIX = "in_"
 EOS_PREFIX = "eos_"
 EOS_TAKEN_SUFFIX = "_taken"
@@ -66,7 +72,8 @@ def source_tag(session_id: str) -> int:
         return 0
 #: Counters that count something going wrong; ``errors`` is their sum.
 ERROR_COUNTERS = frozenset({
-    "invalid", "foreign", "handler_errors", "dropped", "process_errors", "publish_errors",
+    "invalid", "foreign", "intruders", "handler_errors", "dropped", "process_errors",
+    "publish_errors",
     "write_errors", "convert_errors", "port_errors", "open_failures", "client_errors",
 })
 READY_STATES = ("running", "waiting", "idle")  # subscribed and able to take data
@@ -172,6 +179,9 @@ class HealthReporter:
         self._last_totals: dict[str, int] = {}
         self._kinds: dict[str, int] = {}
         self._last_foreign: str | None = None
+        self._error_at: float | None = None  # when last_error was noted
+        self._error_in_trouble = False  # noted while the service was in a TROUBLE_STATE
+        self._prev_state: str | None = None
         self._publish_failed = False
         self._lock = threading.Lock()
         self.last_error: str | None = None
@@ -190,9 +200,25 @@ class HealthReporter:
             n = self._kinds.get(kind, 0)
             if n or len(self._kinds) < _MAX_KINDS:
                 self._kinds[kind] = n + 1
-            self.last_error = text[:MAX_TEXT_LEN]
+            self._note(text)
         if n == 0 and log:
             self._log.warning("%s", text)
+
+    def _note(self, text: str) -> None:
+        self.last_error = text[:MAX_TEXT_LEN]
+        self._error_at = self._clock()
+        self._error_in_trouble = self._prev_state in TROUBLE_STATES
+
+    def _recover(self, state: str) -> None:
+        """An error noted while the service was in trouble (e.g. connecting: the rig refused)
+        is cleared once it runs again; any other stays, with its age."""
+        if state == "running" and self._prev_state != "running" and self._error_in_trouble:
+            self.last_error = None
+            self._error_at = None
+            self._error_in_trouble = False
+        if state in TROUBLE_STATES and self.last_error is not None:
+            self._error_in_trouble = True  # the error belongs to this spell of trouble
+        self._prev_state = state
 
     # ---- reports --------------------------------------------------------------------------
     def due(self) -> bool:
@@ -211,6 +237,9 @@ class HealthReporter:
                  for k, v in f.totals.items()}
         counters = dict(f.counters)
         self._add_subscriptions(counters)
+        self._recover(f.state)
+        if self._error_at is not None and self.last_error is not None:
+            counters[ERROR_AGE] = int(now - self._error_at)
         counters["errors"] = sum(v for k, v in counters.items() if k in ERROR_COUNTERS)
         counters = {k: min(max(int(v), 0), MAX_COUNT) for k, v in counters.items()}
         msg = ServiceHealth(
@@ -251,11 +280,11 @@ class HealthReporter:
     def _add_subscriptions(self, counters: dict[str, int]) -> None:
         if not self._subs:
             return
-        for name in ("invalid", "foreign", "handler_errors"):
+        for name in ("invalid", "foreign", "intruders", "handovers", "handler_errors"):
             counters.setdefault(name, sum(getattr(s, name, 0) for s in self._subs))
         for s in self._subs:
             guard = getattr(s, "guard", s)  # a subscription's guard, or a guard itself
             text = getattr(guard, "last_foreign", None)
             if text is not None and text != self._last_foreign:
                 self._last_foreign = text
-                self.last_error = text[:MAX_TEXT_LEN]
+                self._note(text)

@@ -22,8 +22,10 @@ from pathlib import Path
 from triax.compose import (
     DEFAULT_COMPOSE,
     PORTS,
+    VARIANTS_ENV,
     load_compose,
     local_env,
+    run_variants,
     select,
     start_order,
 )
@@ -38,9 +40,9 @@ def _duration(text: str) -> float:
     return float(m.group(1)) * {"s": 1, "m": 60, "h": 3600, None: 1}[m.group(2)]
 
 
-def _wait_port(port: int, timeout_s: float) -> None:
+def _wait_port(port: int, timeout_s: float, given_up=lambda: False) -> None:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not given_up():
         with socket.socket() as s:
             if s.connect_ex(("127.0.0.1", port)) == 0:
                 return
@@ -80,7 +82,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"triax up: {problem}", file=sys.stderr)
         return USAGE_ERROR
     env = local_env(args)
-    services = select(load_compose(Path(args.file), env), args)
+    every = select(load_compose(Path(args.file), env), args)
+    # the run's variants, wherever their estimators run: estimates of others are refused
+    env[VARIANTS_ENV] = ",".join(run_variants(every))
+    try:
+        services = only(every, args.services)
+    except ValueError as exc:
+        print(f"triax up: {exc}", file=sys.stderr, flush=True)
+        return USAGE_ERROR
+    if args.router_listen and "router" in services:
+        _set_option(services["router"].command, "--listen", args.router_listen)
     if args.dry_run:
         _print_plan(services)
         return 0
@@ -89,7 +100,52 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"triax up: {problem}", file=sys.stderr, flush=True)
         return USAGE_ERROR
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    return _supervise(Supervisor(services, env), services, args)
+    bus = _run_bus(args, services)
+    try:
+        return _supervise(Supervisor(services, env, bus=bus), services, args)
+    finally:
+        if bus.credentials is not None:
+            bus.credentials.remove()
+
+
+def only(services: dict, names: str | None) -> dict:
+    """The services named in ``names`` (comma list; None: all), without dependencies on the
+    others (they run elsewhere)."""
+    if not names:
+        return services
+    wanted = [n for n in names.split(",") if n]
+    unknown = [n for n in wanted if n not in services]
+    if unknown:
+        raise ValueError(f"--services: no service {', '.join(unknown)} in this run (it has "
+                         f"{', '.join(services)})")
+    chosen = {n: s for n, s in services.items() if n in wanted}
+    for svc in chosen.values():
+        svc.depends_on = {d: c for d, c in svc.depends_on.items() if d in chosen}
+    return chosen
+
+
+def _set_option(command: list[str], flag: str, value: str) -> None:
+    if flag in command:
+        command[command.index(flag) + 1] = value
+    else:
+        command += [flag, value]
+
+
+def _run_bus(args: argparse.Namespace, services: dict):
+    """Where this run's services find the bus, and who they are on it: per-run passwords when
+    this ``up`` runs the router without TLS (unless ``--open-bus``), certificates with
+    ``--zenoh-config``, whatever the router elsewhere wants with ``--connect``."""
+    from triax.supervisor import RunBus
+
+    bus = RunBus(args.connect or f"tcp/127.0.0.1:{args.bus_port}",
+                 client_config=args.zenoh_config and str(Path(args.zenoh_config).resolve()),
+                 router_config=args.router_config and str(Path(args.router_config).resolve()),
+                 router_listen=args.router_listen or f"tcp/127.0.0.1:{args.bus_port}")
+    if "router" in services and not (args.open_bus or args.zenoh_config or args.router_config):
+        from triax.credentials import RunCredentials
+
+        bus.credentials = RunCredentials(args.bus_port, args.rig, [*services, "up"])
+    return bus
 
 
 def _ingest_args(args: argparse.Namespace) -> str | None:
@@ -106,7 +162,6 @@ def _ingest_args(args: argparse.Namespace) -> str | None:
 
 
 def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
-    from triax.bus import BusSettings, open_bus
     from triax.status import HealthWatch
 
     stop = threading.Event()
@@ -116,9 +171,12 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
     code = 0
 
     def watch():
-        _wait_port(args.bus_port, args.timeout)
-        buses.append(open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{args.bus_port}",),
-                                          mode="client", run_id=args.run_id)))
+        if "router" in services:  # unless it has failed meanwhile (a usage error)
+            _wait_port(args.bus_port, args.timeout,
+                       lambda: sup.check_exits() or sup.fatal is not None)
+            if sup.fatal:
+                raise TimeoutError(sup.fatal)
+        buses.append(_open_watch_bus(sup.bus, args))
         return HealthWatch(buses[0], args.rig, args.run_id)
 
     try:
@@ -143,8 +201,9 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
             print(f"triax up: {sup.fatal}; stopping the run", file=sys.stderr, flush=True)
             code = USAGE_ERROR
     except TimeoutError as exc:
-        print(f"triax up: {exc}; stopping", file=sys.stderr, flush=True)
-        code = 1
+        print(f"triax up: {exc}; stopping" + ("" if not sup.fatal else " the run"),
+              file=sys.stderr, flush=True)
+        code = USAGE_ERROR if sup.fatal else 1
     finally:
         sup.stop()
         if health is not None:
@@ -152,6 +211,29 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
         for bus in buses:
             bus.close()
     return code
+
+
+def _open_watch_bus(run_bus, args: argparse.Namespace):
+    """triax up's own session (subject ``up``: reads, puts nothing), retried until
+    ``--timeout`` (a router on another host may come up later)."""
+    import os
+
+    from triax.bus import BusError, BusSettings, open_bus
+
+    creds = run_bus.credentials
+    if run_bus.client_config:
+        os.environ["TRIAX_CERT_NAME"] = "up"  # its certificate, named in the client config
+    settings = BusSettings(connect=(run_bus.connect,), mode="client", run_id=args.run_id,
+                           config_file=run_bus.client_config,
+                           auth_file=str(creds.auth_file("up")) if creds else None)
+    deadline = time.monotonic() + args.timeout
+    while True:
+        try:
+            return open_bus(settings)
+        except BusError as exc:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"cannot reach the bus at {run_bus.connect}: {exc}") from None
+            time.sleep(1.0)
 
 
 def check_router(args: argparse.Namespace) -> str | None:
@@ -187,6 +269,25 @@ def cmd_router(args: argparse.Namespace) -> int:
     state[0] = "stopped"
     health.report(final=True)
     bus.close()
+    return 0
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from triax.compose import compose_variants
+    from triax.credentials import CredentialError, make_certificates
+
+    variants = [v for v in (args.variants or ",".join(compose_variants())).split(",") if v]
+    services = ["sim", "ingest", *(f"estimate-{v}" for v in variants), "evaluator",
+                "recorder", "dashboard", "foxglove", *(args.service or ())]
+    try:
+        config = make_certificates(Path(args.dir), args.rig, services, args.host or (),
+                                   args.days)
+    except CredentialError as exc:
+        print(f"triax certs: {exc}", file=sys.stderr)
+        return 1
+    made = sorted(p.stem for p in Path(args.dir).glob("*.pem") if p.stem != "ca")
+    print(f"triax certs: a CA and certificates for {', '.join(made)} in "
+          f"{Path(args.dir).resolve()}; the router's configuration: {config}")
     return 0
 
 
@@ -241,6 +342,29 @@ def register(sub) -> None:
         "ingest", "passed to triax ingest as given (see triax ingest --help and "
         "docs/inputs.md): your IMU's --format and its options")
     up.set_defaults(ingest_actions=add_ingest_options(ingest, passthrough=True))
+    where = up.add_argument_group(
+        "several hosts", "one run over several machines: each runs `triax up --services …` "
+        "with the same --run-id (docs/deploy.md, 'Across machines')")
+    where.add_argument("--services", metavar="A,B,…",
+                       help="run only these of the compose file's services (the others run "
+                       "elsewhere); e.g. sim,ingest")
+    where.add_argument("--connect", metavar="ENDPOINT",
+                       help="the bus every service connects to, e.g. tls/10.0.0.1:7447 "
+                       "(default tcp/127.0.0.1:--bus-port, the router this up starts)")
+    where.add_argument("--zenoh-config", metavar="FILE",
+                       help="every service's Zenoh client configuration, e.g. "
+                       "deploy/zenoh/client-tls.json5 (with $TRIAX_CERTS: each service uses "
+                       "the certificate named as itself, from triax certs)")
+    where.add_argument("--router-config", metavar="FILE",
+                       help="the router's configuration, e.g. CERTS/router-tls.json5 (triax "
+                       "certs)")
+    where.add_argument("--router-listen", metavar="ENDPOINT",
+                       help="where the router listens, e.g. tls/0.0.0.0:7447 (default "
+                       "tcp/127.0.0.1:--bus-port)")
+    up.add_argument("--open-bus", action="store_true",
+                    help="no authentication on the run's router: any local process may "
+                    "connect and publish (by default every service has a password of its own "
+                    "for this run and may put only its own keys; docs/deploy.md)")
     up.add_argument("--timeout", type=float, default=180.0,
                     help="seconds a service may take to report healthy")
     up.add_argument("--dry-run", action="store_true",
@@ -249,11 +373,31 @@ def register(sub) -> None:
 
     register_status(sub)
 
+    certs = sub.add_parser(
+        "certs", help="a CA and one TLS certificate per service, and the router's rules",
+        description="Make test certificates for a multi-host run with mutual TLS: a CA "
+        "(kept in DIR: a real deployment keeps its key elsewhere), a router certificate valid "
+        "for --host names, one certificate per service whose common name is the service "
+        "(ingest, estimate-<variant>, evaluator …, and up/reader for triax status), and "
+        "DIR/router-tls.json5: the router's TLS and access control, each service putting "
+        "only its own keys (docs/deploy.md). Needs openssl.")
+    certs.add_argument("dir", metavar="DIR", help="folder for the keys and certificates")
+    certs.add_argument("--rig", default="rig1", help="the rig whose keys the rules name")
+    certs.add_argument("--variants", help="the estimators' variants (default: the compose "
+                       "file's)")
+    certs.add_argument("--host", action="append", metavar="NAME",
+                       help="a name or address the router is reached by (repeatable)")
+    certs.add_argument("--service", action="append", metavar="NAME",
+                       help="another subject with a certificate (health only; repeatable)")
+    certs.add_argument("--days", type=int, default=365, help="validity (default 365)")
+    certs.set_defaults(func=cmd_certs)
+
     router = sub.add_parser(
         "router", help="a Zenoh router for multi-host set-ups (and triax up)",
         description="Run a Zenoh router. Services on other hosts connect to it with "
-        "TRIAX_ZENOH_CONNECT=tcp/HOST:7447; with --zenoh-config deploy/zenoh/router-tls.json5 "
-        "it requires mutual TLS and applies access control. Exits 2 when it cannot listen.",
+        "TRIAX_ZENOH_CONNECT=tcp/HOST:7447; with --zenoh-config CERTS/router-tls.json5 "
+        "(triax certs) it requires mutual TLS and keeps each service to its own keys. Exits 2 "
+        "when it cannot listen.",
     )
     router.add_argument("--rig", default="rig1", help="rig whose health key it reports on")
     add_bus_arguments(router)

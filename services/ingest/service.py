@@ -99,8 +99,8 @@ class IngestCore:
         self._magcal_last_ns: int | None = None
         self._refusals_seen = 0
         self._refusal_logged: str | None = None  #: the kind of refusal last logged
-        self.applied_from_seq: int | None = None if self.auto is not None or mag_cal is None \
-            else 0
+        self.applied_from_seq: int | None = None if mag_cal is None or (
+            self.auto is not None and not self.auto.resumed) else 0
         self._board_seq = 0
         self._last_imu_host: tuple[int, int] = (-1, 0)  # (seq, t_host_ns) of the latest sample
 
@@ -423,6 +423,7 @@ class IngestService:
         if auto is None:
             return {"magcal_applied": int(self.core.mag_cal is not None)}
         return {"magcal_applied": int(auto.calibration is not None),
+                "magcal_resumed": int(auto.resumed),
                 "magcal_coverage_pct": int(100 * auto.coverage), "magcal_points": auto.n_points,
                 "magcal_fits": auto.fits, "magcal_refusals": auto.refusals,
                 "magcal_disturbed": auto.disturbed}
@@ -465,7 +466,7 @@ class IngestService:
         last_pub = 0.0
 
         def publish() -> None:
-            self._publish(self.decoder.records(frames), hosts)
+            self._publish(self._records(frames, hosts), hosts)
             frames.clear()
             hosts.clear()
 
@@ -487,6 +488,11 @@ class IngestService:
                 self.health.tick()
         finally:
             publish()
+
+    def _records(self, frames: list, hosts: list[int]) -> list:
+        if isinstance(self.decoder, RigStreamDecoder):  # it estimates a reset's losses
+            return self.decoder.records(frames, hosts)
+        return self.decoder.records(frames)
 
     def end_streams(self) -> None:
         """Say on every key what was published (:class:`StreamEnd`), after the last sample."""
