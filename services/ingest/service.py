@@ -45,7 +45,7 @@ from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
 from triax.services.ingest.formats.transport import open_port
 from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
-from triax.services.ingest.protocol import EncoderRecord, ImuRecord
+from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
 from triax.services.ingest.records import BOARD_VARIANT, BoardAttitudeRecord
 
 from triax.conventions import quat_to_euler
