@@ -30,5 +30,5 @@ class AttitudeEstimate(Message):
 
 
 #: AttitudeEstimates of one variant in one message (``variant`` and ``params_hash`` once).
-AttitudeBatch = batch_of(AttitudeEstimate, "triax.AttitudeBatch", 1,
+AttitudeBatch = batch_of(AttitudeEstimate, "triax.AttitudeBatch", 2,
                          shared=("variant", "params_hash"))

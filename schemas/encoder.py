@@ -27,4 +27,4 @@ class EncoderSample(Message):
 
 
 #: EncoderSamples in one message (every field per sample; see schemas/base.py Batch).
-EncoderBatch = batch_of(EncoderSample, "triax.EncoderBatch", 1)
+EncoderBatch = batch_of(EncoderSample, "triax.EncoderBatch", 2)

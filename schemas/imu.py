@@ -32,6 +32,10 @@ class ImuSample(Message):
 
     SCHEMA_NAME: ClassVar[str] = "triax.ImuSample"
     SCHEMA_VERSION: ClassVar[int] = 2
+    #: Vectors that may be "not measured" (NaN), and the bit of ``missing`` that says so: the
+    #: wire codec's NaN rule (schemas/codec.py).
+    NOT_MEASURED: ClassVar[tuple[tuple[str, int], ...]] = _VECTORS
+    NOT_MEASURED_MASK: ClassVar[str] = "missing"
 
     gyr_rad_s: Vec3 = Field(description="Angular rate, rad/s, sensor axes.")
     acc_m_s2: Vec3 = Field(description="Specific force, m/s², sensor axes.")
@@ -80,4 +84,4 @@ class ImuSample(Message):
 
 
 #: ImuSamples of one read in one message (every field per sample; see schemas/base.py Batch).
-ImuBatch = batch_of(ImuSample, "triax.ImuBatch", 1)
+ImuBatch = batch_of(ImuSample, "triax.ImuBatch", 2)

@@ -2,7 +2,8 @@
 
 ``triax/<rig>/imu``, ``triax/<rig>/encoder``, ``triax/<rig>/reference``, ``triax/<rig>/magcal``,
 ``triax/<rig>/attitude/<variant>``, ``triax/<rig>/eval/<variant>``,
-``triax/<rig>/health/<service>``, ``triax/<rig>/filter_state/<variant>``. Use ``"*"`` for any
+``triax/<rig>/health/<service>``, ``triax/<rig>/filter_state/<variant>``,
+``triax/<rig>/error/<variant>``. Use ``"*"`` for any
 rig/variant/service in a subscription.
 """
 
@@ -51,6 +52,11 @@ def evaluation(rig: str, variant: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/eval/{_part(variant, 'variant')}"
 
 
+def error(rig: str, variant: str) -> str:
+    """The evaluator's thinned per-sample error stream of a variant."""
+    return f"{PREFIX}/{_part(rig, 'rig')}/error/{_part(variant, 'variant')}"
+
+
 def health(rig: str, service: str) -> str:
     return f"{PREFIX}/{_part(rig, 'rig')}/health/{_part(service, 'service')}"
 
@@ -63,8 +69,11 @@ def filter_state(rig: str, variant: str) -> str:
 #: (``triax/<rig>/<kind>/<name>``), each with the SCHEMA_NAME it carries.
 RIG_KINDS = {"imu": "triax.ImuSample", "encoder": "triax.EncoderSample",
              "reference": "triax.ReferenceAttitude", "magcal": "triax.MagCalibration"}
-NAMED_KINDS = {"attitude": "triax.AttitudeEstimate", "eval": "triax.EvaluationStats",
+NAMED_KINDS = {"attitude": "triax.AttitudeEstimate", "error": "triax.AttitudeError",
+               "eval": "triax.EvaluationStats",
                "health": "triax.ServiceHealth", "filter_state": "triax.FilterState"}
+#: The data streams (batches in the wire codec, with stream ends).
+DATA_KINDS = ("imu", "encoder", "reference", "attitude", "error")
 #: Streams that replay republishes (sensor and reference, not attitude/eval/health).
 REPLAY_KINDS = ("imu", "encoder", "reference")
 
@@ -103,7 +112,7 @@ def stream(key: str) -> str | None:
     """The stream a data key names, as a health-counter name: ``imu``, ``encoder``,
     ``reference``, ``attitude.<variant>`` (None for any other key)."""
     p = parse(key)
-    if p is None or p.kind not in ("imu", "encoder", "reference", "attitude"):
+    if p is None or p.kind not in DATA_KINDS:
         return None
     return p.kind if p.name is None else f"{p.kind}.{p.name}"
 

@@ -22,4 +22,4 @@ class ReferenceAttitude(Message):
 
 
 #: ReferenceAttitudes of one source in one message (``source`` once, the rest per sample).
-ReferenceBatch = batch_of(ReferenceAttitude, "triax.ReferenceBatch", 1, shared=("source",))
+ReferenceBatch = batch_of(ReferenceAttitude, "triax.ReferenceBatch", 2, shared=("source",))

@@ -141,3 +141,49 @@ def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: byte
         jsonschema.validate(doc, json.loads(schema_data))
         return doc
     raise ValueError(f"unknown schema encoding {schema_encoding!r}")
+
+
+def wire(msg) -> bytes:
+    """The bytes the bus carries for ``msg``: a data stream's sample as a batch of one in the
+    wire codec (CDR), anything else its JSON."""
+    from triax.schemas import codec
+
+    from triax.bus import is_data
+
+    if is_data(type(msg)):
+        return codec.encode(codec.from_messages([msg]))
+    return msg.to_json()
+
+
+def write_json_recording(path, items) -> None:
+    """A recording as triax wrote them before the wire codec — every message JSON on a
+    ``jsonschema`` channel per key and schema, single messages and JSON batches — written
+    with the ``mcap`` library directly (not with triax's writer). ``items``: (key, pydantic
+    message or batch, log time ns[, the bytes to write instead of its JSON])."""
+    import json
+
+    from mcap.writer import CompressionType, Writer
+    from triax.schemas.base import Batch
+
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="triax 0.1.0 (JSON)")
+        schemas: dict[str, int] = {}
+        channels: dict[tuple[str, str], int] = {}
+        for key, msg, log_ns, *data in items:
+            name = msg.SCHEMA_NAME
+            if name not in schemas:
+                js = msg.json_schema()
+                if isinstance(msg, Batch):
+                    js["$id"] = f"{name}/1"  # the JSON batches were version 1
+                schemas[name] = w.register_schema(name, "jsonschema",
+                                                  json.dumps(js, sort_keys=True).encode())
+            ch = channels.get((key, name))
+            if ch is None:
+                ch = channels[(key, name)] = w.register_channel(key, "json", schemas[name],
+                                                                {"key": key})
+            seq = msg.seq[0] if isinstance(msg, Batch) else getattr(msg, "seq", 0)
+            w.add_message(ch, log_time=log_ns,
+                          data=data[0] if data else msg.model_dump_json().encode(),
+                          publish_time=log_ns, sequence=seq)
+        w.finish()

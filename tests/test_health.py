@@ -33,12 +33,12 @@ class Clock:
 def test_a_run_takes_only_its_run_and_a_restart_replaces_the_old_session():
     g = SourceGuard("runA")
     k = keys.imu("h1")
-    assert g.accept(k, imu(0, "runA", "s1"))
-    assert not g.accept(k, imu(1, "runB", "s9"))  # another run
-    assert not g.accept(k, imu(2, "", "s8"))  # a stray process outside any run
-    assert g.accept(k, imu(3, "runA", "s2"))  # restarted: the new session takes over at once
-    assert not g.accept(k, imu(4, "runA", "s1"))  # the old one is retired: no mixing
-    assert g.accept(k, imu(5, "runA", "s2"))
+    assert g.accept(k, "runA", "s1")
+    assert not g.accept(k, "runB", "s9")  # another run
+    assert not g.accept(k, "", "s8")  # a stray process outside any run
+    assert g.accept(k, "runA", "s2")  # restarted: the new session takes over at once
+    assert not g.accept(k, "runA", "s1")  # the old one is retired: no mixing
+    assert g.accept(k, "runA", "s2")
     assert g.foreign == 3 and g.source_changes == 1
     assert "runB" not in g.last_foreign and "runA" in g.last_foreign  # the latest one
 
@@ -47,14 +47,14 @@ def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
     clock = Clock()
     g = SourceGuard(takeover_s=2.0, clock=clock)
     k = keys.imu("h1")
-    assert g.accept(k, imu(0, "", "s1"))
+    assert g.accept(k, "", "s1")
     clock.t = 1.0
-    assert not g.accept(k, imu(1, "", "s2"))  # a second source while the first publishes
-    assert g.accept(k, imu(2, "", "s1"))
-    assert g.accept(keys.encoder("h1"), imu(0, "", "s2"))  # another key: its own first source
+    assert not g.accept(k, "", "s2")  # a second source while the first publishes
+    assert g.accept(k, "", "s1")
+    assert g.accept(keys.encoder("h1"), "", "s2")  # another key: its own first source
     clock.t = 3.5  # s1 silent for 2.5 s: a restarted producer may take over
-    assert g.accept(k, imu(3, "", "s2"))
-    assert not g.accept(k, imu(4, "", "s1"))
+    assert g.accept(k, "", "s2")
+    assert not g.accept(k, "", "s1")
     assert g.foreign == 2 and g.source_changes == 1
     assert g.sources()[k].session_id == "s2"
 

@@ -68,8 +68,8 @@ def test_json_contract_counts_and_gaps(gappy):
     assert att["schema"] == "triax.AttitudeEstimate"
     # input_seq: 10 samples while the estimator was down + 3 the ingest never delivered
     assert att["count"] == 190 and att["gaps"] == 13
-    tf = out["topics"]["/tf/ins/madgwick"]
-    assert tf["schema"] == "foxglove.FrameTransform" and tf["count"] == 190
+    # derived channels come from the evaluator's error stream, which this file has not
+    assert not any(t.startswith("/tf/ins/") for t in out["topics"])
     assert out["start_ns"] == T0 and out["end_ns"] == T0 + 999 * 10_000_000
     assert "truncated" not in r.stderr
 
@@ -102,7 +102,7 @@ def test_missing_file():
 def test_batches_count_their_samples_and_gaps(gappy, tmp_path):
     """What the live bus records: batches (of 1–7 samples here) and stream ends — the same
     counts and gaps as the single messages, the message schema named."""
-    from triax.schemas import StreamEnd
+    from triax.schemas import StreamEnd, codec
 
     from triax.recording import LogReader
 
@@ -110,7 +110,7 @@ def test_batches_count_their_samples_and_gaps(gappy, tmp_path):
     by_key: dict[str, list] = {}
     for rec in LogReader(path):
         if rec.is_bus:
-            by_key.setdefault(rec.topic, []).append((rec.log_time_ns, rec.decode()))
+            by_key.setdefault(rec.topic, []).append((rec.log_time_ns, rec.messages()[0]))
     batched = tmp_path / "b.mcap"
     with LogWriter(batched) as w:
         for key, items in by_key.items():
@@ -118,7 +118,7 @@ def test_batches_count_their_samples_and_gaps(gappy, tmp_path):
             while i < len(items):
                 part = items[i:i + size]
                 msgs = [m for _, m in part]
-                w.write(key, type(msgs[0]).BATCH.from_samples(msgs), part[-1][0])
+                w.write(key, codec.from_messages(msgs), part[-1][0])
                 i, size = i + size, size % 7 + 1
             w.write(key, StreamEnd(rig=RIG, t_host_ns=T0, samples=len(items),
                                    next_seq=msgs[-1].seq + 1), part[-1][0])

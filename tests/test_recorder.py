@@ -3,7 +3,6 @@ SIGKILL; the core's rotation by size; what MCAP holds (channels, JSON Schemas, F
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -13,14 +12,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import decode_with_schema, free_port, wait_for
+from support import decode_with_schema, free_port, wait_for, wire
 from support import triax_cmd as _triax
 from triax.schemas import (
+    AttitudeError,
     AttitudeEstimate,
     EncoderSample,
     ImuSample,
     ReferenceAttitude,
     ServiceHealth,
+    codec,
     keys,
 )
 from triax.services.evaluate.recorder import RecorderCore, RotatingLog
@@ -33,8 +34,9 @@ RIG = "rec"
 VARIANTS = ("madgwick", "ekf_dcm_ext")
 
 
-def messages(n: int, rig: str = RIG) -> list[tuple[str, object]]:
-    """n samples of each stream (imu, encoder, reference, one estimate per variant)."""
+def messages(n: int, rig: str = RIG, errors: bool = False) -> list[tuple[str, object]]:
+    """n samples of each stream (imu, encoder, reference, one estimate per variant; with
+    ``errors``, the evaluator's error stream of each variant too)."""
     out = []
     for i in range(n):
         e = (0.01 * i, -0.005 * i, 0.02 * i)
@@ -51,6 +53,13 @@ def messages(n: int, rig: str = RIG) -> list[tuple[str, object]]:
             out.append((keys.attitude(rig, v), AttitudeEstimate(
                 **common, variant=v, quat_wxyz=q, euler_rad=e, input_seq=i,
                 input_t_device_ns=i * 10_000_000, input_t_host_ns=i)))
+        if errors:
+            deg = tuple(float(x) for x in np.degrees(e))
+            for v in VARIANTS:
+                out.append((keys.error(rig, v), AttitudeError(
+                    **common, variant=v, input_seq=i, quat_wxyz=q, ref_quat_wxyz=q,
+                    euler_deg=deg, ref_euler_deg=deg, error_deg=(0.0, 0.0, 0.0),
+                    total_deg=0.0, heading_deg=0.0, inclination_deg=0.0)))
     return out
 
 
@@ -102,7 +111,7 @@ class Recorder:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tmp_path, sig):
     rec = Recorder(tmp_path)
-    sent = rec.stamped(messages(300))
+    sent = rec.stamped(messages(300, errors=True))
     rec.publish(sent)
     assert wait_for(lambda: rec.health and rec.health[-1].counters.get("written_attitude", 0)
                     >= 600)
@@ -117,13 +126,14 @@ def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tm
     # every message exactly once, in order, byte for byte as published
     expected: dict[str, list[bytes]] = {}
     for key, msg in sent:
-        expected.setdefault(key, []).append(msg.to_json())
+        expected.setdefault(key, []).append(wire(msg))
     for key, payloads in expected.items():
         assert got[key] == payloads, key
     health_key = keys.health(RIG, "recorder")
     assert set(got) - set(expected) <= {health_key}
 
-    # one channel per key, json / jsonschema with the pydantic schema, via the indexed reader
+    # one channel per key: a data stream's CDR with its generated .msg (ros2msg), via the
+    # indexed reader
     from mcap.reader import make_reader
 
     with open(files[0], "rb") as f:
@@ -133,12 +143,13 @@ def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tm
     for key, msg in sent[:5]:
         ch = by_topic[key]
         schema = summary.schemas[ch.schema_id]
-        assert ch.message_encoding == "json" and schema.encoding == "jsonschema"
-        assert schema.name == type(msg).SCHEMA_NAME
-        assert json.loads(schema.data) == json.loads(json.dumps(type(msg).json_schema()))
+        lay = codec.layout(type(msg))
+        assert ch.message_encoding == "cdr" and schema.encoding == "ros2msg"
+        assert schema.name == lay.ros_name and schema.data == lay.msg.encode()
         assert summary.statistics.channel_message_counts[ch.id] == len(expected[key])
 
-    # Foxglove: a FrameTransform per variant and for the reference, the SDK's protobuf type
+    # Foxglove: a FrameTransform per variant and for the reference, the SDK's protobuf type,
+    # from the evaluator's error stream
     from foxglove.messages import FrameTransform
 
     def decoded(topic):
@@ -156,7 +167,7 @@ def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tm
         assert schema.data == sdk.data
         assert summary.statistics.channel_message_counts[ch.id] == 300
     tfs = decoded(f"/tf/{RIG}/madgwick")
-    q = sent[3 + 5 * 7][1].quat_wxyz  # the 8th madgwick estimate
+    q = sent[3 + 7 * 7][1].quat_wxyz  # the 8th madgwick estimate
     assert tfs[7]["parent_frame_id"] == "ned" and tfs[7]["child_frame_id"] == "imu_madgwick"
     assert [tfs[7]["rotation"][k] for k in "wxyz"] == pytest.approx(list(q), abs=1e-15)
     assert tfs[7]["timestamp"].endswith("Z")  # a google.protobuf.Timestamp: the log time
@@ -172,7 +183,7 @@ def test_stop_finalises_with_channels_schemas_foxglove_and_every_message_once(tm
 
     # times: publish time = t_host_ns, log time = receive time (now-ish)
     imu = [r for r in records if r.topic == keys.imu(RIG)]
-    assert [r.publish_time_ns for r in imu] == [1000 + i for i in range(300)]
+    assert [r.publish_time_ns for r in imu] == [r.log_time_ns for r in imu]  # a batch's
     assert abs(imu[0].log_time_ns - time.time_ns()) < 120e9
     assert rec.health[-1].counters["write_errors"] == 0
 
@@ -192,7 +203,7 @@ def test_sigkill_leaves_every_complete_chunk_readable(tmp_path):
     assert not reader.finalized and reader.truncated
     got = bus_messages(records)
     for key in {k for k, _ in sent}:
-        assert got[key] == [m.to_json() for k, m in sent if k == key]
+        assert got[key] == [wire(m) for k, m in sent if k == key]
 
     # cut the file inside a chunk: everything of the chunks before it, nothing invented
     data = path.read_bytes()
@@ -240,7 +251,7 @@ def test_sigkill_mid_run_leaves_a_readable_prefix_of_every_stream(tmp_path):
     assert reader.truncated and not reader.finalized and reader.chunks > 5
     got = bus_messages(records)
     for key in {k for k, _ in sent}:
-        want = [m.to_json() for k, m in sent if k == key]
+        want = [wire(m) for k, m in sent if k == key]
         assert 50 < len(got[key]) < len(want)
         assert got[key] == want[: len(got[key])]  # in order, once, nothing corrupt
 
@@ -250,7 +261,7 @@ def test_rotation_by_size_splits_files_that_together_hold_every_message(tmp_path
     core = RecorderCore(log)
     sent = messages(400)
     for i, (key, msg) in enumerate(sent):
-        assert core.handle(key, msg.to_json(), 10_000 + i)
+        assert core.handle(key, wire(msg), 10_000 + i)
     log.close()
     assert len(log.files) >= 3
     got: dict[str, list[bytes]] = {}
@@ -262,9 +273,9 @@ def test_rotation_by_size_splits_files_that_together_hold_every_message(tmp_path
                 got.setdefault(r.topic, []).append(r.data)
         assert {r.topic for r in records if r.is_bus}  # no empty file
     for key in {k for k, _ in sent}:
-        assert got[key] == [m.to_json() for k, m in sent if k == key]
+        assert got[key] == [wire(m) for k, m in sent if k == key]
     assert core.counters["written"] == len(sent) and core.counters["write_errors"] == 0
-    assert core.handle(sent[0][0], sent[0][1].to_json(), 0) is False  # closed: counted
+    assert core.handle(sent[0][0], wire(sent[0][1]), 0) is False  # closed: counted
     assert core.counters["after_stop"] == 1 and core.counters["write_errors"] == 0
 
 
@@ -274,7 +285,7 @@ def test_rotation_by_duration(tmp_path):
     core = RecorderCore(log)
     for i, (key, msg) in enumerate(messages(10)):
         clock[0] = i * 0.1
-        core.handle(key, msg.to_json(), i)
+        core.handle(key, wire(msg), i)
     clock[0] = 6.0
     log.tick()  # nothing arrives, the file is still closed on time
     assert log.writer is None
@@ -292,7 +303,7 @@ def test_core_counts_invalid_and_keeps_unknown_keys(tmp_path):
     assert core.handle("triax/rec/something/else/deeper", b"hello", 2)
     w.close()
     assert core.counters["invalid"] == 1 and core.counters["unknown_keys"] == 1
-    assert "invalid triax.ImuSample" in core.last_error
+    assert "triax/rec/imu: invalid triax.StreamEnd" in core.last_error  # JSON on a data key
     records = list(LogReader(path))
     assert [(r.topic, r.schema_name, r.data) for r in records] == [
         ("triax/rec/something/else/deeper", "", b"hello")]

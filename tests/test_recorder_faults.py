@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support import free_port, triax_cmd, wait_for
+from support import free_port, triax_cmd, wait_for, wire
 from test_recorder import bus_messages, messages
 from triax.schemas import ServiceHealth, keys
 
@@ -143,7 +143,7 @@ def test_full_disk_ends_the_recording_cleanly_with_error_health_and_a_summary(tm
     for key, data in got.items():  # every message kept is one that was sent, in order, whole
         if "/health/" in key:
             continue  # the recorder's own
-        want = [m.to_json() for k, m in feed.sent if k == key]
+        want = [wire(m) for k, m in feed.sent if k == key]
         assert data == want[:len(data)], key
     assert reader.finalized and not reader.truncated, reader.error  # ended with a footer
     from mcap.reader import make_reader
@@ -193,7 +193,7 @@ def test_stopping_while_data_pours_in_is_clean(tmp_path):
     got = bus_messages(records)
     for key, data in got.items():
         if "/health/" not in key:  # the recorder's own are recorded too
-            want = [m.to_json() for k, m in feed.sent if k == key]
+            want = [wire(m) for k, m in feed.sent if k == key]
             assert data == want[:len(data)], key
     assert feed.health[-1].state == "stopped"
     assert feed.health[-1].counters["written"] == sum(len(v) for v in got.values())

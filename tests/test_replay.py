@@ -169,4 +169,5 @@ def test_plan_skips_estimates_and_health(tmp_path):
     plan = list(replay_plan(path))
     assert [i.key for i in plan][:3] == [keys.imu(RIG), keys.encoder(RIG), keys.imu(RIG)]
     assert len(plan) == 10 + 10 + 5
-    assert [i.message for i in plan if i.key == keys.imu(RIG)] == sent[keys.imu(RIG)]
+    assert [m for i in plan if i.key == keys.imu(RIG) for m in i.message.messages()] == \
+        sent[keys.imu(RIG)]

@@ -102,19 +102,21 @@ def test_rms_table_and_pngs(recording, tmp_path):
 
 def test_a_recording_of_batches_reports_as_one_of_single_messages(recording, tmp_path):
     """The live bus records batches: the same samples in batch records give the same report."""
+    from triax.schemas import codec
+
     from triax.recording import LogReader
 
     path, _ = recording
     by_key: dict[str, list] = {}
     for rec in LogReader(path):
         if rec.is_bus:
-            by_key.setdefault(rec.topic, []).append(rec.decode())
+            by_key.setdefault(rec.topic, []).extend(rec.messages())
     batched = tmp_path / "b.mcap"
     with LogWriter(batched) as w:
         for key, msgs in by_key.items():
             for i in range(0, len(msgs), 16):
                 part = msgs[i:i + 16]
-                w.write(key, type(part[0]).BATCH.from_samples(part), (i + 1) * 10_000_000)
+                w.write(key, codec.from_messages(part), (i + 1) * 10_000_000)
     assert {r.schema_name for r in LogReader(batched) if r.is_bus} == {"triax.ReferenceBatch",
                                                            "triax.AttitudeBatch"}
     want = make_report(path, tmp_path / "singles")

@@ -26,7 +26,6 @@ and logged once per kind of error, and never stops the subscriber.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import logging
 import os
@@ -40,21 +39,20 @@ from typing import Generic, TypeVar
 import zenoh
 from pydantic import ValidationError
 
-from triax.schemas import StreamEnd, keys
+from triax.schemas import StreamEnd, codec, keys, schema_for_key
 from triax.schemas.base import (
     MAX_NAME_LEN,
     MAX_PAYLOAD_BYTES,
     MAX_SEQ,
-    Batch,
     Message,
-    PayloadTooLarge,
     Schema,
 )
+from triax.schemas.codec import Columns
 from triax.sources import Source, SourceGuard
 
-__all__ = ["Bus", "BusError", "BusSettings", "RawSubscription", "RouterError", "TypedPublisher",
-           "TypedSubscriber", "add_bus_arguments", "error_text", "keys", "open_bus",
-           "open_router"]
+__all__ = ["Bus", "BusError", "BusSettings", "Columns", "Publisher", "RawSubscription",
+           "Receiver", "RouterError", "TypedPublisher", "TypedSubscriber", "add_bus_arguments",
+           "encoding_text", "error_text", "is_data", "keys", "open_bus", "open_router"]
 
 log = logging.getLogger("triax.bus")
 
@@ -185,51 +183,31 @@ def _open_session(settings: BusSettings) -> zenoh.Session:
 
 
 def _encoding(schema: type[Schema]) -> zenoh.Encoding:
+    """A data stream's batch: CDR named by its ROS type; anything else: JSON named by its
+    schema id."""
+    lay = codec.LAYOUTS.get(schema.SCHEMA_NAME)
+    if lay is not None:
+        return zenoh.Encoding.APPLICATION_CDR.with_schema(lay.ros_name)
     return zenoh.Encoding.APPLICATION_JSON.with_schema(schema.schema_id())
 
 
-def _forms(schema: type[Message]) -> dict[type[Schema], zenoh.Encoding]:
-    """The schemas one data key carries — the message, its batch, the stream end — and the
-    Zenoh encoding that names each on the wire."""
-    forms = [schema, StreamEnd] + ([schema.BATCH] if schema.BATCH is not None else [])
-    return {f: _encoding(f) for f in forms}
-
-
 def encoding_text(schema: type[Schema]) -> str:
-    """The Zenoh encoding of a schema as text (``application/json;triax.ImuBatch/1``)."""
+    """The Zenoh encoding of a schema as text (``application/cdr;triax_msgs/msg/ImuBatch``,
+    ``application/json;triax.StreamEnd/1``)."""
     return str(_encoding(schema))
 
 
-@functools.cache
-def forms_by_encoding(schema: type[Message]) -> dict[str, type[Schema]]:
-    """The schemas a key of ``schema`` carries, by their encoding as text."""
-    return {str(enc): form for form, enc in _forms(schema).items()}
+def is_data(schema: type[Schema] | None) -> bool:
+    """A data stream's message (it travels as a batch in the wire codec)."""
+    return schema is not None and getattr(schema, "BATCH", None) is not None and \
+        schema.BATCH.SCHEMA_NAME in codec.LAYOUTS
 
 
-def decode_payload(schema: type[Message], payload: bytes, encoding: str | None = None):
-    """A raw payload of a key of ``schema``, validated as the form its ``encoding`` (as text)
-    names — the message, its batch, the stream end — or, without a known encoding, as the
-    first of them it fits. Raises the message schema's ValidationError when none does."""
-    form = forms_by_encoding(schema).get(encoding) if encoding else None
-    if form is not None:
-        return form.model_validate_json(payload)
-    try:
-        return schema.model_validate_json(payload)
-    except ValidationError as first:
-        for other in (schema.BATCH, StreamEnd):
-            if other is None:
-                continue
-            try:
-                return other.model_validate_json(payload)
-            except ValidationError:
-                pass
-        raise first from None
-
-
-class TypedPublisher(Generic[M]):
-    """Publishes one schema on one key as JSON — single messages, their batch form
-    (``schema.BATCH``) or the stream's :class:`StreamEnd` (:meth:`end`), each with the
-    encoding that names it — stamped with the bus's source.
+class Publisher(Generic[M]):
+    """Publishes one schema on one key, stamped with the bus's source. A data stream's
+    (``is_data``) samples go out as batches in the wire codec (:mod:`triax.schemas.codec`):
+    :class:`~triax.schemas.codec.Columns`, a pydantic batch or a single message (a batch of
+    one) — and its :class:`StreamEnd` (:meth:`end`) as JSON; any other schema as its JSON.
 
     ``sent`` counts messages, ``samples`` the samples in them, ``next_seq`` is the seq after
     the last sample sent."""
@@ -240,29 +218,41 @@ class TypedPublisher(Generic[M]):
         self.schema = schema
         self.key = key
         self.source = source or Source()
-        self._encodings = _forms(schema)
+        self.data = is_data(schema)
+        self._batch_encoding = _encoding(schema.BATCH) if self.data else None
+        self._json_encoding = _encoding(schema)
+        self._end_encoding = _encoding(StreamEnd)
         self.sent = 0
         self.samples = 0
         self.next_seq = 0
 
     def put(self, message):
-        """Publish a message or a batch; returns it as sent (with this bus's source).
-        Producers that build their messages with ``**bus.source.fields`` skip the copy."""
-        encoding = self._encodings.get(type(message))
-        if encoding is None or type(message) is StreamEnd:
-            raise TypeError(f"{self.key} carries {self.schema.__name__} (or its batch), "
-                            f"not {type(message).__name__}")
+        """Publish columns, a batch or a message; returns it as sent, with this bus's source
+        (a message as the message; a batch as columns)."""
         src = self.source
-        if message.session_id != src.session_id or message.run_id != src.run_id:
+        if isinstance(message, Message) and \
+                (message.session_id != src.session_id or message.run_id != src.run_id):
             message = message.model_copy(update=src.fields)
-        self._pub.put(message.model_dump_json(), encoding=encoding)
+        if self.data:
+            cols = codec.as_columns(message)
+            if cols.layout.sample is not self.schema:
+                raise TypeError(f"{self.key} carries {self.schema.__name__}, not "
+                                f"{cols.layout.sample.__name__}")
+            if cols.session_id != src.session_id or cols.run_id != src.run_id:
+                cols = cols.replace(run_id=src.run_id, session_id=src.session_id)
+            self._pub.put(codec.encode(cols), encoding=self._batch_encoding)
+            n = len(cols)
+            self.sent += 1
+            self.samples += n
+            self.next_seq = int(cols.seq[-1]) + 1
+            return message if isinstance(message, Message) else cols
+        if type(message) is not self.schema:
+            raise TypeError(f"{self.key} carries {self.schema.__name__}, not "
+                            f"{type(message).__name__}")
+        self._pub.put(message.model_dump_json(), encoding=self._json_encoding)
         self.sent += 1
-        if isinstance(message, Batch):
-            self.samples += len(message)
-            self.next_seq = message.seq[-1] + 1
-        else:
-            self.samples += 1
-            self.next_seq = message.seq + 1
+        self.samples += 1
+        self.next_seq = message.seq + 1
         return message
 
     def wait_matched(self, timeout_s: float) -> bool:
@@ -282,28 +272,134 @@ class TypedPublisher(Generic[M]):
         msg = StreamEnd(rig=rig or (parts.rig if parts else "unknown"), **self.source.fields,
                         t_host_ns=time.time_ns(), samples=self.samples,
                         next_seq=min(self.next_seq, MAX_SEQ))
-        self._pub.put(msg.model_dump_json(), encoding=self._encodings[StreamEnd])
+        self._pub.put(msg.model_dump_json(), encoding=self._end_encoding)
         return msg
 
     def close(self) -> None:
         self._pub.undeclare()
 
 
+TypedPublisher = Publisher  # the name callers know
+
+
+def _names_match(parts: keys.KeyParts | None, rig: str, name: str | None) -> bool:
+    """A message names the rig (and variant or service) of its key (a key outside triax's
+    scheme: not checked)."""
+    return parts is None or (rig == parts.rig and (parts.name is None or name == parts.name))
+
+
+class Receiver:
+    """The one receive path of every consumer (typed subscriptions, the recorder, the
+    Foxglove bridge): a payload of a key → its decoded message, or None — counted, never
+    raising.
+
+    In order: the size (:data:`MAX_PAYLOAD_BYTES`); the form — a data key (``imu`` …) carries
+    batches in the wire codec, checked once against the model's bounds
+    (:func:`triax.schemas.codec.decode` → :class:`~triax.schemas.codec.Columns`) and JSON
+    stream ends; any other key its schema's JSON (pydantic); the rig (and variant or service)
+    the message names must be its key's; the source, by ``guard`` (None: every source);
+    counting (``received`` samples, ``taken`` per (key, session) for the stream-end
+    acknowledgements, ``ends``). ``invalid`` counts what fails, per kind in
+    ``invalid_by_kind`` (each kind logged once); ``foreign`` is the guard's."""
+
+    def __init__(self, guard: SourceGuard | None = None, *, name: str = "") -> None:
+        self.guard = guard
+        self.name = name
+        self.received = 0
+        self.ends = 0
+        self.invalid = 0
+        self.invalid_by_kind: dict[str, int] = {}
+        self.taken: dict[tuple[str, str], int] = {}  #: (key, session) → samples taken
+        self.last_invalid: str | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def foreign(self) -> int:
+        return self.guard.foreign if self.guard is not None else 0
+
+    def _count_invalid(self, key: str, kind: str, detail: str) -> None:
+        with self._lock:
+            self.invalid += 1
+            n = self.invalid_by_kind.get(kind, 0)
+            if n or len(self.invalid_by_kind) < _MAX_SOURCES:
+                self.invalid_by_kind[kind] = n + 1
+            self.last_invalid = f"{key}: {detail}"[:1000]
+        if n == 0:
+            log.warning("%s: dropping payload (%s): %s — further ones of this kind are only "
+                        "counted", key, kind, detail)
+
+    def receive(self, key: str, payload, schema: type[Message] | None = None):
+        """The payload (bytes) of ``key`` decoded — columns, a stream end or a message — or
+        None (invalid or foreign: counted). ``schema``: the key's message schema (default:
+        :func:`schema_for_key`)."""
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            self._count_invalid(key, "too_large", f"payload of {len(payload)} bytes > "
+                                f"{MAX_PAYLOAD_BYTES}")
+            return None
+        if schema is None:
+            schema = schema_for_key(key)
+            if schema is None:
+                self._count_invalid(key, "unknown_key", "no schema for this key")
+                return None
+        parts = keys.parse(key)
+        data = is_data(schema)
+        form = StreamEnd if data else schema
+        try:
+            if payload[:1] == b"{":  # JSON: a stream end on a data key, else the message
+                msg = form.from_json(payload)
+                name = getattr(msg, "variant", None) or getattr(msg, "service", None)
+            elif data:
+                form = Columns
+                msg = codec.decode(payload, schema)
+                name = msg.shared.get("variant")
+            else:
+                raise codec.WireError(f"{schema.SCHEMA_NAME} travels as JSON")
+        except ValidationError as exc:
+            errors = exc.errors()
+            first = errors[0] if errors else {"type": "unknown", "loc": ()}
+            loc = ".".join(str(p) for p in first.get("loc", ()))
+            self._count_invalid(key, f"{first['type']}:{loc}",
+                                f"invalid {form.SCHEMA_NAME}: {str(exc).splitlines()[0]}")
+            return None
+        except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber
+            what = schema.BATCH.SCHEMA_NAME if form is Columns else form.SCHEMA_NAME
+            self._count_invalid(key, type(exc).__name__, f"invalid {what}: {exc}")
+            return None
+        if form is not StreamEnd and not _names_match(parts, msg.rig, name):
+            self._count_invalid(key, "names", "the message names another rig or name than "
+                                "its key")
+            return None
+        if self.guard is not None and not self.guard.accept(key, msg.run_id, msg.session_id):
+            return None
+        if form is StreamEnd:
+            self.ends += 1
+            return msg
+        n = len(msg) if form is Columns else 1
+        src = (key, msg.session_id)
+        taken = self.taken
+        if src in taken or len(taken) < _MAX_SOURCES:
+            taken[src] = taken.get(src, 0) + n
+        self.received += n
+        return msg
+
+    def taken_from(self, key: str, end: StreamEnd) -> int:
+        """The samples taken on ``key`` from the session that ``end`` ends."""
+        return self.taken.get((key, end.session_id), 0)
+
+
 class TypedSubscriber(Generic[M]):
-    """Validates each payload into ``schema`` — or its batch form or a :class:`StreamEnd`, as
-    the payload's encoding names it — checks its source with ``guard`` and hands it over.
+    """Hands over what :class:`Receiver` accepts on one key (``key`` may be a wildcard).
 
     ``batches=False``: ``callback(message)`` per sample (a batch is handed over sample by
-    sample); ``batches=True``: ``callback(batch)`` with the batch form (a single message as a
-    batch of one); ``batches="as-sent"``: whichever arrived. A stream end goes to
-    ``on_end(key, end, taken)`` (when given) in order with the data, ``taken`` = the samples
-    this subscription took on that key from that end's session (``taken`` per key and session
-    is also kept: :attr:`taken`).
+    sample, as pydantic messages: slow, for tools); ``batches=True`` or ``"as-sent"``:
+    ``callback(columns)`` with each batch as :class:`~triax.schemas.codec.Columns` (a slow
+    key's message as itself). A stream end goes to ``on_end(key, end, taken)`` (when given)
+    in order with the data, ``taken`` = the samples this subscription took on that key from
+    that end's session (also kept: :attr:`taken`).
 
-    ``received`` counts valid samples, ``invalid`` payloads that failed validation,
-    ``foreign`` valid messages the guard refused (another run, or a second source on a key),
-    and ``handler_errors`` exceptions raised by the callback. None of these stop the
-    subscriber. ``guard=None`` takes every source (tools that show them all).
+    Counters: ``received`` (valid samples), ``invalid``, ``foreign`` (refused by the guard),
+    ``handler_errors`` (exceptions of the callback). None of these stop the subscriber.
+    ``guard=None`` takes every source (tools that show them all).
     """
 
     def __init__(self, schema: type[M], key: str, callback: Callable, guard: SourceGuard
@@ -312,79 +408,49 @@ class TypedSubscriber(Generic[M]):
         self.schema = schema
         self.key = key
         self._callback = callback
-        self._batches = bool(batches) and schema.BATCH is not None
-        self._wrap = batches is True and schema.BATCH is not None
+        self._batches = bool(batches)
         self._on_end = on_end
-        self._by_encoding = {enc: form for form, enc in _forms(schema).items()}
+        self.receiver = Receiver(guard, name=key)
         self.guard = guard
-        self.received = 0
-        self.ends = 0
-        self.taken: dict[tuple[str, str], int] = {}  #: (key, session) → samples taken
-        self.invalid = 0
         self.handler_errors = 0
-        self.invalid_by_kind: dict[str, int] = {}
-        self._lock = threading.Lock()
         self._sub: zenoh.Subscriber | None = None
 
-    def _count_once(self, kind: str, detail: str) -> None:
-        with self._lock:
-            n = self.invalid_by_kind.get(kind, 0)
-            self.invalid_by_kind[kind] = n + 1
-        if n == 0:
-            log.warning("%s: dropping payload (%s): %s — further ones of this kind are only "
-                        "counted", self.key, kind, detail)
+    received = property(lambda self: self.receiver.received)
+    invalid = property(lambda self: self.receiver.invalid)
+    invalid_by_kind = property(lambda self: self.receiver.invalid_by_kind)
+    ends = property(lambda self: self.receiver.ends)
+    taken = property(lambda self: self.receiver.taken)
 
     @property
     def foreign(self) -> int:
-        return self.guard.foreign if self.guard is not None else 0
+        return self.receiver.foreign
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            if len(sample.payload) > MAX_PAYLOAD_BYTES:  # not even copied out of Zenoh
-                raise PayloadTooLarge(f"payload of {len(sample.payload)} bytes > "
-                                      f"{MAX_PAYLOAD_BYTES}")
-            # the form the encoding names; anything else (no schema given) as the message
-            form = self._by_encoding.get(sample.encoding, self.schema)
-            message = form.from_json(sample.payload.to_bytes())
-        except PayloadTooLarge as exc:
-            self.invalid += 1
-            self._count_once("too_large", str(exc))
-            return
-        except ValidationError as exc:
-            self.invalid += 1
-            errors = exc.errors()
-            first = errors[0] if errors else {"type": "unknown", "loc": ()}
-            loc = ".".join(str(p) for p in first.get("loc", ()))
-            self._count_once(f"{first['type']}:{loc}", str(exc).splitlines()[0])
-            return
-        except Exception as exc:  # noqa: BLE001 — nothing may stop the subscriber
-            self.invalid += 1
-            self._count_once(type(exc).__name__, str(exc))
+        payload = sample.payload
+        if len(payload) > MAX_PAYLOAD_BYTES:  # not even copied out of Zenoh
+            self.receiver._count_invalid(self.key, "too_large",
+                                         f"payload of {len(payload)} bytes")
             return
         key = str(sample.key_expr)
-        if self.guard is not None and not self.guard.accept(key, message):
+        self.deliver(key, self.receiver.receive(key, payload.to_bytes(), self.schema))
+
+    def deliver(self, key: str, msg) -> None:
+        """Hand a received message over (``None``: nothing)."""
+        if msg is None:
             return
         try:
-            if form is StreamEnd:
-                self.ends += 1
+            if type(msg) is StreamEnd:
                 if self._on_end is not None:
-                    self._on_end(key, message, self.taken.get((key, message.session_id), 0))
-                return
-            n = 1 if form is self.schema else len(message)
-            src = (key, message.session_id)
-            if src in self.taken or len(self.taken) < _MAX_SOURCES:
-                self.taken[src] = self.taken.get(src, 0) + n
-            self.received += n
-            if form is self.schema:
-                self._callback(self.schema.BATCH.of_one(message) if self._wrap else message)
-            elif self._batches:
-                self._callback(message)
+                    self._on_end(key, msg, self.receiver.taken_from(key, msg))
+            elif type(msg) is not Columns or self._batches:
+                self._callback(msg)
             else:
-                for one in message.samples():
+                for one in msg.messages():
                     self._callback(one)
         except Exception as exc:  # noqa: BLE001
             self.handler_errors += 1
-            self._count_once(f"handler:{type(exc).__name__}", repr(exc))
+            self.receiver._count_invalid(key, f"handler:{type(exc).__name__}", repr(exc))
+            self.receiver.invalid -= 1  # a handler's failure is not an invalid payload
 
     def close(self) -> None:
         if self._sub is not None:
@@ -446,7 +512,7 @@ class Bus:
         schema = getattr(schema, "SAMPLE", schema)
         pub = self.session.declare_publisher(
             key,
-            encoding=_encoding(schema),
+            encoding=_encoding(schema.BATCH if is_data(schema) else schema),
             congestion_control=(zenoh.CongestionControl.BLOCK if data
                                 else zenoh.CongestionControl.DROP),
             reliability=zenoh.Reliability.RELIABLE,

@@ -173,3 +173,8 @@ def enu_to_ned(q_enu: np.ndarray) -> np.ndarray:
 def wrap_pi(angle_rad: np.ndarray) -> np.ndarray:
     """Wrap angles into [−π, π)."""
     return (np.asarray(angle_rad, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def wrap_deg(angle_deg):
+    """Wrap angles in degrees into [−180°, 180°) (the one wrap of displayed errors)."""
+    return (np.asarray(angle_deg, dtype=float) + 180.0) % 360.0 - 180.0

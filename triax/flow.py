@@ -103,3 +103,171 @@ class BoundedQueue:
 
     def __len__(self) -> int:
         return len(self._items)
+
+
+class Service:
+    """The one skeleton of every service: subscribe → bounded queue → drain → pure core →
+    publish, with end-of-stream acknowledgements, health and a final report.
+
+    A service gives its name, its subscriptions (:meth:`subscribe` / :meth:`subscribe_raw`
+    in :meth:`setup`) and a pure core behind :meth:`process` (a run of queued items, in
+    order; stream ends are taken apart and acknowledged in between: :meth:`on_end`);
+    :meth:`periodic` runs after each drain, :meth:`fields` says its state and counters. The
+    loop (:meth:`run`) does the rest: the Zenoh callbacks only put into the queue (``block``:
+    a data consumer makes the bus wait when it falls behind; a display drops and counts),
+    one thread drains it, a stop (:meth:`stop`) closes the queue and the subscriptions, what
+    was accepted before is still processed, then :meth:`finish` and the final report.
+    A service without subscriptions (ingest) overrides :meth:`loop` instead.
+    """
+
+    #: the health key's <service>
+    name = "service"
+    #: samples taken from the queue in one go at most (one output message at most)
+    batch_samples = 128
+    #: the longest the loop waits for input before its periodic work, s
+    tick_s = 0.05
+
+    def __init__(self, bus, rig: str, *, queue_samples: int = 8192, block: bool = True,
+                 health_period_s: float = 1.0, logger=None, name: str | None = None) -> None:
+        from triax.health import EndAcks, HealthReporter
+
+        self.bus = bus
+        self.rig = rig
+        if name is not None:
+            self.name = name
+        self.queue = BoundedQueue(queue_samples)
+        self._block = block
+        self.acks = EndAcks()
+        self.health = HealthReporter(bus, rig, self.name, self._health_fields,
+                                     period_s=health_period_s, logger=logger)
+        self.subs: list = []
+        self.stop_event = threading.Event()
+        self.state = "starting"
+        self.process_errors = 0
+        self.publish_errors = 0
+
+    # ---- the service's part -------------------------------------------------------------------
+    def setup(self) -> None:
+        """Before anything is taken: subscribe (and warm up)."""
+
+    def process(self, items: list) -> None:
+        """A run of queued data items, in arrival order."""
+
+    def periodic(self) -> None:
+        """After each drain (and at least every ``tick_s``)."""
+
+    def finish(self) -> None:
+        """After the last drain, before the final report."""
+
+    def fields(self):
+        """The service's :class:`~triax.health.HealthFields` (without the queue's and the
+        acknowledgements' counters, which are added)."""
+        from triax.health import HealthFields
+
+        return HealthFields(self.state)
+
+    def on_end(self, key: str, end, taken: int) -> None:
+        """A stream end, after everything queued before it was processed: acknowledged in
+        health at once (reliably)."""
+        self.acks.done(key, end, taken)
+        self.health.report(reliable=True)
+
+    # ---- subscriptions --------------------------------------------------------------------------
+    def subscribe(self, schema, key: str, *, weight=len, **kwargs):
+        """A typed subscription whose messages (batches as columns) go into the queue as
+        ``(t_receipt_ns, message)``; its stream ends as ``(key, end, taken)``."""
+        def on_message(msg) -> None:
+            self.queue.put((time.perf_counter_ns(), msg), _weight(msg, weight),
+                           block=self._block)
+
+        def on_end(key: str, end, taken: int) -> None:
+            self.queue.put((key, end, taken), 1, block=self._block)
+
+        sub = self.bus.subscribe(schema, key, on_message, batches=True, on_end=on_end,
+                                 **kwargs)
+        self.subs.append(sub)
+        self.acks.watch(sub)
+        self.health.watch(sub)
+        return sub
+
+    def subscribe_raw(self, key_expr: str):
+        """Raw payloads into the queue as ``(t_receive_ns, key, payload)`` (time.time_ns)."""
+        def on_payload(key: str, payload: bytes) -> None:
+            self.queue.put((time.time_ns(), key, payload), 1, block=self._block)
+
+        sub = self.bus.subscribe_raw(key_expr, on_payload)
+        self.subs.append(sub)
+        return sub
+
+    # ---- the loop ---------------------------------------------------------------------------
+    def _health_fields(self):
+        from triax.health import queue_fields
+
+        f = self.fields()
+        f.counters = {**queue_fields(self.queue), "process_errors": self.process_errors,
+                      "publish_errors": self.publish_errors, **self.acks.counters(),
+                      **f.counters}
+        return f
+
+    def drain(self, timeout: float) -> bool:
+        """Process what is queued now (data in runs, stream ends in order between them);
+        False when nothing was there within ``timeout``."""
+        items = self.queue.get_many(self.batch_samples, timeout)
+        data: list = []
+        for item in items:
+            if len(item) == 3 and not isinstance(item[0], int):  # a stream end
+                self._process(data)
+                data = []
+                self._guarded(self.on_end, *item)
+            else:
+                data.append(item)
+        self._process(data)
+        return bool(items)
+
+    def _process(self, data: list) -> None:
+        if data:
+            self._guarded(self.process, data)
+
+    def _guarded(self, work, *args) -> None:
+        """Work that fails is counted and said, never fatal (nothing from the bus stops a
+        service)."""
+        try:
+            work(*args)
+        except Exception as exc:  # noqa: BLE001
+            self.process_errors += 1
+            self.health.error(f"{getattr(work, '__name__', 'work')}: {exc!r}",
+                              f"{getattr(work, '__name__', 'work')}:{type(exc).__name__}")
+
+    def loop(self) -> None:
+        """Until stopped: drain, periodic work, health."""
+        while not self.stop_event.is_set():
+            self.drain(self.tick_s)
+            self._guarded(self.periodic)
+            self.health.tick()
+
+    def run(self) -> None:
+        self.setup()
+        self.state = "running"
+        self.health.report()
+        try:
+            self.loop()
+        finally:
+            self.queue.close()  # the callbacks stop queueing (and waiting)
+            for s in self.subs:
+                s.close()
+            while self.drain(0):  # what was accepted before the stop is still processed
+                pass
+            self._guarded(self.finish)
+            if self.state != "error":
+                self.state = "stopped"
+            self.health.report(final=True)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+
+def _weight(msg, weight) -> int:
+    try:
+        return max(1, int(weight(msg)))
+    except TypeError:
+        return 1

@@ -84,22 +84,25 @@ class Latencies:
     """Latencies of the current report interval → ``latency_p50_us`` / ``latency_p99_us``."""
 
     def __init__(self) -> None:
-        self._values: list[float] = []
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
 
     def add(self, seconds: float) -> None:
-        self._values.append(seconds)
+        self.extend([seconds])
 
     def extend(self, seconds) -> None:
-        self._values.extend(seconds)
-        if len(self._values) > _MAX_LATENCIES:  # a long interval: keep a bounded sample
-            del self._values[: len(self._values) - _MAX_LATENCIES]
+        values = np.asarray(seconds, dtype=np.float64).ravel()
+        self._chunks.append(values)
+        self._n += len(values)
+        while self._n - len(self._chunks[0]) > _MAX_LATENCIES:  # keep a bounded sample
+            self._n -= len(self._chunks.pop(0))
 
     def take(self) -> dict[str, int]:
         """The interval's percentiles (0 when empty); starts a new interval."""
-        values, self._values = self._values, []
-        if not values:
+        chunks, self._chunks, self._n = self._chunks, [], 0
+        if not chunks:
             return {LATENCY_P50: 0, LATENCY_P99: 0}
-        p50, p99 = np.percentile(np.asarray(values) * 1e6, [50, 99])
+        p50, p99 = np.percentile(np.concatenate(chunks) * 1e6, [50, 99])
         return {LATENCY_P50: int(p50), LATENCY_P99: int(p99)}
 
 

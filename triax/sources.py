@@ -84,9 +84,9 @@ class SourceGuard:
         self.source_changes = 0  #: a key moved to a new source (a restarted producer)
         self.last_foreign: str | None = None  #: what the latest foreign source was
 
-    def accept(self, key: str, message) -> bool:
-        """True when ``message`` (any triax message) on ``key`` is to be used."""
-        run, session = message.run_id, message.session_id
+    def accept(self, key: str, run: str, session: str) -> bool:
+        """True when a message of run ``run`` and session ``session`` (the sender's, as its
+        header says) on ``key`` is to be used."""
         now = self._clock()
         with self._lock:
             if self.run_id and run != self.run_id:

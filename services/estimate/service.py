@@ -34,28 +34,26 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
-import math
-import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 from triax.schemas import (
     MAX_BATCH,
-    AttitudeBatch,
     AttitudeEstimate,
     FilterStateSample,
-    ImuBatch,
     ImuSample,
     ServiceHealth,
     StreamEnd,
+    codec,
     keys,
 )
+from triax.schemas.codec import Columns
 from triax.schemas.imu import MISSING_ACC, MISSING_GYR, MISSING_MAG
 
 from triax.conventions import quat_to_euler
-from triax.flow import BoundedQueue
-from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter, Latencies, queue_fields
+from triax.flow import Service
+from triax.health import SAMPLES, HealthFields, Latencies
 from triax.sources import Source
 
 from . import VARIANTS, Attitude, Flag, make_filter
@@ -70,12 +68,7 @@ _HELD = int(Flag.HELD)
 
 
 def _finite(v) -> bool:
-    return all(map(math.isfinite, v))
-
-
-def _rows(vectors, n: int) -> np.ndarray:
-    """A column of 3-vectors as an (n, 3) array."""
-    return np.fromiter(itertools.chain.from_iterable(vectors), np.float64, 3 * n).reshape(n, 3)
+    return bool(np.isfinite(v).all())
 
 
 def service_name(variant: str) -> str:
@@ -148,49 +141,55 @@ class EstimatorCore:
         ``t_receipt_ns`` (``time.perf_counter_ns()`` when the sample was received) gives
         ``latency_s``: receipt → this estimate is built (just before publication).
         """
-        out = self.process_batch(ImuBatch.of_one(sample),
+        out = self.process_batch(codec.from_messages([sample]),
                                  None if t_receipt_ns is None else [t_receipt_ns])
-        return out.samples()[0] if out is not None else None
+        return out.message(0) if out is not None else None
 
     # ---- a batch ----------------------------------------------------------------------------
-    def process_batch(self, batch: ImuBatch, t_receipt_ns=None) -> AttitudeBatch | None:
-        """The estimates of a batch of samples, one per sample in order (samples whose output
-        is not finite are left out and counted), exactly as :meth:`process` one by one.
-        ``t_receipt_ns``: per sample, ``time.perf_counter_ns()`` at receipt (for
-        ``latency_s``). A small batch goes sample by sample (``update()``), a larger one
-        through numpy and the filter's ``run()``."""
+    def process_batch(self, batch, t_receipt_ns=None) -> Columns | None:
+        """The estimates of a batch of samples (:class:`~triax.schemas.codec.Columns`, or a
+        pydantic ImuBatch), one per sample in order (samples whose output is not finite are
+        left out and counted), exactly as :meth:`process` one by one. ``t_receipt_ns``: per
+        sample, ``time.perf_counter_ns()`` at receipt (for ``latency_s``). A small batch goes
+        sample by sample (``update()``), a larger one through numpy and the filter's
+        ``run()``."""
         n = len(batch)
         self.counters["samples"] += n
         if n < _VECTOR_MIN:
             quat, euler, flags, gap = self._small(batch)
-            self.counters["held"] += sum(1 for f in flags if f & _HELD)
-            keep = [i for i in range(n) if _finite(quat[i]) and _finite(euler[i])]
         else:
-            q, e, f, g = self._vector(batch)
-            self.counters["held"] += int(np.count_nonzero(f & _HELD))
-            ok = np.isfinite(q).all(axis=1) & np.isfinite(e).all(axis=1)
-            keep = list(range(n)) if ok.all() else np.flatnonzero(ok).tolist()
-            quat, euler, flags, gap = q.tolist(), e.tolist(), f.tolist(), g.tolist()
-        if len(keep) < n:
+            quat, euler, flags, gap = self._vector(batch)
+        self.counters["held"] += int(np.count_nonzero(flags & _HELD))
+        ok = np.isfinite(quat).all(axis=1) & np.isfinite(euler).all(axis=1)
+        keep = None if ok.all() else np.flatnonzero(ok)
+        if keep is not None:
             self.counters["nonfinite_outputs"] += n - len(keep)
-            if not keep:
+            if not len(keep):
                 return None
         return self._estimates(batch, keep, quat, euler, flags, gap, t_receipt_ns)
 
-    def _small(self, batch: ImuBatch):
+    def _small(self, batch):
         """Sample by sample: the rule of the module's docstring, literally."""
-        mags = batch.mag_gauss if self.use_mag else None
-        quat, euler, flags, gaps = [], [], [], []
-        for i, seq in enumerate(batch.seq):
-            gaps.append(self._gap_one(seq))
-            g, a = batch.gyr_rad_s[i], batch.acc_m_s2[i]
+        n = len(batch)
+        gyrs = np.asarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
+        accs = np.asarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
+        mags = np.asarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) if self.use_mag \
+            else None
+        missing = np.asarray(batch.missing).tolist()
+        t_dev = np.asarray(batch.t_device_ns).tolist()
+        quat = np.empty((n, 4))
+        euler = np.empty((n, 3))
+        flags = np.empty(n, dtype=np.int64)
+        gaps = np.empty(n, dtype=bool)
+        for i, seq in enumerate(np.asarray(batch.seq).tolist()):
+            gaps[i] = self._gap_one(seq)
+            g, a = gyrs[i], accs[i]
             m = mags[i] if mags is not None else None
-            if m is not None and (batch.missing[i] & MISSING_MAG or not _finite(m)):
+            if m is not None and (missing[i] & MISSING_MAG or not _finite(m)):
                 self.counters["mag_missing"] += 1
                 m = None
-            if not batch.missing[i] & (MISSING_GYR | MISSING_ACC) and _finite(g) and \
-                    _finite(a):
-                dt = self._dt_one(batch.t_device_ns[i])
+            if not missing[i] & (MISSING_GYR | MISSING_ACC) and _finite(g) and _finite(a):
+                dt = self._dt_one(t_dev[i])
                 self.last_dt_s = dt
                 att = self.filter.update(g, a, m, dt=dt)
                 self._last_att = att
@@ -198,9 +197,9 @@ class EstimatorCore:
                 self.counters["bad_inputs"] += 1
                 self.last_dt_s = None
                 att = self._held(self._last_att)
-            quat.append(tuple(att.quat.tolist()))
-            euler.append(tuple(att.euler_rad.tolist()))
-            flags.append(int(att.flags))
+            quat[i] = att.quat
+            euler[i] = att.euler_rad
+            flags[i] = int(att.flags)
         return quat, euler, flags, gaps
 
     def _held(self, prev: Attitude | None) -> Attitude:
@@ -229,15 +228,16 @@ class EstimatorCore:
         self._prev_t_ns = t_ns
         return dt
 
-    def _vector(self, batch: ImuBatch):
+    def _vector(self, batch):
         """The same rule with numpy over the batch, the good samples through run()."""
         n = len(batch)
         seq = np.asarray(batch.seq, dtype=np.int64)
         t_dev = np.asarray(batch.t_device_ns, dtype=np.int64)
         gap = self._gaps(seq)
-        gyr = _rows(batch.gyr_rad_s, n)
-        acc = _rows(batch.acc_m_s2, n)
-        mag = _rows(batch.mag_gauss, n) if self.use_mag else None
+        gyr = np.asarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
+        acc = np.asarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
+        mag = np.asarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) if self.use_mag \
+            else None
         missing = np.asarray(batch.missing, dtype=np.int64)
         good = (missing & (MISSING_GYR | MISSING_ACC)) == 0
         good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
@@ -350,27 +350,30 @@ class EstimatorCore:
             quat[later], euler[later] = quat[src[later]], euler[src[later]]
             flags[later] = flags[src[later]] | int(Flag.HELD)
 
-    def _estimates(self, batch, keep: list[int], quat, euler, flags, gap, t_receipt_ns
-                   ) -> AttitudeBatch:
-        """The output batch (validated: the bounds hold before it goes on the bus)."""
-        m = len(keep)
+    def _estimates(self, batch, keep, quat, euler, flags, gap, t_receipt_ns) -> Columns:
+        """The output batch, as columns (trusted: computed here, not checked again)."""
         now = time.perf_counter_ns()
-        every = m == len(quat)
+        seq_in = np.asarray(batch.seq)
+        t_dev = np.asarray(batch.t_device_ns)
+        t_host = np.asarray(batch.t_host_ns)
+        if keep is not None:
+            seq_in, t_dev, t_host = seq_in[keep], t_dev[keep], t_host[keep]
+            quat, euler, flags, gap = quat[keep], euler[keep], flags[keep], gap[keep]
+        m = len(seq_in)
         if t_receipt_ns is None:
-            latency = [0.0] * m
+            latency = np.zeros(m)
         else:
-            latency = [max(0.0, (now - t_receipt_ns[i]) * 1e-9) for i in keep]
-
-        def pick(col):
-            return list(col) if every else [col[i] for i in keep]
-
-        t_dev = pick(batch.t_device_ns)
-        out = AttitudeBatch(
-            rig=self.rig, **self._source, variant=self.variant, params_hash=self.params_hash,
-            seq=list(range(self._out_seq, self._out_seq + m)), t_device_ns=t_dev,
-            t_host_ns=[time.time_ns()] * m, quat_wxyz=pick(quat), euler_rad=pick(euler),
-            flags=pick(flags), input_seq=pick(batch.seq), input_t_device_ns=t_dev,
-            input_t_host_ns=pick(batch.t_host_ns), latency_s=latency, gap=pick(gap))
+            receipt = np.asarray(t_receipt_ns, dtype=np.int64)
+            if keep is not None:
+                receipt = receipt[keep]
+            latency = np.maximum(0.0, (now - receipt) * 1e-9)
+        out = codec.columns(
+            AttitudeEstimate, self.rig, self._source["run_id"], self._source["session_id"],
+            variant=self.variant, params_hash=self.params_hash,
+            seq=np.arange(self._out_seq, self._out_seq + m), t_device_ns=t_dev,
+            t_host_ns=np.full(m, time.time_ns()), quat_wxyz=quat, euler_rad=euler,
+            flags=flags, input_seq=seq_in, input_t_device_ns=t_dev, input_t_host_ns=t_host,
+            latency_s=latency, gap=gap)
         self._out_seq += m
         return out
 
@@ -386,21 +389,19 @@ def warm_up(variant: str, rate_hz: float, params: dict | None, use_mag: bool) ->
     f.run(gyr, acc, mag, rate_hz=rate_hz, timestamps_s=np.array([0.0, 1.0 / rate_hz]))
 
 
-class EstimatorService:
-    """The loop. ``bus`` is a :class:`triax.bus.Bus`."""
+class EstimatorService(Service):
+    """The loop (:class:`triax.flow.Service`). ``bus`` is a :class:`triax.bus.Bus`."""
 
     def __init__(self, config: EstimatorConfig, bus) -> None:
+        self.name = service_name(config.variant)
+        super().__init__(bus, config.rig, queue_samples=config.queue_samples,
+                         health_period_s=config.health_period_s, logger=log)
         self.cfg = config
-        self.bus = bus
+        self.batch_samples = config.batch_samples
         self.core = EstimatorCore(config.variant, config.rig, config.rate_hz,
                                   config.params, use_mag=config.use_mag, source=bus.source)
-        self.service = service_name(config.variant)
+        self.service = self.name
         self.pub = bus.publisher(AttitudeEstimate, keys.attitude(config.rig, config.variant))
-        self.health = HealthReporter(bus, config.rig, self.service, self._health_fields,
-                                     period_s=config.health_period_s, logger=log)
-        # bounded: a full queue makes the bus callback wait (backpressure, nothing dropped)
-        self.queue = BoundedQueue(config.queue_samples)
-        self.acks = EndAcks()
         self.state_pub = None
         if config.filter_state_hz > 0 and hasattr(self.core.filter, "state"):
             self.state_pub = bus.publisher(FilterStateSample,
@@ -409,41 +410,21 @@ class EstimatorService:
         self._state_seq = 0
         self._last_state = -float("inf")
         self.sub = None
-        self.stop_event = threading.Event()
-        self.state = "starting"
         self.received = 0
         self.published = 0
-        self.publish_errors = 0
-        self.process_errors = 0
         self.latencies = Latencies()
         self._last_input = None
 
-    # ---- bus side (Zenoh threads) -----------------------------------------------------------
-    def _on_imu(self, batch: ImuBatch) -> None:
-        self.received += len(batch)  # a plain int under the GIL; read only for health
-        self.queue.put((time.perf_counter_ns(), batch), len(batch))
-
-    def _on_end(self, key: str, end: StreamEnd, taken: int) -> None:
-        self.queue.put((key, end, taken), 1)
-
     # ---- health -----------------------------------------------------------------------------
-    def _health_fields(self) -> HealthFields:
+    def fields(self) -> HealthFields:
         now = time.monotonic()
         state = self.state
         if state == "running" and (self._last_input is None
                                    or now - self._last_input > self.cfg.idle_after_s):
             state = "waiting" if self._last_input is None else "idle"
-        counters = {
-            **self.core.counters,
-            "received": self.received,
-            "published": self.published,
-            **queue_fields(self.queue),
-            "publish_errors": self.publish_errors,
-            "process_errors": self.process_errors,
-            **self.acks.counters(),
-            **self.latencies.take(),
-            "filter_states": self._state_seq,
-        }
+        counters = {**self.core.counters, "received": self.received,
+                    "published": self.published, **self.latencies.take(),
+                    "filter_states": self._state_seq}
         return HealthFields(state, counters, {SAMPLES: self.published, "imu": self.received,
                                               "attitude": self.published})
 
@@ -452,23 +433,30 @@ class EstimatorService:
         return self.health.report()
 
     # ---- data -------------------------------------------------------------------------------
+    def setup(self) -> None:
+        warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)
+        self.sub = self.subscribe(ImuSample, keys.imu(self.cfg.rig))
+
     def handle(self, t_receipt_ns: int, sample) -> None:
         """One sample or batch received at ``t_receipt_ns`` (``perf_counter_ns``)."""
-        batch = sample if isinstance(sample, ImuBatch) else ImuBatch.of_one(sample)
-        self.handle_batches([(t_receipt_ns, batch)])
+        self.handle_batches([(t_receipt_ns, codec.as_columns(sample))])
+
+    def process(self, items: list) -> None:
+        self.handle_batches(items)
 
     def handle_batches(self, items: list) -> None:
         """Batches as queued, ``(t_receipt_ns, batch)``, estimated in one go."""
         self._last_input = time.monotonic()
-        batches = [b for _, b in items]
-        batch = batches[0] if len(batches) == 1 else _concat(batches)
-        receipt = [t for t, b in items for _ in range(len(b))]
+        batches = [codec.as_columns(b) for _, b in items]
+        self.received += sum(len(b) for b in batches)
+        batch = batches[0] if len(batches) == 1 else codec.concat(batches)
+        receipt = np.repeat([t for t, _ in items], [len(b) for b in batches])
         try:
             est = self.core.process_batch(batch, receipt)
         except Exception as exc:  # noqa: BLE001 — one bad batch never stops the service
             self.process_errors += 1
-            self.health.error(f"samples seq {batch.seq[0]}…{batch.seq[-1]}: {exc!r}",
-                              f"process:{type(exc)}")
+            self.health.error(f"samples seq {int(batch.seq[0])}…{int(batch.seq[-1])}: "
+                              f"{exc!r}", f"process:{type(exc)}")
             return
         if est is None:
             return
@@ -498,23 +486,7 @@ class EstimatorService:
         except Exception as exc:  # noqa: BLE001 — inspection never stops the estimator
             self.health.error(f"filter_state publish failed: {exc!r}", "filter_state")
 
-    def _take(self, timeout: float) -> bool:
-        """Process what is queued (data in batches, stream ends in order); False if empty."""
-        items = self.queue.get_many(self.cfg.batch_samples, timeout)
-        data = []
-        for item in items:
-            if len(item) == 3:  # a stream end: everything before it first
-                if data:
-                    self.handle_batches(data)
-                    data = []
-                self._end(*item)
-            else:
-                data.append(item)
-        if data:
-            self.handle_batches(data)
-        return bool(items)
-
-    def _end(self, key: str, end: StreamEnd, taken: int) -> None:
+    def on_end(self, key: str, end: StreamEnd, taken: int) -> None:
         """The input stream ended: acknowledge it (health, at once) and end ours too."""
         self.acks.done(key, end, taken)
         try:
@@ -523,37 +495,9 @@ class EstimatorService:
             self.health.error(f"could not end {self.pub.key}: {exc!r}", "end")
         self.health.report(reliable=True)
 
-    def run(self) -> None:
-        warm_up(self.cfg.variant, self.cfg.rate_hz, self.cfg.params, self.cfg.use_mag)
-        self.sub = self.bus.subscribe(ImuSample, keys.imu(self.cfg.rig), self._on_imu,
-                                      batches=True, on_end=self._on_end)
-        self.acks.watch(self.sub)
-        self.health.watch(self.sub)
-        self.state = "running"
-        self.health.report()
-        try:
-            while not self.stop_event.is_set():
-                self._take(0.05)
-                self.health.tick()
-        finally:
-            self.queue.close()  # the callback stops queueing (and waiting)
-            self.sub.close()
-            while self._take(0):  # what was accepted before the stop is still processed
-                pass
-            with contextlib.suppress(Exception):  # the bus is closing
-                self.pub.end(self.cfg.rig)
-            self.state = "stopped"
-            self.health.report(final=True)
-
-    def stop(self) -> None:
-        self.stop_event.set()
-
-
-def _concat(batches: list[ImuBatch]) -> ImuBatch:
-    """Consecutive batches of one source as one (for the filter; never published)."""
-    first = batches[0]
-    cols = {c: [v for b in batches for v in getattr(b, c)] for c in ImuBatch.COLUMNS}
-    return ImuBatch.model_construct(**{k: getattr(first, k) for k in ImuBatch.SHARED}, **cols)
+    def finish(self) -> None:
+        with contextlib.suppress(Exception):  # the bus is closing
+            self.pub.end(self.cfg.rig)
 
 
 def parse_param_value(text: str):

@@ -45,7 +45,8 @@ def cmd_foxglove(args) -> int:
         return 2
     bus = open_bus(BusSettings.from_args(args))
     try:
-        bridge = FoxgloveBridge(BridgeConfig(rig=args.rig, host=args.host, port=args.port), bus)
+        bridge = FoxgloveBridge(BridgeConfig(rig=args.rig, host=args.host, port=args.port,
+                                             full_rate=args.full_rate), bus)
     except RuntimeError as exc:
         bus.close()
         print(f"triax foxglove: cannot serve on {args.host}:{args.port}: {exc}",
@@ -69,6 +70,10 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"WebSocket port (default {DEFAULT_PORT})")
     p.add_argument("--rig", default="rig1", help="rig id (the <rig> in the keys)")
+    p.add_argument("--full-rate", action="store_true",
+                   help="also forward the full-rate data streams (imu, encoder, reference, "
+                   "attitude); by default only the thinned error stream, statistics, health "
+                   "and magcal (what a viewer drawing at 25–60 Hz needs)")
     p.add_argument("--layout", metavar="FILE.json",
                    help="write the Foxglove layout for --rig and --variants to FILE and exit")
     p.add_argument("--variants", default=",".join(compose_variants()), metavar="NAMES",

@@ -3,7 +3,8 @@
 :func:`inspect_log` returns the JSON contract
 ``{"file", "topics": {TOPIC: {"schema", "count", "rate_hz", "gaps"}}, "start_ns", "end_ns",
 "finalized", "truncated", "defects", "messages_lost"}``:
-``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
+``rate_hz`` = (count − 1) / (last − first sample time: a single message's log time; a batch's
+samples at its log time less how much earlier each was taken, by their host times); ``gaps`` = missing ``seq`` values of the
 stream (forward jumps only; a jump backwards starts counting again). Bus messages use their JSON
 ``seq``, except attitude estimates, which use ``input_seq``: their gaps are IMU samples that got
 no estimate — also across a restart of the estimator, whose own seq starts again at 0. A batch
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 from triax.schemas import ALL_SCHEMAS, BUS_SCHEMAS, Batch, StreamEnd
 
 from triax.recording import LogReader
@@ -56,25 +58,35 @@ class _Stream:
         return {"schema": self.schema, "count": self.count, "rate_hz": rate, "gaps": self.gaps}
 
 
-_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq"}
+_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq",
+              "triax.AttitudeError": "input_seq", "triax.AttitudeErrorBatch": "input_seq"}
 #: batch schema name → its message's
 _BATCHES = {name: s.SAMPLE.SCHEMA_NAME for name, s in BUS_SCHEMAS.items()
             if isinstance(s, type) and issubclass(s, Batch)}
 
 
-def _seqs(record) -> list[int | None]:
-    """The seq of each sample in the record (None where it cannot be read); [] for a stream
-    end."""
+def _samples(record) -> list[tuple[int, int | None]]:
+    """(time, seq) of each sample in the record (seq None where it cannot be read); [] for a
+    stream end. A batch's samples are at its log time less how much earlier each was taken
+    (their host times), a single message at its log time."""
     name = record.schema_name
+    t = record.log_time_ns
     if not record.is_bus or (name not in ALL_SCHEMAS and name not in _BATCHES):
-        return [] if name == StreamEnd.SCHEMA_NAME else [record.sequence]
+        return [] if name == StreamEnd.SCHEMA_NAME else [(t, record.sequence)]
+    field = _SEQ_FIELD.get(name, "seq")
     try:
-        value = json.loads(record.data)[_SEQ_FIELD.get(name, "seq")]
-        if name in _BATCHES:
-            return [int(v) for v in value]
-        return [int(value)]
+        if record.is_cdr:
+            cols = record.decode()
+            seqs, host = np.asarray(getattr(cols, field)).tolist(), cols.t_host_ns.tolist()
+        else:
+            m = json.loads(record.data)
+            if name not in _BATCHES:
+                return [(t, int(m[field]))]
+            seqs, host = [int(v) for v in m[field]], [int(v) for v in m["t_host_ns"]]
     except (ValueError, KeyError, TypeError):
-        return [None]
+        return [(t, None)]
+    last = host[-1]
+    return [(t + h - last, s) for h, s in zip(host, seqs, strict=True)]
 
 
 def inspect_log(path) -> tuple[dict, LogReader]:
@@ -83,14 +95,14 @@ def inspect_log(path) -> tuple[dict, LogReader]:
     streams: dict[str, _Stream] = {}
     start = end = None
     for rec in reader:
-        seqs = _seqs(rec)
-        if not seqs:  # a stream end
+        samples = _samples(rec)
+        if not samples:  # a stream end
             continue
         s = streams.get(rec.topic)
         if s is None:
             s = streams[rec.topic] = _Stream(_BATCHES.get(rec.schema_name, rec.schema_name))
-        for seq in seqs:
-            s.add(rec.log_time_ns, seq)
+        for t, seq in samples:
+            s.add(t, seq)
         start = rec.log_time_ns if start is None else min(start, rec.log_time_ns)
         end = rec.log_time_ns if end is None else max(end, rec.log_time_ns)
     summary = {"file": str(path), "topics": {t: s.as_dict() for t, s in streams.items()},

@@ -52,7 +52,6 @@ is ``q_S`` (body side; frame-independent): ``q_ref ≈ q_E ⊗ q_est ⊗ q_S``.
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -60,24 +59,27 @@ from dataclasses import dataclass, field
 import numpy as np
 from triax.schemas import (
     AngleRms,
-    AttitudeBatch,
+    AttitudeError,
     AttitudeEstimate,
     EvaluationStats,
     ReferenceAttitude,
-    ReferenceBatch,
     StreamEnd,
+    codec,
     keys,
 )
 from triax.schemas.base import MAX_BATCH
+from triax.schemas.codec import Columns
 
 from triax.conventions import (
     Q_ENU_FROM_NED,
+    enu_to_ned,
     quat_canonical,
     quat_from_axis_angle,
     quat_multiply,
+    quat_to_euler,
 )
-from triax.flow import BoundedQueue
-from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter, queue_fields
+from triax.flow import Service
+from triax.health import SAMPLES, HealthFields
 from triax.sources import Source
 
 from .align import Alignment
@@ -87,6 +89,8 @@ from .metrics import ERROR_KEYS, RunningRmse, WrapRule, finite_quat, sample_erro
 log = logging.getLogger("triax.evaluator")
 SERVICE = "evaluator"
 JOINS = ("seq", "t_device")
+#: the error stream goes out at most this often (viewers draw at 25–60 Hz)
+ERROR_PERIOD_S = 0.02
 
 
 def _enu(q_ned: np.ndarray) -> np.ndarray:
@@ -125,6 +129,9 @@ class EvaluatorConfig:
     max_pending: int = 200_000  #: hard cap per table, whatever the clocks say
     max_variants: int = 64  #: variants scored at most; estimates of more count as ignored
     queue_samples: int = 16384  #: samples queued at most (then the bus waits)
+    #: the per-sample error stream (triax/<rig>/error/<variant>) thinned to about this many
+    #: pairs a second (the same seqs for every variant); 0: not published
+    error_hz: float = 50.0
 
 
 @dataclass
@@ -132,7 +139,7 @@ class _Variant:
     name: str
     run: RunningRmse = field(default_factory=RunningRmse)
     pending: dict = field(default_factory=dict)  # key -> (t_device_ns, q_est_enu, finite)
-    matched: list = field(default_factory=list)  # (t_ns, q_est_enu, q_ref_enu) awaiting scoring
+    matched: list = field(default_factory=list)  # (t_ns, q_est_enu, q_ref_enu, seq) unscored
     window: deque = field(default_factory=deque)  # chunks (t_ns (n,), sq errors (n, 6))
     t_newest: int | None = None
     t_input_ns: int | None = None  # newest input device time of its estimates
@@ -170,7 +177,12 @@ class EvaluatorCore:
         self.counters = {"references": 0, "estimates": 0, "matched": 0, "refs_unused": 0,
                          "refs_retired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
                          "duplicate_references": 0, "ignored_variants": 0,
-                         "nonfinite_pairs": 0, "alignments": 0}
+                         "nonfinite_pairs": 0, "alignments": 0, "errors_out": 0}
+        #: error-stream columns not yet taken (:meth:`take_errors`), per variant
+        self.errors_out: dict[str, list[Columns]] = {}
+        self._stride: int | None = None  # the error stream's thinning, once the rate is known
+        self._first_ref: tuple[int, int] | None = None  # (seq, t_device_ns)
+        self._error_seq: dict[str, int] = {}
 
     # ---- input ------------------------------------------------------------------------------
     def _variant(self, name: str) -> _Variant:
@@ -189,22 +201,26 @@ class EvaluatorCore:
             self.expire()
 
     def add_reference(self, msg: ReferenceAttitude) -> None:
-        self.add_reference_batch(ReferenceBatch.of_one(msg))
+        self.add_reference_batch(codec.from_messages([msg]))
 
-    def add_reference_batch(self, batch: ReferenceBatch) -> None:
+    def add_reference_batch(self, batch) -> None:
+        """A batch of references (:class:`~triax.schemas.codec.Columns`, or a pydantic
+        ReferenceBatch)."""
         n = len(batch)
         self.counters["references"] += n
         q_ref = _enu(np.asarray(batch.quat_wxyz, dtype=float).reshape(n, 4))
-        ok = finite_quat(q_ref)
-        join = batch.seq if self.cfg.join == "seq" else batch.t_device_ns
-        t = batch.t_device_ns
+        ok = finite_quat(q_ref).tolist()
+        seqs = np.asarray(batch.seq).tolist()
+        t = np.asarray(batch.t_device_ns).tolist()
+        join = seqs if self.cfg.join == "seq" else t
+        self._learn_rate(seqs[-1], t[-1])
         refs = self.refs
         variants = list(self.variants.values())
         for i in range(n):
             key = join[i]
             if key in refs:
                 self.counters["duplicate_references"] += 1
-            entry = [t[i], q_ref[i], 0, bool(ok[i])]
+            entry = [t[i], q_ref[i], 0, ok[i], seqs[i]]
             refs[key] = entry
             for v in variants:
                 est = v.pending.pop(key, None)
@@ -217,10 +233,24 @@ class EvaluatorCore:
         if len(refs) > self.cfg.max_pending:
             self._drop_oldest_refs()
 
-    def add_estimate(self, msg: AttitudeEstimate) -> None:
-        self.add_estimate_batch(AttitudeBatch.of_one(msg))
+    def _learn_rate(self, seq: int, t_ns: int) -> None:
+        """The reference stream's rate, from its first sample and a later one: the error
+        stream's stride (``round(rate / error_hz)``)."""
+        if self._stride is not None or self.cfg.error_hz <= 0:
+            return
+        if self._first_ref is None:
+            self._first_ref = (seq, t_ns)
+            return
+        s0, t0 = self._first_ref
+        if seq - s0 >= 2 and t_ns > t0:
+            rate_hz = (seq - s0) / ((t_ns - t0) * 1e-9)
+            self._stride = max(1, round(rate_hz / self.cfg.error_hz))
 
-    def add_estimate_batch(self, batch: AttitudeBatch) -> None:
+    def add_estimate(self, msg: AttitudeEstimate) -> None:
+        self.add_estimate_batch(codec.from_messages([msg]))
+
+    def add_estimate_batch(self, batch) -> None:
+        """A batch of one variant's estimates (columns, or a pydantic AttitudeBatch)."""
         n = len(batch)
         self.counters["estimates"] += n
         name = batch.variant
@@ -235,18 +265,18 @@ class EvaluatorCore:
         if self._q_decl is not None:
             q_ned = quat_multiply(self._q_decl, q_ned)
         q_est = _enu(q_ned)
-        ok = finite_quat(q_est)
-        join = batch.input_seq if self.cfg.join == "seq" else batch.input_t_device_ns
-        t = batch.input_t_device_ns
+        ok = finite_quat(q_est).tolist()
+        t = np.asarray(batch.input_t_device_ns).tolist()
+        join = np.asarray(batch.input_seq).tolist() if self.cfg.join == "seq" else t
         refs = self.refs
         pending = v.pending
         for i in range(n):
             key = join[i]
             entry = refs.get(key)
             if entry is not None:
-                self._match(v, t[i], q_est[i], bool(ok[i]), entry)
+                self._match(v, t[i], q_est[i], ok[i], entry)
             else:
-                pending[key] = (t[i], q_est[i], bool(ok[i]))
+                pending[key] = (t[i], q_est[i], ok[i])
                 if len(pending) > self.cfg.max_pending:
                     del pending[next(iter(pending))]  # the oldest waiting
                     v.n_missing += 1
@@ -268,7 +298,7 @@ class EvaluatorCore:
 
     def _match(self, v: _Variant, t_est_ns: int, q_est_enu: np.ndarray, est_ok: bool,
                ref: list) -> None:
-        t_ref, q_ref, _, ref_ok = ref
+        t_ref, q_ref, _, ref_ok, seq = ref
         ref[2] += 1
         if t_est_ns != t_ref:
             self.counters["join_time_mismatch"] += 1
@@ -278,19 +308,56 @@ class EvaluatorCore:
         self.counters["matched"] += 1
         v.n_matched += 1
         if self.cfg.align and v.alignment is None:
-            v.align_buf.append((t_ref, q_est_enu, q_ref))
+            v.align_buf.append((t_ref, q_est_enu, q_ref, seq))
             v.align_t0 = t_ref if v.align_t0 is None else min(v.align_t0, t_ref)
             v.align_t1 = t_ref if v.align_t1 is None else max(v.align_t1, t_ref)
             if v.align_t1 - v.align_t0 >= self.cfg.align_window_s * 1e9 and len(v.align_buf) >= 3:
                 self._finish_alignment(v)
             return
-        v.matched.append((t_ref, q_est_enu, q_ref))
+        v.matched.append((t_ref, q_est_enu, q_ref, seq))
         if len(v.matched) >= 512:
             self._score(v)
 
+    def _error_stream(self, v: _Variant, t, seqs, q_est_enu, q_ref_enu, errs) -> None:
+        """The scored pairs whose seq is a multiple of the stride, as error-stream columns
+        (the estimate as scored and the reference, in NED; the errors in degrees)."""
+        if self.cfg.error_hz <= 0:
+            return
+        keep = seqs % (self._stride or 1) == 0
+        if not keep.any():
+            return
+        idx = np.flatnonzero(keep)
+        q_e = quat_canonical(enu_to_ned(q_est_enu[idx]))
+        q_r = quat_canonical(enu_to_ned(q_ref_enu[idx]))
+        deg = {k: np.degrees(np.asarray(errs[k], dtype=float)[idx]) for k in ERROR_KEYS}
+        m = len(idx)
+        first = self._error_seq.get(v.name, 0)
+        self._error_seq[v.name] = first + m
+        cols = codec.columns(
+            AttitudeError, self.cfg.rig, self._source["run_id"], self._source["session_id"],
+            variant=v.name, seq=np.arange(first, first + m), t_device_ns=t[idx],
+            t_host_ns=np.full(m, time.time_ns()), input_seq=seqs[idx], quat_wxyz=q_e,
+            ref_quat_wxyz=q_r, euler_deg=np.degrees(quat_to_euler(q_e)),
+            ref_euler_deg=np.degrees(quat_to_euler(q_r)),
+            error_deg=np.stack([deg["roll"], deg["pitch"], deg["yaw"]], axis=1),
+            total_deg=np.clip(deg["total"], 0.0, 180.0),
+            heading_deg=np.clip(deg["heading"], -180.0, 180.0),
+            inclination_deg=np.clip(deg["inclination"], 0.0, 180.0))
+        out = self.errors_out.setdefault(v.name, [])
+        out.append(cols)
+        self.counters["errors_out"] += m
+        if len(out) > 64:  # nobody takes them (a core without a service): bounded
+            del out[0]
+
+    def take_errors(self) -> dict[str, list[Columns]]:
+        """The error-stream columns made since the last call, per variant (each list in
+        order; batches of at most MAX_BATCH)."""
+        out, self.errors_out = self.errors_out, {}
+        return {k: [b for c in v for b in _split(c)] for k, v in out.items()}
+
     def _finish_alignment(self, v: _Variant) -> None:
-        q_est = np.array([e for _, e, _ in v.align_buf])
-        q_ref = np.array([r for _, _, r in v.align_buf])
+        q_est = np.array([m[1] for m in v.align_buf])
+        q_ref = np.array([m[2] for m in v.align_buf])
         v.alignment = estimate_alignment(q_est, q_ref)
         self.counters["alignments"] += 1
         log.info("%s: aligned on %d samples: %s", v.name, len(v.align_buf),
@@ -306,11 +373,13 @@ class EvaluatorCore:
         t = np.array([m[0] for m in v.matched], dtype=np.int64)
         q_est = np.array([m[1] for m in v.matched])
         q_ref = np.array([m[2] for m in v.matched])
+        seqs = np.array([m[3] for m in v.matched], dtype=np.int64)
         v.matched = []
         if v.alignment is not None:
             q_est = v.alignment.apply(q_est)
         errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
         v.run.update(errs)
+        self._error_stream(v, t, seqs, q_est, q_ref, errs)
         sq = np.stack([np.asarray(errs[k], dtype=float) ** 2 for k in ERROR_KEYS], axis=1)
         v.window.append((t, sq))
         t_max = int(t.max())
@@ -415,49 +484,48 @@ class EvaluatorCore:
                 "aligning_samples": sum(len(v.align_buf) for v in self.variants.values())}
 
 
-class EvaluatorService:
-    """The loop. ``bus`` is a :class:`triax.bus.Bus`."""
+def _split(cols: Columns) -> list[Columns]:
+    n = len(cols)
+    if n <= MAX_BATCH:
+        return [cols]
+    return [cols.take(slice(i, i + MAX_BATCH)) for i in range(0, n, MAX_BATCH)]
+
+
+class EvaluatorService(Service):
+    """The loop (:class:`triax.flow.Service`). ``bus`` is a :class:`triax.bus.Bus`."""
+
+    name = SERVICE
+    batch_samples = 4 * MAX_BATCH
 
     def __init__(self, config: EvaluatorConfig, bus) -> None:
         if not config.publish_hz > 0:
             raise ValueError("publish_hz must be positive")
+        super().__init__(bus, config.rig, queue_samples=config.queue_samples,
+                         health_period_s=config.health_period_s, logger=log)
         self.cfg = config
-        self.bus = bus
         self.core = EvaluatorCore(config, source=bus.source)
-        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
-                                     period_s=config.health_period_s, logger=log)
         self.stats_pubs: dict[str, object] = {}
-        # bounded: a full queue makes the bus callbacks wait (backpressure, nothing dropped)
-        self.queue = BoundedQueue(config.queue_samples)
-        self.acks = EndAcks()
-        self.subs: list = []
-        self.stop_event = threading.Event()
-        self.state = "starting"
+        self.error_pubs: dict[str, object] = {}
         self.received = {"reference": 0, "attitude": 0}
         self.published = 0
-        self.process_errors = 0
+        self.published_errors = 0
         self._rates_now = dict(self.received)  # at the last report: for the waiting state
         self._last_stats = time.monotonic()
+        self._last_errors = 0.0
 
-    def _on_reference(self, batch: ReferenceBatch) -> None:
-        self.received["reference"] += len(batch)
-        self.queue.put(batch, len(batch))
+    def setup(self) -> None:
+        rig = self.cfg.rig
+        self.subscribe(ReferenceAttitude, keys.reference(rig))
+        self.subscribe(AttitudeEstimate, keys.attitude(rig, "*"))
 
-    def _on_estimate(self, batch: AttitudeBatch) -> None:
-        self.received["attitude"] += len(batch)
-        self.queue.put(batch, len(batch))
-
-    def _on_end(self, key: str, end: StreamEnd, taken: int) -> None:
-        self.queue.put((key, end, taken), 1)
-
-    def _health_fields(self) -> HealthFields:
+    def fields(self) -> HealthFields:
         counters = {**self.core.counters, **self.core.pending_counts(),
                     "received": sum(self.received.values()), "published": self.published,
-                    **queue_fields(self.queue),
                     "received_reference": self.received["reference"],
                     "received_attitude": self.received["attitude"],
-                    "published_eval": self.published, "process_errors": self.process_errors,
-                    "variants": len(self.core.variants), **self.acks.counters()}
+                    "published_eval": self.published,
+                    "published_error": self.published_errors,
+                    "variants": len(self.core.variants)}
         for name, v in self.core.variants.items():
             counters[f"n_missing_{name}"] = v.n_missing
         state = self.state
@@ -467,96 +535,83 @@ class EvaluatorService:
         return HealthFields(state, counters, {SAMPLES: self.received["attitude"],
                                               **self.received, "eval": self.published})
 
+    def _publisher(self, table: dict, schema, key: str):
+        pub = table.get(key)
+        if pub is None:
+            pub = table[key] = self.bus.publisher(schema, key)
+        return pub
+
     def publish_stats(self) -> None:
         self._last_stats = time.monotonic()
         for s in self.core.all_stats():
-            pub = self.stats_pubs.get(s.variant)
-            if pub is None:
-                pub = self.stats_pubs[s.variant] = self.bus.publisher(
-                    EvaluationStats, keys.evaluation(self.cfg.rig, s.variant))
+            pub = self._publisher(self.stats_pubs, EvaluationStats,
+                                  keys.evaluation(self.cfg.rig, s.variant))
             try:
                 pub.put(s)
                 self.published += 1
             except Exception as exc:  # noqa: BLE001
                 self.health.error(f"publish {s.variant} failed: {exc!r}", "publish")
 
-    def handle(self, msg) -> None:
-        """One queued item: a reference or estimate (a message or a batch), or a stream end."""
-        try:
-            if isinstance(msg, tuple):
-                self._end(*msg)
-            elif isinstance(msg, ReferenceBatch):
-                self.core.add_reference_batch(msg)
-            elif isinstance(msg, AttitudeBatch):
-                self.core.add_estimate_batch(msg)
-            elif isinstance(msg, ReferenceAttitude):
-                self.core.add_reference(msg)
-            else:
-                self.core.add_estimate(msg)
-        except Exception as exc:  # noqa: BLE001 — one message never stops the evaluator
-            self.process_errors += 1
-            what = type(msg).__name__
-            self.health.error(f"{what}: {exc!r}", f"process:{type(exc).__name__}")
+    def publish_error_stream(self) -> None:
+        """The error stream: every pair scored since the last time, thinned."""
+        self.core.flush()
+        for variant, batches in self.core.take_errors().items():
+            pub = self._publisher(self.error_pubs, AttitudeError,
+                                  keys.error(self.cfg.rig, variant))
+            for cols in batches:
+                try:
+                    pub.put(cols)
+                    self.published_errors += len(cols)
+                except Exception as exc:  # noqa: BLE001
+                    self.publish_errors += 1
+                    self.health.error(f"publish {variant} errors failed: {exc!r}", "publish")
 
-    def _end(self, key: str, end: StreamEnd, taken: int) -> None:
+    def handle(self, msg) -> None:
+        """One queued item: a reference or estimate (columns or a message), or a stream
+        end."""
+        if isinstance(msg, tuple) and len(msg) == 3:
+            self.on_end(*msg)
+            return
+        self.process([(0, msg)])
+
+    def process(self, items: list) -> None:
+        for _, msg in items:
+            try:
+                if isinstance(msg, ReferenceAttitude):
+                    self.received["reference"] += 1
+                    self.core.add_reference(msg)
+                elif isinstance(msg, AttitudeEstimate):
+                    self.received["attitude"] += 1
+                    self.core.add_estimate(msg)
+                elif msg.sample is ReferenceAttitude:
+                    self.received["reference"] += len(msg)
+                    self.core.add_reference_batch(msg)
+                else:
+                    self.received["attitude"] += len(msg)
+                    self.core.add_estimate_batch(msg)
+            except Exception as exc:  # noqa: BLE001 — one message never stops the evaluator
+                self.process_errors += 1
+                what = type(msg).__name__
+                self.health.error(f"{what}: {exc!r}", f"process:{type(exc).__name__}")
+
+    def on_end(self, key: str, end: StreamEnd, taken: int) -> None:
         self.acks.done(key, end, taken)
+        self._guarded(self.publish_error_stream)
         self._guarded(self.publish_stats)  # the scores with everything of that stream
         self.health.report(reliable=True)
 
-    def _periodic(self) -> None:
+    def periodic(self) -> None:
+        now = time.monotonic()
+        if now - self._last_errors >= ERROR_PERIOD_S:
+            self._last_errors = now
+            self._guarded(self.publish_error_stream)
         if time.monotonic() - self._last_stats >= 1.0 / self.cfg.publish_hz:
             self._guarded(self.core.expire)
             self._guarded(self.publish_stats)
-        self.health.tick()
 
-    def _guarded(self, work) -> None:
-        """Periodic work that fails is counted, never fatal (scoring runs here)."""
-        try:
-            work()
-        except Exception as exc:  # noqa: BLE001 — nothing from the bus stops the evaluator
-            self.process_errors += 1
-            self.health.error(f"{work.__name__}: {exc!r}", f"{work.__name__}:{type(exc)}")
-
-    def _drain(self, seconds: float) -> bool:
-        """Process queued items for up to ``seconds``; False when the queue was empty."""
-        deadline = time.monotonic() + seconds
-        took = False
-        while True:
-            items = self.queue.get_many(4 * MAX_BATCH, max(0.0, deadline - time.monotonic()))
-            for item in items:
-                self.handle(item)
-            took |= bool(items)
-            if not items or time.monotonic() >= deadline:
-                return took
-
-    def run(self) -> None:
-        rig = self.cfg.rig
-        self.subs = [
-            self.bus.subscribe(ReferenceAttitude, keys.reference(rig), self._on_reference,
-                               batches=True, on_end=self._on_end),
-            self.bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), self._on_estimate,
-                               batches=True, on_end=self._on_end),
-        ]
-        self.health.watch(*self.subs)
-        self.acks.watch(*self.subs)
-        self.state = "running"
-        self.health.report()
-        try:
-            while not self.stop_event.is_set():
-                self._drain(0.05)  # in bursts, then the periodic work
-                self._periodic()
-        finally:
-            self.queue.close()
-            for s in self.subs:
-                s.close()
-            while self._drain(0):
-                pass
-            self._guarded(self.publish_stats)
-            self.state = "stopped"
-            self.health.report(final=True)
-
-    def stop(self) -> None:
-        self.stop_event.set()
+    def finish(self) -> None:
+        self._guarded(self.publish_error_stream)
+        self._guarded(self.publish_stats)
 
 
 __all__ = ["JOINS", "SERVICE", "EvaluatorConfig", "EvaluatorCore", "EvaluatorService",

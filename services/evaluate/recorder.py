@@ -27,19 +27,18 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
-from pydantic import ValidationError
-from triax.schemas import Batch, MagCalibrationState, StreamEnd, keys, schema_for_key
-from triax.schemas.base import MAX_BATCH, MAX_PAYLOAD_BYTES, Message
+from triax.schemas import MagCalibrationState, StreamEnd, keys, schema_for_key
+from triax.schemas.base import MAX_PAYLOAD_BYTES
+from triax.schemas.codec import Columns
 
-from triax.bus import decode_payload, forms_by_encoding
-from triax.health import SAMPLES, EndAcks, HealthFields, HealthReporter
+from triax.bus import Receiver
+from triax.flow import Service
+from triax.health import SAMPLES, EndAcks, HealthFields
 from triax.recording import DEFAULT_CHUNK_SIZE, LogWriter
 from triax.sources import SourceGuard
 
@@ -61,6 +60,7 @@ class RecorderConfig:
     flush_s: float = 1.0
     health_period_s: float = 1.0
     derived: bool = True
+    queue_payloads: int = 16384  #: payloads queued at most (then the bus waits)
 
 
 class RecordingFailed(RuntimeError):
@@ -145,26 +145,11 @@ class RotatingLog:
     def _current(self) -> LogWriter:
         return self.writer if self.writer is not None else self._open()
 
-    def write(self, key: str, message: Message, log_time_ns: int, data: bytes) -> None:
+    def write(self, key: str, message, log_time_ns: int, data: bytes) -> None:
         self._guarded(self._write, key, message, log_time_ns, data)
 
-    def _write(self, key: str, message: Message, log_time_ns: int, data: bytes) -> None:
+    def _write(self, key: str, message, log_time_ns: int, data: bytes) -> None:
         self._current().write(key, message, log_time_ns, data)
-        self._maybe_rotate()
-
-    def wants_derived(self, key: str, payload: bytes) -> bool:
-        """Whether this batch payload holds a sample the derived channels take (then it is
-        decoded and written with :meth:`write`)."""
-        writer = self.writer
-        return self.derived and (writer is None or writer.wants_derived(key, payload))
-
-    def write_encoded(self, key: str, schema, data: bytes, log_time_ns: int,
-                      sequence: int) -> None:
-        self._guarded(self._write_encoded, key, schema, data, log_time_ns, sequence)
-
-    def _write_encoded(self, key: str, schema, data: bytes, log_time_ns: int,
-                       sequence: int) -> None:
-        self._current().write_encoded(key, schema, data, log_time_ns, sequence)
         self._maybe_rotate()
 
     def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
@@ -225,94 +210,58 @@ class RotatingLog:
         self.closed = True
 
 
-#: How triax's publishers begin a batch's JSON (pydantic keeps the field order): the source
-#: and the seq column, read without decoding the rest.
-_BATCH_HEAD = re.compile(
-    rb'\{"rig":"[A-Za-z0-9_.\-]{1,64}","run_id":"([A-Za-z0-9_.\-]{0,64})",'
-    rb'"session_id":"([A-Za-z0-9_.\-]{0,64})","seq":\[(\d{1,15}(?:,\d{1,15}){0,%d})\]'
-    % (MAX_BATCH - 1))
-
-
-class _Head(NamedTuple):
-    """The source of a batch read from its head (what the guard looks at)."""
-
-    run_id: str
-    session_id: str
-
-
 class RecorderCore:
     """Bus samples → messages of the recorded source on the sink. Counters for health.
     ``guard``: which source to record per key (default: a guard outside any run).
 
-    Single messages and stream ends are validated, each. Batches are written as the bytes
-    that arrived when their head is the canonical one (:data:`_BATCH_HEAD`: source and seqs
-    read from it, the source checked), validated in full only as a sample: the first of each
-    key and then one every ``check_s`` of log time — and every batch that holds a sample the
-    derived Foxglove channels take (:meth:`triax.derived.Deriver.wants`: above 100 Hz a few
-    of the attitude and reference samples). A batch without that head is validated. Counters
-    ``checked`` and ``unchecked`` say how many batches went which way.
+    Every payload goes through the bus's one receive path (:class:`triax.bus.Receiver`: the
+    size, the wire codec's checks of a batch or the schema's of a JSON message, the names,
+    the source guard) and is written as the bytes that arrived.
     """
 
-    def __init__(self, sink, guard: SourceGuard | None = None, on_calibration=None, *,
-                 check_s: float = 0.2) -> None:
+    def __init__(self, sink, guard: SourceGuard | None = None, on_calibration=None) -> None:
         self.sink = sink
-        self.guard = guard or SourceGuard()
+        self.receiver = Receiver(guard or SourceGuard(), name=SERVICE)
+        self.guard = self.receiver.guard
         #: called with each MagCalibrationState written (the service saves fitted ones)
         self.on_calibration = on_calibration
         self.counters = {"received": 0, "written": 0, "invalid": 0, "unknown_keys": 0,
-                         "write_errors": 0, "after_stop": 0, "checked": 0, "unchecked": 0,
-                         "ends": 0}
+                         "write_errors": 0, "after_stop": 0, "ends": 0}
         self.by_key: dict[str, int] = {}  #: samples written per key
         self.taken: dict[tuple[str, str], int] = {}  #: samples written per (key, session)
         self.acks = EndAcks()
         self.acks.watch(self)
         self.ack_pending = False  #: a stream end was recorded: report health now
         self.last_error: str | None = None
-        self._check_ns = int(check_s * 1e9)
-        self._last_check: dict[str, int] = {}
 
     @property
     def failed(self) -> bool:
         return getattr(self.sink, "failure", None) is not None
 
-    def _check_due(self, key: str, t_ns: int) -> bool:
-        last = self._last_check.get(key)
-        if last is not None and t_ns - last < self._check_ns:
-            return False
-        if last is not None or len(self._last_check) < _MAX_KEYS:
-            self._last_check[key] = t_ns
-        return True
-
     def handle(self, key: str, payload: bytes, t_receive_ns: int,
                encoding: str | None = None) -> bool:
-        """Record one sample (``encoding``: the payload's Zenoh encoding, which names its
-        schema; without it the key's schemas are tried); True when it was written."""
+        """Record one payload (``encoding``, the sender's claim, is not needed: the payload
+        says what it is); True when it was written."""
         self.counters["received"] += 1
         if getattr(self.sink, "closed", False) and not self.failed:
             self.counters["after_stop"] += 1
             return False
         schema = schema_for_key(key)
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            return self._invalid(key, f"payload of {len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
         try:
             if schema is None:
+                if len(payload) > MAX_PAYLOAD_BYTES:
+                    return self._invalid(key, f"payload of {len(payload)} bytes > "
+                                         f"{MAX_PAYLOAD_BYTES}")
                 self.counters["unknown_keys"] += 1
                 self.sink.write_unknown(key, payload, t_receive_ns)
                 self._count(key, "", 1)
                 return True
-            form = forms_by_encoding(schema).get(encoding) if encoding else None
-            if form is not None and form is schema.BATCH and \
-                    not self._check_due(key, t_receive_ns) and not self._derives(key, payload):
-                head = _BATCH_HEAD.match(payload)
-                if head is not None:
-                    return self._write_unchecked(key, form, payload, t_receive_ns, head)
-            try:
-                message = decode_payload(schema, payload, encoding)
-            except ValidationError as exc:
-                name = (form or schema).SCHEMA_NAME
-                return self._invalid(key, f"invalid {name}: {str(exc).splitlines()[0]}")
-            if not self.guard.accept(key, message):
-                return False
+            invalid = self.receiver.invalid
+            message = self.receiver.receive(key, payload, schema)
+            if message is None:
+                if self.receiver.invalid != invalid:
+                    return self._invalid(key, self.receiver.last_invalid or "invalid")
+                return False  # foreign (the guard counted it)
             self.sink.write(key, message, t_receive_ns, payload)
         except Exception as exc:  # noqa: BLE001 — a write failure is counted, never fatal
             self.counters["write_errors"] += 1
@@ -324,25 +273,10 @@ class RecorderCore:
             self.acks.done(key, message, self.taken.get((key, message.session_id), 0))
             self.ack_pending = True
             return True
-        if isinstance(message, Batch):
-            self.counters["checked"] += 1
-        elif self.on_calibration is not None and isinstance(message, MagCalibrationState):
+        if self.on_calibration is not None and isinstance(message, MagCalibrationState):
             self.on_calibration(message)
-        self._count(key, message.session_id, len(message) if isinstance(message, Batch) else 1)
-        return True
-
-    def _derives(self, key: str, payload: bytes) -> bool:
-        wants = getattr(self.sink, "wants_derived", None)
-        return wants is not None and wants(key, payload)
-
-    def _write_unchecked(self, key: str, form, payload: bytes, t_ns: int, head) -> bool:
-        run_id, session_id, seqs = (g.decode() for g in head.groups())
-        if not self.guard.accept(key, _Head(run_id, session_id)):
-            return False
-        seq = seqs.split(",")
-        self.sink.write_encoded(key, form, payload, t_ns, int(seq[0]))
-        self.counters["unchecked"] += 1
-        self._count(key, session_id, len(seq))
+        self._count(key, message.session_id, len(message) if isinstance(message, Columns)
+                    else 1)
         return True
 
     def _count(self, key: str, session_id: str, n: int) -> None:
@@ -357,16 +291,22 @@ class RecorderCore:
 
     def _invalid(self, key: str, why: str) -> bool:
         self.counters["invalid"] += 1
-        self.last_error = f"{key}: {why}"
+        self.last_error = why if why.startswith(key) else f"{key}: {why}"
         return False
 
 
-class RecorderService:
-    """The loop around :class:`RecorderCore`. ``bus`` is a :class:`triax.bus.Bus`."""
+class RecorderService(Service):
+    """The loop around :class:`RecorderCore` (:class:`triax.flow.Service`): a raw
+    subscription to ``triax/**`` into the bounded queue (a slow disk makes the bus wait),
+    drained in runs into the file. ``bus`` is a :class:`triax.bus.Bus`."""
+
+    name = SERVICE
+    batch_samples = 512  #: payloads written in one go at most
 
     def __init__(self, config: RecorderConfig, bus) -> None:
+        super().__init__(bus, config.rig, queue_samples=config.queue_payloads,
+                         health_period_s=config.health_period_s, logger=log)
         self.cfg = config
-        self.bus = bus
         self.log = RotatingLog(config.out_dir, prefix=config.prefix,
                                max_bytes=config.max_bytes, max_seconds=config.max_seconds,
                                chunk_size=config.chunk_size, compression=config.compression,
@@ -375,17 +315,18 @@ class RecorderService:
         self._saved_fits: dict[str, int] = {}
         self.calibration_files: list[Path] = []
         self.lock = threading.Lock()
-        self.stop_event = threading.Event()
-        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
-                                     period_s=config.health_period_s, logger=log)
         self.health.watch(self.core.guard)
         self.sub = None
-        self.state = "starting"
+        self._last_flush = time.monotonic()
 
-    def _on_sample(self, key: str, payload: bytes, encoding: str | None = None) -> None:
-        t = time.time_ns()
+    def setup(self) -> None:
+        self.sub = self.subscribe_raw(SUBSCRIPTION)
+
+    def process(self, items: list) -> None:
         with self.lock:
-            self.core.handle(key, payload, t, encoding)
+            handle = self.core.handle
+            for t, key, payload in items:
+                handle(key, payload, t)
 
     def _save_calibration(self, msg: MagCalibrationState) -> None:
         """A self-fitted magnetometer calibration, saved beside the recording (the file
@@ -408,7 +349,7 @@ class RecorderService:
             self.calibration_files.append(path)
         log.info("magnetometer calibration (fit %d) saved to %s", msg.fits, path)
 
-    def _health_fields(self) -> HealthFields:
+    def fields(self) -> HealthFields:
         with self.lock:
             c = dict(self.core.counters)
             files = len(self.log.files)
@@ -423,44 +364,42 @@ class RecorderService:
             c["invalid"] += sub.too_large  # refused by the subscription before any copy
         with self.lock:
             acks = self.core.acks.counters()
+        c.pop("after_stop", None)
+        c["after_stop"] = self.core.counters["after_stop"] + self.queue.after_close
         return HealthFields(
             "error" if self.core.failed else self.state,
             {**c, "lost": lost, "files": files, "bytes": nbytes,
              "handler_errors": sub.handler_errors if sub else 0, **acks},
             {SAMPLES: c["written"], "written": c["written"]})
 
-    def run(self) -> None:
-        self.sub = self.bus.subscribe_raw(SUBSCRIPTION, self._on_sample, with_encoding=True)
-        self.state = "running"
-        self.health.report()
-        last_flush = time.monotonic()
-        try:
-            while not self.stop_event.wait(0.05):
-                now = time.monotonic()
-                if now - last_flush >= self.cfg.flush_s:
-                    with self.lock:
-                        try:
-                            self.log.tick()
-                        except RecordingFailed as exc:
-                            self.core.last_error = str(exc)
-                    last_flush = now
-                if self.core.failed:
-                    break  # the recording ended on a write error: report it and stop
-                if self.core.ack_pending:  # a stream end is on disk: say so at once
-                    self.core.ack_pending = False
-                    self.health.report(reliable=True)
-                self.health.tick()
-        finally:
-            self.sub.close()
+    def periodic(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= self.cfg.flush_s:
             with self.lock:
-                self.log.close()
-                if self.log.failure is not None:
-                    self.core.last_error = self.log.failure
-            self.state = "error" if self.core.failed else "stopped"
-            self.health.report(final=True)
+                try:
+                    self.log.tick()
+                except RecordingFailed as exc:
+                    self.core.last_error = str(exc)
+            self._last_flush = now
+        if self.core.ack_pending:  # a stream end is on disk: say so at once
+            self.core.ack_pending = False
+            self.health.report(reliable=True)
 
-    def stop(self) -> None:
-        self.stop_event.set()
+    def loop(self) -> None:
+        while not self.stop_event.is_set():
+            self.drain(self.tick_s)
+            self._guarded(self.periodic)
+            if self.core.failed:
+                break  # the recording ended on a write error: report it and stop
+            self.health.tick()
+
+    def finish(self) -> None:
+        with self.lock:
+            self.log.close()
+            if self.log.failure is not None:
+                self.core.last_error = self.log.failure
+        if self.core.failed:
+            self.state = "error"
 
     def summary(self) -> str:
         """One line: what is on disk, and what went wrong."""

@@ -69,30 +69,33 @@ def collect(path) -> ReportData:
     for rec in reader:
         if not rec.is_bus or rec.schema_name not in _WANTED:
             continue
-        try:
-            msgs = rec.messages()  # a batch's samples, each
-        except ValueError:
+        if rec.schema_name == EvaluationStats.SCHEMA_NAME:
+            try:
+                m = EvaluationStats.model_validate_json(rec.data)
+            except ValueError:
+                data.invalid += 1
+                continue
+            data.declination[(m.rig, m.variant)] = m.declination_deg
+            continue
+        cols = rec.batch()  # a batch's samples (or an older file's single message)
+        if cols is None:
             data.invalid += 1
             continue
-        for m in msgs:
-            _collect(data, m)
+        _collect(data, cols)
     data.truncated = reader.truncated
     return data
 
 
-def _collect(data: ReportData, m) -> None:
-    if isinstance(m, EvaluationStats):
-        data.declination[(m.rig, m.variant)] = m.declination_deg
-        return
-    if isinstance(m, ReferenceAttitude):
-        s = data.reference.setdefault(m.rig, _Series())
-        s.seq.append(m.seq)
-        s.t_ns.append(m.t_device_ns)
+def _collect(data: ReportData, cols) -> None:
+    if cols.sample is ReferenceAttitude:
+        s = data.reference.setdefault(cols.rig, _Series())
+        s.seq.extend(np.asarray(cols.seq).tolist())
+        s.t_ns.extend(np.asarray(cols.t_device_ns).tolist())
     else:
-        s = data.estimates.setdefault((m.rig, m.variant), _Series())
-        s.seq.append(m.input_seq)
-        s.t_ns.append(m.input_t_device_ns)
-    s.quat.append(list(m.quat_wxyz))
+        s = data.estimates.setdefault((cols.rig, cols.variant), _Series())
+        s.seq.extend(np.asarray(cols.input_seq).tolist())
+        s.t_ns.extend(np.asarray(cols.input_t_device_ns).tolist())
+    s.quat.extend(np.asarray(cols.quat_wxyz, dtype=float).tolist())
 
 
 def join(est: _Series, ref: _Series) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -313,10 +313,10 @@ def register(subparsers) -> None:
     p.add_argument("--backoff-max", type=float, default=2.0,
                    help="longest wait between reconnect attempts, s")
     p.add_argument("--batch-ms", type=float, default=5.0, metavar="MS",
-                   help="publish what was read at most every MS milliseconds, one batch "
-                   "message per stream (default 5): fewer, larger messages above 1000/MS Hz "
-                   "for at most MS of delay (a slower stream goes out sample by sample); 0 "
-                   "publishes every read at once")
+                   help="what was read goes out as soon as the port has nothing more pending "
+                   "(one batch message per stream); under load, when more keeps coming, a "
+                   "batch is held at most MS milliseconds (default 5); 0 publishes every read "
+                   "at once")
     p.add_argument("--log-level", default="info", help="logging level (default info)")
     _scale_args(p)
     add_bus_arguments(p)

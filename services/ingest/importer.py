@@ -98,17 +98,38 @@ def thesis_log_messages(data: bytes, rig: str = "rig1", rate_hz: float = 100.0,
 
 def write_messages(messages, out_path, *, compression: str = "zstd",
                    metadata: dict[str, str] | None = None) -> dict[str, int]:
-    """Write keyed messages to one MCAP file (log time = t_host_ns); counts per topic."""
+    """Write keyed messages to one MCAP file (log time = t_host_ns); samples per topic. A
+    data stream's consecutive samples go into batches (at most MAX_BATCH, in the wire codec,
+    each at its last sample's log time, as a recorder receives them)."""
+    from triax.schemas import MAX_BATCH, codec
+
     from triax.recording import LogWriter
+    from triax.recording.writer import is_data
 
     out_path = Path(out_path)
     if out_path.parent:
         out_path.parent.mkdir(parents=True, exist_ok=True)
+    counts: dict[str, int] = {}
+    pending: dict[str, list] = {}
     with LogWriter(out_path, compression=compression, chunk_size=1 << 20,
                    metadata=metadata) as w:
+        def flush(key: str) -> None:
+            msgs = pending.pop(key, None)
+            if msgs:
+                w.write(key, codec.from_messages(msgs), msgs[-1].t_host_ns)
+
         for key, msg in messages:
-            w.write(key, msg, msg.t_host_ns)
-        return w.topics
+            counts[key] = counts.get(key, 0) + 1
+            if not is_data(type(msg)):
+                w.write(key, msg, msg.t_host_ns)
+                continue
+            batch = pending.setdefault(key, [])
+            batch.append(msg)
+            if len(batch) >= MAX_BATCH:
+                flush(key)
+        for key in list(pending):
+            flush(key)
+    return counts
 
 
 def import_broad(path, out_path, *, rig: str = "rig1", t0_ns: int | None = None,

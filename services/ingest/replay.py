@@ -25,50 +25,56 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from triax.schemas import BUS_SCHEMAS, MAX_BATCH, Batch, StreamEnd
+import numpy as np
+from triax.schemas import BUS_SCHEMAS, MAX_BATCH, StreamEnd, codec
 from triax.schemas.base import Message
+from triax.schemas.codec import Columns
 from triax.schemas.keys import REPLAY_KINDS, rekey
 from triax.schemas.keys import kind as key_kind
 
 from triax.recording import LogReader
 
+#: recorded batches smaller than this are gathered with the next ones of their key (an older
+#: file's single messages), larger ones go out as they are
+_GATHER_BELOW = 16
+
 
 @dataclass(frozen=True)
 class ReplayItem:
     key: str
-    message: Message
+    message: Columns  #: the record's samples (a recorded batch, or an older file's message)
     log_time_ns: int
 
 
 def replay_plan(path, kinds=REPLAY_KINDS, reader_out: list | None = None,
                 invalid: dict[str, int] | None = None) -> Iterator[ReplayItem]:
-    """The messages to republish, in file order (single messages and batches as recorded;
-    recorded stream ends are left out: the replay ends its own streams). ``reader_out``
-    receives the reader (whose ``defects`` list the damaged chunks skipped); a message that
-    fails its schema is skipped and counted per key in ``invalid``."""
+    """The samples to republish, record by record in file order, as columns — a CDR batch
+    as recorded, an older file's JSON batch or single message the same (recorded stream ends
+    are left out: the replay ends its own streams). ``reader_out`` receives the reader
+    (whose ``defects`` list the damaged chunks skipped); a record that fails its schema is
+    skipped and counted per key in ``invalid``."""
     reader = LogReader(path)
     if reader_out is not None:
         reader_out.append(reader)
     for rec in reader:
         if not rec.is_bus or key_kind(rec.topic) not in kinds:
             continue
-        schema = BUS_SCHEMAS.get(rec.schema_name)
-        if schema is None or schema is StreamEnd:
+        if rec.schema_name not in BUS_SCHEMAS or rec.schema_name == StreamEnd.SCHEMA_NAME:
             continue
-        try:
-            message = schema.model_validate_json(rec.data)
-        except ValueError:
+        cols = rec.batch()
+        if cols is None:
             if invalid is not None:
                 invalid[rec.topic] = invalid.get(rec.topic, 0) + 1
             continue
-        yield ReplayItem(rec.topic, message, rec.log_time_ns)
+        yield ReplayItem(rec.topic, cols, rec.log_time_ns)
 
 
 class _Pending:
-    """Single messages of one key waiting to go out as one batch."""
+    """Small batches (an older file's single messages) of one key waiting to go out as one."""
 
     def __init__(self) -> None:
-        self.messages: list[Message] = []
+        self.batches: list[Columns] = []
+        self.samples = 0
         self.shared: tuple = ()
 
 
@@ -120,42 +126,43 @@ class Replayer:
                 if ahead > 0.0005:
                     total += self.flush()  # what is due goes out before we wait
                     self._sleep(ahead)
-            msg = item.message
-            if isinstance(msg, Batch):
-                total += self.flush(item.key) + self._put(item.key, msg)
+            cols = item.message
+            if len(cols) >= _GATHER_BELOW:
+                total += self.flush(item.key) + self._put(item.key, cols)
                 continue
             pending = self._pending.setdefault(item.key, _Pending())
-            shared = tuple(getattr(msg, k) for k in msg.BATCH.SHARED[3:])
-            if pending.messages and shared != pending.shared:
+            shared = (cols.rig, cols.run_id, cols.session_id, tuple(cols.shared.values()))
+            if pending.batches and (shared != pending.shared
+                                    or pending.samples + len(cols) > MAX_BATCH):
                 total += self.flush(item.key)
             pending.shared = shared
-            pending.messages.append(msg)
-            if len(pending.messages) >= MAX_BATCH:
-                total += self.flush(item.key)
+            pending.batches.append(cols)
+            pending.samples += len(cols)
         return total + self.flush()
 
     def flush(self, key: str | None = None) -> int:
-        """Publish the gathered messages (of ``key``, or of every key); samples published."""
+        """Publish the gathered samples (of ``key``, or of every key); samples published."""
         total = 0
         for k in [key] if key is not None else list(self._pending):
             pending = self._pending.get(k)
-            if pending is None or not pending.messages:
+            if pending is None or not pending.batches:
                 continue
-            batch = type(pending.messages[0]).BATCH.from_samples(pending.messages)
-            pending.messages = []
+            batch = codec.concat(pending.batches)
+            pending.batches = []
+            pending.samples = 0
             total += self._put(k, batch)
         return total
 
-    def _put(self, key: str, batch: Batch) -> int:
+    def _put(self, key: str, batch: Columns) -> int:
         update: dict = {}
         if self.rig is not None and self.rig != batch.rig:
             update["rig"] = self.rig
             key = rekey(key, self.rig)
         if not self.keep_host_time:
-            update["t_host_ns"] = [time.time_ns()] * len(batch)
+            update["t_host_ns"] = np.full(len(batch), time.time_ns(), dtype=np.uint64)
         if update:
-            batch = batch.model_copy(update=update)
-        self._publisher(key, batch.SAMPLE).put(batch)
+            batch = batch.replace(**update)
+        self._publisher(key, batch.sample).put(batch)
         self.published[key] = self.published.get(key, 0) + len(batch)
         return len(batch)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,7 +38,8 @@ from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDe
 from triax.services.ingest.thesis_log import ThesisLogDecoder
 
 from triax.conventions import quat_to_euler
-from triax.health import SAMPLES, HealthFields, HealthReporter
+from triax.flow import Service
+from triax.health import SAMPLES, HealthFields
 from triax.sources import Source
 
 log = logging.getLogger("triax.ingest")
@@ -250,6 +250,14 @@ class IngestCore:
 READ_LIMIT = 1 << 16
 
 
+def _pending(port) -> bool:
+    """Bytes waiting at the port now (a port that cannot say: none)."""
+    try:
+        return port.in_waiting > 0
+    except Exception:  # noqa: BLE001 — a closed or odd port: publish what we have
+        return False
+
+
 class PortReader:
     """``read()`` → the bytes the port has now: waits up to the port's timeout for the first,
     then takes everything else that is there in the same call.
@@ -292,13 +300,17 @@ class PortReader:
         return data
 
 
-class IngestService:
-    """The loop. ``bus`` is a :class:`triax.bus.Bus` (or anything with ``publisher``)."""
+class IngestService(Service):
+    """The loop (:class:`triax.flow.Service`, with a port's read loop instead of
+    subscriptions). ``bus`` is a :class:`triax.bus.Bus` (or anything with ``publisher``)."""
+
+    name = SERVICE
 
     def __init__(self, config: IngestConfig, bus,
                  opener: Callable[..., serial.SerialBase] | None = None) -> None:
+        super().__init__(bus, config.rig, queue_samples=1,
+                         health_period_s=config.health_period_s, logger=log)
         self.cfg = config
-        self.bus = bus
         self.opener = opener or (lambda url, baud, timeout: serial.serial_for_url(
             url, baudrate=baud, timeout=timeout))
         self.core = IngestCore(config.rig, config.mag_cal, source=bus.source)
@@ -309,10 +321,6 @@ class IngestService:
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
             "magcal": bus.publisher(MagCalibrationState, keys.magcal(config.rig)),
         }
-        self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
-                                     period_s=config.health_period_s, logger=log)
-        self.stop_event = threading.Event()
-        self.state = "starting"
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
         self.published = {"imu": 0, "encoder": 0, "reference": 0, "magcal": 0}
@@ -331,7 +339,7 @@ class IngestService:
     def last_error(self) -> str | None:
         return self.health.last_error
 
-    def _health_fields(self) -> HealthFields:
+    def fields(self) -> HealthFields:
         dc = self.decoder.counters_dict()
         frames = self.published["imu"] + self.published["encoder"]
         state = self.state
@@ -384,14 +392,16 @@ class IngestService:
             self.published[kind] += len(batch) if isinstance(batch, Batch) else 1
 
     def _read_loop(self, port) -> None:
-        """Read and scan for frames; decode and publish what has been read at most every
-        ``batch_s`` (at once when the previous publication is older than that: a slow stream
-        is never held back). Each sample's ``t_host_ns`` is when its last byte was read."""
+        """Read and scan for frames; decode and publish what has been read as soon as the
+        port has nothing more pending (adaptive batching: one sample's latency when the
+        reader keeps up), and at the latest ``batch_s`` after the oldest unpublished frame
+        was read (under load, batches grow up to that). Each sample's ``t_host_ns`` is when
+        its last byte was read."""
         read = PortReader(port, self.cfg.port)
         window = self.cfg.batch_s
         frames: list = []
         hosts: list[int] = []
-        last_pub = 0.0
+        oldest = 0.0  # when the oldest unpublished frame was read
 
         def publish() -> None:
             self._publish(self.decoder.records(frames), hosts)
@@ -402,17 +412,18 @@ class IngestService:
             while not self.stop_event.is_set():
                 wait = None
                 if frames:
-                    wait = max(0.0, last_pub + window - time.monotonic())
+                    wait = max(0.0, oldest + window - time.monotonic())
                 data = read(wait)
                 if data:
                     self._last_byte_time = time.monotonic()
                     t_host = time.time_ns()
                     got = self.decoder.scan(data)
+                    if got and not frames:
+                        oldest = self._last_byte_time
                     frames += got
                     hosts += [t_host] * len(got)
-                if frames and time.monotonic() - last_pub >= window:
+                if frames and (not _pending(port) or time.monotonic() - oldest >= window):
                     publish()
-                    last_pub = time.monotonic()
                 self.health.tick()
         finally:
             publish()
@@ -425,7 +436,8 @@ class IngestService:
             except Exception as exc:  # noqa: BLE001 — the bus is closing
                 self.health.error(f"could not end {pub.key}: {exc!r}", "end")
 
-    def run(self) -> None:
+    def loop(self) -> None:
+        """Open the port, read, reconnect with backoff, until stopped."""
         backoff = self.cfg.backoff_min_s
         first = True
         while not self.stop_event.is_set():
@@ -459,9 +471,7 @@ class IngestService:
                 self._publish(self.decoder.reset_stream())
             self.health.report()
             self._sleep(backoff)
-        self.end_streams()
-        self.state = "stopped"
-        self.health.report(final=True)
 
-    def stop(self) -> None:
-        self.stop_event.set()
+    def finish(self) -> None:
+        self.end_streams()
+

@@ -1,11 +1,12 @@
 """The dashboard server: bus messages → decimated display events → browsers over SSE.
 
 - :class:`DashboardCore` is pure (messages in, display events out; no bus, no sockets). It
-  decimates each attitude stream (one per variant, plus the reference) to ``rate_hz`` by host
-  receive time, joins each shown estimate with the reference nearest in device time to give its
-  Z-Y-X Euler error (wrapped into [−180°, 180°), as the evaluator does), keeps the last
-  ``history_s`` of shown points, the latest statistics per variant and the latest health per
-  service, and hands a snapshot of all that to a page that connects.
+  shows the evaluator's error stream (``triax/<rig>/error/<variant>``: the pairs it scored,
+  thinned; nothing is paired again here), decimated to ``rate_hz`` by host receive time per
+  variant and for the reference (the estimate as scored, its reference and their Z-Y-X Euler
+  error — the evaluator's), keeps the last ``history_s`` of shown points, the latest
+  statistics per variant and the latest health per service, and hands a snapshot of all that
+  to a page that connects.
 - :class:`ClientQueue` is one page's bounded queue of encoded events: when a page falls behind,
   the oldest events are dropped (and counted) — display data only; what the bus carries is
   never dropped (the subscriptions' callbacks only append and return).
@@ -13,7 +14,9 @@
   first queued event never overlap or leave a gap); :func:`make_http_server` serves the page,
   ``/events`` (Server-Sent Events) and ``/api/snapshot`` (JSON) from the standard library's
   ``ThreadingHTTPServer``.
-- :class:`DashboardService` subscribes on the bus — messages of one source per key only
+- :class:`DashboardService` (:class:`triax.flow.Service`) subscribes on the bus to the
+  thinned streams a page draws (the error stream, statistics, health, magcal; never the
+  full-rate data) — messages of one source per key only
   (:mod:`triax.sources`: another run's are refused and counted in ``foreign``, shown in its
   health and in the ``status`` event) — and publishes the dashboard's own health
   (:mod:`triax.health`) about once a second.
@@ -33,7 +36,6 @@ and ``max_services`` services — a new name beyond them evicts the one silent l
 
 from __future__ import annotations
 
-import bisect
 import contextlib
 import json
 import logging
@@ -52,19 +54,16 @@ from urllib.parse import urlsplit
 
 from triax.schemas import (
     MAX_BATCH,
-    AttitudeBatch,
-    AttitudeEstimate,
-    Batch,
+    AttitudeError,
     EvaluationStats,
     MagCalibrationState,
-    ReferenceAttitude,
-    ReferenceBatch,
     ServiceHealth,
     keys,
 )
+from triax.schemas.codec import Columns
 
-from triax.flow import BoundedQueue
-from triax.health import SAMPLES, HealthFields, HealthReporter, queue_fields
+from triax.flow import Service
+from triax.health import SAMPLES, HealthFields
 
 log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
@@ -91,7 +90,6 @@ class DashboardConfig:
     rate_hz: float = 25.0  # attitude updates per stream sent to the page
     history_s: float = 30.0  # span of the time plots
     queue_len: int = 2000  # events per page before the oldest are dropped
-    ref_match_s: float = 0.05  # max |Δt_device| between an estimate and its reference
     health_period_s: float = 1.0
     health_silent_s: float = 3.0  # the page marks a service silent after this long
     run_id: str = ""  # the run shown ("" outside a run)
@@ -110,12 +108,8 @@ def _num(x: float, nd: int) -> float | None:
     return round(x, nd) if math.isfinite(x) else None
 
 
-def _deg3(v) -> list[float | None]:
-    return [_num(a * _DEG, 3) for a in v]
-
-
-def _wrap_deg(a: float) -> float:
-    return (a + 180.0) % 360.0 - 180.0
+def _round3(v) -> list[float | None]:
+    return [_num(float(a), 3) for a in v]
 
 
 def _rms_dict(rms) -> dict | None:
@@ -157,11 +151,6 @@ class DashboardCore:
         self._maxlen = int(config.rate_hz * config.history_s * 1.5) + 16
         self.streams: dict[str, _Stream] = {}
         self.reference = _Stream(self._maxlen)
-        # Every reference sample's device time and Euler angles (rad), for the error join.
-        self._ref_t: list[int] = []
-        self._ref_e: list[tuple[float, float, float]] = []
-        self._ref_keep = max(256, int(4.0 * 2000))  # ~4 s at 2 kHz
-        self._declination: dict[str, float] = {}  # the evaluator's, per variant (degrees)
         self.stats: dict[str, dict] = {}
         self.health: dict[str, dict] = {}
         self._health_seen: OrderedDict[str, float] = OrderedDict()  # oldest-silent first
@@ -181,7 +170,6 @@ class DashboardCore:
             if kind == "variants":
                 self.streams.pop(old, None)
                 self.stats.pop(old, None)
-                self._declination.pop(old, None)
                 self.outbox.append(("forget", {"variant": old}))
             else:
                 self.health.pop(old, None)
@@ -195,77 +183,33 @@ class DashboardCore:
         stream.last_emit = now
         return True
 
-    def _ref_nearest(self, t_ns: int) -> tuple[float, float, float] | None:
-        if not self._ref_t:
-            return None
-        i = bisect.bisect_left(self._ref_t, t_ns)
-        best = None
-        for j in (i - 1, i):
-            if 0 <= j < len(self._ref_t):
-                d = abs(self._ref_t[j] - t_ns)
-                if best is None or d < best[0]:
-                    best = (d, j)
-        if best is None or best[0] > self.cfg.ref_match_s * 1e9:
-            return None
-        return self._ref_e[best[1]]
-
-    def _remember_ref(self, t_ns: int, euler_rad) -> None:
-        if self._ref_t and t_ns < self._ref_t[-1]:
-            self._ref_t.clear()  # device clock went back: a new run
-            self._ref_e.clear()
-        self._ref_t.append(t_ns)
-        self._ref_e.append(euler_rad)
-        if len(self._ref_t) > 2 * self._ref_keep:
-            del self._ref_t[:-self._ref_keep]
-            del self._ref_e[:-self._ref_keep]
-
-    def on_reference_batch(self, batch: ReferenceBatch) -> Event | None:
-        """Every sample joins the error table; the last one is shown (when due)."""
+    def on_errors(self, batch) -> Event | None:
+        """A batch of one variant's error stream (columns): its last pair is shown when the
+        variant is due, and its reference when the reference is due (that event goes to the
+        outbox); the others only count."""
         n = len(batch)
-        for t, e in zip(batch.t_device_ns[:-1], batch.euler_rad[:-1], strict=True):
-            self._remember_ref(t, e)
-        self.counts["reference"] += n - 1
-        self.reference.received += n - 1
-        return self.on_reference(batch.at(n - 1))
-
-    def on_estimate_batch(self, batch: AttitudeBatch) -> Event | None:
-        """The last sample is shown (when due); the others only count."""
-        n = len(batch)
-        event = self.on_estimate(batch.at(n - 1))
-        self.counts["attitude"] += n - 1
-        self.streams[batch.variant].received += n - 1
-        return event
-
-    def on_reference(self, msg: ReferenceAttitude) -> Event | None:
-        self.counts["reference"] += 1
-        self.reference.received += 1
-        self._remember_ref(msg.t_device_ns, msg.euler_rad)
-        if not self._due(self.reference):
-            return None
-        point = {"t": _num(msg.t_device_ns * 1e-9, 4),
-                 "q": [_num(v, 5) for v in msg.quat_wxyz], "e": _deg3(msg.euler_rad)}
-        self.reference.shown += 1
-        self.reference.keep(point, self.cfg.history_s)
-        return "ref", point
-
-    def on_estimate(self, msg: AttitudeEstimate) -> Event | None:
-        self.counts["attitude"] += 1
-        self._seen(self._variant_seen, msg.variant, self.cfg.max_variants, "variants")
-        stream = self.streams.get(msg.variant)
+        variant = batch.variant
+        self.counts["attitude"] += n
+        self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
+        stream = self.streams.get(variant)
         if stream is None:
-            stream = self.streams[msg.variant] = _Stream(self._maxlen)
-        stream.received += 1
+            stream = self.streams[variant] = _Stream(self._maxlen)
+        stream.received += n
+        self.reference.received += n
+        i = n - 1
+        t = _num(int(batch.t_device_ns[i]) * 1e-9, 4)
+        if self._due(self.reference):
+            point = {"t": t, "q": [_num(float(v), 5) for v in batch.ref_quat_wxyz[i]],
+                     "e": _round3(batch.ref_euler_deg[i])}
+            self.counts["reference"] += 1
+            self.reference.shown += 1
+            self.reference.keep(point, self.cfg.history_s)
+            self.outbox.append(("ref", point))
         if not self._due(stream):
             return None
-        ref = self._ref_nearest(msg.input_t_device_ns)
-        err = None
-        if ref is not None:  # scored as the evaluator scores: its declination on the heading
-            decl = (0.0, 0.0, math.radians(self._declination.get(msg.variant, 0.0)))
-            err = [_num(_wrap_deg((e + d - r) * _DEG), 3) if math.isfinite(e - r) else None
-                   for e, d, r in zip(msg.euler_rad, decl, ref, strict=True)]
-        point = {"v": msg.variant, "t": _num(msg.input_t_device_ns * 1e-9, 4),
-                 "q": [_num(v, 5) for v in msg.quat_wxyz], "e": _deg3(msg.euler_rad),
-                 "err": err, "flags": msg.flags, "lat_ms": _num(msg.latency_s * 1e3, 2)}
+        point = {"v": variant, "t": t, "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
+                 "e": _round3(batch.euler_deg[i]), "err": _round3(batch.error_deg[i]),
+                 "total": _num(float(batch.total_deg[i]), 3)}
         stream.shown += 1
         stream.keep(point, self.cfg.history_s)
         return "att", point
@@ -273,7 +217,6 @@ class DashboardCore:
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
         self._seen(self._variant_seen, msg.variant, self.cfg.max_variants, "variants")
-        self._declination[msg.variant] = msg.declination_deg
         data = {"v": msg.variant, "decl": _num(msg.declination_deg, 3),
                 "run": _rms_dict(msg.run), "window": _rms_dict(msg.window),
                 "window_s": _num(msg.window_s, 3), "n_run": msg.n_run,
@@ -406,16 +349,11 @@ class DashboardApp:
             self._publish(event)
 
     def handle(self, message) -> None:
-        """Any of the four displayed message kinds (called from the bus's threads)."""
+        """Any of the displayed message kinds: error-stream columns, statistics, health,
+        magcal."""
         with self.lock:
-            if isinstance(message, AttitudeBatch):
-                self._publish(self.core.on_estimate_batch(message))
-            elif isinstance(message, ReferenceBatch):
-                self._publish(self.core.on_reference_batch(message))
-            elif isinstance(message, AttitudeEstimate):
-                self._publish(self.core.on_estimate(message))
-            elif isinstance(message, ReferenceAttitude):
-                self._publish(self.core.on_reference(message))
+            if isinstance(message, Columns) and message.sample is AttitudeError:
+                self._publish(self.core.on_errors(message))
             elif isinstance(message, EvaluationStats):
                 self._publish(self.core.on_stats(message))
             elif isinstance(message, ServiceHealth):
@@ -667,51 +605,43 @@ def make_http_server(app: DashboardApp, host: str, port: int) -> DashboardHTTPSe
 
 
 # ---- the service --------------------------------------------------------------------------
-class DashboardService:
-    """Bus subscriptions → :class:`DashboardApp` → HTTP. ``bus``: a :class:`triax.bus.Bus`."""
+class DashboardService(Service):
+    """Bus subscriptions → :class:`DashboardApp` → HTTP (:class:`triax.flow.Service`: a
+    bounded queue that drops and counts what does not fit — display only). ``bus``: a
+    :class:`triax.bus.Bus`."""
+
+    name = SERVICE
+    batch_samples = MAX_BATCH
 
     def __init__(self, config: DashboardConfig, bus) -> None:
+        super().__init__(bus, config.rig, queue_samples=config.queue_samples, block=False,
+                         health_period_s=config.health_period_s, logger=log)
         self.cfg = config
-        self.bus = bus
         self.app = DashboardApp(config)
         self.app.extra_status = self._bus_status
         self.httpd = make_http_server(self.app, config.host, config.port)
-        rig = config.rig
-        # display only: what does not fit in the queue is dropped, and counted
-        self.queue = BoundedQueue(config.queue_samples)
-        h = self._on_message
-        self.subs = [
-            bus.subscribe(AttitudeEstimate, keys.attitude(rig, "*"), h, batches="as-sent"),
-            bus.subscribe(ReferenceAttitude, keys.reference(rig), h, batches="as-sent"),
-            bus.subscribe(EvaluationStats, keys.evaluation(rig, "*"), h),
-            bus.subscribe(ServiceHealth, keys.health(rig, "*"), h),
-            bus.subscribe(MagCalibrationState, keys.magcal(rig), h),
-        ]
-        self.health = HealthReporter(bus, rig, SERVICE, self._health_fields,
-                                     period_s=config.health_period_s, logger=log)
-        self.health.watch(*self.subs)
         self._threads: list[threading.Thread] = []
         self.handle_errors = 0
-        self.state = "starting"
 
     @property
     def url(self) -> str:
         host, port = self.httpd.server_address[:2]
         return f"http://{host}:{port}/"
 
-    def _on_message(self, message) -> None:  # the bus's threads
-        self.queue.put(message, len(message) if isinstance(message, Batch) else 1,
-                       block=False)
+    def setup(self) -> None:
+        rig = self.cfg.rig
+        self.subscribe(AttitudeError, keys.error(rig, "*"))
+        self.subscribe(EvaluationStats, keys.evaluation(rig, "*"))
+        self.subscribe(ServiceHealth, keys.health(rig, "*"))
+        self.subscribe(MagCalibrationState, keys.magcal(rig))
 
-    def _work(self) -> None:
-        """The queue → the app, in order."""
-        while not self.app.stop_event.is_set():
-            for message in self.queue.get_many(MAX_BATCH, 0.1):
-                try:
-                    self.app.handle(message)
-                except Exception as exc:  # noqa: BLE001 — nothing from the bus stops it
-                    self.handle_errors += 1
-                    self.health.error(f"{type(message).__name__}: {exc!r}", "handle")
+    def process(self, items: list) -> None:
+        for _, message in items:
+            try:
+                self.app.handle(message)
+            except Exception as exc:  # noqa: BLE001 — nothing from the bus stops it
+                self.handle_errors += 1
+                self.health.error(f"{type(message).__name__}: {exc!r}", "handle")
 
     def _bus_status(self) -> dict:
         out = {k: sum(getattr(s, k) for s in self.subs)
@@ -719,7 +649,7 @@ class DashboardService:
         out["handler_errors"] += self.handle_errors
         return out
 
-    def _health_fields(self) -> HealthFields:
+    def fields(self) -> HealthFields:
         with self.app.lock:
             counters = self.app.core.rates_counters()
             clients = len(self.app.clients)
@@ -728,8 +658,7 @@ class DashboardService:
         counters.update(received=sum(v for k, v in counters.items()
                                      if k.startswith("received_")),
                         clients=clients, dropped_display_events=dropped,
-                        client_errors=self.app.counters["client_errors"],
-                        **queue_fields(self.queue))
+                        client_errors=self.app.counters["client_errors"])
         counters["handler_errors"] = sum(s.handler_errors for s in self.subs) + \
             self.handle_errors
         totals = {k[len("received_"):]: v for k, v in counters.items()
@@ -740,23 +669,22 @@ class DashboardService:
         return self.health.report()
 
     def start(self) -> None:
-        self.state = "running"
+        """Serve and take the bus on threads of their own (:meth:`stop` ends both); returns
+        once subscribed."""
         t = threading.Thread(target=self.httpd.serve_forever, name="dashboard-http",
                              daemon=True)
         t.start()
-        w = threading.Thread(target=self._work, name="dashboard-bus", daemon=True)
+        w = threading.Thread(target=self.run, name="dashboard-bus", daemon=True)
         w.start()
-        self._threads += [t, w, self.health.run_every_period(self.app.stop_event)]
-        self.health.report()
+        self._threads += [t, w]
+        deadline = time.monotonic() + 5.0
+        while self.state == "starting" and time.monotonic() < deadline:
+            time.sleep(0.01)
 
     def stop(self) -> None:
-        self.state = "stopped"
+        super().stop()
         self.app.stop()
         self.httpd.shutdown()
         self.httpd.server_close()
-        self.queue.close()
-        for s in self.subs:
-            s.close()
         for t in self._threads:
             t.join(timeout=2.0)
-        self.health.report(final=True)

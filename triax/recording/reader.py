@@ -1,42 +1,15 @@
-"""MCAP recordings: the one place that writes and reads them (record, import, replay, inspect,
-report, and any service that needs a file).
-
-Layout of a triax MCAP file (docs/recording.md):
-
-- one channel per bus key (``triax/<rig>/imu`` …), message encoding ``json`` (the exact bytes
-  that were on the bus), schema encoding ``jsonschema`` with the model's JSON Schema, schema name
-  = ``SCHEMA_NAME`` (``triax.ImuSample`` …); channel metadata ``{"key": KEY}``;
-- log time = host receive time, publish time = the message's ``t_host_ns``, MCAP sequence = the
-  message's ``seq`` (mod 2³²);
-- derived channels for Foxglove/Lichtblick (channel metadata ``{"derived_from": KEY}``), the
-  same that ``triax foxglove`` streams live (:mod:`triax.derived`): ``/tf/<rig>/<variant>``,
-  ``/tf/<rig>/reference`` and ``/tf/static`` (the SDK's ``foxglove.FrameTransform``, protobuf),
-  ``/euler_deg/…``, ``/euler_err_deg/…`` (``triax.EulerDeg``) and ``/rms/<rig>``
-  (``triax.RmsTable``).
-
-Writing fails cleanly: when the disk is full or turns read-only, :meth:`LogWriter.abort` cuts
-the file back to its last complete record and ends it with a footer (no summary), so it stays a
-valid MCAP file holding every completed chunk; ``messages_on_disk`` says how many bus messages
-that is.
-
-Reading checks what the file lets it check: :class:`LogReader` streams records from the start,
-verifies every chunk's CRC (and the data section's, and the summary's), skips a damaged chunk
-or record and lists it in ``defects`` (never silently), and goes on at the next good chunk. A
-file cut short by a kill yields every message of its complete chunks (``truncated`` tells); the
-summary section, when the file has a valid one, only helps (channels whose definition was in a
-damaged chunk, the chunk offsets to resume at, the message count to tell what was lost). A file
-that is not MCAP raises :class:`NotMcapError`.
-"""
+"""Reading MCAP recordings (layout: :mod:`triax.recording`): :class:`LogReader` streams a
+file's messages checking every chunk's CRC, tolerating damage and a cut-off end;
+:class:`LogRecord` decodes one — a data stream's batch in CDR (this version's files) or JSON
+(older files: single messages and batches), anything else as its JSON."""
 
 from __future__ import annotations
 
 import bisect
-import contextlib
 import io
 import mmap
 import os
 import sys
-import tempfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -45,7 +18,7 @@ from typing import Any
 
 import lz4.frame
 import zstandard
-from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.data_stream import ReadDataStream
 from mcap.records import (
     Attachment,
     AttachmentIndex,
@@ -63,293 +36,65 @@ from mcap.records import (
     SummaryOffset,
 )
 from mcap.records import Message as McapMessage
-from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from triax import __version__
-from triax.derived import ChannelSpec, Deriver, bus_channel, unknown_channel
-from triax.schemas import BUS_SCHEMAS, StreamEnd, keys
+from triax.schemas import BUS_SCHEMAS, codec
 from triax.schemas.base import Batch, Message
 from triax.schemas.base import Schema as BusSchema
-
-#: A modest chunk: a kill loses at most this much (plus what arrived since the last flush).
-DEFAULT_CHUNK_SIZE = 64 * 1024
-COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}
+from triax.schemas.codec import Columns
 
 
-class _DirectFile:
-    """An unbuffered file for the MCAP writer: every record it writes reaches the OS at once,
-    so a killed recorder leaves every completed chunk on disk.
-
-    The writer hands over whole records in each :meth:`write`; ``count`` is the end of the last
-    one written completely, the place to cut back to when a write fails half-way."""
-
-    def __init__(self, path: Path) -> None:
-        self._f = open(path, "wb", buffering=0)  # noqa: SIM115 — closed by LogWriter.close
-        self.count = 0
-
-    def write(self, data) -> int:
-        view = memoryview(data)
-        total = len(view)
-        while view:
-            n = self._f.write(view)
-            view = view[n:]
-        self.count += total
-        return total
-
-    def cut(self) -> None:
-        """Drop whatever a failed write left after the last complete record."""
-        os.ftruncate(self._f.fileno(), self.count)
-        self._f.seek(self.count)
-
-    def tell(self) -> int:
-        return self.count
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        self._f.close()
-
-
-@dataclass
-class _ChannelInfo:
-    id: int
-    count: int = 0
-
-
-class LogWriter:
-    """One MCAP file: bus messages on their key's channel, plus the derived Foxglove channels.
-
-    Not thread-safe (the recorder holds a lock around it).
-    """
-
-    def __init__(self, path, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 compression: str = "zstd", derived: bool = True,
-                 metadata: dict[str, str] | None = None) -> None:
-        if compression not in COMPRESSIONS:
-            raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}")
-        self.path = Path(path)
-        self.derived = derived
-        self._file = _DirectFile(self.path)
-        self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=COMPRESSIONS[compression], enable_data_crcs=True)
-        self._writer.start(profile="", library=f"triax {__version__}")
-        if metadata:
-            self._writer.add_metadata("triax", {k: str(v) for k, v in metadata.items()})
-        self._schemas: dict[tuple, int] = {}
-        #: by (topic, schema name): a bus key that carries several schemas (a message, its
-        #: batch form, its stream end) has one channel per schema
-        self._channels: dict[tuple[str, str], _ChannelInfo] = {}
-        self.messages = 0  #: bus messages written
-        self.messages_on_disk = 0  #: of those, the ones in completed chunks
-        self.derived_messages = 0
-        self.first_log_ns: int | None = None
-        self.last_log_ns: int | None = None
-        self._deriver = Deriver()
-        self._closed = False
-        self.aborted = False
-
-    # ---- registry ---------------------------------------------------------------------------
-    def _channel(self, spec: ChannelSpec) -> _ChannelInfo:
-        ch = self._channels.get((spec.topic, spec.schema_name))
-        if ch is None:
-            sid = 0
-            if spec.schema_name:
-                skey = (spec.schema_name, spec.schema_encoding, spec.schema_data)
-                sid = self._schemas.get(skey)
-                if sid is None:
-                    sid = self._schemas[skey] = self._writer.register_schema(
-                        spec.schema_name, spec.schema_encoding, spec.schema_data)
-            cid = self._writer.register_channel(spec.topic, spec.message_encoding, sid,
-                                                dict(spec.metadata))
-            ch = self._channels[(spec.topic, spec.schema_name)] = _ChannelInfo(cid)
-        return ch
-
-    def _bus_channel(self, key: str, schema: type[BusSchema]) -> _ChannelInfo:
-        return self._channels.get((key, schema.SCHEMA_NAME)) or \
-            self._channel(bus_channel(key, schema))
-
-    @property
-    def topics(self) -> dict[str, int]:
-        """Messages written per topic."""
-        out: dict[str, int] = {}
-        for (topic, _), c in self._channels.items():
-            out[topic] = out.get(topic, 0) + c.count
-        return out
-
-    @property
-    def bytes_written(self) -> int:
-        """Bytes on disk so far (completed chunks; the open chunk is not counted)."""
-        return self._file.count
-
-    # ---- writing ----------------------------------------------------------------------------
-    def _add(self, ch: _ChannelInfo, log_time_ns: int, data: bytes, publish_time_ns: int,
-             sequence: int) -> None:
-        self._writer.add_message(ch.id, log_time=max(0, int(log_time_ns)), data=data,
-                                 publish_time=max(0, int(publish_time_ns)),
-                                 sequence=int(sequence) & 0xFFFFFFFF)
-        ch.count += 1
-        if self.first_log_ns is None:
-            self.first_log_ns = log_time_ns
-        self.last_log_ns = log_time_ns
-
-    def write(self, key: str, message: BusSchema, log_time_ns: int,
-              data: bytes | None = None) -> None:
-        """A bus message on channel ``key``; ``data`` = its bus bytes (default: its JSON).
-        A batch's publish time is its log time and its sequence its first sample's seq; its
-        derived channels get its last sample."""
-        if isinstance(message, Batch):
-            publish, sequence = log_time_ns, message.seq[0]
-        elif isinstance(message, StreamEnd):
-            publish, sequence = message.t_host_ns, message.next_seq
-        else:
-            publish, sequence = message.t_host_ns, message.seq
-        before = self._file.count
-        self._add(self._bus_channel(key, type(message)), log_time_ns,
-                  message.to_json() if data is None else data, publish, sequence)
-        self.messages += 1
-        if self.derived:
-            self._write_derived(key, message, log_time_ns)
-        self._note_flushed(before)
-
-    def wants_derived(self, key: str, payload: bytes) -> bool:
-        """Whether a batch payload on ``key`` holds a sample for the derived channels (see
-        :meth:`triax.derived.Deriver.wants`)."""
-        return self.derived and self._deriver.wants(keys.kind(key), payload)
-
-    def write_encoded(self, key: str, schema: type[BusSchema], data: bytes, log_time_ns: int,
-                      sequence: int) -> None:
-        """A message's bus bytes as they are, on channel ``key`` of ``schema``, not decoded
-        (no derived channels; publish time = log time)."""
-        before = self._file.count
-        self._add(self._bus_channel(key, schema), log_time_ns, data, log_time_ns, sequence)
-        self.messages += 1
-        self._note_flushed(before)
-
-    def _note_flushed(self, before: int) -> None:
-        """A chunk was written during the last call: every message so far is on disk."""
-        if self._file.count != before:
-            self.messages_on_disk = self.messages
-
-    def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
-        """A payload on a key with no known schema: kept, on a schema-less channel."""
-        before = self._file.count
-        ch = self._channel(unknown_channel(key))
-        self._add(ch, log_time_ns, payload, log_time_ns, ch.count)
-        self.messages += 1
-        self._note_flushed(before)
-
-    def _write_derived(self, key: str, message, log_time_ns: int) -> None:
-        for out in self._deriver.derive(key, message, log_time_ns):
-            self._add(self._channel(out.channel), log_time_ns, out.data,
-                      out.publish_time_ns, out.sequence)
-            self.derived_messages += 1
-
-    def flush_chunk(self) -> None:
-        """Close the open chunk now (bounded loss on a kill when messages trickle in)."""
-        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
-        if finalize is not None:
-            finalize()
-            self.messages_on_disk = self.messages
-
-    def close(self) -> None:
-        """Finish the file: last chunk, summary, footer."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._writer.finish()
-            self.messages_on_disk = self.messages
-        finally:
-            self._file.close()
-
-    def abort(self) -> bool:
-        """After a failed write: end the file at its last complete record with a footer (no
-        summary), giving up the open chunk. True when the footer fitted; if even that fails
-        the file ends at the last complete record, which :class:`LogReader` reads as
-        truncated. Never raises."""
-        if self._closed:
-            return False
-        self._closed = self.aborted = True
-        ended = False
-        try:
-            self._file.cut()
-            builder = RecordBuilder()
-            DataEnd(data_section_crc=0).write(builder)  # 0: no CRC (the open chunk is gone)
-            Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
-            self._file.write(builder.end() + MCAP0_MAGIC)
-            ended = True
-        except OSError:
-            with contextlib.suppress(OSError):
-                self._file.cut()
-        finally:
-            with contextlib.suppress(OSError):
-                self._file.close()
-        return ended
-
-    def __enter__(self) -> LogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def writable_dir_error(path) -> str | None:
-    """Why recordings cannot be written to directory ``path`` (created if missing), or None:
-    a real write is tried, so a read-only or full file system shows here, before recording."""
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path) as f:
-            f.write(b"\0" * 4096)
-            f.flush()
-            os.fsync(f.fileno())
-    except OSError as exc:
-        return f"cannot write to {path}: {exc.strerror or exc}"
-    return None
-
-
-# ---- reading --------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LogRecord:
     topic: str
-    schema_name: str  #: "" for a channel without schema
+    #: the triax schema (``triax.ImuBatch`` …, also for a CDR channel, whose MCAP schema is
+    #: the ROS type); "" for a channel without schema
+    schema_name: str
     log_time_ns: int
     publish_time_ns: int
     sequence: int
     data: bytes
     channel_metadata: dict[str, str] = field(default_factory=dict)
+    message_encoding: str = "json"
 
     @property
     def is_bus(self) -> bool:
         """A bus message (not a derived Foxglove channel)."""
         return "derived_from" not in self.channel_metadata
 
-    def decode(self) -> BusSchema:
-        """The triax message (raises KeyError for a non-triax schema)."""
+    @property
+    def is_cdr(self) -> bool:
+        return self.message_encoding == "cdr"
+
+    def decode(self) -> BusSchema | Columns:
+        """The triax message: a batch in CDR as :class:`~triax.schemas.codec.Columns` (checked
+        as at receipt), anything else its pydantic model. Raises KeyError for a non-triax
+        schema, ValueError when it fails its schema."""
+        if self.is_cdr:
+            return codec.decode(self.data, codec.LAYOUTS[self.schema_name].sample)
         return BUS_SCHEMAS[self.schema_name].model_validate_json(self.data)
 
     def messages(self) -> list[Message]:
         """The bus messages in the record: one, or each sample of a batch; none for a stream
         end. Raises KeyError for a non-triax schema, ValueError when it fails its schema."""
         msg = self.decode()
-        if isinstance(msg, Batch):
+        if isinstance(msg, (Batch, Columns)):
             return msg.samples()
         return [msg] if isinstance(msg, Message) else []
 
-    def batch(self) -> Batch | None:
-        """The record's samples as a batch (a single message as a batch of one), or None for
-        anything that has no batch form or fails its schema."""
-        schema = BUS_SCHEMAS.get(self.schema_name)
+    def batch(self) -> Columns | None:
+        """The record's samples as columns — a CDR batch, or an older file's JSON batch or
+        single message — or None for anything that has no batch form or fails its schema."""
         try:
-            msg = schema.model_validate_json(self.data) if schema is not None else None
-        except ValueError:
+            msg = self.decode()
+        except (KeyError, ValueError):
             return None
-        if isinstance(msg, Batch):
+        if isinstance(msg, Columns):
             return msg
-        if isinstance(msg, Message) and msg.BATCH is not None:
-            return msg.BATCH.from_samples([msg])
+        if isinstance(msg, Batch):
+            return codec.from_batch(msg)
+        if isinstance(msg, Message) and msg.BATCH is not None and \
+                msg.BATCH.SCHEMA_NAME in codec.LAYOUTS:
+            return codec.from_messages([msg])
         return None
 
 
@@ -697,8 +442,12 @@ class LogReader:
             return None
         self.messages += 1
         sch = schemas.get(ch.schema_id)
-        return LogRecord(ch.topic, sch.name if sch else "", rec.log_time, rec.publish_time,
-                         rec.sequence, rec.data, dict(ch.metadata))
+        name = sch.name if sch else ""
+        if ch.message_encoding == "cdr":
+            lay = codec.ROS_LAYOUTS.get(name)
+            name = lay.schema if lay is not None else name
+        return LogRecord(ch.topic, name, rec.log_time, rec.publish_time, rec.sequence,
+                         rec.data, dict(ch.metadata), ch.message_encoding)
 
     def _count_lost(self, summary: _Summary | None) -> None:
         """Messages in the file that were not read: by its statistics, else by what the
@@ -770,4 +519,3 @@ def read_log(path) -> tuple[list[LogRecord], LogReader]:
     """Every readable message of a file, and the reader (for ``truncated`` etc.)."""
     reader = LogReader(path)
     return reader.read_all(), reader
-
