@@ -119,8 +119,9 @@ def run_up(argv: list[str], timeout: float):
 def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: bytes,
                        payload: bytes) -> dict:
     """A message decoded against the schema its channel declares, as Foxglove would: protobuf
-    through the FileDescriptorSet, JSON validated against its JSON Schema. Raises when the
-    payload does not match."""
+    through the FileDescriptorSet, JSON validated against its JSON Schema, CDR through its
+    ros2msg definitions by mcap-ros2-support's decoder (fields as a dict; the rows of a
+    batch under ``samples``). Raises when the payload does not match."""
     import json
 
     if schema_encoding == "protobuf":
@@ -139,6 +140,13 @@ def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: byte
 
         doc = json.loads(payload)
         jsonschema.validate(doc, json.loads(schema_data))
+        return doc
+    if schema_encoding == "ros2msg":
+        from mcap_ros2._dynamic import generate_dynamic
+
+        decoded = generate_dynamic(schema_name, schema_data.decode())[schema_name](payload)
+        doc = {k: getattr(decoded, k) for k in decoded.__slots__}
+        doc["samples"] = [{k: getattr(r, k) for k in r.__slots__} for r in doc["samples"]]
         return doc
     raise ValueError(f"unknown schema encoding {schema_encoding!r}")
 

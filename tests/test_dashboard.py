@@ -15,11 +15,13 @@ import numpy as np
 import pytest
 from triax.schemas import (
     AngleRms,
+    AttitudeError,
     AttitudeEstimate,
     EvaluationStats,
     ImuSample,
     ReferenceAttitude,
     ServiceHealth,
+    codec,
 )
 from triax.services.evaluate.dashboard.server import (
     ClientQueue,
@@ -58,6 +60,19 @@ def est_msg(variant: str, seq: int, t_s: float, euler_deg=(0.0, 0.0, 0.0)) -> At
                             input_t_host_ns=time.time_ns())
 
 
+def err_msg(variant: str, seq: int, t_s: float, euler_deg=(0.0, 0.0, 0.0),
+            ref_deg=(0.0, 0.0, 0.0), err_deg=(0.0, 0.0, 0.0)) -> codec.Columns:
+    """One pair of the evaluator's error stream (what the dashboard shows)."""
+    t = int(round(t_s * 1e9))
+    return codec.columns(
+        AttitudeError, "r", variant=variant, seq=[seq], t_device_ns=[t],
+        t_host_ns=[time.time_ns()], input_seq=[seq],
+        quat_wxyz=[euler_to_quat(np.radians(euler_deg))],
+        ref_quat_wxyz=[euler_to_quat(np.radians(ref_deg))], euler_deg=[euler_deg],
+        ref_euler_deg=[ref_deg], error_deg=[err_deg], total_deg=[0.0], heading_deg=[0.0],
+        inclination_deg=[0.0])
+
+
 def rms(x: float) -> AngleRms:
     return AngleRms(roll_deg=x, pitch_deg=x, yaw_deg=x, total_deg=x, heading_deg=x,
                     inclination_deg=x)
@@ -78,41 +93,36 @@ def test_a_2khz_stream_is_decimated_to_the_display_rate():
     clock = FakeClock()
     core = DashboardCore(DashboardConfig(rate_hz=25.0, history_s=30.0), clock)
     shown = {"ref": 0, "att": 0}
-    for i in range(4000):  # 2 s at 2 kHz of reference and one variant
+    for i in range(4000):  # 2 s at 2 kHz of one variant's error stream
         clock.t = 100.0 + i / 2000.0
-        for ev in (core.on_reference(ref_msg(i, i / 2000.0)),
-                   core.on_estimate(est_msg("madgwick", i, i / 2000.0))):
-            if ev is not None:
-                shown[ev[0]] += 1
+        for name, _ in core.on_errors(err_msg("madgwick", i, i / 2000.0)):
+            shown[name] += 1
     assert 48 <= shown["ref"] <= 51 and 48 <= shown["att"] <= 51
     assert core.streams["madgwick"].received == 4000
     assert core.counts == {"attitude": 4000, "reference": 4000, "stats": 0, "health": 0,
                            "magcal": 0}
 
 
-def test_error_is_the_wrapped_euler_difference_to_the_nearest_reference():
+def test_the_error_shown_is_the_evaluators():
+    """The dashboard pairs nothing: the error of a shown estimate is the one the evaluator
+    scored (its error stream), with the reference of that very sample."""
     clock = FakeClock()
-    core = DashboardCore(DashboardConfig(rate_hz=10.0, ref_match_s=0.05), clock)
-    core.on_reference(ref_msg(0, 1.00, (10.0, -5.0, 179.0)))
-    core.on_reference(ref_msg(1, 1.10, (90.0, 90.0, 90.0)))  # farther in time: not used
-    name, ev = core.on_estimate(est_msg("v", 0, 1.01, (12.0, -4.0, -179.0)))
-    assert name == "att"
-    assert ev["err"] == pytest.approx([2.0, 1.0, 2.0], abs=1e-3)  # −179 − 179 wraps to +2
-    assert ev["e"] == pytest.approx([12.0, -4.0, -179.0], abs=1e-3)
-    assert ev["t"] == pytest.approx(1.01)
-    clock.t += 1.0
-    _, ev = core.on_estimate(est_msg("v", 1, 5.0))  # no reference within 50 ms
-    assert ev["err"] is None
+    core = DashboardCore(DashboardConfig(rate_hz=10.0), clock)
+    (ref, att) = core.on_errors(err_msg("v", 0, 1.01, (12.0, -4.0, -179.0),
+                                        ref_deg=(10.0, -5.0, 179.0), err_deg=(2.0, 1.0, 2.0)))
+    assert ref[0] == "ref" and att[0] == "att"
+    assert att[1]["err"] == pytest.approx([2.0, 1.0, 2.0], abs=1e-3)
+    assert att[1]["e"] == pytest.approx([12.0, -4.0, -179.0], abs=1e-3)
+    assert ref[1]["e"] == pytest.approx([10.0, -5.0, 179.0], abs=1e-3)
+    assert att[1]["t"] == pytest.approx(1.01) and ref[1]["t"] == pytest.approx(1.01)
 
 
-def test_no_reference_means_no_error_and_non_finite_values_become_null():
+def test_non_finite_values_become_null():
     core = DashboardCore(DashboardConfig(), FakeClock())
-    msg = AttitudeEstimate(rig="r", seq=0, t_device_ns=0, t_host_ns=0, variant="v",
-                           quat_wxyz=(math.nan, 0.0, 0.0, 0.0),
-                           euler_rad=(math.nan, 0.0, 0.0), input_seq=0, input_t_device_ns=0,
-                           input_t_host_ns=0)
-    _, ev = core.on_estimate(msg)
-    assert ev["err"] is None and ev["q"][0] is None and ev["e"][0] is None
+    batch = err_msg("v", 0, 0.0).replace(quat_wxyz=[[math.nan, 0.0, 0.0, 0.0]],
+                                         euler_deg=[[math.nan, 0.0, 0.0]])
+    (_, _), (_, ev) = core.on_errors(batch)
+    assert ev["q"][0] is None and ev["e"][0] is None
     encode_event("att", ev)  # valid JSON (no NaN)
 
 
@@ -121,8 +131,7 @@ def test_snapshot_keeps_history_stats_and_health():
     core = DashboardCore(DashboardConfig(rate_hz=10.0, history_s=2.0), clock)
     for i in range(100):  # 5 s of 20 Hz input, shown at 10 Hz
         clock.t = 100.0 + i * 0.05
-        core.on_reference(ref_msg(i, i * 0.05))
-        core.on_estimate(est_msg("a", i, i * 0.05))
+        core.on_errors(err_msg("a", i, i * 0.05))
     core.on_stats(stats_msg("a", 1.5))
     core.on_health(health_msg("ingest"))
     clock.t += 2.5
@@ -142,9 +151,9 @@ def test_device_clock_going_back_starts_a_new_history():
     core = DashboardCore(DashboardConfig(rate_hz=10.0), clock)
     for i, t in enumerate([50.0, 50.2, 50.4, 1.0, 1.2]):
         clock.t += 0.2
-        core.on_reference(ref_msg(i, t))
-        core.on_estimate(est_msg("a", i, t))
+        core.on_errors(err_msg("a", i, t))
     assert [p["t"] for p in core.snapshot()["attitude"]["a"]] == [1.0, 1.2]
+    assert [p["t"] for p in core.snapshot()["reference"]] == [1.0, 1.2]
     assert core.snapshot()["attitude"]["a"][-1]["err"] == [0.0, 0.0, 0.0]
 
 
@@ -225,8 +234,7 @@ def test_stream_sends_snapshot_then_live_events(served):
         first = _read_events(s, 1)
         assert first[0][0] == "snapshot" and first[0][1]["stats"]["a"]["n_run"] == 5
         time.sleep(0.1)
-        app.handle(ref_msg(0, 1.0))
-        app.handle(est_msg("a", 0, 1.0, (1.0, 2.0, 3.0)))
+        app.handle(err_msg("a", 0, 1.0, (1.0, 2.0, 3.0)))
         app.handle(health_msg("ingest", "stalled"))
         evs = [e for e in _read_events(s, 4) if e[0] != "status"]
         assert [e[0] for e in evs][:3] == ["ref", "att", "health"]
@@ -246,7 +254,7 @@ def test_pages_that_vanish_do_not_hurt_the_server(served):
             s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
         s.close()
     for i in range(200):  # events keep flowing to whoever is (not) there
-        app.handle(est_msg("a", i, i * 0.01))
+        app.handle(err_msg("a", i, i * 0.01))
     end = time.monotonic() + 5
     while app.clients and time.monotonic() < end:
         time.sleep(0.05)
@@ -267,7 +275,7 @@ def test_a_slow_page_loses_old_display_events_only():
     s.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     try:
         _read_events(s, 1)
-        msgs = [est_msg("a", i, i * 0.001) for i in range(2000)]
+        msgs = [err_msg("a", i, i * 0.001) for i in range(2000)]
         for _ in range(15):  # ~30 000 shown events (~6 MB) to a page that reads nothing
             for m in msgs:
                 clock.t += 1.0  # every message is due for display
@@ -443,7 +451,7 @@ def test_names_from_the_bus_are_bounded():
     app = DashboardApp(DashboardConfig(rig="r", max_variants=4, max_services=3), clock)
     for i in range(50):
         clock.t += 0.1
-        app.handle(est_msg(f"v{i}", 1, 0.01))
+        app.handle(err_msg(f"v{i}", 1, 0.01))
         app.handle(ServiceHealth(rig="r", seq=0, t_device_ns=0, t_host_ns=0, service=f"s{i}",
                                  state="running"))
     snap = app.core.snapshot()
@@ -453,8 +461,8 @@ def test_names_from_the_bus_are_bounded():
     assert app.core.rates_counters()["evicted_variants"] == 46
     # a variant that keeps talking stays; the silent one goes
     clock.t += 1
-    app.handle(est_msg("v46", 2, 0.02))
-    app.handle(est_msg("new", 1, 0.01))
+    app.handle(err_msg("v46", 2, 0.02))
+    app.handle(err_msg("new", 1, 0.01))
     assert sorted(app.core.snapshot()["variants"]) == ["new", "v46", "v48", "v49"]
 
 

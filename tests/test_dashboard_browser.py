@@ -21,16 +21,16 @@ import pytest
 from support import free_port
 from triax.schemas import (
     AngleRms,
-    AttitudeEstimate,
+    AttitudeError,
     EvaluationStats,
-    ReferenceAttitude,
     ServiceHealth,
+    codec,
     keys,
 )
 from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardService
 
 from triax.bus import BusSettings, open_bus
-from triax.conventions import euler_to_quat, quat_angle, quat_conj, quat_multiply
+from triax.conventions import euler_to_quat, quat_angle, quat_conj, quat_multiply, wrap_deg
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -69,8 +69,7 @@ class SyntheticRig:
     def __init__(self, bus, rate_hz: float = 200.0) -> None:
         self.rate_hz = rate_hz
         self.rng = np.random.default_rng(7)
-        self.ref_pub = bus.publisher(ReferenceAttitude, keys.reference(RIG))
-        self.att_pubs = {v: bus.publisher(AttitudeEstimate, keys.attitude(RIG, v))
+        self.err_pubs = {v: bus.publisher(AttitudeError, keys.error(RIG, v))
                          for v in VARIANTS}
         self.stats_pubs = {v: bus.publisher(EvaluationStats, keys.evaluation(RIG, v))
                            for v in VARIANTS}
@@ -98,17 +97,19 @@ class SyntheticRig:
         common = dict(rig=RIG, seq=seq, t_device_ns=t_dev, t_host_ns=time.time_ns())
         e_ref = reference_euler_deg(t)
         q_ref = euler_to_quat(np.radians(e_ref))
-        self.ref_pub.put(ReferenceAttitude(**common, quat_wxyz=tuple(q_ref),
-                                           euler_rad=tuple(np.radians(e_ref))))
-        for v, (bias, noise, drift) in VARIANTS.items():
+        for v, (bias, noise, drift) in VARIANTS.items():  # what the evaluator publishes
             err = np.array(bias) + noise * self.rng.standard_normal(3)
             err[2] += drift * t
             e = np.radians(e_ref + err)
             q = euler_to_quat(e)
             self.latest_q[v] = q
-            self.att_pubs[v].put(AttitudeEstimate(
-                **common, variant=v, quat_wxyz=tuple(q), euler_rad=tuple(e), input_seq=seq,
-                input_t_device_ns=t_dev, input_t_host_ns=common["t_host_ns"], latency_s=2e-4))
+            self.err_pubs[v].put(AttitudeError(
+                **common, variant=v, input_seq=seq, quat_wxyz=tuple(q),
+                ref_quat_wxyz=tuple(q_ref), euler_deg=tuple(np.degrees(e)),
+                ref_euler_deg=tuple(e_ref), error_deg=tuple(wrap_deg(err)),
+                total_deg=min(180.0, float(np.linalg.norm(err))),
+                heading_deg=float(wrap_deg(err[2])), inclination_deg=min(
+                    180.0, float(np.hypot(err[0], err[1])))))
             self.sq_run[v] += err ** 2
             self.window[v].append(err)
         self.n += 1
@@ -270,7 +271,7 @@ def test_page_follows_the_bus(dashboard, browser):
 
         # Bad messages are counted, not fatal; a vanished page does not stop the server.
         for _ in range(3):
-            pub_bus.put_raw(keys.attitude(RIG, "broken"), b"{not json")
+            pub_bus.put_raw(keys.error(RIG, "broken"), b"{not json")
         page.close()
         time.sleep(0.5)
         with urllib.request.urlopen(service.url + "api/snapshot", timeout=5) as r:
@@ -386,15 +387,18 @@ def _hostile_payloads(rig: str) -> list[tuple[str, bytes]]:
         common = dict(rig=rig, seq=k, t_device_ns=k * 10_000_000, t_host_ns=now)
         rms = AngleRms(roll_deg=1.0 + k, pitch_deg=2.0, yaw_deg=3.0, total_deg=4.0,
                        heading_deg=3.0, inclination_deg=2.0)
-        est = AttitudeEstimate(**common, variant="ok", quat_wxyz=(1.0, 0.0, 0.0, 0.0),
-                               euler_rad=(0.0, 0.0, 0.0), input_seq=k,
-                               input_t_device_ns=k * 10_000_000, input_t_host_ns=now)
+        err = codec.from_messages([AttitudeError(
+            **common, variant="ok", input_seq=k, quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+            ref_quat_wxyz=(1.0, 0.0, 0.0, 0.0), euler_deg=(0.0, 0.0, 0.0),
+            ref_euler_deg=(0.0, 0.0, 0.0), error_deg=(0.0, 0.0, 0.0), total_deg=0.0,
+            heading_deg=0.0, inclination_deg=0.0)])
         stats = EvaluationStats(**common, variant="ok", run=rms, window=rms, window_s=10.0,
                                 n_run=10, n_window=10)
-        for key, msg in ((keys.attitude(rig, f"evil{k}"), est),
-                         (keys.evaluation(rig, f"evil{k}"), stats)):
-            out.append((key, json.dumps({**msg.model_dump(mode="json"),
-                                         "variant": name}).encode()))
+        # the key carries the name when it is one (a key takes no markup)
+        part = name if keys.is_name(name) else f"evil{k}"
+        out.append((keys.error(rig, part), codec.encode(err.replace(variant=name))))
+        out.append((keys.evaluation(rig, part),
+                    json.dumps({**stats.model_dump(mode="json"), "variant": name}).encode()))
     health = ServiceHealth(rig=rig, seq=0, t_device_ns=0, t_host_ns=now, service="evil",
                            state="running", counters={"errors": 7}, rates_hz={"samples": 1.0},
                            last_error=HOSTILE["last_error"])

@@ -13,13 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import UpRun, decode_with_schema
+from support import UpRun, decode_with_schema, wire
 from triax.schemas import (
     AngleRms,
+    AttitudeError,
     AttitudeEstimate,
     EvaluationStats,
     ImuSample,
     ReferenceAttitude,
+    codec,
     keys,
 )
 from triax.services.estimate import VARIANTS
@@ -58,7 +60,7 @@ def _stats(variant: str, yaw: float, decl: float = 0.0) -> EvaluationStats:
 
 
 def _feed(core: BridgeCore, key: str, msg) -> list:
-    return core.handle(key, msg.to_json(), time.time_ns())
+    return core.handle(key, wire(msg), time.time_ns())
 
 
 def _decoded(out) -> dict:
@@ -66,103 +68,82 @@ def _decoded(out) -> dict:
     return decode_with_schema(c.schema_name, c.schema_encoding, c.schema_data, out.data)
 
 
-def test_core_puts_each_message_on_the_recordings_channels():
+def _errors(variant: str, seqs, yaw_err_deg: float = 0.0, rig: str = RIG):
+    """The evaluator's error stream of ``variant`` for these reference seqs (columns)."""
+    msgs = []
+    for i in seqs:
+        e = (0.1, -0.2, 0.01 * i)
+        q = tuple(float(v) for v in euler_to_quat(np.array(e)))
+        deg = tuple(float(v) for v in np.degrees(e))
+        msgs.append(AttitudeError(rig=rig, seq=i, t_device_ns=i * 10_000_000,
+                                  t_host_ns=3_000 + i, variant=variant, input_seq=i,
+                                  quat_wxyz=q, ref_quat_wxyz=q, euler_deg=deg,
+                                  ref_euler_deg=deg, error_deg=(0.0, 0.0, yaw_err_deg),
+                                  total_deg=abs(yaw_err_deg), heading_deg=yaw_err_deg,
+                                  inclination_deg=0.0))
+    return codec.from_messages(msgs)
+
+
+def test_core_shows_the_evaluators_error_stream_on_the_recordings_channels():
+    """The bridge pairs nothing: the error stream (CDR on its key's channel, its bytes) gives
+    each variant's transform, angles and the evaluator's error, and the reference's once per
+    reference sample."""
     core = BridgeCore(RIG)
-    out = _feed(core, keys.reference(RIG), _att(ReferenceAttitude, 3))
-    assert [o.channel.topic for o in out] == [keys.reference(RIG), "/tf/static",
-                                              f"/tf/{RIG}/reference", f"/euler_deg/{RIG}/reference"]
-    by = {o.channel.topic: o for o in out}
-    bus = by[keys.reference(RIG)]
+    payload = codec.encode(_errors("madgwick", [3, 4], yaw_err_deg=2.0))
+    out = core.handle(keys.error(RIG, "madgwick"), payload, time.time_ns())
+    topics = [o.channel.topic for o in out]
+    assert topics[:2] == [keys.error(RIG, "madgwick"), "/tf/static"]
+    assert set(topics) == {keys.error(RIG, "madgwick"), "/tf/static", f"/tf/{RIG}/madgwick",
+                           f"/euler_deg/{RIG}/madgwick", f"/euler_err_deg/{RIG}/madgwick",
+                           f"/tf/{RIG}/reference", f"/euler_deg/{RIG}/reference"}
+    bus = out[0]
+    lay = codec.layout(AttitudeError)
     assert (bus.channel.message_encoding, bus.channel.schema_encoding,
-            bus.channel.schema_name) == ("json", "jsonschema", "triax.ReferenceAttitude")
-    assert json.loads(bus.channel.schema_data) == json.loads(
-        json.dumps(ReferenceAttitude.json_schema()))
-    assert bus.data == _att(ReferenceAttitude, 3).to_json()  # the bus's bytes, unchanged
-    tf = _decoded(by[f"/tf/{RIG}/reference"])
+            bus.channel.schema_name) == ("cdr", "ros2msg", lay.ros_name)
+    assert bus.channel.schema_data == lay.msg.encode() and bus.data == payload
+    assert [r["input_seq"] for r in _decoded(bus)["samples"]] == [3, 4]
+    by = {}
+    for o in out:
+        by.setdefault(o.channel.topic, []).append(o)
+    tf = _decoded(by[f"/tf/{RIG}/reference"][0])
     assert tf["parent_frame_id"] == "ned" and tf["child_frame_id"] == "imu_reference"
-    assert by[f"/tf/{RIG}/reference"].channel.schema_encoding == "protobuf"
-    assert _decoded(by[f"/euler_deg/{RIG}/reference"])["yaw_deg"] == pytest.approx(
+    assert by[f"/tf/{RIG}/reference"][0].channel.schema_encoding == "protobuf"
+    assert _decoded(by[f"/euler_deg/{RIG}/reference"][0])["yaw_deg"] == pytest.approx(
         np.degrees(0.03))
-    # an estimate of that sample: its transform, angles and its error against the reference
-    out = _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 3, np.radians(2.0)))
-    by = {o.channel.topic: o for o in out}
-    assert set(by) == {keys.attitude(RIG, "madgwick"), f"/tf/{RIG}/madgwick",
-                       f"/euler_deg/{RIG}/madgwick", f"/euler_err_deg/{RIG}/madgwick"}
-    err = _decoded(by[f"/euler_err_deg/{RIG}/madgwick"])
-    assert err["yaw_deg"] == pytest.approx(2.0) and abs(err["roll_deg"]) < 1e-9
-    # the evaluator's declination is added to the heading, as it scores
-    _feed(core, keys.evaluation(RIG, "madgwick"), _stats("madgwick", 1.0, decl=-2.0))
-    _feed(core, keys.reference(RIG), _att(ReferenceAttitude, 4))
-    out = _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 4, np.radians(2.0)))
-    err = _decoded(next(o for o in out if o.channel.topic.startswith("/euler_err")))
-    assert err["yaw_deg"] == pytest.approx(0.0, abs=1e-9)
-    # an estimate before its reference (another publisher, another path): the error comes with
-    # the reference
-    out = _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 99, np.radians(1.0)))
-    assert not any(o.channel.topic.startswith("/euler_err") for o in out)
-    out = _feed(core, keys.reference(RIG), _att(ReferenceAttitude, 99))
-    (err,) = [_decoded(o) for o in out if o.channel.topic.startswith("/euler_err")]
-    assert err["yaw_deg"] == pytest.approx(-1.0) and err["seq"] == 99
+    err = [_decoded(o) for o in by[f"/euler_err_deg/{RIG}/madgwick"]]
+    assert [(e["seq"], e["yaw_deg"]) for e in err] == [(3, 2.0), (4, 2.0)]
+    # another variant's errors of the same samples: its channels, the reference not again
+    out = core.handle(keys.error(RIG, "vqf"), codec.encode(_errors("vqf", [3, 4])), 1)
+    topics = {o.channel.topic for o in out}
+    assert f"/tf/{RIG}/vqf" in topics and f"/tf/{RIG}/reference" not in topics
+    # nothing is derived from the full-rate streams (no pairing here)
+    assert _feed(core, keys.reference(RIG), _att(ReferenceAttitude, 5))[1:] == []
+    assert _feed(core, keys.attitude(RIG, "madgwick"), _est("madgwick", 5))[1:] == []
 
 
-def _batch(cls, msgs):
-    return cls.BATCH.from_samples(msgs)
-
-
-def _khz(cls, i: int, **kw):
-    """A 1 kHz sample (reference or estimate, by ``cls``)."""
-    m = _att(cls, i, **kw) if cls is ReferenceAttitude else _est("madgwick", i)
-    t = i * 1_000_000
-    if cls is ReferenceAttitude:
-        return m.model_copy(update={"t_device_ns": t})
-    return m.model_copy(update={"t_device_ns": t, "input_t_device_ns": t})
-
-
-def test_core_takes_batches_and_thins_the_derived_channels_above_100_hz():
-    """What the live bus carries: a batch on its key's channel of the batch schema (its bytes),
-    a stream end shown nowhere; at 1 kHz the derived channels keep every 10th seq — the same
-    seqs for estimate and reference, so every kept estimate has its error."""
+def test_core_takes_batches_and_stream_ends():
+    """A batch goes on its key's channel as its bytes; a stream end is shown nowhere."""
     from triax.schemas import StreamEnd
 
-    from triax.bus import encoding_text
-
     core = BridgeCore(RIG)
-    refs = _batch(ReferenceAttitude, [_khz(ReferenceAttitude, i) for i in range(0, 4)])
-    payload = refs.to_json()
-    out = core.handle(keys.reference(RIG), payload, time.time_ns(),
-                      encoding_text(type(refs)))
-    bus = out[0]
+    refs = codec.from_messages([_att(ReferenceAttitude, i) for i in range(4)])
+    payload = codec.encode(refs)
+    (bus,) = core.handle(keys.reference(RIG), payload, time.time_ns())
     assert bus.channel.topic == keys.reference(RIG) and bus.data == payload
-    assert bus.channel.schema_name == "triax.ReferenceBatch"
-    assert json.loads(bus.channel.schema_data) == json.loads(
-        json.dumps(ReferenceAttitude.BATCH.json_schema()))
-    assert core.deriver.stride(RIG) == 10  # learnt from the batch's seqs over its device times
-    assert [_decoded(o)["seq"] for o in out if o.channel.topic.startswith("/euler_deg")] == [0]
-    seen = {"ref": [], "err": [], "est": []}
-    for start in range(4, 200, 7):  # batches of 7 that do not line up with the stride
-        seqs = range(start, min(start + 7, 200))
-        for cls, name in ((ReferenceAttitude, "ref"), (AttitudeEstimate, "est")):
-            b = _batch(cls, [_khz(cls, i) for i in seqs])
-            key = keys.reference(RIG) if name == "ref" else keys.attitude(RIG, "madgwick")
-            for o in core.handle(key, b.to_json(), time.time_ns(), encoding_text(type(b))):
-                t = o.channel.topic
-                if t.startswith("/euler_err_deg"):
-                    seen["err"].append(_decoded(o)["seq"])
-                elif t.startswith("/euler_deg"):
-                    seen[name].append(_decoded(o)["seq"])
-    assert seen["ref"] == list(range(10, 200, 10))
-    assert seen["est"] == seen["err"] == list(range(10, 200, 10))
-    end = StreamEnd(rig=RIG, t_host_ns=1, samples=200, next_seq=200)
-    assert core.handle(keys.reference(RIG), end.to_json(), 1, encoding_text(StreamEnd)) == []
+    assert bus.channel.schema_name == "triax_msgs/msg/ReferenceBatch"
+    end = StreamEnd(rig=RIG, t_host_ns=1, samples=4, next_seq=4)
+    assert core.handle(keys.reference(RIG), end.to_json(), 1) == []
     assert core.counters["ends"] == 1 and core.counters["invalid"] == 0
-    assert core.counters["samples"] == 4 + 2 * 196  # every sample of every batch forwarded
-    # at 100 Hz nothing is thinned
-    slow = BridgeCore(RIG)
-    b = _batch(ReferenceAttitude, [_att(ReferenceAttitude, i) for i in range(5)])
-    out = slow.handle(keys.reference(RIG), b.to_json(), 1, encoding_text(type(b)))
-    assert slow.deriver.stride(RIG) == 1
-    assert [_decoded(o)["seq"] for o in out if o.channel.topic.startswith("/euler_deg")] == \
-        list(range(5))
+    assert core.counters["samples"] == 4
+
+
+def test_only_thinned_streams_are_subscribed_by_default():
+    from triax.services.evaluate.foxglove_bridge import viewer_keys
+
+    wanted = viewer_keys(RIG)
+    assert keys.error(RIG, "*") in wanted and keys.evaluation(RIG, "*") in wanted
+    assert not {keys.imu(RIG), keys.reference(RIG), keys.attitude(RIG, "*")} & set(wanted)
+    assert viewer_keys(RIG, full_rate=True) == [f"triax/{RIG}/**"]
 
 
 def test_core_builds_one_rms_table_of_every_variant():
@@ -178,22 +159,22 @@ def test_core_counts_hostile_input_and_bounds_its_channels():
     core = BridgeCore(RIG, SourceGuard("run-a"), max_topics=12)
     imu = ImuSample(rig=RIG, seq=0, t_device_ns=0, t_host_ns=0, run_id="run-a",
                     gyr_rad_s=(0, 0, 0), acc_m_s2=(0, 0, -9.8), mag_gauss=(0.2, 0, 0.4))
-    assert core.handle(keys.imu(RIG), imu.to_json(), 0)
+    assert core.handle(keys.imu(RIG), wire(imu), 0)
     assert core.handle(keys.imu(RIG), b"{not json", 0) == []
     assert core.handle(keys.imu(RIG), b" " * 70_000, 0) == []
-    assert core.handle(keys.imu("other"), imu.to_json(), 0) == []
+    assert core.handle(keys.imu("other"), wire(imu), 0) == []
     assert core.handle(f"triax/{RIG}/bogus", b"{}", 0) == []
     foreign = imu.model_copy(update={"run_id": "run-b"})
-    assert core.handle(keys.imu(RIG), foreign.to_json(), 0) == []
+    assert core.handle(keys.imu(RIG), wire(foreign), 0) == []
     # an estimate on another variant's key
     wrong = _est("madgwick", 1).model_copy(update={"run_id": "run-a"})
-    assert core.handle(keys.attitude(RIG, "vqf"), wrong.to_json(), 0) == []
+    assert core.handle(keys.attitude(RIG, "vqf"), wire(wrong), 0) == []
     assert core.counters["invalid"] == 3 and core.counters["unknown_keys"] == 2
     assert core.guard.foreign == 1
     # channels are bounded: hundreds of invented variants make no more than max_topics
     for i in range(300):
         est = _est(f"v{i}", 1).model_copy(update={"run_id": "run-a"})
-        core.handle(keys.attitude(RIG, f"v{i}"), est.to_json(), 0)
+        core.handle(keys.attitude(RIG, f"v{i}"), wire(est), 0)
     assert len(core.topics) == 12 and core.counters["ignored_topics"] > 0
 
 
@@ -206,13 +187,11 @@ def test_docs_layout_is_the_generated_one_and_names_only_real_topics():
     core = BridgeCore("rig1")
     topics = set()
     for v in VARIANTS:
-        core.rig = "rig1"
-        ref = _att(ReferenceAttitude, 1).model_copy(update={"rig": "rig1"})
-        est = _est(v, 1).model_copy(update={"rig": "rig1"})
+        err = codec.encode(_errors(v, [1], rig="rig1"))
         st = _stats(v, 1.0).model_copy(update={"rig": "rig1"})
-        for key, msg in ((keys.reference("rig1"), ref), (keys.attitude("rig1", v), est),
-                         (keys.evaluation("rig1", v), st)):
-            topics |= {o.channel.topic for o in core.handle(key, msg.to_json(), 1)}
+        topics |= {o.channel.topic for o in core.handle(keys.error("rig1", v), err, 1)}
+        topics |= {o.channel.topic for o in core.handle(keys.evaluation("rig1", v),
+                                                        st.to_json(), 1)}
     shown = set(re.findall(r'"(?:value|topicPath)": "(/[^".]+)\.', text))
     assert shown and shown <= topics, shown - topics
     panels = re.findall(r'"panelType": "(\w+)"', text)
@@ -277,9 +256,9 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
         up.wait_running()
         port = up.ports["--foxglove-port"]
         assert f"Foxglove/Lichtblick on ws://127.0.0.1:{port}" in up.text
-        wanted = {keys.imu(RIG), f"/tf/{RIG}/reference", "/tf/static", f"/rms/{RIG}",
+        wanted = {f"/tf/{RIG}/reference", "/tf/static", f"/rms/{RIG}",
                   *(f"/tf/{RIG}/{v}" for v in VARIANTS),
-                  *(keys.attitude(RIG, v) for v in VARIANTS),
+                  *(keys.error(RIG, v) for v in VARIANTS),
                   *(f"/euler_err_deg/{RIG}/{v}" for v in VARIANTS)}
         proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted, 8.0))
     finally:
@@ -297,14 +276,16 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
             if topic.startswith(f"/tf/{RIG}/"):
                 name = topic.rsplit("/", 1)[1]
                 assert doc["child_frame_id"] == f"imu_{name}"
-    # the counts follow the IMU rate: 100 Hz, one transform per sample and variant
-    imu = got[keys.imu(RIG)]
-    span_s = (imu[-1][0] - imu[0][0]) * 1e-9
+    # the counts follow the error stream: the 100 Hz rig thinned to 50 Hz (every 2nd seq),
+    # one transform and one error per scored pair and variant, the reference's once
     print("foxglove client:", {t: len(m) for t, m in sorted(got.items())})
-    assert 600 < len(imu) < 1000 and len(imu) / span_s == pytest.approx(100, rel=0.15)
+    first = got[f"/tf/{RIG}/reference"]
+    span_s = (first[-1][0] - first[0][0]) * 1e-9
+    assert 250 < len(first) < 500 and len(first) / span_s == pytest.approx(50, rel=0.2)
     for v in VARIANTS:
-        for topic in (f"/tf/{RIG}/{v}", keys.attitude(RIG, v)):
-            assert len(got[topic]) == pytest.approx(len(imu), rel=0.05), topic
-        assert len(got[f"/euler_err_deg/{RIG}/{v}"]) == pytest.approx(len(imu), rel=0.05), v
-    assert len(got[f"/tf/{RIG}/reference"]) == pytest.approx(len(imu), rel=0.05)
+        rows = sum(len(decode_with_schema(channels[keys.error(RIG, v)]["schemaName"], "ros2msg",
+                                          _schema_bytes(channels[keys.error(RIG, v)]),
+                                          d)["samples"]) for _, d in got[keys.error(RIG, v)])
+        assert len(got[f"/tf/{RIG}/{v}"]) == len(got[f"/euler_err_deg/{RIG}/{v}"]) == rows
+        assert rows == pytest.approx(len(first), rel=0.1), v
     assert got["/tf/static"] and got[f"/rms/{RIG}"]

@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from support import free_port, triax_cmd, wait_for
 from triax.schemas import (
     ALL_SCHEMAS,
+    AttitudeError,
     AttitudeEstimate,
     EncoderSample,
     EvaluationStats,
@@ -20,6 +21,7 @@ from triax.schemas import (
     MagCalibrationState,
     ReferenceAttitude,
     ServiceHealth,
+    codec,
     keys,
 )
 
@@ -47,6 +49,10 @@ VALID = {
     MagCalibrationState: {"mode": "auto", "state": "applied", "coverage": 0.3,
                           "offset_gauss": [0.02, 0.02, 0.01],
                           "matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]},
+    AttitudeError: {"variant": "madgwick", "input_seq": 1, "quat_wxyz": [1, 0, 0, 0],
+                    "ref_quat_wxyz": [1, 0, 0, 0], "euler_deg": [0, 0, 0],
+                    "ref_euler_deg": [0, 0, 0], "error_deg": [0, 0, 0], "total_deg": 0.0,
+                    "heading_deg": 0.0, "inclination_deg": 0.0},
 }
 HUGE = 10**30
 
@@ -76,11 +82,23 @@ OUT_OF_BOUNDS = [(s, f, v) for s in VALID for f, v in (
     (MagCalibrationState, "offset_gauss", [1e300, 0, 0]),
     (MagCalibrationState, "matrix", [[1, 0, 0], [0, 1, 0]]),
     (MagCalibrationState, "applied_from_seq", 2**64),
+    (AttitudeError, "total_deg", 180.5), (AttitudeError, "input_seq", 2**64),
 ]
 
 
 def payload(schema, **override) -> bytes:
     return json.dumps({**BASE, **VALID[schema], **override}).encode()
+
+
+def cdr(schema, **override) -> bytes:
+    """The wire form of one sample (a batch of one in the codec), ``override`` written as it
+    is — the codec's encoder checks nothing, so a value out of its bounds goes on the wire."""
+    fields = {**BASE, **VALID[schema]}
+    good = codec.from_messages([schema.model_validate(fields)])
+    cols = {k: v for k, v in override.items() if k in codec.layout(schema).by_name}
+    shared = {k: v for k, v in override.items() if k not in cols}
+    bad = good.replace(**{k: [v] for k, v in cols.items()}, **shared)
+    return codec.encode(bad)
 
 
 def test_the_valid_examples_are_valid_and_cover_every_schema():
@@ -130,26 +148,37 @@ def test_hostile_messages_are_counted_and_crash_no_service():
         time.sleep(0.5)
         rss0 = _rss_mb(procs["estimate-madgwick"].pid)
         for i in range(5):  # a legitimate stream first
-            bus.put_raw(keys.imu(RIG), payload(ImuSample, seq=i, t_device_ns=i * 10**7))
-        bus.put_raw(keys.imu(RIG), payload(ImuSample, seq=2**64))
+            bus.put_raw(keys.imu(RIG), cdr(ImuSample, seq=i, t_device_ns=i * 10**7))
+        bus.put_raw(keys.imu(RIG), cdr(ImuSample, seq=2**48 + 1))  # out of its bound
         for _ in range(3):
-            bus.put_raw(keys.imu(RIG), payload(ImuSample, rig="r" * 10_000_000))
-        bus.put_raw(keys.reference(RIG), payload(ReferenceAttitude, t_device_ns=HUGE))
+            bus.put_raw(keys.imu(RIG), b"\0" * 10_000_000)
+        bus.put_raw(keys.imu(RIG), payload(ImuSample, seq=6))  # JSON on a data key
+        bus.put_raw(keys.reference(RIG), cdr(ReferenceAttitude, t_device_ns=2**63))
         bus.put_raw(keys.attitude(RIG, "madgwick"),
-                    payload(AttitudeEstimate, t_device_ns=HUGE, input_t_device_ns=HUGE))
-        bus.put_raw(keys.attitude(RIG, "madgwick"), b"\xff not json")
+                    cdr(AttitudeEstimate, t_device_ns=2**63, input_t_device_ns=2**63))
+        bus.put_raw(keys.attitude(RIG, "madgwick"), b"\xff not cdr")
         for i in range(5):  # the evaluator still pairs and scores what is valid
             t = (i + 1) * 10**7
-            bus.put_raw(keys.reference(RIG), payload(ReferenceAttitude, seq=i, t_device_ns=t))
-            bus.put_raw(keys.attitude(RIG, "madgwick"), payload(
+            bus.put_raw(keys.reference(RIG), cdr(ReferenceAttitude, seq=i, t_device_ns=t))
+            bus.put_raw(keys.attitude(RIG, "madgwick"), cdr(
                 AttitudeEstimate, seq=i, t_device_ns=t, input_seq=i, input_t_device_ns=t))
+        # what the Foxglove bridge takes: the error stream, statistics, health
+        err = keys.error(RIG, "madgwick")
+        bus.put_raw(err, b"\xff not cdr")
+        bus.put_raw(err, b"\0" * 10_000_000)
+        bus.put_raw(err, cdr(AttitudeError, total_deg=500.0))
+        bus.put_raw(err, cdr(AttitudeError, variant="vqf"))  # another variant than its key
+        bus.put_raw(keys.evaluation(RIG, "madgwick"), payload(EvaluationStats, n_run=-1))
+        bus.put_raw(keys.evaluation(RIG, "madgwick"), b"{not json")
+        bus.put_raw(keys.health(RIG, "x"), payload(ServiceHealth, service="x",
+                                                   state="s" * 100))
 
         def settled():
             e, v = health["estimate-madgwick"].counters, health["evaluator"].counters
             f = health["foxglove"].counters
-            return e.get("invalid", 0) >= 4 and v.get("invalid", 0) >= 3 \
+            return e.get("invalid", 0) >= 5 and v.get("invalid", 0) >= 3 \
                 and v.get("matched", 0) >= 5 and f.get("invalid", 0) >= 7 \
-                and f.get("forwarded", 0) >= 15
+                and f.get("forwarded", 0) >= 5
         wait_for(settled, 15)
         time.sleep(1.5)  # a few more stats and health rounds after the hostile ones
         for name, p in procs.items():
@@ -170,4 +199,5 @@ def test_hostile_messages_are_counted_and_crash_no_service():
     assert ev["process_errors"] == 0 and ev["matched"] == 5
     fox = health["foxglove"].counters  # every valid message forwarded, the rest counted
     assert fox["invalid"] == 7 and fox["handler_errors"] == 0
+    assert ev["published_error"] == 3  # the scored pairs, thinned to 50 Hz: seqs 0, 2, 4
     print(f"\nestimator RSS {rss0:.0f} → {rss1:.0f} MB across three 10 MB payloads")

@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from triax.schemas import (
     ALL_SCHEMAS,
     AngleRms,
+    AttitudeError,
     AttitudeEstimate,
     EncoderSample,
     EvaluationStats,
@@ -31,6 +32,10 @@ EXAMPLES: list[Message] = [
     EncoderSample(**COMMON, counts=(32000, 65535, 0), counts_unwrapped=(32000, 65535, 65536),
                   angles_rad=(0.0, 2.0, 3.0)),
     ReferenceAttitude(**COMMON, quat_wxyz=(1.0, 0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0)),
+    AttitudeError(**COMMON, variant="madgwick", input_seq=7, quat_wxyz=(1, 0, 0, 0),
+                  ref_quat_wxyz=(1, 0, 0, 0), euler_deg=(0.0, 1.0, 2.0),
+                  ref_euler_deg=(0.0, 1.0, 1.5), error_deg=(0.0, 0.0, 0.5), total_deg=0.5,
+                  heading_deg=0.5, inclination_deg=0.0),
     AttitudeEstimate(**COMMON, variant="madgwick", params_hash="abc", quat_wxyz=(1, 0, 0, 0),
                      euler_rad=(0, 0, 0), input_seq=6, input_t_device_ns=1,
                      input_t_host_ns=2, latency_s=0.001, gap=True),
@@ -117,6 +122,8 @@ def test_key_expressions():
     assert keys.reference("rig1") == "triax/rig1/reference"
     assert keys.attitude("rig1", "madgwick") == "triax/rig1/attitude/madgwick"
     assert keys.evaluation("rig1", "ekf") == "triax/rig1/eval/ekf"
+    assert keys.error("rig1", "ekf") == "triax/rig1/error/ekf"
+    assert keys.parse(keys.error("rig1", "ekf")) == ("rig1", "error", "ekf")
     assert keys.health("rig1", "ingest") == "triax/rig1/health/ingest"
     assert keys.health("*", "*") == "triax/*/health/*"
     for bad in ("", "a/b", "a b", "**"):

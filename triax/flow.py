@@ -126,6 +126,8 @@ class Service:
     batch_samples = 128
     #: the longest the loop waits for input before its periodic work, s
     tick_s = 0.05
+    #: the state once set up (ingest: connecting, until its port is open)
+    ready_state = "running"
 
     def __init__(self, bus, rig: str, *, queue_samples: int = 8192, block: bool = True,
                  health_period_s: float = 1.0, logger=None, name: str | None = None) -> None:
@@ -247,7 +249,7 @@ class Service:
 
     def run(self) -> None:
         self.setup()
-        self.state = "running"
+        self.state = self.ready_state
         self.health.report()
         try:
             self.loop()

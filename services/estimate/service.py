@@ -171,10 +171,10 @@ class EstimatorCore:
     def _small(self, batch):
         """Sample by sample: the rule of the module's docstring, literally."""
         n = len(batch)
-        gyrs = np.asarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
-        accs = np.asarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
-        mags = np.asarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) if self.use_mag \
-            else None
+        gyrs = np.ascontiguousarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
+        accs = np.ascontiguousarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
+        mags = np.ascontiguousarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) \
+            if self.use_mag else None
         missing = np.asarray(batch.missing).tolist()
         t_dev = np.asarray(batch.t_device_ns).tolist()
         quat = np.empty((n, 4))
@@ -234,10 +234,10 @@ class EstimatorCore:
         seq = np.asarray(batch.seq, dtype=np.int64)
         t_dev = np.asarray(batch.t_device_ns, dtype=np.int64)
         gap = self._gaps(seq)
-        gyr = np.asarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
-        acc = np.asarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
-        mag = np.asarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) if self.use_mag \
-            else None
+        gyr = np.ascontiguousarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
+        acc = np.ascontiguousarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
+        mag = np.ascontiguousarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) \
+            if self.use_mag else None
         missing = np.asarray(batch.missing, dtype=np.int64)
         good = (missing & (MISSING_GYR | MISSING_ACC)) == 0
         good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)

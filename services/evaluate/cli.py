@@ -221,7 +221,9 @@ Score every attitude variant on the bus (triax/<rig>/attitude/*) against the ref
 time; unmatched entries expire after --max-lag seconds of device time (estimates count as
 n_missing). Per variant: RMS of roll/pitch/yaw (Z-Y-X, NED, wrapped) and BROAD's total/heading/
 inclination errors (ENU), over the run and over the last --window seconds, published as
-EvaluationStats on triax/<rig>/eval/<variant> at --publish-hz; health once a second on
+EvaluationStats on triax/<rig>/eval/<variant> at --publish-hz; the scored pairs themselves
+(each estimate as scored, its reference, their Euler errors) on triax/<rig>/error/<variant>,
+thinned to about --error-hz: what the dashboard and Foxglove show; health once a second on
 triax/<rig>/health/evaluator. The metrics are the offline evaluator's (metrics.py).
 
 --align: the first --align-window seconds of each variant are not scored but used to estimate
@@ -244,6 +246,10 @@ def _register_live(subparsers) -> None:
                    help="sliding window length, s of device time (default 10)")
     p.add_argument("--publish-hz", type=float, default=4.0,
                    help="EvaluationStats per variant per second (default 4)")
+    p.add_argument("--error-hz", type=float, default=50.0, metavar="HZ",
+                   help="the per-sample error stream (triax/<rig>/error/<variant>) thinned to "
+                   "about this many pairs a second, the same seqs for every variant (default "
+                   "50; 0: none)")
     p.add_argument("--align", action="store_true",
                    help="estimate the constant reference-frame and mounting rotations over the "
                    "first --align-window seconds and score after alignment")
@@ -274,6 +280,8 @@ def check_live(args) -> str | None:
         return "--window, --publish-hz, --align-window and --max-lag must be positive"
     if not -180.0 <= args.declination <= 180.0:
         return "--declination must be within ±180°"
+    if not 0 <= args.error_hz <= 10_000:
+        return "--error-hz must be between 0 and 10000"
     return None
 
 
@@ -291,7 +299,8 @@ def run_live(args) -> int:
     cfg = EvaluatorConfig(rig=args.rig, window_s=args.window, publish_hz=args.publish_hz,
                           align=args.align, align_window_s=args.align_window,
                           max_lag_s=args.max_lag, join=args.join, wrap_rule=args.wrap_rule,
-                          declination_deg=args.declination, variants=variants)
+                          declination_deg=args.declination, variants=variants,
+                          error_hz=args.error_hz)
     bus = open_bus(BusSettings.from_args(args))
     try:
         service = EvaluatorService(cfg, bus)

@@ -305,6 +305,7 @@ class IngestService(Service):
     subscriptions). ``bus`` is a :class:`triax.bus.Bus` (or anything with ``publisher``)."""
 
     name = SERVICE
+    ready_state = "connecting"
 
     def __init__(self, config: IngestConfig, bus,
                  opener: Callable[..., serial.SerialBase] | None = None) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from triax.bench.codec import cmd_bench_codec
 from triax.bench.common import MAX_P99_MS, rate_arg, variants_arg
 from triax.bench.ingest import cmd_bench_ingest
 from triax.bench.pipeline import cmd_bench_pipeline
@@ -9,7 +10,7 @@ from triax.bench.replay import cmd_bench_replay
 
 
 def register(what) -> None:
-    """``pipeline`` and ``replay`` under ``triax bench``."""
+    """``pipeline``, ``replay``, ``ingest`` and ``codec`` under ``triax bench``."""
     p = what.add_parser(
         "pipeline", help="the live pipeline on the simulated rig: loss, latency, CPU, memory",
         description="Run the pipeline as triax up would (router, simulated rig, ingest, the "
@@ -74,3 +75,18 @@ def register(what) -> None:
     p.add_argument("--samples", type=int, default=60_000, help="IMU samples (default 60000)")
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     p.set_defaults(func=cmd_bench_ingest)
+
+    p = what.add_parser(
+        "codec", help="the Python per sample beyond the compiled filter (estimator, "
+        "evaluator, recorder) and the wire encodings",
+        description="Each service's own code on real payloads, without the bus: an "
+        "estimator's decode → estimate → encode less the filter's run() on the same samples, "
+        "the evaluator's decode → pair → score → error stream of six variants, the "
+        "recorder's receive path and MCAP write of every stream; CPU µs per sample (best of "
+        "--repeats) at batch sizes 1–128, against the targets (≤ 0.5 µs estimator, ≤ 1 µs "
+        "evaluator and recorder: exit 1 when a batch of 128 misses one). Then one ImuBatch "
+        "decoded and encoded as pydantic JSON, stdlib JSON and the CDR codec.")
+    p.add_argument("--samples", type=int, default=4096, help="samples per run (default 4096)")
+    p.add_argument("--repeats", type=int, default=5, help="runs; the best is shown (default 5)")
+    p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    p.set_defaults(func=cmd_bench_codec)

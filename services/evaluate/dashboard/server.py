@@ -183,10 +183,10 @@ class DashboardCore:
         stream.last_emit = now
         return True
 
-    def on_errors(self, batch) -> Event | None:
-        """A batch of one variant's error stream (columns): its last pair is shown when the
-        variant is due, and its reference when the reference is due (that event goes to the
-        outbox); the others only count."""
+    def on_errors(self, batch) -> list[Event]:
+        """A batch of one variant's error stream (columns): its last pair's reference is shown
+        when the reference is due, the pair when the variant is due; the others only count
+        (``attitude`` and ``reference``: per error sample, each carries both)."""
         n = len(batch)
         variant = batch.variant
         self.counts["attitude"] += n
@@ -196,23 +196,25 @@ class DashboardCore:
             stream = self.streams[variant] = _Stream(self._maxlen)
         stream.received += n
         self.reference.received += n
+        self.counts["reference"] += n
         i = n - 1
         t = _num(int(batch.t_device_ns[i]) * 1e-9, 4)
+        events: list[Event] = []
         if self._due(self.reference):
             point = {"t": t, "q": [_num(float(v), 5) for v in batch.ref_quat_wxyz[i]],
                      "e": _round3(batch.ref_euler_deg[i])}
-            self.counts["reference"] += 1
             self.reference.shown += 1
             self.reference.keep(point, self.cfg.history_s)
-            self.outbox.append(("ref", point))
-        if not self._due(stream):
-            return None
-        point = {"v": variant, "t": t, "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
-                 "e": _round3(batch.euler_deg[i]), "err": _round3(batch.error_deg[i]),
-                 "total": _num(float(batch.total_deg[i]), 3)}
-        stream.shown += 1
-        stream.keep(point, self.cfg.history_s)
-        return "att", point
+            events.append(("ref", point))
+        if self._due(stream):
+            point = {"v": variant, "t": t,
+                     "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
+                     "e": _round3(batch.euler_deg[i]), "err": _round3(batch.error_deg[i]),
+                     "total": _num(float(batch.total_deg[i]), 3)}
+            stream.shown += 1
+            stream.keep(point, self.cfg.history_s)
+            events.append(("att", point))
+        return events
 
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
@@ -353,7 +355,8 @@ class DashboardApp:
         magcal."""
         with self.lock:
             if isinstance(message, Columns) and message.sample is AttitudeError:
-                self._publish(self.core.on_errors(message))
+                for event in self.core.on_errors(message):
+                    self._publish(event)
             elif isinstance(message, EvaluationStats):
                 self._publish(self.core.on_stats(message))
             elif isinstance(message, ServiceHealth):
