@@ -338,3 +338,21 @@ def test_service_publishes_filter_state_rate_limited():
     assert last.flags == int(st.flags) and last.phase == st.phase
     assert last.acc_innovation == pytest.approx(st.acc_innovation, abs=1e-12)
     assert health[-1].counters["filter_states"] == len(states)
+
+
+def test_decoded_batches_compile_nothing_beyond_the_warm_up():
+    """A decoded batch's columns are read-only views of the payload; fed to the filter as
+    they are, numba compiled a new (read-only) signature on the first sample of a live run —
+    minutes under load, every estimator silent meanwhile. The core feeds it copies."""
+    from triax.schemas import codec
+    from triax.services.estimate.service import warm_up
+
+    warm_up("madgwick", 100.0, None, True)
+    core = EstimatorCore("madgwick", RIG, 100.0)
+    kernels = (core.filter._update, core.filter._run)
+    before = [len(k.signatures) for k in kernels]
+    stream = samples_from_sim(n_s=1.0)
+    for size in (1, 5, 40):
+        payload = codec.encode(codec.from_messages(stream[:size]))
+        core.process_batch(codec.decode(payload, ImuSample))
+    assert [len(k.signatures) for k in kernels] == before

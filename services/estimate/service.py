@@ -71,6 +71,12 @@ def _finite(v) -> bool:
     return bool(np.isfinite(v).all())
 
 
+def _owned(column) -> np.ndarray:
+    """A column as a writeable C-contiguous float64 copy: a decoded batch's columns are
+    read-only views of the payload, and numba compiles a read-only array as another type."""
+    return np.array(column, dtype=np.float64, order="C")
+
+
 def service_name(variant: str) -> str:
     """The ``<service>`` part of the health key: ``estimate-<variant>``."""
     return f"estimate-{variant}"
@@ -171,9 +177,9 @@ class EstimatorCore:
     def _small(self, batch):
         """Sample by sample: the rule of the module's docstring, literally."""
         n = len(batch)
-        gyrs = np.ascontiguousarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
-        accs = np.ascontiguousarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
-        mags = np.ascontiguousarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) \
+        gyrs = _owned(batch.gyr_rad_s).reshape(n, 3)
+        accs = _owned(batch.acc_m_s2).reshape(n, 3)
+        mags = _owned(batch.mag_gauss).reshape(n, 3) \
             if self.use_mag else None
         missing = np.asarray(batch.missing).tolist()
         t_dev = np.asarray(batch.t_device_ns).tolist()
@@ -234,9 +240,9 @@ class EstimatorCore:
         seq = np.asarray(batch.seq, dtype=np.int64)
         t_dev = np.asarray(batch.t_device_ns, dtype=np.int64)
         gap = self._gaps(seq)
-        gyr = np.ascontiguousarray(batch.gyr_rad_s, dtype=np.float64).reshape(n, 3)
-        acc = np.ascontiguousarray(batch.acc_m_s2, dtype=np.float64).reshape(n, 3)
-        mag = np.ascontiguousarray(batch.mag_gauss, dtype=np.float64).reshape(n, 3) \
+        gyr = _owned(batch.gyr_rad_s).reshape(n, 3)
+        acc = _owned(batch.acc_m_s2).reshape(n, 3)
+        mag = _owned(batch.mag_gauss).reshape(n, 3) \
             if self.use_mag else None
         missing = np.asarray(batch.missing, dtype=np.int64)
         good = (missing & (MISSING_GYR | MISSING_ACC)) == 0
