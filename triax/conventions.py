@@ -22,21 +22,20 @@ _S = np.sqrt(0.5)
 Q_ENU_FROM_NED = np.array([0.0, _S, _S, 0.0])
 
 
+# The Hamilton product as out[k] = Σ_m sign[k, m] · p[left[k, m]] · q[right[k, m]], the terms
+# in the order of the written-out product (so the same sums, bit for bit): a few whole-array
+# operations instead of sixteen products of views (the live evaluator multiplies small batches).
+_QM_LEFT = np.array([[0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3]])
+_QM_RIGHT = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_QM_SIGN = np.array([[1.0, -1.0, -1.0, -1.0], [1.0, 1.0, 1.0, -1.0], [1.0, -1.0, 1.0, 1.0],
+                     [1.0, 1.0, -1.0, 1.0]])
+
+
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Hamilton product ``p ⊗ q``."""
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
-    pw, px, py, pz = np.moveaxis(p, -1, 0)
-    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
+    return (p[..., _QM_LEFT] * q[..., _QM_RIGHT] * _QM_SIGN).sum(axis=-1)
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -131,16 +130,17 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Z-Y-X Euler angles ``[roll, pitch, yaw]`` in radians (thesis §2)."""
     q = quat_normalize(q)
-    w, x, y, z = np.moveaxis(q, -1, 0)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     r31 = 2 * (x * z - w * y)
     r32 = 2 * (y * z + w * x)
     r33 = 1 - 2 * (x * x + y * y)
     r21 = 2 * (x * y + w * z)
     r11 = 1 - 2 * (y * y + z * z)
-    roll = np.arctan2(r32, r33)
-    pitch = -np.arcsin(np.clip(r31, -1.0, 1.0))
-    yaw = np.arctan2(r21, r11)
-    return np.stack([roll, pitch, yaw], axis=-1)
+    out = np.empty(q.shape[:-1] + (3,))
+    out[..., 0] = np.arctan2(r32, r33)
+    out[..., 1] = -np.arcsin(np.clip(r31, -1.0, 1.0))
+    out[..., 2] = np.arctan2(r21, r11)
+    return out
 
 
 def euler_to_quat(euler_rad: np.ndarray) -> np.ndarray:

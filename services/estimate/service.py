@@ -120,6 +120,7 @@ class EstimatorCore:
         self._prev_t_ns: int | None = None
         self._out_seq = 0
         self.last_dt_s: float | None = None
+        self._last_dt = 0.0
         self._last_att: Attitude | None = None
 
     def filter_state(self, seq: int) -> FilterStateSample | None:
@@ -244,12 +245,18 @@ class EstimatorCore:
         acc = _owned(batch.acc_m_s2).reshape(n, 3)
         mag = _owned(batch.mag_gauss).reshape(n, 3) \
             if self.use_mag else None
+        # a vector that is not finite has its missing bit (the model's and the codec's rule:
+        # checked where it arrived), so the mask says it all
         missing = np.asarray(batch.missing, dtype=np.int64)
+        if not missing.any():
+            q, e, f = self._filter(gyr, acc, mag, self._dts(t_dev))
+            self.last_dt_s = float(self._last_dt)
+            self._last_att = Attitude(q[-1].copy(), e[-1].copy(), int(f[-1]))
+            return q, e, f, gap
         good = (missing & (MISSING_GYR | MISSING_ACC)) == 0
-        good &= np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
         mag_ok = None
         if mag is not None:
-            mag_ok = ((missing & MISSING_MAG) == 0) & np.isfinite(mag).all(axis=1)
+            mag_ok = (missing & MISSING_MAG) == 0
             if mag_ok.all():
                 mag_ok = None
             else:
@@ -300,6 +307,7 @@ class EstimatorCore:
             self.counters["time_backwards"] += int(back.sum())
             dts[back] = 1.0 / self.rate_hz
         self._prev_t_ns = int(t_ns[-1])
+        self._last_dt = dts[-1]
         return dts
 
     def _segments(self, gyr, acc, mag, mag_ok, dts):

@@ -91,6 +91,7 @@ SERVICE = "evaluator"
 JOINS = ("seq", "t_device")
 #: the error stream goes out at most this often (viewers draw at 25–60 Hz)
 ERROR_PERIOD_S = 0.02
+_MAX_SHOWN = 4096  # error-stream pairs kept per variant until taken (a core without service)
 
 
 def _enu(q_ned: np.ndarray) -> np.ndarray:
@@ -140,6 +141,7 @@ class _Variant:
     run: RunningRmse = field(default_factory=RunningRmse)
     pending: dict = field(default_factory=dict)  # key -> (t_device_ns, q_est_enu, finite)
     matched: list = field(default_factory=list)  # (t_ns, q_est_enu, q_ref_enu, seq) unscored
+    shown: list = field(default_factory=list)  # the same, of the error stream, not yet taken
     window: deque = field(default_factory=deque)  # chunks (t_ns (n,), sq errors (n, 6))
     t_newest: int | None = None
     t_input_ns: int | None = None  # newest input device time of its estimates
@@ -178,8 +180,6 @@ class EvaluatorCore:
                          "refs_retired": 0, "estimates_expired": 0, "join_time_mismatch": 0,
                          "duplicate_references": 0, "ignored_variants": 0,
                          "nonfinite_pairs": 0, "alignments": 0, "errors_out": 0}
-        #: error-stream columns not yet taken (:meth:`take_errors`), per variant
-        self.errors_out: dict[str, list[Columns]] = {}
         self._stride: int | None = None  # the error stream's thinning, once the rate is known
         self._first_ref: tuple[int, int] | None = None  # (seq, t_device_ns)
         self._error_seq: dict[str, int] = {}
@@ -314,46 +314,60 @@ class EvaluatorCore:
             if v.align_t1 - v.align_t0 >= self.cfg.align_window_s * 1e9 and len(v.align_buf) >= 3:
                 self._finish_alignment(v)
             return
-        v.matched.append((t_ref, q_est_enu, q_ref, seq))
+        pair = (t_ref, q_est_enu, q_ref, seq)
+        v.matched.append(pair)
+        if self.cfg.error_hz > 0 and seq % (self._stride or 1) == 0 and \
+                len(v.shown) < _MAX_SHOWN:
+            v.shown.append(pair)
         if len(v.matched) >= 512:
             self._score(v)
 
-    def _error_stream(self, v: _Variant, t, seqs, q_est_enu, q_ref_enu, errs) -> None:
-        """The scored pairs whose seq is a multiple of the stride, as error-stream columns
-        (the estimate as scored and the reference, in NED; the errors in degrees)."""
-        if self.cfg.error_hz <= 0:
-            return
-        keep = seqs % (self._stride or 1) == 0
-        if not keep.any():
-            return
-        idx = np.flatnonzero(keep)
-        q_e = quat_canonical(enu_to_ned(q_est_enu[idx]))
-        q_r = quat_canonical(enu_to_ned(q_ref_enu[idx]))
-        deg = {k: np.degrees(np.asarray(errs[k], dtype=float)[idx]) for k in ERROR_KEYS}
-        m = len(idx)
-        first = self._error_seq.get(v.name, 0)
-        self._error_seq[v.name] = first + m
-        cols = codec.columns(
-            AttitudeError, self.cfg.rig, self._source["run_id"], self._source["session_id"],
-            variant=v.name, seq=np.arange(first, first + m), t_device_ns=t[idx],
-            t_host_ns=np.full(m, time.time_ns()), input_seq=seqs[idx], quat_wxyz=q_e,
-            ref_quat_wxyz=q_r, euler_deg=np.degrees(quat_to_euler(q_e)),
-            ref_euler_deg=np.degrees(quat_to_euler(q_r)),
-            error_deg=np.stack([deg["roll"], deg["pitch"], deg["yaw"]], axis=1),
-            total_deg=np.clip(deg["total"], 0.0, 180.0),
-            heading_deg=np.clip(deg["heading"], -180.0, 180.0),
-            inclination_deg=np.clip(deg["inclination"], 0.0, 180.0))
-        out = self.errors_out.setdefault(v.name, [])
-        out.append(cols)
-        self.counters["errors_out"] += m
-        if len(out) > 64:  # nobody takes them (a core without a service): bounded
-            del out[0]
-
     def take_errors(self) -> dict[str, list[Columns]]:
-        """The error-stream columns made since the last call, per variant (each list in
-        order; batches of at most MAX_BATCH)."""
-        out, self.errors_out = self.errors_out, {}
-        return {k: [b for c in v for b in _split(c)] for k, v in out.items()}
+        """The error stream since the last call, per variant (batches of at most MAX_BATCH):
+        the matched pairs whose seq is a multiple of the stride, scored as :meth:`_score`
+        scores them (the same function on the same pairs), every variant's in one go."""
+        shown = [(v, v.shown) for v in self.variants.values() if v.shown]
+        if not shown:
+            return {}
+        for v, _ in shown:
+            v.shown = []
+        pairs = [p for _, ps in shown for p in ps]
+        t = np.array([p[0] for p in pairs], dtype=np.int64)
+        q_est = np.array([p[1] for p in pairs])
+        q_ref = np.array([p[2] for p in pairs])
+        seqs = np.array([p[3] for p in pairs], dtype=np.int64)
+        start = 0
+        for v, ps in shown:
+            if v.alignment is not None:
+                q_est[start:start + len(ps)] = v.alignment.apply(q_est[start:start + len(ps)])
+            start += len(ps)
+        errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
+        deg = {k: np.degrees(np.asarray(errs[k], dtype=float)) for k in ERROR_KEYS}
+        q_e = quat_canonical(enu_to_ned(q_est))
+        q_r = quat_canonical(enu_to_ned(q_ref))
+        e_e, e_r = np.degrees(quat_to_euler(q_e)), np.degrees(quat_to_euler(q_r))
+        error = np.stack([deg["roll"], deg["pitch"], deg["yaw"]], axis=1)
+        now = time.time_ns()
+        out: dict[str, list[Columns]] = {}
+        start = 0
+        for v, ps in shown:
+            sl = slice(start, start + len(ps))
+            start += len(ps)
+            m = len(ps)
+            first = self._error_seq.get(v.name, 0)
+            self._error_seq[v.name] = first + m
+            cols = codec.columns(
+                AttitudeError, self.cfg.rig, self._source["run_id"],
+                self._source["session_id"], variant=v.name, seq=np.arange(first, first + m),
+                t_device_ns=t[sl], t_host_ns=np.full(m, now), input_seq=seqs[sl],
+                quat_wxyz=q_e[sl], ref_quat_wxyz=q_r[sl], euler_deg=e_e[sl],
+                ref_euler_deg=e_r[sl], error_deg=error[sl],
+                total_deg=np.clip(deg["total"][sl], 0.0, 180.0),
+                heading_deg=np.clip(deg["heading"][sl], -180.0, 180.0),
+                inclination_deg=np.clip(deg["inclination"][sl], 0.0, 180.0))
+            self.counters["errors_out"] += m
+            out[v.name] = _split(cols)
+        return out
 
     def _finish_alignment(self, v: _Variant) -> None:
         q_est = np.array([m[1] for m in v.align_buf])
@@ -373,13 +387,11 @@ class EvaluatorCore:
         t = np.array([m[0] for m in v.matched], dtype=np.int64)
         q_est = np.array([m[1] for m in v.matched])
         q_ref = np.array([m[2] for m in v.matched])
-        seqs = np.array([m[3] for m in v.matched], dtype=np.int64)
         v.matched = []
         if v.alignment is not None:
             q_est = v.alignment.apply(q_est)
         errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
         v.run.update(errs)
-        self._error_stream(v, t, seqs, q_est, q_ref, errs)
         sq = np.stack([np.asarray(errs[k], dtype=float) ** 2 for k in ERROR_KEYS], axis=1)
         v.window.append((t, sq))
         t_max = int(t.max())
@@ -553,8 +565,7 @@ class EvaluatorService(Service):
                 self.health.error(f"publish {s.variant} failed: {exc!r}", "publish")
 
     def publish_error_stream(self) -> None:
-        """The error stream: every pair scored since the last time, thinned."""
-        self.core.flush()
+        """The error stream: the pairs matched since the last time, thinned."""
         for variant, batches in self.core.take_errors().items():
             pub = self._publisher(self.error_pubs, AttitudeError,
                                   keys.error(self.cfg.rig, variant))
