@@ -140,8 +140,12 @@ class _Variant:
     name: str
     run: RunningRmse = field(default_factory=RunningRmse)
     pending: dict = field(default_factory=dict)  # key -> (t_device_ns, q_est_enu, finite)
-    matched: list = field(default_factory=list)  # (t_ns, q_est_enu, q_ref_enu, seq) unscored
-    shown: list = field(default_factory=list)  # the same, of the error stream, not yet taken
+    #: chunks of matched pairs not yet scored: (t_ns (k,), q_est_enu (k, 4), q_ref_enu (k, 4),
+    #: seq (k,))
+    matched: list = field(default_factory=list)
+    n_unscored: int = 0
+    shown: list = field(default_factory=list)  # chunks of the error stream's, not yet taken
+    n_shown: int = 0
     window: deque = field(default_factory=deque)  # chunks (t_ns (n,), sq errors (n, 6))
     t_newest: int | None = None
     t_input_ns: int | None = None  # newest input device time of its estimates
@@ -270,13 +274,19 @@ class EvaluatorCore:
         join = np.asarray(batch.input_seq).tolist() if self.cfg.join == "seq" else t
         refs = self.refs
         pending = v.pending
-        for i in range(n):
-            key = join[i]
-            entry = refs.get(key)
-            if entry is not None:
-                self._match(v, t[i], q_est[i], ok[i], entry)
-            else:
-                pending[key] = (t[i], q_est[i], ok[i])
+        entries = [refs.get(k) for k in join]
+        hits = [i for i, e in enumerate(entries) if e is not None]
+        if hits and self.cfg.align and v.alignment is None:  # aligning: pair by pair
+            for i in hits:
+                self._match(v, t[i], q_est[i], ok[i], entries[i])
+        elif hits:
+            self._match_many(v, [entries[i] for i in hits], np.asarray(t)[hits], q_est[hits],
+                             np.asarray(ok)[hits])
+        if len(hits) < n:  # their references have not come yet: they wait
+            for i, entry in enumerate(entries):
+                if entry is not None:
+                    continue
+                pending[join[i]] = (t[i], q_est[i], ok[i])
                 if len(pending) > self.cfg.max_pending:
                     del pending[next(iter(pending))]  # the oldest waiting
                     v.n_missing += 1
@@ -314,12 +324,44 @@ class EvaluatorCore:
             if v.align_t1 - v.align_t0 >= self.cfg.align_window_s * 1e9 and len(v.align_buf) >= 3:
                 self._finish_alignment(v)
             return
-        pair = (t_ref, q_est_enu, q_ref, seq)
-        v.matched.append(pair)
-        if self.cfg.error_hz > 0 and seq % (self._stride or 1) == 0 and \
-                len(v.shown) < _MAX_SHOWN:
-            v.shown.append(pair)
-        if len(v.matched) >= 512:
+        self._keep(v, (np.array([t_ref], dtype=np.int64), q_est_enu[None, :], q_ref[None, :],
+                       np.array([seq], dtype=np.int64)))
+
+    def _match_many(self, v: _Variant, refs: list, t_est: np.ndarray, q_est: np.ndarray,
+                    est_ok: np.ndarray) -> None:
+        """:meth:`_match` of many pairs at once (not while aligning): the references'
+        entries, and the estimates' device times, quaternions (ENU) and finiteness."""
+        for r in refs:
+            r[2] += 1
+        t_ref = np.array([r[0] for r in refs], dtype=np.int64)
+        self.counters["join_time_mismatch"] += int(np.count_nonzero(t_ref != t_est))
+        good = est_ok & np.array([r[3] for r in refs], dtype=bool)
+        k = int(np.count_nonzero(good))
+        self.counters["nonfinite_pairs"] += len(refs) - k
+        if not k:
+            return
+        self.counters["matched"] += k
+        v.n_matched += k
+        q_ref = np.array([r[1] for r in refs])
+        seq = np.array([r[4] for r in refs], dtype=np.int64)
+        chunk = (t_ref, q_est, q_ref, seq)
+        if k < len(refs):
+            chunk = tuple(c[good] for c in chunk)
+        self._keep(v, chunk)
+
+    def _keep(self, v: _Variant, chunk: tuple) -> None:
+        """Matched pairs (a chunk of arrays) for scoring, and those of the error stream."""
+        v.matched.append(chunk)
+        v.n_unscored += len(chunk[0])
+        if self.cfg.error_hz > 0 and v.n_shown < _MAX_SHOWN:
+            shown = chunk[3] % (self._stride or 1) == 0
+            if shown.all():
+                v.shown.append(chunk)
+                v.n_shown += len(chunk[0])
+            elif shown.any():
+                v.shown.append(tuple(c[shown] for c in chunk))
+                v.n_shown += int(np.count_nonzero(shown))
+        if v.n_unscored >= 512:
             self._score(v)
 
     def take_errors(self) -> dict[str, list[Columns]]:
@@ -331,16 +373,18 @@ class EvaluatorCore:
             return {}
         for v, _ in shown:
             v.shown = []
-        pairs = [p for _, ps in shown for p in ps]
-        t = np.array([p[0] for p in pairs], dtype=np.int64)
-        q_est = np.array([p[1] for p in pairs])
-        q_ref = np.array([p[2] for p in pairs])
-        seqs = np.array([p[3] for p in pairs], dtype=np.int64)
+            v.n_shown = 0
+        chunks = [c for _, cs in shown for c in cs]
+        t = np.concatenate([c[0] for c in chunks])
+        q_est = np.concatenate([c[1] for c in chunks])
+        q_ref = np.concatenate([c[2] for c in chunks])
+        seqs = np.concatenate([c[3] for c in chunks])
+        sizes = [sum(len(c[0]) for c in cs) for _, cs in shown]
         start = 0
-        for v, ps in shown:
+        for (v, _), m in zip(shown, sizes, strict=True):
             if v.alignment is not None:
-                q_est[start:start + len(ps)] = v.alignment.apply(q_est[start:start + len(ps)])
-            start += len(ps)
+                q_est[start:start + m] = v.alignment.apply(q_est[start:start + m])
+            start += m
         errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
         deg = {k: np.degrees(np.asarray(errs[k], dtype=float)) for k in ERROR_KEYS}
         q_e = quat_canonical(enu_to_ned(q_est))
@@ -350,10 +394,9 @@ class EvaluatorCore:
         now = time.time_ns()
         out: dict[str, list[Columns]] = {}
         start = 0
-        for v, ps in shown:
-            sl = slice(start, start + len(ps))
-            start += len(ps)
-            m = len(ps)
+        for (v, _), m in zip(shown, sizes, strict=True):
+            sl = slice(start, start + m)
+            start += m
             first = self._error_seq.get(v.name, 0)
             self._error_seq[v.name] = first + m
             cols = codec.columns(
@@ -376,18 +419,23 @@ class EvaluatorCore:
         self.counters["alignments"] += 1
         log.info("%s: aligned on %d samples: %s", v.name, len(v.align_buf),
                  v.alignment.as_dict())
-        v.matched.extend(v.align_buf)
+        buf = v.align_buf
         v.align_buf = []
+        self._keep(v, (np.array([m[0] for m in buf], dtype=np.int64),
+                       np.array([m[1] for m in buf]), np.array([m[2] for m in buf]),
+                       np.array([m[3] for m in buf], dtype=np.int64)))
         self._score(v)
 
     # ---- scoring ----------------------------------------------------------------------------
     def _score(self, v: _Variant) -> None:
         if not v.matched:
             return
-        t = np.array([m[0] for m in v.matched], dtype=np.int64)
-        q_est = np.array([m[1] for m in v.matched])
-        q_ref = np.array([m[2] for m in v.matched])
+        chunks = v.matched
         v.matched = []
+        v.n_unscored = 0
+        t = np.concatenate([c[0] for c in chunks])
+        q_est = np.concatenate([c[1] for c in chunks])
+        q_ref = np.concatenate([c[2] for c in chunks])
         if v.alignment is not None:
             q_est = v.alignment.apply(q_est)
         errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
