@@ -219,15 +219,16 @@ class EvaluatorCore:
         join = seqs if self.cfg.join == "seq" else t
         self._learn_rate(seqs[-1], t[-1])
         refs = self.refs
-        variants = list(self.variants.values())
-        for i in range(n):
-            key = join[i]
-            if key in refs:
-                self.counters["duplicate_references"] += 1
-            entry = [t[i], q_ref[i], 0, ok[i], seqs[i]]
-            refs[key] = entry
-            for v in variants:
-                est = v.pending.pop(key, None)
+        waiting = [v for v in self.variants.values() if v.pending]  # usually none: the
+        before = len(refs)  # reference comes first
+        entries = [[t[i], q_ref[i], 0, ok[i], seqs[i]] for i in range(n)]
+        refs.update(zip(join, entries, strict=True))
+        if len(refs) - before < n:  # some were there already
+            self.counters["duplicate_references"] += n - (len(refs) - before)
+        for v in waiting:
+            pending = v.pending
+            for key, entry in zip(join, entries, strict=True):
+                est = pending.pop(key, None)
                 if est is not None:
                     self._match(v, est[0], est[1], est[2], entry)
         t_max = max(t)
