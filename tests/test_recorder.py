@@ -350,3 +350,21 @@ def test_a_fitted_magnetometer_calibration_is_saved_beside_the_recording(tmp_pat
     # and the calibration's state is in the recording
     records, _ = read_log(mcap)
     assert len(bus_messages(records)[keys.magcal(RIG)]) == 3
+
+
+def test_a_file_is_rolled_after_max_chunks_so_the_writers_index_stays_bounded(tmp_path):
+    """The MCAP writer keeps one chunk index per chunk until its file is closed (~800 bytes
+    each): a recorder running for hours rolls files by chunk count, every file complete."""
+    log = RotatingLog(tmp_path, chunk_size=1024, max_chunks=5)
+    core = RecorderCore(log)
+    sent = messages(200)
+    for i, (key, msg) in enumerate(sent):
+        assert core.handle(key, wire(msg), 10_000 + i)
+    log.close()
+    assert len(log.files) >= 3
+    got = 0
+    for f in log.files:
+        _, reader = read_log(f)
+        assert reader.finalized and reader.chunks <= 5 + 1
+        got += reader.messages
+    assert got >= len(sent)  # every message, besides the derived channels

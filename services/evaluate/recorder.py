@@ -40,6 +40,7 @@ from triax.bus import Receiver
 from triax.flow import Service
 from triax.health import SAMPLES, EndAcks, HealthFields
 from triax.recording import DEFAULT_CHUNK_SIZE, LogWriter
+from triax.recording.writer import MAX_CHUNKS_PER_FILE
 from triax.sources import SourceGuard
 
 log = logging.getLogger("triax.recorder")
@@ -82,8 +83,9 @@ class RotatingLog:
     def __init__(self, out_dir, *, prefix: str = "triax", max_bytes: int | None = None,
                  max_seconds: float | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
                  compression: str = "zstd", derived: bool = True,
-                 clock=time.monotonic) -> None:
+                 clock=time.monotonic, max_chunks: int = MAX_CHUNKS_PER_FILE) -> None:
         self.out_dir = Path(out_dir)
+        self.max_chunks = max_chunks  #: chunks per file at most (the writer's index memory)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.prefix = prefix
         self.max_bytes = max_bytes
@@ -163,7 +165,8 @@ class RotatingLog:
         w = self.writer
         if w is None:
             return
-        too_big = self.max_bytes is not None and w.bytes_written >= self.max_bytes
+        too_big = (self.max_bytes is not None and w.bytes_written >= self.max_bytes) or \
+            w.chunks >= self.max_chunks
         too_old = (self.max_seconds is not None
                    and self._clock() - self._opened_at >= self.max_seconds)
         if too_big or too_old:

@@ -22,7 +22,14 @@ from triax.schemas.base import Message
 from triax.schemas.base import Schema as BusSchema
 from triax.schemas.codec import Columns
 
+#: A modest chunk: a kill loses at most this much (plus what arrived since the last flush).
 DEFAULT_CHUNK_SIZE = 64 * 1024
+#: Memory the writer keeps per chunk until the file is closed (its chunk index; measured).
+CHUNK_INDEX_BYTES = 800
+#: A file is finished and the next one begun after this many chunks (its index in memory
+#: then ~13 MB): a recorder's memory stays bounded however long it runs (at 1 kHz with the
+#: pipeline's ~25 channels and 64 KiB chunks, ~20 chunks a second: a file every ~14 minutes).
+MAX_CHUNKS_PER_FILE = 16384
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
 
@@ -183,6 +190,18 @@ class LogWriter:
         """A chunk was written during the last call: every message so far is on disk."""
         if self._file.count != before:
             self.messages_on_disk = self.messages
+
+    @property
+    def chunks(self) -> int:
+        """Chunks written so far (each keeps a chunk index in memory until the file closes)."""
+        return len(getattr(self._writer, "_Writer__chunk_indices", ()))
+
+    @property
+    def index_bytes(self) -> int:
+        """About what the writer holds in memory for the summary it writes at the end: one
+        chunk index per chunk written (~800 bytes with 20 channels, measured with
+        tracemalloc), so what a long recording costs until its file is closed."""
+        return self.chunks * CHUNK_INDEX_BYTES
 
     def write_unknown(self, key: str, payload: bytes, log_time_ns: int) -> None:
         """A payload on a key with no known schema: kept, on a schema-less channel."""
