@@ -3,8 +3,9 @@
 Every message carries the rig id, a per-stream sequence number, the device timestamp, the host
 timestamp and its source (``run_id``, ``session_id``: which run and which bus session published
 it; the publisher stamps them, see :mod:`triax.bus`). Each concrete schema names itself
-(``SCHEMA_NAME``) and has a version (``SCHEMA_VERSION``); the encoding on the bus is the model's
-JSON.
+(``SCHEMA_NAME``) and has a version (``SCHEMA_VERSION``). On the bus a data stream's samples
+travel as batches in the wire codec generated from these declarations
+(:mod:`triax.schemas.codec`: CDR); every other message as the model's JSON.
 
 The bus is shared and may be hostile, so every field is bounded here, where the payload is
 validated: times and sequence numbers to ranges that no arithmetic downstream can overflow,
@@ -59,8 +60,8 @@ class PayloadTooLarge(ValueError):
 
 
 class Schema(BaseModel):
-    """A payload the bus carries: named (``SCHEMA_NAME``), versioned (``SCHEMA_VERSION``), JSON
-    on the wire and in recordings."""
+    """A payload the bus carries: named (``SCHEMA_NAME``), versioned (``SCHEMA_VERSION``); JSON on
+    the wire and in recordings, except a data stream's batches (the wire codec)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -132,8 +133,10 @@ class Batch(Schema):
     A batch schema is generated from its sample schema by :func:`batch_of`: the fields in
     ``SHARED`` (the rig, the source, and e.g. an estimate's variant) once, every other field as
     a list with one entry per sample, each entry bounded as the sample's field is. Floats must
-    be finite (JSON has no NaN; a sample's "not measured" vector travels as its sample's wire
-    form does). Sample *i* of the batch is exactly the message :meth:`samples` gives.
+    be finite (JSON has no NaN; a sample's "not measured" vector travels as its sample's JSON
+    form does). Sample *i* of the batch is exactly the message :meth:`samples` gives. The
+    fields it shares are what the wire codec puts in a batch's header
+    (:mod:`triax.schemas.codec`); this JSON form is what older recordings hold.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)

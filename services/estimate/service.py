@@ -2,9 +2,10 @@
 
 :class:`EstimatorCore` is pure (ImuSample in, AttitudeEstimate out; no bus): it takes each
 sample's dt from the device timestamps, flags sequence gaps, and counts bad inputs.
-:class:`EstimatorService` is the loop around it: the Zenoh callback only puts the sample into an
-unbounded FIFO (never drops; Zenoh's callback threads never wait on the filter), the service
-thread takes samples out in order, runs the core, publishes the estimate on
+:class:`EstimatorService` is the loop around it (:class:`triax.flow.Service`): the Zenoh
+callback only puts each decoded batch into the bounded queue (when it is full the bus waits;
+nothing is dropped), the service thread takes what is queued in order, runs the core on it in
+one go, publishes the estimates (one batch, in the wire codec) on
 ``triax/<rig>/attitude/<variant>`` and its health (:mod:`triax.health`) on
 ``triax/<rig>/health/estimate-<variant>`` about once a second. It takes IMU samples of one
 source only (:mod:`triax.sources`): another run's, or a second ingest's, are refused and counted
