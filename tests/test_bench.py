@@ -25,7 +25,9 @@ CLI = [sys.executable, "-m", "triax.cli"]
 @pytest.mark.slow
 def test_bench_ingest_counts_every_sample_over_tcp():
     r = bench_ingest("tcp", samples=3000)
-    assert r["received"] == 3001  # t = 0 … duration
+    # the simulator writes round(duration × rate) samples (the stream end, which the JSON
+    # reader of before counted as one more, is no sample)
+    assert r["received"] == 3000
     assert r["seconds"] > 0 and r["samples_per_s"] > 0
 
 

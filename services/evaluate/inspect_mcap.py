@@ -5,13 +5,14 @@
 "finalized", "truncated", "defects", "messages_lost"}``:
 ``rate_hz`` = (count − 1) / (last − first sample time: a single message's log time; a batch's
 samples at its log time less how much earlier each was taken, by their host times); ``gaps`` =
-missing ``seq`` values of the stream (forward jumps only; a jump backwards starts counting
-again). Bus messages use their ``seq``, except attitude estimates (and the error stream),
-which use ``input_seq``: their gaps are IMU samples that got no estimate — also across a
-restart of the estimator, whose own seq starts again at 0. A batch record (``triax.ImuBatch`` …, what the live bus carries) counts its samples, each with its seq;
-a stream end (``triax.StreamEnd``) is no sample. ``schema`` is the message's (a key's batches
-are its messages). Derived and foreign channels use the MCAP sequence field. ``start_ns`` /
-``end_ns`` are the first and last log time (None for an empty file).
+missing ``seq`` values of the stream (forward jumps only; a jump backwards starts counting again).
+Bus messages use their ``seq``, except attitude estimates (and the error stream), which use
+``input_seq``: their gaps are IMU samples that got no estimate — also across a restart of the
+estimator, whose own seq starts again at 0. A batch record (``triax.ImuBatch`` …, what the live bus
+carries) counts its samples, each with its seq; a stream end (``triax.StreamEnd``) is no sample.
+``schema`` is the message's (a key's batches are its messages). Derived and foreign channels use
+the MCAP sequence field. ``start_ns`` / ``end_ns`` are the first and last log time (None for an
+empty file).
 
 The summary also says ``file``, ``finalized`` (a valid footer), ``truncated`` (cut short, e.g.
 by a kill: read up to its last complete chunk), ``defects`` (damaged chunks and records, each

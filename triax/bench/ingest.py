@@ -64,7 +64,7 @@ def bench_ingest(transport: str = "tcp", samples: int = 60_000, rate_hz: float =
             last, last_change = 0, time.monotonic()
             while time.monotonic() < deadline:
                 n = sum(k for k, _ in got)
-                if n > samples:  # the simulator writes samples + 1 (t = 0 … duration)
+                if n >= samples:
                     break
                 if n != last:
                     last, last_change = n, time.monotonic()
