@@ -3,7 +3,8 @@
 - :class:`BusSettings` — how to open a session: peer mode, multicast scouting off, explicit
   endpoints. From CLI flags (``--connect``/``--listen``, see :func:`add_bus_arguments`) or the
   environment (``TRIAX_ZENOH_CONNECT`` / ``TRIAX_ZENOH_LISTEN``, comma-separated endpoints).
-- :func:`open_bus` → :class:`Bus` with typed :meth:`Bus.publisher` / :meth:`Bus.subscribe`.
+- :func:`open_bus` → :class:`Bus` with typed :meth:`Bus.publisher` / :meth:`Bus.subscribe`
+  (and :meth:`Bus.subscribe_raw` for consumers that keep the bytes, through :class:`Receiver`).
 - Key expressions are spelled in :mod:`triax.schemas.keys` (re-exported here as ``keys``).
 - :func:`open_router` → a :class:`Bus` whose session is a Zenoh router (``triax router``).
 
@@ -18,9 +19,12 @@ Default (no endpoints given): loopback only. The first session on the host liste
 introduces the peers to each other). For other hosts, or a router, pass endpoints.
 
 Data topics are published reliably with blocking congestion control, so a slow subscriber slows
-the publisher instead of losing samples. A payload that fails validation (larger than
-``MAX_PAYLOAD_BYTES``, not JSON, a field out of its bounds: :mod:`triax.schemas.base`) is counted
-and logged once per kind of error, and never stops the subscriber.
+the publisher instead of losing samples. A data stream's samples travel as batches in the wire
+codec (:mod:`triax.schemas.codec`, CDR), everything else as its model's JSON. Every consumer
+receives through :class:`Receiver`, the one receive path: a payload that fails (larger than
+``MAX_PAYLOAD_BYTES``, not a valid batch or message of the key's schema, a field out of its
+bounds, naming another rig or variant than its key) is counted and logged once per kind of
+error, and never stops the subscriber.
 """
 
 from __future__ import annotations

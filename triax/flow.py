@@ -1,4 +1,6 @@
-"""Flow control inside a service: the bounded queue between the bus's threads and the service.
+"""Flow control inside a service — the bounded queue between the bus's threads and the service
+— and :class:`Service`, the one skeleton every service runs on (subscribe → queue → drain →
+core → publish, stream-end acknowledgements, health, final report).
 
 Zenoh calls a subscription's callback on its own threads; the estimator, the evaluator and the
 dashboard only put what arrives into a :class:`BoundedQueue` there, and one service thread
