@@ -77,8 +77,7 @@ def register(what) -> None:
     p.set_defaults(func=cmd_bench_ingest)
 
     p = what.add_parser(
-        "codec", help="the Python per sample beyond the compiled filter (estimator, "
-        "evaluator, recorder) and the wire encodings",
+        "codec", help="µs of Python per sample beyond the filter, and the wire encodings",
         description="Each service's own code on real payloads, without the bus: an "
         "estimator's decode → estimate → encode less the filter's run() on the same samples, "
         "the evaluator's decode → pair → score → error stream of six variants, the "
