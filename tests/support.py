@@ -135,12 +135,13 @@ def run_up(argv: list[str], timeout: float):
 ATTACKER = Path(__file__).resolve().parent / "attacker.py"
 
 
-def wire(message) -> tuple[bytes, str]:
+def attack_payload(message) -> tuple[bytes, str]:
     """A message as bytes on the bus and the encoding that names it — the one place tests
     make wire payloads for a hostile publisher (our public encoder, as an attacker could)."""
-    from triax.bus import encoding_text
+    from triax.bus import encoding_text, is_data
 
-    return message.model_dump_json().encode(), encoding_text(type(message))
+    schema = type(message).BATCH if is_data(type(message)) else type(message)
+    return wire(message), encoding_text(schema)
 
 
 def attack(endpoint: str, steps: list[tuple[str, object, int]], tmp, *, auth: str | None = None,
@@ -152,7 +153,7 @@ def attack(endpoint: str, steps: list[tuple[str, object, int]], tmp, *, auth: st
 
     plan = []
     for key, message, repeat in steps:
-        payload, encoding = wire(message)
+        payload, encoding = attack_payload(message)
         plan.append({"key": key, "encoding": encoding, "payload_hex": payload.hex(),
                      "repeat": repeat, "interval_s": interval_s})
     plan_file = Path(tmp) / f"plan-{time.monotonic_ns()}.json"
@@ -166,8 +167,9 @@ def attack(endpoint: str, steps: list[tuple[str, object, int]], tmp, *, auth: st
 def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: bytes,
                        payload: bytes) -> dict:
     """A message decoded against the schema its channel declares, as Foxglove would: protobuf
-    through the FileDescriptorSet, JSON validated against its JSON Schema. Raises when the
-    payload does not match."""
+    through the FileDescriptorSet, JSON validated against its JSON Schema, CDR through its
+    ros2msg definitions by mcap-ros2-support's decoder (fields as a dict; the rows of a
+    batch under ``samples``). Raises when the payload does not match."""
     import json
 
     if schema_encoding == "protobuf":
@@ -187,4 +189,57 @@ def decode_with_schema(schema_name: str, schema_encoding: str, schema_data: byte
         doc = json.loads(payload)
         jsonschema.validate(doc, json.loads(schema_data))
         return doc
+    if schema_encoding == "ros2msg":
+        from mcap_ros2._dynamic import generate_dynamic
+
+        decoded = generate_dynamic(schema_name, schema_data.decode())[schema_name](payload)
+        doc = {k: getattr(decoded, k) for k in decoded.__slots__}
+        doc["samples"] = [{k: getattr(r, k) for k in r.__slots__} for r in doc["samples"]]
+        return doc
     raise ValueError(f"unknown schema encoding {schema_encoding!r}")
+
+
+def wire(msg) -> bytes:
+    """The bytes the bus carries for ``msg``: a data stream's sample as a batch of one in the
+    wire codec (CDR), anything else its JSON."""
+    from triax.schemas import codec
+
+    from triax.bus import is_data
+
+    if is_data(type(msg)):
+        return codec.encode(codec.from_messages([msg]))
+    return msg.to_json()
+
+
+def write_json_recording(path, items) -> None:
+    """A recording as triax wrote them before the wire codec — every message JSON on a
+    ``jsonschema`` channel per key and schema, single messages and JSON batches — written
+    with the ``mcap`` library directly (not with triax's writer). ``items``: (key, pydantic
+    message or batch, log time ns[, the bytes to write instead of its JSON])."""
+    import json
+
+    from mcap.writer import CompressionType, Writer
+    from triax.schemas.base import Batch
+
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="triax 0.1.0 (JSON)")
+        schemas: dict[str, int] = {}
+        channels: dict[tuple[str, str], int] = {}
+        for key, msg, log_ns, *data in items:
+            name = msg.SCHEMA_NAME
+            if name not in schemas:
+                js = msg.json_schema()
+                if isinstance(msg, Batch):
+                    js["$id"] = f"{name}/1"  # the JSON batches were version 1
+                schemas[name] = w.register_schema(name, "jsonschema",
+                                                  json.dumps(js, sort_keys=True).encode())
+            ch = channels.get((key, name))
+            if ch is None:
+                ch = channels[(key, name)] = w.register_channel(key, "json", schemas[name],
+                                                                {"key": key})
+            seq = msg.seq[0] if isinstance(msg, Batch) else getattr(msg, "seq", 0)
+            w.add_message(ch, log_time=log_ns,
+                          data=data[0] if data else msg.model_dump_json().encode(),
+                          publish_time=log_ns, sequence=seq)
+        w.finish()

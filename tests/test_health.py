@@ -37,28 +37,28 @@ def test_a_run_takes_only_its_run_and_one_live_producer_per_key():
     live.update("s1", True)
     g = SourceGuard("runA", liveness=live)
     k = keys.imu("h1")
-    assert g.accept(k, imu(0, "runA", "s1"))
-    assert not g.accept(k, imu(1, "runB", "s9"))  # another run
-    assert not g.accept(k, imu(2, "", "s8"))  # a stray process outside any run
-    assert not g.accept(k, imu(3, "runA", "s2"))  # a second producer while s1 lives: intruder
-    assert g.accept(k, imu(4, "runA", "s1"))  # the owner keeps the key
+    assert g.accept(k, "runA", "s1")
+    assert not g.accept(k, "runB", "s9")  # another run
+    assert not g.accept(k, "", "s8")  # a stray process outside any run
+    assert not g.accept(k, "runA", "s2")  # a second producer while s1 lives: intruder
+    assert g.accept(k, "runA", "s1")  # the owner keeps the key
     assert g.foreign == 2 and g.intruders == 1 and g.handovers == 0
     assert "intruder" in g.last_foreign and "s1" in g.last_foreign
     live.update("s1", False)  # its token is lost: crashed, restarted
-    assert g.accept(k, imu(5, "runA", "s2"))  # the next one takes over, a counted event
+    assert g.accept(k, "runA", "s2")  # the next one takes over, a counted event
     assert g.handovers == 1 and "gone" in g.last_handover
-    assert not g.accept(k, imu(6, "runA", "s1"))  # the old one is retired: no mixing
+    assert not g.accept(k, "runA", "s1")  # the old one is retired: no mixing
     assert g.intruders == 2
 
 
 def test_only_the_runs_variants_are_taken():
     g = SourceGuard("runA", variants=["madgwick"])
-    assert g.accept(keys.attitude("h1", "madgwick"), imu(0, "runA", "s1"))
-    assert g.accept(keys.attitude("h1", "board"), imu(0, "runA", "s2"))  # the source's own
+    assert g.accept(keys.attitude("h1", "madgwick"), "runA", "s1")
+    assert g.accept(keys.attitude("h1", "board"), "runA", "s2")  # the source's own
     for key in (keys.attitude("h1", "fake"), keys.evaluation("h1", "fake"),
                 keys.filter_state("h1", "fake")):
-        assert not g.accept(key, imu(0, "runA", "s3"))
-    assert g.accept(keys.imu("h1"), imu(0, "runA", "s4"))  # not a variant's key
+        assert not g.accept(key, "runA", "s3")
+    assert g.accept(keys.imu("h1"), "runA", "s4")  # not a variant's key
     assert g.intruders == 3 and keys.attitude("h1", "fake") not in g.sources()
 
 
@@ -66,14 +66,14 @@ def test_outside_a_run_the_first_source_holds_a_key_until_it_falls_silent():
     clock = Clock()
     g = SourceGuard(takeover_s=2.0, clock=clock)
     k = keys.imu("h1")
-    assert g.accept(k, imu(0, "", "s1"))
+    assert g.accept(k, "", "s1")
     clock.t = 1.0
-    assert not g.accept(k, imu(1, "", "s2"))  # a second source while the first publishes
-    assert g.accept(k, imu(2, "", "s1"))
-    assert g.accept(keys.encoder("h1"), imu(0, "", "s2"))  # another key: its own first source
+    assert not g.accept(k, "", "s2")  # a second source while the first publishes
+    assert g.accept(k, "", "s1")
+    assert g.accept(keys.encoder("h1"), "", "s2")  # another key: its own first source
     clock.t = 3.5  # s1 silent for 2.5 s: a restarted producer may take over
-    assert g.accept(k, imu(3, "", "s2"))
-    assert not g.accept(k, imu(4, "", "s1"))
+    assert g.accept(k, "", "s2")
+    assert not g.accept(k, "", "s1")
     assert g.intruders == 2 and g.handovers == 1
     assert g.sources()[k].session_id == "s2"
 

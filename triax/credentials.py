@@ -9,7 +9,7 @@ a session id) but what the router it connects through has checked: a user name a
 - ``ingest``: ``imu``, ``encoder``, ``reference``, ``magcal`` and ``attitude/board`` (the
   source's own estimate);
 - ``estimate-<variant>``: ``attitude/<variant>`` and ``filter_state/<variant>``;
-- ``evaluator``: ``eval/*``;
+- ``evaluator``: ``eval/*`` and ``error/*`` (the per-sample error stream);
 - every service: its own ``health/<service>`` and a liveliness token (``triax/live/*``);
 - everyone may subscribe to (and receive) all of ``triax/**``. ``up`` (triax up's health
   watch) and ``reader`` (``triax status``, ``triax inspect`` on the bus) put nothing else.
@@ -54,7 +54,7 @@ def service_keys(rig: str, service: str) -> list[str]:
         variant = service[len(ESTIMATOR_PREFIX):]
         return own + [keys.attitude(rig, variant), keys.filter_state(rig, variant)]
     if service == "evaluator":
-        return own + [keys.evaluation(rig, "*")]
+        return own + [keys.evaluation(rig, "*"), keys.error(rig, "*")]
     if service in READERS:
         return []
     return own

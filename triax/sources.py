@@ -45,7 +45,7 @@ DEFAULT_TAKEOVER_S = 2.0
 _MAX_NOTED = 64  # refused (key, source) pairs remembered for the log-once
 _MAX_SESSIONS = 4096  # liveliness tokens remembered (a flood of them must not grow memory)
 #: Kinds of key whose name is a variant (checked against the run's variants).
-VARIANT_KINDS = ("attitude", "eval", "filter_state")
+VARIANT_KINDS = ("attitude", "eval", "filter_state", "error")
 #: Variants every run takes: the source's own estimate (ingest publishes it when its input
 #: format carries one; only ingest may put it, by the router's rules).
 ALWAYS_VARIANTS = frozenset({"board"})
@@ -135,14 +135,9 @@ class SourceGuard:
     def source_changes(self) -> int:  # the older name of handovers
         return self.handovers
 
-    def accept(self, key: str, message) -> bool:
-        """True when ``message`` (anything with ``run_id`` and ``session_id``) on ``key`` is
-        to be used."""
-        return self.accept_source(key, message.run_id, message.session_id)
-
-    def accept_source(self, key: str, run: str, session: str) -> bool:
-        """True when a message on ``key`` from run ``run``, session ``session`` is to be used;
-        otherwise it is counted."""
+    def accept(self, key: str, run: str, session: str) -> bool:
+        """True when a message of run ``run`` and session ``session`` (the sender's, as its
+        header says) on ``key`` is to be used."""
         now = self._clock()
         with self._lock:
             cur = self._keys.get(key)

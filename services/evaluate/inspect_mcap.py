@@ -3,17 +3,19 @@
 :func:`inspect_log` returns the JSON contract
 ``{"file", "topics": {TOPIC: {"schema", "count", "rate_hz", "gaps", "restarts"}}, "start_ns",
 "end_ns", "finalized", "truncated", "defects", "messages_lost"}``:
-``rate_hz`` = (count − 1) / (last − first log time); ``gaps`` = missing ``seq`` values of the
-stream (forward jumps only; a jump backwards starts counting again) plus one for each restart of
-its producer whose seq starts again (``restarts`` counts the new sessions: what a restarted
-evaluator would have scored while it was away is lost, however much that was). Bus messages
-use their JSON ``seq``, except attitude estimates, which use ``input_seq``: their gaps are
-IMU samples that got no estimate — also across a restart of the estimator, whose own seq starts
-again at 0. A batch
-record (``triax.ImuBatch`` …, what the live bus carries) counts its samples, each with its seq;
-a stream end (``triax.StreamEnd``) is no sample. ``schema`` is the message's (a key's batches
-are its messages). Derived and foreign channels use the MCAP sequence field. ``start_ns`` /
-``end_ns`` are the first and last log time (None for an empty file).
+``rate_hz`` = (count − 1) / (last − first sample time: a single message's log time; a batch's
+samples at its log time less how much earlier each was taken, by their host times); ``gaps`` =
+missing ``seq`` values of the stream (forward jumps only; a jump backwards starts counting again)
+plus one for each restart of its producer whose seq starts again (``restarts`` counts the new
+sessions: what a restarted evaluator would have scored while it was away is lost, however much
+that was).
+Bus messages use their ``seq``, except attitude estimates (and the error stream), which use
+``input_seq``: their gaps are IMU samples that got no estimate — also across a restart of the
+estimator, whose own seq starts again at 0. A batch record (``triax.ImuBatch`` …, what the live bus
+carries) counts its samples, each with its seq; a stream end (``triax.StreamEnd``) is no sample.
+``schema`` is the message's (a key's batches are its messages). Derived and foreign channels use
+the MCAP sequence field. ``start_ns`` / ``end_ns`` are the first and last log time (None for an
+empty file).
 
 The summary also says ``file``, ``finalized`` (a valid footer), ``truncated`` (cut short, e.g.
 by a kill: read up to its last complete chunk), ``defects`` (damaged chunks and records, each
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 from triax.schemas import ALL_SCHEMAS, BUS_SCHEMAS, Batch, StreamEnd
 
 from triax.recording import LogReader
@@ -68,27 +71,38 @@ class _Stream:
                 "restarts": self.restarts}
 
 
-_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq"}
+_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq",
+              "triax.AttitudeError": "input_seq", "triax.AttitudeErrorBatch": "input_seq"}
 #: batch schema name → its message's
 _BATCHES = {name: s.SAMPLE.SCHEMA_NAME for name, s in BUS_SCHEMAS.items()
             if isinstance(s, type) and issubclass(s, Batch)}
 
 
-def _seqs(record) -> tuple[list[int | None], str | None]:
-    """The seq of each sample in the record (None where it cannot be read; [] for a stream
-    end) and the session that sent it (None when not a bus message)."""
+def _samples(record) -> tuple[list[tuple[int, int | None]], str | None]:
+    """(time, seq) of each sample in the record (seq None where it cannot be read; [] for a
+    stream end) and the session that sent it (None when not a bus message). A batch's samples
+    are at its log time less how much earlier each was taken (their host times), a single
+    message at its log time."""
     name = record.schema_name
+    t = record.log_time_ns
     if not record.is_bus or (name not in ALL_SCHEMAS and name not in _BATCHES):
-        return ([] if name == StreamEnd.SCHEMA_NAME else [record.sequence]), None
+        return ([] if name == StreamEnd.SCHEMA_NAME else [(t, record.sequence)]), None
+    field = _SEQ_FIELD.get(name, "seq")
     try:
-        doc = json.loads(record.data)
-        value = doc[_SEQ_FIELD.get(name, "seq")]
-        session = doc.get("session_id") or None
-        if name in _BATCHES:
-            return [int(v) for v in value], session
-        return [int(value)], session
+        if record.is_cdr:
+            cols = record.decode()
+            seqs, host = np.asarray(getattr(cols, field)).tolist(), cols.t_host_ns.tolist()
+            session = cols.session_id or None
+        else:
+            m = json.loads(record.data)
+            session = m.get("session_id") or None
+            if name not in _BATCHES:
+                return [(t, int(m[field]))], session
+            seqs, host = [int(v) for v in m[field]], [int(v) for v in m["t_host_ns"]]
     except (ValueError, KeyError, TypeError, AttributeError):
-        return [None], None
+        return [(t, None)], None
+    last = host[-1]
+    return [(t + h - last, s) for h, s in zip(host, seqs, strict=True)], session
 
 
 def inspect_log(path) -> tuple[dict, LogReader]:
@@ -97,14 +111,14 @@ def inspect_log(path) -> tuple[dict, LogReader]:
     streams: dict[str, _Stream] = {}
     start = end = None
     for rec in reader:
-        seqs, session = _seqs(rec)
-        if not seqs:  # a stream end
+        samples, session = _samples(rec)
+        if not samples:  # a stream end
             continue
         s = streams.get(rec.topic)
         if s is None:
             s = streams[rec.topic] = _Stream(_BATCHES.get(rec.schema_name, rec.schema_name))
-        for seq in seqs:
-            s.add(rec.log_time_ns, seq, session)
+        for t, seq in samples:
+            s.add(t, seq, session)
         start = rec.log_time_ns if start is None else min(start, rec.log_time_ns)
         end = rec.log_time_ns if end is None else max(end, rec.log_time_ns)
     summary = {"file": str(path), "topics": {t: s.as_dict() for t, s in streams.items()},
