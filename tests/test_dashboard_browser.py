@@ -25,7 +25,6 @@ from triax.schemas import (
     AttitudeEstimate,
     EvaluationStats,
     MagCalibrationState,
-    ReferenceAttitude,
     ServiceHealth,
     codec,
     keys,
@@ -373,19 +372,24 @@ def test_magnetometer_line_says_what_it_waits_for_and_plots_break_at_gaps(browse
         assert "refused" not in text and "refused" in page.get_attribute("#magcal", "title")
 
         # 2 s of samples at 50 Hz, then 5 s of device time missing, then 2 s more
-        ref_pub = pub_bus.publisher(ReferenceAttitude, keys.reference(rig))
+        err_pub = pub_bus.publisher(AttitudeError, keys.error(rig, "madgwick"))
         att_pub = pub_bus.publisher(AttitudeEstimate, keys.attitude(rig, "madgwick"))
 
         def publish(k: int, t: float, reference: bool = True) -> None:
             e = np.radians(reference_euler_deg(t))
             q = tuple(euler_to_quat(e))
             c = dict(rig=rig, seq=k, t_device_ns=int(t * 1e9), t_host_ns=time.time_ns())
-            if reference:
-                ref_pub.put(ReferenceAttitude(**c, quat_wxyz=q, euler_rad=tuple(e)))
-            att_pub.put(AttitudeEstimate(**c, variant="madgwick", quat_wxyz=q,
-                                         euler_rad=tuple(e), input_seq=k,
-                                         input_t_device_ns=c["t_device_ns"],
-                                         input_t_host_ns=c["t_host_ns"]))
+            if reference:  # the evaluator's scored pair (a perfect estimate)
+                deg = tuple(np.degrees(e))
+                err_pub.put(AttitudeError(**c, variant="madgwick", input_seq=k, quat_wxyz=q,
+                                          ref_quat_wxyz=q, euler_deg=deg, ref_euler_deg=deg,
+                                          error_deg=(0.0, 0.0, 0.0), total_deg=0.0,
+                                          heading_deg=0.0, inclination_deg=0.0))
+            else:  # an estimate nobody scores
+                att_pub.put(AttitudeEstimate(**c, variant="madgwick", quat_wxyz=q,
+                                             euler_rad=tuple(e), input_seq=k,
+                                             input_t_device_ns=c["t_device_ns"],
+                                             input_t_host_ns=c["t_host_ns"]))
 
         def gaps() -> list[int]:
             return page.evaluate("() => [...document.querySelectorAll('canvas.plot')].map("

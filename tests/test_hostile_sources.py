@@ -17,7 +17,14 @@ import time
 import pytest
 from support import UpRun, attack, wait_for
 from test_isolation import recorded
-from triax.schemas import AttitudeEstimate, EvaluationStats, ImuSample, ReferenceAttitude, keys
+from triax.schemas import (
+    AttitudeError,
+    AttitudeEstimate,
+    EvaluationStats,
+    ImuSample,
+    ReferenceAttitude,
+    keys,
+)
 
 from triax.bus import BusSettings, open_bus
 from triax.status import HealthWatch
@@ -100,23 +107,32 @@ def test_a_nan_imu_sample_from_a_new_session_leaves_the_estimator_estimating(run
 def test_a_fake_reference_is_refused(run, tmp_path):
     fake = ReferenceAttitude(**_base(run), quat_wxyz=(0.0, 1.0, 0.0, 0.0),
                              euler_rad=(math.pi, 0.0, 0.0))
-    _hit(run, tmp_path, keys.reference(RIG), fake, ("evaluator", "recorder", "dashboard"))
+    _hit(run, tmp_path, keys.reference(RIG), fake, ("evaluator", "recorder"))
 
 
 def test_a_takeover_of_an_estimators_key_is_refused(run, tmp_path):
     fake = AttitudeEstimate(**_base(run), variant=VARIANT, quat_wxyz=(0.0, 1.0, 0.0, 0.0),
                             euler_rad=(math.pi, 0.0, 0.0), input_seq=10**6,
                             input_t_device_ns=1, input_t_host_ns=1)
-    _hit(run, tmp_path, keys.attitude(RIG, VARIANT), fake, ("evaluator", "recorder",
-                                                             "dashboard"))
+    _hit(run, tmp_path, keys.attitude(RIG, VARIANT), fake, ("evaluator", "recorder"))
+
+
+def test_a_fake_error_stream_is_refused_by_the_viewers(run, tmp_path):
+    """The dashboard shows the evaluator's error stream only (not the estimates): a second
+    publisher on a variant's error key is an intruder there, not a curve on the page."""
+    q = (0.0, 1.0, 0.0, 0.0)
+    fake = AttitudeError(**_base(run), variant=VARIANT, input_seq=10**6, quat_wxyz=q,
+                         ref_quat_wxyz=q, euler_deg=(180.0, 0.0, 0.0),
+                         ref_euler_deg=(180.0, 0.0, 0.0), error_deg=(0.0, 0.0, 0.0),
+                         total_deg=0.0, heading_deg=0.0, inclination_deg=0.0)
+    _hit(run, tmp_path, keys.error(RIG, VARIANT), fake, ("dashboard", "recorder"))
 
 
 def test_a_made_up_variant_is_never_scored(run, tmp_path):
     fake = AttitudeEstimate(**_base(run, seq=1), variant="fake", quat_wxyz=(1.0, 0, 0, 0),
                             euler_rad=(0.0, 0.0, 0.0), input_seq=1, input_t_device_ns=1,
                             input_t_host_ns=1)
-    _hit(run, tmp_path, keys.attitude(RIG, "fake"), fake, ("evaluator", "recorder",
-                                                            "dashboard"))
+    _hit(run, tmp_path, keys.attitude(RIG, "fake"), fake, ("evaluator", "recorder"))
     time.sleep(1.5)  # a few scoring rounds of the evaluator
     assert run.fake_evals == []
 

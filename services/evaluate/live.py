@@ -94,6 +94,14 @@ ERROR_PERIOD_S = 0.02
 _MAX_SHOWN = 4096  # error-stream pairs kept per variant until taken (a core without service)
 
 
+def _thin(chunk: tuple, stride: int) -> tuple:
+    """The pairs of a chunk ``(t, q_est, q_ref, seq)`` whose seq is a multiple of ``stride``."""
+    if stride == 1:
+        return chunk
+    keep = chunk[3] % stride == 0
+    return chunk if keep.all() else tuple(c[keep] for c in chunk)
+
+
 def _enu(q_ned: np.ndarray) -> np.ndarray:
     return quat_multiply(Q_ENU_FROM_NED, q_ned)
 
@@ -369,12 +377,17 @@ class EvaluatorCore:
         """The error stream since the last call, per variant (batches of at most MAX_BATCH):
         the matched pairs whose seq is a multiple of the stride, scored as :meth:`_score`
         scores them (the same function on the same pairs), every variant's in one go."""
+        stride = self._stride or 1
         shown = [(v, v.shown) for v in self.variants.values() if v.shown]
-        if not shown:
-            return {}
         for v, _ in shown:
             v.shown = []
             v.n_shown = 0
+        # pairs kept before the reference's rate (the stride) was known are thinned now, so
+        # what is shown does not depend on which stream's batches came first
+        shown = [(v, cs) for v, cs in ((v, [_thin(c, stride) for c in cs]) for v, cs in shown)
+                 if any(len(c[0]) for c in cs)]
+        if not shown:
+            return {}
         chunks = [c for _, cs in shown for c in cs]
         t = np.concatenate([c[0] for c in chunks])
         q_est = np.concatenate([c[1] for c in chunks])

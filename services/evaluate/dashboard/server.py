@@ -6,7 +6,9 @@
   variant and for the reference (the estimate as scored, its reference and their Z-Y-X Euler
   error — the evaluator's), keeps the last ``history_s`` of shown points, the latest
   statistics per variant and the latest health per service, and hands a snapshot of all that
-  to a page that connects.
+  to a page that connects. A variant with no error stream (no reference on the bus: a user's
+  own IMU, the board's filter) is shown from its estimates instead, decimated the same way,
+  without an error; once its error stream flows, its estimates are only counted.
 - :class:`ClientQueue` is one page's bounded queue of encoded events: when a page falls behind,
   the oldest events are dropped (and counted) — display data only; what the bus carries is
   never dropped (the subscriptions' callbacks only append and return).
@@ -15,8 +17,8 @@
   ``/events`` (Server-Sent Events) and ``/api/snapshot`` (JSON) from the standard library's
   ``ThreadingHTTPServer``.
 - :class:`DashboardService` (:class:`triax.flow.Service`) subscribes on the bus to the
-  thinned streams a page draws (the error stream, statistics, health, magcal; never the
-  full-rate data) — messages of one source per key only
+  thinned streams a page draws (the error stream, statistics, health, magcal) and to the
+  estimates, which it draws only for variants nobody scores — messages of one source per key only
   (:mod:`triax.sources`: another run's are refused and counted in ``foreign``, shown in its
   health and in the ``status`` event) — and publishes the dashboard's own health
   (:mod:`triax.health`) about once a second.
@@ -55,6 +57,7 @@ from urllib.parse import urlsplit
 from triax.schemas import (
     MAX_BATCH,
     AttitudeError,
+    AttitudeEstimate,
     EvaluationStats,
     MagCalibrationState,
     ServiceHealth,
@@ -69,6 +72,8 @@ log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _DEG = 180.0 / math.pi
+#: A variant whose error stream was heard this recently is shown from it, not its estimates.
+SCORED_HOLD_S = 2.0
 #: Counters that count something going wrong — errors, losses, gaps, doubts about the data:
 #: the page shows them when nonzero. (Totals that grow on a healthy run, such as the
 #: evaluator's ``refs_retired``, must not match.)
@@ -160,6 +165,7 @@ class DashboardCore:
         self.counts = {"attitude": 0, "reference": 0, "stats": 0, "health": 0, "magcal": 0}
         self.evicted = {"variants": 0, "services": 0}
         self.outbox: list[Event] = []  # events besides the one returned (evictions)
+        self._scored: dict[str, float] = {}  # variant → when its error stream was last heard
 
     def _seen(self, table: OrderedDict, name: str, limit: int, kind: str) -> None:
         """``name`` was heard from now; beyond ``limit`` names the longest silent is dropped."""
@@ -192,6 +198,9 @@ class DashboardCore:
         variant = batch.variant
         self.counts["attitude"] += n
         self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
+        self._scored[variant] = self.clock()
+        if len(self._scored) > self.cfg.max_variants:
+            self._scored.pop(next(iter(self._scored)))
         stream = self.streams.get(variant)
         if stream is None:
             stream = self.streams[variant] = _Stream(self._maxlen)
@@ -216,6 +225,32 @@ class DashboardCore:
             stream.keep(point, self.cfg.history_s)
             events.append(("att", point))
         return events
+
+    def on_estimates(self, batch) -> list[Event]:
+        """A batch of one variant's estimates (columns): shown (its last sample, when due, with
+        no error) only while the variant has no error stream — nothing scores it; otherwise
+        the error stream shows it and this is not counted twice."""
+        variant = batch.variant
+        heard = self._scored.get(variant)
+        if heard is not None and self.clock() - heard < SCORED_HOLD_S:
+            return []
+        n = len(batch)
+        self.counts["attitude"] += n
+        self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
+        stream = self.streams.get(variant)
+        if stream is None:
+            stream = self.streams[variant] = _Stream(self._maxlen)
+        stream.received += n
+        if not self._due(stream):
+            return []
+        i = n - 1
+        point = {"v": variant, "t": _num(int(batch.input_t_device_ns[i]) * 1e-9, 4),
+                 "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
+                 "e": [_num(math.degrees(float(v)), 3) for v in batch.euler_rad[i]],
+                 "err": None, "total": None}
+        stream.shown += 1
+        stream.keep(point, self.cfg.history_s)
+        return [("att", point)]
 
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
@@ -357,6 +392,9 @@ class DashboardApp:
         with self.lock:
             if isinstance(message, Columns) and message.sample is AttitudeError:
                 for event in self.core.on_errors(message):
+                    self._publish(event)
+            elif isinstance(message, Columns) and message.sample is AttitudeEstimate:
+                for event in self.core.on_estimates(message):
                     self._publish(event)
             elif isinstance(message, EvaluationStats):
                 self._publish(self.core.on_stats(message))
@@ -670,6 +708,7 @@ class DashboardService(Service):
     def setup(self) -> None:
         rig = self.cfg.rig
         self.subscribe(AttitudeError, keys.error(rig, "*"))
+        self.subscribe(AttitudeEstimate, keys.attitude(rig, "*"))
         self.subscribe(EvaluationStats, keys.evaluation(rig, "*"))
         self.subscribe(ServiceHealth, keys.health(rig, "*"))
         self.subscribe(MagCalibrationState, keys.magcal(rig))
