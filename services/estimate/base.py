@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from triax.conventions import GRAVITY_M_S2, Q_ENU_FROM_NED, quat_multiply, quat_to_euler
 
-from . import kernels as K
+from . import driver as D
 from .layout import Derived, Layout, Var
 
 Frame = Literal["NED", "ENU"]
@@ -31,16 +31,16 @@ Frame = Literal["NED", "ENU"]
 class Flag(IntFlag):
     """Per-sample status bits returned with every estimate."""
 
-    HELD = K.F_HELD  #: gyro/accel/dt not finite (or dt ≤ 0): the state was held
-    NO_MAG = K.F_NO_MAG  #: processed without a magnetometer (none given, invalid or zero)
-    ACC_REJECTED = K.F_ACC_REJECTED  #: accelerometer correction skipped (zero norm)
-    CALIBRATING = K.F_CALIBRATING  #: initial rest: estimating gyro bias, attitude from accel/mag
-    UNINITIALISED = K.F_UNINITIALISED  #: no valid sample yet; the output is the identity
-    MAG_DISTURBED = K.F_MAG_DISTURBED  #: magnetometer judged disturbed, its weight reduced
-    ACC_DISTURBED = K.F_ACC_DISTURBED  #: external acceleration detected, accel weight reduced
+    HELD = D.F_HELD  #: gyro/accel/dt not finite (or dt ≤ 0): the state was held
+    NO_MAG = D.F_NO_MAG  #: processed without a magnetometer (none given, invalid or zero)
+    ACC_REJECTED = D.F_ACC_REJECTED  #: accelerometer correction skipped (zero norm)
+    CALIBRATING = D.F_CALIBRATING  #: initial rest: estimating gyro bias, attitude from accel/mag
+    UNINITIALISED = D.F_UNINITIALISED  #: no valid sample yet; the output is the identity
+    MAG_DISTURBED = D.F_MAG_DISTURBED  #: magnetometer judged disturbed, its weight reduced
+    ACC_DISTURBED = D.F_ACC_DISTURBED  #: external acceleration detected, accel weight reduced
     #: dt exceeded ``max_dt_s``: the attitude was re-initialised from this sample's accel/mag
     #: (the gyro bias kept); during the initial rest, the interval was not counted
-    TIME_JUMP = K.F_TIME_JUMP
+    TIME_JUMP = D.F_TIME_JUMP
 
 
 class CommonParams(BaseModel):
@@ -81,7 +81,7 @@ class CommonParams(BaseModel):
         "degrees)."
     )
     mag_delay_s: float = Field(
-        0.0, ge=0, le=K.MAX_MAG_DELAY_S, description="The magnetometer lags the gyro by this "
+        0.0, ge=0, le=D.MAX_MAG_DELAY_S, description="The magnetometer lags the gyro by this "
         "much (s): each magnetometer sample is rotated forward by the bias-corrected gyro "
         "rotation over this interval before the filter sees it (causal). 0 = off."
     )
@@ -160,8 +160,8 @@ class Variant:
         self.order = order
         self.summary = summary
         self.bias_state = bias_state
-        self.layout = Layout((*K.DRIVER_STATE, *state), (*K.DRIVER_WORK, *work), Params, derived)
-        self.update_kernel, self.run_kernel = K.make_driver(init, update, name)
+        self.layout = Layout((*D.DRIVER_STATE, *state), (*D.DRIVER_WORK, *work), Params, derived)
+        self.update_kernel, self.run_kernel = D.make_driver(init, update, name)
 
     def __call__(self, rate_hz: float, params: CommonParams | dict | None = None, *,
                  frame: Frame = "NED", quat0=None) -> AttitudeFilter:
@@ -236,7 +236,7 @@ class AttitudeFilter:
         elif not isinstance(params, variant.Params):
             got = type(params).__name__
             raise TypeError(f"{variant.name} takes {variant.Params.__name__}, got {got}")
-        K.check_mag_delay(params.mag_delay_s, 1.0 / rate_hz)
+        D.check_mag_delay(params.mag_delay_s, 1.0 / rate_hz)
         self.variant = variant
         self.rate_hz = float(rate_hz)
         self.params = params
@@ -323,7 +323,7 @@ class AttitudeFilter:
             "mag_innovation": "norm of the last magnetometer innovation",
             "time_jumps": "samples whose dt exceeded max_dt_s",
         }
-        driver = {v.name for v in K.DRIVER_STATE}
+        driver = {v.name for v in D.DRIVER_STATE}
         for v in self.variant.layout.state_vars:
             if v.public and v.name not in driver:
                 values[v.name] = np.array(s[v.name])
