@@ -16,6 +16,14 @@ def norm3(v):
 
 
 @kernel(inline=True)
+def copy_into(dst, src):
+    """``dst[:] = src`` for arrays of one length, without the shape check (and the error
+    message numba compiles for it in every function that slices)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
+
+
+@kernel(inline=True)
 def normalize_quat(q):
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if n > 0.0 and math.isfinite(n):
@@ -145,7 +153,7 @@ def north_row(mag, c3, c1):
     return normalize3(c1)
 
 
-@kernel
+@kernel(shared=True)
 def triad(acc, mag, use_mag, q, rows):
     """Attitude from one accelerometer (+ magnetometer) sample; yaw 0 without a magnetometer.
     ``rows`` (3×3) is scratch for the DCM rows."""
@@ -167,17 +175,16 @@ def triad(acc, mag, use_mag, q, rows):
     quat_from_rows(c1, c2, c3, q)
 
 
-@kernel
-def output(q, enu, out):
-    """``out[0:4]`` = the estimate (converted to ENU when ``enu``), ``out[4:7]`` = its Z-Y-X
-    Euler angles — what ``update()`` returns."""
+@kernel(inline=True)
+def output(q, enu, out_q, out_euler):
+    """``out_q`` = the estimate (converted to ENU when ``enu``), ``out_euler`` = its Z-Y-X Euler
+    angles — what ``update()`` returns."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     if enu:
         # Q_ENU_FROM_NED ⊗ q with Q_ENU_FROM_NED = [0, s, s, 0], s = √½
         s = math.sqrt(0.5)
         w, x, y, z = s * (-x - y), s * (w + z), s * (w - z), s * (y - x)
-    out[0], out[1], out[2], out[3] = w, x, y, z
-    out[4] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-    out[5] = -math.asin(min(1.0, max(-1.0, 2 * (x * z - w * y))))
-    out[6] = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-
+    out_q[0], out_q[1], out_q[2], out_q[3] = w, x, y, z
+    out_euler[0] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    out_euler[1] = -math.asin(min(1.0, max(-1.0, 2 * (x * z - w * y))))
+    out_euler[2] = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))

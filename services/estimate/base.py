@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterator, Mapping, Sequence
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from enum import IntFlag
 from typing import Literal, NamedTuple
 
@@ -23,7 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from triax.conventions import GRAVITY_M_S2, Q_ENU_FROM_NED, quat_multiply, quat_to_euler
 
 from . import driver as D
-from .layout import Derived, Layout, Var
+from .jit import cache_dir, is_cached
+from .layout import Derived, Layout, Var, params_record
 
 Frame = Literal["NED", "ENU"]
 
@@ -115,11 +118,19 @@ def _batch3(v, name: str, n: int | None) -> np.ndarray:
     return a
 
 
-def sample_intervals(n: int, rate_hz: float | None, timestamps_s) -> np.ndarray:
-    """Per-sample dt: from timestamps (the first sample gets the median interval) or a rate.
+def sample_intervals(n: int, rate_hz: float | None, timestamps_s, dts=None) -> np.ndarray:
+    """Per-sample dt: as given (``dts``, seconds before each sample), from timestamps (the first
+    sample gets the median interval) or a rate.
 
-    Non-increasing timestamps give dt ≤ 0, which the kernel treats as a held sample.
+    Non-increasing timestamps (a dt ≤ 0) or a non-finite dt give a held sample (kernel).
     """
+    if dts is not None:
+        if timestamps_s is not None:
+            raise ValueError("give timestamps_s or dts, not both")
+        d = np.ascontiguousarray(dts, dtype=np.float64).reshape(-1)
+        if d.shape[0] != n:
+            raise ValueError(f"dts has {d.shape[0]} entries for {n} samples")
+        return d
     if timestamps_s is not None:
         t = np.asarray(timestamps_s, dtype=np.float64).reshape(-1)
         if t.shape[0] != n:
@@ -162,6 +173,75 @@ class Variant:
         self.bias_state = bias_state
         self.layout = Layout((*D.DRIVER_STATE, *state), (*D.DRIVER_WORK, *work), Params, derived)
         self.update_kernel, self.run_kernel = D.make_driver(init, update, name)
+        self._core = (init, update)
+        self.compiled = False
+
+    def signatures(self) -> tuple[tuple, tuple]:
+        """The argument types :class:`AttitudeFilter` calls ``update_kernel`` and ``run_kernel``
+        with (the only ones they are compiled for)."""
+        from numba import typeof, types
+
+        buf = typeof(np.zeros(1, self.layout.buffer))
+        f8, b1, vec, rows = types.float64, types.boolean, types.float64[::1], types.float64[:, ::1]
+        return ((buf, vec, vec, vec, b1, f8, b1, vec, vec),
+                (buf, rows, rows, rows, b1, vec, rows, types.int64[::1]))
+
+    def _core_signatures(self) -> tuple[tuple, tuple]:
+        """The argument types the driver calls the variant's ``init`` and ``update`` with."""
+        from numba import typeof, types
+
+        rec = typeof(np.zeros(1, self.layout.buffer)).dtype
+        s, p, w = rec.typeof("s"), rec.typeof("p"), rec.typeof("w")
+        v3, q4, b1 = w.typeof("acc_in"), w.typeof("q_init"), types.boolean
+        return (s, p, w, q4, v3, v3, b1), (s, p, w, v3, v3, v3, b1, types.float64)
+
+    def compile(self, progress: Callable[[str], None] | None = None) -> None:
+        """Compile this variant's entry points, or load them from the cache (a warm start: no
+        compiling at all), and close them to other argument types. Called by the first
+        ``update``/``run``; ``triax estimate`` calls it first to show ``progress`` (one text per
+        step, only when something is compiled)."""
+        with _COMPILING:
+            if self.compiled:
+                return
+            t0 = time.monotonic()
+            sigs = self.signatures()
+            entries = (self.update_kernel, self.run_kernel)
+            cold = not all(is_cached(d, sig) for d, sig in zip(entries, sigs, strict=True))
+            say = progress if progress is not None and cold else _silent
+            if cold:
+                self._compile_cold(sigs, say)
+            else:
+                for d, sig in zip(entries, sigs, strict=True):
+                    d.compile(sig)
+            for d in entries:
+                d.disable_compile()
+            self.compiled = True
+            if cold:
+                where = cache_dir(self.update_kernel)
+                say(f"{self.name} compiled in {time.monotonic() - t0:.1f} s (cached in "
+                    f"{where} for the next start)")
+
+    def _compile_cold(self, sigs, say: Callable[[str], None]) -> None:
+        """The variant's own functions first (another process may hold the shared driver's lock
+        meanwhile), then the shared driver, then the two entry points."""
+        head = f"compiling {self.name}"
+        say(f"{head}, step 1 of 4: its filter (no cached build of this code: the first start "
+            "after a change or an install)")
+        for fn, sig in zip(self._core, self._core_signatures(), strict=True):
+            fn.compile(sig)
+        cached = D.shared_cached(params_record(CommonParams))
+
+        def shared(waited: bool | None) -> None:
+            how = ("already loaded by this process" if waited is None else
+                   "another process compiled it: loading" if waited else
+                   "loading it" if cached else "compiling it once for every variant")
+            say(f"{head}, step 2 of 4: the shared driver ({how})")
+
+        D.compile_shared(params_record(CommonParams), shared)
+        say(f"{head}, step 3 of 4: update()")
+        self.update_kernel.compile(sigs[0])
+        say(f"{head}, step 4 of 4: run()")
+        self.run_kernel.compile(sigs[1])
 
     def __call__(self, rate_hz: float, params: CommonParams | dict | None = None, *,
                  frame: Frame = "NED", quat0=None) -> AttitudeFilter:
@@ -172,6 +252,11 @@ class Variant:
 
 
 _PHASES = ("uninitialised", "calibrating", "running")
+_COMPILING = threading.RLock()
+
+
+def _silent(text: str) -> None:
+    pass
 
 
 class FilterState(Mapping):
@@ -208,11 +293,17 @@ class FilterState(Mapping):
         return f"FilterState({', '.join(self._values)})"
 
 
+_ZERO3 = np.zeros(3)  # the magnetometer of a 6D sample (never written)
+_empty = np.empty
+_tuple_new = tuple.__new__  # Attitude._make without its call: a NamedTuple is its tuple
+
+
 def _vec3(v, name: str) -> np.ndarray:
+    """``v`` as a float64 array of 3 the kernels take (itself when it is one, else a copy)."""
     if (type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64
-            and v.flags.c_contiguous):
+            and v.flags.c_contiguous and v.flags.writeable):
         return v
-    a = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
+    a = np.array(v, dtype=np.float64).reshape(-1)
     if a.shape != (3,):
         raise ValueError(f"{name} must have 3 components, got shape {np.shape(v)}")
     return a
@@ -242,10 +333,12 @@ class AttitudeFilter:
         self.params = params
         self.frame = frame
         self._buf = variant.layout.new_buffer(params)
-        self._zero3 = np.zeros(3)
-        self._out = np.empty(7)
-        self._update = variant.update_kernel
-        self._run = variant.run_kernel
+        self._uses_mag = variant.uses_mag
+        self._dt = 1.0 / self.rate_hz
+        self._enu = frame == "ENU"
+        #: the compiled update once the variant is (closed to other argument types: a call with
+        #: others raises TypeError instead of compiling again)
+        self._update_kernel = variant.update_kernel if variant.compiled else None
         self.reset(quat0)
 
     @property
@@ -340,31 +433,57 @@ class AttitudeFilter:
     # -- processing ----------------------------------------------------------------------------
 
     def update(self, gyr, acc, mag=None, dt: float | None = None) -> Attitude:
-        """One sample: gyro rad/s, accel m/s² (specific force), mag any unit or None (6D)."""
+        """One sample: gyro rad/s, accel m/s² (specific force), mag any unit or None (6D).
+
+        The compiled kernel takes float64 arrays of 3 and a float dt as they are (its argument
+        types are checked by numba's dispatcher, in C); anything else is converted first."""
+        q = _empty(4)
+        e = _empty(3)
+        use_mag = mag is not None and self._uses_mag
+        flags = -1
+        kernel = self._update_kernel
+        if kernel is not None:
+            try:  # noqa: SIM105 — contextlib.suppress costs more than the call itself
+                flags = kernel(self._buf, gyr, acc, _ZERO3 if mag is None else mag, use_mag,
+                               self._dt if dt is None else dt, self._enu, q, e)
+            except TypeError:  # arguments of other types: converted below
+                pass
+        if flags < 0:
+            flags = self._update_converted(gyr, acc, mag, use_mag, dt, q, e)
+        return _tuple_new(Attitude, (q, e, flags))
+
+    def _update_converted(self, gyr, acc, mag, use_mag, dt, q, e) -> int:
+        """The first call (compiles the variant, or loads it), or inputs to convert."""
+        self.variant.compile()
+        self._update_kernel = self.variant.update_kernel
         g = _vec3(gyr, "gyr")
         a = _vec3(acc, "acc")
-        use_mag = mag is not None and self.variant.uses_mag
-        m = _vec3(mag, "mag") if mag is not None else self._zero3
-        step_dt = 1.0 / self.rate_hz if dt is None else float(dt)
-        out = self._out
-        flags = self._update(self._buf, g, a, m, use_mag, step_dt, self.frame == "ENU", out)
-        return Attitude(out[0:4].copy(), out[4:7].copy(), int(flags))
+        m = _vec3(mag, "mag") if mag is not None else _ZERO3
+        step_dt = self._dt if dt is None else float(dt)
+        return self.variant.update_kernel(self._buf, g, a, m, use_mag, step_dt, self._enu, q, e)
 
-    def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None):
+    def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None,
+            dts=None) -> RunResult:
         """N samples at once; identical to N successive :meth:`update` calls.
 
-        ``rate_hz`` defaults to the constructor's rate; ``timestamps_s`` (N,) gives each sample
-        its real dt instead.
+        Each sample's dt: ``dts`` (N,), the seconds before each sample (what :meth:`update`
+        takes as ``dt``), or from ``timestamps_s`` (N,): their differences, the first sample
+        the median one; else ``1 / rate_hz`` (default: the constructor's rate).
         """
         g = _batch3(gyr, "gyr", None)
         n = g.shape[0]
         a = _batch3(acc, "acc", n)
         use_mag = mag is not None and self.variant.uses_mag
         m = _batch3(mag, "mag", n) if mag is not None else np.zeros((n, 3))
-        dts = sample_intervals(n, rate_hz or self.rate_hz, timestamps_s)
+        d = sample_intervals(n, rate_hz or self.rate_hz, timestamps_s, dts)
         out_q = np.empty((n, 4))
         out_f = np.empty(n, dtype=np.int64)
-        self._run(self._buf, g, a, m, use_mag, dts, out_q, out_f)
+        self.variant.compile()
+        try:
+            self.variant.run_kernel(self._buf, g, a, m, use_mag, d, out_q, out_f)
+        except TypeError:  # read-only inputs: the kernel takes writable arrays only
+            g, a, m, d = (np.array(x, dtype=np.float64) for x in (g, a, m, d))
+            self.variant.run_kernel(self._buf, g, a, m, use_mag, d, out_q, out_f)
         if self.frame == "ENU":
             out_q = quat_multiply(Q_ENU_FROM_NED, out_q)
         return RunResult(out_q, out_f)

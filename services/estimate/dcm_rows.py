@@ -281,7 +281,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 c1[i] = -acc_mean[i]
             if K.normalize3(c1) > 0.0:
                 set_mag_reference(s, p, mag_mean, c1)
-        s.q[:] = q
+        K.copy_into(s.q, q)
 
     @kernel(inline=True)
     def fuse_rate(x, P, U, W, gyr, r_gyr):

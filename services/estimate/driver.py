@@ -15,8 +15,8 @@ import math
 
 import numpy as np
 
-from .algebra import output, rotate_row_by_rate, triad
-from .jit import kernel
+from .algebra import copy_into, output, rotate_row_by_rate, triad
+from .jit import compile_lock, is_cached, kernel
 from .layout import Var
 
 # Flags returned per sample (a bitmask); documented in base.Flag.
@@ -81,7 +81,7 @@ DRIVER_WORK = (
 # part), each with its own interval.
 
 
-@kernel
+@kernel(shared=True)
 def delay_push(hist_gyr, hist_dt, head, count, gyr, dt):
     """Add one gyro sample to the ring; returns the new ``(head, count)``."""
     size = hist_dt.shape[0]
@@ -93,7 +93,7 @@ def delay_push(hist_gyr, hist_dt, head, count, gyr, dt):
     return head, min(count + 1, size)
 
 
-@kernel
+@kernel(shared=True)
 def delay_compensate(hist_gyr, hist_dt, head, count, delay, mag, out):
     """``out`` = ``mag`` carried forward over the last ``delay`` seconds of the ring."""
     size = hist_dt.shape[0]
@@ -152,10 +152,12 @@ def check_mag_delay(delay_s: float, dt_s: float | None) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# The per-sample driver
+# The per-sample driver. What does not depend on the variant (the initial rest, TRIAD, the
+# magnetometer delay) is compiled once, for the driver's own records (compile_shared), and cached:
+# each variant then compiles only its own functions and the small step and entry points.
 
 
-@kernel
+@kernel(inline=True)
 def _rest_reset(s):
     s.rest_n = 0.0
     s.rest_t = 0.0
@@ -167,7 +169,7 @@ def _rest_reset(s):
         s.bias[i] = 0.0
 
 
-@kernel
+@kernel(inline=True)
 def _rest_add(s, gyr, acc, mag, mag_ok, dt):
     s.rest_n += 1.0
     s.rest_t += dt
@@ -180,7 +182,7 @@ def _rest_add(s, gyr, acc, mag, mag_ok, dt):
             s.rest_mag_sum[i] += mag[i]
 
 
-@kernel
+@kernel(inline=True)
 def _at_rest(s, p, gyr, acc):
     """Still at rest: gyro and accel both within a tolerance of their means so far, and the
     gyro below the largest plausible bias (a steady rotation is not a rest)."""
@@ -197,7 +199,7 @@ def _at_rest(s, p, gyr, acc):
     return dg <= p.rest_gyr_tol_rad_s ** 2 and da <= p.rest_acc_tol_m_s2 ** 2
 
 
-@kernel
+@kernel(inline=True)
 def _rest_means(s, w):
     """Mean accel and mag of the rest into ``w.acc_mean``, ``w.mag_mean``; True if any mag."""
     n = s.rest_n
@@ -208,18 +210,18 @@ def _rest_means(s, w):
     return s.rest_mag_n > 0.0
 
 
-@kernel
+@kernel(inline=True)
 def _rest_attitude(s, w):
     """The attitude during the rest: the given q0, else TRIAD of the means so far."""
     has_mag = _rest_means(s, w)
     if s.has_q0:
-        s.q[:] = s.q0
+        copy_into(s.q, s.q0)
     else:
         triad(w.acc_mean, w.mag_mean, has_mag, s.q, w.rows)
     return has_mag
 
 
-@kernel
+@kernel(inline=True)
 def _rest_finish(s, p, w, use_bias):
     """End the initial rest: take the gyro bias if the rest was long enough; leave the attitude
     seen at rest in ``w.q_init`` and the means in ``w`` for the variant's init."""
@@ -227,55 +229,110 @@ def _rest_finish(s, p, w, use_bias):
         for i in range(3):
             s.bias[i] = s.rest_gyr_sum[i] / s.rest_n
     has_mag = _rest_attitude(s, w)
-    w.q_init[:] = s.q
+    copy_into(w.q_init, s.q)
     s.phase = PHASE_RUNNING
     return has_mag
+
+
+@kernel(shared=True)
+def start(s, p, w, gyr, acc, mag, mag_ok, dt):
+    """Phases 0 and 1: the first valid sample, then the initial rest. Returns ``(flags, init,
+    has_mag)``: flags -1 when the sample should go on to the filter, else the flags to report;
+    ``init``: the variant's init is due now, from ``w.q_init``, ``w.acc_mean``, ``w.mag_mean``
+    and ``has_mag``."""
+    nomag = 0 if mag_ok else F_NO_MAG
+    if s.phase == PHASE_UNINITIALISED:
+        if acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] == 0.0:
+            return F_HELD | F_UNINITIALISED, False, False
+        _rest_reset(s)
+        _rest_add(s, gyr, acc, mag, mag_ok, dt)
+        g2 = gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2]
+        if p.gyro_bias_from_rest and g2 <= p.rest_gyr_max_rad_s ** 2:
+            s.phase = PHASE_CALIBRATING
+            _rest_attitude(s, w)
+            return F_CALIBRATING | nomag, False, False
+        # the attitude comes from this very sample: no gyro step over the interval before it
+        return nomag, True, _rest_finish(s, p, w, False)
+    if _at_rest(s, p, gyr, acc) and s.rest_t < p.rest_max_s:
+        _rest_add(s, gyr, acc, mag, mag_ok, dt)
+        _rest_attitude(s, w)
+        return F_CALIBRATING | nomag, False, False
+    return -1, True, _rest_finish(s, p, w, True)
+
+
+@kernel(shared=True)
+def relocate(s, w, acc, mag, mag_ok):
+    """After a time jump: the attitude from this sample alone (TRIAD) into ``s.q`` and
+    ``w.q_init``, for the variant's init; the gyro bias is kept."""
+    triad(acc, mag, mag_ok, w.q_init, w.rows)
+    copy_into(s.q, w.q_init)
+    s.time_jumps += 1
+
+
+#: What the shared functions are compiled for, in order (a callee before its callers): name →
+#: the argument types, from the driver's records (s, p, w) and their fields.
+def _shared_signatures(s_t, p_t, w_t) -> list:
+    from numba.core import types
+
+    v3, q4, rows = w_t.typeof("gyr_in"), w_t.typeof("q_init"), w_t.typeof("rows")
+    ring, ring_dt = s_t.typeof("delay_gyr"), s_t.typeof("delay_dt")
+    i8, f8, b1 = types.int64, types.float64, types.boolean
+    return [
+        (triad, (v3, v3, b1, q4, rows)),
+        (delay_push, (ring, ring_dt, i8, i8, v3, f8)),
+        (delay_compensate, (ring, ring_dt, i8, i8, f8, v3, v3)),
+        (start, (s_t, p_t, w_t, v3, v3, v3, b1, f8)),
+        (relocate, (s_t, w_t, v3, v3, b1)),
+    ]
+
+
+def compile_shared(params_record: np.dtype, progress=None) -> None:
+    """Compile (or load from the cache) the shared functions for the driver's own records, once
+    per process, then close them to further compiles: a variant's call then takes them for its
+    records by subtyping (jit.py). ``params_record``: the record of the CommonParams (a prefix
+    of every variant's parameters). ``progress(waited)`` is called once the lock is held
+    (``waited``: another process held it), or with None when this process has them already."""
+    from numba import typeof
+
+    from .layout import record
+
+    if start.signatures:  # done in this process
+        if progress is not None:
+            progress(None)
+        return
+    s_t = typeof(np.zeros(1, record(DRIVER_STATE))[0])
+    p_t = typeof(np.zeros(1, params_record)[0])
+    w_t = typeof(np.zeros(1, record(DRIVER_WORK))[0])
+    with compile_lock(start, "driver") as waited:
+        if progress is not None:
+            progress(waited)
+        for fn, sig in _shared_signatures(s_t, p_t, w_t):
+            fn.compile(sig)
+    start.disable_compile()
+    relocate.disable_compile()
+
+
+def shared_cached(params_record: np.dtype) -> bool | None:
+    """Whether the disk cache holds the shared functions (None: cannot tell)."""
+    from numba import typeof
+
+    from .layout import record
+
+    s_t = typeof(np.zeros(1, record(DRIVER_STATE))[0])
+    p_t = typeof(np.zeros(1, params_record)[0])
+    w_t = typeof(np.zeros(1, record(DRIVER_WORK))[0])
+    found = [is_cached(fn, sig) for fn, sig in _shared_signatures(s_t, p_t, w_t)]
+    return None if None in found else all(found)
 
 
 def make_driver(core_init, core_update, name: str):
     """The compiled entry points ``(update, run)`` of a variant from its two functions.
 
-    ``update(buf, gyr, acc, mag, use_mag, dt, enu, out) -> flags``: one sample, then
-    ``out`` = quaternion (ENU when ``enu``) and Euler angles. ``run(buf, gyr, acc, mag, use_mag,
-    dts, out_q, out_flags)``: N samples. ``buf`` is the variant's one-record buffer.
+    ``update(buf, gyr, acc, mag, use_mag, dt, enu, out_q, out_euler) -> flags``: one sample,
+    then ``out_q`` = its quaternion (ENU when ``enu``) and ``out_euler`` = its Euler angles; -1
+    (nothing done) if an input has not 3 entries. ``run(buf, gyr, acc, mag, use_mag, dts, out_q,
+    out_flags)``: N samples. ``buf`` is the variant's one-record buffer.
     """
-
-    @kernel
-    def start(s, p, w, gyr, acc, mag, mag_ok, dt):
-        """Phases 0 and 1: the first valid sample, then the initial rest. Returns -1 when the
-        sample should go on to the filter, else the flags to report."""
-        nomag = 0 if mag_ok else F_NO_MAG
-        if s.phase == PHASE_UNINITIALISED:
-            if acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] == 0.0:
-                return F_HELD | F_UNINITIALISED
-            _rest_reset(s)
-            _rest_add(s, gyr, acc, mag, mag_ok, dt)
-            g2 = gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2]
-            if p.gyro_bias_from_rest and g2 <= p.rest_gyr_max_rad_s ** 2:
-                s.phase = PHASE_CALIBRATING
-                _rest_attitude(s, w)
-                return F_CALIBRATING | nomag
-            has_mag = _rest_finish(s, p, w, False)
-            core_init(s, p, w, w.q_init, w.acc_mean, w.mag_mean, has_mag)
-            # the attitude comes from this very sample: no gyro step over the interval before it
-            return nomag
-        if _at_rest(s, p, gyr, acc) and s.rest_t < p.rest_max_s:
-            _rest_add(s, gyr, acc, mag, mag_ok, dt)
-            _rest_attitude(s, w)
-            return F_CALIBRATING | nomag
-        has_mag = _rest_finish(s, p, w, True)
-        core_init(s, p, w, w.q_init, w.acc_mean, w.mag_mean, has_mag)
-        return -1
-
-    @kernel
-    def restart(s, p, w, acc, mag, mag_ok):
-        """After a time jump: the attitude from this sample alone (TRIAD), the variant
-        re-initialised around it; the gyro bias is kept."""
-        triad(acc, mag, mag_ok, w.q_init, w.rows)
-        s.q[:] = w.q_init
-        s.time_jumps += 1
-        core_init(s, p, w, w.q_init, acc, mag, mag_ok)
-        return F_TIME_JUMP | (0 if mag_ok else F_NO_MAG)
 
     @kernel(inline=True)
     def step(s, p, w, use_mag, dt):
@@ -307,19 +364,24 @@ def make_driver(core_init, core_update, name: str):
         if s.phase != PHASE_RUNNING:
             # a jump during the rest adds no time to it; the first sample has no interval
             jumped = jump and s.phase == PHASE_CALIBRATING
-            f = start(s, p, w, gyr, acc, m, mag_ok, 0.0 if jumped else dt)
+            f, init, has_mag = start(s, p, w, gyr, acc, m, mag_ok, 0.0 if jumped else dt)
+            if init:
+                core_init(s, p, w, w.q_init, w.acc_mean, w.mag_mean, has_mag)
             if f >= 0:
                 return f | (F_TIME_JUMP if jumped else 0)
-            if jumped:  # the rest ended with the jump: bias taken, attitude from this sample
-                return restart(s, p, w, acc, m, mag_ok)
-            for i in range(3):  # the rest has just set the bias
-                gc[i] = gyr[i] - s.bias[i]
-        elif jump:
-            return restart(s, p, w, acc, m, mag_ok)
+            if not jumped:
+                for i in range(3):  # the rest has just set the bias
+                    gc[i] = gyr[i] - s.bias[i]
+        if jump:  # after the rest, or the rest ended with it: attitude from this sample
+            relocate(s, w, acc, m, mag_ok)
+            core_init(s, p, w, w.q_init, acc, m, mag_ok)
+            return F_TIME_JUMP | (0 if mag_ok else F_NO_MAG)
         return core_update(s, p, w, gc, acc, m, mag_ok, dt)
 
     @kernel(entry=name)
-    def update(buf, gyr, acc, mag, use_mag, dt, enu, out):
+    def update(buf, gyr, acc, mag, use_mag, dt, enu, out_q, out_euler):
+        if gyr.shape[0] != 3 or acc.shape[0] != 3 or mag.shape[0] != 3:
+            return -1
         b = buf[0]
         w = b.w
         for i in range(3):
@@ -328,7 +390,7 @@ def make_driver(core_init, core_update, name: str):
             w.mag_in[i] = mag[i]
         f = step(b.s, b.p, w, use_mag, dt)
         b.s.flags = f
-        output(b.s.q, enu, out)
+        output(b.s.q, enu, out_q, out_euler)
         return f
 
     @kernel(entry=name)

@@ -1,9 +1,12 @@
 """The one numba decorator of the estimation core, and a cache that stays the same size.
 
 ``@kernel`` compiles a function in nopython mode with the options every filter uses. Only the
-entry points called from Python (``@kernel(entry="<variant>")``: a variant's ``step``, ``run``,
-``output``) are cached on disk; everything they call is compiled into them, so a warm start loads
-a handful of files and compiles nothing.
+entry points called from Python (``@kernel(entry="<variant>")``: a variant's ``update`` and
+``run``) and the driver's functions every variant shares (``@kernel(shared=True)``, compiled once
+for the driver's own records, :func:`.driver.compile_shared`) are cached on disk; everything else
+is compiled into them, so a warm start loads a handful of files and compiles nothing, and a cold
+one compiles the shared driver once for all the variants (a lock file: the estimators of a
+``triax up`` start together, and one compiles it while the others wait for its files).
 
 Why not numba's own ``cache=True``: numba keys a cached closure by pickling its cell contents,
 and a captured ``Dispatcher`` pickles with a per-process UUID, so every process wrote a new
@@ -16,16 +19,19 @@ files of the stale entries are reused), and an entry point's file name carries i
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
+import os
 import warnings
 from functools import lru_cache
 from pathlib import Path
 
 from numba import njit
-from numba.core import caching
+from numba.core import caching, types
 from numba.core.dispatcher import Dispatcher
 from numba.core.errors import NumbaExperimentalFeatureWarning
+from numba.core.imputils import lower_cast
 
 log = logging.getLogger("triax.estimate.jit")
 
@@ -42,11 +48,18 @@ _PACKAGE = Path(__file__).resolve().parent
 #: Files of this package that no kernel is compiled from: changing them keeps the cache.
 _NOT_KERNELS = {"__init__.py", "bench.py", "cli.py", "service.py"}
 
-# Every state record starts with the driver's fields (kernels.DRIVER_STATE), so a driver function
-# compiled for one variant's record serves another's by numba's record subtyping (the same
-# offsets): correct by construction, and worth no warning.
+# Every record of a variant starts with the driver's fields (driver.DRIVER_STATE, DRIVER_WORK, the
+# CommonParams), so the driver's shared functions, compiled for those prefixes alone, take every
+# variant's records by numba's width subtyping of records (the same names, types and offsets):
+# correct by construction, and worth no warning. numba types such a call but has no lowering for
+# it; the record is a pointer to its bytes, and its prefix the same pointer.
 warnings.filterwarnings("ignore", message=r".*has been considered a subtype of.*",
                         category=NumbaExperimentalFeatureWarning)
+
+
+@lower_cast(types.Record, types.Record)
+def _record_as_prefix(context, builder, fromty, toty, val):
+    return builder.bitcast(val, context.get_value_type(toty))
 
 
 def kernel_sources() -> list[Path]:
@@ -104,10 +117,11 @@ class _Cache(caching.FunctionCache):
                 (hashlib.sha256(code).hexdigest(), hashlib.sha256(described).hexdigest()))
 
 
-def kernel(fn=None, *, inline: bool = False, entry: str | None = None):
+def kernel(fn=None, *, inline: bool = False, entry: str | None = None, shared: bool = False):
     """Compile ``fn`` with :data:`OPTIONS`. ``inline``: inlined into its callers at the IR level
     (small helpers returning tuples). ``entry``: an entry point called from Python, cached on disk
-    under a file name that carries ``entry`` (the variant's name)."""
+    under a file name that carries ``entry`` (the variant's name). ``shared``: a driver function
+    every variant calls, cached on disk under its own name."""
 
     def wrap(f):
         opts = dict(OPTIONS)
@@ -116,7 +130,7 @@ def kernel(fn=None, *, inline: bool = False, entry: str | None = None):
         if entry is not None:
             f.__qualname__ = f"{entry}.{f.__name__}"
         d = njit(**opts)(f)
-        if entry is not None:
+        if entry is not None or shared:
             try:
                 d._cache = _Cache(d.py_func)
             except Exception as exc:  # noqa: BLE001 — a numba without these internals
@@ -125,3 +139,50 @@ def kernel(fn=None, *, inline: bool = False, entry: str | None = None):
         return d
 
     return wrap(fn) if fn is not None else wrap
+
+
+def is_cached(dispatcher, sig) -> bool | None:
+    """Whether the disk cache holds ``dispatcher`` compiled for ``sig`` with the current sources
+    (None: cannot tell)."""
+    cache = getattr(dispatcher, "_cache", None)
+    if not isinstance(cache, _Cache):
+        return None
+    try:
+        key = cache._index_key(sig, dispatcher.targetctx.codegen())
+        return key in cache._cache_file._load_index()
+    except Exception:  # noqa: BLE001 — another numba's internals
+        return None
+
+
+def cache_dir(dispatcher) -> Path | None:
+    """The folder ``dispatcher``'s compiled code is cached in."""
+    cache = getattr(dispatcher, "_cache", None)
+    path = getattr(cache, "cache_path", None)
+    return Path(path) if path else None
+
+
+@contextlib.contextmanager
+def compile_lock(dispatcher, name: str):
+    """Held while compiling what several processes would otherwise compile at once (the
+    estimators of one ``triax up``): the first compiles and saves, the others wait and load.
+    An advisory lock on a file in the cache folder; released by the kernel if the holder dies.
+    Yields whether it had to wait."""
+    folder = cache_dir(dispatcher)
+    try:
+        import fcntl
+
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(folder / f"{name}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    except (ImportError, OSError, AttributeError):  # no lock: at worst compiled twice
+        yield False
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            waited = False
+        except BlockingIOError:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            waited = True
+        yield waited
+    finally:
+        os.close(fd)

@@ -7,6 +7,7 @@ the magnetometer delay, the initial rest, time jumps and the entry points ``upda
 from __future__ import annotations
 
 from .algebra import (
+    copy_into,
     cos_sin,
     cross_into,
     norm3,
@@ -49,7 +50,7 @@ __all__ = [
     "DELAY_SAMPLES", "DRIVER_STATE", "DRIVER_WORK", "F_ACC_DISTURBED", "F_ACC_REJECTED",
     "F_CALIBRATING", "F_HELD", "F_MAG_DISTURBED", "F_NO_MAG", "F_TIME_JUMP", "F_UNINITIALISED",
     "MAX_MAG_DELAY_S", "PHASE_CALIBRATING", "PHASE_RUNNING", "PHASE_UNINITIALISED",
-    "check_mag_delay", "compensate_mag_delay", "compensate_mag_delay_batch", "cos_sin",
+    "check_mag_delay", "copy_into", "compensate_mag_delay", "compensate_mag_delay_batch", "cos_sin",
     "cross_into", "delay_compensate", "delay_push", "downdate", "gain_block", "gain_triple",
     "gain_unit", "make_driver", "norm3", "normalize3", "normalize_quat", "north_row", "output",
     "quat_from_rows", "quat_integrate", "rotate_row_by_rate", "rows_from_quat",

@@ -72,6 +72,11 @@ def param_vars(params_cls: type[BaseModel], derived: Sequence[Derived]) -> list[
     return out + [Var(d.name, (), d.doc) for d in derived]
 
 
+def params_record(params_cls: type[BaseModel], derived: Sequence[Derived] = ()) -> np.dtype:
+    """The parameter record of ``params_cls`` (and ``derived``): the ``p`` of a buffer."""
+    return record(param_vars(params_cls, derived))
+
+
 class Layout:
     """The one generated layout of a variant: its buffer's record type and how to fill it."""
 
@@ -83,7 +88,7 @@ class Layout:
         self.derived = tuple(derived)
         self.param_vars = tuple(param_vars(params_cls, derived))
         self.state = record(self.state_vars)
-        self.params = record(self.param_vars)
+        self.params = params_record(params_cls, derived)
         self.work = record(self.work_vars)
         self.buffer = np.dtype([("s", self.state), ("p", self.params), ("w", self.work)],
                                align=True)

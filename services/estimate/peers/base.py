@@ -7,8 +7,9 @@ importing this module never needs the extra. Peers estimate body→ENU quaternio
 is unchanged).
 
 Peers run at one fixed rate: ``run(..., timestamps_s=...)`` uses the mean rate of the timestamps
-(``(N − 1) / (t[-1] − t[0])``), and ``update(..., dt=...)`` uses ``dt`` only where the peer allows
-a per-sample interval (``ahrs_madgwick``, ``fusion``); VQF keeps its constructor rate.
+(``(N − 1) / (t[-1] − t[0])``), ``run(..., dts=...)`` that of the intervals after the first, and
+``update(..., dt=...)`` uses ``dt`` only where the peer allows a per-sample interval
+(``ahrs_madgwick``, ``fusion``); VQF keeps its constructor rate.
 
 Flags: peers report nothing but :attr:`Flag.NO_MAG` (6D) and :attr:`Flag.HELD` (a non-finite
 input sample; the previous estimate is repeated and the peer is not fed the sample).
@@ -27,13 +28,21 @@ from triax.conventions import enu_to_ned, ned_to_enu, quat_to_euler
 from ..base import Attitude, Flag, Frame, RunResult, _batch3, _vec3
 
 
-def _mean_rate(timestamps_s, n: int) -> float | None:
-    if timestamps_s is None:
+def _mean_rate(timestamps_s, n: int, dts=None) -> float | None:
+    if dts is not None:
+        if timestamps_s is not None:
+            raise ValueError("give timestamps_s or dts, not both")
+        d = np.asarray(dts, dtype=np.float64).reshape(-1)
+        if d.shape[0] != n:
+            raise ValueError(f"dts has {d.shape[0]} entries for {n} samples")
+        span = float(np.sum(d[1:])) if n > 1 else np.nan
+    elif timestamps_s is None:
         return None
-    t = np.asarray(timestamps_s, dtype=np.float64).reshape(-1)
-    if t.shape[0] != n:
-        raise ValueError(f"timestamps_s has {t.shape[0]} entries for {n} samples")
-    span = t[-1] - t[0] if n > 1 else np.nan
+    else:
+        t = np.asarray(timestamps_s, dtype=np.float64).reshape(-1)
+        if t.shape[0] != n:
+            raise ValueError(f"timestamps_s has {t.shape[0]} entries for {n} samples")
+        span = t[-1] - t[0] if n > 1 else np.nan
     if not (np.isfinite(span) and span > 0):
         return None
     return (n - 1) / span
@@ -128,12 +137,13 @@ class PeerFilter:
         q = self.quat
         return Attitude(q, quat_to_euler(q), int(flags))
 
-    def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None):
+    def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None,
+            dts=None):
         g = _batch3(gyr, "gyr", None)
         n = g.shape[0]
         a = _batch3(acc, "acc", n)
         m = None if mag is None else _batch3(mag, "mag", n)
-        rate = _mean_rate(timestamps_s, n) or rate_hz or self.rate_hz
+        rate = _mean_rate(timestamps_s, n, dts) or rate_hz or self.rate_hz
         if rate != self.rate_hz:
             if self._seen:
                 raise ValueError(

@@ -643,7 +643,7 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
     s.rest_time = 0.0
     s.mag_delay_est_s = 0.0
     s.coef_dt = 0.0
-    s.q[:] = q  # bias_est is kept: a re-initialisation after a time jump keeps the bias
+    K.copy_into(s.q, q)  # bias_est is kept: a re-initialisation after a time jump keeps the bias
     P[0, 0] = p.var_tilt0
     P[1, 1] = p.var_tilt0
     P[2, 2] = p.var_head0 if has_mag else math.pi**2

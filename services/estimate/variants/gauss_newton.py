@@ -37,7 +37,7 @@ WORK = (Var("q_obs", 4, "the Gauss–Newton attitude observation"),)
 
 @kernel
 def init(s, p, w, q, acc_mean, mag_mean, has_mag):
-    s.q[:] = q
+    K.copy_into(s.q, q)
 
 
 @kernel(inline=True)
@@ -110,7 +110,7 @@ def update(s, p, w, gyr, acc, mag, use_mag, dt):
     mag_u, _ = unit(mag)
     b = mag_reference_of(q, mag_u) if use_mag else (0.0, 0.0, 0.0)
     qo = w.q_obs
-    qo[:] = q
+    K.copy_into(qo, q)
     gn_observation(s, qo, acc_u, mag_u, b, use_mag, p.iterations, p.damping)
     # blend towards the observation's nearest sign (q and −q are one rotation)
     sign = 1.0 if qo[0] * q[0] + qo[1] * q[1] + qo[2] * q[2] + qo[3] * q[3] >= 0.0 else -1.0

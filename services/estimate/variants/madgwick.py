@@ -26,7 +26,7 @@ class MadgwickParams(CommonParams):
 
 @kernel
 def init(s, p, w, q, acc_mean, mag_mean, has_mag):
-    s.q[:] = q
+    K.copy_into(s.q, q)
 
 
 @kernel
