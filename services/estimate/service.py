@@ -61,10 +61,6 @@ from triax.sources import Source
 from . import VARIANTS, Attitude, Flag, make_filter
 
 log = logging.getLogger("triax.estimate")
-#: A batch goes through the filter's run() when its dts are what run() gives them; before that,
-#: at most this many samples go through update() one by one (a jittery clock).
-_MAX_PEEL = 8
-_DT_TOL_S = 1e-12  # |dt run() takes for the first sample − the rule's dt| accepted
 _VECTOR_MIN = 16  # batches this long go through numpy and run(); shorter ones sample by sample
 _HELD = int(Flag.HELD)
 
@@ -158,7 +154,7 @@ class EstimatorCore:
         is not finite are left out and counted), exactly as :meth:`process` one by one.
         ``t_receipt_ns``: per sample, ``time.perf_counter_ns()`` at receipt (for
         ``latency_s``). A small batch goes sample by sample (``update()``), a larger one
-        through numpy and the filter's ``run()``."""
+        through numpy and the filter's ``run()`` with the dts of the rule."""
         n = len(batch)
         self.counters["samples"] += n
         if n < _VECTOR_MIN:
@@ -312,28 +308,19 @@ class EstimatorCore:
         return q, e, f
 
     def _filter(self, gyr, acc, mag, dts):
-        """The filter over consecutive samples with these dts: ``run()`` where it gives the
-        same dts (it takes the first one from the others' median), ``update()`` otherwise."""
+        """The filter over consecutive samples with these dts: ``run()`` (our variants), or
+        ``update()`` sample by sample (a peer runs at one fixed rate)."""
+        if self._batch_run:
+            res = self.filter.run(gyr, acc, mag, dts=dts)
+            return res.quat, res.euler_rad, res.flags
         n = len(dts)
         q = np.empty((n, 4))
         e = np.empty((n, 3))
         f = np.empty(n, dtype=np.int64)
-        i = 0
-        peeled = 0
-        while i < n:
-            rest = dts[i + 1:]
-            if (self._batch_run and n - i >= 2 and peeled < _MAX_PEEL
-                    and abs(float(np.median(rest)) - dts[i]) <= _DT_TOL_S):
-                t = np.concatenate(([0.0], np.cumsum(rest)))  # diffs = dts[i + 1:]
-                res = self.filter.run(gyr[i:], acc[i:], None if mag is None else mag[i:],
-                                      rate_hz=self.rate_hz, timestamps_s=t)
-                q[i:], e[i:], f[i:] = res.quat, res.euler_rad, res.flags
-                return q, e, f
+        for i in range(n):
             att = self.filter.update(gyr[i], acc[i], None if mag is None else mag[i],
                                      dt=float(dts[i]))
             q[i], e[i], f[i] = att.quat, att.euler_rad, att.flags
-            i += 1
-            peeled += 1
         return q, e, f
 
     def _hold(self, bad, prev: Attitude | None, quat, euler, flags) -> None:
