@@ -1,7 +1,11 @@
 """``triax <verb>``: parses arguments and hands over to the services.
 
 Each service package contributes its verbs through a ``register(subparsers)`` function in its
-``cli`` module; this file only collects them.
+``cli`` module. :data:`VERBS` names that module and the verb's one-line summary, so that
+``triax --help`` and a mistyped verb are answered without importing any of them, and ``triax
+<verb>`` imports its own module only (not numba, Zenoh and every other service's dependencies:
+each of the thirteen processes of ``triax up`` is one verb). ``tests/test_cli_help.py`` checks
+the table against what the modules register.
 """
 
 from __future__ import annotations
@@ -12,40 +16,79 @@ import sys
 
 from triax import __version__
 
-#: Modules that add verbs, in the order they appear in ``triax --help``.
-VERB_MODULES = (
-    "triax.services.ingest.cli",  # ingest, sim, calibrate
-    "triax.services.ingest.replay_cli",  # replay, import
-    "triax.services.estimate.cli",  # estimate, bench
-    "triax.services.evaluate.cli",  # evaluate (offline), evaluator (live)
-    "triax.services.evaluate.recorder_cli",  # record, inspect, report
-    "triax.services.evaluate.dashboard.cli",  # dashboard
-    "triax.services.evaluate.foxglove_cli",  # foxglove
-    "triax.launch",  # up, status
-)
+#: Every verb in the order of ``triax --help``: the module that registers it, its summary.
+VERBS: dict[str, tuple[str, str]] = {
+    "ingest": ("triax.services.ingest.cli", "serial/pty/socket frames → Zenoh messages"),
+    "sim": ("triax.services.ingest.cli", "virtual turntable rig writing frames to a pty/TCP"),
+    "calibrate": ("triax.services.ingest.cli", "sensor calibration tools"),
+    "replay": ("triax.services.ingest.replay_cli",
+               "republish recordings' imu/encoder/reference"),
+    "import": ("triax.services.ingest.replay_cli", "dataset → MCAP with the bus schemas"),
+    "estimate": ("triax.services.estimate.cli",
+                 "one filter variant on the live IMU stream → attitude estimates on the bus"),
+    "bench": ("triax.services.estimate.cli", "benchmarks that print tables"),
+    "evaluate": ("triax.services.evaluate.cli",
+                 "score filters on recorded trials (BROAD, RepoIMU) against ground truth"),
+    "tune": ("triax.services.evaluate.cli",
+             "search one parameter set for a variant over recorded trials, cross-validated"),
+    "evaluator": ("triax.services.evaluate.cli",
+                  "live: score every attitude variant on the bus against the reference"),
+    "record": ("triax.services.evaluate.recorder_cli", "record triax/** into MCAP files"),
+    "inspect": ("triax.services.evaluate.recorder_cli",
+                "topics, counts, rates, gaps and damage of MCAP files"),
+    "report": ("triax.services.evaluate.recorder_cli",
+               "figures and RMS table from MCAP recordings"),
+    "dashboard": ("triax.services.evaluate.dashboard.cli",
+                  "live browser dashboard (3D model, plots, RMS)"),
+    "foxglove": ("triax.services.evaluate.foxglove_cli",
+                 "live bus → Foxglove/Lichtblick over WebSocket (3-D, plots, RMS)"),
+    "up": ("triax.launch", "run the whole pipeline (deploy/compose.yaml) as local processes"),
+    "status": ("triax.launch", "the running services' health: one table, or --watch"),
+    "router": ("triax.launch", "a Zenoh router for multi-host set-ups (and triax up)"),
+}
+#: The modules that add verbs, in the order they appear in ``triax --help``.
+VERB_MODULES = tuple(dict.fromkeys(module for module, _ in VERBS.values()))
+
+DESCRIPTION = ("IMU attitude estimators side by side on one sensor stream, scored against "
+               "ground truth — live over Zenoh, and on recordings.")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="triax",
-        description="IMU attitude estimators side by side on one sensor stream, scored against "
-        "ground truth — live over Zenoh, and on recordings.",
-    )
+def build_parser(modules=None) -> argparse.ArgumentParser:
+    """The parser of every verb (``modules`` None), or of the verbs of ``modules`` only, every
+    other verb standing in by its summary (enough for ``--help`` and for "invalid choice")."""
+    parser = argparse.ArgumentParser(prog="triax", description=DESCRIPTION)
     parser.add_argument("--version", action="version", version=f"triax {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
-    for name in VERB_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
-        module.register(sub)
+    wanted = VERB_MODULES if modules is None else tuple(modules)
+    done: set[str] = set()
+    for verb, (module, summary) in VERBS.items():
+        if module not in wanted:
+            sub.add_parser(verb, help=summary, add_help=False)
+        elif module not in done:
+            done.add(module)
+            _register(module, sub)
     return parser
 
 
+def _register(name: str, sub) -> None:
+    try:
+        module = importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name != name:
+            raise
+        return
+    module.register(sub)
+
+
+def _verb(argv: list[str]) -> str | None:
+    """The verb of a command line (its first word that is not an option), if there is one."""
+    return next((word for word in argv if not word.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    verb = _verb(argv)
+    parser = build_parser((VERBS[verb][0],) if verb in VERBS else ())
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
