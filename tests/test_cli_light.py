@@ -19,18 +19,19 @@ HEAVY = ("numba", "zenoh", "pydantic", "numpy", "scipy", "mcap", "foxglove", "ma
 PROBE = r"""
 import json, sys
 from triax.cli import main
+heavy = sys.argv.pop(1).split(",")
 try:
     code = main(sys.argv[1:])
 except SystemExit as exc:
     code = exc.code
-print(json.dumps({"code": code, "loaded": sorted(m for m in %r if m in sys.modules)}),
+print(json.dumps({"code": code, "loaded": sorted(m for m in heavy if m in sys.modules)}),
       file=sys.stderr)
-""" % (HEAVY,)
+"""
 
 
 def _probe(*argv: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", PROBE, *argv], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run([sys.executable, "-c", PROBE, ",".join(HEAVY), *argv],
+                         capture_output=True, text=True, timeout=120)
     return json.loads(out.stderr.strip().splitlines()[-1])
 
 

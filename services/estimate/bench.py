@@ -2,15 +2,19 @@
 
 Each repeat times every filter once, in turn (VQF among them), so that a slow spell of the shared
 machine hits all of them alike; the table shows the median over the repeats and the ratio to
-VQF's C++ ``updateBatch`` of the same repeat (the median of those ratios), which is what to
-compare across machines. The spread (min–max of the ratio) says how noisy the run was. Times are
-the thread's CPU time, so that time spent waiting for a core of a shared machine is not counted.
-Also: ``run()`` on 10⁶ samples (seconds) and the peak memory it allocates beyond its input
-(``tracemalloc``: NumPy's allocations, i.e. the output arrays).
+VQF of the same repeat (the median of those ratios), which is what to compare across machines:
+``run()`` against VQF's C++ ``updateBatch``, and one ``update()`` call from Python against VQF's
+``update()`` + ``getQuat9D()`` from Python (the same loop over the same rows). The spread
+(min–max of the ratio) says how noisy the run was. Times are the thread's CPU time, so that time
+spent waiting for a core of a shared machine is not counted. Also: ``run()`` on 10⁶ samples
+(seconds) and the peak memory it allocates beyond its input (``tracemalloc``: NumPy's
+allocations, i.e. the output arrays).
 """
 
 from __future__ import annotations
 
+import os
+import platform
 import statistics
 import time
 import tracemalloc
@@ -69,12 +73,36 @@ def _big_run(name: str, gyr, acc, mag, rate_hz: float, n: int) -> dict:
     return {"samples": n, "seconds": t, "peak_mb": peak / 1e6}
 
 
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _vqf_calls(vqf, rate_hz: float, gyr, acc, mag, calls: int):
+    v = vqf.VQF(1.0 / rate_hz)
+
+    def run():
+        for i in range(calls):
+            v.update(gyr[i], acc[i], mag[i])
+            v.getQuat9D()
+
+    return run
+
+
 def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int = 5,
                   update_calls: int = 5_000, with_vqf: bool = True,
-                  big_n: int = 1_000_000) -> dict:
+                  big_n: int = 1_000_000, progress=None) -> dict:
     gyr, acc, mag = synthetic_motion(n, rate_hz)
-    result: dict = {"samples": n, "rate_hz": rate_hz, "repeats": repeats, "filters": {},
-                    "peers": {}}
+    result: dict = {"samples": n, "rate_hz": rate_hz, "repeats": repeats,
+                    "update_calls": update_calls, "cpu": _cpu_model(),
+                    "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+                    "filters": {}, "peers": {}}
     vqf = None
     if with_vqf:
         try:
@@ -84,6 +112,8 @@ def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int
     g, a, m = (np.ascontiguousarray(x) for x in (gyr, acc, mag))
     updaters = {}
     for name in names:
+        if progress is not None:
+            VARIANTS[name].compile(progress)
         make_filter(name, rate_hz).run(gyr[:100], acc[:100], mag[:100])  # compile
         f = make_filter(name, rate_hz)
         f.run(gyr[:1000], acc[:1000], mag[:1000])
@@ -91,9 +121,11 @@ def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int
     batch = {name: [] for name in names}
     upd = {name: [] for name in names}
     ratio = {name: [] for name in names}
-    vqf_t = []
+    upd_ratio = {name: [] for name in names}
+    vqf_t, vqf_u = [], []
     for _ in range(repeats):
         tv = _timed(lambda: vqf.VQF(1.0 / rate_hz).updateBatch(g, a, m)) if vqf else None
+        tu = _timed(_vqf_calls(vqf, rate_hz, g, a, m, update_calls)) if vqf else None
         for name in names:
             tb = _timed(lambda name=name: make_filter(name, rate_hz).run(gyr, acc, mag))
             f = updaters[name]
@@ -102,47 +134,61 @@ def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int
                 for i in range(update_calls):
                     f.update(gyr[i], acc[i], mag[i])
 
+            tc = _timed(calls)
             batch[name].append(tb / n * 1e6)
-            upd[name].append(_timed(calls) / update_calls * 1e6)
+            upd[name].append(tc / update_calls * 1e6)
             if tv:
                 ratio[name].append(tb / tv)
+                upd_ratio[name].append(tc / tu)
         if tv:
             vqf_t.append(tv / n * 1e6)
+            vqf_u.append(tu / update_calls * 1e6)
     for name in names:
-        r = ratio[name]
+        r, u = ratio[name], upd_ratio[name]
         result["filters"][name] = {
             "batch_us_per_sample": statistics.median(batch[name]),
             "update_us": statistics.median(upd[name]),
             "ratio_vqf": statistics.median(r) if r else None,
             "ratio_vqf_min": min(r) if r else None,
             "ratio_vqf_max": max(r) if r else None,
+            "update_ratio_vqf": statistics.median(u) if u else None,
+            "update_ratio_vqf_min": min(u) if u else None,
+            "update_ratio_vqf_max": max(u) if u else None,
         }
         if big_n:
             result["filters"][name]["run_1e6"] = _big_run(name, gyr, acc, mag, rate_hz, big_n)
     if vqf_t:
-        result["peers"]["vqf"] = {"batch_us_per_sample": statistics.median(vqf_t)}
+        result["peers"]["vqf"] = {"batch_us_per_sample": statistics.median(vqf_t),
+                                  "update_us": statistics.median(vqf_u)}
     return result
 
 
+def _ratio(r: dict, key: str) -> str:
+    if r.get(key) is None:
+        return f"{'—':>7s} {'':12s}"
+    return f"{r[key]:7.2f} {r[key + '_min']:5.2f}–{r[key + '_max']:<6.2f}"
+
+
 def format_table(result: dict) -> str:
-    vqf = (result["peers"].get("vqf") or {}).get("batch_us_per_sample")
+    vqf = result["peers"].get("vqf") or {}
+    load = result.get("load")
     lines = [
         f"{result['samples']} samples at {result['rate_hz']:.1f} Hz, median of "
-        f"{result['repeats']} interleaved repeats",
+        f"{result['repeats']} interleaved repeats; update(): {result.get('update_calls')} "
+        f"calls; {result.get('cpu', '?')}" + (f", load {load:.2f}" if load is not None else ""),
         f"{'filter':16s} {'batch µs/sample':>16s} {'÷ vqf':>7s} {'(min–max)':>12s} "
-        f"{'update() µs':>12s} {'run(1e6) s':>11s} {'peak MB':>8s}",
+        f"{'update() µs':>12s} {'÷ vqf':>7s} {'(min–max)':>12s} {'run(1e6) s':>11s} "
+        f"{'peak MB':>8s}",
     ]
     for name, r in result["filters"].items():
-        if r["ratio_vqf"] is not None:
-            ratio = f"{r['ratio_vqf']:7.2f} {r['ratio_vqf_min']:5.2f}–{r['ratio_vqf_max']:<6.2f}"
-        else:
-            ratio = f"{'—':>7s} {'':12s}"
         big = r.get("run_1e6")
         tail = f" {big['seconds']:11.3f} {big['peak_mb']:8.1f}" if big else ""
-        lines.append(f"{name:16s} {r['batch_us_per_sample']:16.3f} {ratio} "
-                     f"{r['update_us']:12.2f}{tail}")
+        lines.append(f"{name:16s} {r['batch_us_per_sample']:16.3f} {_ratio(r, 'ratio_vqf')} "
+                     f"{r['update_us']:12.2f} {_ratio(r, 'update_ratio_vqf')}{tail}")
     if vqf:
-        lines.append(f"{'vqf (C++)':16s} {vqf:16.3f} {1.0:7.2f}")
+        lines.append(f"{'vqf':16s} {vqf['batch_us_per_sample']:16.3f} {1.0:7.2f} {'':12s} "
+                     f"{vqf['update_us']:12.2f} {1.0:7.2f}")
+        lines.append("  (vqf: C++ updateBatch; update() = its Python update() + getQuat9D())")
     else:
         lines.append("vqf not installed (pip install 'triax[peers]'): no ratio")
     return "\n".join(lines)

@@ -67,10 +67,11 @@ def register(sub) -> None:
         "filters",
         help="µs per sample of every variant's run() and µs per update() call, beside vqf",
         description="Cost of every variant: run() on a synthetic BROAD-sized input (µs per "
-        "sample) and a single update() call from Python (µs), with vqf's C++ updateBatch "
-        "measured in the same run (needs pip install 'triax[peers]') and the ratio to it; "
-        "repeats are interleaved across filters and the medians shown. Also run() on 10⁶ "
-        "samples: seconds and peak memory.",
+        "sample) and a single update() call from Python (µs), each with vqf measured in the "
+        "same run (needs pip install 'triax[peers]') and the ratio to it: its C++ updateBatch "
+        "for run(), its Python update() + getQuat9D() for update(); repeats are interleaved "
+        "across filters and the medians shown, with the CPU and the load average. Also run() "
+        "on 10⁶ samples: seconds and peak memory.",
     )
     filters.add_argument("--filters", default="all", help="all or a comma list of variants")
     filters.add_argument("--samples", type=int, default=60_000, help="input length (≥ 50000)")
@@ -80,6 +81,25 @@ def register(sub) -> None:
                          help="also time run() on N samples and its peak memory (0: skip)")
     filters.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     filters.set_defaults(func=_bench_filters)
+
+    startup = what.add_parser(
+        "startup",
+        help="seconds to start: triax --help, a usage error, and triax up to estimating",
+        description="Start-up times: triax --help, a mistyped verb and triax estimate --help "
+        "(fresh processes, the median of --runs), then triax up on ports of its own until "
+        "every estimator of the compose file has published an estimate (warm: the compiled "
+        "filters cached); with --cold also from an empty numba cache (NUMBA_CACHE_DIR a new "
+        "folder), counting the compile progress lines. Prints the load average before.",
+    )
+    startup.add_argument("--runs", type=int, default=5,
+                         help="runs of each command line (default 5)")
+    startup.add_argument("--up-runs", type=int, default=1, help="warm triax up runs (default 1)")
+    startup.add_argument("--cold", action="store_true",
+                         help="also one triax up from an empty numba cache (minutes)")
+    startup.add_argument("--timeout", type=float, default=600.0,
+                         help="seconds a triax up may take to estimate (default 600)")
+    startup.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    startup.set_defaults(func=_bench_startup)
 
     from triax.bench import register as register_pipeline_benches
 
@@ -99,7 +119,24 @@ def _bench_filters(args: argparse.Namespace) -> int:
     if args.samples < 1000 or args.repeats < 1:
         print("triax bench: --samples must be ≥ 1000 and --repeats ≥ 1", file=sys.stderr)
         return 2
-    result = bench_filters(names, n=args.samples, repeats=args.repeats, big_n=args.big)
+    result = bench_filters(names, n=args.samples, repeats=args.repeats, big_n=args.big,
+                           progress=lambda text: print(f"triax bench: {text}", file=sys.stderr,
+                                                       flush=True))
+    print(format_table(result))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+    return 0
+
+
+def _bench_startup(args: argparse.Namespace) -> int:
+    from triax.bench_startup import bench_startup, format_table
+
+    if args.runs < 1 or args.up_runs < 0:
+        print("triax bench: --runs must be ≥ 1 and --up-runs ≥ 0", file=sys.stderr)
+        return 2
+    result = bench_startup(runs=args.runs, up_runs=args.up_runs, cold=args.cold,
+                           timeout_s=args.timeout)
     print(format_table(result))
     if args.json:
         with open(args.json, "w") as fh:
@@ -147,6 +184,16 @@ def _with_mag_delay(args: argparse.Namespace, params: dict) -> dict:
     return {**params, "mag_delay_s": args.mag_delay_s}
 
 
+def compile_filter(variant: str, who: str = "triax estimate") -> None:
+    """Compile the variant's kernels now (or load them: a warm start says nothing), saying what
+    is compiled and how far it is, one line per step — a cold start takes tens of seconds."""
+    from . import VARIANTS
+
+    if variant in VARIANTS:
+        VARIANTS[variant].compile(lambda text: print(f"{who}: {text}", file=sys.stderr,
+                                                     flush=True))
+
+
 def _estimate(args: argparse.Namespace) -> int:
     from triax.bus import BusSettings, open_bus
 
@@ -158,6 +205,7 @@ def _estimate(args: argparse.Namespace) -> int:
         print(f"triax estimate: error: {problem}", file=sys.stderr)
         return 2
     params = _with_mag_delay(args, load_params(args.variant, args.params, args.param))
+    compile_filter(args.variant)
     cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
                           params=params, use_mag=not args.no_mag,
                           filter_state_hz=args.filter_state_hz if args.filter_state else 0.0)
