@@ -9,12 +9,15 @@ reflection, no final xor) over LEN … PAYLOAD. Types (each with a fixed length)
 
 - 0x01 IMU burst: ``t_us u32`` (device clock, µs, wraps) + the 12 ADIS16405 burst words → 36 B
 - 0x02 encoders: ``t_us u32`` + three 16-bit counters → 18 B
+- 0x03 board attitude (the reference firmware's own filter): ``t_us u32``, the IMU frame's
+  ``SEQ u16``, ``flags u16``, ``filter u8``, the quaternion as four IEEE-754 ``float32`` → 33 B
 
 :class:`FrameDecoder` finds frames in a byte stream (resynchronising after garbage, counting
 CRC failures and truncated frames). :class:`RigStreamDecoder` turns frames into
 :class:`ImuRecord` / :class:`EncoderRecord` with 64-bit sequence numbers and nanosecond device
 times (wraps removed), and counts sequence gaps, EA-flagged and stale (ND = 0) samples.
-Nothing here raises on input bytes.
+A board-attitude frame becomes a :class:`~.records.BoardAttitudeRecord` of the IMU sample it
+names. Nothing here raises on input bytes.
 """
 
 from __future__ import annotations
@@ -31,16 +34,22 @@ from triax.services.ingest.adis16405 import (
     decode_bursts,
 )
 from triax.services.ingest.encoders import EncoderUnwrapper
+from triax.services.ingest.records import BoardAttitudeRecord
 
 SYNC = b"\xa5\x5a"
 TYPE_IMU = 0x01
 TYPE_ENCODER = 0x02
+TYPE_BOARD_ATTITUDE = 0x03
 #: LEN (TYPE + SEQ + PAYLOAD) of each known type.
-FRAME_LEN = {TYPE_IMU: 3 + 4 + 24, TYPE_ENCODER: 3 + 4 + 6}
+FRAME_LEN = {TYPE_IMU: 3 + 4 + 24, TYPE_ENCODER: 3 + 4 + 6,
+             TYPE_BOARD_ATTITUDE: 3 + 4 + 2 + 2 + 1 + 16}
+#: The ``filter`` byte of a board-attitude frame: which of the firmware's filters made it.
+BOARD_FILTERS = {1: "eskf", 2: "ekf_dcm_ext"}
 HEADER = 4  # sync + LEN + TYPE
 OVERHEAD = 2 + 1 + 2  # sync, LEN, CRC
 _IMU = struct.Struct(">I12H")
 _ENC = struct.Struct(">I3H")
+_BOARD = struct.Struct(">IHHB4f")
 _SEQ = struct.Struct(">H")
 
 
@@ -63,6 +72,15 @@ def encode_imu_frame(seq: int, t_us: int, words) -> bytes:
 def encode_encoder_frame(seq: int, t_us: int, counts) -> bytes:
     return encode_frame(TYPE_ENCODER, seq,
                         _ENC.pack(t_us & 0xFFFFFFFF, *[int(c) & 0xFFFF for c in counts]))
+
+
+def encode_board_attitude_frame(seq: int, t_us: int, imu_seq: int, quat_wxyz, flags: int = 0,
+                                filter_id: int = 2) -> bytes:
+    """The reference firmware's estimate frame (the C writer in firmware/core/protocol.c makes
+    the same bytes; tests/test_firmware_host.py checks it)."""
+    return encode_frame(TYPE_BOARD_ATTITUDE, seq, _BOARD.pack(
+        t_us & 0xFFFFFFFF, imu_seq & 0xFFFF, flags & 0xFFFF, filter_id & 0xFF,
+        *[float(v) for v in quat_wxyz]))
 
 
 @dataclass(frozen=True)
@@ -258,6 +276,10 @@ class StreamCounters:
     seq_gaps: int = 0  # number of jumps
     lost_frames: int = 0  # frames missing in those jumps
     seq_resets: int = 0  # board resets (SEQ repeated or went back, or the clock went back)
+    board_samples: int = 0  # board-attitude frames decoded into records
+    board_lost: int = 0  # board-attitude frames missing (their own SEQ jumped)
+    board_unpaired: int = 0  # … naming no IMU sample seen in the last half SEQ range
+    board_invalid: int = 0  # … whose quaternion is not finite or not near unit norm
     per_stream_gaps: dict[str, int] = field(default_factory=lambda: {"imu": 0, "encoder": 0})
 
 
@@ -273,6 +295,7 @@ class RigStreamDecoder:
         self._epoch = _Epoch(0, 0, 0)
         self._max_seq = -1
         self._max_t = -1
+        self._board_last_seq: int | None = None
 
     # ---- epochs (board resets), shared by the streams -------------------------------------
     def current_epoch(self) -> _Epoch:
@@ -302,7 +325,34 @@ class RigStreamDecoder:
             c.per_stream_gaps[name] += 1
         return seq, t * 1000
 
-    def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
+    def _board(self, frame: Frame) -> BoardAttitudeRecord | None:
+        """A board-attitude frame → the record of the IMU sample it names, whose 64-bit seq
+        and time follow from the IMU stream's latest (the estimate comes right after its
+        sample; one naming a sample more than half a SEQ range back, or ahead, is counted as
+        unpaired). Its own SEQ only counts lost frames: it takes no part in the epochs."""
+        c = self.counters
+        last = self._board_last_seq
+        self._board_last_seq = frame.seq
+        if last is not None:
+            ds = (frame.seq - last) % SEQ_MOD
+            if 1 < ds < SEQ_MOD // 2:
+                c.board_lost += ds - 1
+        t_us, imu_seq, flags, _filter, *quat = _BOARD.unpack(frame.payload)
+        clock = self._clock[TYPE_IMU]
+        back = (clock.last_seq - imu_seq) % SEQ_MOD if clock.last_seq is not None else SEQ_MOD
+        if back >= SEQ_MOD // 2 or clock.out_seq - back < 0:
+            c.board_unpaired += 1
+            return None
+        norm = float(np.sqrt(sum(v * v for v in quat)))
+        if not (0.5 < norm < 2.0):  # also NaN and inf
+            c.board_invalid += 1
+            return None
+        t_ns = max(0, clock.out_t - (clock.last_t - t_us) % TIME_MOD) * 1000
+        c.board_samples += 1
+        return BoardAttitudeRecord(clock.out_seq - back, t_ns,
+                                   tuple(float(v) / norm for v in quat), flags)
+
+    def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord | BoardAttitudeRecord]:
         return self.records(self.scan(data))
 
     def scan(self, data: bytes) -> list[Frame]:
@@ -311,9 +361,9 @@ class RigStreamDecoder:
         once (:meth:`records`), in order."""
         return self.frames.feed(data)
 
-    def records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord]:
+    def records(self, frames: list[Frame]) -> list[ImuRecord | EncoderRecord | BoardAttitudeRecord]:
         """Scanned frames → records, one per frame, in order (sequence and clock tracking
-        run here)."""
+        run here; a board-attitude frame that names no sample is counted instead)."""
         out: list = []
         imu: list[tuple[int, int, int, tuple[int, ...]]] = []  # (index, seq, t_ns, words)
         c = self.counters
@@ -329,6 +379,10 @@ class RigStreamDecoder:
                 unwrapped = self._enc.update_counts(counts)
                 c.encoder_samples += 1
                 out.append(EncoderRecord(seq, t_ns, tuple(counts), unwrapped))
+            elif frame.type == TYPE_BOARD_ATTITUDE:
+                rec = self._board(frame)
+                if rec is not None:
+                    out.append(rec)
         if imu:  # the bursts of the read, decoded together
             readings = decode_bursts(np.array([w for *_, w in imu], dtype=np.int64),
                                      self.scales)
@@ -362,6 +416,8 @@ class RigStreamDecoder:
             "lost_frames": c.lost_frames, "seq_resets": c.seq_resets,
             "imu_seq_gaps": c.per_stream_gaps["imu"],
             "encoder_seq_gaps": c.per_stream_gaps["encoder"],
+            "board_samples": c.board_samples, "board_lost": c.board_lost,
+            "board_unpaired": c.board_unpaired, "board_invalid": c.board_invalid,
         }
 
 

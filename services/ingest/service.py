@@ -21,6 +21,7 @@ import numpy as np
 import serial
 from triax.schemas import (
     MAX_BATCH,
+    AttitudeEstimate,
     Batch,
     EncoderBatch,
     EncoderSample,
@@ -33,9 +34,11 @@ from triax.schemas import (
 )
 from triax.schemas.base import Message
 from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
+from triax.services.ingest.board_estimates import BoardEstimates
 from triax.services.ingest.encoders import counts_to_rad, table_quat
 from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
 from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
+from triax.services.ingest.records import BOARD_VARIANT, BoardAttitudeRecord
 from triax.services.ingest.thesis_log import ThesisLogDecoder
 
 from triax.conventions import quat_to_euler
@@ -82,6 +85,7 @@ class IngestCore:
         self.mag_cal = mag_cal
         self.auto = mag_cal if isinstance(mag_cal, AutoCalibrator) else None
         self._source = (source or Source()).fields  # stamped on every message
+        self.board = BoardEstimates(rig, self._source)
         self._magcal_seq = 0
         self._magcal_due = True
         self._magcal_last_ns: int | None = None
@@ -177,6 +181,8 @@ class IngestCore:
         imu = [(r, t) for r, t in zip(records, hosts, strict=True) if isinstance(r, ImuRecord)]
         enc = [(r, t) for r, t in zip(records, hosts, strict=True)
                if isinstance(r, EncoderRecord)]
+        board = [(r, t) for r, t in zip(records, hosts, strict=True)
+                 if isinstance(r, BoardAttitudeRecord)]
         out: list[tuple[str, Batch | Message]] = []
         for i in range(0, len(imu), MAX_BATCH):
             part = imu[i:i + MAX_BATCH]
@@ -187,6 +193,9 @@ class IngestCore:
             part = enc[i:i + MAX_BATCH]
             e, r = self._encoder_batches([r for r, _ in part], [t for _, t in part])
             out += [("encoder", e), ("reference", r)]
+        for i in range(0, len(board), MAX_BATCH):
+            part = board[i:i + MAX_BATCH]
+            out.append(("board", self.board.batch([r for r, _ in part], [t for _, t in part])))
         return out
 
     def magcal_message(self, t_device_ns: int, t_host_ns: int) -> MagCalibrationState:
@@ -226,7 +235,8 @@ class IngestCore:
     def convert(self, records: list[ImuRecord | EncoderRecord],
                 t_host_ns: int) -> list[tuple[str, Message]]:
         """One message per sample, in record order (an encoder record gives its encoder
-        sample, then its reference; an imu sample, the magcal message due at it)."""
+        sample, then its reference; an imu sample, the magcal message due at it; a board
+        attitude, its estimate)."""
         samples: dict[str, list[Message]] = {}
         magcal: list[MagCalibrationState] = []
         for kind, batch in self.batches(records, t_host_ns):
@@ -241,6 +251,9 @@ class IngestCore:
                 out.append(("imu", next(per_kind["imu"])))
                 while magcal and magcal[0].t_device_ns == rec.t_device_ns:
                     out.append(("magcal", magcal.pop(0)))
+                continue
+            if isinstance(rec, BoardAttitudeRecord):
+                out.append(("board", next(per_kind["board"])))
                 continue
             out += [(k, next(per_kind[k])) for k in ("encoder", "reference")]
         return out
@@ -308,6 +321,7 @@ class IngestService:
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
             "magcal": bus.publisher(MagCalibrationState, keys.magcal(config.rig)),
+            "board": bus.publisher(AttitudeEstimate, keys.attitude(config.rig, BOARD_VARIANT)),
         }
         self.health = HealthReporter(bus, config.rig, SERVICE, self._health_fields,
                                      period_s=config.health_period_s, logger=log)
@@ -315,7 +329,7 @@ class IngestService:
         self.state = "starting"
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
-        self.published = {"imu": 0, "encoder": 0, "reference": 0, "magcal": 0}
+        self.published = {"imu": 0, "encoder": 0, "reference": 0, "magcal": 0, "board": 0}
         self._last_byte_time = time.monotonic()
         self._at_last_report = (0, 0)  # bytes in, frames published: for the no-frames state
 
