@@ -11,6 +11,8 @@
 # emulated only, the real sensor's is SMPL_PRD's), SMPL_PRD (ADIS16405: 1638.4/(SMPL_PRD+1) Hz),
 # BAUD, SCENARIO (emulated), TX=dma|poll.
 
+.DEFAULT_GOAL := all
+
 PYTHON ?= $(shell test -x ../.venv/bin/python && echo ../.venv/bin/python || echo python3)
 CC ?= cc
 BUILD ?= build
@@ -23,7 +25,8 @@ SCENARIO ?= 4
 TX ?= $(if $(filter emulated,$(SENSOR)),poll,dma)
 QEMU ?= qemu-system-arm
 
-CORE_SRC := core/kernels.c core/eskf.c core/dcm_ext.c core/filter.c core/protocol.c core/profile.c
+CORE_SRC := core/kernels.c core/eskf.c core/dcm_ext.c core/filter.c core/protocol.c core/profile.c \
+            core/adis16405.c
 CORE_HDR := $(wildcard core/*.h core/gen/*.h)
 WARN := -std=c99 -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wstrict-prototypes \
         -Wmissing-prototypes -Wpointer-arith -Wcast-qual
@@ -60,6 +63,8 @@ host-test: gen-check $(HOST_LIB) analyze $(BUILD)/host/regmodel
 	$(BUILD)/host/regmodel
 	cd .. && $(abspath $(PYTHON)) -m pytest -q tests/test_firmware_host.py
 
+VARIANT_DIR := $(if $(filter emulated,$(SENSOR)),emulated,board)$(if $(BENCH),-bench,)
+
 # ---- the board build -----------------------------------------------------------------------
 ARM_CC := arm-none-eabi-gcc
 ARM_SIZE := arm-none-eabi-size
@@ -77,7 +82,6 @@ ARM_LDFLAGS := $(MCU) -T board/stm32f405/stm32f405.ld -nostartfiles -Wl,--gc-sec
                --specs=nano.specs --specs=nosys.specs -Wl,-Map=$(BUILD)/$(VARIANT_DIR)/triax-fw.map
 BOARD_SRC := board/stm32f405/startup.c board/stm32f405/drivers.c board/stm32f405/main.c \
              $(CORE_SRC)
-VARIANT_DIR := $(if $(filter emulated,$(SENSOR)),emulated,board)$(if $(BENCH),-bench,)
 
 ELF := $(BUILD)/$(VARIANT_DIR)/triax-fw.elf
 
@@ -97,7 +101,7 @@ qemu: emulated
 	    -kernel $(BUILD)/emulated/triax-fw.elf
 
 cost:
-	$(MAKE) SENSOR=emulated BENCH=1 EXTRA_DEFS=-DFW_BENCH=1
+	$(MAKE) SENSOR=emulated BENCH=1 EXTRA_DEFS="-DFW_BENCH=1 -Wno-unused-function"
 	$(PYTHON) tools/cost.py $(BUILD)/emulated-bench/triax-fw.elf
 
 size: all emulated

@@ -249,7 +249,7 @@ def test_c_filter_finite_on_hostile_input(lib, name):
             assert np.all(f_c[held] & 1), "a sample with a bad dt is held"
 
 
-# ---- the on-board profile is the simulator's ------------------------------------------------------
+# ---- the on-board profile is the simulator's ---------------------------------------------
 
 
 @pytest.mark.parametrize("index", range(10))

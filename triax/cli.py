@@ -22,6 +22,7 @@ VERB_MODULES = (
     "triax.services.evaluate.dashboard.cli",  # dashboard
     "triax.services.evaluate.foxglove_cli",  # foxglove
     "triax.launch",  # up, status
+    "triax.board",  # board (the emulated reference firmware)
 )
 
 

@@ -164,10 +164,15 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
 
 
 def select(services: dict[str, Service], args: argparse.Namespace) -> dict[str, Service]:
-    """Apply --port (no simulator) and --variants (the estimator set) to the compose services."""
+    """Apply --port (no simulator), --board qemu (the emulated board as the simulator) and
+    --variants (the estimator set) to the compose services."""
     chosen = dict(services)
     if args.port:
         chosen.pop("sim", None)
+    elif getattr(args, "board", None) == "qemu" and "sim" in chosen:
+        from triax.board import as_board_service
+
+        chosen["sim"] = as_board_service(chosen["sim"])
     if args.variants:
         wanted = [v for v in args.variants.split(",") if v]
         template = next((s for n, s in chosen.items() if n.startswith(ESTIMATOR_PREFIX)), None)

@@ -195,6 +195,9 @@ def register(sub) -> None:
                     help="simulated rig scenario (default TN2-XYZ; see triax sim --help)")
     up.add_argument("--port", metavar="DEV", help="read a real IMU on this serial device or "
                     "pyserial URL instead of the simulator")
+    from triax.board import add_up_argument
+
+    add_up_argument(up)
     up.add_argument("--variants", help="comma list of estimator variants (default: those in "
                     "the compose file); peers such as vqf need triax[peers]")
     up.add_argument("--out", default="recordings", help="folder for the MCAP recordings (and "
