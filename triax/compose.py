@@ -167,6 +167,9 @@ def select(services: dict[str, Service], args: argparse.Namespace) -> dict[str, 
     """Apply --port (no simulator), --board qemu (the emulated board as the simulator) and
     --variants (the estimator set) to the compose services."""
     chosen = dict(services)
+    if args.port and getattr(args, "board", None):
+        raise SystemExit("triax up: --board and --port exclude each other (the board is the "
+                         "rig; --port reads a real one)")
     if args.port:
         chosen.pop("sim", None)
     elif getattr(args, "board", None) == "qemu" and "sim" in chosen:
