@@ -296,6 +296,7 @@ class RigStreamDecoder:
         self._max_seq = -1
         self._max_t = -1
         self._board_last_seq: int | None = None
+        self._board_epoch = 0
 
     # ---- epochs (board resets), shared by the streams -------------------------------------
     def current_epoch(self) -> _Epoch:
@@ -331,9 +332,9 @@ class RigStreamDecoder:
         sample; one naming a sample more than half a SEQ range back, or ahead, is counted as
         unpaired). Its own SEQ only counts lost frames: it takes no part in the epochs."""
         c = self.counters
-        last = self._board_last_seq
-        self._board_last_seq = frame.seq
-        if last is not None:
+        last, epoch = self._board_last_seq, self._board_epoch
+        self._board_last_seq, self._board_epoch = frame.seq, self._epoch.number
+        if last is not None and epoch == self._epoch.number:  # a board reset is no loss
             ds = (frame.seq - last) % SEQ_MOD
             if 1 < ds < SEQ_MOD // 2:
                 c.board_lost += ds - 1
