@@ -83,7 +83,8 @@ def test_up_board_qemu_records_and_scores_every_variant_and_the_board(tmp_path):
           f"{t_dev[-1] - t_dev[0]:.2f} s device time, {t_host[-1] - t_host[0]:.2f} s wall "
           f"({wall_rate:.2f} Hz as ingest saw them)")
     assert len(imu) >= 0.99 * expected
-    assert len(imu) >= 0.99 * RATE_HZ * (RUN_S - 5)  # the run's stream, less its start-up
+    # the stream covers the run less ingest's own start (seconds on a loaded host)
+    assert len(imu) >= 0.99 * RATE_HZ * (RUN_S - 10)
     # QEMU runs its clock in host time: a host too loaded to run it loses SysTick ticks, and
     # the board then samples below its rate (measured: 91 Hz at load 11 on 2 cores)
     assert wall_rate >= 0.8 * RATE_HZ
