@@ -61,7 +61,7 @@ $(BUILD)/host/regmodel: board/stm32f405/drivers.c board/stm32f405/drivers.h \
 
 host-test: gen-check $(HOST_LIB) analyze $(BUILD)/host/regmodel
 	$(BUILD)/host/regmodel
-	cd .. && $(abspath $(PYTHON)) -m pytest -q tests/test_firmware_host.py
+	$(PYTHON) -m pytest -q --rootdir=.. -c ../pyproject.toml ../tests/test_firmware_host.py
 
 VARIANT_DIR := $(if $(filter emulated,$(SENSOR)),emulated,board)$(if $(BENCH),-bench,)
 
