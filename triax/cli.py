@@ -45,6 +45,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "up": ("triax.launch", "run the whole pipeline (deploy/compose.yaml) as local processes"),
     "status": ("triax.launch", "the running services' health: one table, or --watch"),
     "router": ("triax.launch", "a Zenoh router for multi-host set-ups (and triax up)"),
+    "board": ("triax.board",
+              "the reference firmware's emulated board on QEMU (its stream on TCP)"),
 }
 #: The modules that add verbs, in the order they appear in ``triax --help``.
 VERB_MODULES = tuple(dict.fromkeys(module for module, _ in VERBS.values()))

@@ -172,14 +172,22 @@ def local_env(args: argparse.Namespace) -> dict[str, str]:
 
 
 def select(services: dict[str, Service], args: argparse.Namespace) -> dict[str, Service]:
-    """Apply --port (no simulator), --variants (the estimator set) and the ingest options
-    given (``args.ingest_args``, after the compose file's own) to the compose services."""
+    """Apply --port (no simulator), --board qemu (the emulated board as the simulator),
+    --variants (the estimator set) and the ingest options given (``args.ingest_args``, after
+    the compose file's own) to the compose services."""
     chosen = dict(services)
+    if args.port and getattr(args, "board", None):
+        raise SystemExit("triax up: --board and --port exclude each other (the board is the "
+                         "rig; --port reads a real one)")
     extra = [a for a in getattr(args, "ingest_args", None) or ()]
     if extra and "ingest" in chosen:
         chosen["ingest"].command = [*chosen["ingest"].command, *_without_format(extra)]
     if args.port:
         chosen.pop("sim", None)
+    elif getattr(args, "board", None) == "qemu" and "sim" in chosen:
+        from triax.board import as_board_service
+
+        chosen["sim"] = as_board_service(chosen["sim"])
     if args.variants:
         wanted = [v for v in args.variants.split(",") if v]
         template = next((s for n, s in chosen.items() if n.startswith(ESTIMATOR_PREFIX)), None)

@@ -102,6 +102,7 @@ class IngestCore:
         self.applied_from_seq: int | None = None if mag_cal is None or (
             self.auto is not None and not self.auto.resumed) else 0
         self._board_seq = 0
+        self._board_input: int | None = None  # the IMU seq of the last board estimate
         self._last_imu_host: tuple[int, int] = (-1, 0)  # (seq, t_host_ns) of the latest sample
 
     def imu_message(self, rec: ImuRecord, t_host_ns: int) -> ImuSample:
@@ -195,6 +196,10 @@ class IngestCore:
                        zip(recs, t_host_ns, strict=True)]
         seqs = list(range(self._board_seq, self._board_seq + len(recs)))
         self._board_seq += len(recs)
+        gaps = []  # the board skipped IMU samples (it estimates at a lower rate, or lost some)
+        for r in recs:
+            gaps.append(self._board_input is not None and r.seq != self._board_input + 1)
+            self._board_input = r.seq
         return AttitudeBatch(
             rig=self.rig, **self._source, variant=BOARD_VARIANT, seq=seqs,
             t_device_ns=[r.t_device_ns for r in recs], t_host_ns=t_host_ns,
@@ -203,7 +208,7 @@ class IngestCore:
             input_t_device_ns=[r.t_device_ns for r in recs], input_t_host_ns=inputs_host,
             latency_s=[max(0.0, (t - h) * 1e-9) for t, h in zip(t_host_ns, inputs_host,
                                                               strict=True)],
-            gap=[False] * len(recs))
+            gap=gaps)
 
     def _encoder_batches(self, enc: list[EncoderRecord],
                          t_host_ns: list[int]) -> tuple[EncoderBatch, ReferenceBatch]:
@@ -283,7 +288,8 @@ class IngestCore:
     def convert(self, records: list[ImuRecord | EncoderRecord],
                 t_host_ns: int) -> list[tuple[str, Message]]:
         """One message per sample, in record order (an encoder record gives its encoder
-        sample, then its reference; an imu sample, the magcal message due at it)."""
+        sample, then its reference; an imu sample, the magcal message due at it; a board
+        attitude, its estimate)."""
         samples: dict[str, list[Message]] = {}
         magcal: list[MagCalibrationState] = []
         for kind, batch in self.batches(records, t_host_ns):
@@ -382,6 +388,7 @@ class IngestService(Service):
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
             "magcal": bus.publisher(MagCalibrationState, keys.magcal(config.rig)),
+            "board": bus.publisher(AttitudeEstimate, keys.attitude(config.rig, BOARD_VARIANT)),
         }
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
