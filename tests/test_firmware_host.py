@@ -234,13 +234,9 @@ def test_c_filter_finite_on_hostile_input(lib, name):
         gyr, acc, mag, dts = _hostile(np.random.default_rng(seed))
         for m in (mag, None):
             q_c, f_c = c_run(lib, name, gyr, acc, m, dts)
-            # the Python variant on the same per-sample dts (its compiled run loop: the public
-            # run() takes timestamps, which cannot say "NaN" or "negative" for one interval)
+            # the Python variant on the same per-sample dts (a NaN or negative one holds)
             f = make_filter(name, 100.0, frame="NED")
-            n = len(gyr)
-            q_py, f_py = np.empty((n, 4)), np.empty(n, dtype=np.int64)
-            f._run(f._buf, gyr, acc, m if m is not None else np.zeros((n, 3)), m is not None,
-                   dts, q_py, f_py)
+            q_py = f.run(gyr, acc, m, dts=dts).quat
             survived = np.all(np.isfinite(q_py), axis=1)
             assert survived.mean() > 0.99, f"the Python {name} itself fails on seed {seed}"
             assert np.all(np.isfinite(q_c[survived])), f"{name}, seed {seed}: non-finite C"
