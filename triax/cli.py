@@ -4,7 +4,7 @@ Each service package contributes its verbs through a ``register(subparsers)`` fu
 ``cli`` module. :data:`VERBS` names that module and the verb's one-line summary, so that
 ``triax --help`` and a mistyped verb are answered without importing any of them, and ``triax
 <verb>`` imports its own module only (not numba, Zenoh and every other service's dependencies:
-each of the thirteen processes of ``triax up`` is one verb). ``tests/test_cli_help.py`` checks
+each of the thirteen processes of ``triax up`` is one verb). ``tests/test_cli_light.py`` checks
 the table against what the modules register.
 """
 
@@ -18,17 +18,18 @@ from triax import __version__
 
 #: Every verb in the order of ``triax --help``: the module that registers it, its summary.
 VERBS: dict[str, tuple[str, str]] = {
-    "ingest": ("triax.services.ingest.cli", "serial/pty/socket frames → Zenoh messages"),
+    "ingest": ("triax.services.ingest.cli", "serial/pty/socket/UDP input → Zenoh messages"),
     "sim": ("triax.services.ingest.cli", "virtual turntable rig writing frames to a pty/TCP"),
     "calibrate": ("triax.services.ingest.cli", "sensor calibration tools"),
     "replay": ("triax.services.ingest.replay_cli",
                "republish recordings' imu/encoder/reference"),
-    "import": ("triax.services.ingest.replay_cli", "dataset → MCAP with the bus schemas"),
+    "import": ("triax.services.ingest.replay_cli",
+               "dataset or recording (BROAD, ROS 2 bag, EuRoC, CSV) → MCAP"),
     "estimate": ("triax.services.estimate.cli",
                  "one filter variant on the live IMU stream → attitude estimates on the bus"),
     "bench": ("triax.services.estimate.cli", "benchmarks that print tables"),
     "evaluate": ("triax.services.evaluate.cli",
-                 "score filters on recorded trials (BROAD, RepoIMU) against ground truth"),
+                 "score filters against ground truth: BROAD, RepoIMU, ROS 2 bags, EuRoC, CSV"),
     "tune": ("triax.services.evaluate.cli",
              "search one parameter set for a variant over recorded trials, cross-validated"),
     "evaluator": ("triax.services.evaluate.cli",
@@ -44,6 +45,7 @@ VERBS: dict[str, tuple[str, str]] = {
                  "live bus → Foxglove/Lichtblick over WebSocket (3-D, plots, RMS)"),
     "up": ("triax.launch", "run the whole pipeline (deploy/compose.yaml) as local processes"),
     "status": ("triax.launch", "the running services' health: one table, or --watch"),
+    "certs": ("triax.launch", "a CA and one TLS certificate per service, and the router's rules"),
     "router": ("triax.launch", "a Zenoh router for multi-host set-ups (and triax up)"),
     "board": ("triax.board",
               "the reference firmware's emulated board on QEMU (its stream on TCP)"),

@@ -388,7 +388,6 @@ class IngestService(Service):
             "encoder": bus.publisher(EncoderSample, keys.encoder(config.rig)),
             "reference": bus.publisher(ReferenceAttitude, keys.reference(config.rig)),
             "magcal": bus.publisher(MagCalibrationState, keys.magcal(config.rig)),
-            "board": bus.publisher(AttitudeEstimate, keys.attitude(config.rig, BOARD_VARIANT)),
         }
         self.counters = {"reconnects": 0, "open_failures": 0, "port_errors": 0,
                          "convert_errors": 0}
