@@ -349,7 +349,7 @@ def test_decoded_batches_compile_nothing_beyond_the_warm_up():
 
     warm_up("madgwick", 100.0, None, True)
     core = EstimatorCore("madgwick", RIG, 100.0)
-    kernels = (core.filter._update, core.filter._run)
+    kernels = (core.filter.variant.update_kernel, core.filter.variant.run_kernel)
     before = [len(k.signatures) for k in kernels]
     stream = samples_from_sim(n_s=1.0)
     for size in (1, 5, 40):

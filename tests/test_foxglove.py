@@ -264,8 +264,8 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
                   *(f"/euler_err_deg/{RIG}/{v}" for v in VARIANTS)}
         per_sample = wanted - {"/tf/static", f"/rms/{RIG}"}
 
-        def enough(got) -> bool:  # 7 s of the stream on every per-sample topic, and the rest
-            return all(len(got[t]) >= 700 for t in per_sample) and all(got.values())
+        def enough(got) -> bool:  # 7 s of the (thinned, 50 Hz) stream on every per-sample
+            return all(len(got[t]) >= 350 for t in per_sample) and all(got.values())  # topic
         proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted,
                                                          enough))
     finally:
@@ -289,11 +289,13 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
     print("foxglove client:", {t: len(m) for t, m in sorted(got.items())})
     first = got[f"/tf/{RIG}/reference"]
     span_s = (first[-1][0] - first[0][0]) * 1e-9
-    assert 250 < len(first) < 500 and len(first) / span_s == pytest.approx(50, rel=0.2)
+    assert len(first) >= 350 and len(first) / span_s == pytest.approx(50, rel=0.2)
     for v in VARIANTS:
         rows = sum(len(decode_with_schema(channels[keys.error(RIG, v)]["schemaName"], "ros2msg",
                                           _schema_bytes(channels[keys.error(RIG, v)]),
                                           d)["samples"]) for _, d in got[keys.error(RIG, v)])
-        assert len(got[f"/tf/{RIG}/{v}"]) == len(got[f"/euler_err_deg/{RIG}/{v}"]) == rows
+        # (the client stops mid-stream: the last batch's messages may be partly in)
+        assert len(got[f"/tf/{RIG}/{v}"]) == pytest.approx(rows, abs=8), v
+        assert len(got[f"/euler_err_deg/{RIG}/{v}"]) == pytest.approx(rows, abs=8), v
         assert rows == pytest.approx(len(first), rel=0.1), v
     assert got["/tf/static"] and got[f"/rms/{RIG}"]

@@ -60,7 +60,7 @@ def _bag(path, storage="mcap"):
 
 
 def _decoded(records, topic):
-    return [json.loads(r.data) for r in records if r.topic == topic]
+    return [m for r in records if r.topic == topic for m in r.messages()]
 
 
 def test_import_writes_the_paired_reference_with_the_imu_seq(tmp_path, capsys):
@@ -73,15 +73,15 @@ def test_import_writes_the_paired_reference_with_the_imu_seq(tmp_path, capsys):
     records, reader = read_log(out)
     imu = _decoded(records, keys.imu(RIG))
     ref = _decoded(records, keys.reference(RIG))
-    assert [m["seq"] for m in imu] == list(range(2000))
-    assert [m["t_device_ns"] for m in imu] == list(t - t[0])
-    assert imu[0]["t_host_ns"] == t[0]  # a bag's stamps are wall-clock times: kept
+    assert [m.seq for m in imu] == list(range(2000))
+    assert [m.t_device_ns for m in imu] == list(t - t[0])
+    assert imu[0].t_host_ns == t[0]  # a bag's stamps are wall-clock times: kept
     gyr, _, mag = readings(t)
-    np.testing.assert_array_equal([m["gyr_rad_s"] for m in imu], gyr)
-    np.testing.assert_allclose([m["mag_gauss"] for m in imu], mag * 0.01, rtol=1e-12)
-    assert [m["seq"] for m in ref] == list(range(1, 1999))  # the first and last: no reference
+    np.testing.assert_array_equal([m.gyr_rad_s for m in imu], gyr)
+    np.testing.assert_allclose([m.mag_gauss for m in imu], mag * 0.01, rtol=1e-12)
+    assert [m.seq for m in ref] == list(range(1, 1999))  # the first and last: no reference
     want = enu_to_ned(attitude(t[1:1999]))
-    got = np.array([m["quat_wxyz"] for m in ref])
+    got = np.array([m.quat_wxyz for m in ref])
     dots = np.abs(np.sum(got * want, axis=1))
     assert np.degrees(2 * np.arccos(np.clip(dots, 0, 1))).max() < 0.01
     from mcap.reader import make_reader  # the file's metadata, read by the mcap library
@@ -123,7 +123,7 @@ def test_replayed_bag_is_scored_by_the_live_evaluator(tmp_path, capsys):
     capsys.readouterr()
     want = json.loads(offline.read_text())["trials"]["bag"][VARIANT]
     records, _ = read_log(out)
-    n_ref = sum(r.topic == keys.reference(RIG) for r in records)
+    n_ref = len(_decoded(records, keys.reference(RIG)))
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     lock = threading.Lock()

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from support import free_port
-from triax.schemas import ALL_SCHEMAS, AttitudeEstimate, ImuSample, ReferenceAttitude, keys
+from triax.schemas import AttitudeEstimate, ImuSample, ReferenceAttitude, keys
 
 from triax.recording import LogReader, LogWriter, NotMcapError, read_log, unreadable
 
@@ -230,8 +230,7 @@ def test_messages_that_fail_their_schema_are_skipped_and_counted(tmp_path):
     bad = tmp_path / "foreign.mcap"
     with LogWriter(bad) as w:
         for r in LogReader(path):
-            if r.is_bus:
-                msg = ALL_SCHEMAS[r.schema_name].model_validate_json(r.data)
+            for msg in r.messages() if r.is_bus else ():
                 w.write(r.topic, msg, r.log_time_ns,
                         data=b'{"seq": "x"}' if msg.seq in (3, 7) else None)
     r = _cli("report", str(bad), "-o", str(tmp_path / "rep"))

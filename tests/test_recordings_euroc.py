@@ -118,11 +118,11 @@ def test_without_ground_truth_evaluate_cannot_score_and_import_works(tmp_path, c
     out = tmp_path / "seq.mcap"
     assert main(["import", "euroc", str(root), "-o", str(out)]) == 0
     records, reader = read_log(out)
-    imu = [json.loads(r.data) for r in records if r.topic == "triax/rig1/imu"]
+    imu = [m for r in records if r.topic == "triax/rig1/imu" for m in r.messages()]
     assert len(imu) == len(t) and not any(r.topic == "triax/rig1/reference" for r in records)
-    assert imu[0]["missing"] == 4 and imu[0]["mag_gauss"] == [0, 0, 0]  # no magnetometer
-    assert imu[0]["t_host_ns"] == t[0] and imu[1]["t_device_ns"] == 5_000_000
-    assert imu[3]["gyr_rad_s"] == list(gyr[3])  # full float64
+    assert imu[0].missing == 4 and np.isnan(imu[0].mag_gauss).all()  # no magnetometer
+    assert imu[0].t_host_ns == t[0] and imu[1].t_device_ns == 5_000_000
+    assert imu[3].gyr_rad_s == tuple(gyr[3])  # full float64
 
 
 def test_garbled_lines_are_counted_and_skipped(tmp_path):

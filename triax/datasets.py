@@ -281,15 +281,16 @@ def load_recording(path, rig: str | None = None) -> Trial:
     imu: dict[str, list] = {}
     ref: dict[str, dict[int, list[float]]] = {}
     for rec in LogReader(path):
-        if not rec.is_bus:
+        b = rec.batch() if rec.is_bus else None  # CDR batches, JSON batches or messages
+        if b is None:
             continue
-        if rec.schema_name == ImuSample.SCHEMA_NAME:
-            m = json.loads(rec.data)
-            imu.setdefault(m["rig"], []).append(
-                (m["seq"], m["t_device_ns"], m["gyr_rad_s"], m["acc_m_s2"], m["mag_gauss"]))
-        elif rec.schema_name == ReferenceAttitude.SCHEMA_NAME:
-            m = json.loads(rec.data)
-            ref.setdefault(m["rig"], {})[m["seq"]] = m["quat_wxyz"]
+        if b.sample is ImuSample:
+            imu.setdefault(b.rig, []).extend(zip(
+                b.seq.tolist(), b.t_device_ns.tolist(), b.gyr_rad_s.tolist(),
+                b.acc_m_s2.tolist(), b.mag_gauss.tolist(), strict=True))
+        elif b.sample is ReferenceAttitude:
+            ref.setdefault(b.rig, {}).update(zip(b.seq.tolist(), b.quat_wxyz.tolist(),
+                                                 strict=True))
     if not imu:
         raise DatasetError(f"{path}: no {ImuSample.SCHEMA_NAME} messages")
     if rig is None:

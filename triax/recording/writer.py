@@ -177,11 +177,13 @@ class LogWriter:
                 data = message.to_json()
             ch = self._bus_channel(key, type(message))
         before = self._file.count
-        self._add(ch, log_time_ns, data, publish, sequence)
-        self.messages += 1
-        if self.derived:
-            self._write_derived(key, message, log_time_ns)
-        self._note_flushed(before)
+        self.messages += 1  # accepted: on disk once its chunk is, else counted as lost
+        try:
+            self._add(ch, log_time_ns, data, publish, sequence)
+            if self.derived:
+                self._write_derived(key, message, log_time_ns)
+        finally:  # a write that fails after a whole chunk reached the file leaves it there
+            self._note_flushed(before)
 
     def _batch_channel(self, key: str, lay) -> _ChannelInfo:
         return self._channels.get((key, lay.ros_name)) or self._channel(batch_channel(key, lay))
@@ -207,9 +209,11 @@ class LogWriter:
         """A payload on a key with no known schema: kept, on a schema-less channel."""
         before = self._file.count
         ch = self._channel(unknown_channel(key))
-        self._add(ch, log_time_ns, payload, log_time_ns, ch.count)
         self.messages += 1
-        self._note_flushed(before)
+        try:
+            self._add(ch, log_time_ns, payload, log_time_ns, ch.count)
+        finally:
+            self._note_flushed(before)
 
     def _write_derived(self, key: str, message, log_time_ns: int) -> None:
         for out in self._deriver.derive(key, message, log_time_ns):
