@@ -12,7 +12,15 @@ from triax.services.ingest.sim import simulate
 
 from triax.cli import main
 from triax.conventions import ned_to_enu, quat_from_rotvec, quat_multiply
-from triax.datasets import Trial
+from triax.datasets import Trial, broad_dir_from_env, family_of
+
+
+@pytest.fixture
+def broad_trials_json():
+    p = broad_dir_from_env() / "trials.json"
+    if not p.is_file():
+        pytest.skip(f"no BROAD trials.json at {p}")
+    return p
 
 
 def _trial(name, groups, n=50):
@@ -60,6 +68,64 @@ def test_folds_bad_k():
         T.make_folds(_trials(2, 1), 4)
     with pytest.raises(ValueError):
         T.make_folds(_trials(), 1)
+
+
+#: BROAD's group lists (as trials.json gives them) of six families, two trials of some
+_BROAD_LIKE = {
+    "01_slow_rot_A": ["undisturbed", "rotation", "slow", "no_breaks"],
+    "02_slow_rot_B": ["undisturbed", "rotation", "slow", "no_breaks"],
+    "04_slow_rot_breaks_A": ["undisturbed", "rotation", "slow", "with_breaks"],
+    "15_fast_trans_A": ["undisturbed", "translation", "fast", "no_breaks"],
+    "18_fast_trans_breaks_B": ["undisturbed", "translation", "fast", "with_breaks"],
+    "24_tapping_A": ["disturbed", "tapping"],
+    "28_stat_magnet_A": ["disturbed", "stationary_magnet"],
+    "30_stat_magnet_C": ["disturbed", "stationary_magnet"],
+    "32_att_magnet_1cm": ["disturbed", "attached_magnet"],
+}
+
+
+def test_family_folds_never_split_a_family():
+    trials = [_trial(n, g) for n, g in _BROAD_LIKE.items()]
+    folds = T.make_family_folds(trials)
+    fams = [{family_of(trials[i]) for i in f} for f in folds]
+    assert all(len(f) == 1 for f in fams)  # one family per fold…
+    assert len({next(iter(f)) for f in fams}) == len(folds)  # …and each family in one fold
+    assert sorted(i for f in folds for i in f) == list(range(len(trials)))
+    assert len(folds) == 7
+    by_name = {trials[i].name: k for k, f in enumerate(folds) for i in f}
+    assert by_name["01_slow_rot_A"] == by_name["02_slow_rot_B"]
+    assert by_name["01_slow_rot_A"] != by_name["04_slow_rot_breaks_A"]  # breaks: a family
+    assert by_name["28_stat_magnet_A"] == by_name["30_stat_magnet_C"]
+    # an explicit family wins over the groups
+    trials[0].family = trials[3].family = "mine"
+    folds = T.make_family_folds(trials)
+    assert any({0, 3} <= set(f) for f in folds)
+    with pytest.raises(ValueError, match="two families"):
+        T.make_family_folds([_trial("a", ["slow"]), _trial("b", ["slow"])])
+
+
+def test_family_folds_of_the_broad_trials_here(broad_trials_json):
+    """The trials of ../shared/data/broad: their families from trials.json, none split."""
+    meta = json.loads(broad_trials_json.read_text())["trials"]
+    here = sorted(p.stem for p in broad_trials_json.parent.iterdir() if p.stem in meta)
+    trials = [_trial(n, meta[n]["groups"]) for n in here]
+    folds = T.make_family_folds(trials)
+    for f in folds:
+        assert len({family_of(trials[i]) for i in f}) == 1
+    fam = {family_of(t) for t in trials}
+    assert len(folds) == len(fam)
+    for i, t in enumerate(trials):  # a trial's family-mates are exactly those with its groups
+        mates = {j for f in folds if i in f for j in f}
+        assert mates == {j for j, u in enumerate(trials) if set(u.groups) == set(t.groups)}
+
+
+def test_parse_folds():
+    assert T.parse_folds("5") == [5]
+    assert T.parse_folds("family") == ["family"]
+    assert T.parse_folds("5,family") == [5, "family"]
+    assert T.parse_folds("0") == []
+    with pytest.raises(ValueError):
+        T.parse_folds("fam")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -138,6 +204,29 @@ def test_cross_validation_scores_each_trial_without_it():
     insample = rep["in_sample"]["mean"]["total_rmse_deg"]
     assert rep["cross_validated"]["mean"]["total_rmse_deg"] >= insample - 1e-9
     assert rep["defaults"]["mean"]["total_rmse_deg"] > insample
+
+
+def test_family_cross_validation_holds_out_a_whole_family():
+    """One family wants β = 1, the rest 0.01: held out together, the family's trials are scored
+    at the others' optimum (2° each); in K-fold its mate in the training folds pulls the fit."""
+    trials = [_trial(n, g) for n, g in _BROAD_LIKE.items()]
+
+    def optimum(t):
+        return 1.0 if "stationary_magnet" in t.groups else 0.01
+
+    rep = T.tune("madgwick", trials, folds="family", budget=60, runner=_fake_runner(optimum))
+    cv = rep["cross_validations"]["family"]
+    assert cv["label"] == "family-CV (7 families)"
+    for name in ("28_stat_magnet_A", "30_stat_magnet_C"):
+        assert cv["per_trial"][name]["total_rmse_deg"] == pytest.approx(2.0, abs=0.03)
+    fold = next(f for f in cv["folds"] if f["family"] == "stationary_magnet")
+    assert sorted(fold["held_out"]) == ["28_stat_magnet_A", "30_stat_magnet_C"]
+    both = T.tune("madgwick", trials, folds=[3, "family"], budget=60,
+                  runner=_fake_runner(optimum))
+    assert list(both["cross_validations"]) == ["3", "family"]
+    assert both["cross_validated"] is both["cross_validations"]["3"]
+    text = T.format_report(both)
+    assert "cross-validated (3 folds)" in text and "family-CV (7 families)" in text
 
 
 def test_overfitting_shows():

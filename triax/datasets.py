@@ -39,9 +39,27 @@ class Trial:
     source: str = ""
     timestamps_s: np.ndarray | None = None
     reference_frame_known: bool = True  #: False: the reference needs alignment to be scored
+    #: the motion family: trials of one family are held out together by leave-one-family-out
+    #: cross-validation (``triax tune --folds family``); "" = the trial's own groups (see
+    #: :func:`family_of`)
+    family: str = ""
 
     def __len__(self) -> int:
         return self.gyr.shape[0]
+
+
+#: Groups that say nothing about a trial's family (every trial, or half of them, has them).
+_NOT_FAMILY = ("all_trials", "undisturbed", "disturbed")
+
+
+def family_of(trial: Trial) -> str:
+    """The trial's motion family: ``trial.family`` when set, else its groups but the broad
+    ones, joined by ``+`` — BROAD's ``rotation+slow+no_breaks``, ``tapping``,
+    ``stationary_magnet``; a trial with no other group is a family of its own (its name)."""
+    if trial.family:
+        return trial.family
+    rest = [g for g in trial.groups if g not in _NOT_FAMILY]
+    return "+".join(rest) if rest else trial.name
 
 
 def broad_dir_from_env() -> Path:

@@ -85,11 +85,15 @@ small table per variant in services/evaluate/tune.py (field, range, log or linea
 from the variant's defaults (or --params). Each evaluation runs the compiled filter over every
 trial on --jobs threads.
 
-Cross-validation: the trials are dealt into --folds folds (disturbed and undisturbed spread
-evenly; no trial in two folds); the search runs again on each K−1 folds, from the same start, and
-is scored on the held fold. The cross-validated figure (every trial scored by parameters fitted
-without it) beside the in-sample one shows how much of the gain is overfitting. Cost: about
---budget × (folds + 1) evaluations.
+Cross-validation: the trials are dealt into --folds K folds (disturbed and undisturbed spread
+evenly; no trial in two folds), or with --folds family one fold per motion family (the trials
+of one family — BROAD's slow rotation, fast translation with breaks, stationary magnet, … from
+trials.json; a simulated motion profile — held out together: leave-one-family-out); the search
+runs again on the other folds, from the same start, and is scored on the held fold. The
+cross-validated figure (every trial scored by parameters fitted without it) beside the
+in-sample one shows how much of the gain is overfitting; family-CV also how much of it holds for
+a kind of motion the fit never saw. --folds 5,family reports both. Cost: about --budget × (1 +
+the number of folds of every scheme) evaluations.
 
 -o writes the parameters fitted on all trials, as a file triax evaluate --params and
 triax estimate --params read: {"<variant>": {...all fields...}, "tune": {...provenance...}}.
@@ -98,6 +102,7 @@ triax estimate --params read: {"<variant>": {...all fields...}, "tune": {...prov
 TUNE_EPILOG = """\
 example:
   triax tune --filter madgwick ../shared/data/broad --folds 5 --budget 60 -o madgwick.json
+  triax tune --filter eskf ../shared/data/broad --folds 5,family --budget 120
   triax evaluate ../shared/data/broad --filters madgwick --params madgwick.json
 """
 
@@ -115,8 +120,9 @@ def _register_tune(subparsers) -> None:
                    help="trial format (default: broad)")
     p.add_argument("--trials", default=None, metavar="NAMES",
                    help="only these trials (comma-separated names)")
-    p.add_argument("--folds", type=int, default=5, metavar="K",
-                   help="cross-validation folds (default 5; 0 = no cross-validation)")
+    p.add_argument("--folds", default="5", metavar="K|family",
+                   help="cross-validation: K folds, 'family' (leave one motion family out), or "
+                   "both as '5,family' (default 5; 0 = no cross-validation)")
     p.add_argument("--budget", type=int, default=150, metavar="N",
                    help="evaluations per search (default 150)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
@@ -164,7 +170,7 @@ def run_tune(args) -> int:
     from triax.datasets import DatasetError
 
     from .offline import to_jsonable
-    from .tune import SPACES, format_report, tune
+    from .tune import SPACES, fold_indices, format_report, parse_folds, tune
 
     def error(msg: str) -> int:
         print(f"triax tune: error: {msg}", file=sys.stderr)
@@ -180,12 +186,15 @@ def run_tune(args) -> int:
         filter_class(args.filter)
         base = variant_tables(args.params).get(args.filter, {}) if args.params else {}
         trials = _load_trials(args, args.data_dirs)
-        if args.folds and not 2 <= args.folds <= len(trials):
-            return error(f"--folds must be 0 or between 2 and the number of trials "
-                         f"({len(trials)})")
+        folds = parse_folds(args.folds)
+        for spec in folds:
+            if spec != "family" and not 2 <= spec <= len(trials):
+                return error(f"--folds must be 0, 'family' or between 2 and the number of "
+                             f"trials ({len(trials)})")
+            fold_indices(trials, spec, args.seed)
     except (DatasetError, FileNotFoundError, ValueError, ImportError) as exc:
         return error(str(exc))
-    report = tune(args.filter, trials, folds=args.folds, budget=args.budget, jobs=args.jobs,
+    report = tune(args.filter, trials, folds=folds, budget=args.budget, jobs=args.jobs,
                   seed=args.seed, align=args.align, base=base, log=sys.stderr,
                   progress=not args.quiet and sys.stderr.isatty())
     command = "triax " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else ""
@@ -200,6 +209,8 @@ def run_tune(args) -> int:
         if "cross_validated" in report:
             meta["cross_validated_total_deg"] = \
                 report["cross_validated"]["mean"]["total_rmse_deg"]
+            for name, cv in report["cross_validations"].items():
+                meta[f"cv_{name}_total_deg"] = cv["mean"]["total_rmse_deg"]
         doc = {args.filter: full.model_dump(mode="json"), "tune": meta}
         try:
             Path(args.out).write_text(json.dumps(to_jsonable(doc), indent=1) + "\n")

@@ -13,10 +13,13 @@ gradients, copes with the thresholds inside the filters, and the same seed gives
 result.
 
 Cross-validation: the trials are dealt into K folds (stratified by undisturbed/disturbed,
-seeded); for each fold the search runs on the other K − 1 folds from the defaults and the result
-is scored on the held fold, so every trial is scored once by a parameter set fitted without it.
-The cross-validated figure is the mean of those held-out scores; beside the in-sample figure
-(the fit on all trials, scored on the same trials) it shows how much of a gain is overfitting.
+seeded) or, with ``family``, one fold per motion family (:func:`triax.datasets.family_of`:
+leave-one-family-out, so a family's trials are never on both sides); for each fold the search
+runs on the other folds from the defaults and the result is scored on the held fold, so every
+trial is scored once by a parameter set fitted without it. The cross-validated figure is the
+mean of those held-out scores; beside the in-sample figure (the fit on all trials, scored on the
+same trials) it shows how much of a gain is overfitting — and family-CV, how much of it holds
+for a kind of motion the fit never saw.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from typing import TextIO
 
 import numpy as np
 
-from triax.datasets import Trial
+from triax.datasets import Trial, family_of
 
 from .metrics import mean_metrics
 from .offline import Progress, run_filter, score_trial
@@ -245,6 +248,47 @@ def make_folds(trials: Sequence[Trial], k: int, seed: int = 0) -> list[list[int]
     return [sorted(f) for f in folds]
 
 
+def make_family_folds(trials: Sequence[Trial]) -> list[list[int]]:
+    """Leave-one-family-out: one fold per motion family (:func:`triax.datasets.family_of`),
+    in the order of the families' names; a family is never split."""
+    fams: dict[str, list[int]] = {}
+    for i, t in enumerate(trials):
+        fams.setdefault(family_of(t), []).append(i)
+    if len(fams) < 2:
+        raise ValueError(f"--folds family needs trials of at least two families, got "
+                         f"{len(fams)} ({', '.join(fams)})")
+    return [fams[f] for f in sorted(fams)]
+
+
+FoldSpec = int | str
+
+
+def parse_folds(text: str | int) -> list[FoldSpec]:
+    """``--folds``: ``5``, ``family``, ``5,family`` (each scheme reported beside the others), or
+    ``0`` (none)."""
+    out: list[FoldSpec] = []
+    for item in str(text).split(","):
+        item = item.strip()
+        if item == "family":
+            out.append("family")
+        elif item.isdigit():
+            if int(item):
+                out.append(int(item))
+        else:
+            raise ValueError(f"--folds takes K (an integer), 'family' or a list of them, got "
+                             f"{item!r}")
+    return list(dict.fromkeys(out))
+
+
+def fold_indices(trials: Sequence[Trial], spec: FoldSpec, seed: int = 0) -> list[list[int]]:
+    return make_family_folds(trials) if spec == "family" else make_folds(trials, int(spec), seed)
+
+
+def fold_label(spec: FoldSpec, n_folds: int) -> str:
+    return (f"family-CV ({n_folds} families)" if spec == "family"
+            else f"cross-validated ({n_folds} folds)")
+
+
 def default_values(variant: str, dims: Sequence[Dim], base: dict | None = None) -> dict:
     from triax.services.estimate import filter_class
 
@@ -262,48 +306,45 @@ def group_means(trials: Sequence[Trial], metrics: Sequence[dict]) -> dict[str, d
     return out
 
 
-def tune(variant: str, trials: Sequence[Trial], *, folds: int = 5, budget: int = 150,
-         jobs: int = 1, seed: int = 0, align: bool = False, base: dict | None = None,
-         log: TextIO | None = None, progress: bool = False,
+def tune(variant: str, trials: Sequence[Trial], *, folds: FoldSpec | Sequence[FoldSpec] = 5,
+         budget: int = 150, jobs: int = 1, seed: int = 0, align: bool = False,
+         base: dict | None = None, log: TextIO | None = None, progress: bool = False,
          runner: Callable = run_filter) -> dict:
-    """Fit on all trials and cross-validate; returns the report (see docs/evaluation.md)."""
+    """Fit on all trials and cross-validate under each fold scheme of ``folds`` (K, "family",
+    or a list); returns the report (see docs/evaluation.md). ``report["cross_validated"]`` is
+    the first scheme's, ``report["cross_validations"]`` has every one by its name."""
     trials = list(trials)
     dims = space(variant)
-    fold_idx = make_folds(trials, folds, seed) if folds else []
-    total_budget = budget * (1 + len(fold_idx)) + 1 + len(fold_idx)
+    specs = parse_folds(",".join(map(str, folds))) if isinstance(folds, (list, tuple)) \
+        else parse_folds(folds)
+    schemes = [(spec, fold_indices(trials, spec, seed)) for spec in specs]
+    n_searches = sum(len(f) for _, f in schemes)
+    total_budget = budget * (1 + n_searches) + 1 + n_searches
     bar = Progress(total_budget, log, bool(progress and log is not None))
     obj = Objective(variant, trials, jobs=jobs, align=align, base=base, runner=runner)
     phase = ["defaults"]
     obj.on_eval = lambda: bar.step(f"{variant} {phase[0]}")
     start = default_values(variant, dims, base)
     t0 = time.monotonic()
+    cvs: dict[str, dict] = {}
     try:
         default_metrics = obj.metrics(start)
         phase[0] = "all trials"
         fit = pattern_search(obj, dims, start, budget=budget, seed=seed)
         in_sample = obj.metrics(fit.params)
-        held: list[dict | None] = [None] * len(trials)
-        fold_reports = []
-        for k, idx in enumerate(fold_idx):
-            phase[0] = f"fold {k + 1}/{len(fold_idx)}"
-            train = [t for i, t in enumerate(trials) if i not in idx]
-            test = [trials[i] for i in idx]
-            r = pattern_search(lambda p, train=train: obj(p, train), dims, start,
-                               budget=budget, seed=seed)
-            ms = obj.metrics(r.params, test)
-            for i, m in zip(idx, ms, strict=True):
-                held[i] = m
-            fold_reports.append({"held_out": [trials[i].name for i in idx],
-                                 "train_total_deg": r.score, "held_total_deg": total_of(ms),
-                                 "params": r.params, "evaluations": r.evaluations})
+        for spec, fold_idx in schemes:
+            cvs[str(spec)] = _cross_validate(obj, trials, dims, start, fold_idx, spec,
+                                             budget=budget, seed=seed, phase=phase)
     finally:
         obj.close()
         bar.clear()
     report = {
         "variant": variant,
         "trials": [t.name for t in trials],
+        "families": {t.name: family_of(t) for t in trials},
         "search": {"dims": [d.__dict__ for d in dims], "budget": budget, "seed": seed,
-                   "folds": len(fold_idx), "evaluations": obj.evaluations,
+                   "folds": len(schemes[0][1]) if schemes else 0,
+                   "schemes": [str(s) for s, _ in schemes], "evaluations": obj.evaluations,
                    "seconds": time.monotonic() - t0, "start": start, "base": dict(base or {})},
         "params": fit.params,
         "defaults": {"mean": mean_metrics(default_metrics),
@@ -312,14 +353,36 @@ def tune(variant: str, trials: Sequence[Trial], *, folds: int = 5, budget: int =
                       "per_trial": dict(zip([t.name for t in trials], in_sample, strict=True))},
         "history": fit.history,
     }
-    if fold_idx:
-        cv = [m for m in held if m is not None]
-        report["cross_validated"] = {
+    if cvs:
+        report["cross_validated"] = next(iter(cvs.values()))
+        report["cross_validations"] = cvs
+    return report
+
+
+def _cross_validate(obj: Objective, trials: list[Trial], dims, start: dict,
+                    fold_idx: list[list[int]], spec: FoldSpec, *, budget: int, seed: int,
+                    phase: list[str]) -> dict:
+    """Each fold: search on the others from ``start``, score on the fold."""
+    held: list[dict | None] = [None] * len(trials)
+    fold_reports = []
+    for k, idx in enumerate(fold_idx):
+        phase[0] = f"{spec} fold {k + 1}/{len(fold_idx)}"
+        train = [t for i, t in enumerate(trials) if i not in idx]
+        test = [trials[i] for i in idx]
+        r = pattern_search(lambda p, train=train: obj(p, train), dims, start,
+                           budget=budget, seed=seed)
+        ms = obj.metrics(r.params, test)
+        for i, m in zip(idx, ms, strict=True):
+            held[i] = m
+        fold_reports.append({"held_out": [trials[i].name for i in idx],
+                             "family": family_of(trials[idx[0]]) if spec == "family" else None,
+                             "train_total_deg": r.score, "held_total_deg": total_of(ms),
+                             "params": r.params, "evaluations": r.evaluations})
+    cv = [m for m in held if m is not None]
+    return {"scheme": str(spec), "label": fold_label(spec, len(fold_idx)),
             "mean": mean_metrics(cv), "groups": group_means(trials, cv),
             "per_trial": {t.name: m for t, m in zip(trials, held, strict=True)},
-            "folds": fold_reports,
-        }
-    return report
+            "folds": fold_reports}
 
 
 #: Groups shown in the text summary (all are in the JSON report).
@@ -327,31 +390,36 @@ REPORT_GROUPS = ("undisturbed", "disturbed", "tapping", "vibration", "stationary
                  "attached_magnet")
 
 
+def _schemes(report: dict) -> list[dict]:
+    if "cross_validations" in report:
+        return list(report["cross_validations"].values())
+    return [report["cross_validated"]] if "cross_validated" in report else []
+
+
 def format_report(report: dict) -> str:
     """The text summary ``triax tune`` prints."""
     v = report["variant"]
     rows = [("defaults", report["defaults"]), ("in-sample (fit on all)", report["in_sample"])]
-    if "cross_validated" in report:
-        rows.append((f"cross-validated ({report['search']['folds']} folds)",
-                     report["cross_validated"]))
+    for cv in _schemes(report):
+        rows.append((cv["label"], cv))
     groups = [g for g in REPORT_GROUPS if g in report["in_sample"]["groups"]]
-    head = f"{'':26s} {'total':>7s} {'heading':>8s} {'incl':>6s}   " + " ".join(
+    head = f"{'':27s} {'total':>7s} {'heading':>8s} {'incl':>6s}   " + " ".join(
         f"{g[:12]:>12s}" for g in groups)
     lines = [f"triax tune {v}: mean RMSE over {len(report['trials'])} trials (degrees)", head,
              "-" * len(head)]
     for label, r in rows:
         m = r["mean"]
         cells = " ".join(f"{r['groups'][g]['total_rmse_deg']:12.3f}" for g in groups)
-        lines.append(f"{label:26s} {m['total_rmse_deg']:7.3f} {m['heading_rmse_deg']:8.3f} "
+        lines.append(f"{label:27s} {m['total_rmse_deg']:7.3f} {m['heading_rmse_deg']:8.3f} "
                      f"{m['inclination_rmse_deg']:6.3f}   {cells}")
     lines.append("")
     lines.append("parameters (fit on all trials):")
     for name, value in report["params"].items():
         lines.append(f"  {name} = {value:.6g}")
-    if "cross_validated" in report:
+    for cv in _schemes(report):
         lines.append("")
-        lines.append("folds (fit on the others → held-out total):")
-        for k, f in enumerate(report["cross_validated"]["folds"]):
+        lines.append(f"{cv['label']}: folds (fit on the others → held-out total):")
+        for k, f in enumerate(cv["folds"]):
             lines.append(f"  {k + 1}: train {f['train_total_deg']:.3f} → held "
                          f"{f['held_total_deg']:.3f}  ({', '.join(f['held_out'])})")
     s = report["search"]
