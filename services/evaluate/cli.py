@@ -41,6 +41,37 @@ examples:
 """
 
 
+def _sim_suite_args(p) -> None:
+    p.add_argument("--sim-suite", type=int, default=0, metavar="N",
+                   help="instead of DATA_DIR: N simulated recordings with ground truth (every "
+                   "error model × motion profile × magnetic disturbance in turn, 100–1000 Hz; "
+                   "docs/evaluation.md says how they are made), cached under ~/.cache/triax")
+    p.add_argument("--sim-seed", type=int, default=0, metavar="S",
+                   help="the sim suite's seed (default 0): the same N and S, the same suite")
+
+
+def _sim_trials(args, names=None):
+    """The sim suite's trials (``--trials`` selects by name), or None without --sim-suite."""
+    if not getattr(args, "sim_suite", 0):
+        return None
+    if args.sim_suite < 0:
+        raise ValueError("--sim-suite must be positive")
+    from .sim_suite import load_suite
+
+    quiet = getattr(args, "quiet", False) or not sys.stderr.isatty()
+    trials = load_suite(args.sim_suite, args.sim_seed, log=None if quiet else (
+        lambda m: print(f"\r{m[:90]:<90}", end="", file=sys.stderr, flush=True)))
+    if not quiet:
+        print(file=sys.stderr)
+    if names:
+        wanted = set(names)
+        missing = wanted - {t.name for t in trials}
+        if missing:
+            raise FileNotFoundError(f"no sim-suite recording named {sorted(missing)}")
+        trials = [t for t in trials if t.name in wanted]
+    return trials
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
@@ -49,9 +80,11 @@ def register(subparsers) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("data_dir", metavar="DATA_DIR", help="directory of trials")
+    p.add_argument("data_dir", metavar="DATA_DIR", nargs="?", default=None,
+                   help="directory of trials (or --sim-suite N)")
     p.add_argument("--format", choices=("broad", "repoimu"), default="broad",
                    help="trial format (default: broad)")
+    _sim_suite_args(p)
     p.add_argument("--filters", default="all",
                    help="'all' (our variants), 'peers', or names a,b,... (default: all)")
     p.add_argument("--trials", default=None, metavar="NAMES",
@@ -115,9 +148,11 @@ def _register_tune(subparsers) -> None:
         "cross-validated", description=TUNE_DESCRIPTION, epilog=TUNE_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--filter", required=True, metavar="NAME", help="the variant to tune")
-    p.add_argument("data_dirs", nargs="+", metavar="DATA_DIR", help="directories of trials")
+    p.add_argument("data_dirs", nargs="*", metavar="DATA_DIR",
+                   help="directories of trials (or --sim-suite N)")
     p.add_argument("--format", choices=("broad", "repoimu"), default="broad",
                    help="trial format (default: broad)")
+    _sim_suite_args(p)
     p.add_argument("--trials", default=None, metavar="NAMES",
                    help="only these trials (comma-separated names)")
     p.add_argument("--folds", default="5", metavar="K|family",
@@ -144,7 +179,9 @@ def _register_tune(subparsers) -> None:
 def _load_trials(args, data_dirs):
     from triax.datasets import load_broad_dir, load_repoimu_dir
 
-    trials = []
+    trials = _sim_trials(args) or []
+    if not trials and not data_dirs:
+        raise FileNotFoundError("give DATA_DIR or --sim-suite N")
     for d in data_dirs:
         if not Path(d).is_dir():
             raise FileNotFoundError(f"data directory not found: {d}")
@@ -326,11 +363,13 @@ def run(args) -> int:
 
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
 
-    data_dir = Path(args.data_dir)
-    if data_dir.is_file():
+    data_dir = Path(args.data_dir) if args.data_dir else None
+    if (data_dir is None) == (not args.sim_suite):
+        return _error("give DATA_DIR or --sim-suite N (not both)")
+    if data_dir is not None and data_dir.is_file():
         return _error(f"{data_dir} is a file; DATA_DIR is the directory of trials (to score "
                       f"this one: triax evaluate {data_dir.parent} --trials {data_dir.stem})")
-    if not data_dir.is_dir():
+    if data_dir is not None and not data_dir.is_dir():
         return _error(f"data directory not found: {data_dir}")
     if not 0.0 <= args.mag_delay_s <= MAX_MAG_DELAY_S:
         return _error(f"--mag-delay-s must be within [0, {MAX_MAG_DELAY_S}] s")
@@ -357,7 +396,9 @@ def run(args) -> int:
               "--filters)", file=sys.stderr)
     bad: dict[str, str] = {}
     try:
-        if args.format == "broad":
+        if args.sim_suite:
+            trials = _sim_trials(args, args.trials.split(",") if args.trials else None)
+        elif args.format == "broad":
             names = args.trials.split(",") if args.trials else None
             trials = load_broad_dir(data_dir, names, skipped=bad)
         else:
@@ -368,7 +409,7 @@ def run(args) -> int:
                 bad = {k: v for k, v in bad.items() if k in wanted}
                 if not trials and not bad:
                     return _error(f"no trial named {sorted(wanted)} in {data_dir}")
-    except (DatasetError, FileNotFoundError) as exc:
+    except (DatasetError, FileNotFoundError, ValueError) as exc:
         return _error(str(exc))
     for reason in bad.values():
         print(f"triax evaluate: skipping a trial: {reason}", file=sys.stderr)

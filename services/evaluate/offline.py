@@ -113,13 +113,19 @@ def score_trial(
 
 
 def ordered_groups(trials: list[Trial]) -> list[str]:
+    """Every group of the trials: all/undisturbed/disturbed first, then in order of first
+    appearance — those named ``kind:value`` (the sim suite's ``errors:consumer``…) kept
+    together by kind."""
     seen: list[str] = []
     for t in trials:
         for g in t.groups:
             if g not in seen:
                 seen.append(g)
     first = [g for g in _GROUP_ORDER if g in seen]
-    return first + [g for g in seen if g not in first]
+    rest = [g for g in seen if g not in first]
+    kinds = list(dict.fromkeys(g.split(":")[0] if ":" in g else g for g in rest))
+    rest.sort(key=lambda g: kinds.index(g.split(":")[0] if ":" in g else g))
+    return first + rest
 
 
 class Progress:
@@ -249,6 +255,30 @@ def format_table(title: str, rows: dict[str, dict[str, dict]], filters: list[str
     return "\n".join(lines)
 
 
+def format_group_summary(result: dict, metric: str = "total_rmse_deg") -> str:
+    """One line per group, one column per filter (``metric``), and each filter ÷ ``vqf`` on
+    the mean when vqf was run: the whole comparison at a glance, for any source."""
+    filters = result["filters"]
+    name_w = min(28, max(len("group (trials)"), *(len(g) + 5 for g in result["groups"])))
+    col = max(8, min(14, (WIDTH - name_w - 2) // max(len(filters), 1)))
+    shown = filters[: (WIDTH - name_w - 2) // col]
+    head = "  " + "group (trials)".ljust(name_w) + "".join(f"{f[:col - 1]:>{col}}" for f in shown)
+    lines = [f"Per group, {metric.replace('_rmse_deg', '')} RMSE (mean of the trials')", head]
+    members = result.get("group_members", {})
+    rows = dict(result["groups"])
+    rows.setdefault("all_trials", result["mean"])
+    for g, per in rows.items():
+        label = f"{g} ({len(members.get(g, result['trials']))})"
+        lines.append("  " + label[:name_w].ljust(name_w) + "".join(
+            f"{_fmt(per[f][metric]):>{col}}" for f in shown))
+    if "vqf" in filters:
+        ref = result["mean"]["vqf"][metric]
+        lines.append("  " + "÷ vqf (all)".ljust(name_w) + "".join(
+            f"{_fmt(result['mean'][f][metric] / ref if ref else float('nan')):>{col}}"
+            for f in shown))
+    return "\n".join(lines)
+
+
 def format_report(result: dict) -> str:
     """The text report (every line at most :data:`WIDTH` wide; ``--json`` has everything)."""
     filters = result["filters"]
@@ -259,6 +289,8 @@ def format_report(result: dict) -> str:
         format_table("Per group (mean of the trials' RMSEs)", result["groups"], filters),
         format_table(f"Mean over {len(result['trials'])} trials",
                      {"mean": {f: result["mean"][f] for f in filters}}, filters),
+        format_group_summary(result),
+        format_group_summary(result, "inclination_rmse_deg"),
     ]
     if "alignment" in result:
         rows = []

@@ -181,7 +181,11 @@ def scenario_table() -> str:
 
 @dataclass(frozen=True)
 class ErrorModel:
-    """ADIS16405-like errors (datasheet orders of magnitude)."""
+    """The sensor's errors: ADIS16405-like by default (datasheet orders of magnitude). Each
+    field is a distribution parameter (a σ, or a nominal value); :func:`simulate` draws the
+    recording's actual errors from it with the seed. The fields after ``supply_noise_v`` are 0
+    by default, which leaves the turntable's recordings as they were; the presets of
+    :data:`ERROR_MODELS` (the sim suite's) use them."""
 
     gyro_noise_dps_rthz: float = 0.05
     gyro_bias_dps: float = 0.2  # initial bias σ
@@ -192,13 +196,152 @@ class ErrorModel:
     mag_noise_mgauss: float = 1.25  # per sample
     hard_iron_gauss: tuple[float, float, float] = (0.025, 0.025, 0.01)  # thesis's offsets
     soft_iron_sigma: float = 0.02  # σ of the symmetric perturbation of I
-    misalignment_deg: float = 0.5  # σ per axis of the mounting rotation
+    misalignment_deg: float = 0.5  # σ per axis of the mounting rotation (part of the truth)
     temp_noise_c: float = 0.05
     supply_noise_v: float = 0.002
+    # --- used by the sim suite's error models (0 = absent) ---
+    gyro_scale_sigma: float = 0.0  #: σ of each axis's scale-factor error (fraction)
+    gyro_axis_mrad: float = 0.0  #: σ of each off-diagonal term of the gyro's axis matrix
+    gyro_bias_instability_dps: float = 0.0  #: stationary σ of a Gauss–Markov bias (°/s)…
+    gyro_bias_tau_s: float = 100.0  #: …and its correlation time (s)
+    gyro_temp_dps_c: float = 0.0  #: σ of each axis's bias temperature coefficient (°/s/°C)
+    accel_scale_sigma: float = 0.0  #: as gyro_scale_sigma, accelerometer
+    accel_axis_mrad: float = 0.0  #: as gyro_axis_mrad, accelerometer
+    accel_temp_mg_c: float = 0.0  #: σ of the accelerometer's bias temperature coefficient
+    hard_iron_sigma_gauss: float = 0.0  #: σ of a random hard-iron residual, each axis (G)
+    mag_delay_s: float = 0.0  #: the magnetometer lags the gyro by up to this (uniform draw)
+    temp_rise_c: float = 3.0  #: the board warms by this (°C)…
+    temp_tau_s: float = 600.0  #: …with this time constant (s)
 
     @classmethod
     def none(cls) -> ErrorModel:
         return cls(0, 0, 0, 0, 0, 0, 0, (0, 0, 0), 0, 0, 0, 0)
+
+
+#: The sim suite's error models (``triax evaluate --sim-suite``, docs/evaluation.md): each a
+#: distribution the recording's errors are drawn from.
+ERROR_MODELS: dict[str, ErrorModel] = {
+    # a factory-calibrated, temperature-compensated tactical-grade MEMS IMU (ADIS16405-like)
+    "industrial": ErrorModel(
+        gyro_bias_dps=0.2, gyro_bias_rw_dps_rts=0.0005, gyro_scale_sigma=0.001,
+        gyro_axis_mrad=0.5, gyro_bias_instability_dps=0.007, accel_scale_sigma=0.001,
+        accel_axis_mrad=0.5, hard_iron_gauss=(0, 0, 0), hard_iron_sigma_gauss=0.004,
+        soft_iron_sigma=0.01, misalignment_deg=0.5, mag_delay_s=0.005, temp_rise_c=3.0),
+    # a consumer 9-axis chip (MPU-9250/BMI-like) after a one-off magnetometer calibration
+    "consumer": ErrorModel(
+        gyro_noise_dps_rthz=0.01, gyro_bias_dps=1.0, gyro_bias_rw_dps_rts=0.001,
+        gyro_scale_sigma=0.01, gyro_axis_mrad=8.0, gyro_bias_instability_dps=0.02,
+        gyro_bias_tau_s=60.0, accel_noise_mg_rthz=0.3, accel_bias_mg=30.0,
+        accel_bias_rw_mg_rts=0.05, accel_scale_sigma=0.01, accel_axis_mrad=8.0,
+        mag_noise_mgauss=4.0, hard_iron_gauss=(0, 0, 0), hard_iron_sigma_gauss=0.012,
+        soft_iron_sigma=0.03, misalignment_deg=1.0, mag_delay_s=0.02, temp_rise_c=3.0),
+    # the consumer chip warming up during the recording: bias and scale drift with temperature
+    "warming": ErrorModel(
+        gyro_noise_dps_rthz=0.01, gyro_bias_dps=1.0, gyro_bias_rw_dps_rts=0.001,
+        gyro_scale_sigma=0.01, gyro_axis_mrad=8.0, gyro_bias_instability_dps=0.02,
+        gyro_bias_tau_s=60.0, gyro_temp_dps_c=0.01, accel_noise_mg_rthz=0.3,
+        accel_bias_mg=30.0, accel_bias_rw_mg_rts=0.05, accel_scale_sigma=0.01,
+        accel_axis_mrad=8.0, accel_temp_mg_c=0.5, mag_noise_mgauss=4.0,
+        hard_iron_gauss=(0, 0, 0), hard_iron_sigma_gauss=0.012, soft_iron_sigma=0.03,
+        misalignment_deg=1.0, mag_delay_s=0.02, temp_rise_c=20.0, temp_tau_s=150.0),
+    # good inertial sensors, a poorly calibrated and lagging magnetometer (near steel, in a
+    # housing): large hard/soft-iron residuals, up to 40 ms of delay
+    "distorted_mag": ErrorModel(
+        gyro_bias_rw_dps_rts=0.0005, gyro_scale_sigma=0.002, gyro_axis_mrad=1.0,
+        gyro_bias_instability_dps=0.007, accel_scale_sigma=0.002, accel_axis_mrad=1.0,
+        mag_noise_mgauss=3.0, hard_iron_gauss=(0, 0, 0), hard_iron_sigma_gauss=0.015,
+        soft_iron_sigma=0.05, misalignment_deg=0.5, mag_delay_s=0.04, temp_rise_c=3.0),
+}
+
+
+@dataclass
+class SensorErrors:
+    """The errors one recording drew (for its truth record)."""
+
+    gyro_bias: np.ndarray  # (N, 3) rad/s
+    accel_bias: np.ndarray  # (N, 3) m/s²
+    hard_iron: np.ndarray  # (3,)
+    soft_iron: np.ndarray  # (3, 3)
+    gyro_matrix: np.ndarray  # (3, 3): I + scale + axis terms
+    accel_matrix: np.ndarray  # (3, 3)
+    temp_c: np.ndarray  # (N,)
+    supply_v: np.ndarray  # (N,)
+
+
+def _axis_matrix(rng, scale_sigma: float, axis_mrad: float) -> np.ndarray:
+    """``I + diag(scale) + off-diagonal axis errors`` (non-orthogonality and misalignment)."""
+    m = np.eye(3)
+    if scale_sigma:
+        m += np.diag(rng.normal(size=3) * scale_sigma)
+    if axis_mrad:
+        off = rng.normal(size=(3, 3)) * axis_mrad * 1e-3
+        np.fill_diagonal(off, 0.0)
+        m += off
+    return m
+
+
+def _gauss_markov(rng, n: int, dt: float, sigma: float, tau: float) -> np.ndarray:
+    """(n, 3) first-order Gauss–Markov process of stationary σ, started stationary."""
+    a = np.exp(-dt / tau)
+    w = rng.normal(size=(n, 3)) * sigma * np.sqrt(1.0 - a * a)
+    w[0] = rng.normal(size=3) * sigma
+    from scipy.signal import lfilter
+
+    return lfilter([1.0], [1.0, -a], w, axis=0)
+
+
+def apply_errors(em: ErrorModel, seed: int, t: np.ndarray, rate_hz: float, gyr_true, acc_true,
+                 mag_true, rng=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, SensorErrors]:
+    """The sensor outputs ``(gyr, acc, mag, errors)`` of the error-free values at times ``t``.
+
+    ``rng`` draws the ADIS-like terms (noise, biases, random walks, soft iron) in a fixed order;
+    the suite's terms (scale, axis, Gauss–Markov bias, temperature, random hard iron) come from
+    a second stream of ``seed`` and only when non-zero, so the turntable's recordings are
+    unchanged by them."""
+    rng = np.random.default_rng(seed) if rng is None else rng
+    rx = np.random.default_rng([seed, 0x5EED])
+    n = len(t)
+    dt = 1.0 / rate_hz
+    sq = np.sqrt(rate_hz / 2.0)  # white-noise bandwidth = Nyquist
+    gyro_bias = (np.deg2rad(em.gyro_bias_dps) * rng.normal(size=3)
+                 + np.cumsum(rng.normal(size=(n, 3)), axis=0)
+                 * np.deg2rad(em.gyro_bias_rw_dps_rts) * np.sqrt(dt))
+    mg = 1e-3 * GRAVITY_M_S2
+    accel_bias = (em.accel_bias_mg * mg * rng.normal(size=3)
+                  + np.cumsum(rng.normal(size=(n, 3)), axis=0)
+                  * em.accel_bias_rw_mg_rts * mg * np.sqrt(dt))
+    temp_clean = 25.0 + em.temp_rise_c * (1 - np.exp(-t / em.temp_tau_s))
+    if em.gyro_bias_instability_dps:
+        gyro_bias = gyro_bias + _gauss_markov(rx, n, dt, np.deg2rad(
+            em.gyro_bias_instability_dps), em.gyro_bias_tau_s)
+    if em.gyro_temp_dps_c:
+        tc = rx.normal(size=3) * np.deg2rad(em.gyro_temp_dps_c)
+        gyro_bias = gyro_bias + (temp_clean - temp_clean[0])[:, None] * tc
+    if em.accel_temp_mg_c:
+        tc = rx.normal(size=3) * em.accel_temp_mg_c * mg
+        accel_bias = accel_bias + (temp_clean - temp_clean[0])[:, None] * tc
+    gm = _axis_matrix(rx, em.gyro_scale_sigma, em.gyro_axis_mrad)
+    am = _axis_matrix(rx, em.accel_scale_sigma, em.accel_axis_mrad)
+    gyr_t = gyr_true if np.array_equal(gm, np.eye(3)) else gyr_true @ gm.T
+    acc_t = acc_true if np.array_equal(am, np.eye(3)) else acc_true @ am.T
+    gyr = gyr_t + gyro_bias + rng.normal(size=(n, 3)) * np.deg2rad(em.gyro_noise_dps_rthz) * sq
+    acc = acc_t + accel_bias + rng.normal(size=(n, 3)) * em.accel_noise_mg_rthz * mg * sq
+    a = rng.normal(size=(3, 3)) * em.soft_iron_sigma
+    soft = np.eye(3) + 0.5 * (a + a.T)
+    hard = np.asarray(em.hard_iron_gauss, dtype=float)
+    if em.hard_iron_sigma_gauss:
+        hard = hard + rx.normal(size=3) * em.hard_iron_sigma_gauss
+    mag = mag_true @ soft.T + hard + rng.normal(size=(n, 3)) * em.mag_noise_mgauss * 1e-3
+    temp = temp_clean + rng.normal(size=n) * em.temp_noise_c
+    supply = 5.0 + rng.normal(size=n) * em.supply_noise_v
+    return gyr, acc, mag, SensorErrors(gyro_bias, accel_bias, hard, soft, gm, am, temp, supply)
+
+
+def draw_mag_delay(em: ErrorModel, seed: int) -> float:
+    """The recording's magnetometer delay: uniform in [0, em.mag_delay_s]."""
+    if not em.mag_delay_s:
+        return 0.0
+    return float(np.random.default_rng([seed, 0xDE1A]).uniform(0.0, em.mag_delay_s))
 
 
 @dataclass
@@ -313,22 +456,10 @@ def simulate(scenario: str = "TN2-S", rate_hz: float = 100.0, duration_s: float 
     q_true = np.where(q_true[..., :1] < 0, -q_true, q_true)
 
     # --- error model ---
-    sq = np.sqrt(rate_hz / 2.0)  # white-noise bandwidth = Nyquist
-    gyro_bias = (np.deg2rad(em.gyro_bias_dps) * rng.normal(size=3)
-                 + np.cumsum(rng.normal(size=(n, 3)), axis=0)
-                 * np.deg2rad(em.gyro_bias_rw_dps_rts) * np.sqrt(dt))
-    mg = 1e-3 * GRAVITY_M_S2
-    accel_bias = (em.accel_bias_mg * mg * rng.normal(size=3)
-                  + np.cumsum(rng.normal(size=(n, 3)), axis=0)
-                  * em.accel_bias_rw_mg_rts * mg * np.sqrt(dt))
-    gyr = gyr_true + gyro_bias + rng.normal(size=(n, 3)) * np.deg2rad(em.gyro_noise_dps_rthz) * sq
-    acc = acc_true + accel_bias + rng.normal(size=(n, 3)) * em.accel_noise_mg_rthz * mg * sq
-    a = rng.normal(size=(3, 3)) * em.soft_iron_sigma
-    soft = np.eye(3) + 0.5 * (a + a.T)
-    hard = np.asarray(em.hard_iron_gauss, dtype=float)
-    mag = mag_true @ soft.T + hard + rng.normal(size=(n, 3)) * em.mag_noise_mgauss * 1e-3
-    temp = 25.0 + 3.0 * (1 - np.exp(-t / 600.0)) + rng.normal(size=n) * em.temp_noise_c
-    supply = 5.0 + rng.normal(size=n) * em.supply_noise_v
+    gyr, acc, mag, err = apply_errors(em, seed, t, rate_hz, gyr_true, acc_true, mag_true, rng=rng)
+    temp, supply = err.temp_c, err.supply_v
+    gyro_bias, accel_bias, hard, soft = err.gyro_bias, err.accel_bias, err.hard_iron, \
+        err.soft_iron
     words = encode_bursts(gyr, acc, mag, temp, supply, 0.0, scales=scales)
 
     counts = rad_to_counts(angles)

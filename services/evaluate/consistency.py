@@ -1,0 +1,197 @@
+"""Filter consistency on the sim suite, where the truth is known: NEES (normalised estimation
+error squared, ``eᵀ P⁻¹ e``) of a Kalman variant's own covariance against its real error.
+
+Each recording is run in one-second chunks (``run`` on consecutive chunks is the same as one
+run); after each chunk the state snapshot gives the estimate and its covariance, the
+recording's truth the error. Per variant, what is checked (its degrees of freedom *n*):
+
+- ``tilt`` (n = 2): ``eskf``: ``δθx, δθy`` of ``q_true ⊗ q̂⁻¹`` (earth frame) against
+  ``P[0:2, 0:2]``; ``ekf_dcm``/``ekf_dcm_ext``: the error of row 3 (gravity in the body),
+  ``c3_true − ĉ3``, projected on the plane normal to ĉ3 (its component along ĉ3 is second
+  order), against ``P_tilt`` projected the same way;
+- ``heading`` (n = 1): ``eskf``: ``δθz`` against ``P[2, 2]``; the DCM cascades: the error of
+  row 2 along row 1 (a heading error turns row 2 towards row 1) against ``P_head``'s;
+- ``ext_acc`` (n = 3, ``ekf_dcm_ext`` only): the external-acceleration states against the true
+  ``a_e = −f_true/g − c3_true`` (g; the specific force without sensor errors), ``P_tilt[6:9,
+  6:9]``.
+
+The suite's verdict is Bar-Shalom's: at each grid time *k* (1 s apart, from 5 s after the rest
+to the shortest recording's end) the mean NEES over the *M* recordings, ``ANEES_k``; if the
+covariance is right, ``M·ANEES_k ~ χ²(n·M)``, so ``ANEES_k`` lies in ``[χ²_{nM}(0.025)/M,
+χ²_{nM}(0.975)/M]`` 95 % of the time. Reported: the mean ANEES over the grid (n when
+consistent), the band, and the fraction of grid times inside it; **consistent** when the mean
+ANEES is inside the band and at least 90 % of the grid times are (their errors are correlated
+from one second to the next, so the fraction varies more than a binomial's).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from triax.conventions import GRAVITY_M_S2, quat_conj, quat_multiply, quat_to_matrix
+
+#: what each variant's state lets us check, and its degrees of freedom
+CHECKS = {"eskf": {"tilt": 2, "heading": 1},
+          "ekf_dcm": {"tilt": 2, "heading": 1},
+          "ekf_dcm_ext": {"tilt": 2, "heading": 1, "ext_acc": 3}}
+GRID_S = 1.0
+SETTLE_S = 5.0
+MIN_FRACTION_INSIDE = 0.9
+
+
+def _rotvec(q):
+    """Rotation vector of unit quaternions (…, 4)."""
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    ang = 2 * np.arctan2(s, q[..., :1])
+    return np.where(s > 1e-15, ang / np.where(s > 1e-15, s, 1.0), 2.0) * v
+
+
+def _tangent(c):
+    """Two unit vectors normal to the unit vector c (and to each other)."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(c[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(c, a)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(c, u)])
+
+
+def _nees(e, P):
+    try:
+        return float(e @ np.linalg.solve(P, e))
+    except np.linalg.LinAlgError:
+        return math.inf
+
+
+def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
+    """NEES of each check of ``variant`` from one state snapshot and the truth at its sample."""
+    out: dict[str, float] = {}
+    if variant == "eskf":
+        d = _rotvec(quat_multiply(q_true_ned, quat_conj(st.quat)))
+        P = st.P
+        out["tilt"] = _nees(d[0:2], P[0:2, 0:2])
+        out["heading"] = _nees(d[2:3], P[2:3, 2:3])
+        return out
+    C = quat_to_matrix(q_true_ned)
+    c3t, c2t = C[2], C[1]
+    x, P = st.x_tilt, st.P_tilt
+    c3 = x[0:3] / np.linalg.norm(x[0:3])
+    T = _tangent(c3)
+    out["tilt"] = _nees(T @ (c3t - c3), T @ P[0:3, 0:3] @ T.T)
+    c2 = st.x_head[0:3]
+    c1 = np.cross(c2, c3)
+    c1 /= np.linalg.norm(c1)
+    out["heading"] = _nees(np.array([c1 @ (c2t - c2)]),
+                           np.array([[c1 @ st.P_head[0:3, 0:3] @ c1]]))
+    if variant == "ekf_dcm_ext":
+        ae = -np.asarray(acc_true) / GRAVITY_M_S2 - c3t
+        out["ext_acc"] = _nees(ae - x[6:9], P[6:9, 6:9])
+    return out
+
+
+def run_nees(variant: str, sim, params=None, grid_s: float = GRID_S) -> dict:
+    """``{"t_s": (K,), check: (K,)}``: NEES at every ``grid_s`` of one recording (a
+    :class:`.sim_suite.SimTrial`), from ``SETTLE_S`` after its rest; NaN while calibrating."""
+    from triax.services.estimate import make_filter
+
+    from .sim_suite import REST_S
+
+    tr, truth = sim.trial, sim.truth
+    f = make_filter(variant, tr.rate_hz, params)
+    step = max(1, int(round(grid_s * tr.rate_hz)))
+    start = int(round((REST_S + SETTLE_S) * tr.rate_hz))
+    checks = CHECKS[variant]
+    out: dict[str, list] = {"t_s": [], **{c: [] for c in checks}}
+    done = 0
+    for k in range(start, len(tr), step):
+        f.run(tr.gyr[done:k + 1], tr.acc[done:k + 1], tr.mag[done:k + 1])
+        done = k + 1
+        st = f.state()
+        out["t_s"].append(k / tr.rate_hz)
+        vals = (sample_nees(variant, st, truth["quat_true_ned"][k], truth["acc_true"][k])
+                if st.phase == "running" else {})
+        for c in checks:
+            out[c].append(vals.get(c, math.nan))
+    return {k: np.asarray(v, dtype=float) for k, v in out.items()}
+
+
+@dataclass
+class Verdict:
+    check: str
+    dof: int
+    runs: int
+    grid: int
+    mean_anees: float
+    band: tuple[float, float]
+    fraction_inside: float
+
+    @property
+    def consistent(self) -> bool:
+        lo, hi = self.band
+        return lo <= self.mean_anees <= hi and self.fraction_inside >= MIN_FRACTION_INSIDE
+
+    def as_dict(self) -> dict:
+        return {"check": self.check, "dof": self.dof, "runs": self.runs, "grid": self.grid,
+                "mean_anees": self.mean_anees, "band": list(self.band),
+                "fraction_inside": self.fraction_inside, "consistent": self.consistent}
+
+
+def band(dof: int, runs: int, level: float = 0.95) -> tuple[float, float]:
+    """The two-sided ``level`` band of the mean of ``runs`` NEES of ``dof`` each."""
+    from scipy.stats import chi2
+
+    a = 0.5 * (1.0 - level)
+    return (float(chi2.ppf(a, dof * runs) / runs), float(chi2.ppf(1 - a, dof * runs) / runs))
+
+
+def verdicts(variant: str, runs: list[dict]) -> list[Verdict]:
+    """Bar-Shalom's test of each check over the runs (module docstring)."""
+    k = min(len(r["t_s"]) for r in runs)
+    out = []
+    for check, dof in CHECKS[variant].items():
+        m = np.stack([r[check][:k] for r in runs])
+        ok = np.isfinite(m).all(axis=0)
+        anees = m[:, ok].mean(axis=0)
+        lo, hi = band(dof, len(runs))
+        inside = float(np.mean((anees >= lo) & (anees <= hi))) if anees.size else 0.0
+        out.append(Verdict(check, dof, len(runs), int(ok.sum()),
+                           float(anees.mean()) if anees.size else math.nan, (lo, hi), inside))
+    return out
+
+
+def suite_consistency(variants: list[str], sims: list, params: dict | None = None,
+                      jobs: int = 1, groups: bool = True) -> dict:
+    """Every variant's verdicts over the suite ``sims``, and (``groups``) per error model."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    params = params or {}
+    out: dict = {}
+    for v in variants:
+        with ThreadPoolExecutor(max(1, jobs)) as pool:
+            runs = list(pool.map(lambda s, v=v: run_nees(v, s, params.get(v)), sims))
+        res = {"all": [x.as_dict() for x in verdicts(v, runs)]}
+        if groups:
+            for model in dict.fromkeys(s.entry.errors for s in sims):
+                sel = [r for r, s in zip(runs, sims, strict=True) if s.entry.errors == model]
+                res[f"errors:{model}"] = [x.as_dict() for x in verdicts(v, sel)]
+        out[v] = res
+    return out
+
+
+def format_consistency(result: dict) -> str:
+    lines = ["NEES on the sim suite (Bar-Shalom: mean over the recordings at each second; "
+             "consistent = the mean in the 95 % band and ≥ 90 % of the seconds inside it)",
+             f"  {'variant':12s} {'set':24s} {'check':8s} {'n':>2s} {'ANEES':>8s} "
+             f"{'95 % band':>15s} {'inside':>7s}  verdict"]
+    for v, sets in result.items():
+        for name, checks in sets.items():
+            for c in checks:
+                lo, hi = c["band"]
+                lines.append(f"  {v:12s} {name[:24]:24s} {c['check']:8s} {c['dof']:2d} "
+                             f"{c['mean_anees']:8.2f} {lo:7.2f}–{hi:<7.2f} "
+                             f"{100 * c['fraction_inside']:6.0f}%  "
+                             f"{'consistent' if c['consistent'] else 'NOT consistent'}")
+    return "\n".join(lines) + "\n"

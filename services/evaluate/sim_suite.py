@@ -1,0 +1,184 @@
+"""The sim suite: N simulated recordings with their ground truth, a second development set
+independent of BROAD (``triax evaluate --sim-suite N``, ``triax tune --sim-suite N``).
+
+Recording *i* of a suite with seed *S* is fully determined by ``(S, i)``:
+
+- its **error model** cycles through :data:`~triax.services.ingest.sim.ERROR_MODELS` (``i mod
+  M``), its **motion profile** through :data:`~triax.services.ingest.sim_motion.PROFILES`
+  (``(i div M) mod P``) and its **magnetic disturbance** through
+  :data:`~triax.services.ingest.sim_motion.MAG_DISTURBANCES` (``(i div MP) mod D``), so every
+  combination of the three comes round equally often (N = 64: each error model × profile
+  once per disturbance kind);
+- its rate is log-uniform in 100–1000 Hz, its length uniform in 60–120 s (3 s of rest first),
+  taps with probability 1/4, and everything random inside the profile and the error model is
+  drawn from the recording's own seed ``1000·S + i``.
+
+Each becomes a :class:`~triax.datasets.Trial` like a BROAD trial: IMU arrays, the true
+attitude as the body→ENU reference, the rate, ``movement`` (the samples after the initial rest
+while the body moves: the breaks are not scored, as BROAD's movement mask leaves its breaks
+out), groups (``errors:<model>``, ``motion:<profile>``, ``mag:<kind>``, ``taps``,
+``rate:<band>``) and the profile as its family (``triax tune --folds family``).
+
+Recordings are cached as ``.npz`` under ``$TRIAX_CACHE_DIR`` (default ``~/.cache/triax``)
+``/sim-suite/<code hash>/``: the hash covers the simulator's source, so a change to it makes a
+new suite rather than reading a stale one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from triax.conventions import ned_to_enu
+from triax.datasets import Trial
+
+RATE_RANGE_HZ = (100.0, 1000.0)
+DURATION_RANGE_S = (60.0, 120.0)
+REST_S = 3.0
+TAP_PROBABILITY = 0.25
+#: the rate bands of the per-group tables
+RATE_BANDS = ((0.0, 200.0, "rate:100-200Hz"), (200.0, 500.0, "rate:200-500Hz"),
+              (500.0, 1e9, "rate:500-1000Hz"))
+
+
+@dataclass(frozen=True)
+class Entry:
+    """What recording ``index`` of a suite is."""
+
+    index: int
+    seed: int
+    errors: str
+    profile: str
+    mag: str
+    taps: bool
+    rate_hz: float
+    duration_s: float
+
+    @property
+    def name(self) -> str:
+        return f"sim{self.index:03d}_{self.profile}_{self.errors}_{self.rate_hz:g}Hz"
+
+    def groups(self) -> list[str]:
+        g = ["all_trials", f"errors:{self.errors}", f"motion:{self.profile}", f"mag:{self.mag}"]
+        if self.taps:
+            g.append("taps")
+        g.append(next(name for lo, hi, name in RATE_BANDS if lo < self.rate_hz <= hi))
+        return g
+
+
+def entries(n: int, seed: int = 0) -> list[Entry]:
+    """The recordings of a suite of ``n`` with ``seed`` (see the module's docstring)."""
+    from triax.services.ingest.sim import ERROR_MODELS
+    from triax.services.ingest.sim_motion import MAG_DISTURBANCES, PROFILES
+
+    if n < 1:
+        raise ValueError(f"a sim suite needs at least one recording, got {n}")
+    models, m, p = list(ERROR_MODELS), len(ERROR_MODELS), len(PROFILES)
+    out = []
+    for i in range(n):
+        rs = 1000 * seed + i
+        rng = np.random.default_rng([rs, 0x5017E])
+        lo, hi = RATE_RANGE_HZ
+        rate = float(round(np.exp(rng.uniform(np.log(lo), np.log(hi)))))
+        out.append(Entry(
+            index=i, seed=rs, errors=models[i % m], profile=PROFILES[(i // m) % p],
+            mag=MAG_DISTURBANCES[(i // (m * p)) % len(MAG_DISTURBANCES)],
+            taps=bool(rng.uniform() < TAP_PROBABILITY), rate_hz=rate,
+            duration_s=float(round(rng.uniform(*DURATION_RANGE_S), 1))))
+    return out
+
+
+def simulate_entry(e: Entry):
+    """The :class:`~triax.services.ingest.sim.SimResult` of one entry."""
+    from triax.services.ingest.sim import ERROR_MODELS
+    from triax.services.ingest.sim_motion import draw_disturbances, simulate_motion
+
+    dist = draw_disturbances(e.seed, e.duration_s, REST_S, mag=e.mag, taps=e.taps)
+    return simulate_motion(e.profile, e.rate_hz, e.duration_s, e.seed,
+                           errors=ERROR_MODELS[e.errors], rest_s=REST_S, disturbances=dist)
+
+
+def code_hash() -> str:
+    """A hash of the simulator's source: the cache's key."""
+    from triax.services.ingest import sim, sim_motion
+
+    h = hashlib.sha256()
+    for mod in (sim, sim_motion):
+        h.update(inspect.getsource(mod).encode())
+    h.update(inspect.getsource(entries).encode() + inspect.getsource(simulate_entry).encode())
+    return h.hexdigest()[:12]
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("TRIAX_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "triax")
+    return Path(base) / "sim-suite" / code_hash()
+
+
+#: arrays kept per recording: the trial's, and the truth the consistency checks need
+_KEEP = ("gyr", "acc", "mag", "gyr_true", "acc_true", "quat_true_ned", "gyro_bias",
+         "accel_bias", "magnet_on")
+
+
+def _record(e: Entry, path: Path) -> dict:
+    r = simulate_entry(e)
+    arrays = {k: getattr(r, k) for k in _KEEP}
+    arrays["moving"] = r.extra["moving"] & (r.t_s >= REST_S)
+    arrays["mag_delay_s"] = np.array(r.extra["mag_delay_s"])
+    arrays["description"] = np.array(f"{r.extra['motion']}; {r.extra['disturbances']}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    return arrays
+
+
+def load_entry(e: Entry, directory: Path | None = None) -> dict:
+    """The recording's arrays, from the cache or simulated (and cached)."""
+    path = (directory or cache_dir()) / f"{e.name}-s{e.seed}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError):
+            pass  # a damaged cache file: simulate again
+    return _record(e, path)
+
+
+@dataclass
+class SimTrial:
+    """A suite recording: its :class:`Trial` and its truth."""
+
+    entry: Entry
+    trial: Trial
+    truth: dict
+
+
+def to_trial(e: Entry, a: dict) -> Trial:
+    return Trial(
+        name=e.name, rate_hz=e.rate_hz,
+        gyr=np.ascontiguousarray(a["gyr"]), acc=np.ascontiguousarray(a["acc"]),
+        mag=np.ascontiguousarray(a["mag"]),
+        quat_ref_enu=ned_to_enu(a["quat_true_ned"]), movement=a["moving"].astype(bool),
+        groups=e.groups(), source=f"sim suite: {a['description']}", family=e.profile)
+
+
+def load_suite_with_truth(n: int, seed: int = 0, directory: Path | None = None,
+                          log=None) -> list[SimTrial]:
+    out = []
+    for e in entries(n, seed):
+        a = load_entry(e, directory)
+        out.append(SimTrial(e, to_trial(e, a), a))
+        if log is not None:
+            log(f"sim suite: {len(out)}/{n} {e.name}")
+    return out
+
+
+def load_suite(n: int, seed: int = 0, directory: Path | None = None, log=None) -> list[Trial]:
+    """The suite's trials (simulated once, then read from the cache)."""
+    return [s.trial for s in load_suite_with_truth(n, seed, directory, log)]
