@@ -390,3 +390,30 @@ def test_ekf_quaternion_predict_covariance(seed):
     expected_x = _ekf_exact_transition(x, dt, tau)
     expected_x[3:7] /= np.linalg.norm(expected_x[3:7])
     np.testing.assert_allclose(x1, expected_x, atol=1e-14)
+
+
+@pytest.mark.parametrize("ext", [False, True])
+@pytest.mark.parametrize("seed", range(4))
+def test_acc_nis_equals_the_dense_innovation_test(ext, seed):
+    """``dcm_rows.acc_nis``: νᵀS⁻¹ν of the accelerometer triple after the gyro rows of the
+    batch, against the dense form: P' = P − Σ u wᵀ (the gyro's update), H = [I, 0, I] (or
+    [I, 0]), S = H P' Hᵀ + r I, ν = z − H x."""
+    rng = np.random.default_rng(900 + seed)
+    n = 9 if ext else 6
+    x = rng.normal(size=n)
+    x[0:3] = _random_unit(rng, 3)
+    P = _random_spd(rng, n) * 0.1
+    U, W = np.zeros((6, n)), np.zeros((6, n))
+    K.gain_triple(x, P, U, W, 0, 3, -1, *rng.normal(size=3), 0.01)  # the gyro rows
+    z, r = rng.normal(size=3), 0.05
+    got = dcm_rows.acc_nis(x, P, U, W, z, r, ext)
+    Pp = P - U[0:3].T @ W[0:3]
+    H = np.zeros((3, n))
+    H[:, 0:3] = np.eye(3)
+    if ext:
+        H[:, 6:9] = np.eye(3)
+    S = H @ Pp @ H.T + r * np.eye(3)
+    nu = z - H @ x
+    assert got == pytest.approx(float(nu @ np.linalg.solve(S, nu)), rel=1e-10)
+    assert math.isnan(dcm_rows.acc_nis(x, -np.eye(n), np.zeros((6, n)), np.zeros((6, n)), z,
+                                       0.0, ext))

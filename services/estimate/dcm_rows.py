@@ -143,12 +143,6 @@ def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def _skew(v):
-    import numpy as np
-
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 @kernel
 def init_row(x, P, c, var_c, var_w, var_e):
     n = x.shape[0]
@@ -203,6 +197,53 @@ def mag_disturbed(s, p, mag, c3):
             or abs(n / s.mag_ref_norm - 1.0) > p.mag_norm_tol)
 
 
+@kernel(inline=True)
+def acc_nis(x, P, U, W, z, r, ext):
+    """``νᵀ S⁻¹ ν`` of the accelerometer triple ``z = c3 (+ a_e) + v``, v of variance r each,
+    against the state the gyro rows 0..2 of the batch left: ``S = H P' Hᵀ + r I`` with
+    ``P' = P − Σ_l u_l w_lᵀ`` (the gyro's update, not yet written into P) and H = [I, 0, I]
+    (or [I, 0] without a_e). NaN when S is not positive definite."""
+    S00 = S01 = S02 = S11 = S12 = S22 = 0.0
+    nu0 = z[0] - x[0] - (x[6] if ext else 0.0)
+    nu1 = z[1] - x[1] - (x[7] if ext else 0.0)
+    nu2 = z[2] - x[2] - (x[8] if ext else 0.0)
+    for i in range(3):
+        for j in range(i, 3):
+            v = P[i, j]
+            for m in range(3):
+                v -= U[m, i] * W[m, j]
+            if ext:
+                v += P[i, 6 + j] + P[6 + i, j] + P[6 + i, 6 + j]
+                for m in range(3):
+                    v -= (U[m, i] * W[m, 6 + j] + U[m, 6 + i] * W[m, j]
+                          + U[m, 6 + i] * W[m, 6 + j])
+            if i == 0 and j == 0:
+                S00 = v + r
+            elif i == 0 and j == 1:
+                S01 = v
+            elif i == 0:
+                S02 = v
+            elif j == 1:
+                S11 = v + r
+            elif i == 1:
+                S12 = v
+            else:
+                S22 = v + r
+    # S⁻¹ν by cofactors
+    c00 = S11 * S22 - S12 * S12
+    c01 = S02 * S12 - S01 * S22
+    c02 = S01 * S12 - S02 * S11
+    det = S00 * c00 + S01 * c01 + S02 * c02
+    if not (det > 0.0):
+        return math.nan
+    c11 = S00 * S22 - S02 * S02
+    c12 = S01 * S02 - S00 * S12
+    c22 = S00 * S11 - S01 * S01
+    q = (nu0 * (c00 * nu0 + c01 * nu1 + c02 * nu2) + nu1 * (c01 * nu0 + c11 * nu1 + c12 * nu2)
+         + nu2 * (c02 * nu0 + c12 * nu1 + c22 * nu2))
+    return q / det
+
+
 # ---------------------------------------------------------------------------------------------
 # The cascade KF1 (tilt) → KF2 (heading)
 
@@ -216,6 +257,8 @@ STATE = (
     Var("has_mag_ref", (), "a magnetometer reference has been taken", "?"),
     Var("acc_norm_dev_lp", (), "low-passed (‖a/g‖ − 1)², the adaptive accelerometer variance "
         "term"),
+    Var("acc_nis", (), "normalised innovation squared of the last accelerometer triple, "
+        "νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds)"),
     Var("mag_ref_sin_lo", (), "sin of the smallest dip taken as undisturbed", public=False),
     Var("mag_ref_sin_hi", (), "sin of the largest", public=False),
     Var("dt_prev", (), "the interval the factors below are for (s)", public=False),
@@ -273,6 +316,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         init_row(x2, s.P_head, c2, p.var_head0 if has_mag else 1.0, p.r_gyr, 0.0)
         s.has_mag_ref = False
         s.acc_norm_dev_lp = 0.0
+        s.acc_nis = 0.0
         s.dt_prev = 0.0
         if has_mag:
             # the reference against the gravity seen at rest, not through q (which may be given,
@@ -322,6 +366,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 innov = z[i] - x1[i] - x1[6 + i] if ext else z[i] - x1[i]
                 innov_sq += innov * innov
             s.acc_innov_sq = innov_sq
+            nis = acc_nis(x1, P1, U, W, z, r_acc, ext)
+            s.acc_nis = nis
             gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
             m = 6
         else:

@@ -67,8 +67,18 @@ class EskfParams(CommonParams):
         "than this (m/s²) is a shock (an impact, a tap, a rate step) and does not enter the "
         "tilt low-pass: one 15 g sample tilts a τ = 1.3 s low-pass at 100 Hz by ≈ 12°.")
     tilt_noise_rad_rts: float = Field(
-        0.023, gt=0, description="Noise density of the tilt measured by the low-passed "
-        "accelerometer (rad·√s): sensor noise and what is left of external acceleration.")
+        0.012, gt=0, description="Noise density of the tilt measured by the low-passed "
+        "accelerometer when nothing accelerates it (rad·√s): sensor noise and the floor of "
+        "what is left of external acceleration; tilt_adapt_gain adds the measured rest.")
+    tilt_adapt_gain: float = Field(
+        1.0, ge=0, description="Adaptive accelerometer trust: the tilt noise density² grows by "
+        "gain · acc_tau_s · ⟨e²⟩, ⟨e²⟩ the recent mean squared tilt innovation beyond what P "
+        "explains (Mehra's estimate of the external acceleration left in the low-passed "
+        "direction; its correlation time is the low-pass's). 1 = the model as it stands; 0 = "
+        "off.")
+    tilt_adapt_tau_s: float = Field(
+        2.0, gt=0, description="Averaging time of that mean squared innovation (s).")
+
     heading_noise_rad_rts: float = Field(
         0.17, gt=0, description="Noise density of the heading measured by the magnetometer "
         "(rad·√s).")
@@ -133,6 +143,9 @@ STATE = (
     Var("rest_gyr", 3, "low-passed gyro for rest detection (rad/s)", public=False),
     Var("rest_acc", 3, "low-passed accelerometer for rest detection (m/s²)", public=False),
     Var("rest_time", (), "time the rest criteria have held (s)"),
+    Var("tilt_innov_lp", (), "mean squared tilt innovation beyond P's share (rad²): the "
+        "external acceleration left in the low-passed direction"),
+
     Var("mag_delay_est_s", (), "online magnetometer delay on top of mag_delay_s (s)"),
     Var("dl_m", 3, "delay estimator: low-pass of the earth-frame unit field", public=False),
     Var("dl_g", 3, "delay estimator: low-pass of g = m_E × ω_E", public=False),
@@ -142,6 +155,7 @@ STATE = (
     Var("alpha_mag", (), "of the current-field low-pass", public=False),
     Var("alpha_ref", (), "of the reference adaptation", public=False),
     Var("alpha_rest", (), "of the rest-detection low-passes", public=False),
+    Var("alpha_tadapt", (), "of the tilt innovation's mean square", public=False),
     Var("alpha_dl", 2, "of the delay estimator's high-pass and forgetting", public=False),
 )
 WORK = (
@@ -206,6 +220,7 @@ def coefficients(s, p, dt):
     s.alpha_mag = _alpha(dt, p.mag_current_tau_s)
     s.alpha_ref = _alpha(dt, p.mag_ref_tau_s)
     s.alpha_rest = _alpha(dt, p.rest_detect_tau_s)
+    s.alpha_tadapt = _alpha(dt, p.tilt_adapt_tau_s)
     s.alpha_dl[0] = _alpha(dt, p.mag_delay_hp_s)
     s.alpha_dl[1] = _alpha(dt, p.mag_delay_adapt_s)
 
@@ -386,8 +401,16 @@ def update_tilt(s, p, w, acc, dt):
     c = _atan(sn, -vz) / sn if sn > 1e-12 else 1.0
     z0, z1 = -vy * c, vx * c
     # the residual against the prediction (the error estimate is still zero here)
-    s.acc_innov_sq = z0 * z0 + z1 * z1
-    fuse_tilt(s.P, w.dx, z0, z1, p.r_tilt / dt)
+    e2 = z0 * z0 + z1 * z1
+    s.acc_innov_sq = e2
+    r = p.r_tilt
+    if p.tilt_adapt_gain > 0.0:
+        # Mehra: the innovation's variance less the prediction's share is the measurement's
+        lp = s.tilt_innov_lp
+        lp += s.alpha_tadapt * (max(e2 - s.P[0, 0] - s.P[1, 1], 0.0) - lp)
+        s.tilt_innov_lp = lp
+        r += p.tilt_adapt_gain * p.acc_tau_s * lp
+    fuse_tilt(s.P, w.dx, z0, z1, r / dt)
     return True
 
 
@@ -641,6 +664,7 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
             v[i] = 0.0
     s.dl_sums[0] = s.dl_sums[1] = 0.0
     s.rest_time = 0.0
+    s.tilt_innov_lp = 0.0
     s.mag_delay_est_s = 0.0
     s.coef_dt = 0.0
     s.q[:] = q  # bias_est is kept: a re-initialisation after a time jump keeps the bias

@@ -1,0 +1,100 @@
+"""The sim suite: reproducible from its seed, every error model and profile in turn, the trial
+objects BROAD's loader gives, the motion profiles' truth self-consistent."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from triax.services.evaluate import sim_suite as S
+from triax.services.evaluate.offline import evaluate
+from triax.services.ingest.sim import ERROR_MODELS, ErrorModel
+from triax.services.ingest.sim_motion import (
+    MAG_DISTURBANCES,
+    PROFILES,
+    Warp,
+    draw_disturbances,
+    simulate_motion,
+)
+
+from triax.conventions import quat_angle, quat_conj, quat_from_rotvec, quat_multiply
+from triax.datasets import Trial, family_of
+
+
+def test_entries_cover_every_combination_and_depend_on_the_seed():
+    es = S.entries(64, seed=0)
+    combos = {(e.errors, e.profile, e.mag) for e in es}
+    assert len(combos) == len(ERROR_MODELS) * len(PROFILES) * len(MAG_DISTURBANCES) == 64
+    assert all(100 <= e.rate_hz <= 1000 and 60 <= e.duration_s <= 120 for e in es)
+    assert S.entries(64, seed=0) == es
+    other = S.entries(64, seed=1)
+    assert [e.rate_hz for e in other] != [e.rate_hz for e in es]
+    assert [(e.errors, e.profile) for e in other] == [(e.errors, e.profile) for e in es]
+
+
+def test_a_suite_is_reproducible_from_its_seed(tmp_path):
+    """The same (seed, index) gives the same recording, simulated afresh or read from the
+    cache; another seed another one."""
+    e = S.entries(2, seed=3)[1]
+    a = S.load_entry(e, tmp_path / "a")
+    b = S.load_entry(e, tmp_path / "b")  # simulated again, elsewhere
+    files = list((tmp_path / "a").iterdir())
+    assert len(files) == 1
+    c = S.load_entry(e, tmp_path / "a")  # from the cache
+    for k in ("gyr", "acc", "mag", "quat_true_ned", "moving", "acc_true"):
+        np.testing.assert_array_equal(a[k], b[k])
+        np.testing.assert_array_equal(a[k], c[k])
+    f = S.entries(2, seed=4)[1]
+    d = S.load_entry(f, tmp_path / "a")
+    assert d["gyr"].shape != a["gyr"].shape or not np.array_equal(d["gyr"], a["gyr"])
+
+
+def test_suite_trials_are_trials_with_groups_and_family(tmp_path):
+    sims = S.load_suite_with_truth(2, seed=0, directory=tmp_path)
+    for s in sims:
+        t = s.trial
+        assert isinstance(t, Trial)
+        n = len(t)
+        assert t.gyr.shape == t.acc.shape == t.mag.shape == (n, 3)
+        assert t.quat_ref_enu.shape == (n, 4) and t.movement.shape == (n,)
+        assert not t.movement[: int(S.REST_S * t.rate_hz)].any()  # the rest is not scored
+        assert 0.5 < t.movement.mean() < 1.0
+        assert f"errors:{s.entry.errors}" in t.groups and f"motion:{s.entry.profile}" in t.groups
+        assert family_of(t) == s.entry.profile
+    # per-group tables work on them as on BROAD's
+    res = evaluate([s.trial for s in sims], ["madgwick"], log=None)
+    assert {"all_trials", "errors:industrial", "errors:consumer"} <= set(res["groups"])
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_the_error_free_gyro_integrates_to_the_true_attitude(profile):
+    """The gyro reads the mean rate over each interval: integrating the error-free rates
+    reproduces the truth (to rounding), whatever the profile, its taps and jolts."""
+    dist = draw_disturbances(5, 30.0, 3.0, mag="none", taps=True)
+    r = simulate_motion(profile, 200.0, 30.0, 5, errors=ErrorModel.none(), disturbances=dist,
+                        mag_delay_s=0.0)
+    q = r.quat_true_ned[0].copy()
+    for k in range(1, len(r)):
+        q = quat_multiply(q, quat_from_rotvec(r.gyr_true[k] / r.rate_hz))
+    assert np.rad2deg(quat_angle(quat_multiply(quat_conj(q), r.quat_true_ned[-1]))) < 1e-6
+
+
+def test_error_model_terms_show_in_the_outputs():
+    """Scale factor and temperature drift: what the suite's models add is there."""
+    em = ErrorModel.none()
+    warm = ERROR_MODELS["warming"]
+    r0 = simulate_motion("turntable", 100.0, 40.0, 2, errors=em, mag_delay_s=0.0)
+    r1 = simulate_motion("turntable", 100.0, 40.0, 2, errors=warm, mag_delay_s=0.0)
+    np.testing.assert_array_equal(r0.gyr, r0.gyr_true)
+    g = r1.extra["gyro_matrix"]
+    assert np.abs(np.diag(g) - 1).max() > 1e-4 and np.abs(g - np.diag(np.diag(g))).max() > 1e-5
+    drift = r1.gyro_bias[-1] - r1.gyro_bias[0]
+    assert np.abs(drift).max() > np.deg2rad(0.01)  # warming: the bias moves with temperature
+
+
+def test_warp_holds_still_in_breaks():
+    w = Warp(((3.0, 10.0), (20.0, 30.0)))
+    t = np.linspace(0, 35, 35001)
+    tau, rate = w(t), w.rate(t)
+    np.testing.assert_allclose(np.gradient(tau, t), rate, atol=1e-5)
+    assert np.all(rate[(t < 3) | ((t > 10) & (t < 20)) | (t > 30)] == 0)
+    assert np.ptp(tau[(t > 10) & (t < 20)]) == 0
