@@ -59,6 +59,37 @@ RECORDING_FORMATS = ("rosbag2", "euroc", "csv")
 FORMATS = ("broad", "repoimu", *RECORDING_FORMATS)
 
 
+def _sim_suite_args(p) -> None:
+    p.add_argument("--sim-suite", type=int, default=0, metavar="N",
+                   help="instead of DATA_DIR: N simulated recordings with ground truth (every "
+                   "error model × motion profile × magnetic disturbance in turn, 100–1000 Hz; "
+                   "docs/evaluation.md says how they are made), cached under ~/.cache/triax")
+    p.add_argument("--sim-seed", type=int, default=0, metavar="S",
+                   help="the sim suite's seed (default 0): the same N and S, the same suite")
+
+
+def _sim_trials(args, names=None):
+    """The sim suite's trials (``--trials`` selects by name), or None without --sim-suite."""
+    if not getattr(args, "sim_suite", 0):
+        return None
+    if args.sim_suite < 0:
+        raise ValueError("--sim-suite must be positive")
+    from .sim_suite import load_suite
+
+    quiet = getattr(args, "quiet", False) or not sys.stderr.isatty()
+    trials = load_suite(args.sim_suite, args.sim_seed, log=None if quiet else (
+        lambda m: print(f"\r{m[:90]:<90}", end="", file=sys.stderr, flush=True)))
+    if not quiet:
+        print(file=sys.stderr)
+    if names:
+        wanted = set(names)
+        missing = wanted - {t.name for t in trials}
+        if missing:
+            raise FileNotFoundError(f"no sim-suite recording named {sorted(missing)}")
+        trials = [t for t in trials if t.name in wanted]
+    return trials
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate",
@@ -67,11 +98,12 @@ def register(subparsers) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("data_dir", metavar="DATA_DIR",
+    p.add_argument("data_dir", metavar="DATA_DIR", nargs="?", default=None,
                    help="directory of trials; rosbag2, euroc, csv: a recording or a directory "
-                   "of them")
+                   "of them (or --sim-suite N instead)")
     p.add_argument("--format", choices=FORMATS, default="broad",
                    help="trial format (default: broad)")
+    _sim_suite_args(p)
     p.add_argument("--filters", default="all",
                    help="'all' (our variants), 'peers', or names a,b,... (default: all)")
     p.add_argument("--trials", default=None, metavar="NAMES",
@@ -106,11 +138,15 @@ small table per variant in services/evaluate/tune.py (field, range, log or linea
 from the variant's defaults (or --params). Each evaluation runs the compiled filter over every
 trial on --jobs threads.
 
-Cross-validation: the trials are dealt into --folds folds (disturbed and undisturbed spread
-evenly; no trial in two folds); the search runs again on each K−1 folds, from the same start, and
-is scored on the held fold. The cross-validated figure (every trial scored by parameters fitted
-without it) beside the in-sample one shows how much of the gain is overfitting. Cost: about
---budget × (folds + 1) evaluations.
+Cross-validation: the trials are dealt into --folds K folds (disturbed and undisturbed spread
+evenly; no trial in two folds), or with --folds family one fold per motion family (the trials
+of one family — BROAD's slow rotation, fast translation with breaks, stationary magnet, … from
+trials.json; a simulated motion profile — held out together: leave-one-family-out); the search
+runs again on the other folds, from the same start, and is scored on the held fold. The
+cross-validated figure (every trial scored by parameters fitted without it) beside the
+in-sample one shows how much of the gain is overfitting; family-CV also how much of it holds for
+a kind of motion the fit never saw. --folds 5,family reports both. Cost: about --budget × (1 +
+the number of folds of every scheme) evaluations.
 
 -o writes the parameters fitted on all trials, as a file triax evaluate --params and
 triax estimate --params read: {"<variant>": {...all fields...}, "tune": {...provenance...}}.
@@ -119,6 +155,7 @@ triax estimate --params read: {"<variant>": {...all fields...}, "tune": {...prov
 TUNE_EPILOG = """\
 example:
   triax tune --filter madgwick ../shared/data/broad --folds 5 --budget 60 -o madgwick.json
+  triax tune --filter eskf ../shared/data/broad --folds 5,family --budget 120
   triax evaluate ../shared/data/broad --filters madgwick --params madgwick.json
 """
 
@@ -137,14 +174,17 @@ def _register_tune(subparsers) -> None:
         "cross-validated", description=TUNE_DESCRIPTION, epilog=TUNE_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--filter", required=True, metavar="NAME", help="the variant to tune")
-    p.add_argument("data_dirs", nargs="+", metavar="DATA_DIR",
-                   help="directories of trials (rosbag2, euroc, csv: recordings too)")
+    p.add_argument("data_dirs", nargs="*", metavar="DATA_DIR",
+                   help="directories of trials (rosbag2, euroc, csv: recordings too; or "
+                   "--sim-suite N)")
     p.add_argument("--format", choices=FORMATS, default="broad",
                    help="trial format (default: broad)")
+    _sim_suite_args(p)
     p.add_argument("--trials", default=None, metavar="NAMES",
                    help="only these trials (comma-separated names)")
-    p.add_argument("--folds", type=int, default=5, metavar="K",
-                   help="cross-validation folds (default 5; 0 = no cross-validation)")
+    p.add_argument("--folds", default="5", metavar="K|family",
+                   help="cross-validation: K folds, 'family' (leave one motion family out), or "
+                   "both as '5,family' (default 5; 0 = no cross-validation)")
     p.add_argument("--budget", type=int, default=150, metavar="N",
                    help="evaluations per search (default 150)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
@@ -221,7 +261,9 @@ def recordings_summary(trials, align: bool) -> str:
 def _load_trials(args, data_dirs):
     from triax.datasets import load_broad_dir, load_repoimu_dir
 
-    trials = []
+    trials = _sim_trials(args) or []
+    if not trials and not data_dirs:
+        raise FileNotFoundError("give DATA_DIR or --sim-suite N")
     for d in data_dirs:
         if args.format in RECORDING_FORMATS:
             got, bad = load_recordings(args, d)
@@ -253,7 +295,7 @@ def run_tune(args) -> int:
     from triax.datasets import DatasetError
 
     from .offline import to_jsonable
-    from .tune import SPACES, format_report, tune
+    from .tune import SPACES, fold_indices, format_report, parse_folds, tune
 
     def error(msg: str) -> int:
         print(f"triax tune: error: {msg}", file=sys.stderr)
@@ -269,12 +311,15 @@ def run_tune(args) -> int:
         filter_class(args.filter)
         base = variant_tables(args.params).get(args.filter, {}) if args.params else {}
         trials = _load_trials(args, args.data_dirs)
-        if args.folds and not 2 <= args.folds <= len(trials):
-            return error(f"--folds must be 0 or between 2 and the number of trials "
-                         f"({len(trials)})")
+        folds = parse_folds(args.folds)
+        for spec in folds:
+            if spec != "family" and not 2 <= spec <= len(trials):
+                return error(f"--folds must be 0, 'family' or between 2 and the number of "
+                             f"trials ({len(trials)})")
+            fold_indices(trials, spec, args.seed)
     except (DatasetError, FileNotFoundError, ValueError, ImportError) as exc:
         return error(str(exc))
-    report = tune(args.filter, trials, folds=args.folds, budget=args.budget, jobs=args.jobs,
+    report = tune(args.filter, trials, folds=folds, budget=args.budget, jobs=args.jobs,
                   seed=args.seed, align=args.align, base=base, log=sys.stderr,
                   progress=not args.quiet and sys.stderr.isatty())
     command = "triax " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else ""
@@ -289,6 +334,8 @@ def run_tune(args) -> int:
         if "cross_validated" in report:
             meta["cross_validated_total_deg"] = \
                 report["cross_validated"]["mean"]["total_rmse_deg"]
+            for name, cv in report["cross_validations"].items():
+                meta[f"cv_{name}_total_deg"] = cv["mean"]["total_rmse_deg"]
         doc = {args.filter: full.model_dump(mode="json"), "tune": meta}
         try:
             Path(args.out).write_text(json.dumps(to_jsonable(doc), indent=1) + "\n")
@@ -413,13 +460,15 @@ def run(args) -> int:
 
     from .offline import evaluate, format_report, resolve_filters, to_jsonable
 
-    data_dir = Path(args.data_dir)
-    if args.format in RECORDING_FORMATS:
-        pass  # a file or a directory: the reader says what it needs
+    data_dir = Path(args.data_dir) if args.data_dir else None
+    if (data_dir is None) == (not args.sim_suite):
+        return _error("give DATA_DIR or --sim-suite N (not both)")
+    if data_dir is None or args.format in RECORDING_FORMATS:
+        pass  # the suite, or a file or a directory: the reader says what it needs
     elif data_dir.is_file():
         return _error(f"{data_dir} is a file; DATA_DIR is the directory of trials (to score "
                       f"this one: triax evaluate {data_dir.parent} --trials {data_dir.stem})")
-    if not data_dir.is_dir():
+    if data_dir is not None and not data_dir.is_dir():
         return _error(f"data directory not found: {data_dir}")
     if not 0.0 <= args.mag_delay_s <= MAX_MAG_DELAY_S:
         return _error(f"--mag-delay-s must be within [0, {MAX_MAG_DELAY_S}] s")
@@ -446,7 +495,9 @@ def run(args) -> int:
               "--filters)", file=sys.stderr)
     bad: dict[str, str] = {}
     try:
-        if args.format in RECORDING_FORMATS:
+        if args.sim_suite:
+            trials = _sim_trials(args, args.trials.split(",") if args.trials else None)
+        elif args.format in RECORDING_FORMATS:
             trials, bad = load_recordings(args, data_dir,
                                           args.trials.split(",") if args.trials else None)
         elif args.format == "broad":
@@ -460,7 +511,7 @@ def run(args) -> int:
                 bad = {k: v for k, v in bad.items() if k in wanted}
                 if not trials and not bad:
                     return _error(f"no trial named {sorted(wanted)} in {data_dir}")
-    except (DatasetError, FileNotFoundError) as exc:
+    except (DatasetError, FileNotFoundError, ValueError) as exc:
         return _error(str(exc))
     for reason in bad.values():
         print(f"triax evaluate: skipping a trial: {reason}", file=sys.stderr)
