@@ -368,8 +368,12 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             s.acc_innov_sq = innov_sq
             nis = acc_nis(x1, P1, U, W, z, r_acc, ext)
             s.acc_nis = nis
-            gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
-            m = 6
+            if p.acc_nis_gate > 0.0 and nis > p.acc_nis_gate:
+                # gated: the gyro alone this sample (P grows until a triple fits again)
+                flags |= K.F_ACC_REJECTED
+            else:
+                gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
+                m = 6
         else:
             flags |= K.F_ACC_REJECTED
         downdate(P1, U, W, m)

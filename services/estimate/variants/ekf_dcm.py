@@ -54,6 +54,11 @@ class DcmParams(CommonParams):
     acc_adaptive_tau_s: float = Field(
         0.5, gt=0, description="Time constant of that low-pass (s)."
     )
+    acc_nis_gate: float = Field(
+        0.0, ge=0, description="Innovation gate on the accelerometer: a triple whose "
+        "normalised innovation squared νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model "
+        "holds; state acc_nis) exceeds this is not fused (flag ACC_REJECTED); e.g. 11.34 "
+        "rejects 1 % of consistent triples. 0 = off (measured: docs/accuracy.md).")
     init_tilt_std: float = Field(0.05, gt=0, description="Initial std of row 3 (≈ rad).")
     init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
 
