@@ -68,6 +68,14 @@ def _sim_suite_args(p) -> None:
                    help="the sim suite's seed (default 0): the same N and S, the same suite")
 
 
+def _nees_arg(p) -> None:
+    p.add_argument("--nees", action="store_true",
+                   help="with --sim-suite: also the consistency of the Kalman variants' "
+                   "covariances against the truth (NEES of tilt, heading, a_e; NIS of the "
+                   "accelerometer), Bar-Shalom's 95 %% band test (services/evaluate/"
+                   "consistency.py)")
+
+
 def _sim_trials(args, names=None):
     """The sim suite's trials (``--trials`` selects by name), or None without --sim-suite."""
     if not getattr(args, "sim_suite", 0):
@@ -104,6 +112,7 @@ def register(subparsers) -> None:
     p.add_argument("--format", choices=FORMATS, default="broad",
                    help="trial format (default: broad)")
     _sim_suite_args(p)
+    _nees_arg(p)
     p.add_argument("--filters", default="all",
                    help="'all' (our variants), 'peers', or names a,b,... (default: all)")
     p.add_argument("--trials", default=None, metavar="NAMES",
@@ -530,6 +539,18 @@ def run(args) -> int:
                                          "magnetometer": t.mag is not None} for t in trials}
         sys.stdout.write(recordings_summary(trials, args.align))
     sys.stdout.write(format_report(result))
+    if args.nees:
+        if not args.sim_suite:
+            return _error("--nees needs --sim-suite N (the truth it checks against)")
+        from .consistency import CHECKS, format_consistency, suite_consistency
+        from .sim_suite import load_suite_with_truth
+
+        kalman = [f for f in filters if f in CHECKS]
+        sims = load_suite_with_truth(args.sim_suite, args.sim_seed)
+        if args.trials:
+            sims = [s for s in sims if s.trial.name in set(args.trials.split(","))]
+        result["consistency"] = suite_consistency(kalman, sims, params)
+        sys.stdout.write("\n" + format_consistency(result["consistency"]))
     if args.json:
         out = Path(args.json)
         try:

@@ -11,6 +11,9 @@ recording's truth the error. Per variant, what is checked (its degrees of freedo
   order), against ``P_tilt`` projected the same way;
 - ``heading`` (n = 1): ``eskf``: ``δθz`` against ``P[2, 2]``; the DCM cascades: the error of
   row 2 along row 1 (a heading error turns row 2 towards row 1) against ``P_head``'s;
+- ``acc_nis`` (n = 3, ``ekf_dcm`` and ``ekf_dcm_ext``): not an estimation error but the NIS of
+  the accelerometer triple at that sample, ``νᵀS⁻¹ν`` (state ``acc_nis``, before any gate), which
+  is χ²(3) when the measurement model (the accelerometer's variance, the a_e model) holds;
 - ``ext_acc`` (n = 3, ``ekf_dcm_ext`` only): the external-acceleration states against the true
   ``a_e = −f_true/g − c3_true`` (g; the specific force without sensor errors), ``P_tilt[6:9,
   6:9]``.
@@ -35,8 +38,8 @@ from triax.conventions import GRAVITY_M_S2, quat_conj, quat_multiply, quat_to_ma
 
 #: what each variant's state lets us check, and its degrees of freedom
 CHECKS = {"eskf": {"tilt": 2, "heading": 1},
-          "ekf_dcm": {"tilt": 2, "heading": 1},
-          "ekf_dcm_ext": {"tilt": 2, "heading": 1, "ext_acc": 3}}
+          "ekf_dcm": {"tilt": 2, "heading": 1, "acc_nis": 3},
+          "ekf_dcm_ext": {"tilt": 2, "heading": 1, "acc_nis": 3, "ext_acc": 3}}
 GRID_S = 1.0
 SETTLE_S = 5.0
 MIN_FRACTION_INSIDE = 0.9
@@ -86,6 +89,7 @@ def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
     c1 /= np.linalg.norm(c1)
     out["heading"] = _nees(np.array([c1 @ (c2t - c2)]),
                            np.array([[c1 @ st.P_head[0:3, 0:3] @ c1]]))
+    out["acc_nis"] = float(st.acc_nis)
     if variant == "ekf_dcm_ext":
         ae = -np.asarray(acc_true) / GRAVITY_M_S2 - c3t
         out["ext_acc"] = _nees(ae - x[6:9], P[6:9, 6:9])
