@@ -58,7 +58,10 @@ class DcmParams(CommonParams):
         0.0, ge=0, description="Innovation gate on the accelerometer: a triple whose "
         "normalised innovation squared νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model "
         "holds; state acc_nis) exceeds this is not fused (flag ACC_REJECTED); e.g. 11.34 "
-        "rejects 1 % of consistent triples. 0 = off (measured: docs/accuracy.md).")
+        "rejects 1 % of consistent triples. 0 = off, the default: with the shipped "
+        "variances the mean NIS is ≈ 0.05, so it never fires, and without the adaptive "
+        "variance it does not make up for it (docs/accuracy.md, 2026-12-23). Not in the "
+        "firmware's C port.")
     init_tilt_std: float = Field(0.05, gt=0, description="Initial std of row 3 (≈ rad).")
     init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
 

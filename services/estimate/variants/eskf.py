@@ -67,18 +67,18 @@ class EskfParams(CommonParams):
         "than this (m/s²) is a shock (an impact, a tap, a rate step) and does not enter the "
         "tilt low-pass: one 15 g sample tilts a τ = 1.3 s low-pass at 100 Hz by ≈ 12°.")
     tilt_noise_rad_rts: float = Field(
-        0.012, gt=0, description="Noise density of the tilt measured by the low-passed "
-        "accelerometer when nothing accelerates it (rad·√s): sensor noise and the floor of "
-        "what is left of external acceleration; tilt_adapt_gain adds the measured rest.")
+        0.023, gt=0, description="Noise density of the tilt measured by the low-passed "
+        "accelerometer (rad·√s): sensor noise and what is left of external acceleration "
+        "(with tilt_adapt_gain > 0: its floor, the adaptation adds the measured rest).")
     tilt_adapt_gain: float = Field(
-        1.0, ge=0, description="Adaptive accelerometer trust: the tilt noise density² grows by "
+        0.0, ge=0, description="Adaptive accelerometer trust: the tilt noise density² grows by "
         "gain · acc_tau_s · ⟨e²⟩, ⟨e²⟩ the recent mean squared tilt innovation beyond what P "
         "explains (Mehra's estimate of the external acceleration left in the low-passed "
         "direction; its correlation time is the low-pass's). 1 = the model as it stands; 0 = "
-        "off.")
+        "off, the default: on the sim suite it cost inclination (docs/accuracy.md, "
+        "2026-12-23).")
     tilt_adapt_tau_s: float = Field(
         2.0, gt=0, description="Averaging time of that mean squared innovation (s).")
-
     heading_noise_rad_rts: float = Field(
         0.17, gt=0, description="Noise density of the heading measured by the magnetometer "
         "(rad·√s).")
@@ -145,7 +145,6 @@ STATE = (
     Var("rest_time", (), "time the rest criteria have held (s)"),
     Var("tilt_innov_lp", (), "mean squared tilt innovation beyond P's share (rad²): the "
         "external acceleration left in the low-passed direction"),
-
     Var("mag_delay_est_s", (), "online magnetometer delay on top of mag_delay_s (s)"),
     Var("dl_m", 3, "delay estimator: low-pass of the earth-frame unit field", public=False),
     Var("dl_g", 3, "delay estimator: low-pass of g = m_E × ω_E", public=False),
