@@ -493,3 +493,32 @@ def test_state_snapshot_names_the_filter_estimates():
     assert st.P.shape == (E.N, E.N) and np.all(np.linalg.eigvalsh(st.P) > 0)
     assert st.mag_ref[2] == 1.0 and 0.5 < st.mag_ref[0] / np.linalg.norm(M_NED) < 1.5
     assert "alpha_acc" not in st and "dx" not in st
+
+
+def test_adaptive_tilt_trust_off_by_default_and_on_it_distrusts_a_sustained_acceleration():
+    """``tilt_adapt_gain`` (Mehra's innovation-based tilt noise): 0 by default, and then the
+    output is the one without the mechanism; on, a 10 s sustained 2 m/s² acceleration raises
+    the innovation's mean square and tilts the filter less than the same noise floor alone."""
+    rng = np.random.default_rng(5)
+    n = int(40 * RATE)
+    t = np.arange(n) / RATE
+    q = np.tile(euler_to_quat(TRUTH_EULER), (n, 1))
+    a_ext = np.zeros((n, 3))
+    a_ext[(t >= 15.0) & (t < 25.0), 0] = 2.0  # north, NED, for 10 s
+    f_ned = a_ext + np.array([0.0, 0.0, -GRAVITY_M_S2])
+    acc = quat_rotate(quat_conj(q), f_ned) + rng.normal(scale=0.02, size=(n, 3))
+    _, mag = sensors(q, rng, 0.0, 0.002)
+    gyr = rng.normal(scale=0.002, size=(n, 3))
+    assert E.EskfParams().tilt_adapt_gain == 0.0
+    default = make_filter("eskf", RATE)
+    res = default.run(gyr, acc, mag)
+    assert default.state().tilt_innov_lp == 0.0
+    off = make_filter("eskf", RATE, {"tilt_adapt_gain": 0.0, "tilt_adapt_tau_s": 0.5})
+    np.testing.assert_array_equal(off.run(gyr, acc, mag).quat, res.quat)
+    on = make_filter("eskf", RATE, {"tilt_adapt_gain": 1.0})
+    k = int(20 * RATE)
+    res_on = on.run(gyr[:k], acc[:k], mag[:k])
+    assert on.state().tilt_innov_lp > 0.0
+    during = (t[:k] >= 15.0)
+    assert tilt_err_deg(res_on.quat[during], q[:k][during]).max() < \
+        tilt_err_deg(res.quat[:k][during], q[:k][during]).max()
