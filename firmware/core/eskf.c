@@ -48,6 +48,7 @@ static void coefficients(S *s, const Pm *p, float dt)
     s->alpha_mag = alpha(dt, p->mag_current_tau_s);
     s->alpha_ref = alpha(dt, p->mag_ref_tau_s);
     s->alpha_rest = alpha(dt, p->rest_detect_tau_s);
+    s->alpha_tadapt = alpha(dt, p->tilt_adapt_tau_s);
     s->alpha_dl[0] = alpha(dt, p->mag_delay_hp_s);
     s->alpha_dl[1] = alpha(dt, p->mag_delay_adapt_s);
 }
@@ -258,8 +259,18 @@ static bool update_tilt(S *s, const Pm *p, Wk *w, const float acc[3], float dt)
     float sn = sqrtf(vx * vx + vy * vy);
     float c = sn > 1e-12f ? atan_(sn, -vz) / sn : 1.0f;
     float z0 = -vy * c, z1 = vx * c;
-    s->d.acc_innov_sq = z0 * z0 + z1 * z1;
-    fuse_tilt(s->P, w->dx, z0, z1, p->r_tilt / dt);
+    float e2 = z0 * z0 + z1 * z1;
+    s->d.acc_innov_sq = e2;
+    float r = p->r_tilt;
+    if (p->tilt_adapt_gain > 0.0f) {
+        /* Mehra: the innovation's variance less the prediction's share is the measurement's */
+        float ex = e2 - s->P[0][0] - s->P[1][1];
+        float lp = s->tilt_innov_lp;
+        lp += s->alpha_tadapt * ((ex > 0.0f ? ex : 0.0f) - lp);
+        s->tilt_innov_lp = lp;
+        r += p->tilt_adapt_gain * p->acc_tau_s * lp;
+    }
+    fuse_tilt(s->P, w->dx, z0, z1, r / dt);
     return true;
 }
 
@@ -522,6 +533,7 @@ static void eskf_init(void *vs, const void *vp, void *vw, const float q[4],
     }
     s->dl_sums[0] = s->dl_sums[1] = 0.0f;
     s->rest_time = 0.0f;
+    s->tilt_innov_lp = 0.0f;
     s->mag_delay_est_s = 0.0f;
     s->coef_dt = 0.0f;
     memmove(s->d.q, q, sizeof(s->d.q)); /* bias_est is kept */

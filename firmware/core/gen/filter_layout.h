@@ -83,6 +83,7 @@ typedef struct {
     float rest_gyr[3];  /* low-passed gyro for rest detection (rad/s) */
     float rest_acc[3];  /* low-passed accelerometer for rest detection (m/s²) */
     float rest_time;  /* time the rest criteria have held (s) */
+    float tilt_innov_lp;  /* mean squared tilt innovation beyond P's share (rad²): the external acceleration left in the low-passed direction */
     float mag_delay_est_s;  /* online magnetometer delay on top of mag_delay_s (s) */
     float dl_m[3];  /* delay estimator: low-pass of the earth-frame unit field */
     float dl_g[3];  /* delay estimator: low-pass of g = m_E × ω_E */
@@ -92,6 +93,7 @@ typedef struct {
     float alpha_mag;  /* of the current-field low-pass */
     float alpha_ref;  /* of the reference adaptation */
     float alpha_rest;  /* of the rest-detection low-passes */
+    float alpha_tadapt;  /* of the tilt innovation's mean square */
     float alpha_dl[2];  /* of the delay estimator's high-pass and forgetting */
 } eskf_state_t;
 
@@ -113,7 +115,9 @@ typedef struct {
     float gyro_bias_clip_rad_s;  /* The bias estimate is clipped to ± this (rad/s). */
     float acc_tau_s;  /* Time constant of the accelerometer low-pass in the earth frame (s); 0 uses each sample directly. */
     float acc_shock_m_s2;  /* A sample whose specific force departs from gravity by more than this (m/s²) is a shock (an impact, a tap, a rate step) and does not enter the tilt low-pass: one 15 g sample tilts a τ = 1.3 s low-pass at 100 Hz by ≈ 12°. */
-    float tilt_noise_rad_rts;  /* Noise density of the tilt measured by the low-passed accelerometer (rad·√s): sensor noise and what is left of external acceleration. */
+    float tilt_noise_rad_rts;  /* Noise density of the tilt measured by the low-passed accelerometer (rad·√s): sensor noise and what is left of external acceleration (with tilt_adapt_gain > 0: its floor, the adaptation adds the measured rest). */
+    float tilt_adapt_gain;  /* Adaptive accelerometer trust: the tilt noise density² grows by gain · acc_tau_s · ⟨e²⟩, ⟨e²⟩ the recent mean squared tilt innovation beyond what P explains (Mehra's estimate of the external acceleration left in the low-passed direction; its correlation time is the low-pass's). 1 = the model as it stands; 0 = off, the default: on the sim suite it cost inclination (docs/accuracy.md, 2026-12-23). */
+    float tilt_adapt_tau_s;  /* Averaging time of that mean squared innovation (s). */
     float heading_noise_rad_rts;  /* Noise density of the heading measured by the magnetometer (rad·√s). */
     bool mag_updates_gyro;  /* Let the heading update correct the gyro bias (which then carries magnetometer errors into roll and pitch). */
     float mag_delay_adapt_s;  /* Estimate the magnetometer delay left after mag_delay_s online, forgetting over this time (s); 0 = off. */
@@ -153,7 +157,7 @@ typedef struct {
     float rest_bf2;  /* rest bias noise factor² */
 } eskf_params_t;
 
-/* eskf's default parameters (digest 2cf4990419ca) */
+/* eskf's default parameters (digest e50c43a1e3a8) */
 #define ESKF_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_rts = 0.0001451f, \
@@ -165,6 +169,8 @@ typedef struct {
     .acc_tau_s = 1.3f, \
     .acc_shock_m_s2 = 100.0f, \
     .tilt_noise_rad_rts = 0.023f, \
+    .tilt_adapt_gain = 0.0f, \
+    .tilt_adapt_tau_s = 2.0f, \
     .heading_noise_rad_rts = 0.17f, \
     .mag_updates_gyro = false, \
     .mag_delay_adapt_s = 30.0f, \
@@ -203,7 +209,7 @@ typedef struct {
     .rest_a2 = 0.25f, \
     .rest_bf2 = 9.0f }
 
-#define ESKF_PARAMS_DIGEST "2cf4990419ca"
+#define ESKF_PARAMS_DIGEST "e50c43a1e3a8"
 
 /* variant 'ekf_dcm_ext' (DcmExtParams) */
 typedef struct {
@@ -216,6 +222,7 @@ typedef struct {
     float mag_ref_norm;  /* magnitude of the reference field (magnetometer units) */
     bool has_mag_ref;  /* a magnetometer reference has been taken */
     float acc_norm_dev_lp;  /* low-passed (‖a/g‖ − 1)², the adaptive accelerometer variance term */
+    float acc_nis;  /* normalised innovation squared of the last accelerometer triple, νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds) */
     float mag_ref_sin_lo;  /* sin of the smallest dip taken as undisturbed */
     float mag_ref_sin_hi;  /* sin of the largest */
     float dt_prev;  /* the interval the factors below are for (s) */
@@ -248,6 +255,7 @@ typedef struct {
     float mag_norm_tol;  /* Disturbed when |‖m‖/‖m₀‖ − 1| exceeds this. */
     float acc_adaptive_gain;  /* As in ekf_dcm; on by default here. */
     float acc_adaptive_tau_s;  /* Time constant of that low-pass (s). */
+    float acc_nis_gate;  /* Innovation gate on the accelerometer: a triple whose normalised innovation squared νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds; state acc_nis) exceeds this is not fused (flag ACC_REJECTED); e.g. 11.34 rejects 1 % of consistent triples. 0 = off, the default: with the shipped variances the mean NIS is ≈ 0.05, so it never fires, and without the adaptive variance it does not make up for it (docs/accuracy.md, 2026-12-23). Not in the firmware's C port. */
     float init_tilt_std;  /* Initial std of row 3 (≈ rad). */
     float init_heading_std;  /* Initial std of row 2 (≈ rad). */
     float ext_acc_tau_s;  /* Correlation time τ of the external acceleration (s). */
@@ -263,7 +271,7 @@ typedef struct {
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest ae07ad3e1901) */
+/* ekf_dcm_ext's default parameters (digest 0bf57a060b10) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.05233f, \
@@ -277,6 +285,7 @@ typedef struct {
     .mag_norm_tol = 0.1f, \
     .acc_adaptive_gain = 22.5f, \
     .acc_adaptive_tau_s = 0.5f, \
+    .acc_nis_gate = 0.0f, \
     .init_tilt_std = 0.05f, \
     .init_heading_std = 0.2f, \
     .ext_acc_tau_s = 0.1241f, \
@@ -291,6 +300,6 @@ typedef struct {
     .var_head0 = 0.04f, \
     .var_ext = 0.0056235001f }
 
-#define DCM_EXT_PARAMS_DIGEST "ae07ad3e1901"
+#define DCM_EXT_PARAMS_DIGEST "0bf57a060b10"
 
 #endif

@@ -25,6 +25,18 @@
 #define FW_EM_MISALIGNMENT_DEG 0.5f
 #define FW_EM_TEMP_NOISE_C 0.05f
 #define FW_EM_SUPPLY_NOISE_V 0.002f
+#define FW_EM_GYRO_SCALE_SIGMA 0.0f
+#define FW_EM_GYRO_AXIS_MRAD 0.0f
+#define FW_EM_GYRO_BIAS_INSTABILITY_DPS 0.0f
+#define FW_EM_GYRO_BIAS_TAU_S 100.0f
+#define FW_EM_GYRO_TEMP_DPS_C 0.0f
+#define FW_EM_ACCEL_SCALE_SIGMA 0.0f
+#define FW_EM_ACCEL_AXIS_MRAD 0.0f
+#define FW_EM_ACCEL_TEMP_MG_C 0.0f
+#define FW_EM_HARD_IRON_SIGMA_GAUSS 0.0f
+#define FW_EM_MAG_DELAY_S 0.0f
+#define FW_EM_TEMP_RISE_C 3.0f
+#define FW_EM_TEMP_TAU_S 600.0f
 /* AdisScales() defaults: per LSB */
 #define FW_ADIS_SUPPLY_MV 2.418f
 #define FW_ADIS_GYRO_DPS 0.05f
