@@ -98,3 +98,22 @@ def test_warp_holds_still_in_breaks():
     np.testing.assert_allclose(np.gradient(tau, t), rate, atol=1e-5)
     assert np.all(rate[(t < 3) | ((t > 10) & (t < 20)) | (t > 30)] == 0)
     assert np.ptp(tau[(t > 10) & (t < 20)]) == 0
+
+
+def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
+    """``triax evaluate --sim-suite 1 --nees``: the consistency table, with the accelerometer's
+    NIS for the DCM cascades, in the report and the JSON; --nees without the suite is refused."""
+    import json
+
+    from triax.cli import main
+
+    monkeypatch.setenv("TRIAX_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--sim-suite", "1", "--filters", "ekf_dcm,madgwick", "--nees",
+                 "--quiet", "--json", str(out)]) == 0
+    assert "NEES on the sim suite" in capsys.readouterr().out
+    cons = json.loads(out.read_text())["consistency"]
+    assert set(cons) == {"ekf_dcm"}
+    assert {c["check"] for c in cons["ekf_dcm"]["all"]} == {"tilt", "heading", "acc_nis"}
+    assert main(["evaluate", str(tmp_path), "--nees"]) == 2
+    assert "--nees needs --sim-suite" in capsys.readouterr().err

@@ -472,6 +472,8 @@ def run(args) -> int:
     data_dir = Path(args.data_dir) if args.data_dir else None
     if (data_dir is None) == (not args.sim_suite):
         return _error("give DATA_DIR or --sim-suite N (not both)")
+    if args.nees and not args.sim_suite:
+        return _error("--nees needs --sim-suite N (the truth it checks against)")
     if data_dir is None or args.format in RECORDING_FORMATS:
         pass  # the suite, or a file or a directory: the reader says what it needs
     elif data_dir.is_file():
@@ -540,8 +542,6 @@ def run(args) -> int:
         sys.stdout.write(recordings_summary(trials, args.align))
     sys.stdout.write(format_report(result))
     if args.nees:
-        if not args.sim_suite:
-            return _error("--nees needs --sim-suite N (the truth it checks against)")
         from .consistency import CHECKS, format_consistency, suite_consistency
         from .sim_suite import load_suite_with_truth
 
