@@ -90,6 +90,8 @@ _NEEDS = {
     # (the dip/norm tests decide the magnetometer's weight only when the disturbed noise differs
     # from mag_noise: it does by default, 30 against 3)
     "acc_adaptive_tau_s": {"acc_adaptive_gain": 100.0},
+    # eskf: the adaptive tilt trust's averaging time acts only with the adaptation on
+    "tilt_adapt_tau_s": {"tilt_adapt_gain": 1.0},
     "rest_max_s": {"rest_max_s": 0.6},
     "rest_min_s": {"rest_min_s": 0.5},
     "mag_delay_s": {},

@@ -269,6 +269,8 @@ def parse_folds(text: str | int) -> list[FoldSpec]:
     out: list[FoldSpec] = []
     for item in str(text).split(","):
         item = item.strip()
+        if not item:
+            continue  # "" (the list of no scheme, as tune() rejoins it)
         if item == "family":
             out.append("family")
         elif item.isdigit():
