@@ -257,7 +257,8 @@ STATE = (
     Var("has_mag_ref", (), "a magnetometer reference has been taken", "?"),
     Var("acc_norm_dev_lp", (), "low-passed (‖a/g‖ − 1)², the adaptive accelerometer variance "
         "term"),
-    Var("acc_nis", (), "normalised innovation squared of the last accelerometer triple, "
+    Var("acc_nis", (), "normalised innovation squared of the last accelerometer triple (NaN "
+        "while acc_nis_gate is 0: computed only for a gate; inf gates nothing), "
         "νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds)"),
     Var("mag_ref_sin_lo", (), "sin of the smallest dip taken as undisturbed", public=False),
     Var("mag_ref_sin_hi", (), "sin of the largest", public=False),
@@ -366,9 +367,11 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 innov = z[i] - x1[i] - x1[6 + i] if ext else z[i] - x1[i]
                 innov_sq += innov * innov
             s.acc_innov_sq = innov_sq
-            nis = acc_nis(x1, P1, U, W, z, r_acc, ext)
+            # the NIS only when a gate wants it (it costs ~15 % of ekf_dcm_ext's update);
+            # inf gates nothing but keeps it for the consistency checks
+            nis = acc_nis(x1, P1, U, W, z, r_acc, ext) if p.acc_nis_gate > 0.0 else math.nan
             s.acc_nis = nis
-            if p.acc_nis_gate > 0.0 and nis > p.acc_nis_gate:
+            if nis > p.acc_nis_gate:
                 # gated: the gyro alone this sample (P grows until a triple fits again)
                 flags |= K.F_ACC_REJECTED
             else:

@@ -104,6 +104,10 @@ def run_nees(variant: str, sim, params=None, grid_s: float = GRID_S) -> dict:
     from .sim_suite import REST_S
 
     tr, truth = sim.trial, sim.truth
+    if "acc_nis" in CHECKS[variant]:  # an infinite gate: the NIS computed, nothing gated
+        given = params.model_dump() if hasattr(params, "model_dump") else dict(params or {})
+        if not given.get("acc_nis_gate"):
+            params = {**given, "acc_nis_gate": math.inf}
     f = make_filter(variant, tr.rate_hz, params)
     step = max(1, int(round(grid_s * tr.rate_hz)))
     start = int(round((REST_S + SETTLE_S) * tr.rate_hz))

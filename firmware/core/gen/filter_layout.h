@@ -222,7 +222,7 @@ typedef struct {
     float mag_ref_norm;  /* magnitude of the reference field (magnetometer units) */
     bool has_mag_ref;  /* a magnetometer reference has been taken */
     float acc_norm_dev_lp;  /* low-passed (‖a/g‖ − 1)², the adaptive accelerometer variance term */
-    float acc_nis;  /* normalised innovation squared of the last accelerometer triple, νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds) */
+    float acc_nis;  /* normalised innovation squared of the last accelerometer triple (NaN while acc_nis_gate is 0: computed only for a gate; inf gates nothing), νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds) */
     float mag_ref_sin_lo;  /* sin of the smallest dip taken as undisturbed */
     float mag_ref_sin_hi;  /* sin of the largest */
     float dt_prev;  /* the interval the factors below are for (s) */
