@@ -54,6 +54,61 @@ def test_bench_pipeline_measures_every_stream_and_service(tmp_path):
     assert "queued max" in r.stdout and "attitude/madgwick" in r.stdout
 
 
+def test_proc_counters_see_a_new_file_and_a_new_thread(tmp_path):
+    import os
+    import threading
+
+    from triax.bench.common import ProcStats, fd_count, thread_count
+
+    me = os.getpid()
+    fds, threads = fd_count(me), thread_count(me)
+    stop = threading.Event()
+    th = threading.Thread(target=stop.wait)
+    with open(tmp_path / "f", "w"):
+        th.start()
+        try:
+            assert fd_count(me) == fds + 1 and thread_count(me) == threads + 1
+            p = ProcStats(me)
+            p.sample(1.0)
+            assert p.fds == [(1.0, fds + 1)] and p.threads == [(1.0, threads + 1)]
+        finally:
+            stop.set()
+            th.join()
+    assert fd_count(2**22 + 12345) is None and thread_count(2**22 + 12345) is None
+
+
+def test_soak_table_takes_each_value_at_its_time():
+    from triax.bench.soak import format_soak, soak_rows
+
+    ts = [float(t) for t in range(0, 611, 5)]  # 10 s of warm-up, then 10 minutes
+    rss = [(t, 3.0 if t < 10 else 100.0 + (t - 10) / 60) for t in ts]  # +1 MB a minute
+    fds = [(t, 20 if t < 310 else 25) for t in ts]
+    threads = [(t, 5) for t in ts]
+    minutes, rows = soak_rows({"recorder": (rss, fds, threads), "gone": ([], [], [])}, 3)
+    assert minutes == pytest.approx([10 / 60, 5 + 10 / 60, 10 + 10 / 60])
+    assert rows == {"recorder": [(100.0, 20, 5), (105.0, 25, 5), (110.0, 25, 5)]}
+    text = format_soak(minutes, rows)
+    line = next(ln for ln in text.splitlines() if ln.startswith("recorder"))
+    assert "100 / 20 / 5" in line and "110 / 25 / 5" in line and line.endswith("+10.0%")
+
+
+@pytest.mark.slow
+def test_bench_soak_samples_every_service(tmp_path):
+    out = tmp_path / "s.json"
+    r = subprocess.run([*CLI, "bench", "soak", "--minutes", "0.1", "--rate", "200", "--every",
+                        "0.5", "--columns", "3", "--variants", "madgwick", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads(out.read_text())
+    assert d["streams"]["attitude/madgwick"]["lost"] == 0
+    soak = d["soak"]
+    assert len(soak["minutes"]) == 3 and soak["minutes"][0] < soak["minutes"][1]
+    assert {"ingest", "estimate-madgwick", "recorder", "evaluator"} <= set(soak["rows"])
+    for name, cells in soak["rows"].items():
+        assert all(rss > 10 and fds > 2 and threads >= 1 for rss, fds, threads in cells), name
+    assert "RSS MB / open fds / threads" in r.stdout
+
+
 def _recording(path, n: int = 1500) -> None:
     """n IMU samples at 100 Hz and a reference for each."""
     with LogWriter(path) as w:

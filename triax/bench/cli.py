@@ -7,6 +7,7 @@ from triax.bench.common import MAX_P99_MS, rate_arg, variants_arg
 from triax.bench.ingest import cmd_bench_ingest
 from triax.bench.pipeline import cmd_bench_pipeline
 from triax.bench.replay import cmd_bench_replay
+from triax.bench.soak import cmd_bench_soak
 
 
 def register(what) -> None:
@@ -43,6 +44,25 @@ def register(what) -> None:
     p.add_argument("-v", "--verbose", action="store_true",
                    help="show the services' output while running")
     p.set_defaults(func=cmd_bench_pipeline)
+
+    p = what.add_parser(
+        "soak", help="the pipeline for minutes: RSS, open files and threads per service",
+        description="Run the pipeline as bench pipeline does (every service, the recorder "
+        "included) at --rate for --minutes, sampling every service's RSS, open file "
+        "descriptors and threads from /proc every --every seconds; prints the pipeline's "
+        "table (loss, latency, CPU) and one table of the three per service at --columns "
+        "times from start to end, with the RSS change. The bench's own observer keeps every "
+        "latency (8 bytes per sample and stream), so its row grows by design.")
+    p.add_argument("--minutes", type=float, default=30.0, help="minutes of data (default 30)")
+    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
+                   help="the rig's sample rate (default 1000)")
+    p.add_argument("--every", type=float, default=5.0, metavar="S",
+                   help="seconds between samples of /proc (default 5)")
+    p.add_argument("--columns", type=int, default=6, help="times shown (default 6)")
+    p.add_argument("--variants", type=variants_arg, default=None, metavar="all|a,b",
+                   help="estimators to run (default all: the compose file's estimators)")
+    p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    p.set_defaults(func=cmd_bench_soak)
 
     p = what.add_parser(
         "replay", help="a recording at max speed through the estimators and the recorder",

@@ -39,20 +39,46 @@ def rss_mb(pid: int) -> float | None:
         return None
 
 
+def fd_count(pid: int) -> int | None:
+    """Open file descriptors of a process (None once it is gone)."""
+    try:
+        return len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return None
+
+
+def thread_count(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("Threads:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
 @dataclass
 class ProcStats:
-    """CPU over a window and RSS samples of one service process."""
+    """CPU over a window; RSS, open files and threads sampled over time, of one process."""
 
     pid: int
     cpu0: float | None = None
     cpu1: float | None = None
     rss: list[tuple[float, float]] = field(default_factory=list)  #: (monotonic, MB)
+    fds: list[tuple[float, int]] = field(default_factory=list)  #: (monotonic, count)
+    threads: list[tuple[float, int]] = field(default_factory=list)
 
     def sample(self, now: float) -> None:
-        """RSS now, and the CPU time so far (the last value stays when the process ends)."""
+        """RSS, fds and threads now, and the CPU time so far (the last value stays when the
+        process ends)."""
         v = rss_mb(self.pid)
         if v is not None:
             self.rss.append((now, v))
+        for series, n in ((self.fds, fd_count(self.pid)), (self.threads,
+                                                            thread_count(self.pid))):
+            if n is not None:
+                series.append((now, n))
         cpu = cpu_seconds(self.pid)
         if cpu is not None and self.cpu0 is not None:
             self.cpu1 = cpu

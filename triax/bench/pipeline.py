@@ -243,6 +243,7 @@ def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int
             services[name]["queued_peak"], services[name]["lag_ms_max"] = \
                 result["backlog"][name]
         rss_series[name] = p.rss
+    out_soak = {name: (p.rss, p.fds, p.threads) for name, p in result["procs"].items()}
     achieved = 0.0
     if obs is not None and obs.first_ns is not None and obs.last_ns is not None:
         imu = obs.streams.get("imu")
@@ -252,6 +253,7 @@ def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int
     out = {"rate_hz": run.rate_hz, "achieved_rate_hz": round(achieved, 2),
            "duration_s": run.duration_s, "streams": streams, "services": services}
     out["_rss"] = rss_series  # for the flatness table; not part of the JSON contract
+    out["_soak"] = out_soak  # (rss, fds, threads) series per service, for bench soak
     return out
 
 
