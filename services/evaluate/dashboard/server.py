@@ -68,12 +68,16 @@ from triax.schemas.codec import Columns
 from triax.flow import Service
 from triax.health import SAMPLES, HealthFields
 
+from .consensus import Consensus
+
 log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _DEG = 180.0 / math.pi
 #: A variant whose error stream was heard this recently is shown from it, not its estimates.
 SCORED_HOLD_S = 2.0
+#: How often the agreement table of unscored variants (``consensus`` event) goes to the pages.
+CONSENSUS_PERIOD_S = 0.5
 #: Counters that count something going wrong — errors, losses, gaps, doubts about the data:
 #: the page shows them when nonzero. (Totals that grow on a healthy run, such as the
 #: evaluator's ``refs_retired``, must not match.)
@@ -106,6 +110,7 @@ class DashboardConfig:
     queue_samples: int = 8192  # bus samples waiting for the display before more are dropped
     max_variants: int = 32  # variants kept (streams, statistics); beyond: the longest silent goes
     max_services: int = 64  # services kept in the health table, likewise
+    consensus_window_s: float = 10.0  # unscored variants' agreement: RMS over this (device) time
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -166,6 +171,10 @@ class DashboardCore:
         self.evicted = {"variants": 0, "services": 0}
         self.outbox: list[Event] = []  # events besides the one returned (evictions)
         self._scored: dict[str, float] = {}  # variant → when its error stream was last heard
+        # the unscored variants, each against the consensus of the others (no reference)
+        self.consensus = Consensus(config.consensus_window_s, hold_s=SCORED_HOLD_S,
+                                   max_variants=config.max_variants, clock=clock)
+        self._consensus_emit = -math.inf
 
     def _seen(self, table: OrderedDict, name: str, limit: int, kind: str) -> None:
         """``name`` was heard from now; beyond ``limit`` names the longest silent is dropped."""
@@ -177,6 +186,7 @@ class DashboardCore:
             if kind == "variants":
                 self.streams.pop(old, None)
                 self.stats.pop(old, None)
+                self.consensus.forget(old)
                 self.outbox.append(("forget", {"variant": old}))
             else:
                 self.health.pop(old, None)
@@ -198,6 +208,8 @@ class DashboardCore:
         variant = batch.variant
         self.counts["attitude"] += n
         self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
+        if variant not in self._scored:
+            self.consensus.forget(variant)  # scored against the reference from now on
         self._scored[variant] = self.clock()
         if len(self._scored) > self.cfg.max_variants:
             self._scored.pop(next(iter(self._scored)))
@@ -229,7 +241,9 @@ class DashboardCore:
     def on_estimates(self, batch) -> list[Event]:
         """A batch of one variant's estimates (columns): shown (its last sample, when due, with
         no error) only while the variant has no error stream — nothing scores it; otherwise
-        the error stream shows it and this is not counted twice."""
+        the error stream shows it and this is not counted twice. Unscored estimates also go to
+        :attr:`consensus` (paired with the other unscored variants' by ``input_seq``), whose
+        table is sent as a ``consensus`` event every :data:`CONSENSUS_PERIOD_S`."""
         variant = batch.variant
         heard = self._scored.get(variant)
         if heard is not None and self.clock() - heard < SCORED_HOLD_S:
@@ -241,16 +255,24 @@ class DashboardCore:
         if stream is None:
             stream = self.streams[variant] = _Stream(self._maxlen)
         stream.received += n
-        if not self._due(stream):
-            return []
-        i = n - 1
-        point = {"v": variant, "t": _num(int(batch.input_t_device_ns[i]) * 1e-9, 4),
-                 "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
-                 "e": [_num(math.degrees(float(v)), 3) for v in batch.euler_rad[i]],
-                 "err": None, "total": None}
-        stream.shown += 1
-        stream.keep(point, self.cfg.history_s)
-        return [("att", point)]
+        self.consensus.add(variant, batch.input_seq, batch.input_t_device_ns, batch.quat_wxyz)
+        events: list[Event] = []
+        if self._due(stream):
+            i = n - 1
+            point = {"v": variant, "t": _num(int(batch.input_t_device_ns[i]) * 1e-9, 4),
+                     "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
+                     "e": [_num(math.degrees(float(v)), 3) for v in batch.euler_rad[i]],
+                     "err": None, "total": None}
+            stream.shown += 1
+            stream.keep(point, self.cfg.history_s)
+            events.append(("att", point))
+        now = self.clock()
+        if now - self._consensus_emit >= CONSENSUS_PERIOD_S:
+            self._consensus_emit = now
+            report = self.consensus.report()
+            if report is not None:
+                events.append(("consensus", report))
+        return events
 
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
@@ -305,6 +327,7 @@ class DashboardCore:
                 "attitude": {v: list(s.history) for v, s in self.streams.items()},
                 "reference": list(self.reference.history),
                 "stats": dict(self.stats), "health": health, "magcal": self.magcal,
+                "consensus": self.consensus.report(),
                 "counts": dict(self.counts), "evicted": dict(self.evicted)}
 
     def rates_counters(self) -> dict[str, int]:
