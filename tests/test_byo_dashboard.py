@@ -1,6 +1,8 @@
 """The dashboard with a user's own IMU, in a real headless Chromium: estimates of our variants
 and of the board's own filter (variant ``board``), and no reference — so no statistics. The
-page shows every variant's attitude, an empty error table, and raises nothing."""
+page shows every variant's attitude, no error rows, and in their place the agreement table:
+each variant against the consensus of the others, under its labelled header — and raises
+nothing."""
 
 from __future__ import annotations
 
@@ -17,8 +19,11 @@ from triax.conventions import euler_to_quat, quat_to_euler
 VARIANTS = ("madgwick", "ekf_dcm", "board")
 
 
-def test_own_imu_without_reference_shows_every_variant_and_no_error(dashboard,  # noqa: F811
-                                                                     browser):  # noqa: F811
+def test_own_imu_without_reference_shows_every_variant_and_their_agreement(
+        dashboard, browser):  # noqa: F811
+    """Roll offsets 0°, 5°, 10° (madgwick, ekf_dcm, board), the same yaw: ekf_dcm is the
+    chordal mean of the other two (deviation ≈ 0), each of the others is 7.5° from the mean of
+    the rest."""
     service, pub_bus = dashboard
     pubs = {v: pub_bus.publisher(AttitudeEstimate, keys.attitude(RIG, v)) for v in VARIANTS}
     health = pub_bus.publisher(ServiceHealth, keys.health(RIG, "ingest"), data=False)
@@ -45,10 +50,26 @@ def test_own_imu_without_reference_shows_every_variant_and_no_error(dashboard,  
             time.sleep(0.004)
         page.wait_for_function(
             "document.querySelectorAll('#variant option').length === 3", timeout=10_000)
+        page.wait_for_function("""() => {
+            const rows = document.querySelectorAll('#agreement tbody tr[data-variant]');
+            return rows.length === 3 && [...rows].every(r => Number.isFinite(parseFloat(
+                r.querySelector('td[data-field="total_deg"]').textContent)));
+        }""", timeout=15_000)
         state = page.evaluate("""() => ({
             options: [...document.querySelectorAll('#variant option')].map(o => o.value),
             legend: [...document.querySelectorAll('#legend span')].map(s => s.textContent),
             rows: document.querySelectorAll('#rms tbody tr[data-variant]').length,
+            rmsHidden: document.querySelector('#scored').hidden,
+            agreeVisible: !document.querySelector('#agree').hidden &&
+                document.querySelector('#agreement').offsetParent !== null,
+            title: document.querySelector('#rms-title').textContent,
+            note: document.querySelector('#agree-note').textContent,
+            spread: document.querySelector('#agree-spread').textContent,
+            apart: document.querySelector('#agree-spread').dataset.apart,
+            table: Object.fromEntries([...document.querySelectorAll(
+                '#agreement tbody tr[data-variant]')].map(r => [r.dataset.variant,
+                Object.fromEntries([...r.querySelectorAll('td[data-field]')].map(
+                    td => [td.dataset.field, td.textContent]))])),
             quat: document.querySelector('#model').getAttribute('data-quat'),
         })""")
     finally:
@@ -57,4 +78,18 @@ def test_own_imu_without_reference_shows_every_variant_and_no_error(dashboard,  
     assert "board" in state["legend"]
     assert state["quat"]  # an attitude is drawn
     assert state["rows"] == 0  # nothing scored: no error rows (not rows of blanks)
+    assert state["rmsHidden"] and state["agreeVisible"], state
+    assert state["title"] == "Agreement between variants"
+    assert " ".join(state["note"].split()) == \
+        "no reference: each variant against the consensus of the others — agreement, not accuracy"
+    assert sorted(state["table"]) == sorted(VARIANTS), state["table"]
+    table = {v: {f: float(x) for f, x in row.items()} for v, row in state["table"].items()}
+    for v in ("madgwick", "board"):  # 7.5° of roll from the mean of the other two
+        assert abs(table[v]["roll_deg"] - 7.5) < 0.1, table
+        assert abs(table[v]["total_deg"] - 7.5) < 0.1, table
+        assert table[v]["pitch_deg"] < 0.1 and table[v]["yaw_deg"] < 0.1, table
+    assert table["ekf_dcm"]["total_deg"] < 0.1, table  # the midpoint of the others
+    assert all(row["n_run"] > 100 for row in table.values()), table
+    assert "spread across the variants" in state["spread"], state["spread"]
+    assert state["apart"] in ("madgwick", "board"), state
     assert not errors, errors

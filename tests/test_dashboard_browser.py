@@ -66,12 +66,15 @@ def reference_euler_deg(t: float) -> np.ndarray:
 
 
 class SyntheticRig:
-    """Publishes reference + estimates at ``rate_hz``, stats at 2 Hz and health at 1 Hz."""
+    """Publishes the evaluator's error stream (reference + estimates) and, as the estimators
+    do, the estimates on ``attitude/*`` at ``rate_hz``, stats at 2 Hz and health at 1 Hz."""
 
     def __init__(self, bus, rate_hz: float = 200.0) -> None:
         self.rate_hz = rate_hz
         self.rng = np.random.default_rng(7)
         self.err_pubs = {v: bus.publisher(AttitudeError, keys.error(RIG, v))
+                         for v in VARIANTS}
+        self.est_pubs = {v: bus.publisher(AttitudeEstimate, keys.attitude(RIG, v))
                          for v in VARIANTS}
         self.stats_pubs = {v: bus.publisher(EvaluationStats, keys.evaluation(RIG, v))
                            for v in VARIANTS}
@@ -112,6 +115,9 @@ class SyntheticRig:
                 total_deg=min(180.0, float(np.linalg.norm(err))),
                 heading_deg=float(wrap_deg(err[2])), inclination_deg=min(
                     180.0, float(np.hypot(err[0], err[1])))))
+            self.est_pubs[v].put(AttitudeEstimate(
+                **common, variant=v, quat_wxyz=tuple(q), euler_rad=tuple(e), input_seq=seq,
+                input_t_device_ns=t_dev, input_t_host_ns=common["t_host_ns"]))
             self.sq_run[v] += err ** 2
             self.window[v].append(err)
         self.n += 1
@@ -240,6 +246,11 @@ def test_page_follows_the_bus(dashboard, browser):
         assert len(rms2) == 3 * 12
         assert all(float(x) >= 0 for x in rms2.values())
         assert float(rms2["gauss_newton:run.yaw_deg"]) > float(rms2["ekf_dcm_ext:run.yaw_deg"])
+        # with a reference nothing changes: the estimates on the bus make no agreement table
+        shown = page.evaluate("""() => ({scored: !document.querySelector('#scored').hidden,
+            agree: !document.querySelector('#agree').hidden,
+            title: document.querySelector('#rms-title').textContent})""")
+        assert shown == {"scored": True, "agree": False, "title": "RMS error per variant"}
 
         # Above the table: which variant leads, and by how much (window totals, as shown)
         lead = page.evaluate("""() => { const l = document.querySelector('#leader');
@@ -305,6 +316,7 @@ def test_page_follows_the_bus(dashboard, browser):
                         and s["clients"] == 0, 20, poll_s=0.2), snapshot()["status"]
         snap = snapshot()
         assert set(snap["variants"]) == set(VARIANTS)
+        assert snap["consensus"] is None  # every variant is scored: none in the agreement
         page2 = browser.new_page()
         page2.goto(service.url)
         page2.wait_for_function("document.body.dataset.state === 'live'", timeout=10_000)

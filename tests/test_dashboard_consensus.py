@@ -206,6 +206,8 @@ def test_core_sends_the_consensus_of_unscored_variants_and_nothing_with_a_refere
     clock.t += 1.0
     for v in OFFSETS:
         core.on_errors(err_msg(v, 700, 7.0))
+    told = [d for name, d in core.outbox if name == "consensus"]  # the pages are told
+    assert len(told) == 3 and told[-1]["variants"] == {}
     events = []
     for v, (s, t, q) in data.items():
         events += core.on_estimates(estimates(v, s[:20] + 1000, t[:20], q[:20]))

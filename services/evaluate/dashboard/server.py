@@ -208,8 +208,9 @@ class DashboardCore:
         variant = batch.variant
         self.counts["attitude"] += n
         self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
-        if variant not in self._scored:
+        if variant in self.consensus.variants:
             self.consensus.forget(variant)  # scored against the reference from now on
+            self.outbox.append(("consensus", self.consensus.report() or {"variants": {}}))
         self._scored[variant] = self.clock()
         if len(self._scored) > self.cfg.max_variants:
             self._scored.pop(next(iter(self._scored)))

@@ -28,6 +28,19 @@
       "vertical and the reference's (BROAD's inclination)",
   };
 
+  // the agreement table's headers (no reference: each variant against the others' consensus)
+  const AGREE_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg"];
+  const AGREE_HELP = {
+    roll_deg: "roll deviation: this variant's Z-Y-X roll minus the others' consensus's, wrapped",
+    pitch_deg: "pitch deviation: this variant's Z-Y-X pitch minus the others' consensus's",
+    yaw_deg: "yaw deviation: this variant's Z-Y-X yaw minus the others' consensus's, wrapped",
+    total_deg: "total deviation: the angle of the whole rotation between this variant and the " +
+      "chordal mean of the other variants, at the same IMU sample",
+    run_total_deg: "total deviation over the whole run",
+    n_run: "IMU samples (input_seq) this variant was compared at, with at least one other",
+    missing: "IMU samples the other variants estimated and this one did not (lost, or late)",
+  };
+
   // Every name in the page comes from the bus and is hostile until shown: tables keyed by it
   // have no prototype ("__proto__" is just a name), and it reaches the page only as text
   // (textContent, DOM properties) — never as markup.
@@ -36,6 +49,7 @@
     config: { rate_hz: 25, history_s: 30, health_silent_s: 3, rig: "" }, magcal: null,
     variants: [], colors: dict(), hidden: dict(), refHidden: false, selected: null,
     att: dict(), ref: [], stats: dict(), health: dict(), healthSeen: dict(),
+    consensus: null, agreeUpdates: 0,
     connected: false, lastData: 0, dropped: 0, updates: 0, rmsUpdates: 0,
     tNow: null,
   };
@@ -398,7 +412,20 @@
     return el("tr", "empty", td);
   }
 
+  // No reference (nothing scores the variants, the consensus event has two or more to
+  // compare): the agreement table in place of the RMS table. With any statistics, the RMS
+  // table as ever; with one variant alone, its line saying there is no reference.
+  function agreementMode() {
+    return !Object.keys(S.stats).length && S.consensus !== null &&
+      Object.keys(S.consensus.variants).length > 1;
+  }
+
   function renderRms() {
+    const agree = agreementMode();
+    $("scored").hidden = agree; $("agree").hidden = !agree;
+    $("rms-title").textContent = agree ? "Agreement between variants" : "RMS error per variant";
+    $("rms-sub").textContent = agree ? "degrees, no reference" : "degrees (thesis table 4.2)";
+    if (agree) { renderAgreement(); return; }
     const tb = $("rms").tBodies[0];
     const names = [...new Set([...S.variants, ...Object.keys(S.stats)])].sort(
       (a, b) => S.variants.indexOf(a) - S.variants.indexOf(b));
@@ -432,6 +459,52 @@
     $("win-s").textContent = winS ? `(last ${winS} s)` : "";
     renderLeader(names, winS);
     $("rms").dataset.updates = String(S.rmsUpdates);
+  }
+
+  const count = (x) => (Number.isFinite(x) ? String(x) : "–");
+
+  function renderAgreement() {
+    const C = S.consensus, vs = C.variants;
+    const names = Object.keys(vs).sort((a, b) => {
+      const ia = S.variants.indexOf(a), ib = S.variants.indexOf(b);
+      return (ia < 0 ? 1e9 : ia) - (ib < 0 ? 1e9 : ib) || (a < b ? -1 : a > b ? 1 : 0);
+    });
+    const apart = typeof C.worst === "string" && C.worst in vs && names.length > 1 ? C.worst : null;
+    const rows = names.map((v) => {
+      const x = vs[v] || {};
+      const tr = el("tr", v === S.selected ? "selected" : "",
+        el("td", "", swatch(S.colors[v] || "#999"), v));
+      tr.dataset.variant = v;
+      for (const f of AGREE_FIELDS) {
+        const td = el("td", f === "total_deg" && v === apart ? "apart" : "", fmt(x[f]));
+        td.dataset.field = f;
+        tr.append(td);
+      }
+      for (const [f, text] of [["run_total_deg", fmt(x.run_total_deg)], ["n_run", count(x.n_run)],
+        ["missing", count(x.missing)]]) {
+        const td = el("td", "", text);
+        td.dataset.field = f;
+        tr.append(td);
+      }
+      tr.onclick = () => { S.userSelected = true; select(v); };
+      return tr;
+    });
+    $("agreement").tBodies[0].replaceChildren(...rows);
+    const win = Number.isFinite(C.window_s) ? C.window_s : null;
+    $("agree-win").textContent = win ? `(last ${win} s)` : "";
+    const box = $("agree-spread");
+    if (Number.isFinite(C.spread_deg)) {
+      const parts = [`spread across the variants: ${fmt(C.spread_deg)}° RMS` +
+        (win ? ` over the last ${win} s` : "")];
+      if (apart) parts.push(`; furthest from the others: `, el("b", "", apart),
+        `, ${fmt(vs[apart].total_deg)}° from their consensus`);
+      box.replaceChildren(...parts);
+    } else {
+      box.textContent = "waiting for two variants' estimates of the same IMU samples";
+    }
+    box.dataset.spread = Number.isFinite(C.spread_deg) ? String(C.spread_deg) : "";
+    box.dataset.apart = apart || "";
+    $("agreement").dataset.updates = String(S.agreeUpdates);
   }
 
   // Which variant leads and by how much: the lowest total RMS over the window (the run's
@@ -544,6 +617,7 @@
   }
 
   for (const th of document.querySelectorAll("#rms th[data-f]")) th.title = RMS_HELP[th.dataset.f];
+  for (const th of document.querySelectorAll("#agreement th[data-f]")) th.title = AGREE_HELP[th.dataset.f];
 
   // ---- state updates -------------------------------------------------------------------
   function colorOf(v) {
@@ -601,11 +675,22 @@
   function onRef(p) { pushPoint(S.ref, p); S.lastData = performance.now(); if (S.ref.length === 1) buildLegend(); }
   function onStats(s) { addVariant(s.v); S.stats[s.v] = s; S.rmsUpdates++; dirtyTables = true; }
   function onMagcal(m) { S.magcal = m; renderMagcal(); }
+  function onConsensus(c) { // the unscored variants' agreement (server: consensus.py)
+    if (!c || typeof c !== "object" || !c.variants || typeof c.variants !== "object") {
+      S.consensus = null;
+    } else {
+      const variants = dict();
+      for (const [v, x] of Object.entries(c.variants)) if (x && typeof x === "object") variants[v] = x;
+      S.consensus = { ...c, variants };
+    }
+    S.agreeUpdates++; dirtyTables = true;
+  }
   function onForget(f) { // the server dropped a name to stay bounded: so does the page
     if (f.variant !== undefined) {
       const v = f.variant;
       S.variants = S.variants.filter((x) => x !== v);
       delete S.att[v]; delete S.stats[v]; delete S.colors[v];
+      if (S.consensus) delete S.consensus.variants[v];
       if (S.selected === v) S.selected = PREFERRED.find((p) => S.variants.includes(p)) || S.variants[0] || null;
       $("variant").replaceChildren(...S.variants.map((x) => new Option(x, x)));
       if (S.selected) $("variant").value = S.selected;
@@ -631,6 +716,7 @@
     for (const s of Object.values(snap.stats || {})) onStats(s);
     for (const h of Object.values(snap.health || {})) onHealth(h);
     if (snap.magcal) onMagcal(snap.magcal);
+    onConsensus(snap.consensus || null);
     buildLegend();
   }
 
@@ -660,6 +746,7 @@
   on("stats", onStats);
   on("health", onHealth);
   on("magcal", onMagcal);
+  on("consensus", onConsensus);
   on("forget", onForget);
   on("status", (s) => { S.dropped = s.dropped || 0; $("dropped").textContent = String(S.dropped); });
 
