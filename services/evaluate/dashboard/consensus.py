@@ -45,6 +45,9 @@ import numpy as np
 from triax.conventions import quat_angle, quat_conj, quat_multiply, quat_to_euler, wrap_deg
 
 _DEG = 180.0 / math.pi
+#: Complete input_seqs are scored together, this many at a time (or when the table is asked
+#: for): one vectorised pass instead of one per batch.
+SCORE_BATCH = 1024
 _NS = 1e-9
 
 
@@ -136,6 +139,7 @@ class Consensus:
         self._spread = _Bins(2)
         self._settle_until = -math.inf  # before then, every input_seq waits max_wait_s
         self._settled = True
+        self._ready: list[tuple[int, dict]] = []  # complete, not scored yet (SCORE_BATCH)
         self._t_newest: int | None = None  # device ns of the newest scored input_seq
         self.counts = {"scored": 0, "invalid": 0, "late": 0, "duplicate": 0, "restarts": 0,
                        "evicted": 0}
@@ -147,6 +151,9 @@ class Consensus:
         self._heard.pop(variant, None)
         for entry in self.pending.values():
             entry[2].pop(variant, None)
+        for _, quats in self._ready:
+            quats.pop(variant, None)
+        self._ready = [e for e in self._ready if len(e[1]) >= 2]
 
     def add(self, variant: str, input_seq, t_device_ns, quat_wxyz) -> None:
         """One batch of one variant's estimates (columns of equal length)."""
@@ -179,23 +186,33 @@ class Consensus:
             ready = [s for s, e in self.pending.items()
                      if len(e[2]) >= 2 and expected.issubset(e[2])]
         self._settled = settled
-        for j in range(len(seqs)):
-            s = int(seqs[j])
-            if s in self._done_set:
-                self.counts["late"] += 1
+        done, pending = self._done_set, self.pending
+        n_expected = len(expected)
+        late = duplicate = 0
+        for s, t, qj in zip(seqs.tolist(), ts.tolist(), q, strict=True):
+            if s in done:
+                late += 1
                 continue
-            entry = self.pending.get(s)
+            entry = pending.get(s)
             if entry is None:
-                entry = self.pending[s] = [now, int(ts[j]), {}]
+                entry = pending[s] = [now, t, {}]
             quats = entry[2]
             if variant in quats:
-                self.counts["duplicate"] += 1
+                duplicate += 1
                 continue
-            quats[variant] = q[j]
-            if len(quats) >= 2 and settled and expected.issubset(quats):
+            quats[variant] = qj
+            if settled and len(quats) >= max(2, n_expected) and expected.issubset(quats):
                 ready.append(s)
+        self.counts["late"] += late
+        self.counts["duplicate"] += duplicate
         scored = [self._finish(s) for s in ready]
-        self._score([x for x in scored if x is not None] + self._sweep(now))
+        self._ready += [x for x in scored if x is not None] + self._sweep(now)
+        if len(self._ready) >= SCORE_BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        ready, self._ready = self._ready, []
+        self._score(ready)
 
     def _expected(self, now: float) -> set[str]:
         return {v for v, t in self._heard.items() if now - t < self.hold_s}
@@ -288,7 +305,8 @@ class Consensus:
     # ---- output ---------------------------------------------------------------------------
     def report(self) -> dict | None:
         """What the page shows (degrees; non-finite → None), or None while no variant is held."""
-        self._score(self._sweep(self.clock()))
+        self._ready += self._sweep(self.clock())
+        self._flush()
         if not self.variants:
             return None
         out = {}
