@@ -93,3 +93,86 @@ def test_own_imu_without_reference_shows_every_variant_and_their_agreement(
     assert "spread across the variants" in state["spread"], state["spread"]
     assert state["apart"] in ("madgwick", "board"), state
     assert not errors, errors
+
+
+def test_agreement_of_names_a_page_must_not_trust_and_samples_lost(browser):  # noqa: F811
+    """Variant names that are also names of JavaScript's object machinery (``__proto__``,
+    ``constructor``, ``toString``) are just rows of the agreement table, shown as text; one
+    variant that loses every fourth sample shows them as missing, paired by input_seq (its
+    deviation stays that of its offset: 6° of yaw against two that agree)."""
+    import os
+
+    from test_dashboard_browser import (
+        BusSettings,
+        DashboardConfig,
+        DashboardService,
+        free_port,
+        open_bus,
+    )
+
+    rig = "dashbyo2"
+    names = ("__proto__", "constructor", "toString")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    dash_bus = open_bus(BusSettings(listen=(ep,)))
+    pub_bus = open_bus(BusSettings(connect=(ep,)))
+    service = DashboardService(DashboardConfig(rig=rig, port=0), dash_bus)
+    service.start()
+    pubs = {v: pub_bus.publisher(AttitudeEstimate, keys.attitude(rig, v)) for v in names}
+    page = browser.new_page(viewport={"width": 1400, "height": 980})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        page.goto(service.url)
+        page.wait_for_function("document.querySelector('#status').textContent.length > 0")
+        time.sleep(0.5)
+        for i in range(400):
+            t = i * 10_000_000
+            for v in names:
+                if v == "toString" and i % 4 == 3:
+                    continue  # lost
+                yaw = 1.5 * i + (6.0 if v == "toString" else 0.0)  # wraps through ±180°
+                q = euler_to_quat(np.deg2rad([10.0, -5.0, yaw]))
+                pubs[v].put(AttitudeEstimate(
+                    rig=rig, seq=i, t_device_ns=t, t_host_ns=time.time_ns(), variant=v,
+                    quat_wxyz=tuple(q), euler_rad=tuple(quat_to_euler(q)), input_seq=i,
+                    input_t_device_ns=t, input_t_host_ns=time.time_ns()))
+            time.sleep(0.004)
+        page.wait_for_function("""() => {
+            const rows = document.querySelectorAll('#agreement tbody tr[data-variant]');
+            return rows.length === 3 && [...rows].every(r => parseInt(
+                r.querySelector('td[data-field="n_run"]').textContent) > 0);
+        }""", timeout=15_000)
+        # the last input_seqs are scored once they waited, and sent without new estimates
+        page.wait_for_function("""() => [...document.querySelectorAll(
+            '#agreement tbody tr[data-variant] td[data-field="n_run"]')].map(
+            td => parseInt(td.textContent)).sort().join() === '300,400,400'""", timeout=10_000)
+        shot = os.environ.get("TRIAX_DASHBOARD_SCREENSHOT_BYO")
+        if shot:
+            page.screenshot(path=shot, full_page=True)
+        state = page.evaluate("""() => ({
+            table: [...document.querySelectorAll('#agreement tbody tr[data-variant]')].map(
+                r => [r.dataset.variant, Object.fromEntries([...r.querySelectorAll(
+                    'td[data-field]')].map(td => [td.dataset.field, td.textContent]))]),
+            names: [...document.querySelectorAll('#agreement tbody tr td:first-child')].map(
+                td => td.textContent),
+            apart: document.querySelector('#agree-spread').dataset.apart,
+            protoOk: Object.getPrototypeOf({}) === Object.prototype,
+        })""")
+    finally:
+        page.close()
+        service.stop()
+        pub_bus.close()
+        dash_bus.close()
+    assert sorted(state["names"]) == sorted(names), state
+    # (as [name, cells] pairs: a "__proto__" key would not survive the trip as an object's)
+    table = {v: {f: float(x) for f, x in row.items()} for v, row in state["table"]}
+    lossy = table["toString"]
+    assert lossy["missing"] == 100 and lossy["n_run"] == 300, table  # every 4th of 400
+    assert abs(lossy["yaw_deg"] - 6.0) < 0.1 and abs(lossy["total_deg"] - 6.0) < 0.1, table
+    for v in ("__proto__", "constructor"):
+        # 300 samples against the other and toString (3° from their mean), 100 against the
+        # other alone (0°)
+        assert abs(table[v]["total_deg"] - 3.0 * (300 / 400) ** 0.5) < 0.1, table
+        assert table[v]["missing"] == 0 and table[v]["n_run"] == 400, table
+    assert state["apart"] == "toString" and state["protoOk"], state
+    assert not errors, errors

@@ -202,6 +202,20 @@ def test_core_sends_the_consensus_of_unscored_variants_and_nothing_with_a_refere
     assert last["variants"]["ekf_dcm"]["total_deg"] == pytest.approx(5.0, abs=0.05)
     assert core.snapshot()["consensus"]["variants"]["ekf_dcm"]["yaw_deg"] == \
         pytest.approx(5.0, abs=0.05)
+    # the estimates stop: the last input_seqs are scored once they waited, and sent by tick()
+    # (the service calls it between drains) — once, not again while nothing changes
+    clock.t += 0.6
+    core.tick()  # what was scored since the last event
+    clock.t += 0.6
+    assert core.tick() == []  # nothing changed
+    partial = stream(OFFSETS["madgwick"], n=10, start=600)
+    core.on_estimates(estimates("madgwick", *partial))
+    clock.t += 2.0
+    final = core.tick()
+    assert [name for name, _ in final] == ["consensus"]
+    assert final[0][1]["variants"]["ekf_dcm"]["missing"] == 10
+    clock.t += 1.0
+    assert core.tick() == []
     # a reference appears: the evaluator scores them; the variants leave the agreement table
     clock.t += 1.0
     for v in OFFSETS:

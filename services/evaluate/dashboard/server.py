@@ -175,6 +175,7 @@ class DashboardCore:
         self.consensus = Consensus(config.consensus_window_s, hold_s=SCORED_HOLD_S,
                                    max_variants=config.max_variants, clock=clock)
         self._consensus_emit = -math.inf
+        self._consensus_sent: dict | None = None
 
     def _seen(self, table: OrderedDict, name: str, limit: int, kind: str) -> None:
         """``name`` was heard from now; beyond ``limit`` names the longest silent is dropped."""
@@ -210,7 +211,8 @@ class DashboardCore:
         self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
         if variant in self.consensus.variants:
             self.consensus.forget(variant)  # scored against the reference from now on
-            self.outbox.append(("consensus", self.consensus.report() or {"variants": {}}))
+            self._consensus_sent = self.consensus.report() or {"variants": {}}
+            self.outbox.append(("consensus", self._consensus_sent))
         self._scored[variant] = self.clock()
         if len(self._scored) > self.cfg.max_variants:
             self._scored.pop(next(iter(self._scored)))
@@ -267,13 +269,22 @@ class DashboardCore:
             stream.shown += 1
             stream.keep(point, self.cfg.history_s)
             events.append(("att", point))
-        now = self.clock()
-        if now - self._consensus_emit >= CONSENSUS_PERIOD_S:
-            self._consensus_emit = now
-            report = self.consensus.report()
-            if report is not None:
-                events.append(("consensus", report))
+        events += self.tick()
         return events
+
+    def tick(self) -> list[Event]:
+        """The agreement table (``consensus``) when :data:`CONSENSUS_PERIOD_S` has passed
+        since the last and it changed — also with no estimate arriving (the last input_seqs
+        are scored once they waited; the service calls this between drains)."""
+        now = self.clock()
+        if now - self._consensus_emit < CONSENSUS_PERIOD_S:
+            return []
+        self._consensus_emit = now
+        report = self.consensus.report()
+        if report is None or report == self._consensus_sent:
+            return []
+        self._consensus_sent = report
+        return [("consensus", report)]
 
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
@@ -429,6 +440,12 @@ class DashboardApp:
             else:
                 raise TypeError(f"dashboard does not show {type(message).__name__}")
             self._publish_outbox()
+
+    def tick(self) -> None:
+        """Between bus messages: what the core sends by time (the agreement table)."""
+        with self.lock:
+            for event in self.core.tick():
+                self._publish(event)
 
     def connect(self) -> tuple[bytes, ClientQueue]:
         q = ClientQueue(self.cfg.queue_len)
@@ -744,6 +761,9 @@ class DashboardService(Service):
             except Exception as exc:  # noqa: BLE001 — nothing from the bus stops it
                 self.handle_errors += 1
                 self.health.error(f"{type(message).__name__}: {exc!r}", "handle")
+
+    def periodic(self) -> None:
+        self.app.tick()  # (guarded by the skeleton: counted in process_errors, never fatal)
 
     def _bus_status(self) -> dict:
         out = {k: sum(getattr(s, k) for s in self.subs)
