@@ -8,7 +8,10 @@
   statistics per variant and the latest health per service, and hands a snapshot of all that
   to a page that connects. A variant with no error stream (no reference on the bus: a user's
   own IMU, the board's filter) is shown from its estimates instead, decimated the same way,
-  without an error; once its error stream flows, its estimates are only counted.
+  without an error; once its error stream flows, its estimates are only counted. The unscored
+  variants' estimates also go to :class:`.consensus.Consensus`: paired by ``input_seq``, each
+  variant against the consensus of the others (agreement, not accuracy), which the page shows
+  in place of the RMS table while nothing is scored.
 - :class:`ClientQueue` is one page's bounded queue of encoded events: when a page falls behind,
   the oldest events are dropped (and counted) — display data only; what the bus carries is
   never dropped (the subscriptions' callbacks only append and return).
@@ -27,6 +30,7 @@ Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, name
 (first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
 (EvaluationStats), ``health`` (ServiceHealth, with its ``problems``: the nonzero counters of
 something going wrong, :data:`PROBLEM`), ``magcal`` (ingest's magnetometer calibration),
+``consensus`` (the unscored variants' agreement, at most every :data:`CONSENSUS_PERIOD_S`),
 ``forget`` (a variant or service dropped to keep the page bounded), ``status`` (the dashboard,
 once a second with this page's drop count); a ``: ping`` comment when idle. Angles in the
 events are degrees.
