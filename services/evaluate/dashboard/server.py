@@ -8,7 +8,10 @@
   statistics per variant and the latest health per service, and hands a snapshot of all that
   to a page that connects. A variant with no error stream (no reference on the bus: a user's
   own IMU, the board's filter) is shown from its estimates instead, decimated the same way,
-  without an error; once its error stream flows, its estimates are only counted.
+  without an error; once its error stream flows, its estimates are only counted. The unscored
+  variants' estimates also go to :class:`.consensus.Consensus`: paired by ``input_seq``, each
+  variant against the consensus of the others (agreement, not accuracy), which the page shows
+  in place of the RMS table while nothing is scored.
 - :class:`ClientQueue` is one page's bounded queue of encoded events: when a page falls behind,
   the oldest events are dropped (and counted) — display data only; what the bus carries is
   never dropped (the subscriptions' callbacks only append and return).
@@ -27,6 +30,7 @@ Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, name
 (first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
 (EvaluationStats), ``health`` (ServiceHealth, with its ``problems``: the nonzero counters of
 something going wrong, :data:`PROBLEM`), ``magcal`` (ingest's magnetometer calibration),
+``consensus`` (the unscored variants' agreement, at most every :data:`CONSENSUS_PERIOD_S`),
 ``forget`` (a variant or service dropped to keep the page bounded), ``status`` (the dashboard,
 once a second with this page's drop count); a ``: ping`` comment when idle. Angles in the
 events are degrees.
@@ -68,12 +72,16 @@ from triax.schemas.codec import Columns
 from triax.flow import Service
 from triax.health import SAMPLES, HealthFields
 
+from .consensus import Consensus
+
 log = logging.getLogger("triax.dashboard")
 SERVICE = "dashboard"
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _DEG = 180.0 / math.pi
 #: A variant whose error stream was heard this recently is shown from it, not its estimates.
 SCORED_HOLD_S = 2.0
+#: How often the agreement table of unscored variants (``consensus`` event) goes to the pages.
+CONSENSUS_PERIOD_S = 0.5
 #: Counters that count something going wrong — errors, losses, gaps, doubts about the data:
 #: the page shows them when nonzero. (Totals that grow on a healthy run, such as the
 #: evaluator's ``refs_retired``, must not match.)
@@ -106,6 +114,7 @@ class DashboardConfig:
     queue_samples: int = 8192  # bus samples waiting for the display before more are dropped
     max_variants: int = 32  # variants kept (streams, statistics); beyond: the longest silent goes
     max_services: int = 64  # services kept in the health table, likewise
+    consensus_window_s: float = 10.0  # unscored variants' agreement: RMS over this (device) time
 
 
 def _num(x: float, nd: int) -> float | None:
@@ -166,6 +175,11 @@ class DashboardCore:
         self.evicted = {"variants": 0, "services": 0}
         self.outbox: list[Event] = []  # events besides the one returned (evictions)
         self._scored: dict[str, float] = {}  # variant → when its error stream was last heard
+        # the unscored variants, each against the consensus of the others (no reference)
+        self.consensus = Consensus(config.consensus_window_s, hold_s=SCORED_HOLD_S,
+                                   max_variants=config.max_variants, clock=clock)
+        self._consensus_emit = -math.inf
+        self._consensus_sent: dict | None = None
 
     def _seen(self, table: OrderedDict, name: str, limit: int, kind: str) -> None:
         """``name`` was heard from now; beyond ``limit`` names the longest silent is dropped."""
@@ -177,6 +191,7 @@ class DashboardCore:
             if kind == "variants":
                 self.streams.pop(old, None)
                 self.stats.pop(old, None)
+                self.consensus.forget(old)
                 self.outbox.append(("forget", {"variant": old}))
             else:
                 self.health.pop(old, None)
@@ -198,6 +213,10 @@ class DashboardCore:
         variant = batch.variant
         self.counts["attitude"] += n
         self._seen(self._variant_seen, variant, self.cfg.max_variants, "variants")
+        if variant in self.consensus.variants:
+            self.consensus.forget(variant)  # scored against the reference from now on
+            self._consensus_sent = self.consensus.report() or {"variants": {}}
+            self.outbox.append(("consensus", self._consensus_sent))
         self._scored[variant] = self.clock()
         if len(self._scored) > self.cfg.max_variants:
             self._scored.pop(next(iter(self._scored)))
@@ -229,7 +248,9 @@ class DashboardCore:
     def on_estimates(self, batch) -> list[Event]:
         """A batch of one variant's estimates (columns): shown (its last sample, when due, with
         no error) only while the variant has no error stream — nothing scores it; otherwise
-        the error stream shows it and this is not counted twice."""
+        the error stream shows it and this is not counted twice. Unscored estimates also go to
+        :attr:`consensus` (paired with the other unscored variants' by ``input_seq``), whose
+        table is sent as a ``consensus`` event every :data:`CONSENSUS_PERIOD_S`."""
         variant = batch.variant
         heard = self._scored.get(variant)
         if heard is not None and self.clock() - heard < SCORED_HOLD_S:
@@ -241,16 +262,33 @@ class DashboardCore:
         if stream is None:
             stream = self.streams[variant] = _Stream(self._maxlen)
         stream.received += n
-        if not self._due(stream):
+        self.consensus.add(variant, batch.input_seq, batch.input_t_device_ns, batch.quat_wxyz)
+        events: list[Event] = []
+        if self._due(stream):
+            i = n - 1
+            point = {"v": variant, "t": _num(int(batch.input_t_device_ns[i]) * 1e-9, 4),
+                     "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
+                     "e": [_num(math.degrees(float(v)), 3) for v in batch.euler_rad[i]],
+                     "err": None, "total": None}
+            stream.shown += 1
+            stream.keep(point, self.cfg.history_s)
+            events.append(("att", point))
+        events += self.tick()
+        return events
+
+    def tick(self) -> list[Event]:
+        """The agreement table (``consensus``) when :data:`CONSENSUS_PERIOD_S` has passed
+        since the last and it changed — also with no estimate arriving (the last input_seqs
+        are scored once they waited; the service calls this between drains)."""
+        now = self.clock()
+        if now - self._consensus_emit < CONSENSUS_PERIOD_S:
             return []
-        i = n - 1
-        point = {"v": variant, "t": _num(int(batch.input_t_device_ns[i]) * 1e-9, 4),
-                 "q": [_num(float(v), 5) for v in batch.quat_wxyz[i]],
-                 "e": [_num(math.degrees(float(v)), 3) for v in batch.euler_rad[i]],
-                 "err": None, "total": None}
-        stream.shown += 1
-        stream.keep(point, self.cfg.history_s)
-        return [("att", point)]
+        self._consensus_emit = now
+        report = self.consensus.report()
+        if report is None or report == self._consensus_sent:
+            return []
+        self._consensus_sent = report
+        return [("consensus", report)]
 
     def on_stats(self, msg: EvaluationStats) -> Event:
         self.counts["stats"] += 1
@@ -305,6 +343,7 @@ class DashboardCore:
                 "attitude": {v: list(s.history) for v, s in self.streams.items()},
                 "reference": list(self.reference.history),
                 "stats": dict(self.stats), "health": health, "magcal": self.magcal,
+                "consensus": self.consensus.report(),
                 "counts": dict(self.counts), "evicted": dict(self.evicted)}
 
     def rates_counters(self) -> dict[str, int]:
@@ -405,6 +444,12 @@ class DashboardApp:
             else:
                 raise TypeError(f"dashboard does not show {type(message).__name__}")
             self._publish_outbox()
+
+    def tick(self) -> None:
+        """Between bus messages: what the core sends by time (the agreement table)."""
+        with self.lock:
+            for event in self.core.tick():
+                self._publish(event)
 
     def connect(self) -> tuple[bytes, ClientQueue]:
         q = ClientQueue(self.cfg.queue_len)
@@ -720,6 +765,9 @@ class DashboardService(Service):
             except Exception as exc:  # noqa: BLE001 — nothing from the bus stops it
                 self.handle_errors += 1
                 self.health.error(f"{type(message).__name__}: {exc!r}", "handle")
+
+    def periodic(self) -> None:
+        self.app.tick()  # (guarded by the skeleton: counted in process_errors, never fatal)
 
     def _bus_status(self) -> dict:
         out = {k: sum(getattr(s, k) for s in self.subs)
