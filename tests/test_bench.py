@@ -80,12 +80,12 @@ def test_proc_counters_see_a_new_file_and_a_new_thread(tmp_path):
 def test_soak_table_takes_each_value_at_its_time():
     from triax.bench.soak import format_soak, soak_rows
 
-    ts = [float(t) for t in range(0, 611, 5)]  # 10 s of warm-up, then 10 minutes
-    rss = [(t, 3.0 if t < 10 else 100.0 + (t - 10) / 60) for t in ts]  # +1 MB a minute
-    fds = [(t, 20 if t < 310 else 25) for t in ts]
+    ts = [float(t) for t in range(0, 661, 5)]  # a minute of warm-up, then 10 minutes
+    rss = [(t, 3.0 if t < 60 else 100.0 + (t - 60) / 60) for t in ts]  # +1 MB a minute
+    fds = [(t, 20 if t < 360 else 25) for t in ts]
     threads = [(t, 5) for t in ts]
     minutes, rows = soak_rows({"recorder": (rss, fds, threads), "gone": ([], [], [])}, 3)
-    assert minutes == pytest.approx([10 / 60, 5 + 10 / 60, 10 + 10 / 60])
+    assert minutes == pytest.approx([1.0, 6.0, 11.0])
     assert rows == {"recorder": [(100.0, 20, 5), (105.0, 25, 5), (110.0, 25, 5)]}
     text = format_soak(minutes, rows)
     line = next(ln for ln in text.splitlines() if ln.startswith("recorder"))

@@ -28,14 +28,15 @@ def _at(series: Series, t: float):
 def soak_rows(series: dict[str, tuple[Series, Series, Series]], columns: int = 6
               ) -> tuple[list[float], dict[str, list[tuple[float, int, int]]]]:
     """Per service, (RSS MB, fds, threads) at ``columns`` times evenly from the end of the
-    warm-up (the first 10 s, at most a tenth of the run: services still starting) to the
-    last sample, in minutes since the first, from the series a pipeline run sampled."""
+    warm-up (the first minute, at most a tenth of the run: services still loading their
+    kernels and filling their buffers) to the last sample, in minutes since the first, from
+    the series a pipeline run sampled."""
     starts = [s[0][0][0] for s in series.values() if s[0]]
     ends = [s[0][-1][0] for s in series.values() if s[0]]
     if not starts:
         return [], {}
     first, t1 = min(starts), max(ends)
-    t0 = first + min(10.0, 0.1 * (t1 - first))
+    t0 = first + min(60.0, 0.1 * (t1 - first))
     times = [t0 + (t1 - t0) * k / max(1, columns - 1) for k in range(columns)]
     rows = {}
     for name, (rss, fds, threads) in series.items():
