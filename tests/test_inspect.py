@@ -154,3 +154,25 @@ def test_batches_count_their_samples_and_gaps(gappy, tmp_path):
         assert {k: got[key][k] for k in ("schema", "count", "gaps")} == \
             {k: want[key][k] for k in ("schema", "count", "gaps")}, key
     assert got[keys.imu(RIG)]["gaps"] == 13 and got[keys.imu(RIG)]["schema"] == "triax.ImuSample"
+
+
+def test_the_derived_static_transform_counts_no_gaps(tmp_path):
+    """``/tf/static`` (written beside the error stream, once a second) is numbered 0, 1, 2 …:
+    its sequence was the last log time + 1, and inspect reported ~6·10¹⁰ gaps on it."""
+    from triax.schemas import AttitudeError, codec
+
+    from triax.derived import TF_STATIC_TOPIC
+
+    path = tmp_path / "tf.mcap"
+    with LogWriter(path) as w:
+        for k in range(4):  # an error batch every 1.5 s of log time
+            t = 1_700_000_000_000_000_000 + k * 1_500_000_000
+            e = AttitudeError(rig="r", seq=k, t_device_ns=k, t_host_ns=t, variant="madgwick",
+                              input_seq=k, quat_wxyz=(1.0, 0, 0, 0),
+                              ref_quat_wxyz=(1.0, 0, 0, 0), euler_deg=(0, 0, 0),
+                              ref_euler_deg=(0, 0, 0), error_deg=(0, 0, 0), total_deg=0.0,
+                              heading_deg=0.0, inclination_deg=0.0)
+            w.write(keys.error("r", "madgwick"), codec.from_messages([e]), t)
+    summary, _ = inspect_log(path)
+    tf = summary["topics"][TF_STATIC_TOPIC]
+    assert tf["count"] == 4 and tf["gaps"] == 0

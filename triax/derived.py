@@ -151,6 +151,7 @@ class Deriver:
 
     def __init__(self) -> None:
         self._last_static_ns: int | None = None
+        self._static_seq = 0  #: the next /tf/static message's sequence
         self._shown_refs: OrderedDict[tuple[str, int], None] = OrderedDict()
         self._stats: OrderedDict[tuple[str, str], RmsRow] = OrderedDict()
         self.dropped_variants = 0  #: statistics of variants beyond an RMS table's rows
@@ -166,7 +167,8 @@ class Deriver:
         if self._last_static_ns is not None and \
                 log_time_ns - self._last_static_ns < STATIC_TF_PERIOD_NS:
             return []
-        n = 0 if self._last_static_ns is None else self._last_static_ns + 1
+        n = self._static_seq
+        self._static_seq += 1
         self._last_static_ns = log_time_ns
         ch = frame_transform_channel(TF_STATIC_TOPIC, "static")
         return [Output(ch, frame_transform(log_time_ns, WORLD_FRAME, PARENT_FRAME,
