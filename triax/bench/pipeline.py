@@ -368,6 +368,14 @@ def search_max_rate(make_run: Callable[[float], PipelineRun], start_hz: float = 
     return best, trials
 
 
+def report_failure(verb: str, exc: Exception, lines: list[str]) -> int:
+    """A run that could not finish: why, and the services' last 30 lines of output; exit 1."""
+    print(f"triax bench {verb}: {exc}", file=sys.stderr)
+    for line in lines[-30:]:
+        print(f"  {line}", file=sys.stderr)
+    return 1
+
+
 def cmd_bench_pipeline(args: argparse.Namespace) -> int:
     interrupt_on_stop_signals()
     lines: list[str] = []
@@ -399,10 +407,7 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> int:
         else:
             result = bench_pipeline(make_run(args.rate))
     except (RuntimeError, TimeoutError) as exc:
-        print(f"triax bench pipeline: {exc}", file=sys.stderr)
-        for line in lines[-30:]:
-            print(f"  {line}", file=sys.stderr)
-        return 1
+        return report_failure("pipeline", exc, lines)
     print(format_pipeline(result))
     if args.json:
         Path(args.json).write_text(json.dumps(public(result), indent=2) + "\n")

@@ -6,11 +6,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from pathlib import Path
 
 from triax.bench.common import interrupt_on_stop_signals
-from triax.bench.pipeline import PipelineRun, bench_pipeline, format_pipeline, public
+from triax.bench.pipeline import (
+    PipelineRun,
+    bench_pipeline,
+    format_pipeline,
+    public,
+    report_failure,
+)
 
 Series = list[tuple[float, float]]
 
@@ -69,10 +74,7 @@ def cmd_bench_soak(args: argparse.Namespace) -> int:
     try:
         result = bench_pipeline(run)
     except (RuntimeError, TimeoutError) as exc:
-        print(f"triax bench soak: {exc}", file=sys.stderr)
-        for line in lines[-30:]:
-            print(f"  {line}", file=sys.stderr)
-        return 1
+        return report_failure("soak", exc, lines)
     print(format_pipeline(result))
     print()
     minutes, rows = soak_rows(result["_soak"], args.columns)
