@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from test_dashboard import FakeClock, err_msg
 from triax.schemas import AttitudeEstimate, codec
-from triax.services.evaluate.dashboard.consensus import Consensus, chordal_mean, deviations
+from triax.services.evaluate.dashboard.consensus import Consensus, deviations
 from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardCore
 
-from triax.conventions import euler_to_quat
+from triax.conventions import euler_to_quat, quat_average
 
 RATE = 100  # Hz: input_seq i is at device time i / RATE
 
@@ -39,7 +39,7 @@ def chunks(variant, seqs, t, q, size=16):
 def test_chordal_mean_and_deviations_of_known_rotations():
     a = euler_to_quat(np.radians([10.0, 0.0, 0.0]))
     b = euler_to_quat(np.radians([30.0, 0.0, 0.0]))
-    mid = chordal_mean(np.stack([a, -b]))  # sign-invariant
+    mid = quat_average(np.stack([a, -b]))  # sign-invariant
     mid = mid * np.sign(mid[0])
     assert np.allclose(mid, euler_to_quat(np.radians([20.0, 0.0, 0.0])), atol=1e-9)
     euler, total, spread = deviations(np.stack([a, b])[None])

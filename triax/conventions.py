@@ -57,6 +57,15 @@ def quat_canonical(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0.0, -q, q)
 
 
+def quat_average(q: np.ndarray, weights=None) -> np.ndarray:
+    """Markley's average of the k quaternions of ``q`` (..., k, 4) → (..., 4), for many sets at
+    once: the principal eigenvector of ``Σ wᵢ qᵢ qᵢᵀ`` (sign-invariant), w ≥ 0 (..., k)."""
+    q = np.asarray(q, dtype=float)
+    wq = q if weights is None else q * np.asarray(weights, float)[..., None]
+    _, vecs = np.linalg.eigh(np.einsum("...ki,...kj->...ij", wq, q))
+    return quat_canonical(vecs[..., :, -1])
+
+
 def quat_from_axis_angle(axis, angle_rad) -> np.ndarray:
     axis = np.asarray(axis, dtype=float)
     axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)

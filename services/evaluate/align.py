@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from triax.conventions import quat_angle, quat_canonical, quat_conj, quat_multiply
+from triax.conventions import quat_angle, quat_average, quat_canonical, quat_conj, quat_multiply
 
 from .metrics import finite_quat
 
@@ -43,14 +43,6 @@ class Alignment(NamedTuple):
             "q_S_angle_deg": float(np.degrees(quat_angle(self.q_S))),
             "residual_deg": float(self.residual_deg),
         }
-
-
-def quat_average(q: np.ndarray, weights=None) -> np.ndarray:
-    """Markley's average: the principal eigenvector of ``Σ wᵢ qᵢ qᵢᵀ`` (sign-invariant), w ≥ 0."""
-    q = np.asarray(q, dtype=float).reshape(-1, 4)
-    m = q.T @ q if weights is None else (q * np.asarray(weights, float)[:, None]).T @ q
-    _, vecs = np.linalg.eigh(m)
-    return quat_canonical(vecs[:, -1])
 
 
 def _residual_rms(q_E, q_S, q_est, q_ref) -> float:

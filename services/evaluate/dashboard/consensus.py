@@ -5,7 +5,7 @@ variant's estimates (``input_seq``, ``input_t_device_ns``, ``quat_wxyz`` columns
 them **exactly by input_seq** — the IMU sample they estimate; never by nearest time. For every
 input_seq held by at least two variants, and for each variant there, the *consensus of the
 others* is the chordal mean of the other variants' quaternions (Markley's average, the
-principal eigenvector of ``Σ q qᵀ``: :func:`services.evaluate.align.quat_average`, here for
+principal eigenvector of ``Σ q qᵀ``: :func:`triax.conventions.quat_average`, for
 many samples at once); the variant's deviation from it is its Z-Y-X roll, pitch, yaw minus the
 consensus's (wrapped into [−180°, 180°) by :func:`triax.conventions.wrap_deg`) and the total
 angle of the rotation between the two. The **spread** of an input_seq is the RMS angle of all
@@ -42,21 +42,20 @@ from collections.abc import Callable
 
 import numpy as np
 
-from triax.conventions import quat_angle, quat_conj, quat_multiply, quat_to_euler, wrap_deg
+from triax.conventions import (
+    quat_angle,
+    quat_average,
+    quat_conj,
+    quat_multiply,
+    quat_to_euler,
+    wrap_deg,
+)
 
 _DEG = 180.0 / math.pi
 #: Complete input_seqs are scored together, this many at a time (or when the table is asked
 #: for): one vectorised pass instead of one per batch.
 SCORE_BATCH = 1024
 _NS = 1e-9
-
-
-def chordal_mean(q: np.ndarray) -> np.ndarray:
-    """Chordal mean of ``q`` (..., k, 4) over its k quaternions → (..., 4): Markley's average
-    (sign-invariant), for many sets at once."""
-    m = np.einsum("...ki,...kj->...ij", q, q)
-    _, vecs = np.linalg.eigh(m)
-    return vecs[..., :, -1]
 
 
 def deviations(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -70,10 +69,10 @@ def deviations(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     e_all = quat_to_euler(q) * _DEG
     for i in range(k):
         others = np.delete(q, i, axis=1)
-        mean = chordal_mean(others)
+        mean = quat_average(others)
         euler[:, i] = wrap_deg(e_all[:, i] - quat_to_euler(mean) * _DEG)
         total[:, i] = quat_angle(quat_multiply(quat_conj(mean), q[:, i])) * _DEG
-    mean_all = chordal_mean(q)[:, None, :]
+    mean_all = quat_average(q)[:, None, :]
     ang = quat_angle(quat_multiply(quat_conj(np.broadcast_to(mean_all, q.shape)), q)) * _DEG
     spread = np.sqrt(np.mean(ang ** 2, axis=1))
     return euler, total, spread
