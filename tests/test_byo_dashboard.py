@@ -11,7 +11,14 @@ import time
 import numpy as np
 
 # the browser tests' fixtures (a dashboard service of its own here) and skip conditions
-from test_dashboard_browser import RIG, browser, dashboard, pytestmark  # noqa: F401
+from test_dashboard_browser import (  # noqa: F401
+    RIG,
+    browser,
+    dashboard,
+    load,
+    new_page,
+    pytestmark,
+)
 from triax.schemas import AttitudeEstimate, ServiceHealth, keys
 
 from triax.conventions import euler_to_quat, quat_to_euler
@@ -27,13 +34,9 @@ def test_own_imu_without_reference_shows_every_variant_and_their_agreement(
     service, pub_bus = dashboard
     pubs = {v: pub_bus.publisher(AttitudeEstimate, keys.attitude(RIG, v)) for v in VARIANTS}
     health = pub_bus.publisher(ServiceHealth, keys.health(RIG, "ingest"), data=False)
-    page = browser.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page, errors = new_page(browser)
     try:
-        page.goto(service.url)
-        page.wait_for_function("document.querySelector('#status').textContent.length > 0")
-        time.sleep(0.5)
+        load(page, service.url)
         for i in range(400):
             t = i * 10_000_000
             for k, v in enumerate(VARIANTS):
@@ -118,13 +121,9 @@ def test_agreement_of_names_a_page_must_not_trust_and_samples_lost(browser):  # 
     service = DashboardService(DashboardConfig(rig=rig, port=0), dash_bus)
     service.start()
     pubs = {v: pub_bus.publisher(AttitudeEstimate, keys.attitude(rig, v)) for v in names}
-    page = browser.new_page(viewport={"width": 1400, "height": 980})
-    errors: list[str] = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page, errors = new_page(browser, viewport={"width": 1400, "height": 980})
     try:
-        page.goto(service.url)
-        page.wait_for_function("document.querySelector('#status').textContent.length > 0")
-        time.sleep(0.5)
+        load(page, service.url)
         for i in range(400):
             t = i * 10_000_000
             for v in names:

@@ -183,6 +183,22 @@ def browser():
         b.close()
 
 
+def new_page(browser, **page_args):
+    """A page and the list its JavaScript errors are collected in."""
+    page = browser.new_page(**page_args)
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    return page, errors
+
+
+def load(page, url: str) -> None:
+    """Open the dashboard and wait until it has said something; the moment after lets its
+    subscriptions be declared before a test publishes."""
+    page.goto(url)
+    page.wait_for_function("document.querySelector('#status').textContent.length > 0")
+    time.sleep(0.5)
+
+
 def _quat(page) -> np.ndarray | None:
     text = page.get_attribute("#model", "data-quat")
     return np.array([float(x) for x in text.split(",")]) if text else None
@@ -200,9 +216,7 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def test_page_follows_the_bus(dashboard, browser):
     service, pub_bus = dashboard
-    page = browser.new_page(viewport={"width": 1400, "height": 980})
-    errors: list[str] = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page, errors = new_page(browser, viewport={"width": 1400, "height": 980})
     page.goto(service.url)
 
     # Before any data: the page says so.
@@ -348,13 +362,9 @@ def test_magnetometer_line_says_what_it_waits_for_and_plots_break_at_gaps(browse
     pub_bus = open_bus(BusSettings(connect=(ep,)))
     service = DashboardService(DashboardConfig(rig=rig, port=0, rate_hz=25.0), dash_bus)
     service.start()
-    page = browser.new_page(viewport={"width": 1400, "height": 980})
-    errors: list[str] = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page, errors = new_page(browser, viewport={"width": 1400, "height": 980})
     try:
-        page.goto(service.url)
-        page.wait_for_function("document.querySelector('#status').textContent.length > 0")
-        time.sleep(0.5)  # the dashboard's subscriptions are declared before the data
+        load(page, service.url)
         magcal = pub_bus.publisher(MagCalibrationState, keys.magcal(rig), data=False)
         common = dict(rig=rig, mode="auto", min_coverage=0.2)
 
@@ -567,10 +577,8 @@ def test_hostile_names_from_the_bus_are_shown_as_text(browser):
     pub_bus = open_bus(BusSettings(connect=(ep,)))
     service = DashboardService(DashboardConfig(rig=rig, port=0), dash_bus)
     service.start()
-    page = browser.new_page()
-    errors: list[str] = []
+    page, errors = new_page(browser)
     dialogs: list[str] = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
     payloads = _hostile_payloads(rig)
     try:
