@@ -307,3 +307,28 @@ def test_thesis_text_with_huge_numbers_loses_no_good_line(rig):
     assert (c["port_errors"], c["reconnects"]) == (0, 0)
     assert [m.seq for m in got["imu"]] == list(range(400))
     p.vanish()
+
+
+def test_stop_between_a_sample_and_the_boards_estimate_of_it_waits_for_the_estimate(rig):
+    from triax.schemas import AttitudeEstimate
+    from triax.services.ingest.protocol import encode_board_attitude_frame
+
+    link, got, start = rig
+    board = []
+    svc, th = start(read_timeout_s=0.02, tail_s=2.0)
+    bus = svc.bus
+    bus.subscribe(AttitudeEstimate, keys.attitude(RIG, "board"), board.append)
+    p = Pty(link)
+    assert wait_for(lambda: svc.state == "running")
+    time.sleep(0.2)
+    estimate = [encode_board_attitude_frame(s, s * 10_000, s, (1.0, 0.0, 0.0, 0.0))
+                for s in range(4)]
+    p.write(b"".join(frames([s]) + estimate[s] for s in range(3)) + frames([3]))
+    assert wait_for(lambda: len(got["imu"]) == 4 and len(board) == 3)
+    svc.stop()
+    time.sleep(0.3)  # the read loop has seen the stop (its reads time out after 20 ms)
+    p.write(estimate[3])
+    th.join(5)
+    assert wait_for(lambda: len(board) == 4)
+    assert [m.input_seq for m in board] == [m.seq for m in got["imu"]]
+    p.vanish()
