@@ -296,6 +296,7 @@ class FilterState(Mapping):
 _ZERO3 = np.zeros(3)  # the magnetometer of a 6D sample (never written)
 _empty = np.empty
 _tuple_new = tuple.__new__  # Attitude._make without its call: a NamedTuple is its tuple
+_ndarray = np.ndarray
 
 
 def _vec3(v, name: str) -> np.ndarray:
@@ -436,13 +437,15 @@ class AttitudeFilter:
         """One sample: gyro rad/s, accel m/s² (specific force), mag any unit or None (6D).
 
         The compiled kernel takes float64 arrays of 3 and a float dt as they are (its argument
-        types are checked by numba's dispatcher, in C); anything else is converted first."""
+        types are checked by numba's dispatcher, in C); anything else is converted first —
+        lists and tuples without asking the dispatcher, whose refusal costs ~1 ms."""
         q = _empty(4)
         e = _empty(3)
         use_mag = mag is not None and self._uses_mag
         flags = -1
         kernel = self._update_kernel
-        if kernel is not None:
+        if kernel is not None and type(gyr) is _ndarray and type(acc) is _ndarray and (
+                mag is None or type(mag) is _ndarray):
             try:  # noqa: SIM105 — contextlib.suppress costs more than the call itself
                 flags = kernel(self._buf, gyr, acc, _ZERO3 if mag is None else mag, use_mag,
                                self._dt if dt is None else dt, self._enu, q, e)
