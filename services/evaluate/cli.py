@@ -130,6 +130,10 @@ def register(subparsers) -> None:
                    help="the magnetometer lags the gyro by S seconds: every filter gets it "
                    "compensated (our variants at their input, parameter mag_delay_s; peers on "
                    "the data before they see it); default 0 = off, at most 0.1")
+    p.add_argument("--motion", action="store_true",
+                   help="also each trial's external acceleration, read off the reference (RMS, "
+                   "mean, and the Gauss–Markov σ_e and τ that ekf_dcm_ext's a_e model takes; "
+                   "services/evaluate/motion.py)")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_recording_arguments(p)
@@ -541,6 +545,11 @@ def run(args) -> int:
                                          "magnetometer": t.mag is not None} for t in trials}
         sys.stdout.write(recordings_summary(trials, args.align))
     sys.stdout.write(format_report(result))
+    if args.motion:
+        from .motion import format_motion, trial_motion
+
+        result["motion"] = {t.name: trial_motion(t) for t in trials}
+        sys.stdout.write("\n" + format_motion(result["motion"]))
     if args.nees:
         from .consistency import CHECKS, format_consistency, suite_consistency
         from .sim_suite import load_suite_with_truth

@@ -1,0 +1,106 @@
+"""How hard a recording is for a filter: its external acceleration, read off the data.
+
+With the reference attitude ``R`` (body→ENU) the accelerometer's specific force ``f`` gives the
+acceleration the body really had, ``a = R·f + g`` (``g`` = (0, 0, −g₀) in ENU): what is not
+gravity. In the body frame, in g, it is what ``ekf_dcm_ext``'s states ``a_e`` model as a
+first-order Gauss–Markov process, so the recording's own statistics are that model's physical
+parameters: the variance σ_e² and the correlation time τ (where the autocorrelation has fallen
+to 1/e). The accelerometer's white noise and the reference's jitter only touch lag 0, so the
+autocorrelation is normalised at lag 1 and σ_e² is taken there (the correlated part); τ is
+where it has fallen by 1/e from there, interpolated between lags.
+
+``triax evaluate --motion`` prints them per trial (docs/accuracy.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from triax.conventions import GRAVITY_M_S2, quat_conj, quat_rotate
+
+#: The longest correlation time looked for (s): beyond it τ is reported as at least this.
+MAX_TAU_S = 5.0
+
+
+def external_acceleration_g(trial) -> tuple[np.ndarray, np.ndarray]:
+    """``(a_e, valid)``: the body-frame external acceleration (g), (N, 3), and where it is
+    known (the reference finite and the sample scored); a_e is 0 elsewhere."""
+    q = np.asarray(trial.quat_ref_enu, dtype=float)
+    valid = np.isfinite(q).all(axis=1) & np.asarray(trial.movement, dtype=bool)
+    valid &= np.isfinite(trial.acc).all(axis=1)
+    a = np.zeros((len(q), 3))
+    if valid.any():
+        qv = q[valid]
+        world = quat_rotate(qv, trial.acc[valid]) - [0.0, 0.0, GRAVITY_M_S2]
+        a[valid] = quat_rotate(quat_conj(qv), world) / GRAVITY_M_S2
+    return a, valid
+
+
+def masked_autocovariance(x: np.ndarray, valid: np.ndarray, max_lag: int) -> np.ndarray:
+    """``c[k]`` = mean of ``x[i]·x[i+k]`` over the pairs where both are valid, k ≤ max_lag
+    (NaN where no pair is): gaps and breaks in the scored samples are never bridged."""
+    n = len(x)
+    size = 1 << int(np.ceil(np.log2(2 * n)))
+    xm = np.where(valid, x, 0.0)
+    fx = np.fft.rfft(xm, size)
+    fm = np.fft.rfft(valid.astype(float), size)
+    num = np.fft.irfft(fx * np.conj(fx), size)[: max_lag + 1]
+    den = np.rint(np.fft.irfft(fm * np.conj(fm), size)[: max_lag + 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.maximum(den, 1), np.nan)
+
+
+def gauss_markov(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[float, float]:
+    """``(σ, τ)`` of a first-order Gauss–Markov process fitted to one axis: σ² the
+    autocovariance at lag 1 (about the mean), τ how many lags later it has fallen to σ²/e."""
+    if valid.sum() < 3:
+        return float("nan"), float("nan")
+    centred = np.where(valid, x - x[valid].mean(), 0.0)
+    max_lag = min(len(x) - 1, int(MAX_TAU_S * rate_hz))
+    c = masked_autocovariance(centred, valid, max_lag)
+    if not np.isfinite(c[1]) or c[1] <= 0:
+        return 0.0, 0.0
+    r = c[1:] / c[1]  # r[j] = c[j + 1] / c[1] ≈ e^{−j/(τ·rate)}
+    below = np.flatnonzero(r < 1 / np.e)
+    if not len(below):
+        return float(np.sqrt(c[1])), float(max_lag / rate_hz)
+    j = below[0]  # ≥ 1; the crossing lies between j − 1 and j, interpolated in log r
+    lo, hi = np.log(r[j - 1]), np.log(max(r[j], 1e-12))
+    return float(np.sqrt(c[1])), float((j - 1 + (lo + 1) / (lo - hi)) / rate_hz)
+
+
+def trial_motion(trial) -> dict[str, float]:
+    """One trial's external acceleration: ``rms_g`` (about 0, as a_e's model has it),
+    ``mean_g`` (the largest per-axis mean), ``sigma_g`` and ``tau_s`` of the Gauss–Markov
+    fit (RMS σ over the axes, median τ), ``samples`` used."""
+    a, valid = external_acceleration_g(trial)
+    fits = [gauss_markov(a[:, i], valid, trial.rate_hz) for i in range(3)]
+    n = int(valid.sum())
+    return {
+        "samples": n,
+        "rms_g": float(np.sqrt((a[valid] ** 2).sum(axis=1).mean() / 3)) if n else float("nan"),
+        "mean_g": float(np.abs(a[valid].mean(axis=0)).max()) if n else float("nan"),
+        "sigma_g": float(np.sqrt(np.mean([s * s for s, _ in fits]))),
+        "tau_s": float(np.median([t for _, t in fits])),
+    }
+
+
+def format_motion(rows: dict[str, dict[str, float]]) -> str:
+    """The per-trial table of :func:`trial_motion`, and the spread across the trials."""
+    width = max([len(n) for n in rows] + [5])
+    lines = ["External acceleration per trial (from the reference: R·f + g, body frame; the "
+             "Gauss–Markov fit is ekf_dcm_ext's a_e model)",
+             f"{'trial':<{width}}  {'RMS g':>7}  {'mean g':>7}  {'σ_e g':>7}  {'τ s':>6}",
+             "-" * (width + 36)]
+    for name, r in rows.items():
+        lines.append(f"{name:<{width}}  {r['rms_g']:7.3f}  {r['mean_g']:7.3f}  "
+                     f"{r['sigma_g']:7.3f}  {r['tau_s']:6.3f}")
+    sig = np.array([r["sigma_g"] for r in rows.values()])
+    tau = np.array([r["tau_s"] for r in rows.values()])
+    ok = np.isfinite(sig) & np.isfinite(tau) & (tau > 0)
+    if ok.any():
+        lines += ["-" * (width + 36),
+                  f"{len(rows)} trials: σ_e {sig[ok].min():.3f}–{sig[ok].max():.3f} g "
+                  f"(median {np.median(sig[ok]):.3f}), τ {tau[ok].min():.3f}–{tau[ok].max():.3f}"
+                  f" s (median {np.median(tau[ok]):.3f})"]
+    return "\n".join(lines) + "\n"

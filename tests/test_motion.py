@@ -1,0 +1,81 @@
+"""`triax evaluate --motion`: a recording's external acceleration, read off its reference, and
+the Gauss–Markov σ_e and τ of it — checked on recordings whose external acceleration is a known
+Gauss–Markov process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from triax.services.evaluate.motion import gauss_markov, trial_motion
+
+from triax.conventions import GRAVITY_M_S2, euler_to_quat, quat_conj, quat_rotate
+from triax.datasets import Trial
+
+RATE = 200.0
+
+
+def _gm(n, sigma, tau, rng):
+    """A first-order Gauss–Markov sequence, exactly discretised, started stationary."""
+    phi = np.exp(-1.0 / (RATE * tau))
+    w = rng.normal(scale=sigma * np.sqrt(1 - phi * phi), size=(n, 3))
+    x = np.empty((n, 3))
+    x[0] = rng.normal(scale=sigma, size=3)
+    for k in range(1, n):
+        x[k] = phi * x[k - 1] + w[k]
+    return x
+
+
+def _trial(sigma_g, tau_s, seconds=600.0, seed=1, noise_g=0.01):
+    rng = np.random.default_rng(seed)
+    n = int(seconds * RATE)
+    t = np.arange(n) / RATE
+    euler = np.stack([0.3 * np.sin(0.2 * t), 0.2 * np.sin(0.13 * t), 0.1 * t], axis=1)
+    q = euler_to_quat(euler)  # body→ENU, turning slowly
+    a_body = _gm(n, sigma_g, tau_s, rng)
+    world = quat_rotate(q, a_body) * GRAVITY_M_S2
+    acc = quat_rotate(quat_conj(q), world + [0.0, 0.0, GRAVITY_M_S2])
+    acc += rng.normal(scale=noise_g * GRAVITY_M_S2, size=acc.shape)  # white: lag 0 only
+    return Trial("gm", RATE, np.zeros((n, 3)), acc, None, q, np.ones(n, dtype=bool)), a_body
+
+
+@pytest.mark.parametrize(("sigma", "tau"), [(0.05, 0.1), (0.3, 0.4), (1.0, 0.03)])
+def test_the_fit_recovers_a_known_gauss_markov_process(sigma, tau):
+    trial, _ = _trial(sigma, tau)
+    got = trial_motion(trial)
+    assert got["sigma_g"] == pytest.approx(sigma, rel=0.1)
+    assert got["tau_s"] == pytest.approx(tau, rel=0.2)
+    assert got["rms_g"] == pytest.approx(np.sqrt(sigma**2 + 0.01**2), rel=0.1)
+    assert got["samples"] == len(trial.acc)
+
+
+def test_breaks_in_the_scored_samples_are_not_bridged():
+    """Scored stretches with unscored breaks between them: lags that would cross a break are
+    left out, so the fit on the stretches is the fit of the same process."""
+    trial, a_body = _trial(0.3, 0.2, seconds=300.0, seed=4)
+    n = len(trial.acc)
+    move = (np.arange(n) // int(5 * RATE)) % 2 == 0  # 5 s scored, 5 s not, …
+    trial.movement = move
+    # the breaks hold something else entirely: a constant 1 g that must not leak in
+    trial.acc[~move] += 10.0
+    got = trial_motion(trial)
+    assert got["samples"] == int(move.sum())
+    assert got["sigma_g"] == pytest.approx(0.3, rel=0.15)
+    assert got["tau_s"] == pytest.approx(0.2, rel=0.25)
+
+
+def test_white_noise_has_no_correlation_time():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=20000)
+    sigma, tau = gauss_markov(x, np.ones(len(x), dtype=bool), RATE)
+    assert tau <= 2 / RATE
+
+
+def test_evaluate_prints_the_motion_table(tmp_path, capsys, monkeypatch):
+    from triax.cli import main
+
+    monkeypatch.setenv("TRIAX_CACHE_DIR", str(tmp_path))
+    rc = main(["evaluate", "--sim-suite", "1", "--filters", "madgwick", "--motion", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    head, _, table = out.partition("External acceleration per trial")
+    assert "σ_e g" in table and "1 trials: σ_e" in table
