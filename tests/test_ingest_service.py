@@ -257,11 +257,15 @@ def test_garbage_only_port_keeps_running_and_counts(rig):
     assert wait_for(lambda: svc.state == "running")
     time.sleep(0.2)
     rng = np.random.default_rng(0)
-    end = time.monotonic() + 30.0  # garbage until a health report has said so (or 30 s)
-    while time.monotonic() < end and not any(h.state == "no-frames" for h in got["health"]):
+    def said() -> bool:  # a health report has said no-frames, and counted enough bytes
+        return any(h.state == "no-frames" for h in got["health"]) and (
+            last_health(got).counters["skipped_bytes"] > 5000)
+
+    end = time.monotonic() + 30.0  # garbage until health has said so (or 30 s)
+    while time.monotonic() < end and not said():
         p.write(rng.integers(0, 256, 500, dtype=np.uint8).tobytes() + b"\xa5\x5a\x1f\x01")
         time.sleep(0.02)
-    assert wait_for(lambda: last_health(got).counters["skipped_bytes"] > 5000)
+    assert said()
     states = {h.state for h in got["health"]}
     assert "no-frames" in states
     assert got["imu"] == [] and th.is_alive()
