@@ -342,25 +342,22 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             s.dt_prev = dt
             s.ext_decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
             s.adapt_alpha = 1.0 - math.exp(-dt / p.acc_adaptive_tau_s)
+        decay = s.ext_decay
+        q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
+        row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
+        fuse_rate(x1, P1, U, W, gyr, p.r_gyr)
+        m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
         nz2 = z[0] * z[0] + z[1] * z[1] + z[2] * z[2]
-        e2 = 0.0
         if nz2 > 0.0:
             # external acceleration of magnitude A changes ‖a/g‖ by about A·cos(angle), so the
             # squared norm deviation estimates the per-axis variance of that acceleration;
             # its low-pass keeps the estimate when A happens to be orthogonal to gravity.
             e2 = (math.sqrt(nz2) - 1.0) ** 2
-            s.acc_norm_dev_lp += s.adapt_alpha * (e2 - s.acc_norm_dev_lp)
-        lp = s.acc_norm_dev_lp
-        decay = s.ext_decay
-        # a_e's stationary variance: the model's σ_e², and (ext_acc_adaptive_gain) that same
-        # estimate of the motion's external-acceleration power
-        q_ext = (p.var_ext + p.ext_acc_adaptive_gain * lp) * (1.0 - decay * decay) if ext else 0.0
-        row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
-        fuse_rate(x1, P1, U, W, gyr, p.r_gyr)
-        m = 3
-        if nz2 > 0.0:
+            lp = s.acc_norm_dev_lp
+            lp += s.adapt_alpha * (e2 - lp)
+            s.acc_norm_dev_lp = lp
             r_acc = p.r_acc + p.acc_adaptive_gain * max(e2, lp)
             if abs(nz2 - 1.0) > p.acc_threshold:
                 r_acc = p.r_acc_dyn

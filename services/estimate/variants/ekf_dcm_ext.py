@@ -21,11 +21,6 @@ class DcmExtParams(DcmParams):
     ext_acc_std_g: float = Field(
         0.07499, gt=0, description="Stationary std of the external acceleration (g)."
     )
-    ext_acc_adaptive_gain: float = Field(
-        0.0, ge=0, description="Adds gain·(‖a/g‖ − 1)² (low-passed over acc_adaptive_tau_s) "
-        "to σ_e²: the external acceleration's variance follows the motion's, as the norm "
-        "deviation estimates it (1 = that estimate as it is). 0 = off, σ_e fixed."
-    )
     acc_noise_g: float = Field(
         0.02011, gt=0, description="Accelerometer std (g) besides the external acceleration."
     )
