@@ -309,3 +309,31 @@ def test_cli_tune_errors(broad_dir, capsys):
     assert "--folds" in capsys.readouterr().err
     assert main(["tune", "--filter", "madgwick", "/no/such/dir"]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_cli_tune_holds_fixed_fields_at_their_start(broad_dir, tmp_path, capsys):
+    """--fix: the named fields stay at --params' values through the fit and every fold, and
+    are not searched; the rest are."""
+    start = tmp_path / "start.toml"
+    start.write_text("[ekf_dcm]\nacc_noise_g = 0.3333\nmag_noise = 0.4444\n")
+    out = tmp_path / "ekf_dcm.json"
+    report = tmp_path / "report.json"
+    rc = main(["tune", "--filter", "ekf_dcm", str(broad_dir), "--folds", "2", "--budget", "6",
+               "--params", str(start), "--fix", "acc_noise_g,mag_noise", "-o", str(out),
+               "--json", str(report), "--quiet"])
+    assert rc == 0
+    assert "acc_noise_g = 0.3333  (fixed, not searched)" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["ekf_dcm"]["acc_noise_g"] == 0.3333 and doc["ekf_dcm"]["mag_noise"] == 0.4444
+    assert doc["tune"]["fixed"] == {"acc_noise_g": 0.3333, "mag_noise": 0.4444}
+    assert "acc_noise_g" not in doc["tune"]["searched"] and "ang_acc_psd" in doc["tune"]["searched"]
+    rep = json.loads(report.read_text())
+    assert all("acc_noise_g" not in f["params"] for f in rep["cross_validated"]["folds"])
+
+
+def test_cli_tune_fix_errors(broad_dir, capsys):
+    assert main(["tune", "--filter", "ekf_dcm", str(broad_dir), "--fix", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot fix nope" in err and "searched: gyro_noise_rad_s" in err
+    assert main(["tune", "--filter", "madgwick", str(broad_dir), "--fix", "beta_rad_s"]) == 2
+    assert "nothing to tune" in capsys.readouterr().err

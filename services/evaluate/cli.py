@@ -198,6 +198,10 @@ def _register_tune(subparsers) -> None:
     p.add_argument("--folds", default="5", metavar="K|family",
                    help="cross-validation: K folds, 'family' (leave one motion family out), or "
                    "both as '5,family' (default 5; 0 = no cross-validation)")
+    p.add_argument("--fix", default="", metavar="FIELDS",
+                   help="comma-separated fields of the search space held at their start "
+                   "value (--params, else the default) instead of searched: e.g. values "
+                   "measured rather than fitted (triax evaluate --motion)")
     p.add_argument("--budget", type=int, default=150, metavar="N",
                    help="evaluations per search (default 150)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
@@ -308,7 +312,7 @@ def run_tune(args) -> int:
     from triax.datasets import DatasetError
 
     from .offline import to_jsonable
-    from .tune import SPACES, fold_indices, format_report, parse_folds, tune
+    from .tune import SPACES, fold_indices, format_report, parse_folds, searched, tune
 
     def error(msg: str) -> int:
         print(f"triax tune: error: {msg}", file=sys.stderr)
@@ -325,6 +329,8 @@ def run_tune(args) -> int:
         base = variant_tables(args.params).get(args.filter, {}) if args.params else {}
         trials = _load_trials(args, args.data_dirs)
         folds = parse_folds(args.folds)
+        fixed = [f for f in args.fix.split(",") if f]
+        searched(args.filter, fixed)
         for spec in folds:
             if spec != "family" and not 2 <= spec <= len(trials):
                 return error(f"--folds must be 0, 'family' or between 2 and the number of "
@@ -334,7 +340,7 @@ def run_tune(args) -> int:
         return error(str(exc))
     report = tune(args.filter, trials, folds=folds, budget=args.budget, jobs=args.jobs,
                   seed=args.seed, align=args.align, base=base, log=sys.stderr,
-                  progress=not args.quiet and sys.stderr.isatty())
+                  progress=not args.quiet and sys.stderr.isatty(), fixed=fixed)
     command = "triax " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else ""
     report["command"] = command
     sys.stdout.write(format_report(report))
@@ -343,6 +349,7 @@ def run_tune(args) -> int:
         meta = {"command": command, "trials": report["trials"],
                 "in_sample_total_deg": report["in_sample"]["mean"]["total_rmse_deg"],
                 "searched": [d["name"] for d in report["search"]["dims"]],
+                "fixed": report["search"]["fixed"],
                 "budget": args.budget, "seed": args.seed, "folds": args.folds}
         if "cross_validated" in report:
             meta["cross_validated_total_deg"] = \

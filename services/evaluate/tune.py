@@ -118,6 +118,19 @@ def space(variant: str) -> tuple[Dim, ...]:
         raise KeyError(f"no search space for {variant!r}; tunable: {', '.join(SPACES)}") from None
 
 
+def searched(variant: str, fixed: Sequence[str] = ()) -> tuple[Dim, ...]:
+    """The variant's search space less the ``fixed`` fields (each must be one of it)."""
+    dims = space(variant)
+    unknown = sorted(set(fixed) - {d.name for d in dims})
+    if unknown:
+        raise ValueError(f"cannot fix {', '.join(unknown)}: not searched for {variant} "
+                         f"(searched: {', '.join(d.name for d in dims)})")
+    left = tuple(d for d in dims if d.name not in set(fixed))
+    if not left:
+        raise ValueError(f"every searched field of {variant} is fixed: nothing to tune")
+    return left
+
+
 # ---------------------------------------------------------------------------------------------
 # the objective
 
@@ -291,10 +304,14 @@ def fold_label(spec: FoldSpec, n_folds: int) -> str:
             else f"cross-validated ({n_folds} folds)")
 
 
-def default_values(variant: str, dims: Sequence[Dim], base: dict | None = None) -> dict:
+def _params(variant: str, base: dict | None):
     from triax.services.estimate import filter_class
 
-    params = filter_class(variant).Params(**(base or {}))
+    return filter_class(variant).Params(**(base or {}))
+
+
+def default_values(variant: str, dims: Sequence[Dim], base: dict | None = None) -> dict:
+    params = _params(variant, base)
     return {d.name: getattr(params, d.name) for d in dims}
 
 
@@ -311,12 +328,13 @@ def group_means(trials: Sequence[Trial], metrics: Sequence[dict]) -> dict[str, d
 def tune(variant: str, trials: Sequence[Trial], *, folds: FoldSpec | Sequence[FoldSpec] = 5,
          budget: int = 150, jobs: int = 1, seed: int = 0, align: bool = False,
          base: dict | None = None, log: TextIO | None = None, progress: bool = False,
-         runner: Callable = run_filter) -> dict:
+         runner: Callable = run_filter, fixed: Sequence[str] = ()) -> dict:
     """Fit on all trials and cross-validate under each fold scheme of ``folds`` (K, "family",
     or a list); returns the report (see docs/evaluation.md). ``report["cross_validated"]`` is
-    the first scheme's, ``report["cross_validations"]`` has every one by its name."""
+    the first scheme's, ``report["cross_validations"]`` has every one by its name. ``fixed``:
+    fields of the search space held at their start value (``base``'s, else the default)."""
     trials = list(trials)
-    dims = space(variant)
+    dims = searched(variant, fixed)
     specs = parse_folds(",".join(map(str, folds))) if isinstance(folds, (list, tuple)) \
         else parse_folds(folds)
     schemes = [(spec, fold_indices(trials, spec, seed)) for spec in specs]
@@ -347,7 +365,8 @@ def tune(variant: str, trials: Sequence[Trial], *, folds: FoldSpec | Sequence[Fo
         "search": {"dims": [d.__dict__ for d in dims], "budget": budget, "seed": seed,
                    "folds": len(schemes[0][1]) if schemes else 0,
                    "schemes": [str(s) for s, _ in schemes], "evaluations": obj.evaluations,
-                   "seconds": time.monotonic() - t0, "start": start, "base": dict(base or {})},
+                   "seconds": time.monotonic() - t0, "start": start, "base": dict(base or {}),
+                   "fixed": {f: getattr(_params(variant, base), f) for f in fixed}},
         "params": fit.params,
         "defaults": {"mean": mean_metrics(default_metrics),
                      "groups": group_means(trials, default_metrics)},
@@ -418,6 +437,8 @@ def format_report(report: dict) -> str:
     lines.append("parameters (fit on all trials):")
     for name, value in report["params"].items():
         lines.append(f"  {name} = {value:.6g}")
+    for name, value in report["search"].get("fixed", {}).items():
+        lines.append(f"  {name} = {value:.6g}  (fixed, not searched)")
     for cv in _schemes(report):
         lines.append("")
         lines.append(f"{cv['label']}: folds (fit on the others → held-out total):")
