@@ -511,3 +511,20 @@ def test_the_magnetometer_calibration_is_shown():
     assert name == "magcal" and data["coverage_pct"] == 29.0
     assert data["residual_mgauss"] == 1.27 and data["offset_mgauss"] == [25.0, 25.1, 8.6]
     assert core.snapshot()["magcal"] == data
+
+
+def test_the_error_streams_totals_are_not_problems():
+    """Every service counts the streams it takes (``in_<stream>``), the recorder what it wrote
+    (``written_<kind>``), the evaluator what it published: for the ``error`` streams (the scored
+    pairs) those names matched the problem pattern, and a healthy run showed ~5000 "problems"
+    on the dashboard, the recorder and the evaluator. Real failures still show."""
+    from triax.services.evaluate.dashboard.server import problems
+
+    from triax.health import IN_PREFIX
+
+    healthy = {f"{IN_PREFIX}error.madgwick": 5132, f"{IN_PREFIX}error": 5132,
+               "eos_error.eskf": 1, "written_error": 30954, "published_error": 30846,
+               "errors_out": 30846, "write_errors": 0, "errors": 0}
+    assert problems(healthy) == {}
+    bad = {**healthy, "write_errors": 2, "errors": 1, "in_errors_dropped": 4}
+    assert problems(bad) == {"write_errors": 2, "errors": 1, "in_errors_dropped": 4}

@@ -90,9 +90,16 @@ PROBLEM = re.compile(r"err|fail|invalid|drop|lost|gap|missing|expired|crc|bad|no
                      re.IGNORECASE)
 
 
+#: Totals of the ``error`` streams' messages (the evaluator's scored pairs, triax/<rig>/error/
+#: <variant>) as services count every stream they take, end, write or publish: they grow on a
+#: healthy run, and only their stream's name looks like a problem.
+ERROR_STREAM_TOTAL = re.compile(r"^(in|eos|written|published)_error(\.|$)|^errors_out$")
+
+
 def problems(counters: dict[str, int]) -> dict[str, int]:
     """The nonzero problem counters (:data:`PROBLEM`) of a health report."""
-    return {k: v for k, v in counters.items() if v and PROBLEM.search(k)}
+    return {k: v for k, v in counters.items()
+            if v and PROBLEM.search(k) and not ERROR_STREAM_TOTAL.search(k)}
 
 
 @dataclass(frozen=True)
