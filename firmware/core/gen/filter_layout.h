@@ -271,35 +271,35 @@ typedef struct {
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 0bf57a060b10) */
+/* ekf_dcm_ext's default parameters (digest 5ffe661db40b) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
-    .gyro_noise_rad_s = 0.05233f, \
+    .gyro_noise_rad_s = 0.1f, \
     .ang_acc_psd = 56.23f, \
-    .acc_noise_g = 0.02011f, \
+    .acc_noise_g = 0.04902f, \
     .acc_dynamic_noise_g = 1.0f, \
     .acc_threshold = 1e+09f, \
     .mag_noise = 3.0f, \
     .mag_disturbed_noise = 30.0f, \
     .mag_dip_tol_deg = 5.0f, \
     .mag_norm_tol = 0.1f, \
-    .acc_adaptive_gain = 22.5f, \
+    .acc_adaptive_gain = 30.0f, \
     .acc_adaptive_tau_s = 0.5f, \
     .acc_nis_gate = 0.0f, \
     .init_tilt_std = 0.05f, \
     .init_heading_std = 0.2f, \
-    .ext_acc_tau_s = 0.1241f, \
-    .ext_acc_std_g = 0.07499f, \
-    .r_gyr = 0.0027384289f, \
-    .r_acc = 0.0004044121f, \
+    .ext_acc_tau_s = 0.098f, \
+    .ext_acc_std_g = 0.158f, \
+    .r_gyr = 0.01f, \
+    .r_acc = 0.0024029604f, \
     .r_acc_dyn = 1.0f, \
     .r_mag = 9.0f, \
     .r_mag_dist = 900.0f, \
     .mag_dip_tol_rad = 0.0872664626f, \
     .var_tilt0 = 0.0025f, \
     .var_head0 = 0.04f, \
-    .var_ext = 0.0056235001f }
+    .var_ext = 0.024964f }
 
-#define DCM_EXT_PARAMS_DIGEST "0bf57a060b10"
+#define DCM_EXT_PARAMS_DIGEST "5ffe661db40b"
 
 #endif

@@ -15,24 +15,27 @@ from .ekf_dcm import DcmParams
 
 
 class DcmExtParams(DcmParams):
+    # σ_e and τ are measured, not fitted: the medians over BROAD's 15 trials of the external
+    # acceleration read off the reference (`triax evaluate --motion`, docs/accuracy.md)
     ext_acc_tau_s: float = Field(
-        0.1241, gt=0, description="Correlation time τ of the external acceleration (s)."
+        0.098, gt=0, description="Correlation time τ of the external acceleration (s)."
     )
     ext_acc_std_g: float = Field(
-        0.07499, gt=0, description="Stationary std of the external acceleration (g)."
+        0.158, gt=0, description="Stationary std of the external acceleration (g)."
     )
     acc_noise_g: float = Field(
-        0.02011, gt=0, description="Accelerometer std (g) besides the external acceleration."
+        0.04902, gt=0, description="Accelerometer std (g) besides the external acceleration."
     )
     acc_adaptive_gain: float = Field(
-        22.50, ge=0, description="As in ekf_dcm; on by default here."
+        30.0, ge=0, description="As in ekf_dcm; on by default here."
     )
     acc_threshold: float = Field(
         1e9, gt=0, description="As in ekf_dcm; the external-acceleration states make the "
         "switch unnecessary, so it is off by default."
     )
-    # ekf_dcm's noise fields, tuned for this variant (triax tune; README)
-    gyro_noise_rad_s: float = Field(0.05233, gt=0, description="As in ekf_dcm.")
+    # ekf_dcm's noise fields, tuned for this variant with σ_e and τ held (triax tune --fix;
+    # docs/accuracy.md, "How the shipped defaults were made")
+    gyro_noise_rad_s: float = Field(0.1, gt=0, description="As in ekf_dcm.")
     ang_acc_psd: float = Field(56.23, gt=0, description="As in ekf_dcm.")
     acc_dynamic_noise_g: float = Field(1.0, gt=0, description="As in ekf_dcm.")
     mag_noise: float = Field(3.0, gt=0, description="As in ekf_dcm.")
