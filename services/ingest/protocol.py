@@ -298,6 +298,10 @@ class RigStreamDecoder:
         self._max_t = -1
         #: the host time (ns) the frames being decoded were read at, when the reader says
         self.host_ns: int | None = None
+        self._board_stream = False  # the board sends its own estimate of each IMU sample
+        #: … and the latest scanned sample's has not been scanned yet (it follows its sample
+        #: by the filter's run time: a reader that stops may wait for it)
+        self.estimate_due = False
         self._last_host_ns: int | None = None
         self._board_last_seq: int | None = None
         self._board_epoch = 0
@@ -378,7 +382,13 @@ class RigStreamDecoder:
         """The complete frames in ``data`` (and what came before it), not yet decoded: a
         reader that publishes every few ms scans each read and decodes what it publishes at
         once (:meth:`records`), in order."""
-        return self.frames.feed(data)
+        got = self.frames.feed(data)
+        for frame in got:
+            if frame.type == TYPE_BOARD_ATTITUDE:
+                self._board_stream, self.estimate_due = True, False
+            elif frame.type == TYPE_IMU and self._board_stream:
+                self.estimate_due = True
+        return got
 
     def records(self, frames: list[Frame], host_ns: list[int] | None = None
                 ) -> list[ImuRecord | EncoderRecord | BoardAttitudeRecord]:
@@ -426,6 +436,7 @@ class RigStreamDecoder:
     def reset_stream(self) -> list[ImuRecord | EncoderRecord]:
         """After a disconnect: what the buffered bytes still hold; partial bytes are dropped
         (counted) but sequence tracking goes on, so a gap across the outage is visible."""
+        self.estimate_due = False
         return self.flush()
 
     def counters_dict(self) -> dict[str, int]:

@@ -44,13 +44,7 @@ from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
 from triax.services.ingest.formats.transport import open_port
 from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
-from triax.services.ingest.protocol import (
-    TYPE_BOARD_ATTITUDE,
-    TYPE_IMU,
-    EncoderRecord,
-    ImuRecord,
-    RigStreamDecoder,
-)
+from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
 from triax.services.ingest.records import BOARD_VARIANT, BoardAttitudeRecord
 
 from triax.conventions import quat_to_euler
@@ -404,8 +398,6 @@ class IngestService(Service):
         self.board_key = keys.attitude(config.rig, BOARD_VARIANT)
         self._last_byte_time = time.monotonic()
         self._at_last_report = (0, 0)  # bytes in, frames published: for the no-frames state
-        self._board_stream = False  # the source sends its own estimate of each IMU sample
-        self._estimate_due = False  # … and the latest sample's has not come yet
 
     def _open(self, url: str, baud: int, timeout: float):
         """The format's port (MAVLink's talks back), else a plain one (formats.transport)."""
@@ -508,7 +500,7 @@ class IngestService(Service):
                 if data:
                     self._last_byte_time = time.monotonic()
                     t_host = time.time_ns()
-                    got = self._scan(data)
+                    got = self.decoder.scan(data)
                     if got and not frames:
                         oldest = self._last_byte_time
                     frames += got
@@ -520,24 +512,16 @@ class IngestService(Service):
         finally:
             publish()
 
-    def _scan(self, data: bytes) -> list:
-        got = self.decoder.scan(data)
-        for frame in got:
-            kind = getattr(frame, "type", None)
-            if kind == TYPE_BOARD_ATTITUDE:
-                self._board_stream, self._estimate_due = True, False
-            elif kind == TYPE_IMU and self._board_stream:
-                self._estimate_due = True
-        return got
-
     def _read_tail(self, read, frames: list, hosts: list[int]) -> None:
         """Stopped between a sample and the board's estimate of it: read on until the estimate
-        has come (at most ``tail_s``), so the stream ends with every sample's pair."""
+        has come (at most ``tail_s``; the rig decoder's ``estimate_due``), so the stream ends with
+        every sample's pair."""
         deadline = time.monotonic() + self.cfg.tail_s
-        while self._estimate_due and (left := deadline - time.monotonic()) > 0:
+        while getattr(self.decoder, "estimate_due", False) and (
+                left := deadline - time.monotonic()) > 0:
             data = read(left)
             if data:
-                frames += (got := self._scan(data))
+                frames += (got := self.decoder.scan(data))
                 hosts += [time.time_ns()] * len(got)
 
     def _records(self, frames: list, hosts: list[int]) -> list:
@@ -575,7 +559,6 @@ class IngestService(Service):
             log.info("ingest: reading %s", self.cfg.port)
             self.state = "running"
             self._last_byte_time = time.monotonic()
-            self._estimate_due = False
             backoff = self.cfg.backoff_min_s
             try:
                 self._read_loop(port)
