@@ -234,7 +234,6 @@ def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int
                                "lost": int(max(0, sent - n_rec)), **percentiles(lat)}
     window = max(result["window_s"], 1e-9)
     services = {}
-    rss_series = {}
     for name, p in result["procs"].items():
         cpu = None if p.cpu0 is None or p.cpu1 is None else (p.cpu1 - p.cpu0) / window * 100
         services[name] = {"cpu_pct": None if cpu is None else round(cpu, 1),
@@ -242,8 +241,6 @@ def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int
         if name in result.get("backlog", {}):
             services[name]["queued_peak"], services[name]["lag_ms_max"] = \
                 result["backlog"][name]
-        rss_series[name] = p.rss
-    out_soak = {name: (p.rss, p.fds, p.threads) for name, p in result["procs"].items()}
     achieved = 0.0
     if obs is not None and obs.first_ns is not None and obs.last_ns is not None:
         imu = obs.streams.get("imu")
@@ -252,8 +249,9 @@ def _report(run: PipelineRun, result: dict, obs: Observer | None, n_samples: int
             achieved = (imu.unique() - 1) / span
     out = {"rate_hz": run.rate_hz, "achieved_rate_hz": round(achieved, 2),
            "duration_s": run.duration_s, "streams": streams, "services": services}
-    out["_rss"] = rss_series  # for the flatness table; not part of the JSON contract
-    out["_soak"] = out_soak  # (rss, fds, threads) series per service, for bench soak
+    # each service's sampled series (RSS, fds, threads): the flatness table's and bench
+    # soak's; not part of the JSON contract
+    out["_procs"] = result["procs"]
     return out
 
 
@@ -299,7 +297,7 @@ def format_pipeline(result: dict) -> str:
                      f"{ms(s['p50_ms']):>8s} {ms(s['p99_ms']):>8s} {ms(s['max_ms']):>8s}")
     lines += ["", f"{'service':28s} {'CPU %':>7s} {'RSS peak MB':>12s} {'RSS start→end MB':>18s} "
               f"{'queued max':>10s} {'lag ms max':>10s}"]
-    flat = rss_flatness(result.get("_rss", {}))
+    flat = rss_flatness({name: p.rss for name, p in result.get("_procs", {}).items()})
     for name, s in result["services"].items():
         f = flat.get(name)
         drift = f"{f[0]:.0f} → {f[1]:.0f} ({f[2]:+.1f} %)" if f else ""

@@ -77,7 +77,8 @@ def cmd_bench_soak(args: argparse.Namespace) -> int:
         return report_failure("soak", exc, lines)
     print(format_pipeline(result))
     print()
-    minutes, rows = soak_rows(result["_soak"], args.columns)
+    minutes, rows = soak_rows({name: (p.rss, p.fds, p.threads)
+                               for name, p in result["_procs"].items()}, args.columns)
     print(format_soak(minutes, rows))
     if args.json:
         out = public(result)
