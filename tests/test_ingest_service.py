@@ -336,3 +336,26 @@ def test_stop_between_a_sample_and_the_boards_estimate_of_it_waits_for_the_estim
     assert wait_for(lambda: len(board) == 4)
     assert [m.input_seq for m in board] == [m.seq for m in got["imu"]]
     p.vanish()
+
+
+def test_the_end_of_a_run_ends_the_data_streams_and_sends_nothing_invalid(tmp_path):
+    """At stop ingest ends its streams. The magnetometer's calibration state is no data
+    stream: a StreamEnd on its key was read as a MagCalibrationState and counted invalid by
+    every recorder and dashboard ("invalid 1" at the end of each `triax up`)."""
+    from triax.schemas import MagCalibrationState
+
+    bus = open_bus(BusSettings(listen=(f"tcp/127.0.0.1:{free_port()}",)))
+    try:
+        magcal = bus.subscribe(MagCalibrationState, keys.magcal(RIG), lambda m: None)
+        imu = bus.subscribe(ImuSample, keys.imu(RIG), lambda m: None)
+        svc = IngestService(IngestConfig(port=str(tmp_path / "none"), rig=RIG), bus)
+        with pytest.raises(TypeError, match="no stream end"):
+            svc.pubs["magcal"].end(RIG)
+        assert svc.pubs["magcal"].wait_matched(5.0) and svc.pubs["imu"].wait_matched(5.0)
+        svc.end_streams()
+        assert wait_for(lambda: imu.ends == 1)
+        time.sleep(0.3)
+        assert (magcal.invalid, magcal.ends) == (0, 0)
+        assert svc.health.last_error is None
+    finally:
+        bus.close()

@@ -288,7 +288,12 @@ class Publisher(Generic[M]):
         return True
 
     def end(self, rig: str | None = None) -> StreamEnd:
-        """Publish the end of this stream: what this session sent on the key."""
+        """Publish the end of this stream: what this session sent on the key. Only a data
+        stream has one: on any other key the receivers take the payload for the key's message
+        (and count it invalid), so asking for it there is an error (TypeError)."""
+        if not self.data:
+            raise TypeError(f"{self.key} carries {self.schema.__name__}, not a data stream: "
+                            "it has no stream end")
         parts = keys.parse(self.key)
         msg = StreamEnd(rig=rig or (parts.rig if parts else "unknown"), **self.source.fields,
                         t_host_ns=time.time_ns(), samples=self.samples,

@@ -530,8 +530,11 @@ class IngestService(Service):
         return self.decoder.records(frames)
 
     def end_streams(self) -> None:
-        """Say on every key what was published (:class:`StreamEnd`), after the last sample."""
+        """Say on every data key what was published (:class:`StreamEnd`), after the last
+        sample (the magnetometer's calibration state is not a data stream: it has no end)."""
         for pub in self.pubs.values():
+            if not pub.data:
+                continue
             try:
                 pub.end(self.cfg.rig)
             except Exception as exc:  # noqa: BLE001 — the bus is closing
