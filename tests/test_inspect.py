@@ -176,3 +176,35 @@ def test_the_derived_static_transform_counts_no_gaps(tmp_path):
     summary, _ = inspect_log(path)
     tf = summary["topics"][TF_STATIC_TOPIC]
     assert tf["count"] == 4 and tf["gaps"] == 0
+
+
+def test_a_thinned_error_stream_shows_its_own_losses_not_the_thinning(tmp_path):
+    """The evaluator publishes every other scored pair (the display's rate): its stream and
+    the channels derived from it counted each skipped input_seq as a gap — 1953 "gaps" on a
+    healthy 40 s run. They count on the error stream's own seq now: 0 when nothing is lost,
+    and a lost message shows."""
+    from triax.schemas import AttitudeError, codec
+
+    def error(variant, seq, input_seq, t):
+        return AttitudeError(rig="r", seq=seq, t_device_ns=input_seq, t_host_ns=t,
+                             variant=variant, input_seq=input_seq, quat_wxyz=(1.0, 0, 0, 0),
+                             ref_quat_wxyz=(1.0, 0, 0, 0), euler_deg=(0, 0, 0),
+                             ref_euler_deg=(0, 0, 0), error_deg=(0, 0, 0), total_deg=0.0,
+                             heading_deg=0.0, inclination_deg=0.0)
+
+    path = tmp_path / "thinned.mcap"
+    t0 = 1_700_000_000_000_000_000
+    with LogWriter(path) as w:
+        for k in range(50):  # input_seq 0, 2, 4 …; the error stream's seq 0, 1, 2 …
+            t = t0 + k * 20_000_000
+            for v in ("madgwick", "eskf"):
+                if v == "eskf" and k == 30:
+                    continue  # one eskf error message lost
+                w.write(keys.error("r", v), codec.from_messages([error(v, k, 2 * k, t)]), t)
+    topics = inspect_log(path)[0]["topics"]
+    assert topics[keys.error("r", "madgwick")]["gaps"] == 0
+    assert topics[keys.error("r", "eskf")]["gaps"] == 1
+    for derived in ("/tf/r/madgwick", "/euler_deg/r/madgwick", "/euler_err_deg/r/madgwick",
+                    "/tf/r/reference", "/euler_deg/r/reference"):
+        assert (topics[derived]["count"], topics[derived]["gaps"]) == (50, 0), derived
+    assert (topics["/tf/r/eskf"]["count"], topics["/tf/r/eskf"]["gaps"]) == (49, 1)

@@ -152,6 +152,10 @@ class Deriver:
     def __init__(self) -> None:
         self._last_static_ns: int | None = None
         self._static_seq = 0  #: the next /tf/static message's sequence
+        #: per rig, the next reference message's sequence (written once per input_seq, from
+        #: whichever variant's error came first: a counter of its own, gap-free when nothing
+        #: is lost)
+        self._ref_seq: OrderedDict[str, int] = OrderedDict()
         self._shown_refs: OrderedDict[tuple[str, int], None] = OrderedDict()
         self._stats: OrderedDict[tuple[str, str], RmsRow] = OrderedDict()
         self.dropped_variants = 0  #: statistics of variants beyond an RMS table's rows
@@ -185,22 +189,33 @@ class Deriver:
         ref_euler = _display_channel(f"/euler_deg/{rig}/reference", EulerDeg, key)
         child = child_frame(variant)
         host = np.asarray(err.t_host_ns).tolist()
+        # the MCAP sequence of a variant's channels is the error stream's own seq (thinned
+        # for display, gap-free when nothing is lost); the messages name the IMU sample
+        own = np.asarray(err.seq).tolist()
         for i, seq in enumerate(np.asarray(err.input_seq).tolist()):
-            t = host[i]
+            t, n = host[i], own[i]
             out += [Output(tf, frame_transform(log_time_ns, PARENT_FRAME, child,
-                                               err.quat_wxyz[i]), t, seq),
-                    Output(euler, _euler(stamp, seq, err.euler_deg[i]), t, seq),
-                    Output(error, _euler(stamp, seq, err.error_deg[i]), t, seq)]
+                                               err.quat_wxyz[i]), t, n),
+                    Output(euler, _euler(stamp, seq, err.euler_deg[i]), t, n),
+                    Output(error, _euler(stamp, seq, err.error_deg[i]), t, n)]
             ref = (rig, seq)
             if ref in self._shown_refs:
                 continue
             self._shown_refs[ref] = None
             while len(self._shown_refs) > MAX_REFERENCES:
                 self._shown_refs.popitem(last=False)
+            n = self._next_ref_seq(rig)
             out += [Output(ref_tf, frame_transform(log_time_ns, PARENT_FRAME, child_frame(None),
-                                                   err.ref_quat_wxyz[i]), t, seq),
-                    Output(ref_euler, _euler(stamp, seq, err.ref_euler_deg[i]), t, seq)]
+                                                   err.ref_quat_wxyz[i]), t, n),
+                    Output(ref_euler, _euler(stamp, seq, err.ref_euler_deg[i]), t, n)]
         return out
+
+    def _next_ref_seq(self, rig: str) -> int:
+        n = self._ref_seq.pop(rig, 0)
+        self._ref_seq[rig] = n + 1  # the latest rig last: the longest silent goes first
+        while len(self._ref_seq) > MAX_VARIANTS:
+            self._ref_seq.popitem(last=False)
+        return n
 
     def _table(self, s: EvaluationStats, log_time_ns: int) -> list[Output]:
         k = (s.rig, s.variant)

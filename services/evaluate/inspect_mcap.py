@@ -9,12 +9,14 @@ missing ``seq`` values of the stream (forward jumps only; a jump backwards start
 plus one for each restart of its producer whose seq starts again (``restarts`` counts the new
 sessions: what a restarted evaluator would have scored while it was away is lost, however much
 that was).
-Bus messages use their ``seq``, except attitude estimates (and the error stream), which use
-``input_seq``: their gaps are IMU samples that got no estimate — also across a restart of the
-estimator, whose own seq starts again at 0. A batch record (``triax.ImuBatch`` …, what the live bus
-carries) counts its samples, each with its seq; a stream end (``triax.StreamEnd``) is no sample.
-``schema`` is the message's (a key's batches are its messages). Derived and foreign channels use
-the MCAP sequence field. ``start_ns`` / ``end_ns`` are the first and last log time (None for an
+Bus messages use their ``seq``, except attitude estimates, which use ``input_seq``: their gaps
+are IMU samples that got no estimate — also across a restart of the estimator, whose own seq
+starts again at 0. The error stream, thinned for display, counts on its own ``seq``. A batch
+record (``triax.ImuBatch`` …, what the live bus carries) counts its samples, each with its
+seq; a stream end (``triax.StreamEnd``) is no sample. ``schema`` is the message's (a key's
+batches are its messages). Derived and foreign channels use the MCAP sequence field (a
+variant's derived channels: its error stream's ``seq``; the reference's and ``/tf/static``: a
+counter of their own). ``start_ns`` / ``end_ns`` are the first and last log time (None for an
 empty file).
 
 The summary also says ``file``, ``finalized`` (a valid footer), ``truncated`` (cut short, e.g.
@@ -71,8 +73,7 @@ class _Stream:
                 "restarts": self.restarts}
 
 
-_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq",
-              "triax.AttitudeError": "input_seq", "triax.AttitudeErrorBatch": "input_seq"}
+_SEQ_FIELD = {"triax.AttitudeEstimate": "input_seq", "triax.AttitudeBatch": "input_seq"}
 #: batch schema name → its message's
 _BATCHES = {name: s.SAMPLE.SCHEMA_NAME for name, s in BUS_SCHEMAS.items()
             if isinstance(s, type) and issubclass(s, Batch)}
