@@ -79,3 +79,13 @@ def test_evaluate_prints_the_motion_table(tmp_path, capsys, monkeypatch):
     assert rc == 0
     head, _, table = out.partition("External acceleration per trial")
     assert "σ_e g" in table and "1 trials: σ_e" in table
+
+
+def test_a_trial_without_a_usable_reference_has_no_motion_figures():
+    """No finite reference on a scored sample: nothing to read the acceleration off — NaN
+    figures and 0 samples, not a number made up from zeros."""
+    trial, _ = _trial(0.3, 0.2, seconds=20.0)
+    trial.quat_ref_enu[:] = np.nan
+    got = trial_motion(trial)
+    assert got["samples"] == 0
+    assert all(np.isnan(got[k]) for k in ("rms_g", "mean_g", "sigma_g", "tau_s"))
