@@ -5,6 +5,7 @@ process with plain-zenoh clients (tests/attacker.py): the estimator's password c
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import threading
@@ -129,6 +130,21 @@ def test_a_readers_password_reads_and_puts_nothing(router, tmp_path):
         assert got[n:].count(keys.imu(RIG)) == 2  # its own put never arrived
     finally:
         reader.close()
+
+
+def test_a_local_runs_bus_lends_readers_its_password_and_refuses_producers(router):
+    """On a run's port this user started, a reader (status, dashboard) takes the run's
+    read-only password by itself; a producer without a password of its own is refused before
+    it opens a session, for every put of it would be dropped."""
+    endpoint, creds, _ = router
+    settings = BusSettings(connect=(endpoint,), mode="client")
+    with open_bus(settings):
+        pass
+    with pytest.raises(BusError, match=f"{endpoint} is the bus of a local triax up run"):
+        open_bus(dataclasses.replace(settings, produces=True))
+    with open_bus(dataclasses.replace(settings, produces=True,
+                                      auth_file=str(creds.auth_file("ingest")))):
+        pass
 
 
 def test_a_credentials_file_others_may_read_is_refused(tmp_path):

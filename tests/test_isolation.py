@@ -1,8 +1,9 @@
 """Two runs on one host never mix (issue 10 item 3): a second `triax up` on the same ports is
 refused with the other run's name; a second on other ports runs beside the first without
-interference; a stray `triax ingest` on the first run's bus holds none of its passwords and
-gets nothing through its router (issue 20; without credentials, the consumers' own rule
-refuses another run's messages: the in-process test below). Real processes, real
+interference; a stray `triax ingest` on the first run's bus is refused before it opens a
+session, and given the run's read-only password it gets nothing through the router (issue 20;
+without credentials, the consumers' own rule refuses another run's messages: the in-process
+test below). Real processes, real
 Zenoh, real recordings."""
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import pytest
 from support import UpRun, free_port, run_up, triax_cmd, wait_for
 from triax.schemas import BUS_SCHEMAS
 
+from triax.credentials import run_dir
 from triax.recording import read_log
 
 CONSUMERS = ("estimate-madgwick", "evaluator", "recorder", "dashboard")
@@ -82,21 +84,34 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
         run_c = c.wait_running()
         assert run_c != run_a
 
-        # a stray ingest (outside any run) on run a's bus and rig, with a simulator of its own
+        # a stray ingest (outside any run) on run a's bus and rig: refused before it opens a
+        # session, for the run's router would drop every sample it put
         sim_port = free_port()
+        stray_cmd = triax_cmd("ingest", "--rig", "iso-a", "--port",
+                              f"socket://127.0.0.1:{sim_port}", "--connect",
+                              f"tcp/127.0.0.1:{a.bus_port}", "--zenoh-mode", "client",
+                              "--log-level", "info")
+        refused = subprocess.run(stray_cmd, capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 1, refused.stdout + refused.stderr
+        assert refused.stderr.strip().splitlines()[-1] == (
+            f"triax ingest: cannot reach the bus: tcp/127.0.0.1:{a.bus_port} is the bus of a "
+            "local triax up run, whose router takes data only from that run's services; pass "
+            "--zenoh-auth with one of its services' credentials, or start a run of your own on "
+            "other ports"), refused.stderr
+        # the same stray holding the run's read-only password, with a simulator of its own:
+        # it runs, and the router passes none of its samples on
         stray_sim = subprocess.Popen(triax_cmd("sim", "--tcp", str(sim_port), "--rate", "500",
                                                "--duration", "60", "--scenario", "TN2-AXYZ"),
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        stray = subprocess.Popen(triax_cmd("ingest", "--rig", "iso-a", "--port",
-                                           f"socket://127.0.0.1:{sim_port}", "--connect",
-                                           f"tcp/127.0.0.1:{a.bus_port}", "--zenoh-mode",
-                                           "client", "--log-level", "warning"),
+        stray = subprocess.Popen([*stray_cmd, "--zenoh-auth",
+                                  str(run_dir(a.bus_port) / "reader.auth")],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         time.sleep(10)
         for p in (stray, stray_sim):
             p.terminate()
             p.wait(timeout=20)
-        stray_code, stray_out = stray.returncode, stray.stdout.read()
+        stray_out = stray.stdout.read()
+        assert f"reading socket://127.0.0.1:{sim_port}" in stray_out, stray_out
         time.sleep(2)
         assert a.stop() == 0, a.text[-3000:]
         assert c.stop() == 0, c.text[-3000:]
@@ -111,11 +126,11 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
     n_a = check_run(topics_a, "iso-a", run_a)
     n_c = check_run(topics_c, "iso-b", run_c)
     foreign_a, foreign_c = foreign_seen(topics_a, "iso-a"), foreign_seen(topics_c, "iso-b")
-    # the stray holds no password of run a's: its router never passed a message of it on
+    # the stray holds no password of run a's that may put: its router passed none of it on
     assert foreign_a == dict.fromkeys(CONSUMERS, 0), foreign_a
     assert foreign_c == dict.fromkeys(CONSUMERS, 0), foreign_c
-    assert stray_code != 0 or "refused" in stray_out, stray_out
-    print(f"\nrun a: {n_a} IMU samples = madgwick estimates; the stray refused by the router; "
+    print(f"\nrun a: {n_a} IMU samples = madgwick estimates; the stray refused; "
+          "with the reader's password, its samples dropped by the router; "
           f"run c: {n_c} = {n_c}; second up refused in {refused_in:.1f} s")
 
 

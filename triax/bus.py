@@ -97,6 +97,9 @@ class BusSettings:
     connect_timeout_s: float | None = None  #: give up opening after this long (probes)
     auth_file: str | None = None  #: the user and password this session shows the router
     variants: tuple[str, ...] | None = None  #: the run's variants (None: any)
+    #: it puts data (ingest, estimator, evaluator, replay): a local run's read-only
+    #: credentials would silently drop every put, so they are refused instead of taken
+    produces: bool = False
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -118,8 +121,8 @@ class BusSettings:
                    variants=tuple(_split(env.get(ENV_VARIANTS))) or None)
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace,
-                  environ: dict[str, str] | None = None) -> BusSettings:
+    def from_args(cls, args: argparse.Namespace, environ: dict[str, str] | None = None,
+                  produces: bool = False) -> BusSettings:
         """Flags win over the environment."""
         env = cls.from_env(environ)
         connect = tuple(getattr(args, "connect", None) or ()) or env.connect
@@ -129,7 +132,8 @@ class BusSettings:
         run_id = getattr(args, "run_id", None) or env.run_id
         auth_file = getattr(args, "zenoh_auth", None) or env.auth_file
         return cls(connect=connect, listen=listen, mode=mode, config_file=config_file,
-                   run_id=run_id, auth_file=auth_file, variants=env.variants)
+                   run_id=run_id, auth_file=auth_file, variants=env.variants,
+                   produces=produces)
 
     @property
     def explicit(self) -> bool:
@@ -160,7 +164,7 @@ class BusSettings:
             cfg.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout_s * 1000)))
         from triax.credentials import read_auth, reader_auth
 
-        auth_file = self.auth_file or reader_auth(connect)  # a local run's, read-only
+        auth_file = self.auth_file or (None if self.produces else reader_auth(connect))
         if auth_file:
             user, password = read_auth(auth_file)
             cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user,
@@ -635,12 +639,30 @@ def open_bus(settings: BusSettings | None = None) -> Bus:
     from triax.credentials import CredentialError
 
     settings = settings or BusSettings.from_env()
+    refusal = _stray_producer(settings)
+    if refusal:
+        raise BusError(refusal)
     try:
         return Bus(_open_session(settings), settings)
     except zenoh.ZError as exc:
         raise BusError(error_text(exc)) from exc
     except CredentialError as exc:
         raise BusError(str(exc)) from None
+
+
+def _stray_producer(settings: BusSettings) -> str | None:
+    """Why a producer without credentials must not join a local run's bus: its router would
+    take the session and drop every put (no password of that run's may put data)."""
+    from triax.credentials import reader_auth
+
+    if not settings.produces or settings.auth_file or settings.config_file:
+        return None
+    for ep in settings.connect:
+        if reader_auth([ep]):
+            return (f"{ep} is the bus of a local triax up run, whose router takes data only "
+                    "from that run's services; pass --zenoh-auth with one of its services' "
+                    "credentials, or start a run of your own on other ports")
+    return None
 
 
 class RouterError(BusError):

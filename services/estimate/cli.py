@@ -209,7 +209,7 @@ def _estimate(args: argparse.Namespace) -> int:
     cfg = EstimatorConfig(variant=args.variant, rig=args.rig, rate_hz=args.rate,
                           params=params, use_mag=not args.no_mag,
                           filter_state_hz=args.filter_state_hz if args.filter_state else 0.0)
-    bus = open_bus(BusSettings.from_args(args))
+    bus = open_bus(BusSettings.from_args(args, produces=True))
     service = EstimatorService(cfg, bus)
     serve(service, bus, f"triax estimate: {args.variant} ({service.core.params_hash}) on "
           f"triax/{args.rig}/imu → triax/{args.rig}/attitude/{args.variant}")

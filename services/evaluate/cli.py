@@ -457,7 +457,7 @@ def run_live(args) -> int:
                           max_lag_s=args.max_lag, join=args.join, wrap_rule=args.wrap_rule,
                           declination_deg=args.declination, variants=variants,
                           error_hz=args.error_hz)
-    bus = open_bus(BusSettings.from_args(args))
+    bus = open_bus(BusSettings.from_args(args, produces=True))
     try:
         service = EvaluatorService(cfg, bus)
     except Exception:

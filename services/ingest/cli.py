@@ -122,7 +122,7 @@ def cmd_ingest(args) -> int:
                        scales=_scales(args), mag_cal=mag_cal,
                        text_rate_hz=args.text_rate, backoff_max_s=args.backoff_max,
                        batch_s=args.batch_ms * 1e-3)
-    bus = open_bus(BusSettings.from_args(args))
+    bus = open_bus(BusSettings.from_args(args, produces=True))
     serve(IngestService(cfg, bus), bus, f"triax ingest: {args.port} → triax/{args.rig}/…")
     return 0
 

@@ -39,7 +39,7 @@ def cmd_replay(args) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    settings = BusSettings.from_args(args)
+    settings = BusSettings.from_args(args, produces=True)
     with open_bus(settings) as bus:
         # the consumers of this run say in their health what they took: listen from the start
         watch = HealthWatch(bus, "*", settings.run_id)
