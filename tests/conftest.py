@@ -21,19 +21,34 @@ def broad_dir() -> Path:
 
 #: What a test module calls when it starts services, a whole run or Zenoh sessions.
 _BUS_CALLS = ("UpRun(", "run_up(", "open_bus(", "open_router(", "triax_cmd(", "attack(")
+#: … and when it starts whole runs (every service of a pipeline as processes).
+_PIPELINE_CALLS = ("UpRun(", "run_up(", "up_port_args(", '"bench", "pipeline"',
+                   '"bench", "soak"', '"bench", "replay"')
+
+
+def _calls(path: str, cache: dict[str, tuple[bool, bool]]) -> tuple[bool, bool]:
+    if path not in cache:
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError:
+            text = ""
+        cache[path] = (any(c in text for c in _BUS_CALLS),
+                       any(c in text for c in _PIPELINE_CALLS))
+    return cache[path]
 
 
 def pytest_collection_modifyitems(config, items):
     """Mark ``bus`` every test of a module that starts services or sessions (so the bus tests
-    run apart: ``-m bus``, ``-m 'not bus'``, ``-m 'slow and bus'``)."""
-    seen: dict[str, bool] = {}
+    run apart: ``-m bus``, ``-m 'not bus'``, ``-m 'slow and bus'``), and ``pipeline`` those of
+    a module that starts whole runs. Under xdist (``--dist loadgroup``) the pipeline tests run
+    one at a time on one worker: a whole run keeps both cores busy, and its services' rates
+    and deadlines are what those tests check."""
+    seen: dict[str, tuple[bool, bool]] = {}
     for item in items:
-        path = str(item.path)
-        if path not in seen:
-            try:
-                text = Path(path).read_text(encoding="utf-8")
-            except OSError:
-                text = ""
-            seen[path] = any(call in text for call in _BUS_CALLS)
-        if seen[path]:
+        bus, pipeline = _calls(str(item.path), seen)
+        pipeline = pipeline or item.get_closest_marker("netns") is not None
+        if bus or pipeline:
             item.add_marker(pytest.mark.bus)
+        if pipeline:
+            item.add_marker(pytest.mark.pipeline)
+            item.add_marker(pytest.mark.xdist_group("pipeline"))

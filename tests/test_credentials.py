@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import subprocess
+import sys
 import threading
 import time
 
@@ -15,8 +16,15 @@ import pytest
 from support import attack, free_port, triax_cmd, wait_for
 from triax.schemas import AttitudeEstimate, ImuSample, ServiceHealth, keys
 
-from triax.bus import BusError, BusSettings, open_bus
-from triax.credentials import CredentialError, RunCredentials, read_auth
+from triax.bus import BusError, BusSettings, _stray_producer, open_bus
+from triax.credentials import (
+    CredentialError,
+    RunCredentials,
+    read_auth,
+    reader_auth,
+    run_alive,
+    run_dir,
+)
 
 RIG = "cr1"
 SERVICES = ("ingest", "estimate-madgwick", "evaluator", "recorder", "dashboard")
@@ -145,6 +153,31 @@ def test_a_local_runs_bus_lends_readers_its_password_and_refuses_producers(route
     with open_bus(dataclasses.replace(settings, produces=True,
                                       auth_file=str(creds.auth_file("ingest")))):
         pass
+
+
+def test_a_killed_runs_secrets_lend_nothing_and_the_next_run_removes_them(tmp_path):
+    """A run killed (its process gone without removing its folder) leaves a folder whose lock
+    nobody holds: its reader password is not taken, a producer on its port is not refused,
+    and the next run on this host removes it."""
+    port = free_port()
+    killed = subprocess.run([sys.executable, "-c", "import os\n"
+                             "from triax.credentials import RunCredentials\n"
+                             f"RunCredentials({port}, {RIG!r}, ['ingest'])\n"
+                             "os._exit(0)"], timeout=60)
+    assert killed.returncode == 0
+    folder = run_dir(port)
+    assert (folder / "reader.auth").is_file() and not run_alive(folder)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    assert reader_auth([endpoint]) is None
+    assert _stray_producer(BusSettings(connect=(endpoint,), produces=True)) is None
+    live = RunCredentials(free_port(), RIG, ["ingest"])
+    try:
+        assert run_alive(live.dir) and folder.exists()  # too young to be judged dead
+        os.utime(folder, (time.time() - 3600,) * 2)
+        RunCredentials(free_port(), RIG, ["ingest"]).remove()
+        assert not folder.exists() and run_alive(live.dir)
+    finally:
+        live.remove()
 
 
 def test_a_credentials_file_others_may_read_is_refused(tmp_path):

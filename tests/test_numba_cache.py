@@ -4,6 +4,8 @@ the cache and writes no file (issue 11: each warm start used to add 18–19 file
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,22 +34,36 @@ print(json.dumps({k: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses
 """
 
 
-def _cache_files() -> set[Path]:
-    return {p for p in PACKAGE.rglob("__pycache__/*") if p.suffix in (".nbi", ".nbc")}
+def _cache_files(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*") if p.suffix in (".nbi", ".nbc")}
 
 
-def _run() -> dict:
+def _own_cache(tmp: Path) -> dict[str, str]:
+    """An environment whose numba cache is ``tmp``, seeded with the package's (another xdist
+    worker may compile into the package's while this test watches its files)."""
+    from numba.core.caching import UserProvidedCacheLocator as Locator
+
+    for f in _cache_files(PACKAGE):
+        dest = tmp / Locator.get_suitable_cache_subpath(str(f.parent.parent / "x.py")) / f.name
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dest)
+    return {**os.environ, "NUMBA_CACHE_DIR": str(tmp)}
+
+
+def _run(env: dict[str, str]) -> dict:
     out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
-                         timeout=900, check=True)
+                         timeout=900, check=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.slow
-def test_second_start_loads_everything_and_writes_nothing():
-    _run()  # compiles what is not cached yet
-    before = {p: p.stat().st_mtime_ns for p in _cache_files()}
-    stats = _run()
-    after = {p: p.stat().st_mtime_ns for p in _cache_files()}
+def test_second_start_loads_everything_and_writes_nothing(tmp_path):
+    env = _own_cache(tmp_path)
+    _run(env)  # compiles what is not cached yet
+    before = {p: p.stat().st_mtime_ns for p in _cache_files(tmp_path)}
+    assert before
+    stats = _run(env)
+    after = {p: p.stat().st_mtime_ns for p in _cache_files(tmp_path)}
     assert set(after) == set(before), sorted(str(p.name) for p in set(after) ^ set(before))
     assert after == before, "cache files rewritten"
     for entry, (hits, misses) in stats.items():

@@ -16,11 +16,14 @@ a session id) but what the router it connects through has checked: a user name a
 
 A run's secrets live in a folder only its user can read (``0700``, files ``0600``), one per
 bus port (:func:`run_dir`); each service is given the path of its own file at start
-(``TRIAX_ZENOH_AUTH``), never the others'.
+(``TRIAX_ZENOH_AUTH``), never the others'. The run holds a lock on its folder's ``run.lock``
+for as long as it lives: a folder whose lock nobody holds is a run that was killed, its
+secrets void (:func:`run_alive`; the next run on this host removes it).
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import re
@@ -29,6 +32,7 @@ import shutil
 import stat
 import subprocess
 import tempfile
+import time
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -38,6 +42,8 @@ ESTIMATOR_PREFIX = "estimate-"
 #: Subjects that put nothing but their health and their token.
 READERS = ("up", "reader")
 _LOOPBACK = re.compile(r"tcp/(?:127\.0\.0\.1|localhost):(\d+)$")
+_LOCK = "run.lock"
+_GRACE_S = 60.0  # a folder younger than this may be a run still writing its secrets
 
 
 class CredentialError(ValueError):
@@ -129,16 +135,45 @@ def run_dir(bus_port: int) -> Path:
     return runs_root() / f"bus-{bus_port}"
 
 
+def run_alive(folder: Path) -> bool:
+    """Whether the run whose secrets are in ``folder`` still lives (holds its lock)."""
+    try:
+        fd = os.open(folder / _LOCK, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
 def reader_auth(endpoints: Iterable[str]) -> str | None:
-    """The read-only credentials of a local run whose bus one of ``endpoints`` is, when this
-    user started it (``triax status``, ``triax inspect`` on its bus find it by the port)."""
+    """The read-only credentials of a live local run whose bus one of ``endpoints`` is, when
+    this user started it (``triax status``, ``triax inspect`` on its bus find it by the
+    port)."""
     for ep in endpoints:
         m = _LOOPBACK.match(ep)
         if m:
-            path = run_dir(int(m.group(1))) / "reader.auth"
-            if path.is_file() and path.stat().st_uid == os.getuid():
+            folder = run_dir(int(m.group(1)))
+            path = folder / "reader.auth"
+            if path.is_file() and path.stat().st_uid == os.getuid() and run_alive(folder):
                 return str(path)
     return None
+
+
+def _remove_dead_runs(root: Path) -> None:
+    """The secrets of this user's runs that were killed (their lock free, and older than a
+    run takes to take it)."""
+    for folder in root.glob("bus-*"):
+        try:
+            young = time.time() - folder.stat().st_mtime < _GRACE_S
+        except OSError:
+            continue
+        if not young and not run_alive(folder):
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -153,10 +188,12 @@ class RunCredentials:
 
     def __init__(self, bus_port: int, rig: str, services: Iterable[str]) -> None:
         self.dir = run_dir(bus_port)
-        _private_dir(self.dir.parent)
+        _remove_dead_runs(_private_dir(self.dir.parent))
         if self.dir.exists():  # a run that was killed: its secrets are void now
             shutil.rmtree(self.dir)
         _private_dir(self.dir)
+        self._lock = os.open(self.dir / _LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o600)
+        fcntl.flock(self._lock, fcntl.LOCK_EX)  # held while this process lives
         self.services = list(dict.fromkeys([*services, *READERS]))
         passwords = {s: secrets.token_urlsafe(24) for s in [*self.services, "router"]}
         for svc in self.services:
@@ -176,6 +213,9 @@ class RunCredentials:
 
     def remove(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
+        if self._lock >= 0:
+            os.close(self._lock)
+            self._lock = -1
 
 
 # ---- TLS: a CA and one certificate per service (``triax certs``) ---------------------------
