@@ -189,7 +189,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                        f"${ENV_MODE})")
     group.add_argument("--zenoh-auth", metavar="FILE",
                        help=f"a file 'user:password' to authenticate to the router with (triax "
-                       f"up writes one per service; default ${ENV_AUTH})")
+                       f"up writes one per service; readers find a local run's by its port, a "
+                       f"verb that puts data needs one there; default ${ENV_AUTH})")
     group.add_argument("--run-id", metavar="RUN",
                        help=f"the run this process belongs to: it stamps its messages with it "
                        f"and takes only messages of that run (default ${ENV_RUN_ID}; triax up "
