@@ -120,7 +120,9 @@ def test_without_credentials_there_is_no_session(router, tmp_path, auth):
     n = len(got)
     done = attack(endpoint, [(keys.imu(RIG), _imu(), 3)], tmp_path, auth=auth)
     assert done.returncode == 3, done.stdout + done.stderr  # refused at the handshake
-    assert "no session" in done.stdout and len(got) == n
+    assert "no session" in done.stdout
+    # (the router's own health may arrive meanwhile: it is not the attacker's)
+    assert [k for k in got[n:] if k != keys.health(RIG, "router")] == [], got[n:]
 
 
 def test_a_readers_password_reads_and_puts_nothing(router, tmp_path):
