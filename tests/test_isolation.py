@@ -9,6 +9,7 @@ Zenoh, real recordings."""
 from __future__ import annotations
 
 import subprocess
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -41,6 +42,17 @@ def foreign_seen(topics: dict[str, list], rig: str) -> dict[str, int]:
     """The highest ``foreign`` count each consumer reported in the recorded health."""
     return {s: max((h.counters.get("foreign", 0) for h in topics[f"triax/{rig}/health/{s}"]),
                    default=-1) for s in CONSUMERS}
+
+
+def _lines(proc: subprocess.Popen) -> list[str]:
+    """The lines ``proc`` writes to its stdout, collected as they come (a thread reads)."""
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+    threading.Thread(target=read, daemon=True).start()
+    return lines
 
 
 def check_run(topics: dict[str, list], rig: str, run_id: str) -> int:
@@ -102,16 +114,18 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
         # it runs, and the router passes none of its samples on
         stray_sim = subprocess.Popen(triax_cmd("sim", "--tcp", str(sim_port), "--rate", "500",
                                                "--duration", "60", "--scenario", "TN2-AXYZ"),
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        assert stray_sim.stdout.readline().strip() == f"socket://127.0.0.1:{sim_port}"  # listens
         stray = subprocess.Popen([*stray_cmd, "--zenoh-auth",
                                   str(run_dir(a.bus_port) / "reader.auth")],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        time.sleep(10)
+        stray_lines = _lines(stray)
+        reading = f"reading socket://127.0.0.1:{sim_port}"
+        assert wait_for(lambda: any(reading in line for line in stray_lines), 60), stray_lines
+        time.sleep(5)  # the stray publishes the simulator's samples meanwhile
         for p in (stray, stray_sim):
             p.terminate()
             p.wait(timeout=20)
-        stray_out = stray.stdout.read()
-        assert f"reading socket://127.0.0.1:{sim_port}" in stray_out, stray_out
         time.sleep(2)
         assert a.stop() == 0, a.text[-3000:]
         assert c.stop() == 0, c.text[-3000:]
@@ -137,8 +151,6 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
 def test_foreign_samples_are_refused_by_every_consumer_in_process():
     """The same rule without processes: one run's estimator, evaluator and recorder on a bus
     that a second source (another run) publishes on, same keys."""
-    import threading
-
     from test_recorder import messages
     from triax.schemas import ImuSample, ReferenceAttitude, keys
     from triax.services.estimate.service import EstimatorConfig, EstimatorService
