@@ -594,7 +594,9 @@ def test_hostile_names_from_the_bus_are_shown_as_text(browser):
             ".some(tr => tr.dataset.service === 'evil')", timeout=10_000)
         page.hover("#rms")
         page.hover("#legend")
-        page.click("#health tbody tr[data-service='evil'] td.state", timeout=5_000)
+        # a click in one step in the page: the table is redrawn every refresh, and under load a
+        # mouse click kept finding its cell detached (Playwright waits for a stable element)
+        page.locator("#health tbody tr[data-service='evil'] td.state").dispatch_event("click")
         time.sleep(1.0)  # an <img src=x> would have failed to load and fired onerror by now
         state = page.evaluate("""() => ({
             pwned: window.__pwned === undefined ? null : window.__pwned,
