@@ -129,6 +129,32 @@ def test_shuffled_arrival_gives_the_offline_run_rms():
     assert core.counters["join_time_mismatch"] == 0
 
 
+def _shown_seqs(core: EvaluatorCore, taken: dict) -> list[int]:
+    return [int(k) for batches in taken.values() for c in batches for k in c.input_seq]
+
+
+def test_the_error_stream_does_not_depend_on_when_it_is_taken():
+    """Thinned to 50 Hz of a 100 Hz reference (every second pair): taken after the first two
+    pairs, before the third reference tells the rate, it gives nothing yet — and in the end
+    the same pairs as when taken once at the end (it once gave pairs 0, 1, 2, 4)."""
+    q_ref = trajectory(5)
+    msgs = [m for k, q in enumerate(q_ref) for m in (ref_msg(k, q), est_msg("a", k, q))]
+    once = EvaluatorCore(EvaluatorConfig(rig=RIG, error_hz=50.0))
+    feed(once, msgs)
+    want = _shown_seqs(once, once.take_errors())
+    assert want == [0, 2, 4]
+    early = EvaluatorCore(EvaluatorConfig(rig=RIG, error_hz=50.0))
+    feed(early, msgs[:4])  # two references and two estimates: the rate not known yet
+    assert early.take_errors() == {}
+    feed(early, msgs[4:])
+    assert _shown_seqs(early, early.take_errors()) == want
+    # a stream too short to tell its rate still shows its pairs at the end
+    short = EvaluatorCore(EvaluatorConfig(rig=RIG, error_hz=50.0))
+    feed(short, msgs[:4])
+    assert short.take_errors() == {}
+    assert _shown_seqs(short, short.take_errors(final=True)) == [0, 1]
+
+
 def test_sliding_window_while_streaming():
     n = 2000
     q_ref = trajectory(n)

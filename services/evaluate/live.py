@@ -373,10 +373,14 @@ class EvaluatorCore:
         if v.n_unscored >= 512:
             self._score(v)
 
-    def take_errors(self) -> dict[str, list[Columns]]:
+    def take_errors(self, final: bool = False) -> dict[str, list[Columns]]:
         """The error stream since the last call, per variant (batches of at most MAX_BATCH):
         the matched pairs whose seq is a multiple of the stride, scored as :meth:`_score`
-        scores them (the same function on the same pairs), every variant's in one go."""
+        scores them (the same function on the same pairs), every variant's in one go. Until
+        the reference's rate (the stride) is known nothing is taken (the pairs wait, bounded),
+        unless ``final``: so what is shown does not depend on when the call came."""
+        if self._stride is None and self.cfg.error_hz > 0 and not final:
+            return {}
         stride = self._stride or 1
         shown = [(v, v.shown) for v in self.variants.values() if v.shown]
         for v, _ in shown:
@@ -626,9 +630,9 @@ class EvaluatorService(Service):
             except Exception as exc:  # noqa: BLE001
                 self.health.error(f"publish {s.variant} failed: {exc!r}", "publish")
 
-    def publish_error_stream(self) -> None:
+    def publish_error_stream(self, final: bool = False) -> None:
         """The error stream: the pairs matched since the last time, thinned."""
-        for variant, batches in self.core.take_errors().items():
+        for variant, batches in self.core.take_errors(final).items():
             pub = self._publisher(self.error_pubs, AttitudeError,
                                   keys.error(self.cfg.rig, variant))
             for cols in batches:
@@ -683,7 +687,7 @@ class EvaluatorService(Service):
             self._guarded(self.publish_stats)
 
     def finish(self) -> None:
-        self._guarded(self.publish_error_stream)
+        self._guarded(self.publish_error_stream, True)
         self._guarded(self.publish_stats)
 
 
