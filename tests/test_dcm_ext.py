@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from test_filters import TRUTH_EULER, sensors, tilt_err_deg
 from triax.services.estimate import make_filter
 from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
@@ -69,3 +70,55 @@ def test_a_longer_correlation_time_carries_more_of_the_acceleration_in_the_state
     first_s = (short[0] >= ON) & (short[0] < ON + 1.0)
     assert long_tau[1][first_s].mean() < short[1][first_s].mean()
     assert long_tau[4].max() <= 0.2**2 * (1 + 1e-9)
+
+
+def _steady_tilt_var(variant, rate_hz, params=None, seconds=30.0):
+    """The c3 block of P_tilt (its trace) after ``seconds`` at rest, the sensors' white noise
+    of one density (so its per-sample std grows as √rate)."""
+    rng = np.random.default_rng(11)
+    n = int(seconds * rate_hz)
+    q = np.tile(euler_to_quat(TRUTH_EULER), (n, 1))
+    acc = quat_rotate(quat_conj(q), np.tile([0.0, 0.0, -GRAVITY_M_S2], (n, 1)))
+    acc += rng.normal(scale=0.003 * math.sqrt(rate_hz), size=(n, 3))  # 3 mm/s²/√Hz
+    gyr = rng.normal(scale=2e-4 * math.sqrt(rate_hz), size=(n, 3))  # 2e-4 rad/s/√Hz
+    _, mag = sensors(q, rng, 0.0, 0.002)
+    f = make_filter(variant, rate_hz, params)
+    f.run(gyr, acc, mag)
+    return float(np.trace(np.asarray(f.state().P_tilt)[0:3, 0:3]))
+
+
+#: the white-noise part alone: no detected-acceleration switch, no norm-adaptive term, and an
+#: angular-acceleration density whose ω bandwidth is well below 100 Hz (the shipped 56 puts it
+#: near 200 Hz, beyond a 100-Hz filter's Nyquist, so no discrete filter is rate-free there)
+WHITE_ONLY = {"acc_threshold": 1e9, "acc_adaptive_gain": 0.0, "ang_acc_psd": 1e-3}
+
+
+@pytest.mark.parametrize("variant", ["ekf_dcm", "ekf_dcm_ext"])
+def test_the_tilt_covariance_does_not_grow_confident_with_the_rate(variant):
+    """The gyro's and accelerometer's variances are white noise given at noise_rate_hz: the
+    same sensor sampled 10 × faster leaves the filter as confident as before, where std's
+    taken per sample at any rate (noise_rate_hz 0) make it far more confident."""
+    slow = _steady_tilt_var(variant, 100.0, WHITE_ONLY)
+    fast = _steady_tilt_var(variant, 1000.0, WHITE_ONLY)
+    assert 0.9 < fast / slow < 1.1
+    per_sample = {**WHITE_ONLY, "noise_rate_hz": 0.0}
+    ratio_old = (_steady_tilt_var(variant, 1000.0, per_sample)
+                 / _steady_tilt_var(variant, 100.0, per_sample))
+    assert ratio_old < 0.6
+
+
+@pytest.mark.parametrize("variant", ["ekf_dcm", "ekf_dcm_ext"])
+def test_at_its_noise_rate_the_filter_is_the_per_sample_one(variant):
+    """At noise_rate_hz itself (BROAD's rate, where the std's were tuned) the scaling is 1:
+    the estimate is the one with every std per sample."""
+    rate = 2000.0 / 7.0
+    rng = np.random.default_rng(3)
+    n = int(20 * rate)
+    q = np.tile(euler_to_quat(TRUTH_EULER), (n, 1))
+    acc = quat_rotate(quat_conj(q), np.tile([0.0, 0.0, -GRAVITY_M_S2], (n, 1)))
+    acc += rng.normal(scale=0.05, size=(n, 3))
+    gyr = rng.normal(scale=0.003, size=(n, 3))
+    _, mag = sensors(q, rng, 0.0, 0.002)
+    a = make_filter(variant, rate).run(gyr, acc, mag).quat
+    b = make_filter(variant, rate, {"noise_rate_hz": 0.0}).run(gyr, acc, mag).quat
+    np.testing.assert_allclose(a, b, atol=1e-9)

@@ -173,6 +173,7 @@ static void cascade_init(void *vs, const void *vp, void *vw, const float q[4],
     s->has_mag_ref = false;
     s->acc_norm_dev_lp = 0.0f;
     s->dt_prev = 0.0f;
+    s->r_scale = 1.0f;
     if (has_mag) {
         for (int i = 0; i < 3; i++) {
             c1[i] = -acc_mean[i];
@@ -199,11 +200,14 @@ static uint32_t tilt(S *s, const Pm *p, Wk *w, const float gyr[3], const float a
         s->dt_prev = dt;
         s->ext_decay = expf(-dt / p->ext_acc_tau_s);
         s->adapt_alpha = 1.0f - expf(-dt / p->acc_adaptive_tau_s);
+        /* white sensor noise: its per-sample variance scales as 1/dt (dcm_rows.py) */
+        s->r_scale = p->noise_rate_hz > 0.0f ? 1.0f / (dt * p->noise_rate_hz) : 1.0f;
     }
+    float rs = s->r_scale;
     float decay = s->ext_decay;
     float q_ext = p->var_ext * (1.0f - decay * decay);
     row_predict(x1, P1, 9, w->M, p->ang_acc_psd, decay, q_ext, dt);
-    fuse_rate(x1, 9, P1, U, W, gyr, p->r_gyr);
+    fuse_rate(x1, 9, P1, U, W, gyr, rs * p->r_gyr);
     int m = 3;
     float g = p->c.gravity_m_s2;
     z[0] = -acc[0] / g;
@@ -216,7 +220,7 @@ static uint32_t tilt(S *s, const Pm *p, Wk *w, const float gyr[3], const float a
         float lp = s->acc_norm_dev_lp;
         lp += s->adapt_alpha * (e2 - lp);
         s->acc_norm_dev_lp = lp;
-        float r_acc = p->r_acc + p->acc_adaptive_gain * fmaxf(e2, lp);
+        float r_acc = rs * p->r_acc + p->acc_adaptive_gain * fmaxf(e2, lp);
         if (fabsf(nz2 - 1.0f) > p->acc_threshold) {
             r_acc = p->r_acc_dyn;
             flags |= FW_F_ACC_DISTURBED;
@@ -243,7 +247,7 @@ static uint32_t heading(S *s, const Pm *p, Wk *w, const float gyr[3], const floa
     float *x2 = s->x_head, *P2 = &s->P_head[0][0], *U = &w->U_head[0][0];
     float *W = &w->W_head[0][0], *z = w->z, *c1 = w->c1;
     row_predict(x2, P2, 6, w->M, p->ang_acc_psd, 1.0f, 0.0f, dt);
-    fuse_rate(x2, 6, P2, U, W, gyr, p->r_gyr);
+    fuse_rate(x2, 6, P2, U, W, gyr, s->r_scale * p->r_gyr); /* r_scale: set by tilt() */
     const float *c3 = s->x_tilt;
     if (!(use_mag && fw_north_row(mag, c3, c1) > 1e-9f)) {
         fw_downdate(P2, 6, U, W, 3);

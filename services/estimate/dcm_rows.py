@@ -11,6 +11,11 @@ A *row filter* estimates one row ``c`` of ``C_b^n`` (body→NED) and the body ra
   discretisation of the white noise, ``Q = q_α·[[dt³/3·[c×][c×]ᵀ, dt²/2·[c×]], [dt²/2·[c×]ᵀ,
   dt·I]]``; the external acceleration is a first-order Gauss–Markov process of stationary
   variance ``σ_e²``, so ``Q_e = σ_e²·(1 − e^{−2dt/τ})·I``.
+- The gyro's and the accelerometer's variances are white sensor noise: given per sample at
+  ``noise_rate_hz`` (where they were tuned), they are scaled by ``1/(dt·noise_rate_hz)`` —
+  a white noise's per-sample variance is density² / dt — so that a faster sensor does not
+  make the filter more confident than it is. The variances that stand for coloured errors
+  (detected acceleration, the norm-adaptive term, the magnetometer's) are per sample.
 - Measurements are fused one scalar at a time (R is diagonal, :func:`.kernels.gain_triple`), P
   written once per filter and sample (:func:`.kernels.downdate`); their rows of H are unit
   vectors (or the sum of two), so no product with a dense H is ever formed.
@@ -265,6 +270,8 @@ STATE = (
     Var("dt_prev", (), "the interval the factors below are for (s)", public=False),
     Var("ext_decay", (), "e^(−dt/ext_acc_tau_s)", public=False),
     Var("adapt_alpha", (), "1 − e^(−dt/acc_adaptive_tau_s)", public=False),
+    Var("r_scale", (), "1/(dt·noise_rate_hz): the measurement variances' factor at this dt",
+        public=False),
 )
 #: ekf_dcm_ext: KF1 with the external-acceleration states
 STATE_EXT = (
@@ -319,6 +326,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         s.acc_norm_dev_lp = 0.0
         s.acc_nis = 0.0
         s.dt_prev = 0.0
+        s.r_scale = 1.0
         if has_mag:
             # the reference against the gravity seen at rest, not through q (which may be given,
             # and wrong: every later field would then look disturbed)
@@ -342,10 +350,12 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             s.dt_prev = dt
             s.ext_decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
             s.adapt_alpha = 1.0 - math.exp(-dt / p.acc_adaptive_tau_s)
+            s.r_scale = 1.0 / (dt * p.noise_rate_hz) if p.noise_rate_hz > 0.0 else 1.0
+        rs = s.r_scale  # white sensor noise: its per-sample variance scales as 1/dt
         decay = s.ext_decay
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
-        fuse_rate(x1, P1, U, W, gyr, p.r_gyr)
+        fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
@@ -358,7 +368,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             lp = s.acc_norm_dev_lp
             lp += s.adapt_alpha * (e2 - lp)
             s.acc_norm_dev_lp = lp
-            r_acc = p.r_acc + p.acc_adaptive_gain * max(e2, lp)
+            r_acc = rs * p.r_acc + p.acc_adaptive_gain * max(e2, lp)
             if abs(nz2 - 1.0) > p.acc_threshold:
                 r_acc = p.r_acc_dyn
                 flags |= K.F_ACC_DISTURBED
@@ -388,7 +398,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         """KF2: row 2 from the gyro and the tilt-compensated magnetometer."""
         x2, P2, U, W, z, c1 = s.x_head, s.P_head, w.U_head, w.W_head, w.z, w.c1
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
-        fuse_rate(x2, P2, U, W, gyr, p.r_gyr)
+        rs = s.r_scale  # set by tilt(), which runs first
+        fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
         c3 = s.x_tilt[0:3]
         if not (use_mag and K.north_row(mag, c3, c1) > 1e-9):
             downdate(P2, U, W, 3)

@@ -228,6 +228,7 @@ typedef struct {
     float dt_prev;  /* the interval the factors below are for (s) */
     float ext_decay;  /* e^(−dt/ext_acc_tau_s) */
     float adapt_alpha;  /* 1 − e^(−dt/acc_adaptive_tau_s) */
+    float r_scale;  /* 1/(dt·noise_rate_hz): the measurement variances' factor at this dt */
 } dcm_ext_state_t;
 
 typedef struct {
@@ -256,6 +257,7 @@ typedef struct {
     float acc_adaptive_gain;  /* As in ekf_dcm; on by default here. */
     float acc_adaptive_tau_s;  /* Time constant of that low-pass (s). */
     float acc_nis_gate;  /* Innovation gate on the accelerometer: a triple whose normalised innovation squared νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds; state acc_nis) exceeds this is not fused (flag ACC_REJECTED); e.g. 11.34 rejects 1 % of consistent triples. 0 = off, the default: with the shipped variances the mean NIS is ≈ 0.05, so it never fires, and without the adaptive variance it does not make up for it (docs/accuracy.md, 2026-12-23). Not in the firmware's C port. */
+    float noise_rate_hz;  /* The sampling rate (Hz) at which the std's above hold: BROAD's 285.7 Hz, where they were tuned. At another rate the gyro's and the accelerometer's variances (gyro_noise_rad_s, acc_noise_g: white sensor noise, whose per-sample variance is density² × rate) are scaled by rate / noise_rate_hz, so the filter's confidence does not grow with its rate; the terms that stand for coloured errors (acc_dynamic_noise_g, the adaptive variance, mag_noise, mag_disturbed_noise) are per sample at any rate. 0: every std per sample. */
     float init_tilt_std;  /* Initial std of row 3 (≈ rad). */
     float init_heading_std;  /* Initial std of row 2 (≈ rad). */
     float ext_acc_tau_s;  /* Correlation time τ of the external acceleration (s). */
@@ -271,7 +273,7 @@ typedef struct {
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 5ffe661db40b) */
+/* ekf_dcm_ext's default parameters (digest 325847517e5d) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.1f, \
@@ -286,6 +288,7 @@ typedef struct {
     .acc_adaptive_gain = 30.0f, \
     .acc_adaptive_tau_s = 0.5f, \
     .acc_nis_gate = 0.0f, \
+    .noise_rate_hz = 285.714286f, \
     .init_tilt_std = 0.05f, \
     .init_heading_std = 0.2f, \
     .ext_acc_tau_s = 0.098f, \
@@ -300,6 +303,6 @@ typedef struct {
     .var_head0 = 0.04f, \
     .var_ext = 0.024964f }
 
-#define DCM_EXT_PARAMS_DIGEST "5ffe661db40b"
+#define DCM_EXT_PARAMS_DIGEST "325847517e5d"
 
 #endif

@@ -18,15 +18,15 @@ class DcmParams(CommonParams):
     """Noise model of the row filters. Variances of unit vectors are dimensionless."""
 
     gyro_noise_rad_s: float = Field(
-        0.06668, gt=0, description="Gyro white-noise std per sample (rad/s)."
+        0.06668, gt=0, description="Gyro white-noise std per sample at noise_rate_hz (rad/s)."
     )
     ang_acc_psd: float = Field(
         56.23, gt=0, description="Spectral density of the angular acceleration driving ω, "
         "(rad/s²)²/Hz; large values let ω follow the gyro."
     )
     acc_noise_g: float = Field(
-        0.7314, gt=0, description="Accelerometer std (g) outside detected acceleration: sensor "
-        "noise plus the unmodelled motion acceleration."
+        0.7314, gt=0, description="Accelerometer std (g) outside detected acceleration, per sample "
+        "at noise_rate_hz: sensor noise plus the unmodelled motion acceleration."
     )
     acc_dynamic_noise_g: float = Field(
         1.075, gt=0, description="Accelerometer std used while acceleration is detected (g)."
@@ -62,6 +62,14 @@ class DcmParams(CommonParams):
         "variances the mean NIS is ≈ 0.05, so it never fires, and without the adaptive "
         "variance it does not make up for it (docs/accuracy.md, 2026-12-23). Not in the "
         "firmware's C port.")
+    noise_rate_hz: float = Field(
+        2000.0 / 7.0, ge=0, description="The sampling rate (Hz) at which the std's above "
+        "hold: BROAD's 285.7 Hz, where they were tuned. At another rate the gyro's and the "
+        "accelerometer's variances (gyro_noise_rad_s, acc_noise_g: white sensor noise, whose "
+        "per-sample variance is density² × rate) are scaled by rate / noise_rate_hz, so the "
+        "filter's confidence does not grow with its rate; the terms that stand for coloured "
+        "errors (acc_dynamic_noise_g, the adaptive variance, mag_noise, "
+        "mag_disturbed_noise) are per sample at any rate. 0: every std per sample.")
     init_tilt_std: float = Field(0.05, gt=0, description="Initial std of row 3 (≈ rad).")
     init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
 
