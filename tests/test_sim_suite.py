@@ -115,5 +115,24 @@ def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
     cons = json.loads(out.read_text())["consistency"]
     assert set(cons) == {"ekf_dcm"}
     assert {c["check"] for c in cons["ekf_dcm"]["all"]} == {"tilt", "heading", "acc_nis"}
+    (only,) = {w[0] for c in cons["ekf_dcm"]["all"] for w in c["worst"]}
+    assert only.startswith("sim000_")  # the one recording, named as the most overconfident
     assert main(["evaluate", str(tmp_path), "--nees"]) == 2
     assert "--nees needs --sim-suite" in capsys.readouterr().err
+
+
+def test_verdicts_name_the_recordings_a_pooled_mean_hides():
+    """Two recordings, one overconfident (NEES 4 n) and one pessimistic (n / 4): the pooled
+    mean may look near n, each recording's own NEES / n does not, and the worst is named."""
+    from triax.services.evaluate.consistency import verdicts
+
+    t = np.arange(30.0)
+    runs = [{"t_s": t, "tilt": np.full(30, 8.0), "heading": np.full(30, 4.0)},
+            {"t_s": t, "tilt": np.full(30, 0.5), "heading": np.full(30, 0.25)}]
+    by = {v.check: v for v in verdicts("eskf", runs, ["over", "under"], worst=1)}
+    tilt = by["tilt"]
+    assert tilt.mean_anees == pytest.approx(4.25)
+    lo, mid, hi = tilt.per_recording
+    assert mid == pytest.approx(2.125) and lo < 0.7 and hi > 3.5
+    assert tilt.worst == (("over", 4.0),)
+    assert by["heading"].worst == (("over", 4.0),)

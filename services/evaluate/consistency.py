@@ -25,6 +25,12 @@ covariance is right, ``M·ANEES_k ~ χ²(n·M)``, so ``ANEES_k`` lies in ``[χ²
 consistent), the band, and the fraction of grid times inside it; **consistent** when the mean
 ANEES is inside the band and at least 90 % of the grid times are (their errors are correlated
 from one second to the next, so the fraction varies more than a binomial's).
+
+A mean over many recordings can sit in the band while no recording is consistent — one
+covariance too small on some, too large on others. So each verdict also gives every
+recording's own mean NEES over the grid, divided by *n* (1 when consistent): its median, its
+10 % and 90 % quantiles, and the recordings furthest above 1 (where the covariance is most
+overconfident, and which error the filter does not model there).
 """
 
 from __future__ import annotations
@@ -135,6 +141,10 @@ class Verdict:
     mean_anees: float
     band: tuple[float, float]
     fraction_inside: float
+    #: each recording's mean NEES / n: the 10 %, 50 % and 90 % quantiles over the recordings
+    per_recording: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    #: the recordings of the largest mean NEES / n, largest first: (name, value)
+    worst: tuple[tuple[str, float], ...] = ()
 
     @property
     def consistent(self) -> bool:
@@ -144,7 +154,9 @@ class Verdict:
     def as_dict(self) -> dict:
         return {"check": self.check, "dof": self.dof, "runs": self.runs, "grid": self.grid,
                 "mean_anees": self.mean_anees, "band": list(self.band),
-                "fraction_inside": self.fraction_inside, "consistent": self.consistent}
+                "fraction_inside": self.fraction_inside, "consistent": self.consistent,
+                "per_recording_q10_q50_q90": list(self.per_recording),
+                "worst": [list(w) for w in self.worst]}
 
 
 def band(dof: int, runs: int, level: float = 0.95) -> tuple[float, float]:
@@ -155,9 +167,12 @@ def band(dof: int, runs: int, level: float = 0.95) -> tuple[float, float]:
     return (float(chi2.ppf(a, dof * runs) / runs), float(chi2.ppf(1 - a, dof * runs) / runs))
 
 
-def verdicts(variant: str, runs: list[dict]) -> list[Verdict]:
-    """Bar-Shalom's test of each check over the runs (module docstring)."""
+def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
+             worst: int = 3) -> list[Verdict]:
+    """Bar-Shalom's test of each check over the runs (module docstring); ``names`` (one per
+    run) name the ``worst`` recordings."""
     k = min(len(r["t_s"]) for r in runs)
+    names = names or [f"#{i}" for i in range(len(runs))]
     out = []
     for check, dof in CHECKS[variant].items():
         m = np.stack([r[check][:k] for r in runs])
@@ -165,8 +180,14 @@ def verdicts(variant: str, runs: list[dict]) -> list[Verdict]:
         anees = m[:, ok].mean(axis=0)
         lo, hi = band(dof, len(runs))
         inside = float(np.mean((anees >= lo) & (anees <= hi))) if anees.size else 0.0
+        per = m[:, ok].mean(axis=1) / dof if anees.size else np.full(len(runs), math.nan)
+        quant = (tuple(float(v) for v in np.quantile(per, [0.1, 0.5, 0.9]))
+                 if anees.size else (math.nan,) * 3)
+        top = tuple((names[i], float(per[i])) for i in np.argsort(-per)[:worst]
+                    if np.isfinite(per[i]))
         out.append(Verdict(check, dof, len(runs), int(ok.sum()),
-                           float(anees.mean()) if anees.size else math.nan, (lo, hi), inside))
+                           float(anees.mean()) if anees.size else math.nan, (lo, hi), inside,
+                           quant, top))
     return out
 
 
@@ -180,11 +201,13 @@ def suite_consistency(variants: list[str], sims: list, params: dict | None = Non
     for v in variants:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
             runs = list(pool.map(lambda s, v=v: run_nees(v, s, params.get(v)), sims))
-        res = {"all": [x.as_dict() for x in verdicts(v, runs)]}
+        names = [s.trial.name for s in sims]
+        res = {"all": [x.as_dict() for x in verdicts(v, runs, names)]}
         if groups:
             for model in dict.fromkeys(s.entry.errors for s in sims):
-                sel = [r for r, s in zip(runs, sims, strict=True) if s.entry.errors == model]
-                res[f"errors:{model}"] = [x.as_dict() for x in verdicts(v, sel)]
+                sel = [i for i, s in enumerate(sims) if s.entry.errors == model]
+                res[f"errors:{model}"] = [x.as_dict() for x in verdicts(
+                    v, [runs[i] for i in sel], [names[i] for i in sel])]
         out[v] = res
     return out
 
@@ -194,6 +217,7 @@ def format_consistency(result: dict) -> str:
              "consistent = the mean in the 95 % band and ≥ 90 % of the seconds inside it)",
              f"  {'variant':12s} {'set':24s} {'check':8s} {'n':>2s} {'ANEES':>8s} "
              f"{'95 % band':>15s} {'inside':>7s}  verdict"]
+    worst = []
     for v, sets in result.items():
         for name, checks in sets.items():
             for c in checks:
@@ -202,4 +226,13 @@ def format_consistency(result: dict) -> str:
                              f"{c['mean_anees']:8.2f} {lo:7.2f}–{hi:<7.2f} "
                              f"{100 * c['fraction_inside']:6.0f}%  "
                              f"{'consistent' if c['consistent'] else 'NOT consistent'}")
+                if name == "all":
+                    worst.append((v, c))
+    lines += ["", "Each recording's own mean NEES / n (1 when consistent): quantiles over the "
+              "recordings, and the most overconfident", f"  {'variant':12s} {'check':8s} "
+              f"{'10 %':>6s} {'median':>6s} {'90 %':>6s}  largest"]
+    for v, c in worst:
+        q10, q50, q90 = c["per_recording_q10_q50_q90"]
+        top = ", ".join(f"{n} {x:.3g}" for n, x in c["worst"])
+        lines.append(f"  {v:12s} {c['check']:8s} {q10:6.2f} {q50:6.2f} {q90:6.2f}  {top}")
     return "\n".join(lines) + "\n"
