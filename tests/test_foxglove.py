@@ -262,9 +262,13 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
                   *(f"/tf/{RIG}/{v}" for v in VARIANTS),
                   *(keys.error(RIG, v) for v in VARIANTS),
                   *(f"/euler_err_deg/{RIG}/{v}" for v in VARIANTS)}
-        per_sample = wanted - {"/tf/static", f"/rms/{RIG}"}
+        # one message per scored pair; the raw error channels carry a batch of pairs per
+        # message (as many as a publish tick gathered: fewer, larger ones on a loaded host), so
+        # they are counted by their rows below, not by their messages
+        per_sample = wanted - {"/tf/static", f"/rms/{RIG}", *(keys.error(RIG, v)
+                                                               for v in VARIANTS)}
 
-        def enough(got) -> bool:  # 7 s of the (thinned, 50 Hz) stream on every per-sample
+        def enough(got) -> bool:  # 7 s of the (thinned, 50 Hz) stream on every per-pair
             return all(len(got[t]) >= 350 for t in per_sample) and all(got.values())  # topic
         proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted,
                                                          enough))
