@@ -136,3 +136,20 @@ def test_verdicts_name_the_recordings_a_pooled_mean_hides():
     assert mid == pytest.approx(2.125) and lo < 0.7 and hi > 3.5
     assert tilt.worst == (("over", 4.0),)
     assert by["heading"].worst == (("over", 4.0),)
+
+
+def test_the_band_test_passes_a_consistent_covariance_and_fails_a_wrong_one():
+    """NEES drawn as a consistent filter's would be (χ² of n, independent recordings) pass
+    Bar-Shalom's test; the same with the covariance 1.5 × too small, or 1.5 × too large, fail."""
+    from triax.services.evaluate.consistency import verdicts
+
+    rng = np.random.default_rng(7)
+    t = np.arange(60.0)
+
+    def runs(scale):
+        return [{"t_s": t, "tilt": scale * rng.chisquare(2, 60),
+                 "heading": scale * rng.chisquare(1, 60)} for _ in range(64)]
+
+    assert all(v.consistent for v in verdicts("eskf", runs(1.0)))
+    assert not any(v.consistent for v in verdicts("eskf", runs(1.5)))
+    assert not any(v.consistent for v in verdicts("eskf", runs(1 / 1.5)))
