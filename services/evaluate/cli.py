@@ -73,7 +73,8 @@ def _nees_arg(p) -> None:
                    help="with --sim-suite: also the consistency of the Kalman variants' "
                    "covariances against the truth (NEES of tilt, heading, a_e; NIS of the "
                    "accelerometer), Bar-Shalom's 95 %% band test (services/evaluate/"
-                   "consistency.py)")
+                   "consistency.py), and each recording's own NEES / n with the most "
+                   "overconfident recordings named")
 
 
 def _sim_trials(args, names=None):
