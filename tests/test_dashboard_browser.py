@@ -244,17 +244,24 @@ def test_page_follows_the_bus(dashboard, browser):
             timeout=10_000)
         assert page.get_attribute("#model", "data-variant") == "ekf_dcm_ext"  # preferred
         q1, rms1 = _quat(page), _rms_cells(page)
-        upd1 = int(page.get_attribute("#model", "data-updates"))
+        upd1, t1 = int(page.get_attribute("#model", "data-updates")), time.monotonic()
         assert q1 is not None and rms1
         time.sleep(2.0)
-        q2, rms2 = _quat(page), _rms_cells(page)
-        upd2 = int(page.get_attribute("#model", "data-updates"))
-
-        # The orientation turned (yaw alone turns 40 °/s) and follows the published one.
-        assert _angle_deg(q1, q2) > 20.0
-        assert _angle_deg(q2, rig.latest_q["ekf_dcm_ext"]) < 15.0
+        # The orientation turns (yaw alone turns 40 °/s: 80° in those 2 s) and follows the
+        # published one — polled, as a loaded host may hold the page or the rig's thread back
+        # for a moment (17° seen once after a fixed 2 s on a fresh clone under load)
+        turned = followed = False
+        deadline = time.monotonic() + 10.0
+        while not (turned and followed) and time.monotonic() < deadline:
+            q2 = _quat(page)
+            turned = turned or _angle_deg(q1, q2) > 20.0
+            followed = followed or _angle_deg(q2, rig.latest_q["ekf_dcm_ext"]) < 15.0
+            time.sleep(0.05)
+        assert turned and followed, (turned, followed)
+        rms2 = _rms_cells(page)
+        upd2, t2 = int(page.get_attribute("#model", "data-updates")), time.monotonic()
         # Decimated for display: ~25 updates/s, not the bus's 200/s.
-        assert 20 <= upd2 - upd1 <= 80, upd2 - upd1
+        assert 5 <= (upd2 - upd1) / (t2 - t1) <= 40, (upd2 - upd1, t2 - t1)
         # The RMS table changed, holds numbers, and shows all variants' run and window.
         assert rms1 != rms2
         assert len(rms2) == 3 * 12
