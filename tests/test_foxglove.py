@@ -295,11 +295,16 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
     span_s = (first[-1][0] - first[0][0]) * 1e-9
     assert len(first) >= 350 and len(first) / span_s == pytest.approx(50, rel=0.2)
     for v in VARIANTS:
-        rows = sum(len(decode_with_schema(channels[keys.error(RIG, v)]["schemaName"], "ros2msg",
-                                          _schema_bytes(channels[keys.error(RIG, v)]),
-                                          d)["samples"]) for _, d in got[keys.error(RIG, v)])
-        # (the client stops mid-stream: the last batch's messages may be partly in)
-        assert len(got[f"/tf/{RIG}/{v}"]) == pytest.approx(rows, abs=8), v
-        assert len(got[f"/euler_err_deg/{RIG}/{v}"]) == pytest.approx(rows, abs=8), v
-        assert rows == pytest.approx(len(first), rel=0.1), v
+        ch = channels[keys.error(RIG, v)]
+        batches = [len(decode_with_schema(ch["schemaName"], "ros2msg", _schema_bytes(ch),
+                                          d)["samples"]) for _, d in got[keys.error(RIG, v)]]
+        rows = sum(batches)
+        # the bridge sends a batch, then a transform and an error per row of it: the client
+        # stops mid-stream, so the last batch's rows may be partly in (a batch holds what one
+        # publish tick gathered: more rows on a loaded host), and the first may have begun
+        # before the subscription
+        for derived in (f"/tf/{RIG}/{v}", f"/euler_err_deg/{RIG}/{v}"):
+            assert rows - batches[-1] - 8 <= len(got[derived]) <= rows + 8, (v, derived,
+                                                                              batches[-3:])
+        assert abs(rows - len(first)) <= batches[-1] + 0.1 * len(first), (v, rows, len(first))
     assert got["/tf/static"] and got[f"/rms/{RIG}"]
