@@ -506,9 +506,9 @@ def test_page_with_the_real_services(browser, tmp_path):
             "document.body.dataset.state === 'live'", timeout=40_000)
         q1, rms1 = _quat(page), _rms_cells(page)
         time.sleep(2.0)
-        q2, rms2 = _quat(page), _rms_cells(page)
-        assert _angle_deg(q1, q2) > 1.0
-        assert rms1 != rms2
+        # the model turns and the table changes (polled: a loaded host may hold them back)
+        assert wait_for(lambda: _angle_deg(q1, _quat(page)) > 1.0
+                        and _rms_cells(page) != rms1, 10)
         assert page.get_attribute("#model", "data-ref-quat")
         health = page.inner_text("#health")
         for name in ("ingest", "estimate-madgwick", "evaluator", "dashboard"):
