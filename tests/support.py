@@ -25,6 +25,17 @@ def wait_for(cond, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
     return bool(cond())
 
 
+def collect_lines(stream, lines: list[str] | None = None):
+    """``(lines, thread)``: a daemon thread appends each line of ``stream`` (a process's
+    text stdout) to ``lines`` as it comes, until the stream ends."""
+    import threading
+
+    lines = [] if lines is None else lines
+    thread = threading.Thread(target=lambda: lines.extend(stream), daemon=True)
+    thread.start()
+    return lines, thread
+
+
 def up_ports() -> dict[str, int]:
     """A free port for each of ``triax up``'s port flags (never the defaults)."""
     from triax.compose import PORTS
@@ -60,7 +71,6 @@ class UpRun:
     def __init__(self, out, rig: str, *args: str, ports: dict[str, int] | None = None,
                  cwd=None, command: list[str] | None = None):
         import subprocess
-        import threading
 
         self.ports = ports or up_ports()
         argv = (command or triax_cmd())[:] + [
@@ -68,12 +78,9 @@ class UpRun:
             *(x for f, p in self.ports.items() for x in (f, str(p)))]
         self.rig = rig
         self.out = out
-        self.lines: list[str] = []
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      text=True, cwd=cwd)
-        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout),
-                                        daemon=True)
-        self._reader.start()
+        self.lines, self._reader = collect_lines(self.proc.stdout)
 
     @property
     def text(self) -> str:

@@ -250,14 +250,10 @@ def test_page_follows_the_bus(dashboard, browser):
         # The orientation turns (yaw alone turns 40 °/s: 80° in those 2 s) and follows the
         # published one — polled, as a loaded host may hold the page or the rig's thread back
         # for a moment (17° seen once after a fixed 2 s on a fresh clone under load)
-        turned = followed = False
         deadline = time.monotonic() + 10.0
-        while not (turned and followed) and time.monotonic() < deadline:
-            q2 = _quat(page)
-            turned = turned or _angle_deg(q1, q2) > 20.0
-            followed = followed or _angle_deg(q2, rig.latest_q["ekf_dcm_ext"]) < 15.0
-            time.sleep(0.05)
-        assert turned and followed, (turned, followed)
+        assert wait_for(lambda: _angle_deg(q1, _quat(page)) > 20.0, 10.0), "not turned"
+        assert wait_for(lambda: _angle_deg(_quat(page), rig.latest_q["ekf_dcm_ext"]) < 15.0,
+                        deadline - time.monotonic()), "not following"
         rms2 = _rms_cells(page)
         upd2, t2 = int(page.get_attribute("#model", "data-updates")), time.monotonic()
         # Decimated for display: ~25 updates/s, not the bus's 200/s.

@@ -15,7 +15,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
-from support import UpRun, free_port, run_up, triax_cmd, wait_for
+from support import UpRun, collect_lines, free_port, run_up, triax_cmd, wait_for
 from triax.schemas import BUS_SCHEMAS
 
 from triax.credentials import run_dir
@@ -42,17 +42,6 @@ def foreign_seen(topics: dict[str, list], rig: str) -> dict[str, int]:
     """The highest ``foreign`` count each consumer reported in the recorded health."""
     return {s: max((h.counters.get("foreign", 0) for h in topics[f"triax/{rig}/health/{s}"]),
                    default=-1) for s in CONSUMERS}
-
-
-def _lines(proc: subprocess.Popen) -> list[str]:
-    """The lines ``proc`` writes to its stdout, collected as they come (a thread reads)."""
-    lines: list[str] = []
-
-    def read() -> None:
-        for line in proc.stdout:
-            lines.append(line)
-    threading.Thread(target=read, daemon=True).start()
-    return lines
 
 
 def check_run(topics: dict[str, list], rig: str, run_id: str) -> int:
@@ -119,7 +108,7 @@ def test_two_runs_on_one_host_never_mix(tmp_path):
         stray = subprocess.Popen([*stray_cmd, "--zenoh-auth",
                                   str(run_dir(a.bus_port) / "reader.auth")],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        stray_lines = _lines(stray)
+        stray_lines, _ = collect_lines(stray.stdout)
         reading = f"reading socket://127.0.0.1:{sim_port}"
         assert wait_for(lambda: any(reading in line for line in stray_lines), 60), stray_lines
         time.sleep(5)  # the stray publishes the simulator's samples meanwhile

@@ -19,13 +19,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
 
 import pytest
-from support import wait_for
+from support import collect_lines, wait_for
 from test_isolation import recorded
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -141,10 +140,9 @@ while True:
 
 class Up:
     def __init__(self, hosts: Hosts, host: str, argv: list[str], env: dict) -> None:
-        self.lines: list[str] = []
         self.proc = subprocess.Popen(hosts.cmd(host, *argv), stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, env=env)
-        threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
+        self.lines, _ = collect_lines(self.proc.stdout)
 
     @property
     def text(self) -> str:

@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from support import free_port, run_up, triax_cmd, wait_for
+from support import collect_lines, free_port, run_up, triax_cmd, wait_for
 
 RIG = "uc1"
 
@@ -88,12 +88,9 @@ def test_status_prints_one_table_and_exits_and_a_stopped_router_goes_gone():
         assert header.split()[:4] == ["service", "state", "samples/s", "p50"]
         assert row.split()[:2] == ["router", "running"]
 
-        lines: list[str] = []
         watch = subprocess.Popen(triax_cmd("status", "--watch", *bus), stdout=subprocess.PIPE,
                                  text=True)
-        import threading
-
-        threading.Thread(target=lambda: lines.extend(watch.stdout), daemon=True).start()
+        lines, _ = collect_lines(watch.stdout)
         assert wait_for(lambda: any(ln.startswith("router ") and "running" in ln
                                     for ln in lines), 30), lines
         router.terminate()

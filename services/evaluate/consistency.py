@@ -177,17 +177,17 @@ def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
     for check, dof in CHECKS[variant].items():
         m = np.stack([r[check][:k] for r in runs])
         ok = np.isfinite(m).all(axis=0)
-        anees = m[:, ok].mean(axis=0)
         lo, hi = band(dof, len(runs))
-        inside = float(np.mean((anees >= lo) & (anees <= hi))) if anees.size else 0.0
-        per = m[:, ok].mean(axis=1) / dof if anees.size else np.full(len(runs), math.nan)
-        quant = (tuple(float(v) for v in np.quantile(per, [0.1, 0.5, 0.9]))
-                 if anees.size else (math.nan,) * 3)
-        top = tuple((names[i], float(per[i])) for i in np.argsort(-per)[:worst]
-                    if np.isfinite(per[i]))
-        out.append(Verdict(check, dof, len(runs), int(ok.sum()),
-                           float(anees.mean()) if anees.size else math.nan, (lo, hi), inside,
-                           quant, top))
+        if not ok.any():
+            out.append(Verdict(check, dof, len(runs), 0, math.nan, (lo, hi), 0.0))
+            continue
+        m = m[:, ok]
+        anees = m.mean(axis=0)  # over the recordings, at each grid time
+        per = m.mean(axis=1) / dof  # over the grid, each recording's
+        top = tuple((names[i], float(per[i])) for i in np.argsort(-per)[:worst])
+        out.append(Verdict(check, dof, len(runs), int(ok.sum()), float(anees.mean()), (lo, hi),
+                           float(np.mean((anees >= lo) & (anees <= hi))),
+                           tuple(float(v) for v in np.quantile(per, [0.1, 0.5, 0.9])), top))
     return out
 
 
@@ -217,7 +217,6 @@ def format_consistency(result: dict) -> str:
              "consistent = the mean in the 95 % band and ≥ 90 % of the seconds inside it)",
              f"  {'variant':12s} {'set':24s} {'check':8s} {'n':>2s} {'ANEES':>8s} "
              f"{'95 % band':>15s} {'inside':>7s}  verdict"]
-    worst = []
     for v, sets in result.items():
         for name, checks in sets.items():
             for c in checks:
@@ -226,12 +225,10 @@ def format_consistency(result: dict) -> str:
                              f"{c['mean_anees']:8.2f} {lo:7.2f}–{hi:<7.2f} "
                              f"{100 * c['fraction_inside']:6.0f}%  "
                              f"{'consistent' if c['consistent'] else 'NOT consistent'}")
-                if name == "all":
-                    worst.append((v, c))
     lines += ["", "Each recording's own mean NEES / n (1 when consistent): quantiles over the "
               "recordings, and the most overconfident", f"  {'variant':12s} {'check':8s} "
               f"{'10 %':>6s} {'median':>6s} {'90 %':>6s}  largest"]
-    for v, c in worst:
+    for v, c in ((v, c) for v, sets in result.items() for c in sets["all"]):
         q10, q50, q90 = c["per_recording_q10_q50_q90"]
         top = ", ".join(f"{n} {x:.3g}" for n, x in c["worst"])
         lines.append(f"  {v:12s} {c['check']:8s} {q10:6.2f} {q50:6.2f} {q90:6.2f}  {top}")
