@@ -72,18 +72,25 @@ def test_a_longer_correlation_time_carries_more_of_the_acceleration_in_the_state
     assert long_tau[4].max() <= 0.2**2 * (1 + 1e-9)
 
 
-def _steady_tilt_var(variant, rate_hz, params=None, seconds=30.0):
-    """The c3 block of P_tilt (its trace) after ``seconds`` at rest, the sensors' white noise
-    of one density (so its per-sample std grows as √rate)."""
-    rng = np.random.default_rng(11)
+def _at_rest(rate_hz, seconds, acc_std, gyr_std, seed):
+    """``(gyr, acc, mag)`` of a sensor at rest at TRUTH_EULER, white noise of those
+    per-sample std's (m/s², rad/s)."""
+    rng = np.random.default_rng(seed)
     n = int(seconds * rate_hz)
     q = np.tile(euler_to_quat(TRUTH_EULER), (n, 1))
     acc = quat_rotate(quat_conj(q), np.tile([0.0, 0.0, -GRAVITY_M_S2], (n, 1)))
-    acc += rng.normal(scale=0.003 * math.sqrt(rate_hz), size=(n, 3))  # 3 mm/s²/√Hz
-    gyr = rng.normal(scale=2e-4 * math.sqrt(rate_hz), size=(n, 3))  # 2e-4 rad/s/√Hz
+    acc += rng.normal(scale=acc_std, size=(n, 3))
+    gyr = rng.normal(scale=gyr_std, size=(n, 3))
     _, mag = sensors(q, rng, 0.0, 0.002)
+    return gyr, acc, mag
+
+
+def _steady_tilt_var(variant, rate_hz, params=None, seconds=30.0):
+    """The c3 block of P_tilt (its trace) after ``seconds`` at rest, the sensors' white noise
+    of one density (so its per-sample std grows as √rate): 3 mm/s²/√Hz, 2e-4 rad/s/√Hz."""
     f = make_filter(variant, rate_hz, params)
-    f.run(gyr, acc, mag)
+    f.run(*_at_rest(rate_hz, seconds, 0.003 * math.sqrt(rate_hz), 2e-4 * math.sqrt(rate_hz),
+                    seed=11))
     return float(np.trace(np.asarray(f.state().P_tilt)[0:3, 0:3]))
 
 
@@ -112,13 +119,7 @@ def test_at_its_noise_rate_the_filter_is_the_per_sample_one(variant):
     """At noise_rate_hz itself (BROAD's rate, where the std's were tuned) the scaling is 1:
     the estimate is the one with every std per sample."""
     rate = 2000.0 / 7.0
-    rng = np.random.default_rng(3)
-    n = int(20 * rate)
-    q = np.tile(euler_to_quat(TRUTH_EULER), (n, 1))
-    acc = quat_rotate(quat_conj(q), np.tile([0.0, 0.0, -GRAVITY_M_S2], (n, 1)))
-    acc += rng.normal(scale=0.05, size=(n, 3))
-    gyr = rng.normal(scale=0.003, size=(n, 3))
-    _, mag = sensors(q, rng, 0.0, 0.002)
+    gyr, acc, mag = _at_rest(rate, 20.0, 0.05, 0.003, seed=3)
     a = make_filter(variant, rate).run(gyr, acc, mag).quat
     b = make_filter(variant, rate, {"noise_rate_hz": 0.0}).run(gyr, acc, mag).quat
     np.testing.assert_allclose(a, b, atol=1e-9)
