@@ -1,12 +1,13 @@
 """`triax evaluate --motion`: a recording's external acceleration, read off its reference, and
 the Gauss–Markov σ_e and τ of it — checked on recordings whose external acceleration is a known
-Gauss–Markov process."""
+Gauss–Markov process; the same for its magnetometer's heading error, on recordings whose field
+turns by a known Gauss–Markov angle."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from triax.services.evaluate.motion import gauss_markov, trial_motion
+from triax.services.evaluate.motion import gauss_markov, magnetic_heading_error_rad, trial_motion
 
 from triax.conventions import GRAVITY_M_S2, euler_to_quat, quat_conj, quat_rotate
 from triax.datasets import Trial
@@ -14,12 +15,12 @@ from triax.datasets import Trial
 RATE = 200.0
 
 
-def _gm(n, sigma, tau, rng):
+def _gm(n, sigma, tau, rng, axes=3):
     """A first-order Gauss–Markov sequence, exactly discretised, started stationary."""
     phi = np.exp(-1.0 / (RATE * tau))
-    w = rng.normal(scale=sigma * np.sqrt(1 - phi * phi), size=(n, 3))
-    x = np.empty((n, 3))
-    x[0] = rng.normal(scale=sigma, size=3)
+    w = rng.normal(scale=sigma * np.sqrt(1 - phi * phi), size=(n, axes))
+    x = np.empty((n, axes))
+    x[0] = rng.normal(scale=sigma, size=axes)
     for k in range(1, n):
         x[k] = phi * x[k - 1] + w[k]
     return x
@@ -79,6 +80,7 @@ def test_evaluate_prints_the_motion_table(tmp_path, capsys, monkeypatch):
     assert rc == 0
     head, _, table = out.partition("External acceleration per trial")
     assert "σ_e g" in table and "1 trials: σ_e" in table
+    assert "σ_m rad" in table and "1 trials: σ_m" in table
 
 
 def test_a_trial_without_a_usable_reference_has_no_motion_figures():
@@ -89,3 +91,43 @@ def test_a_trial_without_a_usable_reference_has_no_motion_figures():
     got = trial_motion(trial)
     assert got["samples"] == 0
     assert all(np.isnan(got[k]) for k in ("rms_g", "mean_g", "sigma_g", "tau_s"))
+
+
+def _mag_trial(sigma_rad, tau_s, seconds=600.0, seed=3, offset_rad=2.5):
+    """The earth field (ENU, dip 60°) turned about the vertical by a constant (the reference's
+    yaw zero, unknowable) plus a Gauss–Markov angle, seen from a body turning all the while."""
+    trial, _ = _trial(0.05, 0.1, seconds=seconds, seed=seed)
+    n = len(trial.acc)
+    angle = offset_rad + _gm(n, sigma_rad, tau_s, np.random.default_rng(seed + 1), axes=1)[:, 0]
+    horizontal, down = np.cos(np.radians(60.0)), -np.sin(np.radians(60.0))
+    field = np.stack([horizontal * np.sin(angle), horizontal * np.cos(angle),
+                      np.full(n, down)], axis=1) * 48.0
+    trial.mag = quat_rotate(quat_conj(trial.quat_ref_enu), field)
+    return trial, angle - offset_rad
+
+
+@pytest.mark.parametrize(("sigma", "tau"), [(0.05, 0.2), (0.3, 2.0)])
+def test_the_magnetometer_fit_recovers_a_known_turning_of_the_field(sigma, tau):
+    trial, angle = _mag_trial(sigma, tau)
+    got = trial_motion(trial)
+    assert got["mag_sigma_rad"] == pytest.approx(sigma, rel=0.15)
+    assert got["mag_tau_s"] == pytest.approx(tau, rel=0.25)
+    rms = np.degrees(np.sqrt(np.mean((angle - angle.mean()) ** 2)))
+    assert got["mag_rms_deg"] == pytest.approx(rms, rel=0.02)
+
+
+def test_the_heading_error_is_the_turn_of_the_field_about_its_mean_across_the_wrap():
+    """The constant part (offset 179°, so the azimuth wraps at ±180° as it turns) is removed; what
+    is left is the turning itself, sample by sample, whatever the body does."""
+    trial, angle = _mag_trial(0.1, 1.0, seconds=60.0, offset_rad=np.radians(179.0))
+    e, valid = magnetic_heading_error_rad(trial)
+    assert valid.all()
+    turn = angle - np.angle(np.exp(1j * angle).mean())
+    assert np.abs(e - turn).max() < 1e-3
+
+
+def test_a_trial_without_a_magnetometer_has_no_magnetometer_figures():
+    trial, _ = _trial(0.3, 0.2, seconds=20.0)
+    got = trial_motion(trial)
+    assert got["samples"] == len(trial.acc)
+    assert all(np.isnan(got[k]) for k in ("mag_rms_deg", "mag_sigma_rad", "mag_tau_s"))

@@ -133,8 +133,10 @@ def register(subparsers) -> None:
                    "the data before they see it); default 0 = off, at most 0.1")
     p.add_argument("--motion", action="store_true",
                    help="also each trial's external acceleration, read off the reference (RMS, "
-                   "mean, and the Gauss–Markov σ_e and τ that ekf_dcm_ext's a_e model takes; "
-                   "services/evaluate/motion.py)")
+                   "mean, and the Gauss–Markov σ_e and τ that ekf_dcm_ext's a_e model takes), "
+                   "and its magnetometer's heading error (the field's azimuth in the "
+                   "reference's frame about its mean: RMS, Gauss–Markov σ_m and τ_m); "
+                   "services/evaluate/motion.py")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_recording_arguments(p)

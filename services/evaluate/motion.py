@@ -9,6 +9,12 @@ to 1/e). The accelerometer's white noise and the reference's jitter only touch l
 autocorrelation is normalised at lag 1 and σ_e² is taken there (the correlated part); τ is
 where it has fallen by 1/e from there, interpolated between lags.
 
+The magnetometer's error is read off the same way: the field turned into ENU by ``R`` points the
+same way all trial long where it is undisturbed, so its azimuth about its circular mean (the
+reference's yaw zero and the declination are constants) is the heading error the magnetometer
+alone would give. Its RMS and Gauss–Markov σ and τ say how disturbed a recording's field is,
+and on what time scale — what a magnetometer-error state would have to model.
+
 ``triax evaluate --motion`` prints them per trial (docs/accuracy.md).
 """
 
@@ -34,6 +40,29 @@ def external_acceleration_g(trial) -> tuple[np.ndarray, np.ndarray]:
         world = quat_rotate(qv, trial.acc[valid]) - [0.0, 0.0, GRAVITY_M_S2]
         a[valid] = quat_rotate(quat_conj(qv), world) / GRAVITY_M_S2
     return a, valid
+
+
+def magnetic_heading_error_rad(trial) -> tuple[np.ndarray, np.ndarray]:
+    """``(e, valid)``: the azimuth of the field in ENU about its circular mean (rad, wrapped to
+    ±π), (N,), and where it is known (the reference and the field finite, the field not
+    vertical, the sample scored); e is 0 elsewhere. All invalid without a magnetometer."""
+    q = np.asarray(trial.quat_ref_enu, dtype=float)
+    e = np.zeros(len(q))
+    if trial.mag is None:
+        return e, np.zeros(len(q), dtype=bool)
+    mag = np.asarray(trial.mag, dtype=float)
+    valid = np.isfinite(q).all(axis=1) & np.asarray(trial.movement, dtype=bool)
+    valid &= np.isfinite(mag).all(axis=1)
+    if not valid.any():
+        return e, valid
+    world = quat_rotate(q[valid], mag[valid])
+    horizontal = np.hypot(world[:, 0], world[:, 1])
+    azimuth = np.arctan2(world[:, 0], world[:, 1])  # from north towards east
+    ok = horizontal > 1e-6 * np.linalg.norm(world, axis=1)
+    valid[valid] = ok
+    turn = np.exp(1j * azimuth[ok])
+    e[valid] = np.angle(turn * np.conj(turn.mean()))
+    return e, valid
 
 
 def masked_autocovariance(x: np.ndarray, valid: np.ndarray, max_lag: int) -> np.ndarray:
@@ -72,35 +101,55 @@ def gauss_markov(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[floa
 def trial_motion(trial) -> dict[str, float]:
     """One trial's external acceleration: ``rms_g`` (about 0, as a_e's model has it),
     ``mean_g`` (the largest per-axis mean), ``sigma_g`` and ``tau_s`` of the Gauss–Markov
-    fit (RMS σ over the axes, median τ), ``samples`` used."""
+    fit (RMS σ over the axes, median τ), ``samples`` used; and its magnetometer's heading
+    error: ``mag_rms_deg``, and ``mag_sigma_rad``, ``mag_tau_s`` of its Gauss–Markov fit (NaN
+    without a magnetometer)."""
     a, valid = external_acceleration_g(trial)
     fits = [gauss_markov(a[:, i], valid, trial.rate_hz) for i in range(3)]
     n = int(valid.sum())
+    e, mvalid = magnetic_heading_error_rad(trial)
+    nan = float("nan")
+    m_sigma, m_tau = gauss_markov(e, mvalid, trial.rate_hz) if mvalid.any() else (nan, nan)
     return {
         "samples": n,
-        "rms_g": float(np.sqrt((a[valid] ** 2).sum(axis=1).mean() / 3)) if n else float("nan"),
-        "mean_g": float(np.abs(a[valid].mean(axis=0)).max()) if n else float("nan"),
+        "rms_g": float(np.sqrt((a[valid] ** 2).sum(axis=1).mean() / 3)) if n else nan,
+        "mean_g": float(np.abs(a[valid].mean(axis=0)).max()) if n else nan,
         "sigma_g": float(np.sqrt(np.mean([s * s for s, _ in fits]))),
         "tau_s": float(np.median([t for _, t in fits])),
+        "mag_rms_deg": float(np.degrees(np.sqrt(np.mean(e[mvalid] ** 2)))) if mvalid.any()
+        else nan,
+        "mag_sigma_rad": m_sigma,
+        "mag_tau_s": m_tau,
     }
+
+
+def _spread(rows, sigma_key: str, tau_key: str, what: str, unit: str) -> str | None:
+    sig = np.array([r[sigma_key] for r in rows.values()])
+    tau = np.array([r[tau_key] for r in rows.values()])
+    ok = np.isfinite(sig) & np.isfinite(tau) & (tau > 0)
+    if not ok.any():
+        return None
+    return (f"{ok.sum()} trials: {what} {sig[ok].min():.3f}–{sig[ok].max():.3f} {unit} "
+            f"(median {np.median(sig[ok]):.3f}), τ {tau[ok].min():.3f}–{tau[ok].max():.3f}"
+            f" s (median {np.median(tau[ok]):.3f})")
 
 
 def format_motion(rows: dict[str, dict[str, float]]) -> str:
     """The per-trial table of :func:`trial_motion`, and the spread across the trials."""
     width = max([len(n) for n in rows] + [5])
+    rule = "-" * (width + 66)
     lines = ["External acceleration per trial (from the reference: R·f + g, body frame; the "
-             "Gauss–Markov fit is ekf_dcm_ext's a_e model)",
-             f"{'trial':<{width}}  {'RMS g':>7}  {'mean g':>7}  {'σ_e g':>7}  {'τ s':>6}",
-             "-" * (width + 36)]
+             "Gauss–Markov fit is ekf_dcm_ext's a_e model), and the magnetometer's heading "
+             "error (the field's azimuth in the reference's frame, about its mean)",
+             f"{'trial':<{width}}  {'RMS g':>7}  {'mean g':>7}  {'σ_e g':>7}  {'τ s':>6}"
+             f"  {'mag RMS °':>9}  {'σ_m rad':>7}  {'τ_m s':>6}",
+             rule]
     for name, r in rows.items():
         lines.append(f"{name:<{width}}  {r['rms_g']:7.3f}  {r['mean_g']:7.3f}  "
-                     f"{r['sigma_g']:7.3f}  {r['tau_s']:6.3f}")
-    sig = np.array([r["sigma_g"] for r in rows.values()])
-    tau = np.array([r["tau_s"] for r in rows.values()])
-    ok = np.isfinite(sig) & np.isfinite(tau) & (tau > 0)
-    if ok.any():
-        lines += ["-" * (width + 36),
-                  f"{len(rows)} trials: σ_e {sig[ok].min():.3f}–{sig[ok].max():.3f} g "
-                  f"(median {np.median(sig[ok]):.3f}), τ {tau[ok].min():.3f}–{tau[ok].max():.3f}"
-                  f" s (median {np.median(tau[ok]):.3f})"]
+                     f"{r['sigma_g']:7.3f}  {r['tau_s']:6.3f}  {r['mag_rms_deg']:9.2f}  "
+                     f"{r['mag_sigma_rad']:7.3f}  {r['mag_tau_s']:6.2f}")
+    spreads = [_spread(rows, "sigma_g", "tau_s", "σ_e", "g"),
+               _spread(rows, "mag_sigma_rad", "mag_tau_s", "σ_m", "rad")]
+    if any(spreads):
+        lines += [rule, *[x for x in spreads if x]]
     return "\n".join(lines) + "\n"
