@@ -16,7 +16,9 @@ from .ekf_dcm import DcmParams
 
 class DcmExtParams(DcmParams):
     # σ_e and τ are measured, not fitted: the medians over BROAD's 15 trials of the external
-    # acceleration read off the reference (`triax evaluate --motion`, docs/accuracy.md)
+    # acceleration read off the reference (`triax evaluate --motion`, docs/accuracy.md); τ by
+    # a version of the fit before it was committed — the committed one gives 0.092 s, which
+    # scores the same (docs/accuracy.md, 2026-12-24)
     ext_acc_tau_s: float = Field(
         0.098, gt=0, description="Correlation time τ of the external acceleration (s)."
     )
