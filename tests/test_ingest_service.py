@@ -359,3 +359,54 @@ def test_the_end_of_a_run_ends_the_data_streams_and_sends_nothing_invalid(tmp_pa
         assert svc.health.last_error is None
     finally:
         bus.close()
+
+
+@pytest.mark.parametrize("name", ["binary", "thesis-text", "csv", "mavlink", "vectornav"])
+def test_every_formats_decoder_answers_the_read_loops_one_path(name):
+    """The read loop calls ``records(items, host_ns)`` and reads ``estimate_due`` on whatever
+    decoder the format gives (services/ingest/decoder.py): each format's, built with its
+    default options, takes both — and its records from two samples' bytes, given the host times
+    they were read at, are the ones it decodes without them."""
+    import argparse
+
+    from triax.services.ingest import formats
+    from triax.services.ingest.decoder import DecoderBase
+
+    if name == "mavlink":
+        pytest.importorskip("pymavlink")
+    assert set(formats.names()) == {"binary", "thesis-text", "csv", "mavlink", "vectornav"}
+    mod = formats.module(name)
+    parser = argparse.ArgumentParser()
+    if hasattr(mod, "add_arguments"):
+        mod.add_arguments(parser)
+    args = parser.parse_args([])
+    opts = mod.options(args) if hasattr(mod, "options") else None
+    make = lambda: mod.decoder(IngestConfig(port="x", input_format=name,  # noqa: E731
+                                            format_options=opts))
+    dec = make()
+    assert isinstance(dec, DecoderBase) and dec.estimate_due is False
+    data = _two_samples(name)
+    items = dec.scan(data)
+    got = dec.records(items, [1_000 * (i + 1) for i in range(len(items))])
+    plain = make().feed(data)
+    assert len(got) == len(plain) >= 1, name
+    assert [type(r) for r in got] == [type(r) for r in plain]
+
+
+def _two_samples(name: str) -> bytes:
+    """Two IMU samples in the format's own bytes (the fixtures of this file and of the
+    formats' tests)."""
+    if name == "binary":
+        return frames([0, 1])
+    if name == "thesis-text":
+        return GOOD_LINE * 2
+    if name == "csv":
+        return b"t_ms,ax,ay,az,gx,gy,gz\n0,0,0,-1,0,0,0\n5,0,0,-1,0,0,0\n"
+    if name == "vectornav":
+        return b"$VNYMR,+010.0,+000.0,+000.0,+0.2,+0.0,+0.4,0,0,-9.8,0,0,0*XX\r\n" * 2
+    from pymavlink.dialects.v20 import common
+
+    mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
+    return b"".join(mav.highres_imu_encode(10_000 * i, 0.0, 0.0, -9.8, 0.0, 0.0, 0.0, 0.2, 0.0,
+                                           0.4, 1013, 0, 0, 20.0, 0x1FF, 0).pack(mav)
+                    for i in range(2))

@@ -33,6 +33,7 @@ from triax.services.ingest.adis16405 import (
     AdisScales,
     decode_bursts,
 )
+from triax.services.ingest.decoder import DecoderBase
 from triax.services.ingest.encoders import EncoderUnwrapper
 from triax.services.ingest.records import BoardAttitudeRecord
 
@@ -284,7 +285,7 @@ class StreamCounters:
     per_stream_gaps: dict[str, int] = field(default_factory=lambda: {"imu": 0, "encoder": 0})
 
 
-class RigStreamDecoder:
+class RigStreamDecoder(DecoderBase):
     """Bytes → IMU and encoder records, with all the bad-input counters."""
 
     def __init__(self, scales: AdisScales = DEFAULT_SCALES) -> None:

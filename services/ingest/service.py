@@ -44,7 +44,7 @@ from triax.services.ingest.adis16405 import DEFAULT_SCALES, AdisScales
 from triax.services.ingest.encoders import counts_to_rad, table_quat
 from triax.services.ingest.formats.transport import open_port
 from triax.services.ingest.magcal import AutoCalibrator, MagCalibration
-from triax.services.ingest.protocol import EncoderRecord, ImuRecord, RigStreamDecoder
+from triax.services.ingest.protocol import EncoderRecord, ImuRecord
 from triax.services.ingest.records import BOARD_VARIANT, BoardAttitudeRecord
 
 from triax.conventions import quat_to_euler
@@ -487,7 +487,7 @@ class IngestService(Service):
         oldest = 0.0  # when the oldest unpublished frame was read
 
         def publish() -> None:
-            self._publish(self._records(frames, hosts), hosts)
+            self._publish(self.decoder.records(frames, hosts), hosts)
             frames.clear()
             hosts.clear()
 
@@ -517,17 +517,12 @@ class IngestService(Service):
         has come (at most ``tail_s``; the rig decoder's ``estimate_due``), so the stream ends with
         every sample's pair."""
         deadline = time.monotonic() + self.cfg.tail_s
-        while getattr(self.decoder, "estimate_due", False) and (
+        while self.decoder.estimate_due and (
                 left := deadline - time.monotonic()) > 0:
             data = read(left)
             if data:
                 frames += (got := self.decoder.scan(data))
                 hosts += [time.time_ns()] * len(got)
-
-    def _records(self, frames: list, hosts: list[int]) -> list:
-        if isinstance(self.decoder, RigStreamDecoder):  # it estimates a reset's losses
-            return self.decoder.records(frames, hosts)
-        return self.decoder.records(frames)
 
     def end_streams(self) -> None:
         """Say on every data key what was published (:class:`StreamEnd`), after the last

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from triax.services.ingest.adis16405 import AdisReading
+from triax.services.ingest.decoder import DecoderBase
 from triax.services.ingest.encoders import EncoderUnwrapper
 from triax.services.ingest.protocol import EncoderRecord, ImuRecord
 
@@ -71,7 +72,7 @@ def format_line(est_deg, gyr_rad_s, acc_m_s2, mag_gauss, enc_counts=None, ref_de
     return " ".join(str(int(x)) for g in groups for x in g)
 
 
-class ThesisLogDecoder:
+class ThesisLogDecoder(DecoderBase):
     """Bytes of a text log → the same records as the binary decoder. Never raises on input."""
 
     def __init__(self, rate_hz: float = 100.0) -> None:
@@ -89,10 +90,6 @@ class ThesisLogDecoder:
     def scan(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
         """As the binary decoder's ``scan``: here each line is decoded as it is read."""
         return self.feed(data)
-
-    @staticmethod
-    def records(items: list[ImuRecord | EncoderRecord]) -> list[ImuRecord | EncoderRecord]:
-        return items
 
     def feed(self, data: bytes) -> list[ImuRecord | EncoderRecord]:
         self.bytes_in += len(data)

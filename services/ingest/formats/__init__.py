@@ -3,14 +3,17 @@
 ``triax ingest --format NAME`` (and ``triax up --format NAME``) reads the format whose row is
 NAME. A format module provides:
 
-- ``decoder(cfg: IngestConfig)`` → its decoder: ``scan(bytes)`` → items found in what was read
-  (in order), ``records(items)`` → records (:class:`~triax.services.ingest.protocol.ImuRecord`,
+- ``decoder(cfg: IngestConfig)`` → its decoder, a
+  :class:`~triax.services.ingest.decoder.DecoderBase`: ``scan(bytes)`` → items found in what
+  was read (in order), ``records(items, host_ns)`` → records (``host_ns``: when each item was
+  read; :class:`~triax.services.ingest.protocol.ImuRecord`,
   :class:`~triax.services.ingest.protocol.EncoderRecord`,
   :class:`~triax.services.ingest.records.BoardAttitudeRecord`), ``feed(bytes)`` (both),
   ``reset_stream()`` (the port closed: what is still buffered), ``counters_dict()`` (its
   counters, ``bytes_in`` among them; published in ingest's health) and ``BAD_INPUT``, the names
   of the counters of input it counted and skipped (their sum is the health's ``bad_input``,
-  ``triax status``'s "bad in"). Nothing a decoder is fed may raise.
+  ``triax status``'s "bad in"), and ``estimate_due`` (the board's estimate of the latest
+  sample still to come: a reader that stops waits for it). Nothing a decoder is fed may raise.
 - optionally ``add_arguments(parser)`` (its own options, in a group of ``triax ingest --help``),
   ``options(args)`` (those options as the object ``cfg.format_options`` holds; None: the
   defaults), ``check(args)`` (what is wrong with them, or None) and ``open(url, baud, timeout,

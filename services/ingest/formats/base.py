@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 from triax.services.ingest.adis16405 import AdisReading
+from triax.services.ingest.decoder import DecoderBase
 from triax.services.ingest.protocol import ImuRecord
 
 log = logging.getLogger("triax.ingest")
@@ -138,17 +139,6 @@ class LineSplitter:
         self._buf.clear()
         self._discarding = False
         return rest.strip()
-
-
-class DecoderBase:
-    """A decoder that decodes while it scans: :meth:`records` gives the scanned items back."""
-
-    @staticmethod
-    def records(items: list) -> list:
-        return items
-
-    def feed(self, data: bytes) -> list:
-        return self.scan(data)
 
 
 class LineDecoder(DecoderBase):
