@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from triax.services.ingest.adis16405 import decode_burst, encode_burst
 from triax.services.ingest.protocol import (
@@ -115,6 +115,11 @@ def test_a_corrupt_or_truncated_frame_costs_that_frame_alone(frames, data):
     else:
         bad = bad[:data.draw(st.integers(1, len(bad) - 1))]
     stream = b"".join(bytes(bad) if i == k else f for i, (_, _, f) in enumerate(frames))
+    # a tail cut off that the next frame begins with (its sync byte 0xA5 as the last CRC byte)
+    # leaves the stream holding the whole frame and the next one without its sync: that
+    # stream is another case (the next frame is the one lost), not this one
+    at = sum(len(f) for _, _, f in frames[:k])
+    assume(stream[at:at + len(frames[k][2])] != frames[k][2])
     d, got = decode_all(stream)
     got += d.flush()  # the end of the stream: what follows a cut frame is still recovered
     expect = [(t, s) for i, (t, s, _) in enumerate(frames) if i != k]
