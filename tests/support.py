@@ -36,11 +36,23 @@ def collect_lines(stream, lines: list[str] | None = None):
     return lines, thread
 
 
+def free_ports(n: int) -> list[int]:
+    """``n`` different TCP ports on 127.0.0.1 that nothing listens on right now: all bound at
+    once, so that the system cannot hand the same one out twice (one at a time, it may)."""
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        socks = [stack.enter_context(socket.socket()) for _ in range(n)]
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+
+
 def up_ports() -> dict[str, int]:
-    """A free port for each of ``triax up``'s port flags (never the defaults)."""
+    """A free port for each of ``triax up``'s port flags (never the defaults), no two alike."""
     from triax.compose import PORTS
 
-    return {p.flag: free_port() for p in PORTS}
+    return dict(zip([p.flag for p in PORTS], free_ports(len(PORTS)), strict=True))
 
 
 def up_port_args() -> list[str]:

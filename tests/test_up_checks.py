@@ -9,15 +9,16 @@ import sys
 import time
 
 import pytest
-from support import collect_lines, free_port, run_up, triax_cmd, wait_for
+from support import collect_lines, free_port, free_ports, run_up, triax_cmd, wait_for
 
 RIG = "uc1"
 
 
 def _ports() -> list[str]:
     # --router-port: the old name of --bus-port, still accepted (and known to older versions)
-    return ["--router-port", str(free_port()), "--sim-port", str(free_port()),
-            "--dashboard-port", str(free_port()), "--foxglove-port", str(free_port())]
+    bus, sim, dash, fox = free_ports(4)
+    return ["--router-port", str(bus), "--sim-port", str(sim), "--dashboard-port", str(dash),
+            "--foxglove-port", str(fox)]
 
 
 def _up(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -45,6 +46,20 @@ def test_bad_arguments_are_refused_before_anything_starts(tmp_path, args, expect
     assert len(lines) == 1 and lines[0].startswith(f"triax up: {expected}"), res.stderr
     assert "started" not in res.stdout, res.stdout  # nothing was started
     assert took < 60, took
+
+
+def test_two_of_the_runs_ports_alike_are_refused_before_anything_starts(tmp_path):
+    """Two services cannot listen on one port: the second would fail to bind once the run had
+    started (the sim exits 2 and the run stops). Said at once, naming both flags."""
+    bus, sim, dash = (str(p) for p in free_ports(3))
+    res = run_up(triax_cmd("up", "--rig", RIG, "--for", "20s", "--bus-port", bus, "--sim-port",
+                           sim, "--dashboard-port", dash, "--foxglove-port", sim, "--out",
+                           str(tmp_path / "rec")), 120)
+    assert res.returncode == 2, res.stdout[-2000:] + res.stderr[-2000:]
+    assert res.stderr.strip() == (
+        f"triax up: --sim-port and --foxglove-port are both {sim}: each needs a port of its "
+        "own (--bus-port, --dashboard-port, --sim-port, --foxglove-port)"), res.stderr
+    assert "started" not in res.stdout, res.stdout
 
 
 def test_a_usage_error_at_run_time_stops_the_run_and_says_why(tmp_path):

@@ -1,4 +1,5 @@
-"""What ``triax up`` checks before it starts anything: that no other run holds its ports, and
+"""What ``triax up`` checks before it starts anything: that its ports are all different and no
+other run holds them, and
 that every service's command line and inputs are valid (scenario names, devices, a writable
 ``--out``, parameters …). Each verb says what it needs through a ``check(args)`` function it
 registers with its parser (``set_defaults(check=…)``); the verb runs the same check itself when
@@ -52,10 +53,17 @@ def _holder(port: Port, number: int) -> str:
 
 
 def check_ports(services: dict[str, Service], args) -> str | None:
-    """The first port of the run that is taken, with who holds it, or None."""
-    for port in PORTS:
-        if port.service not in services:
-            continue
+    """Two of the run's ports that are one, or the first port of the run that is taken, with
+    who holds it; or None."""
+    used = [p for p in PORTS if p.service in services]
+    seen: dict[int, Port] = {}
+    for port in used:
+        number = getattr(args, port.dest)
+        if number in seen:
+            return (f"{seen[number].flag} and {port.flag} are both {number}: each needs a "
+                    f"port of its own ({PORT_FLAGS})")
+        seen[number] = port
+    for port in used:
         number = getattr(args, port.dest)
         if port_free_error(LOCALHOST, number, port.flag):
             return f"{_holder(port, number)}; stop it or choose other ports with {PORT_FLAGS}"
