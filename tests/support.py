@@ -7,12 +7,20 @@ import sys
 import time
 from pathlib import Path
 
+_HANDED_OUT: set[int] = set()
+
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nothing listens on right now, and that this process has not
+    been given before (the system may hand a port it just freed out again: two services of one
+    test would then be told the same one)."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _HANDED_OUT:
+            _HANDED_OUT.add(port)
+            return port
 
 
 def wait_for(cond, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
@@ -45,7 +53,11 @@ def free_ports(n: int) -> list[int]:
         socks = [stack.enter_context(socket.socket()) for _ in range(n)]
         for s in socks:
             s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
+        ports = [s.getsockname()[1] for s in socks]
+    if _HANDED_OUT.intersection(ports):
+        return free_ports(n)
+    _HANDED_OUT.update(ports)
+    return ports
 
 
 def up_ports() -> dict[str, int]:

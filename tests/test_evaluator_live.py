@@ -4,14 +4,13 @@ equal to the offline metrics, expiry, and live alignment."""
 from __future__ import annotations
 
 import random
-import socket
 import subprocess
 import threading
 import time
 
 import numpy as np
 import pytest
-from support import stop_processes
+from support import free_port, stop_processes
 from support import triax_cmd as _triax
 from support import wait_for as _wait_for
 from triax.schemas import (
@@ -271,15 +270,9 @@ E2E_RIG = "e2elive"
 E2E_VARIANTS = ("madgwick", "ekf_dcm_ext")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_pipeline_end_to_end(tmp_path, capsys):
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     link = str(tmp_path / "rig.pty")
     rate, duration = 100, 8
     n = rate * duration
@@ -309,7 +302,7 @@ def test_pipeline_end_to_end(tmp_path, capsys):
         # each service listens too, so that gossip can connect the services to each other
         # (peers do not forward for one another)
         return ["--rig", E2E_RIG, "--connect", ep, "--listen",
-                f"tcp/127.0.0.1:{_free_port()}", "--log-level", "warning"]
+                f"tcp/127.0.0.1:{free_port()}", "--log-level", "warning"]
 
     t0 = time.monotonic()
     procs = [subprocess.Popen(_triax("ingest", "--port", link, "--backoff-max", "0.2",
