@@ -77,10 +77,20 @@ def test_compose_dependencies_start_consumers_before_the_source():
             assert order.index(name) < order.index("ingest")
             assert services["ingest"].depends_on[name] == "service_healthy"
     assert order[0] == "router"
-    # reversed for shut-down, the recorder stops after every estimator and the evaluator
-    for name in services:
-        if name.startswith("estimate-") or name == "evaluator":
-            assert order.index(name) < order.index("recorder")
+
+
+def test_a_run_stops_in_data_flow_order_the_recorder_and_the_router_last():
+    """The sources first (ingest before the sim it reads), then each producer before what
+    consumes it — the estimators, the evaluator — and the recorder and the router last."""
+    from triax.supervisor import Supervisor
+
+    services = compose.load_compose(COMPOSE, compose.local_env(_up_args_with_duration()))
+    sources, rest = Supervisor(services, {"TRIAX_ROUTER_PORT": "7447"}).stop_order()
+    assert sources == ["ingest", "sim"]
+    assert rest[-2:] == ["recorder", "router"]
+    assert sorted(sources + rest) == sorted(services)
+    evaluator = rest.index("evaluator")
+    assert all(rest.index(n) < evaluator for n in services if n.startswith("estimate-"))
 
 
 def _up_args_with_duration():
@@ -163,6 +173,19 @@ def test_up_for_a_fixed_time_records_every_estimate(tmp_path):
         assert est["gaps"] == 0, variant
     assert topics["triax/rig1/reference"]["count"] == imu["count"]
     assert all(f"triax/rig1/eval/{v}" in topics for v in VARIANTS)
+    # the recorder stopped after them: their last health, 'stopped', is in the recording
+    last = _last_health(out)
+    for service in (*(f"estimate-{v}" for v in VARIANTS), "evaluator", "dashboard", "ingest"):
+        assert last.get(service) == "stopped", (service, last)
+
+
+def _last_health(out_dir: Path) -> dict[str, str]:
+    from triax.recording import read_log
+
+    (path,) = sorted(out_dir.glob("*.mcap"))
+    records, _ = read_log(path)
+    return {m.service: m.state for r in records if r.schema_name == "triax.ServiceHealth"
+            for m in r.messages()}
 
 
 # ---------------------------------------------------------------------------------------------

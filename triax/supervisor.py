@@ -6,7 +6,8 @@ the service's name. A service that exits is restarted with exponential backoff (
 on-failure`` only after a failure) — except after a usage error (exit 2: its command line or
 its inputs are wrong, and a restart would fail the same way), which stops the run
 (:attr:`Supervisor.fatal` says why). Stopping stops the sources first, lets the pipeline drain,
-then stops the rest in reverse dependency order, so the recorder closes its file last.
+then stops the rest in data-flow order (the estimators, then the evaluator …), the recorder and
+the router last, so the recording holds every service's last messages.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from triax.compose import Service, start_order
 from triax.runner import SUPERVISOR_PID_ENV
 
 SOURCES = ("ingest", "sim")  # stopped first so that everything downstream drains
+#: stopped last, in this order: the recorder takes everyone's last messages, the router carries
+#: them to it
+LAST = ("recorder", "router")
 USAGE_ERROR = 2  # argparse's exit code, and every triax verb's for bad arguments or inputs
 
 
@@ -202,10 +206,19 @@ class Supervisor:
             self._say(name, "healthy")
         return True
 
+    def stop_order(self) -> tuple[list[str], list[str]]:
+        """``(sources, rest)``: the sources (each after what it feeds from), then the rest in
+        data-flow order — a producer before what consumes it (start order: the evaluator
+        depends on the estimators) — and :data:`LAST` last, so that every service's last
+        messages (an estimator's stream end, the evaluator's final errors, each one's
+        ``stopped`` health) are recorded."""
+        sources = [n for n in reversed(self.order) if n in SOURCES]
+        rest = [n for n in self.order if n not in SOURCES and n not in LAST]
+        return sources, rest + [n for n in LAST if n in self.procs]
+
     def stop(self, drain_s: float = 2.0, grace_s: float = 10.0) -> None:
         self.stopping = True
-        sources = [n for n in reversed(self.order) if n in SOURCES]
-        rest = [n for n in reversed(self.order) if n not in SOURCES]
+        sources, rest = self.stop_order()
         for name in sources:
             self._stop_one(name, grace_s)
         if sources:
