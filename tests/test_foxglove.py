@@ -8,12 +8,13 @@ import base64
 import json
 import re
 import struct
+import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import UpRun, decode_with_schema, wire
+from support import UpRun, decode_with_schema, triax_cmd, wire
 from triax.schemas import (
     AngleRms,
     AttitudeError,
@@ -235,9 +236,12 @@ async def _client(url: str, wanted: set[str], enough, timeout_s: float = 120.0):
         got: dict[str, list[tuple[int, bytes]]] = {t: [] for t in wanted}
         while not enough(got):
             left = deadline - time.monotonic()
-            assert left > 0, f"not enough within {timeout_s:g} s: " + str(
-                {t: len(m) for t, m in got.items()})
-            msg = await asyncio.wait_for(ws.recv(), left)
+            try:
+                assert left > 0
+                msg = await asyncio.wait_for(ws.recv(), left)
+            except (AssertionError, TimeoutError):
+                raise AssertionError(f"not enough within {timeout_s:g} s: " + str(
+                    {t: len(m) for t, m in got.items()})) from None
             if isinstance(msg, bytes):
                 opcode, sub_id, t_ns = struct.unpack_from("<BIQ", msg)
                 assert opcode == 1  # message data
@@ -270,8 +274,14 @@ def test_a_websocket_client_sees_every_variant_live(tmp_path):
 
         def enough(got) -> bool:  # 7 s of the (thinned, 50 Hz) stream on every per-pair
             return all(len(got[t]) >= 350 for t in per_sample) and all(got.values())  # topic
-        proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted,
-                                                         enough))
+        try:
+            proto, info, channels, got = asyncio.run(_client(f"ws://127.0.0.1:{port}", wanted,
+                                                             enough))
+        except AssertionError as exc:  # with what the run said (the bridge's drops, a stall)
+            status = subprocess.run(triax_cmd("status", "--rig", RIG, "--connect",
+                                              f"tcp/127.0.0.1:{up.bus_port}"),
+                                    capture_output=True, text=True, timeout=60)
+            raise AssertionError(f"{exc}\n{status.stdout}\n{up.text[-3000:]}") from None
     finally:
         assert up.stop() == 0, up.text[-3000:]
     assert proto in SUBPROTOCOLS and info["name"] == f"triax {RIG}"
