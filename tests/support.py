@@ -11,16 +11,8 @@ _HANDED_OUT: set[int] = set()
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now, and that this process has not
-    been given before (the system may hand a port it just freed out again: two services of one
-    test would then be told the same one)."""
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port not in _HANDED_OUT:
-            _HANDED_OUT.add(port)
-            return port
+    """A TCP port on 127.0.0.1 that nothing listens on right now (:func:`free_ports`)."""
+    return free_ports(1)[0]
 
 
 def wait_for(cond, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
@@ -45,19 +37,21 @@ def collect_lines(stream, lines: list[str] | None = None):
 
 
 def free_ports(n: int) -> list[int]:
-    """``n`` different TCP ports on 127.0.0.1 that nothing listens on right now: all bound at
-    once, so that the system cannot hand the same one out twice (one at a time, it may)."""
+    """``n`` different TCP ports on 127.0.0.1 that nothing listens on right now, none given to
+    this process before: all bound at once (one at a time, the system may hand a port it just
+    freed out again), and drawn again while any was handed out already (two services of one
+    test would be told the same one)."""
     import contextlib
 
-    with contextlib.ExitStack() as stack:
-        socks = [stack.enter_context(socket.socket()) for _ in range(n)]
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        ports = [s.getsockname()[1] for s in socks]
-    if _HANDED_OUT.intersection(ports):
-        return free_ports(n)
-    _HANDED_OUT.update(ports)
-    return ports
+    while True:
+        with contextlib.ExitStack() as stack:
+            socks = [stack.enter_context(socket.socket()) for _ in range(n)]
+            for s in socks:
+                s.bind(("127.0.0.1", 0))
+            ports = [s.getsockname()[1] for s in socks]
+        if not _HANDED_OUT.intersection(ports):
+            _HANDED_OUT.update(ports)
+            return ports
 
 
 def up_ports() -> dict[str, int]:

@@ -251,7 +251,8 @@ def test_page_follows_the_bus(dashboard, browser):
         # published one — polled, as a loaded host may hold the page or the rig's thread back
         # for a moment (17° seen once after a fixed 2 s on a fresh clone under load)
         deadline = time.monotonic() + 10.0
-        assert wait_for(lambda: _angle_deg(q1, _quat(page)) > 20.0, 10.0), "not turned"
+        assert wait_for(lambda: _angle_deg(q1, _quat(page)) > 20.0,
+                        deadline - time.monotonic()), "not turned"
         assert wait_for(lambda: _angle_deg(_quat(page), rig.latest_q["ekf_dcm_ext"]) < 15.0,
                         deadline - time.monotonic()), "not following"
         rms2 = _rms_cells(page)

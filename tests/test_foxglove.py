@@ -235,11 +235,9 @@ async def _client(url: str, wanted: set[str], enough, timeout_s: float = 120.0):
             {"id": i, "channelId": c["id"]} for i, c in subs.items()]}))
         got: dict[str, list[tuple[int, bytes]]] = {t: [] for t in wanted}
         while not enough(got):
-            left = deadline - time.monotonic()
             try:
-                assert left > 0
-                msg = await asyncio.wait_for(ws.recv(), left)
-            except (AssertionError, TimeoutError):
+                msg = await asyncio.wait_for(ws.recv(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
                 raise AssertionError(f"not enough within {timeout_s:g} s: " + str(
                     {t: len(m) for t, m in got.items()})) from None
             if isinstance(msg, bytes):

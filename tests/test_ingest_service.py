@@ -394,8 +394,8 @@ def test_every_formats_decoder_answers_the_read_loops_one_path(name):
 
 
 def _two_samples(name: str) -> bytes:
-    """Two IMU samples in the format's own bytes (the fixtures of this file and of the
-    formats' tests)."""
+    """Two IMU samples in the format's own bytes: this file's rig frames and thesis lines, a CSV
+    sketch's lines, VectorNav's manual's example, MAVLink packed by pymavlink."""
     if name == "binary":
         return frames([0, 1])
     if name == "thesis-text":
@@ -403,7 +403,9 @@ def _two_samples(name: str) -> bytes:
     if name == "csv":
         return b"t_ms,ax,ay,az,gx,gy,gz\n0,0,0,-1,0,0,0\n5,0,0,-1,0,0,0\n"
     if name == "vectornav":
-        return b"$VNYMR,+010.0,+000.0,+000.0,+0.2,+0.0,+0.4,0,0,-9.8,0,0,0*XX\r\n" * 2
+        from test_formats_vectornav import YMR_27  # VectorNav's manual's example response
+
+        return (YMR_27 + b"\r\n") * 2
     from pymavlink.dialects.v20 import common
 
     mav = common.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -55,16 +55,14 @@ def _holder(port: Port, number: int) -> str:
 def check_ports(services: dict[str, Service], args) -> str | None:
     """Two of the run's ports that are one, or the first port of the run that is taken, with
     who holds it; or None."""
-    used = [p for p in PORTS if p.service in services]
+    used = [(p, getattr(args, p.dest)) for p in PORTS if p.service in services]
     seen: dict[int, Port] = {}
-    for port in used:
-        number = getattr(args, port.dest)
+    for port, number in used:
         if number in seen:
             return (f"{seen[number].flag} and {port.flag} are both {number}: each needs a "
                     f"port of its own ({PORT_FLAGS})")
         seen[number] = port
-    for port in used:
-        number = getattr(args, port.dest)
+    for port, number in used:
         if port_free_error(LOCALHOST, number, port.flag):
             return f"{_holder(port, number)}; stop it or choose other ports with {PORT_FLAGS}"
     return None

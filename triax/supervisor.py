@@ -207,7 +207,7 @@ class Supervisor:
         return True
 
     def stop_order(self) -> tuple[list[str], list[str]]:
-        """``(sources, rest)``: the sources (each after what it feeds from), then the rest in
+        """``(sources, rest)``: the sources (ingest before the sim it reads), then the rest in
         data-flow order — a producer before what consumes it (start order: the evaluator
         depends on the estimators) — and :data:`LAST` last, so that every service's last
         messages (an estimator's stream end, the evaluator's final errors, each one's

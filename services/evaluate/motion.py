@@ -108,16 +108,16 @@ def trial_motion(trial) -> dict[str, float]:
     fits = [gauss_markov(a[:, i], valid, trial.rate_hz) for i in range(3)]
     n = int(valid.sum())
     e, mvalid = magnetic_heading_error_rad(trial)
+    nm = int(mvalid.sum())
+    m_sigma, m_tau = gauss_markov(e, mvalid, trial.rate_hz)  # NaN without samples
     nan = float("nan")
-    m_sigma, m_tau = gauss_markov(e, mvalid, trial.rate_hz) if mvalid.any() else (nan, nan)
     return {
         "samples": n,
         "rms_g": float(np.sqrt((a[valid] ** 2).sum(axis=1).mean() / 3)) if n else nan,
         "mean_g": float(np.abs(a[valid].mean(axis=0)).max()) if n else nan,
         "sigma_g": float(np.sqrt(np.mean([s * s for s, _ in fits]))),
         "tau_s": float(np.median([t for _, t in fits])),
-        "mag_rms_deg": float(np.degrees(np.sqrt(np.mean(e[mvalid] ** 2)))) if mvalid.any()
-        else nan,
+        "mag_rms_deg": float(np.degrees(np.sqrt(np.mean(e[mvalid] ** 2)))) if nm else nan,
         "mag_sigma_rad": m_sigma,
         "mag_tau_s": m_tau,
     }
