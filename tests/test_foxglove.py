@@ -231,20 +231,68 @@ async def _client(url: str, wanted: set[str], enough, timeout_s: float = 120.0):
                 elif d["op"] == "advertise":
                     channels.update({c["topic"]: c for c in d["channels"]})
         subs = {i: channels[t] for i, t in enumerate(sorted(wanted))}
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": i, "channelId": c["id"]} for i, c in subs.items()]}))
+        by_channel = {c["id"]: i for i, c in subs.items()}
+        await _subscribe(ws, subs)
         got: dict[str, list[tuple[int, bytes]]] = {t: [] for t in wanted}
+        refused: list[str] = []
         while not enough(got):
             try:
                 msg = await asyncio.wait_for(ws.recv(), max(0.0, deadline - time.monotonic()))
             except TimeoutError:
                 raise AssertionError(f"not enough within {timeout_s:g} s: " + str(
-                    {t: len(m) for t, m in got.items()})) from None
-            if isinstance(msg, bytes):
+                    {t: len(m) for t, m in got.items()}) + f"; refused: {refused}") from None
+            if isinstance(msg, str):
+                again = _refused_channel(json.loads(msg), by_channel)
+                if again is not None:
+                    refused.append(subs[again]["topic"])
+                    assert len(refused) <= 20, f"subscriptions refused again and again: {refused}"
+                    await asyncio.sleep(0.1)
+                    await _subscribe(ws, {again: subs[again]})
+            elif isinstance(msg, bytes):
                 opcode, sub_id, t_ns = struct.unpack_from("<BIQ", msg)
                 assert opcode == 1  # message data
                 got[subs[sub_id]["topic"]].append((t_ns, msg[13:]))
         return ws.subprotocol, info, channels, got
+
+
+async def _subscribe(ws, subs: dict[int, dict]) -> None:
+    await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+        {"id": i, "channelId": c["id"]} for i, c in subs.items()]}))
+
+
+def _refused_channel(op: dict, by_channel: dict[int, int]) -> int | None:
+    """The subscription id the server refused as an unknown channel, if ``op`` says so.
+
+    The SDK (foxglove-sdk 0.30, connected_client.rs ``advertise_channels``) sends a channel's
+    advertisement before it adds the channel to the client's map, so a client that subscribes
+    at once can be refused a channel it was just told of; asking again is the remedy."""
+    m = re.fullmatch(r"Unknown channel ID: (\d+)", str(op.get("message", "")))
+    if op.get("op") != "status" or m is None:
+        return None
+    return by_channel.get(int(m.group(1)))
+
+
+def test_a_refused_subscription_is_read_off_the_sdks_own_status_message():
+    import foxglove
+    import websockets
+
+    async def ask(url: str):
+        async with websockets.connect(url, subprotocols=SUBPROTOCOLS, proxy=None) as ws:
+            await _subscribe(ws, {7: {"id": 424242}})
+            while True:
+                d = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                if d["op"] == "status":
+                    return d
+
+    ctx = foxglove.Context()
+    server = foxglove.start_server(host="127.0.0.1", port=0, context=ctx)
+    try:
+        status = asyncio.run(ask(f"ws://127.0.0.1:{server.port}"))
+    finally:
+        server.stop()
+    assert _refused_channel(status, {424242: 7}) == 7
+    assert _refused_channel(status, {1: 7}) is None
+    assert _refused_channel({"op": "advertise", "channels": []}, {424242: 7}) is None
 
 
 def _schema_bytes(ch: dict) -> bytes:
