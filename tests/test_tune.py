@@ -241,6 +241,22 @@ def test_overfitting_shows():
     assert len(fits) > 1  # the folds found different optima
 
 
+def test_a_fit_on_an_end_of_its_range_is_said():
+    """Every trial wants β = 5 rad/s, beyond madgwick's range (up to 1): the fit stops at the
+    top, and the report says so; a fit inside the range says nothing."""
+    trials = _trials()
+    rep = T.tune("madgwick", trials, folds=0, budget=40, runner=_fake_runner(lambda t: 5.0))
+    assert rep["params"]["beta_rad_s"] == pytest.approx(1.0)
+    assert rep["search"]["at_bounds"] == {"beta_rad_s": "high"}
+    assert "beta_rad_s = 1  (at the top of its range 0.001–1: the best may lie beyond)" in \
+        T.format_report(rep)
+    inside = T.tune("madgwick", trials, folds=0, budget=40, runner=_fake_runner(lambda t: 0.01))
+    assert inside["search"]["at_bounds"] == {}
+    assert "range" not in T.format_report(inside)
+    dims = (T.Dim("a", 1e-3, 1.0), T.Dim("b", -1.0, 1.0, log=False))
+    assert T.at_bounds(dims, {"a": 1e-3, "b": 0.2}) == {"a": "low"}
+
+
 # ---------------------------------------------------------------------------------------------
 # the verb, on small BROAD-format files written here
 

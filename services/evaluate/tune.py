@@ -61,6 +61,21 @@ class Dim:
         return (value - self.lo) / (self.hi - self.lo)
 
 
+def at_bounds(dims, params: dict, rel: float = 1e-6) -> dict[str, str]:
+    """``{field: "low" | "high"}`` for each searched field whose fitted value lies on an end of
+    its range (within ``rel`` of the range, in the search's coordinate): the best value may lie
+    beyond it, so the range, or the model, deserves a look."""
+    out = {}
+    for d in dims:
+        if d.name in params:
+            x = d.coord(params[d.name])
+            if x <= rel:
+                out[d.name] = "low"
+            elif x >= 1.0 - rel:
+                out[d.name] = "high"
+    return out
+
+
 #: The search space of each variant: (field, low, high, log scale?). Ranges are physical and
 #: wide; the search starts from the defaults.
 SPACES: dict[str, tuple[Dim, ...]] = {
@@ -366,7 +381,8 @@ def tune(variant: str, trials: Sequence[Trial], *, folds: FoldSpec | Sequence[Fo
                    "folds": len(schemes[0][1]) if schemes else 0,
                    "schemes": [str(s) for s, _ in schemes], "evaluations": obj.evaluations,
                    "seconds": time.monotonic() - t0, "start": start, "base": dict(base or {}),
-                   "fixed": {f: getattr(_params(variant, base), f) for f in fixed}},
+                   "fixed": {f: getattr(_params(variant, base), f) for f in fixed},
+                   "at_bounds": at_bounds(dims, fit.params)},
         "params": fit.params,
         "defaults": {"mean": mean_metrics(default_metrics),
                      "groups": group_means(trials, default_metrics)},
@@ -435,8 +451,14 @@ def format_report(report: dict) -> str:
                      f"{m['inclination_rmse_deg']:6.3f}   {cells}")
     lines.append("")
     lines.append("parameters (fit on all trials):")
+    bounds = report["search"].get("at_bounds", {})
+    ranges = {d["name"]: (d["lo"], d["hi"]) for d in report["search"]["dims"]}
     for name, value in report["params"].items():
-        lines.append(f"  {name} = {value:.6g}")
+        end = bounds.get(name)
+        note = "" if end is None else (
+            f"  (at the {'top' if end == 'high' else 'bottom'} of its range "
+            f"{ranges[name][0]:g}–{ranges[name][1]:g}: the best may lie beyond)")
+        lines.append(f"  {name} = {value:.6g}{note}")
     for name, value in report["search"].get("fixed", {}).items():
         lines.append(f"  {name} = {value:.6g}  (fixed, not searched)")
     for cv in _schemes(report):
