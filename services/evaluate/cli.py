@@ -162,7 +162,8 @@ runs again on the other folds, from the same start, and is scored on the held fo
 cross-validated figure (every trial scored by parameters fitted without it) beside the
 in-sample one shows how much of the gain is overfitting; family-CV also how much of it holds for
 a kind of motion the fit never saw. --folds 5,family reports both. Cost: about --budget × (1 +
-the number of folds of every scheme) evaluations.
+the number of folds of every scheme) evaluations. A fitted value on an end of its range is
+marked "at the top (bottom) of its range": the best may lie beyond it.
 
 -o writes the parameters fitted on all trials, as a file triax evaluate --params and
 triax estimate --params read: {"<variant>": {...all fields...}, "tune": {...provenance...}}.
