@@ -289,6 +289,7 @@ def test_cli_tune_writes_params_that_evaluate_and_estimate_read(broad_dir, tmp_p
     assert set(doc) == {"madgwick", "tune"}
     beta = doc["madgwick"]["beta_rad_s"]
     assert doc["tune"]["searched"] == ["beta_rad_s"]
+    assert doc["tune"]["at_bounds"] == json.loads(report.read_text())["search"]["at_bounds"]
     assert json.loads(report.read_text())["params"]["beta_rad_s"] == pytest.approx(beta)
     # evaluate takes the file and really uses it
     js = tmp_path / "eval.json"

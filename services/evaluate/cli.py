@@ -354,6 +354,7 @@ def run_tune(args) -> int:
                 "in_sample_total_deg": report["in_sample"]["mean"]["total_rmse_deg"],
                 "searched": [d["name"] for d in report["search"]["dims"]],
                 "fixed": report["search"]["fixed"],
+                "at_bounds": report["search"]["at_bounds"],
                 "budget": args.budget, "seed": args.seed, "folds": args.folds}
         if "cross_validated" in report:
             meta["cross_validated_total_deg"] = \
