@@ -263,9 +263,10 @@ async def _subscribe(ws, subs: dict[int, dict]) -> None:
 def _refused_channel(op: dict, by_channel: dict[int, int]) -> int | None:
     """The subscription id the server refused as an unknown channel, if ``op`` says so.
 
-    The SDK (foxglove-sdk 0.30, connected_client.rs ``advertise_channels``) sends a channel's
-    advertisement before it adds the channel to the client's map, so a client that subscribes
-    at once can be refused a channel it was just told of; asking again is the remedy."""
+    The SDK sends a channel's advertisement before it adds the channel to the client's map
+    (connected_client.rs ``advertise_channels`` in foxglove-sdk 0.26's source; 0.30.3 refused
+    /rms so in a run), so a client that subscribes at once can be refused a channel it was just
+    told of; asking again is the remedy."""
     m = re.fullmatch(r"Unknown channel ID: (\d+)", str(op.get("message", "")))
     if op.get("op") != "status" or m is None:
         return None
