@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import yaml
 from support import free_port, up_port_args
+from triax.schemas import ServiceHealth
 from triax.services.estimate import VARIANTS
 
 from triax import compose, launch
@@ -184,7 +185,7 @@ def _last_health(out_dir: Path) -> dict[str, str]:
 
     (path,) = sorted(out_dir.glob("*.mcap"))
     records, _ = read_log(path)
-    return {m.service: m.state for r in records if r.schema_name == "triax.ServiceHealth"
+    return {m.service: m.state for r in records if r.schema_name == ServiceHealth.SCHEMA_NAME
             for m in r.messages()}
 
 
