@@ -214,7 +214,7 @@ class Supervisor:
         ``stopped`` health) are recorded."""
         sources = [n for n in reversed(self.order) if n in SOURCES]
         rest = [n for n in self.order if n not in SOURCES and n not in LAST]
-        return sources, rest + [n for n in LAST if n in self.procs]
+        return sources, rest + [n for n in LAST if n in self.order]
 
     def stop(self, drain_s: float = 2.0, grace_s: float = 10.0) -> None:
         self.stopping = True
