@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from test_dashboard import FakeClock, err_msg
 from triax.schemas import AttitudeEstimate, codec
-from triax.services.evaluate.dashboard.consensus import Consensus, deviations
+from triax.services.evaluate.dashboard.consensus import SCORE_BATCH, Consensus, deviations
 from triax.services.evaluate.dashboard.server import DashboardConfig, DashboardCore
 
 from triax.conventions import euler_to_quat, quat_average
@@ -157,7 +157,9 @@ def test_window_and_memory_are_bounded():
     assert r["counts"]["scored"] == n
     assert all(x["n_window"] <= 2.0 * RATE + 10 for x in r["variants"].values())
     assert all(x["n_run"] == n for x in r["variants"].values())
-    assert all(len(st.window.bins) <= 2.0 / c.bin_s + 2 for st in c.variants.values())
+    # the window's rows and at most one scoring pass more (SCORE_BATCH, overshot by one add)
+    assert all(st.window.rows_kept() <= 2.0 * RATE + SCORE_BATCH + 100
+               for st in c.variants.values())
     assert len(c._done) <= 500 and len(c._done_set) <= 500
     # the device clock goes back (the rig restarted, input_seq from 0 again): a fresh window
     for v, off in OFFSETS.items():

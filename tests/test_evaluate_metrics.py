@@ -7,6 +7,7 @@ import pytest
 from triax.services.evaluate.metrics import (
     METRIC_KEYS,
     RunningRmse,
+    WindowSums,
     evaluate_quats,
     mean_metrics,
     sample_errors,
@@ -123,3 +124,50 @@ def test_mean_metrics():
     b = dict.fromkeys(METRIC_KEYS, 3.0) | {"samples": 5, "nan_outputs": 2}
     m = mean_metrics([a, b])
     assert m["total_rmse_deg"] == 2.0 and m["samples"] == 15 and m["nan_outputs"] == 2
+
+
+def _brute_window(t, rows, newest, window_ns):
+    keep = (t > newest - window_ns) & (t <= newest)
+    return int(keep.sum()), rows[keep].sum(axis=0)
+
+
+def test_window_sums_equal_a_brute_force_window_in_any_chunking_and_order():
+    rng = np.random.default_rng(3)
+    n = 3000
+    t = np.sort(rng.integers(0, 60_000_000_000, n))  # 60 s of device time, irregular
+    rows = rng.random((n, 3))
+    cuts = np.sort(rng.choice(np.arange(1, n), 40, replace=False))
+    chunks = list(zip(np.split(t, cuts), np.split(rows, cuts), strict=True))
+    order = list(range(len(chunks)))
+    order[10], order[11] = order[11], order[10]  # one chunk out of time order
+    w = WindowSums(2.5, 3)
+    seen_t, seen_r = [], []
+    for i in order:
+        ct, cr = chunks[i]
+        w.add(ct, cr)
+        seen_t.append(ct)
+        seen_r.append(cr)
+        newest = int(max(x.max() for x in seen_t))
+        w.prune(newest)
+        n_w, s_w = w.sums(newest)
+        n_b, s_b = _brute_window(np.concatenate(seen_t), np.concatenate(seen_r), newest,
+                                 2_500_000_000)
+        assert n_w == n_b
+        np.testing.assert_allclose(s_w, s_b, rtol=1e-12, atol=1e-12)
+    # a newest time from another stream (later than all of this one's rows) empties it
+    later = int(t.max()) + 3_000_000_000
+    w.prune(later)
+    assert w.sums(later)[0] == 0 and w.rows_kept() == 0
+
+
+def test_window_sums_memory_is_the_window_and_one_chunk():
+    w = WindowSums(1.0, 1)
+    step = 10_000_000  # 100 Hz, chunks of 25 rows
+    for k in range(400):
+        t = (k * 25 + np.arange(25)) * step
+        w.add(t, np.ones((25, 1)))
+        w.prune(int(t[-1]))
+        assert w.rows_kept() <= 100 + 25
+    assert w.sums(int(t[-1]))[0] == 100
+    w.clear()
+    assert w.rows_kept() == 0 and w.sums(int(t[-1]))[0] == 0

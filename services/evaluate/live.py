@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -84,7 +83,7 @@ from triax.sources import Source
 
 from .align import Alignment
 from .align import align as estimate_alignment
-from .metrics import ERROR_KEYS, RunningRmse, WrapRule, finite_quat, sample_errors
+from .metrics import ERROR_KEYS, RunningRmse, WindowSums, WrapRule, finite_quat, sample_errors
 
 log = logging.getLogger("triax.evaluator")
 SERVICE = "evaluator"
@@ -154,7 +153,7 @@ class _Variant:
     n_unscored: int = 0
     shown: list = field(default_factory=list)  # chunks of the error stream's, not yet taken
     n_shown: int = 0
-    window: deque = field(default_factory=deque)  # chunks (t_ns (n,), sq errors (n, 6))
+    window: WindowSums | None = None  # squared errors (ERROR_KEYS order) of the window
     t_newest: int | None = None
     t_input_ns: int | None = None  # newest input device time of its estimates
     n_missing: int = 0
@@ -200,7 +199,8 @@ class EvaluatorCore:
     def _variant(self, name: str) -> _Variant:
         v = self.variants.get(name)
         if v is None:
-            v = self.variants[name] = _Variant(name)
+            v = self.variants[name] = _Variant(name, window=WindowSums(self.cfg.window_s,
+                                                                       len(ERROR_KEYS)))
         return v
 
     def _tick(self, t_ns: int) -> None:
@@ -459,12 +459,10 @@ class EvaluatorCore:
         errs = sample_errors(q_est, q_ref, self.cfg.wrap_rule)
         v.run.update(errs)
         sq = np.stack([np.asarray(errs[k], dtype=float) ** 2 for k in ERROR_KEYS], axis=1)
-        v.window.append((t, sq))
+        v.window.add(t, sq)
         t_max = int(t.max())
         v.t_newest = t_max if v.t_newest is None else max(v.t_newest, t_max)
-        cut = v.t_newest - int(self.cfg.window_s * 1e9)
-        while v.window and v.window[0][0].max() <= cut:
-            v.window.popleft()
+        v.window.prune(v.t_newest)
 
     def flush(self) -> None:
         """Score every matched pair not yet scored (stats call this)."""
@@ -512,15 +510,10 @@ class EvaluatorCore:
     # ---- output -----------------------------------------------------------------------------
     def window_result(self, v: _Variant) -> dict:
         acc = RunningRmse()
-        if v.t_newest is None or not v.window:
+        if v.t_newest is None:
             return acc.result()
-        cut = v.t_newest - int(self.cfg.window_s * 1e9)
-        t = np.concatenate([c[0] for c in v.window])
-        sq = np.concatenate([c[1] for c in v.window])
-        keep = t > cut
-        sums = sq[keep].sum(axis=0)
+        acc.samples, sums = v.window.sums(v.t_newest)
         acc.sumsq = {k: float(sums[i]) for i, k in enumerate(ERROR_KEYS)}
-        acc.samples = int(keep.sum())
         return acc.result()
 
     def stats(self, variant: str, t_host_ns: int | None = None) -> EvaluationStats | None:

@@ -19,6 +19,7 @@ finite. ``nan_outputs`` counts the estimate's non-finite samples over the whole 
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Literal
 
 import numpy as np
@@ -111,6 +112,57 @@ class RunningRmse:
         out["samples"] = self.samples
         out["nan_outputs"] = self.nan_outputs
         return {k: out[k] for k in METRIC_KEYS}
+
+
+class WindowSums:
+    """Column sums of rows over the last ``window_s`` seconds of device time, exactly: the rows
+    whose time lies in ``(newest − window_s, newest]``, ``newest`` given by the caller (the
+    newest scored time, which may belong to another stream than this one).
+
+    Rows are kept in the chunks they came in, oldest first, each with its sums; a chunk goes
+    once all of it is older than the window. So memory is the window's rows plus at most one
+    chunk, and :meth:`sums` costs one masked sum per chunk the window's edge cuts. Chunks may
+    come out of time order (a row outside the window is never counted).
+    """
+
+    def __init__(self, window_s: float, width: int) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self.width = width
+        self._chunks: deque[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = deque()
+
+    def add(self, t_ns: np.ndarray, rows: np.ndarray) -> None:
+        """``t_ns`` (n,) device times, ``rows`` (n, width)."""
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        if t.size:
+            r = np.asarray(rows, dtype=float).reshape(t.size, self.width)
+            self._chunks.append((int(t.min()), int(t.max()), t, r, r.sum(axis=0)))
+
+    def prune(self, newest_ns: int) -> None:
+        """Drop the chunks wholly older than the window that ends at ``newest_ns``."""
+        cut = newest_ns - self.window_ns
+        while self._chunks and self._chunks[0][1] <= cut:
+            self._chunks.popleft()
+
+    def sums(self, newest_ns: int) -> tuple[int, np.ndarray]:
+        """(rows inside the window ending at ``newest_ns``, their column sums)."""
+        cut = newest_ns - self.window_ns
+        n, total = 0, np.zeros(self.width)
+        for t_min, t_max, t, r, s in self._chunks:
+            if t_min > cut and t_max <= newest_ns:
+                n += t.size
+                total += s
+            else:
+                keep = (t > cut) & (t <= newest_ns)
+                n += int(keep.sum())
+                total += r[keep].sum(axis=0)
+        return n, total
+
+    def clear(self) -> None:
+        self._chunks.clear()
+
+    def rows_kept(self) -> int:
+        """Rows held (inside the window or in a chunk it still cuts): the memory bound's measure."""
+        return sum(c[2].size for c in self._chunks)
 
 
 def evaluate_quats(

@@ -22,8 +22,9 @@ variant for one input_seq is counted (``duplicate``) and ignored. An input_seq o
 has is counted (``alone``).
 
 Bounded: at most ``max_pending`` input_seqs wait, ``max_pending`` recently scored ones are
-remembered (to recognise late estimates), the window is kept as per-variant sums in bins of
-``bin_s`` seconds (``window_s / bin_s`` + 2 bins each), at most ``max_variants`` variants (a new
+remembered (to recognise late estimates), the window is :class:`WindowSums` (the evaluator's:
+the rows whose device time lies in ``(newest − window_s, newest]``, kept in the chunks they were
+scored in, at most one chunk more than the window), at most ``max_variants`` variants (a new
 one beyond them evicts the one silent longest). Quaternions from the bus whose norm is not
 within [0.5, 1.5] (the codec already refused non-finite floats) are counted ``invalid`` and not
 used; an input_seq scored whose device time is more than the window (at least 1 s) before the
@@ -51,11 +52,12 @@ from triax.conventions import (
     wrap_deg,
 )
 
+from ..metrics import WindowSums
+
 _DEG = 180.0 / math.pi
 #: Complete input_seqs are scored together, this many at a time (or when the table is asked
 #: for): one vectorised pass instead of one per batch.
 SCORE_BATCH = 1024
-_NS = 1e-9
 
 
 def deviations(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,36 +80,9 @@ def deviations(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return euler, total, spread
 
 
-class _Bins:
-    """Sums of squares per time bin (oldest first): [n, Σroll², Σpitch², Σyaw², Σtotal²]."""
-
-    def __init__(self, width: int) -> None:
-        self.width = width
-        self.bins: OrderedDict[int, np.ndarray] = OrderedDict()
-
-    def add(self, b: np.ndarray, sq: np.ndarray) -> None:
-        """``b`` (m,) bin indices, ``sq`` (m, width-1) squared values."""
-        for idx in np.unique(b):
-            sel = b == idx
-            row = self.bins.get(int(idx))
-            if row is None:
-                row = self.bins[int(idx)] = np.zeros(self.width)
-                if len(self.bins) > 1 and int(idx) < next(reversed(self.bins)):
-                    self.bins = OrderedDict(sorted(self.bins.items()))
-            row[0] += int(sel.sum())
-            row[1:] += sq[sel].sum(axis=0)
-
-    def prune(self, first: int) -> None:
-        while self.bins and next(iter(self.bins)) < first:
-            self.bins.popitem(last=False)
-
-    def total(self) -> np.ndarray:
-        return sum(self.bins.values(), np.zeros(self.width))
-
-
 class _Variant:
-    def __init__(self) -> None:
-        self.window = _Bins(5)
+    def __init__(self, window_s: float) -> None:
+        self.window = WindowSums(window_s, 4)  # squared roll, pitch, yaw, total deviations
         self.n_run = 0
         self.sq_total_run = 0.0
         self.missing = 0
@@ -120,14 +95,13 @@ class Consensus:
     Not thread-safe (the dashboard calls it under its lock)."""
 
     def __init__(self, window_s: float = 10.0, *, max_wait_s: float = 1.0, hold_s: float = 2.0,
-                 max_pending: int = 4096, max_variants: int = 32, bin_s: float = 0.1,
+                 max_pending: int = 4096, max_variants: int = 32,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.window_s = float(window_s)
         self.max_wait_s = max_wait_s
         self.hold_s = hold_s
         self.max_pending = max(1, int(max_pending))
         self.max_variants = max(2, int(max_variants))
-        self.bin_s = bin_s
         self.clock = clock
         # input_seq → [first arrival (clock), t_device_ns, {variant: quat}], oldest first
         self.pending: OrderedDict[int, list] = OrderedDict()
@@ -135,7 +109,7 @@ class Consensus:
         self._done_set: set[int] = set()
         self.variants: dict[str, _Variant] = {}
         self._heard: OrderedDict[str, float] = OrderedDict()  # oldest-silent first
-        self._spread = _Bins(2)
+        self._spread = WindowSums(self.window_s, 1)  # squared spreads
         self._settle_until = -math.inf  # before then, every input_seq waits max_wait_s
         self._settled = True
         self._ready: list[tuple[int, dict]] = []  # complete, not scored yet (SCORE_BATCH)
@@ -167,7 +141,7 @@ class Consensus:
         self._heard.move_to_end(variant)
         state = self.variants.get(variant)
         if state is None:
-            state = self.variants[variant] = _Variant()
+            state = self.variants[variant] = _Variant(self.window_s)
         seqs = np.asarray(input_seq, dtype=np.int64).reshape(-1)
         ts = np.asarray(t_device_ns, dtype=np.int64).reshape(-1)
         q = np.asarray(quat_wxyz, dtype=float).reshape(-1, 4)
@@ -271,16 +245,15 @@ class Consensus:
             groups.setdefault(tuple(sorted(e[1])), []).append(e)
         for names, rows in groups.items():
             q = np.array([[quats[v] for v in names] for _, quats in rows])
-            t = np.array([t_ns for t_ns, _ in rows], dtype=float) * _NS
-            b = np.floor(t / self.bin_s).astype(np.int64)
+            t = np.array([t_ns for t_ns, _ in rows], dtype=np.int64)
             euler, total, spread = deviations(q)
             for i, v in enumerate(names):
                 st = self.variants[v]
-                st.window.add(b, np.concatenate([euler[:, i] ** 2, total[:, i, None] ** 2],
+                st.window.add(t, np.concatenate([euler[:, i] ** 2, total[:, i, None] ** 2],
                                                 axis=1))
                 st.n_run += len(rows)
                 st.sq_total_run += float((total[:, i] ** 2).sum())
-            self._spread.add(b, spread[:, None] ** 2)
+            self._spread.add(t, spread[:, None] ** 2)
             self.counts["scored"] += len(rows)
         self._prune()
 
@@ -288,18 +261,17 @@ class Consensus:
         self.counts["restarts"] += 1
         self._t_newest = None
         for st in self.variants.values():
-            st.window.bins.clear()
-        self._spread.bins.clear()
+            st.window.clear()
+        self._spread.clear()
         self._done.clear()
         self._done_set.clear()
 
     def _prune(self) -> None:
         if self._t_newest is None:
             return
-        first = int(math.floor((self._t_newest * _NS - self.window_s) / self.bin_s)) + 1
         for st in self.variants.values():
-            st.window.prune(first)
-        self._spread.prune(first)
+            st.window.prune(self._t_newest)
+        self._spread.prune(self._t_newest)
 
     # ---- output ---------------------------------------------------------------------------
     def report(self) -> dict | None:
@@ -311,9 +283,8 @@ class Consensus:
         out = {}
         worst, worst_x = None, -1.0
         for v, st in self.variants.items():
-            s = st.window.total()
-            n = int(s[0])
-            rms = [math.sqrt(x / n) if n else None for x in s[1:]]
+            n, s = st.window.sums(self._t_newest) if self._t_newest is not None else (0, ())
+            rms = [math.sqrt(x / n) for x in s] if n else [None] * 4
             out[v] = {"roll_deg": _r(rms[0]), "pitch_deg": _r(rms[1]), "yaw_deg": _r(rms[2]),
                       "total_deg": _r(rms[3]), "n_window": n, "n_run": st.n_run,
                       "run_total_deg": _r(math.sqrt(st.sq_total_run / st.n_run)
@@ -321,10 +292,10 @@ class Consensus:
                       "missing": st.missing, "alone": st.alone}
             if n and rms[3] is not None and rms[3] > worst_x:
                 worst, worst_x = v, rms[3]
-        sp = self._spread.total()
+        n_sp, sp = self._spread.sums(self._t_newest) if self._t_newest is not None else (0, ())
         return {"window_s": self.window_s, "variants": out,
-                "spread_deg": _r(math.sqrt(sp[1] / sp[0]) if sp[0] else None),
-                "n_window": int(sp[0]), "worst": worst, "pending": len(self.pending),
+                "spread_deg": _r(math.sqrt(sp[0] / n_sp) if n_sp else None),
+                "n_window": n_sp, "worst": worst, "pending": len(self.pending),
                 "counts": dict(self.counts)}
 
 
