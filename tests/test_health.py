@@ -248,3 +248,26 @@ def test_an_error_has_an_age_and_one_of_a_spell_of_trouble_clears_on_recovery():
     clock.t = 9.0
     msg = rep.build()
     assert msg.last_error.startswith("could not convert") and msg.counters[ERROR_AGE] == 3
+
+
+def test_a_publishers_health_lists_the_stream_ends_its_session_published():
+    """``triax up`` reads a stopped service's ends from its final health: the counters come
+    from the session's own record of what ``Publisher.end`` sent, not from the service."""
+    from triax.health import ended_counters
+    from triax.status import EndSeen, health_ends
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_bus(BusSettings(listen=(ep,), run_id="run8")) as bus:
+        pub = bus.publisher(ImuSample, keys.imu("h1"))
+        status = bus.publisher(ServiceHealth, keys.health("h1", "other"), data=False)
+        rep = HealthReporter(bus, "h1", "ingest", lambda: HealthFields("running"))
+        for seq in (0, 1, 7):  # a gap: next_seq and samples differ
+            pub.put(imu(seq, run="run8"))
+        assert not any(k.startswith("ended_") for k in rep.build().counters)
+        end = pub.end()
+        assert status is not None  # a status key has no end, and is never listed
+        msg = rep.build()
+        assert msg.counters["ended_imu"] == end.next_seq == 8
+        assert msg.counters["ended_imu_samples"] == end.samples == 3
+        assert health_ends(msg) == {"imu": EndSeen(8, 3, bus.source.session_id)}
+    assert ended_counters({"not/a/data/key": end}) == {}

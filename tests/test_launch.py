@@ -177,15 +177,22 @@ def test_up_for_a_fixed_time_records_every_estimate(tmp_path):
     # the recorder stopped after them: their last health, 'stopped', is in the recording
     last = _last_health(out)
     for service in (*(f"estimate-{v}" for v in VARIANTS), "evaluator", "dashboard", "ingest"):
-        assert last.get(service) == "stopped", (service, last)
+        assert last[service].state == "stopped", (service, last[service])
+    # each stop waited for the consumers' acknowledgements of the ends the final health lists
+    assert last["ingest"].counters["ended_imu_samples"] == imu["count"]
+    for variant in VARIANTS:
+        assert last[f"estimate-{variant}"].counters[f"ended_attitude.{variant}_samples"] == \
+            imu["count"]
+    assert "not all of its stream ends were acknowledged" not in proc.stdout
+    assert "no final health report came" not in proc.stdout
 
 
-def _last_health(out_dir: Path) -> dict[str, str]:
+def _last_health(out_dir: Path) -> dict[str, ServiceHealth]:
     from triax.recording import read_log
 
     (path,) = sorted(out_dir.glob("*.mcap"))
     records, _ = read_log(path)
-    return {m.service: m.state for r in records if r.schema_name == ServiceHealth.SCHEMA_NAME
+    return {m.service: m for r in records if r.schema_name == ServiceHealth.SCHEMA_NAME
             for m in r.messages()}
 
 
@@ -276,3 +283,77 @@ def test_services_stop_when_triax_up_is_killed(tmp_path):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"orphans: {left}"
+
+
+def _seen(service, state, counters, session="ab12"):
+    from triax.status import Seen
+
+    return Seen(time.monotonic(), ServiceHealth(
+        rig="r", seq=0, t_device_ns=0, t_host_ns=1, session_id=session, service=service,
+        state=state, counters=counters))
+
+
+class _Watch:
+    """A HealthWatch's snapshot, changed by the test as the services would report."""
+
+    def __init__(self, seen):
+        self.seen = seen
+
+    def snapshot(self):
+        return dict(self.seen)
+
+
+def test_stopping_waits_until_the_running_consumers_acknowledge_a_stopped_services_ends():
+    """After a service stops, its final health lists its stream ends (``ended_imu``); the
+    supervisor goes on once every consumer still running has acknowledged them — not after a
+    fixed time, and not for a consumer that is no longer running."""
+    import threading
+
+    from triax.compose import Service
+    from triax.health import source_tag
+    from triax.supervisor import Supervisor
+
+    services = {n: Service(n, [sys.executable, "-c", "import time; time.sleep(60)"])
+                for n in ("ingest", "recorder", "dashboard")}
+    logged: list[str] = []
+    sup = Supervisor(services, {"TRIAX_ROUTER_PORT": "7447"}, log=logged.append)
+    for n in ("recorder", "dashboard"):
+        sup.spawn(n)
+    sup.procs["ingest"].launched = True
+    try:
+        ended = {"ended_imu": 1500, "ended_imu_samples": 1490}
+        acked = {"in_imu": 1490, "eos_imu": 1500, "eos_imu_taken": 1490,
+                 "eos_imu_source": source_tag("ab12")}
+        watch = _Watch({("run", "ingest"): _seen("ingest", "stopped", ended),
+                        ("run", "recorder"): _seen("recorder", "running", {"in_imu": 1200}),
+                        ("run", "dashboard"): _seen("dashboard", "running", acked),
+                        ("run", "gone"): _seen("gone", "running", {"in_imu": 3})})
+        threading.Timer(0.5, lambda: watch.seen.__setitem__(
+            ("run", "recorder"), _seen("recorder", "running", acked))).start()
+        t0 = time.monotonic()
+        assert sup.await_acks("ingest", watch, timeout_s=10.0)
+        assert 0.45 <= time.monotonic() - t0 < 5.0  # at the recorder's acknowledgement
+        # an end of another session is not this one's: it is waited for, then said
+        watch.seen[("run", "recorder")] = _seen("recorder", "running",
+                                                {**acked, "eos_imu_source": source_tag("cd34")})
+        t0 = time.monotonic()
+        assert not sup.await_acks("ingest", watch, timeout_s=0.5)
+        assert time.monotonic() - t0 >= 0.5
+        assert "not all of its stream ends were acknowledged" in logged[-1]
+        assert "recorder (imu —)" in logged[-1]
+        # a consumer that is not running any more is not waited for
+        sup._stop_one("recorder", 5.0)
+        assert sup.await_acks("ingest", watch, timeout_s=5.0)
+        # no final report from the stopped service (it crashed): not waited for long
+        watch.seen[("run", "ingest")] = _seen("ingest", "running", {})
+        t0 = time.monotonic()
+        assert not sup.await_acks("ingest", watch, timeout_s=10.0)
+        assert time.monotonic() - t0 < 5.0 and "no final health report" in logged[-1]
+        # one never heard on the bus (the sim is a serial device): nothing to wait for
+        t0 = time.monotonic()
+        del watch.seen[("run", "ingest")]
+        assert sup.await_acks("ingest", watch, timeout_s=10.0)
+        assert time.monotonic() - t0 < 0.5
+    finally:
+        for n in ("recorder", "dashboard"):
+            sup._stop_one(n, 5.0)

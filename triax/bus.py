@@ -239,8 +239,9 @@ class Publisher(Generic[M]):
     the last sample sent."""
 
     def __init__(self, publisher: zenoh.Publisher, schema: type[M], key: str,
-                 source: Source | None = None):
+                 source: Source | None = None, ends: dict | None = None):
         self._pub = publisher
+        self._ends = ends  # the session's record of the stream ends it published (key → end)
         self.schema = schema
         self.key = key
         self.source = source or Source()
@@ -304,6 +305,8 @@ class Publisher(Generic[M]):
                         t_host_ns=time.time_ns(), samples=self.samples,
                         next_seq=min(self.next_seq, MAX_SEQ))
         self._pub.put(msg.model_dump_json(), encoding=self._end_encoding)
+        if self._ends is not None:
+            self._ends[self.key] = msg
         return msg
 
     def close(self) -> None:
@@ -545,6 +548,8 @@ class Bus:
         self.source = Source(self.settings.run_id, str(self.session.info.zid()))
         self.liveness = Liveness()
         self._live = _declare_liveliness(self.session, self.source.session_id, self.liveness)
+        #: the stream ends this session published (key → StreamEnd): its health reports them
+        self.ends: dict[str, StreamEnd] = {}
 
     def publisher(self, schema: type[M], key: str, *, data: bool = True) -> TypedPublisher[M]:
         """``data=True``: reliable, blocking congestion control (no silent drops).
@@ -558,7 +563,7 @@ class Bus:
                                 else zenoh.CongestionControl.DROP),
             reliability=zenoh.Reliability.RELIABLE,
         )
-        return TypedPublisher(pub, schema, key, self.source)
+        return TypedPublisher(pub, schema, key, self.source, self.ends)
 
     def guard(self) -> SourceGuard:
         """A source guard for this bus's run, its variants and the sessions alive on it (see

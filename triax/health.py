@@ -26,6 +26,10 @@ Names every service shares — ``triax status`` and the dashboard read these:
   ``next_seq`` of the :class:`~triax.schemas.StreamEnd` processed), ``eos_<stream>_taken``
   (the samples taken from that publisher when its end was processed) and
   ``eos_<stream>_source`` (whose end: :func:`source_tag` of its session): :class:`EndAcks`;
+- per data stream it published and has ended (:meth:`triax.bus.Publisher.end`):
+  ``ended_<stream>`` (the end's ``next_seq``) and ``ended_<stream>_samples`` (its
+  ``samples``), from the report's own session — so a service's final report says what its
+  consumers must acknowledge (``triax up`` waits for that before it stops the next one);
 - states: ``starting``, ``running``, ``waiting`` (no data yet), ``idle`` (none lately),
   ``stalled``, ``no-frames``, ``connecting``, ``disconnected``, ``error``, ``stopped``.
 """
@@ -57,6 +61,8 @@ IN_PREFIX = "in_"
 EOS_PREFIX = "eos_"
 EOS_TAKEN_SUFFIX = "_taken"
 EOS_SOURCE_SUFFIX = "_source"
+ENDED_PREFIX = "ended_"
+ENDED_SAMPLES_SUFFIX = "_samples"
 #: A source's input counted and skipped as unusable (ingest: bad lines, CRC errors, frames of
 #: another system …; the format's own counters say which): not in ``errors`` — a board's
 #: banner and header lines are no fault — but shown by ``triax status`` ("bad in").
@@ -124,6 +130,18 @@ def queue_fields(q) -> dict[str, int]:
             "dropped": q.dropped, "blocked": q.blocked, "after_stop": q.after_close}
 
 
+def ended_counters(ends: dict) -> dict[str, int]:
+    """``ended_<stream>`` / ``ended_<stream>_samples`` of the stream ends published (key →
+    :class:`~triax.schemas.StreamEnd`)."""
+    out: dict[str, int] = {}
+    for key, end in list(ends.items()):
+        name = keys.stream(key)
+        if name is not None:
+            out[ENDED_PREFIX + name] = end.next_seq
+            out[ENDED_PREFIX + name + ENDED_SAMPLES_SUFFIX] = end.samples
+    return {k: v for k, v in out.items() if len(k) <= MAX_NAME_LEN}
+
+
 class EndAcks:
     """A consumer's acknowledgements of stream ends, and its input per stream, as health
     counters (see the module's names). ``watch`` the subscriptions; call :meth:`done` when a
@@ -173,6 +191,7 @@ class HealthReporter:
         self._clock = clock
         key = keys.health(rig, service)
         self._pub = bus.publisher(ServiceHealth, key, data=False)  # dropped under congestion
+        self._ends: dict = getattr(bus, "ends", {})  # the stream ends this session published
         self._final_pub = bus.publisher(ServiceHealth, key)  # the last word: never dropped
         self._source = bus.source.fields
         self._subs: list = []
@@ -240,6 +259,7 @@ class HealthReporter:
                  for k, v in f.totals.items()}
         counters = dict(f.counters)
         self._add_subscriptions(counters)
+        counters.update(ended_counters(self._ends))
         self._recover(f.state)
         if self._error_at is not None and self.last_error is not None:
             counters[ERROR_AGE] = int(now - self._error_at)

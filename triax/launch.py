@@ -205,7 +205,7 @@ def _supervise(sup: Supervisor, services, args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
         code = USAGE_ERROR if sup.fatal else 1
     finally:
-        sup.stop()
+        sup.stop(health)
         if health is not None:
             health.close()
         for bus in buses:

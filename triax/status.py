@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 from triax.health import (
     BAD_INPUT,
+    ENDED_PREFIX,
+    ENDED_SAMPLES_SUFFIX,
     EOS_PREFIX,
     EOS_SOURCE_SUFFIX,
     EOS_TAKEN_SUFFIX,
@@ -125,20 +127,43 @@ class EndReport:
         return "; ".join(parts)
 
 
+@dataclass(frozen=True)
+class EndSeen:
+    """What a stream end says that its consumers acknowledge: a
+    :class:`~triax.schemas.StreamEnd`'s fields, or its publisher's ``ended_`` health."""
+
+    next_seq: int
+    samples: int
+    session_id: str
+
+
 def end_report(snapshot: dict, ends: dict[str, object]) -> EndReport:
     """What the consumers in ``snapshot`` (a :meth:`HealthWatch.snapshot`) acknowledged of
-    ``ends`` (key → :class:`~triax.schemas.StreamEnd` published). A consumer of a stream is a
-    service that reports ``in_<stream>``; it has the stream when it reports
-    ``eos_<stream>`` = the end's ``next_seq`` from the end's session."""
+    ``ends`` (key → :class:`~triax.schemas.StreamEnd` published)."""
     from triax.schemas import keys
 
-    report = EndReport()
-    streams = {}
-    for key, end in ends.items():
-        name = keys.stream(key)
-        if name is not None:
-            streams[name] = end
-            report.sent[name] = end.samples
+    return stream_report(snapshot, {keys.stream(k): e for k, e in ends.items()
+                                    if keys.stream(k) is not None})
+
+
+def health_ends(msg) -> dict[str, EndSeen]:
+    """The stream ends a service's health says it published (``ended_<stream>``): stream →
+    :class:`EndSeen`, of the report's session."""
+    c = msg.counters
+    out = {}
+    for k, v in c.items():
+        if k.startswith(ENDED_PREFIX) and not k.endswith(ENDED_SAMPLES_SUFFIX):
+            name = k[len(ENDED_PREFIX):]
+            out[name] = EndSeen(v, c.get(k + ENDED_SAMPLES_SUFFIX, 0), msg.session_id)
+    return out
+
+
+def stream_report(snapshot: dict, streams: dict[str, object]) -> EndReport:
+    """What the consumers in ``snapshot`` acknowledged of the ends of ``streams`` (stream →
+    a :class:`~triax.schemas.StreamEnd` or :class:`EndSeen`). A consumer of a stream is a
+    service that reports ``in_<stream>``; it has the stream when it reports
+    ``eos_<stream>`` = the end's ``next_seq`` from the end's session."""
+    report = EndReport(sent={name: end.samples for name, end in streams.items()})
     for (_, service), seen in snapshot.items():
         c = seen.msg.counters
         for name, end in streams.items():

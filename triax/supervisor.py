@@ -5,9 +5,10 @@ for until its health message (of this run) says it is running. Every log line is
 the service's name. A service that exits is restarted with exponential backoff (``restart:
 on-failure`` only after a failure) — except after a usage error (exit 2: its command line or
 its inputs are wrong, and a restart would fail the same way), which stops the run
-(:attr:`Supervisor.fatal` says why). Stopping stops the sources first, lets the pipeline drain,
-then stops the rest in data-flow order (the estimators, then the evaluator …), the recorder and
-the router last, so the recording holds every service's last messages.
+(:attr:`Supervisor.fatal` says why). Stopping goes in data-flow order — the sources first, then
+the estimators, the evaluator … — the recorder and the router last, and after each service it
+waits until the services still running have acknowledged the ends of the streams it published
+(its final health lists them): so the recording holds every service's last messages.
 """
 
 from __future__ import annotations
@@ -28,6 +29,10 @@ SOURCES = ("ingest", "sim")  # stopped first so that everything downstream drain
 #: stopped last, in this order: the recorder takes everyone's last messages, the router carries
 #: them to it
 LAST = ("recorder", "router")
+#: without a health watch: how long the pipeline is given to drain after the sources stopped
+BLIND_DRAIN_S = 2.0
+#: how long a stopped service's final health report is waited for (it is sent before it exits)
+FINAL_WAIT_S = 2.0
 USAGE_ERROR = 2  # argparse's exit code, and every triax verb's for bad arguments or inputs
 
 
@@ -216,15 +221,60 @@ class Supervisor:
         rest = [n for n in self.order if n not in SOURCES and n not in LAST]
         return sources, rest + [n for n in LAST if n in self.order]
 
-    def stop(self, drain_s: float = 2.0, grace_s: float = 10.0) -> None:
+    def stop(self, health=None, drain_s: float = 10.0, grace_s: float = 10.0) -> None:
+        """Stop every service in :meth:`stop_order`. With ``health`` (this run's
+        :class:`~triax.status.HealthWatch`), after each one but :data:`LAST`, wait until every
+        service still running that takes a stream it ended has acknowledged that end
+        (:meth:`await_acks`): what it published is processed before the next one stops. These
+        waits share ``drain_s`` (a consumer that lost an end — a display drops under load —
+        cannot hold the stop up for longer). Without, :data:`BLIND_DRAIN_S` after the
+        sources."""
         self.stopping = True
         sources, rest = self.stop_order()
-        for name in sources:
+        deadline = time.monotonic() + drain_s
+        for name in sources + rest:
             self._stop_one(name, grace_s)
-        if sources:
-            time.sleep(drain_s)
-        for name in rest:
-            self._stop_one(name, grace_s)
+            left = deadline - time.monotonic()
+            if name in LAST:
+                continue
+            if health is not None and left > 0:
+                self.await_acks(name, health, left)
+            elif health is None and sources and name == sources[-1]:
+                time.sleep(BLIND_DRAIN_S)
+
+    def await_acks(self, name: str, health, timeout_s: float) -> bool:
+        """After ``name`` stopped: wait until its final health has come (it lists the stream
+        ends it published, ``ended_<stream>``) and every running service that reports taking
+        one of those streams (``in_<stream>``) has acknowledged its end. False, said, when
+        ``timeout_s`` passed first, or no final report came within :data:`FINAL_WAIT_S` (it
+        crashed). True at once for a service never heard on the bus."""
+        from triax.status import health_ends, stream_report
+
+        if not self.procs[name].launched or \
+                not any(s == name for _, s in health.snapshot()):
+            return True  # never ran, or is not on the bus (the sim: a serial device)
+        start = time.monotonic()
+        while True:
+            snap = health.snapshot()
+            final = [seen.msg for (_, s), seen in snap.items()
+                     if s == name and seen.msg.state in ("stopped", "error")]
+            if final:
+                ends = health_ends(final[-1])
+                running = {k: v for k, v in snap.items() if k[1] != name and self._running(k[1])}
+                report = stream_report(running, ends)
+                if report.complete:
+                    return True
+            waited = time.monotonic() - start
+            if waited >= timeout_s or (not final and waited >= FINAL_WAIT_S):
+                self._say(name, f"after {waited:.1f} s, " + (
+                    "not all of its stream ends were acknowledged: " + report.describe()
+                    if final else "no final health report came; stopping the next"))
+                return False
+            time.sleep(0.05)
+
+    def _running(self, name: str) -> bool:
+        proc = self.procs.get(name)
+        return proc is not None and proc.popen is not None and proc.popen.poll() is None
 
     def _stop_one(self, name: str, grace_s: float) -> None:
         popen = self.procs[name].popen
