@@ -25,6 +25,19 @@ def wait_for(cond, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
     return bool(cond())
 
 
+def wait_reports(seq_of, services, n: int = 2, timeout: float = 20.0) -> bool:
+    """Until each of ``services`` has sent ``n`` more health reports than now (``seq_of(s)``:
+    the seq of its latest report, None before one): so many rounds of its loop have run —
+    on a loaded host too, where a fixed sleep may not cover them."""
+    start = {s: seq_of(s) for s in services}
+
+    def advanced(s) -> bool:
+        seq = seq_of(s)
+        return seq is not None and (start[s] is None or seq >= start[s] + n)
+
+    return wait_for(lambda: all(advanced(s) for s in services), timeout)
+
+
 def collect_lines(stream, lines: list[str] | None = None):
     """``(lines, thread)``: a daemon thread appends each line of ``stream`` (a process's
     text stdout) to ``lines`` as it comes, until the stream ends."""
@@ -117,6 +130,16 @@ class UpRun:
         assert self.proc.poll() is None, self.text[-3000:]
         m = re.search(r"triax up: run (\S+):", self.text)
         return m.group(1) if m else ""
+
+    def watch(self, run_id: str):
+        """``(bus, watch)``: a client session on the run's bus and a HealthWatch of its rig and
+        run (close both)."""
+        from triax.bus import BusSettings, open_bus
+        from triax.status import HealthWatch
+
+        bus = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{self.bus_port}",), mode="client",
+                                   run_id=run_id))
+        return bus, HealthWatch(bus, self.rig, run_id)
 
     def pid(self, service: str, nth: int = -1) -> int:
         import re

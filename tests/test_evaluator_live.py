@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from support import free_port, stop_processes
+from support import free_port, stop_processes, wait_reports
 from support import triax_cmd as _triax
 from support import wait_for as _wait_for
 from triax.schemas import (
@@ -330,7 +330,11 @@ def test_pipeline_end_to_end(tmp_path, capsys):
                            for v in E2E_VARIANTS)
 
         _wait_for(done, 15)
-        time.sleep(1.2)  # one more health report of every service
+        def seq(service):
+            with lock:
+                return health[service].seq if service in health else None
+
+        assert wait_reports(seq, services, 1)  # one more health report of every service
     finally:
         if sim is not None and sim.poll() is None:
             sim.kill()

@@ -9,7 +9,7 @@ import time
 
 import pytest
 from pydantic import ValidationError
-from support import free_port, triax_cmd, wait_for
+from support import free_port, triax_cmd, wait_for, wait_reports
 from triax.schemas import (
     ALL_SCHEMAS,
     AttitudeError,
@@ -180,7 +180,8 @@ def test_hostile_messages_are_counted_and_crash_no_service():
                 and v.get("matched", 0) >= 5 and f.get("invalid", 0) >= 7 \
                 and f.get("forwarded", 0) >= 5
         wait_for(settled, 15)
-        time.sleep(1.5)  # a few more stats and health rounds after the hostile ones
+        # two more health rounds of each after the hostile ones (their loops ran on)
+        assert wait_reports(lambda s: health[s].seq if s in health else None, procs)
         for name, p in procs.items():
             assert p.poll() is None, f"{name} died ({p.returncode})"
         rss1 = _rss_mb(procs["estimate-madgwick"].pid)

@@ -15,7 +15,7 @@ import math
 import time
 
 import pytest
-from support import UpRun, attack, wait_for
+from support import UpRun, attack, wait_for, wait_reports
 from test_isolation import recorded
 from triax.schemas import (
     AttitudeError,
@@ -46,6 +46,10 @@ class Run:
         self.fake_evals: list[EvaluationStats] = []
         self._sub = self.bus.subscribe(EvaluationStats, keys.evaluation(RIG, "fake"),
                                        self.fake_evals.append, all_sources=True)
+
+    def seq(self, service: str) -> int | None:
+        seen = self.watch.snapshot().get((self.run_id, service))
+        return None if seen is None else seen.msg.seq
 
     def counter(self, service: str, name: str) -> int:
         seen = self.watch.snapshot().get((self.run_id, service))
@@ -133,7 +137,7 @@ def test_a_made_up_variant_is_never_scored(run, tmp_path):
                             euler_rad=(0.0, 0.0, 0.0), input_seq=1, input_t_device_ns=1,
                             input_t_host_ns=1)
     _hit(run, tmp_path, keys.attitude(RIG, "fake"), fake, ("evaluator", "recorder"))
-    time.sleep(1.5)  # a few scoring rounds of the evaluator
+    assert wait_reports(run.seq, ["evaluator"])  # a few scoring rounds
     assert run.fake_evals == []
 
 
