@@ -305,7 +305,8 @@ def register(sub) -> None:
         "otherwise), then starts them in "
         "dependency order, prefixes each log line with the service name, restarts a crashed "
         "service with backoff (a usage error, exit 2, stops the run instead), and on "
-        "Ctrl-C/SIGTERM stops them in data-flow order, the recorder and the router last (the "
+        "Ctrl-C/SIGTERM stops them in data-flow order, each once the services still running "
+        "have acknowledged the ends of its streams, the recorder and the router last (the "
         "recording holds every service's last messages); if triax up itself "
         "is killed, each service stops by itself within a second. The run has an id "
         "(printed; --run-id to choose it): its services take only messages of their own run.",
