@@ -131,15 +131,9 @@ class UpRun:
         m = re.search(r"triax up: run (\S+):", self.text)
         return m.group(1) if m else ""
 
-    def watch(self, run_id: str):
-        """``(bus, watch)``: a client session on the run's bus and a HealthWatch of its rig and
-        run (close both)."""
-        from triax.bus import BusSettings, open_bus
-        from triax.status import HealthWatch
-
-        bus = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{self.bus_port}",), mode="client",
-                                   run_id=run_id))
-        return bus, HealthWatch(bus, self.rig, run_id)
+    def watch(self, run_id: str, max_age_s: float | None = None) -> RunWatch:
+        """The run's services' health, from a client session on its bus (close it)."""
+        return RunWatch(self, run_id, max_age_s)
 
     def pid(self, service: str, nth: int = -1) -> int:
         import re
@@ -159,6 +153,42 @@ class UpRun:
                 self.proc.kill()
         self._reader.join(timeout=5)
         return code
+
+
+class RunWatch:
+    """A client session on a `triax up` run's bus (``endpoint``, ``bus``) and a HealthWatch of
+    its rig and run; each service's latest health — None before one, or older than
+    ``max_age_s`` when given."""
+
+    def __init__(self, up: UpRun, run_id: str, max_age_s: float | None = None) -> None:
+        from triax.bus import BusSettings, open_bus
+        from triax.status import HealthWatch
+
+        self.up, self.run_id, self.max_age_s = up, run_id, max_age_s
+        self.endpoint = f"tcp/127.0.0.1:{up.bus_port}"
+        self.bus = open_bus(BusSettings(connect=(self.endpoint,), mode="client",
+                                        run_id=run_id))
+        self.watch = HealthWatch(self.bus, up.rig, run_id)
+
+    def health(self, service: str):
+        seen = self.watch.snapshot().get((self.run_id, service))
+        if seen is None or (self.max_age_s is not None
+                            and time.monotonic() - seen.at > self.max_age_s):
+            return None
+        return seen.msg
+
+    def counter(self, service: str, name: str) -> int:
+        """A counter of its latest health (0 when absent from it; −1 without health)."""
+        h = self.health(service)
+        return -1 if h is None else h.counters.get(name, 0)
+
+    def seq(self, service: str) -> int | None:
+        h = self.health(service)
+        return None if h is None else h.seq
+
+    def close(self) -> None:
+        self.watch.close()
+        self.bus.close()
 
 
 def run_up(argv: list[str], timeout: float):

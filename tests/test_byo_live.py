@@ -44,28 +44,6 @@ def _ingest_counters(got: dict, rig: str) -> dict:
     return got[f"triax/{rig}/health/ingest"][-1].counters
 
 
-def _ingest_health(watch, run_id: str):
-    seen = watch.snapshot().get((run_id, "ingest"))
-    return None if seen is None else seen.msg
-
-
-def _ingest_counter(watch, run_id: str, name: str) -> int:
-    h = _ingest_health(watch, run_id)
-    return -1 if h is None else h.counters.get(name, 0)
-
-
-def _ingest_state(watch, run_id: str) -> str | None:
-    h = _ingest_health(watch, run_id)
-    return None if h is None else h.state
-
-
-def _close(bus, watch) -> None:
-    if watch is not None:
-        watch.close()
-    if bus is not None:
-        bus.close()
-
-
 def _ingest_logged(run: UpRun, text: str, after: int = 0) -> bool:
     return any("ingest" in line and text in line for line in run.lines[after:])
 
@@ -93,10 +71,9 @@ def test_up_with_a_csv_board_on_a_pty_unplugged_and_plugged_back(tmp_path):
             time.sleep(0.005)
         sink.drain()
 
-    bus = watch = None
+    watch = None
     try:
-        run_id = run.wait_running()
-        bus, watch = run.watch(run_id)
+        watch = run.watch(run.wait_running())
         boot(board, 400)
         board.close()  # unplugged
         mark = len(run.lines)
@@ -104,9 +81,10 @@ def test_up_with_a_csv_board_on_a_pty_unplugged_and_plugged_back(tmp_path):
                         or _ingest_logged(run, "cannot open", mark), 30), run.text[-2000:]
         board = PtySink(link)  # plugged back: the board resets
         boot(board, 300)
-        assert wait_for(lambda: _ingest_counter(watch, run_id, "published_imu") >= lines, 30)
+        assert wait_for(lambda: watch.counter("ingest", "published_imu") >= lines, 30)
     finally:
-        _close(bus, watch)
+        if watch is not None:
+            watch.close()
         code = run.stop()
         board.close()
     assert code == 0, run.text[-3000:]
@@ -149,20 +127,19 @@ def test_up_with_a_mavlink_stream_over_udp_stopped_and_restarted(tmp_path):
     run = UpRun(tmp_path / "rec", rig, "--port", f"udpin:127.0.0.1:{port}", "--format",
                 "mavlink", "--variants", ",".join(VARIANTS))
     sent: list[int] = []
-    bus = watch = None
+    watch = None
     try:
-        run_id = run.wait_running()
-        bus, watch = run.watch(run_id)
+        watch = run.watch(run.wait_running())
         # UDP keeps nothing for a socket not yet bound: send once ingest listens
         assert wait_for(lambda: _ingest_logged(run, "reading udpin"), 60), run.text[-2000:]
         _mavlink_sender(port, 300, 5_000_000, sent)
         # the sender is gone: ingest stalls, and goes on
-        assert wait_for(lambda: _ingest_state(watch, run_id) == "stalled", 30)
+        assert wait_for(lambda: getattr(watch.health("ingest"), "state", None) == "stalled", 30)
         _mavlink_sender(port, 200, 0, sent)  # restarted: its clock from 0
-        assert wait_for(lambda: _ingest_counter(watch, run_id, "published_imu") >= len(sent),
-                        30)
+        assert wait_for(lambda: watch.counter("ingest", "published_imu") >= len(sent), 30)
     finally:
-        _close(bus, watch)
+        if watch is not None:
+            watch.close()
         code = run.stop()
     assert code == 0, run.text[-3000:]
     got = _recorded(tmp_path / "rec", rig)

@@ -15,7 +15,7 @@ import math
 import time
 
 import pytest
-from support import UpRun, attack, wait_for, wait_reports
+from support import RunWatch, UpRun, attack, wait_for, wait_reports
 from test_isolation import recorded
 from triax.schemas import (
     AttitudeError,
@@ -26,9 +26,6 @@ from triax.schemas import (
     keys,
 )
 
-from triax.bus import BusSettings, open_bus
-from triax.status import HealthWatch
-
 RIG = "hs1"
 VARIANT = "madgwick"
 FAKE_SESSION = "0badc0de0badc0de0badc0de0badc0de"
@@ -36,32 +33,19 @@ CONSUMERS = ("estimate-madgwick", "evaluator", "recorder", "dashboard")
 pytestmark = [pytest.mark.slow, pytest.mark.bus]
 
 
-class Run:
+class Run(RunWatch):
     def __init__(self, up: UpRun, run_id: str) -> None:
-        self.up, self.run_id = up, run_id
-        self.endpoint = f"tcp/127.0.0.1:{up.bus_port}"
-        self.bus = open_bus(BusSettings(connect=(self.endpoint,), mode="client",
-                                        run_id=run_id))
-        self.watch = HealthWatch(self.bus, RIG, run_id)
+        super().__init__(up, run_id)
         self.fake_evals: list[EvaluationStats] = []
         self._sub = self.bus.subscribe(EvaluationStats, keys.evaluation(RIG, "fake"),
                                        self.fake_evals.append, all_sources=True)
-
-    def seq(self, service: str) -> int | None:
-        seen = self.watch.snapshot().get((self.run_id, service))
-        return None if seen is None else seen.msg.seq
-
-    def counter(self, service: str, name: str) -> int:
-        seen = self.watch.snapshot().get((self.run_id, service))
-        return -1 if seen is None else seen.msg.counters.get(name, 0)
 
     def counters(self, name: str) -> dict[str, int]:
         return {s: self.counter(s, name) for s in CONSUMERS}
 
     def close(self) -> None:
         self._sub.close()
-        self.watch.close()
-        self.bus.close()
+        super().close()
 
 
 @pytest.fixture(scope="module")

@@ -11,34 +11,14 @@ import re
 import signal
 import time
 import urllib.request
-from dataclasses import dataclass
 
 import pytest
-from support import UpRun, wait_for
+from support import RunWatch, UpRun, wait_for
 from test_isolation import recorded
-
-from triax.bus import BusSettings, open_bus
-from triax.status import HealthWatch
 
 RIG = "kf1"
 VARIANTS = ("madgwick", "vqf")
 pytestmark = pytest.mark.slow
-
-
-@dataclass
-class Run:
-    up: UpRun
-    run_id: str
-    watch: HealthWatch
-    bus: object
-
-    def health(self, service: str):
-        seen = self.watch.snapshot().get((self.run_id, service))
-        return None if seen is None or time.monotonic() - seen.at > 3.0 else seen.msg
-
-    def counter(self, service: str, name: str) -> int:
-        h = self.health(service)
-        return -1 if h is None else h.counters.get(name, 0)
 
 
 @pytest.fixture(scope="module")
@@ -47,24 +27,19 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults") / "rec"
     up = UpRun(out, RIG, "--variants", ",".join(VARIANTS))
     try:
-        run_id = up.wait_running()
-        bus = open_bus(BusSettings(connect=(f"tcp/127.0.0.1:{up.bus_port}",), mode="client",
-                                   run_id=run_id))
-        watch = HealthWatch(bus, RIG, run_id)
-        ctx = Run(up, run_id, watch, bus)
+        ctx = up.watch(up.wait_running(), max_age_s=3.0)
         assert wait_for(lambda: ctx.counter("recorder", "written") > 500, 30)
         yield ctx
-        watch.close()
-        bus.close()
+        ctx.close()
     finally:
         up.stop()
 
 
-def _started(run: Run, service: str) -> int:
+def _started(run: RunWatch, service: str) -> int:
     return len(re.findall(rf"{re.escape(service)} \| started \(pid", run.up.text))
 
 
-def kill(run: Run, service: str, keeps_working: dict[str, str], timeout: float = 90) -> str:
+def kill(run: RunWatch, service: str, keeps_working: dict[str, str], timeout: float = 90) -> str:
     """SIGKILL ``service``; it is restarted; while it is away, ``keeps_working`` (service →
     counter) keep counting. Returns the restarted service's session id."""
     old = run.health(service)
