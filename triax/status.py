@@ -142,8 +142,8 @@ def end_report(snapshot: dict, ends: dict[str, object]) -> EndReport:
     ``ends`` (key → :class:`~triax.schemas.StreamEnd` published)."""
     from triax.schemas import keys
 
-    return stream_report(snapshot, {keys.stream(k): e for k, e in ends.items()
-                                    if keys.stream(k) is not None})
+    return stream_report(snapshot, {name: e for k, e in ends.items()
+                                    if (name := keys.stream(k)) is not None})
 
 
 def health_ends(msg) -> dict[str, EndSeen]:
