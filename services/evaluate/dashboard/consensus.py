@@ -274,6 +274,10 @@ class Consensus:
         self._spread.prune(self._t_newest)
 
     # ---- output ---------------------------------------------------------------------------
+    def _sums(self, window: WindowSums) -> tuple[int, np.ndarray]:
+        """A window's (rows, column sums) up to the newest scored time ((0, ()) before any)."""
+        return (0, ()) if self._t_newest is None else window.sums(self._t_newest)
+
     def report(self) -> dict | None:
         """What the page shows (degrees; non-finite → None), or None while no variant is held."""
         self._ready += self._sweep(self.clock())
@@ -283,7 +287,7 @@ class Consensus:
         out = {}
         worst, worst_x = None, -1.0
         for v, st in self.variants.items():
-            n, s = st.window.sums(self._t_newest) if self._t_newest is not None else (0, ())
+            n, s = self._sums(st.window)
             rms = [math.sqrt(x / n) for x in s] if n else [None] * 4
             out[v] = {"roll_deg": _r(rms[0]), "pitch_deg": _r(rms[1]), "yaw_deg": _r(rms[2]),
                       "total_deg": _r(rms[3]), "n_window": n, "n_run": st.n_run,
@@ -292,7 +296,7 @@ class Consensus:
                       "missing": st.missing, "alone": st.alone}
             if n and rms[3] is not None and rms[3] > worst_x:
                 worst, worst_x = v, rms[3]
-        n_sp, sp = self._spread.sums(self._t_newest) if self._t_newest is not None else (0, ())
+        n_sp, sp = self._sums(self._spread)
         return {"window_s": self.window_s, "variants": out,
                 "spread_deg": _r(math.sqrt(sp[0] / n_sp) if n_sp else None),
                 "n_window": n_sp, "worst": worst, "pending": len(self.pending),
