@@ -139,7 +139,12 @@ def ended_counters(ends: dict) -> dict[str, int]:
         if name is not None:
             out[ENDED_PREFIX + name] = end.next_seq
             out[ENDED_PREFIX + name + ENDED_SAMPLES_SUFFIX] = end.samples
-    return {k: v for k, v in out.items() if len(k) <= MAX_NAME_LEN}
+    return _named(out)
+
+
+def _named(counters: dict[str, int]) -> dict[str, int]:
+    """The counters whose names fit a health message (a long stream name drops its own)."""
+    return {k: v for k, v in counters.items() if len(k) <= MAX_NAME_LEN}
 
 
 class EndAcks:
@@ -173,7 +178,7 @@ class EndAcks:
             out[EOS_PREFIX + name] = next_seq
             out[EOS_PREFIX + name + EOS_TAKEN_SUFFIX] = taken
             out[EOS_PREFIX + name + EOS_SOURCE_SUFFIX] = src
-        return {k: v for k, v in out.items() if len(k) <= MAX_NAME_LEN}
+        return _named(out)
 
 
 class HealthReporter:
