@@ -8,6 +8,7 @@ import pydantic
 import pytest
 from test_filters import RATE, TRUTH_EULER, euler_to_quat, random_motion, sensors
 from triax.services.estimate import PEERS, VARIANTS, Variant, filter_class, make_filter
+from triax.services.estimate import error_budget
 from triax.services.estimate import kernels as K
 from triax.services.estimate.jit import kernel
 from triax.services.estimate.layout import Derived, Layout, Var
@@ -95,6 +96,8 @@ _NEEDS = {
     "rest_max_s": {"rest_max_s": 0.6},
     "rest_min_s": {"rest_min_s": 0.5},
     "mag_delay_s": {},
+    # the magnetometer error's decorrelation matters when there is such an error (ekf_dcm: off)
+    "budget_mag_err_angle_rad": {"budget_mag_err": 0.1},
     # eskf: the initial bias std matters when no rest calibration has narrowed it
     "gyro_bias_std_rad_s": {"gyro_bias_from_rest": False},
     # its own rest detection works after the initial rest (without it, during that rest, which
@@ -135,13 +138,19 @@ def test_every_parameter_changes_the_output(name):
     cls = VARIANTS[name].Params
     for field in cls.model_fields:
         setup = {k: v for k, v in _NEEDS.get(field, {}).items() if k in cls.model_fields}
-        base = make_filter(name, RATE, setup).run(gyr, acc, mag, timestamps_s=t)
+        f0 = make_filter(name, RATE, setup)
+        base = f0.run(gyr, acc, mag, timestamps_s=t)
         value = _VALUES.get(field, _perturbed(cls(**setup), field))
         if field in setup and setup[field] == value:
             value = _perturbed(cls(**setup), field)
-        out = make_filter(name, RATE, {**setup, field: value}).run(gyr, acc, mag,
-                                                                   timestamps_s=t)
-        if name in _UNUSED.get(field, ()):
+        f1 = make_filter(name, RATE, {**setup, field: value})
+        out = f1.run(gyr, acc, mag, timestamps_s=t)
+        if field in error_budget.FIELDS:  # the reported covariance, and nothing estimated
+            np.testing.assert_array_equal(out.quat, base.quat)
+            s0, s1 = f0.state(), f1.state()
+            assert not (np.array_equal(s0.E_tilt, s1.E_tilt)
+                        and np.array_equal(s0.E_head, s1.E_head)), field
+        elif name in _UNUSED.get(field, ()):
             np.testing.assert_array_equal(out.quat, base.quat)
         else:
             assert np.abs(out.quat - base.quat).max() > 1e-9, field

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 
+from . import error_budget as B
 from . import kernels as K
 from .jit import kernel
 from .layout import Derived, Var
@@ -272,13 +273,24 @@ STATE = (
     Var("adapt_alpha", (), "1 − e^(−dt/acc_adaptive_tau_s)", public=False),
     Var("r_scale", (), "1/(dt·noise_rate_hz): the measurement variances' factor at this dt",
         public=False),
+    Var("E_tilt", (6, 6), "KF1: the covariance of the error the sensors' unmodelled errors "
+        "cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
+    Var("D_tilt", (6, B.NP), "KF1: the error's covariance with the gyro bias, gyro scale factor "
+        "and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget)"),
+    Var("E_head", (6, 6), "KF2: as E_tilt; the covariance is P_head + E_head"),
+    Var("D_head", (6, B.NP), "KF2: as D_tilt, columns 6..8 the magnetometer's row-2 "
+        "error, 9 its delay"),
 )
 #: ekf_dcm_ext: KF1 with the external-acceleration states
 STATE_EXT = (
     Var("x_tilt", 9, "KF1 state [c3 (row 3 of C: gravity direction, body), ω (rad/s), a_e "
         "(external acceleration, g)]"),
     Var("P_tilt", (9, 9), "KF1 covariance (c3 block 0:3, ω block 3:6, a_e block 6:9)"),
-    *STATE[2:],
+    *(v for v in STATE[2:] if v.name not in ("E_tilt", "D_tilt")),
+    Var("E_tilt", (9, 9), "KF1: the covariance of the error the sensors' unmodelled errors "
+        "cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
+    Var("D_tilt", (9, B.NP), "KF1: the error's covariance with the gyro bias, gyro scale factor "
+        "and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget)"),
 )
 WORK = (
     Var("M", (3, 9), "rows 0..2 of Φ·P during the time update"),
@@ -290,6 +302,8 @@ WORK = (
     Var("z", 3, "a measured row of C"),
     Var("c1", 3, "row 1 of C (north, body)"),
     Var("c2", 3, "row 2 of C at init"),
+    Var("V", (2, 9), "error_budget scratch"),
+    Var("g_delay", 3, "error_budget: row 2's change per second of delay, −c2 × ω"),
 )
 DERIVED = (
     Derived("r_gyr", lambda p: p.gyro_noise_rad_s**2, "gyro variance (rad/s)²"),
@@ -302,6 +316,16 @@ DERIVED = (
     Derived("mag_dip_tol_rad", lambda p: math.radians(p.mag_dip_tol_deg), "dip tolerance (rad)"),
     Derived("var_tilt0", lambda p: p.init_tilt_std**2, "initial variance of row 3"),
     Derived("var_head0", lambda p: p.init_heading_std**2, "initial variance of row 2"),
+    Derived("var_bud_gb", lambda p: p.budget_gyro_bias_rad_s**2, "gyro bias variance"),
+    Derived("var_bud_gs", lambda p: p.budget_gyro_scale**2, "gyro scale-factor variance"),
+    Derived("var_bud_ab", lambda p: p.budget_acc_bias_g**2, "accelerometer bias variance"),
+    Derived("var_bud_me", lambda p: p.budget_mag_err**2, "magnetometer row-2 error variance"),
+    Derived("var_bud_md", lambda p: p.budget_mag_delay_s**2 / 3.0,
+            "mean square of a delay uniform on [0, budget_mag_delay_s] (s²)"),
+    Derived("has_budget", lambda p: float(any((p.budget_gyro_bias_rad_s, p.budget_gyro_scale,
+                                                 p.budget_acc_bias_g, p.budget_mag_err,
+                                                 p.budget_mag_delay_s))),
+            "1 when any error_budget term is set"),
 )
 DERIVED_EXT = (
     *DERIVED,
@@ -322,6 +346,10 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         K.rows_from_quat(q, c1, c2, c3)
         init_row(x1, s.P_tilt, c3, p.var_tilt0, p.r_gyr, p.var_ext if ext else 0.0)
         init_row(x2, s.P_head, c2, p.var_head0 if has_mag else 1.0, p.r_gyr, 0.0)
+        s.E_tilt[:] = 0.0
+        s.D_tilt[:] = 0.0
+        s.E_head[:] = 0.0
+        s.D_head[:] = 0.0
         s.has_mag_ref = False
         s.acc_norm_dev_lp = 0.0
         s.acc_nis = 0.0
@@ -354,8 +382,13 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         rs = s.r_scale  # white sensor noise: its per-sample variance scales as 1/dt
         decay = s.ext_decay
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
+        budget = p.has_budget > 0.0
+        if budget:
+            B.budget_predict(x1, s.E_tilt, s.D_tilt, dt, decay, 1.0)
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
+        if budget:
+            B.budget_gyro(s.E_tilt, s.D_tilt, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs)
         m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
@@ -387,19 +420,33 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             else:
                 gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
                 m = 6
+                if budget:
+                    B.budget_meas(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
+                                  w.g_delay, 0.0)
         else:
             flags |= K.F_ACC_REJECTED
         downdate(P1, U, W, m)
         K.normalize3(x1[0:3])
+        if budget:
+            B.budget_project(s.E_tilt, s.D_tilt, x1[0:3])
         return flags
 
     @kernel(inline=True)
     def heading(s, p, w, gyr, mag, use_mag, dt):
         """KF2: row 2 from the gyro and the tilt-compensated magnetometer."""
         x2, P2, U, W, z, c1 = s.x_head, s.P_head, w.U_head, w.W_head, w.z, w.c1
+        budget = p.has_budget > 0.0
+        if budget:
+            # a body-fixed field error, seen in the earth frame, decorrelates as the body turns
+            md = 1.0
+            if p.budget_mag_err_angle_rad > 0.0:
+                md = math.exp(-dt * K.norm3(gyr) / p.budget_mag_err_angle_rad)
+            B.budget_predict(x2, s.E_head, s.D_head, dt, 1.0, md)
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
+        if budget:
+            B.budget_gyro(s.E_head, s.D_head, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs)
         c3 = s.x_tilt[0:3]
         if not (use_mag and K.north_row(mag, c3, c1) > 1e-9):
             downdate(P2, U, W, 3)
@@ -417,6 +464,11 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             innov_sq += (z[i] - x2[i]) ** 2
         s.mag_innov_sq = innov_sq
         gain_triple(x2, P2, U, W, 3, 0, -1, z[0], z[1], z[2], r_mag)
+        if budget:
+            K.cross_into(x2, gyr, w.g_delay)  # the row's rate is c2 × ω: delay δ costs −δ·that
+            for i in range(3):
+                w.g_delay[i] = -w.g_delay[i]
+            B.budget_meas(s.E_head, s.D_head, w.V, W, -1, p.var_bud_me, w.g_delay, p.var_bud_md)
         downdate(P2, U, W, 6)
         return flags
 
@@ -426,6 +478,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         flags |= heading(s, p, w, gyr, mag, use_mag, dt)
         c3, c2, c1 = s.x_tilt[0:3], s.x_head[0:3], w.c1
         orthonormal_rows(c3, c2, c1)
+        if p.has_budget > 0.0:
+            B.budget_project(s.E_head, s.D_head, c3)
+            B.budget_project(s.E_head, s.D_head, c2)
         K.quat_from_rows(c1, c2, c3, s.q)
         return flags
 

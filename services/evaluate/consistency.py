@@ -86,7 +86,8 @@ def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
         return out
     C = quat_to_matrix(q_true_ned)
     c3t, c2t = C[2], C[1]
-    x, P = st.x_tilt, st.P_tilt
+    x, P = st.x_tilt, st.P_tilt + st.E_tilt
+    P_head = st.P_head + st.E_head
     c3 = x[0:3] / np.linalg.norm(x[0:3])
     T = _tangent(c3)
     out["tilt"] = _nees(T @ (c3t - c3), T @ P[0:3, 0:3] @ T.T)
@@ -94,7 +95,7 @@ def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
     c1 = np.cross(c2, c3)
     c1 /= np.linalg.norm(c1)
     out["heading"] = _nees(np.array([c1 @ (c2t - c2)]),
-                           np.array([[c1 @ st.P_head[0:3, 0:3] @ c1]]))
+                           np.array([[c1 @ P_head[0:3, 0:3] @ c1]]))
     out["acc_nis"] = float(st.acc_nis)
     if variant == "ekf_dcm_ext":
         ae = -np.asarray(acc_true) / GRAVITY_M_S2 - c3t

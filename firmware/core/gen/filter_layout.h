@@ -229,6 +229,10 @@ typedef struct {
     float ext_decay;  /* e^(−dt/ext_acc_tau_s) */
     float adapt_alpha;  /* 1 − e^(−dt/acc_adaptive_tau_s) */
     float r_scale;  /* 1/(dt·noise_rate_hz): the measurement variances' factor at this dt */
+    float E_head[6][6];  /* KF2: as E_tilt; the covariance is P_head + E_head */
+    float D_head[6][10];  /* KF2: as D_tilt, columns 6..8 the magnetometer's row-2 error, 9 its delay */
+    float E_tilt[9][9];  /* KF1: the covariance of the error the sensors' unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt */
+    float D_tilt[9][10];  /* KF1: the error's covariance with the gyro bias, gyro scale factor and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget) */
 } dcm_ext_state_t;
 
 typedef struct {
@@ -241,6 +245,8 @@ typedef struct {
     float z[3];  /* a measured row of C */
     float c1[3];  /* row 1 of C (north, body) */
     float c2[3];  /* row 2 of C at init */
+    float V[2][9];  /* error_budget scratch */
+    float g_delay[3];  /* error_budget: row 2's change per second of delay, −c2 × ω */
 } dcm_ext_work_t;
 
 typedef struct {
@@ -258,6 +264,12 @@ typedef struct {
     float acc_adaptive_tau_s;  /* Time constant of that low-pass (s). */
     float acc_nis_gate;  /* Innovation gate on the accelerometer: a triple whose normalised innovation squared νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds; state acc_nis) exceeds this is not fused (flag ACC_REJECTED); e.g. 11.34 rejects 1 % of consistent triples. 0 = off, the default: with the shipped variances the mean NIS is ≈ 0.05, so it never fires, and without the adaptive variance it does not make up for it (docs/accuracy.md, 2026-12-23). Not in the firmware's C port. */
     float noise_rate_hz;  /* The sampling rate (Hz) at which the std's above hold: BROAD's 285.7 Hz, where they were tuned. At another rate the gyro's and the accelerometer's variances (gyro_noise_rad_s, acc_noise_g: white sensor noise, whose per-sample variance is density² × rate) are scaled by rate / noise_rate_hz, so the filter's confidence does not grow with its rate; the terms that stand for coloured errors (acc_dynamic_noise_g, the adaptive variance, mag_noise, mag_disturbed_noise) are per sample at any rate. 0: every std per sample. */
+    float budget_gyro_bias_rad_s;  /* As in ekf_dcm; on here. */
+    float budget_gyro_scale;  /* As in ekf_dcm; on here. */
+    float budget_acc_bias_g;  /* As in ekf_dcm; on here. */
+    float budget_mag_err;  /* As in ekf_dcm; on here. */
+    float budget_mag_err_angle_rad;  /* The rotation over which that error decorrelates (rad): a body-fixed error seen in the earth frame changes as the body turns. 0: constant. */
+    float budget_mag_delay_s;  /* As in ekf_dcm; on here. */
     float init_tilt_std;  /* Initial std of row 3 (≈ rad). */
     float init_heading_std;  /* Initial std of row 2 (≈ rad). */
     float ext_acc_tau_s;  /* Correlation time τ of the external acceleration (s). */
@@ -270,10 +282,16 @@ typedef struct {
     float mag_dip_tol_rad;  /* dip tolerance (rad) */
     float var_tilt0;  /* initial variance of row 3 */
     float var_head0;  /* initial variance of row 2 */
+    float var_bud_gb;  /* gyro bias variance */
+    float var_bud_gs;  /* gyro scale-factor variance */
+    float var_bud_ab;  /* accelerometer bias variance */
+    float var_bud_me;  /* magnetometer row-2 error variance */
+    float var_bud_md;  /* mean square of a delay uniform on [0, budget_mag_delay_s] (s²) */
+    float has_budget;  /* 1 when any error_budget term is set */
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 325847517e5d) */
+/* ekf_dcm_ext's default parameters (digest 49126faa4412) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.1f, \
@@ -289,6 +307,12 @@ typedef struct {
     .acc_adaptive_tau_s = 0.5f, \
     .acc_nis_gate = 0.0f, \
     .noise_rate_hz = 285.714286f, \
+    .budget_gyro_bias_rad_s = 0.00035f, \
+    .budget_gyro_scale = 0.01f, \
+    .budget_acc_bias_g = 0.03f, \
+    .budget_mag_err = 0.1f, \
+    .budget_mag_err_angle_rad = 1.0f, \
+    .budget_mag_delay_s = 0.02f, \
     .init_tilt_std = 0.05f, \
     .init_heading_std = 0.2f, \
     .ext_acc_tau_s = 0.098f, \
@@ -301,8 +325,14 @@ typedef struct {
     .mag_dip_tol_rad = 0.0872664626f, \
     .var_tilt0 = 0.0025f, \
     .var_head0 = 0.04f, \
+    .var_bud_gb = 1.225e-07f, \
+    .var_bud_gs = 0.0001f, \
+    .var_bud_ab = 0.0009f, \
+    .var_bud_me = 0.01f, \
+    .var_bud_md = 0.000133333333f, \
+    .has_budget = 1.0f, \
     .var_ext = 0.024964f }
 
-#define DCM_EXT_PARAMS_DIGEST "325847517e5d"
+#define DCM_EXT_PARAMS_DIGEST "49126faa4412"
 
 #endif

@@ -70,6 +70,28 @@ class DcmParams(CommonParams):
         "filter's confidence does not grow with its rate; the terms that stand for coloured "
         "errors (acc_dynamic_noise_g, the adaptive variance, mag_noise, "
         "mag_disturbed_noise) are per sample at any rate. 0: every std per sample.")
+    # the error budget: the sensors' errors the filter does not model, which widen the covariance
+    # it reports (P + E, services/estimate/error_budget.py) and change nothing else. Off here
+    # (it triples the cost per sample); ekf_dcm_ext has it on
+    budget_gyro_bias_rad_s: float = Field(
+        0.0, ge=0, description="Std of the gyro bias left after the rest "
+        "calibration (rad/s): the datasheet's bias instability. Reported covariance only.")
+    budget_gyro_scale: float = Field(
+        0.0, ge=0, description="Std of the gyro's scale-factor error (fraction). "
+        "Reported covariance only.")
+    budget_acc_bias_g: float = Field(
+        0.0, ge=0, description="Std of the accelerometer's bias (g): the "
+        "datasheet's zero-g offset. Reported covariance only.")
+    budget_mag_err: float = Field(
+        0.0, ge=0, description="Std of the error of the magnetometer's measured "
+        "row 2 (≈ rad of heading): hard/soft-iron residuals. Reported covariance only.")
+    budget_mag_err_angle_rad: float = Field(
+        1.0, ge=0, description="The rotation over which that error decorrelates "
+        "(rad): a body-fixed error seen in the earth frame changes as the body turns. 0: "
+        "constant.")
+    budget_mag_delay_s: float = Field(
+        0.0, ge=0, description="The magnetometer's latency behind the gyro, at "
+        "most (s): the field seen is the body's that long ago. Reported covariance only.")
     init_tilt_std: float = Field(0.05, gt=0, description="Initial std of row 3 (≈ rad).")
     init_heading_std: float = Field(0.2, gt=0, description="Initial std of row 2 (≈ rad).")
 

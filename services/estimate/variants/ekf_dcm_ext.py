@@ -41,6 +41,15 @@ class DcmExtParams(DcmParams):
     ang_acc_psd: float = Field(56.23, gt=0, description="As in ekf_dcm.")
     acc_dynamic_noise_g: float = Field(1.0, gt=0, description="As in ekf_dcm.")
     mag_noise: float = Field(3.0, gt=0, description="As in ekf_dcm.")
+    # the error budget on (ekf_dcm's fields): a consumer MEMS IMU's datasheet after the rest
+    # calibration (the sim's "consumer" chip: bias instability 0.02 °/s, scale 1 %, zero-g offset
+    # 30 mg, magnetometer delay 20 ms) and BROAD's median magnetometer heading error 0.1 rad
+    # (docs/accuracy.md, 2026-12-24). Set them from your IMU's datasheet
+    budget_gyro_bias_rad_s: float = Field(3.5e-4, ge=0, description="As in ekf_dcm; on here.")
+    budget_gyro_scale: float = Field(0.01, ge=0, description="As in ekf_dcm; on here.")
+    budget_acc_bias_g: float = Field(0.03, ge=0, description="As in ekf_dcm; on here.")
+    budget_mag_err: float = Field(0.1, ge=0, description="As in ekf_dcm; on here.")
+    budget_mag_delay_s: float = Field(0.02, ge=0, description="As in ekf_dcm; on here.")
     mag_disturbed_noise: float = Field(
         30.0, gt=0, description="As in ekf_dcm: ten times mag_noise, so a field judged "
         "disturbed (dip/norm) is all but ignored.")

@@ -1,0 +1,170 @@
+"""The DCM cascades' error budget (services/estimate/error_budget.py): the covariance of the error
+that sensor errors the filter does not model cause.
+
+Checked three ways: each kernel against the augmented covariance formed densely; a whole run
+against finite differences (the same data run again with one sensor error added: the change of
+the estimate is that error's sensitivity, and ``E`` must equal the sum of their outer products);
+and the filter's estimate and own covariance, which the budget must not touch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from triax.services.estimate import dcm_rows, make_filter
+from triax.services.estimate import error_budget as B
+from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
+
+from tests.test_covariance_longrun import fast_motion
+from triax.conventions import GRAVITY_M_S2
+
+OFF = {"budget_gyro_bias_rad_s": 0.0, "budget_gyro_scale": 0.0, "budget_acc_bias_g": 0.0,
+       "budget_mag_err": 0.0, "budget_mag_delay_s": 0.0}
+#: ekf_dcm_ext's defaults (ekf_dcm's are OFF)
+ON = {k: DcmExtParams.model_fields[k].default for k in OFF}
+
+
+def _spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T / n + np.eye(n) * 0.1
+
+
+@pytest.mark.parametrize("n", [6, 9])
+def test_predict_is_phi_e_phi_t_and_phi_d_lambda(n):
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=n)
+    x[0:3] /= np.linalg.norm(x[0:3])
+    dt, tau, d_meas = 0.01, 0.1, 0.97
+    E, D = _spd(rng, n), rng.normal(size=(n, B.NP))
+    phi = dcm_rows.row_jacobian(x, dt, tau if n > 6 else math.inf)
+    lam = np.ones(B.NP)
+    lam[B.MEAS:B.MEAS + 3] = d_meas
+    want_e, want_d = phi @ E @ phi.T, phi @ D * lam
+    decay = math.exp(-dt / tau) if n > 6 else 1.0
+    B.budget_predict(x, E, D, dt, decay, d_meas)
+    np.testing.assert_allclose(E, want_e, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(D, want_d, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("j, c1", [(-1, -1), (7, -1), (-1, B.DELAY), (8, B.GYRO_SCALE + 1)])
+def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1):
+    """``z = hᵀx + g0·p[c0] + g1·p[c1] + v`` fused with any gain w: the augmented error
+    ``[x̃, p]`` goes through ``[[I − w hᵀ, −w gᵀ], [0, I]]``; E is its x block less the filter's
+    own Joseph-form P, D its cross block."""
+    rng = np.random.default_rng(3 + j + c1)
+    n, i, c0 = 9, 1, B.MEAS + 1
+    P, E, D = _spd(rng, n), 0.3 * _spd(rng, n), 0.2 * rng.normal(size=(n, B.NP))
+    var = rng.uniform(0.5, 2.0, size=B.NP)
+    g = np.zeros(B.NP)
+    g[c0] = 1.3
+    if c1 >= 0:
+        g[c1] = -0.7
+    h = np.zeros(n)
+    h[i] = 1.0
+    if j >= 0:
+        h[j] = 1.0
+    w, r = rng.normal(size=n) * 0.3, 0.4
+    sigma = np.diag(var)
+    # the whole error's covariance, formed densely
+    ya = np.block([[P + E, D], [D.T, sigma]])
+    t = np.block([[np.eye(n) - np.outer(w, h), -np.outer(w, g)],
+                  [np.zeros((B.NP, n)), np.eye(B.NP)]])
+    wa = np.concatenate([w, np.zeros(B.NP)])
+    ya = t @ ya @ t.T + r * np.outer(wa, wa)
+    a = np.eye(n) - np.outer(w, h)
+    p_after = a @ P @ a.T + r * np.outer(w, w)
+    V = np.zeros((2, 9))
+    B.budget_scalar(E, D, V, w, i, j, c0, g[c0], var[c0], c1, g[c1] if c1 >= 0 else 0.0,
+                    var[c1] if c1 >= 0 else 0.0)
+    np.testing.assert_allclose(E, ya[:n, :n] - p_after, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(D, ya[:n, n:], rtol=1e-10, atol=1e-12)
+
+
+RATE, N = 200.0, 6000
+
+
+@pytest.fixture(scope="module")
+def motion():
+    gyr, acc, mag, _ = fast_motion(N, RATE, seed=4)
+    return gyr, acc, mag
+
+
+def _run(name, gyr, acc, mag, **params):
+    f = make_filter(name, RATE, {**OFF, **params})
+    q = f.run(gyr, acc, mag).quat
+    return q, f.state()
+
+
+def _tangent_rows(st):
+    """The estimate's tilt and heading rows, and the unit vectors their errors are read along
+    (as services/evaluate/consistency.py does)."""
+    c3 = st.x_tilt[0:3] / np.linalg.norm(st.x_tilt[0:3])
+    c2 = st.x_head[0:3]
+    c1 = np.cross(c2, c3)
+    return c3, c2, c1 / np.linalg.norm(c1)
+
+
+#: a small error of each source, and how it is added to the sensors (sensitivity: linear in it)
+SOURCES = {
+    "gyro bias": ("budget_gyro_bias_rad_s", 2e-4,
+                  lambda g, a, m, k, s: (g + s * np.eye(3)[k], a, m)),
+    "gyro scale": ("budget_gyro_scale", 1e-3,
+                   lambda g, a, m, k, s: (g * (1 + s * np.eye(3)[k]), a, m)),
+    "accelerometer bias": ("budget_acc_bias_g", 2e-3,
+                           lambda g, a, m, k, s: (g, a - s * GRAVITY_M_S2 * np.eye(3)[k], m)),
+}
+
+
+def _sensitivities(name, motion, source, **params):
+    """(E of the run with the source's budget, Σ_k Δx_k Δx_kᵀ of the runs with the error added
+    along each axis k), each as (tilt 2×2, heading) along the rows' tangents."""
+    field, sigma, add = SOURCES[source]
+    gyr, acc, mag = motion
+    _, base = _run(name, gyr, acc, mag, **params)
+    _, st = _run(name, gyr, acc, mag, **params, **{field: sigma})
+    c3, c2, c1 = _tangent_rows(base)
+    T = np.stack([np.cross(c3, c1), c1])  # two unit vectors normal to c3
+    want_tilt, want_head = np.zeros((2, 2)), 0.0
+    for k in range(3):
+        _, pert = _run(name, *add(gyr, acc, mag, k, sigma), **params)
+        d3 = pert.x_tilt[0:3] / np.linalg.norm(pert.x_tilt[0:3]) - c3
+        want_tilt += np.outer(T @ d3, T @ d3)
+        want_head += (c1 @ (pert.x_head[0:3] - c2)) ** 2
+    got = (T @ st.E_tilt[0:3, 0:3] @ T.T, c1 @ st.E_head[0:3, 0:3] @ c1)
+    return got, (want_tilt, want_head)
+
+
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+@pytest.mark.parametrize("source", list(SOURCES))
+def test_the_tilt_budget_matches_finite_differences_of_a_whole_run(motion, name, source):
+    (got, _), (want, _) = _sensitivities(name, motion, source)
+    assert np.trace(want) > 1e-12  # the error reaches the tilt at all
+    np.testing.assert_allclose(got, want, rtol=0.1, atol=0.05 * np.trace(want))
+
+
+@pytest.mark.parametrize("source", ["gyro bias", "gyro scale"])
+def test_the_heading_budget_matches_finite_differences_of_a_whole_run(motion, source):
+    """KF2's budget carries the gyro's errors through KF2 alone, not through the tilt KF1 hands
+    it (the cascade keeps no covariance between the two): so KF1 is held to the accelerometer
+    here, where the gyro's errors do not reach the tilt."""
+    pinned = {"acc_noise_g": 1e-6, "acc_adaptive_gain": 0.0, "acc_threshold": 1e9}
+    (_, got), (_, want) = _sensitivities("ekf_dcm", motion, source, **pinned)
+    assert want > 1e-12
+    assert got == pytest.approx(want, rel=0.1)
+
+
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+def test_the_budget_changes_no_estimate_and_no_own_covariance(motion, name):
+    gyr, acc, mag = motion
+    q_off, off = _run(name, gyr, acc, mag)
+    q_on, on = _run(name, gyr, acc, mag, **ON)
+    assert all(ON.values())
+    np.testing.assert_array_equal(q_on, q_off)
+    np.testing.assert_array_equal(on.P_tilt, off.P_tilt)
+    np.testing.assert_array_equal(on.P_head, off.P_head)
+    assert not off.E_tilt.any() and not off.E_head.any()  # off: nothing carried
+    assert np.trace(on.E_tilt[0:3, 0:3]) > 0 and np.trace(on.E_head[0:3, 0:3]) > 0
+    for E in (on.E_tilt, on.E_head):
+        np.testing.assert_allclose(E, E.T, atol=1e-15)
+        assert np.linalg.eigvalsh(0.5 * (E + E.T)).min() > -1e-12
