@@ -119,6 +119,42 @@ def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
     assert only.startswith("sim000_")  # the one recording, named as the most overconfident
     assert main(["evaluate", str(tmp_path), "--nees"]) == 2
     assert "--nees needs --sim-suite" in capsys.readouterr().err
+    # the chip's error budget: ekf_dcm's covariance (no budget by default) widens, so its
+    # tilt and heading NEES fall; the NIS (the filter's own S) stays
+    out2 = tmp_path / "r2.json"
+    assert main(["evaluate", "--sim-suite", "1", "--filters", "ekf_dcm", "--nees",
+                 "--nees-datasheet", "--quiet", "--json", str(out2)]) == 0
+    with_ds = {c["check"]: c["mean_anees"]
+               for c in json.loads(out2.read_text())["consistency"]["ekf_dcm"]["all"]}
+    without = {c["check"]: c["mean_anees"] for c in cons["ekf_dcm"]["all"]}
+    assert with_ds["tilt"] < without["tilt"] and with_ds["heading"] < without["heading"]
+    assert with_ds["acc_nis"] == without["acc_nis"]
+    capsys.readouterr()
+    assert main(["evaluate", "--sim-suite", "1", "--nees-datasheet"]) == 2
+    assert "--nees-datasheet needs --nees" in capsys.readouterr().err
+
+
+def test_the_datasheet_budget_follows_the_chips_error_model():
+    """Every budget field of the DCM cascades, each from its terms: the warming chip's gyro bias
+    is the consumer chip's with its temperature drift added; the badly calibrated magnetometer's
+    error and delay are the largest; the industrial chip's figures are the smallest."""
+    from triax.services.estimate import error_budget
+    from triax.services.evaluate.sim_suite import datasheet_budget
+    from triax.services.ingest.sim import ERROR_MODELS
+
+    b = {m: datasheet_budget(m, 90.0) for m in ERROR_MODELS}
+    assert set(b["consumer"]) == set(error_budget.FIELDS) - {"budget_mag_err_angle_rad"}
+    assert b["warming"]["budget_gyro_bias_rad_s"] > 2 * b["consumer"]["budget_gyro_bias_rad_s"]
+    assert b["warming"]["budget_gyro_scale"] == b["consumer"]["budget_gyro_scale"]
+    for f in b["consumer"]:
+        assert b["industrial"][f] < b["consumer"][f], f
+    assert max(b, key=lambda m: b[m]["budget_mag_err"]) == "distorted_mag"
+    assert max(b, key=lambda m: b[m]["budget_mag_delay_s"]) == "distorted_mag"
+    # the consumer's zero-g offset of 30 mg dominates its accelerometer term
+    assert b["consumer"]["budget_acc_bias_g"] == pytest.approx(0.0336, abs=5e-4)
+    # a longer recording: the random walks have longer to grow
+    assert (datasheet_budget("industrial", 120.0)["budget_gyro_bias_rad_s"]
+            > b["industrial"]["budget_gyro_bias_rad_s"])
 
 
 def test_verdicts_name_the_recordings_a_pooled_mean_hides():

@@ -75,6 +75,11 @@ def _nees_arg(p) -> None:
                    "accelerometer), Bar-Shalom's 95 %% band test (services/evaluate/"
                    "consistency.py), and each recording's own NEES / n with the most "
                    "overconfident recordings named")
+    p.add_argument("--nees-datasheet", action="store_true",
+                   help="with --nees: set ekf_dcm's and ekf_dcm_ext's error budget (budget_*: "
+                   "the sensor errors their covariance allows for) per recording from its "
+                   "chip's error model, as its datasheet would give it, over their defaults "
+                   "and --params (sim_suite.datasheet_budget)")
 
 
 def _sim_trials(args, names=None):
@@ -490,6 +495,8 @@ def run(args) -> int:
         return _error("give DATA_DIR or --sim-suite N (not both)")
     if args.nees and not args.sim_suite:
         return _error("--nees needs --sim-suite N (the truth it checks against)")
+    if args.nees_datasheet and not args.nees:
+        return _error("--nees-datasheet needs --nees")
     if data_dir is None or args.format in RECORDING_FORMATS:
         pass  # the suite, or a file or a directory: the reader says what it needs
     elif data_dir.is_file():
@@ -570,7 +577,8 @@ def run(args) -> int:
         sims = load_suite_with_truth(args.sim_suite, args.sim_seed)
         if args.trials:
             sims = [s for s in sims if s.trial.name in set(args.trials.split(","))]
-        result["consistency"] = suite_consistency(kalman, sims, params)
+        result["consistency"] = suite_consistency(kalman, sims, params,
+                                                   datasheet=args.nees_datasheet)
         sys.stdout.write("\n" + format_consistency(result["consistency"]))
     if args.json:
         out = Path(args.json)

@@ -192,16 +192,33 @@ def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
     return out
 
 
+#: the variants with an error budget (services/estimate/error_budget.py)
+BUDGETED = ("ekf_dcm", "ekf_dcm_ext")
+
+
+def _params_for(variant: str, params, sim, datasheet: bool):
+    """``params`` of the variant, and with ``datasheet`` the recording's error budget from its
+    chip (:func:`.sim_suite.datasheet_budget`) over them."""
+    if not (datasheet and variant in BUDGETED):
+        return params
+    from .sim_suite import datasheet_budget
+
+    given = params.model_dump() if hasattr(params, "model_dump") else dict(params or {})
+    return {**given, **datasheet_budget(sim.entry.errors, sim.entry.duration_s)}
+
+
 def suite_consistency(variants: list[str], sims: list, params: dict | None = None,
-                      jobs: int = 1, groups: bool = True) -> dict:
-    """Every variant's verdicts over the suite ``sims``, and (``groups``) per error model."""
+                      jobs: int = 1, groups: bool = True, datasheet: bool = False) -> dict:
+    """Every variant's verdicts over the suite ``sims``, and (``groups``) per error model;
+    ``datasheet``: the DCM cascades' error budget set per recording from its chip."""
     from concurrent.futures import ThreadPoolExecutor
 
     params = params or {}
     out: dict = {}
     for v in variants:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
-            runs = list(pool.map(lambda s, v=v: run_nees(v, s, params.get(v)), sims))
+            runs = list(pool.map(lambda s, v=v: run_nees(
+                v, s, _params_for(v, params.get(v), s, datasheet)), sims))
         names = [s.trial.name for s in sims]
         res = {"all": [x.as_dict() for x in verdicts(v, runs, names)]}
         if groups:

@@ -27,6 +27,7 @@ new suite rather than reading a stale one.
 from __future__ import annotations
 
 import hashlib
+import math
 import inspect
 import os
 from dataclasses import dataclass
@@ -91,6 +92,42 @@ def entries(n: int, seed: int = 0) -> list[Entry]:
             taps=bool(rng.uniform() < TAP_PROBABILITY), rate_hz=rate,
             duration_s=float(round(rng.uniform(*DURATION_RANGE_S), 1))))
     return out
+
+
+def datasheet_budget(errors: str, duration_s: float) -> dict[str, float]:
+    """The DCM cascades' error budget (``budget_*``, services/estimate/error_budget.py) for a
+    recording of ``duration_s`` from the chip of error model ``errors``, as its datasheet would
+    give it — what a user would set, not a fit. Each a root sum of squares of that model's terms:
+
+    - gyro bias: the bias instability, the random walk's RMS over the recording (``rw·√(T/2)``)
+      and the temperature coefficient times the mean warming (the rest calibration takes the
+      initial bias);
+    - gyro scale: the scale-factor error and the axis misalignment, twice (the two other axes'
+      rates, taken as large as the axis's own);
+    - accelerometer bias: its bias, random walk and temperature terms, and scale and axis
+      errors on 1 g;
+    - magnetometer: the hard-iron residual over the horizontal field and the soft-iron error on
+      the whole field over the horizontal one (the heading error each makes); its delay.
+    """
+    from triax.services.ingest.sim import _INC, _TOT as _TOT_GAUSS, ERROR_MODELS
+
+    em = ERROR_MODELS[errors]
+    T = duration_s
+    warm = em.temp_rise_c * (1.0 - em.temp_tau_s / T * (1.0 - math.exp(-T / em.temp_tau_s)))
+    gb = math.hypot(em.gyro_bias_instability_dps, em.gyro_bias_rw_dps_rts * math.sqrt(T / 2),
+                    em.gyro_temp_dps_c * warm)
+    axis_g, axis_a = 2 * (em.gyro_axis_mrad * 1e-3) ** 2, 2 * (em.accel_axis_mrad * 1e-3) ** 2
+    ab = math.sqrt((em.accel_bias_mg ** 2 + em.accel_bias_rw_mg_rts ** 2 * T / 2
+                    + (em.accel_temp_mg_c * warm) ** 2) * 1e-6
+                   + em.accel_scale_sigma ** 2 + axis_a)
+    return {
+        "budget_gyro_bias_rad_s": math.radians(gb),
+        "budget_gyro_scale": math.sqrt(em.gyro_scale_sigma ** 2 + axis_g),
+        "budget_acc_bias_g": ab,
+        "budget_mag_err": math.hypot(em.hard_iron_sigma_gauss / (_TOT_GAUSS * math.cos(_INC)),
+                                     em.soft_iron_sigma / math.cos(_INC)),
+        "budget_mag_delay_s": em.mag_delay_s,
+    }
 
 
 def simulate_entry(e: Entry):
