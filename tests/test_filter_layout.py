@@ -7,8 +7,14 @@ import numpy as np
 import pydantic
 import pytest
 from test_filters import RATE, TRUTH_EULER, euler_to_quat, random_motion, sensors
-from triax.services.estimate import PEERS, VARIANTS, Variant, filter_class, make_filter
-from triax.services.estimate import error_budget
+from triax.services.estimate import (
+    PEERS,
+    VARIANTS,
+    Variant,
+    error_budget,
+    filter_class,
+    make_filter,
+)
 from triax.services.estimate import kernels as K
 from triax.services.estimate.jit import kernel
 from triax.services.estimate.layout import Derived, Layout, Var

@@ -27,8 +27,8 @@ new suite rather than reading a stale one.
 from __future__ import annotations
 
 import hashlib
-import math
 import inspect
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,7 +109,8 @@ def datasheet_budget(errors: str, duration_s: float) -> dict[str, float]:
     - magnetometer: the hard-iron residual over the horizontal field and the soft-iron error on
       the whole field over the horizontal one (the heading error each makes); its delay.
     """
-    from triax.services.ingest.sim import _INC, _TOT as _TOT_GAUSS, ERROR_MODELS
+    from triax.services.ingest.sim import _INC, ERROR_MODELS
+    from triax.services.ingest.sim import _TOT as _TOT_GAUSS
 
     em = ERROR_MODELS[errors]
     T = duration_s
