@@ -354,3 +354,24 @@ def test_cli_tune_fix_errors(broad_dir, capsys):
     assert "cannot fix nope" in err and "searched: gyro_noise_rad_s" in err
     assert main(["tune", "--filter", "madgwick", str(broad_dir), "--fix", "beta_rad_s"]) == 2
     assert "nothing to tune" in capsys.readouterr().err
+
+
+def test_the_objective_scores_the_dcm_cascades_without_their_error_budget(broad_dir):
+    """The budget changes only the covariance a filter reports: the objective turns it off (it
+    triples ekf_dcm_ext's cost), the score is the same as with it on, and the params the tune
+    writes are the caller's."""
+    from triax.datasets import load_broad_dir
+    from triax.services.evaluate.offline import run_filter, score_trial
+
+    trials = load_broad_dir(broad_dir)[:2]
+    on = {"budget_gyro_bias_rad_s": 1e-3, "budget_acc_bias_g": 0.05}
+    obj = T.Objective("ekf_dcm_ext", trials, base=on)
+    assert obj.base["budget_gyro_bias_rad_s"] == 0.0 and obj.base["budget_acc_bias_g"] == 0.0
+    assert obj.base["budget_mag_err"] == 0.0 and "budget_mag_err_angle_rad" not in obj.base
+
+    def score_with(params):
+        return [score_trial(run_filter("ekf_dcm_ext", t, params), t)[0]["total_rmse_deg"]
+                for t in trials]
+
+    assert np.mean(score_with(on)) == obj({})
+    assert T.Objective("madgwick", trials).base == {}

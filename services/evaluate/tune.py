@@ -150,6 +150,17 @@ def searched(variant: str, fixed: Sequence[str] = ()) -> tuple[Dim, ...]:
 # the objective
 
 
+def _budget_off(variant: str) -> dict:
+    """The variant's error budget off: it changes only the covariance the filter reports
+    (tests/test_error_budget.py), which no RMSE reads, and it triples ekf_dcm_ext's cost."""
+    from triax.services.estimate import VARIANTS
+    from triax.services.estimate.error_budget import FIELDS
+
+    v = VARIANTS.get(variant)
+    fields = v.Params.model_fields if v is not None else {}
+    return {f: 0.0 for f in FIELDS if f in fields and f != "budget_mag_err_angle_rad"}
+
+
 class Objective:
     """Mean total RMSE of a variant over trials, for parameter dicts; every run of every trial
     on a thread pool; counts evaluations and reports each one to ``on_eval``."""
@@ -159,7 +170,7 @@ class Objective:
                  runner: Callable = run_filter):
         self.variant, self.trials = variant, list(trials)
         self.jobs, self.align, self.runner = max(1, jobs), align, runner
-        self.base = dict(base or {})
+        self.base = {**dict(base or {}), **_budget_off(variant)}
         self.evaluations = 0
         self.on_eval: Callable[[], None] | None = None
         self._pool = ThreadPoolExecutor(self.jobs) if self.jobs > 1 else None
