@@ -360,8 +360,9 @@ def test_the_objective_scores_the_dcm_cascades_without_their_error_budget(broad_
     """The budget changes only the covariance a filter reports: the objective turns it off (it
     triples ekf_dcm_ext's cost), the score is the same as with it on, and the params the tune
     writes are the caller's."""
-    from triax.datasets import load_broad_dir
     from triax.services.evaluate.offline import run_filter, score_trial
+
+    from triax.datasets import load_broad_dir
 
     trials = load_broad_dir(broad_dir)[:2]
     on = {"budget_gyro_bias_rad_s": 1e-3, "budget_acc_bias_g": 0.05}
