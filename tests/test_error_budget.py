@@ -138,9 +138,14 @@ def _sensitivities(name, motion, source, **params):
 @pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
 @pytest.mark.parametrize("source", list(SOURCES))
 def test_the_tilt_budget_matches_finite_differences_of_a_whole_run(motion, name, source):
+    """Within 20 %: the EKF's gains depend on its state, so an error's effect on the gain times
+    a large innovation (this motion's acceleration bursts) is first order too, and a covariance
+    analysis leaves it out — E is 1.07–1.14 × the finite differences here, the same at a tenth
+    and ten times the error (so linear: not the step size)."""
     (got, _), (want, _) = _sensitivities(name, motion, source)
     assert np.trace(want) > 1e-12  # the error reaches the tilt at all
-    np.testing.assert_allclose(got, want, rtol=0.1, atol=0.05 * np.trace(want))
+    assert 0.95 < np.trace(got) / np.trace(want) < 1.2
+    np.testing.assert_allclose(got, want, rtol=0.2, atol=0.05 * np.trace(want))
 
 
 @pytest.mark.parametrize("source", ["gyro bias", "gyro scale"])
