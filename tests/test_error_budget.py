@@ -42,7 +42,7 @@ def test_predict_is_phi_e_phi_t_and_phi_d_lambda(n):
     lam[B.MEAS:B.MEAS + 3] = d_meas
     want_e, want_d = phi @ E @ phi.T, phi @ D * lam
     decay = math.exp(-dt / tau) if n > 6 else 1.0
-    B.budget_predict(x, E, D, dt, decay, d_meas)
+    dcm_rows.budget_predict(x, E, D, np.zeros((3, 9)), dt, decay, d_meas)
     np.testing.assert_allclose(E, want_e, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(D, want_d, rtol=1e-12, atol=1e-12)
 

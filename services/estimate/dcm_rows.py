@@ -52,12 +52,9 @@ def _phi_c_rows(c, wx, wy, wz, dt, P, M, n):
 
 
 @kernel(inline=True)
-def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
-    """Time update of a row filter with state ``[c, ω]`` or ``[c, ω, a_e]`` (n = 6 or 9).
-
-    ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only; ``M`` is
-    3×9 scratch. Costs a handful of 3×3 products: Φ is never formed.
-    """
+def phi_p_phi(x, P, M, dt, decay):
+    """``P ← Φ P Φᵀ`` for a symmetric n×n P (n = 6 or 9), Φ of the row filter at its prior
+    ``x``; ``M`` is 3×9 scratch. Costs a handful of 3×3 products: Φ is never formed."""
     n = x.shape[0]
     wx, wy, wz = x[3], x[4], x[5]
     c0, c1, c2 = x[0], x[1], x[2]
@@ -88,6 +85,23 @@ def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
     for i in range(6, n):
         for j in range(6, n):
             P[i, j] *= decay * decay
+    # P11 was formed row by row: keep its upper triangle
+    P[1, 0] = P[0, 1]
+    P[2, 0] = P[0, 2]
+    P[2, 1] = P[1, 2]
+
+
+@kernel(inline=True)
+def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
+    """Time update of a row filter with state ``[c, ω]`` or ``[c, ω, a_e]`` (n = 6 or 9).
+
+    ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only; ``M`` is
+    3×9 scratch.
+    """
+    n = x.shape[0]
+    wx, wy, wz = x[3], x[4], x[5]
+    c0, c1, c2 = x[0], x[1], x[2]
+    phi_p_phi(x, P, M, dt, decay)
     # process noise
     h2 = q_alpha * dt * dt * 0.5
     h3 = q_alpha * dt * dt * dt / 3.0
@@ -118,14 +132,36 @@ def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
     P[5, 5] += qw
     for i in range(6, n):
         P[i, i] += q_ext
-    # P11 was formed row by row: keep its upper triangle
-    P[1, 0] = P[0, 1]
+    P[1, 0] = P[0, 1]  # the noise went into the upper triangle of P11
     P[2, 0] = P[0, 2]
     P[2, 1] = P[1, 2]
     # the state: exact rotation of c, constant ω, decaying a_e
     K.rotate_row_by_rate(x, wx, wy, wz, dt)
     for i in range(6, n):
         x[i] *= decay
+
+
+@kernel(inline=True)
+def budget_predict(x, E, D, M, dt, decay, d_meas):
+    """The error budget's time update (:mod:`.error_budget`): ``E ← Φ E Φᵀ``, ``D ← Φ D Λ``,
+    with Φ at the *prior* ``x`` (call before :func:`row_predict`); ``decay`` as there (the a_e
+    rows), ``d_meas`` the measurement error's decorrelation per sample (D's columns 6..8; the
+    gyro's errors are constant)."""
+    n = x.shape[0]
+    phi_p_phi(x, E, M, dt, decay)
+    m = D.shape[1]
+    for j0 in range(0, m, 9):  # M holds 9 columns at a time
+        j1 = min(m, j0 + 9)
+        _phi_c_rows(x, x[3], x[4], x[5], dt, D[:, j0:j1], M, j1 - j0)
+        for i in range(3):
+            for j in range(j0, j1):
+                D[i, j] = M[i, j - j0]
+    for i in range(6, n):
+        for j in range(m):
+            D[i, j] *= decay
+    for i in range(n):
+        for j in range(B.MEAS, B.MEAS + 3):
+            D[i, j] *= d_meas
 
 
 def row_jacobian(x, dt, tau=math.inf):
@@ -384,7 +420,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         budget = p.has_budget > 0.0
         if budget:
-            B.budget_predict(x1, s.E_tilt, s.D_tilt, dt, decay, 1.0)
+            budget_predict(x1, s.E_tilt, s.D_tilt, w.M, dt, decay, 1.0)
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
@@ -441,7 +477,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             md = 1.0
             if p.budget_mag_err_angle_rad > 0.0:
                 md = math.exp(-dt * K.norm3(gyr) / p.budget_mag_err_angle_rad)
-            B.budget_predict(x2, s.E_head, s.D_head, dt, 1.0, md)
+            budget_predict(x2, s.E_head, s.D_head, w.M, dt, 1.0, md)
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)

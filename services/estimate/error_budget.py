@@ -17,7 +17,8 @@ it reports. Its estimation error is then ``x̃ = x̃_noise + x̃_p``, and
 With ``Φ`` the filter's transition and, per scalar measurement, its gain ``w`` (the batch row of
 :mod:`.kalman`), its row ``h`` and the error's row ``g`` (``z = hᵀx + gᵀp + v``):
 
-- time update: ``E ← Φ E Φᵀ``, ``D ← Φ D Λ`` (Λ: each source's decorrelation per sample);
+- time update: ``E ← Φ E Φᵀ``, ``D ← Φ D Λ`` (Λ: each source's decorrelation per sample;
+  :func:`.dcm_rows.budget_predict`, on the row filter's own Φ);
 - measurement: ``A = I − w hᵀ``, ``D ← A D − w gᵀ Σ``, and
   ``E ← A E Aᵀ + (gᵀΣg) w wᵀ − A d wᵀ − w dᵀ Aᵀ`` with ``d = D g`` (before the update): with
   ``u = E h`` a rank-two update, ``E − w (u + d)ᵀ − (u + d) wᵀ + (hᵀu + gᵀΣg + 2 hᵀd) w wᵀ``.
@@ -41,49 +42,6 @@ FIELDS = ("budget_gyro_bias_rad_s", "budget_gyro_scale", "budget_acc_bias_g", "b
 GYRO_BIAS, GYRO_SCALE, MEAS, DELAY = 0, 3, 6, 9
 #: the number of columns of D
 NP = 10
-
-
-@kernel(inline=True)
-def _phi_left(x, Y, m, dt, decay):
-    """``Y ← Φ·Y`` for the m columns of Y: rows 0..2 ``(I − [ω×]dt)·Y[0:3] + [c×]dt·Y[3:6]``,
-    rows 3..5 kept, rows 6.. times ``decay``."""
-    n = x.shape[0]
-    wx, wy, wz = x[3], x[4], x[5]
-    c0, c1, c2 = x[0], x[1], x[2]
-    for j in range(m):
-        p0, p1, p2 = Y[0, j], Y[1, j], Y[2, j]
-        q0, q1, q2 = Y[3, j], Y[4, j], Y[5, j]
-        Y[0, j] = p0 - dt * (wy * p2 - wz * p1) + dt * (c1 * q2 - c2 * q1)
-        Y[1, j] = p1 - dt * (wz * p0 - wx * p2) + dt * (c2 * q0 - c0 * q2)
-        Y[2, j] = p2 - dt * (wx * p1 - wy * p0) + dt * (c0 * q1 - c1 * q0)
-    for i in range(6, n):
-        for j in range(m):
-            Y[i, j] *= decay
-
-
-@kernel(inline=True)
-def budget_predict(x, E, D, dt, decay, d_meas):
-    """``E ← Φ E Φᵀ``, ``D ← Φ D Λ`` with the row filter's Φ at its *prior* ``x`` (call before
-    :func:`.dcm_rows.row_predict`); ``decay`` as there (the a_e block), ``d_meas`` the
-    measurement error's decorrelation per sample (columns 6..8; the gyro's errors are constant).
-    """
-    n = x.shape[0]
-    _phi_left(x, E, n, dt, decay)
-    _phi_left(x, D, NP, dt, decay)
-    wx, wy, wz = x[3], x[4], x[5]
-    c0, c1, c2 = x[0], x[1], x[2]
-    # right, E only: (E Φᵀ)[i, 0:3] = Φ's first rows applied to row i of E
-    for i in range(n):
-        p0, p1, p2 = E[i, 0], E[i, 1], E[i, 2]
-        q0, q1, q2 = E[i, 3], E[i, 4], E[i, 5]
-        E[i, 0] = p0 - dt * (wy * p2 - wz * p1) + dt * (c1 * q2 - c2 * q1)
-        E[i, 1] = p1 - dt * (wz * p0 - wx * p2) + dt * (c2 * q0 - c0 * q2)
-        E[i, 2] = p2 - dt * (wx * p1 - wy * p0) + dt * (c0 * q1 - c1 * q0)
-        for j in range(6, n):
-            E[i, j] *= decay
-    for i in range(n):
-        for j in range(MEAS, 9):
-            D[i, j] *= d_meas
 
 
 @kernel(inline=True)
