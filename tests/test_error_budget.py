@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 import pytest
+from test_covariance_longrun import fast_motion
 from triax.services.estimate import dcm_rows, make_filter
 from triax.services.estimate import error_budget as B
 from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 
-from tests.test_covariance_longrun import fast_motion
 from triax.conventions import GRAVITY_M_S2
 
 OFF = {"budget_gyro_bias_rad_s": 0.0, "budget_gyro_scale": 0.0, "budget_acc_bias_g": 0.0,
