@@ -19,8 +19,7 @@ from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 
 from triax.conventions import GRAVITY_M_S2
 
-OFF = {"budget_gyro_bias_rad_s": 0.0, "budget_gyro_scale": 0.0, "budget_acc_bias_g": 0.0,
-       "budget_mag_err": 0.0, "budget_mag_delay_s": 0.0}
+OFF = dict.fromkeys(B.SIGMAS, 0.0)
 #: ekf_dcm_ext's defaults (ekf_dcm's are OFF)
 ON = {k: DcmExtParams.model_fields[k].default for k in OFF}
 

@@ -143,7 +143,7 @@ def test_the_datasheet_budget_follows_the_chips_error_model():
     from triax.services.ingest.sim import ERROR_MODELS
 
     b = {m: datasheet_budget(m, 90.0) for m in ERROR_MODELS}
-    assert set(b["consumer"]) == set(error_budget.FIELDS) - {"budget_mag_err_angle_rad"}
+    assert set(b["consumer"]) == set(error_budget.SIGMAS)
     assert b["warming"]["budget_gyro_bias_rad_s"] > 2 * b["consumer"]["budget_gyro_bias_rad_s"]
     assert b["warming"]["budget_gyro_scale"] == b["consumer"]["budget_gyro_scale"]
     for f in b["consumer"]:

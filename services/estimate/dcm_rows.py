@@ -358,9 +358,7 @@ DERIVED = (
     Derived("var_bud_me", lambda p: p.budget_mag_err**2, "magnetometer row-2 error variance"),
     Derived("var_bud_md", lambda p: p.budget_mag_delay_s**2 / 3.0,
             "mean square of a delay uniform on [0, budget_mag_delay_s] (s²)"),
-    Derived("has_budget", lambda p: float(any((p.budget_gyro_bias_rad_s, p.budget_gyro_scale,
-                                                 p.budget_acc_bias_g, p.budget_mag_err,
-                                                 p.budget_mag_delay_s))),
+    Derived("has_budget", lambda p: float(any(getattr(p, f) for f in B.SIGMAS)),
             "1 when any error_budget term is set"),
 )
 DERIVED_EXT = (

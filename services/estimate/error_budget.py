@@ -33,10 +33,17 @@ from __future__ import annotations
 
 from .jit import kernel
 
-#: the parameters (of the DCM cascades) that set the budget: they change the covariance the filter
-#: reports and nothing it estimates
-FIELDS = ("budget_gyro_bias_rad_s", "budget_gyro_scale", "budget_acc_bias_g", "budget_mag_err",
-          "budget_mag_err_angle_rad", "budget_mag_delay_s")
+#: the parameters (of the DCM cascades) that size the budget's errors: all 0, no budget
+SIGMAS = ("budget_gyro_bias_rad_s", "budget_gyro_scale", "budget_acc_bias_g", "budget_mag_err",
+          "budget_mag_delay_s")
+#: every parameter of the budget: they change the covariance the filter reports and nothing it
+#: estimates
+FIELDS = (*SIGMAS, "budget_mag_err_angle_rad")
+
+
+def sigmas_of(params_cls) -> tuple[str, ...]:
+    """The budget's σ fields a variant's ``Params`` has (none: the variant has no budget)."""
+    return tuple(f for f in SIGMAS if f in params_cls.model_fields)
 
 #: the columns of D per source
 GYRO_BIAS, GYRO_SCALE, MEAS, DELAY = 0, 3, 6, 9

@@ -192,14 +192,13 @@ def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
     return out
 
 
-#: the variants with an error budget (services/estimate/error_budget.py)
-BUDGETED = ("ekf_dcm", "ekf_dcm_ext")
-
-
 def _params_for(variant: str, params, sim, datasheet: bool):
     """``params`` of the variant, and with ``datasheet`` the recording's error budget from its
-    chip (:func:`.sim_suite.datasheet_budget`) over them."""
-    if not (datasheet and variant in BUDGETED):
+    chip (:func:`.sim_suite.datasheet_budget`) over them, if the variant has one."""
+    from triax.services.estimate import filter_class
+    from triax.services.estimate.error_budget import sigmas_of
+
+    if not (datasheet and sigmas_of(filter_class(variant).Params)):
         return params
     from .sim_suite import datasheet_budget
 

@@ -154,11 +154,10 @@ def _budget_off(variant: str) -> dict:
     """The variant's error budget off: it changes only the covariance the filter reports
     (tests/test_error_budget.py), which no RMSE reads, and it triples ekf_dcm_ext's cost."""
     from triax.services.estimate import VARIANTS
-    from triax.services.estimate.error_budget import FIELDS
+    from triax.services.estimate.error_budget import sigmas_of
 
     v = VARIANTS.get(variant)
-    fields = v.Params.model_fields if v is not None else {}
-    return {f: 0.0 for f in FIELDS if f in fields and f != "budget_mag_err_angle_rad"}
+    return {f: 0.0 for f in sigmas_of(v.Params)} if v is not None else {}
 
 
 class Objective:
