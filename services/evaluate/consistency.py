@@ -103,6 +103,11 @@ def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
     return out
 
 
+def _as_dict(params) -> dict:
+    """A variant's parameters as given (its ``Params``, a dict or None) as a dict."""
+    return params.model_dump() if hasattr(params, "model_dump") else dict(params or {})
+
+
 def run_nees(variant: str, sim, params=None, grid_s: float = GRID_S) -> dict:
     """``{"t_s": (K,), check: (K,)}``: NEES at every ``grid_s`` of one recording (a
     :class:`.sim_suite.SimTrial`), from ``SETTLE_S`` after its rest; NaN while calibrating."""
@@ -112,7 +117,7 @@ def run_nees(variant: str, sim, params=None, grid_s: float = GRID_S) -> dict:
 
     tr, truth = sim.trial, sim.truth
     if "acc_nis" in CHECKS[variant]:  # an infinite gate: the NIS computed, nothing gated
-        given = params.model_dump() if hasattr(params, "model_dump") else dict(params or {})
+        given = _as_dict(params)
         if not given.get("acc_nis_gate"):
             params = {**given, "acc_nis_gate": math.inf}
     f = make_filter(variant, tr.rate_hz, params)
@@ -202,8 +207,7 @@ def _params_for(variant: str, params, sim, datasheet: bool):
         return params
     from .sim_suite import datasheet_budget
 
-    given = params.model_dump() if hasattr(params, "model_dump") else dict(params or {})
-    return {**given, **datasheet_budget(sim.entry.errors, sim.entry.duration_s)}
+    return {**_as_dict(params), **datasheet_budget(sim.entry.errors, sim.entry.duration_s)}
 
 
 def suite_consistency(variants: list[str], sims: list, params: dict | None = None,
