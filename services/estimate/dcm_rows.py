@@ -289,6 +289,19 @@ def acc_nis(x, P, U, W, z, r, ext):
 # ---------------------------------------------------------------------------------------------
 # The cascade KF1 (tilt) → KF2 (heading)
 
+def _budget_vars(n_tilt: int) -> tuple[Var, ...]:
+    """The error budget's matrices (:mod:`.error_budget`), KF1's for its n_tilt states."""
+    return (
+        Var("E_tilt", (n_tilt, n_tilt), "KF1: the covariance of the error the sensors' "
+            "unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
+        Var("D_tilt", (n_tilt, B.NP), "KF1: the error's covariance with the gyro bias, gyro "
+            "scale factor and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget)"),
+        Var("E_head", (6, 6), "KF2: as E_tilt; the covariance is P_head + E_head"),
+        Var("D_head", (6, B.NP), "KF2: as D_tilt, columns 6..8 the magnetometer's row-2 "
+            "error, 9 its delay"),
+    )
+
+
 STATE = (
     Var("x_tilt", 6, "KF1 state [c3 (row 3 of C: gravity direction, body), ω (rad/s)]"),
     Var("P_tilt", (6, 6), "KF1 covariance (c3 block 0:3, ω block 3:6)"),
@@ -309,24 +322,15 @@ STATE = (
     Var("adapt_alpha", (), "1 − e^(−dt/acc_adaptive_tau_s)", public=False),
     Var("r_scale", (), "1/(dt·noise_rate_hz): the measurement variances' factor at this dt",
         public=False),
-    Var("E_tilt", (6, 6), "KF1: the covariance of the error the sensors' unmodelled errors "
-        "cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
-    Var("D_tilt", (6, B.NP), "KF1: the error's covariance with the gyro bias, gyro scale factor "
-        "and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget)"),
-    Var("E_head", (6, 6), "KF2: as E_tilt; the covariance is P_head + E_head"),
-    Var("D_head", (6, B.NP), "KF2: as D_tilt, columns 6..8 the magnetometer's row-2 "
-        "error, 9 its delay"),
+    *_budget_vars(6),
 )
 #: ekf_dcm_ext: KF1 with the external-acceleration states
 STATE_EXT = (
     Var("x_tilt", 9, "KF1 state [c3 (row 3 of C: gravity direction, body), ω (rad/s), a_e "
         "(external acceleration, g)]"),
     Var("P_tilt", (9, 9), "KF1 covariance (c3 block 0:3, ω block 3:6, a_e block 6:9)"),
-    *(v for v in STATE[2:] if v.name not in ("E_tilt", "D_tilt")),
-    Var("E_tilt", (9, 9), "KF1: the covariance of the error the sensors' unmodelled errors "
-        "cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
-    Var("D_tilt", (9, B.NP), "KF1: the error's covariance with the gyro bias, gyro scale factor "
-        "and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget)"),
+    *(v for v in STATE[2:] if v.name not in ("E_tilt", "D_tilt", "E_head", "D_head")),
+    *_budget_vars(9),
 )
 WORK = (
     Var("M", (3, 9), "rows 0..2 of Φ·P during the time update"),

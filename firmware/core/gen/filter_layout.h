@@ -229,10 +229,10 @@ typedef struct {
     float ext_decay;  /* e^(−dt/ext_acc_tau_s) */
     float adapt_alpha;  /* 1 − e^(−dt/acc_adaptive_tau_s) */
     float r_scale;  /* 1/(dt·noise_rate_hz): the measurement variances' factor at this dt */
-    float E_head[6][6];  /* KF2: as E_tilt; the covariance is P_head + E_head */
-    float D_head[6][10];  /* KF2: as D_tilt, columns 6..8 the magnetometer's row-2 error, 9 its delay */
     float E_tilt[9][9];  /* KF1: the covariance of the error the sensors' unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt */
     float D_tilt[9][10];  /* KF1: the error's covariance with the gyro bias, gyro scale factor and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget) */
+    float E_head[6][6];  /* KF2: as E_tilt; the covariance is P_head + E_head */
+    float D_head[6][10];  /* KF2: as D_tilt, columns 6..8 the magnetometer's row-2 error, 9 its delay */
 } dcm_ext_state_t;
 
 typedef struct {
