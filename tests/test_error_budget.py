@@ -34,16 +34,17 @@ def test_predict_is_phi_e_phi_t_and_phi_d_lambda(n):
     rng = np.random.default_rng(n)
     x = rng.normal(size=n)
     x[0:3] /= np.linalg.norm(x[0:3])
-    dt, tau, d_meas = 0.01, 0.1, 0.97
-    E, D = _spd(rng, n), rng.normal(size=(n, B.NP))
+    dt, tau, d_mag = 0.01, 0.1, 0.97
+    E, D, X = _spd(rng, n), rng.normal(size=(n, B.NP)), rng.normal(size=(n, 6))
     phi = dcm_rows.row_jacobian(x, dt, tau if n > 6 else math.inf)
     lam = np.ones(B.NP)
-    lam[B.MEAS:B.MEAS + 3] = d_meas
-    want_e, want_d = phi @ E @ phi.T, phi @ D * lam
+    lam[B.MAG_ERR:B.MAG_ERR + 3] = d_mag
+    want_e, want_d, want_x = phi @ E @ phi.T, phi @ D * lam, phi @ X
     decay = math.exp(-dt / tau) if n > 6 else 1.0
-    dcm_rows.budget_predict(x, E, D, np.zeros((3, 9)), dt, decay, d_meas)
+    dcm_rows.budget_predict(x, E, D, X, np.zeros((3, 9)), dt, decay, d_mag)
     np.testing.assert_allclose(E, want_e, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(D, want_d, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(X, want_x, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("j, c1", [(-1, -1), (7, -1), (-1, B.DELAY), (8, B.GYRO_SCALE + 1)])
@@ -52,7 +53,7 @@ def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1):
     ``[x̃, p]`` goes through ``[[I − w hᵀ, −w gᵀ], [0, I]]``; E is its x block less the filter's
     own Joseph-form P, D its cross block."""
     rng = np.random.default_rng(3 + j + c1)
-    n, i, c0 = 9, 1, B.MEAS + 1
+    n, i, c0 = 9, 1, B.MAG_ERR + 1
     P, E, D = _spd(rng, n), 0.3 * _spd(rng, n), 0.2 * rng.normal(size=(n, B.NP))
     var = rng.uniform(0.5, 2.0, size=B.NP)
     g = np.zeros(B.NP)
@@ -73,11 +74,132 @@ def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1):
     ya = t @ ya @ t.T + r * np.outer(wa, wa)
     a = np.eye(n) - np.outer(w, h)
     p_after = a @ P @ a.T + r * np.outer(w, w)
-    V = np.zeros((2, 9))
+    V = np.zeros((5, B.NP))
     B.budget_scalar(E, D, V, w, i, j, c0, g[c0], var[c0], c1, g[c1] if c1 >= 0 else 0.0,
-                    var[c1] if c1 >= 0 else 0.0)
+                    var[c1] if c1 >= 0 else 0.0, False, 0.0)
     np.testing.assert_allclose(E, ya[:n, :n] - p_after, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(D, ya[:n, n:], rtol=1e-10, atol=1e-12)
+
+
+def _joint(rng, n_self, n_other):
+    """A valid joint covariance of [this filter's error, p, the other's error], split into
+    (own P, E, D, Σ, X = cov(self, other), other's P + E, other's D); Σ diagonal, one variance
+    per source (the three axes of a sensor alike, as the kernels take them)."""
+    m = n_self + B.NP + n_other
+    a = rng.normal(size=(m, m))
+    Y = a @ a.T / m
+    ps = slice(n_self, n_self + B.NP)
+    Y[ps, ps] = 0.0
+    Y += 2.0 * np.eye(m)
+    Y[ps, ps] = np.diag(np.repeat(rng.uniform(2.0, 3.0, 5), [3, 3, 3, 3, 1]))
+    assert np.linalg.eigvalsh(Y).min() > 0.05
+    s, o = slice(0, n_self), slice(n_self + B.NP, m)
+    P = 0.5 * Y[s, s]
+    return Y, P, Y[s, s] - P, Y[s, ps], Y[ps, ps], Y[s, o], Y[o, o], Y[o, ps]
+
+
+def _through(Y, n_self, Wrows, hs, gs, gam=None):
+    """Y after this filter's scalar updates (rows of W, h, g over p, and γ over the other's
+    first three errors), each ``x̃ ← (I − w hᵀ) x̃ − w (gᵀp + γᵀy[0:3] + v)``, r = 0.4."""
+    m = Y.shape[0]
+    for t, (w, h, g) in enumerate(zip(Wrows, hs, gs, strict=True)):
+        T = np.eye(m)
+        T[:n_self, :n_self] -= np.outer(w, h)
+        T[:n_self, n_self:n_self + B.NP] = -np.outer(w, g)
+        if gam is not None:
+            T[:n_self, n_self + B.NP:n_self + B.NP + 3] = -np.outer(w, gam[t])
+        wa = np.zeros(m)
+        wa[:n_self] = w
+        Y = T @ Y @ T.T + 0.4 * np.outer(wa, wa)
+    return Y
+
+
+def _own_p(P, Wrows, hs):
+    for w, h in zip(Wrows, hs, strict=True):
+        a = np.eye(len(w)) - np.outer(w, h)
+        P = a @ P @ a.T + 0.4 * np.outer(w, w)
+    return P
+
+
+@pytest.mark.parametrize("ext", [False, True])
+def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext):
+    """KF1's accelerometer rows: [x̃1, p, x̃2] through ``x̃1 ← (I − w hᵀ)x̃1 − w(b_t + v)``; E, D
+    and X = cov(x̃1, x̃2) are its blocks (KF2's D, cov(x̃2, p), is what X changes with)."""
+    rng = np.random.default_rng(11 + ext)
+    n = 9 if ext else 6
+    Y, P, E, D, _, X, _, D2 = _joint(rng, n, 6)
+    var = np.diag(Y[n:n + B.NP, n:n + B.NP])
+    W = np.zeros((6, 9))
+    W[3:6, :n] = 0.3 * rng.normal(size=(3, n))
+    hs, gs = [], []
+    for t in range(3):
+        h = np.zeros(n)
+        h[t] = 1.0
+        if ext:
+            h[6 + t] = 1.0
+        g = np.zeros(B.NP)
+        g[B.ACC_BIAS + t] = 1.0
+        hs.append(h)
+        gs.append(g)
+    want = _through(Y, n, W[3:6, :n], hs, gs)
+    p_after = _own_p(P, W[3:6, :n], hs)
+    V = np.zeros((5, B.NP))
+    B.budget_acc(E, D, V, W, 6 if ext else -1, var[B.ACC_BIAS], X, D2.copy())
+    np.testing.assert_allclose(E, want[:n, :n] - p_after, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(D, want[:n, n:n + B.NP], rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(X, want[:n, n + B.NP:], rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("n1", [6, 9])
+@pytest.mark.parametrize("delay", [False, True])
+def test_the_magnetometer_rows_take_the_tilt_error_as_the_measurement_saw_it(n1, delay):
+    """KF2's magnetometer rows: [x̃2, p, x̃1] through ``x̃2 ← (I − w hᵀ)x̃2 − w(m_t + g_t·δ +
+    Γ[t]·x̃1[0:3] + v)``, with KF1's whole error's covariance, its D and X = cov(x̃2, x̃1)."""
+    rng = np.random.default_rng(20 + n1 + delay)
+    Y, P, E, D, sigma, X, Y11, D1 = _joint(rng, 6, n1)
+    P1 = 0.6 * Y11
+    E1 = Y11 - P1
+    var_err = sigma[B.MAG_ERR, B.MAG_ERR]
+    var_delay = sigma[B.DELAY, B.DELAY] if delay else 0.0
+    W = np.zeros((6, 6))
+    W[3:6] = 0.3 * rng.normal(size=(3, 6))
+    g_delay = rng.normal(size=3)
+    gam = rng.normal(size=(3, 3))
+    hs, gs = [], []
+    for t in range(3):
+        g = np.zeros(B.NP)
+        g[B.MAG_ERR + t] = 1.0
+        if delay:
+            g[B.DELAY] = g_delay[t]
+        hs.append(np.eye(6)[t])
+        gs.append(g)
+    want = _through(Y, 6, W[3:6], hs, gs, gam)
+    V = np.zeros((5, B.NP))
+    B.budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1.copy(), gam)
+    np.testing.assert_allclose(E, want[:6, :6] - _own_p(P, W[3:6], hs), rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(D, want[:6, 6:6 + B.NP], rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(X, want[:6, 6 + B.NP:], rtol=1e-9, atol=1e-11)
+
+
+def test_gamma_is_the_measured_rows_derivative_in_the_tilt():
+    """Γ against finite differences of ``z(ĉ3) = (ĉ3 × m)/|ĉ3 × m|`` at ĉ3 = c3 − x̃1."""
+    rng = np.random.default_rng(2)
+    c3 = rng.normal(size=3)
+    c3 /= np.linalg.norm(c3)
+    mag = rng.normal(size=3) * 40.0
+
+    def z_of(c):
+        u = np.cross(c, mag)
+        return u / np.linalg.norm(u)
+
+    z = z_of(c3)
+    nh = np.linalg.norm(mag - (mag @ c3) * c3)
+    gam = np.zeros((3, 3))
+    B.budget_gamma(gam, mag, z, nh)
+    eps = 1e-7
+    fd = np.stack([(z_of(c3 - eps * e) - z_of(c3 + eps * e)) / (2 * eps) for e in np.eye(3)],
+                  axis=1)
+    np.testing.assert_allclose(gam, fd, rtol=1e-6, atol=1e-8)
 
 
 RATE, N = 200.0, 6000
@@ -122,6 +244,9 @@ def _sensitivities(name, motion, source, **params):
     gyr, acc, mag = motion
     _, base = _run(name, gyr, acc, mag, **params)
     _, st = _run(name, gyr, acc, mag, **params, **{field: sigma})
+    # the budget on also carries KF1's own noise error into KF2 (E_head's tilt term): the
+    # same run with the source a thousand times smaller has that term alone
+    _, floor = _run(name, gyr, acc, mag, **params, **{field: 1e-3 * sigma})
     c3, c2, c1 = _tangent_rows(base)
     T = np.stack([np.cross(c3, c1), c1])  # two unit vectors normal to c3
     want_tilt, want_head = np.zeros((2, 2)), 0.0
@@ -130,7 +255,8 @@ def _sensitivities(name, motion, source, **params):
         d3 = pert.x_tilt[0:3] / np.linalg.norm(pert.x_tilt[0:3]) - c3
         want_tilt += np.outer(T @ d3, T @ d3)
         want_head += (c1 @ (pert.x_head[0:3] - c2)) ** 2
-    got = (T @ st.E_tilt[0:3, 0:3] @ T.T, c1 @ st.E_head[0:3, 0:3] @ c1)
+    got = (T @ (st.E_tilt - floor.E_tilt)[0:3, 0:3] @ T.T,
+           c1 @ (st.E_head - floor.E_head)[0:3, 0:3] @ c1)
     return got, (want_tilt, want_head)
 
 
@@ -147,11 +273,23 @@ def test_the_tilt_budget_matches_finite_differences_of_a_whole_run(motion, name,
     np.testing.assert_allclose(got, want, rtol=0.2, atol=0.05 * np.trace(want))
 
 
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+@pytest.mark.parametrize("source", list(SOURCES))
+def test_the_heading_budget_matches_finite_differences_of_a_whole_run(motion, name, source):
+    """The heading's E, the sensors' errors reaching it through KF2 and through the tilt KF1
+    hands it (the accelerometer's bias only that way): within 35 %, E 1.10–1.27 × the finite
+    differences here (before the tilt's path was carried: 0.5–0.8, and 0 for the accelerometer's
+    bias). It inherits the tilt's excess (above) through the tilt compensation, and KF2's gains
+    depend on its state as KF1's do."""
+    (_, got), (_, want) = _sensitivities(name, motion, source)
+    assert want > 1e-12
+    assert 0.95 < got / want < 1.35
+
+
 @pytest.mark.parametrize("source", ["gyro bias", "gyro scale"])
-def test_the_heading_budget_matches_finite_differences_of_a_whole_run(motion, source):
-    """KF2's budget carries the gyro's errors through KF2 alone, not through the tilt KF1 hands
-    it (the cascade keeps no covariance between the two): so KF1 is held to the accelerometer
-    here, where the gyro's errors do not reach the tilt."""
+def test_the_heading_budget_of_kf2_alone_matches_finite_differences(motion, source):
+    """KF2's own path, within 10 %: KF1 held to the accelerometer, where the gyro's errors do
+    not reach the tilt."""
     pinned = {"acc_noise_g": 1e-6, "acc_adaptive_gain": 0.0, "acc_threshold": 1e9}
     (_, got), (_, want) = _sensitivities("ekf_dcm", motion, source, **pinned)
     assert want > 1e-12

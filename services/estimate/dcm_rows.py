@@ -142,14 +142,9 @@ def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
 
 
 @kernel(inline=True)
-def budget_predict(x, E, D, M, dt, decay, d_meas):
-    """The error budget's time update (:mod:`.error_budget`): ``E ← Φ E Φᵀ``, ``D ← Φ D Λ``,
-    with Φ at the *prior* ``x`` (call before :func:`row_predict`); ``decay`` as there (the a_e
-    rows), ``d_meas`` the measurement error's decorrelation per sample (D's columns 6..8; the
-    gyro's errors are constant)."""
-    n = x.shape[0]
-    phi_p_phi(x, E, M, dt, decay)
-    m = D.shape[1]
+def phi_rows(x, D, M, dt, decay):
+    """``D ← Φ D`` for any n×m D (the rows: this row filter's state), Φ at the prior ``x``."""
+    n, m = x.shape[0], D.shape[1]
     for j0 in range(0, m, 9):  # M holds 9 columns at a time
         j1 = min(m, j0 + 9)
         _phi_c_rows(x, x[3], x[4], x[5], dt, D[:, j0:j1], M, j1 - j0)
@@ -159,9 +154,22 @@ def budget_predict(x, E, D, M, dt, decay, d_meas):
     for i in range(6, n):
         for j in range(m):
             D[i, j] *= decay
+
+
+@kernel(inline=True)
+def budget_predict(x, E, D, X, M, dt, decay, d_mag):
+    """The error budget's time update (:mod:`.error_budget`): ``E ← Φ E Φᵀ``, ``D ← Φ D Λ``,
+    ``X ← Φ X`` (X: cov of this filter's error with the other's, rows this filter's), with Φ at
+    the *prior* ``x`` (call before :func:`row_predict`); ``decay`` as there (the a_e rows),
+    ``d_mag`` the magnetometer error's decorrelation per sample (D's columns 9..11; the other
+    errors are constant)."""
+    n = x.shape[0]
+    phi_p_phi(x, E, M, dt, decay)
+    phi_rows(x, D, M, dt, decay)
+    phi_rows(x, X, M, dt, decay)
     for i in range(n):
-        for j in range(B.MEAS, B.MEAS + 3):
-            D[i, j] *= d_meas
+        for j in range(B.MAG_ERR, B.MAG_ERR + 3):
+            D[i, j] *= d_mag
 
 
 def row_jacobian(x, dt, tau=math.inf):
@@ -294,11 +302,14 @@ def _budget_vars(n_tilt: int) -> tuple[Var, ...]:
     return (
         Var("E_tilt", (n_tilt, n_tilt), "KF1: the covariance of the error the sensors' "
             "unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
-        Var("D_tilt", (n_tilt, B.NP), "KF1: the error's covariance with the gyro bias, gyro "
-            "scale factor and accelerometer bias (columns 0..2, 3..5, 6..8; error_budget)"),
-        Var("E_head", (6, 6), "KF2: as E_tilt; the covariance is P_head + E_head"),
-        Var("D_head", (6, B.NP), "KF2: as D_tilt, columns 6..8 the magnetometer's row-2 "
-            "error, 9 its delay"),
+        Var("D_tilt", (n_tilt, B.NP), "KF1: the error's covariance with the sensors' errors "
+            "(gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8, magnetometer "
+            "row-2 error 9..11, its delay 12; error_budget)"),
+        Var("E_head", (6, 6), "KF2: as E_tilt, with the tilt's error seen through the "
+            "magnetometer's tilt compensation; the covariance is P_head + E_head"),
+        Var("D_head", (6, B.NP), "KF2: as D_tilt"),
+        Var("X_th", (n_tilt, 6), "cov(KF1's error, KF2's): how the tilt's error reaches the "
+            "heading (error_budget)"),
     )
 
 
@@ -329,7 +340,7 @@ STATE_EXT = (
     Var("x_tilt", 9, "KF1 state [c3 (row 3 of C: gravity direction, body), ω (rad/s), a_e "
         "(external acceleration, g)]"),
     Var("P_tilt", (9, 9), "KF1 covariance (c3 block 0:3, ω block 3:6, a_e block 6:9)"),
-    *(v for v in STATE[2:] if v.name not in ("E_tilt", "D_tilt", "E_head", "D_head")),
+    *(v for v in STATE[2:] if v.name not in ("E_tilt", "D_tilt", "E_head", "D_head", "X_th")),
     *_budget_vars(9),
 )
 WORK = (
@@ -342,8 +353,9 @@ WORK = (
     Var("z", 3, "a measured row of C"),
     Var("c1", 3, "row 1 of C (north, body)"),
     Var("c2", 3, "row 2 of C at init"),
-    Var("V", (2, 9), "error_budget scratch"),
+    Var("V", (5, B.NP), "error_budget scratch"),
     Var("g_delay", 3, "error_budget: row 2's change per second of delay, −c2 × ω"),
+    Var("Gam", (3, 3), "error_budget: the measured row 2's change per tilt error"),
 )
 DERIVED = (
     Derived("r_gyr", lambda p: p.gyro_noise_rad_s**2, "gyro variance (rad/s)²"),
@@ -388,6 +400,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         s.D_tilt[:] = 0.0
         s.E_head[:] = 0.0
         s.D_head[:] = 0.0
+        s.X_th[:] = 0.0
         s.has_mag_ref = False
         s.acc_norm_dev_lp = 0.0
         s.acc_nis = 0.0
@@ -422,11 +435,12 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         budget = p.has_budget > 0.0
         if budget:
-            budget_predict(x1, s.E_tilt, s.D_tilt, w.M, dt, decay, 1.0)
+            budget_predict(x1, s.E_tilt, s.D_tilt, s.X_th, w.M, dt, decay, 1.0)
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
-            B.budget_gyro(s.E_tilt, s.D_tilt, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs)
+            B.budget_gyro(s.E_tilt, s.D_tilt, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs, s.X_th,
+                          s.D_head)
         m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
@@ -459,14 +473,14 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
                 m = 6
                 if budget:
-                    B.budget_meas(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
-                                  w.g_delay, 0.0)
+                    B.budget_acc(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
+                                 s.X_th, s.D_head)
         else:
             flags |= K.F_ACC_REJECTED
         downdate(P1, U, W, m)
         K.normalize3(x1[0:3])
         if budget:
-            B.budget_project(s.E_tilt, s.D_tilt, x1[0:3])
+            B.budget_project(s.E_tilt, s.D_tilt, s.X_th, x1[0:3])
         return flags
 
     @kernel(inline=True)
@@ -479,14 +493,16 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             md = 1.0
             if p.budget_mag_err_angle_rad > 0.0:
                 md = math.exp(-dt * K.norm3(gyr) / p.budget_mag_err_angle_rad)
-            budget_predict(x2, s.E_head, s.D_head, w.M, dt, 1.0, md)
+            budget_predict(x2, s.E_head, s.D_head, s.X_th.T, w.M, dt, 1.0, md)
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
         if budget:
-            B.budget_gyro(s.E_head, s.D_head, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs)
+            B.budget_gyro(s.E_head, s.D_head, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs,
+                          s.X_th.T, s.D_tilt)
         c3 = s.x_tilt[0:3]
-        if not (use_mag and K.north_row(mag, c3, c1) > 1e-9):
+        nh = K.north_row(mag, c3, c1) if use_mag else 0.0
+        if not nh > 1e-9:
             downdate(P2, U, W, 3)
             return K.F_NO_MAG
         flags = 0
@@ -506,7 +522,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             K.cross_into(x2, gyr, w.g_delay)  # the row's rate is c2 × ω: delay δ costs −δ·that
             for i in range(3):
                 w.g_delay[i] = -w.g_delay[i]
-            B.budget_meas(s.E_head, s.D_head, w.V, W, -1, p.var_bud_me, w.g_delay, p.var_bud_md)
+            B.budget_gamma(w.Gam, mag, z, nh)
+            B.budget_mag(s.E_head, s.D_head, w.V, W, p.var_bud_me, w.g_delay, p.var_bud_md,
+                         s.X_th.T, s.P_tilt, s.E_tilt, s.D_tilt, w.Gam)
         downdate(P2, U, W, 6)
         return flags
 
@@ -517,8 +535,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         c3, c2, c1 = s.x_tilt[0:3], s.x_head[0:3], w.c1
         orthonormal_rows(c3, c2, c1)
         if p.has_budget > 0.0:
-            B.budget_project(s.E_head, s.D_head, c3)
-            B.budget_project(s.E_head, s.D_head, c2)
+            B.budget_project(s.E_head, s.D_head, s.X_th.T, c3)
+            B.budget_project(s.E_head, s.D_head, s.X_th.T, c2)
         K.quat_from_rows(c1, c2, c3, s.q)
         return flags
 

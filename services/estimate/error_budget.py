@@ -45,27 +45,32 @@ def sigmas_of(params_cls) -> tuple[str, ...]:
     """The budget's σ fields a variant's ``Params`` has (none: the variant has no budget)."""
     return tuple(f for f in SIGMAS if f in params_cls.model_fields)
 
-#: the columns of D per source
-GYRO_BIAS, GYRO_SCALE, MEAS, DELAY = 0, 3, 6, 9
+#: the columns of D per source: one vector p of every source, so that both filters' D are
+#: covariances with the same p (the tilt's error reaches the heading, and with it KF1's sources)
+GYRO_BIAS, GYRO_SCALE, ACC_BIAS, MAG_ERR, DELAY = 0, 3, 6, 9, 12
 #: the number of columns of D
-NP = 10
+NP = 13
 
 
 @kernel(inline=True)
-def budget_scalar(E, D, V, w, i, j, c0, g0, var0, c1, g1, var1):
+def budget_scalar(E, D, V, w, i, j, c0, g0, var0, c1, g1, var1, coupled, s_x):
     """One scalar measurement, ``h = e_i`` (+ ``e_j`` when j ≥ 0), gain ``w``, biased by
     ``g0·p[c0] + g1·p[c1]`` (c1 < 0: one source) of variances ``var0``, ``var1``. ``V`` is
-    2×n scratch."""
+    4×NP scratch. ``coupled``: the error has a further term (the other filter's error, seen
+    through this measurement), whose covariance with this filter's error is ``V[2]``, with p
+    ``V[3]``, and whose variance (with its covariance with the sources, twice) is ``s_x``."""
     n = E.shape[0]
     u, d = V[0], V[1]
     for a in range(n):
         ua = E[i, a] + (E[j, a] if j >= 0 else 0.0)
         da = g0 * D[a, c0] + (g1 * D[a, c1] if c1 >= 0 else 0.0)
+        if coupled:
+            da += V[2, a]
         u[a] = ua + da
         d[a] = da
     hu = u[i] - d[i] + ((u[j] - d[j]) if j >= 0 else 0.0)  # hᵀ E h
     hd = d[i] + (d[j] if j >= 0 else 0.0)
-    gsg = g0 * g0 * var0 + (g1 * g1 * var1 if c1 >= 0 else 0.0)
+    gsg = g0 * g0 * var0 + (g1 * g1 * var1 if c1 >= 0 else 0.0) + s_x
     f = hu + gsg + 2.0 * hd
     for a in range(n):
         wa, ua = w[a], u[a]
@@ -79,28 +84,98 @@ def budget_scalar(E, D, V, w, i, j, c0, g0, var0, c1, g1, var1):
             t += g0 * var0
         if c == c1:
             t += g1 * var1
+        if coupled:
+            t += V[3, c]
         if t != 0.0:
             for a in range(n):
                 D[a, c] -= w[a] * t
 
 
 @kernel(inline=True)
-def budget_gyro(E, D, V, W, gyr, var_bias, var_scale):
-    """The batch's gyro rows 0..2 (``h = e_{3+t}``): each axis biased by its bias and by its
-    scale factor times the rate."""
-    for t in range(3):
-        budget_scalar(E, D, V, W[t], 3 + t, -1, GYRO_BIAS + t, 1.0, var_bias,
-                      GYRO_SCALE + t, gyr[t], var_scale)
+def budget_cross(X, w, i, j, c):
+    """``X = cov(x̃, y)``, this filter's error with the other filter's ``y``, through one of this
+    filter's scalar updates (``h = e_i`` (+ ``e_j``), gain ``w``) whose error has covariance
+    ``c`` with y: ``x̃ ← (I − w hᵀ) x̃ − w e``, so ``X ← (I − w hᵀ) X − w cᵀ``."""
+    for b in range(X.shape[1]):
+        t = X[i, b] + (X[j, b] if j >= 0 else 0.0) + c[b]
+        if t != 0.0:
+            for a in range(X.shape[0]):
+                X[a, b] -= w[a] * t
 
 
 @kernel(inline=True)
-def budget_meas(E, D, V, W, j, var_meas, g_delay, var_delay):
-    """The batch's rows 3..5, a measured row of C (``h = e_t`` + ``e_{j+t}`` when j ≥ 0), each
-    component with its error (columns 6..8) and ``g_delay[t]`` times the delay (column 9;
-    ``var_delay`` 0: none)."""
+def _d_g(out, D, c0, g0, c1, g1):
+    """``out = D g``: the covariance of the error ``g0·p[c0] + g1·p[c1]`` with D's rows."""
+    for a in range(D.shape[0]):
+        out[a] = g0 * D[a, c0] + (g1 * D[a, c1] if c1 >= 0 else 0.0)
+
+
+@kernel(inline=True)
+def budget_gyro(E, D, V, W, gyr, var_bias, var_scale, X, D_other):
+    """The batch's gyro rows 0..2 (``h = e_{3+t}``): each axis biased by its bias and by its
+    scale factor times the rate. ``X``: cov(this filter's error, the other's), whose D is
+    ``D_other`` (the same gyro errors reach both)."""
     for t in range(3):
-        budget_scalar(E, D, V, W[3 + t], t, (j + t) if j >= 0 else -1, MEAS + t, 1.0,
-                      var_meas, DELAY if var_delay > 0.0 else -1, g_delay[t], var_delay)
+        _d_g(V[4], D_other, GYRO_BIAS + t, 1.0, GYRO_SCALE + t, gyr[t])
+        budget_cross(X, W[t], 3 + t, -1, V[4])
+        budget_scalar(E, D, V, W[t], 3 + t, -1, GYRO_BIAS + t, 1.0, var_bias,
+                      GYRO_SCALE + t, gyr[t], var_scale, False, 0.0)
+
+
+@kernel(inline=True)
+def budget_acc(E, D, V, W, j, var_bias, X, D_head):
+    """KF1's rows 3..5 of the batch, the accelerometer's row 3 (``h = e_t`` + ``e_{j+t}`` when
+    j ≥ 0: the a_e states), each component with its bias (columns 6..8)."""
+    for t in range(3):
+        _d_g(V[4], D_head, ACC_BIAS + t, 1.0, -1, 0.0)
+        budget_cross(X, W[3 + t], t, (j + t) if j >= 0 else -1, V[4])
+        budget_scalar(E, D, V, W[3 + t], t, (j + t) if j >= 0 else -1, ACC_BIAS + t, 1.0,
+                      var_bias, -1, 0.0, 0.0, False, 0.0)
+
+
+@kernel(inline=True)
+def budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1, Gam):
+    """KF2's rows 3..5 of the batch, the tilt-compensated magnetometer's row 2 (``h = e_t``):
+    each component with its error (columns 9..11), ``g_delay[t]`` times the delay (column 12;
+    ``var_delay`` 0: none), and the tilt's error ``x̃1`` as the measurement saw it,
+    ``Γ[t]·x̃1[0:3]`` (a measured row computed from the estimated tilt: KF1's whole error,
+    ``P1 + E1``, its covariance ``D1`` with p and ``X`` = cov(x̃2, x̃1), 6×n1, with KF2's)."""
+    n1 = P1.shape[0]
+    c1 = DELAY if var_delay > 0.0 else -1
+    for t in range(3):
+        g0, g1 = 1.0, g_delay[t]
+        # the tilt term's covariances: with x̃2 (V[2]), p (V[3]), x̃1 (V[4]), its variance
+        for a in range(X.shape[0]):
+            V[2, a] = Gam[t, 0] * X[a, 0] + Gam[t, 1] * X[a, 1] + Gam[t, 2] * X[a, 2]
+        for c in range(NP):
+            V[3, c] = Gam[t, 0] * D1[0, c] + Gam[t, 1] * D1[1, c] + Gam[t, 2] * D1[2, c]
+        _d_g(V[4], D1, MAG_ERR + t, g0, c1, g1)
+        for k in range(n1):
+            for m in range(3):
+                V[4, k] += (P1[k, m] + E1[k, m]) * Gam[t, m]
+        s_x = 0.0
+        for m in range(3):
+            s_x += Gam[t, m] * (V[4, m] + g0 * D1[m, MAG_ERR + t]
+                                + (g1 * D1[m, c1] if c1 >= 0 else 0.0))
+        budget_scalar(E, D, V, W[3 + t], t, -1, MAG_ERR + t, g0, var_err, c1, g1, var_delay,
+                      True, s_x)
+        budget_cross(X, W[3 + t], t, -1, V[4])
+
+
+@kernel(inline=True)
+def budget_gamma(Gam, mag, z, nh):
+    """``Γ = (I − z zᵀ)[m×]/|m_h|``: the measured row 2, ``z = (c3 × m)/|c3 × m|``, computed
+    from the estimated tilt ``ĉ3 = c3 − x̃1``, is ``z(c3) + Γ·x̃1`` (``|c3 × m| = |m_h|``, the
+    field's horizontal norm): a tilt error about north turns it by tan(dip) times that."""
+    for col in range(3):
+        # m × e_col
+        v0 = (0.0 if col == 0 else (-mag[2] if col == 1 else mag[1]))
+        v1 = (mag[2] if col == 0 else (0.0 if col == 1 else -mag[0]))
+        v2 = (-mag[1] if col == 0 else (mag[0] if col == 1 else 0.0))
+        d = z[0] * v0 + z[1] * v1 + z[2] * v2
+        Gam[0, col] = (v0 - d * z[0]) / nh
+        Gam[1, col] = (v1 - d * z[1]) / nh
+        Gam[2, col] = (v2 - d * z[2]) / nh
 
 
 @kernel(inline=True)
@@ -113,15 +188,16 @@ def _project_rows(Y, m, u):
 
 
 @kernel(inline=True)
-def budget_project(E, D, u):
+def budget_project(E, D, X, u):
     """The filter replaced its row by its component normal to the unit ``u`` (KF2's row 2 made
     orthogonal to row 3 and unit: u = c3, then c2): the error the sensors' errors caused loses
-    its component along u too, ``x̃_p ← J x̃_p`` with J = I − u uᵀ on the row, so ``E ← J E Jᵀ``
-    and ``D ← J D``. (The filter's own P keeps that component: P + E stays its claim for the
-    noise it models, plus this.)"""
+    its component along u too, ``x̃_p ← J x̃_p`` with J = I − u uᵀ on the row, so ``E ← J E Jᵀ``,
+    ``D ← J D`` and ``X ← J X`` (X: cov of this filter's error with the other's). (The filter's
+    own P keeps that component: P + E stays its claim for the noise it models, plus this.)"""
     n = E.shape[0]
     _project_rows(E, n, u)
     _project_rows(D, NP, u)
+    _project_rows(X, X.shape[1], u)
     for a in range(n):
         d = u[0] * E[a, 0] + u[1] * E[a, 1] + u[2] * E[a, 2]
         E[a, 0] -= d * u[0]
