@@ -81,15 +81,19 @@ def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1):
     np.testing.assert_allclose(D, ya[:n, n:], rtol=1e-10, atol=1e-12)
 
 
-def _joint(rng, n_self, n_other):
+def _joint(rng, n_self, n_other, other_sees_mag=True):
     """A valid joint covariance of [this filter's error, p, the other's error], split into
     (own P, E, D, Σ, X = cov(self, other), other's P + E, other's D); Σ diagonal, one variance
-    per source (the three axes of a sensor alike, as the kernels take them)."""
+    per source (the three axes of a sensor alike, as the kernels take them). Not
+    ``other_sees_mag``: the other is KF1, whose error the magnetometer's do not reach."""
     m = n_self + B.NP + n_other
     a = rng.normal(size=(m, m))
     Y = a @ a.T / m
     ps = slice(n_self, n_self + B.NP)
     Y[ps, ps] = 0.0
+    if not other_sees_mag:
+        Y[n_self + B.MAG_ERR:n_self + B.NP, n_self + B.NP:] = 0.0
+        Y[n_self + B.NP:, n_self + B.MAG_ERR:n_self + B.NP] = 0.0
     Y += 2.0 * np.eye(m)
     Y[ps, ps] = np.diag(np.repeat(rng.uniform(2.0, 3.0, 5), [3, 3, 3, 3, 1]))
     assert np.linalg.eigvalsh(Y).min() > 0.05
@@ -156,7 +160,7 @@ def test_the_magnetometer_rows_take_the_tilt_error_as_the_measurement_saw_it(n1,
     """KF2's magnetometer rows: [x̃2, p, x̃1] through ``x̃2 ← (I − w hᵀ)x̃2 − w(m_t + g_t·δ +
     Γ[t]·x̃1[0:3] + v)``, with KF1's whole error's covariance, its D and X = cov(x̃2, x̃1)."""
     rng = np.random.default_rng(20 + n1 + delay)
-    Y, P, E, D, sigma, X, Y11, D1 = _joint(rng, 6, n1)
+    Y, P, E, D, sigma, X, Y11, D1 = _joint(rng, 6, n1, other_sees_mag=False)
     P1 = 0.6 * Y11
     E1 = Y11 - P1
     var_err = sigma[B.MAG_ERR, B.MAG_ERR]
@@ -175,7 +179,8 @@ def test_the_magnetometer_rows_take_the_tilt_error_as_the_measurement_saw_it(n1,
         gs.append(g)
     want = _through(Y, 6, W[3:6], hs, gs, gam)
     V = np.zeros((5, B.NP))
-    B.budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1.copy(), gam)
+    B.budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1[:, :B.MAG_ERR].copy(),
+                 gam)
     np.testing.assert_allclose(E, want[:6, :6] - _own_p(P, W[3:6], hs), rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(D, want[:6, 6:6 + B.NP], rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(X, want[:6, 6 + B.NP:], rtol=1e-9, atol=1e-11)

@@ -168,7 +168,7 @@ def budget_predict(x, E, D, X, M, dt, decay, d_mag):
     phi_rows(x, D, M, dt, decay)
     phi_rows(x, X, M, dt, decay)
     for i in range(n):
-        for j in range(B.MAG_ERR, B.MAG_ERR + 3):
+        for j in range(B.MAG_ERR, min(B.MAG_ERR + 3, D.shape[1])):
             D[i, j] *= d_mag
 
 
@@ -302,12 +302,13 @@ def _budget_vars(n_tilt: int) -> tuple[Var, ...]:
     return (
         Var("E_tilt", (n_tilt, n_tilt), "KF1: the covariance of the error the sensors' "
             "unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
-        Var("D_tilt", (n_tilt, B.NP), "KF1: the error's covariance with the sensors' errors "
-            "(gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8, magnetometer "
-            "row-2 error 9..11, its delay 12; error_budget)"),
+        Var("D_tilt", (n_tilt, B.MAG_ERR), "KF1: the error's covariance with the sensors' "
+            "errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8; "
+            "error_budget)"),
         Var("E_head", (6, 6), "KF2: as E_tilt, with the tilt's error seen through the "
             "magnetometer's tilt compensation; the covariance is P_head + E_head"),
-        Var("D_head", (6, B.NP), "KF2: as D_tilt"),
+        Var("D_head", (6, B.NP), "KF2: as D_tilt, and the magnetometer's row-2 error 9..11, "
+            "its delay 12"),
         Var("X_th", (n_tilt, 6), "cov(KF1's error, KF2's): how the tilt's error reaches the "
             "heading (error_budget)"),
     )

@@ -48,7 +48,7 @@ def sigmas_of(params_cls) -> tuple[str, ...]:
 #: the columns of D per source: one vector p of every source, so that both filters' D are
 #: covariances with the same p (the tilt's error reaches the heading, and with it KF1's sources)
 GYRO_BIAS, GYRO_SCALE, ACC_BIAS, MAG_ERR, DELAY = 0, 3, 6, 9, 12
-#: the number of columns of D
+#: the number of columns of D: KF2's; KF1's stops before the magnetometer's (MAG_ERR)
 NP = 13
 
 
@@ -78,7 +78,7 @@ def budget_scalar(E, D, V, w, i, j, c0, g0, var0, c1, g1, var1, coupled, s_x):
             v = E[a, b] - wa * u[b] - ua * w[b] + f * wa * w[b]
             E[a, b] = v
             E[b, a] = v
-    for c in range(NP):
+    for c in range(D.shape[1]):
         t = D[i, c] + (D[j, c] if j >= 0 else 0.0)
         if c == c0:
             t += g0 * var0
@@ -139,26 +139,27 @@ def budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1, Gam):
     each component with its error (columns 9..11), ``g_delay[t]`` times the delay (column 12;
     ``var_delay`` 0: none), and the tilt's error ``x̃1`` as the measurement saw it,
     ``Γ[t]·x̃1[0:3]`` (a measured row computed from the estimated tilt: KF1's whole error,
-    ``P1 + E1``, its covariance ``D1`` with p and ``X`` = cov(x̃2, x̃1), 6×n1, with KF2's)."""
+    ``P1 + E1``, its covariance ``D1`` with p (the columns before the magnetometer's: KF1 has
+    no others) and ``X`` = cov(x̃2, x̃1), 6×n1, with KF2's)."""
     n1 = P1.shape[0]
     c1 = DELAY if var_delay > 0.0 else -1
+    for c in range(D1.shape[1], NP):
+        V[3, c] = 0.0
     for t in range(3):
-        g0, g1 = 1.0, g_delay[t]
-        # the tilt term's covariances: with x̃2 (V[2]), p (V[3]), x̃1 (V[4]), its variance
+        # the tilt term's covariances: with x̃2 (V[2]), p (V[3]), x̃1 (V[4]), its variance (KF1
+        # never sees the magnetometer: the term is uncorrelated with its errors)
         for a in range(X.shape[0]):
             V[2, a] = Gam[t, 0] * X[a, 0] + Gam[t, 1] * X[a, 1] + Gam[t, 2] * X[a, 2]
-        for c in range(NP):
+        for c in range(D1.shape[1]):
             V[3, c] = Gam[t, 0] * D1[0, c] + Gam[t, 1] * D1[1, c] + Gam[t, 2] * D1[2, c]
-        _d_g(V[4], D1, MAG_ERR + t, g0, c1, g1)
         for k in range(n1):
+            v = 0.0
             for m in range(3):
-                V[4, k] += (P1[k, m] + E1[k, m]) * Gam[t, m]
-        s_x = 0.0
-        for m in range(3):
-            s_x += Gam[t, m] * (V[4, m] + g0 * D1[m, MAG_ERR + t]
-                                + (g1 * D1[m, c1] if c1 >= 0 else 0.0))
-        budget_scalar(E, D, V, W[3 + t], t, -1, MAG_ERR + t, g0, var_err, c1, g1, var_delay,
-                      True, s_x)
+                v += (P1[k, m] + E1[k, m]) * Gam[t, m]
+            V[4, k] = v
+        s_x = Gam[t, 0] * V[4, 0] + Gam[t, 1] * V[4, 1] + Gam[t, 2] * V[4, 2]
+        budget_scalar(E, D, V, W[3 + t], t, -1, MAG_ERR + t, 1.0, var_err, c1, g_delay[t],
+                      var_delay, True, s_x)
         budget_cross(X, W[3 + t], t, -1, V[4])
 
 
@@ -196,7 +197,7 @@ def budget_project(E, D, X, u):
     own P keeps that component: P + E stays its claim for the noise it models, plus this.)"""
     n = E.shape[0]
     _project_rows(E, n, u)
-    _project_rows(D, NP, u)
+    _project_rows(D, D.shape[1], u)
     _project_rows(X, X.shape[1], u)
     for a in range(n):
         d = u[0] * E[a, 0] + u[1] * E[a, 1] + u[2] * E[a, 2]

@@ -230,9 +230,9 @@ typedef struct {
     float adapt_alpha;  /* 1 − e^(−dt/acc_adaptive_tau_s) */
     float r_scale;  /* 1/(dt·noise_rate_hz): the measurement variances' factor at this dt */
     float E_tilt[9][9];  /* KF1: the covariance of the error the sensors' unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt */
-    float D_tilt[9][13];  /* KF1: the error's covariance with the sensors' errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8, magnetometer row-2 error 9..11, its delay 12; error_budget) */
+    float D_tilt[9][9];  /* KF1: the error's covariance with the sensors' errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8; error_budget) */
     float E_head[6][6];  /* KF2: as E_tilt, with the tilt's error seen through the magnetometer's tilt compensation; the covariance is P_head + E_head */
-    float D_head[6][13];  /* KF2: as D_tilt */
+    float D_head[6][13];  /* KF2: as D_tilt, and the magnetometer's row-2 error 9..11, its delay 12 */
     float X_th[9][6];  /* cov(KF1's error, KF2's): how the tilt's error reaches the heading (error_budget) */
 } dcm_ext_state_t;
 
