@@ -189,3 +189,22 @@ def test_the_band_test_passes_a_consistent_covariance_and_fails_a_wrong_one():
     assert all(v.consistent for v in verdicts("eskf", runs(1.0)))
     assert not any(v.consistent for v in verdicts("eskf", runs(1.5)))
     assert not any(v.consistent for v in verdicts("eskf", runs(1 / 1.5)))
+
+
+def test_ekf_dcm_ext_nees_on_the_whole_suite_is_inside_its_band_with_each_chips_budget(
+        tmp_path):
+    """The issue's consistency target, on the 64-recording suite (every error model, profile
+    and disturbance) of seed 0, each recording's error budget from its chip's datasheet
+    (:func:`.sim_suite.datasheet_budget`, what a user would set): the mean ANEES of the tilt
+    and of the heading inside their 95 % bands. (Before the tilt's error was carried to the
+    heading, the heading's was 1.66, above its band's 1.38; the stricter verdict, ≥ 90 % of the
+    seconds inside too, is not met: docs/accuracy.md.)"""
+    from triax.services.evaluate.consistency import suite_consistency
+
+    sims = S.load_suite_with_truth(64, seed=0, directory=tmp_path)
+    res = suite_consistency(["ekf_dcm_ext"], sims, jobs=2, groups=False, datasheet=True)
+    by = {c["check"]: c for c in res["ekf_dcm_ext"]["all"]}
+    for check in ("tilt", "heading"):
+        lo, hi = by[check]["band"]
+        assert by[check]["runs"] == 64 and by[check]["grid"] >= 50
+        assert lo <= by[check]["mean_anees"] <= hi, (check, by[check]["mean_anees"], (lo, hi))
