@@ -33,3 +33,32 @@ def test_startup_times_a_command_and_its_exit_code():
         "progress_lines": 10, "exit": 0}]})
     assert "triax frobnicate" in table
     assert "cold: every estimator estimating" in table and "last: b" in table
+
+
+def test_bench_filters_runs_a_variant_on_the_parameters_given(tmp_path, capsys):
+    """``--params``: the variant is built from them (a bad value fails where make_filter
+    checks it), the table and the JSON say which fields were not the defaults; a file that is
+    not a parameter file is a clear error, exit 2."""
+    import json
+    from pathlib import Path
+
+    from triax.cli import main
+
+    with pytest.raises(ValueError, match="budget_gyro_scale"):
+        bench_filters(["ekf_dcm_ext"], n=2000, repeats=1, update_calls=10, big_n=0,
+                      with_vqf=False, params={"ekf_dcm_ext": {"budget_gyro_scale": -1.0}})
+    off = Path(__file__).resolve().parents[1] / "docs" / "bench" / "budget_off.toml"
+    out = tmp_path / "b.json"
+    assert main(["bench", "filters", "--filters", "ekf_dcm_ext,madgwick", "--samples", "2000",
+                 "--repeats", "1", "--big", "0", "--params", str(off), "--json",
+                 str(out)]) == 0
+    assert "ekf_dcm_ext: not its defaults: budget_gyro_bias_rad_s = 0.0" in capsys.readouterr().out
+    assert json.loads(out.read_text())["params"] == {
+        "ekf_dcm_ext": dict.fromkeys(("budget_gyro_bias_rad_s", "budget_gyro_scale",
+                                      "budget_acc_bias_g", "budget_mag_err",
+                                      "budget_mag_delay_s"), 0.0)}
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ekf_dcm_ext]\nno_such_field = 1\n")
+    assert main(["bench", "filters", "--filters", "ekf_dcm_ext", "--params", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("triax bench: ") and "no_such_field" in err

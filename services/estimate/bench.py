@@ -61,9 +61,9 @@ def _tile(x: np.ndarray, n: int) -> np.ndarray:
     return np.ascontiguousarray(np.resize(x, (n, 3)))
 
 
-def _big_run(name: str, gyr, acc, mag, rate_hz: float, n: int) -> dict:
+def _big_run(name: str, gyr, acc, mag, rate_hz: float, n: int, params=None) -> dict:
     g, a, m = _tile(gyr, n), _tile(acc, n), _tile(mag, n)
-    f = make_filter(name, rate_hz)
+    f = make_filter(name, rate_hz, params)
     tracemalloc.start()
     t0 = time.perf_counter()
     f.run(g, a, m)
@@ -97,12 +97,17 @@ def _vqf_calls(vqf, rate_hz: float, gyr, acc, mag, calls: int):
 
 def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int = 5,
                   update_calls: int = 5_000, with_vqf: bool = True,
-                  big_n: int = 1_000_000, progress=None) -> dict:
+                  big_n: int = 1_000_000, progress=None, params: dict | None = None) -> dict:
+    """Each variant of ``names`` timed (module docstring); ``params``: ``{variant: fields}``
+    for those not to run on their defaults."""
+    params = params or {}
+    update_calls = min(update_calls, n)  # one update() per sample of the input, at most
     gyr, acc, mag = synthetic_motion(n, rate_hz)
     result: dict = {"samples": n, "rate_hz": rate_hz, "repeats": repeats,
                     "update_calls": update_calls, "cpu": _cpu_model(),
                     "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-                    "filters": {}, "peers": {}}
+                    "filters": {}, "peers": {},
+                    "params": {k: v for k, v in params.items() if k in names}}
     vqf = None
     if with_vqf:
         try:
@@ -114,8 +119,8 @@ def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int
     for name in names:
         if progress is not None:
             VARIANTS[name].compile(progress)
-        make_filter(name, rate_hz).run(gyr[:100], acc[:100], mag[:100])  # compile
-        f = make_filter(name, rate_hz)
+        make_filter(name, rate_hz, params.get(name)).run(gyr[:100], acc[:100], mag[:100])
+        f = make_filter(name, rate_hz, params.get(name))
         f.run(gyr[:1000], acc[:1000], mag[:1000])
         updaters[name] = f
     batch = {name: [] for name in names}
@@ -127,7 +132,8 @@ def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int
         tv = _timed(lambda: vqf.VQF(1.0 / rate_hz).updateBatch(g, a, m)) if vqf else None
         tu = _timed(_vqf_calls(vqf, rate_hz, g, a, m, update_calls)) if vqf else None
         for name in names:
-            tb = _timed(lambda name=name: make_filter(name, rate_hz).run(gyr, acc, mag))
+            tb = _timed(lambda name=name: make_filter(name, rate_hz, params.get(name))
+                        .run(gyr, acc, mag))
             f = updaters[name]
 
             def calls(f=f):
@@ -156,7 +162,8 @@ def bench_filters(names, n: int = 60_000, rate_hz: float = 285.714, repeats: int
             "update_ratio_vqf_max": max(u) if u else None,
         }
         if big_n:
-            result["filters"][name]["run_1e6"] = _big_run(name, gyr, acc, mag, rate_hz, big_n)
+            result["filters"][name]["run_1e6"] = _big_run(name, gyr, acc, mag, rate_hz, big_n,
+                                                          params.get(name))
     if vqf_t:
         result["peers"]["vqf"] = {"batch_us_per_sample": statistics.median(vqf_t),
                                   "update_us": statistics.median(vqf_u)}
@@ -180,6 +187,9 @@ def format_table(result: dict) -> str:
         f"{'update() µs':>12s} {'÷ vqf':>7s} {'(min–max)':>12s} {'run(1e6) s':>11s} "
         f"{'peak MB':>8s}",
     ]
+    for name, fields in (result.get("params") or {}).items():
+        lines.insert(1, f"{name}: not its defaults: " + ", ".join(
+            f"{k} = {v}" for k, v in fields.items()))
     for name, r in result["filters"].items():
         big = r.get("run_1e6")
         tail = f" {big['seconds']:11.3f} {big['peak_mb']:8.1f}" if big else ""

@@ -74,12 +74,18 @@ def register(sub) -> None:
         "on 10⁶ samples: seconds and peak memory.",
     )
     filters.add_argument("--filters", default="all", help="all or a comma list of variants")
-    filters.add_argument("--samples", type=int, default=60_000, help="input length (≥ 50000)")
+    filters.add_argument("--samples", type=int, default=60_000,
+                         help="input length (≥ 1000; default 60000)")
     filters.add_argument("--repeats", type=int, default=7,
                          help="interleaved repeats; the median is shown (default 7)")
     filters.add_argument("--big", type=int, default=1_000_000, metavar="N",
                          help="also time run() on N samples and its peak memory (0: skip)")
     filters.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    filters.add_argument("--params", action="append", default=[], metavar="FILE",
+                         help="run these variants on these parameters, not their defaults: a "
+                         "JSON/TOML file of tables named after variants (what triax tune -o "
+                         "writes; e.g. docs/bench/budget_off.toml, ekf_dcm_ext without its "
+                         "error budget); repeatable, later files win")
     filters.set_defaults(func=_bench_filters)
 
     startup = what.add_parser(
@@ -119,9 +125,19 @@ def _bench_filters(args: argparse.Namespace) -> int:
     if args.samples < 1000 or args.repeats < 1:
         print("triax bench: --samples must be ≥ 1000 and --repeats ≥ 1", file=sys.stderr)
         return 2
+    from .params_file import variant_tables
+
+    params: dict = {}
+    try:
+        for path in args.params:
+            for name, fields in variant_tables(path).items():
+                params[name] = {**params.get(name, {}), **fields}
+    except ValueError as exc:
+        print(f"triax bench: {exc}", file=sys.stderr)
+        return 2
     result = bench_filters(names, n=args.samples, repeats=args.repeats, big_n=args.big,
                            progress=lambda text: print(f"triax bench: {text}", file=sys.stderr,
-                                                       flush=True))
+                                                       flush=True), params=params)
     print(format_table(result))
     if args.json:
         with open(args.json, "w") as fh:

@@ -3,8 +3,8 @@ covariance analysis, Bar-Shalom & Li §9; Schmidt's "consider" filter without it
 
 A row filter (:mod:`.dcm_rows`) takes its sensors as unbiased. Real ones are not: the gyro has a
 residual bias and a scale-factor error, the accelerometer a bias, the tilt-compensated
-magnetometer an error that moves with the body (hard/soft-iron residuals). Each such error ``p``
-(ten numbers per filter) is modelled here as a stationary random vector of
+magnetometer an error that moves with the body (hard/soft-iron residuals). These errors, ``p``
+(13 numbers, one vector for both filters), are modelled here as a stationary random vector of
 known variance ``σ²`` (the sensor's datasheet, not a fit), constant or decorrelating, that is
 never estimated. The filter's gains and state stay exactly what they were; what changes is what
 it reports. Its estimation error is then ``x̃ = x̃_noise + x̃_p``, and
@@ -12,7 +12,8 @@ it reports. Its estimation error is then ``x̃ = x̃_noise + x̃_p``, and
 - ``P`` (the filter's own) is the covariance of ``x̃_noise`` (its gains are optimal for its
   model, so its P is right for that part);
 - ``E`` (n×n) is the rest: ``cov(x̃) = P + E``;
-- ``D`` (n×10) is ``cov(x̃, p)``, which carries the errors' effect from sample to sample.
+- ``D`` (n×13; KF1's n×9, the magnetometer never reaching it) is ``cov(x̃, p)``, which
+  carries the errors' effect from sample to sample.
 
 With ``Φ`` the filter's transition and, per scalar measurement, its gain ``w`` (the batch row of
 :mod:`.kalman`), its row ``h`` and the error's row ``g`` (``z = hᵀx + gᵀp + v``):
@@ -23,10 +24,21 @@ With ``Φ`` the filter's transition and, per scalar measurement, its gain ``w`` 
   ``E ← A E Aᵀ + (gᵀΣg) w wᵀ − A d wᵀ − w dᵀ Aᵀ`` with ``d = D g`` (before the update): with
   ``u = E h`` a rank-two update, ``E − w (u + d)ᵀ − (u + d) wᵀ + (hᵀu + gᵀΣg + 2 hᵀd) w wᵀ``.
 
-Both are exact for the linearised filter; the test checks them against the augmented covariance
-formed densely. Columns of ``D``: 0..2 the gyro bias, 3..5 the gyro scale factor, 6..8 the
-accelerometer bias (KF1) or the magnetometer's row-2 error (KF2), 9 the magnetometer's delay
-(KF2: a field ``δ`` late gives row 2 as it was, ``c2 − δ·(c2 × ω)``).
+**The cascade.** KF2's measured row 2 is computed from KF1's estimated tilt: with the tilt's
+error ``x̃1`` it is off by ``Γ·x̃1[0:3]`` too (:func:`budget_gamma`; a tilt error about north
+turns the heading by tan(dip) times it). So ``X = cov(x̃1, x̃2)`` (n1×6) is carried, and KF2's
+magnetometer rows take ``x̃1`` as a further consider vector, of covariance ``P1 + E1`` (KF1's
+whole error: its noise part is an error KF2 does not model either), ``D1`` with p and ``Xᵀ``
+with KF2's error (:func:`budget_mag`); each filter's other updates move X as
+:func:`budget_cross` says. Left out: the two filters fuse the same gyro sample and model the
+same angular acceleration, which correlates their noise parts; at first order that couples the
+tilt about an axis with the rotation about the same axis, not with the heading, which is about
+the vertical. The orthonormalisation's use of ĉ3 moves row 2 along c3 only, not the heading.
+
+All of it is exact for the linearised filter; the tests check each kernel against the joint
+covariance formed densely, and a whole run against finite differences. Columns of ``D``: 0..2
+the gyro bias, 3..5 the gyro scale factor, 6..8 the accelerometer bias, 9..11 the magnetometer's
+row-2 error, 12 its delay (a field ``δ`` late gives row 2 as it was, ``c2 − δ·(c2 × ω)``).
 """
 
 from __future__ import annotations
