@@ -115,6 +115,10 @@ def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
     cons = json.loads(out.read_text())["consistency"]
     assert set(cons) == {"ekf_dcm"}
     assert {c["check"] for c in cons["ekf_dcm"]["all"]} == {"tilt", "heading", "acc_nis"}
+    # the groups of the accuracy tables, each with the one recording
+    (e,) = S.entries(1)
+    assert set(cons["ekf_dcm"]) == {"all", *e.groups()[1:]}
+    assert {g.split(":")[0] for g in cons["ekf_dcm"] if g != "all"} >= {"errors", "motion", "mag"}
     (only,) = {w[0] for c in cons["ekf_dcm"]["all"] for w in c["worst"]}
     assert only.startswith("sim000_")  # the one recording, named as the most overconfident
     assert main(["evaluate", str(tmp_path), "--nees"]) == 2

@@ -212,7 +212,8 @@ def _params_for(variant: str, params, sim, datasheet: bool):
 
 def suite_consistency(variants: list[str], sims: list, params: dict | None = None,
                       jobs: int = 1, groups: bool = True, datasheet: bool = False) -> dict:
-    """Every variant's verdicts over the suite ``sims``, and (``groups``) per error model;
+    """Every variant's verdicts over the suite ``sims``, and (``groups``) per group of the
+    accuracy tables (error model, motion profile, magnetic disturbance, taps);
     ``datasheet``: the DCM cascades' error budget set per recording from its chip."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -224,10 +225,10 @@ def suite_consistency(variants: list[str], sims: list, params: dict | None = Non
                 v, s, _params_for(v, params.get(v), s, datasheet)), sims))
         names = [s.trial.name for s in sims]
         res = {"all": [x.as_dict() for x in verdicts(v, runs, names)]}
-        if groups:
-            for model in dict.fromkeys(s.entry.errors for s in sims):
-                sel = [i for i, s in enumerate(sims) if s.entry.errors == model]
-                res[f"errors:{model}"] = [x.as_dict() for x in verdicts(
+        if groups:  # the accuracy tables' groups: error model, motion, disturbance, taps
+            for g in dict.fromkeys(g for s in sims for g in s.entry.groups()[1:]):
+                sel = [i for i, s in enumerate(sims) if g in s.entry.groups()]
+                res[g] = [x.as_dict() for x in verdicts(
                     v, [runs[i] for i in sel], [names[i] for i in sel])]
         out[v] = res
     return out
