@@ -7,6 +7,9 @@ from typing import ClassVar, Literal
 from pydantic import Field
 from triax.schemas.base import Count, Finite, Message, Name, Seq
 
+#: the largest claimed σ carried (rad): beyond it the claim is "unknown", sent as None
+STD_MAX_RAD = 10.0
+
 
 class FilterStateSample(Message):
     """A subset of ``AttitudeFilter.state()``: what the filter believes besides its attitude.
@@ -14,7 +17,7 @@ class FilterStateSample(Message):
     the state is after."""
 
     SCHEMA_NAME: ClassVar[str] = "triax.FilterState"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     variant: Name = Field(description="Filter variant name (the <variant> key).")
     input_seq: Seq = Field(description="seq of the last ImuSample processed.")
@@ -33,3 +36,11 @@ class FilterStateSample(Message):
                                 "disturbed (external acceleration).")
     flags: int = Field(ge=0, le=2**32 - 1, description="The last sample's Flag bits.")
     time_jumps: Count = Field(description="Samples whose dt exceeded max_dt_s so far.")
+    tilt_std_rad: float | None = Field(
+        default=None, ge=0.0, le=STD_MAX_RAD, allow_inf_nan=False,
+        description="The RMS tilt error the filter's covariance claims, rad (None: the variant "
+        "has no covariance, or it claims more than STD_MAX_RAD).")
+    heading_std_rad: float | None = Field(
+        default=None, ge=0.0, le=STD_MAX_RAD, allow_inf_nan=False,
+        description="The heading error's 1-σ the filter's covariance claims, rad (None as "
+        "above: a heading with no magnetometer grows without bound).")

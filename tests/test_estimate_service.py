@@ -337,6 +337,9 @@ def test_service_publishes_filter_state_rate_limited():
     np.testing.assert_allclose(last.gyro_bias_rad_s, st.gyro_bias_rad_s, atol=1e-12)
     assert last.flags == int(st.flags) and last.phase == st.phase
     assert last.acc_innovation == pytest.approx(st.acc_innovation, abs=1e-12)
+    # the σ its covariance claims (services/estimate/claimed.py), as the state gives it
+    assert last.tilt_std_rad == pytest.approx(st.tilt_std_rad, rel=1e-12)
+    assert last.heading_std_rad == pytest.approx(st.heading_std_rad, rel=1e-12)
     assert health[-1].counters["filter_states"] == len(states)
 
 

@@ -77,6 +77,8 @@ OUT_OF_BOUNDS = [(s, f, v) for s in VALID for f, v in (
     (FilterStateSample, "gyro_bias_rad_s", [1e300, 0, 0]),
     (FilterStateSample, "acc_innovation", float("nan")), (FilterStateSample, "flags", 2**40),
     (FilterStateSample, "time_jumps", 2**64), (FilterStateSample, "phase", "x"),
+    (FilterStateSample, "tilt_std_rad", float("nan")), (FilterStateSample, "tilt_std_rad", -1.0),
+    (FilterStateSample, "heading_std_rad", 1e300),
     (MagCalibrationState, "coverage", 1.5), (MagCalibrationState, "state", "s" * 65),
     (MagCalibrationState, "last_refusal", "r" * 1001),
     (MagCalibrationState, "offset_gauss", [1e300, 0, 0]),

@@ -48,7 +48,7 @@ EXAMPLES: list[Message] = [
     FilterStateSample(**COMMON, variant="ekf_dcm", input_seq=6, phase="running",
                       gyro_bias_rad_s=(0.01, -0.02, 0.0), acc_innovation=0.1,
                       mag_innovation=0.2, mag_disturbed=True, acc_disturbed=False, flags=32,
-                      time_jumps=0),
+                      time_jumps=0, tilt_std_rad=0.01, heading_std_rad=None),
     MagCalibrationState(**COMMON, mode="auto", state="applied", coverage=0.3, n_points=2000,
                         fits=2, offset_gauss=(0.025, 0.025, 0.01),
                         matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), field_gauss=0.44,

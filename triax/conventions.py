@@ -82,6 +82,16 @@ def quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(half), k * rotvec], axis=-1)
 
 
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis × angle, rad, angle in [0, π]) of unit quaternions (…, 4)."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    ang = 2 * np.arctan2(s, q[..., :1])
+    return np.where(s > 1e-15, ang / np.where(s > 1e-15, s, 1.0), 2.0) * v
+
+
 def quat_angle(q: np.ndarray) -> np.ndarray:
     """Rotation angle in radians, in [0, π]."""
     q = np.asarray(q, dtype=float)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -158,14 +159,16 @@ class Variant:
     DRIVER_STATE`); ``derived`` its kernel parameters beyond the ``Params`` fields. ``order``
     sorts the variants in listings (the thesis's order for its five). ``bias_state`` names a
     state entry (3,) holding a gyro bias the variant learns on top of the driver's (reported
-    with it as ``gyro_bias_rad_s``).
+    with it as ``gyro_bias_rad_s``). ``claim(state) -> AttitudeClaim`` (:mod:`.claimed`): what a
+    Kalman variant's covariance says of its attitude error (None: it has none).
     """
 
     def __init__(self, name: str, Params: type[CommonParams], init, update, *,
                  state: Sequence[Var] = (), work: Sequence[Var] = (),
                  derived: Sequence[Derived] = (), uses_mag: bool = True, order: int = 100,
-                 summary: str = "", bias_state: str | None = None):
+                 summary: str = "", bias_state: str | None = None, claim=None):
         self.name = name
+        self.claim = claim
         self.Params = Params
         self.uses_mag = uses_mag
         self.order = order
@@ -422,6 +425,15 @@ class AttitudeFilter:
             if v.public and v.name not in driver:
                 values[v.name] = np.array(s[v.name])
                 docs[v.name] = v.doc
+        if self.variant.claim is not None:
+            std = (math.nan, math.nan)  # no covariance before the initial rest is over
+            if values["phase"] == "running":
+                c = self.variant.claim(FilterState(values, docs))
+                std = (c.tilt_std_rad, c.heading_std_rad)
+            values["tilt_std_rad"], values["heading_std_rad"] = std
+            docs["tilt_std_rad"] = ("the RMS tilt error the covariance claims (rad, "
+                                    "services/estimate/claimed.py; NaN until running)")
+            docs["heading_std_rad"] = "the heading error's 1-σ the covariance claims (rad)"
         return FilterState(values, docs)
 
     def params_hash(self) -> str:

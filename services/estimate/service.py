@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -50,6 +51,7 @@ from triax.schemas import (
     keys,
 )
 from triax.schemas.codec import Columns
+from triax.schemas.filter_state import STD_MAX_RAD
 from triax.schemas.imu import MISSING_ACC, MISSING_GYR, MISSING_MAG
 
 from triax.conventions import quat_to_euler
@@ -77,6 +79,14 @@ def _owned(column) -> np.ndarray:
 def service_name(variant: str) -> str:
     """The ``<service>`` part of the health key: ``estimate-<variant>``."""
     return f"estimate-{variant}"
+
+
+def _claimed(std: float | None) -> float | None:
+    """A claimed σ as FilterState carries it: None when there is none, or when it is beyond
+    what the schema bounds (an unknown heading grows without limit)."""
+    if std is None or not math.isfinite(std) or std > STD_MAX_RAD:
+        return None
+    return float(std)
 
 
 @dataclass(frozen=True)
@@ -134,7 +144,9 @@ class EstimatorCore:
             gyro_bias_rad_s=(float(bias[0]), float(bias[1]), float(bias[2])),
             acc_innovation=st.acc_innovation, mag_innovation=st.mag_innovation,
             mag_disturbed=st.mag_disturbed, acc_disturbed=st.acc_disturbed,
-            flags=int(st.flags), time_jumps=st.time_jumps)
+            flags=int(st.flags), time_jumps=st.time_jumps,
+            tilt_std_rad=_claimed(st.get("tilt_std_rad")),
+            heading_std_rad=_claimed(st.get("heading_std_rad")))
 
     # ---- one sample (the reference semantics; the service goes by batches) ------------------
     def process(self, sample: ImuSample, t_receipt_ns: int | None = None

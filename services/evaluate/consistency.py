@@ -5,18 +5,15 @@ Each recording is run in one-second chunks (``run`` on consecutive chunks is the
 run); after each chunk the state snapshot gives the estimate and its covariance, the
 recording's truth the error. Per variant, what is checked (its degrees of freedom *n*):
 
-- ``tilt`` (n = 2): ``eskf``: ``δθx, δθy`` of ``q_true ⊗ q̂⁻¹`` (earth frame) against
-  ``P[0:2, 0:2]``; ``ekf_dcm``/``ekf_dcm_ext``: the error of row 3 (gravity in the body),
-  ``c3_true − ĉ3``, projected on the plane normal to ĉ3 (its component along ĉ3 is second
-  order), against ``P_tilt`` projected the same way;
-- ``heading`` (n = 1): ``eskf``: ``δθz`` against ``P[2, 2]``; the DCM cascades: the error of
-  row 2 along row 1 (a heading error turns row 2 towards row 1) against ``P_head``'s;
+- ``tilt`` (n = 2) and ``heading`` (n = 1): the variant's own claim
+  (:mod:`triax.services.estimate.claimed`, which says how each variant's error is read off
+  the truth and which block of its covariance, with its error budget, it is compared with);
 - ``acc_nis`` (n = 3, ``ekf_dcm`` and ``ekf_dcm_ext``): not an estimation error but the NIS of
   the accelerometer triple at that sample, ``νᵀS⁻¹ν`` (state ``acc_nis``, before any gate), which
   is χ²(3) when the measurement model (the accelerometer's variance, the a_e model) holds;
 - ``ext_acc`` (n = 3, ``ekf_dcm_ext`` only): the external-acceleration states against the true
-  ``a_e = −f_true/g − c3_true`` (g; the specific force without sensor errors), ``P_tilt[6:9,
-  6:9]``.
+  ``a_e = −f_true/g − c3_true`` (g; the specific force without sensor errors), ``(P_tilt +
+  E_tilt)[6:9, 6:9]``.
 
 The suite's verdict is Bar-Shalom's: at each grid time *k* (1 s apart, from 5 s after the rest
 to the shortest recording's end) the mean NEES over the *M* recordings, ``ANEES_k``; if the
@@ -40,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from triax.conventions import GRAVITY_M_S2, quat_conj, quat_multiply, quat_to_matrix
+from triax.conventions import GRAVITY_M_S2, quat_to_matrix
 
 #: what each variant's state lets us check, and its degrees of freedom
 CHECKS = {"eskf": {"tilt": 2, "heading": 1},
@@ -49,23 +46,6 @@ CHECKS = {"eskf": {"tilt": 2, "heading": 1},
 GRID_S = 1.0
 SETTLE_S = 5.0
 MIN_FRACTION_INSIDE = 0.9
-
-
-def _rotvec(q):
-    """Rotation vector of unit quaternions (…, 4)."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    ang = 2 * np.arctan2(s, q[..., :1])
-    return np.where(s > 1e-15, ang / np.where(s > 1e-15, s, 1.0), 2.0) * v
-
-
-def _tangent(c):
-    """Two unit vectors normal to the unit vector c (and to each other)."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(c[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(c, a)
-    u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(c, u)])
 
 
 def _nees(e, P):
@@ -77,29 +57,19 @@ def _nees(e, P):
 
 def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
     """NEES of each check of ``variant`` from one state snapshot and the truth at its sample."""
-    out: dict[str, float] = {}
-    if variant == "eskf":
-        d = _rotvec(quat_multiply(q_true_ned, quat_conj(st.quat)))
-        P = st.P
-        out["tilt"] = _nees(d[0:2], P[0:2, 0:2])
-        out["heading"] = _nees(d[2:3], P[2:3, 2:3])
-        return out
-    C = quat_to_matrix(q_true_ned)
-    c3t, c2t = C[2], C[1]
-    x, P = st.x_tilt, st.P_tilt + st.E_tilt
-    P_head = st.P_head + st.E_head
-    c3 = x[0:3] / np.linalg.norm(x[0:3])
-    T = _tangent(c3)
-    out["tilt"] = _nees(T @ (c3t - c3), T @ P[0:3, 0:3] @ T.T)
-    c2 = st.x_head[0:3]
-    c1 = np.cross(c2, c3)
-    c1 /= np.linalg.norm(c1)
-    out["heading"] = _nees(np.array([c1 @ (c2t - c2)]),
-                           np.array([[c1 @ P_head[0:3, 0:3] @ c1]]))
-    out["acc_nis"] = float(st.acc_nis)
+    from triax.services.estimate import VARIANTS
+
+    claim = VARIANTS[variant].claim(st)
+    out = {"tilt": _nees(claim.tilt_error(q_true_ned), claim.tilt),
+           "heading": _nees(np.array([claim.heading_error(q_true_ned)]),
+                            np.array([[claim.heading]]))}
+    if "acc_nis" in CHECKS[variant]:
+        out["acc_nis"] = float(st.acc_nis)
     if variant == "ekf_dcm_ext":
-        ae = -np.asarray(acc_true) / GRAVITY_M_S2 - c3t
-        out["ext_acc"] = _nees(ae - x[6:9], P[6:9, 6:9])
+        C3 = quat_to_matrix(q_true_ned)[2]
+        ae = -np.asarray(acc_true) / GRAVITY_M_S2 - C3
+        P = st.P_tilt + st.E_tilt
+        out["ext_acc"] = _nees(ae - st.x_tilt[6:9], P[6:9, 6:9])
     return out
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from .. import claimed
 from ..base import CommonParams, Variant
 from ..dcm_rows import DERIVED, STATE, WORK, make_cascade
 
@@ -98,6 +99,6 @@ class DcmParams(CommonParams):
 
 _init, _update = make_cascade(False)
 VARIANT = Variant("ekf_dcm", DcmParams, _init, _update, state=STATE, work=WORK,
-                  derived=DERIVED, order=4,
+                  derived=DERIVED, order=4, claim=claimed.dcm_rows,
                   summary="two cascaded KFs on DCM rows 3 (tilt, [c3, ω]) and 2 (heading, "
                   "[c2, ω]); accel variance switched up when |‖a/g‖² − 1| exceeds a threshold")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from .. import claimed
 from ..base import Variant
 from ..dcm_rows import DERIVED_EXT, STATE_EXT, WORK, make_cascade
 from .ekf_dcm import DcmParams
@@ -57,5 +58,5 @@ class DcmExtParams(DcmParams):
 
 _init, _update = make_cascade(True)
 VARIANT = Variant("ekf_dcm_ext", DcmExtParams, _init, _update, state=STATE_EXT, work=WORK,
-                  derived=DERIVED_EXT, order=5,
+                  derived=DERIVED_EXT, order=5, claim=claimed.dcm_rows,
                   summary="KF1 with external-acceleration states [c3, ω, a_e], KF2 unchanged")

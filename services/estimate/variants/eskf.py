@@ -33,6 +33,7 @@ import math
 import numpy as np
 from pydantic import Field
 
+from .. import claimed
 from .. import kernels as K
 from ..base import CommonParams, Variant
 from ..jit import kernel
@@ -741,7 +742,7 @@ def process_noise(params: EskfParams, q, bias, gyr, dt):
 
 
 VARIANT = Variant("eskf", EskfParams, init, update, state=STATE, work=WORK, derived=DERIVED,
-                  order=6, bias_state="bias_est",
+                  order=6, bias_state="bias_est", claim=claimed.eskf,
                   summary="error-state KF [δθ, δb]: tilt from the low-passed earth-frame "
                   "accelerometer, heading-only (Schmidt) magnetometer update, norm/dip "
                   "disturbance rejection, rest bias, online magnetometer delay")
