@@ -74,24 +74,27 @@ services:
 
   estimate-ekf_dcm:
     <<: *estimator
+    # --filter-state: its bias, innovations and the σ its covariance claims, 10 Hz
     command: ["triax", "estimate", "--variant", "ekf_dcm", "--rig", "${TRIAX_RIG:-rig1}",
-              "--rate", "${TRIAX_RATE_HZ:-100}"]
+              "--rate", "${TRIAX_RATE_HZ:-100}", "--filter-state"]
     healthcheck:
       <<: *estimator-health
       test: ["CMD-SHELL", "triax status --check estimate-ekf_dcm --rig ${TRIAX_RIG:-rig1}"]
 
   estimate-ekf_dcm_ext:
     <<: *estimator
+    # --filter-state: its bias, innovations and the σ its covariance claims, 10 Hz
     command: ["triax", "estimate", "--variant", "ekf_dcm_ext", "--rig", "${TRIAX_RIG:-rig1}",
-              "--rate", "${TRIAX_RATE_HZ:-100}"]
+              "--rate", "${TRIAX_RATE_HZ:-100}", "--filter-state"]
     healthcheck:
       <<: *estimator-health
       test: ["CMD-SHELL", "triax status --check estimate-ekf_dcm_ext --rig ${TRIAX_RIG:-rig1}"]
 
   estimate-eskf:
     <<: *estimator
+    # --filter-state: its bias, innovations and the σ its covariance claims, 10 Hz
     command: ["triax", "estimate", "--variant", "eskf", "--rig", "${TRIAX_RIG:-rig1}",
-              "--rate", "${TRIAX_RATE_HZ:-100}"]
+              "--rate", "${TRIAX_RATE_HZ:-100}", "--filter-state"]
     healthcheck:
       <<: *estimator-health
       test: ["CMD-SHELL", "triax status --check estimate-eskf --rig ${TRIAX_RIG:-rig1}"]
