@@ -152,7 +152,8 @@ def searched(variant: str, fixed: Sequence[str] = ()) -> tuple[Dim, ...]:
 
 def _budget_off(variant: str) -> dict:
     """The variant's error budget off: it changes only the covariance the filter reports
-    (tests/test_error_budget.py), which no RMSE reads, and it triples ekf_dcm_ext's cost."""
+    (tests/test_error_budget.py), which no RMSE reads, and it makes ekf_dcm_ext about 4 × as
+    costly (docs/performance.md)."""
     from triax.services.estimate import VARIANTS
     from triax.services.estimate.error_budget import sigmas_of
 

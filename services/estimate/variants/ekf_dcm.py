@@ -73,7 +73,7 @@ class DcmParams(CommonParams):
         "mag_disturbed_noise) are per sample at any rate. 0: every std per sample.")
     # the error budget: the sensors' errors the filter does not model, which widen the covariance
     # it reports (P + E, services/estimate/error_budget.py) and change nothing else. Off here
-    # (it triples the cost per sample); ekf_dcm_ext has it on
+    # (it makes the cost per sample about 4 ×); ekf_dcm_ext has it on
     budget_gyro_bias_rad_s: float = Field(
         0.0, ge=0, description="Std of the gyro bias left after the rest "
         "calibration (rad/s): the datasheet's bias instability. Reported covariance only.")
