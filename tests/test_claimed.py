@@ -89,3 +89,23 @@ def test_the_error_budget_widens_the_claim(motion):
     off.run(*motion)
     assert on.state().tilt_std_rad > 1.2 * off.state().tilt_std_rad
     assert on.state().heading_std_rad > 1.2 * off.state().heading_std_rad
+
+
+@pytest.mark.parametrize("name", CLAIMING)
+def test_no_claim_before_the_initial_rest_is_over(name):
+    """Before running the state has no covariance worth reading (the DCM rows are zero, eskf's
+    P unset): the σ is NaN, not a number computed from it."""
+    st = make_filter(name, RATE).state()
+    assert st.phase != "running"
+    assert math.isnan(st.tilt_std_rad) and math.isnan(st.heading_std_rad)
+
+
+def test_filter_state_carries_a_claim_only_within_its_bound():
+    """What the schema cannot carry (NaN, or beyond STD_MAX_RAD: an unknown heading) goes out
+    as None, so publishing never fails on it; a claim within the bound goes out as it is."""
+    from triax.schemas.filter_state import STD_MAX_RAD
+    from triax.services.estimate.service import _claimed
+
+    assert _claimed(None) is None and _claimed(math.nan) is None
+    assert _claimed(math.inf) is None and _claimed(1.01 * STD_MAX_RAD) is None
+    assert _claimed(0.25) == 0.25 and _claimed(STD_MAX_RAD) == STD_MAX_RAD
