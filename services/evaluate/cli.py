@@ -73,8 +73,9 @@ def _nees_arg(p) -> None:
                    help="with --sim-suite: also the consistency of the Kalman variants' "
                    "covariances against the truth (NEES of tilt, heading, a_e; NIS of the "
                    "accelerometer), Bar-Shalom's 95 %% band test (services/evaluate/"
-                   "consistency.py), and each recording's own NEES / n with the most "
-                   "overconfident recordings named")
+                   "consistency.py) over the suite and per group of the accuracy tables, "
+                   "and each recording's own NEES / n with the most overconfident "
+                   "recordings named")
     p.add_argument("--nees-datasheet", action="store_true",
                    help="with --nees: set ekf_dcm's and ekf_dcm_ext's error budget (budget_*: "
                    "the sensor errors their covariance allows for) per recording from its "
