@@ -528,3 +528,32 @@ def test_the_error_streams_totals_are_not_problems():
     assert problems(healthy) == {}
     bad = {**healthy, "write_errors": 2, "errors": 1, "in_errors_dropped": 4}
     assert problems(bad) == {"write_errors": 2, "errors": 1, "in_errors_dropped": 4}
+
+
+def fs_msg(variant: str, tilt_rad, heading_rad, phase: str = "running"):
+    from triax.schemas import FilterStateSample
+
+    return FilterStateSample(rig="r", seq=3, t_device_ns=0, t_host_ns=0, variant=variant,
+                             input_seq=7, phase=phase, gyro_bias_rad_s=(0.0, 0.0, 0.0),
+                             acc_innovation=0.0, mag_innovation=0.0, mag_disturbed=False,
+                             acc_disturbed=False, flags=0, time_jumps=0,
+                             tilt_std_rad=tilt_rad, heading_std_rad=heading_rad)
+
+
+def test_the_claimed_sigma_is_shown_in_degrees_and_forgotten_with_its_variant():
+    """A Kalman variant's FilterState carries the σ its covariance claims (rad): the page gets
+    it in degrees beside the RMS; an unknown claim (no magnetometer) stays None; a variant
+    evicted to keep the page bounded takes its claim with it."""
+    clock = FakeClock()
+    app = DashboardApp(DashboardConfig(rig="r", max_variants=2), clock)
+    core = app.core
+    name, data = core.on_filter_state(fs_msg("eskf", math.radians(0.5), None))
+    assert name == "claim"
+    assert data == {"v": "eskf", "phase": "running", "tilt_deg": 0.5, "heading_deg": None,
+                    "seq": 3}
+    app.handle(fs_msg("ekf_dcm", 0.01, math.radians(4.68)))
+    assert core.snapshot()["claims"]["ekf_dcm"]["heading_deg"] == 4.68
+    assert core.counts["claim"] == 2
+    clock.t += 1
+    app.handle(err_msg("v3", 1, 0.01))  # a third variant: the longest silent (eskf) goes
+    assert sorted(core.snapshot()["claims"]) == ["ekf_dcm"]

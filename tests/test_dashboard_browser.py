@@ -24,6 +24,7 @@ from triax.schemas import (
     AttitudeError,
     AttitudeEstimate,
     EvaluationStats,
+    FilterStateSample,
     MagCalibrationState,
     ServiceHealth,
     codec,
@@ -56,6 +57,9 @@ VARIANTS = {  # name: (bias deg [roll, pitch, yaw], noise deg, drift deg/s on ya
     "madgwick": ((1.0, 0.6, -2.0), 0.9, -0.05),
     "gauss_newton": ((-2.0, 1.5, 4.0), 1.5, 0.1),
 }
+#: what the Kalman variants' filter states claim (tilt σ, heading σ in degrees, phase);
+#: madgwick has no covariance, so no FilterState, and gauss_newton's is not running yet
+CLAIMS = {"ekf_dcm_ext": (0.9, 2.5, "running"), "gauss_newton": (3.0, 7.0, "calibrating")}
 
 
 def reference_euler_deg(t: float) -> np.ndarray:
@@ -78,6 +82,8 @@ class SyntheticRig:
                          for v in VARIANTS}
         self.stats_pubs = {v: bus.publisher(EvaluationStats, keys.evaluation(RIG, v))
                            for v in VARIANTS}
+        self.state_pubs = {v: bus.publisher(FilterStateSample, keys.filter_state(RIG, v),
+                                            data=False) for v in CLAIMS}
         self.health_pubs = {s: bus.publisher(ServiceHealth, keys.health(RIG, s), data=False)
                             for s in ("ingest", "estimate", "evaluator")}
         self.sq_run = {v: np.zeros(3) for v in VARIANTS}
@@ -137,6 +143,15 @@ class SyntheticRig:
                 variant=v, run=rms(run), window=rms(w), window_s=10.0, n_run=self.n,
                 n_window=len(win)))
 
+    def _claims(self, t: float) -> None:
+        for v, (tilt, heading, phase) in CLAIMS.items():
+            self.state_pubs[v].put(FilterStateSample(
+                rig=RIG, seq=self.n, t_device_ns=int(t * 1e9), t_host_ns=time.time_ns(),
+                variant=v, input_seq=self.n, phase=phase, gyro_bias_rad_s=(0.0, 0.0, 0.0),
+                acc_innovation=0.0, mag_innovation=0.0, mag_disturbed=False,
+                acc_disturbed=False, flags=0, time_jumps=0,
+                tilt_std_rad=math.radians(tilt), heading_std_rad=math.radians(heading)))
+
     def _health(self, t: float) -> None:
         for i, (s, pub) in enumerate(self.health_pubs.items()):
             pub.put(ServiceHealth(
@@ -155,6 +170,7 @@ class SyntheticRig:
                 self._sample(self.n / self.rate_hz)
             if now >= next_stats:
                 self._stats(now)
+                self._claims(now)
                 next_stats += 0.5
             if now >= next_health:
                 self._health(now)
@@ -260,9 +276,18 @@ def test_page_follows_the_bus(dashboard, browser):
         # Decimated for display: ~25 updates/s, not the bus's 200/s.
         assert 5 <= (upd2 - upd1) / (t2 - t1) <= 40, (upd2 - upd1, t2 - t1)
         # The RMS table changed, holds numbers, and shows all variants' run and window.
+        claims = {k: rms2.pop(k) for k in list(rms2) if ":claim." in k}
         assert rms1 != rms2
         assert len(rms2) == 3 * 12
         assert all(float(x) >= 0 for x in rms2.values())
+        # beside them, the σ a variant's covariance claims, once it runs; – without a claim
+        assert wait_for(lambda: _rms_cells(page)["ekf_dcm_ext:claim.tilt_deg"] != "–", 10)
+        claims = {k: v for k, v in _rms_cells(page).items() if ":claim." in k}
+        assert claims == {"ekf_dcm_ext:claim.heading_deg": "2.50",
+                          "ekf_dcm_ext:claim.tilt_deg": "0.90",
+                          "madgwick:claim.heading_deg": "–", "madgwick:claim.tilt_deg": "–",
+                          "gauss_newton:claim.heading_deg": "–",
+                          "gauss_newton:claim.tilt_deg": "–"}, claims
         assert float(rms2["gauss_newton:run.yaw_deg"]) > float(rms2["ekf_dcm_ext:run.yaw_deg"])
         # with a reference nothing changes: the estimates on the bus make no agreement table
         shown = page.evaluate("""() => ({scored: !document.querySelector('#scored').hidden,
@@ -289,6 +314,9 @@ def test_page_follows_the_bus(dashboard, browser):
             '#rms th[data-f]')].map(th => [th.dataset.f, th.title]))""")
         assert "about the vertical" in tips["heading_deg"]
         assert "tilt" in tips["inclination_deg"] and all(tips.values()), tips
+        ctips = page.evaluate("""() => [...document.querySelectorAll('#rms th[data-c]')].map(
+            th => th.title)""")
+        assert len(ctips) == 2 and all("own covariance claims" in t for t in ctips), ctips
         legend = page.inner_text("#rms-legend")
         assert "heading error, the rotation about the vertical" in legend
         assert "inclination, the tilt error" in legend

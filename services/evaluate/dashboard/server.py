@@ -20,7 +20,8 @@
   ``/events`` (Server-Sent Events) and ``/api/snapshot`` (JSON) from the standard library's
   ``ThreadingHTTPServer``.
 - :class:`DashboardService` (:class:`triax.flow.Service`) subscribes on the bus to the
-  thinned streams a page draws (the error stream, statistics, health, magcal) and to the
+  thinned streams a page draws (the error stream, statistics, filter states, health, magcal)
+  and to the
   estimates, which it draws only for variants nobody scores — messages of one source per key only
   (:mod:`triax.sources`: another run's are refused and counted in ``foreign``, shown in its
   health and in the ``status`` event) — and publishes the dashboard's own health
@@ -28,7 +29,8 @@
 
 Event stream (``GET /events``): ``event: <name>`` / ``data: <json>`` pairs, names ``snapshot``
 (first, the state so far), ``att`` (one variant's attitude), ``ref`` (the reference), ``stats``
-(EvaluationStats), ``health`` (ServiceHealth, with its ``problems``: the nonzero counters of
+(EvaluationStats), ``claim`` (the σ of tilt and heading a Kalman variant's covariance claims,
+from its FilterState), ``health`` (ServiceHealth, with its ``problems``: the nonzero counters of
 something going wrong, :data:`PROBLEM`), ``magcal`` (ingest's magnetometer calibration),
 ``consensus`` (the unscored variants' agreement, at most every :data:`CONSENSUS_PERIOD_S`),
 ``forget`` (a variant or service dropped to keep the page bounded), ``status`` (the dashboard,
@@ -63,6 +65,7 @@ from triax.schemas import (
     AttitudeError,
     AttitudeEstimate,
     EvaluationStats,
+    FilterStateSample,
     MagCalibrationState,
     ServiceHealth,
     keys,
@@ -174,11 +177,13 @@ class DashboardCore:
         self.streams: dict[str, _Stream] = {}
         self.reference = _Stream(self._maxlen)
         self.stats: dict[str, dict] = {}
+        self.claims: dict[str, dict] = {}  # variant → the σ its covariance claims
         self.health: dict[str, dict] = {}
         self._health_seen: OrderedDict[str, float] = OrderedDict()  # oldest-silent first
         self._variant_seen: OrderedDict[str, float] = OrderedDict()
         self.magcal: dict | None = None
-        self.counts = {"attitude": 0, "reference": 0, "stats": 0, "health": 0, "magcal": 0}
+        self.counts = {"attitude": 0, "reference": 0, "stats": 0, "claim": 0, "health": 0,
+                       "magcal": 0}
         self.evicted = {"variants": 0, "services": 0}
         self.outbox: list[Event] = []  # events besides the one returned (evictions)
         self._scored: dict[str, float] = {}  # variant → when its error stream was last heard
@@ -198,6 +203,7 @@ class DashboardCore:
             if kind == "variants":
                 self.streams.pop(old, None)
                 self.stats.pop(old, None)
+                self.claims.pop(old, None)
                 self.consensus.forget(old)
                 self.outbox.append(("forget", {"variant": old}))
             else:
@@ -307,6 +313,20 @@ class DashboardCore:
         self.stats[msg.variant] = data
         return "stats", data
 
+    def on_filter_state(self, msg: FilterStateSample) -> Event:
+        """What the variant's covariance claims about its error (1 σ, degrees; None without a
+        claim: no covariance, not running yet, or no magnetometer for the heading), to set
+        beside the RMS it reaches — or, with no reference, the only accuracy figure there is."""
+        self.counts["claim"] += 1
+        self._seen(self._variant_seen, msg.variant, self.cfg.max_variants, "variants")
+
+        def deg(std_rad: float | None) -> float | None:
+            return None if std_rad is None else _num(std_rad * _DEG, 3)
+        data = {"v": msg.variant, "phase": msg.phase, "tilt_deg": deg(msg.tilt_std_rad),
+                "heading_deg": deg(msg.heading_std_rad), "seq": msg.seq}
+        self.claims[msg.variant] = data
+        return "claim", data
+
     def on_health(self, msg: ServiceHealth) -> Event:
         self.counts["health"] += 1
         data = {"service": msg.service, "state": msg.state,
@@ -349,7 +369,8 @@ class DashboardCore:
                 "variants": sorted(self.streams),
                 "attitude": {v: list(s.history) for v, s in self.streams.items()},
                 "reference": list(self.reference.history),
-                "stats": dict(self.stats), "health": health, "magcal": self.magcal,
+                "stats": dict(self.stats), "claims": dict(self.claims), "health": health,
+                "magcal": self.magcal,
                 "consensus": self.consensus.report(),
                 "counts": dict(self.counts), "evicted": dict(self.evicted)}
 
@@ -433,8 +454,8 @@ class DashboardApp:
             self._publish(event)
 
     def handle(self, message) -> None:
-        """Any of the displayed message kinds: error-stream columns, statistics, health,
-        magcal."""
+        """Any of the displayed message kinds: error-stream columns, statistics, filter states,
+        health, magcal."""
         with self.lock:
             if isinstance(message, Columns) and message.sample is AttitudeError:
                 for event in self.core.on_errors(message):
@@ -444,6 +465,8 @@ class DashboardApp:
                     self._publish(event)
             elif isinstance(message, EvaluationStats):
                 self._publish(self.core.on_stats(message))
+            elif isinstance(message, FilterStateSample):
+                self._publish(self.core.on_filter_state(message))
             elif isinstance(message, ServiceHealth):
                 self._publish(self.core.on_health(message))
             elif isinstance(message, MagCalibrationState):
@@ -762,6 +785,7 @@ class DashboardService(Service):
         self.subscribe(AttitudeError, keys.error(rig, "*"))
         self.subscribe(AttitudeEstimate, keys.attitude(rig, "*"))
         self.subscribe(EvaluationStats, keys.evaluation(rig, "*"))
+        self.subscribe(FilterStateSample, keys.filter_state(rig, "*"))
         self.subscribe(ServiceHealth, keys.health(rig, "*"))
         self.subscribe(MagCalibrationState, keys.magcal(rig))
 

@@ -28,6 +28,16 @@
       "vertical and the reference's (BROAD's inclination)",
   };
 
+  // the claimed-σ columns of both tables (FilterState: a Kalman variant's own covariance)
+  const CLAIM_FIELDS = ["heading_deg", "tilt_deg"];
+  const CLAIM_HELP = {
+    heading_deg: "claimed heading σ: the 1-σ heading error the variant's own covariance " +
+      "claims now (– without a covariance, before it runs, or with no magnetometer); set it " +
+      "beside the head. RMS it reaches",
+    tilt_deg: "claimed tilt σ: the RMS tilt error the variant's own covariance claims now " +
+      "(– without a covariance or before it runs); set it beside the incl. RMS it reaches",
+  };
+
   // the agreement table's headers (no reference: each variant against the others' consensus)
   const AGREE_FIELDS = ["roll_deg", "pitch_deg", "yaw_deg", "total_deg"];
   const AGREE_HELP = {
@@ -48,7 +58,7 @@
   const S = {
     config: { rate_hz: 25, history_s: 30, health_silent_s: 3, rig: "" }, magcal: null,
     variants: [], colors: dict(), hidden: dict(), refHidden: false, selected: null,
-    att: dict(), ref: [], stats: dict(), health: dict(), healthSeen: dict(),
+    att: dict(), ref: [], stats: dict(), claims: dict(), health: dict(), healthSeen: dict(),
     consensus: null, agreeUpdates: 0,
     connected: false, lastData: 0, dropped: 0, updates: 0, rmsUpdates: 0,
     tNow: null,
@@ -429,7 +439,7 @@
     const tb = $("rms").tBodies[0];
     const names = [...new Set([...S.variants, ...Object.keys(S.stats)])].sort(
       (a, b) => S.variants.indexOf(a) - S.variants.indexOf(b));
-    if (!Object.keys(S.stats).length) { tb.replaceChildren(emptyRow(13)); renderLeader([], 0); return; }
+    if (!Object.keys(S.stats).length) { tb.replaceChildren(emptyRow(15)); renderLeader([], 0); return; }
     const best = dict();
     for (const part of ["run", "window"]) for (const f of RMS_FIELDS) {
       let m = Infinity;
@@ -450,6 +460,7 @@
         td.dataset.field = key;
         tr.append(td);
       }
+      tr.append(...claimCells(v));
       if (st) { nRun = Math.max(nRun, st.n_run || 0); winS = st.window_s || winS; }
       tr.onclick = () => { S.userSelected = true; select(v); };
       return tr;
@@ -462,6 +473,17 @@
   }
 
   const count = (x) => (Number.isFinite(x) ? String(x) : "–");
+
+  // the σ the variant's covariance claims (its latest FilterState), one cell per field
+  function claimCells(v) {
+    const c = S.claims[v];
+    return CLAIM_FIELDS.map((f) => {
+      const x = c && c.phase === "running" ? c[f] : null;
+      const td = el("td", "claim", fmt(x));
+      td.dataset.field = `claim.${f}`;
+      return td;
+    });
+  }
 
   function renderAgreement() {
     const C = S.consensus, vs = C.variants;
@@ -486,6 +508,7 @@
         td.dataset.field = f;
         tr.append(td);
       }
+      tr.append(...claimCells(v));
       tr.onclick = () => { S.userSelected = true; select(v); };
       return tr;
     });
@@ -618,6 +641,7 @@
 
   for (const th of document.querySelectorAll("#rms th[data-f]")) th.title = RMS_HELP[th.dataset.f];
   for (const th of document.querySelectorAll("#agreement th[data-f]")) th.title = AGREE_HELP[th.dataset.f];
+  for (const th of document.querySelectorAll("th[data-c]")) th.title = CLAIM_HELP[th.dataset.c];
 
   // ---- state updates -------------------------------------------------------------------
   function colorOf(v) {
@@ -674,6 +698,7 @@
   }
   function onRef(p) { pushPoint(S.ref, p); S.lastData = performance.now(); if (S.ref.length === 1) buildLegend(); }
   function onStats(s) { addVariant(s.v); S.stats[s.v] = s; S.rmsUpdates++; dirtyTables = true; }
+  function onClaim(c) { S.claims[c.v] = c; dirtyTables = true; }
   function onMagcal(m) { S.magcal = m; renderMagcal(); }
   function onConsensus(c) { // the unscored variants' agreement (server: consensus.py)
     if (!c || typeof c !== "object" || !c.variants || typeof c.variants !== "object") {
@@ -689,7 +714,7 @@
     if (f.variant !== undefined) {
       const v = f.variant;
       S.variants = S.variants.filter((x) => x !== v);
-      delete S.att[v]; delete S.stats[v]; delete S.colors[v];
+      delete S.att[v]; delete S.stats[v]; delete S.claims[v]; delete S.colors[v];
       if (S.consensus) delete S.consensus.variants[v];
       if (S.selected === v) S.selected = PREFERRED.find((p) => S.variants.includes(p)) || S.variants[0] || null;
       $("variant").replaceChildren(...S.variants.map((x) => new Option(x, x)));
@@ -709,11 +734,13 @@
     $("rig").textContent = `rig ${S.config.rig}`;
     $("rate").textContent = String(S.config.rate_hz);
     $("plot-span").textContent = `last ${S.config.history_s} s`;
-    S.att = dict(); S.ref = []; S.stats = dict(); S.health = dict(); S.tNow = null;
+    S.att = dict(); S.ref = []; S.stats = dict(); S.claims = dict(); S.health = dict();
+    S.tNow = null;
     for (const v of snap.variants || []) addVariant(v);
     for (const [v, pts] of Object.entries(snap.attitude || {})) for (const p of pts) onAtt(p);
     for (const p of snap.reference || []) onRef(p);
     for (const s of Object.values(snap.stats || {})) onStats(s);
+    for (const c of Object.values(snap.claims || {})) onClaim(c);
     for (const h of Object.values(snap.health || {})) onHealth(h);
     if (snap.magcal) onMagcal(snap.magcal);
     onConsensus(snap.consensus || null);
@@ -744,6 +771,7 @@
   on("att", onAtt);
   on("ref", onRef);
   on("stats", onStats);
+  on("claim", onClaim);
   on("health", onHealth);
   on("magcal", onMagcal);
   on("consensus", onConsensus);
