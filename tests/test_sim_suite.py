@@ -102,7 +102,8 @@ def test_warp_holds_still_in_breaks():
 
 def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
     """``triax evaluate --sim-suite 1 --nees``: the consistency table, with the accelerometer's
-    NIS for the DCM cascades, in the report and the JSON; --nees without the suite is refused."""
+    NIS for the DCM cascades, in the report and the JSON; --nees-datasheet without the suite
+    is refused (the chips are the suite's)."""
     import json
 
     from triax.cli import main
@@ -121,8 +122,8 @@ def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
     assert {g.split(":")[0] for g in cons["ekf_dcm"] if g != "all"} >= {"errors", "motion", "mag"}
     (only,) = {w[0] for c in cons["ekf_dcm"]["all"] for w in c["worst"]}
     assert only.startswith("sim000_")  # the one recording, named as the most overconfident
-    assert main(["evaluate", str(tmp_path), "--nees"]) == 2
-    assert "--nees needs --sim-suite" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path), "--nees", "--nees-datasheet"]) == 2
+    assert "--nees-datasheet needs --nees and --sim-suite" in capsys.readouterr().err
     # the chip's error budget: ekf_dcm's covariance (no budget by default) widens, so its
     # tilt and heading NEES fall; the NIS (the filter's own S) stays
     out2 = tmp_path / "r2.json"
@@ -203,10 +204,11 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_is_inside_its_band_with_each_chips_
     and of the heading inside their 95 % bands. (Before the tilt's error was carried to the
     heading, the heading's was 1.66, above its band's 1.38; the stricter verdict, ≥ 90 % of the
     seconds inside too, is not met: docs/accuracy.md.)"""
-    from triax.services.evaluate.consistency import suite_consistency
+    from triax.services.evaluate.consistency import from_sim, suite_consistency
 
     sims = S.load_suite_with_truth(64, seed=0, directory=tmp_path)
-    res = suite_consistency(["ekf_dcm_ext"], sims, jobs=2, groups=False, datasheet=True)
+    res = suite_consistency(["ekf_dcm_ext"], [from_sim(s, datasheet=True) for s in sims],
+                            jobs=2, groups=False)
     by = {c["check"]: c for c in res["ekf_dcm_ext"]["all"]}
     for check in ("tilt", "heading"):
         lo, hi = by[check]["band"]

@@ -70,12 +70,14 @@ def _sim_suite_args(p) -> None:
 
 def _nees_arg(p) -> None:
     p.add_argument("--nees", action="store_true",
-                   help="with --sim-suite: also the consistency of the Kalman variants' "
-                   "covariances against the truth (NEES of tilt, heading, a_e; NIS of the "
-                   "accelerometer), Bar-Shalom's 95 %% band test (services/evaluate/"
-                   "consistency.py) over the suite and per group of the accuracy tables, "
+                   help="also the consistency of the Kalman variants' covariances against the "
+                   "truth (NEES of tilt and heading; NIS of the accelerometer; with "
+                   "--sim-suite, a_e too), Bar-Shalom's 95 %% band test (services/evaluate/"
+                   "consistency.py) over the recordings and per group of the accuracy tables, "
                    "and each recording's own NEES / n with the most overconfident "
-                   "recordings named")
+                   "recordings named. The truth is the sim suite's, or the recordings' "
+                   "reference as scored (not aligned): its own error counts against the "
+                   "filter")
     p.add_argument("--nees-datasheet", action="store_true",
                    help="with --nees: set ekf_dcm's and ekf_dcm_ext's error budget (budget_*: "
                    "the sensor errors their covariance allows for) per recording from its "
@@ -103,6 +105,27 @@ def _sim_trials(args, names=None):
             raise FileNotFoundError(f"no sim-suite recording named {sorted(missing)}")
         trials = [t for t in trials if t.name in wanted]
     return trials
+
+
+def _consistency(args, filters, trials, params, result) -> str:
+    """``--nees``: the Kalman variants' verdicts, against the sim suite's truth or the trials'
+    reference; into ``result["consistency"]``, and as text."""
+    from . import consistency as C
+
+    kalman = [f for f in filters if f in C.CHECKS]
+    if args.sim_suite:
+        from .sim_suite import load_suite_with_truth
+
+        wanted = {t.name for t in trials}
+        runs = [C.from_sim(s, args.nees_datasheet)
+                for s in load_suite_with_truth(args.sim_suite, args.sim_seed)
+                if s.trial.name in wanted]
+        against = "on the sim suite"
+    else:
+        runs = [C.from_reference(t) for t in trials]
+        against = "against the recordings' reference"
+    result["consistency"] = C.suite_consistency(kalman, runs, params)
+    return C.format_consistency(result["consistency"], against)
 
 
 def register(subparsers) -> None:
@@ -494,10 +517,8 @@ def run(args) -> int:
     data_dir = Path(args.data_dir) if args.data_dir else None
     if (data_dir is None) == (not args.sim_suite):
         return _error("give DATA_DIR or --sim-suite N (not both)")
-    if args.nees and not args.sim_suite:
-        return _error("--nees needs --sim-suite N (the truth it checks against)")
-    if args.nees_datasheet and not args.nees:
-        return _error("--nees-datasheet needs --nees")
+    if args.nees_datasheet and not (args.nees and args.sim_suite):
+        return _error("--nees-datasheet needs --nees and --sim-suite (the chips it knows)")
     if data_dir is None or args.format in RECORDING_FORMATS:
         pass  # the suite, or a file or a directory: the reader says what it needs
     elif data_dir.is_file():
@@ -571,16 +592,7 @@ def run(args) -> int:
         result["motion"] = {t.name: trial_motion(t) for t in trials}
         sys.stdout.write("\n" + format_motion(result["motion"]))
     if args.nees:
-        from .consistency import CHECKS, format_consistency, suite_consistency
-        from .sim_suite import load_suite_with_truth
-
-        kalman = [f for f in filters if f in CHECKS]
-        sims = load_suite_with_truth(args.sim_suite, args.sim_seed)
-        if args.trials:
-            sims = [s for s in sims if s.trial.name in set(args.trials.split(","))]
-        result["consistency"] = suite_consistency(kalman, sims, params,
-                                                   datasheet=args.nees_datasheet)
-        sys.stdout.write("\n" + format_consistency(result["consistency"]))
+        sys.stdout.write("\n" + _consistency(args, filters, trials, params, result))
     if args.json:
         out = Path(args.json)
         try:

@@ -1,9 +1,12 @@
-"""Filter consistency on the sim suite, where the truth is known: NEES (normalised estimation
-error squared, ``eᵀ P⁻¹ e``) of a Kalman variant's own covariance against its real error.
+"""Filter consistency against a truth: NEES (normalised estimation error squared, ``eᵀ P⁻¹ e``)
+of a Kalman variant's own covariance against its real error — on the sim suite, where the truth
+is exact, and on recordings with a reference (BROAD's optical one, a motion-capture system's),
+where the truth is the reference and its own error counts against the filter.
 
-Each recording is run in one-second chunks (``run`` on consecutive chunks is the same as one
-run); after each chunk the state snapshot gives the estimate and its covariance, the
-recording's truth the error. Per variant, what is checked (its degrees of freedom *n*):
+Each recording (a :class:`TruthRun`) is run in one-second chunks (``run`` on consecutive
+chunks is the same as one run); after each chunk the state snapshot gives the estimate and its
+covariance, the recording's truth the error. Per variant, what is checked (its degrees of
+freedom *n*):
 
 - ``tilt`` (n = 2) and ``heading`` (n = 1): the variant's own claim
   (:mod:`triax.services.estimate.claimed`, which says how each variant's error is read off
@@ -11,17 +14,20 @@ recording's truth the error. Per variant, what is checked (its degrees of freedo
 - ``acc_nis`` (n = 3, ``ekf_dcm`` and ``ekf_dcm_ext``): not an estimation error but the NIS of
   the accelerometer triple at that sample, ``νᵀS⁻¹ν`` (state ``acc_nis``, before any gate), which
   is χ²(3) when the measurement model (the accelerometer's variance, the a_e model) holds;
-- ``ext_acc`` (n = 3, ``ekf_dcm_ext`` only): the external-acceleration states against the true
-  ``a_e = −f_true/g − c3_true`` (g; the specific force without sensor errors), ``(P_tilt +
-  E_tilt)[6:9, 6:9]``.
+- ``ext_acc`` (n = 3, ``ekf_dcm_ext`` only, the sim suite only): the external-acceleration
+  states against the true ``a_e = −f_true/g − c3_true`` (g; the specific force without sensor
+  errors), ``(P_tilt + E_tilt)[6:9, 6:9]``.
 
-The suite's verdict is Bar-Shalom's: at each grid time *k* (1 s apart, from 5 s after the rest
-to the shortest recording's end) the mean NEES over the *M* recordings, ``ANEES_k``; if the
-covariance is right, ``M·ANEES_k ~ χ²(n·M)``, so ``ANEES_k`` lies in ``[χ²_{nM}(0.025)/M,
-χ²_{nM}(0.975)/M]`` 95 % of the time. Reported: the mean ANEES over the grid (n when
-consistent), the band, and the fraction of grid times inside it; **consistent** when the mean
-ANEES is inside the band and at least 90 % of the grid times are (their errors are correlated
-from one second to the next, so the fraction varies more than a binomial's).
+The verdict is Bar-Shalom's: at each grid time *k* (1 s apart, from 5 s after the rest — a
+recording's start when the rest is not known — to the shortest recording's end) the mean
+NEES over the *M* recordings, ``ANEES_k``; if the covariance is right, ``M·ANEES_k ~
+χ²(n·M)``, so ``ANEES_k`` lies in ``[χ²_{nM}(0.025)/M, χ²_{nM}(0.975)/M]`` 95 % of the time.
+Reported: the mean ANEES over the grid (n when consistent), the band, and the fraction of grid
+times inside it; **consistent** when the mean ANEES is inside the band and at least 90 % of the
+grid times are (their errors are correlated from one second to the next, so the fraction
+varies more than a binomial's). Where a reference is missing (an optical dropout) a grid time
+takes the recordings that have it, with the band of their number, if at least half of them
+do; otherwise it is left out.
 
 A mean over many recordings can sit in the band while no recording is consistent — one
 covariance too small on some, too large on others. So each verdict also gives every
@@ -37,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from triax.conventions import GRAVITY_M_S2, quat_to_matrix
+from triax.conventions import GRAVITY_M_S2, enu_to_ned, quat_to_matrix
 
 #: what each variant's state lets us check, and its degrees of freedom
 CHECKS = {"eskf": {"tilt": 2, "heading": 1},
@@ -55,8 +61,9 @@ def _nees(e, P):
         return math.inf
 
 
-def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
-    """NEES of each check of ``variant`` from one state snapshot and the truth at its sample."""
+def sample_nees(variant: str, st, q_true_ned, acc_true=None) -> dict[str, float]:
+    """NEES of each check of ``variant`` from one state snapshot and the truth at its sample
+    (``acc_true`` None: no ``ext_acc``)."""
     from triax.services.estimate import VARIANTS
 
     claim = VARIANTS[variant].claim(st)
@@ -65,7 +72,7 @@ def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
                             np.array([[claim.heading]]))}
     if "acc_nis" in CHECKS[variant]:
         out["acc_nis"] = float(st.acc_nis)
-    if variant == "ekf_dcm_ext":
+    if variant == "ekf_dcm_ext" and acc_true is not None:
         C3 = quat_to_matrix(q_true_ned)[2]
         ae = -np.asarray(acc_true) / GRAVITY_M_S2 - C3
         P = st.P_tilt + st.E_tilt
@@ -73,27 +80,62 @@ def sample_nees(variant: str, st, q_true_ned, acc_true) -> dict[str, float]:
     return out
 
 
+@dataclass
+class TruthRun:
+    """One recording and its truth at every sample, as the NEES needs them."""
+
+    trial: object  #: a :class:`triax.datasets.Trial`
+    quat_true_ned: np.ndarray  #: (N, 4) body→NED, NaN where unknown
+    acc_true: np.ndarray | None = None  #: (N, 3) specific force without sensor errors, m/s²
+    start_s: float = SETTLE_S  #: the first grid time (s from the first sample)
+    budget: dict | None = None  #: the recording's error budget (budget_*), if known
+
+    @property
+    def name(self) -> str:
+        return self.trial.name
+
+
+def from_sim(sim, datasheet: bool = False) -> TruthRun:
+    """A sim-suite recording (:class:`.sim_suite.SimTrial`); ``datasheet``: with its chip's
+    error budget (:func:`.sim_suite.datasheet_budget`)."""
+    from .sim_suite import REST_S, datasheet_budget
+
+    return TruthRun(sim.trial, sim.truth["quat_true_ned"], sim.truth["acc_true"],
+                    REST_S + SETTLE_S, datasheet_budget(sim.entry.errors, sim.entry.duration_s)
+                    if datasheet else None)
+
+
+def from_reference(trial) -> TruthRun:
+    """A recording with a reference (body→ENU, NaN where missing): the reference is the truth,
+    in the filters' earth frame (NED), as scored — no alignment fitted."""
+    return TruthRun(trial, enu_to_ned(np.asarray(trial.quat_ref_enu, dtype=float)))
+
+
 def _as_dict(params) -> dict:
     """A variant's parameters as given (its ``Params``, a dict or None) as a dict."""
     return params.model_dump() if hasattr(params, "model_dump") else dict(params or {})
 
 
-def run_nees(variant: str, sim, params=None, grid_s: float = GRID_S) -> dict:
-    """``{"t_s": (K,), check: (K,)}``: NEES at every ``grid_s`` of one recording (a
-    :class:`.sim_suite.SimTrial`), from ``SETTLE_S`` after its rest; NaN while calibrating."""
+def checks_of(variant: str, run: TruthRun) -> dict[str, int]:
+    """The checks of ``variant`` that ``run``'s truth allows, with their degrees of freedom."""
+    return {c: n for c, n in CHECKS[variant].items()
+            if c != "ext_acc" or run.acc_true is not None}
+
+
+def run_nees(variant: str, run: TruthRun, params=None, grid_s: float = GRID_S) -> dict:
+    """``{"t_s": (K,), check: (K,)}``: NEES at every ``grid_s`` of one recording from its
+    ``start_s``; NaN while calibrating, and where the truth is missing."""
     from triax.services.estimate import make_filter
 
-    from .sim_suite import REST_S
-
-    tr, truth = sim.trial, sim.truth
+    tr = run.trial
     if "acc_nis" in CHECKS[variant]:  # an infinite gate: the NIS computed, nothing gated
         given = _as_dict(params)
         if not given.get("acc_nis_gate"):
             params = {**given, "acc_nis_gate": math.inf}
     f = make_filter(variant, tr.rate_hz, params)
     step = max(1, int(round(grid_s * tr.rate_hz)))
-    start = int(round((REST_S + SETTLE_S) * tr.rate_hz))
-    checks = CHECKS[variant]
+    start = int(round(run.start_s * tr.rate_hz))
+    checks = checks_of(variant, run)
     out: dict[str, list] = {"t_s": [], **{c: [] for c in checks}}
     done = 0
     for k in range(start, len(tr), step):
@@ -101,8 +143,10 @@ def run_nees(variant: str, sim, params=None, grid_s: float = GRID_S) -> dict:
         done = k + 1
         st = f.state()
         out["t_s"].append(k / tr.rate_hz)
-        vals = (sample_nees(variant, st, truth["quat_true_ned"][k], truth["acc_true"][k])
-                if st.phase == "running" else {})
+        q_true = run.quat_true_ned[k]
+        acc = None if run.acc_true is None else run.acc_true[k]
+        vals = (sample_nees(variant, st, q_true, acc)
+                if st.phase == "running" and np.isfinite(q_true).all() else {})
         for c in checks:
             out[c].append(vals.get(c, math.nan))
     return {k: np.asarray(v, dtype=float) for k, v in out.items()}
@@ -151,61 +195,68 @@ def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
     names = names or [f"#{i}" for i in range(len(runs))]
     out = []
     for check, dof in CHECKS[variant].items():
+        if check not in runs[0]:
+            continue
         m = np.stack([r[check][:k] for r in runs])
-        ok = np.isfinite(m).all(axis=0)
+        have = np.isfinite(m)
+        count = have.sum(axis=0)  # the recordings with a value, at each grid time
+        ok = count >= math.ceil(len(runs) / 2)
         lo, hi = band(dof, len(runs))
         if not ok.any():
             out.append(Verdict(check, dof, len(runs), 0, math.nan, (lo, hi), 0.0))
             continue
-        m = m[:, ok]
-        anees = m.mean(axis=0)  # over the recordings, at each grid time
-        per = m.mean(axis=1) / dof  # over the grid, each recording's
-        top = tuple((names[i], float(per[i])) for i in np.argsort(-per)[:worst])
+        m, have, count = m[:, ok], have[:, ok], count[ok]
+        anees = np.where(have, m, 0.0).sum(axis=0) / count  # over the recordings, each time
+        bands = {c: band(dof, int(c)) for c in np.unique(count)}
+        inside = [bands[c][0] <= a <= bands[c][1] for a, c in zip(anees, count, strict=True)]
+        per = np.array([row[h].mean() / dof if h.any() else np.nan  # each recording's
+                        for row, h in zip(m, have, strict=True)])
+        order = [i for i in np.argsort(-np.nan_to_num(per, nan=-np.inf)) if np.isfinite(per[i])]
+        top = tuple((names[i], float(per[i])) for i in order[:worst])
         out.append(Verdict(check, dof, len(runs), int(ok.sum()), float(anees.mean()), (lo, hi),
-                           float(np.mean((anees >= lo) & (anees <= hi))),
-                           tuple(float(v) for v in np.quantile(per, [0.1, 0.5, 0.9])), top))
+                           float(np.mean(inside)), tuple(float(v) for v in np.nanquantile(
+                               per, [0.1, 0.5, 0.9])), top))
     return out
 
 
-def _params_for(variant: str, params, sim, datasheet: bool):
-    """``params`` of the variant, and with ``datasheet`` the recording's error budget from its
-    chip (:func:`.sim_suite.datasheet_budget`) over them, if the variant has one."""
+def _params_for(variant: str, params, run: TruthRun):
+    """``params`` of the variant, and the recording's error budget over them, if it has one and
+    the variant takes one."""
     from triax.services.estimate import filter_class
     from triax.services.estimate.error_budget import sigmas_of
 
-    if not (datasheet and sigmas_of(filter_class(variant).Params)):
+    if not (run.budget and sigmas_of(filter_class(variant).Params)):
         return params
-    from .sim_suite import datasheet_budget
-
-    return {**_as_dict(params), **datasheet_budget(sim.entry.errors, sim.entry.duration_s)}
+    return {**_as_dict(params), **run.budget}
 
 
-def suite_consistency(variants: list[str], sims: list, params: dict | None = None,
-                      jobs: int = 1, groups: bool = True, datasheet: bool = False) -> dict:
-    """Every variant's verdicts over the suite ``sims``, and (``groups``) per group of the
-    accuracy tables (error model, motion profile, magnetic disturbance, taps);
-    ``datasheet``: the DCM cascades' error budget set per recording from its chip."""
+def suite_consistency(variants: list[str], truth_runs: list[TruthRun],
+                      params: dict | None = None, jobs: int = 1, groups: bool = True) -> dict:
+    """Every variant's verdicts over the recordings, and (``groups``) per group of the accuracy
+    tables (the trials' groups besides all_trials: the sim suite's error model, motion profile,
+    magnetic disturbance, taps, rate; BROAD's)."""
     from concurrent.futures import ThreadPoolExecutor
 
     params = params or {}
     out: dict = {}
     for v in variants:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
-            runs = list(pool.map(lambda s, v=v: run_nees(
-                v, s, _params_for(v, params.get(v), s, datasheet)), sims))
-        names = [s.trial.name for s in sims]
+            runs = list(pool.map(lambda r, v=v: run_nees(
+                v, r, _params_for(v, params.get(v), r)), truth_runs))
+        names = [r.name for r in truth_runs]
         res = {"all": [x.as_dict() for x in verdicts(v, runs, names)]}
-        if groups:  # the accuracy tables' groups: error model, motion, disturbance, taps
-            for g in dict.fromkeys(g for s in sims for g in s.entry.groups()[1:]):
-                sel = [i for i, s in enumerate(sims) if g in s.entry.groups()]
+        if groups:
+            for g in dict.fromkeys(g for r in truth_runs for g in r.trial.groups
+                                   if g != "all_trials"):
+                sel = [i for i, r in enumerate(truth_runs) if g in r.trial.groups]
                 res[g] = [x.as_dict() for x in verdicts(
                     v, [runs[i] for i in sel], [names[i] for i in sel])]
         out[v] = res
     return out
 
 
-def format_consistency(result: dict) -> str:
-    lines = ["NEES on the sim suite (Bar-Shalom: mean over the recordings at each second; "
+def format_consistency(result: dict, against: str = "on the sim suite") -> str:
+    lines = [f"NEES {against} (Bar-Shalom: mean over the recordings at each second; "
              "consistent = the mean in the 95 % band and ≥ 90 % of the seconds inside it)",
              f"  {'variant':12s} {'set':24s} {'check':8s} {'n':>2s} {'ANEES':>8s} "
              f"{'95 % band':>15s} {'inside':>7s}  verdict"]
