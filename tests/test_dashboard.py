@@ -100,8 +100,8 @@ def test_a_2khz_stream_is_decimated_to_the_display_rate():
             shown[name] += 1
     assert 48 <= shown["ref"] <= 51 and 48 <= shown["att"] <= 51
     assert core.streams["madgwick"].received == 4000
-    assert core.counts == {"attitude": 4000, "reference": 4000, "stats": 0, "health": 0,
-                           "magcal": 0}
+    assert core.counts == {"attitude": 4000, "reference": 4000, "stats": 0, "claim": 0,
+                           "health": 0, "magcal": 0}
 
 
 def test_the_error_shown_is_the_evaluators():

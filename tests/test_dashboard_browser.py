@@ -226,6 +226,12 @@ def _rms_cells(page) -> dict[str, str]:
         [td.parentElement.dataset.variant + ':' + td.dataset.field, td.textContent]))""")
 
 
+def _claim_cells(page) -> dict[str, str]:
+    return page.evaluate("""() => Object.fromEntries([...document.querySelectorAll(
+        '#rms tbody tr[data-variant] td[data-claim]')].map(td =>
+        [td.parentElement.dataset.variant + ':' + td.dataset.claim, td.textContent]))""")
+
+
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(quat_angle(quat_multiply(a, quat_conj(b)))))
 
@@ -276,18 +282,15 @@ def test_page_follows_the_bus(dashboard, browser):
         # Decimated for display: ~25 updates/s, not the bus's 200/s.
         assert 5 <= (upd2 - upd1) / (t2 - t1) <= 40, (upd2 - upd1, t2 - t1)
         # The RMS table changed, holds numbers, and shows all variants' run and window.
-        claims = {k: rms2.pop(k) for k in list(rms2) if ":claim." in k}
         assert rms1 != rms2
         assert len(rms2) == 3 * 12
         assert all(float(x) >= 0 for x in rms2.values())
         # beside them, the σ a variant's covariance claims, once it runs; – without a claim
-        assert wait_for(lambda: _rms_cells(page)["ekf_dcm_ext:claim.tilt_deg"] != "–", 10)
-        claims = {k: v for k, v in _rms_cells(page).items() if ":claim." in k}
-        assert claims == {"ekf_dcm_ext:claim.heading_deg": "2.50",
-                          "ekf_dcm_ext:claim.tilt_deg": "0.90",
-                          "madgwick:claim.heading_deg": "–", "madgwick:claim.tilt_deg": "–",
-                          "gauss_newton:claim.heading_deg": "–",
-                          "gauss_newton:claim.tilt_deg": "–"}, claims
+        assert wait_for(lambda: _claim_cells(page)["ekf_dcm_ext:tilt_deg"] != "–", 10)
+        claims = _claim_cells(page)
+        assert claims == {"ekf_dcm_ext:heading_deg": "2.50", "ekf_dcm_ext:tilt_deg": "0.90",
+                          "madgwick:heading_deg": "–", "madgwick:tilt_deg": "–",
+                          "gauss_newton:heading_deg": "–", "gauss_newton:tilt_deg": "–"}, claims
         assert float(rms2["gauss_newton:run.yaw_deg"]) > float(rms2["ekf_dcm_ext:run.yaw_deg"])
         # with a reference nothing changes: the estimates on the bus make no agreement table
         shown = page.evaluate("""() => ({scored: !document.querySelector('#scored').hidden,

@@ -480,7 +480,7 @@
     return CLAIM_FIELDS.map((f) => {
       const x = c && c.phase === "running" ? c[f] : null;
       const td = el("td", "claim", fmt(x));
-      td.dataset.field = `claim.${f}`;
+      td.dataset.claim = f;
       return td;
     });
   }
