@@ -144,3 +144,13 @@ def test_csv_scores_what_the_trial_scores(tmp_path, trial, scores):
         gyr_unit="deg/s", acc_unit="g", mag_unit="gauss")))
     assert len(got) == len(t) and any("10 lines that do not fit" in n for n in got.notes)
     _same(res, scores["9D"], SAME_DEG)
+    # the claim against the reference (triax evaluate FILE --nees): the trial's where the file
+    # has a reference (its movement samples)
+    from triax.services.evaluate import consistency as C
+
+    mine, theirs = (C.run_nees("ekf_dcm", C.from_reference(x)) for x in (got, t))
+    for check in ("tilt", "heading"):
+        a, b = mine[check], theirs[check]
+        have = np.isfinite(a)
+        assert have.sum() > 100 and np.isfinite(b[have]).all()
+        np.testing.assert_allclose(a[have], b[have], rtol=1e-3, err_msg=check)

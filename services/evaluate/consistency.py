@@ -126,6 +126,7 @@ def run_nees(variant: str, run: TruthRun, params=None, grid_s: float = GRID_S) -
     """``{"t_s": (K,), check: (K,)}``: NEES at every ``grid_s`` of one recording from its
     ``start_s``; NaN while calibrating, and where the truth is missing."""
     from triax.services.estimate import make_filter
+    from triax.services.estimate.base import sample_intervals
 
     tr = run.trial
     if "acc_nis" in CHECKS[variant]:  # an infinite gate: the NIS computed, nothing gated
@@ -133,13 +134,16 @@ def run_nees(variant: str, run: TruthRun, params=None, grid_s: float = GRID_S) -
         if not given.get("acc_nis_gate"):
             params = {**given, "acc_nis_gate": math.inf}
     f = make_filter(variant, tr.rate_hz, params)
+    # the intervals of the whole recording, as the scored run has them (its timestamps)
+    dts = sample_intervals(len(tr), tr.rate_hz, tr.timestamps_s)
     step = max(1, int(round(grid_s * tr.rate_hz)))
     start = int(round(run.start_s * tr.rate_hz))
     checks = checks_of(variant, run)
     out: dict[str, list] = {"t_s": [], **{c: [] for c in checks}}
     done = 0
     for k in range(start, len(tr), step):
-        f.run(tr.gyr[done:k + 1], tr.acc[done:k + 1], tr.mag[done:k + 1])
+        mag = None if tr.mag is None else tr.mag[done:k + 1]
+        f.run(tr.gyr[done:k + 1], tr.acc[done:k + 1], mag, dts=dts[done:k + 1])
         done = k + 1
         st = f.state()
         out["t_s"].append(k / tr.rate_hz)
