@@ -79,7 +79,8 @@ def _nees_arg(p) -> None:
                    "reference as scored (not aligned): its own error counts against the "
                    "filter")
     p.add_argument("--nees-datasheet", action="store_true",
-                   help="with --nees: set ekf_dcm's and ekf_dcm_ext's error budget (budget_*: "
+                   help="with --nees and --sim-suite: set ekf_dcm's and ekf_dcm_ext's error "
+                   "budget (budget_*: "
                    "the sensor errors their covariance allows for) per recording from its "
                    "chip's error model, as its datasheet would give it, over their defaults "
                    "and --params (sim_suite.datasheet_budget)")
