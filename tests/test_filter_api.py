@@ -31,7 +31,10 @@ def test_run_with_dts_is_update_with_each_dt(name, motion):
     batch = make_filter(name, 200.0).run(g, a, m, dts=dts)
     f = make_filter(name, 200.0)
     one = [f.update(g[i], a[i], m[i], dt=dts[i]) for i in range(len(dts))]
-    assert np.array_equal(batch.quat, np.array([o.quat for o in one]))
+    # to rounding, as test_filters' run-vs-update checks: the two entry points, compiled in
+    # different processes (xdist workers, a cold cache), were seen to differ by 1.4e-17 —
+    # fastmath's contraction rounds each compiled path its own way (services/estimate/jit.py)
+    np.testing.assert_allclose(batch.quat, np.array([o.quat for o in one]), rtol=0, atol=1e-12)
     assert np.array_equal(batch.flags, np.array([o.flags for o in one]))
 
 

@@ -479,7 +479,8 @@ class AttitudeFilter:
 
     def run(self, gyr, acc, mag=None, *, rate_hz: float | None = None, timestamps_s=None,
             dts=None) -> RunResult:
-        """N samples at once; identical to N successive :meth:`update` calls.
+        """N samples at once; the same as N successive :meth:`update` calls (to the last bits:
+        the two are compiled apart, and fastmath's contraction may round them differently).
 
         Each sample's dt: ``dts`` (N,), the seconds before each sample (what :meth:`update`
         takes as ``dt``), or from ``timestamps_s`` (N,): their differences, the first sample
