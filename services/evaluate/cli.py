@@ -86,41 +86,44 @@ def _nees_arg(p) -> None:
                    "and --params (sim_suite.datasheet_budget)")
 
 
-def _sim_trials(args, names=None):
-    """The sim suite's trials (``--trials`` selects by name), or None without --sim-suite."""
+def _sim_suite(args, names=None):
+    """The sim suite's recordings with their truth (:class:`.sim_suite.SimTrial`; ``--trials``
+    selects by name), or None without --sim-suite."""
     if not getattr(args, "sim_suite", 0):
         return None
     if args.sim_suite < 0:
         raise ValueError("--sim-suite must be positive")
-    from .sim_suite import load_suite
+    from .sim_suite import load_suite_with_truth
 
     quiet = getattr(args, "quiet", False) or not sys.stderr.isatty()
-    trials = load_suite(args.sim_suite, args.sim_seed, log=None if quiet else (
+    sims = load_suite_with_truth(args.sim_suite, args.sim_seed, log=None if quiet else (
         lambda m: print(f"\r{m[:90]:<90}", end="", file=sys.stderr, flush=True)))
     if not quiet:
         print(file=sys.stderr)
     if names:
         wanted = set(names)
-        missing = wanted - {t.name for t in trials}
+        missing = wanted - {s.trial.name for s in sims}
         if missing:
             raise FileNotFoundError(f"no sim-suite recording named {sorted(missing)}")
-        trials = [t for t in trials if t.name in wanted]
-    return trials
+        sims = [s for s in sims if s.trial.name in wanted]
+    return sims
 
 
-def _consistency(args, filters, trials, params, result) -> str:
-    """``--nees``: the Kalman variants' verdicts, against the sim suite's truth or the trials'
-    reference; into ``result["consistency"]``, and as text."""
+def _sim_trials(args, names=None):
+    """The sim suite's trials (``--trials`` selects by name), or None without --sim-suite."""
+    sims = _sim_suite(args, names)
+    return None if sims is None else [s.trial for s in sims]
+
+
+def _consistency(args, filters, trials, sims, params, result) -> str:
+    """``--nees``: the Kalman variants' verdicts, against the sim suite's truth (``sims``, the
+    recordings ``trials`` came from) or the trials' reference; into ``result["consistency"]``,
+    and as text."""
     from . import consistency as C
 
     kalman = [f for f in filters if f in C.CHECKS]
-    if args.sim_suite:
-        from .sim_suite import load_suite_with_truth
-
-        wanted = {t.name for t in trials}
-        runs = [C.from_sim(s, args.nees_datasheet)
-                for s in load_suite_with_truth(args.sim_suite, args.sim_seed)
-                if s.trial.name in wanted]
+    if sims is not None:
+        runs = [C.from_sim(s, args.nees_datasheet) for s in sims]
         against = "on the sim suite"
     else:
         runs = [C.from_reference(t) for t in trials]
@@ -554,9 +557,11 @@ def run(args) -> int:
         print(f"triax evaluate: note: parameters for {', '.join(unused)} unused (not in "
               "--filters)", file=sys.stderr)
     bad: dict[str, str] = {}
+    sims = None
     try:
         if args.sim_suite:
-            trials = _sim_trials(args, args.trials.split(",") if args.trials else None)
+            sims = _sim_suite(args, args.trials.split(",") if args.trials else None)
+            trials = [s.trial for s in sims]
         elif args.format in RECORDING_FORMATS:
             trials, bad = load_recordings(args, data_dir,
                                           args.trials.split(",") if args.trials else None)
@@ -596,7 +601,7 @@ def run(args) -> int:
         result["motion"] = {t.name: trial_motion(t) for t in trials}
         sys.stdout.write("\n" + format_motion(result["motion"]))
     if args.nees:
-        sys.stdout.write("\n" + _consistency(args, filters, trials, params, result))
+        sys.stdout.write("\n" + _consistency(args, filters, trials, sims, params, result))
     if args.json:
         out = Path(args.json)
         try:
