@@ -138,3 +138,34 @@ def test_a_cold_start_says_what_it_compiles_and_compiles_the_driver_once(tmp_pat
     again = subprocess.run([sys.executable, "-c", SHARED], capture_output=True, text=True,
                            env=env, timeout=900, check=True)
     assert json.loads(again.stdout.strip().splitlines()[-1])["lines"] == []  # warm: silent
+
+
+#: compiles madgwick with its progress on stdout as it goes, then runs it
+ONE = r"""
+import sys, numpy as np
+from triax.services.estimate import VARIANTS, make_filter
+VARIANTS["madgwick"].compile(lambda line: print(line, flush=True))
+make_filter("madgwick", 100.0).run(np.zeros((3, 3)), np.tile([0, 0, -9.81], (3, 1)))
+print("ran", flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_a_second_process_waits_for_the_first_ones_compile_and_loads_it(tmp_path):
+    """Two processes starting one variant cold: the second, started while the first compiles
+    (it has printed its step 1), waits for the first's files and loads them, compiling
+    nothing."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    first = subprocess.Popen([sys.executable, "-c", ONE], stdout=subprocess.PIPE, text=True,
+                             env=env)
+    try:
+        assert first.stdout.readline().startswith("compiling madgwick, step 1 of 4")
+        second = subprocess.run([sys.executable, "-c", ONE], capture_output=True, text=True,
+                                env=env, timeout=900, check=True)
+        rest = first.communicate(timeout=900)[0].splitlines()
+    finally:
+        first.kill()
+    assert first.returncode == 0
+    assert rest[-2].startswith("madgwick compiled in ") and rest[-1] == "ran"
+    assert second.stdout.splitlines() == ["madgwick: another process compiled it: loading it",
+                                          "ran"]

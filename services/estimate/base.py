@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from triax.conventions import GRAVITY_M_S2, Q_ENU_FROM_NED, quat_multiply, quat_to_euler
 
 from . import driver as D
-from .jit import cache_dir, is_cached
+from .jit import cache_dir, compile_lock, is_cached
 from .layout import Derived, Layout, Var, params_record
 
 Frame = Literal["NED", "ENU"]
@@ -209,11 +209,18 @@ class Variant:
             t0 = time.monotonic()
             sigs = self.signatures()
             entries = (self.update_kernel, self.run_kernel)
-            cold = not all(is_cached(d, sig) for d, sig in zip(entries, sigs, strict=True))
+            cold = not self._cached(sigs)
             say = progress if progress is not None and cold else _silent
             if cold:
-                self._compile_cold(sigs, say)
-            else:
+                # another process starting this variant (a second triax, a test worker) waits
+                # for this one's files and loads them, rather than compiling it too
+                with compile_lock(self.update_kernel, self.name) as waited:
+                    cold = not (waited and self._cached(sigs))
+                    if cold:
+                        self._compile_cold(sigs, say)
+                    else:
+                        say(f"{self.name}: another process compiled it: loading it")
+            if not cold:
                 for d, sig in zip(entries, sigs, strict=True):
                     d.compile(sig)
             for d in entries:
@@ -223,6 +230,11 @@ class Variant:
                 where = cache_dir(self.update_kernel)
                 say(f"{self.name} compiled in {time.monotonic() - t0:.1f} s (cached in "
                     f"{where} for the next start)")
+
+    def _cached(self, sigs) -> bool:
+        """Whether the disk cache holds both entry points for the current sources."""
+        entries = (self.update_kernel, self.run_kernel)
+        return all(is_cached(d, sig) for d, sig in zip(entries, sigs, strict=True))
 
     def _compile_cold(self, sigs, say: Callable[[str], None]) -> None:
         """The variant's own functions first (another process may hold the shared driver's lock

@@ -421,7 +421,11 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         """The gyro measures ω directly: three unit-H measurements, 0..2 of the batch."""
         gain_triple(x, P, U, W, 0, 3, -1, gyr[0], gyr[1], gyr[2], r_gyr)
 
-    @kernel(inline=True)
+    # tilt and heading are called once a sample: inlined into update at the IR level they saved
+    # nothing at run time, but numba copies a callee's whole IR at every inline site (block by
+    # block, each copy taking the scope's every variable), which took half of each cascade's
+    # cold compile (docs/performance.md)
+    @kernel
     def tilt(s, p, w, gyr, acc, dt):
         """KF1: row 3 from the gyro and the accelerometer (``−f/g = c3 (+ a_e)``)."""
         x1, P1, U, W, z = s.x_tilt, s.P_tilt, w.U_tilt, w.W_tilt, w.z
@@ -484,7 +488,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             B.budget_project(s.E_tilt, s.D_tilt, s.X_th, x1[0:3])
         return flags
 
-    @kernel(inline=True)
+    @kernel
     def heading(s, p, w, gyr, mag, use_mag, dt):
         """KF2: row 2 from the gyro and the tilt-compensated magnetometer."""
         x2, P2, U, W, z, c1 = s.x_head, s.P_head, w.U_head, w.W_head, w.z, w.c1
