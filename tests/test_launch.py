@@ -260,29 +260,47 @@ def _alive(pids: list[int]) -> list[int]:
 
 
 @pytest.mark.slow
-def test_services_stop_when_triax_up_is_killed(tmp_path):
+@pytest.mark.parametrize("cache", ["warm", "cold"])
+def test_services_stop_when_triax_up_is_killed(tmp_path, cache):
     """kill -9 of `triax up` itself: its services (in sessions of their own) stop by themselves
-    within a few seconds instead of living on as orphans holding the run's ports."""
+    within a few seconds instead of living on as orphans holding the run's ports — also an
+    estimator killed while it compiles its filter (an empty numba cache), before it serves."""
+    env = dict(os.environ)
+    if cache == "cold":
+        env["NUMBA_CACHE_DIR"] = str(tmp_path / "numba")
     up = subprocess.Popen(
         [sys.executable, "-m", "triax.cli", "up", "--sim", "TN2-XYZ", "--rig",
-         f"orph{os.getpid()}", "--out", str(tmp_path / "rec"), *_ports()],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+         f"orph{cache}{os.getpid()}", "--out", str(tmp_path / "rec"), *_ports()],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    # warm: killed once every service runs; cold: as soon as an estimator compiles (triax up
+    # waits for its estimators to be healthy before it starts the rest)
+    until = "services running" if cache == "warm" else "step 1 of 4"
     try:
         for line in up.stdout:
-            if "services running" in line:
+            if until in line:
                 break
         services = _children_of(up.pid)
-        assert len(services) >= 10, services
+        assert len(services) >= (10 if cache == "warm" else 2), services
+        names = _command_lines(services)
     finally:
         up.kill()
         up.wait()
-    deadline = time.monotonic() + 20.0
+    # warm: each service finishes what it accepted; cold: a compiling estimator is ended at
+    # once (it would otherwise compile on for up to a minute, serving nobody)
+    deadline = time.monotonic() + (20.0 if cache == "warm" else 5.0)
     while _alive(services) and time.monotonic() < deadline:
         time.sleep(0.5)
     left = _alive(services)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
-    assert not left, f"orphans: {left}"
+    assert not left, f"orphans: {[names.get(p, p) for p in left]}"
+
+
+def _command_lines(pids: list[int]) -> dict[int, str]:
+    out = subprocess.run(["ps", "-o", "pid=,args=", "-p", ",".join(map(str, pids))],
+                         capture_output=True, text=True).stdout
+    return {int(pid): args[:120] for pid, _, args in
+            (line.strip().partition(" ") for line in out.splitlines())}
 
 
 def _seen(service, state, counters, session="ab12"):

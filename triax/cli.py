@@ -94,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     verb = _verb(argv)
     parser = build_parser((VERBS[verb][0],) if verb in VERBS else ())
     args = parser.parse_args(argv)
+    from triax.runner import stop_with_supervisor
+
+    stop_with_supervisor()  # a service of triax up: from its first step, not once it serves
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -31,23 +31,35 @@ def on_stop_signals(callback: Callable[[], None]) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
-    _stop_with_supervisor()
+    stop_with_supervisor()
 
 
 #: set by ``triax up`` in each service's environment: the supervisor's pid
 SUPERVISOR_PID_ENV = "TRIAX_SUPERVISOR_PID"
 
 
-def _stop_with_supervisor(poll_s: float = 0.5) -> None:
+_watching = False
+
+
+def stop_with_supervisor(poll_s: float = 0.5) -> None:
     """Under ``triax up`` (its pid in :data:`SUPERVISOR_PID_ENV`), a service whose supervisor
-    is gone (killed, crashed) stops as on SIGTERM, instead of living on as an orphan that holds
-    the run's ports. The services run in sessions of their own, so nothing else would tell them."""
+    is gone (killed, crashed) gets SIGTERM, instead of living on as an orphan that holds the
+    run's ports; the services run in sessions of their own, so nothing else would tell them.
+    ``triax`` calls it before any verb starts (a cold estimator compiles for tens of seconds
+    before its service runs; SIGTERM then ends it by default), and again when the stop signals
+    are installed; a second call changes nothing."""
+    global _watching
     try:
         supervisor = int(os.environ.get(SUPERVISOR_PID_ENV, ""))
     except ValueError:
         return
-    if os.getppid() != supervisor:
+    if _watching:
         return
+    if os.getppid() != supervisor:
+        if not _alive(supervisor):  # gone before we looked: the run is over
+            os.kill(os.getpid(), signal.SIGTERM)
+        return  # a process the supervisor's child started: its parent watches
+    _watching = True
 
     def watch() -> None:
         while os.getppid() == supervisor:
@@ -55,6 +67,16 @@ def _stop_with_supervisor(poll_s: float = 0.5) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
     threading.Thread(target=watch, name="supervisor-watch", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def serve(service, bus, banner: str) -> None:
