@@ -86,9 +86,15 @@ def test_covariance_symmetric_positive_definite_over_a_million_samples(name, mot
     assert np.median(tilt) < 10.0
 
 
+#: ekf_dcm's cascade is ekf_dcm_ext's without the a_e states (dcm_rows.make_cascade): the
+#: latter's run takes both forms of the update (h = e_i, and e_i + e_j with the a_e states), and
+#: a third Joseph variant would add a cold compile of ~40 s to the suite for no new path
+JOSEPH = ["ekf_quaternion", "ekf_dcm_ext"]
+
+
 @pytest.mark.slow
 @pytest.mark.data
-@pytest.mark.parametrize("name", KALMAN)
+@pytest.mark.parametrize("name", JOSEPH)
 def test_outputs_equal_the_joseph_form_on_broad(name, broad_dir):
     from triax.datasets import load_broad
 

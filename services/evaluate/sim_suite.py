@@ -171,7 +171,9 @@ def _record(e: Entry, path: Path) -> dict:
     arrays["description"] = np.array(f"{r.extra['motion']}; {r.extra['disturbances']}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    # not compressed: sensor noise compresses by 12 %, at 60 × the time (a third of a suite's
+    # first simulation)
+    np.savez(tmp, **arrays)
     os.replace(tmp, path)
     return arrays
 
