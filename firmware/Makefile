@@ -3,6 +3,7 @@
 #   make host-test   the portable core with the host compiler (-Wall -Wextra -Werror, cppcheck,
 #                    gcc -fanalyzer), the generated headers checked against the Python
 #                    declarations, and the pytest host tests (tests/test_firmware_host.py)
+#   make host-check  all of host-test but the pytest tests (which the whole suite runs)
 #   make             the board image for the STM32F405: build/board/triax-fw.elf and .bin
 #   make qemu        the SENSOR=emulated image run on QEMU's netduinoplus2, USART1 on stdio
 #   make cost        the per-update instruction count of each filter, from QEMU (-icount)
@@ -59,8 +60,10 @@ $(BUILD)/host/regmodel: board/stm32f405/drivers.c board/stm32f405/drivers.h \
 	@mkdir -p $(dir $@)
 	$(CC) $(HOST_CFLAGS) -DFW_HOST_MODEL -I core -o $@ board/stm32f405/drivers.c host/regmodel.c
 
-host-test: gen-check $(HOST_LIB) analyze $(BUILD)/host/regmodel
+host-check: gen-check $(HOST_LIB) analyze $(BUILD)/host/regmodel
 	$(BUILD)/host/regmodel
+
+host-test: host-check
 	$(PYTHON) -m pytest -q --rootdir=.. -c ../pyproject.toml ../tests/test_firmware_host.py
 
 VARIANT_DIR := $(if $(filter emulated,$(SENSOR)),emulated,board)$(if $(BENCH),-bench,)
@@ -110,4 +113,4 @@ size: all emulated
 clean:
 	rm -rf $(BUILD)
 
-.PHONY: all host-lib gen gen-check analyze host-test emulated qemu cost size clean
+.PHONY: all host-lib gen gen-check analyze host-check host-test emulated qemu cost size clean
