@@ -214,3 +214,31 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_is_inside_its_band_with_each_chips_
         lo, hi = by[check]["band"]
         assert by[check]["runs"] == 64 and by[check]["grid"] >= 50
         assert lo <= by[check]["mean_anees"] <= hi, (check, by[check]["mean_anees"], (lo, hi))
+
+
+def test_evaluate_nees_runs_with_the_mag_delay_the_scored_run_has(tmp_path, monkeypatch):
+    """``--nees --mag-delay-s S``: the filter whose claim is checked compensates the same
+    delay as the one scored — the NEES is that of the variant on ``mag_delay_s = S``, not of
+    the variant on its defaults."""
+    import json
+
+    from triax.services.evaluate.consistency import from_sim, suite_consistency
+
+    from triax.cli import main
+
+    monkeypatch.setenv("TRIAX_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--sim-suite", "1", "--filters", "ekf_dcm", "--nees",
+                 "--mag-delay-s", "0.05", "--quiet", "--json", str(out)]) == 0
+    got = {c["check"]: c["mean_anees"]
+           for c in json.loads(out.read_text())["consistency"]["ekf_dcm"]["all"]}
+    runs = [from_sim(s) for s in S.load_suite_with_truth(1, seed=0)]
+
+    def anees(params):
+        res = suite_consistency(["ekf_dcm"], runs, params, groups=False)
+        return {c["check"]: c["mean_anees"] for c in res["ekf_dcm"]["all"]}
+
+    delayed, plain = anees({"ekf_dcm": {"mag_delay_s": 0.05}}), anees(None)
+    assert got["heading"] != pytest.approx(plain["heading"], rel=1e-6)
+    for check in ("tilt", "heading"):
+        assert got[check] == pytest.approx(delayed[check], rel=1e-9)

@@ -129,8 +129,9 @@ def _consistency(args, filters, trials, sims, params, result) -> str:
         runs = [C.from_reference(t) for t in trials]
         against = "against the recordings' reference"
     if args.mag_delay_s:  # as the scored run had it (our variants compensate at their input)
-        params = {v: {**C._as_dict(params.get(v)), "mag_delay_s": args.mag_delay_s}
-                  for v in kalman}
+        from .offline import with_mag_delay
+
+        params = {v: with_mag_delay(params.get(v), args.mag_delay_s) for v in kalman}
     result["consistency"] = C.suite_consistency(kalman, runs, params)
     return C.format_consistency(result["consistency"], against)
 

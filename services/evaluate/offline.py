@@ -66,6 +66,14 @@ def resolve_filters(spec: str | Iterable[str], skipped: list[str] | None = None)
     return out
 
 
+def with_mag_delay(params, mag_delay_s: float):
+    """A variant's parameters (its ``Params``, a dict or None) with ``mag_delay_s`` set: how our
+    variants compensate a magnetometer that lags the gyro (at their input)."""
+    if params is None or isinstance(params, dict):
+        return {**(params or {}), "mag_delay_s": mag_delay_s}
+    return params.model_copy(update={"mag_delay_s": mag_delay_s})
+
+
 def run_filter(name: str, trial: Trial, params=None, *, mag_delay_s: float = 0.0) -> np.ndarray:
     """The filter's body→ENU estimate over the whole trial, (N, 4).
 
@@ -80,10 +88,7 @@ def run_filter(name: str, trial: Trial, params=None, *, mag_delay_s: float = 0.0
 
     mag = trial.mag
     if mag_delay_s and name in VARIANTS:
-        if params is None or isinstance(params, dict):
-            params = {**(params or {}), "mag_delay_s": mag_delay_s}
-        else:
-            params = params.model_copy(update={"mag_delay_s": mag_delay_s})
+        params = with_mag_delay(params, mag_delay_s)
     elif mag_delay_s and mag is not None:
         dts = sample_intervals(len(trial.gyr), trial.rate_hz, trial.timestamps_s)
         mag = compensate_mag_delay(trial.gyr, mag, dts, mag_delay_s)
