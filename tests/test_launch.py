@@ -296,6 +296,33 @@ def test_services_stop_when_triax_up_is_killed(tmp_path, cache):
     assert not left, f"orphans: {[names.get(p, p) for p in left]}"
 
 
+def test_a_service_whose_supervisor_is_already_gone_stops_at_once(tmp_path):
+    """A service started for a `triax up` that died before the service first looked (its
+    supervisor's pid gone) ends at its first step; one whose supervisor lives but is not its
+    parent (a process a service started) runs on: its parent watches."""
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    sim = [sys.executable, "-m", "triax.cli", "sim", "--duration", "600", "--pty"]
+    env = {**os.environ, "TRIAX_SUPERVISOR_PID": str(gone.pid)}
+    proc = subprocess.Popen([*sim, str(tmp_path / "a")], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        assert proc.wait(timeout=30) == -signal.SIGTERM
+    finally:
+        proc.kill()
+    env["TRIAX_SUPERVISOR_PID"] = "1"  # alive, and not this process's parent
+    proc = subprocess.Popen([*sim, str(tmp_path / "b")], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "b").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert (tmp_path / "b").exists() and proc.poll() is None
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def _command_lines(pids: list[int]) -> dict[int, str]:
     out = subprocess.run(["ps", "-o", "pid=,args=", "-p", ",".join(map(str, pids))],
                          capture_output=True, text=True).stdout
