@@ -208,7 +208,7 @@ class Variant:
                 return
             t0 = time.monotonic()
             sigs = self.signatures()
-            entries = (self.update_kernel, self.run_kernel)
+            entries = self._entries
             cold = not self._cached(sigs)
             say = progress if progress is not None and cold else _silent
             if cold:
@@ -231,10 +231,13 @@ class Variant:
                 say(f"{self.name} compiled in {time.monotonic() - t0:.1f} s (cached in "
                     f"{where} for the next start)")
 
+    @property
+    def _entries(self) -> tuple:
+        return self.update_kernel, self.run_kernel
+
     def _cached(self, sigs) -> bool:
         """Whether the disk cache holds both entry points for the current sources."""
-        entries = (self.update_kernel, self.run_kernel)
-        return all(is_cached(d, sig) for d, sig in zip(entries, sigs, strict=True))
+        return all(is_cached(d, sig) for d, sig in zip(self._entries, sigs, strict=True))
 
     def _compile_cold(self, sigs, say: Callable[[str], None]) -> None:
         """The variant's own functions first (another process may hold the shared driver's lock
