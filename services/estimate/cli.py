@@ -195,9 +195,9 @@ def check_estimate(args: argparse.Namespace) -> str | None:
 
 def _with_mag_delay(args: argparse.Namespace, params: dict) -> dict:
     """``--mag-delay-s`` as the filter parameter ``mag_delay_s``."""
-    if args.mag_delay_s is None:
-        return params
-    return {**params, "mag_delay_s": args.mag_delay_s}
+    from .params_file import with_mag_delay
+
+    return params if args.mag_delay_s is None else with_mag_delay(params, args.mag_delay_s)
 
 
 def compile_filter(variant: str, who: str = "triax estimate") -> None:

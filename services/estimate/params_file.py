@@ -73,3 +73,11 @@ def check(variant: str, params: dict, path="") -> None:
     except ValidationError as exc:
         problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
         raise ValueError(f"{path}: {variant}: {problems}") from None
+
+
+def with_mag_delay(params, mag_delay_s: float):
+    """A variant's parameters (its ``Params``, a dict or None) with ``mag_delay_s`` set: how our
+    variants compensate a magnetometer that lags the gyro (at their input)."""
+    if params is None or isinstance(params, dict):
+        return {**(params or {}), "mag_delay_s": mag_delay_s}
+    return params.model_copy(update={"mag_delay_s": mag_delay_s})

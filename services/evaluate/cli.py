@@ -129,7 +129,7 @@ def _consistency(args, filters, trials, sims, params, result) -> str:
         runs = [C.from_reference(t) for t in trials]
         against = "against the recordings' reference"
     if args.mag_delay_s:  # as the scored run had it (our variants compensate at their input)
-        from .offline import with_mag_delay
+        from triax.services.estimate.params_file import with_mag_delay
 
         params = {v: with_mag_delay(params.get(v), args.mag_delay_s) for v in kalman}
     result["consistency"] = C.suite_consistency(kalman, runs, params)

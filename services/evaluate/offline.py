@@ -66,14 +66,6 @@ def resolve_filters(spec: str | Iterable[str], skipped: list[str] | None = None)
     return out
 
 
-def with_mag_delay(params, mag_delay_s: float):
-    """A variant's parameters (its ``Params``, a dict or None) with ``mag_delay_s`` set: how our
-    variants compensate a magnetometer that lags the gyro (at their input)."""
-    if params is None or isinstance(params, dict):
-        return {**(params or {}), "mag_delay_s": mag_delay_s}
-    return params.model_copy(update={"mag_delay_s": mag_delay_s})
-
-
 def run_filter(name: str, trial: Trial, params=None, *, mag_delay_s: float = 0.0) -> np.ndarray:
     """The filter's body→ENU estimate over the whole trial, (N, 4).
 
@@ -85,6 +77,7 @@ def run_filter(name: str, trial: Trial, params=None, *, mag_delay_s: float = 0.0
     from triax.services.estimate import VARIANTS, make_filter
     from triax.services.estimate.base import sample_intervals
     from triax.services.estimate.kernels import compensate_mag_delay
+    from triax.services.estimate.params_file import with_mag_delay
 
     mag = trial.mag
     if mag_delay_s and name in VARIANTS:
