@@ -20,8 +20,10 @@ from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 from triax.conventions import GRAVITY_M_S2
 
 OFF = dict.fromkeys(B.SIGMAS, 0.0)
-#: ekf_dcm_ext's defaults (ekf_dcm's are OFF)
-ON = {k: DcmExtParams.model_fields[k].default for k in OFF}
+#: the sensors' noise densities (a consumer chip's, 0.01 °/s/√Hz and 0.3 mg/√Hz), off by default
+NOISE = {"budget_gyro_noise_rad_s_rthz": 1.745e-4, "budget_acc_noise_g_rthz": 3e-4}
+#: ekf_dcm_ext's defaults (ekf_dcm's are OFF), with the noise densities
+ON = {**{k: DcmExtParams.model_fields[k].default for k in OFF}, **NOISE}
 
 
 def _spd(rng, n):
@@ -47,11 +49,13 @@ def test_predict_is_phi_e_phi_t_and_phi_d_lambda(n):
     np.testing.assert_allclose(X, want_x, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("dr", [0.0, -0.3])
 @pytest.mark.parametrize("j, c1", [(-1, -1), (7, -1), (-1, B.DELAY), (8, B.GYRO_SCALE + 1)])
-def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1):
+def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1, dr):
     """``z = hᵀx + g0·p[c0] + g1·p[c1] + v`` fused with any gain w: the augmented error
     ``[x̃, p]`` goes through ``[[I − w hᵀ, −w gᵀ], [0, I]]``; E is its x block less the filter's
-    own Joseph-form P, D its cross block."""
+    own Joseph-form P, D its cross block. ``dr``: the noise v's variance is r + dr, while the
+    filter's P takes r."""
     rng = np.random.default_rng(3 + j + c1)
     n, i, c0 = 9, 1, B.MAG_ERR + 1
     P, E, D = _spd(rng, n), 0.3 * _spd(rng, n), 0.2 * rng.normal(size=(n, B.NP))
@@ -71,12 +75,12 @@ def test_scalar_update_is_the_augmented_covariance_through_the_gain(j, c1):
     t = np.block([[np.eye(n) - np.outer(w, h), -np.outer(w, g)],
                   [np.zeros((B.NP, n)), np.eye(B.NP)]])
     wa = np.concatenate([w, np.zeros(B.NP)])
-    ya = t @ ya @ t.T + r * np.outer(wa, wa)
+    ya = t @ ya @ t.T + (r + dr) * np.outer(wa, wa)
     a = np.eye(n) - np.outer(w, h)
     p_after = a @ P @ a.T + r * np.outer(w, w)
     V = np.zeros((5, B.NP))
     B.budget_scalar(E, D, V, w, i, j, c0, g[c0], var[c0], c1, g[c1] if c1 >= 0 else 0.0,
-                    var[c1] if c1 >= 0 else 0.0, False, 0.0)
+                    var[c1] if c1 >= 0 else 0.0, False, dr)
     np.testing.assert_allclose(E, ya[:n, :n] - p_after, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(D, ya[:n, n:], rtol=1e-10, atol=1e-12)
 
@@ -102,9 +106,9 @@ def _joint(rng, n_self, n_other, other_sees_mag=True):
     return Y, P, Y[s, s] - P, Y[s, ps], Y[ps, ps], Y[s, o], Y[o, o], Y[o, ps]
 
 
-def _through(Y, n_self, Wrows, hs, gs, gam=None):
+def _through(Y, n_self, Wrows, hs, gs, gam=None, r=0.4):
     """Y after this filter's scalar updates (rows of W, h, g over p, and γ over the other's
-    first three errors), each ``x̃ ← (I − w hᵀ) x̃ − w (gᵀp + γᵀy[0:3] + v)``, r = 0.4."""
+    first three errors), each ``x̃ ← (I − w hᵀ) x̃ − w (gᵀp + γᵀy[0:3] + v)``, var(v) = r."""
     m = Y.shape[0]
     for t, (w, h, g) in enumerate(zip(Wrows, hs, gs, strict=True)):
         T = np.eye(m)
@@ -114,7 +118,7 @@ def _through(Y, n_self, Wrows, hs, gs, gam=None):
             T[:n_self, n_self + B.NP:n_self + B.NP + 3] = -np.outer(w, gam[t])
         wa = np.zeros(m)
         wa[:n_self] = w
-        Y = T @ Y @ T.T + 0.4 * np.outer(wa, wa)
+        Y = T @ Y @ T.T + r * np.outer(wa, wa)
     return Y
 
 
@@ -125,10 +129,12 @@ def _own_p(P, Wrows, hs):
     return P
 
 
+@pytest.mark.parametrize("dr", [0.0, -0.25])
 @pytest.mark.parametrize("ext", [False, True])
-def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext):
+def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext, dr):
     """KF1's accelerometer rows: [x̃1, p, x̃2] through ``x̃1 ← (I − w hᵀ)x̃1 − w(b_t + v)``; E, D
-    and X = cov(x̃1, x̃2) are its blocks (KF2's D, cov(x̃2, p), is what X changes with)."""
+    and X = cov(x̃1, x̃2) are its blocks (KF2's D, cov(x̃2, p), is what X changes with); the
+    noise v of variance 0.4 + dr where the filter's P takes 0.4."""
     rng = np.random.default_rng(11 + ext)
     n = 9 if ext else 6
     Y, P, E, D, _, X, _, D2 = _joint(rng, n, 6)
@@ -145,10 +151,10 @@ def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext)
         g[B.ACC_BIAS + t] = 1.0
         hs.append(h)
         gs.append(g)
-    want = _through(Y, n, W[3:6, :n], hs, gs)
+    want = _through(Y, n, W[3:6, :n], hs, gs, r=0.4 + dr)
     p_after = _own_p(P, W[3:6, :n], hs)
     V = np.zeros((5, B.NP))
-    B.budget_acc(E, D, V, W, 6 if ext else -1, var[B.ACC_BIAS], X, D2.copy())
+    B.budget_acc(E, D, V, W, 6 if ext else -1, var[B.ACC_BIAS], X, D2.copy(), dr)
     np.testing.assert_allclose(E, want[:n, :n] - p_after, rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(D, want[:n, n:n + B.NP], rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(X, want[:n, n + B.NP:], rtol=1e-9, atol=1e-11)
@@ -312,6 +318,44 @@ def test_the_budget_changes_no_estimate_and_no_own_covariance(motion, name):
     np.testing.assert_array_equal(on.P_head, off.P_head)
     assert not off.E_tilt.any() and not off.E_head.any()  # off: nothing carried
     assert np.trace(on.E_tilt[0:3, 0:3]) > 0 and np.trace(on.E_head[0:3, 0:3]) > 0
-    for E in (on.E_tilt, on.E_head):
+    # E alone may be negative where the sensor is quieter than the filter's variances; the
+    # claimed covariance may not
+    for P, E in ((on.P_tilt, on.E_tilt), (on.P_head, on.E_head)):
         np.testing.assert_allclose(E, E.T, atol=1e-15)
-        assert np.linalg.eigvalsh(0.5 * (E + E.T)).min() > -1e-12
+        assert np.linalg.eigvalsh(P + 0.5 * (E + E.T)).min() > -1e-12
+
+
+def _matched_noise(name, gyro_noise_rad_s, acc_noise_g, noise_rate_hz):
+    """The densities whose per-sample variance at any rate is what the filter fuses with
+    (its gyro_noise_rad_s and acc_noise_g hold at noise_rate_hz, white: density² × f/2)."""
+    return {"budget_gyro_noise_rad_s_rthz": gyro_noise_rad_s * math.sqrt(2.0 / noise_rate_hz),
+            "budget_acc_noise_g_rthz": acc_noise_g * math.sqrt(2.0 / noise_rate_hz)}
+
+
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+def test_the_sensor_noise_term_is_the_variance_the_filter_did_not_fuse_with(motion, name):
+    """The noise densities replace the filter's own noise in the claim: the densities of its own
+    variances change nothing (so the density's per-sample variance, its rate scaling and its
+    sign are right; the accelerometer's adaptive and switched variances off, so that its
+    variance is one number); quieter ones leave P and the estimate alone and shrink P + E —
+    ekf_dcm's by more than half, ekf_dcm_ext's less, its tilt's covariance being mostly the a_e
+    states' (the kernels' algebra: the tests above)."""
+    from triax.services.estimate import filter_class
+
+    gyr, acc, mag = motion
+    plain = {"acc_adaptive_gain": 0.0, "acc_threshold": 1e9}
+    d = filter_class(name).Params(**plain)
+    own = _matched_noise(name, d.gyro_noise_rad_s, d.acc_noise_g, d.noise_rate_hz)
+    base = {**plain, "budget_gyro_bias_rad_s": 2e-4}  # a budget on, no noise term
+    _, ref = _run(name, gyr, acc, mag, **base)
+    q_same, same = _run(name, gyr, acc, mag, **base, **own)
+    np.testing.assert_allclose(same.E_tilt, ref.E_tilt, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(same.E_head, ref.E_head, rtol=1e-9, atol=1e-14)
+    quiet = {k: 0.1 * v for k, v in own.items()}
+    q_quiet, st = _run(name, gyr, acc, mag, **base, **quiet)
+    np.testing.assert_array_equal(q_quiet, q_same)
+    np.testing.assert_array_equal(st.P_tilt, ref.P_tilt)
+    ratio = (np.trace(st.P_tilt[0:3, 0:3] + st.E_tilt[0:3, 0:3])
+             / np.trace(ref.P_tilt[0:3, 0:3] + ref.E_tilt[0:3, 0:3]))
+    assert ratio < (0.5 if name == "ekf_dcm" else 0.97)
+    assert np.linalg.eigvalsh(st.P_tilt + st.E_tilt).min() > -1e-12

@@ -3,6 +3,8 @@ objects BROAD's loader gives, the motion profiles' truth self-consistent."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from triax.services.evaluate import sim_suite as S
@@ -124,15 +126,16 @@ def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
     assert only.startswith("sim000_")  # the one recording, named as the most overconfident
     assert main(["evaluate", str(tmp_path), "--nees", "--nees-datasheet"]) == 2
     assert "--nees-datasheet needs --nees and --sim-suite" in capsys.readouterr().err
-    # the chip's error budget: ekf_dcm's covariance (no budget by default) widens, so its
-    # tilt and heading NEES fall; the NIS (the filter's own S) stays
+    # the chip's error budget: ekf_dcm's claim (no budget by default) changes — the chip's
+    # errors added, its noise taken at the chip's densities, far below the tuned variances,
+    # so here the tilt's claim narrows (its NEES rises); the NIS (the filter's own S) stays
     out2 = tmp_path / "r2.json"
     assert main(["evaluate", "--sim-suite", "1", "--filters", "ekf_dcm", "--nees",
                  "--nees-datasheet", "--quiet", "--json", str(out2)]) == 0
     with_ds = {c["check"]: c["mean_anees"]
                for c in json.loads(out2.read_text())["consistency"]["ekf_dcm"]["all"]}
     without = {c["check"]: c["mean_anees"] for c in cons["ekf_dcm"]["all"]}
-    assert with_ds["tilt"] < without["tilt"] and with_ds["heading"] < without["heading"]
+    assert with_ds["tilt"] > without["tilt"] and with_ds["heading"] != without["heading"]
     assert with_ds["acc_nis"] == without["acc_nis"]
     capsys.readouterr()
     assert main(["evaluate", "--sim-suite", "1", "--nees-datasheet"]) == 2
@@ -142,7 +145,8 @@ def test_evaluate_nees_on_a_one_recording_suite(tmp_path, monkeypatch, capsys):
 def test_the_datasheet_budget_follows_the_chips_error_model():
     """Every budget field of the DCM cascades, each from its terms: the warming chip's gyro bias
     is the consumer chip's with its temperature drift added; the badly calibrated magnetometer's
-    error and delay are the largest; the industrial chip's figures are the smallest."""
+    error and delay are the largest; the industrial chip's figures are the smallest but its
+    noise."""
     from triax.services.estimate import error_budget
     from triax.services.evaluate.sim_suite import datasheet_budget
     from triax.services.ingest.sim import ERROR_MODELS
@@ -151,8 +155,13 @@ def test_the_datasheet_budget_follows_the_chips_error_model():
     assert set(b["consumer"]) == set(error_budget.SIGMAS)
     assert b["warming"]["budget_gyro_bias_rad_s"] > 2 * b["consumer"]["budget_gyro_bias_rad_s"]
     assert b["warming"]["budget_gyro_scale"] == b["consumer"]["budget_gyro_scale"]
-    for f in b["consumer"]:
+    noise = ("budget_gyro_noise_rad_s_rthz", "budget_acc_noise_g_rthz")
+    for f in set(b["consumer"]) - set(noise):
         assert b["industrial"][f] < b["consumer"][f], f
+    # the noise densities are the chips' own (the ADIS-like industrial one is the noisier)
+    for m, em in ERROR_MODELS.items():
+        assert b[m][noise[0]] == pytest.approx(math.radians(em.gyro_noise_dps_rthz))
+        assert b[m][noise[1]] == pytest.approx(1e-3 * em.accel_noise_mg_rthz)
     assert max(b, key=lambda m: b[m]["budget_mag_err"]) == "distorted_mag"
     assert max(b, key=lambda m: b[m]["budget_mag_delay_s"]) == "distorted_mag"
     # the consumer's zero-g offset of 30 mg dominates its accelerometer term
@@ -201,9 +210,10 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_is_inside_its_band_with_each_chips_
     """The issue's consistency target, on the 64-recording suite (every error model, profile
     and disturbance) of seed 0, each recording's error budget from its chip's datasheet
     (:func:`.sim_suite.datasheet_budget`, what a user would set): the mean ANEES of the tilt
-    and of the heading inside their 95 % bands. (Before the tilt's error was carried to the
-    heading, the heading's was 1.66, above its band's 1.38; the stricter verdict, ≥ 90 % of the
-    seconds inside too, is not met: docs/accuracy.md.)"""
+    and of the heading inside their 95 % bands, and the tilt consistent by the stricter verdict
+    too (≥ 90 % of the seconds inside: 91 %; 66 % before the claim took the chip's noise
+    densities for the filter's variances). The heading is not (38 % of the seconds): its
+    error in a few recordings is a disturbance nothing models (docs/accuracy.md)."""
     from triax.services.evaluate.consistency import from_sim, suite_consistency
 
     sims = S.load_suite_with_truth(64, seed=0, directory=tmp_path)
@@ -214,6 +224,7 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_is_inside_its_band_with_each_chips_
         lo, hi = by[check]["band"]
         assert by[check]["runs"] == 64 and by[check]["grid"] >= 50
         assert lo <= by[check]["mean_anees"] <= hi, (check, by[check]["mean_anees"], (lo, hi))
+    assert by["tilt"]["consistent"], by["tilt"]["fraction_inside"]
 
 
 def test_evaluate_nees_runs_with_the_mag_delay_the_scored_run_has(tmp_path, monkeypatch):

@@ -370,6 +370,10 @@ DERIVED = (
     Derived("var_tilt0", lambda p: p.init_tilt_std**2, "initial variance of row 3"),
     Derived("var_head0", lambda p: p.init_heading_std**2, "initial variance of row 2"),
     Derived("var_bud_gb", lambda p: p.budget_gyro_bias_rad_s**2, "gyro bias variance"),
+    Derived("var_bud_gn", lambda p: 0.5 * p.budget_gyro_noise_rad_s_rthz**2,
+            "the gyro's noise variance per sample times dt ((rad/s)²·s: density² over f/2)"),
+    Derived("var_bud_an", lambda p: 0.5 * p.budget_acc_noise_g_rthz**2,
+            "the accelerometer's, likewise (g²·s)"),
     Derived("var_bud_gs", lambda p: p.budget_gyro_scale**2, "gyro scale-factor variance"),
     Derived("var_bud_ab", lambda p: p.budget_acc_bias_g**2, "accelerometer bias variance"),
     Derived("var_bud_me", lambda p: p.budget_mag_err**2, "magnetometer row-2 error variance"),
@@ -444,8 +448,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
+            dr = p.var_bud_gn / dt - rs * p.r_gyr if p.var_bud_gn > 0.0 else 0.0
             B.budget_gyro(s.E_tilt, s.D_tilt, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs, s.X_th,
-                          s.D_head)
+                          s.D_head, dr)
         m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
@@ -478,8 +483,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
                 m = 6
                 if budget:
+                    dr = p.var_bud_an / dt - r_acc if p.var_bud_an > 0.0 else 0.0
                     B.budget_acc(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
-                                 s.X_th, s.D_head)
+                                 s.X_th, s.D_head, dr)
         else:
             flags |= K.F_ACC_REJECTED
         downdate(P1, U, W, m)
@@ -503,8 +509,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
         if budget:
+            dr = p.var_bud_gn / dt - rs * p.r_gyr if p.var_bud_gn > 0.0 else 0.0
             B.budget_gyro(s.E_head, s.D_head, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs,
-                          s.X_th.T, s.D_tilt)
+                          s.X_th.T, s.D_tilt, dr)
         c3 = s.x_tilt[0:3]
         nh = K.north_row(mag, c3, c1) if use_mag else 0.0
         if not nh > 1e-9:

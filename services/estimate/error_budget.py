@@ -24,6 +24,15 @@ With ``Φ`` the filter's transition and, per scalar measurement, its gain ``w`` 
   ``E ← A E Aᵀ + (gᵀΣg) w wᵀ − A d wᵀ − w dᵀ Aᵀ`` with ``d = D g`` (before the update): with
   ``u = E h`` a rank-two update, ``E − w (u + d)ᵀ − (u + d) wᵀ + (hᵀu + gᵀΣg + 2 hᵀd) w wᵀ``.
 
+**The sensors' noise.** The filter fuses its gyro and accelerometer with variances that are
+tunings (``gyro_noise_rad_s``, ``acc_noise_g`` and the adaptive term stand for more than the
+sensor's white noise), so its ``P`` is that of noise it does not meet. Given the datasheet's
+noise densities (``budget_*_noise_*_rthz``; per sample, density² × f/2), each scalar update also
+adds ``(r_sensor − r_fused) w wᵀ`` to ``E``: then ``P + E`` is the covariance of this filter's
+gains against the sensor's noise (``Δ = cov − P`` goes through ``A Δ Aᵀ`` and the time update as
+``E`` does, since the process noise is the same in both). ``E`` may then be negative; ``P + E``
+is not. Left out as the rest is: the two filters' common gyro noise.
+
 **The cascade.** KF2's measured row 2 is computed from KF1's estimated tilt: with the tilt's
 error ``x̃1`` it is off by ``Γ·x̃1[0:3]`` too (:func:`budget_gamma`; a tilt error about north
 turns the heading by tan(dip) times it). So ``X = cov(x̃1, x̃2)`` (n1×6) is carried, and KF2's
@@ -47,7 +56,7 @@ from .jit import kernel
 
 #: the parameters (of the DCM cascades) that size the budget's errors: all 0, no budget
 SIGMAS = ("budget_gyro_bias_rad_s", "budget_gyro_scale", "budget_acc_bias_g", "budget_mag_err",
-          "budget_mag_delay_s")
+          "budget_mag_delay_s", "budget_gyro_noise_rad_s_rthz", "budget_acc_noise_g_rthz")
 #: every parameter of the budget: they change the covariance the filter reports and nothing it
 #: estimates
 FIELDS = (*SIGMAS, "budget_mag_err_angle_rad")
@@ -123,26 +132,28 @@ def _d_g(out, D, c0, g0, c1, g1):
 
 
 @kernel(inline=True)
-def budget_gyro(E, D, V, W, gyr, var_bias, var_scale, X, D_other):
+def budget_gyro(E, D, V, W, gyr, var_bias, var_scale, X, D_other, dr):
     """The batch's gyro rows 0..2 (``h = e_{3+t}``): each axis biased by its bias and by its
     scale factor times the rate. ``X``: cov(this filter's error, the other's), whose D is
-    ``D_other`` (the same gyro errors reach both)."""
+    ``D_other`` (the same gyro errors reach both). ``dr``: the sensor's noise variance less
+    the one the filter fused it with (0: the filter's own taken as true)."""
     for t in range(3):
         _d_g(V[4], D_other, GYRO_BIAS + t, 1.0, GYRO_SCALE + t, gyr[t])
         budget_cross(X, W[t], 3 + t, -1, V[4])
         budget_scalar(E, D, V, W[t], 3 + t, -1, GYRO_BIAS + t, 1.0, var_bias,
-                      GYRO_SCALE + t, gyr[t], var_scale, False, 0.0)
+                      GYRO_SCALE + t, gyr[t], var_scale, False, dr)
 
 
 @kernel(inline=True)
-def budget_acc(E, D, V, W, j, var_bias, X, D_head):
+def budget_acc(E, D, V, W, j, var_bias, X, D_head, dr):
     """KF1's rows 3..5 of the batch, the accelerometer's row 3 (``h = e_t`` + ``e_{j+t}`` when
-    j ≥ 0: the a_e states), each component with its bias (columns 6..8)."""
+    j ≥ 0: the a_e states), each component with its bias (columns 6..8); ``dr`` as in
+    :func:`budget_gyro`."""
     for t in range(3):
         _d_g(V[4], D_head, ACC_BIAS + t, 1.0, -1, 0.0)
         budget_cross(X, W[3 + t], t, (j + t) if j >= 0 else -1, V[4])
         budget_scalar(E, D, V, W[3 + t], t, (j + t) if j >= 0 else -1, ACC_BIAS + t, 1.0,
-                      var_bias, -1, 0.0, 0.0, False, 0.0)
+                      var_bias, -1, 0.0, 0.0, False, dr)
 
 
 @kernel(inline=True)

@@ -128,6 +128,8 @@ def datasheet_budget(errors: str, duration_s: float) -> dict[str, float]:
         "budget_mag_err": math.hypot(em.hard_iron_sigma_gauss / (_TOT_GAUSS * math.cos(_INC)),
                                      em.soft_iron_sigma / math.cos(_INC)),
         "budget_mag_delay_s": em.mag_delay_s,
+        "budget_gyro_noise_rad_s_rthz": math.radians(em.gyro_noise_dps_rthz),
+        "budget_acc_noise_g_rthz": 1e-3 * em.accel_noise_mg_rthz,
     }
 
 

@@ -267,6 +267,8 @@ typedef struct {
     float acc_nis_gate;  /* Innovation gate on the accelerometer: a triple whose normalised innovation squared νᵀS⁻¹ν (χ² of 3 degrees of freedom when the model holds; state acc_nis) exceeds this is not fused (flag ACC_REJECTED); e.g. 11.34 rejects 1 % of consistent triples. 0 = off, the default: with the shipped variances the mean NIS is ≈ 0.05, so it never fires, and without the adaptive variance it does not make up for it (docs/accuracy.md, 2026-12-23). Not in the firmware's C port. */
     float noise_rate_hz;  /* The sampling rate (Hz) at which the std's above hold: BROAD's 285.7 Hz, where they were tuned. At another rate the gyro's and the accelerometer's variances (gyro_noise_rad_s, acc_noise_g: white sensor noise, whose per-sample variance is density² × rate) are scaled by rate / noise_rate_hz, so the filter's confidence does not grow with its rate; the terms that stand for coloured errors (acc_dynamic_noise_g, the adaptive variance, mag_noise, mag_disturbed_noise) are per sample at any rate. 0: every std per sample. */
     float budget_gyro_bias_rad_s;  /* As in ekf_dcm; on here. */
+    float budget_gyro_noise_rad_s_rthz;  /* The gyro's noise density (rad/s/√Hz, the datasheet's): the reported covariance takes it as the noise the filter's gains met, not gyro_noise_rad_s (a tuning that stands for more). 0: the filter's own. */
+    float budget_acc_noise_g_rthz;  /* The accelerometer's noise density (g/√Hz), likewise for acc_noise_g and its adaptive term. 0: the filter's own. */
     float budget_gyro_scale;  /* As in ekf_dcm; on here. */
     float budget_acc_bias_g;  /* As in ekf_dcm; on here. */
     float budget_mag_err;  /* As in ekf_dcm; on here. */
@@ -285,6 +287,8 @@ typedef struct {
     float var_tilt0;  /* initial variance of row 3 */
     float var_head0;  /* initial variance of row 2 */
     float var_bud_gb;  /* gyro bias variance */
+    float var_bud_gn;  /* the gyro's noise variance per sample times dt ((rad/s)²·s: density² over f/2) */
+    float var_bud_an;  /* the accelerometer's, likewise (g²·s) */
     float var_bud_gs;  /* gyro scale-factor variance */
     float var_bud_ab;  /* accelerometer bias variance */
     float var_bud_me;  /* magnetometer row-2 error variance */
@@ -293,7 +297,7 @@ typedef struct {
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 49126faa4412) */
+/* ekf_dcm_ext's default parameters (digest 51743dcb159b) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.1f, \
@@ -310,6 +314,8 @@ typedef struct {
     .acc_nis_gate = 0.0f, \
     .noise_rate_hz = 285.714286f, \
     .budget_gyro_bias_rad_s = 0.00035f, \
+    .budget_gyro_noise_rad_s_rthz = 0.0f, \
+    .budget_acc_noise_g_rthz = 0.0f, \
     .budget_gyro_scale = 0.01f, \
     .budget_acc_bias_g = 0.03f, \
     .budget_mag_err = 0.1f, \
@@ -328,6 +334,8 @@ typedef struct {
     .var_tilt0 = 0.0025f, \
     .var_head0 = 0.04f, \
     .var_bud_gb = 1.225e-07f, \
+    .var_bud_gn = 0.0f, \
+    .var_bud_an = 0.0f, \
     .var_bud_gs = 0.0001f, \
     .var_bud_ab = 0.0009f, \
     .var_bud_me = 0.01f, \
@@ -335,6 +343,6 @@ typedef struct {
     .has_budget = 1.0f, \
     .var_ext = 0.024964f }
 
-#define DCM_EXT_PARAMS_DIGEST "49126faa4412"
+#define DCM_EXT_PARAMS_DIGEST "51743dcb159b"
 
 #endif
