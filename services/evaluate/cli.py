@@ -80,10 +80,11 @@ def _nees_arg(p) -> None:
                    "filter")
     p.add_argument("--nees-datasheet", action="store_true",
                    help="with --nees and --sim-suite: set ekf_dcm's and ekf_dcm_ext's error "
-                   "budget (budget_*: "
-                   "the sensor errors their covariance allows for) per recording from its "
-                   "chip's error model, as its datasheet would give it, over their defaults "
-                   "and --params (sim_suite.datasheet_budget)")
+                   "budget (budget_*: the sensor errors their covariance allows for, and the "
+                   "sensors' noise densities it takes in place of the filter's tuned "
+                   "variances) per recording from its chip's error model, as its datasheet "
+                   "would give it, over their defaults and --params "
+                   "(sim_suite.datasheet_budget)")
 
 
 def _sim_suite(args, names=None):
