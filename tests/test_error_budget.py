@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 from test_covariance_longrun import fast_motion
-from triax.services.estimate import dcm_rows, make_filter
+from triax.services.estimate import claimed, dcm_rows, make_filter
 from triax.services.estimate import error_budget as B
 from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 
@@ -228,15 +228,6 @@ def _run(name, gyr, acc, mag, **params):
     return q, f.state()
 
 
-def _tangent_rows(st):
-    """The estimate's tilt and heading rows, and the unit vectors their errors are read along
-    (as services/evaluate/consistency.py does)."""
-    c3 = st.x_tilt[0:3] / np.linalg.norm(st.x_tilt[0:3])
-    c2 = st.x_head[0:3]
-    c1 = np.cross(c2, c3)
-    return c3, c2, c1 / np.linalg.norm(c1)
-
-
 #: a small error of each source, and how it is added to the sensors (sensitivity: linear in it)
 SOURCES = {
     "gyro bias": ("budget_gyro_bias_rad_s", 2e-4,
@@ -258,8 +249,8 @@ def _sensitivities(name, motion, source, **params):
     # the budget on also carries KF1's own noise error into KF2 (E_head's tilt term): the
     # same run with the source a thousand times smaller has that term alone
     _, floor = _run(name, gyr, acc, mag, **params, **{field: 1e-3 * sigma})
-    c3, c2, c1 = _tangent_rows(base)
-    T = np.stack([np.cross(c3, c1), c1])  # two unit vectors normal to c3
+    c3, c2, c1 = claimed.rows(base)  # the rows the claim reads the errors along
+    T = claimed.tangent(c3)
     want_tilt, want_head = np.zeros((2, 2)), 0.0
     for k in range(3):
         _, pert = _run(name, *add(gyr, acc, mag, k, sigma), **params)

@@ -67,15 +67,26 @@ def eskf(st) -> AttitudeClaim:
                          lambda qt: float(err(qt)[2]))
 
 
-def dcm_rows(st) -> AttitudeClaim:
-    P = st.P_tilt + st.E_tilt
-    P_head = st.P_head + st.E_head
-    x = st.x_tilt
-    c3 = x[0:3] / np.linalg.norm(x[0:3])
-    T = tangent(c3)
+def rows(st) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A DCM cascade's estimated rows 3 (unit), 2, and 1 (unit, ``c2 × c3``): the tilt's error
+    is read normal to the first, the heading's along the last."""
+    c3 = st.x_tilt[0:3] / np.linalg.norm(st.x_tilt[0:3])
     c2 = np.array(st.x_head[0:3])
     c1 = np.cross(c2, c3)
-    c1 /= np.linalg.norm(c1)
+    return c3, c2, c1 / np.linalg.norm(c1)
+
+
+def tilt_covariance(st) -> np.ndarray:
+    """KF1's whole claimed covariance (every state, the a_e states' too): its own and its
+    error budget's."""
+    return st.P_tilt + st.E_tilt
+
+
+def dcm_rows(st) -> AttitudeClaim:
+    P = tilt_covariance(st)
+    P_head = st.P_head + st.E_head
+    c3, c2, c1 = rows(st)
+    T = tangent(c3)
     return AttitudeClaim(T @ P[0:3, 0:3] @ T.T, float(c1 @ P_head[0:3, 0:3] @ c1),
                          lambda qt: T @ (quat_to_matrix(qt)[2] - c3),
                          lambda qt: float(c1 @ (quat_to_matrix(qt)[1] - c2)))

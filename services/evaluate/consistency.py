@@ -73,10 +73,11 @@ def sample_nees(variant: str, st, q_true_ned, acc_true=None) -> dict[str, float]
     if "acc_nis" in CHECKS[variant]:
         out["acc_nis"] = float(st.acc_nis)
     if variant == "ekf_dcm_ext" and acc_true is not None:
+        from triax.services.estimate.claimed import tilt_covariance
+
         C3 = quat_to_matrix(q_true_ned)[2]
         ae = -np.asarray(acc_true) / GRAVITY_M_S2 - C3
-        P = st.P_tilt + st.E_tilt
-        out["ext_acc"] = _nees(ae - st.x_tilt[6:9], P[6:9, 6:9])
+        out["ext_acc"] = _nees(ae - st.x_tilt[6:9], tilt_covariance(st)[6:9, 6:9])
     return out
 
 
