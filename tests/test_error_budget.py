@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 from test_covariance_longrun import fast_motion
-from triax.services.estimate import claimed, dcm_rows, make_filter
+from triax.services.estimate import claimed, dcm_rows, filter_class, make_filter
 from triax.services.estimate import error_budget as B
 from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 
@@ -223,7 +223,11 @@ def motion():
 
 
 def _run(name, gyr, acc, mag, **params):
-    f = make_filter(name, RATE, {**OFF, **params})
+    """The run with ``params`` over a budget off; budget fields the variant has not (ekf_dcm:
+    the accelerometer's noise density) left out."""
+    fields = filter_class(name).Params.model_fields
+    f = make_filter(name, RATE, {k: v for k, v in {**OFF, **params}.items()
+                                 if k in fields or k not in OFF})
     q = f.run(gyr, acc, mag).quat
     return q, f.state()
 
@@ -328,11 +332,10 @@ def test_the_sensor_noise_term_is_the_variance_the_filter_did_not_fuse_with(moti
     """The noise densities replace the filter's own noise in the claim: the densities of its own
     variances change nothing (so the density's per-sample variance, its rate scaling and its
     sign are right; the accelerometer's adaptive and switched variances off, so that its
-    variance is one number); quieter ones leave P and the estimate alone and shrink P + E —
-    ekf_dcm's by more than half, ekf_dcm_ext's less, its tilt's covariance being mostly the a_e
-    states' (the kernels' algebra: the tests above)."""
-    from triax.services.estimate import filter_class
-
+    variance is one number); quieter ones leave P and the estimate alone and shrink P + E — by
+    5–10 % here: ekf_dcm's tilt covariance is mostly its accelerometer's (it has no
+    accelerometer density: that variance is its external-acceleration model), ekf_dcm_ext's its
+    a_e states' (the kernels' algebra: the tests above)."""
     gyr, acc, mag = motion
     plain = {"acc_adaptive_gain": 0.0, "acc_threshold": 1e9}
     d = filter_class(name).Params(**plain)
@@ -348,5 +351,5 @@ def test_the_sensor_noise_term_is_the_variance_the_filter_did_not_fuse_with(moti
     np.testing.assert_array_equal(st.P_tilt, ref.P_tilt)
     ratio = (np.trace(st.P_tilt[0:3, 0:3] + st.E_tilt[0:3, 0:3])
              / np.trace(ref.P_tilt[0:3, 0:3] + ref.E_tilt[0:3, 0:3]))
-    assert ratio < (0.5 if name == "ekf_dcm" else 0.97)
+    assert ratio < 0.97
     assert np.linalg.eigvalsh(st.P_tilt + st.E_tilt).min() > -1e-12

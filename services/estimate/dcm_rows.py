@@ -372,14 +372,14 @@ DERIVED = (
     Derived("var_bud_gb", lambda p: p.budget_gyro_bias_rad_s**2, "gyro bias variance"),
     Derived("var_bud_gn", lambda p: 0.5 * p.budget_gyro_noise_rad_s_rthz**2,
             "the gyro's noise variance per sample times dt ((rad/s)²·s: density² over f/2)"),
-    Derived("var_bud_an", lambda p: 0.5 * p.budget_acc_noise_g_rthz**2,
-            "the accelerometer's, likewise (g²·s)"),
+    Derived("var_bud_an", lambda p: 0.5 * getattr(p, "budget_acc_noise_g_rthz", 0.0)**2,
+            "the accelerometer's, likewise (g²·s; ekf_dcm_ext only)"),
     Derived("var_bud_gs", lambda p: p.budget_gyro_scale**2, "gyro scale-factor variance"),
     Derived("var_bud_ab", lambda p: p.budget_acc_bias_g**2, "accelerometer bias variance"),
     Derived("var_bud_me", lambda p: p.budget_mag_err**2, "magnetometer row-2 error variance"),
     Derived("var_bud_md", lambda p: p.budget_mag_delay_s**2 / 3.0,
             "mean square of a delay uniform on [0, budget_mag_delay_s] (s²)"),
-    Derived("has_budget", lambda p: float(any(getattr(p, f) for f in B.SIGMAS)),
+    Derived("has_budget", lambda p: float(any(getattr(p, f, 0.0) for f in B.SIGMAS)),
             "1 when any error_budget term is set"),
 )
 DERIVED_EXT = (

@@ -31,7 +31,9 @@ noise densities (``budget_*_noise_*_rthz``; per sample, density² × f/2), each 
 adds ``(r_sensor − r_fused) w wᵀ`` to ``E``: then ``P + E`` is the covariance of this filter's
 gains against the sensor's noise (``Δ = cov − P`` goes through ``A Δ Aᵀ`` and the time update as
 ``E`` does, since the process noise is the same in both). ``E`` may then be negative; ``P + E``
-is not. Left out as the rest is: the two filters' common gyro noise.
+is not. The accelerometer's density only where a_e states carry the external acceleration
+(``ekf_dcm_ext``): without them the accelerometer's variance is the model of that
+acceleration, not noise. Left out as the rest is: the two filters' common gyro noise.
 
 **The cascade.** KF2's measured row 2 is computed from KF1's estimated tilt: with the tilt's
 error ``x̃1`` it is off by ``Γ·x̃1[0:3]`` too (:func:`budget_gamma`; a tilt error about north

@@ -225,14 +225,15 @@ def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
 
 
 def _params_for(variant: str, params, run: TruthRun):
-    """``params`` of the variant, and the recording's error budget over them, if it has one and
-    the variant takes one."""
+    """``params`` of the variant, and the recording's error budget over them (the budget fields
+    the variant has), if it has one and the variant takes one."""
     from triax.services.estimate import filter_class
     from triax.services.estimate.error_budget import sigmas_of
 
-    if not (run.budget and sigmas_of(filter_class(variant).Params)):
+    fields = sigmas_of(filter_class(variant).Params)
+    if not (run.budget and fields):
         return params
-    return {**_as_dict(params), **run.budget}
+    return {**_as_dict(params), **{k: v for k, v in run.budget.items() if k in fields}}
 
 
 def suite_consistency(variants: list[str], truth_runs: list[TruthRun],

@@ -268,7 +268,6 @@ typedef struct {
     float noise_rate_hz;  /* The sampling rate (Hz) at which the std's above hold: BROAD's 285.7 Hz, where they were tuned. At another rate the gyro's and the accelerometer's variances (gyro_noise_rad_s, acc_noise_g: white sensor noise, whose per-sample variance is density² × rate) are scaled by rate / noise_rate_hz, so the filter's confidence does not grow with its rate; the terms that stand for coloured errors (acc_dynamic_noise_g, the adaptive variance, mag_noise, mag_disturbed_noise) are per sample at any rate. 0: every std per sample. */
     float budget_gyro_bias_rad_s;  /* As in ekf_dcm; on here. */
     float budget_gyro_noise_rad_s_rthz;  /* The gyro's noise density (rad/s/√Hz, the datasheet's): the reported covariance takes it as the noise the filter's gains met, not gyro_noise_rad_s (a tuning that stands for more). 0: the filter's own. */
-    float budget_acc_noise_g_rthz;  /* The accelerometer's noise density (g/√Hz), likewise for acc_noise_g and its adaptive term. 0: the filter's own. */
     float budget_gyro_scale;  /* As in ekf_dcm; on here. */
     float budget_acc_bias_g;  /* As in ekf_dcm; on here. */
     float budget_mag_err;  /* As in ekf_dcm; on here. */
@@ -278,6 +277,7 @@ typedef struct {
     float init_heading_std;  /* Initial std of row 2 (≈ rad). */
     float ext_acc_tau_s;  /* Correlation time τ of the external acceleration (s). */
     float ext_acc_std_g;  /* Stationary std of the external acceleration (g). */
+    float budget_acc_noise_g_rthz;  /* The accelerometer's noise density (g/√Hz): as budget_gyro_noise_rad_s_rthz, for acc_noise_g and its adaptive term — here, where the a_e states carry the external acceleration. (ekf_dcm has no such field: its accelerometer variance is its model of the external acceleration, not the sensor's noise.) 0: the filter's own. */
     float r_gyr;  /* gyro variance (rad/s)² */
     float r_acc;  /* accelerometer variance (g²) */
     float r_acc_dyn;  /* accelerometer variance while acceleration is detected (g²) */
@@ -288,7 +288,7 @@ typedef struct {
     float var_head0;  /* initial variance of row 2 */
     float var_bud_gb;  /* gyro bias variance */
     float var_bud_gn;  /* the gyro's noise variance per sample times dt ((rad/s)²·s: density² over f/2) */
-    float var_bud_an;  /* the accelerometer's, likewise (g²·s) */
+    float var_bud_an;  /* the accelerometer's, likewise (g²·s; ekf_dcm_ext only) */
     float var_bud_gs;  /* gyro scale-factor variance */
     float var_bud_ab;  /* accelerometer bias variance */
     float var_bud_me;  /* magnetometer row-2 error variance */
@@ -315,7 +315,6 @@ typedef struct {
     .noise_rate_hz = 285.714286f, \
     .budget_gyro_bias_rad_s = 0.00035f, \
     .budget_gyro_noise_rad_s_rthz = 0.0f, \
-    .budget_acc_noise_g_rthz = 0.0f, \
     .budget_gyro_scale = 0.01f, \
     .budget_acc_bias_g = 0.03f, \
     .budget_mag_err = 0.1f, \
@@ -325,6 +324,7 @@ typedef struct {
     .init_heading_std = 0.2f, \
     .ext_acc_tau_s = 0.098f, \
     .ext_acc_std_g = 0.158f, \
+    .budget_acc_noise_g_rthz = 0.0f, \
     .r_gyr = 0.01f, \
     .r_acc = 0.0024029604f, \
     .r_acc_dyn = 1.0f, \

@@ -81,9 +81,6 @@ class DcmParams(CommonParams):
         0.0, ge=0, description="The gyro's noise density (rad/s/√Hz, the datasheet's): the "
         "reported covariance takes it as the noise the filter's gains met, not "
         "gyro_noise_rad_s (a tuning that stands for more). 0: the filter's own.")
-    budget_acc_noise_g_rthz: float = Field(
-        0.0, ge=0, description="The accelerometer's noise density (g/√Hz), likewise for "
-        "acc_noise_g and its adaptive term. 0: the filter's own.")
     budget_gyro_scale: float = Field(
         0.0, ge=0, description="Std of the gyro's scale-factor error (fraction). "
         "Reported covariance only.")

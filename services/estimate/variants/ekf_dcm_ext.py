@@ -51,6 +51,12 @@ class DcmExtParams(DcmParams):
     budget_acc_bias_g: float = Field(0.03, ge=0, description="As in ekf_dcm; on here.")
     budget_mag_err: float = Field(0.1, ge=0, description="As in ekf_dcm; on here.")
     budget_mag_delay_s: float = Field(0.02, ge=0, description="As in ekf_dcm; on here.")
+    budget_acc_noise_g_rthz: float = Field(
+        0.0, ge=0, description="The accelerometer's noise density (g/√Hz): as "
+        "budget_gyro_noise_rad_s_rthz, for acc_noise_g and its adaptive term — here, where "
+        "the a_e states carry the external acceleration. (ekf_dcm has no such field: its "
+        "accelerometer variance is its model of the external acceleration, not the sensor's "
+        "noise.) 0: the filter's own.")
     mag_disturbed_noise: float = Field(
         30.0, gt=0, description="As in ekf_dcm: ten times mag_noise, so a field judged "
         "disturbed (dip/norm) is all but ignored.")
