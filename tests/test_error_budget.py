@@ -320,11 +320,13 @@ def test_the_budget_changes_no_estimate_and_no_own_covariance(motion, name):
         assert np.linalg.eigvalsh(P + 0.5 * (E + E.T)).min() > -1e-12
 
 
-def _matched_noise(name, gyro_noise_rad_s, acc_noise_g, noise_rate_hz):
-    """The densities whose per-sample variance at any rate is what the filter fuses with
-    (its gyro_noise_rad_s and acc_noise_g hold at noise_rate_hz, white: density² × f/2)."""
-    return {"budget_gyro_noise_rad_s_rthz": gyro_noise_rad_s * math.sqrt(2.0 / noise_rate_hz),
-            "budget_acc_noise_g_rthz": acc_noise_g * math.sqrt(2.0 / noise_rate_hz)}
+def _matched_noise(d):
+    """The densities whose per-sample variance at any rate is what the filter of parameters
+    ``d`` fuses with (its gyro_noise_rad_s and acc_noise_g hold at noise_rate_hz, white:
+    density² × f/2)."""
+    k = math.sqrt(2.0 / d.noise_rate_hz)
+    return {"budget_gyro_noise_rad_s_rthz": d.gyro_noise_rad_s * k,
+            "budget_acc_noise_g_rthz": d.acc_noise_g * k}
 
 
 @pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
@@ -339,7 +341,7 @@ def test_the_sensor_noise_term_is_the_variance_the_filter_did_not_fuse_with(moti
     gyr, acc, mag = motion
     plain = {"acc_adaptive_gain": 0.0, "acc_threshold": 1e9}
     d = filter_class(name).Params(**plain)
-    own = _matched_noise(name, d.gyro_noise_rad_s, d.acc_noise_g, d.noise_rate_hz)
+    own = _matched_noise(d)
     base = {**plain, "budget_gyro_bias_rad_s": 2e-4}  # a budget on, no noise term
     _, ref = _run(name, gyr, acc, mag, **base)
     q_same, same = _run(name, gyr, acc, mag, **base, **own)

@@ -448,7 +448,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
-            dr = p.var_bud_gn / dt - rs * p.r_gyr if p.var_bud_gn > 0.0 else 0.0
+            dr = B.noise_excess(p.var_bud_gn, dt, rs * p.r_gyr)
             B.budget_gyro(s.E_tilt, s.D_tilt, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs, s.X_th,
                           s.D_head, dr)
         m = 3
@@ -483,7 +483,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 gain_triple(x1, P1, U, W, 3, 0, 6 if ext else -1, z[0], z[1], z[2], r_acc)
                 m = 6
                 if budget:
-                    dr = p.var_bud_an / dt - r_acc if p.var_bud_an > 0.0 else 0.0
+                    dr = B.noise_excess(p.var_bud_an, dt, r_acc)
                     B.budget_acc(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
                                  s.X_th, s.D_head, dr)
         else:
@@ -509,7 +509,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
         if budget:
-            dr = p.var_bud_gn / dt - rs * p.r_gyr if p.var_bud_gn > 0.0 else 0.0
+            dr = B.noise_excess(p.var_bud_gn, dt, rs * p.r_gyr)
             B.budget_gyro(s.E_head, s.D_head, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs,
                           s.X_th.T, s.D_tilt, dr)
         c3 = s.x_tilt[0:3]

@@ -134,6 +134,14 @@ def _d_g(out, D, c0, g0, c1, g1):
 
 
 @kernel(inline=True)
+def noise_excess(var_density, dt, r_fused):
+    """The sensor's noise variance per sample (``var_density / dt``, ``var_density`` the
+    density² over 2) less the ``r_fused`` the filter took: the ``dr`` of :func:`budget_gyro`;
+    0 when no density is given (the filter's own taken as true)."""
+    return var_density / dt - r_fused if var_density > 0.0 else 0.0
+
+
+@kernel(inline=True)
 def budget_gyro(E, D, V, W, gyr, var_bias, var_scale, X, D_other, dr):
     """The batch's gyro rows 0..2 (``h = e_{3+t}``): each axis biased by its bias and by its
     scale factor times the rate. ``X``: cov(this filter's error, the other's), whose D is
