@@ -254,8 +254,7 @@ def _children_of(pid: int) -> list[int]:
 
 
 def _alive(pids: list[int]) -> list[int]:
-    out = subprocess.run(["ps", "-eo", "pid="], capture_output=True, text=True).stdout
-    running = {int(x) for x in out.split()}
+    running = _command_lines(pids)
     return [p for p in pids if p in running]
 
 
@@ -324,6 +323,7 @@ def test_a_service_whose_supervisor_is_already_gone_stops_at_once(tmp_path):
 
 
 def _command_lines(pids: list[int]) -> dict[int, str]:
+    """The command line of each of ``pids`` still in the process table."""
     out = subprocess.run(["ps", "-o", "pid=,args=", "-p", ",".join(map(str, pids))],
                          capture_output=True, text=True).stdout
     return {int(pid): args[:120] for pid, _, args in
