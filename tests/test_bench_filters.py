@@ -54,9 +54,10 @@ def test_bench_filters_runs_a_variant_on_the_parameters_given(tmp_path, capsys):
                  str(out)]) == 0
     assert "ekf_dcm_ext: not its defaults: budget_gyro_bias_rad_s = 0.0" in capsys.readouterr().out
     assert json.loads(out.read_text())["params"] == {
-        "ekf_dcm_ext": dict.fromkeys(("budget_gyro_bias_rad_s", "budget_gyro_scale",
-                                      "budget_acc_bias_g", "budget_mag_err",
-                                      "budget_mag_delay_s"), 0.0)}
+        "ekf_dcm_ext": {**dict.fromkeys(("budget_gyro_bias_rad_s", "budget_gyro_scale",
+                                         "budget_acc_bias_g", "budget_mag_err",
+                                         "budget_mag_delay_s"), 0.0),
+                        "budget_ang_acc_psd": -1.0}}
     bad = tmp_path / "bad.toml"
     bad.write_text("[ekf_dcm_ext]\nno_such_field = 1\n")
     assert main(["bench", "filters", "--filters", "ekf_dcm_ext", "--params", str(bad)]) == 2

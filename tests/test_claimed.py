@@ -11,6 +11,7 @@ import pytest
 from test_covariance_longrun import fast_motion
 from triax.services.estimate import VARIANTS, make_filter
 from triax.services.estimate import error_budget as B
+from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 
 from triax.conventions import quat_from_axis_angle, quat_multiply
 
@@ -82,13 +83,18 @@ def test_without_a_magnetometer_the_claimed_heading_stays_unknown(motion, name):
 
 
 def test_the_error_budget_widens_the_claim(motion):
-    """ekf_dcm_ext's default budget against none: the claim is P + E, so wider."""
-    on, off = make_filter("ekf_dcm_ext", RATE), make_filter(
-        "ekf_dcm_ext", RATE, dict.fromkeys(B.SIGMAS, 0.0))
-    on.run(*motion)
-    off.run(*motion)
-    assert on.state().tilt_std_rad > 1.2 * off.state().tilt_std_rad
-    assert on.state().heading_std_rad > 1.2 * off.state().heading_std_rad
+    """ekf_dcm_ext's budget against none: the claim is P + E, and the sensors' errors widen it;
+    the default's motion term (a rigid body's: no white angular acceleration, in place of
+    ang_acc_psd's random walk) narrows that again."""
+    runs = {}
+    for key, params in (("on", {}), ("errors", {"budget_ang_acc_psd": -1.0}),
+                        ("off", B.off(DcmExtParams))):
+        f = make_filter("ekf_dcm_ext", RATE, params)
+        f.run(*motion)
+        runs[key] = f.state()
+    for std in ("tilt_std_rad", "heading_std_rad"):
+        on, errors, off = (getattr(runs[k], std) for k in ("on", "errors", "off"))
+        assert errors > 1.2 * off and on < 0.97 * errors, std
 
 
 @pytest.mark.parametrize("name", CLAIMING)

@@ -13,17 +13,21 @@ import math
 import numpy as np
 import pytest
 from test_covariance_longrun import fast_motion
+from test_jacobians import _q_dense
 from triax.services.estimate import claimed, dcm_rows, filter_class, make_filter
 from triax.services.estimate import error_budget as B
 from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
 
 from triax.conventions import GRAVITY_M_S2
 
-OFF = dict.fromkeys(B.SIGMAS, 0.0)
-#: the sensors' noise densities (a consumer chip's, 0.01 °/s/√Hz and 0.3 mg/√Hz), off by default
-NOISE = {"budget_gyro_noise_rad_s_rthz": 1.745e-4, "budget_acc_noise_g_rthz": 3e-4}
-#: ekf_dcm_ext's defaults (ekf_dcm's are OFF), with the noise densities
-ON = {**{k: DcmExtParams.model_fields[k].default for k in OFF}, **NOISE}
+OFF = B.off(DcmExtParams)
+#: the sensors' noise (a consumer chip's: 0.01 °/s/√Hz, 0.3 mg/√Hz, 4 mG per sample), off by
+#: default
+NOISE = {"budget_gyro_noise_rad_s_rthz": 1.745e-4, "budget_acc_noise_g_rthz": 3e-4,
+         "budget_mag_noise_gauss": 4e-3}
+#: ekf_dcm_ext's defaults (ekf_dcm's are OFF), with the noise and a rigid body's motion
+ON = {**{k: DcmExtParams.model_fields[k].default for k in OFF}, **NOISE,
+      "budget_ang_acc_psd": 0.0, "budget_platform_acc_g": 0.05}
 
 
 def _spd(rng, n):
@@ -31,19 +35,24 @@ def _spd(rng, n):
     return a @ a.T / n + np.eye(n) * 0.1
 
 
+@pytest.mark.parametrize("dq", [0.0, -40.0])
 @pytest.mark.parametrize("n", [6, 9])
-def test_predict_is_phi_e_phi_t_and_phi_d_lambda(n):
+def test_predict_is_phi_e_phi_t_and_phi_d_lambda(n, dq):
+    """``dq``: the motion's white angular acceleration less the filter's, added as the process
+    noise it makes over the step (test_jacobians writes Q out independently)."""
     rng = np.random.default_rng(n)
     x = rng.normal(size=n)
     x[0:3] /= np.linalg.norm(x[0:3])
-    dt, tau, d_mag = 0.01, 0.1, 0.97
+    dt, tau, d_mag, d_plat = 0.01, 0.1, 0.97, 0.99
     E, D, X = _spd(rng, n), rng.normal(size=(n, B.NP)), rng.normal(size=(n, 6))
     phi = dcm_rows.row_jacobian(x, dt, tau if n > 6 else math.inf)
     lam = np.ones(B.NP)
     lam[B.MAG_ERR:B.MAG_ERR + 3] = d_mag
-    want_e, want_d, want_x = phi @ E @ phi.T, phi @ D * lam, phi @ X
+    lam[B.PLATFORM:B.PLATFORM + 3] = d_plat
+    want_e = phi @ E @ phi.T + _q_dense(x, dq, 0.0, dt)
+    want_d, want_x = phi @ D * lam, phi @ X
     decay = math.exp(-dt / tau) if n > 6 else 1.0
-    dcm_rows.budget_predict(x, E, D, X, np.zeros((3, 9)), dt, decay, d_mag)
+    dcm_rows.budget_predict(x, E, D, X, np.zeros((3, 9)), dt, decay, d_mag, d_plat, dq)
     np.testing.assert_allclose(E, want_e, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(D, want_d, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(X, want_x, rtol=1e-12, atol=1e-12)
@@ -99,7 +108,7 @@ def _joint(rng, n_self, n_other, other_sees_mag=True):
         Y[n_self + B.MAG_ERR:n_self + B.NP, n_self + B.NP:] = 0.0
         Y[n_self + B.NP:, n_self + B.MAG_ERR:n_self + B.NP] = 0.0
     Y += 2.0 * np.eye(m)
-    Y[ps, ps] = np.diag(np.repeat(rng.uniform(2.0, 3.0, 5), [3, 3, 3, 3, 1]))
+    Y[ps, ps] = np.diag(np.repeat(rng.uniform(2.0, 3.0, 6), [3, 3, 3, 3, 3, 1]))
     assert np.linalg.eigvalsh(Y).min() > 0.05
     s, o = slice(0, n_self), slice(n_self + B.NP, m)
     P = 0.5 * Y[s, s]
@@ -129,12 +138,13 @@ def _own_p(P, Wrows, hs):
     return P
 
 
-@pytest.mark.parametrize("dr", [0.0, -0.25])
+@pytest.mark.parametrize("dr, platform", [(0.0, False), (-0.25, False), (0.0, True)])
 @pytest.mark.parametrize("ext", [False, True])
-def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext, dr):
-    """KF1's accelerometer rows: [x̃1, p, x̃2] through ``x̃1 ← (I − w hᵀ)x̃1 − w(b_t + v)``; E, D
-    and X = cov(x̃1, x̃2) are its blocks (KF2's D, cov(x̃2, p), is what X changes with); the
-    noise v of variance 0.4 + dr where the filter's P takes 0.4."""
+def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext, dr, platform):
+    """KF1's accelerometer rows: [x̃1, p, x̃2] through ``x̃1 ← (I − w hᵀ)x̃1 − w(b_t + a_t +
+    v)``; E, D and X = cov(x̃1, x̃2) are its blocks (KF2's D, cov(x̃2, p), is what X changes
+    with); the noise v of variance 0.4 + dr where the filter's P takes 0.4; ``platform``: the
+    platform's sustained acceleration a_t too (else none: its variance 0)."""
     rng = np.random.default_rng(11 + ext)
     n = 9 if ext else 6
     Y, P, E, D, _, X, _, D2 = _joint(rng, n, 6)
@@ -149,22 +159,25 @@ def test_the_accelerometer_rows_carry_the_cross_covariance_with_the_heading(ext,
             h[6 + t] = 1.0
         g = np.zeros(B.NP)
         g[B.ACC_BIAS + t] = 1.0
+        g[B.PLATFORM + t] = 1.0 if platform else 0.0
         hs.append(h)
         gs.append(g)
     want = _through(Y, n, W[3:6, :n], hs, gs, r=0.4 + dr)
     p_after = _own_p(P, W[3:6, :n], hs)
     V = np.zeros((5, B.NP))
-    B.budget_acc(E, D, V, W, 6 if ext else -1, var[B.ACC_BIAS], X, D2.copy(), dr)
+    var_platform = var[B.PLATFORM] if platform else 0.0
+    B.budget_acc(E, D, V, W, 6 if ext else -1, var[B.ACC_BIAS], var_platform, X, D2.copy(), dr)
     np.testing.assert_allclose(E, want[:n, :n] - p_after, rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(D, want[:n, n:n + B.NP], rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(X, want[:n, n + B.NP:], rtol=1e-9, atol=1e-11)
 
 
-@pytest.mark.parametrize("n1", [6, 9])
+@pytest.mark.parametrize("n1, dr", [(6, 0.0), (9, 0.0), (9, -0.25)])
 @pytest.mark.parametrize("delay", [False, True])
-def test_the_magnetometer_rows_take_the_tilt_error_as_the_measurement_saw_it(n1, delay):
+def test_the_magnetometer_rows_take_the_tilt_error_as_the_measurement_saw_it(n1, delay, dr):
     """KF2's magnetometer rows: [x̃2, p, x̃1] through ``x̃2 ← (I − w hᵀ)x̃2 − w(m_t + g_t·δ +
-    Γ[t]·x̃1[0:3] + v)``, with KF1's whole error's covariance, its D and X = cov(x̃2, x̃1)."""
+    Γ[t]·x̃1[0:3] + v)``, with KF1's whole error's covariance, its D and X = cov(x̃2, x̃1);
+    ``dr``: v's variance is the filter's plus dr."""
     rng = np.random.default_rng(20 + n1 + delay)
     Y, P, E, D, sigma, X, Y11, D1 = _joint(rng, 6, n1, other_sees_mag=False)
     P1 = 0.6 * Y11
@@ -183,10 +196,10 @@ def test_the_magnetometer_rows_take_the_tilt_error_as_the_measurement_saw_it(n1,
             g[B.DELAY] = g_delay[t]
         hs.append(np.eye(6)[t])
         gs.append(g)
-    want = _through(Y, 6, W[3:6], hs, gs, gam)
+    want = _through(Y, 6, W[3:6], hs, gs, gam, r=0.4 + dr)
     V = np.zeros((5, B.NP))
     B.budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1[:, :B.MAG_ERR].copy(),
-                 gam)
+                 gam, dr)
     np.testing.assert_allclose(E, want[:6, :6] - _own_p(P, W[3:6], hs), rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(D, want[:6, 6:6 + B.NP], rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(X, want[:6, 6 + B.NP:], rtol=1e-9, atol=1e-11)
@@ -307,7 +320,7 @@ def test_the_budget_changes_no_estimate_and_no_own_covariance(motion, name):
     gyr, acc, mag = motion
     q_off, off = _run(name, gyr, acc, mag)
     q_on, on = _run(name, gyr, acc, mag, **ON)
-    assert all(ON.values())
+    assert all(ON[k] != OFF[k] for k in OFF)  # every term on
     np.testing.assert_array_equal(q_on, q_off)
     np.testing.assert_array_equal(on.P_tilt, off.P_tilt)
     np.testing.assert_array_equal(on.P_head, off.P_head)
@@ -355,3 +368,74 @@ def test_the_sensor_noise_term_is_the_variance_the_filter_did_not_fuse_with(moti
              / np.trace(ref.P_tilt[0:3, 0:3] + ref.E_tilt[0:3, 0:3]))
     assert ratio < 0.97
     assert np.linalg.eigvalsh(st.P_tilt + st.E_tilt).min() > -1e-12
+
+
+def _claims(st):
+    return (np.trace(st.P_tilt[0:3, 0:3] + st.E_tilt[0:3, 0:3]),
+            np.trace(st.P_head[0:3, 0:3] + st.E_head[0:3, 0:3]))
+
+
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+def test_the_magnetometer_noise_term_is_its_noise_over_the_horizontal_field(motion, name):
+    """The magnetometer's noise per sample, over the field's horizontal norm, in place of
+    mag_noise: the noise that gives mag_noise's variance (this motion's field is 0.201 G
+    horizontal, its noise 3 mG, so the per-sample norm moves by ~1.5 %) leaves the claim within
+    1 % (the rate or the norm wrong would not); a quieter one shrinks only the heading's."""
+    gyr, acc, mag = motion
+    d = filter_class(name).Params()
+    base = {"budget_gyro_bias_rad_s": 2e-4}
+    _, ref = _run(name, gyr, acc, mag, **base)
+    matched = d.mag_noise * math.hypot(0.2, 0.02)
+    q_same, same = _run(name, gyr, acc, mag, **base, budget_mag_noise_gauss=matched)
+    np.testing.assert_allclose(_claims(same), _claims(ref), rtol=0.01)
+    q_quiet, quiet = _run(name, gyr, acc, mag, **base, budget_mag_noise_gauss=0.1 * matched)
+    np.testing.assert_array_equal(q_quiet, q_same)
+    np.testing.assert_array_equal(quiet.P_head, ref.P_head)
+    np.testing.assert_array_equal(quiet.E_tilt, ref.E_tilt)  # KF1 never sees the field
+    assert _claims(quiet)[1] < 0.9 * _claims(ref)[1]
+    assert np.linalg.eigvalsh(quiet.P_head + quiet.E_head).min() > -1e-12
+
+
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+def test_the_motion_term_takes_the_white_angular_acceleration_it_is_given(motion, name):
+    """``budget_ang_acc_psd``: the filter's own ang_acc_psd changes nothing; more widens both
+    claims, none (a rigid body) narrows them, and nothing the filter estimates moves."""
+    gyr, acc, mag = motion
+    d = filter_class(name).Params()
+    base = {"budget_gyro_bias_rad_s": 2e-4}
+    _, ref = _run(name, gyr, acc, mag, **base)
+    _, same = _run(name, gyr, acc, mag, **base, budget_ang_acc_psd=d.ang_acc_psd)
+    np.testing.assert_array_equal(same.E_tilt, ref.E_tilt)
+    np.testing.assert_array_equal(same.E_head, ref.E_head)
+    _, more = _run(name, gyr, acc, mag, **base, budget_ang_acc_psd=2 * d.ang_acc_psd)
+    q_none, none = _run(name, gyr, acc, mag, **base, budget_ang_acc_psd=0.0)
+    q_ref, _ = _run(name, gyr, acc, mag, **base)
+    np.testing.assert_array_equal(q_none, q_ref)
+    np.testing.assert_array_equal(none.P_tilt, ref.P_tilt)
+    for k in range(2):
+        assert _claims(none)[k] < _claims(ref)[k] < _claims(more)[k]
+    for P, E in ((none.P_tilt, none.E_tilt), (none.P_head, none.E_head)):
+        assert np.linalg.eigvalsh(P + 0.5 * (E + E.T)).min() > -1e-12
+    # the budget on with this field alone: a rigid body's claim, with no sensor error
+    _, alone = _run(name, gyr, acc, mag, budget_ang_acc_psd=0.0)
+    assert alone.E_head.any() and _claims(alone)[1] < _claims(none)[1]
+
+
+@pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
+def test_a_sustained_platform_acceleration_is_an_accelerometer_bias_while_it_lasts(motion, name):
+    """The platform's sustained acceleration reaches the accelerometer as its bias does: with
+    a correlation time far beyond the run it is one (the bias's budget, whose finite
+    differences the tests above check, to rounding); a shorter one carries less of it (the
+    filter's own a_e model, and the rows' gain, average it out), and neither moves the
+    estimate."""
+    gyr, acc, mag = motion
+    s = 0.02
+    q_bias, bias = _run(name, gyr, acc, mag, budget_acc_bias_g=s)
+    q_long, long = _run(name, gyr, acc, mag, budget_platform_acc_g=s,
+                        budget_platform_acc_tau_s=1e12)
+    _, short = _run(name, gyr, acc, mag, budget_platform_acc_g=s, budget_platform_acc_tau_s=0.5)
+    np.testing.assert_array_equal(q_long, q_bias)
+    for a, b in ((long.E_tilt, bias.E_tilt), (long.E_head, bias.E_head)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-12 * np.abs(b).max())
+    assert 0 < _claims(short)[0] - np.trace(short.P_tilt[0:3, 0:3]) < 0.8 * (
+        _claims(long)[0] - np.trace(long.P_tilt[0:3, 0:3]))

@@ -104,6 +104,10 @@ _NEEDS = {
     "mag_delay_s": {},
     # the magnetometer error's decorrelation matters when there is such an error (ekf_dcm: off)
     "budget_mag_err_angle_rad": {"budget_mag_err": 0.1},
+    # and the platform acceleration's correlation when there is one (off by default)
+    "budget_platform_acc_tau_s": {"budget_platform_acc_g": 0.05},
+    # negative is off (ekf_dcm's default): from one white part to another
+    "budget_ang_acc_psd": {"budget_ang_acc_psd": 10.0},
     # eskf: the initial bias std matters when no rest calibration has narrowed it
     "gyro_bias_std_rad_s": {"gyro_bias_from_rest": False},
     # its own rest detection works after the initial rest (without it, during that rest, which

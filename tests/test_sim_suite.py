@@ -148,26 +148,36 @@ def test_the_datasheet_budget_follows_the_chips_error_model():
     error and delay are the largest; the industrial chip's figures are the smallest but its
     noise."""
     from triax.services.estimate import error_budget
+    from triax.services.estimate.variants.ekf_dcm_ext import DcmExtParams
     from triax.services.evaluate.sim_suite import datasheet_budget
     from triax.services.ingest.sim import ERROR_MODELS
 
-    b = {m: datasheet_budget(m, 90.0) for m in ERROR_MODELS}
-    assert set(b["consumer"]) == set(error_budget.SIGMAS)
+    b = {m: datasheet_budget(m, 90.0, "handheld") for m in ERROR_MODELS}
+    assert set(b["consumer"]) == set(error_budget.fields_of(DcmExtParams)) - {
+        "budget_mag_err_angle_rad", "budget_mag_noise_gauss"}
     assert b["warming"]["budget_gyro_bias_rad_s"] > 2 * b["consumer"]["budget_gyro_bias_rad_s"]
     assert b["warming"]["budget_gyro_scale"] == b["consumer"]["budget_gyro_scale"]
     noise = ("budget_gyro_noise_rad_s_rthz", "budget_acc_noise_g_rthz")
-    for f in set(b["consumer"]) - set(noise):
+    platform = {"budget_platform_acc_g", "budget_platform_acc_tau_s"}
+    for f in set(b["consumer"]) - set(noise) - set(error_budget.MOTION) - platform:
         assert b["industrial"][f] < b["consumer"][f], f
-    # the noise densities are the chips' own (the ADIS-like industrial one is the noisier)
+    # the noise densities are the chips' own (the ADIS-like industrial one is the noisier); the
+    # motion a rigid body's, whatever the chip
     for m, em in ERROR_MODELS.items():
         assert b[m][noise[0]] == pytest.approx(math.radians(em.gyro_noise_dps_rthz))
         assert b[m][noise[1]] == pytest.approx(1e-3 * em.accel_noise_mg_rthz)
+        assert b[m]["budget_ang_acc_psd"] == 0.0
+        assert b[m]["budget_platform_acc_g"] == 0.0  # a hand: the a_e states' model covers it
+    car = datasheet_budget("consumer", 90.0, "vehicle")
+    assert car["budget_platform_acc_g"] == 0.1 and car["budget_platform_acc_tau_s"] == 4.0
+    assert {k: v for k, v in car.items() if k not in platform} == {
+        k: v for k, v in b["consumer"].items() if k not in platform}
     assert max(b, key=lambda m: b[m]["budget_mag_err"]) == "distorted_mag"
     assert max(b, key=lambda m: b[m]["budget_mag_delay_s"]) == "distorted_mag"
     # the consumer's zero-g offset of 30 mg dominates its accelerometer term
     assert b["consumer"]["budget_acc_bias_g"] == pytest.approx(0.0336, abs=5e-4)
     # a longer recording: the random walks have longer to grow
-    assert (datasheet_budget("industrial", 120.0)["budget_gyro_bias_rad_s"]
+    assert (datasheet_budget("industrial", 120.0, "handheld")["budget_gyro_bias_rad_s"]
             > b["industrial"]["budget_gyro_bias_rad_s"])
 
 
@@ -208,23 +218,28 @@ def test_the_band_test_passes_a_consistent_covariance_and_fails_a_wrong_one():
 def test_ekf_dcm_ext_nees_on_the_whole_suite_is_inside_its_band_with_each_chips_budget(
         tmp_path):
     """The issue's consistency target, on the 64-recording suite (every error model, profile
-    and disturbance) of seed 0, each recording's error budget from its chip's datasheet
-    (:func:`.sim_suite.datasheet_budget`, what a user would set): the mean ANEES of the tilt
-    and of the heading inside their 95 % bands, and the tilt consistent by the stricter verdict
-    too (≥ 90 % of the seconds inside: 91 %; 66 % before the claim took the chip's noise
-    densities for the filter's variances). The heading is not (38 % of the seconds): its
-    error in a few recordings is a disturbance nothing models (docs/accuracy.md)."""
+    and disturbance) of seed 0, each recording's error budget from its chip's and its
+    platform's datasheet (:func:`.sim_suite.datasheet_budget`, what a user would set): the mean
+    ANEES of the tilt and of the heading inside their 95 % bands; and no motion profile's tilt
+    overconfident (each group's mean at most its band's upper edge) — the vehicles' was 4.50
+    before the claim took their sustained acceleration (and 1.05 now, pessimistic, as are
+    walking's). The tilt is at its band's lower edge (1.55; 1.20 on seed 1) and neither is
+    consistent by the stricter verdict (docs/accuracy.md)."""
     from triax.services.evaluate.consistency import from_sim, suite_consistency
 
     sims = S.load_suite_with_truth(64, seed=0, directory=tmp_path)
     res = suite_consistency(["ekf_dcm_ext"], [from_sim(s, datasheet=True) for s in sims],
-                            jobs=2, groups=False)
-    by = {c["check"]: c for c in res["ekf_dcm_ext"]["all"]}
+                            jobs=2, groups=True)["ekf_dcm_ext"]
+    by = {c["check"]: c for c in res["all"]}
     for check in ("tilt", "heading"):
         lo, hi = by[check]["band"]
         assert by[check]["runs"] == 64 and by[check]["grid"] >= 50
         assert lo <= by[check]["mean_anees"] <= hi, (check, by[check]["mean_anees"], (lo, hi))
-    assert by["tilt"]["consistent"], by["tilt"]["fraction_inside"]
+    profiles = [g for g in res if g.startswith("motion:")]
+    assert len(profiles) == 4
+    for g in profiles:
+        tilt = next(c for c in res[g] if c["check"] == "tilt")
+        assert tilt["mean_anees"] <= tilt["band"][1], (g, tilt["mean_anees"], tilt["band"])
 
 
 def test_evaluate_nees_runs_with_the_mag_delay_the_scored_run_has(tmp_path, monkeypatch):

@@ -92,17 +92,10 @@ def phi_p_phi(x, P, M, dt, decay):
 
 
 @kernel(inline=True)
-def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
-    """Time update of a row filter with state ``[c, ω]`` or ``[c, ω, a_e]`` (n = 6 or 9).
-
-    ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only; ``M`` is
-    3×9 scratch.
-    """
-    n = x.shape[0]
-    wx, wy, wz = x[3], x[4], x[5]
+def add_process_noise(x, P, q_alpha, dt):
+    """``P += Q``: ω a random walk of spectral density ``q_alpha`` over one step, and its
+    integral in the row (``ċ = c × ω``), at the prior ``x``."""
     c0, c1, c2 = x[0], x[1], x[2]
-    phi_p_phi(x, P, M, dt, decay)
-    # process noise
     h2 = q_alpha * dt * dt * 0.5
     h3 = q_alpha * dt * dt * dt / 3.0
     # [c×][c×]ᵀ = |c|²I − c cᵀ
@@ -130,11 +123,24 @@ def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
     P[3, 3] += qw
     P[4, 4] += qw
     P[5, 5] += qw
-    for i in range(6, n):
-        P[i, i] += q_ext
     P[1, 0] = P[0, 1]  # the noise went into the upper triangle of P11
     P[2, 0] = P[0, 2]
     P[2, 1] = P[1, 2]
+
+
+@kernel(inline=True)
+def row_predict(x, P, M, q_alpha, decay, q_ext, dt):
+    """Time update of a row filter with state ``[c, ω]`` or ``[c, ω, a_e]`` (n = 6 or 9).
+
+    ``decay`` = e^{−dt/τ} and ``q_ext`` = σ_e²(1 − decay²) apply to the a_e block only; ``M`` is
+    3×9 scratch.
+    """
+    n = x.shape[0]
+    wx, wy, wz = x[3], x[4], x[5]
+    phi_p_phi(x, P, M, dt, decay)
+    add_process_noise(x, P, q_alpha, dt)
+    for i in range(6, n):
+        P[i, i] += q_ext
     # the state: exact rotation of c, constant ω, decaying a_e
     K.rotate_row_by_rate(x, wx, wy, wz, dt)
     for i in range(6, n):
@@ -157,17 +163,29 @@ def phi_rows(x, D, M, dt, decay):
 
 
 @kernel(inline=True)
-def budget_predict(x, E, D, X, M, dt, decay, d_mag):
-    """The error budget's time update (:mod:`.error_budget`): ``E ← Φ E Φᵀ``, ``D ← Φ D Λ``,
+def platform_decay(p, dt):
+    """The platform acceleration's correlation from one sample to the next (1: none carried)."""
+    return math.exp(-dt / p.budget_platform_acc_tau_s) if p.var_bud_pa > 0.0 else 1.0
+
+
+@kernel(inline=True)
+def budget_predict(x, E, D, X, M, dt, decay, d_mag, d_plat, dq):
+    """The error budget's time update (:mod:`.error_budget`): ``E ← Φ E Φᵀ + ΔQ``, ``D ← Φ D Λ``,
     ``X ← Φ X`` (X: cov of this filter's error with the other's, rows this filter's), with Φ at
     the *prior* ``x`` (call before :func:`row_predict`); ``decay`` as there (the a_e rows),
-    ``d_mag`` the magnetometer error's decorrelation per sample (D's columns 9..11; the other
-    errors are constant)."""
+    ``d_mag`` the magnetometer error's decorrelation per sample (D's columns 12..14), ``d_plat``
+    the platform acceleration's (9..11; the other errors are constant); ``dq`` the angular
+    acceleration's spectral density less the one the filter takes (ΔQ:
+    :func:`add_process_noise` of it; 0: none)."""
     n = x.shape[0]
     phi_p_phi(x, E, M, dt, decay)
+    if dq != 0.0:
+        add_process_noise(x, E, dq, dt)
     phi_rows(x, D, M, dt, decay)
     phi_rows(x, X, M, dt, decay)
     for i in range(n):
+        for j in range(B.PLATFORM, B.PLATFORM + 3):
+            D[i, j] *= d_plat
         for j in range(B.MAG_ERR, min(B.MAG_ERR + 3, D.shape[1])):
             D[i, j] *= d_mag
 
@@ -303,12 +321,12 @@ def _budget_vars(n_tilt: int) -> tuple[Var, ...]:
         Var("E_tilt", (n_tilt, n_tilt), "KF1: the covariance of the error the sensors' "
             "unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt"),
         Var("D_tilt", (n_tilt, B.MAG_ERR), "KF1: the error's covariance with the sensors' "
-            "errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8; "
-            "error_budget)"),
+            "errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8, the "
+            "platform's sustained acceleration 9..11; error_budget)"),
         Var("E_head", (6, 6), "KF2: as E_tilt, with the tilt's error seen through the "
             "magnetometer's tilt compensation; the covariance is P_head + E_head"),
-        Var("D_head", (6, B.NP), "KF2: as D_tilt, and the magnetometer's row-2 error 9..11, "
-            "its delay 12"),
+        Var("D_head", (6, B.NP), "KF2: as D_tilt, and the magnetometer's row-2 error 12..14, "
+            "its delay 15"),
         Var("X_th", (n_tilt, 6), "cov(KF1's error, KF2's): how the tilt's error reaches the "
             "heading (error_budget)"),
     )
@@ -374,12 +392,20 @@ DERIVED = (
             "the gyro's noise variance per sample times dt ((rad/s)²·s: density² over f/2)"),
     Derived("var_bud_an", lambda p: 0.5 * getattr(p, "budget_acc_noise_g_rthz", 0.0)**2,
             "the accelerometer's, likewise (g²·s; ekf_dcm_ext only)"),
+    Derived("var_bud_mn", lambda p: p.budget_mag_noise_gauss**2,
+            "the magnetometer's noise variance per sample (gauss²)"),
+    Derived("bud_dq", lambda p: (p.budget_ang_acc_psd - p.ang_acc_psd
+                                 if p.budget_ang_acc_psd >= 0.0 else 0.0),
+            "the motion's white angular acceleration less the filter's ((rad/s²)²/Hz)"),
+    Derived("var_bud_pa", lambda p: p.budget_platform_acc_g**2,
+            "the platform's sustained acceleration's variance per axis (g²)"),
     Derived("var_bud_gs", lambda p: p.budget_gyro_scale**2, "gyro scale-factor variance"),
     Derived("var_bud_ab", lambda p: p.budget_acc_bias_g**2, "accelerometer bias variance"),
     Derived("var_bud_me", lambda p: p.budget_mag_err**2, "magnetometer row-2 error variance"),
     Derived("var_bud_md", lambda p: p.budget_mag_delay_s**2 / 3.0,
             "mean square of a delay uniform on [0, budget_mag_delay_s] (s²)"),
-    Derived("has_budget", lambda p: float(any(getattr(p, f, 0.0) for f in B.SIGMAS)),
+    Derived("has_budget", lambda p: float(any(getattr(p, f, 0.0) for f in B.SIGMAS)
+                                          or p.budget_ang_acc_psd >= 0.0),
             "1 when any error_budget term is set"),
 )
 DERIVED_EXT = (
@@ -444,7 +470,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         budget = p.has_budget > 0.0
         if budget:
-            budget_predict(x1, s.E_tilt, s.D_tilt, s.X_th, w.M, dt, decay, 1.0)
+            budget_predict(x1, s.E_tilt, s.D_tilt, s.X_th, w.M, dt, decay, 1.0,
+                           platform_decay(p, dt), p.bud_dq)
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
@@ -485,7 +512,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                 if budget:
                     dr = B.noise_excess(p.var_bud_an, dt, r_acc)
                     B.budget_acc(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
-                                 s.X_th, s.D_head, dr)
+                                 p.var_bud_pa, s.X_th, s.D_head, dr)
         else:
             flags |= K.F_ACC_REJECTED
         downdate(P1, U, W, m)
@@ -504,7 +531,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             md = 1.0
             if p.budget_mag_err_angle_rad > 0.0:
                 md = math.exp(-dt * K.norm3(gyr) / p.budget_mag_err_angle_rad)
-            budget_predict(x2, s.E_head, s.D_head, s.X_th.T, w.M, dt, 1.0, md)
+            budget_predict(x2, s.E_head, s.D_head, s.X_th.T, w.M, dt, 1.0, md,
+                           platform_decay(p, dt), p.bud_dq)
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
@@ -535,8 +563,10 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             for i in range(3):
                 w.g_delay[i] = -w.g_delay[i]
             B.budget_gamma(w.Gam, mag, z, nh)
+            # the field's noise moves the measured row by itself over the horizontal norm
+            dr = B.noise_excess(p.var_bud_mn / (nh * nh), 1.0, r_mag)
             B.budget_mag(s.E_head, s.D_head, w.V, W, p.var_bud_me, w.g_delay, p.var_bud_md,
-                         s.X_th.T, s.P_tilt, s.E_tilt, s.D_tilt, w.Gam)
+                         s.X_th.T, s.P_tilt, s.E_tilt, s.D_tilt, w.Gam, dr)
         downdate(P2, U, W, 6)
         return flags
 

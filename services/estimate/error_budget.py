@@ -3,16 +3,18 @@ covariance analysis, Bar-Shalom & Li §9; Schmidt's "consider" filter without it
 
 A row filter (:mod:`.dcm_rows`) takes its sensors as unbiased. Real ones are not: the gyro has a
 residual bias and a scale-factor error, the accelerometer a bias, the tilt-compensated
-magnetometer an error that moves with the body (hard/soft-iron residuals). These errors, ``p``
-(13 numbers, one vector for both filters), are modelled here as a stationary random vector of
-known variance ``σ²`` (the sensor's datasheet, not a fit), constant or decorrelating, that is
-never estimated. The filter's gains and state stay exactly what they were; what changes is what
-it reports. Its estimation error is then ``x̃ = x̃_noise + x̃_p``, and
+magnetometer an error that moves with the body (hard/soft-iron residuals); and the platform may
+accelerate for longer than the a_e states' correlation time (a vehicle's seconds of braking).
+These errors, ``p`` (16 numbers, one vector for both filters), are modelled here as a stationary
+random vector of known variance ``σ²`` (the sensor's or the platform's datasheet, not a fit),
+constant or decorrelating, that is never estimated. The filter's gains and state stay exactly
+what they were; what changes is what it reports. Its estimation error is then
+``x̃ = x̃_noise + x̃_p``, and
 
 - ``P`` (the filter's own) is the covariance of ``x̃_noise`` (its gains are optimal for its
   model, so its P is right for that part);
 - ``E`` (n×n) is the rest: ``cov(x̃) = P + E``;
-- ``D`` (n×13; KF1's n×9, the magnetometer never reaching it) is ``cov(x̃, p)``, which
+- ``D`` (n×16; KF1's n×12, the magnetometer never reaching it) is ``cov(x̃, p)``, which
   carries the errors' effect from sample to sample.
 
 With ``Φ`` the filter's transition and, per scalar measurement, its gain ``w`` (the batch row of
@@ -33,7 +35,20 @@ gains against the sensor's noise (``Δ = cov − P`` goes through ``A Δ Aᵀ`` 
 ``E`` does, since the process noise is the same in both). ``E`` may then be negative; ``P + E``
 is not. The accelerometer's density only where a_e states carry the external acceleration
 (``ekf_dcm_ext``): without them the accelerometer's variance is the model of that
-acceleration, not noise. Left out as the rest is: the two filters' common gyro noise.
+acceleration, not noise. The magnetometer's noise (``budget_mag_noise_gauss``, per sample:
+a magnetometer's datasheet gives its RMS at its output rate) moves the measured row 2 by
+itself over the field's horizontal norm, and takes the place of ``mag_noise``, a tuning that
+stands for the field's errors too (those are ``budget_mag_err``'s). Left out as the rest is:
+the two filters' common gyro noise.
+
+**The motion.** The row filters model ω as a random walk of spectral density ``ang_acc_psd``,
+a tuning so large that ω follows the gyro within a sample; the part of that walk the gyro does
+not remove, ``(1 − k)`` of it, then integrates into the row as if the body's angular velocity
+jumped at random every sample. A rigid body's does not: its angular acceleration is bounded,
+so ω̂'s lag behind the gyro is a bias of ``(1 − k)/k·Δω`` that does not accumulate (the row's
+error it leaves is that lag times dt). ``budget_ang_acc_psd`` is the white part the claim
+takes instead, 0 for such a body: the time update adds ``ΔQ`` (:func:`.dcm_rows.add_process_noise`
+of the difference) to ``E``, so ``P + E`` is the covariance under that process noise.
 
 **The cascade.** KF2's measured row 2 is computed from KF1's estimated tilt: with the tilt's
 error ``x̃1`` it is off by ``Γ·x̃1[0:3]`` too (:func:`budget_gamma`; a tilt error about north
@@ -48,8 +63,11 @@ the vertical. The orthonormalisation's use of ĉ3 moves row 2 along c3 only, not
 
 All of it is exact for the linearised filter; the tests check each kernel against the joint
 covariance formed densely, and a whole run against finite differences. Columns of ``D``: 0..2
-the gyro bias, 3..5 the gyro scale factor, 6..8 the accelerometer bias, 9..11 the magnetometer's
-row-2 error, 12 its delay (a field ``δ`` late gives row 2 as it was, ``c2 − δ·(c2 × ω)``).
+the gyro bias, 3..5 the gyro scale factor, 6..8 the accelerometer bias, 9..11 the platform's
+sustained acceleration (body axes, g; a Gauss–Markov process of correlation time
+``budget_platform_acc_tau_s``, which the accelerometer sees as it sees its bias), 12..14 the
+magnetometer's row-2 error, 15 its delay (a field ``δ`` late gives row 2 as it was,
+``c2 − δ·(c2 × ω)``).
 """
 
 from __future__ import annotations
@@ -58,21 +76,31 @@ from .jit import kernel
 
 #: the parameters (of the DCM cascades) that size the budget's errors: all 0, no budget
 SIGMAS = ("budget_gyro_bias_rad_s", "budget_gyro_scale", "budget_acc_bias_g", "budget_mag_err",
-          "budget_mag_delay_s", "budget_gyro_noise_rad_s_rthz", "budget_acc_noise_g_rthz")
+          "budget_mag_delay_s", "budget_gyro_noise_rad_s_rthz", "budget_acc_noise_g_rthz",
+          "budget_mag_noise_gauss", "budget_platform_acc_g")
+#: the motion's statistics the budget takes in place of the filter's tunings: negative = the
+#: filter's own (off)
+MOTION = ("budget_ang_acc_psd",)
 #: every parameter of the budget: they change the covariance the filter reports and nothing it
 #: estimates
-FIELDS = (*SIGMAS, "budget_mag_err_angle_rad")
+FIELDS = (*SIGMAS, *MOTION, "budget_mag_err_angle_rad", "budget_platform_acc_tau_s")
 
 
-def sigmas_of(params_cls) -> tuple[str, ...]:
-    """The budget's σ fields a variant's ``Params`` has (none: the variant has no budget)."""
-    return tuple(f for f in SIGMAS if f in params_cls.model_fields)
+def fields_of(params_cls) -> tuple[str, ...]:
+    """The budget's fields a variant's ``Params`` has (none: it has no budget)."""
+    return tuple(f for f in FIELDS if f in params_cls.model_fields)
+
+
+def off(params_cls) -> dict[str, float]:
+    """Those fields' values that turn the budget off."""
+    return {f: (-1.0 if f in MOTION else 0.0) for f in fields_of(params_cls)
+            if f in SIGMAS or f in MOTION}
 
 #: the columns of D per source: one vector p of every source, so that both filters' D are
 #: covariances with the same p (the tilt's error reaches the heading, and with it KF1's sources)
-GYRO_BIAS, GYRO_SCALE, ACC_BIAS, MAG_ERR, DELAY = 0, 3, 6, 9, 12
+GYRO_BIAS, GYRO_SCALE, ACC_BIAS, PLATFORM, MAG_ERR, DELAY = 0, 3, 6, 9, 12, 15
 #: the number of columns of D: KF2's; KF1's stops before the magnetometer's (MAG_ERR)
-NP = 13
+NP = 16
 
 
 @kernel(inline=True)
@@ -136,8 +164,8 @@ def _d_g(out, D, c0, g0, c1, g1):
 @kernel(inline=True)
 def noise_excess(var_density, dt, r_fused):
     """The sensor's noise variance per sample (``var_density / dt``, ``var_density`` the
-    density² over 2) less the ``r_fused`` the filter took: the ``dr`` of :func:`budget_gyro`;
-    0 when no density is given (the filter's own taken as true)."""
+    density² over 2; a variance per sample with dt = 1) less the ``r_fused`` the filter took:
+    the ``dr`` of :func:`budget_gyro`; 0 when none is given (the filter's own taken as true)."""
     return var_density / dt - r_fused if var_density > 0.0 else 0.0
 
 
@@ -155,25 +183,28 @@ def budget_gyro(E, D, V, W, gyr, var_bias, var_scale, X, D_other, dr):
 
 
 @kernel(inline=True)
-def budget_acc(E, D, V, W, j, var_bias, X, D_head, dr):
+def budget_acc(E, D, V, W, j, var_bias, var_platform, X, D_head, dr):
     """KF1's rows 3..5 of the batch, the accelerometer's row 3 (``h = e_t`` + ``e_{j+t}`` when
-    j ≥ 0: the a_e states), each component with its bias (columns 6..8); ``dr`` as in
+    j ≥ 0: the a_e states), each component with its bias (columns 6..8) and the platform's
+    sustained acceleration (9..11; ``var_platform`` 0: none); ``dr`` as in
     :func:`budget_gyro`."""
     for t in range(3):
-        _d_g(V[4], D_head, ACC_BIAS + t, 1.0, -1, 0.0)
+        c1 = PLATFORM + t if var_platform > 0.0 else -1
+        _d_g(V[4], D_head, ACC_BIAS + t, 1.0, c1, 1.0)
         budget_cross(X, W[3 + t], t, (j + t) if j >= 0 else -1, V[4])
         budget_scalar(E, D, V, W[3 + t], t, (j + t) if j >= 0 else -1, ACC_BIAS + t, 1.0,
-                      var_bias, -1, 0.0, 0.0, False, dr)
+                      var_bias, c1, 1.0, var_platform, False, dr)
 
 
 @kernel(inline=True)
-def budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1, Gam):
+def budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1, Gam, dr):
     """KF2's rows 3..5 of the batch, the tilt-compensated magnetometer's row 2 (``h = e_t``):
-    each component with its error (columns 9..11), ``g_delay[t]`` times the delay (column 12;
+    each component with its error (columns 12..14), ``g_delay[t]`` times the delay (column 15;
     ``var_delay`` 0: none), and the tilt's error ``x̃1`` as the measurement saw it,
     ``Γ[t]·x̃1[0:3]`` (a measured row computed from the estimated tilt: KF1's whole error,
     ``P1 + E1``, its covariance ``D1`` with p (the columns before the magnetometer's: KF1 has
-    no others) and ``X`` = cov(x̃2, x̃1), 6×n1, with KF2's)."""
+    no others) and ``X`` = cov(x̃2, x̃1), 6×n1, with KF2's). ``dr``: each component's noise
+    variance less the one fused (:func:`noise_excess`)."""
     n1 = P1.shape[0]
     c1 = DELAY if var_delay > 0.0 else -1
     for c in range(D1.shape[1], NP):
@@ -192,7 +223,7 @@ def budget_mag(E, D, V, W, var_err, g_delay, var_delay, X, P1, E1, D1, Gam):
             V[4, k] = v
         s_x = Gam[t, 0] * V[4, 0] + Gam[t, 1] * V[4, 1] + Gam[t, 2] * V[4, 2]
         budget_scalar(E, D, V, W[3 + t], t, -1, MAG_ERR + t, 1.0, var_err, c1, g_delay[t],
-                      var_delay, True, s_x)
+                      var_delay, True, s_x + dr)
         budget_cross(X, W[3 + t], t, -1, V[4])
 
 

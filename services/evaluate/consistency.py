@@ -98,12 +98,13 @@ class TruthRun:
 
 def from_sim(sim, datasheet: bool = False) -> TruthRun:
     """A sim-suite recording (:class:`.sim_suite.SimTrial`); ``datasheet``: with its chip's
-    error budget (:func:`.sim_suite.datasheet_budget`)."""
+    and its platform's error budget (:func:`.sim_suite.datasheet_budget`)."""
     from .sim_suite import REST_S, datasheet_budget
 
+    e = sim.entry
     return TruthRun(sim.trial, sim.truth["quat_true_ned"], sim.truth["acc_true"],
-                    REST_S + SETTLE_S, datasheet_budget(sim.entry.errors, sim.entry.duration_s)
-                    if datasheet else None)
+                    REST_S + SETTLE_S,
+                    datasheet_budget(e.errors, e.duration_s, e.profile) if datasheet else None)
 
 
 def from_reference(trial) -> TruthRun:
@@ -228,9 +229,9 @@ def _params_for(variant: str, params, run: TruthRun):
     """``params`` of the variant, and the recording's error budget over them (the budget fields
     the variant has), if it has one and the variant takes one."""
     from triax.services.estimate import filter_class
-    from triax.services.estimate.error_budget import sigmas_of
+    from triax.services.estimate.error_budget import fields_of
 
-    fields = sigmas_of(filter_class(variant).Params)
+    fields = fields_of(filter_class(variant).Params)
     if not (run.budget and fields):
         return params
     return {**_as_dict(params), **{k: v for k, v in run.budget.items() if k in fields}}

@@ -94,10 +94,19 @@ def entries(n: int, seed: int = 0) -> list[Entry]:
     return out
 
 
-def datasheet_budget(errors: str, duration_s: float) -> dict[str, float]:
+#: the platform's sustained acceleration (std per body axis in g, correlation time in s), as a
+#: user would state it for the platform the IMU rides: ordinary driving accelerates and brakes
+#: at 1–4 m/s² and turns at up to 4 m/s², in phases of 2–8 s about half the time (≈ 1 m/s² RMS
+#: per horizontal axis); a hand, a walker and a turntable accelerate for less than the a_e
+#: states' correlation time, which their model covers
+PLATFORM_ACC = {"vehicle": (0.1, 4.0)}
+
+
+def datasheet_budget(errors: str, duration_s: float, profile: str) -> dict[str, float]:
     """The DCM cascades' error budget (``budget_*``, services/estimate/error_budget.py) for a
-    recording of ``duration_s`` from the chip of error model ``errors``, as its datasheet would
-    give it — what a user would set, not a fit. Each a root sum of squares of that model's terms:
+    recording of ``duration_s`` from the chip of error model ``errors`` on the platform of motion
+    ``profile``, as their datasheets would give it — what a user would set, not a fit. Each a
+    root sum of squares of that model's terms:
 
     - gyro bias: the bias instability, the random walk's RMS over the recording (``rw·√(T/2)``)
       and the temperature coefficient times the mean warming (the rest calibration takes the
@@ -107,7 +116,13 @@ def datasheet_budget(errors: str, duration_s: float) -> dict[str, float]:
     - accelerometer bias: its bias, random walk and temperature terms, and scale and axis
       errors on 1 g;
     - magnetometer: the hard-iron residual over the horizontal field and the soft-iron error on
-      the whole field over the horizontal one (the heading error each makes); its delay.
+      the whole field over the horizontal one (the heading error each makes); its delay;
+    - the noise: the gyro's and the accelerometer's densities (not the magnetometer's: its
+      tuned variance is the claim's only model of the field's disturbances, as ekf_dcm's
+      accelerometer variance is of the external acceleration; docs/accuracy.md);
+    - the motion: no white angular acceleration (``budget_ang_acc_psd`` 0), as for any rigid
+      body: the simulator's motions, taps' jolts too, have a continuous angular velocity; the
+      platform's sustained acceleration, :data:`PLATFORM_ACC` (none but a vehicle's).
     """
     from triax.services.ingest.sim import _INC, ERROR_MODELS
     from triax.services.ingest.sim import _TOT as _TOT_GAUSS
@@ -130,6 +145,9 @@ def datasheet_budget(errors: str, duration_s: float) -> dict[str, float]:
         "budget_mag_delay_s": em.mag_delay_s,
         "budget_gyro_noise_rad_s_rthz": math.radians(em.gyro_noise_dps_rthz),
         "budget_acc_noise_g_rthz": 1e-3 * em.accel_noise_mg_rthz,
+        "budget_ang_acc_psd": 0.0,
+        "budget_platform_acc_g": PLATFORM_ACC.get(profile, (0.0, 4.0))[0],
+        "budget_platform_acc_tau_s": PLATFORM_ACC.get(profile, (0.0, 4.0))[1],
     }
 
 

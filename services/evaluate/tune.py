@@ -155,10 +155,10 @@ def _budget_off(variant: str) -> dict:
     (tests/test_error_budget.py), which no RMSE reads, and it makes ekf_dcm_ext about 4 × as
     costly (docs/performance.md)."""
     from triax.services.estimate import VARIANTS
-    from triax.services.estimate.error_budget import sigmas_of
+    from triax.services.estimate.error_budget import off
 
     v = VARIANTS.get(variant)
-    return {f: 0.0 for f in sigmas_of(v.Params)} if v is not None else {}
+    return off(v.Params) if v is not None else {}
 
 
 class Objective:

@@ -230,9 +230,9 @@ typedef struct {
     float adapt_alpha;  /* 1 − e^(−dt/acc_adaptive_tau_s) */
     float r_scale;  /* 1/(dt·noise_rate_hz): the measurement variances' factor at this dt */
     float E_tilt[9][9];  /* KF1: the covariance of the error the sensors' unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt */
-    float D_tilt[9][9];  /* KF1: the error's covariance with the sensors' errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8; error_budget) */
+    float D_tilt[9][12];  /* KF1: the error's covariance with the sensors' errors (gyro bias 0..2, gyro scale factor 3..5, accelerometer bias 6..8, the platform's sustained acceleration 9..11; error_budget) */
     float E_head[6][6];  /* KF2: as E_tilt, with the tilt's error seen through the magnetometer's tilt compensation; the covariance is P_head + E_head */
-    float D_head[6][13];  /* KF2: as D_tilt, and the magnetometer's row-2 error 9..11, its delay 12 */
+    float D_head[6][16];  /* KF2: as D_tilt, and the magnetometer's row-2 error 12..14, its delay 15 */
     float X_th[9][6];  /* cov(KF1's error, KF2's): how the tilt's error reaches the heading (error_budget) */
 } dcm_ext_state_t;
 
@@ -246,7 +246,7 @@ typedef struct {
     float z[3];  /* a measured row of C */
     float c1[3];  /* row 1 of C (north, body) */
     float c2[3];  /* row 2 of C at init */
-    float V[5][13];  /* error_budget scratch */
+    float V[5][16];  /* error_budget scratch */
     float g_delay[3];  /* error_budget: row 2's change per second of delay, −c2 × ω */
     float Gam[3][3];  /* error_budget: the measured row 2's change per tilt error */
 } dcm_ext_work_t;
@@ -270,7 +270,11 @@ typedef struct {
     float budget_gyro_noise_rad_s_rthz;  /* The gyro's noise density (rad/s/√Hz, the datasheet's): the reported covariance takes it as the noise the filter's gains met, not gyro_noise_rad_s (a tuning that stands for more). 0: the filter's own. */
     float budget_gyro_scale;  /* As in ekf_dcm; on here. */
     float budget_acc_bias_g;  /* As in ekf_dcm; on here. */
+    float budget_platform_acc_g;  /* Std of the platform's sustained acceleration per body axis (g): what lasts longer than the external-acceleration model's correlation (a vehicle's seconds of accelerating, braking, turning; 0 for a hand or a turntable). Reported covariance only. */
+    float budget_platform_acc_tau_s;  /* Its correlation time (s): how long such a phase lasts. */
     float budget_mag_err;  /* As in ekf_dcm; on here. */
+    float budget_ang_acc_psd;  /* As in ekf_dcm; here 0, a rigid body's (no white angular acceleration). */
+    float budget_mag_noise_gauss;  /* The magnetometer's white noise, std per sample (gauss, the datasheet's RMS noise at its output rate): the reported covariance takes it as the noise of the measured row 2 (this over the field's horizontal norm), not mag_noise (a tuning that stands for the field's errors too). 0: the filter's own. */
     float budget_mag_err_angle_rad;  /* The rotation over which that error decorrelates (rad): a body-fixed error seen in the earth frame changes as the body turns. 0: constant. */
     float budget_mag_delay_s;  /* As in ekf_dcm; on here. */
     float init_tilt_std;  /* Initial std of row 3 (≈ rad). */
@@ -289,6 +293,9 @@ typedef struct {
     float var_bud_gb;  /* gyro bias variance */
     float var_bud_gn;  /* the gyro's noise variance per sample times dt ((rad/s)²·s: density² over f/2) */
     float var_bud_an;  /* the accelerometer's, likewise (g²·s; ekf_dcm_ext only) */
+    float var_bud_mn;  /* the magnetometer's noise variance per sample (gauss²) */
+    float bud_dq;  /* the motion's white angular acceleration less the filter's ((rad/s²)²/Hz) */
+    float var_bud_pa;  /* the platform's sustained acceleration's variance per axis (g²) */
     float var_bud_gs;  /* gyro scale-factor variance */
     float var_bud_ab;  /* accelerometer bias variance */
     float var_bud_me;  /* magnetometer row-2 error variance */
@@ -297,7 +304,7 @@ typedef struct {
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 51743dcb159b) */
+/* ekf_dcm_ext's default parameters (digest 6071ea286ccb) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.1f, \
@@ -317,7 +324,11 @@ typedef struct {
     .budget_gyro_noise_rad_s_rthz = 0.0f, \
     .budget_gyro_scale = 0.01f, \
     .budget_acc_bias_g = 0.03f, \
+    .budget_platform_acc_g = 0.0f, \
+    .budget_platform_acc_tau_s = 4.0f, \
     .budget_mag_err = 0.1f, \
+    .budget_ang_acc_psd = 0.0f, \
+    .budget_mag_noise_gauss = 0.0f, \
     .budget_mag_err_angle_rad = 1.0f, \
     .budget_mag_delay_s = 0.02f, \
     .init_tilt_std = 0.05f, \
@@ -336,6 +347,9 @@ typedef struct {
     .var_bud_gb = 1.225e-07f, \
     .var_bud_gn = 0.0f, \
     .var_bud_an = 0.0f, \
+    .var_bud_mn = 0.0f, \
+    .bud_dq = -56.23f, \
+    .var_bud_pa = 0.0f, \
     .var_bud_gs = 0.0001f, \
     .var_bud_ab = 0.0009f, \
     .var_bud_me = 0.01f, \
@@ -343,6 +357,6 @@ typedef struct {
     .has_budget = 1.0f, \
     .var_ext = 0.024964f }
 
-#define DCM_EXT_PARAMS_DIGEST "51743dcb159b"
+#define DCM_EXT_PARAMS_DIGEST "6071ea286ccb"
 
 #endif

@@ -87,9 +87,27 @@ class DcmParams(CommonParams):
     budget_acc_bias_g: float = Field(
         0.0, ge=0, description="Std of the accelerometer's bias (g): the "
         "datasheet's zero-g offset. Reported covariance only.")
+    budget_platform_acc_g: float = Field(
+        0.0, ge=0, description="Std of the platform's sustained acceleration per body axis "
+        "(g): what lasts longer than the external-acceleration model's correlation (a "
+        "vehicle's seconds of accelerating, braking, turning; 0 for a hand or a turntable). "
+        "Reported covariance only.")
+    budget_platform_acc_tau_s: float = Field(
+        4.0, gt=0, description="Its correlation time (s): how long such a phase lasts.")
     budget_mag_err: float = Field(
         0.0, ge=0, description="Std of the error of the magnetometer's measured "
         "row 2 (≈ rad of heading): hard/soft-iron residuals. Reported covariance only.")
+    budget_ang_acc_psd: float = Field(
+        -1.0, description="The white part of the body's angular acceleration that the "
+        "reported covariance takes ((rad/s²)²/Hz), in place of ang_acc_psd (a tuning that lets "
+        "ω follow the gyro): 0 for a rigid body, whose angular velocity is continuous, so "
+        "that the row's error does not take ω's lag behind the gyro for a random walk. "
+        "Negative: the filter's own.")
+    budget_mag_noise_gauss: float = Field(
+        0.0, ge=0, description="The magnetometer's white noise, std per sample (gauss, the "
+        "datasheet's RMS noise at its output rate): the reported covariance takes it as the "
+        "noise of the measured row 2 (this over the field's horizontal norm), not mag_noise (a "
+        "tuning that stands for the field's errors too). 0: the filter's own.")
     budget_mag_err_angle_rad: float = Field(
         1.0, ge=0, description="The rotation over which that error decorrelates "
         "(rad): a body-fixed error seen in the earth frame changes as the body turns. 0: "
