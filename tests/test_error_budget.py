@@ -371,7 +371,7 @@ def test_the_sensor_noise_term_is_the_variance_the_filter_did_not_fuse_with(moti
 
 
 def _claims(st):
-    return (np.trace(st.P_tilt[0:3, 0:3] + st.E_tilt[0:3, 0:3]),
+    return (np.trace(claimed.tilt_covariance(st)[0:3, 0:3]),
             np.trace(st.P_head[0:3, 0:3] + st.E_head[0:3, 0:3]))
 
 
@@ -437,5 +437,4 @@ def test_a_sustained_platform_acceleration_is_an_accelerometer_bias_while_it_las
     np.testing.assert_array_equal(q_long, q_bias)
     for a, b in ((long.E_tilt, bias.E_tilt), (long.E_head, bias.E_head)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-12 * np.abs(b).max())
-    assert 0 < _claims(short)[0] - np.trace(short.P_tilt[0:3, 0:3]) < 0.8 * (
-        _claims(long)[0] - np.trace(long.P_tilt[0:3, 0:3]))
+    assert 0 < np.trace(short.E_tilt[0:3, 0:3]) < 0.8 * np.trace(long.E_tilt[0:3, 0:3])

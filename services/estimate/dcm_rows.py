@@ -163,12 +163,6 @@ def phi_rows(x, D, M, dt, decay):
 
 
 @kernel(inline=True)
-def platform_decay(p, dt):
-    """The platform acceleration's correlation from one sample to the next (1: none carried)."""
-    return math.exp(-dt / p.budget_platform_acc_tau_s) if p.var_bud_pa > 0.0 else 1.0
-
-
-@kernel(inline=True)
 def budget_predict(x, E, D, X, M, dt, decay, d_mag, d_plat, dq):
     """The error budget's time update (:mod:`.error_budget`): ``E ← Φ E Φᵀ + ΔQ``, ``D ← Φ D Λ``,
     ``X ← Φ X`` (X: cov of this filter's error with the other's, rows this filter's), with Φ at
@@ -184,8 +178,9 @@ def budget_predict(x, E, D, X, M, dt, decay, d_mag, d_plat, dq):
     phi_rows(x, D, M, dt, decay)
     phi_rows(x, X, M, dt, decay)
     for i in range(n):
-        for j in range(B.PLATFORM, B.PLATFORM + 3):
-            D[i, j] *= d_plat
+        if d_plat != 1.0:  # 1 unless a platform term is on: most runs skip it
+            for j in range(B.PLATFORM, B.PLATFORM + 3):
+                D[i, j] *= d_plat
         for j in range(B.MAG_ERR, min(B.MAG_ERR + 3, D.shape[1])):
             D[i, j] *= d_mag
 
@@ -349,6 +344,8 @@ STATE = (
     Var("mag_ref_sin_hi", (), "sin of the largest", public=False),
     Var("dt_prev", (), "the interval the factors below are for (s)", public=False),
     Var("ext_decay", (), "e^(−dt/ext_acc_tau_s)", public=False),
+    Var("plat_decay", (), "e^(−dt/budget_platform_acc_tau_s) (1: no platform term)",
+        public=False),
     Var("adapt_alpha", (), "1 − e^(−dt/acc_adaptive_tau_s)", public=False),
     Var("r_scale", (), "1/(dt·noise_rate_hz): the measurement variances' factor at this dt",
         public=False),
@@ -463,6 +460,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         if dt != s.dt_prev:  # the same dt sample after sample: two exp() saved
             s.dt_prev = dt
             s.ext_decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
+            s.plat_decay = (math.exp(-dt / p.budget_platform_acc_tau_s)
+                            if p.var_bud_pa > 0.0 else 1.0)
             s.adapt_alpha = 1.0 - math.exp(-dt / p.acc_adaptive_tau_s)
             s.r_scale = 1.0 / (dt * p.noise_rate_hz) if p.noise_rate_hz > 0.0 else 1.0
         rs = s.r_scale  # white sensor noise: its per-sample variance scales as 1/dt
@@ -470,8 +469,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
         budget = p.has_budget > 0.0
         if budget:
-            budget_predict(x1, s.E_tilt, s.D_tilt, s.X_th, w.M, dt, decay, 1.0,
-                           platform_decay(p, dt), p.bud_dq)
+            budget_predict(x1, s.E_tilt, s.D_tilt, s.X_th, w.M, dt, decay, 1.0, s.plat_decay,
+                           p.bud_dq)
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
@@ -531,8 +530,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             md = 1.0
             if p.budget_mag_err_angle_rad > 0.0:
                 md = math.exp(-dt * K.norm3(gyr) / p.budget_mag_err_angle_rad)
-            budget_predict(x2, s.E_head, s.D_head, s.X_th.T, w.M, dt, 1.0, md,
-                           platform_decay(p, dt), p.bud_dq)
+            # s.plat_decay: set by tilt(), which runs first
+            budget_predict(x2, s.E_head, s.D_head, s.X_th.T, w.M, dt, 1.0, md, s.plat_decay,
+                           p.bud_dq)
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)

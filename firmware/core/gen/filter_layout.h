@@ -227,6 +227,7 @@ typedef struct {
     float mag_ref_sin_hi;  /* sin of the largest */
     float dt_prev;  /* the interval the factors below are for (s) */
     float ext_decay;  /* e^(−dt/ext_acc_tau_s) */
+    float plat_decay;  /* e^(−dt/budget_platform_acc_tau_s) (1: no platform term) */
     float adapt_alpha;  /* 1 − e^(−dt/acc_adaptive_tau_s) */
     float r_scale;  /* 1/(dt·noise_rate_hz): the measurement variances' factor at this dt */
     float E_tilt[9][9];  /* KF1: the covariance of the error the sensors' unmodelled errors cause (error_budget); the estimate's covariance is P_tilt + E_tilt */
