@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pydantic
 import pytest
 from test_covariance_longrun import fast_motion
 from test_jacobians import _q_dense
@@ -399,9 +400,15 @@ def test_the_magnetometer_noise_term_is_its_noise_over_the_horizontal_field(moti
 @pytest.mark.parametrize("name", ["ekf_dcm", "ekf_dcm_ext"])
 def test_the_motion_term_takes_the_white_angular_acceleration_it_is_given(motion, name):
     """``budget_ang_acc_psd``: the filter's own ang_acc_psd changes nothing; more widens both
-    claims, none (a rigid body) narrows them, and nothing the filter estimates moves."""
+    claims, none (a rigid body) narrows them, and nothing the filter estimates moves. NaN and
+    infinity are refused (NaN would read as "the filter's own", infinity claim an infinite
+    error)."""
     gyr, acc, mag = motion
-    d = filter_class(name).Params()
+    cls = filter_class(name).Params
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(pydantic.ValidationError, match="budget_ang_acc_psd"):
+            cls(budget_ang_acc_psd=bad)
+    d = cls()
     base = {"budget_gyro_bias_rad_s": 2e-4}
     _, ref = _run(name, gyr, acc, mag, **base)
     _, same = _run(name, gyr, acc, mag, **base, budget_ang_acc_psd=d.ang_acc_psd)

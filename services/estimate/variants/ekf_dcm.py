@@ -98,11 +98,12 @@ class DcmParams(CommonParams):
         0.0, ge=0, description="Std of the error of the magnetometer's measured "
         "row 2 (≈ rad of heading): hard/soft-iron residuals. Reported covariance only.")
     budget_ang_acc_psd: float = Field(
-        -1.0, description="The white part of the body's angular acceleration that the "
-        "reported covariance takes ((rad/s²)²/Hz), in place of ang_acc_psd (a tuning that lets "
-        "ω follow the gyro): 0 for a rigid body, whose angular velocity is continuous, so "
+        -1.0, allow_inf_nan=False, description="The white part of the body's angular "
+        "acceleration that the reported covariance takes ((rad/s²)²/Hz), in place of "
+        "ang_acc_psd (a tuning that lets ω follow the gyro): 0 for a rigid body, whose angular "
+        "velocity is continuous, so "
         "that the row's error does not take ω's lag behind the gyro for a random walk. "
-        "Negative: the filter's own.")
+        "Negative: the filter's own; finite.")
     budget_mag_noise_gauss: float = Field(
         0.0, ge=0, description="The magnetometer's white noise, std per sample (gauss, the "
         "datasheet's RMS noise at its output rate): the reported covariance takes it as the "

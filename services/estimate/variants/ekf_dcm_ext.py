@@ -52,8 +52,8 @@ class DcmExtParams(DcmParams):
     budget_mag_err: float = Field(0.1, ge=0, description="As in ekf_dcm; on here.")
     budget_mag_delay_s: float = Field(0.02, ge=0, description="As in ekf_dcm; on here.")
     budget_ang_acc_psd: float = Field(
-        0.0, description="As in ekf_dcm; here 0, a rigid body's (no white angular "
-        "acceleration).")
+        0.0, allow_inf_nan=False, description="As in ekf_dcm; here 0, a rigid body's (no "
+        "white angular acceleration).")
     budget_acc_noise_g_rthz: float = Field(
         0.0, ge=0, description="The accelerometer's noise density (g/√Hz): as "
         "budget_gyro_noise_rad_s_rthz, for acc_noise_g and its adaptive term — here, where "
