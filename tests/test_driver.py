@@ -92,6 +92,60 @@ def test_time_jump_during_the_rest_adds_no_rest_time(name):
 
 
 # ---------------------------------------------------------------------------------------------
+# the initial rest
+
+REST_BIAS = np.radians([0.3, -0.2, 0.25])
+
+
+def _rest_then_turn(rate: float, density_dps_rthz: float, alpha_dps2: float, seed: int = 41,
+                    rest_s: float = 3.0, after_s: float = 1.0):
+    """At rest for ``rest_s``, then turning about x at a rate that grows by ``alpha_dps2``
+    per second; the gyro with REST_BIAS and white noise of that density (per sample
+    ``density·√(rate/2)``, as the simulator's)."""
+    rng = np.random.default_rng(seed)
+    n = int((rest_s + after_s) * rate)
+    t = np.arange(n) / rate
+    w = np.zeros((n, 3))
+    w[:, 0] = np.radians(alpha_dps2) * np.clip(t - rest_s, 0.0, None)
+    q = np.empty((n, 4))
+    q[0] = euler_to_quat(TRUTH_EULER)
+    for k in range(1, n):
+        q[k] = quat_multiply(q[k - 1], quat_from_rotvec(0.5 * (w[k - 1] + w[k]) / rate))
+    acc, mag = sensors(q, rng, 0.02, 0.002)
+    sigma = np.radians(density_dps_rthz) * np.sqrt(rate / 2.0)
+    gyr = w + REST_BIAS + rng.normal(scale=sigma, size=(n, 3))
+    return gyr, acc, mag
+
+
+def _rest_bias_error_dps(name, rate, gyr, acc, mag):
+    f = make_filter(name, rate)
+    res = f.run(gyr, acc, mag)
+    rest_s = np.count_nonzero(res.flags & Flag.CALIBRATING) / rate
+    return rest_s, np.degrees(np.linalg.norm(f._buf["s"][0]["bias"] - REST_BIAS))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_noisy_gyro_at_1khz_keeps_its_rest_calibration(name):
+    """An ADIS16405's gyro (0.05 °/s/√Hz) at 1 kHz: its noise alone leaves the rest's tolerance
+    every twentieth sample, which ended the rest within milliseconds, with no bias taken. The
+    low-passed test keeps the whole rest; the bias is then the noise's mean over it
+    (0.05/√6 ≈ 0.02 °/s per axis)."""
+    rest_s, err = _rest_bias_error_dps(name, 1000.0, *_rest_then_turn(1000.0, 0.05, 20.0))
+    assert 2.8 < rest_s < 3.3
+    assert err < 0.08
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_the_start_of_a_motion_is_not_taken_for_bias(name):
+    """A rotation starting at 20 °/s²: the rest's test sees it ~0.1 s late (the tolerance and
+    the low-pass's lag), so the bias leaves out the rest's last 2–4 low-pass time constants.
+    Before (a per-sample test, the rest's mean taken to its end) it was 0.067 °/s on x."""
+    rest_s, err = _rest_bias_error_dps(name, RATE, *_rest_then_turn(RATE, 0.005, 20.0))
+    assert 3.0 < rest_s < 3.3
+    assert err < 0.01
+
+
+# ---------------------------------------------------------------------------------------------
 # magnetometer delay
 
 

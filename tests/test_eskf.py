@@ -68,6 +68,23 @@ def test_bias_learned_at_rest(mode):
     assert np.abs(g.gyro_bias_rad_s - bias).max() > 0.2 * DEG
 
 
+def test_bias_learned_at_rest_from_a_noisy_gyro_at_1khz():
+    """The same with an ADIS16405's gyro noise (0.05 °/s/√Hz) at 1 kHz, 1.0 °/s per sample:
+    compared sample by sample with the 2 °/s threshold, the noise alone broke the rests, and
+    after 12 s 0.22 °/s of the bias was left; the rest test's fast low-pass
+    (rest_detect_fast_tau_s) averages it."""
+    rate = 1000.0
+    rng = np.random.default_rng(2)
+    n = int(12 * rate)
+    q = np.tile(euler_to_quat(TRUTH_EULER), (n, 1))
+    acc, mag = sensors(q, rng, 0.02, 0.002)
+    bias = np.array([0.3, -0.5, 0.4]) * DEG
+    gyr = bias + rng.normal(scale=0.05 * DEG * np.sqrt(rate / 2), size=(n, 3))
+    f = make_filter("eskf", rate, {"gyro_bias_from_rest": False})
+    f.run(gyr, acc, mag)
+    np.testing.assert_allclose(f.gyro_bias_rad_s, bias, atol=0.05 * DEG)
+
+
 @pytest.mark.parametrize("mag_updates_gyro", [False, True])
 def test_bias_learned_in_motion(mag_updates_gyro):
     """A 0.5°/s bias on every axis that appears after the rest calibration, while the sensor

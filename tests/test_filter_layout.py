@@ -113,7 +113,8 @@ _NEEDS = {
     # its own rest detection works after the initial rest (without it, during that rest, which
     # is 1.5 s long)
     **{f"rest_{k}": {"gyro_bias_from_rest": False, "rest_detect_min_s": 0.5} for k in (
-        "detect_tau_s", "detect_gyr_rad_s", "detect_acc_m_s2", "bias_noise_factor")},
+        "detect_tau_s", "detect_fast_tau_s", "detect_gyr_rad_s", "detect_acc_m_s2",
+        "bias_noise_factor")},
     "rest_detect_min_s": {"gyro_bias_from_rest": False},
     # a low-pass so fast that it follows the noise detects rest where a threshold at the
     # noise's level does not
@@ -129,12 +130,12 @@ _NEEDS = {
 }
 _VALUES = {"rest_max_s": 0.8, "rest_min_s": 5.0, "mag_delay_s": 0.02, "max_dt_s": 5.0,
            "gravity_m_s2": 9.6, "rest_gyr_max_rad_s": 0.005, "rest_gyr_tol_rad_s": 0.001,
-           "rest_acc_tol_m_s2": 0.02, "acc_threshold": 0.02, "mag_dip_tol_deg": 0.5,
+           "rest_acc_tol_m_s2": 0.004, "acc_threshold": 0.02, "mag_dip_tol_deg": 0.5,
            "mag_norm_tol": 0.01, "rate_tau_s": 0.01, "gyro_bias_clip_rad_s": 1e-4,
            "mag_delay_max_s": 1e-4, "mag_ref_tau_s": 0.05, "mag_max_reject_s": 0.5,
            "mag_new_field_s": 0.5, "mag_new_min_rate_rad_s": 100.0,
            "rest_detect_tau_s": 0.001, "rest_detect_gyr_rad_s": 0.003,
-           "rest_detect_acc_m_s2": 0.01, "acc_shock_m_s2": 0.5}
+           "rest_detect_acc_m_s2": 0.01, "acc_shock_m_s2": 0.5, "rest_detect_fast_tau_s": 0.3}
 
 
 #: common parameters a variant does not use (it normalises the accelerometer): asserted to

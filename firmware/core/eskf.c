@@ -48,6 +48,7 @@ static void coefficients(S *s, const Pm *p, float dt)
     s->alpha_mag = alpha(dt, p->mag_current_tau_s);
     s->alpha_ref = alpha(dt, p->mag_ref_tau_s);
     s->alpha_rest = alpha(dt, p->rest_detect_tau_s);
+    s->alpha_rest_fast = alpha(dt, p->rest_detect_fast_tau_s);
     s->alpha_tadapt = alpha(dt, p->tilt_adapt_tau_s);
     s->alpha_dl[0] = alpha(dt, p->mag_delay_hp_s);
     s->alpha_dl[1] = alpha(dt, p->mag_delay_adapt_s);
@@ -414,19 +415,21 @@ static float mag_disturbance(S *s, const Pm *p, float norm, float dip, float rat
 static bool rest_update(S *s, const Pm *p, Wk *w, const float gyr[3], const float acc[3],
                         float dt)
 {
-    float *g = s->rest_gyr, *a = s->rest_acc;
+    float *g = s->rest_gyr, *a = s->rest_acc, *fg = s->rest_fast[0], *fa = s->rest_fast[1];
     if (a[0] == 0.0f && a[1] == 0.0f && a[2] == 0.0f) {
         for (int i = 0; i < 3; i++) {
-            g[i] = gyr[i];
-            a[i] = acc[i];
+            g[i] = fg[i] = gyr[i];
+            a[i] = fa[i] = acc[i];
         }
     }
-    float ar = s->alpha_rest, dg = 0.0f, da = 0.0f;
+    float ar = s->alpha_rest, af = s->alpha_rest_fast, dg = 0.0f, da = 0.0f;
     for (int i = 0; i < 3; i++) {
         g[i] += ar * (gyr[i] - g[i]);
         a[i] += ar * (acc[i] - a[i]);
-        dg += (gyr[i] - g[i]) * (gyr[i] - g[i]);
-        da += (acc[i] - a[i]) * (acc[i] - a[i]);
+        fg[i] += af * (gyr[i] - fg[i]);
+        fa[i] += af * (acc[i] - fa[i]);
+        dg += (fg[i] - g[i]) * (fg[i] - g[i]);
+        da += (fa[i] - a[i]) * (fa[i] - a[i]);
     }
     float clip = p->gyro_bias_clip_rad_s;
     if (dg >= p->rest_g2 || da >= p->rest_a2 || fabsf(g[0]) > clip || fabsf(g[1]) > clip ||
@@ -532,6 +535,7 @@ static void eskf_init(void *vs, const void *vp, void *vw, const float q[4],
         vecs[k][0] = vecs[k][1] = vecs[k][2] = 0.0f;
     }
     s->dl_sums[0] = s->dl_sums[1] = 0.0f;
+    memset(s->rest_fast, 0, sizeof(s->rest_fast));
     s->rest_time = 0.0f;
     s->tilt_innov_lp = 0.0f;
     s->mag_delay_est_s = 0.0f;
@@ -541,8 +545,8 @@ static void eskf_init(void *vs, const void *vp, void *vw, const float q[4],
     s->P[1][1] = p->var_tilt0;
     s->P[2][2] = has_mag ? p->var_head0 : FW_PI * FW_PI;
     float var_b = p->var_bias0;
-    if (p->c.gyro_bias_from_rest && s->d.rest_t >= p->c.rest_min_s) {
-        var_b = fminf(var_b, fmaxf(p->q_gyr / s->d.rest_t, p->var_bias_rest));
+    if (s->d.rest_bias_t > 0.0f) {
+        var_b = fminf(var_b, fmaxf(p->q_gyr / s->d.rest_bias_t, p->var_bias_rest));
     }
     for (int i = 3; i < N; i++) {
         s->P[i][i] = var_b;

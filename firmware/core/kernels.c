@@ -301,21 +301,26 @@ void fw_driver_reset(fw_driver_state_t *d)
     d->q[0] = 1.0f;
 }
 
-static void rest_reset(fw_driver_state_t *s)
+static void rest_reset(fw_driver_state_t *s, const float gyr[3], const float acc[3])
 {
     s->rest_n = 0.0f;
     s->rest_t = 0.0f;
     s->rest_mag_n = 0.0f;
+    s->rest_block_t = 0.0f;
+    s->rest_bias_t = 0.0f;
+    memset(s->rest_mark, 0, sizeof(s->rest_mark));
     for (int i = 0; i < 3; i++) {
         s->rest_gyr_sum[i] = 0.0f;
         s->rest_acc_sum[i] = 0.0f;
         s->rest_mag_sum[i] = 0.0f;
         s->bias[i] = 0.0f;
+        s->rest_gyr_lp[i] = gyr[i];
+        s->rest_acc_lp[i] = acc[i];
     }
 }
 
-static void rest_add(fw_driver_state_t *s, const float gyr[3], const float acc[3],
-                     const float mag[3], bool mag_ok, float dt)
+static void rest_add(fw_driver_state_t *s, const fw_common_params_t *p, const float gyr[3],
+                     const float acc[3], const float mag[3], bool mag_ok, float dt)
 {
     s->rest_n += 1.0f;
     s->rest_t += dt;
@@ -329,23 +334,38 @@ static void rest_add(fw_driver_state_t *s, const float gyr[3], const float acc[3
             s->rest_mag_sum[i] += mag[i];
         }
     }
+    s->rest_block_t += dt;
+    if (s->rest_block_t >= 2.0f * p->rest_filter_tau_s) {
+        s->rest_block_t = 0.0f;
+        for (int j = 0; j < 5; j++) {
+            s->rest_mark[1][j] = s->rest_mark[0][j];
+        }
+        s->rest_mark[0][0] = s->rest_n;
+        s->rest_mark[0][1] = s->rest_t;
+        for (int i = 0; i < 3; i++) {
+            s->rest_mark[0][2 + i] = s->rest_gyr_sum[i];
+        }
+    }
 }
 
-static bool at_rest(const fw_driver_state_t *s, const fw_common_params_t *p, const float gyr[3],
-                    const float acc[3])
+/* The low-passed gyro and accel within the tolerances (services/estimate/driver.py, _at_rest). */
+static bool at_rest(fw_driver_state_t *s, const fw_common_params_t *p, const float gyr[3],
+                    const float acc[3], float dt)
 {
-    if (gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2] >
-        p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s) {
-        return false;
-    }
-    float n = s->rest_n, dg = 0.0f, da = 0.0f;
+    float a = 1.0f - expf(-dt / p->rest_filter_tau_s);
+    float *g = s->rest_gyr_lp, *f = s->rest_acc_lp;
+    float n = s->rest_n, g2 = 0.0f, dg = 0.0f, da = 0.0f;
     for (int i = 0; i < 3; i++) {
-        float e = gyr[i] - s->rest_gyr_sum[i] / n;
+        g[i] += a * (gyr[i] - g[i]);
+        f[i] += a * (acc[i] - f[i]);
+        g2 += g[i] * g[i];
+        float e = g[i] - s->rest_gyr_sum[i] / n;
         dg += e * e;
-        e = acc[i] - s->rest_acc_sum[i] / n;
+        e = f[i] - s->rest_acc_sum[i] / n;
         da += e * e;
     }
-    return dg <= p->rest_gyr_tol_rad_s * p->rest_gyr_tol_rad_s &&
+    return g2 <= p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s &&
+           dg <= p->rest_gyr_tol_rad_s * p->rest_gyr_tol_rad_s &&
            da <= p->rest_acc_tol_m_s2 * p->rest_acc_tol_m_s2;
 }
 
@@ -374,10 +394,11 @@ static bool rest_attitude(fw_driver_state_t *s, fw_driver_work_t *w)
 static bool rest_finish(fw_driver_state_t *s, const fw_common_params_t *p, fw_driver_work_t *w,
                         bool use_bias)
 {
-    if (use_bias && s->rest_t >= p->rest_min_s) {
+    if (use_bias && s->rest_mark[1][1] >= p->rest_min_s) {
         for (int i = 0; i < 3; i++) {
-            s->bias[i] = s->rest_gyr_sum[i] / s->rest_n;
+            s->bias[i] = s->rest_mark[1][2 + i] / s->rest_mark[1][0];
         }
+        s->rest_bias_t = s->rest_mark[1][1];
     }
     bool has_mag = rest_attitude(s, w);
     memcpy(w->q_init, s->q, sizeof(s->q));
@@ -398,8 +419,8 @@ static int32_t start(const fw_variant_ops_t *ops, void *vs, const void *vp, void
         if (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] == 0.0f) {
             return FW_F_HELD | FW_F_UNINITIALISED;
         }
-        rest_reset(s);
-        rest_add(s, gyr, acc, mag, mag_ok, dt);
+        rest_reset(s, gyr, acc);
+        rest_add(s, p, gyr, acc, mag, mag_ok, dt);
         float g2 = gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2];
         if (p->gyro_bias_from_rest && g2 <= p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s) {
             s->phase = FW_PHASE_CALIBRATING;
@@ -410,8 +431,8 @@ static int32_t start(const fw_variant_ops_t *ops, void *vs, const void *vp, void
         ops->init(vs, vp, vw, w->q_init, w->acc_mean, w->mag_mean, has_mag);
         return nomag;
     }
-    if (at_rest(s, p, gyr, acc) && s->rest_t < p->rest_max_s) {
-        rest_add(s, gyr, acc, mag, mag_ok, dt);
+    if (at_rest(s, p, gyr, acc, dt) && s->rest_t < p->rest_max_s) {
+        rest_add(s, p, gyr, acc, mag, mag_ok, dt);
         rest_attitude(s, w);
         return FW_F_CALIBRATING | nomag;
     }

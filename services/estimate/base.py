@@ -53,7 +53,8 @@ class CommonParams(BaseModel):
 
     BROAD-like recordings start at rest; averaging the gyro there removes its bias (the thesis's
     factory-calibrated ADIS16405 made this unnecessary). The rest ends at the first sample whose
-    gyro or accel leaves the tolerance around the running mean, or after ``rest_max_s``.
+    low-passed gyro or accel leaves the tolerance around the running mean, or after
+    ``rest_max_s``.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -62,14 +63,21 @@ class CommonParams(BaseModel):
         True, description="Estimate the gyro bias over the initial rest and subtract it."
     )
     rest_gyr_tol_rad_s: float = Field(
-        0.05, gt=0, description="Rest ends when |gyr − mean| exceeds this (rad/s)."
+        0.02, gt=0, description="Rest ends when the low-passed |gyr − mean| exceeds this "
+        "(rad/s)."
     )
     rest_acc_tol_m_s2: float = Field(
-        0.5, gt=0, description="Rest ends when |acc − mean| exceeds this (m/s²)."
+        0.5, gt=0, description="Rest ends when the low-passed |acc − mean| exceeds this (m/s²)."
     )
     rest_gyr_max_rad_s: float = Field(
-        0.1, gt=0, description="No rest while |gyr| exceeds this (rad/s): the largest gyro bias "
-        "taken for plausible, so that a steady rotation is not mistaken for one."
+        0.1, gt=0, description="No rest while the low-passed |gyr| exceeds this (rad/s): the "
+        "largest gyro bias taken for plausible, so that a steady rotation is not mistaken for one."
+    )
+    rest_filter_tau_s: float = Field(
+        0.05, gt=0, le=1.0, description="The rest's tests take the gyro and accel low-passed "
+        "with this time constant (s), so that sensor noise does not end the rest at a high rate "
+        "(the low-pass leaves it at noise density / (2·√τ)); the bias leaves out the rest's last "
+        "2–4 τ, where the low-pass has not yet seen a motion start."
     )
     rest_min_s: float = Field(
         0.5, ge=0, description="A shorter rest gives no bias estimate (s)."

@@ -54,6 +54,14 @@ DRIVER_STATE = (
     Var("rest_acc_sum", 3, "sum of the accelerometer over the rest", public=False),
     Var("rest_mag_sum", 3, "sum of the magnetometer over the rest", public=False),
     Var("rest_mag_n", (), "magnetometer samples in the rest", public=False),
+    Var("rest_gyr_lp", 3, "the gyro low-passed over rest_filter_tau_s, tested against the "
+        "tolerances", public=False),
+    Var("rest_acc_lp", 3, "the accelerometer, likewise", public=False),
+    Var("rest_mark", (2, 5), "[samples, seconds, gyro sum] of the rest at its last two marks "
+        "(one every 2·rest_filter_tau_s): the bias is the older one's", public=False),
+    Var("rest_block_t", (), "seconds since the last mark", public=False),
+    Var("rest_bias_t", (), "seconds of rest the gyro bias was averaged over (0: none)",
+        public=False),
     Var("delay_head", (), "index of the newest entry of the gyro history", "i8", public=False),
     Var("delay_count", (), "entries in the gyro history", "i8", public=False),
     Var("delay_gyr", (DELAY_SAMPLES, 3), "recent bias-corrected gyro samples (ring)",
@@ -158,19 +166,24 @@ def check_mag_delay(delay_s: float, dt_s: float | None) -> None:
 
 
 @kernel(inline=True)
-def _rest_reset(s):
+def _rest_reset(s, gyr, acc):
     s.rest_n = 0.0
     s.rest_t = 0.0
     s.rest_mag_n = 0.0
+    s.rest_block_t = 0.0
+    s.rest_bias_t = 0.0
+    s.rest_mark[:] = 0.0
     for i in range(3):
         s.rest_gyr_sum[i] = 0.0
         s.rest_acc_sum[i] = 0.0
         s.rest_mag_sum[i] = 0.0
         s.bias[i] = 0.0
+        s.rest_gyr_lp[i] = gyr[i]
+        s.rest_acc_lp[i] = acc[i]
 
 
 @kernel(inline=True)
-def _rest_add(s, gyr, acc, mag, mag_ok, dt):
+def _rest_add(s, p, gyr, acc, mag, mag_ok, dt):
     s.rest_n += 1.0
     s.rest_t += dt
     for i in range(3):
@@ -180,23 +193,43 @@ def _rest_add(s, gyr, acc, mag, mag_ok, dt):
         s.rest_mag_n += 1.0
         for i in range(3):
             s.rest_mag_sum[i] += mag[i]
+    s.rest_block_t += dt
+    if s.rest_block_t >= 2.0 * p.rest_filter_tau_s:
+        s.rest_block_t = 0.0
+        for j in range(5):
+            s.rest_mark[1, j] = s.rest_mark[0, j]
+        s.rest_mark[0, 0] = s.rest_n
+        s.rest_mark[0, 1] = s.rest_t
+        for i in range(3):
+            s.rest_mark[0, 2 + i] = s.rest_gyr_sum[i]
 
 
 @kernel(inline=True)
-def _at_rest(s, p, gyr, acc):
-    """Still at rest: gyro and accel both within a tolerance of their means so far, and the
-    gyro below the largest plausible bias (a steady rotation is not a rest)."""
-    if gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2] > p.rest_gyr_max_rad_s ** 2:
-        return False
+def _at_rest(s, p, gyr, acc, dt):
+    """Still at rest: the low-passed gyro and accel both within a tolerance of their means so
+    far, and the gyro below the largest plausible bias (a steady rotation is not a rest). The
+    low-pass keeps a noisy sensor's single samples from ending the rest: at 1 kHz an ADIS16405's
+    gyro noise alone leaves the tolerance every twentieth sample."""
+    a = 1.0 - math.exp(-dt / p.rest_filter_tau_s)
+    g, f = s.rest_gyr_lp, s.rest_acc_lp
     n = s.rest_n
+    g2 = 0.0
     dg = 0.0
     da = 0.0
     for i in range(3):
-        e = gyr[i] - s.rest_gyr_sum[i] / n
+        g[i] += a * (gyr[i] - g[i])
+        f[i] += a * (acc[i] - f[i])
+        g2 += g[i] * g[i]
+        e = g[i] - s.rest_gyr_sum[i] / n
         dg += e * e
-        e = acc[i] - s.rest_acc_sum[i] / n
+        e = f[i] - s.rest_acc_sum[i] / n
         da += e * e
-    return dg <= p.rest_gyr_tol_rad_s ** 2 and da <= p.rest_acc_tol_m_s2 ** 2
+    if s.rest_t < 2.0 * p.rest_filter_tau_s:
+        # the first samples' mean is as noisy as they are: no tolerance test before the
+        # low-pass has settled
+        return g2 <= p.rest_gyr_max_rad_s ** 2
+    return (g2 <= p.rest_gyr_max_rad_s ** 2 and dg <= p.rest_gyr_tol_rad_s ** 2
+            and da <= p.rest_acc_tol_m_s2 ** 2)
 
 
 @kernel(inline=True)
@@ -224,10 +257,14 @@ def _rest_attitude(s, w):
 @kernel(inline=True)
 def _rest_finish(s, p, w, use_bias):
     """End the initial rest: take the gyro bias if the rest was long enough; leave the attitude
-    seen at rest in ``w.q_init`` and the means in ``w`` for the variant's init."""
-    if use_bias and s.rest_t >= p.rest_min_s:
+    seen at rest in ``w.q_init`` and the means in ``w`` for the variant's init. The bias is the
+    mean up to the older mark, 2–4 low-pass time constants back: the low-pass sees a motion
+    late, and the samples of its start would be taken for bias."""
+    m = s.rest_mark
+    if use_bias and m[1, 1] >= p.rest_min_s:
         for i in range(3):
-            s.bias[i] = s.rest_gyr_sum[i] / s.rest_n
+            s.bias[i] = m[1, 2 + i] / m[1, 0]
+        s.rest_bias_t = m[1, 1]
     has_mag = _rest_attitude(s, w)
     copy_into(w.q_init, s.q)
     s.phase = PHASE_RUNNING
@@ -244,8 +281,8 @@ def start(s, p, w, gyr, acc, mag, mag_ok, dt):
     if s.phase == PHASE_UNINITIALISED:
         if acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] == 0.0:
             return F_HELD | F_UNINITIALISED, False, False
-        _rest_reset(s)
-        _rest_add(s, gyr, acc, mag, mag_ok, dt)
+        _rest_reset(s, gyr, acc)
+        _rest_add(s, p, gyr, acc, mag, mag_ok, dt)
         g2 = gyr[0] * gyr[0] + gyr[1] * gyr[1] + gyr[2] * gyr[2]
         if p.gyro_bias_from_rest and g2 <= p.rest_gyr_max_rad_s ** 2:
             s.phase = PHASE_CALIBRATING
@@ -253,8 +290,8 @@ def start(s, p, w, gyr, acc, mag, mag_ok, dt):
             return F_CALIBRATING | nomag, False, False
         # the attitude comes from this very sample: no gyro step over the interval before it
         return nomag, True, _rest_finish(s, p, w, False)
-    if _at_rest(s, p, gyr, acc) and s.rest_t < p.rest_max_s:
-        _rest_add(s, gyr, acc, mag, mag_ok, dt)
+    if _at_rest(s, p, gyr, acc, dt) and s.rest_t < p.rest_max_s:
+        _rest_add(s, p, gyr, acc, mag, mag_ok, dt)
         _rest_attitude(s, w)
         return F_CALIBRATING | nomag, False, False
     return -1, True, _rest_finish(s, p, w, True)

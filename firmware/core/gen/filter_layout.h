@@ -24,9 +24,10 @@
 /* CommonParams: the driver's parameters, first in every variant's */
 typedef struct {
     bool gyro_bias_from_rest;  /* Estimate the gyro bias over the initial rest and subtract it. */
-    float rest_gyr_tol_rad_s;  /* Rest ends when |gyr − mean| exceeds this (rad/s). */
-    float rest_acc_tol_m_s2;  /* Rest ends when |acc − mean| exceeds this (m/s²). */
-    float rest_gyr_max_rad_s;  /* No rest while |gyr| exceeds this (rad/s): the largest gyro bias taken for plausible, so that a steady rotation is not mistaken for one. */
+    float rest_gyr_tol_rad_s;  /* Rest ends when the low-passed |gyr − mean| exceeds this (rad/s). */
+    float rest_acc_tol_m_s2;  /* Rest ends when the low-passed |acc − mean| exceeds this (m/s²). */
+    float rest_gyr_max_rad_s;  /* No rest while the low-passed |gyr| exceeds this (rad/s): the largest gyro bias taken for plausible, so that a steady rotation is not mistaken for one. */
+    float rest_filter_tau_s;  /* The rest's tests take the gyro and accel low-passed with this time constant (s), so that sensor noise does not end the rest at a high rate (the low-pass leaves it at noise density / (2·√τ)); the bias leaves out the rest's last 2–4 τ, where the low-pass has not yet seen a motion start. */
     float rest_min_s;  /* A shorter rest gives no bias estimate (s). */
     float rest_max_s;  /* The rest phase lasts at most this long (s). */
     float gravity_m_s2;  /* Local gravity (m/s²). */
@@ -51,6 +52,11 @@ typedef struct {
     float rest_acc_sum[3];  /* sum of the accelerometer over the rest */
     float rest_mag_sum[3];  /* sum of the magnetometer over the rest */
     float rest_mag_n;  /* magnetometer samples in the rest */
+    float rest_gyr_lp[3];  /* the gyro low-passed over rest_filter_tau_s, tested against the tolerances */
+    float rest_acc_lp[3];  /* the accelerometer, likewise */
+    float rest_mark[2][5];  /* [samples, seconds, gyro sum] of the rest at its last two marks (one every 2·rest_filter_tau_s): the bias is the older one's */
+    float rest_block_t;  /* seconds since the last mark */
+    float rest_bias_t;  /* seconds of rest the gyro bias was averaged over (0: none) */
     int32_t delay_head;  /* index of the newest entry of the gyro history */
     int32_t delay_count;  /* entries in the gyro history */
     float delay_gyr[256][3];  /* recent bias-corrected gyro samples (ring) */
@@ -82,6 +88,7 @@ typedef struct {
     float mag_times[3];  /* undisturbed time (s), rejection time (s), disturbed (0/1) */
     float rest_gyr[3];  /* low-passed gyro for rest detection (rad/s) */
     float rest_acc[3];  /* low-passed accelerometer for rest detection (m/s²) */
+    float rest_fast[2][3];  /* gyro and accelerometer low-passed over rest_detect_fast_tau_s: what the rest test compares with the slower low-passes */
     float rest_time;  /* time the rest criteria have held (s) */
     float tilt_innov_lp;  /* mean squared tilt innovation beyond P's share (rad²): the external acceleration left in the low-passed direction */
     float mag_delay_est_s;  /* online magnetometer delay on top of mag_delay_s (s) */
@@ -93,6 +100,7 @@ typedef struct {
     float alpha_mag;  /* of the current-field low-pass */
     float alpha_ref;  /* of the reference adaptation */
     float alpha_rest;  /* of the rest-detection low-passes */
+    float alpha_rest_fast;  /* of rest_fast's low-passes */
     float alpha_tadapt;  /* of the tilt innovation's mean square */
     float alpha_dl[2];  /* of the delay estimator's high-pass and forgetting */
 } eskf_state_t;
@@ -136,8 +144,9 @@ typedef struct {
     float mag_new_field_s;  /* A new field (norm, dip) that stays consistent this long while rotating is accepted as the reference (s). */
     float mag_new_min_rate_rad_s;  /* Rotation rate needed to count towards acceptance (rad/s). */
     float rest_detect_tau_s;  /* Low-pass for rest detection (s). */
-    float rest_detect_gyr_rad_s;  /* At rest while |gyro − low-pass| stays below this (rad/s)… */
-    float rest_detect_acc_m_s2;  /* …and |acc − low-pass| below this (m/s²)… */
+    float rest_detect_fast_tau_s;  /* The rest test compares the gyro and accel low-passed over this (s) with their rest_detect_tau_s low-passes: at 100–300 Hz it is all but the sample itself (VQF's per-sample test, whose thresholds these are), at 1 kHz it averages a noisy gyro's samples (an ADIS16405's noise × 0.22), which alone broke every rest there. */
+    float rest_detect_gyr_rad_s;  /* At rest while the gyro, low-passed over rest_detect_fast_tau_s, stays within this of its low-pass (rad/s)… */
+    float rest_detect_acc_m_s2;  /* …and the accel likewise within this (m/s²)… */
     float rest_detect_min_s;  /* …for at least this long (s). */
     float rest_bias_noise_factor;  /* At rest the gyro measures its bias with gyro_noise × this. */
     float q_gyr;  /* gyro noise density² (rad²/s) */
@@ -157,9 +166,9 @@ typedef struct {
     float rest_bf2;  /* rest bias noise factor² */
 } eskf_params_t;
 
-/* eskf's default parameters (digest e50c43a1e3a8) */
+/* eskf's default parameters (digest 5071e070bd87) */
 #define ESKF_PARAMS_DEFAULT { \
-    .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
+    .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.02f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_filter_tau_s = 0.05f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_rts = 0.0001451f, \
     .gyro_rate_noise_rts = 0.003f, \
     .gyro_bias_walk = 1e-06f, \
@@ -189,6 +198,7 @@ typedef struct {
     .mag_new_field_s = 20.0f, \
     .mag_new_min_rate_rad_s = 0.35f, \
     .rest_detect_tau_s = 0.5f, \
+    .rest_detect_fast_tau_s = 0.01f, \
     .rest_detect_gyr_rad_s = 0.035f, \
     .rest_detect_acc_m_s2 = 0.5f, \
     .rest_detect_min_s = 1.5f, \
@@ -209,7 +219,7 @@ typedef struct {
     .rest_a2 = 0.25f, \
     .rest_bf2 = 9.0f }
 
-#define ESKF_PARAMS_DIGEST "e50c43a1e3a8"
+#define ESKF_PARAMS_DIGEST "5071e070bd87"
 
 /* variant 'ekf_dcm_ext' (DcmExtParams) */
 typedef struct {
@@ -305,9 +315,9 @@ typedef struct {
     float var_ext;  /* stationary variance of the external acceleration (g²) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 6071ea286ccb) */
+/* ekf_dcm_ext's default parameters (digest 4418e22ea897) */
 #define DCM_EXT_PARAMS_DEFAULT { \
-    .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.05f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
+    .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.02f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_filter_tau_s = 0.05f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.1f, \
     .ang_acc_psd = 56.23f, \
     .acc_noise_g = 0.04902f, \
@@ -358,6 +368,6 @@ typedef struct {
     .has_budget = 1.0f, \
     .var_ext = 0.024964f }
 
-#define DCM_EXT_PARAMS_DIGEST "6071ea286ccb"
+#define DCM_EXT_PARAMS_DIGEST "4418e22ea897"
 
 #endif

@@ -122,10 +122,17 @@ class EskfParams(CommonParams):
     mag_new_min_rate_rad_s: float = Field(
         0.35, ge=0, description="Rotation rate needed to count towards acceptance (rad/s).")
     rest_detect_tau_s: float = Field(0.5, gt=0, description="Low-pass for rest detection (s).")
+    rest_detect_fast_tau_s: float = Field(
+        0.01, gt=0, description="The rest test compares the gyro and accel low-passed over "
+        "this (s) with their rest_detect_tau_s low-passes: at 100–300 Hz it is all but the "
+        "sample itself (VQF's per-sample test, whose thresholds these are), at 1 kHz it "
+        "averages a noisy gyro's samples (an ADIS16405's noise × 0.22), which alone broke "
+        "every rest there.")
     rest_detect_gyr_rad_s: float = Field(
-        0.035, gt=0, description="At rest while |gyro − low-pass| stays below this (rad/s)…")
+        0.035, gt=0, description="At rest while the gyro, low-passed over "
+        "rest_detect_fast_tau_s, stays within this of its low-pass (rad/s)…")
     rest_detect_acc_m_s2: float = Field(
-        0.5, gt=0, description="…and |acc − low-pass| below this (m/s²)…")
+        0.5, gt=0, description="…and the accel likewise within this (m/s²)…")
     rest_detect_min_s: float = Field(1.5, ge=0, description="…for at least this long (s).")
     rest_bias_noise_factor: float = Field(
         3.0, gt=0, description="At rest the gyro measures its bias with gyro_noise × this.")
@@ -143,6 +150,8 @@ STATE = (
     Var("mag_times", 3, "undisturbed time (s), rejection time (s), disturbed (0/1)"),
     Var("rest_gyr", 3, "low-passed gyro for rest detection (rad/s)", public=False),
     Var("rest_acc", 3, "low-passed accelerometer for rest detection (m/s²)", public=False),
+    Var("rest_fast", (2, 3), "gyro and accelerometer low-passed over rest_detect_fast_tau_s: "
+        "what the rest test compares with the slower low-passes", public=False),
     Var("rest_time", (), "time the rest criteria have held (s)"),
     Var("tilt_innov_lp", (), "mean squared tilt innovation beyond P's share (rad²): the "
         "external acceleration left in the low-passed direction"),
@@ -155,6 +164,7 @@ STATE = (
     Var("alpha_mag", (), "of the current-field low-pass", public=False),
     Var("alpha_ref", (), "of the reference adaptation", public=False),
     Var("alpha_rest", (), "of the rest-detection low-passes", public=False),
+    Var("alpha_rest_fast", (), "of rest_fast's low-passes", public=False),
     Var("alpha_tadapt", (), "of the tilt innovation's mean square", public=False),
     Var("alpha_dl", 2, "of the delay estimator's high-pass and forgetting", public=False),
 )
@@ -220,6 +230,7 @@ def coefficients(s, p, dt):
     s.alpha_mag = _alpha(dt, p.mag_current_tau_s)
     s.alpha_ref = _alpha(dt, p.mag_ref_tau_s)
     s.alpha_rest = _alpha(dt, p.rest_detect_tau_s)
+    s.alpha_rest_fast = _alpha(dt, p.rest_detect_fast_tau_s)
     s.alpha_tadapt = _alpha(dt, p.tilt_adapt_tau_s)
     s.alpha_dl[0] = _alpha(dt, p.mag_delay_hp_s)
     s.alpha_dl[1] = _alpha(dt, p.mag_delay_adapt_s)
@@ -550,22 +561,26 @@ def mag_disturbance(s, p, norm, dip, rate, dt):
 
 @kernel(inline=True)
 def rest_update(s, p, w, gyr, acc, dt):
-    """Rest detection (low-passed gyro and accel deviations below thresholds for
-    rest_detect_min_s); at rest the gyro measures the bias, ``z = ω_m − b̂ = δb + n``. Returns
-    True at rest."""
-    g, a = s.rest_gyr, s.rest_acc
+    """Rest detection (gyro and accel, low-passed over rest_detect_fast_tau_s, within thresholds
+    of their slower low-passes for rest_detect_min_s; the fast low-pass keeps a noisy sensor's
+    single samples from breaking the rest at a high rate, as in the driver's initial rest); at
+    rest the gyro measures the bias, ``z = ω_m − b̂ = δb + n``. Returns True at rest."""
+    g, a, fg, fa = s.rest_gyr, s.rest_acc, s.rest_fast[0], s.rest_fast[1]
     if a[0] == 0.0 and a[1] == 0.0 and a[2] == 0.0:
         for i in range(3):
-            g[i] = gyr[i]
-            a[i] = acc[i]
+            g[i] = fg[i] = gyr[i]
+            a[i] = fa[i] = acc[i]
     ar = s.alpha_rest
+    af = s.alpha_rest_fast
     dg = 0.0
     da = 0.0
     for i in range(3):
         g[i] += ar * (gyr[i] - g[i])
         a[i] += ar * (acc[i] - a[i])
-        dg += (gyr[i] - g[i]) ** 2
-        da += (acc[i] - a[i]) ** 2
+        fg[i] += af * (gyr[i] - fg[i])
+        fa[i] += af * (acc[i] - fa[i])
+        dg += (fg[i] - g[i]) ** 2
+        da += (fa[i] - a[i]) ** 2
     clip = p.gyro_bias_clip_rad_s
     if (dg >= p.rest_g2 or da >= p.rest_a2 or abs(g[0]) > clip or abs(g[1]) > clip
             or abs(g[2]) > clip):
@@ -663,6 +678,7 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
                   s.mag_times, s.rest_gyr, s.rest_acc, s.dl_m, s.dl_g):
             v[i] = 0.0
     s.dl_sums[0] = s.dl_sums[1] = 0.0
+    s.rest_fast[:] = 0.0
     s.rest_time = 0.0
     s.tilt_innov_lp = 0.0
     s.mag_delay_est_s = 0.0
@@ -674,8 +690,8 @@ def init(s, p, w, q, acc_mean, mag_mean, has_mag):
     # after the driver's rest calibration the bias is known better: to the gyro noise averaged
     # over the rest, but no better than gyro_bias_rest_std_rad_s (it may still change)
     var_b = p.var_bias0
-    if p.gyro_bias_from_rest and s.rest_t >= p.rest_min_s:
-        var_b = min(var_b, max(p.q_gyr / s.rest_t, p.var_bias_rest))
+    if s.rest_bias_t > 0.0:
+        var_b = min(var_b, max(p.q_gyr / s.rest_bias_t, p.var_bias_rest))
     for i in range(3, N):
         P[i, i] = var_b
     if has_mag:
