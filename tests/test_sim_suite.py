@@ -80,6 +80,15 @@ def test_the_error_free_gyro_integrates_to_the_true_attitude(profile):
     assert np.rad2deg(quat_angle(quat_multiply(quat_conj(q), r.quat_true_ned[-1]))) < 1e-6
 
 
+@pytest.mark.parametrize("profile", PROFILES)
+def test_every_profile_stands_still_in_its_initial_rest(profile):
+    """The rest the filters calibrate their gyro bias on is a rest: no rotation before the
+    motion starts (a parked car's road slope changed with time, 0.2–0.4 °/s, taken for bias)."""
+    r = simulate_motion(profile, 200.0, 30.0, 7, errors=ErrorModel.none(), mag_delay_s=0.0)
+    still = r.t_s < S.REST_S - 0.3  # (a vehicle's first acceleration is smoothed over 0.5 s)
+    assert np.abs(r.gyr_true[still]).max() < 1e-5
+
+
 def test_error_model_terms_show_in_the_outputs():
     """Scale factor and temperature drift: what the suite's models add is there."""
     em = ErrorModel.none()

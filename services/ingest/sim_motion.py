@@ -282,13 +282,21 @@ def vehicle(rng, duration_s: float, rest_s: float) -> Motion:
     """A device in a car: sustained accelerations and braking (1–4 m/s² for seconds), turns
     (centripetal ``v·ψ̇``), pitch and roll of the suspension, road slope, engine and road
     vibration; mounted at a random heading and a small tilt."""
-    from scipy.interpolate import CubicSpline
+    from scipy.interpolate import CubicSpline, PchipInterpolator
 
     tg, a_long, speed, r, yaw = _vehicle_profile(rng, duration_s, rest_s)
     sp = {k: CubicSpline(tg, v) for k, v in
           (("a", a_long), ("v", speed), ("r", r), ("yaw", yaw))}
+    # the distance driven (m), monotone: flat while the car stands
+    sp["x"] = PchipInterpolator(tg, np.cumsum(speed) * (tg[1] - tg[0]))
     k_susp = np.deg2rad(rng.uniform(0.3, 1.0))  # rad per m/s²
-    slope = Band(rng, np.deg2rad(2.0), 0.005, 0.03)
+    # the road's slope changes with the distance driven, not while the car stands: hills of
+    # 330 m–2 km (0.005–0.03 Hz at 10 m/s)
+    road = Band(rng, np.deg2rad(2.0), 0.005, 0.03)
+
+    def slope(t):
+        return road(sp["x"](t) / 10.0)
+
     rough = Band(rng, np.deg2rad(0.3), 0.5, 3.0, dims=2)
     vib_rms = rng.uniform(0.2, 1.0)
     vib = Band(rng, vib_rms, 8.0, 30.0, n=16, dims=3)
