@@ -204,6 +204,23 @@ def test_c_filter_follows_python_on_broad(lib, name):
     print(f"\n{name}: C float32 vs Python float64, worst trial {max(worst)}")
 
 
+@pytest.mark.parametrize("name", list(KINDS))
+def test_c_initial_rest_follows_python_on_a_noisy_1khz_gyro(lib, name):
+    """The initial rest's low-passed test, its settling and its marks, in float32: on an
+    ADIS16405's gyro noise at 1 kHz the C driver's rest lasts as long as Python's (~3 s), and
+    the estimates agree."""
+    from test_driver import _rest_then_turn
+    from triax.services.estimate import Flag, make_filter
+
+    gyr, acc, mag = _rest_then_turn(1000.0, 0.05, 20.0)
+    q_c, f_c = c_run(lib, name, gyr, acc, mag, np.full(len(gyr), 1e-3))
+    res = make_filter(name, 1000.0, frame="NED").run(gyr, acc, mag)
+    calibrating = int(Flag.CALIBRATING)
+    n_py = np.count_nonzero(res.flags & calibrating)
+    assert n_py > 2800 and abs(np.count_nonzero(f_c & calibrating) - n_py) <= 2
+    assert float(np.sqrt(np.mean(_angle_deg(q_c, res.quat) ** 2))) <= MAX_RMS_DEG
+
+
 def _hostile(rng, n=3000, rate=100.0):
     """Smooth motion, then every kind of bad sample the Python variants take: NaN and ±inf in
     any input, zero and huge accelerometer and field, dt zero, negative, NaN and huge."""

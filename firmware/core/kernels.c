@@ -364,6 +364,9 @@ static bool at_rest(fw_driver_state_t *s, const fw_common_params_t *p, const flo
         e = f[i] - s->rest_acc_sum[i] / n;
         da += e * e;
     }
+    if (s->rest_t < 2.0f * p->rest_filter_tau_s) {
+        return g2 <= p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s;
+    }
     return g2 <= p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s &&
            dg <= p->rest_gyr_tol_rad_s * p->rest_gyr_tol_rad_s &&
            da <= p->rest_acc_tol_m_s2 * p->rest_acc_tol_m_s2;
