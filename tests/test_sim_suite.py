@@ -231,7 +231,7 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_with_each_chips_budget_is_never_ove
     platform's datasheet (:func:`.sim_suite.datasheet_budget`, what a user would set): the
     heading's mean ANEES inside its 95 % band; the tilt's, and each motion profile's, at most
     its band's upper edge — the vehicles' was 4.50 before the claim took their sustained
-    acceleration — and no recording's tilt NEES / n above 3.5 (5.05 on a turntable at 872 Hz
+    acceleration — and no recording's tilt NEES / n above 3.5 (4.56 on a turntable at 872 Hz
     while a noisy gyro's samples ended the rest calibration at once). What it does not meet:
     the tilt is pessimistic (0.90 against a band of 1.54–2.52), the filter's own model of the
     external acceleration claiming far more than walking and a turntable leak into the tilt
