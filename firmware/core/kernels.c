@@ -335,7 +335,7 @@ static void rest_add(fw_driver_state_t *s, const fw_common_params_t *p, const fl
         }
     }
     s->rest_block_t += dt;
-    if (s->rest_block_t >= 2.0f * p->rest_filter_tau_s) {
+    if (s->rest_block_t >= 2.0f * p->rest_filter_tau_s - 0.5f * dt) {
         s->rest_block_t = 0.0f;
         for (int j = 0; j < 5; j++) {
             s->rest_mark[1][j] = s->rest_mark[0][j];
@@ -364,7 +364,7 @@ static bool at_rest(fw_driver_state_t *s, const fw_common_params_t *p, const flo
         e = f[i] - s->rest_acc_sum[i] / n;
         da += e * e;
     }
-    if (s->rest_t < 2.0f * p->rest_filter_tau_s) {
+    if (s->rest_t < 2.0f * p->rest_filter_tau_s - 0.5f * dt) {
         return g2 <= p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s;
     }
     return g2 <= p->rest_gyr_max_rad_s * p->rest_gyr_max_rad_s &&

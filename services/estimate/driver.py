@@ -194,7 +194,9 @@ def _rest_add(s, p, gyr, acc, mag, mag_ok, dt):
         for i in range(3):
             s.rest_mag_sum[i] += mag[i]
     s.rest_block_t += dt
-    if s.rest_block_t >= 2.0 * p.rest_filter_tau_s:
+    # half a sample short of 2 τ: a mark falls on the same sample whatever the rounding of the
+    # intervals (a sum of ten 0.01 s is 0.0999…)
+    if s.rest_block_t >= 2.0 * p.rest_filter_tau_s - 0.5 * dt:
         s.rest_block_t = 0.0
         for j in range(5):
             s.rest_mark[1, j] = s.rest_mark[0, j]
@@ -224,7 +226,7 @@ def _at_rest(s, p, gyr, acc, dt):
         dg += e * e
         e = f[i] - s.rest_acc_sum[i] / n
         da += e * e
-    if s.rest_t < 2.0 * p.rest_filter_tau_s:
+    if s.rest_t < 2.0 * p.rest_filter_tau_s - 0.5 * dt:
         # the first samples' mean is as noisy as they are: no tolerance test before the
         # low-pass has settled
         return g2 <= p.rest_gyr_max_rad_s ** 2
