@@ -199,7 +199,7 @@ static uint32_t tilt(S *s, const Pm *p, Wk *w, const float gyr[3], const float a
     if (dt != s->dt_prev) {
         s->dt_prev = dt;
         s->ext_decay = expf(-dt / p->ext_acc_tau_s);
-        s->adapt_alpha = 1.0f - expf(-dt / p->acc_adaptive_tau_s);
+        s->adapt_alpha = fw_lowpass_alpha(dt, p->acc_adaptive_tau_s);
         /* white sensor noise: its per-sample variance scales as 1/dt (dcm_rows.py) */
         s->r_scale = p->noise_rate_hz > 0.0f ? 1.0f / (dt * p->noise_rate_hz) : 1.0f;
     }

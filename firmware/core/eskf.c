@@ -12,11 +12,6 @@ typedef eskf_state_t S;
 typedef eskf_params_t Pm;
 typedef eskf_work_t Wk;
 
-static float alpha(float dt, float tau)
-{
-    return tau <= 0.0f ? 1.0f : 1.0f - expf(-dt / tau);
-}
-
 static void rotation(const float q[4], float R[3][3])
 {
     float w = q[0], x = q[1], y = q[2], z = q[3];
@@ -44,14 +39,14 @@ static void coefficients(S *s, const Pm *p, float dt)
         return;
     }
     s->coef_dt = dt;
-    s->alpha_acc = alpha(dt, 0.5f * p->acc_tau_s);
-    s->alpha_mag = alpha(dt, p->mag_current_tau_s);
-    s->alpha_ref = alpha(dt, p->mag_ref_tau_s);
-    s->alpha_rest = alpha(dt, p->rest_detect_tau_s);
-    s->alpha_rest_fast = alpha(dt, p->rest_detect_fast_tau_s);
-    s->alpha_tadapt = alpha(dt, p->tilt_adapt_tau_s);
-    s->alpha_dl[0] = alpha(dt, p->mag_delay_hp_s);
-    s->alpha_dl[1] = alpha(dt, p->mag_delay_adapt_s);
+    s->alpha_acc = fw_lowpass_alpha(dt, 0.5f * p->acc_tau_s);
+    s->alpha_mag = fw_lowpass_alpha(dt, p->mag_current_tau_s);
+    s->alpha_ref = fw_lowpass_alpha(dt, p->mag_ref_tau_s);
+    s->alpha_rest = fw_lowpass_alpha(dt, p->rest_detect_tau_s);
+    s->alpha_rest_fast = fw_lowpass_alpha(dt, p->rest_detect_fast_tau_s);
+    s->alpha_tadapt = fw_lowpass_alpha(dt, p->tilt_adapt_tau_s);
+    s->alpha_dl[0] = fw_lowpass_alpha(dt, p->mag_delay_hp_s);
+    s->alpha_dl[1] = fw_lowpass_alpha(dt, p->mag_delay_adapt_s);
 }
 
 static float atan_(float y, float x)

@@ -9,6 +9,11 @@ float fw_clampf(float x, float lo, float hi)
     return x < lo ? lo : (x > hi ? hi : x);
 }
 
+float fw_lowpass_alpha(float dt, float tau)
+{
+    return tau <= 0.0f ? 1.0f : 1.0f - expf(-dt / tau);
+}
+
 float fw_norm3(const float v[3])
 {
     return sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
@@ -352,7 +357,7 @@ static void rest_add(fw_driver_state_t *s, const fw_common_params_t *p, const fl
 static bool at_rest(fw_driver_state_t *s, const fw_common_params_t *p, const float gyr[3],
                     const float acc[3], float dt)
 {
-    float a = 1.0f - expf(-dt / p->rest_filter_tau_s);
+    float a = fw_lowpass_alpha(dt, p->rest_filter_tau_s);
     float *g = s->rest_gyr_lp, *f = s->rest_acc_lp;
     float n = s->rest_n, g2 = 0.0f, dg = 0.0f, da = 0.0f;
     for (int i = 0; i < 3; i++) {

@@ -24,6 +24,8 @@ void fw_cross_into(const float a[3], const float b[3], float out[3]);
 float fw_north_row(const float mag[3], const float c3[3], float c1[3]);
 void fw_triad(const float acc[3], const float mag[3], bool use_mag, float q[4], float rows[3][3]);
 float fw_clampf(float x, float lo, float hi);
+/* the gain of a first-order low-pass of time constant tau over one step dt (1: none) */
+float fw_lowpass_alpha(float dt, float tau);
 
 /* The batched scalar measurement update (kernels.py): x (n), P (n×n), U and W (rows of n). */
 void fw_gain_triple(float *x, int n, const float *P, float *U, float *W, int k0, int i, int j,

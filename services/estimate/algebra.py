@@ -11,6 +11,13 @@ from .jit import kernel
 
 
 @kernel(inline=True)
+def lowpass_alpha(dt, tau):
+    """The gain of a first-order low-pass of time constant ``tau`` over one step ``dt`` (1: no
+    low-pass)."""
+    return 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
+
+
+@kernel(inline=True)
 def norm3(v):
     return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 

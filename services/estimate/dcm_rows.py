@@ -462,7 +462,7 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             s.ext_decay = math.exp(-dt / p.ext_acc_tau_s) if ext else 1.0
             s.plat_decay = (math.exp(-dt / p.budget_platform_acc_tau_s)
                             if p.var_bud_pa > 0.0 else 1.0)
-            s.adapt_alpha = 1.0 - math.exp(-dt / p.acc_adaptive_tau_s)
+            s.adapt_alpha = K.lowpass_alpha(dt, p.acc_adaptive_tau_s)
             s.r_scale = 1.0 / (dt * p.noise_rate_hz) if p.noise_rate_hz > 0.0 else 1.0
         rs = s.r_scale  # white sensor noise: its per-sample variance scales as 1/dt
         decay = s.ext_decay

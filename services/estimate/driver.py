@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from .algebra import copy_into, output, rotate_row_by_rate, triad
+from .algebra import copy_into, lowpass_alpha, output, rotate_row_by_rate, triad
 from .jit import compile_lock, is_cached, kernel
 from .layout import Var
 
@@ -212,7 +212,7 @@ def _at_rest(s, p, gyr, acc, dt):
     far, and the gyro below the largest plausible bias (a steady rotation is not a rest). The
     low-pass keeps a noisy sensor's single samples from ending the rest: at 1 kHz an ADIS16405's
     gyro noise alone leaves the tolerance every twentieth sample."""
-    a = 1.0 - math.exp(-dt / p.rest_filter_tau_s)
+    a = lowpass_alpha(dt, p.rest_filter_tau_s)
     g, f = s.rest_gyr_lp, s.rest_acc_lp
     n = s.rest_n
     g2 = 0.0

@@ -10,6 +10,7 @@ from .algebra import (
     copy_into,
     cos_sin,
     cross_into,
+    lowpass_alpha,
     norm3,
     normalize3,
     normalize_quat,
@@ -52,7 +53,7 @@ __all__ = [
     "MAX_MAG_DELAY_S", "PHASE_CALIBRATING", "PHASE_RUNNING", "PHASE_UNINITIALISED",
     "check_mag_delay", "copy_into", "compensate_mag_delay", "compensate_mag_delay_batch", "cos_sin",
     "cross_into", "delay_compensate", "delay_push", "downdate", "gain_block", "gain_triple",
-    "gain_unit", "make_driver", "norm3", "normalize3", "normalize_quat", "north_row", "output",
-    "quat_from_rows", "quat_integrate", "rotate_row_by_rate", "rows_from_quat",
-    "symmetrize_from_upper", "triad",
+    "gain_unit", "lowpass_alpha", "make_driver", "norm3", "normalize3", "normalize_quat",
+    "north_row", "output", "quat_from_rows", "quat_integrate", "rotate_row_by_rate",
+    "rows_from_quat", "symmetrize_from_upper", "triad",
 ]

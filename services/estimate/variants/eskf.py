@@ -198,11 +198,6 @@ DERIVED = (
 
 
 @kernel(inline=True)
-def _alpha(dt, tau):
-    return 1.0 if tau <= 0.0 else 1.0 - math.exp(-dt / tau)
-
-
-@kernel(inline=True)
 def rotation(q, R):
     """R̂ (body→earth) of the attitude ``q`` into ``R``."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -226,14 +221,14 @@ def coefficients(s, p, dt):
         return
     s.coef_dt = dt
     # two equal first-order stages of τ/2: DC group delay τ, as a 2nd-order Butterworth's
-    s.alpha_acc = _alpha(dt, 0.5 * p.acc_tau_s)
-    s.alpha_mag = _alpha(dt, p.mag_current_tau_s)
-    s.alpha_ref = _alpha(dt, p.mag_ref_tau_s)
-    s.alpha_rest = _alpha(dt, p.rest_detect_tau_s)
-    s.alpha_rest_fast = _alpha(dt, p.rest_detect_fast_tau_s)
-    s.alpha_tadapt = _alpha(dt, p.tilt_adapt_tau_s)
-    s.alpha_dl[0] = _alpha(dt, p.mag_delay_hp_s)
-    s.alpha_dl[1] = _alpha(dt, p.mag_delay_adapt_s)
+    s.alpha_acc = K.lowpass_alpha(dt, 0.5 * p.acc_tau_s)
+    s.alpha_mag = K.lowpass_alpha(dt, p.mag_current_tau_s)
+    s.alpha_ref = K.lowpass_alpha(dt, p.mag_ref_tau_s)
+    s.alpha_rest = K.lowpass_alpha(dt, p.rest_detect_tau_s)
+    s.alpha_rest_fast = K.lowpass_alpha(dt, p.rest_detect_fast_tau_s)
+    s.alpha_tadapt = K.lowpass_alpha(dt, p.tilt_adapt_tau_s)
+    s.alpha_dl[0] = K.lowpass_alpha(dt, p.mag_delay_hp_s)
+    s.alpha_dl[1] = K.lowpass_alpha(dt, p.mag_delay_adapt_s)
 
 
 @kernel(inline=True)

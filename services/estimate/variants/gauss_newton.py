@@ -114,7 +114,7 @@ def update(s, p, w, gyr, acc, mag, use_mag, dt):
     gn_observation(s, qo, acc_u, mag_u, b, use_mag, p.iterations, p.damping)
     # blend towards the observation's nearest sign (q and −q are one rotation)
     sign = 1.0 if qo[0] * q[0] + qo[1] * q[1] + qo[2] * q[2] + qo[3] * q[3] >= 0.0 else -1.0
-    k = 1.0 - math.exp(-dt / p.tau_s)
+    k = K.lowpass_alpha(dt, p.tau_s)
     for i in range(4):
         q[i] += k * (sign * qo[i] - q[i])
     K.normalize_quat(q)
