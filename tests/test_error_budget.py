@@ -28,7 +28,7 @@ NOISE = {"budget_gyro_noise_rad_s_rthz": 1.745e-4, "budget_acc_noise_g_rthz": 3e
          "budget_mag_noise_gauss": 4e-3}
 #: ekf_dcm_ext's defaults (ekf_dcm's are OFF), with the noise and a rigid body's motion
 ON = {**{k: DcmExtParams.model_fields[k].default for k in OFF}, **NOISE,
-      "budget_ang_acc_psd": 0.0, "budget_platform_acc_g": 0.05}
+      "budget_ang_acc_psd": 0.0, "budget_platform_acc_g": 0.05, "budget_ext_acc_g": 0.05}
 
 
 def _spd(rng, n):
@@ -445,3 +445,126 @@ def test_a_sustained_platform_acceleration_is_an_accelerometer_bias_while_it_las
     for a, b in ((long.E_tilt, bias.E_tilt), (long.E_head, bias.E_head)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-12 * np.abs(b).max())
     assert 0 < np.trace(short.E_tilt[0:3, 0:3]) < 0.8 * np.trace(long.E_tilt[0:3, 0:3])
+
+
+# ---------------------------------------------------------------------------------------------
+# the platform's zero-DC external acceleration (budget_ext_acc_g): shaping states, not a column
+
+def _shaping_dense(w0, var_a, dt):
+    """F and Q of the critically damped shaping model, from the matrix exponential and the
+    stationary covariance's identity (not the kernel's closed form)."""
+    from scipy.linalg import expm
+
+    F = expm(np.array([[0.0, 1.0], [-w0 * w0, -2.0 * w0]]) * dt)
+    S = np.diag([var_a / w0**2, var_a])
+    return F, S - F @ S @ F.T, S
+
+
+def test_the_shaping_transition_is_the_exponential_and_keeps_the_stationary_covariance():
+    w0, var_a, dt = 2 * np.pi * 0.7, 0.01, 0.004
+    F, Q = np.zeros((2, 2)), np.zeros((2, 2))
+    B.shaping_transition(F, Q, w0, var_a, dt)
+    want_f, want_q, _ = _shaping_dense(w0, var_a, dt)
+    np.testing.assert_allclose(F, want_f, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(Q, want_q, rtol=1e-9, atol=1e-18)
+    assert np.linalg.eigvalsh(Q).min() > 0  # a process noise: positive definite
+
+
+def test_shaping_predict_is_the_augmented_system_with_the_truths_states():
+    """``[x̃; s]`` stepped densely: ``x̃' = Φx̃ + G(M s + [0 1]w)``, ``s' = F s + w``; E is the
+    joint covariance's x̃ block less what P took (ΦPΦᵀ + q_f on the a_e states), Ds its
+    cross block, and X (with KF2's error) gains ``G M Dhᵀ`` while Dh steps to ``Dh Fᵀ``."""
+    rng = np.random.default_rng(7)
+    n, dt, tau, w0, var_a, var_model = 9, 0.005, 0.1, 2 * np.pi * 0.4, 0.004, 0.02
+    x = rng.normal(size=n)
+    x[0:3] /= np.linalg.norm(x[0:3])
+    phi = dcm_rows.row_jacobian(x, dt, tau)
+    decay = math.exp(-dt / tau)
+    q_model = var_model * (1 - decay**2)
+    E, X = _spd(rng, n), rng.normal(size=(n, 6))
+    Ds, Dh = 0.01 * rng.normal(size=(n, 6)), 0.01 * rng.normal(size=(6, 6))
+    F, Q, S = _shaping_dense(w0, var_a, dt)
+    Fb, Qb, Sb = (np.kron(np.eye(3), m) for m in (F, Q, S))  # s = [u0, a0, u1, a1, u2, a2]
+    G = np.zeros((n, 6))
+    Mrow = F[1] - decay * np.array([0.0, 1.0])
+    for t in range(3):
+        G[6 + t, 2 * t:2 * t + 2] = Mrow  # G·M: the a_e rows driven by s
+    C = np.zeros((n, 6))
+    for t in range(3):
+        C[6 + t, 2 * t + 1] = 1.0  # and by w through a
+    A = np.block([[phi, G], [np.zeros((6, n)), Fb]])
+    N = np.vstack([C, np.eye(6)])
+    J = np.block([[E, Ds], [Ds.T, Sb]])
+    Jn = A @ J @ A.T + N @ Qb @ N.T
+    want_e = Jn[:n, :n].copy()
+    want_e[6:9, 6:9] -= q_model * np.eye(3)
+    want_x = phi @ X + G @ Dh.T
+    got_e, got_ds, got_x, got_dh = phi @ E @ phi.T, phi @ Ds, phi @ X, Dh.copy()
+    Fk, Qk = np.zeros((2, 2)), np.zeros((2, 2))
+    B.shaping_transition(Fk, Qk, w0, var_a, dt)
+    B.shaping_predict(got_e, got_ds, got_x, got_dh, Fk, Qk, 6, decay, w0, var_a, q_model)
+    np.testing.assert_allclose(got_e, want_e, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got_ds, Jn[:n, n:], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got_x, want_x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got_dh, Dh @ Fb.T, rtol=1e-9, atol=1e-12)
+
+
+def _zero_dc_runs(f0, runs, n=4000, sigma=0.005, seed=1):
+    """``(claim, Monte Carlo)``, each (tilt 2×2, heading): the claim's share of the platform's
+    acceleration (the run with it less the run claiming none: linear) against the spread of
+    runs with realisations of it added to the accelerometer (drawn from the exact discrete
+    model of :func:`_shaping_dense`, independent of the kernels), about the run without."""
+    gyr, acc, mag, _ = fast_motion(n, RATE, seed=4)
+    base = {"gyro_bias_from_rest": False, "acc_adaptive_gain": 0.0}  # linear in the error
+    on = {**base, "budget_ext_acc_g": sigma, "budget_ext_acc_hz": f0}
+    _, st = _run("ekf_dcm_ext", gyr, acc, mag, **on)
+    _, none = _run("ekf_dcm_ext", gyr, acc, mag, **{**on, "budget_ext_acc_g": 0.0})
+    _, plain = _run("ekf_dcm_ext", gyr, acc, mag, **base)
+    c3, c2, c1 = claimed.rows(plain)
+    T = claimed.tangent(c3)
+    claim = (T @ (st.E_tilt - none.E_tilt)[0:3, 0:3] @ T.T,
+             c1 @ (st.E_head - none.E_head)[0:3, 0:3] @ c1)
+    F, Q, S = _shaping_dense(2 * np.pi * f0, sigma**2, 1 / RATE)
+    lq, ls = np.linalg.cholesky(Q), np.linalg.cholesky(S)
+    rng = np.random.default_rng(seed)
+    tilt, head = np.zeros((2, 2)), 0.0
+    for _ in range(runs):
+        s, a = ls @ rng.normal(size=(2, 3)), np.zeros((n, 3))
+        for k in range(1, n):  # the first sample initialises the filter, unperturbed
+            s = F @ s + lq @ rng.normal(size=(2, 3))
+            a[k] = s[1]
+        _, p = _run("ekf_dcm_ext", gyr, acc - GRAVITY_M_S2 * a, mag, **base)
+        d3 = p.x_tilt[0:3] / np.linalg.norm(p.x_tilt[0:3]) - c3
+        tilt += np.outer(T @ d3, T @ d3) / runs
+        head += (c1 @ (p.x_head[0:3] - c2)) ** 2 / runs
+    return claim, (tilt, head)
+
+
+@pytest.mark.parametrize("f0", [0.06, 1.0])
+def test_the_zero_dc_acceleration_claim_matches_monte_carlo(f0):
+    """A vehicle's slow return to rest (0.06 Hz) and a hand's (1 Hz), 400 realisations: the
+    tilt's claim within 12 % of the runs' spread (measured: 0.97–1.02 ×; the sampling error of
+    400 runs is ≈ 7 %), the heading's within 35 % (1.23–1.29 ×, as the other sources' heading
+    budget against finite differences). Without KF2's covariance with the shaping states the
+    heading's came out 1.9–2.9 ×."""
+    (tilt, head), (want_tilt, want_head) = _zero_dc_runs(f0, runs=400)
+    assert np.trace(want_tilt) > 1e-9
+    assert 0.88 < np.trace(tilt) / np.trace(want_tilt) < 1.12
+    assert 0.9 < head / want_head < 1.35
+
+
+def test_a_zero_dc_platform_claims_less_tilt_than_the_first_order_model_of_its_size(motion):
+    """The same RMS, without power at DC: the tilt's claim narrows (the filter's own model puts
+    that RMS down to DC, where the tilt cannot tell it from gravity), the estimate is
+    untouched, and a negative σ (the default) is the filter's own model."""
+    gyr, acc, mag = motion
+    sigma = DcmExtParams().ext_acc_std_g
+    q_own, own = _run("ekf_dcm_ext", gyr, acc, mag)
+    q_off, off = _run("ekf_dcm_ext", gyr, acc, mag, budget_ext_acc_g=-1.0, budget_ext_acc_hz=3.0)
+    q_zdc, zdc = _run("ekf_dcm_ext", gyr, acc, mag, budget_ext_acc_g=sigma)
+    np.testing.assert_array_equal(q_zdc, q_own)
+    np.testing.assert_array_equal(off.E_tilt, own.E_tilt)
+    tr = [np.trace((s.P_tilt + s.E_tilt)[0:3, 0:3]) for s in (own, zdc)]
+    assert tr[1] < 0.7 * tr[0]
+    with pytest.raises(pydantic.ValidationError, match="budget_ext_acc_hz"):
+        DcmExtParams(budget_ext_acc_hz=0.0)

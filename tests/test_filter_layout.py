@@ -108,6 +108,8 @@ _NEEDS = {
     "budget_platform_acc_tau_s": {"budget_platform_acc_g": 0.05},
     # negative is off (ekf_dcm's default): from one white part to another
     "budget_ang_acc_psd": {"budget_ang_acc_psd": 10.0},
+    # and the zero-DC platform acceleration's peak when it is on (ekf_dcm_ext: off)
+    "budget_ext_acc_hz": {"budget_ext_acc_g": 0.05},
     # eskf: the initial bias std matters when no rest calibration has narrowed it
     "gyro_bias_std_rad_s": {"gyro_bias_from_rest": False},
     # its own rest detection works after the initial rest (without it, during that rest, which
@@ -135,7 +137,8 @@ _VALUES = {"rest_max_s": 0.8, "rest_min_s": 5.0, "mag_delay_s": 0.02, "max_dt_s"
            "mag_delay_max_s": 1e-4, "mag_ref_tau_s": 0.05, "mag_max_reject_s": 0.5,
            "mag_new_field_s": 0.5, "mag_new_min_rate_rad_s": 100.0,
            "rest_detect_tau_s": 0.001, "rest_detect_gyr_rad_s": 0.003,
-           "rest_detect_acc_m_s2": 0.01, "acc_shock_m_s2": 0.5, "rest_detect_fast_tau_s": 0.3}
+           "rest_detect_acc_m_s2": 0.01, "acc_shock_m_s2": 0.5, "rest_detect_fast_tau_s": 0.3,
+           "budget_ext_acc_g": 0.05}
 
 
 #: common parameters a variant does not use (it normalises the accelerometer): asserted to

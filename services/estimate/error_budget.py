@@ -72,6 +72,8 @@ magnetometer's row-2 error, 15 its delay (a field ``δ`` late gives row 2 as it 
 
 from __future__ import annotations
 
+import math
+
 from .jit import kernel
 
 #: the parameters (of the DCM cascades) that size the budget's errors: all 0, no budget
@@ -80,10 +82,11 @@ SIGMAS = ("budget_gyro_bias_rad_s", "budget_gyro_scale", "budget_acc_bias_g", "b
           "budget_mag_noise_gauss", "budget_platform_acc_g")
 #: the motion's statistics the budget takes in place of the filter's tunings: negative = the
 #: filter's own (off)
-MOTION = ("budget_ang_acc_psd",)
+MOTION = ("budget_ang_acc_psd", "budget_ext_acc_g")
 #: every parameter of the budget: they change the covariance the filter reports and nothing it
 #: estimates
-FIELDS = (*SIGMAS, *MOTION, "budget_mag_err_angle_rad", "budget_platform_acc_tau_s")
+FIELDS = (*SIGMAS, *MOTION, "budget_mag_err_angle_rad", "budget_platform_acc_tau_s",
+          "budget_ext_acc_hz")
 
 
 def fields_of(params_cls) -> tuple[str, ...]:
@@ -268,3 +271,120 @@ def budget_project(E, D, X, u):
         E[a, 0] -= d * u[0]
         E[a, 1] -= d * u[1]
         E[a, 2] -= d * u[2]
+
+
+# ---------------------------------------------------------------------------------------------
+# The platform's external acceleration as the claim takes it (ekf_dcm_ext's KF1)
+#
+# The a_e states model the external acceleration as first-order Gauss–Markov, whose spectrum is
+# flat down to DC, where the tilt cannot tell it from gravity. A platform whose velocity returns
+# to rest (a hand, a walker, an arm) accelerates with no power at DC. The claim may take such a
+# truth in place of the model: per body axis, ``a`` the rate of a velocity ``u`` that a
+# critically damped second-order process returns to rest, ``ü + 2ω₀u̇ + ω₀²u = w``, so that
+# ``s = [u, a]`` has ``ṡ = A s + [0, w]``, ``A = [[0, 1], [−ω₀², −2ω₀]]``, stationary
+# ``S = diag(σ²/ω₀², σ²)``, and ``a``'s spectrum ``∝ f²/(f₀² + f²)²`` peaks at f₀.
+#
+# The filter's a_e error is then driven by ``e = a' − φa = M s + [0 1]·w_k`` with
+# ``M = [F₁₀, F₁₁ − φ]`` (F = e^{A dt}, φ the a_e decay): the time update adds, per axis
+# (row g = 6 + t of KF1), with ``Y = Φ·Ds`` (Ds = cov(x̃, s), the prior),
+# ``E += Y Mᵀ e_gᵀ + e_g M Yᵀ + (M S Mᵀ + Q₁₁ − q_f) e_g e_gᵀ`` (q_f the a_e process noise
+# that P took), and ``Ds ← Y Fᵀ + e_g (M S Fᵀ + Q₁·)``, Q = S − F S Fᵀ; each scalar update
+# takes ``Ds ← (I − w hᵀ) Ds`` (s is in no measurement's error) and the row's projection
+# ``Ds ← J Ds``. The tilt's error reaches the heading through the magnetometer's tilt
+# compensation, so KF2's error is correlated with s too, ``Dh = cov(x̃2, s)``: s drives KF1's
+# next errors, which the heading meets again (``X += e_g M Dhᵀ``). Without Dh the heading's
+# share came out 1.9–2.9 × its Monte Carlo (tests/test_error_budget.py).
+
+#: shaping states per axis, [u (velocity / g, s), a (g)]
+NS = 2
+
+
+@kernel(inline=True)
+def shaping_transition(F, Q, w0, var_a, dt):
+    """``F = e^{A dt}`` (critically damped: ``e^{−ω₀dt}(I + dt(A + ω₀I))``) and
+    ``Q = S − F S Fᵀ`` of the platform's acceleration, stationary ``S = diag(σ²/ω₀², σ²)``."""
+    e = math.exp(-w0 * dt)
+    F[0, 0] = e * (1.0 + w0 * dt)
+    F[0, 1] = e * dt
+    F[1, 0] = -e * w0 * w0 * dt
+    F[1, 1] = e * (1.0 - w0 * dt)
+    s0, s1 = var_a / (w0 * w0), var_a
+    for i in range(2):
+        for j in range(2):
+            Q[i, j] = ((s0 if i == j and i == 0 else 0.0) + (s1 if i == j and i == 1 else 0.0)
+                       - F[i, 0] * s0 * F[j, 0] - F[i, 1] * s1 * F[j, 1])
+
+
+@kernel(inline=True)
+def shaping_init(E, Ds, g0, var_a, var_model):
+    """At the start: the a_e states' error is the acceleration itself (their estimate is 0), of
+    variance σ² where P took ``var_model``; rows ``g0..g0+2`` the a_e states."""
+    for a in range(Ds.shape[0]):
+        for c in range(Ds.shape[1]):
+            Ds[a, c] = 0.0
+    for t in range(3):
+        Ds[g0 + t, NS * t + 1] = var_a
+        E[g0 + t, g0 + t] += var_a - var_model
+
+
+@kernel(inline=True)
+def shaping_predict(E, Ds, X, Dh, F, Q, g0, decay, w0, var_a, q_model):
+    """The time update's part of the acceleration (the module's section above); call after
+    :func:`.dcm_rows.budget_predict` with ``Ds`` already ``Φ·Ds`` (:func:`.dcm_rows.phi_rows`).
+    ``X`` = cov(KF1's error, KF2's), ``Dh`` = cov(KF2's error, s): the new drive is correlated
+    with KF2's error through s, ``X += e_g M Dhᵀ``; then s steps, ``Dh ← Dh Fᵀ`` (KF2's own
+    ``Φ`` follows in its time update)."""
+    n = E.shape[0]
+    s0, s1 = var_a / (w0 * w0), var_a
+    m0, m1 = F[1, 0], F[1, 1] - decay
+    for t in range(3):
+        g, c = g0 + t, NS * t
+        for a in range(n):
+            y = Ds[a, c] * m0 + Ds[a, c + 1] * m1
+            E[a, g] += y
+            E[g, a] += y
+        E[g, g] += m0 * m0 * s0 + m1 * m1 * s1 + Q[1, 1] - q_model
+        _step(Ds, c, F)
+        Ds[g, c] += m0 * s0 * F[0, 0] + m1 * s1 * F[0, 1] + Q[1, 0]
+        Ds[g, c + 1] += m0 * s0 * F[1, 0] + m1 * s1 * F[1, 1] + Q[1, 1]
+        for b in range(Dh.shape[0]):
+            X[g, b] += m0 * Dh[b, c] + m1 * Dh[b, c + 1]
+        _step(Dh, c, F)
+
+
+@kernel(inline=True)
+def _step(Y, c, F):
+    """``Y[:, c:c+2] ← Y[:, c:c+2] Fᵀ``: the covariance with one axis's s as s steps."""
+    for a in range(Y.shape[0]):
+        y0, y1 = Y[a, c], Y[a, c + 1]
+        Y[a, c] = y0 * F[0, 0] + y1 * F[0, 1]
+        Y[a, c + 1] = y0 * F[1, 0] + y1 * F[1, 1]
+
+
+@kernel(inline=True)
+def shaping_mag(Dh, Ds, W, Gam):
+    """KF2's magnetometer rows 3..5 (``h = e_t``, gain ``W[3 + t]``), whose error holds the
+    tilt's, ``Γ[t]·x̃1[0:3]``: ``Dh ← (I − w hᵀ) Dh − w Γ[t] Ds[0:3]``."""
+    for t in range(3):
+        w = W[3 + t]
+        for c in range(Dh.shape[1]):
+            v = Dh[t, c] + Gam[t, 0] * Ds[0, c] + Gam[t, 1] * Ds[1, c] + Gam[t, 2] * Ds[2, c]
+            if v != 0.0:
+                for a in range(Dh.shape[0]):
+                    Dh[a, c] -= w[a] * v
+
+
+@kernel(inline=True)
+def shaping_gain(Ds, w, i, j):
+    """``Ds ← (I − w hᵀ) Ds`` of one scalar update, ``h = e_i`` (+ ``e_j``)."""
+    for c in range(Ds.shape[1]):
+        t = Ds[i, c] + (Ds[j, c] if j >= 0 else 0.0)
+        if t != 0.0:
+            for a in range(Ds.shape[0]):
+                Ds[a, c] -= w[a] * t
+
+
+@kernel(inline=True)
+def shaping_project(Ds, u):
+    """The row's projection normal to ``u`` (:func:`budget_project`): ``Ds ← J Ds``."""
+    _project_rows(Ds, Ds.shape[1], u)

@@ -245,6 +245,10 @@ typedef struct {
     float E_head[6][6];  /* KF2: as E_tilt, with the tilt's error seen through the magnetometer's tilt compensation; the covariance is P_head + E_head */
     float D_head[6][16];  /* KF2: as D_tilt, and the magnetometer's row-2 error 12..14, its delay 15 */
     float X_th[9][6];  /* cov(KF1's error, KF2's): how the tilt's error reaches the heading (error_budget) */
+    float Ds_tilt[9][6];  /* KF1: the error's covariance with the platform's acceleration's shaping states (per axis [u, a]: budget_ext_acc_g; error_budget) */
+    float Ds_head[6][6];  /* KF2: its error's covariance with the same states */
+    float shape_F[2][2];  /* their transition over dt */
+    float shape_Q[2][2];  /* their process noise over dt */
 } dcm_ext_state_t;
 
 typedef struct {
@@ -293,6 +297,8 @@ typedef struct {
     float ext_acc_tau_s;  /* Correlation time τ of the external acceleration (s). */
     float ext_acc_std_g;  /* Stationary std of the external acceleration (g). */
     float budget_acc_noise_g_rthz;  /* The accelerometer's noise density (g/√Hz): as budget_gyro_noise_rad_s_rthz, for acc_noise_g and its adaptive term — here, where the a_e states carry the external acceleration. (ekf_dcm has no such field: its accelerometer variance is its model of the external acceleration, not the sensor's noise.) 0: the filter's own. */
+    float budget_ext_acc_g;  /* The platform's external acceleration as the reported covariance takes it, RMS per body axis (g), in place of the a_e states' own model (ext_acc_std_g, ext_acc_tau_s: first order, with power down to DC, where the tilt cannot tell it from gravity): the acceleration of a velocity that returns to rest (a hand, a walker, an arm), with no power at DC; its spectrum peaks at budget_ext_acc_hz. Negative: the filter's own model; finite. */
+    float budget_ext_acc_hz;  /* Where that acceleration's spectrum peaks (Hz): a critically damped second-order return to rest at this frequency. */
     float r_gyr;  /* gyro variance (rad/s)² */
     float r_acc;  /* accelerometer variance (g²) */
     float r_acc_dyn;  /* accelerometer variance while acceleration is detected (g²) */
@@ -313,9 +319,12 @@ typedef struct {
     float var_bud_md;  /* mean square of a delay uniform on [0, budget_mag_delay_s] (s²) */
     float has_budget;  /* 1 when any error_budget term is set */
     float var_ext;  /* stationary variance of the external acceleration (g²) */
+    float bud_ea_on;  /* 1 when the claim takes the platform's zero-DC acceleration (error_budget) */
+    float var_bud_ea;  /* its variance per axis (g²) */
+    float bud_ea_w0;  /* its spectrum's peak (rad/s) */
 } dcm_ext_params_t;
 
-/* ekf_dcm_ext's default parameters (digest 4418e22ea897) */
+/* ekf_dcm_ext's default parameters (digest dd03412d9ce3) */
 #define DCM_EXT_PARAMS_DEFAULT { \
     .c = { .gyro_bias_from_rest = true, .rest_gyr_tol_rad_s = 0.02f, .rest_acc_tol_m_s2 = 0.5f, .rest_gyr_max_rad_s = 0.1f, .rest_filter_tau_s = 0.05f, .rest_min_s = 0.5f, .rest_max_s = 10.0f, .gravity_m_s2 = 9.80665f, .max_dt_s = 0.5f, .mag_delay_s = 0.0f }, \
     .gyro_noise_rad_s = 0.1f, \
@@ -347,6 +356,8 @@ typedef struct {
     .ext_acc_tau_s = 0.098f, \
     .ext_acc_std_g = 0.158f, \
     .budget_acc_noise_g_rthz = 0.0f, \
+    .budget_ext_acc_g = -1.0f, \
+    .budget_ext_acc_hz = 1.0f, \
     .r_gyr = 0.01f, \
     .r_acc = 0.0024029604f, \
     .r_acc_dyn = 1.0f, \
@@ -366,8 +377,11 @@ typedef struct {
     .var_bud_me = 0.01f, \
     .var_bud_md = 0.000133333333f, \
     .has_budget = 1.0f, \
-    .var_ext = 0.024964f }
+    .var_ext = 0.024964f, \
+    .bud_ea_on = 0.0f, \
+    .var_bud_ea = 0.0f, \
+    .bud_ea_w0 = 6.28318531f }
 
-#define DCM_EXT_PARAMS_DIGEST "4418e22ea897"
+#define DCM_EXT_PARAMS_DIGEST "dd03412d9ce3"
 
 #endif

@@ -60,6 +60,16 @@ class DcmExtParams(DcmParams):
         "the a_e states carry the external acceleration. (ekf_dcm has no such field: its "
         "accelerometer variance is its model of the external acceleration, not the sensor's "
         "noise.) 0: the filter's own.")
+    budget_ext_acc_g: float = Field(
+        -1.0, allow_inf_nan=False, description="The platform's external acceleration as the "
+        "reported covariance takes it, RMS per body axis (g), in place of the a_e states' own "
+        "model (ext_acc_std_g, ext_acc_tau_s: first order, with power down to DC, where the "
+        "tilt cannot tell it from gravity): the acceleration of a velocity that returns to "
+        "rest (a hand, a walker, an arm), with no power at DC; its spectrum peaks at "
+        "budget_ext_acc_hz. Negative: the filter's own model; finite.")
+    budget_ext_acc_hz: float = Field(
+        1.0, gt=0, allow_inf_nan=False, description="Where that acceleration's spectrum "
+        "peaks (Hz): a critically damped second-order return to rest at this frequency.")
     mag_disturbed_noise: float = Field(
         30.0, gt=0, description="As in ekf_dcm: ten times mag_noise, so a field judged "
         "disturbed (dip/norm) is all but ignored.")
