@@ -26,13 +26,30 @@ def _gm(n, sigma, tau, rng, axes=3):
     return x
 
 
-def _trial(sigma_g, tau_s, seconds=600.0, seed=1, noise_g=0.01):
+def _zero_dc(n, sigma, f0, rng, axes=3):
+    """The critically damped return to rest (error_budget's shaping model): per axis
+    ``s = [u, a]``, exactly discretised by the matrix exponential, started stationary."""
+    from scipy.linalg import expm
+
+    w0 = 2 * np.pi * f0
+    F = expm(np.array([[0.0, 1.0], [-w0 * w0, -2.0 * w0]]) / RATE)
+    S = np.diag([sigma**2 / w0**2, sigma**2])
+    lq, ls = np.linalg.cholesky(S - F @ S @ F.T), np.linalg.cholesky(S)
+    s = ls @ rng.normal(size=(2, axes))
+    out = np.empty((n, axes))
+    for k in range(n):
+        out[k] = s[1]
+        s = F @ s + lq @ rng.normal(size=(2, axes))
+    return out
+
+
+def _trial(sigma_g, tau_s, seconds=600.0, seed=1, noise_g=0.01, process=None):
     rng = np.random.default_rng(seed)
     n = int(seconds * RATE)
     t = np.arange(n) / RATE
     euler = np.stack([0.3 * np.sin(0.2 * t), 0.2 * np.sin(0.13 * t), 0.1 * t], axis=1)
     q = euler_to_quat(euler)  # body→ENU, turning slowly
-    a_body = _gm(n, sigma_g, tau_s, rng)
+    a_body = (process or _gm)(n, sigma_g, tau_s, rng)
     world = quat_rotate(q, a_body) * GRAVITY_M_S2
     acc = quat_rotate(quat_conj(q), world + [0.0, 0.0, GRAVITY_M_S2])
     acc += rng.normal(scale=noise_g * GRAVITY_M_S2, size=acc.shape)  # white: lag 0 only
@@ -47,6 +64,28 @@ def test_the_fit_recovers_a_known_gauss_markov_process(sigma, tau):
     assert got["tau_s"] == pytest.approx(tau, rel=0.2)
     assert got["rms_g"] == pytest.approx(np.sqrt(sigma**2 + 0.01**2), rel=0.1)
     assert got["samples"] == len(trial.acc)
+
+
+@pytest.mark.parametrize(("sigma", "f0"), [(0.02, 0.1), (0.15, 0.3), (0.1, 1.0)])
+def test_the_zero_dc_moments_recover_a_known_return_to_rest(sigma, f0):
+    """σ and f₀ = σ/(2π·RMS of the velocity) of the model the claim may take, with a body-fixed
+    accelerometer bias (a ramp once integrated: detrended) and white noise on top (0.01 g a
+    sample, whose random walk in u is taken out). Not above ≈ 1 Hz at this rate: the model is
+    rough at the sample's scale, and the samples' sum then walks away from u (at 1.6 Hz and
+    200 Hz it reads f₀ 10 % low)."""
+    trial, _ = _trial(sigma, f0, seconds=600.0, seed=3, process=_zero_dc)
+    trial.acc = trial.acc + [0.3, -0.2, 0.1]  # 30 mg of bias
+    got = trial_motion(trial)
+    assert got["zdc_sigma_g"] == pytest.approx(sigma, rel=0.1)
+    assert got["zdc_hz"] == pytest.approx(f0, rel=0.15)
+
+
+def test_a_first_order_process_reads_as_a_return_far_slower_than_its_correlation():
+    """The first-order model has power at DC: its velocity wanders, so its f₀ is well below
+    1/(2πτ), where a return to rest with the same correlation would sit."""
+    trial, _ = _trial(0.1, 0.1, seconds=300.0, seed=5, noise_g=0.0)
+    got = trial_motion(trial)
+    assert got["zdc_hz"] < 0.5 / (2 * np.pi * 0.1)
 
 
 def test_breaks_in_the_scored_samples_are_not_bridged():
@@ -81,6 +120,7 @@ def test_evaluate_prints_the_motion_table(tmp_path, capsys, monkeypatch):
     head, _, table = out.partition("External acceleration per trial")
     assert "σ_e g" in table and "1 trials: σ_e" in table
     assert "σ_m rad" in table and "1 trials: σ_m" in table
+    assert "zero-DC σ g" in table and "The zero-DC model per motion group" in table
 
 
 def test_a_trial_without_a_usable_reference_has_no_motion_figures():

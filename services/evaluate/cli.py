@@ -174,8 +174,10 @@ def register(subparsers) -> None:
                    help="also each trial's external acceleration, read off the reference (RMS, "
                    "mean, and the Gauss–Markov σ_e and τ that ekf_dcm_ext's a_e model takes), "
                    "and its magnetometer's heading error (the field's azimuth in the "
-                   "reference's frame about its mean: RMS, Gauss–Markov σ_m and τ_m); "
-                   "services/evaluate/motion.py")
+                   "reference's frame about its mean: RMS, Gauss–Markov σ_m and τ_m), and "
+                   "the zero-DC model of the acceleration the claim may take instead (σ and "
+                   "f₀, with their medians per motion group: budget_ext_acc_g, "
+                   "budget_ext_acc_hz); services/evaluate/motion.py")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_recording_arguments(p)
@@ -602,7 +604,8 @@ def run(args) -> int:
         from .motion import format_motion, trial_motion
 
         result["motion"] = {t.name: trial_motion(t) for t in trials}
-        sys.stdout.write("\n" + format_motion(result["motion"]))
+        sys.stdout.write("\n" + format_motion(result["motion"],
+                                               {t.name: list(t.groups) for t in trials}))
     if args.nees:
         sys.stdout.write("\n" + _consistency(args, filters, trials, sims, params, result))
     if args.json:

@@ -231,10 +231,12 @@ def _params_for(variant: str, params, run: TruthRun):
     from triax.services.estimate import filter_class
     from triax.services.estimate.error_budget import fields_of
 
+    from .sim_suite import for_variant
+
     fields = fields_of(filter_class(variant).Params)
     if not (run.budget and fields):
         return params
-    return {**_as_dict(params), **{k: v for k, v in run.budget.items() if k in fields}}
+    return {**_as_dict(params), **for_variant(run.budget, fields)}
 
 
 def suite_consistency(variants: list[str], truth_runs: list[TruthRun],

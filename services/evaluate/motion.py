@@ -15,6 +15,14 @@ reference's yaw zero and the declination are constants) is the heading error the
 alone would give. Its RMS and Gauss–Markov σ and τ say how disturbed a recording's field is,
 and on what time scale — what a magnetometer-error state would have to model.
 
+The same acceleration read as the zero-DC model the claim may take instead
+(``budget_ext_acc_g``, ``budget_ext_acc_hz``; services/estimate/error_budget.py): the
+acceleration of a velocity ``u`` that returns to rest, critically damped at ω₀, whose stationary
+variances obey ``var(u) = var(a)/ω₀²``. So σ is the acceleration's RMS about its mean and
+f₀ = σ / (2π·RMS(u)), ``u`` its integral over each stretch of scored samples, detrended (an
+accelerometer bias integrates to a ramp): the ratio of the platform's acceleration to its
+velocity, two moments, no fit (white noise taken out of both, :func:`zero_dc`).
+
 ``triax evaluate --motion`` prints them per trial (docs/accuracy.md).
 """
 
@@ -98,14 +106,56 @@ def gauss_markov(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[floa
     return float(np.sqrt(c[1])), float((j - 1 + (lo + 1) / (lo - hi)) / rate_hz)
 
 
+def _segments(valid: np.ndarray) -> list[tuple[int, int]]:
+    """The ``[start, stop)`` of each run of valid samples."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2], strict=True))
+
+
+def zero_dc(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[float, float]:
+    """``(σ, f₀)`` of the zero-DC model fitted to one axis by its moments (module docstring);
+    NaN with fewer than a second's valid samples in stretches of at least that. The white
+    noise (the accelerometer's, the reference's jitter) is taken out of both: σ² is the
+    autocovariance extrapolated to lag 0 from lags 1 and 2, ``2c₁ − c₂`` (the model's own
+    autocovariance falls linearly at first: it is rough, and lag 1 alone loses 10 % at
+    1.6 Hz and 200 Hz), the noise ``c₀`` less that; and the random walk the noise's integral
+    makes, ``σ_n²·dt·T/15`` once detrended over a stretch of T, leaves var(u)."""
+    segs = [(a, b) for a, b in _segments(valid) if b - a >= rate_hz]
+    if not segs:
+        return float("nan"), float("nan")
+    mean = np.concatenate([x[a:b] for a, b in segs]).mean()
+    s0 = s1 = s2 = su = walk = 0.0
+    n = n1 = n2 = 0
+    for a, b in segs:
+        d = x[a:b] - mean
+        u = np.cumsum(d) / rate_hz
+        t = np.arange(b - a)
+        u = u - np.polyval(np.polyfit(t, u, 1), t)
+        s0, s1, s2 = s0 + (d * d).sum(), s1 + (d[1:] * d[:-1]).sum(), s2 + (d[2:] * d[:-2]).sum()
+        su += (u * u).sum()
+        n, n1, n2 = n + (b - a), n1 + (b - a - 1), n2 + (b - a - 2)
+        walk += (b - a) * (b - a) / (15.0 * rate_hz * rate_hz)  # Σ n_seg · dt·T_seg/15
+    var_a = max(2.0 * s1 / n1 - s2 / n2, 0.0)
+    var_u = su / n - max(s0 / n - var_a, 0.0) * walk / n
+    if not (var_a > 0.0 and var_u > 0.0):
+        return float(np.sqrt(var_a)), float("nan")
+    return float(np.sqrt(var_a)), float(np.sqrt(var_a / var_u) / (2 * np.pi))
+
+
 def trial_motion(trial) -> dict[str, float]:
     """One trial's external acceleration: ``rms_g`` (about 0, as a_e's model has it),
     ``mean_g`` (the largest per-axis mean), ``sigma_g`` and ``tau_s`` of the Gauss–Markov
     fit (RMS σ over the axes, median τ), ``samples`` used; and its magnetometer's heading
     error: ``mag_rms_deg``, and ``mag_sigma_rad``, ``mag_tau_s`` of its Gauss–Markov fit (NaN
-    without a magnetometer)."""
+    without a magnetometer); ``zdc_sigma_g`` and ``zdc_hz``, the zero-DC model's σ (RMS over
+    the axes) and f₀ (of the axes' pooled moments)."""
     a, valid = external_acceleration_g(trial)
     fits = [gauss_markov(a[:, i], valid, trial.rate_hz) for i in range(3)]
+    zdc = [zero_dc(a[:, i], valid, trial.rate_hz) for i in range(3)]
+    zs = float(np.sqrt(np.mean([s * s for s, _ in zdc])))
+    # pooled: f₀ = RMS(a)/(2π RMS(u)) over the three axes together
+    zu = np.mean([(s / (2 * np.pi * f)) ** 2 for s, f in zdc if f > 0]) if any(
+        f > 0 for _, f in zdc) else float("nan")
     n = int(valid.sum())
     e, mvalid = magnetic_heading_error_rad(trial)
     nm = int(mvalid.sum())
@@ -120,6 +170,8 @@ def trial_motion(trial) -> dict[str, float]:
         "mag_rms_deg": float(np.degrees(np.sqrt(np.mean(e[mvalid] ** 2)))) if nm else nan,
         "mag_sigma_rad": m_sigma,
         "mag_tau_s": m_tau,
+        "zdc_sigma_g": zs,
+        "zdc_hz": float(zs / (2 * np.pi * np.sqrt(zu))) if zu > 0 else float("nan"),
     }
 
 
@@ -134,22 +186,48 @@ def _spread(rows, sigma_key: str, tau_key: str, what: str, unit: str) -> str | N
             f" s (median {np.median(tau[ok]):.3f})")
 
 
-def format_motion(rows: dict[str, dict[str, float]]) -> str:
-    """The per-trial table of :func:`trial_motion`, and the spread across the trials."""
+def zero_dc_by_group(rows: dict[str, dict[str, float]],
+                     groups: dict[str, list[str]]) -> dict[str, tuple[float, float, int]]:
+    """Per ``motion:`` group (a sim profile, a BROAD family): the medians of the zero-DC
+    model's σ and f₀ over its trials, and their number — a platform's statement of its
+    motion (sim_suite.PLATFORM_MOTION)."""
+    out = {}
+    for g in dict.fromkeys(g for name in rows for g in groups.get(name, ())
+                           if g.startswith("motion:")):
+        v = [(rows[n]["zdc_sigma_g"], rows[n]["zdc_hz"]) for n in rows
+             if g in groups.get(n, ()) and np.isfinite(rows[n]["zdc_hz"])]
+        if v:
+            out[g] = (float(np.median([a for a, _ in v])), float(np.median([b for _, b in v])),
+                      len(v))
+    return out
+
+
+def format_motion(rows: dict[str, dict[str, float]],
+                  groups: dict[str, list[str]] | None = None) -> str:
+    """The per-trial table of :func:`trial_motion`, the spread across the trials, and
+    (``groups``: each trial's) the zero-DC model's medians per motion group."""
     width = max([len(n) for n in rows] + [5])
-    rule = "-" * (width + 66)
+    rule = "-" * (width + 87)
     lines = ["External acceleration per trial (from the reference: R·f + g, body frame; the "
              "Gauss–Markov fit is ekf_dcm_ext's a_e model), and the magnetometer's heading "
              "error (the field's azimuth in the reference's frame, about its mean)",
              f"{'trial':<{width}}  {'RMS g':>7}  {'mean g':>7}  {'σ_e g':>7}  {'τ s':>6}"
-             f"  {'mag RMS °':>9}  {'σ_m rad':>7}  {'τ_m s':>6}",
+             f"  {'mag RMS °':>9}  {'σ_m rad':>7}  {'τ_m s':>6}  {'zero-DC σ g':>11}"
+             f"  {'f₀ Hz':>6}",
              rule]
     for name, r in rows.items():
         lines.append(f"{name:<{width}}  {r['rms_g']:7.3f}  {r['mean_g']:7.3f}  "
                      f"{r['sigma_g']:7.3f}  {r['tau_s']:6.3f}  {r['mag_rms_deg']:9.2f}  "
-                     f"{r['mag_sigma_rad']:7.3f}  {r['mag_tau_s']:6.2f}")
+                     f"{r['mag_sigma_rad']:7.3f}  {r['mag_tau_s']:6.2f}  "
+                     f"{r['zdc_sigma_g']:11.3f}  {r['zdc_hz']:6.3f}")
     spreads = [_spread(rows, "sigma_g", "tau_s", "σ_e", "g"),
                _spread(rows, "mag_sigma_rad", "mag_tau_s", "σ_m", "rad")]
     if any(spreads):
         lines += [rule, *[x for x in spreads if x]]
+    by = zero_dc_by_group(rows, groups or {})
+    if by:
+        lines += [rule, "The zero-DC model per motion group (medians; budget_ext_acc_g, "
+                  "budget_ext_acc_hz):"]
+        lines += [f"  {g[7:]:<16} σ {a:.3f} g  f₀ {f:.3f} Hz  ({k} trials)"
+                  for g, (a, f, k) in by.items()]
     return "\n".join(lines) + "\n"

@@ -94,12 +94,23 @@ def entries(n: int, seed: int = 0) -> list[Entry]:
     return out
 
 
-#: the platform's sustained acceleration (std per body axis in g, correlation time in s), as a
-#: user would state it for the platform the IMU rides: ordinary driving accelerates and brakes
-#: at 1–4 m/s² and turns at up to 4 m/s², in phases of 2–8 s about half the time (≈ 1 m/s² RMS
-#: per horizontal axis); a hand, a walker and a turntable accelerate for less than the a_e
-#: states' correlation time, which their model covers
+#: each platform's external acceleration as the claim takes it (``budget_ext_acc_g`` in g per
+#: body axis, ``budget_ext_acc_hz``): the zero-DC model of a velocity that returns to rest,
+#: read off the truth by its two moments — the medians per profile over suite seed 0 of
+#: ``triax evaluate --sim-suite 64 --motion`` (services/evaluate/motion.py), what a user would
+#: measure on a recording of their platform. A vehicle's return is slow (0.06 Hz: phases of
+#: seconds of accelerating and braking), so this covers its sustained acceleration too
+PLATFORM_MOTION = {"handheld": (0.174, 0.275), "walking": (0.116, 1.603),
+                   "vehicle": (0.114, 0.064), "turntable": (0.015, 0.097)}
+#: the same platform stated for a claim without a_e states (ekf_dcm, whose accelerometer
+#: variance is its model of the short accelerations): only what outlasts them, as a
+#: first-order process (std per body axis in g, correlation time in s). Ordinary driving
+#: accelerates and brakes at 1–4 m/s² and turns at up to 4 m/s², in phases of 2–8 s about
+#: half the time (≈ 1 m/s² RMS per horizontal axis); a hand, a walker and a turntable have none
 PLATFORM_ACC = {"vehicle": (0.1, 4.0)}
+#: the budget fields a claim with the zero-DC model does not take besides it (it is the
+#: platform's whole acceleration)
+FIRST_ORDER = ("budget_platform_acc_g", "budget_platform_acc_tau_s")
 
 
 def datasheet_budget(errors: str, duration_s: float, profile: str) -> dict[str, float]:
@@ -122,7 +133,9 @@ def datasheet_budget(errors: str, duration_s: float, profile: str) -> dict[str, 
       accelerometer variance is of the external acceleration; docs/accuracy.md);
     - the motion: no white angular acceleration (``budget_ang_acc_psd`` 0), as for any rigid
       body: the simulator's motions, taps' jolts too, have a continuous angular velocity; the
-      platform's sustained acceleration, :data:`PLATFORM_ACC` (none but a vehicle's).
+      platform's external acceleration, :data:`PLATFORM_MOTION`, in place of the a_e states'
+      own first-order model (``ekf_dcm_ext``), or for a claim without such states
+      (``ekf_dcm``) its sustained part, :data:`PLATFORM_ACC` (:func:`for_variant`).
     """
     from triax.services.ingest.sim import _INC, ERROR_MODELS
     from triax.services.ingest.sim import _TOT as _TOT_GAUSS
@@ -148,7 +161,17 @@ def datasheet_budget(errors: str, duration_s: float, profile: str) -> dict[str, 
         "budget_ang_acc_psd": 0.0,
         "budget_platform_acc_g": PLATFORM_ACC.get(profile, (0.0, 4.0))[0],
         "budget_platform_acc_tau_s": PLATFORM_ACC.get(profile, (0.0, 4.0))[1],
+        "budget_ext_acc_g": PLATFORM_MOTION[profile][0],
+        "budget_ext_acc_hz": PLATFORM_MOTION[profile][1],
     }
+
+
+def for_variant(budget: dict[str, float], fields) -> dict[str, float]:
+    """The budget a variant with the budget ``fields`` takes: its own fields, and the
+    first-order platform term only where the zero-DC model is not one of them."""
+    zero_dc = "budget_ext_acc_g" in fields
+    return {k: v for k, v in budget.items()
+            if k in fields and not (zero_dc and k in FIRST_ORDER)}
 
 
 def simulate_entry(e: Entry):
