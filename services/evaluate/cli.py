@@ -83,8 +83,9 @@ def _nees_arg(p) -> None:
                    "budget (budget_*: the sensor errors their covariance allows for, and the "
                    "sensors' noise densities it takes in place of the filter's tuned "
                    "variances) per recording from its chip's error model, as its datasheet "
-                   "would give it, and from its platform (no white angular acceleration; a "
-                   "vehicle's sustained acceleration), over their defaults and --params "
+                   "would give it, and from its platform (no white angular acceleration; "
+                   "for ekf_dcm_ext the platform's zero-DC external acceleration, for ekf_dcm "
+                   "a vehicle's sustained acceleration), over their defaults and --params "
                    "(sim_suite.datasheet_budget)")
 
 
