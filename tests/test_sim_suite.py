@@ -219,6 +219,31 @@ def test_verdicts_name_the_recordings_a_pooled_mean_hides():
     assert by["heading"].worst == (("over", 4.0),)
 
 
+def test_verdicts_judge_every_second_at_least_half_the_recordings_reach():
+    """Recordings of different lengths: a second is judged while at least half of them last,
+    with the band of those present, not only up to the shortest one's end — an error late in
+    a long recording is seen (it was not while the grid stopped at the shortest)."""
+    from triax.services.evaluate.consistency import band, verdicts
+
+    def run(n, late=None):
+        tilt = np.full(n, 2.0)
+        if late is not None:
+            tilt[late:] = 200.0  # overconfident after `late` s
+        return {"t_s": np.arange(float(n)), "tilt": tilt, "heading": np.full(n, 1.0)}
+
+    # four recordings of 20, 30, 40, 40 s: 0–29 s have ≥ 2 of them, 30–39 s two as well
+    runs = [run(20), run(30), run(40, late=30), run(40)]
+    tilt = next(v for v in verdicts("eskf", runs) if v.check == "tilt")
+    assert tilt.grid == 40
+    assert tilt.mean_anees == pytest.approx((30 * 2.0 + 10 * (200.0 + 2.0) / 2) / 40)
+    assert not tilt.consistent and tilt.worst[0][1] > 10
+    # where fewer than half remain the seconds are left out: 20 and 60 s of four
+    short = [run(20), run(20), run(20), run(60, late=30)]
+    tilt = next(v for v in verdicts("eskf", short) if v.check == "tilt")
+    assert tilt.grid == 20 and tilt.mean_anees == pytest.approx(2.0) and tilt.consistent
+    assert band(2, 2) != band(2, 4)  # the band follows the number present
+
+
 def test_the_band_test_passes_a_consistent_covariance_and_fails_a_wrong_one():
     """NEES drawn as a consistent filter's would be (χ² of n, independent recordings) pass
     Bar-Shalom's test; the same with the covariance 1.5 × too small, or 1.5 × too large, fail."""
@@ -241,10 +266,10 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_with_each_chips_budget_is_in_its_ba
     and disturbance) of seed 0, each recording's error budget from its chip's and its
     platform's datasheet (:func:`.sim_suite.datasheet_budget`, what a user would set): the
     tilt's and the heading's mean ANEES inside their 95 % bands, each motion profile's tilt at
-    most 5 % above its band's upper edge (the vehicles' is at it: 3.10 against 3.09), and no
-    recording's tilt NEES / n above 5 (the worst, 4.51, is the warming chip walking, sim006:
+    most its band's upper edge (the vehicles' is near it: 3.06 against 3.09), and no
+    recording's tilt NEES / n above 5 (the worst, 4.09, is the warming chip walking, sim006:
     a bias that grows with temperature, which the budget takes as one σ for the whole
-    recording; the next is 2.81). The
+    recording; the next is 2.77, and no other may pass 3.5). The
     tilt was pessimistic (0.90 against 1.54–2.52) while the claim took the a_e states' own
     first-order model, whose power reaches DC: the platform's zero-DC acceleration
     (``budget_ext_acc_g``, ``budget_ext_acc_hz``; sim_suite.PLATFORM_MOTION) puts it in."""
@@ -264,8 +289,7 @@ def test_ekf_dcm_ext_nees_on_the_whole_suite_with_each_chips_budget_is_in_its_ba
     assert len(profiles) == 4
     for g in profiles:
         tilt = next(c for c in res[g] if c["check"] == "tilt")
-        assert tilt["mean_anees"] <= 1.05 * tilt["band"][1], (g, tilt["mean_anees"],
-                                                              tilt["band"])
+        assert tilt["mean_anees"] <= tilt["band"][1], (g, tilt["mean_anees"], tilt["band"])
 
 
 def test_evaluate_nees_runs_with_the_mag_delay_the_scored_run_has(tmp_path, monkeypatch):

@@ -19,15 +19,17 @@ freedom *n*):
   errors), ``(P_tilt + E_tilt)[6:9, 6:9]``.
 
 The verdict is Bar-Shalom's: at each grid time *k* (1 s apart, from 5 s after the rest — a
-recording's start when the rest is not known — to the shortest recording's end) the mean
-NEES over the *M* recordings, ``ANEES_k``; if the covariance is right, ``M·ANEES_k ~
-χ²(n·M)``, so ``ANEES_k`` lies in ``[χ²_{nM}(0.025)/M, χ²_{nM}(0.975)/M]`` 95 % of the time.
+recording's start when the rest is not known — for as long as at least half of the
+recordings last) the mean NEES over the *M* recordings present, ``ANEES_k``; if the
+covariance is right, ``M·ANEES_k ~ χ²(n·M)``, so ``ANEES_k`` lies in
+``[χ²_{nM}(0.025)/M, χ²_{nM}(0.975)/M]`` 95 % of the time.
 Reported: the mean ANEES over the grid (n when consistent), the band, and the fraction of grid
 times inside it; **consistent** when the mean ANEES is inside the band and at least 90 % of the
 grid times are (their errors are correlated from one second to the next, so the fraction
-varies more than a binomial's). Where a reference is missing (an optical dropout) a grid time
-takes the recordings that have it, with the band of their number, if at least half of them
-do; otherwise it is left out.
+varies more than a binomial's). Where a recording has ended, or its reference is missing (an
+optical dropout), a grid time takes the recordings that have it, with the band of their
+number, if at least half of them do; otherwise it is left out. (Until session 33 the grid
+stopped at the shortest recording's end, and an error late in a longer one was never seen.)
 
 A mean over many recordings can sit in the band while no recording is consistent — one
 covariance too small on some, too large on others. So each verdict also gives every
@@ -197,13 +199,15 @@ def verdicts(variant: str, runs: list[dict], names: list[str] | None = None,
              worst: int = 3) -> list[Verdict]:
     """Bar-Shalom's test of each check over the runs (module docstring); ``names`` (one per
     run) name the ``worst`` recordings."""
-    k = min(len(r["t_s"]) for r in runs)
+    k = max(len(r["t_s"]) for r in runs)
     names = names or [f"#{i}" for i in range(len(runs))]
     out = []
     for check, dof in CHECKS[variant].items():
         if check not in runs[0]:
             continue
-        m = np.stack([r[check][:k] for r in runs])
+        m = np.full((len(runs), k), np.nan)
+        for i, r in enumerate(runs):
+            m[i, :len(r[check])] = r[check]
         have = np.isfinite(m)
         count = have.sum(axis=0)  # the recordings with a value, at each grid time
         ok = count >= math.ceil(len(runs) / 2)
