@@ -437,10 +437,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         init_row(x1, s.P_tilt, c3, p.var_tilt0, p.r_gyr, p.var_ext if ext else 0.0)
         init_row(x2, s.P_head, c2, p.var_head0 if has_mag else 1.0, p.r_gyr, 0.0)
         s.E_tilt[:] = 0.0
-        if ext:  # noqa: SIM102 (numba prunes on ext alone)
-            if p.bud_ea_on > 0.0:
-                B.shaping_init(s.E_tilt, s.Ds_tilt, 6, p.var_bud_ea, p.var_ext)
-                s.Ds_head[:] = 0.0
+        if ext and p.bud_ea_on > 0.0:
+            B.shaping_init(s.E_tilt, s.Ds_tilt, s.Ds_head, 6, p.var_bud_ea, p.var_ext)
         s.D_tilt[:] = 0.0
         s.E_head[:] = 0.0
         s.D_head[:] = 0.0
@@ -480,9 +478,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                             if p.var_bud_pa > 0.0 else 1.0)
             s.adapt_alpha = K.lowpass_alpha(dt, p.acc_adaptive_tau_s)
             s.r_scale = 1.0 / (dt * p.noise_rate_hz) if p.noise_rate_hz > 0.0 else 1.0
-            if ext:  # noqa: SIM102 (numba prunes on ext alone)
-                if p.bud_ea_on > 0.0:
-                    B.shaping_transition(s.shape_F, s.shape_Q, p.bud_ea_w0, p.var_bud_ea, dt)
+            if ext and p.bud_ea_on > 0.0:
+                B.shaping_transition(s.shape_F, s.shape_Q, p.bud_ea_w0, p.var_bud_ea, dt)
         rs = s.r_scale  # white sensor noise: its per-sample variance scales as 1/dt
         decay = s.ext_decay
         q_ext = p.var_ext * (1.0 - decay * decay) if ext else 0.0
@@ -490,25 +487,22 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         if budget:
             budget_predict(x1, s.E_tilt, s.D_tilt, s.X_th, w.M, dt, decay, 1.0, s.plat_decay,
                            p.bud_dq)
-        # the claim's platform acceleration (ekf_dcm has no such states: the branches are
-        # compiled for ekf_dcm_ext only)
-        shaping = False
-        if ext:
-            shaping = budget and p.bud_ea_on > 0.0
-            if shaping:
-                phi_rows(x1, s.Ds_tilt, w.M, dt, decay)
-                B.shaping_predict(s.E_tilt, s.Ds_tilt, s.X_th, s.Ds_head, s.shape_F, s.shape_Q,
-                                  6, decay, p.bud_ea_w0, p.var_bud_ea, q_ext)
+        # the claim's platform acceleration (on implies the budget on). ekf_dcm has no such
+        # states: every branch on them tests the constant ext first, which numba prunes
+        shaping = ext and p.bud_ea_on > 0.0
+        if ext and shaping:
+            phi_rows(x1, s.Ds_tilt, w.M, dt, decay)
+            B.shaping_predict(s.E_tilt, s.Ds_tilt, s.X_th, s.Ds_head, s.shape_F, s.shape_Q,
+                              6, decay, p.bud_ea_w0, p.var_bud_ea, q_ext)
         row_predict(x1, P1, w.M, p.ang_acc_psd, decay, q_ext, dt)
         fuse_rate(x1, P1, U, W, gyr, rs * p.r_gyr)
         if budget:
             dr = B.noise_excess(p.var_bud_gn, dt, rs * p.r_gyr)
             B.budget_gyro(s.E_tilt, s.D_tilt, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs, s.X_th,
                           s.D_head, dr)
-        if ext:  # noqa: SIM102 (numba prunes on ext alone)
-            if shaping:
-                for t in range(3):
-                    B.shaping_gain(s.Ds_tilt, W[t], 3 + t, -1)
+        if ext and shaping:
+            for t in range(3):
+                B.shaping_gain(s.Ds_tilt, W[t], 3 + t, -1)
         m = 3
         g = p.gravity_m_s2
         z[0], z[1], z[2] = -acc[0] / g, -acc[1] / g, -acc[2] / g
@@ -544,19 +538,17 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
                     dr = B.noise_excess(p.var_bud_an, dt, r_acc)
                     B.budget_acc(s.E_tilt, s.D_tilt, w.V, W, 6 if ext else -1, p.var_bud_ab,
                                  p.var_bud_pa, s.X_th, s.D_head, dr)
-                if ext:  # noqa: SIM102 (numba prunes on ext alone)
-                    if shaping:
-                        for t in range(3):
-                            B.shaping_gain(s.Ds_tilt, W[3 + t], t, 6 + t)
+                if ext and shaping:
+                    for t in range(3):
+                        B.shaping_gain(s.Ds_tilt, W[3 + t], t, 6 + t)
         else:
             flags |= K.F_ACC_REJECTED
         downdate(P1, U, W, m)
         K.normalize3(x1[0:3])
         if budget:
             B.budget_project(s.E_tilt, s.D_tilt, s.X_th, x1[0:3])
-        if ext:  # noqa: SIM102 (numba prunes on ext alone)
-            if shaping:
-                B.shaping_project(s.Ds_tilt, x1[0:3])
+        if ext and shaping:
+            B.shaping_project(s.Ds_tilt, x1[0:3])
         return flags
 
     @kernel
@@ -572,11 +564,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             # s.plat_decay: set by tilt(), which runs first
             budget_predict(x2, s.E_head, s.D_head, s.X_th.T, w.M, dt, 1.0, md, s.plat_decay,
                            p.bud_dq)
-        shaping = False
-        if ext:
-            shaping = budget and p.bud_ea_on > 0.0
-            if shaping:
-                phi_rows(x2, s.Ds_head, w.M, dt, 1.0)
+        shaping = ext and p.bud_ea_on > 0.0
+        if ext and shaping:
+            phi_rows(x2, s.Ds_head, w.M, dt, 1.0)
         row_predict(x2, P2, w.M, p.ang_acc_psd, 1.0, 0.0, dt)
         rs = s.r_scale  # set by tilt(), which runs first
         fuse_rate(x2, P2, U, W, gyr, rs * p.r_gyr)
@@ -584,10 +574,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             dr = B.noise_excess(p.var_bud_gn, dt, rs * p.r_gyr)
             B.budget_gyro(s.E_head, s.D_head, w.V, W, gyr, p.var_bud_gb, p.var_bud_gs,
                           s.X_th.T, s.D_tilt, dr)
-        if ext:  # noqa: SIM102 (numba prunes on ext alone)
-            if shaping:
-                for t in range(3):
-                    B.shaping_gain(s.Ds_head, W[t], 3 + t, -1)
+        if ext and shaping:
+            for t in range(3):
+                B.shaping_gain(s.Ds_head, W[t], 3 + t, -1)
         c3 = s.x_tilt[0:3]
         nh = K.north_row(mag, c3, c1) if use_mag else 0.0
         if not nh > 1e-9:
@@ -615,9 +604,8 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
             dr = B.noise_excess(p.var_bud_mn / (nh * nh), 1.0, r_mag)
             B.budget_mag(s.E_head, s.D_head, w.V, W, p.var_bud_me, w.g_delay, p.var_bud_md,
                          s.X_th.T, s.P_tilt, s.E_tilt, s.D_tilt, w.Gam, dr)
-        if ext:  # noqa: SIM102 (numba prunes on ext alone)
-            if shaping:
-                B.shaping_mag(s.Ds_head, s.Ds_tilt, W, w.Gam)
+        if ext and shaping:
+            B.shaping_mag(s.Ds_head, s.Ds_tilt, W, w.Gam, w.V[0, :B.NS * 3])
         downdate(P2, U, W, 6)
         return flags
 
@@ -630,10 +618,9 @@ def make_cascade(ext: bool, gain_triple=K.gain_triple, downdate=K.downdate):
         if p.has_budget > 0.0:
             B.budget_project(s.E_head, s.D_head, s.X_th.T, c3)
             B.budget_project(s.E_head, s.D_head, s.X_th.T, c2)
-            if ext:  # noqa: SIM102 (numba prunes on ext alone)
-                if p.bud_ea_on > 0.0:
-                    B.shaping_project(s.Ds_head, c3)
-                    B.shaping_project(s.Ds_head, c2)
+            if ext and p.bud_ea_on > 0.0:
+                B.shaping_project(s.Ds_head, c3)
+                B.shaping_project(s.Ds_head, c2)
         K.quat_from_rows(c1, c2, c3, s.q)
         return flags
 

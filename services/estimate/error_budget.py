@@ -309,19 +309,19 @@ def shaping_transition(F, Q, w0, var_a, dt):
     F[1, 0] = -e * w0 * w0 * dt
     F[1, 1] = e * (1.0 - w0 * dt)
     s0, s1 = var_a / (w0 * w0), var_a
-    for i in range(2):
-        for j in range(2):
-            Q[i, j] = ((s0 if i == j and i == 0 else 0.0) + (s1 if i == j and i == 1 else 0.0)
-                       - F[i, 0] * s0 * F[j, 0] - F[i, 1] * s1 * F[j, 1])
+    Q[0, 0] = s0 - F[0, 0] * s0 * F[0, 0] - F[0, 1] * s1 * F[0, 1]
+    Q[1, 1] = s1 - F[1, 0] * s0 * F[1, 0] - F[1, 1] * s1 * F[1, 1]
+    Q[0, 1] = -F[0, 0] * s0 * F[1, 0] - F[0, 1] * s1 * F[1, 1]
+    Q[1, 0] = Q[0, 1]
 
 
 @kernel(inline=True)
-def shaping_init(E, Ds, g0, var_a, var_model):
+def shaping_init(E, Ds, Dh, g0, var_a, var_model):
     """At the start: the a_e states' error is the acceleration itself (their estimate is 0), of
-    variance σ² where P took ``var_model``; rows ``g0..g0+2`` the a_e states."""
-    for a in range(Ds.shape[0]):
-        for c in range(Ds.shape[1]):
-            Ds[a, c] = 0.0
+    variance σ² where P took ``var_model``; rows ``g0..g0+2`` the a_e states. KF2's error is
+    not yet correlated with it (``Dh`` = 0)."""
+    Ds[:] = 0.0
+    Dh[:] = 0.0
     for t in range(3):
         Ds[g0 + t, NS * t + 1] = var_a
         E[g0 + t, g0 + t] += var_a - var_model
@@ -362,16 +362,14 @@ def _step(Y, c, F):
 
 
 @kernel(inline=True)
-def shaping_mag(Dh, Ds, W, Gam):
+def shaping_mag(Dh, Ds, W, Gam, c):
     """KF2's magnetometer rows 3..5 (``h = e_t``, gain ``W[3 + t]``), whose error holds the
-    tilt's, ``Γ[t]·x̃1[0:3]``: ``Dh ← (I − w hᵀ) Dh − w Γ[t] Ds[0:3]``."""
+    tilt's, ``Γ[t]·x̃1[0:3]``: :func:`budget_cross` with that error's covariance with s,
+    ``c = Γ[t]·Ds[0:3]`` (``c``: scratch of Dh's width)."""
     for t in range(3):
-        w = W[3 + t]
-        for c in range(Dh.shape[1]):
-            v = Dh[t, c] + Gam[t, 0] * Ds[0, c] + Gam[t, 1] * Ds[1, c] + Gam[t, 2] * Ds[2, c]
-            if v != 0.0:
-                for a in range(Dh.shape[0]):
-                    Dh[a, c] -= w[a] * v
+        for k in range(Dh.shape[1]):
+            c[k] = Gam[t, 0] * Ds[0, k] + Gam[t, 1] * Ds[1, k] + Gam[t, 2] * Ds[2, k]
+        budget_cross(Dh, W[3 + t], t, -1, c)
 
 
 @kernel(inline=True)
