@@ -112,14 +112,9 @@ def _segments(valid: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(edges[::2], edges[1::2], strict=True))
 
 
-def zero_dc(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[float, float]:
-    """``(σ, f₀)`` of the zero-DC model fitted to one axis by its moments (module docstring);
-    NaN with fewer than a second's valid samples in stretches of at least that. The white
-    noise (the accelerometer's, the reference's jitter) is taken out of both: σ² is the
-    autocovariance extrapolated to lag 0 from lags 1 and 2, ``2c₁ − c₂`` (the model's own
-    autocovariance falls linearly at first: it is rough, and lag 1 alone loses 10 % at
-    1.6 Hz and 200 Hz), the noise ``c₀`` less that; and the random walk the noise's integral
-    makes, ``σ_n²·dt·T/15`` once detrended over a stretch of T, leaves var(u)."""
+def _zero_dc_moments(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[float, float]:
+    """``(var(a), var(u))`` of one axis, white noise taken out (:func:`zero_dc`); NaN with
+    fewer than a second's valid samples in stretches of at least that."""
     segs = [(a, b) for a, b in _segments(valid) if b - a >= rate_hz]
     if not segs:
         return float("nan"), float("nan")
@@ -136,10 +131,25 @@ def zero_dc(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[float, fl
         n, n1, n2 = n + (b - a), n1 + (b - a - 1), n2 + (b - a - 2)
         walk += (b - a) * (b - a) / (15.0 * rate_hz * rate_hz)  # Σ n_seg · dt·T_seg/15
     var_a = max(2.0 * s1 / n1 - s2 / n2, 0.0)
-    var_u = su / n - max(s0 / n - var_a, 0.0) * walk / n
+    return var_a, su / n - max(s0 / n - var_a, 0.0) * walk / n
+
+
+def _sigma_hz(var_a: float, var_u: float) -> tuple[float, float]:
+    """σ and f₀ = σ/(2π·RMS(u)) from the two moments (f₀ NaN unless both are positive)."""
     if not (var_a > 0.0 and var_u > 0.0):
         return float(np.sqrt(var_a)), float("nan")
     return float(np.sqrt(var_a)), float(np.sqrt(var_a / var_u) / (2 * np.pi))
+
+
+def zero_dc(x: np.ndarray, valid: np.ndarray, rate_hz: float) -> tuple[float, float]:
+    """``(σ, f₀)`` of the zero-DC model fitted to one axis by its moments (module docstring);
+    NaN with fewer than a second's valid samples in stretches of at least that. The white
+    noise (the accelerometer's, the reference's jitter) is taken out of both: σ² is the
+    autocovariance extrapolated to lag 0 from lags 1 and 2, ``2c₁ − c₂`` (the model's own
+    autocovariance falls linearly at first: it is rough, and lag 1 alone loses 10 % at
+    1.6 Hz and 200 Hz), the noise ``c₀`` less that; and the random walk the noise's integral
+    makes, ``σ_n²·dt·T/15`` once detrended over a stretch of T, leaves var(u)."""
+    return _sigma_hz(*_zero_dc_moments(x, valid, rate_hz))
 
 
 def trial_motion(trial) -> dict[str, float]:
@@ -151,11 +161,11 @@ def trial_motion(trial) -> dict[str, float]:
     the axes) and f₀ (of the axes' pooled moments)."""
     a, valid = external_acceleration_g(trial)
     fits = [gauss_markov(a[:, i], valid, trial.rate_hz) for i in range(3)]
-    zdc = [zero_dc(a[:, i], valid, trial.rate_hz) for i in range(3)]
-    zs = float(np.sqrt(np.mean([s * s for s, _ in zdc])))
-    # pooled: f₀ = RMS(a)/(2π RMS(u)) over the three axes together
-    zu = np.mean([(s / (2 * np.pi * f)) ** 2 for s, f in zdc if f > 0]) if any(
-        f > 0 for _, f in zdc) else float("nan")
+    # pooled over the axes: σ² the mean var(a), var(u) the mean over the axes that have one
+    moments = [_zero_dc_moments(a[:, i], valid, trial.rate_hz) for i in range(3)]
+    used = [vu for va, vu in moments if va > 0.0 and vu > 0.0]
+    zs, zf = _sigma_hz(float(np.mean([va for va, _ in moments])),
+                       float(np.mean(used)) if used else float("nan"))
     n = int(valid.sum())
     e, mvalid = magnetic_heading_error_rad(trial)
     nm = int(mvalid.sum())
@@ -171,7 +181,7 @@ def trial_motion(trial) -> dict[str, float]:
         "mag_sigma_rad": m_sigma,
         "mag_tau_s": m_tau,
         "zdc_sigma_g": zs,
-        "zdc_hz": float(zs / (2 * np.pi * np.sqrt(zu))) if zu > 0 else float("nan"),
+        "zdc_hz": zf,
     }
 
 
@@ -188,7 +198,7 @@ def _spread(rows, sigma_key: str, tau_key: str, what: str, unit: str) -> str | N
 
 def zero_dc_by_group(rows: dict[str, dict[str, float]],
                      groups: dict[str, list[str]]) -> dict[str, tuple[float, float, int]]:
-    """Per ``motion:`` group (a sim profile, a BROAD family): the medians of the zero-DC
+    """Per ``motion:`` group (a sim suite's profile): the medians of the zero-DC
     model's σ and f₀ over its trials, and their number — a platform's statement of its
     motion (sim_suite.PLATFORM_MOTION)."""
     out = {}
