@@ -460,6 +460,21 @@ def _shaping_dense(w0, var_a, dt):
     return F, S - F @ S @ F.T, S
 
 
+def zero_dc_sequence(n, sigma, f0, rng, rate=RATE, axes=3):
+    """``n`` samples (n × axes, g) of the platform's zero-DC acceleration, drawn from the exact
+    discrete model of :func:`_shaping_dense` (independent of the kernels), started stationary:
+    sample k is ``s_k[1]``, one step of F and Q between samples."""
+    F, Q, S = _shaping_dense(2 * np.pi * f0, sigma**2, 1 / rate)
+    lq, ls = np.linalg.cholesky(Q), np.linalg.cholesky(S)
+    s = ls @ rng.normal(size=(2, axes))
+    out = np.empty((n, axes))
+    out[0] = s[1]
+    for k in range(1, n):
+        s = F @ s + lq @ rng.normal(size=(2, axes))
+        out[k] = s[1]
+    return out
+
+
 def test_the_shaping_transition_is_the_exponential_and_keeps_the_stationary_covariance():
     w0, var_a, dt = 2 * np.pi * 0.7, 0.01, 0.004
     F, Q = np.zeros((2, 2)), np.zeros((2, 2))
@@ -524,15 +539,11 @@ def _zero_dc_runs(f0, runs, n=4000, sigma=0.005, seed=1):
     T = claimed.tangent(c3)
     claim = (T @ (st.E_tilt - none.E_tilt)[0:3, 0:3] @ T.T,
              c1 @ (st.E_head - none.E_head)[0:3, 0:3] @ c1)
-    F, Q, S = _shaping_dense(2 * np.pi * f0, sigma**2, 1 / RATE)
-    lq, ls = np.linalg.cholesky(Q), np.linalg.cholesky(S)
     rng = np.random.default_rng(seed)
     tilt, head = np.zeros((2, 2)), 0.0
     for _ in range(runs):
-        s, a = ls @ rng.normal(size=(2, 3)), np.zeros((n, 3))
-        for k in range(1, n):  # the first sample initialises the filter, unperturbed
-            s = F @ s + lq @ rng.normal(size=(2, 3))
-            a[k] = s[1]
+        a = zero_dc_sequence(n, sigma, f0, rng)
+        a[0] = 0.0  # the first sample initialises the filter, unperturbed
         _, p = _run("ekf_dcm_ext", gyr, acc - GRAVITY_M_S2 * a, mag, **base)
         d3 = p.x_tilt[0:3] / np.linalg.norm(p.x_tilt[0:3]) - c3
         tilt += np.outer(T @ d3, T @ d3) / runs

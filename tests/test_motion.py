@@ -26,21 +26,12 @@ def _gm(n, sigma, tau, rng, axes=3):
     return x
 
 
-def _zero_dc(n, sigma, f0, rng, axes=3):
-    """The critically damped return to rest (error_budget's shaping model): per axis
-    ``s = [u, a]``, exactly discretised by the matrix exponential, started stationary."""
-    from scipy.linalg import expm
+def _zero_dc(n, sigma, f0, rng):
+    """The critically damped return to rest (error_budget's shaping model), exactly
+    discretised, started stationary."""
+    from test_error_budget import zero_dc_sequence
 
-    w0 = 2 * np.pi * f0
-    F = expm(np.array([[0.0, 1.0], [-w0 * w0, -2.0 * w0]]) / RATE)
-    S = np.diag([sigma**2 / w0**2, sigma**2])
-    lq, ls = np.linalg.cholesky(S - F @ S @ F.T), np.linalg.cholesky(S)
-    s = ls @ rng.normal(size=(2, axes))
-    out = np.empty((n, axes))
-    for k in range(n):
-        out[k] = s[1]
-        s = F @ s + lq @ rng.normal(size=(2, axes))
-    return out
+    return zero_dc_sequence(n, sigma, f0, rng, rate=RATE)
 
 
 def _trial(sigma_g, tau_s, seconds=600.0, seed=1, noise_g=0.01, process=None):
